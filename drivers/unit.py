@@ -1,0 +1,179 @@
+"""The device API every protocol offers, whatever the wire.
+
+A unit speaks in its own step counts; ``Limits`` and ``Resolution`` tell how
+they map to angles (nominally: the unit's own word; a calibration refines it).
+Implementations: ``drivers.flir_ptu.unit.FlirPtuUnit``, ``drivers.pelco_d.unit.PelcoDUnit``;
+``drivers.registry.open_unit`` builds one from a head's configuration.
+
+Every method is thread-safe (one command on the wire at a time per port);
+``halt`` goes ahead of anything waiting for the port.
+"""
+
+from __future__ import annotations
+
+import abc
+import collections
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Inclusive position limits in steps."""
+    pan: tuple[int, int]
+    tilt: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class Resolution:
+    """The unit's nominal radians per step, per axis (FLIR PR/TR; Pelco-D 0.01 degree)."""
+    pan: float
+    tilt: float
+
+    @classmethod
+    def from_arcsec(cls, pan_arcsec: float, tilt_arcsec: float) -> "Resolution":
+        return cls(math.radians(pan_arcsec / 3600.0), math.radians(tilt_arcsec / 3600.0))
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One raw chunk on the wire, for diagnostics: ``direction`` is "tx" or "rx"."""
+    time: float          # time.time()
+    direction: str
+    data: bytes
+
+    def as_dict(self) -> dict:
+        return {"time": self.time, "dir": self.direction, "hex": self.data.hex(" "),
+                "text": self.data.decode("ascii", "backslashreplace")}
+
+
+class FrameLog:
+    """A ring buffer of recent raw frames (tx/rx with time), shared by a transport."""
+
+    def __init__(self, maxlen: int = 200):
+        self._frames: collections.deque[Frame] = collections.deque(maxlen=maxlen)
+        self._lock = threading.Lock()
+
+    def add(self, direction: str, data: bytes) -> None:
+        if data:
+            with self._lock:
+                self._frames.append(Frame(time.time(), direction, bytes(data)))
+
+    def recent(self, n: int | None = None) -> list[Frame]:
+        with self._lock:
+            frames = list(self._frames)
+        return frames if n is None else frames[-n:]
+
+
+@dataclass
+class Health:
+    """What a unit knows about its link."""
+    connected: bool
+    reconnects: int = 0
+    commands: int = 0
+    errors: int = 0
+    timeouts: int = 0
+    last_error: str | None = None
+    last_ok: float | None = None          # time.time() of the last good reply
+    extra: dict = field(default_factory=dict)
+
+
+class PanTiltUnit(abc.ABC):
+    """A pan-tilt unit reached over a transport. Positions are in the unit's steps."""
+
+    protocol: str = "?"
+
+    # -- link ----------------------------------------------------------------------------
+    @abc.abstractmethod
+    def open(self) -> None:
+        """Open the link and bring the unit into a known mode (reads limits and resolution)."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Release the port; safe to call twice."""
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    @abc.abstractmethod
+    def health(self) -> Health:
+        """Link health and counters."""
+
+    @property
+    @abc.abstractmethod
+    def frames(self) -> FrameLog:
+        """Recent raw frames on this unit's port."""
+
+    # -- what the unit is ------------------------------------------------------------------
+    @abc.abstractmethod
+    def limits(self) -> Limits:
+        """Position limits in steps (read from the unit where it reports them)."""
+
+    @abc.abstractmethod
+    def resolution(self) -> Resolution:
+        """Nominal radians per step (read from the unit where it reports them)."""
+
+    # -- motion ----------------------------------------------------------------------------
+    @abc.abstractmethod
+    def position(self) -> tuple[int, int]:
+        """Current (pan, tilt) in steps, read from the unit."""
+
+    @abc.abstractmethod
+    def move_to(self, pan: int | None = None, tilt: int | None = None) -> None:
+        """Start an absolute move (steps); an axis given as None stays. Returns at once.
+
+        Raises ``LimitError`` before anything is sent when a target is outside the limits.
+        """
+
+    @abc.abstractmethod
+    def move_by(self, pan: int = 0, tilt: int = 0) -> None:
+        """Start a relative move (steps). Never retried blindly (not idempotent)."""
+
+    @abc.abstractmethod
+    def velocity(self, pan: float = 0.0, tilt: float = 0.0) -> None:
+        """Continuous move at signed speeds in steps/s (0 stops that axis)."""
+
+    @abc.abstractmethod
+    def halt(self) -> None:
+        """Stop both axes now, ahead of anything queued for the port."""
+
+    @abc.abstractmethod
+    def set_speed(self, pan: float | None = None, tilt: float | None = None) -> None:
+        """Top speed for position moves, steps/s."""
+
+    @abc.abstractmethod
+    def set_acceleration(self, pan: float | None = None, tilt: float | None = None) -> None:
+        """Acceleration for moves, steps/s^2 (units that can't set it raise ``ProtocolError``)."""
+
+    @abc.abstractmethod
+    def is_moving(self) -> bool:
+        """Whether either axis is moving (as the unit reports or as inferred from positions)."""
+
+    def wait(self, timeout: float = 60.0, poll: float = 0.05) -> tuple[int, int]:
+        """Block until the head has stopped; return the final position. ``CommandTimeout`` after ``timeout``."""
+        from .errors import CommandTimeout
+        end = time.monotonic() + timeout
+        while True:
+            if not self.is_moving():
+                return self.position()
+            if time.monotonic() > end:
+                raise CommandTimeout(f"the head was still moving after {timeout:.1f} s")
+            time.sleep(poll)
+
+    # -- radians through the nominal step model ----------------------------------------------
+    def move_to_angles(self, pan: float | None = None, tilt: float | None = None) -> None:
+        """Absolute move to joint angles (radians) through the unit's nominal resolution."""
+        r = self.resolution()
+        self.move_to(None if pan is None else round(pan / r.pan), None if tilt is None else round(tilt / r.tilt))
+
+    def position_angles(self) -> tuple[float, float]:
+        """Current (pan, tilt) radians through the nominal resolution."""
+        r = self.resolution()
+        p, t = self.position()
+        return p * r.pan, t * r.tilt
