@@ -1,0 +1,308 @@
+"""The service configuration (spec section 3): ``load_config(path) -> Config``.
+
+Every table is checked against its allowed keys and every value against what
+makes sense; a :class:`ConfigError` names the offending key (dotted, with the
+head's index, e.g. ``heads[1].address``) so a person can fix the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import ipaddress
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from calibration.board import BoardSpec, board_spec_from_mapping
+from calibration.errors import ConfigError, reject_unknown_keys
+
+ROLES = ("viewer", "operator", "admin")
+PARITIES = ("N", "E", "O", "M", "S")
+
+_TOP_KEYS = {"server", "heads", "tokens"}
+_SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level"}
+_HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
+              "name"}
+_LIMIT_KEYS = {"pan_steps", "tilt_steps"}
+_TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
+
+
+def known_protocols() -> tuple[str, ...]:
+    """The protocols the drivers know (the registry's table, when it is importable)."""
+    try:
+        from drivers.registry import PROTOCOLS
+        return tuple(PROTOCOLS)
+    except ImportError:   # the registry not built yet: the protocols the simulator speaks
+        from drivers.sim.rig import PROTOCOLS
+        return tuple(PROTOCOLS)
+
+
+@dataclass
+class ServerConfig:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    database: str = "pantilt.db"
+    cors_origins: list[str] = field(default_factory=list)
+    max_body_bytes: int = 1 << 20
+    log_level: str = "info"
+
+
+@dataclass
+class SoftLimits:
+    """Limits (steps, inclusive) narrower than the unit's own; None leaves an axis to the unit."""
+    pan_steps: tuple[int, int] | None = None
+    tilt_steps: tuple[int, int] | None = None
+
+
+@dataclass
+class HeadConfig:
+    """One ``[[heads]]`` entry; ``drivers.registry.open_unit`` reads protocol/port/baudrate/address/parity/timeout."""
+    id: str
+    protocol: str
+    port: str
+    baudrate: int = 9600
+    address: int = 1
+    camera: str | int | None = None
+    board: BoardSpec = field(default_factory=BoardSpec)
+    parity: str = "N"
+    timeout: float = 1.0
+    limits: SoftLimits | None = None
+    name: str | None = None
+
+
+@dataclass
+class TokenConfig:
+    """A bearer token: either the token itself or its sha256 hex digest, and a role."""
+    role: str
+    token: str | None = None
+    token_sha256: str | None = None
+    name: str | None = None
+
+    def digest(self) -> bytes:
+        """The sha256 digest of the token (what the service compares in constant time)."""
+        if self.token_sha256 is not None:
+            return bytes.fromhex(self.token_sha256)
+        return hashlib.sha256(self.token.encode()).digest()
+
+    def __repr__(self) -> str:   # never show a token, even in a traceback
+        return f"TokenConfig(role={self.role!r}, name={self.name!r})"
+
+
+@dataclass
+class Config:
+    server: ServerConfig = field(default_factory=ServerConfig)
+    heads: list[HeadConfig] = field(default_factory=list)
+    tokens: list[TokenConfig] = field(default_factory=list)
+    source: str = "<config>"
+
+    def head(self, head_id: str) -> HeadConfig:
+        for h in self.heads:
+            if h.id == head_id:
+                return h
+        known = ", ".join(h.id for h in self.heads) or "none"
+        raise ConfigError(f"no head '{head_id}' in the configuration (known: {known})", "heads.id")
+
+    @property
+    def auth_required(self) -> bool:
+        return bool(self.tokens)
+
+    def check_exposure(self, host: str | None = None) -> None:
+        """Refuse to listen beyond loopback without tokens (an open API on the network moves heads)."""
+        host = self.server.host if host is None else host
+        if not self.tokens and not is_loopback(host):
+            raise ConfigError(f"server.host {host!r} is not a loopback address and no [[tokens]] are configured; "
+                              "add tokens or listen on 127.0.0.1", "server.host")
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+# -- reading --------------------------------------------------------------------------------
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a configuration TOML file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"configuration file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"configuration file {path} is not valid TOML: {e}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"configuration file {path} is not UTF-8 text") from None
+    config = config_from_mapping(data)
+    config.source = str(path)
+    db = Path(config.server.database)
+    if not db.is_absolute():   # relative to the file, so a service started anywhere finds the same database
+        config.server.database = str(path.parent / db)
+    return config
+
+
+def config_from_mapping(data: dict) -> Config:
+    """Validate a parsed configuration; every error names its key."""
+    if not isinstance(data, dict):
+        raise ConfigError("the configuration must be a TOML table")
+    reject_unknown_keys(data, _TOP_KEYS, "")
+    server = _server(data.get("server", {}))
+    heads_raw = data.get("heads", [])
+    if not isinstance(heads_raw, list):
+        raise ConfigError("heads must be an array of tables ([[heads]])", "heads")
+    heads = [_head(h, i) for i, h in enumerate(heads_raw)]
+    seen: dict[str, int] = {}
+    for i, h in enumerate(heads):
+        if h.id in seen:
+            raise ConfigError(f"heads[{i}].id {h.id!r} duplicates heads[{seen[h.id]}].id", f"heads[{i}].id")
+        seen[h.id] = i
+    tokens_raw = data.get("tokens", [])
+    if not isinstance(tokens_raw, list):
+        raise ConfigError("tokens must be an array of tables ([[tokens]])", "tokens")
+    tokens = [_token(t, i) for i, t in enumerate(tokens_raw)]
+    digests: dict[bytes, int] = {}
+    for i, t in enumerate(tokens):
+        d = t.digest()
+        if d in digests:
+            raise ConfigError(f"tokens[{i}] is the same token as tokens[{digests[d]}]", f"tokens[{i}]")
+        digests[d] = i
+    return Config(server, heads, tokens)
+
+
+def _table(v, key: str) -> dict:
+    if not isinstance(v, dict):
+        raise ConfigError(f"[{key}] must be a table", key)
+    return v
+
+
+def _str(t: dict, key: str, where: str, default=None, *, required=False) -> str | None:
+    full = f"{where}.{key}"
+    if key not in t:
+        if required:
+            raise ConfigError(f"missing key '{full}'", full)
+        return default
+    v = t[key]
+    if not isinstance(v, str) or not v.strip():
+        raise ConfigError(f"{full} must be a non-empty string, not {v!r}", full)
+    return v
+
+
+def _int(t: dict, key: str, where: str, default: int, lo: int | None = None, hi: int | None = None) -> int:
+    full = f"{where}.{key}"
+    if key not in t:
+        return default
+    v = t[key]
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ConfigError(f"{full} must be a whole number, not {v!r}", full)
+    if lo is not None and v < lo or hi is not None and v > hi:
+        rng = f"{lo}..{hi}" if hi is not None else f">= {lo}"
+        raise ConfigError(f"{full} must be in {rng}, not {v}", full)
+    return v
+
+
+def _server(t) -> ServerConfig:
+    t = _table(t, "server")
+    reject_unknown_keys(t, _SERVER_KEYS, "server")
+    s = ServerConfig()
+    s.host = _str(t, "host", "server", s.host)
+    s.port = _int(t, "port", "server", s.port, 0, 65535)
+    s.database = _str(t, "database", "server", s.database)
+    origins = t.get("cors_origins", [])
+    if not isinstance(origins, list) or not all(isinstance(o, str) and o for o in origins):
+        raise ConfigError(f"server.cors_origins must be a list of origin strings, not {origins!r}",
+                          "server.cors_origins")
+    s.cors_origins = list(origins)
+    s.max_body_bytes = _int(t, "max_body_bytes", "server", s.max_body_bytes, 1024, 1 << 30)
+    level = _str(t, "log_level", "server", s.log_level)
+    if level.lower() not in ("debug", "info", "warning", "error", "critical"):
+        raise ConfigError(f"server.log_level must be debug, info, warning, error or critical, not {level!r}",
+                          "server.log_level")
+    s.log_level = level.lower()
+    return s
+
+
+def _head(t, i: int) -> HeadConfig:
+    where = f"heads[{i}]"
+    t = _table(t, where)
+    reject_unknown_keys(t, _HEAD_KEYS, where)
+    head_id = _str(t, "id", where, required=True)
+    if not all(c.isalnum() or c in "-_." for c in head_id):
+        raise ConfigError(f"{where}.id {head_id!r} may hold only letters, digits, '-', '_' and '.' "
+                          "(it appears in URLs)", f"{where}.id")
+    protocols = known_protocols()
+    protocol = t.get("protocol")
+    if protocol is None:
+        raise ConfigError(f"missing key '{where}.protocol'", f"{where}.protocol")
+    if protocol not in protocols:
+        raise ConfigError(f"{where}.protocol must be one of {', '.join(protocols)}, not {protocol!r}",
+                          f"{where}.protocol")
+    port = _str(t, "port", where, required=True)
+    baudrate = _int(t, "baudrate", where, 9600, 1)
+    address = _int(t, "address", where, 1, 1, 255)
+    camera = t.get("camera")
+    if camera is not None:
+        if isinstance(camera, bool) or not isinstance(camera, (str, int)) or (isinstance(camera, str)
+                                                                                and not camera.strip()):
+            raise ConfigError(f"{where}.camera must be a snapshot/stream URL or a V4L2 index, not {camera!r}",
+                              f"{where}.camera")
+        if isinstance(camera, int) and camera < 0:
+            raise ConfigError(f"{where}.camera index must not be negative, not {camera}", f"{where}.camera")
+    board = board_spec_from_mapping(t["board"], f"{where}.board") if "board" in t else BoardSpec()
+    parity = t.get("parity", "N")
+    if parity not in PARITIES:
+        raise ConfigError(f"{where}.parity must be one of {', '.join(PARITIES)}, not {parity!r}", f"{where}.parity")
+    timeout = t.get("timeout", 1.0)
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not math.isfinite(timeout) \
+            or not 0 < timeout <= 60:
+        raise ConfigError(f"{where}.timeout must be seconds in (0, 60], not {timeout!r}", f"{where}.timeout")
+    limits = _soft_limits(t["limits"], f"{where}.limits") if "limits" in t else None
+    name = _str(t, "name", where, None)
+    return HeadConfig(head_id, protocol, port, baudrate, address, camera, board, parity, float(timeout), limits,
+                      name)
+
+
+def _soft_limits(t, where: str) -> SoftLimits:
+    t = _table(t, where)
+    reject_unknown_keys(t, _LIMIT_KEYS, where)
+    out = SoftLimits()
+    for key in _LIMIT_KEYS:
+        if key in t:
+            v = t[key]
+            if not (isinstance(v, list) and len(v) == 2
+                    and all(isinstance(x, int) and not isinstance(x, bool) for x in v)):
+                raise ConfigError(f"{where}.{key} must be two whole step counts [min, max], not {v!r}",
+                                  f"{where}.{key}")
+            if v[0] >= v[1]:
+                raise ConfigError(f"{where}.{key} is inverted or empty: min {v[0]} must be below max {v[1]}",
+                                  f"{where}.{key}")
+            setattr(out, key, (v[0], v[1]))
+    return out
+
+
+def _token(t, i: int) -> TokenConfig:
+    where = f"tokens[{i}]"
+    t = _table(t, where)
+    reject_unknown_keys(t, _TOKEN_KEYS, where)
+    has_plain, has_hash = "token" in t, "token_sha256" in t
+    if has_plain == has_hash:
+        raise ConfigError(f"{where} must have exactly one of 'token' or 'token_sha256'", f"{where}.token")
+    role = t.get("role")
+    if role not in ROLES:
+        # the role is safe to echo; the token never is
+        raise ConfigError(f"{where}.role must be one of {', '.join(ROLES)}, not {role!r}", f"{where}.role")
+    name = _str(t, "name", where, None)
+    if has_plain:
+        tok = t["token"]
+        if not isinstance(tok, str) or len(tok) < 16:
+            raise ConfigError(f"{where}.token must be a string of at least 16 characters "
+                              "(a short token is guessable)", f"{where}.token")
+        return TokenConfig(role, token=tok, name=name)
+    h = t["token_sha256"]
+    if not isinstance(h, str) or len(h) != 64 or any(c not in "0123456789abcdefABCDEF" for c in h):
+        raise ConfigError(f"{where}.token_sha256 must be 64 hexadecimal digits (a sha256 digest)",
+                          f"{where}.token_sha256")
+    return TokenConfig(role, token_sha256=h.lower(), name=name)
