@@ -1,0 +1,132 @@
+"""Camera intrinsics and per-station camera pose from board detections (paper 3.1).
+
+Intrinsics by ``cv2.calibrateCamera``; the pose T1 = ``T_cam_world`` of each
+station by ``cv2.solvePnPGeneric`` with IPPE, which returns both solutions a
+planar target allows, then refined by Levenberg-Marquardt. OpenCV is strict
+about dtypes and shapes, so every array handed to it is reshaped explicitly.
+
+A detection is any object with ``object_points`` (N, 3) in the world (board)
+frame and ``pixels`` (N, 2) (``calibration.board.Detection``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .errors import CalibrationError
+from .transforms import T_from_R_t, matrix_from_rotvec
+
+#: Fewer corners than this in a view cannot give a trustworthy pose.
+MIN_CORNERS = 6
+
+#: The second IPPE solution is called an ambiguity when its reprojection RMS is
+#: within this factor of the best one (a small or far board seen face-on).
+AMBIGUITY_RATIO = 1.5
+
+
+@dataclass
+class Pose:
+    """A station's camera pose estimate."""
+
+    T_cam_world: np.ndarray   # (4, 4) T1: world (board) to camera
+    rms_px: float             # RMS reprojection distance of this station's corners, pixels
+    alt_rms_px: float         # the same for the other planar (IPPE) solution
+    ambiguous: bool           # both planar solutions explain the corners about equally well
+    n: int                    # number of corners used
+
+
+def _obj(points) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 1, 3))
+
+
+def _img(points) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 1, 2))
+
+
+def calibrate_intrinsics(detections, image_size, *, fix_k3: bool = True, fix_tangential: bool = False):
+    """Intrinsics from several views of the planar board.
+
+    Parameters
+    ----------
+    detections : sequence of detections (``object_points`` (N, 3), ``pixels`` (N, 2))
+    image_size : (width, height) pixels
+    fix_k3 : keep k3 = 0 (a 5th-order term the board's views rarely determine)
+    fix_tangential : keep p1 = p2 = 0
+
+    Returns
+    -------
+    K : (3, 3), dist : (5,) k1 k2 p1 p2 k3, rms_px : float (OpenCV's RMS reprojection)
+    """
+    views = [d for d in detections if len(np.asarray(d.pixels).reshape(-1, 2)) >= MIN_CORNERS]
+    if len(views) < 3:
+        raise CalibrationError(
+            f"only {len(views)} views show at least {MIN_CORNERS} board corners; intrinsics need 3 or more "
+            "(move the board closer or widen the plan so more stations see it)")
+    # calibrateCamera wants float32 object points (N, 1, 3) and image points (N, 1, 2).
+    obj = [np.asarray(d.object_points, dtype=np.float32).reshape(-1, 1, 3) for d in views]
+    img = [np.asarray(d.pixels, dtype=np.float32).reshape(-1, 1, 2) for d in views]
+    flags = 0
+    if fix_k3:
+        flags |= cv2.CALIB_FIX_K3
+    if fix_tangential:
+        flags |= cv2.CALIB_ZERO_TANGENT_DIST
+    w, h = int(image_size[0]), int(image_size[1])
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, (w, h), None, None, flags=flags, criteria=criteria)
+    return np.asarray(K, dtype=float).reshape(3, 3), dist5(dist), float(rms)
+
+
+def dist5(dist) -> np.ndarray:
+    """Distortion as exactly 5 coefficients k1 k2 p1 p2 k3 (OpenCV returns (1, 5) or (5, 1))."""
+    d = np.zeros(5)
+    flat = np.asarray(dist, dtype=float).ravel()[:5]
+    d[: len(flat)] = flat
+    return d
+
+
+def reprojection_errors(T_cam_world, K, dist, object_points, pixels) -> np.ndarray:
+    """Pixel errors (N, 2) = projected - detected for one station."""
+    R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
+    rvec = cv2.Rodrigues(np.ascontiguousarray(R))[0]
+    proj, _ = cv2.projectPoints(_obj(object_points), rvec, t.reshape(3, 1), np.asarray(K, float), dist5(dist))
+    return proj.reshape(-1, 2) - np.asarray(pixels, dtype=float).reshape(-1, 2)
+
+
+def _rms(err: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))) if len(err) else float("nan")
+
+
+def estimate_pose(detection, K, dist) -> Pose:
+    """T1 of one station: IPPE's two planar solutions, the better one refined by LM.
+
+    Raises
+    ------
+    CalibrationError
+        when the view has fewer than ``MIN_CORNERS`` corners or no solution.
+    """
+    obj = np.asarray(detection.object_points, dtype=float).reshape(-1, 3)
+    px = np.asarray(detection.pixels, dtype=float).reshape(-1, 2)
+    if len(obj) < MIN_CORNERS or len(obj) != len(px):
+        raise CalibrationError(f"a pose needs at least {MIN_CORNERS} corners with pixels, got {len(px)}")
+    K = np.asarray(K, dtype=float).reshape(3, 3)
+    d = dist5(dist)
+    # IPPE needs the model plane at z = 0, which the board frame is (MODEL.md).
+    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(_obj(obj), _img(px), K, d, flags=cv2.SOLVEPNP_IPPE)
+    if not n:
+        raise CalibrationError("solvePnP found no pose for a station's corners")
+    candidates = []
+    for rv, tv in zip(rvecs, tvecs):
+        rv, tv = np.asarray(rv, float).reshape(3, 1).copy(), np.asarray(tv, float).reshape(3, 1).copy()
+        rv, tv = cv2.solvePnPRefineLM(_obj(obj), _img(px), K, d, rv, tv,
+                                      criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12))
+        T = T_from_R_t(matrix_from_rotvec(rv.ravel()), tv.ravel())
+        candidates.append((_rms(reprojection_errors(T, K, d, obj, px)), T))
+    candidates.sort(key=lambda c: c[0])
+    best_rms, T = candidates[0]
+    alt = candidates[1][0] if len(candidates) > 1 else float("inf")
+    if T[2, 3] <= 0:
+        raise CalibrationError("the board's pose puts it behind the camera; check the board definition")
+    return Pose(T, best_rms, alt, bool(alt < AMBIGUITY_RATIO * best_rms + 1e-9), len(obj))
