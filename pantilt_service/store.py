@@ -1,0 +1,316 @@
+"""The service's SQLite database: calibrations, runs and their events, presets, audit log.
+
+Standard ``sqlite3`` with numbered migrations (``PRAGMA user_version``), WAL
+mode and ``synchronous=FULL``: every write is its own committed transaction,
+so whatever a call returned is on disk even if the process is killed the next
+instant. One connection shared by the service's threads behind a lock (SQLite
+serialises writers anyway, and the service's writes are small).
+
+Ids are ``"c-N"`` for calibrations and ``"r-N"`` for runs (N the row id).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+from datetime import datetime, timezone
+from pathlib import Path
+
+from calibration.errors import ConfigError
+
+MIGRATIONS: list[str] = [
+    # 1: the first schema
+    """
+    CREATE TABLE calibrations (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        head TEXT NOT NULL,
+        created TEXT NOT NULL,
+        source TEXT,                      -- run id, or 'upload'
+        rms_px REAL,
+        active INTEGER NOT NULL DEFAULT 0,
+        json TEXT NOT NULL
+    );
+    CREATE INDEX calibrations_head ON calibrations(head);
+    CREATE UNIQUE INDEX calibrations_one_active ON calibrations(head) WHERE active = 1;
+    CREATE TABLE runs (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        head TEXT NOT NULL,
+        state TEXT NOT NULL,
+        progress REAL NOT NULL DEFAULT 0,
+        error TEXT,
+        calibration_id INTEGER REFERENCES calibrations(id),
+        params TEXT NOT NULL,
+        who TEXT,
+        created TEXT NOT NULL,
+        finished TEXT
+    );
+    CREATE INDEX runs_head ON runs(head);
+    CREATE TABLE run_events (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        run_id INTEGER NOT NULL REFERENCES runs(id),
+        time TEXT NOT NULL,
+        json TEXT NOT NULL
+    );
+    CREATE INDEX run_events_run ON run_events(run_id, id);
+    CREATE TABLE station_images (
+        run_id INTEGER NOT NULL REFERENCES runs(id),
+        idx INTEGER NOT NULL,
+        jpeg BLOB NOT NULL,
+        PRIMARY KEY (run_id, idx)
+    );
+    CREATE TABLE presets (
+        head TEXT NOT NULL,
+        name TEXT NOT NULL,
+        pan_steps INTEGER NOT NULL,
+        tilt_steps INTEGER NOT NULL,
+        created TEXT NOT NULL,
+        PRIMARY KEY (head, name)
+    );
+    CREATE TABLE audit (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        time TEXT NOT NULL,
+        who TEXT NOT NULL,
+        head TEXT,
+        action TEXT NOT NULL,
+        detail TEXT
+    );
+    CREATE INDEX audit_head ON audit(head, id);
+    """,
+]
+
+RUN_STATES = ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")
+FINISHED = ("succeeded", "failed", "cancelled", "interrupted")
+
+
+class NotFound(LookupError):
+    """A stored thing that isn't there (mapped to 404)."""
+
+
+def now_iso() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def parse_id(value: str, prefix: str) -> int:
+    """``"c-17"`` -> 17; anything else raises NotFound (an id that can't exist)."""
+    if isinstance(value, str) and value.startswith(prefix + "-") and value[len(prefix) + 1:].isdigit():
+        n = int(value[len(prefix) + 1:])
+        if 0 < n < 2 ** 63:
+            return n
+    raise NotFound(f"no {'calibration' if prefix == 'c' else 'run'} {value!r} (ids look like '{prefix}-17')")
+
+
+class Store:
+    """The database. ``Store(path)`` opens (creating and migrating) and recovers interrupted runs."""
+
+    def __init__(self, path: str | Path):
+        self.path = str(path)
+        if self.path != ":memory:":
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.RLock()
+        try:
+            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10.0)
+            self._db.row_factory = sqlite3.Row
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.execute("PRAGMA foreign_keys=ON")
+            self._migrate()
+        except sqlite3.DatabaseError as e:
+            raise ConfigError(f"database {self.path} can't be used: {e}", "server.database") from None
+        self.interrupted = self._recover()
+
+    # -- plumbing -----------------------------------------------------------------------------
+    def _migrate(self) -> None:
+        with self._lock:
+            version = self._db.execute("PRAGMA user_version").fetchone()[0]
+            if version > len(MIGRATIONS):
+                raise ConfigError(f"database {self.path} is schema version {version}, newer than this "
+                                  f"pantilt ({len(MIGRATIONS)})", "server.database")
+            for n in range(version, len(MIGRATIONS)):
+                # the migration and its version bump commit together, or neither does
+                self._db.executescript(f"BEGIN; {MIGRATIONS[n]} PRAGMA user_version = {n + 1}; COMMIT;")
+
+    def _recover(self) -> list[str]:
+        """Runs a dead process left queued/running can't be resumed: mark them interrupted."""
+        with self._lock:
+            rows = self._db.execute("SELECT id FROM runs WHERE state IN ('queued', 'running')").fetchall()
+            if rows:
+                self._db.execute("UPDATE runs SET state='interrupted', finished=?, "
+                                 "error=COALESCE(error, 'the service stopped during the run') "
+                                 "WHERE state IN ('queued', 'running')", (now_iso(),))
+        return [f"r-{r['id']}" for r in rows]
+
+    def _exec(self, sql: str, args=()) -> sqlite3.Cursor:
+        with self._lock:
+            return self._db.execute(sql, args)
+
+    def _all(self, sql: str, args=()) -> list[sqlite3.Row]:
+        with self._lock:
+            return self._db.execute(sql, args).fetchall()
+
+    def _one(self, sql: str, args=()) -> sqlite3.Row | None:
+        with self._lock:
+            return self._db.execute(sql, args).fetchone()
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def integrity_check(self) -> str:
+        return self._one("PRAGMA integrity_check")[0]
+
+    # -- calibrations ---------------------------------------------------------------------------
+    def add_calibration(self, head: str, result: dict, *, source: str | None = None,
+                        activate: bool = False) -> str:
+        created = result.get("created") if isinstance(result.get("created"), str) else now_iso()
+        rms = result.get("rms_px")
+        rms = float(rms) if isinstance(rms, (int, float)) and not isinstance(rms, bool) else None
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                cur = self._db.execute("INSERT INTO calibrations (head, created, source, rms_px, json) "
+                                       "VALUES (?, ?, ?, ?, ?)", (head, created, source, rms, json.dumps(result)))
+                cid = cur.lastrowid
+                if activate:
+                    self._db.execute("UPDATE calibrations SET active=0 WHERE head=? AND active=1", (head,))
+                    self._db.execute("UPDATE calibrations SET active=1 WHERE id=?", (cid,))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        return f"c-{cid}"
+
+    def _calibration_row(self, r: sqlite3.Row, with_result: bool = True) -> dict:
+        d = {"id": f"c-{r['id']}", "head": r["head"], "created": r["created"], "source": r["source"],
+             "rms_px": r["rms_px"], "active": bool(r["active"])}
+        if with_result:
+            d["result"] = json.loads(r["json"])
+        return d
+
+    def get_calibration(self, cid: str) -> dict:
+        r = self._one("SELECT * FROM calibrations WHERE id=?", (parse_id(cid, "c"),))
+        if r is None:
+            raise NotFound(f"no calibration {cid!r}")
+        return self._calibration_row(r)
+
+    def active_calibration(self, head: str) -> dict | None:
+        r = self._one("SELECT * FROM calibrations WHERE head=? AND active=1", (head,))
+        return None if r is None else self._calibration_row(r)
+
+    def activate_calibration(self, head: str, cid: str) -> dict:
+        n = parse_id(cid, "c")
+        with self._lock:
+            r = self._db.execute("SELECT head FROM calibrations WHERE id=?", (n,)).fetchone()
+            if r is None:
+                raise NotFound(f"no calibration {cid!r}")
+            if r["head"] != head:
+                raise ConfigError(f"calibration {cid} belongs to head {r['head']!r}, not {head!r}", "id")
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                self._db.execute("UPDATE calibrations SET active=0 WHERE head=? AND active=1", (head,))
+                self._db.execute("UPDATE calibrations SET active=1 WHERE id=?", (n,))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        return self.get_calibration(cid)
+
+    def list_calibrations(self, head: str) -> list[dict]:
+        rows = self._all("SELECT * FROM calibrations WHERE head=? ORDER BY id DESC", (head,))
+        return [self._calibration_row(r, with_result=False) for r in rows]
+
+    # -- runs -----------------------------------------------------------------------------------
+    def create_run(self, head: str, params: dict, who: str, state: str = "queued") -> str:
+        cur = self._exec("INSERT INTO runs (head, state, params, who, created) VALUES (?, ?, ?, ?, ?)",
+                         (head, state, json.dumps(params), who, now_iso()))
+        return f"r-{cur.lastrowid}"
+
+    def update_run(self, rid: str, *, state: str | None = None, progress: float | None = None,
+                   error: str | None = None, calibration: str | None = None) -> None:
+        sets, args = [], []
+        if state is not None:
+            assert state in RUN_STATES, state
+            sets.append("state=?")
+            args.append(state)
+            if state in FINISHED:
+                sets.append("finished=?")
+                args.append(now_iso())
+        if progress is not None:
+            sets.append("progress=?")
+            args.append(float(progress))
+        if error is not None:
+            sets.append("error=?")
+            args.append(error)
+        if calibration is not None:
+            sets.append("calibration_id=?")
+            args.append(parse_id(calibration, "c"))
+        if sets:
+            self._exec(f"UPDATE runs SET {', '.join(sets)} WHERE id=?", (*args, parse_id(rid, "r")))
+
+    def _run_row(self, r: sqlite3.Row) -> dict:
+        return {"id": f"r-{r['id']}", "head": r["head"], "state": r["state"], "progress": r["progress"],
+                "error": r["error"],
+                "calibration": None if r["calibration_id"] is None else f"c-{r['calibration_id']}",
+                "params": json.loads(r["params"]), "who": r["who"], "created": r["created"],
+                "finished": r["finished"]}
+
+    def get_run(self, rid: str) -> dict:
+        r = self._one("SELECT * FROM runs WHERE id=?", (parse_id(rid, "r"),))
+        if r is None:
+            raise NotFound(f"no run {rid!r}")
+        return self._run_row(r)
+
+    def list_runs(self, head: str) -> list[dict]:
+        return [self._run_row(r) for r in self._all("SELECT * FROM runs WHERE head=? ORDER BY id DESC", (head,))]
+
+    def add_run_event(self, rid: str, event: dict) -> int:
+        cur = self._exec("INSERT INTO run_events (run_id, time, json) VALUES (?, ?, ?)",
+                         (parse_id(rid, "r"), now_iso(), json.dumps(event)))
+        return cur.lastrowid
+
+    def run_events(self, rid: str, after: int = 0) -> list[tuple[int, dict]]:
+        rows = self._all("SELECT id, json FROM run_events WHERE run_id=? AND id>? ORDER BY id",
+                         (parse_id(rid, "r"), after))
+        return [(r["id"], json.loads(r["json"])) for r in rows]
+
+    def put_station_image(self, rid: str, index: int, jpeg: bytes) -> None:
+        self._exec("INSERT OR REPLACE INTO station_images (run_id, idx, jpeg) VALUES (?, ?, ?)",
+                   (parse_id(rid, "r"), int(index), sqlite3.Binary(jpeg)))
+
+    def station_image(self, rid: str, index: int) -> bytes:
+        r = self._one("SELECT jpeg FROM station_images WHERE run_id=? AND idx=?", (parse_id(rid, "r"), index))
+        if r is None:
+            raise NotFound(f"run {rid} has no image for station {index}")
+        return bytes(r["jpeg"])
+
+    # -- presets --------------------------------------------------------------------------------
+    def save_preset(self, head: str, name: str, pan_steps: int, tilt_steps: int) -> dict:
+        self._exec("INSERT OR REPLACE INTO presets (head, name, pan_steps, tilt_steps, created) "
+                   "VALUES (?, ?, ?, ?, ?)", (head, name, int(pan_steps), int(tilt_steps), now_iso()))
+        return self.get_preset(head, name)
+
+    def get_preset(self, head: str, name: str) -> dict:
+        r = self._one("SELECT * FROM presets WHERE head=? AND name=?", (head, name))
+        if r is None:
+            raise NotFound(f"head {head!r} has no preset {name!r}")
+        return dict(r)
+
+    def list_presets(self, head: str) -> list[dict]:
+        return [dict(r) for r in self._all("SELECT * FROM presets WHERE head=? ORDER BY name", (head,))]
+
+    def delete_preset(self, head: str, name: str) -> None:
+        if self._exec("DELETE FROM presets WHERE head=? AND name=?", (head, name)).rowcount == 0:
+            raise NotFound(f"head {head!r} has no preset {name!r}")
+
+    # -- audit ----------------------------------------------------------------------------------
+    def audit(self, who: str, head: str | None, action: str, detail: dict | None = None) -> None:
+        self._exec("INSERT INTO audit (time, who, head, action, detail) VALUES (?, ?, ?, ?, ?)",
+                   (now_iso(), who, head, action, json.dumps(detail) if detail is not None else None))
+
+    def audit_log(self, head: str | None = None, limit: int = 100) -> list[dict]:
+        if head is None:
+            rows = self._all("SELECT * FROM audit ORDER BY id DESC LIMIT ?", (limit,))
+        else:
+            rows = self._all("SELECT * FROM audit WHERE head=? ORDER BY id DESC LIMIT ?", (head, limit))
+        return [{"time": r["time"], "who": r["who"], "head": r["head"], "action": r["action"],
+                 "detail": json.loads(r["detail"]) if r["detail"] else None} for r in rows]
