@@ -1,0 +1,89 @@
+"""The table of protocols and the one factory that builds a unit from a head's configuration.
+
+Adding a protocol (VISCA, say) means one module with a ``PanTiltUnit`` subclass
+and one row here. Unit classes are imported on first use, so this module (and
+everything that imports it) loads even where a protocol's package is broken
+or missing.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping
+
+from .errors import ConfigError
+from .transport import shared_transport
+from .unit import PanTiltUnit
+
+
+class _LazyProtocols(Mapping):
+    """``{"flir-ptu": FlirPtuUnit, ...}`` whose values are imported when first looked up."""
+
+    _paths = {
+        "flir-ptu": "drivers.flir_ptu.unit:FlirPtuUnit",
+        "pelco-d": "drivers.pelco_d.unit:PelcoDUnit",
+    }
+
+    def __init__(self):
+        self._cache: dict[str, type] = {}
+
+    def __getitem__(self, name: str) -> type:
+        if name not in self._cache:
+            module, _, cls = self._paths[name].partition(":")
+            self._cache[name] = getattr(importlib.import_module(module), cls)
+        return self._cache[name]
+
+    def __iter__(self):
+        return iter(self._paths)
+
+    def __len__(self) -> int:
+        return len(self._paths)
+
+    def __contains__(self, name) -> bool:
+        return name in self._paths
+
+
+PROTOCOLS: Mapping[str, type] = _LazyProtocols()
+
+# Pelco-D is the protocol whose units carry an address on a shared bus.
+_ADDRESSED = {"pelco-d"}
+
+
+def unit_class(protocol: str) -> type:
+    """The ``PanTiltUnit`` subclass for ``protocol`` (``ConfigError`` naming ``protocol`` when unknown)."""
+    if not isinstance(protocol, str) or protocol not in PROTOCOLS:
+        raise ConfigError(f"unknown protocol {protocol!r}; known: {', '.join(sorted(PROTOCOLS))}", "protocol")
+    return PROTOCOLS[protocol]
+
+
+def open_unit(head_config, *, open: bool = False, **options) -> PanTiltUnit:
+    """A unit for one configured head: any object with ``.protocol``, ``.port``, ``.baudrate``, ``.address``
+    (and optionally ``.timeout``, ``.parity``); a mapping with those keys works too.
+
+    The port comes from :func:`drivers.transport.shared_transport`, so heads at
+    different addresses on one RS-485 bus share it. The unit is returned
+    unopened (call ``.open()``, or pass ``open=True``); ``options`` go to the
+    unit's constructor.
+    """
+    get = (lambda k, d=None: head_config.get(k, d)) if isinstance(head_config, Mapping) else \
+          (lambda k, d=None: getattr(head_config, k, d))
+    cls = unit_class(get("protocol"))
+    port = get("port")
+    if not isinstance(port, str) or not port:
+        raise ConfigError(f"port must be a pyserial URL or device path, not {port!r}", "port")
+    kw = {"baudrate": get("baudrate", 9600) or 9600}
+    if get("timeout") is not None:
+        kw["timeout"] = get("timeout")
+    if get("parity") is not None:
+        kw["parity"] = get("parity")
+    transport = shared_transport(port, **kw)
+    address = get("address")
+    if get("protocol") in _ADDRESSED:
+        unit = cls(transport, address=1 if address is None else address, **options)
+    else:
+        # the configuration's address is a Pelco-D notion; FLIR's own multi-drop
+        # addressing is the unit's option, not inferred from a default of 1
+        unit = cls(transport, **options)
+    if open:
+        unit.open()
+    return unit
