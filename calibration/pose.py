@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from .errors import CalibrationError
-from .transforms import T_from_R_t, matrix_from_rotvec
+from .transforms import T_from_R_t, matrix_from_rotvec, rotation_error_rad
 
 #: Fewer corners than this in a view cannot give a trustworthy pose.
 MIN_CORNERS = 6
@@ -33,7 +33,7 @@ class Pose:
 
     T_cam_world: np.ndarray   # (4, 4) T1: world (board) to camera
     rms_px: float             # RMS reprojection distance of this station's corners, pixels
-    alt_rms_px: float         # the same for the other planar (IPPE) solution
+    alt_rms_px: float         # the same for the other, distinct planar (IPPE) solution (inf: none)
     ambiguous: bool           # both planar solutions explain the corners about equally well
     n: int                    # number of corners used
 
@@ -126,7 +126,10 @@ def estimate_pose(detection, K, dist) -> Pose:
         candidates.append((_rms(reprojection_errors(T, K, d, obj, px)), T))
     candidates.sort(key=lambda c: c[0])
     best_rms, T = candidates[0]
-    alt = candidates[1][0] if len(candidates) > 1 else float("inf")
+    # After refinement both IPPE starts often reach the same minimum; only a distinct
+    # second solution (the planar flip) that fits about as well is an ambiguity.
+    distinct = [c for c in candidates[1:] if np.degrees(rotation_error_rad(c[1][:3, :3], T[:3, :3])) > 0.5]
+    alt = distinct[0][0] if distinct else float("inf")
     if T[2, 3] <= 0:
         raise CalibrationError("the board's pose puts it behind the camera; check the board definition")
     return Pose(T, best_rms, alt, bool(alt < AMBIGUITY_RATIO * best_rms + 1e-9), len(obj))

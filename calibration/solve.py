@@ -80,7 +80,7 @@ def plan_steps(pan_range, tilt_range, stations: int, pan_scale: float, tilt_scal
     out = [(ref_p, ref_t)]
     out += [(a, ref_t) for a in np.linspace(p0, p1, n_axis + 1) if a != ref_p][:n_axis]
     out += [(ref_p, b) for b in np.linspace(t0, t1, n_axis + 1) if b != ref_t][:n_axis]
-    out += [(p0 + (p1 - p0) * _halton(k, 2), t0 + (t1 - t0) * _halton(k, 3)) for k in range(1, n_mix + 1)]
+    out += [(p0 + (p1 - p0) * _halton(k, 2), t0 + (t1 - t0) * _halton(k, 3)) for k in range(2, n_mix + 2)]
     steps = [(int(round(a / pan_scale)), int(round(b / tilt_scale))) for a, b in out]
     return steps
 

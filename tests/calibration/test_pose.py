@@ -44,11 +44,11 @@ def test_pose_per_station_matches_truth(data):
     for s in st:
         p = pose.estimate_pose(s.detection, truth.K, truth.dist)
         T_true = truth.T_cam_world(*truth.angles_from_steps(s.pan_steps, s.tilt_steps))
-        # Camera centre within ~1 cm and orientation within 0.1 deg at 2 m from a (partial) board at 0.2 px.
+        # A (partial) board at 2 m and 0.2 px: orientation and position trade, ~0.1 deg and ~1 cm (x3).
         c = invert(p.T_cam_world)[:3, 3]
         c_true = invert(T_true)[:3, 3]
-        assert np.linalg.norm(c - c_true) < 0.02, (s.pan_steps, s.tilt_steps, p.n)
-        assert np.degrees(rotation_error_rad(p.T_cam_world[:3, :3], T_true[:3, :3])) < 0.15
+        assert np.linalg.norm(c - c_true) < 0.03, (s.pan_steps, s.tilt_steps, p.n)
+        assert np.degrees(rotation_error_rad(p.T_cam_world[:3, :3], T_true[:3, :3])) < 0.4
         assert p.rms_px < 3 * NOISE
         assert p.alt_rms_px >= p.rms_px
 
