@@ -1,0 +1,123 @@
+// REST client for /api/v1: bearer token from sessionStorage, JSON errors turned into
+// ApiError carrying the service's "detail", and on-screen toasts.
+
+export const BASE = "/api/v1";
+const TOKEN_KEY = "pantilt.token";
+
+export class ApiError extends Error {
+  constructor(status, detail, code) {
+    super(detail || `HTTP ${status}`);
+    this.status = status;
+    this.detail = detail;
+    this.code = code;
+  }
+}
+
+export function getToken() { return sessionStorage.getItem(TOKEN_KEY) || ""; }
+export function setToken(t) {
+  if (t) sessionStorage.setItem(TOKEN_KEY, t); else sessionStorage.removeItem(TOKEN_KEY);
+}
+
+// Listeners told when the service answers 401 (the page then asks for a token).
+const unauthorizedListeners = [];
+export function onUnauthorized(fn) { unauthorizedListeners.push(fn); }
+
+/** Add ?token= for the channels that cannot send headers (EventSource, WebSocket). */
+export function withToken(path) {
+  const t = getToken();
+  if (!t) return path;
+  return path + (path.includes("?") ? "&" : "?") + "token=" + encodeURIComponent(t);
+}
+
+function detailText(body, status) {
+  if (!body) return `HTTP ${status}`;
+  const d = body.detail;
+  if (typeof d === "string") return d;
+  // FastAPI validation errors: [{loc, msg}, ...]
+  if (Array.isArray(d)) return d.map((e) => `${(e.loc || []).filter((x) => x !== "body").join(".")}: ${e.msg}`).join("; ");
+  if (d) return JSON.stringify(d);
+  return body.error || `HTTP ${status}`;
+}
+
+/**
+ * Call the API. Resolves with the parsed JSON (or a Blob when opts.blob), rejects with
+ * ApiError. opts: method, body (JSON-serialised), timeout (ms), blob, signal.
+ */
+export async function api(path, opts = {}) {
+  const headers = {};
+  const t = getToken();
+  if (t) headers["Authorization"] = "Bearer " + t;
+  let body;
+  if (opts.body !== undefined) {
+    headers["Content-Type"] = "application/json";
+    body = JSON.stringify(opts.body);
+  }
+  const ctl = new AbortController();
+  const timer = setTimeout(() => ctl.abort(), opts.timeout || 10000);
+  if (opts.signal) opts.signal.addEventListener("abort", () => ctl.abort());
+  let res;
+  try {
+    res = await fetch(BASE + path, { method: opts.method || "GET", headers, body, signal: ctl.signal, cache: "no-store" });
+  } catch (e) {
+    clearTimeout(timer);
+    throw new ApiError(0, e.name === "AbortError" ? `no answer from the service (${path})` : `service unreachable (${e.message})`, "network");
+  }
+  clearTimeout(timer);
+  if (res.status === 401) unauthorizedListeners.forEach((fn) => fn());
+  if (!res.ok) {
+    let payload = null;
+    try { payload = await res.json(); } catch (_) { /* not JSON */ }
+    throw new ApiError(res.status, detailText(payload, res.status), payload && payload.error);
+  }
+  if (opts.blob) return res.blob();
+  if (res.status === 204) return null;
+  const type = res.headers.get("content-type") || "";
+  return type.includes("json") ? res.json() : res.text();
+}
+
+/** Server-Sent Events on path, reconnecting (EventSource does it itself). */
+export function events(path, onEvent, onState) {
+  const src = new EventSource(withToken(BASE + path));
+  src.onmessage = (m) => {
+    let ev;
+    try { ev = JSON.parse(m.data); } catch (_) { return; }
+    onEvent(ev);
+  };
+  src.onopen = () => onState && onState(true);
+  src.onerror = () => onState && onState(false);
+  return src;
+}
+
+// -- toasts ---------------------------------------------------------------------------------
+
+export function toast(message, kind = "info", title = "") {
+  const box = document.getElementById("toasts");
+  if (!box) return;
+  const el = document.createElement("div");
+  el.className = "toast " + kind;
+  if (title) {
+    const b = document.createElement("b");
+    b.textContent = title;
+    el.appendChild(b);
+  }
+  el.appendChild(document.createTextNode(message));
+  box.appendChild(el);
+  while (box.children.length > 5) box.firstChild.remove();
+  setTimeout(() => el.remove(), kind === "error" ? 8000 : 4000);
+  el.addEventListener("click", () => el.remove());
+}
+
+/** Show a refusal: the service's detail text and its status. */
+export function showError(e, what = "") {
+  if (e instanceof ApiError) {
+    const head = (what ? what + ": " : "") + (e.status ? `refused (${e.status}${e.code ? " " + e.code : ""})` : "failed");
+    toast(e.detail, "error", head);
+  } else {
+    toast(String(e && e.message ? e.message : e), "error", what || "error");
+  }
+}
+
+/** Run an action, toasting any refusal; resolves with its value or undefined. */
+export async function attempt(what, fn) {
+  try { return await fn(); } catch (e) { showError(e, what); return undefined; }
+}

@@ -1,0 +1,322 @@
+// The selected head: live readout, limits plot, jog (WebSocket with a POST-velocity
+// fallback), go-to, home and presets.
+
+import { api, attempt, toast, withToken, BASE, showError } from "./api.js";
+import { state, bus, $, h, deg, applyRole, may, selectedHead } from "./state.js";
+import * as svg from "./svg.js";
+
+const KEEPALIVE_MS = 150;
+
+// -- readout and limits plot -----------------------------------------------------------------
+
+function limitsDeg(head) {
+  const L = head.limits || {};
+  if (L.pan_deg && L.tilt_deg) return [L.pan_deg, L.tilt_deg];
+  const r = L.resolution_deg || {};
+  const perStep = (ax) => r[ax] || (head[ax] && head[ax].steps ? head[ax].deg / head[ax].steps : null);
+  const p = perStep("pan"), t = perStep("tilt");
+  if (L.pan_steps && L.tilt_steps && p && t) return [L.pan_steps.map((s) => s * p), L.tilt_steps.map((s) => s * t)];
+  return [[-180, 180], [-90, 90]];
+}
+
+let presets = [];
+const trail = [];
+
+export function renderHead(head) {
+  if (!head) return;
+  $("head-title").textContent = head.id + (head.protocol ? `  ·  ${head.protocol}` : "");
+  const ms = head.move_status || (head.moving ? "MOVING" : "IDLE");
+  const pill = $("move-status");
+  pill.textContent = head.connected === false ? "OFFLINE" : ms;
+  pill.className = "pill " + (head.connected === false ? "UNKNOWN" : ms);
+  $("pan-deg").textContent = deg(head.pan && head.pan.deg);
+  $("tilt-deg").textContent = deg(head.tilt && head.tilt.deg);
+  $("pan-steps").textContent = head.pan ? `${head.pan.steps} steps` : "";
+  $("tilt-steps").textContent = head.tilt ? `${head.tilt.steps} steps` : "";
+
+  const facts = $("head-facts");
+  facts.replaceChildren();
+  const fact = (k, v, cls) => { facts.append(h("dt", {}, k), h("dd", { class: cls }, v)); };
+  fact("link", head.connected ? "up" : "down");
+  fact("position", head.position_source || "—");
+  fact("calibration", head.calibration || "none");
+  if (head.leased_by) fact("leased by", head.leased_by);
+  if (head.error) fact("error", head.error, "error");
+  const [pl, tl] = limitsDeg(head);
+  fact("limits", `pan ${deg(pl[0], 1)}…${deg(pl[1], 1)}°, tilt ${deg(tl[0], 1)}…${deg(tl[1], 1)}°`);
+
+  if (head.pan && head.tilt) {
+    const last = trail[trail.length - 1];
+    if (!last || last[0] !== head.pan.deg || last[1] !== head.tilt.deg) trail.push([head.pan.deg, head.tilt.deg]);
+    while (trail.length > 60) trail.shift();
+  }
+  drawLimits(head);
+}
+
+function drawLimits(head) {
+  const plot = $("limits-plot");
+  svg.clear(plot);
+  const [pl, tl] = limitsDeg(head);
+  const padP = (pl[1] - pl[0]) * 0.06, padT = (tl[1] - tl[0]) * 0.1;
+  const a = svg.axes(plot, { xDomain: [pl[0] - padP, pl[1] + padP], yDomain: [tl[0] - padT, tl[1] + padT],
+    xLabel: "pan (°)", yLabel: "tilt (°)", margin: { l: 40, b: 28, t: 6, r: 8 } });
+  svg.el("rect", { x: a.x(pl[0]), y: a.y(tl[1]), width: a.x(pl[1]) - a.x(pl[0]), height: a.y(tl[0]) - a.y(tl[1]), class: "limits" }, plot);
+  for (const p of presets) {
+    const x = a.x(p.pan.deg), y = a.y(p.tilt.deg);
+    svg.el("path", { d: `M${x} ${y - 4}L${x + 4} ${y}L${x} ${y + 4}L${x - 4} ${y}Z`, class: "preset" }, plot);
+    svg.el("text", { x: x + 6, y: y + 3.5, text: p.name }, plot);
+  }
+  if (trail.length > 1) {
+    svg.el("polyline", { points: trail.map(([p, t]) => `${a.x(p)},${a.y(t)}`).join(" "), fill: "none", stroke: "#fbbf2466", "stroke-width": 1 }, plot);
+  }
+  const tgt = state.lastTarget.get(head.id);
+  if (tgt && head.moving) svg.el("circle", { cx: a.x(tgt.pan.deg), cy: a.y(tgt.tilt.deg), r: 7, class: "target" }, plot);
+  if (head.pan && head.tilt) {
+    const x = a.x(head.pan.deg), y = a.y(head.tilt.deg);
+    svg.el("line", { x1: x, x2: x, y1: a.plot[1], y2: a.plot[3], stroke: "#fbbf2440" }, plot);
+    svg.el("line", { x1: a.plot[0], x2: a.plot[2], y1: y, y2: y, stroke: "#fbbf2440" }, plot);
+    svg.el("circle", { cx: x, cy: y, r: 5, class: "pos", id: "limits-pos" }, plot);
+  }
+}
+
+// -- jog -----------------------------------------------------------------------------------
+
+class Jog {
+  constructor() {
+    this.vec = [0, 0];
+    this.timer = null;
+    this.ws = null;
+    this.wsHead = null;
+    this.mode = "ws";          // "ws" or "velocity" after the socket failed
+    this.inflight = false;
+    this.lastError = 0;
+  }
+
+  speed() { return parseFloat($("jog-speed").value) || 0.35; }
+
+  channel(text) { $("jog-channel").textContent = text; }
+
+  openSocket(headId) {
+    if (this.ws && this.wsHead === headId && this.ws.readyState <= 1) return this.ws;
+    this.closeSocket();
+    const proto = location.protocol === "https:" ? "wss:" : "ws:";
+    const ws = new WebSocket(withToken(`${proto}//${location.host}${BASE}/heads/${encodeURIComponent(headId)}/jog`));
+    this.ws = ws; this.wsHead = headId;
+    let opened = false;
+    const failTimer = setTimeout(() => { if (!opened) { ws.close(); this.fallback("the jog socket did not open"); } }, 1500);
+    ws.onopen = () => { opened = true; clearTimeout(failTimer); this.channel("via WebSocket"); this.send(); };
+    ws.onmessage = (m) => {
+      let msg; try { msg = JSON.parse(m.data); } catch (_) { return; }
+      if (msg && (msg.detail || msg.error)) this.complain(msg.detail || msg.error);
+    };
+    ws.onerror = () => { if (!opened) { clearTimeout(failTimer); this.fallback("the jog socket failed"); } };
+    ws.onclose = (ev) => {
+      clearTimeout(failTimer);
+      if (this.ws === ws) this.ws = null;
+      if (ev.code >= 4000 || ev.code === 1008) this.complain(ev.reason || `jog refused (${ev.code})`);
+      else if (opened && this.active()) this.channel("socket closed");
+    };
+    return ws;
+  }
+
+  closeSocket() {
+    if (this.ws) { try { this.ws.close(); } catch (_) { /* closing anyway */ } }
+    this.ws = null; this.wsHead = null;
+  }
+
+  complain(text) {
+    const now = Date.now();
+    if (now - this.lastError > 2000) toast(text, "error", "jog refused");
+    this.lastError = now;
+  }
+
+  fallback(why) {
+    if (this.mode === "velocity") return;
+    this.mode = "velocity";
+    this.channel("via POST velocity (" + why + ")");
+    if (this.active()) this.send();
+  }
+
+  active() { return this.vec[0] !== 0 || this.vec[1] !== 0; }
+
+  set(pan, tilt) {
+    const head = selectedHead();
+    if (!head || !may("operator")) return;
+    const was = this.active();
+    this.vec = [pan, tilt];
+    if (this.active()) {
+      if (this.mode === "ws") this.openSocket(head.id);
+      this.send();
+      if (!this.timer) this.timer = setInterval(() => this.send(), KEEPALIVE_MS);
+    } else if (was) {
+      clearInterval(this.timer); this.timer = null;
+      this.send();   // one explicit stop; the service also stops when keep-alives end
+    }
+    document.querySelectorAll("#jog-pad [data-jog]").forEach((b) => {
+      const [p, t] = b.dataset.jog.split(",").map(Number);
+      b.classList.toggle("active", this.active() && ((p && p === pan) || (t && t === tilt)));
+    });
+  }
+
+  send() {
+    const head = selectedHead();
+    if (!head) return;
+    const [pan, tilt] = this.vec, speed = this.speed();
+    if (this.mode === "ws") {
+      const ws = this.ws;
+      if (ws && ws.readyState === WebSocket.OPEN) {
+        const msg = { pan, tilt, speed };
+        ws.send(JSON.stringify(msg));
+      }
+      return;
+    }
+    if (this.inflight) return;
+    const max = head.max_speed_deg_s || 40;   // the service's full-stick jog rate
+    this.inflight = true;
+    api(`/heads/${encodeURIComponent(head.id)}/velocity`, {
+      method: "POST", timeout: 2000,
+      body: { pan_deg_s: pan * speed * max, tilt_deg_s: tilt * speed * max, timeout_s: 0.5 },
+    }).catch((e) => { if (this.active()) this.complain(e.detail || e.message); })
+      .finally(() => { this.inflight = false; });
+  }
+
+  release() { this.set(0, 0); }
+}
+
+export const jog = new Jog();
+
+function setupJog() {
+  const held = new Set();
+  const vecFromKeys = () => [
+    (held.has("ArrowRight") ? 1 : 0) - (held.has("ArrowLeft") ? 1 : 0),
+    (held.has("ArrowUp") ? 1 : 0) - (held.has("ArrowDown") ? 1 : 0),
+  ];
+  document.querySelectorAll("#jog-pad [data-jog]").forEach((b) => {
+    const [p, t] = b.dataset.jog.split(",").map(Number);
+    if (!p && !t) { b.addEventListener("click", () => { jog.release(); halt(); }); return; }
+    b.addEventListener("pointerdown", (e) => { e.preventDefault(); b.setPointerCapture(e.pointerId); jog.set(p, t); });
+    for (const ev of ["pointerup", "pointercancel", "lostpointercapture"]) b.addEventListener(ev, () => jog.release());
+  });
+  const typing = (e) => e.target && (["INPUT", "SELECT", "TEXTAREA"].includes(e.target.tagName) || e.target.isContentEditable);
+  document.addEventListener("keydown", (e) => {
+    if (e.key === "Escape") { jog.release(); halt(); return; }
+    if (!e.key.startsWith("Arrow") || typing(e) || state.tab !== "operate" || document.querySelector("dialog[open]")) return;
+    e.preventDefault();
+    if (e.repeat) return;
+    held.add(e.key);
+    jog.set(...vecFromKeys());
+  });
+  document.addEventListener("keyup", (e) => {
+    if (!held.delete(e.key)) return;
+    jog.set(...vecFromKeys());
+  });
+  window.addEventListener("blur", () => { held.clear(); jog.release(); });
+  bus.on("select", () => { jog.release(); jog.closeSocket(); jog.mode = "ws"; jog.channel(""); });
+}
+
+// -- commands ------------------------------------------------------------------------------
+
+export async function halt() {
+  const head = selectedHead();
+  if (!head) return;
+  try {
+    await api(`/heads/${encodeURIComponent(head.id)}/halt`, { method: "POST", timeout: 3000 });
+    toast(`${head.id} halted`, "warn");
+  } catch (e) { showError(e, "halt"); }
+}
+
+export async function move(body, what = "move") {
+  const head = selectedHead();
+  if (!head) return;
+  const r = await attempt(what, () => api(`/heads/${encodeURIComponent(head.id)}/move`, { method: "POST", body }));
+  if (r && r.target) state.lastTarget.set(head.id, r.target);
+  return r;
+}
+
+function setupGoto() {
+  $("goto-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    const unit = $("goto-unit").value, rel = $("goto-relative").checked;
+    const pan = $("goto-pan").value, tilt = $("goto-tilt").value;
+    const body = {};
+    const num = (s) => (unit === "steps" ? parseInt(s, 10) : parseFloat(s));
+    if (pan !== "") body[`pan_${unit}`] = num(pan);
+    if (tilt !== "") body[`tilt_${unit}`] = num(tilt);
+    if (rel) body.relative = true;
+    move(body, "go to");
+  });
+  $("goto-here").addEventListener("click", () => {
+    const head = selectedHead();
+    if (!head || !head.pan) return;
+    const unit = $("goto-unit").value;
+    $("goto-relative").checked = false;
+    $("goto-pan").value = unit === "steps" ? head.pan.steps : head.pan.deg.toFixed(2);
+    $("goto-tilt").value = unit === "steps" ? head.tilt.steps : head.tilt.deg.toFixed(2);
+  });
+  // typed targets may be partial in relative mode
+  $("goto-relative").addEventListener("change", () => {
+    const rel = $("goto-relative").checked;
+    $("goto-pan").required = !rel; $("goto-tilt").required = !rel;
+  });
+  $("home").addEventListener("click", async () => {
+    const head = selectedHead();
+    if (!head) return;
+    const r = await attempt("home", () => api(`/heads/${encodeURIComponent(head.id)}/home`, { method: "POST" }));
+    if (r && r.target) state.lastTarget.set(head.id, r.target);
+  });
+}
+
+// -- presets -------------------------------------------------------------------------------
+
+export async function loadPresets() {
+  const head = selectedHead();
+  if (!head) return;
+  try {
+    presets = await api(`/heads/${encodeURIComponent(head.id)}/presets`);
+    if (!Array.isArray(presets)) presets = presets.presets || [];
+  } catch (e) { presets = []; if (e.status !== 404) showError(e, "presets"); }
+  renderPresets();
+  drawLimits(head);
+}
+
+function renderPresets() {
+  const ul = $("preset-list");
+  ul.replaceChildren();
+  const id = state.selected && encodeURIComponent(state.selected);
+  if (!presets.length) ul.append(h("li", { class: "hint" }, "no presets yet"));
+  for (const p of presets) {
+    const name = encodeURIComponent(p.name);
+    ul.append(h("li", { dataset: { preset: p.name } },
+      h("span", { class: "pname", title: p.name }, p.name),
+      h("span", { class: "ppos" }, `${deg(p.pan.deg, 1)}°, ${deg(p.tilt.deg, 1)}°`),
+      h("button", { class: "small", dataset: { role: "operator" }, title: "go to this preset", onclick: async () => {
+        const r = await attempt("preset", () => api(`/heads/${id}/presets/${name}/goto`, { method: "POST" }));
+        if (r && r.target) state.lastTarget.set(state.selected, r.target);
+      } }, "Go"),
+      h("button", { class: "small ghost", dataset: { role: "operator" }, title: "delete this preset", onclick: async () => {
+        const ok = await attempt("delete preset", () => api(`/heads/${id}/presets/${name}`, { method: "DELETE" }));
+        if (ok !== undefined) loadPresets();
+      } }, "✕")));
+  }
+  applyRole(ul);
+}
+
+function setupPresets() {
+  $("preset-form").addEventListener("submit", async (e) => {
+    e.preventDefault();
+    const head = selectedHead();
+    const name = $("preset-name").value.trim();
+    if (!head || !name) return;
+    const r = await attempt("save preset", () => api(`/heads/${encodeURIComponent(head.id)}/presets`, { method: "POST", body: { name } }));
+    if (r !== undefined) { $("preset-name").value = ""; toast(`preset "${name}" saved`); loadPresets(); }
+  });
+}
+
+export function init() {
+  setupJog();
+  setupGoto();
+  setupPresets();
+  $("halt").addEventListener("click", () => { jog.release(); halt(); });
+  bus.on("head", (head) => { if (head.id === state.selected) renderHead(head); });
+  bus.on("select", () => { trail.length = 0; presets = []; loadPresets(); });
+}
