@@ -139,6 +139,11 @@ class PacedLink:
                     raise EOFError(f"{self.name} closed")
             self.bytes_out += n
 
+    @property
+    def cut_by_unit(self) -> bool:
+        """True when the unit's side ended the connection (a fault, the simulator stopping), not the client."""
+        return self._closed and not self._peer_gone
+
     def close(self) -> None:
         """End the connection (a fault's hang-up or the simulator stopping); the client sees it."""
         if self._closed:
@@ -318,7 +323,7 @@ class PtyServer:
                 self._serve(link)
             finally:
                 self._link = None
-            if link._closed and not self._stop.is_set():
+            if link.cut_by_unit and not self._stop.is_set():
                 self._discard(self.GAP_S)       # the cut: what the client sends now is lost
 
     def _wait_for_client(self) -> bytes | None:
