@@ -156,6 +156,14 @@ class Store:
         with self._lock:
             self._db.close()
 
+    def ping(self) -> str:
+        """"ok" when the database answers (health checks)."""
+        try:
+            self._one("SELECT 1")
+            return "ok"
+        except sqlite3.Error as e:
+            return f"error: {e}"
+
     def integrity_check(self) -> str:
         return self._one("PRAGMA integrity_check")[0]
 

@@ -1,0 +1,183 @@
+"""Calibrations: runs as background jobs, their events (SSE), stored results and the active one."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Path, Request, Response, status
+from fastapi.responses import StreamingResponse
+
+from calibration.errors import CalibrationError, ConfigError
+
+from ...heads import Service
+from ...schemas import ActivatedOut, CalibrationStartIn, ErrorOut, HistoryOut, RunOut
+from ...store import FINISHED, NotFound
+from ..deps import AdminDep, HeadDep, ServiceDep, ViewerDep
+from .events import sse_format
+
+router = APIRouter(tags=["calibrations"])
+
+RunId = Annotated[str, Path(description="a run id such as r-3", max_length=32)]
+ERR = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut}, 503: {"model": ErrorOut}}
+
+RESULT_EXAMPLE = {"format": "pantilt-calibration/1", "head": "ptu1", "created": "2026-12-13T10:00:00Z",
+                  "image_size": [1280, 960], "K": [[1100, 0, 645], [0, 1100, 478], [0, 0, 1]],
+                  "dist": [-0.08, 0.03, 0, 0, 0], "pan": {"scale": 8.976e-4, "offset": 0.0},
+                  "tilt": {"scale": 8.976e-4, "offset": 0.0},
+                  "T_tilt_cam": [[1, 0, 0, 0.02], [0, 0, 1, -0.01], [0, -1, 0, 0.03], [0, 0, 0, 1]],
+                  "T_base_world": [[1, 0, 0, -0.7], [0, 0, 1, 2.0], [0, -1, 0, 0.5], [0, 0, 0, 1]],
+                  "rms_px": 0.12, "stations": 23, "method": "joint"}
+
+
+def run_out(svc: Service, rid: str) -> dict:
+    run = svc.store.get_run(rid)
+    job = svc.runs.get(rid)
+    if job is not None and run["state"] == "running":
+        run["progress"] = max(run["progress"], job.progress)
+    result = None
+    if run["calibration"] is not None:
+        result = svc.store.get_calibration(run["calibration"])["result"]
+    return {**{k: run[k] for k in ("id", "head", "state", "progress", "error", "calibration", "created",
+                                   "finished", "params")}, "result": result}
+
+
+@router.get("/heads/{head_id}/calibrations", response_model=HistoryOut, responses=ERR,
+            summary="history: stored calibrations and runs, newest first")
+def history(svc: ServiceDep, head: HeadDep, _who: ViewerDep):
+    active = svc.active_calibration(head.id)
+    runs = [{k: r[k] for k in ("id", "head", "state", "progress", "error", "calibration", "created", "finished")}
+            for r in svc.store.list_runs(head.id)]
+    return {"active": None if active is None else active["id"], "calibrations": svc.store.list_calibrations(head.id),
+            "runs": runs}
+
+
+@router.post("/heads/{head_id}/calibrations", status_code=status.HTTP_202_ACCEPTED, response_model=RunOut,
+             responses=ERR, summary="start an automated calibration run (the head is leased to it)")
+def start_run(body: CalibrationStartIn, svc: ServiceDep, head: HeadDep, who: AdminDep):
+    from pantilt_service.calibration_run import plan_from_ranges
+    try:
+        plan = plan_from_ranges(tuple(body.pan_range_deg), tuple(body.tilt_range_deg), body.stations)
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"the plan can't be made: {e}", "stations") from None
+    rid = svc.start_run(head.id, body.model_dump(), who.name, plan, activate=body.activate)
+    svc.store.audit(who.name, head.id, "calibrate", {"run": rid, **body.model_dump()})
+    out = run_out(svc, rid)
+    if out["state"] == "queued":
+        out["state"] = "running"
+    return out
+
+
+@router.get("/heads/{head_id}/calibration", responses=ERR, summary="the active calibration (section 4 format)",
+            response_model=dict[str, Any])
+def get_active(svc: ServiceDep, head: HeadDep, _who: ViewerDep):
+    row = svc.active_calibration(head.id)
+    if row is None:
+        raise NotFound(f"head {head.id} has no active calibration")
+    return {**row["result"], "id": row["id"]}
+
+
+@router.get("/heads/{head_id}/calibrations/{cal_id}", responses=ERR, response_model=dict[str, Any],
+            summary="one stored calibration (section 4 format)")
+def get_stored(cal_id: Annotated[str, Path(max_length=32)], svc: ServiceDep, head: HeadDep, _who: ViewerDep):
+    row = svc.store.get_calibration(cal_id)
+    if row["head"] != head.id:
+        raise NotFound(f"calibration {cal_id} belongs to head {row['head']}, not {head.id}")
+    return {**row["result"], "id": row["id"]}
+
+
+@router.put("/heads/{head_id}/calibration", response_model=ActivatedOut, responses=ERR,
+            summary="activate a stored calibration ({\"id\": \"c-17\"}), or store and activate a section 4 result")
+def put_active(svc: ServiceDep, head: HeadDep, who: AdminDep,
+               body: Annotated[dict[str, Any], Body(openapi_examples={
+                   "by id": {"value": {"id": "c-17"}}, "a result": {"value": RESULT_EXAMPLE}})]):
+    if "id" in body and "K" not in body:
+        if set(body) != {"id"}:
+            raise ConfigError(f"activation takes only 'id'; unexpected: {sorted(set(body) - {'id'})}", "id")
+        if not isinstance(body["id"], str):
+            raise ConfigError("id must be a calibration id such as 'c-17'", "id")
+        row = svc.activate(head.id, body["id"])
+        svc.store.audit(who.name, head.id, "activate", {"calibration": row["id"]})
+        return row
+    result = {k: v for k, v in body.items() if k != "id"}
+    _validate(result)
+    try:
+        from calibration.result import model_from_result
+        model_from_result(result)
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise ConfigError(f"the calibration can't be used: {e}", "calibration") from None
+    cid = svc.store_calibration(head.id, result, source="upload", activate=True)
+    svc.store.audit(who.name, head.id, "activate", {"calibration": cid, "uploaded": True})
+    return svc.store.get_calibration(cid)
+
+
+def _validate(result: dict) -> None:
+    try:
+        from calibration.result import validate_result
+    except ImportError:
+        validate_result = None
+    if validate_result is not None:
+        try:
+            validate_result(result)
+        except (ConfigError, CalibrationError):
+            raise
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+            raise ConfigError(f"not a calibration result: {e}", "calibration") from None
+    for key in ("K", "pan", "tilt", "T_tilt_cam", "T_base_world"):
+        if key not in result:
+            raise ConfigError(f"a calibration result needs '{key}'", key)
+
+
+@router.get("/calibrations/{run_id}", response_model=RunOut, responses=ERR, summary="a run's state, progress, result")
+def get_run(run_id: RunId, svc: ServiceDep, _who: ViewerDep):
+    return run_out(svc, run_id)
+
+
+@router.post("/calibrations/{run_id}/cancel", response_model=RunOut, responses=ERR, summary="cancel a run")
+def cancel_run(run_id: RunId, svc: ServiceDep, who: AdminDep):
+    run = svc.cancel_run(run_id)
+    svc.store.audit(who.name, run["head"], "cancel", {"run": run_id})
+    return run_out(svc, run_id)
+
+
+@router.get("/calibrations/{run_id}/events", responses={**ERR, 200: {"content": {"text/event-stream": {}}}},
+            response_class=StreamingResponse, summary="a run's progress as Server-Sent Events (replayed, then live)")
+async def run_events(run_id: RunId, request: Request, svc: ServiceDep, _who: ViewerDep):
+    svc.store.get_run(run_id)   # 404 before the stream starts
+    sub = svc.bus.subscribe()
+
+    async def gen():
+        try:
+            last = 0
+            for seq, ev in svc.store.run_events(run_id):
+                last = seq
+                yield sse_format({**ev, "run": run_id, "seq": seq}, seq)
+                if ev.get("type") == "finished":
+                    return
+            if svc.store.get_run(run_id)["state"] in FINISHED:
+                return
+            while True:
+                ev = await sub.get(timeout=5.0)
+                if ev is None:
+                    yield ": keep-alive\n\n"
+                    if svc.store.get_run(run_id)["state"] in FINISHED:
+                        for seq, e in svc.store.run_events(run_id, after=last):
+                            yield sse_format({**e, "run": run_id, "seq": seq}, seq)
+                        return
+                    continue
+                if ev.get("type") != "calibration" or ev.get("run") != run_id or ev.get("seq", 0) <= last:
+                    continue
+                last = ev["seq"]
+                yield sse_format({**ev["event"], "run": run_id, "seq": last}, last)
+                if ev["event"].get("type") == "finished":
+                    return
+        finally:
+            sub.close()
+    return StreamingResponse(gen(), media_type="text/event-stream", headers={"Cache-Control": "no-store"})
+
+
+@router.get("/calibrations/{run_id}/stations/{index}/image", response_class=Response, responses={
+    **ERR, 200: {"content": {"image/jpeg": {}}}}, summary="a station's image with its detection drawn (JPEG)")
+def station_image(run_id: RunId, index: Annotated[int, Path(ge=0, le=100000)], svc: ServiceDep, _who: ViewerDep):
+    svc.store.get_run(run_id)
+    return Response(svc.store.station_image(run_id, index), media_type="image/jpeg")

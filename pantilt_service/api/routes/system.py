@@ -1,0 +1,39 @@
+"""Who am I, health, metrics, audit log."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request, Response
+
+from ...metrics import CONTENT_TYPE
+from ...schemas import AuditOut, HealthOut, WhoAmI
+from ..deps import AdminDep, ServiceDep, ViewerDep
+
+router = APIRouter(tags=["system"])
+
+
+@router.get("/whoami", response_model=WhoAmI, summary="the caller's role and whether tokens are required")
+def whoami(request: Request, who: ViewerDep):
+    return {"role": who.role, "auth_required": request.app.state.auth.required, "name": who.name}
+
+
+@router.get("/healthz", response_model=HealthOut, summary="liveness: the service answers; per-head link state")
+def healthz(svc: ServiceDep):
+    return {"ok": True, "heads": {h: w.state().connected for h, w in svc.workers.items()},
+            "database": svc.store.ping()}
+
+
+@router.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}},
+            summary="Prometheus metrics")
+def metrics(request: Request, svc: ServiceDep, _who: ViewerDep):
+    m = request.app.state.metrics
+    for h, w in svc.workers.items():
+        m.connected.labels(h).set(1 if w.state().connected else 0)
+    return Response(m.render(), media_type=CONTENT_TYPE)
+
+
+@router.get("/audit", response_model=list[AuditOut], summary="who did what, newest first")
+def audit(svc: ServiceDep, _who: AdminDep, head: Annotated[str | None, Query(max_length=128)] = None,
+          limit: Annotated[int, Query(ge=1, le=1000)] = 100):
+    return svc.store.audit_log(head, limit)

@@ -1,0 +1,219 @@
+"""The FastAPI app: ``create_app(config, *, store_path=None) -> FastAPI``.
+
+Routers per resource under ``/api/v1``; exceptions map to HTTP statuses in
+one place (:func:`install_error_handlers`); bearer-token auth; a request body
+size limit; CORS only when configured; the dashboard served at ``/``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from calibration.errors import CalibrationError, ConfigError, PanTiltError, PointingError
+from drivers.errors import CommandTimeout, LimitError, ProtocolError, UnavailableError, UnitError
+
+from .auth import Auth, Forbidden, Unauthorized, install_log_redaction
+from .config import Config
+from .heads import BusyError, NoCalibration, Service, Superseded
+from .metrics import Metrics
+from .store import NotFound, Store
+
+log = logging.getLogger("pantilt.app")
+
+API = "/api/v1"
+STATIC = Path(__file__).parent / "static"
+
+DESCRIPTION = """Drive, calibrate and point pan-tilt camera heads.
+
+Degrees at the edge with steps beside them: degrees come from steps through the
+head's active calibration where there is one, else the unit's nominal resolution.
+Moves follow ONVIF PTZ semantics: absolute, relative and continuous (velocity,
+always with a dead-man timeout), all non-blocking, the newest move overriding
+the last; `halt` is never queued. Errors are JSON `{"detail": reason, "error": kind}`.
+Auth: `Authorization: Bearer TOKEN` (SSE, WebSocket and images may use `?token=`);
+roles viewer < operator < admin.
+"""
+
+
+def create_app(config: Config, *, store_path: str | Path | None = None, unit_factory=None,
+               camera_factory=None) -> FastAPI:
+    """The service for ``config``; the database at ``store_path`` (default: ``config.server.database``)."""
+    install_log_redaction()
+    store = Store(store_path if store_path is not None else config.server.database)
+    metrics = Metrics()
+    service = Service(config, store, metrics=metrics, unit_factory=unit_factory, camera_factory=camera_factory)
+    if store.interrupted:
+        log.warning("runs interrupted by the last shutdown: %s", ", ".join(store.interrupted))
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        service.start()
+        try:
+            yield
+        finally:
+            service.stop()
+            store.close()
+
+    app = FastAPI(title="pantilt", version="1.0", description=DESCRIPTION, lifespan=lifespan,
+                  openapi_url=f"{API}/openapi.json", docs_url=f"{API}/docs", redoc_url=None)
+    app.state.service = service
+    app.state.store = store
+    app.state.metrics = metrics
+    app.state.auth = Auth(config.tokens)
+    app.state.config = config
+
+    from .api.routes import calibrations, events, heads, moves, pointing, presets, system
+    for r in (heads, moves, presets, pointing, calibrations, events, system):
+        app.include_router(r.router, prefix=API)
+    # the usual places probes and scrapers look, too
+    app.add_api_route("/healthz", system.healthz, include_in_schema=False)
+    app.add_api_route("/metrics", system.metrics, include_in_schema=False)
+
+    install_error_handlers(app)
+
+    @app.middleware("http")
+    async def count(request: Request, call_next):
+        response = await call_next(request)
+        route = request.scope.get("route")
+        metrics.http.labels(request.method, getattr(route, "path", "other"), str(response.status_code)).inc()
+        return response
+
+    if config.server.cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+        app.add_middleware(CORSMiddleware, allow_origins=config.server.cors_origins, allow_credentials=False,
+                           allow_methods=["GET", "POST", "PUT", "DELETE"], allow_headers=["Authorization",
+                                                                                         "Content-Type"])
+    app.add_middleware(BodyLimit, max_bytes=config.server.max_body_bytes)
+    app.mount("/", StaticFiles(directory=STATIC, html=True, check_dir=False), name="dashboard")
+    return app
+
+
+# -- errors: one place ------------------------------------------------------------------------------
+
+# (exception class, HTTP status, "error" kind), most specific first
+ERROR_MAP: list[tuple[type[BaseException], int, str]] = [
+    (NotFound, 404, "not_found"),
+    (Unauthorized, 401, "unauthorized"),
+    (Forbidden, 403, "forbidden"),
+    (BusyError, 409, "busy"),
+    (NoCalibration, 409, "no_calibration"),
+    (Superseded, 409, "superseded"),
+    (LimitError, 422, "limit"),
+    (PointingError, 422, "pointing"),
+    (CalibrationError, 422, "calibration"),
+    (ConfigError, 422, "invalid"),
+    (CommandTimeout, 504, "timeout"),
+    (UnavailableError, 503, "unavailable"),
+    (UnitError, 422, "unit_refused"),
+    (ProtocolError, 502, "protocol"),
+    (PanTiltError, 400, "refused"),
+]
+
+
+def status_for(e: BaseException) -> tuple[int, str]:
+    for cls, code, kind in ERROR_MAP:
+        if isinstance(e, cls):
+            return code, kind
+    return 500, "internal"
+
+
+def _body(e: BaseException, kind: str) -> dict:
+    body = {"detail": str(e) or type(e).__name__, "error": kind}
+    if isinstance(e, LimitError):
+        body.update(axis=e.axis, requested=e.requested, limits=list(e.limits) if e.limits is not None else None)
+    if isinstance(e, ConfigError) and e.key:
+        body["key"] = e.key
+    return body
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    async def domain(request: Request, e: Exception):
+        code, kind = status_for(e)
+        headers = {"WWW-Authenticate": "Bearer"} if code == 401 else None
+        return JSONResponse(_body(e, kind), status_code=code, headers=headers)
+
+    for cls in (NotFound, Unauthorized, Forbidden, PanTiltError):
+        app.add_exception_handler(cls, domain)
+
+    async def validation(request: Request, e: RequestValidationError):
+        errs = e.errors()
+        parts = []
+        for err in errs[:5]:
+            loc = ".".join(str(x) for x in err.get("loc", ()) if x != "body") or "body"
+            parts.append(f"{loc}: {err.get('msg', 'invalid')}")
+        clean = [{"loc": [str(x) for x in err.get("loc", ())], "msg": str(err.get("msg", "")),
+                  "type": str(err.get("type", ""))} for err in errs]
+        return JSONResponse({"detail": "; ".join(parts) or "invalid request", "error": "validation",
+                             "errors": clean}, status_code=422)
+    app.add_exception_handler(RequestValidationError, validation)
+
+    async def http(request: Request, e: StarletteHTTPException):
+        kinds = {404: "not_found", 405: "method_not_allowed", 413: "too_large", 401: "unauthorized",
+                 403: "forbidden"}
+        return JSONResponse({"detail": str(e.detail), "error": kinds.get(e.status_code, "http")},
+                            status_code=e.status_code, headers=getattr(e, "headers", None))
+    app.add_exception_handler(StarletteHTTPException, http)
+
+    async def bug(request: Request, e: Exception):
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return JSONResponse({"detail": "internal error (a bug; see the service log)", "error": "internal"},
+                            status_code=500)
+    app.add_exception_handler(Exception, bug)
+
+
+# -- request size -------------------------------------------------------------------------------------
+
+class BodyLimit:
+    """Refuse request bodies over ``max_bytes`` with 413, before the app reads them."""
+
+    def __init__(self, app, max_bytes: int = 1 << 20):
+        self.app, self.max_bytes = app, max_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS"):
+            return await self.app(scope, receive, send)
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        if declared is not None:
+            try:
+                if int(declared) > self.max_bytes:
+                    return await self._refuse(send)
+            except ValueError:
+                return await self._refuse(send, 400, "bad Content-Length")
+        chunks, size, more = [], 0, True
+        while more:
+            msg = await receive()
+            if msg["type"] != "http.request":
+                return
+            chunk = msg.get("body", b"")
+            size += len(chunk)
+            if size > self.max_bytes:
+                return await self._refuse(send)
+            chunks.append(chunk)
+            more = msg.get("more_body", False)
+        body = b"".join(chunks)
+        replayed = False
+
+        async def replay():
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+        return await self.app(scope, replay, send)
+
+    async def _refuse(self, send, code: int = 413, detail: str | None = None):
+        import json
+        payload = json.dumps({"detail": detail or f"request body larger than {self.max_bytes} bytes",
+                              "error": "too_large" if code == 413 else "bad_request"}).encode()
+        await send({"type": "http.response.start", "status": code,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(payload)).encode())]})
+        await send({"type": "http.response.body", "body": payload})

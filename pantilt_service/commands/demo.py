@@ -1,0 +1,54 @@
+"""``pantilt demo``: a simulated head and camera plus the service and dashboard, no hardware or config.
+
+The simulator (H1's ``drivers.sim.simulator.Simulator`` on the example rig)
+listens on ephemeral loopback ports for the serial line (TCP, as a device
+server would give) and the camera; the service is configured in memory to
+reach them and keeps its SQLite file at ``--database`` (``./pantilt-demo.db``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+RIGS = Path(__file__).resolve().parents[2] / "drivers" / "sim" / "rigs"
+RIG_FOR = {"flir-ptu": "ptu-d46.toml", "pelco-d": "pelco-d.toml"}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="listen address (loopback: the demo has no tokens)")
+    p.add_argument("--port", type=int, default=8000, help="listen port (0 = any free port)")
+    p.add_argument("--protocol", choices=sorted(RIG_FOR), default="flir-ptu", help="what the simulated unit speaks")
+    p.add_argument("--rig", help="a rig file instead of the example for --protocol")
+    p.add_argument("--database", default="pantilt-demo.db", help="SQLite file (default ./pantilt-demo.db)")
+
+
+def demo_config(rig, serial_url: str, camera_url: str, *, host="127.0.0.1", port=8000, database="pantilt-demo.db"):
+    """The in-memory configuration of the demo's one head."""
+    from ..config import Config, HeadConfig, ServerConfig
+    h = rig.head
+    head_id = "ptu1" if h.protocol == "flir-ptu" else "pelco1"
+    return Config(server=ServerConfig(host=host, port=port, database=str(database)),
+                  heads=[HeadConfig(id=head_id, protocol=h.protocol, port=serial_url, baudrate=h.baudrate,
+                                    address=h.address, camera=camera_url, board=rig.board,
+                                    name=f"simulated {h.protocol}")],
+                  source="<demo>")
+
+
+def run(args) -> int:
+    from drivers.sim.rig import load_rig
+    from drivers.sim.simulator import Simulator
+
+    from .serve import serve
+    rig = load_rig(args.rig or RIGS / RIG_FOR[args.protocol])
+    sim = Simulator(rig)
+    try:
+        shost, sport = sim.start_tcp("127.0.0.1", 0)
+        chost, cport = sim.start_camera("127.0.0.1", 0)
+        print(f"pantilt demo: simulated {rig.head.protocol} on socket://{shost}:{sport}, "
+              f"camera http://{chost}:{cport}/snapshot.png", flush=True)
+        config = demo_config(rig, f"socket://{shost}:{sport}", f"http://{chost}:{cport}/snapshot.png",
+                             host=args.host, port=args.port, database=args.database)
+        return serve(config, banner="pantilt demo")
+    finally:
+        sim.close()

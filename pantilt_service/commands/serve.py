@@ -1,0 +1,76 @@
+"""``pantilt serve --config C.toml [--host H] [--port P]``: the service and dashboard under uvicorn."""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, help="the service configuration (TOML, spec section 3)")
+    p.add_argument("--host", help="listen address (default: the configuration's server.host)")
+    p.add_argument("--port", type=int, help="listen port (default: the configuration's server.port; 0 = any)")
+    p.add_argument("--database", help="SQLite file (default: the configuration's server.database)")
+
+
+def run(args) -> int:
+    from ..config import load_config
+    config = load_config(args.config)
+    if args.host:
+        config.server.host = args.host
+    if args.port is not None:
+        config.server.port = args.port
+    if args.database:
+        config.server.database = args.database
+    return serve(config)
+
+
+def bind(host: str, port: int) -> socket.socket:
+    """A listening socket (so port 0 gives a real port we can print before uvicorn starts)."""
+    from calibration.errors import ConfigError
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        raise ConfigError(f"can't listen on {host}:{port}: {e.strerror or e}", "server.port") from None
+    sock.listen(128)
+    sock.set_inheritable(True)
+    return sock
+
+
+def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
+    """Run the service for ``config`` until SIGINT/SIGTERM."""
+    import uvicorn
+
+    from ..app import create_app
+    config.check_exposure()
+    sock = bind(config.server.host, config.server.port)
+    host, port = sock.getsockname()[:2]
+    app = create_app(config)
+    shown = f"[{host}]" if ":" in host else host
+    print(f"{banner}: http://{shown}:{port}/  (API http://{shown}:{port}/api/v1/docs)", flush=True)
+    print(f"{banner}: heads: {', '.join(h.id + ' ' + h.protocol + ' ' + h.port for h in config.heads) or 'none'}",
+          flush=True)
+    print(f"{banner}: database {config.server.database}", flush=True)
+    if config.tokens:
+        print(f"{banner}: bearer tokens required ({len(config.tokens)} configured)", flush=True)
+    else:
+        print(f"{banner}: no [[tokens]] configured: the API is open to anyone on this machine, "
+              "so it listens on loopback only", flush=True)
+    if on_ready is not None:
+        on_ready(host, port)
+    server = uvicorn.Server(uvicorn.Config(app, log_level=config.server.log_level, access_log=True,
+                                           timeout_graceful_shutdown=2))
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run(argparse.Namespace(config=sys.argv[1], host=None, port=None, database=None)))

@@ -1,0 +1,340 @@
+"""Request and response models of the REST API (apart from the domain types).
+
+Degrees at the edge, with steps beside them. Request models forbid unknown
+fields and non-finite numbers, so a typo is a 422 naming the field rather
+than a silently ignored value.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+STEPS = Field(default=None, ge=-10_000_000, le=10_000_000)
+DEG = Field(default=None, ge=-3600.0, le=3600.0, allow_inf_nan=False)
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# -- state ---------------------------------------------------------------------------------------
+
+class AxisValue(BaseModel):
+    steps: int | None = Field(description="the unit's own position count")
+    deg: float | None = Field(description="degrees, through the active calibration or the nominal resolution")
+
+
+class ResolutionDeg(BaseModel):
+    pan: float | None
+    tilt: float | None
+
+
+class LimitsOut(BaseModel):
+    pan_steps: list[int]
+    tilt_steps: list[int]
+    pan_deg: list[float | None]
+    tilt_deg: list[float | None]
+    resolution_deg: ResolutionDeg
+
+
+class HeadOut(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": "ptu1", "protocol": "flir-ptu", "connected": True, "move_status": "IDLE", "moving": False,
+        "position_source": "unit", "error": None, "time": "2026-12-13T10:00:00.000Z", "leased_by": None,
+        "pan": {"steps": 195, "deg": 10.02}, "tilt": {"steps": -97, "deg": -4.99},
+        "limits": {"pan_steps": [-3090, 3090], "tilt_steps": [-907, 604], "pan_deg": [-158.9, 158.9],
+                   "tilt_deg": [-46.65, 31.06], "resolution_deg": {"pan": 0.0514, "tilt": 0.0514}},
+        "calibration": "c-17", "degrees_from": "calibration"}]})
+    id: str
+    name: str | None = None
+    protocol: str
+    connected: bool
+    move_status: Literal["IDLE", "MOVING", "UNKNOWN"]
+    moving: bool
+    position_source: Literal["unit", "unknown"]
+    error: str | None
+    time: str
+    leased_by: str | None
+    pan: AxisValue
+    tilt: AxisValue
+    limits: LimitsOut | None
+    calibration: str | None
+    degrees_from: Literal["calibration", "nominal", "none"]
+
+
+class ErrorOut(BaseModel):
+    detail: str
+    error: str
+
+
+# -- moves ---------------------------------------------------------------------------------------
+
+class MoveIn(_In):
+    """Absolute (default) or relative; per axis degrees or steps, not both; an omitted axis stays."""
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"pan_deg": 10.0, "tilt_deg": -5.0}, {"pan_steps": 195, "tilt_steps": -97},
+        {"pan_deg": 1.0, "relative": True}]})
+    pan_deg: float | None = DEG
+    tilt_deg: float | None = DEG
+    pan_steps: int | None = STEPS
+    tilt_steps: int | None = STEPS
+    relative: bool = False
+
+    @model_validator(mode="after")
+    def _one_per_axis(self):
+        for axis in ("pan", "tilt"):
+            if getattr(self, f"{axis}_deg") is not None and getattr(self, f"{axis}_steps") is not None:
+                raise ValueError(f"give {axis}_deg or {axis}_steps, not both")
+        if all(getattr(self, k) is None for k in ("pan_deg", "tilt_deg", "pan_steps", "tilt_steps")):
+            raise ValueError("give at least one of pan_deg, tilt_deg, pan_steps, tilt_steps")
+        return self
+
+
+class Target(BaseModel):
+    pan: AxisValue
+    tilt: AxisValue
+
+
+class MoveOut(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"accepted": True, "target": {"pan": {"steps": 195, "deg": 10.02}, "tilt": {"steps": -97, "deg": -4.99}}}]})
+    accepted: bool
+    target: Target
+    superseded: bool = False
+
+
+class VelocityIn(_In):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"pan_deg_s": 5.0, "tilt_deg_s": 0.0, "timeout_s": 1.0}]})
+    pan_deg_s: float = Field(0.0, ge=-1000.0, le=1000.0, allow_inf_nan=False)
+    tilt_deg_s: float = Field(0.0, ge=-1000.0, le=1000.0, allow_inf_nan=False)
+    timeout_s: float = Field(1.0, gt=0.0, le=10.0, allow_inf_nan=False,
+                             description="the dead-man: the head stops when no newer velocity command comes in time")
+
+
+class VelocityOut(BaseModel):
+    accepted: bool
+    stopped: bool
+    pan_steps_s: float
+    tilt_steps_s: float
+    timeout_s: float
+
+
+class SpeedIn(_In):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"pan_deg_s": 30.0, "tilt_deg_s": 20.0}]})
+    pan_deg_s: float | None = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False)
+    tilt_deg_s: float | None = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _some(self):
+        if self.pan_deg_s is None and self.tilt_deg_s is None:
+            raise ValueError("give pan_deg_s and/or tilt_deg_s")
+        return self
+
+
+class SpeedOut(BaseModel):
+    accepted: bool
+    pan_steps_s: float | None
+    tilt_steps_s: float | None
+
+
+class HaltOut(BaseModel):
+    halted: bool
+
+
+class JogMessage(_In):
+    pan: float = Field(0.0, ge=-1.0, le=1.0, allow_inf_nan=False)
+    tilt: float = Field(0.0, ge=-1.0, le=1.0, allow_inf_nan=False)
+    speed: float = Field(0.5, ge=0.0, le=1.0, allow_inf_nan=False)
+    token: str | None = None
+
+
+# -- presets ---------------------------------------------------------------------------------------
+
+PRESET_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9 _.\-]{0,63}$")
+
+
+class PresetIn(_In):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"name": "door"}, {"name": "gate", "pan_deg": 12.5, "tilt_deg": -3.0}]})
+    name: str = Field(min_length=1, max_length=64)
+    pan_deg: float | None = DEG
+    tilt_deg: float | None = DEG
+    pan_steps: int | None = STEPS
+    tilt_steps: int | None = STEPS
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if not PRESET_NAME.match(v):
+            raise ValueError("a preset name is 1-64 letters, digits, space, '_', '.', '-' starting with a "
+                             "letter or digit")
+        return v
+
+    @model_validator(mode="after")
+    def _one_per_axis(self):
+        for axis in ("pan", "tilt"):
+            if getattr(self, f"{axis}_deg") is not None and getattr(self, f"{axis}_steps") is not None:
+                raise ValueError(f"give {axis}_deg or {axis}_steps, not both")
+        return self
+
+
+class PresetOut(BaseModel):
+    name: str
+    pan: AxisValue
+    tilt: AxisValue
+    created: str
+
+
+# -- pointing --------------------------------------------------------------------------------------
+
+Finite = Field(allow_inf_nan=False, ge=-1e6, le=1e6)
+
+
+class PointIn(_In):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"world": [0.7, 0.5, 0.0]}, {"world": [0.7, 0.5, 0.0], "pixel": [400, 300]}]})
+    world: list[float] = Field(min_length=3, max_length=3, description="metres, world (board) frame")
+    pixel: list[float] | None = Field(None, min_length=2, max_length=2, description="where it should appear")
+    move: bool = True
+
+    @field_validator("world", "pixel")
+    @classmethod
+    def _finite(cls, v):
+        if v is not None:
+            for x in v:
+                if x != x or abs(x) == float("inf") or abs(x) > 1e6:
+                    raise ValueError("coordinates must be finite numbers of magnitude <= 1e6")
+        return v
+
+
+class CenterIn(_In):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"pixel": [900, 300]},
+                                                                              {"pixel": [900, 300], "depth": 2.5}]})
+    pixel: list[float] = Field(min_length=2, max_length=2)
+    depth: float | None = Field(None, gt=0.0, le=1e4, allow_inf_nan=False, description="metres along the ray")
+    move: bool = True
+
+    @field_validator("pixel")
+    @classmethod
+    def _finite(cls, v):
+        for x in v:
+            if x != x or abs(x) == float("inf") or abs(x) > 1e6:
+                raise ValueError("pixel coordinates must be finite numbers of magnitude <= 1e6")
+        return v
+
+
+class PointOut(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "accepted": True, "pan": {"steps": 195, "deg": 10.02}, "tilt": {"steps": -97, "deg": -4.99},
+        "predicted_pixel": [640.0, 480.0], "error_px": 0.01, "branch": 0, "world": [0.7, 0.5, 0.0]}]})
+    accepted: bool
+    pan: AxisValue
+    tilt: AxisValue
+    predicted_pixel: list[float | None]
+    error_px: float | None
+    branch: Any = None
+    world: list[float | None] | None = None
+
+
+# -- calibrations ----------------------------------------------------------------------------------
+
+class CalibrationStartIn(_In):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"pan_range_deg": [-35, 35], "tilt_range_deg": [-22, 22], "stations": 25, "activate": True}]})
+    pan_range_deg: list[float] = Field([-35.0, 35.0], min_length=2, max_length=2)
+    tilt_range_deg: list[float] = Field([-22.0, 22.0], min_length=2, max_length=2)
+    stations: int = Field(25, ge=3, le=400)
+    activate: bool = False
+
+    @field_validator("pan_range_deg", "tilt_range_deg")
+    @classmethod
+    def _range(cls, v):
+        for x in v:
+            if x != x or abs(x) > 360:
+                raise ValueError("range ends must be finite degrees within [-360, 360]")
+        if v[0] >= v[1]:
+            raise ValueError(f"range [{v[0]}, {v[1]}] is empty or inverted: the first end must be below the second")
+        return v
+
+
+class RunOut(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": "r-3", "head": "ptu1", "state": "running", "progress": 0.4, "error": None, "result": None,
+        "calibration": None, "created": "2026-12-13T10:00:00.000Z", "finished": None,
+        "params": {"stations": 25}}]})
+    id: str
+    head: str
+    state: Literal["queued", "running", "succeeded", "failed", "cancelled", "interrupted"]
+    progress: float
+    error: str | None
+    result: dict | None
+    calibration: str | None
+    created: str
+    finished: str | None
+    params: dict
+
+
+class CalibrationRow(BaseModel):
+    id: str
+    head: str
+    created: str
+    source: str | None
+    rms_px: float | None
+    active: bool
+
+
+class RunRow(BaseModel):
+    id: str
+    head: str
+    state: str
+    progress: float
+    error: str | None
+    calibration: str | None
+    created: str
+    finished: str | None
+
+
+class HistoryOut(BaseModel):
+    active: str | None
+    calibrations: list[CalibrationRow]
+    runs: list[RunRow]
+
+
+class ActivatedOut(BaseModel):
+    id: str
+    head: str
+    active: bool
+    result: dict
+
+
+# -- system ----------------------------------------------------------------------------------------
+
+class FrameOut(BaseModel):
+    time: float
+    dir: Literal["tx", "rx"]
+    hex: str
+    text: str
+
+
+class WhoAmI(BaseModel):
+    role: Literal["viewer", "operator", "admin"]
+    auth_required: bool
+    name: str
+
+
+class HealthOut(BaseModel):
+    ok: bool
+    heads: dict[str, bool]
+    database: str
+
+
+class AuditOut(BaseModel):
+    time: str
+    who: str
+    head: str | None
+    action: str
+    detail: Any = None
