@@ -1,0 +1,458 @@
+"""A Pelco-D head as a :class:`~drivers.unit.PanTiltUnit`, over a :class:`~drivers.transport.Transport`.
+
+Steps are hundredths of a degree (36 arc-seconds), the unit of Pelco-D's
+absolute position commands 0x4B/0x4D and queries 0x51/0x53. Pan is signed
+steps in the configured limits (the wire's 0..35999 is read back as the
+value inside them); tilt follows ``tilt_convention`` (see
+:mod:`drivers.pelco_d.codec`).
+
+What Pelco-D can't do, and what this driver does instead:
+
+- **Limits** can't be read from the unit: they come from ``limits`` (default
+  pan [-18000, 17999], a full turn; tilt [-9000, 9000]). Every absolute and
+  relative target is checked against them before anything is sent. Speed moves
+  run until the unit's own hard stops.
+- **Speed for position moves and acceleration** can't be set: ``set_speed`` and
+  ``set_acceleration`` raise ``ProtocolError``; the unit moves at its own rate.
+- **Speed moves** take a speed byte: ``velocity`` sends the byte nearest the
+  requested steps/s on the codec's linear curve (``max_speed`` steps/s = 0x40,
+  turbo, pan only; tilt tops out at 0x3F). ``max_speed`` defaults to 10000
+  steps/s (100 deg/s); give the head's real top speed.
+- **Relative moves** are a position query and then an absolute command; the
+  absolute command of a relative move is never resent on a missing reply.
+  Queries, absolute moves, speed moves and stop are idempotent and retried.
+- **Silent units** (TX-only RS-485, many cameras): ``replies="none"`` sends
+  everything without waiting, and queries raise ``ProtocolError``;
+  ``"extended-only"`` is for units that answer queries but not commands; the
+  default ``"general"`` expects the 4-byte general reply to every command.
+- **Motion state** isn't reported: ``is_moving`` compares successive position
+  queries with the last command (target reached, or no progress for
+  ``stall_s``). In blind mode it estimates the move's duration from ``max_speed``.
+- **Alarms**: a nonzero alarm byte in a general reply (our simulator sets 0x01
+  when it refuses a position beyond its limits; on real units it is the alarm
+  inputs) is kept in ``health().extra["alarm"]``, not raised.
+
+Several units with different addresses may share one transport (RS-485
+multi-drop, :func:`drivers.transport.shared_transport`): each command holds
+``transport.exchange()`` for its whole request/reply, and replies from other
+addresses are skipped by the decoder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from collections.abc import Mapping
+
+from calibration.errors import reject_unknown_keys
+
+from ..errors import CommandTimeout, ConfigError, LimitError, ProtocolError, UnavailableError
+from ..unit import FrameLog, Health, Limits, PanTiltUnit, Resolution
+from . import codec as c
+
+DEFAULT_LIMITS = Limits(pan=(-18000, 17999), tilt=(-9000, 9000))
+DEFAULT_MAX_SPEED = 10000.0          # steps/s (100 deg/s) at 0x40 turbo: a typical dome's top pan speed
+REPLY_MODES = ("general", "extended-only", "none")
+_OPTIONS = {"tilt_offset", "replies", "retries", "timeout", "stall_s"}
+
+
+def _limits_from(value, tilt: c.TiltConvention) -> Limits:
+    if value is None:
+        lim = DEFAULT_LIMITS
+    elif isinstance(value, Limits):
+        lim = value
+    elif isinstance(value, Mapping):
+        reject_unknown_keys(dict(value), {"pan", "tilt"}, "limits")
+        lim = Limits(pan=value.get("pan", DEFAULT_LIMITS.pan), tilt=value.get("tilt", DEFAULT_LIMITS.tilt))
+    else:
+        try:
+            pan, tilt_ = value
+        except (TypeError, ValueError):
+            raise ConfigError(f"limits must be {{'pan': [min, max], 'tilt': [min, max]}}, not {value!r}",
+                              "limits") from None
+        lim = Limits(pan=pan, tilt=tilt_)
+    out = {}
+    for axis in ("pan", "tilt"):
+        v = getattr(lim, axis)
+        try:
+            lo, hi = v
+        except (TypeError, ValueError):
+            raise ConfigError(f"limits.{axis} must be [min, max] in steps, not {v!r}", f"limits.{axis}") from None
+        if any(isinstance(x, bool) or not isinstance(x, int) for x in (lo, hi)):
+            raise ConfigError(f"limits.{axis} must be whole step counts, not {v!r}", f"limits.{axis}")
+        if lo >= hi:
+            raise ConfigError(f"limits.{axis} is inverted or empty: {lo} is not below {hi}", f"limits.{axis}")
+        if hi - lo >= c.WIRE_TURN:
+            raise ConfigError(f"limits.{axis} [{lo}, {hi}] spans a turn or more: Pelco-D positions "
+                              f"(0..35999 hundredths of a degree) could not be told apart", f"limits.{axis}")
+        out[axis] = (lo, hi)
+    if tilt.kind == "offset":
+        lo, hi = out["tilt"]
+        if lo < -tilt.offset or hi > c.WIRE_TURN - 1 - tilt.offset:
+            raise ConfigError(f"limits.tilt [{lo}, {hi}] can't be sent with tilt_offset {tilt.offset} "
+                              f"(wire 0..35999 is {-tilt.offset}..{c.WIRE_TURN - 1 - tilt.offset})", "limits.tilt")
+    return Limits(**out)
+
+
+class PelcoDUnit(PanTiltUnit):
+    """A Pelco-D receiver at ``address`` on ``transport`` (see the module docstring).
+
+    Parameters
+    ----------
+    transport : drivers.transport.Transport
+        The port (possibly shared with other addresses on the same bus).
+    address : int
+        1..255, the unit's DIP-switch address.
+    tilt_convention : {"wrap", "offset"} or TiltConvention
+        How signed tilt appears on the wire; ``tilt_offset`` (default 9000) for "offset".
+    limits : Limits or {"pan": [lo, hi], "tilt": [lo, hi]}, optional
+        Position limits in steps (Pelco-D can't report them).
+    max_speed : float, optional
+        The head's top speed in steps/s, which speed byte 0x40 means (default 10000).
+    replies : {"general", "extended-only", "none"}
+        What the unit answers.
+    retries : int
+        Extra attempts for idempotent commands and queries (default 2).
+    timeout : float, optional
+        Seconds to wait for a reply (default: the transport's timeout).
+    stall_s : float
+        How long a position may stay unchanged before a move counts as ended (default 0.3).
+    """
+
+    protocol = "pelco-d"
+
+    def __init__(self, transport, *, address: int = 1, tilt_convention="wrap", limits=None,
+                 max_speed: float | None = None, **options):
+        reject_unknown_keys(options, _OPTIONS | {"address", "tilt_convention", "limits", "max_speed"}, "")
+        if isinstance(address, bool) or not isinstance(address, int) or not 1 <= address <= 255:
+            raise ConfigError(f"Pelco-D address must be 1..255, not {address!r}", "address")
+        try:
+            if isinstance(tilt_convention, str) and "tilt_offset" in options:
+                self._tilt = c.TiltConvention(tilt_convention, int(options["tilt_offset"]))
+            else:
+                self._tilt = c.tilt_convention(tilt_convention)
+        except (ValueError, TypeError) as e:
+            raise ConfigError(str(e), "tilt_convention") from None
+        self.transport = transport
+        self.address = address
+        self._limits = _limits_from(limits, self._tilt)
+        ms = DEFAULT_MAX_SPEED if max_speed is None else max_speed
+        if isinstance(ms, bool) or not isinstance(ms, (int, float)) or not math.isfinite(ms) or ms <= 0:
+            raise ConfigError(f"max_speed must be a positive number of steps/s, not {max_speed!r}", "max_speed")
+        self.max_speed = float(ms)
+        self.replies = options.get("replies", "general")
+        if self.replies not in REPLY_MODES:
+            raise ConfigError(f"replies must be one of {', '.join(REPLY_MODES)}, not {self.replies!r}", "replies")
+        self.retries = options.get("retries", 2)
+        if isinstance(self.retries, bool) or not isinstance(self.retries, int) or self.retries < 0:
+            raise ConfigError(f"retries must be a whole number >= 0, not {self.retries!r}", "retries")
+        self.timeout = options.get("timeout")
+        if self.timeout is not None and (not isinstance(self.timeout, (int, float)) or not self.timeout > 0):
+            raise ConfigError(f"timeout must be a positive number of seconds, not {self.timeout!r}", "timeout")
+        self.stall_s = float(options.get("stall_s", 0.3))
+        self._opened = False
+        self._stale = True               # position must be (re)read before the next command
+        self._state = threading.RLock()
+        self._pos: tuple[int, int] | None = None       # last position the unit reported
+        self._pos_t = 0.0
+        self._last_change = 0.0
+        self._target: list[int | None] | None = None   # absolute target in progress, per axis
+        self._commanded: list[int | None] = [None, None]   # last absolute target sent, per axis (blind mode)
+        self._velocity = (0.0, 0.0)
+        self._cmd_t = 0.0
+        self._blind_until = 0.0
+        self._health = Health(connected=False, extra={"address": address, "replies": self.replies,
+                                                       "tilt_convention": self._tilt.kind, "alarm": 0})
+
+    def __repr__(self) -> str:
+        return f"PelcoDUnit({self.transport!r}, address={self.address})"
+
+    # -- link ----------------------------------------------------------------------------
+    def open(self) -> None:
+        """Open the port and, unless the unit is silent, read its position (``CommandTimeout`` if it never answers)."""
+        if not self._opened:
+            self.transport.open()
+            self._opened = True
+        self._stale = True
+        if self.replies != "none":
+            try:
+                self.position()
+            except (CommandTimeout, UnavailableError) as e:
+                self.close()
+                hint = " (if it never answers, configure replies='none')" \
+                    if isinstance(e, CommandTimeout) else ""
+                raise type(e)(f"Pelco-D unit at address {self.address} on {self.transport.url}: {e}{hint}") from e
+
+    def close(self) -> None:
+        if self._opened:
+            self._opened = False
+            self.transport.close()
+
+    def health(self) -> Health:
+        h = self._health
+        h.connected = bool(self._opened and self.transport.connected)
+        h.reconnects = self.transport.reconnects
+        return dataclasses.replace(h, extra=dict(h.extra))
+
+    @property
+    def frames(self) -> FrameLog:
+        return self.transport.frames
+
+    def limits(self) -> Limits:
+        return self._limits
+
+    def resolution(self) -> Resolution:
+        return Resolution.from_arcsec(36.0, 36.0)
+
+    # -- the wire ------------------------------------------------------------------------
+    def _reply_timeout(self) -> float:
+        return float(self.timeout if self.timeout is not None else self.transport.timeout)
+
+    def _wants_reply(self, frame: bytes) -> bool:
+        is_query = frame[3] in c.REPLY_TO and frame[2] == 0
+        return self.replies == "general" or (self.replies == "extended-only" and is_query)
+
+    def _send(self, frame: bytes, *, retries: int, what: str, priority: bool = False, reread: bool = True):
+        """One command: the port for its whole exchange, reply awaited when the unit gives one.
+
+        Returns the decoded reply (or None when none is expected). Retries
+        (``retries`` extra attempts) go out only for idempotent commands; a
+        lost link is reopened and, with ``reread``, the position re-read first.
+        """
+        if not self._opened:
+            raise UnavailableError(f"Pelco-D unit at address {self.address} is not open")
+        with self.transport.exchange(priority=priority):
+            attempt = 0
+            while True:
+                try:
+                    if self.transport.ensure_open():
+                        self._stale = True
+                    if self._stale and reread and self.replies != "none":
+                        self._stale = False
+                        try:
+                            self._read_position()
+                        except BaseException:
+                            self._stale = True
+                            raise
+                    return self._once(frame, what)
+                except (CommandTimeout, UnavailableError) as e:
+                    self._note_error(e)
+                    if attempt >= retries:
+                        raise
+                    attempt += 1
+
+    def _once(self, frame: bytes, what: str):
+        t = self.transport
+        t.reset_input()
+        t.write(frame)
+        self._health.commands += 1
+        if not self._wants_reply(frame):
+            return None
+        buf = bytearray()
+        end = time.monotonic() + self._reply_timeout()
+        while True:
+            used, reply = c.decode_reply(buf, frame)
+            del buf[:used]
+            if reply is not None:
+                self._health.last_ok = time.time()
+                if isinstance(reply, c.GeneralReply):
+                    self._health.extra["alarm"] = reply.alarm
+                return reply
+            left = end - time.monotonic()
+            if left <= 0:
+                self._health.timeouts += 1
+                got = f" (got {bytes(buf).hex(' ')})" if buf else ""
+                raise CommandTimeout(f"Pelco-D unit at address {self.address} gave no reply to {what} "
+                                     f"within {self._reply_timeout():.2f} s{got}")
+            buf += t.read(64, left)
+
+    def _note_error(self, e: Exception) -> None:
+        self._health.errors += 1
+        self._health.last_error = str(e)
+
+    # -- position --------------------------------------------------------------------------
+    def _require_replies(self, what: str) -> None:
+        if self.replies == "none":
+            raise ProtocolError(f"Pelco-D unit at address {self.address} is configured with replies='none' "
+                                f"(a silent unit): it can't {what}")
+
+    def _read_position(self) -> tuple[int, int]:
+        near = self._pos
+        lim = self._limits
+        r = self._send(c.query_pan(self.address), retries=self.retries, what="the pan query", reread=False)
+        pan = c.pan_from_wire(r.value, lim.pan, None if near is None else near[0])
+        r = self._send(c.query_tilt(self.address), retries=self.retries, what="the tilt query", reread=False)
+        tilt = self._tilt.steps_from_wire(r.value, lim.tilt, None if near is None else near[1])
+        now = time.monotonic()
+        with self._state:
+            if self._pos != (pan, tilt):
+                self._last_change = now
+            self._pos, self._pos_t = (pan, tilt), now
+        return pan, tilt
+
+    def position(self) -> tuple[int, int]:
+        self._require_replies("report its position")
+        with self.transport.exchange():
+            if not self._opened:
+                raise UnavailableError(f"Pelco-D unit at address {self.address} is not open")
+            self.transport.ensure_open()
+            pos = self._read_position()
+            self._stale = False
+            return pos
+
+    # -- motion ----------------------------------------------------------------------------
+    def _check(self, axis: str, value) -> int:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise LimitError(f"{axis} target must be a number of steps, not {value!r}", axis, value,
+                             getattr(self._limits, axis))
+        lo, hi = getattr(self._limits, axis)
+        if not math.isfinite(value) or not lo <= value <= hi:
+            raise LimitError(f"{axis} {value} steps is outside the limits [{lo}, {hi}]", axis, value, (lo, hi))
+        return int(round(value))
+
+    def _absolute(self, pan: int | None, tilt: int | None, retries: int) -> None:
+        with self.transport.exchange():
+            if pan is not None:
+                self._send(c.set_pan_position(self.address, c.wire_from_pan(pan)), retries=retries,
+                           what=f"set pan {pan}")
+            if tilt is not None:
+                self._send(c.set_tilt_position(self.address, self._tilt.wire_from_steps(tilt)), retries=retries,
+                           what=f"set tilt {tilt}")
+            with self._state:
+                now = time.monotonic()
+                # an axis not given keeps the target it may still be moving to
+                prev = self._target or [None, None]
+                self._target = [pan if pan is not None else prev[0], tilt if tilt is not None else prev[1]]
+                self._blind_until = now + self._estimate(pan, tilt)
+                for i, v in enumerate((pan, tilt)):
+                    if v is not None:
+                        self._commanded[i] = v
+                self._velocity = (0.0, 0.0)
+                self._cmd_t = now
+
+    def _estimate(self, pan, tilt) -> float:
+        """A generous guess of a move's duration, for units that never report (blind mode).
+
+        From the last known (or commanded) position, else across the whole range;
+        at ``max_speed`` with 20% and 0.5 s to spare for the unknown acceleration.
+        """
+        worst = 0.0
+        for i, (v, (lo, hi)) in enumerate(((pan, self._limits.pan), (tilt, self._limits.tilt))):
+            if v is None:
+                continue
+            start = self._commanded[i] if self.replies == "none" or self._pos is None else self._pos[i]
+            dist = (hi - lo) if start is None else abs(v - start)
+            worst = max(worst, dist / self.max_speed)
+        return 1.2 * worst + 0.5
+
+    def move_to(self, pan: int | None = None, tilt: int | None = None) -> None:
+        p = None if pan is None else self._check("pan", pan)
+        t = None if tilt is None else self._check("tilt", tilt)
+        if p is None and t is None:
+            return
+        self._absolute(p, t, self.retries)
+
+    def move_by(self, pan: int = 0, tilt: int = 0) -> None:
+        for axis, d in (("pan", pan), ("tilt", tilt)):
+            if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d):
+                raise LimitError(f"{axis} offset must be a finite number of steps, not {d!r}", axis, d,
+                                 getattr(self._limits, axis))
+        if not pan and not tilt:
+            return
+        with self.transport.exchange():
+            if self.replies == "none":
+                base = self._commanded
+                if (pan and base[0] is None) or (tilt and base[1] is None):
+                    raise ProtocolError(f"Pelco-D unit at address {self.address} is silent (replies='none') and "
+                                        f"no absolute move has been sent yet: a relative move has nothing to "
+                                        f"start from")
+                start = (base[0] or 0, base[1] or 0)
+            else:
+                start = self.position()
+            p = self._check("pan", start[0] + pan) if pan else None
+            t = self._check("tilt", start[1] + tilt) if tilt else None
+            try:
+                self._absolute(p, t, retries=0)
+            except CommandTimeout as e:
+                raise CommandTimeout(f"{e}; a relative move is not resent, it may or may not have started") from e
+
+    def velocity(self, pan: float = 0.0, tilt: float = 0.0) -> None:
+        for axis, v in (("pan", pan), ("tilt", tilt)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or abs(v) > self.max_speed * (1 + 1e-9):
+                raise LimitError(f"{axis} speed {v!r} steps/s is beyond the head's {self.max_speed:g} steps/s",
+                                 axis, v, (-self.max_speed, self.max_speed))
+        pb = c.byte_from_speed(pan, self.max_speed, turbo=True)
+        tb = c.byte_from_speed(tilt, self.max_speed, turbo=False)
+        frame = c.pan_tilt(self.address, int(math.copysign(pb, pan)) if pb else 0,
+                           int(math.copysign(tb, tilt)) if tb else 0)
+        self._send(frame, retries=self.retries, what="the speed move")
+        with self._state:
+            self._target = None
+            self._velocity = (float(pan), float(tilt)) if (pb or tb) else (0.0, 0.0)
+            self._cmd_t = time.monotonic()
+            if not (pb or tb):
+                self._blind_until = self._cmd_t + self.max_speed / 20000.0 + 0.2
+
+    def halt(self) -> None:
+        """Stop frame ahead of anything queued for the port (retried: stopping twice is harmless)."""
+        self._send(c.stop(self.address), retries=self.retries, what="stop", priority=True, reread=False)
+        with self._state:
+            self._target = None
+            self._velocity = (0.0, 0.0)
+            self._cmd_t = time.monotonic()
+            self._blind_until = self._cmd_t + 0.5
+
+    def set_speed(self, pan: float | None = None, tilt: float | None = None) -> None:
+        raise ProtocolError("Pelco-D has no speed setting for position moves: the unit moves at its own rate "
+                            "(speed moves take a speed with velocity())")
+
+    def set_acceleration(self, pan: float | None = None, tilt: float | None = None) -> None:
+        raise ProtocolError("Pelco-D has no acceleration command")
+
+    def is_moving(self) -> bool:
+        now = time.monotonic()
+        if self.replies == "none":
+            with self._state:
+                return any(self._velocity) or now < self._blind_until
+        with self.transport.exchange():
+            with self._state:
+                old = self._pos is None or now - self._pos_t > self.stall_s
+            if old:
+                self.position()
+            with self._state:
+                prev = self._pos
+            pos = self.position()
+            with self._state:
+                changed = pos != prev
+                since = time.monotonic() - max(self._last_change, self._cmd_t)
+                if self._target is not None:
+                    if all(v is None or v == p for v, p in zip(self._target, pos)):
+                        self._target = None
+                        return False
+                    if changed or since < self.stall_s:
+                        return True
+                    self._target = None        # no progress: the unit won't get there (its own limits)
+                    return False
+                if any(self._velocity):
+                    return changed or since < self.stall_s
+                return changed
+
+    def wait(self, timeout: float = 60.0, poll: float = 0.05) -> tuple[int, int]:
+        if self.replies != "none":
+            return super().wait(timeout, poll)
+        with self._state:
+            if any(self._velocity):
+                raise ProtocolError(f"Pelco-D unit at address {self.address} is silent and in a speed move: "
+                                    f"it won't end by itself; halt() it")
+            left = self._blind_until - time.monotonic()
+        if left > timeout:
+            raise CommandTimeout(f"the move's estimated {left:.1f} s is beyond the {timeout:.1f} s timeout")
+        if left > 0:
+            time.sleep(left)
+        if None in self._commanded:
+            raise ProtocolError(f"Pelco-D unit at address {self.address} is silent (replies='none'): "
+                                f"its position is unknown")
+        return tuple(self._commanded)

@@ -1,0 +1,281 @@
+"""PelcoDUnit against the simulated head over real TCP (and a pty): moves, limits, multi-drop, timeouts, reconnects."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from drivers.errors import CommandTimeout, ConfigError, LimitError, ProtocolError
+from drivers.pelco_d import codec as c
+from drivers.pelco_d.unit import PelcoDUnit
+from drivers.transport import Transport, shared_transport
+from drivers.unit import Limits
+
+RIG_LIMITS = {"pan": [-17000, 17000], "tilt": [-4500, 3000]}      # drivers/sim/rigs/pelco-d.toml
+
+
+@pytest.fixture
+def pelco(start_sim):
+    return start_sim("pelco-d", "tcp")
+
+
+@pytest.fixture
+def unit(pelco):
+    u = PelcoDUnit(Transport(pelco.url, timeout=0.5), address=1, limits=RIG_LIMITS)
+    u.open()
+    yield u
+    u.close()
+
+
+def tx_frames(unit):
+    return [f.data for f in unit.frames.recent() if f.direction == "tx"]
+
+
+def test_open_reads_position_and_reports_what_it_is(unit):
+    assert unit.position() == (0, 0)
+    assert unit.limits() == Limits((-17000, 17000), (-4500, 3000))
+    assert unit.resolution().pan == pytest.approx(1.7453292519943295e-4)
+    h = unit.health()
+    assert h.connected and h.commands >= 2 and h.errors == 0
+    assert tx_frames(unit)[:2] == [c.query_pan(1), c.query_tilt(1)]
+
+
+def test_absolute_move_ends_at_target_in_the_profile_time(unit, pelco):
+    t0 = time.monotonic()
+    unit.move_to(9000, -1500)
+    assert tx_frames(unit)[-2:] == [c.set_pan_position(1, 9000), c.set_tilt_position(1, 34500)]   # -15.00 wraps
+    assert unit.is_moving()
+    mid = unit.position()
+    assert 0 < mid[0] < 9000
+    assert unit.wait(timeout=5) == (9000, -1500)
+    elapsed = time.monotonic() - t0
+    # 9000 steps at 10000 steps/s and 20000 steps/s^2: 1.4 s (plus the polling)
+    assert 1.35 < elapsed < 1.8
+    assert pelco.sim.head.steps() == pytest.approx((9000, -1500))
+    assert not unit.is_moving()
+
+
+def test_limits_refused_before_sending(unit, pelco):
+    sent = len(tx_frames(unit))
+    with pytest.raises(LimitError) as e:
+        unit.move_to(pan=17001)
+    assert e.value.axis == "pan" and e.value.requested == 17001 and e.value.limits == (-17000, 17000)
+    assert "17001" in str(e.value) and "pan" in str(e.value)
+    with pytest.raises(LimitError) as e:
+        unit.move_to(pan=100, tilt=-4501)        # one bad axis: neither is sent
+    assert e.value.axis == "tilt" and e.value.limits == (-4500, 3000)
+    with pytest.raises(LimitError):
+        unit.move_to(pan=float("nan"))
+    with pytest.raises(LimitError):
+        unit.velocity(pan=20000)
+    assert len(tx_frames(unit)) == sent
+    time.sleep(0.1)
+    assert pelco.sim.head.steps() == (0.0, 0.0) and not pelco.sim.head.moving()
+
+
+def test_relative_moves(unit, pelco):
+    unit.move_to(1000, 1000)
+    unit.wait(5)
+    unit.move_by(pan=-3000, tilt=500)
+    assert unit.wait(5) == (-2000, 1500)
+    assert pelco.sim.head.steps() == pytest.approx((-2000, 1500))
+    with pytest.raises(LimitError) as e:
+        unit.move_by(tilt=2000)                  # 3500 > 3000
+    assert e.value.axis == "tilt" and e.value.requested == 3500
+    time.sleep(0.1)
+    assert pelco.sim.head.steps() == pytest.approx((-2000, 1500))
+
+
+def test_velocity_halt_and_what_pelco_cant_do(unit, pelco):
+    unit.velocity(pan=5000, tilt=-2000)
+    time.sleep(0.4)
+    assert pelco.sim.head.pan.state()[1] == pytest.approx(5000)             # 0x20: exactly on the curve
+    assert pelco.sim.head.tilt.state()[1] == pytest.approx(-c.speed_from_byte(13, 10000))
+    assert unit.is_moving()
+    unit.halt()
+    final = unit.wait(3)
+    assert pelco.sim.head.steps() == pytest.approx(final, abs=0.5)
+    assert not pelco.sim.head.moving()
+    with pytest.raises(ProtocolError, match="acceleration"):
+        unit.set_acceleration(1000)
+    with pytest.raises(ProtocolError, match="speed"):
+        unit.set_speed(1000)
+
+
+def test_unit_side_refusal_does_not_hang(pelco):
+    # the driver's default limits (a full turn) are wider than this unit's +-17000
+    u = PelcoDUnit(Transport(pelco.url, timeout=0.5), address=1)
+    u.open()
+    try:
+        u.move_to(pan=17500)
+        assert u.health().extra["alarm"] == 0x01
+        t0 = time.monotonic()
+        assert u.wait(3) == (0, 0)
+        assert time.monotonic() - t0 < 1.0
+        assert pelco.sim.head.steps() == (0.0, 0.0)
+    finally:
+        u.close()
+
+
+def test_halt_goes_ahead_of_queued_queries(unit, pelco):
+    unit.velocity(pan=8000)
+    stop = threading.Event()
+
+    def hammer():
+        while not stop.is_set():
+            unit.position()
+
+    threads = [threading.Thread(target=hammer) for _ in range(3)]
+    for t in threads:
+        t.start()
+    try:
+        time.sleep(0.2)
+        t0 = time.monotonic()
+        unit.halt()
+        latency = time.monotonic() - t0
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+    # at most the exchange on the wire now (a 14-byte query, ~15 ms) plus the stop's own 11 bytes
+    assert latency < 0.1, latency
+    unit.wait(3)
+    assert not pelco.sim.head.moving()
+
+
+def test_two_addresses_on_one_bus(start_sim):
+    sim = start_sim("pelco-d", "tcp", address=2)
+    bus = shared_transport(sim.url, timeout=0.2)
+    u2 = PelcoDUnit(bus, address=2, limits=RIG_LIMITS)
+    u1 = PelcoDUnit(shared_transport(sim.url, timeout=0.2), address=1, limits=RIG_LIMITS, retries=1)
+    assert u1.transport is u2.transport
+    u2.open()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(CommandTimeout, match="address 1"):
+            u1.open()                                 # nobody at address 1: a clean timeout, port left to u2
+        assert time.monotonic() - t0 < 1.0             # 2 attempts x 0.2 s
+        assert bus.connected
+        errors = []
+
+        def open_1():                                  # three heads configured at address 1, none there
+            try:
+                PelcoDUnit(shared_transport(sim.url, timeout=0.2), address=1, retries=1).open()
+            except Exception as e:                     # noqa: BLE001 - collected and checked below
+                errors.append(e)
+
+        threads = [threading.Thread(target=open_1) for _ in range(3)]
+        for t in threads:
+            t.start()
+        u2.move_to(3000, 1000)
+        assert u2.wait(5) == (3000, 1000)
+        for t in threads:
+            t.join(5)
+        assert len(errors) == 3 and all(isinstance(e, CommandTimeout) for e in errors)
+        assert sim.sim.head.steps() == pytest.approx((3000, 1000))
+        assert sim.sim.engine.ignored >= 4
+    finally:
+        u1.close()
+        u2.close()
+    assert not bus.connected
+
+
+def test_timeout_is_clear_and_bounded(pelco):
+    u = PelcoDUnit(Transport(pelco.url, timeout=0.15), address=9, retries=2)
+    t0 = time.monotonic()
+    with pytest.raises(CommandTimeout) as e:
+        u.open()
+    elapsed = time.monotonic() - t0
+    assert 0.4 < elapsed < 0.8                   # three attempts of 0.15 s
+    assert "address 9" in str(e.value) and "replies='none'" in str(e.value)
+    assert not u.transport.connected             # open() failed: the port is released
+
+
+def test_reconnect_rereads_position_first(unit, pelco):
+    unit.move_to(pan=2000)
+    unit.wait(5)
+    pelco.sim.links[-1].close()                  # the device server drops the TCP connection
+    time.sleep(0.1)
+    unit.move_to(pan=2500)
+    assert unit.transport.reconnects == 1
+    assert tx_frames(unit)[-3:] == [c.query_pan(1), c.query_tilt(1), c.set_pan_position(1, 2500)]
+    assert unit.wait(5) == (2500, 0)
+    assert pelco.sim.head.steps()[0] == pytest.approx(2500)
+
+
+def test_moves_complete_through_a_flaky_link(start_sim):
+    sim = start_sim("pelco-d", "tcp", faults={"disconnect_after_s": 0.7})
+    u = PelcoDUnit(Transport(sim.url, timeout=0.3), address=1, limits=RIG_LIMITS)
+    u.open()
+    try:
+        for target in (500, -500, 1000, 0, 800):
+            u.move_to(pan=target)
+            assert u.wait(5)[0] == target
+        assert u.transport.reconnects >= 1
+    finally:
+        u.close()
+
+
+def test_blind_mode(pelco):
+    u = PelcoDUnit(Transport(pelco.url, timeout=0.5), address=1, limits=RIG_LIMITS, replies="none")
+    u.open()
+    try:
+        with pytest.raises(ProtocolError, match="replies='none'"):
+            u.position()
+        with pytest.raises(ProtocolError, match="relative"):
+            u.move_by(pan=10)
+        t0 = time.monotonic()
+        u.move_to(2000, 1000)
+        assert time.monotonic() - t0 < 0.1       # nothing awaited
+        assert u.is_moving()
+        assert u.wait(10) == (2000, 1000)
+        assert pelco.sim.head.steps() == pytest.approx((2000, 1000))
+        u.move_by(pan=-500)
+        u.wait(10)
+        assert pelco.sim.head.steps() == pytest.approx((1500, 1000))
+    finally:
+        u.close()
+
+
+def test_over_a_pty(start_sim):
+    sim = start_sim("pelco-d", "pty")
+    u = PelcoDUnit(Transport(sim.url, timeout=0.5), address=1, limits=RIG_LIMITS)
+    u.open()
+    try:
+        u.move_to(-4000, 2500)
+        assert u.wait(5) == (-4000, 2500)
+        assert sim.sim.head.steps() == pytest.approx((-4000, 2500))
+    finally:
+        u.close()
+
+
+def test_offset_tilt_convention_on_the_wire(start_sim):
+    sim = start_sim("pelco-d", "tcp")
+    sim.sim.engine.tilt = c.TiltConvention("offset", 9000)     # a unit that counts tilt from straight down
+    u = PelcoDUnit(Transport(sim.url, timeout=0.5), tilt_convention="offset", limits=RIG_LIMITS)
+    u.open()
+    try:
+        u.move_to(tilt=-3000)
+        assert c.set_tilt_position(1, 6000) in tx_frames(u)
+        assert u.wait(5) == (0, -3000)
+    finally:
+        u.close()
+
+
+@pytest.mark.parametrize("kwargs, key", [
+    ({"address": 0}, "address"),
+    ({"limits": {"pan": [0, 36000]}}, "limits.pan"),
+    ({"limits": {"pan": [10, -10]}}, "limits.pan"),
+    ({"limits": {"yaw": [0, 1]}}, "limits.yaw"),
+    ({"tilt_convention": "upside-down"}, "tilt_convention"),
+    ({"tilt_convention": "offset", "tilt_offset": 1000, "limits": {"tilt": [-2000, 100]}}, "limits.tilt"),
+    ({"max_speed": -1}, "max_speed"),
+    ({"replies": "sometimes"}, "replies"),
+    ({"colour": "red"}, "colour"),
+])
+def test_bad_options_are_named(kwargs, key):
+    with pytest.raises(ConfigError) as e:
+        PelcoDUnit(Transport("socket://127.0.0.1:1"), **kwargs)
+    assert e.value.key == key
