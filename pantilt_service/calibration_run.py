@@ -1,0 +1,429 @@
+"""The automated calibration run: plan, move, settle, capture, detect, solve.
+
+One routine, :func:`run_calibration`, used by ``pantilt calibrate`` and by the
+service's calibration runs. It drives a :class:`drivers.unit.PanTiltUnit`
+through a :class:`Plan`, grabs a frame from a camera (anything with
+``.snapshot() -> ndarray``) at each station, detects the board
+(:func:`calibration.board.detect`) and hands the stations to
+:func:`calibration.solve.calibrate`.
+
+Progress goes to ``on_event(dict)``; every event has ``"type"`` (one of
+"station", "skipped", "solving", "done", "failed") and ``"progress"`` (0..1).
+Station and skipped events also carry "index", "pan_steps", "tilt_steps",
+"corners", and the "image" (ndarray) and "detection" objects, which a
+service strips before sending them anywhere.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from calibration.board import BoardSpec
+from calibration.errors import CalibrationError, PanTiltError
+
+#: Fewest stations on each single-axis sweep (with the shared reference): the step fit needs three.
+MIN_AXIS_STATIONS = 3
+#: Narrowest joint range per axis a plan may cover (camera-to-tilt is undetermined below it).
+MIN_RANGE_DEG = 5.0
+#: Fraction of the progress bar spent moving and capturing; the solve takes the rest.
+CAPTURE_SHARE = 0.8
+
+
+class CalibrationCancelled(CalibrationError):
+    """The run was cancelled between stations; nothing was solved."""
+
+
+# -- the plan -----------------------------------------------------------------------------
+
+@dataclass
+class Plan:
+    """Where the head stops: a list of (pan_steps, tilt_steps), visited in this order.
+
+    A good plan (see :func:`plan_from_ranges`) has a reference station, pan-only
+    stations at its tilt, tilt-only stations at its pan, then mixed ones.
+    """
+
+    stations: list[tuple[int, int]]
+    reference: tuple[int, int] | None = None
+    description: str = ""
+
+    def __post_init__(self):
+        try:
+            pairs = [(int(p), int(t)) for p, t in self.stations]
+        except (TypeError, ValueError):
+            raise CalibrationError("a plan is a list of (pan_steps, tilt_steps) pairs of whole numbers") from None
+        for (p, t), (p0, t0) in zip(pairs, self.stations):
+            if p != p0 or t != t0:
+                raise CalibrationError(f"plan station ({p0}, {t0}) is not in whole steps")
+        if not pairs:
+            raise CalibrationError("the plan has no stations")
+        self.stations = pairs
+        if self.reference is None:
+            self.reference = _reference(pairs)
+        else:
+            self.reference = (int(self.reference[0]), int(self.reference[1]))
+
+    def __len__(self) -> int:
+        return len(self.stations)
+
+    def __iter__(self):
+        return iter(self.stations)
+
+    @property
+    def pan_only(self) -> list[tuple[int, int]]:
+        """Stations at the reference's tilt (the reference included)."""
+        return [s for s in self.stations if s[1] == self.reference[1]]
+
+    @property
+    def tilt_only(self) -> list[tuple[int, int]]:
+        """Stations at the reference's pan (the reference included)."""
+        return [s for s in self.stations if s[0] == self.reference[0]]
+
+    def check_limits(self, limits) -> None:
+        """Refuse a plan with any station outside ``limits`` (drivers.unit.Limits), before anything moves."""
+        from drivers.errors import LimitError
+        for axis, k in (("pan", 0), ("tilt", 1)):
+            lo, hi = getattr(limits, axis)
+            bad = [s for s in self.stations if not lo <= s[k] <= hi]
+            if bad:
+                vals = [s[k] for s in bad]
+                worst = max(vals, key=lambda v: max(lo - v, v - hi))
+                raise LimitError(f"the plan's {axis} range [{min(s[k] for s in self.stations)}, "
+                                 f"{max(s[k] for s in self.stations)}] steps goes beyond the unit's {axis} limits "
+                                 f"[{lo}, {hi}] ({len(bad)} station(s), e.g. {worst}): narrow the {axis} range",
+                                 axis, worst, (lo, hi))
+
+    def check_motion(self, resolution=None) -> None:
+        """Refuse a plan that can't calibrate (one axis only, too few stations, too small a range).
+
+        ``resolution``: the unit's nominal radians per step (``drivers.unit.Resolution`` or a pair),
+        to check ranges in degrees; without it only the structure is checked.
+        """
+        problems = _motion_problems(self.stations, self.reference, resolution)
+        if problems:
+            raise CalibrationError("the plan can't calibrate: " + "; ".join(problems))
+
+
+def _reference(pairs) -> tuple[int, int]:
+    """The station sharing its tilt with the most stations plus its pan with the most (as calibrate() picks)."""
+    pan = np.array([p for p, _ in pairs])
+    tilt = np.array([t for _, t in pairs])
+    score = [np.sum(tilt == tilt[i]) + np.sum(pan == pan[i]) for i in range(len(pairs))]
+    return pairs[int(np.argmax(score))]
+
+
+def _scales(resolution):
+    if resolution is None:
+        return None
+    if hasattr(resolution, "pan") and hasattr(resolution, "tilt"):
+        return float(resolution.pan), float(resolution.tilt)
+    p, t = resolution
+    return float(p), float(t)
+
+
+def _motion_problems(stations, reference, resolution) -> list[str]:
+    """What is missing for a calibration from these stations (empty when nothing)."""
+    ref_p, ref_t = reference
+    pan_only = sorted({p for p, t in stations if t == ref_t})
+    tilt_only = sorted({t for p, t in stations if p == ref_p})
+    mixed = [(p, t) for p, t in stations if p != ref_p and t != ref_t]
+    problems = []
+    scales = _scales(resolution)
+    for name, values, k in (("pan", pan_only, 0), ("tilt", tilt_only, 1)):
+        other = "tilt" if name == "pan" else "pan"
+        if len(values) < MIN_AXIS_STATIONS:
+            if len(values) <= 1:
+                problems.append(f"the {name} axis never moves alone (no {name}-only stations at the reference "
+                                f"{other} {reference[1 - k]} steps): add {name}-only stations, or give a {name} range")
+            else:
+                problems.append(f"only {len(values)} distinct {name} positions at the reference {other} "
+                                f"(at least {MIN_AXIS_STATIONS} needed): add {name}-only stations")
+        if scales is not None and len(values) >= 2:
+            span = math.degrees((values[-1] - values[0]) * scales[k])
+            if span < MIN_RANGE_DEG:
+                problems.append(f"the {name} range is only {span:.2f} deg (at least {MIN_RANGE_DEG:.0f} deg needed): "
+                                f"widen the {name} range")
+    if not problems and not mixed:
+        problems.append("no station moves both axes at once: add mixed stations (they fix the camera-to-tilt "
+                        "translation)")
+    return problems
+
+
+def _dist(a, b, scales) -> float:
+    """Time-like distance between stations: the longer of the two axis moves (both axes run at once)."""
+    sp, st = scales if scales is not None else (1.0, 1.0)
+    return max(abs(a[0] - b[0]) * sp, abs(a[1] - b[1]) * st)
+
+
+def _short_order(ref, pan_only, tilt_only, mixed, scales):
+    """Reference, then the pan sweep, the tilt sweep, then the mixed stations by nearest neighbour."""
+    order = [ref]
+
+    def sweep(points, key):
+        if not points:
+            return
+        pts = sorted(points, key=key)
+        here = order[-1]
+        # start at the end nearer where the head is; one pass to the other end
+        if _dist(here, pts[-1], scales) < _dist(here, pts[0], scales):
+            pts.reverse()
+        order.extend(pts)
+
+    sweep(pan_only, key=lambda s: s[0])
+    # back to the reference pan before the tilt sweep
+    sweep(tilt_only, key=lambda s: s[1])
+    left = list(mixed)
+    while left:
+        here = order[-1]
+        j = min(range(len(left)), key=lambda i: _dist(here, left[i], scales))
+        order.append(left.pop(j))
+    return order
+
+
+def plan_from_ranges(pan_range_deg, tilt_range_deg, stations: int = 25, resolution=None) -> Plan:
+    """A plan over joint ranges in degrees: pan only, tilt only, then both, in short moves.
+
+    Parameters
+    ----------
+    pan_range_deg, tilt_range_deg : (min, max) degrees
+    stations : total number of stations (>= 9)
+    resolution : the unit's nominal radians per step (``drivers.unit.Resolution`` or (pan, tilt));
+        steps are computed through it
+
+    The layout (reference, single-axis sweeps, a Halton spread of mixed
+    stations) is :func:`calibration.solve.plan_steps`; this orders it so that
+    every move is short and checks it can calibrate.
+    """
+    from calibration.solve import plan_steps
+    scales = _scales(resolution)
+    if scales is None:
+        raise CalibrationError("plan_from_ranges needs the unit's resolution (radians per step) to turn degrees "
+                               "into steps")
+    ranges = []
+    for name, r in (("pan", pan_range_deg), ("tilt", tilt_range_deg)):
+        try:
+            lo, hi = (float(v) for v in r)
+        except (TypeError, ValueError):
+            raise CalibrationError(f"the {name} range must be two numbers (min, max) in degrees, not {r!r}") from None
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise CalibrationError(f"the {name} range must be finite, not {r!r}")
+        if hi < lo:
+            raise CalibrationError(f"the {name} range ({lo:g}, {hi:g}) is inverted: give (min, max)")
+        if hi - lo < MIN_RANGE_DEG:
+            raise CalibrationError(f"the {name} range ({lo:g}, {hi:g}) deg spans {hi - lo:.2f} deg; calibration "
+                                   f"needs at least {MIN_RANGE_DEG:.0f} deg on each axis: widen the {name} range")
+        ranges.append((math.radians(lo), math.radians(hi)))
+    steps = plan_steps(ranges[0], ranges[1], int(stations), scales[0], scales[1])
+    # rounding can merge stations; keep the first of each
+    seen, uniq = set(), []
+    for s in steps:
+        if s not in seen:
+            seen.add(s)
+            uniq.append(s)
+    ref = uniq[0]
+    pan_only = [s for s in uniq[1:] if s[1] == ref[1]]
+    tilt_only = [s for s in uniq[1:] if s[0] == ref[0] and s[1] != ref[1]]
+    mixed = [s for s in uniq[1:] if s[0] != ref[0] and s[1] != ref[1]]
+    order = _short_order(ref, pan_only, tilt_only, mixed, scales)
+    plan = Plan(order, reference=ref,
+                description=f"{len(order)} stations over pan {pan_range_deg[0]:g}..{pan_range_deg[1]:g} deg, "
+                            f"tilt {tilt_range_deg[0]:g}..{tilt_range_deg[1]:g} deg")
+    plan.check_motion(scales)
+    return plan
+
+
+# -- the run ------------------------------------------------------------------------------
+
+@dataclass
+class _Emitter:
+    on_event: Callable[[dict], None] | None
+
+    def __call__(self, event: dict) -> None:
+        if self.on_event is not None:
+            self.on_event(event)
+
+
+def _intrinsics(intrinsics):
+    """(K, dist) from an earlier result dict, a HeadModel, or (K, dist); (None, None) for none."""
+    if intrinsics is None:
+        return None, None
+    if isinstance(intrinsics, dict):
+        try:
+            return np.asarray(intrinsics["K"], float).reshape(3, 3), np.asarray(intrinsics.get("dist", [0] * 5), float)
+        except (KeyError, ValueError) as e:
+            raise CalibrationError(f"the intrinsics calibration has no usable K/dist: {e}") from None
+    if hasattr(intrinsics, "K"):
+        return np.asarray(intrinsics.K, float), np.asarray(intrinsics.dist, float)
+    K, dist = intrinsics
+    return np.asarray(K, float).reshape(3, 3), np.asarray(dist, float)
+
+
+def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str, intrinsics=None,
+                    on_event: Callable[[dict], None] | None = None, cancel: threading.Event | None = None,
+                    settle_s: float = 0.3, min_corners: int = 12, move_timeout_s: float = 120.0,
+                    detect: Callable | None = None) -> dict:
+    """Drive a whole calibration run and return the result (spec section 4 plus extras).
+
+    Parameters
+    ----------
+    unit : an opened ``drivers.unit.PanTiltUnit``
+    camera : anything with ``.snapshot() -> ndarray`` (``drivers.camera.open_camera``)
+    board : the board the camera sees
+    plan : the stations
+    head_id : recorded in the result
+    intrinsics : an earlier calibration (result dict, HeadModel or (K, dist)) whose K and distortion
+        are kept; else they are estimated from the run's own views
+    on_event : called with each progress event (see the module docstring)
+    cancel : set it to stop the run between stations (raises :class:`CalibrationCancelled`)
+    settle_s : wait after the head has stopped before capturing (vibration dies down)
+    min_corners : stations seeing fewer board corners are skipped
+    detect : the detector, ``detect(image, board) -> Detection`` (default ``calibration.board.detect``)
+
+    Raises
+    ------
+    LimitError : a station outside the unit's limits (before anything moves).
+    CalibrationError : the run can't succeed; the message says why and what to change.
+    CalibrationCancelled : ``cancel`` was set.
+    """
+    from calibration.solve import Station, calibrate
+    from drivers.errors import CommandTimeout, LimitError, ProtocolError, UnavailableError
+
+    if detect is None:
+        from calibration.board import detect
+    emit = _Emitter(on_event)
+    n = len(plan)
+
+    def failed(message: str, exc_type=CalibrationError, cancelled=False):
+        emit({"type": "failed", "progress": progress, "error": message, "cancelled": cancelled})
+        return exc_type(message)
+
+    progress = 0.0
+    try:
+        limits = unit.limits()
+        resolution = unit.resolution()
+    except (UnavailableError, CommandTimeout, ProtocolError) as e:
+        raise failed(f"the head is not answering ({e}): check its port, cable, power and baud rate") from e
+    try:
+        plan.check_limits(limits)
+    except LimitError as e:
+        emit({"type": "failed", "progress": 0.0, "error": str(e), "cancelled": False})
+        raise
+    try:
+        plan.check_motion(resolution)
+    except CalibrationError as e:
+        raise failed(str(e)) from None
+    K, dist = _intrinsics(intrinsics)
+
+    stations: list = []
+    image_size = None
+    seen_any = 0
+    t_start = time.monotonic()
+    for i, (ps, ts) in enumerate(plan.stations):
+        if cancel is not None and cancel.is_set():
+            raise failed(f"calibration cancelled after {i} of {n} stations", CalibrationCancelled, cancelled=True)
+        try:
+            unit.move_to(ps, ts)
+            pos = unit.wait(timeout=move_timeout_s)
+        except LimitError:
+            raise
+        except CommandTimeout as e:
+            _halt(unit)
+            raise failed(f"station {i}: the head did not reach ({ps}, {ts}) steps ({e}): is it blocked, or not "
+                         "answering? check the unit and its link") from e
+        except (UnavailableError, ProtocolError) as e:
+            raise failed(f"station {i}: the head is not answering ({e}): check its port, cable and power") from e
+        if abs(pos[0] - ps) > 1 or abs(pos[1] - ts) > 1:
+            raise failed(f"station {i}: the head stopped at ({pos[0]}, {pos[1]}) instead of ({ps}, {ts}) steps: "
+                         "something stops it short (an obstacle, a soft limit, or lost steps)")
+        if settle_s > 0:
+            if cancel is not None:
+                if cancel.wait(settle_s):
+                    raise failed(f"calibration cancelled after {i} of {n} stations", CalibrationCancelled,
+                                 cancelled=True)
+            else:
+                time.sleep(settle_s)
+        try:
+            image = camera.snapshot()
+        except PanTiltError as e:
+            raise failed(f"station {i}: no image from the camera ({e}): check the camera source") from e
+        except OSError as e:
+            raise failed(f"station {i}: no image from the camera ({e}): check the camera source") from e
+        image = np.asarray(image)
+        size = (int(image.shape[1]), int(image.shape[0]))
+        if image_size is None:
+            image_size = size
+        elif size != image_size:
+            raise failed(f"station {i}: the camera's image size changed from {image_size} to {size} during the run")
+        detection = detect(image, board)
+        corners = len(detection.ids)
+        progress = CAPTURE_SHARE * (i + 1) / n
+        event = {"index": i, "pan_steps": int(ps), "tilt_steps": int(ts), "corners": int(corners),
+                 "progress": progress, "image": image, "detection": detection,
+                 "elapsed_s": time.monotonic() - t_start}
+        if corners:
+            seen_any += 1
+        if corners < min_corners:
+            emit({"type": "skipped", **event,
+                  "reason": f"{corners} board corners seen, fewer than {min_corners}"})
+            continue
+        stations.append(Station(int(ps), int(ts), detection))
+        emit({"type": "station", **event})
+
+    if not stations:
+        if seen_any:
+            msg = (f"the board was never seen well enough: no station of {n} saw {min_corners} or more corners; "
+                   "move the board closer or into the middle of the plan's ranges")
+        else:
+            msg = (f"the board was never seen in {n} stations: point the head at the board (the plan's ranges "
+                   "must include where it is), check the lighting and the [board] dimensions and dictionary")
+        raise failed(msg)
+    problems = _motion_problems([(s.pan_steps, s.tilt_steps) for s in stations], plan.reference, resolution)
+    if problems:
+        raise failed(f"only {len(stations)} of {n} stations saw the board, which leaves too little: "
+                     + "; ".join(problems) + " (aim the ranges at the board)")
+
+    emit({"type": "solving", "progress": CAPTURE_SHARE, "message": f"solving from {len(stations)} stations"})
+
+    def solve_progress(fraction, message=""):
+        emit({"type": "solving", "progress": CAPTURE_SHARE + (1.0 - CAPTURE_SHARE) * min(max(fraction, 0.0), 1.0),
+              "message": message})
+
+    try:
+        result = calibrate(stations, image_size, board, K=K, dist=dist, head=head_id,
+                           nominal=(resolution.pan, resolution.tilt), progress=solve_progress)
+    except CalibrationError as e:
+        raise failed(str(e)) from None
+    result.setdefault("plan", {"stations": [list(s) for s in plan.stations], "description": plan.description})
+    result.setdefault("run", {"stations_planned": n, "stations_used": len(stations),
+                              "skipped": n - len(stations), "duration_s": round(time.monotonic() - t_start, 3)})
+    emit({"type": "done", "progress": 1.0, "rms_px": result.get("rms_px"), "stations": len(stations),
+          "message": f"calibrated from {len(stations)} of {n} stations, RMS {result.get('rms_px', float('nan')):.3f} px"})
+    return result
+
+
+def _halt(unit) -> None:
+    try:
+        unit.halt()
+    except PanTiltError:
+        pass
+
+
+def summary(result: dict) -> str:
+    """A one-line human summary of a result."""
+    pan, tilt = result.get("pan", {}), result.get("tilt", {})
+    parts = [f"head {result.get('head', '?')}", f"{result.get('stations', '?')} stations",
+             f"RMS {result.get('rms_px', float('nan')):.3f} px"]
+    if "scale" in pan and "scale" in tilt:
+        parts.append(f"pan {math.degrees(pan['scale']) * 3600:.3f} arcsec/step, "
+                     f"tilt {math.degrees(tilt['scale']) * 3600:.3f} arcsec/step")
+    check = result.get("model_check")
+    if isinstance(check, dict) and not check.get("ok", True):
+        parts.append("MODEL CHECK FAILED")
+    return ", ".join(parts)
+

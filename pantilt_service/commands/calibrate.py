@@ -1,0 +1,104 @@
+"""``pantilt calibrate --config C.toml --head ID --out CAL.json [--pan-range DEG DEG] [--tilt-range DEG DEG]
+[--stations N] [--intrinsics CAL.json]``.
+
+Drives a whole automated calibration run on a configured head (move, settle,
+capture, detect, solve: :func:`pantilt_service.calibration_run.run_calibration`),
+shows a progress bar on stderr, writes the result (spec section 4) atomically
+and prints a one-line summary. Exits non-zero with the reason when the run
+can't succeed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from calibration.errors import ConfigError
+
+DEFAULT_PAN_RANGE = (-35.0, 35.0)
+DEFAULT_TILT_RANGE = (-22.0, 22.0)
+DEFAULT_STATIONS = 25
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, help="the service configuration (TOML)")
+    p.add_argument("--head", required=True, help="a configured head's id")
+    p.add_argument("--out", required=True, help="where to write the calibration result (JSON)")
+    p.add_argument("--pan-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=DEFAULT_PAN_RANGE,
+                   help=f"pan range in degrees (default {DEFAULT_PAN_RANGE[0]:g} {DEFAULT_PAN_RANGE[1]:g})")
+    p.add_argument("--tilt-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=DEFAULT_TILT_RANGE,
+                   help=f"tilt range in degrees (default {DEFAULT_TILT_RANGE[0]:g} {DEFAULT_TILT_RANGE[1]:g})")
+    p.add_argument("--stations", type=int, default=DEFAULT_STATIONS,
+                   help=f"number of stations (default {DEFAULT_STATIONS}, at least 9)")
+    p.add_argument("--intrinsics", metavar="CAL.json",
+                   help="keep K and distortion from this earlier calibration instead of estimating them")
+    p.add_argument("--settle", type=float, default=0.3, metavar="S",
+                   help="seconds to wait after each move before capturing (default 0.3)")
+    p.add_argument("--min-corners", type=int, default=12,
+                   help="skip stations that see fewer board corners (default 12)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    from calibration.result import read_result, write_result
+    from drivers.camera import open_camera
+    from drivers.registry import open_unit
+
+    from ..calibration_run import plan_from_ranges, run_calibration, summary
+    from ..config import load_config
+
+    head = load_config(args.config).head(args.head)
+    if head.camera is None:
+        raise ConfigError(f"head '{head.id}' has no camera configured: calibration needs one "
+                          "(heads.camera: a snapshot URL, a stream URL or a V4L2 index)", "heads.camera")
+    for name, r in (("--pan-range", args.pan_range), ("--tilt-range", args.tilt_range)):
+        if not all(math.isfinite(v) for v in r):
+            raise ConfigError(f"{name} must be two finite numbers of degrees", name)
+    if not args.settle >= 0:
+        raise ConfigError("--settle must not be negative", "settle")
+    out = Path(args.out)
+    if out.parent and not out.parent.exists():
+        raise ConfigError(f"the directory of --out ({out.parent}) does not exist", "out")
+    intrinsics = read_result(args.intrinsics) if args.intrinsics else None
+
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+        bar = tqdm(total=100, file=sys.stderr, unit="%", bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} [{elapsed}]{postfix}",
+                   desc=f"calibrating {head.id}")
+
+    def on_event(ev: dict) -> None:
+        if bar is None:
+            return
+        kind = ev["type"]
+        if kind in ("station", "skipped"):
+            note = f"station {ev['index'] + 1}: {ev['corners']} corners" + (" (skipped)" if kind == "skipped" else "")
+        elif kind == "solving":
+            note = ev.get("message") or "solving"
+        elif kind == "failed":
+            note = "failed"
+        else:
+            note = "done"
+        bar.n = round(100 * float(ev.get("progress", 0.0)), 1)
+        bar.set_postfix_str(note[:60], refresh=False)
+        bar.refresh()
+
+    unit = open_unit(head)
+    camera = None
+    try:
+        unit.open()
+        plan = plan_from_ranges(args.pan_range, args.tilt_range, args.stations, unit.resolution())
+        camera = open_camera(head.camera)
+        result = run_calibration(unit, camera, head.board, plan, head_id=head.id, intrinsics=intrinsics,
+                                 on_event=on_event, settle_s=args.settle, min_corners=args.min_corners)
+    finally:
+        if bar is not None:
+            bar.close()
+        if camera is not None and hasattr(camera, "close"):
+            camera.close()
+        unit.close()
+    write_result(out, result)
+    print(f"{summary(result)}; written to {out}")
+    return 0

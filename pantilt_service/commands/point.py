@@ -1,0 +1,90 @@
+"""``pantilt point --config C.toml --head ID --calibration CAL.json --world X Y Z [--pixel U V]``.
+
+Solves the repositioning problem (paper section 4, :mod:`calibration.reposition`)
+for a world point (metres, board frame) and a target pixel (default the
+principal point), within the unit's limits and the head's configured soft
+limits, nearest to where the head is now; moves there, waits until it has
+stopped and prints JSON with the steps, the angles (degrees, through the
+calibration) and the predicted pixel and its error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+from calibration.errors import ConfigError, PanTiltError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, help="the service configuration (TOML)")
+    p.add_argument("--head", required=True, help="a configured head's id")
+    p.add_argument("--calibration", required=True, metavar="CAL.json", help="the head's calibration result")
+    p.add_argument("--world", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
+                   help="the world point, metres in the board frame")
+    p.add_argument("--pixel", type=float, nargs=2, metavar=("U", "V"),
+                   help="where it should appear in the image (default: the principal point)")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the head to stop (default 60)")
+    p.add_argument("--dry-run", action="store_true", help="solve and print, but don't move")
+
+
+def _soft_limits(head):
+    lim = getattr(head, "limits", None)
+    if lim is None or (lim.pan_steps is None and lim.tilt_steps is None):
+        return None
+    return (lim.pan_steps, lim.tilt_steps)
+
+
+def run(args) -> int:
+    from calibration.reposition import solve
+    from calibration.result import model_from_result, read_result
+    from drivers.registry import open_unit
+
+    from ..config import load_config
+
+    head = load_config(args.config).head(args.head)
+    if not all(math.isfinite(v) for v in args.world):
+        raise ConfigError("--world must be three finite numbers (metres)", "world")
+    if args.pixel is not None and not all(math.isfinite(v) for v in args.pixel):
+        raise ConfigError("--pixel must be two finite numbers", "pixel")
+    if not args.timeout > 0:
+        raise ConfigError("--timeout must be positive", "timeout")
+    result = read_result(args.calibration)
+    if result.get("head") not in (None, "", head.id):
+        raise ConfigError(f"the calibration {args.calibration} is for head '{result['head']}', not '{head.id}'",
+                          "calibration")
+    model = model_from_result(result)
+
+    unit = open_unit(head)
+    try:
+        unit.open()
+        current = unit.position()
+        sol = solve(model, args.world, args.pixel, current_steps=current, limits=unit.limits(),
+                    soft_limits=_soft_limits(head))
+        final = current
+        if not args.dry_run:
+            unit.move_to(sol.pan_steps, sol.tilt_steps)
+            final = unit.wait(args.timeout)
+    finally:
+        unit.close()
+    pan, tilt = model.angles_from_steps(final[0], final[1])
+    report = {
+        "head": head.id,
+        "pan": {"steps": int(sol.pan_steps), "deg": round(math.degrees(sol.pan), 6)},
+        "tilt": {"steps": int(sol.tilt_steps), "deg": round(math.degrees(sol.tilt), 6)},
+        "predicted_pixel": [round(float(v), 4) for v in sol.predicted_pixel],
+        "target_pixel": [round(float(v), 4) for v in sol.target_pixel],
+        "error_px": round(float(sol.error_px), 4),
+        "branch": sol.branch,
+        "world": [float(v) for v in args.world],
+        "from_steps": [int(current[0]), int(current[1])],
+        "final": {"pan": {"steps": int(final[0]), "deg": round(math.degrees(float(pan)), 6)},
+                  "tilt": {"steps": int(final[1]), "deg": round(math.degrees(float(tilt)), 6)}},
+        "moved": not args.dry_run,
+    }
+    print(json.dumps(report))
+    if not args.dry_run and (final[0], final[1]) != (sol.pan_steps, sol.tilt_steps):
+        raise PanTiltError(f"the head stopped at ({final[0]}, {final[1]}) steps, not at the target "
+                           f"({sol.pan_steps}, {sol.tilt_steps})")
+    return 0
