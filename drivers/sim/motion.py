@@ -181,6 +181,28 @@ class SimHead:
         h = self.rig
         return h.pan_scale * p + h.pan_offset, h.tilt_scale * q + h.tilt_offset
 
+    def idle_for(self, t: float | None = None) -> float:
+        """Seconds both axes have been at rest at time ``t`` (0.0 while moving); the camera's settle model.
+
+        Within one motion segment an axis moves and then rests for good, so the
+        end of its motion is found by bisection on :meth:`Axis.moving`.
+        """
+        with self.lock:
+            t = self.clock() if t is None else t
+            end = -math.inf
+            for ax in (self.pan, self.tilt):
+                if ax.moving(t):
+                    return 0.0
+                lo, hi = ax._seg.t0, t
+                if lo >= hi or not ax.moving(lo):
+                    end = max(end, min(lo, hi))
+                    continue
+                for _ in range(48):
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (mid, hi) if ax.moving(mid) else (lo, mid)
+                end = max(end, hi)
+            return max(0.0, t - end)
+
     def wait_idle(self, timeout: float | None = None, poll: float = 0.005) -> bool:
         """Block until both axes are at rest; False on timeout."""
         end = None if timeout is None else self.clock() + timeout
