@@ -46,6 +46,15 @@ def _img(points) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 1, 2))
 
 
+def spread_ok(object_points, min_ratio: float = 0.1) -> bool:
+    """True when the corners span an area, not (nearly) a line: a homography needs that."""
+    P = np.asarray(object_points, dtype=float).reshape(-1, 3)[:, :2]
+    if len(P) < MIN_CORNERS:
+        return False
+    sv = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)
+    return bool(sv[0] > 0 and sv[1] / sv[0] >= min_ratio)
+
+
 def calibrate_intrinsics(detections, image_size, *, fix_k3: bool = True, fix_tangential: bool = False):
     """Intrinsics from several views of the planar board.
 
@@ -60,10 +69,12 @@ def calibrate_intrinsics(detections, image_size, *, fix_k3: bool = True, fix_tan
     -------
     K : (3, 3), dist : (5,) k1 k2 p1 p2 k3, rms_px : float (OpenCV's RMS reprojection)
     """
-    views = [d for d in detections if len(np.asarray(d.pixels).reshape(-1, 2)) >= MIN_CORNERS]
+    views = [d for d in detections if len(np.asarray(d.pixels).reshape(-1, 2)) >= MIN_CORNERS
+             and spread_ok(d.object_points)]
     if len(views) < 3:
         raise CalibrationError(
-            f"only {len(views)} views show at least {MIN_CORNERS} board corners; intrinsics need 3 or more "
+            f"only {len(views)} views show at least {MIN_CORNERS} board corners spread over an area; "
+            "intrinsics need 3 or more "
             "(move the board closer or widen the plan so more stations see it)")
     # calibrateCamera wants float32 object points (N, 1, 3) and image points (N, 1, 2).
     obj = [np.asarray(d.object_points, dtype=np.float32).reshape(-1, 1, 3) for d in views]
@@ -75,7 +86,11 @@ def calibrate_intrinsics(detections, image_size, *, fix_k3: bool = True, fix_tan
         flags |= cv2.CALIB_ZERO_TANGENT_DIST
     w, h = int(image_size[0]), int(image_size[1])
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, (w, h), None, None, flags=flags, criteria=criteria)
+    try:
+        rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, (w, h), None, None, flags=flags, criteria=criteria)
+    except cv2.error as e:
+        raise CalibrationError(f"intrinsic calibration failed in OpenCV ({str(e).strip().splitlines()[-1]}); "
+                               "use more stations with larger parts of the board in view") from None
     return np.asarray(K, dtype=float).reshape(3, 3), dist5(dist), float(rms)
 
 
@@ -111,6 +126,8 @@ def estimate_pose(detection, K, dist) -> Pose:
     px = np.asarray(detection.pixels, dtype=float).reshape(-1, 2)
     if len(obj) < MIN_CORNERS or len(obj) != len(px):
         raise CalibrationError(f"a pose needs at least {MIN_CORNERS} corners with pixels, got {len(px)}")
+    if not spread_ok(obj):
+        raise CalibrationError("a pose needs corners spread over an area of the board, not along one line")
     K = np.asarray(K, dtype=float).reshape(3, 3)
     d = dist5(dist)
     # IPPE needs the model plane at z = 0, which the board frame is (MODEL.md).

@@ -121,3 +121,247 @@ def simulate_stations(model, board: BoardSpec, steps, *, noise_px: float = 0.2, 
         noisy = px[ok] + rng.normal(scale=noise_px, size=(ok.sum(), 2))
         out.append(Station(int(ps), int(ts), Detection(ids=ids[ok], object_points=corners[ok].copy(), pixels=noisy)))
     return out
+
+
+# -- the pipeline -------------------------------------------------------------------------
+
+#: Stations seeing fewer corners are not used (a pose from fewer is too weak to help).
+MIN_CORNERS = 8
+#: Fewest usable stations: 3 pan-only, 3 tilt-only (sharing a reference) and a few mixed.
+MIN_STATIONS = 7
+#: The model check passes when the joint RMS is within this factor of what the corner noise explains.
+MODEL_CHECK_RATIO = 1.25
+
+
+def _scales_from_nominal(nominal):
+    if nominal is None:
+        return None
+    if isinstance(nominal, dict):
+        return float(nominal.get("pan_scale", nominal.get("pan"))), float(nominal.get("tilt_scale", nominal.get("tilt")))
+    if hasattr(nominal, "pan_scale"):
+        return float(nominal.pan_scale), float(nominal.tilt_scale)
+    p, t = nominal
+    return float(p), float(t)
+
+
+def _reference(pan, tilt):
+    """Index of the station that shares its tilt with the most stations plus its pan with the most."""
+    score = [np.sum(tilt == tilt[i]) + np.sum(pan == pan[i]) for i in range(len(pan))]
+    return int(np.argmax(score))
+
+
+def _finite(x, default=None):
+    x = float(x)
+    return x if np.isfinite(x) else default
+
+
+def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, dist=None, head: str = "",
+              nominal=None, progress: Callable[[float, str], None] | None = None,
+              corner_noise_px: float | None = None, refine_intrinsics: bool | None = None,
+              axis_model: str = "auto", fix_k3: bool = True, fix_tangential: bool = False,
+              min_corners: int = MIN_CORNERS, max_residual_points: int = 3000) -> dict:
+    """Calibrate a head from its stations; the spec section 4 result with the extras.
+
+    Parameters
+    ----------
+    stations : sequence of :class:`Station`; the plan moves pan alone, tilt alone (both from one
+        reference station), then both
+    image_size : (width, height) pixels
+    board : the board (kept for the record; the detections carry the object points)
+    K, dist : intrinsics from an earlier calibration; estimated from these views when None
+    head : head id for the result
+    nominal : the unit's own idea of its scales, {"pan_scale", "tilt_scale"} (or a pair, or a
+        model): a fitted scale far from it is reported in ``warnings``
+    progress : optional ``progress(fraction, message)`` callback
+    corner_noise_px : the detector's per-coordinate corner noise when known; else it is estimated
+        from the per-station pose fits (which don't depend on the head model)
+    refine_intrinsics : refine K and dist jointly (default: only when they were not given)
+    axis_model : "auto" (extended when the data can tell d, s from 0, else the paper's),
+        "paper" or "extended"
+
+    Raises
+    ------
+    CalibrationError
+        too few stations seeing the board, one axis only, too small a range (the message says
+        what to change).
+    """
+    from . import handeye, pose, refine, step_angle
+    from .model import HeadModel
+    from .result import result_from_model
+
+    def report(fraction, message):
+        if progress is not None:
+            progress(float(fraction), message)
+
+    stations = list(stations)
+    if axis_model not in ("auto", "paper", "extended"):
+        raise CalibrationError(f"axis_model must be 'auto', 'paper' or 'extended', not {axis_model!r}")
+    counts = np.array([len(np.asarray(s.detection.pixels).reshape(-1, 2)) if s.detection is not None else 0
+                       for s in stations])
+    usable = counts >= min_corners
+    report(0.02, f"{int(usable.sum())} of {len(stations)} stations see at least {min_corners} corners")
+    if usable.sum() < MIN_STATIONS:
+        raise CalibrationError(
+            f"only {int(usable.sum())} of {len(stations)} stations see at least {min_corners} board corners; "
+            f"calibration needs {MIN_STATIONS} or more: point the head at the board, move the board closer, "
+            "or add stations")
+
+    # 1. intrinsics
+    given_K = K is not None
+    if given_K:
+        K = np.asarray(K, float).reshape(3, 3)
+        dist = pose.dist5(np.zeros(5) if dist is None else dist)
+        intr_rms = None
+    else:
+        report(0.05, "intrinsics")
+        K, dist, intr_rms = pose.calibrate_intrinsics([stations[i].detection for i in np.flatnonzero(usable)],
+                                                      image_size, fix_k3=fix_k3, fix_tangential=fix_tangential)
+    if refine_intrinsics is None:
+        refine_intrinsics = not given_K
+
+    # 2. a pose per station
+    report(0.15, "camera pose per station")
+    poses: dict[int, pose.Pose] = {}
+    for i in np.flatnonzero(usable):
+        try:
+            poses[i] = pose.estimate_pose(stations[i].detection, K, dist)
+        except CalibrationError:
+            usable[i] = False
+    idx = np.array(sorted(poses))
+    if len(idx) < MIN_STATIONS:
+        raise CalibrationError(f"only {len(idx)} stations give a camera pose; calibration needs {MIN_STATIONS}")
+    used = [stations[i] for i in idx]
+    T1 = np.array([poses[i].T_cam_world for i in idx])
+    ps = np.array([s.pan_steps for s in used], float)
+    ts = np.array([s.tilt_steps for s in used], float)
+
+    # 3. step to angle per axis (paper 3.2), from the pan-only and tilt-only stations
+    report(0.25, "step-to-angle per axis")
+    ref = _reference(ps, ts)
+    pan_group = np.flatnonzero(ts == ts[ref])
+    tilt_group = np.flatnonzero(ps == ps[ref])
+    fits = {}
+    for name, group, steps in (("pan", pan_group, ps), ("tilt", tilt_group, ts)):
+        r = int(np.flatnonzero(group == ref)[0])
+        fits[name] = step_angle.fit_axis(steps[group], T1[group], ref=r, name=name)
+    pan_fit, tilt_fit = fits["pan"], fits["tilt"]
+    pan = pan_fit.scale * ps
+    tilt = tilt_fit.scale * ts
+
+    # 4. camera to tilt (paper 3.3) and world to base
+    report(0.35, "camera-to-tilt (Tsai-Lenz)")
+    handeye.check_motion(pan, tilt)
+    from .model import T_base_tilt as _T_base_tilt
+    T9 = _T_base_tilt(pan, tilt)
+    he = handeye.hand_eye(T1, T9)
+    T6, _, t6_spread = handeye.T_base_world_from_stations(T9, he.T_tilt_cam, T1)
+    decoupled = HeadModel(K=K, dist=dist, image_size=image_size, pan_scale=pan_fit.scale,
+                          tilt_scale=tilt_fit.scale, T_tilt_cam=he.T_tilt_cam, T_base_world=T6)
+
+    # 5. joint refinement
+    report(0.45, "joint refinement")
+    names = refine.layout(intrinsics=refine_intrinsics, fix_k3=fix_k3, fix_tangential=fix_tangential,
+                          extended=axis_model == "extended")
+    data = refine.RefineData.from_stations(used, names, decoupled)
+    dec_err = refine.predict(decoupled, data) - data.pixels
+    dec_rms = float(np.sqrt(np.mean(np.sum(dec_err ** 2, axis=1))))
+    if axis_model == "auto":
+        fit, chosen = refine.refine_with_axis_model(decoupled, data)
+    else:
+        fit, chosen = refine.refine(decoupled, data), axis_model
+    model = fit.model
+    report(0.9, "model check")
+
+    # 6. model check: the head model only adds constraints to the per-station pose fits, so with
+    # the right model its RMS matches what those fits leave (the corner noise).
+    M, S = len(data.pixels), len(used)
+    n = len(fit.names)
+    if corner_noise_px is None:
+        ss = sum(poses[i].rms_px ** 2 * poses[i].n for i in idx)  # sum of du^2 + dv^2
+        sigma = float(np.sqrt(ss / max(2 * M - 6 * S - (9 if not given_K else 0), 1)))
+        noise_source = "per-station pose fits"
+    else:
+        sigma = float(corner_noise_px)
+        noise_source = "the detector's corner noise"
+    expected = float(np.sqrt(2.0) * sigma * np.sqrt(max(2 * M - n, 1) / (2 * M)))
+    ratio = fit.rms_px / expected if expected > 0 else float("inf")
+    ok = bool(fit.rms_px <= MODEL_CHECK_RATIO * expected + 0.02)
+    if ok:
+        message = (f"reprojection RMS {fit.rms_px:.3f} px matches the {expected:.3f} px that the corner noise "
+                   f"explains ({noise_source}): the head model explains the detections")
+    else:
+        message = (f"reprojection RMS {fit.rms_px:.3f} px is {ratio:.1f}x the {expected:.3f} px that the corner "
+                   f"noise explains ({noise_source}): the head does not follow the model (play or backlash in "
+                   "the axes, a board or camera that moved during the run, or wrong board dimensions); "
+                   "check the stations with the largest residuals")
+
+    # 7. the record
+    per_station = np.zeros(len(stations))
+    st_err = np.sum(fit.errors ** 2, axis=1)
+    rms_by_used = np.sqrt(np.bincount(data.station, weights=st_err, minlength=S) /
+                          np.maximum(np.bincount(data.station, minlength=S), 1))
+    per_station[idx] = rms_by_used
+    details = [{"index": int(i), "pan_steps": int(s.pan_steps), "tilt_steps": int(s.tilt_steps),
+                "corners": int(counts[i]), "rms_px": _finite(per_station[i]) if i in poses else None,
+                "used": bool(i in poses)} for i, s in enumerate(stations)]
+    step_fit = {name: {"steps": [float(v) for v in f.steps], "angles": [float(v) for v in f.angles],
+                       "residuals": [float(v) for v in f.residuals], "scale": f.scale, "scale_std": f.scale_std,
+                       "axis_world": [float(v) for v in f.axis_world],
+                       "stations": [int(idx[g]) for g in grp]}
+                for name, f, grp in (("pan", pan_fit, pan_group), ("tilt", tilt_fit, tilt_group))}
+    std = fit.std
+    unc = {"pan_scale": std["pan_scale"], "tilt_scale": std["tilt_scale"],
+           "T_tilt_cam_rotvec": [std[f"T8_r{i}"] for i in range(3)],
+           "T_tilt_cam_t": [std[f"T8_t{i}"] for i in range(3)],
+           "T_base_world_rotvec": [std[f"T6_r{i}"] for i in range(3)],
+           "T_base_world_t": [std[f"T6_t{i}"] for i in range(3)]}
+    for k in ("fx", "fy", "cx", "cy"):
+        unc[k] = std.get(k, 0.0)
+    for k in ("d", "s"):
+        if k in std:
+            unc["tilt_axis_offset" if k == "d" else "tilt_axis_skew"] = std[k]
+    corr = np.array([[fit.correlation(f"T8_t{i}", sc) for sc in ("pan_scale", "tilt_scale")] for i in range(3)])
+    unc["correlation_t8_scale"] = float(np.max(np.abs(corr)))
+    unc["correlation_t8_scale_matrix"] = [[float(v) for v in row] for row in corr]   # rows t8 x,y,z; cols pan, tilt
+    keep = np.arange(M)
+    if M > max_residual_points:
+        keep = np.linspace(0, M - 1, max_residual_points).astype(int)
+    residuals = {"pixels": [[float(u), float(v)] for u, v in data.pixels[keep]],
+                 "errors": [[float(u), float(v)] for u, v in fit.errors[keep]],
+                 "station": [int(idx[s]) for s in data.station[keep]]}
+    warnings = []
+    nominal_scales = _scales_from_nominal(nominal)
+    if nominal_scales is not None:
+        for name, got, nom in (("pan", model.pan_scale, nominal_scales[0]), ("tilt", model.tilt_scale, nominal_scales[1])):
+            if nom and abs(got / nom - 1) > 0.05:
+                warnings.append(f"{name} scale {got:.6e} rad/step differs from the unit's nominal {nom:.6e} "
+                                f"by {100 * (got / nom - 1):+.1f}%")
+    ambiguous = [int(i) for i in idx if poses[i].ambiguous]
+    if ambiguous:
+        warnings.append(f"stations {ambiguous} had two nearly equal planar pose solutions (board seen face-on or "
+                        "far away); the better-fitting one was used")
+    if fit.outliers:
+        warnings.append(f"{fit.outliers} corners were more than 3 px off after the fit and were down-weighted")
+    dec = result_from_model(decoupled, rms_px=dec_rms, stations=S, method="decoupled")
+    dec = {k: dec[k] for k in ("K", "dist", "pan", "tilt", "T_tilt_cam", "T_base_world", "rms_px")}
+    ext = fit.extra.get("extended", {"d": model.tilt_axis_offset, "s": model.tilt_axis_skew,
+                                     "std_d": std.get("d", 0.0), "std_s": std.get("s", 0.0)})
+    report(1.0, "done")
+    return result_from_model(
+        model, head=head, rms_px=fit.rms_px, stations=S, method="joint",
+        axis_model=chosen,
+        stations_detail=details, step_fit=step_fit, decoupled=dec, uncertainty=unc,
+        extended_fit={k: float(v) for k, v in ext.items()},
+        model_check={"ok": ok, "rms_px": fit.rms_px, "expected_px": expected, "ratio": _finite(ratio, 0.0),
+                     "corner_noise_px": sigma, "message": message},
+        residuals=residuals,
+        handeye={"pairs": int(len(he.pairs)), "rotation_rms_deg": float(np.degrees(he.rotation_rms_rad)),
+                 "translation_rms_m": he.translation_rms_m, "axis_spread": he.axis_spread,
+                 "T_base_world_spread_deg": float(np.degrees(t6_spread[:, 0].max())),
+                 "T_base_world_spread_m": float(t6_spread[:, 1].max())},
+        intrinsics={"source": "given" if given_K else "views", "refined": bool(refine_intrinsics),
+                    "rms_px": intr_rms},
+        board=None if board is None else {"type": board.type, "squares": list(board.squares),
+                                          "square_length": board.square_length},
+        warnings=warnings, refine={"nfev": fit.nfev, "parameters": list(fit.names), "loss": "soft_l1",
+                                   "f_scale_px": 1.0, "outliers": fit.outliers})
