@@ -194,8 +194,10 @@ function onEvent(ev) {
     mergeHead(id, { moving: true, move_status: "MOVING" });
   } else if (ev.type === "move_completed" || ev.type === "move_aborted") {
     refreshHead(id);
-  } else if (ev.type === "calibration" && (ev.state === "succeeded" || ev.activated)) {
-    refreshHead(id);
+  } else if (ev.type === "calibration") {
+    const inner = ev.event;
+    if (inner === "activated" || (inner && inner.type === "finished") || ev.state === "succeeded") refreshHead(id);
+    else if (inner && inner.type === "started") refreshHead(id);
   }
 }
 

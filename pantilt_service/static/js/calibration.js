@@ -99,9 +99,12 @@ function setRunState(r) {
 }
 
 function onRunEvent(ev) {
+  if (ev.event && typeof ev.event === "object") ev = ev.event;   // the global stream's wrapping
   if (Number.isFinite(ev.progress)) setRunState({ progress: ev.progress, state: run.state === "queued" ? "running" : run.state });
   if (ev.type === "station" || ev.type === "skipped") addStation(ev);
   else if (ev.type === "solving") $("run-message").textContent = "solving…";
+  else if (ev.type === "started") setRunState({ state: "running" });
+  else if (ev.type === "finished") setRunState(ev);
   else if (ev.type === "done") refreshRun(run);
   else if (ev.type === "failed") { $("run-message").textContent = ev.error || ev.message || "failed"; refreshRun(run); }
   else if (ev.state) setRunState(ev);

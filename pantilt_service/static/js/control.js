@@ -16,7 +16,7 @@ function limitsDeg(head) {
   const perStep = (ax) => r[ax] || (head[ax] && head[ax].steps ? head[ax].deg / head[ax].steps : null);
   const p = perStep("pan"), t = perStep("tilt");
   if (L.pan_steps && L.tilt_steps && p && t) return [L.pan_steps.map((s) => s * p), L.tilt_steps.map((s) => s * t)];
-  return [[-180, 180], [-90, 90]];
+  return null;   // unknown: the plot shows the position without a limits box
 }
 
 let presets = [];
@@ -42,8 +42,8 @@ export function renderHead(head) {
   fact("calibration", head.calibration || "none");
   if (head.leased_by) fact("leased by", head.leased_by);
   if (head.error) fact("error", head.error, "error");
-  const [pl, tl] = limitsDeg(head);
-  fact("limits", `pan ${deg(pl[0], 1)}…${deg(pl[1], 1)}°, tilt ${deg(tl[0], 1)}…${deg(tl[1], 1)}°`);
+  const lim = limitsDeg(head);
+  fact("limits", lim ? `pan ${deg(lim[0][0], 1)}…${deg(lim[0][1], 1)}°, tilt ${deg(lim[1][0], 1)}…${deg(lim[1][1], 1)}°` : "unknown");
 
   if (head.pan && head.tilt) {
     const last = trail[trail.length - 1];
@@ -56,11 +56,13 @@ export function renderHead(head) {
 function drawLimits(head) {
   const plot = $("limits-plot");
   svg.clear(plot);
-  const [pl, tl] = limitsDeg(head);
+  const lim = limitsDeg(head);
+  const [pl, tl] = lim || [[-180, 180], [-90, 90]];
   const padP = (pl[1] - pl[0]) * 0.06, padT = (tl[1] - tl[0]) * 0.1;
   const a = svg.axes(plot, { xDomain: [pl[0] - padP, pl[1] + padP], yDomain: [tl[0] - padT, tl[1] + padT],
     xLabel: "pan (°)", yLabel: "tilt (°)", margin: { l: 40, b: 28, t: 6, r: 8 } });
-  svg.el("rect", { x: a.x(pl[0]), y: a.y(tl[1]), width: a.x(pl[1]) - a.x(pl[0]), height: a.y(tl[0]) - a.y(tl[1]), class: "limits" }, plot);
+  if (lim) svg.el("rect", { x: a.x(pl[0]), y: a.y(tl[1]), width: a.x(pl[1]) - a.x(pl[0]), height: a.y(tl[0]) - a.y(tl[1]), class: "limits" }, plot);
+  else svg.el("text", { x: a.plot[2] - 6, y: a.plot[1] + 14, "text-anchor": "end", text: "limits unknown" }, plot);
   for (const p of presets) {
     const x = a.x(p.pan.deg), y = a.y(p.tilt.deg);
     svg.el("path", { d: `M${x} ${y - 4}L${x + 4} ${y}L${x} ${y + 4}L${x - 4} ${y}Z`, class: "preset" }, plot);

@@ -14,6 +14,15 @@ const PROBLEMS = new Set(["link_down", "move_aborted", "error", "failed"]);
 const NOTICES = new Set(["link_up"]);
 
 function describe(ev) {
+  if (ev.type === "calibration") {
+    const e = ev.event;
+    if (typeof e === "string") return `${e} ${ev.calibration || ""}`.trim();
+    if (e && typeof e === "object") {
+      const bits = [ev.run, e.type, e.index !== undefined ? `station ${e.index}` : null,
+        Number.isFinite(e.progress) ? `${Math.round(e.progress * 100)} %` : null, e.state, e.error, e.calibration];
+      return bits.filter((b) => b !== null && b !== undefined && b !== "").join(" · ");
+    }
+  }
   const skip = new Set(["type", "head", "time"]);
   const parts = [];
   for (const [k, v] of Object.entries(ev)) {
@@ -26,12 +35,14 @@ function describe(ev) {
   return parts.join(", ");
 }
 
-function isProblem(ev) { return PROBLEMS.has(ev.type) || !!ev.error || ev.connected === false; }
+function isProblem(ev) {
+  const inner = ev.event && typeof ev.event === "object" ? ev.event : {};
+  return PROBLEMS.has(ev.type) || !!ev.error || ev.connected === false || inner.state === "failed" || !!inner.error;
+}
 
 export function addEvent(ev) {
   // state events are the steady heartbeat of the stream; log only the interesting ones
   if (ev.type === "state" && !ev.error && ev.connected !== false) return;
-  if (ev.type === "calibration" && ev.event && ev.event.type === "station") return;
   ev = Object.assign({ time: new Date().toISOString() }, ev);
   if (ev.type === "link_down" || ev.type === "link_up") {
     const c = links.get(ev.head) || { down: 0, up: 0 };
@@ -50,7 +61,7 @@ function renderEvents() {
   for (const ev of log) {
     if (problemsOnly && !isProblem(ev)) continue;
     tbody.append(h("tr", { class: isProblem(ev) ? "problem" : NOTICES.has(ev.type) ? "notice" : "" },
-      h("td", {}, new Date(ev.time).toLocaleTimeString()),
+      h("td", {}, clock(ev.time)),
       h("td", {}, ev.head || ""),
       h("td", {}, ev.type),
       h("td", {}, describe(ev))));
@@ -61,6 +72,40 @@ function renderEvents() {
   if (head && head.health && Number.isFinite(head.health.reconnects)) parts.unshift(`${head.id} reconnects ${head.health.reconnects}`);
   else if (head && Number.isFinite(head.reconnects)) parts.unshift(`${head.id} reconnects ${head.reconnects}`);
   $("link-counts").textContent = parts.join(" · ");
+}
+
+function seconds(t) { return typeof t === "number" ? t : Date.parse(t) / 1000; }
+
+function clock(t) {
+  const d = new Date(seconds(t) * 1000);
+  if (isNaN(d)) return String(t);
+  const p = (n, w = 2) => String(n).padStart(w, "0");
+  return `${p(d.getHours())}:${p(d.getMinutes())}:${p(d.getSeconds())}.${p(d.getMilliseconds(), 3)}`;
+}
+
+/** Join consecutive reads/writes in one direction less than 25 ms apart (a unit's reply arrives in pieces). */
+function coalesce(frames) {
+  const out = [];
+  for (const f of frames) {
+    const last = out[out.length - 1];
+    const t = seconds(f.time);
+    if (last && last.dir === f.dir && t - last.end < 0.025) {
+      last.hex = (last.hex + " " + (f.hex || "")).trim();
+      last.end = t;
+    } else out.push({ dir: f.dir, time: f.time, end: t, hex: f.hex || "", text: f.text });
+  }
+  return out;
+}
+
+/** Printable ASCII as itself, CR/LF as ␍␊, other bytes as a middle dot. */
+function textOf(f) {
+  if (!f.hex) return f.text || "";
+  return f.hex.split(/\s+/).filter(Boolean).map((b) => {
+    const c = parseInt(b, 16);
+    if (c === 13) return "␍";
+    if (c === 10) return "␊";
+    return c >= 32 && c < 127 ? String.fromCharCode(c) : "·";
+  }).join("");
 }
 
 async function loadFrames() {
@@ -78,15 +123,14 @@ async function loadFrames() {
   if (!Array.isArray(frames)) frames = frames.frames || [];
   const tbody = $("frames").querySelector("tbody");
   tbody.replaceChildren();
-  // newest first
-  for (const f of frames.slice().reverse()) {
+  // newest first, one row per message rather than per read()
+  for (const f of coalesce(frames).reverse()) {
     const dir = (f.dir || "").toLowerCase();
-    const t = typeof f.time === "number" ? new Date(f.time * 1000) : new Date(f.time);
     tbody.append(h("tr", { class: "dir-" + dir },
-      h("td", {}, isNaN(t) ? String(f.time) : t.toLocaleTimeString() + "." + String(t.getMilliseconds()).padStart(3, "0")),
+      h("td", {}, clock(f.time)),
       h("td", { class: "dir-" + dir }, dir === "tx" ? "→ tx" : dir === "rx" ? "← rx" : dir),
       h("td", { class: "hex dir-" + dir }, f.hex || ""),
-      h("td", { class: "dir-" + dir }, f.text || "")));
+      h("td", { class: "dir-" + dir }, textOf(f))));
   }
   if (!frames.length) tbody.append(h("tr", {}, h("td", { colspan: 4, class: "hint" }, "no frames yet")));
 }

@@ -1,0 +1,194 @@
+"""Fixtures for the dashboard's browser tests: the real service on the real simulator, and
+headless Debian Chromium driven by Playwright (never a downloaded browser).
+
+One simulator + service per module (starting them is cheap, a calibration run is not),
+with tokens for the three roles so access control is on, as in a real deployment.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import shutil
+import socket
+import threading
+import time
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+RIG = ROOT / "drivers" / "sim" / "rigs" / "ptu-d46.toml"
+if not (ROOT / "drivers" / "flir_ptu" / "unit.py").exists():   # TEMPORARY until the FLIR driver lands
+    RIG = ROOT / "drivers" / "sim" / "rigs" / "pelco-d.toml"
+SCREENSHOTS = ROOT / "docs" / "screenshots"
+MAX_SCREENSHOT_BYTES = 280_000
+
+TOKENS = {
+    "viewer": "viewer-token-0123456789",
+    "operator": "operator-token-0123456789",
+    "admin": "admin-token-0123456789abc",
+}
+
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def chromium_path() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+class Running:
+    """The simulator and the service under uvicorn on 127.0.0.1, port 0, in a thread."""
+
+    def __init__(self, tmp: pathlib.Path, tokens: dict[str, str] | None = TOKENS, rig: pathlib.Path = RIG):
+        from drivers.sim.simulator import Simulator
+        from pantilt_service.app import create_app
+        from pantilt_service.config import config_from_mapping
+        import uvicorn
+
+        self.sim = Simulator(str(rig))
+        host, port = self.sim.start_tcp("127.0.0.1", 0)
+        camera_factory = None
+        try:
+            chost, cport = self.sim.start_camera("127.0.0.1", 0)
+            camera = f"http://{chost}:{cport}/snapshot.png"
+        except ImportError:
+            # until the simulator's camera server lands: the same renderer, in process
+            camera, camera_factory = "sim-camera", _renderer_camera(self.sim)
+        rig_board = self.sim.rig.board
+        mapping = {
+            "server": {"host": "127.0.0.1", "port": 0, "database": str(tmp / "pantilt.db")},
+            "heads": [{
+                "id": "ptu1", "protocol": self.sim.rig.head.protocol, "port": f"socket://{host}:{port}",
+                "baudrate": self.sim.rig.head.baudrate, "address": getattr(self.sim.rig.head, "address", 1) or 1,
+                "camera": camera,
+                "board": {"type": rig_board.type, "squares": list(rig_board.squares),
+                          "square_length": rig_board.square_length, "marker_length": rig_board.marker_length,
+                          "dictionary": rig_board.dictionary},
+            }],
+            "tokens": [{"token": t, "role": r} for r, t in (tokens or {}).items()],
+        }
+        self.config = config_from_mapping(mapping)
+        self.app = create_app(self.config, camera_factory=camera_factory)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(("127.0.0.1", 0))
+        self.port = sock.getsockname()[1]
+        self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", lifespan="on"))
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, daemon=True)
+        self.thread.start()
+        self._sock = sock
+        deadline = time.monotonic() + 15
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError("the service did not start")
+            time.sleep(0.02)
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.tokens = tokens or {}
+        self.wait_connected()
+
+    def client(self, role: str | None = "admin"):
+        import httpx
+        headers = {"Authorization": f"Bearer {self.tokens[role]}"} if role and self.tokens else {}
+        return httpx.Client(base_url=self.url + "/api/v1", headers=headers, timeout=10)
+
+    def wait_connected(self, timeout: float = 15.0) -> dict:
+        deadline = time.monotonic() + timeout
+        with self.client() as c:
+            while True:
+                r = c.get("/heads/ptu1")
+                if r.status_code == 200 and r.json()["connected"] and r.json()["move_status"] == "IDLE":
+                    return r.json()
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"head never connected: {r.text}")
+                time.sleep(0.1)
+
+    def true_steps(self) -> tuple[float, float]:
+        """The simulated head's true position (steps, float) now."""
+        return self.sim.head.steps()
+
+    def close(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(10)
+        try:
+            self._sock.close()
+        except OSError:
+            pass
+        self.sim.close()
+
+
+
+def _renderer_camera(sim):
+    from drivers.sim.camera import Renderer
+    renderer = Renderer(sim.rig)
+
+    class _Camera:
+        def snapshot(self):
+            return renderer.render(*sim.head.angles())
+    return lambda source: _Camera()
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    running = Running(tmp_path_factory.mktemp("dashboard"))
+    yield running
+    running.close()
+
+
+@pytest.fixture(scope="session")
+def browser():
+    path = chromium_path()
+    if path is None:
+        pytest.fail("Debian's chromium is missing: run `apt-get install -y chromium` (make test does it as root)")
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+class Page:
+    """A dashboard tab with its console errors collected."""
+
+    def __init__(self, browser, service: Running, role: str | None = "admin", width=1440, height=900):
+        self.context = browser.new_context(viewport={"width": width, "height": height}, device_scale_factor=1)
+        if role:
+            token = service.tokens[role]
+            self.context.add_init_script(f"sessionStorage.setItem('pantilt.token', {token!r});")
+        self.page = self.context.new_page()
+        self.errors: list[str] = []
+        self.page.on("console", lambda m: self.errors.append(m.text) if m.type == "error" else None)
+        self.page.on("pageerror", lambda e: self.errors.append(f"pageerror: {e}"))
+        self.service = service
+
+    def open(self, hash_: str = "operate"):
+        self.page.goto(f"{self.service.url}/#{hash_}")
+        self.page.wait_for_selector("#head-ptu1")
+        self.page.wait_for_function("document.getElementById('pan-deg').textContent !== '—'")
+        return self.page
+
+    def screenshot(self, name: str, **kw):
+        SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+        path = SCREENSHOTS / f"{name}.png"
+        self.page.screenshot(path=str(path), **kw)
+        if path.stat().st_size > MAX_SCREENSHOT_BYTES:
+            # the simulated camera's sensor noise defeats PNG; a 256-colour palette keeps it small
+            from PIL import Image
+            with Image.open(path) as im:
+                im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+        return path
+
+    def close(self):
+        self.context.close()
+
+
+@pytest.fixture
+def page_factory(browser, service):
+    pages = []
+
+    def make(role="admin", **kw):
+        p = Page(browser, service, role, **kw)
+        pages.append(p)
+        return p
+    yield make
+    for p in pages:
+        p.close()
