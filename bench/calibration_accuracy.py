@@ -1,0 +1,196 @@
+"""Calibration accuracy: the paper's decoupled method, OpenCV's hand-eye methods, the joint refinement.
+
+Over a fixed set of seeded random rigs (variations of drivers/sim/rigs/ptu-d46.toml:
+focal length, distortion, board distance and attitude, camera mount, step scales,
+tilt axis offset and skew), SYNTHETIC detections: the board's corners projected
+through the true model at the default plan's stations, cut to the image (partial
+views) and with Gaussian pixel noise (default 0.2 px, about what ChArUco corners
+with sub-pixel refinement give). Every method sees the same stations and the same
+camera poses (IPPE + LM with the run's own intrinsics); OpenCV's methods get
+B from the paper's step-angle scales.
+
+Prints a table of errors against the truth (mean over rigs) and ratios to the best
+OpenCV method, the time of one 30-station solve, and (--plan-study) how the
+T8-translation / step-scale trade-off depends on the plan for the example rig.
+
+    .venv/bin/python bench/calibration_accuracy.py [--rigs 6] [--noise 0.2] [--stations 25] [--plan-study]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from calibration import pose  # noqa: E402
+from calibration.model import T_base_tilt  # noqa: E402
+from calibration.solve import calibrate, plan_steps, simulate_stations  # noqa: E402
+from calibration.transforms import T_from_R_t, T_from_rotvec_t, Rx, matrix_from_rotvec, rotation_error_rad  # noqa: E402
+from drivers.sim.rig import load_rig  # noqa: E402
+
+OPENCV_METHODS = {"TSAI": cv2.CALIB_HAND_EYE_TSAI, "PARK": cv2.CALIB_HAND_EYE_PARK,
+                  "HORAUD": cv2.CALIB_HAND_EYE_HORAUD, "ANDREFF": cv2.CALIB_HAND_EYE_ANDREFF,
+                  "DANIILIDIS": cv2.CALIB_HAND_EYE_DANIILIDIS}
+PAN_RANGE_DEG = (-40.0, 40.0)
+TILT_RANGE_DEG = (-30.0, 30.0)
+
+
+def random_rig_model(base, rng, extended: bool):
+    """A plausible head: the example rig with every parameter perturbed; board in view at (0, 0)."""
+    m = base.copy()
+    f = rng.uniform(900, 1400)
+    K = np.array([[f * rng.uniform(0.995, 1.005), 0, 640 + rng.uniform(-20, 20)],
+                  [0, f, 480 + rng.uniform(-20, 20)], [0, 0, 1]])
+    dist = np.array([rng.uniform(-0.15, 0.0), rng.uniform(0.0, 0.08), rng.normal(0, 5e-4), rng.normal(0, 5e-4), 0.0])
+    # Camera bolted roughly forward (cam z along tilt y) with a few degrees of error and cm offsets.
+    R8 = Rx(-np.pi / 2) @ matrix_from_rotvec(rng.normal(0, 0.03, 3))
+    T8 = T_from_R_t(R8, rng.uniform(-0.04, 0.04, 3))
+    # Board facing the camera at 1.8-2.6 m, tilted by up to ~10 deg, centre near the line of sight.
+    Z = rng.uniform(1.8, 2.6)
+    R6 = Rx(-np.pi / 2) @ matrix_from_rotvec(rng.normal(0, 0.08, 3))
+    c_world = np.array([0.7, 0.5, 0.0])
+    c_base = np.array([rng.uniform(-0.1, 0.1), Z, rng.uniform(-0.1, 0.1)]) + T8[:3, 3]
+    T6 = T_from_R_t(R6, c_base - R6 @ c_world)
+    scale = 8.976e-4 * rng.uniform(0.98, 1.02)
+    return m.copy(K=K, dist=dist, T_tilt_cam=T8, T_base_world=T6, pan_scale=scale,
+                  tilt_scale=scale * rng.uniform(0.99, 1.01),
+                  tilt_axis_offset=rng.choice([-1, 1]) * rng.uniform(0.005, 0.012) if extended else 0.0,
+                  tilt_axis_skew=rng.normal(0, 0.003) if extended else 0.0)
+
+
+def errors(T8, pan_scale, tilt_scale, truth):
+    T8 = np.asarray(T8, float)
+    return (float(np.degrees(rotation_error_rad(T8[:3, :3], truth.T_tilt_cam[:3, :3]))),
+            float(1000 * np.linalg.norm(T8[:3, 3] - truth.T_tilt_cam[:3, 3])),
+            float(max(abs(pan_scale / truth.pan_scale - 1), abs(tilt_scale / truth.tilt_scale - 1))))
+
+
+def run_rig(truth, board, steps, noise, rng):
+    st = simulate_stations(truth, board, steps, noise_px=noise, rng=rng, min_corners=8)
+    res = calibrate(st, truth.image_size, board)
+    dec = res["decoupled"]
+    out = {"paper (decoupled)": errors(dec["T_tilt_cam"], dec["pan"]["scale"], dec["tilt"]["scale"], truth),
+           "joint": errors(res["T_tilt_cam"], res["pan"]["scale"], res["tilt"]["scale"], truth)}
+    # Same poses as the decoupled method: its intrinsics, IPPE + LM per station.
+    K, dist = np.array(dec["K"]), np.array(dec["dist"])
+    used = [s for s, d in zip(st, res["stations_detail"]) if d["used"]]
+    T1 = np.array([pose.estimate_pose(s.detection, K, dist).T_cam_world for s in used])
+    ps, ts = dec["pan"]["scale"], dec["tilt"]["scale"]
+    T9 = T_base_tilt(ps * np.array([s.pan_steps for s in used], float), ts * np.array([s.tilt_steps for s in used], float))
+    for name, method in OPENCV_METHODS.items():
+        try:
+            R, t = cv2.calibrateHandEye(list(T9[:, :3, :3]), list(T9[:, :3, 3].reshape(-1, 3, 1)),
+                                        list(T1[:, :3, :3]), list(T1[:, :3, 3].reshape(-1, 3, 1)), method=method)
+            T = T_from_R_t(R, np.asarray(t).ravel())
+            ok = np.all(np.isfinite(T)) and abs(np.linalg.det(T[:3, :3]) - 1) < 1e-3
+        except cv2.error:
+            ok = False
+        out[f"opencv {name}"] = errors(T, ps, ts, truth) if ok else None
+    return out, res
+
+
+def accuracy_table(args):
+    base = load_rig(ROOT / "drivers/sim/rigs/ptu-d46.toml")
+    rng = np.random.default_rng(20261213)
+    rows: dict[str, list] = {}
+    for k in range(args.rigs):
+        truth = random_rig_model(base.model(), rng, extended=bool(k % 2))
+        steps = plan_steps(np.radians(PAN_RANGE_DEG), np.radians(TILT_RANGE_DEG), args.stations,
+                           truth.pan_scale, truth.tilt_scale)
+        out, res = run_rig(truth, base.board, steps, args.noise, rng)
+        for name, e in out.items():
+            rows.setdefault(name, []).append(e)
+        print(f"  rig {k}: f={truth.K[0, 0]:.0f} d={1000 * truth.tilt_axis_offset:+.1f} mm "
+              f"s={np.degrees(truth.tilt_axis_skew):+.2f} deg -> axis model {res['axis_model']}, "
+              f"d={1000 * res['tilt_axis_offset']:+.1f} mm, rms {res['rms_px']:.3f} px, "
+              f"check {'ok' if res['model_check']['ok'] else 'FAILED'}", flush=True)
+    means = {}
+    for name, es in rows.items():
+        good = [e for e in es if e is not None]
+        means[name] = (np.mean(good, axis=0) if good else None, len(good), len(es))
+    cv_ok = {n: v for n, v in means.items() if n.startswith("opencv") and v[0] is not None and v[1] == v[2]}
+    best_rot = min(cv_ok, key=lambda n: cv_ok[n][0][0])
+    best_t = min(cv_ok, key=lambda n: cv_ok[n][0][1])
+    print(f"\nT8 and step-scale errors against the truth, mean over {args.rigs} rigs "
+          f"(synthetic detections, {args.noise} px noise, {args.stations} stations, pan {PAN_RANGE_DEG} deg, "
+          f"tilt {TILT_RANGE_DEG} deg)")
+    print(f"{'method':20s} {'rot deg':>9s} {'t mm':>8s} {'scale rel':>10s} {'rot/best':>9s} {'t/best':>8s}  runs")
+    for name, (m, ok, n) in means.items():
+        if m is None:
+            print(f"{name:20s} {'failed':>9s}{'':>37s}  0/{n}")
+            continue
+        print(f"{name:20s} {m[0]:9.4f} {m[1]:8.3f} {m[2]:10.2e} {m[0] / cv_ok[best_rot][0][0]:9.2f} "
+              f"{m[1] / cv_ok[best_t][0][1]:8.2f}  {ok}/{n}")
+    j = means["joint"][0]
+    print(f"best OpenCV: rotation {best_rot}, translation {best_t}")
+    print(f"targets: joint rotation <= 1/5 of best OpenCV: {j[0] / cv_ok[best_rot][0][0]:.2f} "
+          f"({'met' if j[0] <= cv_ok[best_rot][0][0] / 5 else 'NOT met'}); translation <= 1/2: "
+          f"{j[1] / cv_ok[best_t][0][1]:.2f} ({'met' if j[1] <= cv_ok[best_t][0][1] / 2 else 'NOT met'})")
+
+
+def timing(args):
+    base = load_rig(ROOT / "drivers/sim/rigs/ptu-d46.toml")
+    truth = base.model()
+    steps = plan_steps(np.radians(PAN_RANGE_DEG), np.radians(TILT_RANGE_DEG), 30, truth.pan_scale, truth.tilt_scale)
+    st = simulate_stations(truth, base.board, steps, noise_px=args.noise, rng=np.random.default_rng(5), min_corners=8)
+    t0 = time.perf_counter()
+    res = calibrate(st, truth.image_size, base.board)
+    dt = time.perf_counter() - t0
+    n = sum(len(s.detection.pixels) for s in st)
+    print(f"\nsolve time, 30 stations ({len(st)} seeing the board, {n} corners, intrinsics + poses + step fits + "
+          f"hand-eye + joint refinement with the axis-model test): {dt:.2f} s ({res['refine']['nfev']} evaluations "
+          "in the final fit)")
+
+
+def plan_study(args):
+    """The weak spot: T8's translation vs the step scales, for narrow and wide plans."""
+    base = load_rig(ROOT / "drivers/sim/rigs/ptu-d46.toml")
+    truth = base.model()
+    print("\nplan study, example rig (board 1.4 x 1.0 m at 2 m, f = 1100 px), mean over 3 seeds:")
+    print(f"{'pan deg':>8s} {'tilt deg':>8s} {'stations':>8s} {'corr(t8,scale)':>15s} {'t8 err mm':>10s} "
+          f"{'t8 sigma mm':>11s} {'scale err':>10s} {'rot err deg':>11s}")
+    for pan, tilt, n in ((10, 7, 25), (20, 14, 25), (30, 20, 25), (40, 30, 25), (45, 30, 25), (40, 30, 40)):
+        acc = []
+        for seed in range(3):
+            steps = plan_steps(np.radians([-pan, pan]), np.radians([-tilt, tilt]), n, truth.pan_scale, truth.tilt_scale)
+            st = simulate_stations(truth, base.board, steps, noise_px=args.noise, rng=np.random.default_rng(100 + seed),
+                                   min_corners=8)
+            try:
+                res = calibrate(st, truth.image_size, base.board)
+            except Exception as e:  # noqa: BLE001 - a plan that fails is a finding here
+                print(f"{pan:8.0f} {tilt:8.0f} {n:8d}  failed: {e}")
+                break
+            e = errors(res["T_tilt_cam"], res["pan"]["scale"], res["tilt"]["scale"], truth)
+            u = res["uncertainty"]
+            acc.append((u["correlation_t8_scale"], e[1], 1000 * np.linalg.norm(u["T_tilt_cam_t"]), e[2], e[0]))
+        else:
+            a = np.mean(acc, axis=0)
+            print(f"{pan:8.0f} {tilt:8.0f} {n:8d} {a[0]:15.2f} {a[1]:10.2f} {a[2]:11.2f} {a[3]:10.1e} {a[4]:11.4f}",
+                  flush=True)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rigs", type=int, default=6)
+    ap.add_argument("--noise", type=float, default=0.2, help="pixel noise std (px)")
+    ap.add_argument("--stations", type=int, default=25)
+    ap.add_argument("--plan-study", action="store_true", help="also tabulate the T8/scale trade-off per plan")
+    args = ap.parse_args(argv)
+    print("calibration accuracy on SYNTHETIC detections (projected corners + Gaussian noise), not rendered images")
+    t0 = time.perf_counter()
+    accuracy_table(args)
+    timing(args)
+    if args.plan_study:
+        plan_study(args)
+    print(f"\ntotal {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
