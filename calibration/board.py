@@ -154,15 +154,21 @@ _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
 
 
 def _refine(grey: np.ndarray, pixels: np.ndarray, spacing_px: float, clean_fraction: float) -> np.ndarray:
-    """``cornerSubPix`` with a window that stays inside the clean area around each corner.
+    """``cornerSubPix`` on a lightly smoothed image, with a window inside the clean area of each corner.
 
     ``clean_fraction`` is the radius, in squares, around a corner that holds
-    only the two squares meeting there (ChArUco: the white border around the
-    markers; chessboard: half a square).
+    only the two squares meeting there (ChArUco: the white ring around the
+    markers; chessboard: about half a square). Smoothing an X-junction with a
+    Gaussian keeps its point symmetry, so it doesn't move the corner, but it
+    tames the gradient aliasing of sharp edges that biases ``cornerSubPix``
+    (0.07 px median -> 0.03 px on unblurred renders).
     """
-    win = int(np.clip(np.floor(clean_fraction * spacing_px), 2, 10))
+    clean_px = clean_fraction * spacing_px
+    sigma = 1.0 if clean_px >= 5 else (0.6 if clean_px >= 3.5 else 0.0)
+    win = int(np.clip(np.floor(clean_px - 2 * sigma), 2, 8))
+    img = cv2.GaussianBlur(grey, (0, 0), sigma) if sigma else grey
     pts = pixels.reshape(-1, 1, 2).astype(np.float32).copy()
-    return cv2.cornerSubPix(grey, pts, (win, win), (-1, -1), _SUBPIX_CRITERIA).reshape(-1, 2).astype(float)
+    return cv2.cornerSubPix(img, pts, (win, win), (-1, -1), _SUBPIX_CRITERIA).reshape(-1, 2).astype(float)
 
 
 def _corner_spacing(pixels: np.ndarray, ids: np.ndarray, cols: int) -> float:
@@ -206,7 +212,7 @@ def _detect_charuco(grey: np.ndarray, spec: BoardSpec) -> Detection:
     spacing = _corner_spacing(px, ids, spec.corner_grid[0])
     if spacing > 0:
         # the white ring around each marker is (square - marker) / 2 wide
-        clean = 0.8 * 0.5 * (spec.square_length - spec.marker_length) / spec.square_length
+        clean = 0.5 * (spec.square_length - spec.marker_length) / spec.square_length
         px = _refine(grey, px, spacing, clean)
     order = np.argsort(ids)
     ids, px = ids[order], px[order]

@@ -1,0 +1,119 @@
+"""The simulated camera over HTTP, as an IP camera serves snapshots.
+
+``GET /snapshot.png`` and ``GET /snapshot.jpg`` render the board at the
+head's pose at the instant of the request (with the settle and motion model
+of :meth:`drivers.sim.camera.Renderer.render_head`); ``GET /`` is a short
+text page. One render at a time: the renderer's buffers and the 2 cores are
+shared, and a real camera gives one frame at a time too.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from urllib.parse import urlsplit
+
+import cv2
+import numpy as np
+
+JPEG_QUALITY = 92
+
+
+class CameraServer(ThreadingHTTPServer):
+    """A ThreadingHTTPServer that owns its serving thread; :meth:`shutdown` also closes the socket."""
+
+    daemon_threads = True
+    allow_reuse_address = True
+
+    def __init__(self, address, renderer, head):
+        self.renderer, self.head = renderer, head
+        self.render_lock = threading.Lock()
+        self.frames = 0
+        self._rng = np.random.default_rng()
+        self._thread: threading.Thread | None = None
+        super().__init__(address, _Handler)
+
+    def start(self) -> "CameraServer":
+        self._thread = threading.Thread(target=self.serve_forever, kwargs={"poll_interval": 0.1},
+                                        name=f"sim-camera:{self.server_address[1]}", daemon=True)
+        self._thread.start()
+        return self
+
+    def snapshot(self) -> np.ndarray:
+        """The grey image the camera sees now."""
+        with self.render_lock:
+            img = self.renderer.render_head(self.head, rng=self._rng)
+            self.frames += 1
+            return img
+
+    def shutdown(self) -> None:
+        if self._thread is not None:
+            super().shutdown()
+            self._thread.join(timeout=5)
+            self._thread = None
+        self.server_close()
+
+    @property
+    def url(self) -> str:
+        host, port = self.server_address[:2]
+        return f"http://{host}:{port}/snapshot.png"
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server: CameraServer
+    protocol_version = "HTTP/1.1"
+    server_version = "pantilt-sim-camera/1"
+
+    def do_GET(self):  # noqa: N802 (http.server's name)
+        path = urlsplit(self.path).path
+        if path in ("/snapshot.png", "/snapshot.jpg", "/snapshot.jpeg"):
+            t0 = time.perf_counter()
+            img = self.server.snapshot()
+            if path.endswith(".png"):
+                ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                ctype = "image/png"
+            else:
+                ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+                ctype = "image/jpeg"
+            if not ok:
+                return self._send(500, b"could not encode the image\n", "text/plain")
+            self._send(200, buf.tobytes(), ctype,
+                       {"Cache-Control": "no-store", "X-Render-Seconds": f"{time.perf_counter() - t0:.3f}"})
+        elif path in ("/", "/index.html"):
+            r = self.server.renderer
+            pan, tilt = self.server.head.angles()
+            body = (f"pantilt simulated camera\n"
+                    f"image {r.width}x{r.height}, board {r.spec.type} {r.spec.squares[0]}x{r.spec.squares[1]}\n"
+                    f"head at pan {np.degrees(pan):.3f} deg, tilt {np.degrees(tilt):.3f} deg, "
+                    f"moving {self.server.head.moving()}\n"
+                    f"GET /snapshot.png or /snapshot.jpg\n"
+                    f"frames served: {self.server.frames}\n").encode()
+            self._send(200, body, "text/plain; charset=utf-8")
+        else:
+            self._send(404, f"no such path {path!r}; try /snapshot.png or /snapshot.jpg\n".encode(), "text/plain")
+
+    def do_HEAD(self):  # noqa: N802
+        self._send(405, b"", "text/plain")
+
+    def _send(self, code: int, body: bytes, ctype: str, headers: dict | None = None):
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        for k, v in (headers or {}).items():
+            self.send_header(k, v)
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def log_message(self, format, *args):  # quiet: a camera polled by a service would flood the log
+        pass
+
+
+def serve_camera(renderer, head, host: str = "127.0.0.1", port: int = 0) -> CameraServer:
+    """Serve ``renderer``'s view of ``head`` (a :class:`~drivers.sim.motion.SimHead`) over HTTP.
+
+    Returns the running server (``.server_address``, ``.url``, ``.shutdown()``);
+    port 0 picks a free port.
+    """
+    return CameraServer((host, int(port)), renderer, head).start()
