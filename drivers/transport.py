@@ -96,6 +96,12 @@ class _FairLock:
                 self._owner = None
                 self._cond.notify_all()
 
+    def held_by_me(self) -> bool:
+        return self._owner == threading.get_ident()
+
+    def depth_is_one(self) -> bool:
+        return self._owner == threading.get_ident() and self._depth == 1
+
     @property
     def waiting(self) -> int:
         with self._cond:
@@ -148,6 +154,7 @@ class Transport:
         self._next_attempt = 0.0           # time.monotonic() of the next reopen try
         self._refs = 0                     # shared_transport(): open() calls not yet closed
         self._shared = False
+        self._rx_pending = bytearray()     # rx chunks of the current exchange, logged as one frame
 
     def __repr__(self) -> str:
         return f"Transport({self.url!r}, baudrate={self.baudrate}, {'up' if self.connected else 'down'})"
@@ -182,6 +189,7 @@ class Transport:
                 _unregister(self)
             self._wanted = False
             self._lost = False
+            self._flush_rx()
             self._drop_port()
             self._backoff, self._next_attempt = BACKOFF_START_S, 0.0
 
@@ -231,6 +239,7 @@ class Transport:
             except (serial.SerialException, OSError, ValueError) as e:
                 self._lose(f"write failed: {e}")
                 raise UnavailableError(f"{self.url}: write failed: {e}") from e
+            self._flush_rx()
         self.frames.add("tx", data)
 
     def read(self, max_bytes: int = 4096, timeout: float | None = None) -> bytes:
@@ -255,10 +264,14 @@ class Transport:
             except (serial.SerialException, OSError, ValueError) as e:
                 # includes pyserial's "device reports readiness to read but returned no data"
                 # (a USB adapter unplugged) and "socket disconnected"
+                self._flush_rx()
                 self._lose(f"read failed: {e}")
                 raise UnavailableError(f"{self.url}: {e}") from e
-        if data:
-            self.frames.add("rx", bytes(data))
+            # a reply trickles in a byte or two per read at 9600 baud: log it as one rx frame,
+            # closed by the next write, a read that times out, or the end of the exchange
+            self._rx_pending += data
+            if not data or not self._lock.held_by_me():
+                self._flush_rx()
         return bytes(data)
 
     def reset_input(self) -> None:
@@ -280,6 +293,7 @@ class Transport:
             except (serial.SerialException, OSError, ValueError) as e:
                 self._lose(f"reset failed: {e}")
                 raise UnavailableError(f"{self.url}: {e}") from e
+            self._flush_rx()
         if stale:
             self.frames.add("rx", bytes(stale))
 
@@ -296,6 +310,9 @@ class Transport:
         try:
             yield self
         finally:
+            if self._lock.depth_is_one():
+                with self._io:
+                    self._flush_rx()
             self._lock.release()
 
     @property
@@ -332,6 +349,11 @@ class Transport:
         if self._port_timeout != timeout:
             port.timeout = timeout
             self._port_timeout = timeout
+
+    def _flush_rx(self) -> None:
+        if self._rx_pending:
+            self.frames.add("rx", bytes(self._rx_pending))
+            self._rx_pending.clear()
 
     def _schedule_retry(self) -> None:
         self._next_attempt = time.monotonic() + self._backoff

@@ -1,0 +1,119 @@
+"""Driver latency against the physical limit of the wire: ``python bench/driver_latency.py``.
+
+For each protocol, the simulator serves the example rig over real TCP at
+9600 baud (its link paces both directions at 10 bits a byte, as a UART), and
+the driver (built by ``drivers.registry.open_unit``, as the service builds it)
+reads the position:
+
+- round trip of one ``position()`` call, median and 95th percentile;
+- the time the same bytes alone take on the wire (request and reply bytes,
+  counted from the driver's own frame log, x 10 bits / 9600 baud): the
+  physical limit, since a unit answers only after the whole request arrived;
+- their ratio (target: the driver adds under 20 %, ratio < 1.20);
+- position queries per second that a busy port sustains with 4 threads
+  hammering it, beside the wire's own maximum.
+
+Runs in well under a minute; ``--quick`` for a smoke run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import statistics
+import sys
+import threading
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from drivers.registry import open_unit  # noqa: E402
+from drivers.sim.rig import load_rig  # noqa: E402
+from drivers.sim.simulator import Simulator  # noqa: E402
+from drivers.unit import Limits  # noqa: E402
+
+RIGS = {"flir-ptu": ROOT / "drivers/sim/rigs/ptu-d46.toml", "pelco-d": ROOT / "drivers/sim/rigs/pelco-d.toml"}
+TARGET_RATIO = 1.20
+
+
+def _bytes_of(frames, since: float) -> int:
+    return sum(len(f.data) for f in frames.recent() if f.time >= since)
+
+
+def measure(protocol: str, queries: int, busy_s: float, threads: int = 4) -> dict:
+    rig = load_rig(RIGS[protocol])
+    baud = rig.head.baudrate
+    with Simulator(rig) as sim:
+        host, port = sim.start_tcp("127.0.0.1", 0)
+        options = {}
+        if protocol == "pelco-d":
+            options = {"limits": Limits(pan=tuple(rig.head.pan_limits), tilt=tuple(rig.head.tilt_limits))}
+        unit = open_unit({"protocol": protocol, "port": f"socket://{host}:{port}", "baudrate": baud,
+                          "address": rig.head.address, "timeout": 1.0}, **options)
+        unit.open()
+        try:
+            for _ in range(5):                   # warm up (imports, first allocations)
+                unit.position()
+            rtts, wire = [], []
+            for _ in range(queries):
+                t_wall = time.time()
+                t0 = time.perf_counter()
+                unit.position()
+                rtts.append(time.perf_counter() - t0)
+                wire.append(_bytes_of(unit.frames, t_wall) * 10 / baud)
+            # a busy port: several threads asking at once (the port serialises them)
+            count = [0] * threads
+            stop = threading.Event()
+
+            def hammer(i):
+                while not stop.is_set():
+                    unit.position()
+                    count[i] += 1
+
+            workers = [threading.Thread(target=hammer, args=(i,)) for i in range(threads)]
+            t0 = time.perf_counter()
+            for w in workers:
+                w.start()
+            time.sleep(busy_s)
+            stop.set()
+            for w in workers:
+                w.join(5)
+            rate = sum(count) / (time.perf_counter() - t0)
+            errors = unit.health().errors
+        finally:
+            unit.close()
+    rtt_med = statistics.median(rtts)
+    wire_med = statistics.median(wire)
+    return {"protocol": protocol, "baud": baud, "bytes": round(wire_med * baud / 10), "rtt_ms": rtt_med * 1e3,
+            "rtt_p95_ms": sorted(rtts)[int(0.95 * (len(rtts) - 1))] * 1e3, "wire_ms": wire_med * 1e3,
+            "ratio": rtt_med / wire_med, "rate": rate, "wire_rate": 1.0 / wire_med, "errors": errors}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--queries", type=int, default=150, help="timed position queries per protocol")
+    ap.add_argument("--busy", type=float, default=4.0, help="seconds of the busy-port run per protocol")
+    ap.add_argument("--quick", action="store_true", help="a short smoke run")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.queries, args.busy = 20, 0.5
+    rows = [measure(p, args.queries, args.busy) for p in RIGS]
+    print(f"driver latency: position() through the driver vs the bytes alone on the wire "
+          f"({args.queries} queries; busy port: 4 threads for {args.busy:.1f} s)")
+    head = (f"{'protocol':<10} {'baud':>5} {'bytes':>5} {'wire ms':>8} {'rtt ms':>8} {'p95 ms':>8} "
+            f"{'ratio':>6} {'q/s':>7} {'wire q/s':>8} {'errors':>6}")
+    print(head)
+    print("-" * len(head))
+    ok = True
+    for r in rows:
+        print(f"{r['protocol']:<10} {r['baud']:>5} {r['bytes']:>5} {r['wire_ms']:>8.2f} {r['rtt_ms']:>8.2f} "
+              f"{r['rtt_p95_ms']:>8.2f} {r['ratio']:>6.3f} {r['rate']:>7.1f} {r['wire_rate']:>8.1f} {r['errors']:>6}")
+        ok &= r["ratio"] < TARGET_RATIO
+    print(f"target: ratio < {TARGET_RATIO:.2f} (the driver adds under 20 % to the wire time): "
+          f"{'met' if ok else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
