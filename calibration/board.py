@@ -189,11 +189,15 @@ def detect(image: np.ndarray, spec: BoardSpec) -> Detection:
     :class:`Detection` when the board isn't seen; never raises for that.
     """
     grey = _grey(image)
-    if spec.type == "charuco":
-        return _detect_charuco(grey, spec)
-    if spec.type == "chessboard":
-        return _detect_chessboard(grey, spec)
-    raise ConfigError(f"board.type must be 'charuco' or 'chessboard', not {spec.type!r}", "board.type")
+    if spec.type not in ("charuco", "chessboard"):
+        raise ConfigError(f"board.type must be 'charuco' or 'chessboard', not {spec.type!r}", "board.type")
+    if min(grey.shape) < 16:   # OpenCV's finders assert on images smaller than their filters
+        return Detection.empty()
+    try:
+        return _detect_charuco(grey, spec) if spec.type == "charuco" else _detect_chessboard(grey, spec)
+    except cv2.error:
+        # OpenCV asserts on some degenerate inputs (e.g. a flat image); that is "board not seen"
+        return Detection.empty()
 
 
 def _detect_charuco(grey: np.ndarray, spec: BoardSpec) -> Detection:
