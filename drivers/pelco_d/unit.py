@@ -154,6 +154,7 @@ class PelcoDUnit(PanTiltUnit):
         self.stall_s = float(options.get("stall_s", 0.3))
         self._opened = False
         self._stale = True               # position must be (re)read before the next command
+        self._reconnects_seen = transport.reconnects
         self._state = threading.RLock()
         self._pos: tuple[int, int] | None = None       # last position the unit reported
         self._pos_t = 0.0
@@ -227,8 +228,10 @@ class PelcoDUnit(PanTiltUnit):
             attempt = 0
             while True:
                 try:
-                    if self.transport.ensure_open():
+                    # the bus may have been reopened by another address's command: count, don't ask
+                    if self.transport.ensure_open() or self.transport.reconnects != self._reconnects_seen:
                         self._stale = True
+                        self._reconnects_seen = self.transport.reconnects
                     if self._stale and reread and self.replies != "none":
                         self._stale = False
                         try:

@@ -205,6 +205,26 @@ def test_reconnect_rereads_position_first(unit, pelco):
     assert pelco.sim.head.steps()[0] == pytest.approx(2500)
 
 
+def test_a_shared_bus_reopened_by_one_unit_makes_the_other_reread(start_sim):
+    sim = start_sim("pelco-d", "tcp")
+    a = PelcoDUnit(shared_transport(sim.url, timeout=0.5), address=1, limits=RIG_LIMITS)
+    b = PelcoDUnit(shared_transport(sim.url, timeout=0.5), address=1, limits=RIG_LIMITS)
+    a.open()
+    b.open()
+    try:
+        sim.sim.links[-1].close()
+        time.sleep(0.1)
+        assert a.position() == (0, 0)            # a reconnects
+        assert a.transport.reconnects == 1
+        b.move_to(tilt=100)
+        assert tx_frames(b)[-3:] == [c.query_pan(1), c.query_tilt(1), c.set_tilt_position(1, 100)]
+        b.move_to(tilt=200)                      # only once
+        assert tx_frames(b)[-2:] == [c.set_tilt_position(1, 100), c.set_tilt_position(1, 200)]
+    finally:
+        a.close()
+        b.close()
+
+
 def test_moves_complete_through_a_flaky_link(start_sim):
     sim = start_sim("pelco-d", "tcp", faults={"disconnect_after_s": 0.7})
     u = PelcoDUnit(Transport(sim.url, timeout=0.3), address=1, limits=RIG_LIMITS)
