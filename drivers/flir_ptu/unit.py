@@ -1,0 +1,610 @@
+"""A FLIR / Directed Perception PTU (D46, E46, D48E, D300, PTU-5 ASCII protocol) as a ``PanTiltUnit``.
+
+What this driver does about the complaints collected in
+``shared/reference/protocols.md`` §4.1 and §4.4:
+
+- known mode: on open (and after every reopen, or a banner that says the unit
+  rebooted) it drains the banner and sends ``ED`` and ``FT``, but parses every
+  reply as if echo and verbose could still be on (:func:`codec.decode`);
+- one command on the wire at a time (``Transport.exchange``), input flushed
+  before each, a deadline per command (``CommandTimeout`` naming it), async
+  ``!P``/``!T`` codes, banners and garbage skipped;
+- retries after a resync (bare delimiter, drain) for queries and for
+  idempotent commands (``PP``/``TP``, speeds, modes, halt); a relative ``PO``/``TO``
+  is never resent: when its reply is lost the target is read back to tell
+  whether it happened;
+- limits (``PN``/``PX``/``TN``/``TX``), resolution (``PR``/``TR``) and speed bounds
+  (``PU``/``PL``) read from the unit; requests outside them are refused before
+  anything is sent;
+- ``A`` (await) is never used: it blocks the line, and halt with it; motion is
+  polled from positions and targets instead;
+- when the line shows signs of corruption (noise, bad replies, timeouts) numeric
+  replies are confirmed by a second read, because the protocol has no checksum
+  and a dropped digit is otherwise invisible.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from . import codec
+from .codec import Async, Banner, Error, Ok
+from ..errors import CommandTimeout, ConfigError, LimitError, PanTiltError, ProtocolError, UnavailableError, UnitError
+from ..unit import FrameLog, Health, Limits, PanTiltUnit, Resolution
+
+AXES = ("pan", "tilt")
+
+
+class _BadReply(ProtocolError):
+    """A reply that can't be the answer (no number for a numeric query, stale echo, corrupted line)."""
+
+
+class FlirPtuUnit(PanTiltUnit):
+    """A FLIR PTU over a :class:`drivers.transport.Transport`.
+
+    Parameters
+    ----------
+    transport : Transport
+        The port (opened by :meth:`open`, closed by :meth:`close`).
+    address : int, optional
+        RS-485 unit ID (1..127): every command is preceded by ``_<id>`` to select
+        the unit. None (default) for a point-to-point link.
+    timeout : float, optional
+        Seconds to wait for a reply (default: the transport's timeout).
+    retries : int
+        Extra attempts for queries and idempotent commands (default 2).
+    confirm : bool or None
+        Confirm numeric replies by reading twice: True always, False never,
+        None (default) adaptively, while the line has recently shown corruption.
+    banner_wait : float
+        Longest time :meth:`open` spends draining a power-up banner (default 1.0 s).
+    reset_timeout : float
+        Deadline of :meth:`reset` (the unit runs to each limit and back; default 90 s).
+    """
+
+    protocol = "flir-ptu"
+
+    def __init__(self, transport, *, address: int | None = None, timeout: float | None = None, retries: int = 2,
+                 confirm: bool | None = None, banner_wait: float = 1.0, reset_timeout: float = 90.0, **options):
+        if options:
+            raise ConfigError(f"unknown option(s) for a FLIR PTU: {', '.join(sorted(options))}", sorted(options)[0])
+        if address is not None and (isinstance(address, bool) or not isinstance(address, int) or not 1 <= address <= 127):
+            raise ConfigError(f"a FLIR PTU unit ID (address) must be 1..127 or absent, not {address!r}", "address")
+        if timeout is not None and not (isinstance(timeout, (int, float)) and timeout > 0):
+            raise ConfigError(f"timeout must be a positive number of seconds, not {timeout!r}", "timeout")
+        if not isinstance(retries, int) or retries < 0:
+            raise ConfigError(f"retries must be a whole number >= 0, not {retries!r}", "retries")
+        self.t = transport
+        self.address = address
+        self._timeout = timeout
+        self.retries = retries
+        self.confirm = confirm
+        self.banner_wait = banner_wait
+        self.reset_timeout = reset_timeout
+        self._open = False
+        self._need_init = False
+        self._initializing = False
+        self._limits: Limits | None = None
+        self._resolution: Resolution | None = None
+        self._speed_bounds: dict[str, tuple[int, int]] = {}
+        self._speeds: dict[str, int] = {}         # what the caller set: re-applied after a reopen
+        self._accels: dict[str, int] = {}
+        self._velocity_mode = False
+        self._last_position: tuple[int, int] | None = None
+        self._stall: dict[str, tuple[int, float]] = {}
+        self._suspect_left = 0                   # commands still confirmed after a sign of corruption
+        # health counters
+        self.commands = self.errors = self.timeouts = 0
+        self.retried = self.resyncs = self.async_codes = self.banners = self.noise_bytes = 0
+        self.unit_errors = self.confirmed = self.relative_verified = 0
+        self.last_error: str | None = None
+        self.last_ok: float | None = None
+
+    def __repr__(self) -> str:
+        return f"FlirPtuUnit({self.t!r}, address={self.address})"
+
+    # ================================================================== link
+    @property
+    def reply_timeout(self) -> float:
+        return self._timeout if self._timeout is not None else self.t.timeout
+
+    def open(self) -> None:
+        self.t.open()
+        self._open = True
+        try:
+            with self.t.exchange():
+                self._init_link(full=True)
+        except BaseException:
+            self._open = False
+            self.t.close()
+            raise
+
+    def close(self) -> None:
+        if self._open:
+            self._open = False
+            self.t.close()
+
+    def health(self) -> Health:
+        return Health(
+            connected=self._open and self.t.connected, reconnects=self.t.reconnects, commands=self.commands,
+            errors=self.errors, timeouts=self.timeouts, last_error=self.last_error, last_ok=self.last_ok,
+            extra={"retries": self.retried, "resyncs": self.resyncs, "async_codes": self.async_codes,
+                   "banners": self.banners, "noise_bytes": self.noise_bytes, "unit_errors": self.unit_errors,
+                   "confirmed_reads": self.confirmed, "relative_verified": self.relative_verified,
+                   "confirming": self._confirming(), "velocity_mode": self._velocity_mode,
+                   "speed_bounds": dict(self._speed_bounds), "address": self.address})
+
+    @property
+    def frames(self) -> FrameLog:
+        return self.t.frames
+
+    def limits(self) -> Limits:
+        self._require_info()
+        return self._limits
+
+    def resolution(self) -> Resolution:
+        self._require_info()
+        return self._resolution
+
+    def speed_bounds(self) -> dict[str, tuple[int, int]]:
+        """``{"pan": (PL, PU), "tilt": (TL, TU)}`` in steps/s, as the unit reported them."""
+        self._require_info()
+        return dict(self._speed_bounds)
+
+    def _require_info(self) -> None:
+        if self._limits is None:
+            raise UnavailableError("the FLIR PTU has not been opened yet (limits and resolution are read on open)")
+
+    # ================================================================== bring-up
+    def _init_link(self, full: bool) -> None:
+        """Put the unit in a known mode (terse, no echo) and read what we must know. Port held by the caller."""
+        self._initializing = True
+        try:
+            self._bring_up(full)
+        finally:
+            self._initializing = False
+
+    def _bring_up(self, full: bool) -> None:
+        self._drain(self.banner_wait if full else 0.3)
+        self._need_init = False
+        for name in ("ED", "FT"):
+            self._run(name, retry=True)
+        if self._velocity_mode:
+            self._run("CV", retry=True)
+        for axis, v in self._speeds.items():
+            self._run(codec.axis_letter(axis) + "S", v, retry=True)
+        for axis, v in self._accels.items():
+            self._run(codec.axis_letter(axis) + "A", v, retry=True)
+        if full or self._limits is None:
+            res = {a: self._number(codec.axis_letter(a) + "R", confirm=True, integer=False) for a in AXES}
+            lim = {a: (self._number(codec.axis_letter(a) + "N", confirm=True),
+                       self._number(codec.axis_letter(a) + "X", confirm=True)) for a in AXES}
+            for a in AXES:
+                if not (res[a] > 0 and lim[a][0] < lim[a][1]):
+                    raise ProtocolError(f"the unit reported a nonsensical {a} axis: {res[a]} arc-seconds per "
+                                        f"step, limits {lim[a]}")
+                lo = self._number(codec.axis_letter(a) + "L", confirm=True)
+                hi = self._number(codec.axis_letter(a) + "U", confirm=True)
+                self._speed_bounds[a] = (lo, hi)
+            self._resolution = Resolution.from_arcsec(res["pan"], res["tilt"])
+            self._limits = Limits(pan=lim["pan"], tilt=lim["tilt"])
+        self._last_position = (self._number("PP"), self._number("TP"))
+
+    def _drain(self, max_wait: float, quiet: float = 0.12) -> None:
+        """Read and drop whatever the unit sends (banner, stale replies) until it is quiet."""
+        end = time.monotonic() + max_wait
+        buf = b""
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            chunk = self.t.read(4096, min(quiet, left))
+            if not chunk:
+                break
+            buf += chunk
+            if b"Initializing" in buf and buf.endswith((b"\r", b"\n")):
+                break
+        if buf:
+            frames, _ = codec.decode_all(buf, final=True)
+            self.banners += sum(isinstance(f, Banner) for f in frames)
+            self.noise_bytes += len(buf)
+        self.t.reset_input()
+
+    # ================================================================== one command
+    def _confirming(self) -> bool:
+        return self.confirm if self.confirm is not None else self._suspect_left > 0
+
+    def _suspect(self) -> None:
+        """A sign that the line corrupts data: confirm numeric replies for a while."""
+        self._suspect_left = 400
+
+    def _ensure_ready(self) -> None:
+        if not self._open:
+            raise UnavailableError(f"the FLIR PTU on {self.t.url} is closed")
+        reopened = self.t.ensure_open(self.reply_timeout)
+        if self._initializing:
+            self._need_init = self._need_init or reopened     # finish this bring-up; redo it after
+            return
+        if reopened or self._need_init:
+            # a new link, or the unit rebooted: its modes may be the power-up ones; re-read before anything else
+            self._init_link(full=False)
+
+    def _run(self, command: str, argument=None, *, retry: bool, timeout: float | None = None,
+             priority: bool = False) -> Ok:
+        """Send one command and return its ``Ok``; unit refusals become ``UnitError``/``LimitError``.
+
+        ``retry`` allows resending after a resync (queries and idempotent commands only).
+        """
+        wire = codec.encode(command, argument)
+        name = wire.decode("ascii").strip()
+        if self.address is not None:
+            wire = f"_{self.address} ".encode() + wire
+        attempts = 1 + (self.retries if retry else 0)
+        with self.t.exchange(priority=priority):
+            for attempt in range(attempts):
+                last = attempt == attempts - 1
+                try:
+                    self._ensure_ready()
+                    self.commands += 1
+                    if self._suspect_left > 0:
+                        self._suspect_left -= 1
+                    frame = self._transact(wire, name, timeout or self.reply_timeout)
+                except (CommandTimeout, _BadReply) as e:
+                    self._note(e)
+                    self._suspect()
+                    if last:
+                        raise
+                    self.retried += 1
+                    self._resync()
+                    continue
+                except UnavailableError as e:
+                    self._note(e)
+                    if last or not self._open:
+                        raise
+                    self.retried += 1
+                    continue
+                if isinstance(frame, Error):
+                    if frame.kind == "illegal_command" and retry and not last:
+                        # a valid command called illegal: it was garbled on the way (no checksum)
+                        self._suspect()
+                        self.retried += 1
+                        self._resync()
+                        continue
+                    self.unit_errors += 1
+                    raise self._refusal(name, frame)
+                self.last_ok = time.time()
+                return frame
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _transact(self, wire: bytes, name: str, timeout: float):
+        """Flush, write, and read until a reply frame (Ok or Error) or the deadline."""
+        self.t.reset_input()
+        self.t.write(wire)
+        start = time.monotonic()
+        deadline = start + timeout
+        buf = b""
+        while True:
+            used, frame = codec.decode(buf)
+            if used == 0:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    used, frame = codec.decode(buf, final=True) if buf else (0, None)
+                    if isinstance(frame, (Ok, Error)) and self._is_ours(frame, name):
+                        return frame
+                    got = f"; got {buf[:60]!r}" if buf else ""
+                    raise CommandTimeout(f"FLIR PTU: no reply to {name} within {timeout:.2f} s{got}")
+                buf += self.t.read(4096, left)
+                continue
+            chunk, buf = buf[:used], buf[used:]
+            if frame is None:
+                if chunk.strip(b"\r\n \t\x00"):
+                    # a whole line that isn't a frame, after our command: most likely our reply,
+                    # corrupted. Give a real reply a short grace, then call it bad.
+                    self.noise_bytes += len(chunk)
+                    self._suspect()
+                    deadline = min(deadline, time.monotonic() + self._grace())
+                continue
+            if isinstance(frame, Async):
+                self.async_codes += 1
+                continue
+            if isinstance(frame, Banner):
+                self.banners += 1
+                self._need_init = True             # the unit has rebooted: its modes are the power-up ones
+                continue
+            if frame.asyncs:
+                self.async_codes += len(frame.asyncs)
+            if not self._is_ours(frame, name):
+                self.noise_bytes += len(chunk)
+                self._suspect()
+                deadline = min(deadline, time.monotonic() + self._grace())
+                continue
+            return frame
+
+    def _grace(self) -> float:
+        # long enough for a verbose reply line at the link's baud rate
+        return 0.05 + 120 * 10 / max(self.t.baudrate, 300)
+
+    def _is_ours(self, frame, name: str) -> bool:
+        """A reply with echoed text must echo our command (else it's stale or corrupted)."""
+        if not frame.echo:
+            return True
+        echoed = frame.echo.split()[-1].upper() if frame.echo.split() else ""
+        if echoed == name.upper():
+            self._need_init = self._need_init or name not in ("ED",)   # echo is on: the unit lost our modes
+            return True
+        return False
+
+    def _resync(self) -> None:
+        """After a timeout or a bad reply: a bare delimiter ends any half-received token, then drain."""
+        self.resyncs += 1
+        try:
+            self.t.write(codec.DELIM)
+            self._drain(0.5, quiet=0.08)
+        except UnavailableError:
+            pass                                 # the next attempt reopens
+
+    def _note(self, e: Exception) -> None:
+        self.errors += 1
+        if isinstance(e, CommandTimeout):
+            self.timeouts += 1
+        self.last_error = str(e)
+
+    def _refusal(self, name: str, frame: Error) -> PanTiltError:
+        self.errors += 1
+        self.last_error = f"{name}: {frame.message}"
+        if frame.kind in ("max_position", "min_position", "speed"):
+            limit = None if frame.limit is None else int(frame.limit)
+            return LimitError(f"the FLIR PTU refused {name}: {frame.message}", frame.axis,
+                              codec.parse_int(codec.parse_command(name).argument) if codec.parse_command(name) else None,
+                              limit)
+        return UnitError(f"the FLIR PTU refused {name}: {frame.message}")
+
+    # ------------------------------------------------------------------ numeric queries
+    def _number(self, command: str, *, confirm: bool | None = None, integer: bool = True, rate: float = 0.0):
+        """A numeric query; confirmed by agreeing re-reads when asked or when the line is suspect.
+
+        ``rate`` (steps/s) is how fast the value may legitimately change between reads (a moving axis).
+        """
+        def once():
+            ok = self._run(command, retry=True)
+            if ok.number is None:
+                self._suspect()
+                raise _BadReply(f"FLIR PTU: the reply to {command} has no number: {ok.text!r}")
+            return ok.number, time.monotonic()
+
+        def read():
+            for attempt in range(1 + self.retries):
+                try:
+                    return once()
+                except _BadReply:
+                    if attempt == self.retries:
+                        raise
+                    self.retried += 1
+
+        v, t = read()
+        if confirm or (confirm is None and self._confirming()):
+            for _ in range(3):
+                v2, t2 = read()
+                self.confirmed += 1
+                if abs(v2 - v) <= rate * (t2 - t) + (0.5 if integer else 1e-9 * max(1.0, abs(v))):
+                    v, t = v2, t2
+                    break
+                v, t = v2, t2
+            else:
+                raise ProtocolError(f"FLIR PTU: replies to {command} keep disagreeing; the line corrupts data")
+        return int(round(v)) if integer else v
+
+    def _max_rate(self, axis: str) -> float:
+        return float(self._speed_bounds.get(axis, (0, 0))[1]) * 1.2
+
+    # ================================================================== motion
+    def position(self) -> tuple[int, int]:
+        with self.t.exchange():
+            p = self._number("PP", rate=self._max_rate("pan"))
+            t = self._number("TP", rate=self._max_rate("tilt"))
+        self._last_position = (p, t)
+        return p, t
+
+    def targets(self) -> tuple[int, int]:
+        """The unit's desired (target) position per axis (the ``PO``/``TO`` query)."""
+        with self.t.exchange():
+            return self._number("PO"), self._number("TO")
+
+    def _check_position(self, axis: str, value) -> int:
+        steps = _whole(value, f"{axis} target")
+        lo, hi = getattr(self.limits(), axis)
+        if not lo <= steps <= hi:
+            raise LimitError(f"{axis} target {steps} steps is outside the unit's limits [{lo}, {hi}]",
+                             axis, steps, (lo, hi))
+        return steps
+
+    def _leave_velocity_mode(self) -> None:
+        if self._velocity_mode:
+            self._run("CI", retry=True)
+            self._velocity_mode = False
+            for axis, v in self._speeds.items():
+                self._run(codec.axis_letter(axis) + "S", v, retry=True)
+
+    def move_to(self, pan: int | None = None, tilt: int | None = None) -> None:
+        targets = {a: self._check_position(a, v) for a, v in (("pan", pan), ("tilt", tilt)) if v is not None}
+        if not targets:
+            return
+        with self.t.exchange():
+            self._leave_velocity_mode()
+            for axis, steps in targets.items():
+                self._run(codec.axis_letter(axis) + "P", steps, retry=True)    # absolute: idempotent
+        self._stall.clear()
+
+    def move_by(self, pan: int = 0, tilt: int = 0) -> None:
+        deltas = {a: _whole(v, f"{a} offset") for a, v in (("pan", pan), ("tilt", tilt))}
+        deltas = {a: d for a, d in deltas.items() if d}
+        if not deltas:
+            return
+        lim = self.limits()
+        with self.t.exchange():
+            self._leave_velocity_mode()
+            plan = {}
+            for axis, d in deltas.items():
+                base = self._number(codec.axis_letter(axis) + "O")     # the target the offset adds to
+                new = base + d
+                lo, hi = getattr(lim, axis)
+                if not lo <= new <= hi:
+                    raise LimitError(f"{axis} offset {d:+d} steps from {base} would reach {new}, outside the "
+                                     f"unit's limits [{lo}, {hi}]", axis, new, (lo, hi))
+                plan[axis] = (base, d, new)
+            for axis, (base, d, new) in plan.items():
+                self._relative(axis, base, d, new)
+        self._stall.clear()
+
+    def _relative(self, axis: str, base: int, d: int, new: int) -> None:
+        """Send ``PO``/``TO`` once. If the reply is lost, read the target back instead of resending."""
+        cmd = codec.axis_letter(axis) + "O"
+        try:
+            self._run(cmd, d, retry=False)
+            return
+        except (CommandTimeout, _BadReply, UnavailableError) as e:
+            failure = e
+        try:
+            now = self._number(cmd, confirm=True)
+        except PanTiltError:
+            raise type(failure)(f"{failure}; {cmd}{d:+d} was not resent (a relative move is not idempotent) "
+                                f"and the {axis} target could not be read back") from failure
+        if now == new:
+            self.relative_verified += 1
+            return
+        if now == base:
+            raise type(failure)(f"{failure}; {cmd}{d:+d} was not resent (a relative move is not idempotent): "
+                                f"the {axis} target is still {base}") from failure
+        raise ProtocolError(f"{cmd}{d:+d}: the {axis} target is {now}, neither {base} nor {new}; "
+                            f"not resent") from failure
+
+    def velocity(self, pan: float = 0.0, tilt: float = 0.0) -> None:
+        speeds = {}
+        for axis, v in (("pan", pan), ("tilt", tilt)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise LimitError(f"{axis} velocity must be a finite number of steps/s, not {v!r}", axis, v, None)
+            n = int(round(v))
+            lo, hi = self.speed_bounds()[axis]
+            if abs(n) > hi or 0 < abs(n) < lo:
+                raise LimitError(f"{axis} velocity {v:g} steps/s is outside the unit's speed bounds: "
+                                 f"0 or {lo}..{hi} in either direction", axis, v, (-hi, hi))
+            speeds[axis] = n
+        with self.t.exchange():
+            if not self._velocity_mode:
+                if not any(speeds.values()):
+                    # already stopped in position mode: stopping needs no mode change
+                    self._run("H", retry=True)
+                    return
+                self._run("CV", retry=True)
+                self._velocity_mode = True
+            for axis, n in speeds.items():
+                self._run(codec.axis_letter(axis) + "S", n, retry=True)
+        self._stall.clear()
+
+    def halt(self) -> None:
+        with self.t.exchange(priority=True):
+            self._run("H", retry=True, priority=True)
+
+    def set_speed(self, pan: float | None = None, tilt: float | None = None) -> None:
+        values = {}
+        for axis, v in (("pan", pan), ("tilt", tilt)):
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise LimitError(f"{axis} speed must be a finite number of steps/s, not {v!r}", axis, v, None)
+            n = int(round(v))
+            lo, hi = self.speed_bounds()[axis]
+            if not max(lo, 1) <= n <= hi:
+                raise LimitError(f"{axis} speed {v:g} steps/s is outside the unit's speed bounds "
+                                 f"[{max(lo, 1)}, {hi}]", axis, v, (max(lo, 1), hi))
+            values[axis] = n
+        with self.t.exchange():
+            for axis, n in values.items():
+                self._speeds[axis] = n
+                if not self._velocity_mode:      # in velocity mode PS is a velocity: applied on leaving it
+                    self._run(codec.axis_letter(axis) + "S", n, retry=True)
+
+    def set_acceleration(self, pan: float | None = None, tilt: float | None = None) -> None:
+        values = {}
+        for axis, v in (("pan", pan), ("tilt", tilt)):
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or round(v) < 1:
+                raise LimitError(f"{axis} acceleration must be at least 1 step/s^2, not {v!r}", axis, v, (1, None))
+            values[axis] = int(round(v))
+        with self.t.exchange():
+            for axis, n in values.items():
+                self._run(codec.axis_letter(axis) + "A", n, retry=True)
+                self._accels[axis] = n
+
+    def speeds(self) -> dict[str, int]:
+        """Desired speeds (``PS``/``TS`` queries): steps/s, signed in velocity mode."""
+        with self.t.exchange():
+            return {a: self._number(codec.axis_letter(a) + "S") for a in AXES}
+
+    # ------------------------------------------------------------------ moving or not
+    def _motion(self) -> tuple[bool, tuple[int, int]]:
+        """(moving, position) from one round of reads, holding the port once."""
+        with self.t.exchange():
+            pos = (self._number("PP", rate=self._max_rate("pan")), self._number("TP", rate=self._max_rate("tilt")))
+            if self._velocity_mode:
+                # in velocity mode the target means nothing: the current speed (PD/TD query) says it
+                cur = (self._number("PD"), self._number("TD"))
+                moving = any(cur)
+            else:
+                tgt = (self._number("PO"), self._number("TO"))
+                moving = False
+                now = time.monotonic()
+                for axis, p, t in zip(AXES, pos, tgt):
+                    if p == t:
+                        self._stall.pop(axis, None)
+                        continue
+                    # not at its target: moving, unless it hasn't budged for a second (stalled, blocked)
+                    seen = self._stall.get(axis)
+                    if seen is None or seen[0] != p:
+                        self._stall[axis] = (p, now)
+                        moving = True
+                    elif now - seen[1] < 1.0:
+                        moving = True
+        self._last_position = pos
+        return moving, pos
+
+    def is_moving(self) -> bool:
+        return self._motion()[0]
+
+    def wait(self, timeout: float = 60.0, poll: float = 0.05) -> tuple[int, int]:
+        end = time.monotonic() + timeout
+        while True:
+            moving, pos = self._motion()
+            if not moving:
+                return pos
+            if time.monotonic() > end:
+                raise CommandTimeout(f"the head was still moving after {timeout:.1f} s (at {pos[0]}, {pos[1]})")
+            time.sleep(poll)
+
+    # ------------------------------------------------------------------ reset / home
+    def reset(self) -> tuple[int, int]:
+        """Recalibrate (``R``): the unit runs to each limit and homes to 0; blocks until it answers.
+
+        The line is busy (and halt waits) for as long as that takes.
+        """
+        with self.t.exchange():
+            self._run("R", retry=False, timeout=self.reset_timeout)
+            self._velocity_mode = False
+            return self.position()
+
+    def home(self) -> None:
+        """Move to (0, 0), the unit's home after reset."""
+        self.move_to(0, 0)
+
+
+def _whole(value, what: str) -> int:
+    """A whole number of steps from an int or an integral float; a clear refusal otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise LimitError(f"{what} must be a whole number of steps, not {value!r}", what.split()[0], value, None)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise LimitError(f"{what} must be finite, not {value!r}", what.split()[0], value, None)
+        value = round(value)
+    return int(value)
