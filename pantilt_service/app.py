@@ -22,7 +22,7 @@ from drivers.errors import CommandTimeout, LimitError, ProtocolError, Unavailabl
 
 from .auth import Auth, Forbidden, Unauthorized, install_log_redaction
 from .config import Config
-from .heads import BusyError, NoCalibration, Service, Superseded
+from .heads import BusyError, NoCalibration, Service, Superseded, Unsupported
 from .metrics import Metrics
 from .store import NotFound, Store
 
@@ -107,6 +107,7 @@ ERROR_MAP: list[tuple[type[BaseException], int, str]] = [
     (NoCalibration, 409, "no_calibration"),
     (Superseded, 409, "superseded"),
     (LimitError, 422, "limit"),
+    (Unsupported, 422, "unsupported"),
     (PointingError, 422, "pointing"),
     (CalibrationError, 422, "calibration"),
     (ConfigError, 422, "invalid"),

@@ -52,6 +52,10 @@ class NoCalibration(PanTiltError):
     """Pointing asked of a head without an active calibration (HTTP 409)."""
 
 
+class Unsupported(PanTiltError):
+    """The unit can't do what was asked (e.g. Pelco-D can't set the speed of position moves)."""
+
+
 class Superseded(PanTiltError):
     """A pending move replaced by a newer one before it was sent (ONVIF: the last move wins)."""
 
@@ -495,7 +499,12 @@ class HeadWorker:
         return {"stopped": False}
 
     def _do_speed(self, pan_sps, tilt_sps):
-        self.unit.set_speed(pan_sps, tilt_sps)
+        try:
+            self.unit.set_speed(pan_sps, tilt_sps)
+        except ProtocolError as e:
+            if self.unit.health().connected and not isinstance(e, CommandTimeout):
+                raise Unsupported(f"head {self.id} ({self.config.protocol}) refused the speed: {e}") from None
+            raise
         return {}
 
     def _do_call(self, name, *args):
@@ -555,8 +564,9 @@ class HeadWorker:
         self._last_poll = time.monotonic()
         t0 = time.perf_counter()
         try:
-            p, t = self.unit.position()
+            # motion first: when it says stopped, the position read after it is the final one
             moving = bool(self.unit.is_moving())
+            p, t = self.unit.position()
         except PanTiltError as e:
             self._count_error("poll", e)
             self._fault(e)

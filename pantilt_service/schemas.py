@@ -215,7 +215,7 @@ class CenterIn(_In):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"pixel": [900, 300]},
                                                                               {"pixel": [900, 300], "depth": 2.5}]})
     pixel: list[float] = Field(min_length=2, max_length=2)
-    depth: float | None = Field(None, gt=0.0, le=1e4, allow_inf_nan=False, description="metres along the ray")
+    depth: float | None = Field(None, gt=0.0, le=1e4, allow_inf_nan=False, description="metres along the ray; without it, where the ray meets the board plane (z = 0)")
     move: bool = True
 
     @field_validator("pixel")

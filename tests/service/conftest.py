@@ -40,29 +40,39 @@ class Sim:
         return self.sim.head.steps(time.monotonic())
 
 
-@pytest.fixture
-def sim_factory():
-    from drivers.sim.rig import rig_from_mapping
-    from drivers.sim.simulator import Simulator
-    started = []
+class SimPool:
+    """Starts simulators; ``close()`` stops them all."""
 
-    def make(protocol: str = "pelco-d", camera: bool = True, faults: dict | None = None, **head) -> Sim:
+    def __init__(self):
+        self.started = []
+
+    def __call__(self, protocol: str = "pelco-d", camera: bool = True, faults: dict | None = None, **head) -> Sim:
+        from drivers.sim.rig import rig_from_mapping
+        from drivers.sim.simulator import Simulator
         table = copy.deepcopy(tomllib.loads(RIG_FILES[protocol].read_text()))
         table["head"].update(head)
         if faults:
             table["faults"] = faults
         rig = rig_from_mapping(table)
         sim = Simulator(rig)
-        started.append(sim)
+        self.started.append(sim)
         h, p = sim.start_tcp("127.0.0.1", 0)
         cam = None
         if camera:
             ch, cp = sim.start_camera("127.0.0.1", 0)
             cam = f"http://{ch}:{cp}/snapshot.png"
         return Sim(sim, f"socket://{h}:{p}", cam, rig)
-    yield make
-    for s in started:
-        s.close()
+
+    def close(self):
+        for s in self.started:
+            s.close()
+
+
+@pytest.fixture
+def sim_factory():
+    pool = SimPool()
+    yield pool
+    pool.close()
 
 
 def make_config(sims, tokens=None, ids=None, **server):

@@ -81,7 +81,9 @@ async def center(body: CenterIn, svc: ServiceDep, head: HeadDep, who: OperatorDe
     pixel = np.asarray(body.pixel, float)
 
     def work():
-        P = center_target(model, pixel, cur[0], cur[1], depth=body.depth)
+        # without a depth, what the pixel sees is taken to lie on the board's plane (world z = 0)
+        P = center_target(model, pixel, cur[0], cur[1], depth=body.depth,
+                          plane=None if body.depth is not None else "board")
         return P, solve(model, np.asarray(P, float), None, current_steps=cur, limits=_limits(head))
     P, sol = await run_in_threadpool(work)
     out = await _go(svc, head, who, sol, "center", body.model_dump(), body.move)

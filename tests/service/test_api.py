@@ -1,0 +1,343 @@
+"""The REST API against the real app under uvicorn, on the simulator over TCP, with a real SQLite file."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import httpx
+import pytest
+
+HEAD = "pelco1"
+
+
+@pytest.fixture
+def live(sim_factory, serve_factory, config_factory):
+    sim = sim_factory("pelco-d", camera=_camera_available())
+    live = serve_factory(config_factory([sim]))
+    live.sim = sim
+    live.wait_connected(HEAD)
+    return live
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory):
+    """One head and service for the refusal tests (they must leave the head where it was)."""
+    from conftest import Live, SimPool, make_config
+
+    from pantilt_service.app import create_app
+    pool = SimPool()
+    sim = pool("pelco-d", camera=False)
+    live = Live(create_app(make_config([sim]), store_path=tmp_path_factory.mktemp("db") / "p.db"))
+    live.sim = sim
+    live.wait_connected(HEAD)
+    yield live
+    live.stop()
+    pool.close()
+
+
+def _camera_available():
+    # H4's camera server; until it lands the snapshot test fails (the head has no camera) and the rest runs
+    import importlib.util
+    return importlib.util.find_spec("drivers.sim.camera_server") is not None
+
+
+def _settle(live, head=HEAD):
+    live.wait_idle(head)
+
+
+def test_heads_list_and_state(live):
+    c = live.client
+    r = c.get("/heads")
+    assert r.status_code == 200
+    (h,) = r.json()
+    assert h["id"] == HEAD and h["connected"] and h["move_status"] == "IDLE" and h["protocol"] == "pelco-d"
+    assert h["position_source"] == "unit" and h["leased_by"] is None and h["calibration"] is None
+    assert h["limits"]["pan_steps"] == [-18000, 17999] and h["limits"]["resolution_deg"]["pan"] == pytest.approx(0.01)
+    assert h["degrees_from"] == "nominal"
+    one = c.get(f"/heads/{HEAD}").json()
+    assert one["id"] == HEAD and set(one["pan"]) == {"steps", "deg"}
+    r = c.get("/heads/nope")
+    assert r.status_code == 404 and r.json()["error"] == "not_found" and HEAD in r.json()["detail"]
+    for path in ("/heads/nope/move", "/heads/nope/halt", "/heads/nope/presets"):
+        assert c.post(path, json={"pan_steps": 1, "name": "x"}).status_code == 404
+
+
+def test_move_absolute_relative_and_degrees(live):
+    c = live.client
+    r = c.post(f"/heads/{HEAD}/move", json={"pan_steps": 1500, "tilt_steps": -700})
+    assert r.status_code == 202, r.text
+    assert r.json()["target"] == {"pan": {"steps": 1500, "deg": 15.0}, "tilt": {"steps": -700, "deg": -7.0}}
+    _settle(live)
+    assert live.sim.true_steps() == pytest.approx((1500, -700), abs=0.5)
+    h = c.get(f"/heads/{HEAD}").json()
+    assert (h["pan"]["steps"], h["tilt"]["steps"]) == (1500, -700) and h["pan"]["deg"] == pytest.approx(15.0)
+    r = c.post(f"/heads/{HEAD}/move", json={"pan_deg": 1.0, "relative": True})   # tilt stays
+    assert r.status_code == 202
+    assert r.json()["target"]["pan"]["steps"] == 1600 and r.json()["target"]["tilt"]["steps"] == -700
+    _settle(live)
+    assert live.sim.true_steps() == pytest.approx((1600, -700), abs=0.5)
+    r = c.post(f"/heads/{HEAD}/move", json={"tilt_deg": 2.5})
+    _settle(live)
+    assert live.sim.true_steps() == pytest.approx((1600, 250), abs=0.5)
+
+
+def test_newer_move_overrides(live):
+    c = live.client
+    c.post(f"/heads/{HEAD}/move", json={"pan_steps": 9000})
+    time.sleep(0.15)
+    r = c.post(f"/heads/{HEAD}/move", json={"pan_steps": -500})
+    assert r.status_code == 202
+    _settle(live)
+    assert live.sim.true_steps()[0] == pytest.approx(-500, abs=0.5)
+
+
+@pytest.mark.parametrize("body, field", [
+    ({"pan_steps": 18000}, "pan"), ({"pan_steps": -18001}, "pan"), ({"tilt_steps": 9001}, "tilt"),
+    ({"pan_deg": 180.5}, "pan"), ({"tilt_deg": -95}, "tilt"),
+    ({"pan_steps": 18000, "relative": True}, "pan"), ({"tilt_deg": -90.5, "relative": True}, "tilt"),
+])
+def test_out_of_limit_moves_refused_and_nothing_moves(shared, body, field):
+    live = shared
+    c = live.client
+    before = live.sim.true_steps()
+    r = c.post(f"/heads/{HEAD}/move", json=body)
+    assert r.status_code == 422, r.text
+    j = r.json()
+    assert j["error"] == "limit" and j["axis"] == field and field in j["detail"] and "limit" in j["detail"]
+    time.sleep(0.3)
+    assert live.sim.true_steps() == before and not live.sim.sim.head.moving(time.monotonic())
+
+
+@pytest.mark.parametrize("content", [
+    "{}", '{"pan_deg": "ten"}', '{"pan_deg": 1, "pan_steps": 1}', '{"pan_deg": 1, "speed": 3}',
+    '{"pan_deg": NaN}', '{"pan_deg": Infinity}', '{"pan_steps": 1.5}', "not json", "[1, 2]", '{"pan_steps": 1e30}',
+    '{"relative": true}', "",
+])
+def test_bad_move_bodies_are_422(shared, content):
+    live = shared
+    before = live.sim.true_steps()
+    r = live.client.post(f"/heads/{HEAD}/move", content=content, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422, (content, r.text)
+    j = r.json()
+    assert j["error"] == "validation" and isinstance(j["detail"], str) and j["detail"]
+    assert live.sim.true_steps() == before
+
+
+def test_body_size_limit(shared):
+    live = shared
+    big = '{"name": "' + "x" * (2 << 20) + '"}'
+    r = live.client.post(f"/heads/{HEAD}/presets", content=big, headers={"Content-Type": "application/json"})
+    assert r.status_code == 413 and r.json()["error"] == "too_large"
+
+
+def test_halt_stops_a_move_short(live):
+    c = live.client
+    c.post(f"/heads/{HEAD}/move", json={"pan_steps": 15000})
+    time.sleep(0.4)
+    t0 = time.perf_counter()
+    r = c.post(f"/heads/{HEAD}/halt")
+    dt = time.perf_counter() - t0
+    assert r.status_code == 200 and r.json() == {"halted": True}
+    time.sleep(0.8)
+    p = live.sim.true_steps()[0]
+    assert 0 < p < 14000 and not live.sim.sim.head.moving(time.monotonic())
+    assert dt < 1.0
+
+
+def test_velocity_deadman_stops(live):
+    c = live.client
+    r = c.post(f"/heads/{HEAD}/velocity", json={"pan_deg_s": 20.0, "timeout_s": 0.5})
+    assert r.status_code == 202, r.text
+    assert r.json()["pan_steps_s"] == pytest.approx(2000, rel=1e-6) and not r.json()["stopped"]
+    time.sleep(0.25)
+    assert live.sim.sim.head.moving(time.monotonic())
+    time.sleep(1.2)   # no keep-alive: the worker's dead-man has stopped it
+    assert not live.sim.sim.head.moving(time.monotonic())
+    p1 = live.sim.true_steps()[0]
+    assert p1 > 200
+    time.sleep(0.3)
+    assert live.sim.true_steps()[0] == p1
+    # refreshing it keeps it going; a zero velocity stops it
+    for _ in range(6):
+        c.post(f"/heads/{HEAD}/velocity", json={"pan_deg_s": -20.0, "timeout_s": 0.4})
+        time.sleep(0.2)
+    assert live.sim.sim.head.moving(time.monotonic())
+    r = c.post(f"/heads/{HEAD}/velocity", json={"pan_deg_s": 0, "tilt_deg_s": 0})
+    assert r.json()["stopped"]
+    time.sleep(0.6)
+    assert not live.sim.sim.head.moving(time.monotonic())
+    for bad in ({"pan_deg_s": 1, "timeout_s": 20}, {"pan_deg_s": 1, "timeout_s": 0}, {"pan_deg_s": 1e9},
+                {"pan": 1}):
+        assert c.post(f"/heads/{HEAD}/velocity", json=bad).status_code == 422
+
+
+def test_jog_websocket_stops_when_keepalive_stops(live):
+    from websockets.sync.client import connect
+    url = live.url.replace("http", "ws") + f"/api/v1/heads/{HEAD}/jog"
+    with connect(url) as ws:
+        for _ in range(5):
+            ws.send(json.dumps({"pan": 1.0, "tilt": 0.0, "speed": 0.5}))
+            assert json.loads(ws.recv(2))["type"] == "ok"
+            time.sleep(0.1)
+        assert live.sim.sim.head.moving(time.monotonic())
+        time.sleep(1.3)   # keep-alives stop: the head stops by itself, the socket still open
+        assert not live.sim.sim.head.moving(time.monotonic())
+        assert json.loads(ws.recv(2)) == {"type": "stopped", "reason": "keep-alive timeout"}
+        ws.send(json.dumps({"pan": 5}))
+        assert json.loads(ws.recv(2))["type"] == "error"
+        ws.send(json.dumps({"tilt": -1.0, "speed": 0.3}))
+        assert json.loads(ws.recv(2))["type"] == "ok"
+        time.sleep(0.15)
+        assert live.sim.sim.head.moving(time.monotonic())
+    time.sleep(0.5)   # closing stops it at once (well before the dead-man would)
+    assert not live.sim.sim.head.moving(time.monotonic())
+
+
+def test_home_speed_frames_snapshot(live):
+    c = live.client
+    c.post(f"/heads/{HEAD}/move", json={"pan_steps": 300, "tilt_steps": 300})
+    _settle(live)
+    r = c.post(f"/heads/{HEAD}/home")
+    assert r.status_code == 202 and r.json()["target"]["pan"]["steps"] == 0
+    _settle(live)
+    assert live.sim.true_steps() == pytest.approx((0, 0), abs=0.5)
+    r = c.put(f"/heads/{HEAD}/speed", json={"pan_deg_s": 30})
+    assert r.status_code == 422 and r.json()["error"] == "unsupported"    # Pelco-D can't set it
+    assert c.put(f"/heads/{HEAD}/speed", json={}).status_code == 422
+    assert c.put(f"/heads/{HEAD}/speed", json={"pan_deg_s": -3}).status_code == 422
+    frames = c.get(f"/heads/{HEAD}/frames", params={"n": 10}).json()
+    assert 0 < len(frames) <= 10 and {f["dir"] for f in frames} <= {"tx", "rx"} and all(f["hex"] for f in frames)
+    assert c.get(f"/heads/{HEAD}/frames", params={"n": 0}).status_code == 422
+    r = c.get(f"/heads/{HEAD}/snapshot")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg" and r.content[:2] == b"\xff\xd8"
+
+
+def test_presets(live):
+    c = live.client
+    c.post(f"/heads/{HEAD}/move", json={"pan_steps": 1234, "tilt_steps": -321})
+    _settle(live)
+    r = c.post(f"/heads/{HEAD}/presets", json={"name": "door"})
+    assert r.status_code == 201 and r.json()["pan"] == {"steps": 1234, "deg": 12.34}
+    r = c.post(f"/heads/{HEAD}/presets", json={"name": "gate", "pan_deg": -20, "tilt_steps": 100})
+    assert r.status_code == 201 and r.json()["pan"]["steps"] == -2000 and r.json()["tilt"]["steps"] == 100
+    assert [p["name"] for p in c.get(f"/heads/{HEAD}/presets").json()] == ["door", "gate"]
+    assert c.post(f"/heads/{HEAD}/presets/gate/goto").status_code == 202
+    _settle(live)
+    assert live.sim.true_steps() == pytest.approx((-2000, 100), abs=0.5)
+    assert c.post(f"/heads/{HEAD}/presets/nope/goto").status_code == 404
+    r = c.post(f"/heads/{HEAD}/presets", json={"name": "far", "pan_steps": 99999})
+    assert r.status_code == 422 and r.json()["error"] == "limit"
+    for bad in ({"name": ""}, {"name": "../x"}, {"name": "a" * 65}, {"nme": "x"}, {"name": "x", "pan_deg": 1, "pan_steps": 1}):
+        assert c.post(f"/heads/{HEAD}/presets", json=bad).status_code == 422, bad
+    assert c.delete(f"/heads/{HEAD}/presets/door").status_code == 204
+    assert c.delete(f"/heads/{HEAD}/presets/door").status_code == 404
+    assert [p["name"] for p in c.get(f"/heads/{HEAD}/presets").json()] == ["gate"]
+
+
+def test_pointing_without_calibration_is_409(shared):
+    live = shared
+    c = live.client
+    r = c.post(f"/heads/{HEAD}/point", json={"world": [0.5, 0.4, 0.0]})
+    assert r.status_code == 409 and r.json()["error"] == "no_calibration"
+    r = c.post(f"/heads/{HEAD}/center", json={"pixel": [100, 100]})
+    assert r.status_code == 409
+    assert c.post(f"/heads/{HEAD}/point", json={"world": [0.5, 0.4]}).status_code == 422
+    assert c.post(f"/heads/{HEAD}/center", json={"pixel": [1, 2], "depth": -1}).status_code == 422
+    r = c.get(f"/heads/{HEAD}/calibration")
+    assert r.status_code == 404
+
+
+def test_calibration_upload_activate_and_bad_bodies(live):
+    c = live.client
+    from calibration.result import result_from_model
+    result = json.loads(json.dumps(result_from_model(live.sim.rig.model(), head=HEAD, rms_px=0.1, stations=20),
+                                   default=_np))
+    r = c.put(f"/heads/{HEAD}/calibration", json=result)
+    assert r.status_code == 200, r.text
+    cid = r.json()["id"]
+    assert r.json()["active"] and cid.startswith("c-")
+    got = c.get(f"/heads/{HEAD}/calibration").json()
+    assert got["id"] == cid and got["pan"]["scale"] == pytest.approx(live.sim.rig.head.pan_scale)
+    h = c.get(f"/heads/{HEAD}").json()
+    assert h["calibration"] == cid and h["degrees_from"] == "calibration"
+    r2 = c.put(f"/heads/{HEAD}/calibration", json=result)
+    assert c.put(f"/heads/{HEAD}/calibration", json={"id": cid}).json()["id"] == cid
+    assert c.get(f"/heads/{HEAD}/calibration").json()["id"] == cid
+    hist = c.get(f"/heads/{HEAD}/calibrations").json()
+    assert hist["active"] == cid and [x["id"] for x in hist["calibrations"]] == [r2.json()["id"], cid]
+    assert c.get(f"/heads/{HEAD}/calibrations/{cid}").json()["id"] == cid
+    for bad, code in (({"id": "c-999"}, 404), ({"id": "zz"}, 404), ({"id": 5}, 422), ({"id": cid, "x": 1}, 422),
+                      ({"K": "no"}, 422), ({}, 422), ({**result, "K": [[1, 2], [3]]}, 422)):
+        r = c.put(f"/heads/{HEAD}/calibration", json=bad)
+        assert r.status_code == code, (bad, r.text)
+    assert c.put(f"/heads/{HEAD}/calibration", content="[]", headers={"Content-Type": "application/json"}).status_code == 422
+    # pointing now works: the board centre to the principal point
+    board_centre = [0.7, 0.5, 0.0]
+    r = c.post(f"/heads/{HEAD}/point", json={"world": board_centre})
+    assert r.status_code == 202, r.text
+    j = r.json()
+    assert j["error_px"] < 1.0
+    _settle(live)
+    assert live.sim.true_steps() == pytest.approx((j["pan"]["steps"], j["tilt"]["steps"]), abs=0.5)
+    K = live.sim.rig.camera.K
+    r = c.post(f"/heads/{HEAD}/center", json={"pixel": [K[0][2] + 200, K[1][2] - 100]})
+    assert r.status_code == 202, r.text
+
+
+def _np(x):
+    import numpy as np
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(type(x))
+
+
+def test_runs_unknown_and_refusals(shared):
+    live = shared
+    c = live.client
+    for path in ("/calibrations/r-999", "/calibrations/bogus", "/calibrations/r-999/events",
+                 "/calibrations/r-1/stations/0/image"):
+        assert c.get(path).status_code == 404, path
+    assert c.post("/calibrations/r-999/cancel").status_code == 404
+    for bad in ({"pan_range_deg": [10, -10]}, {"stations": 1}, {"stations": 10 ** 6}, {"pan_range_deg": [1]},
+                {"tilt_range_deg": [0, 1000]}, {"bogus": 1}):
+        assert c.post(f"/heads/{HEAD}/calibrations", json=bad).status_code == 422, bad
+
+
+def test_events_stream_reports_moves(live):
+    c = live.client
+    seen = []
+    with httpx.Client(base_url=live.url + "/api/v1", timeout=10) as sc:
+        with sc.stream("GET", "/events", params={"head": HEAD}) as resp:
+            assert resp.status_code == 200 and resp.headers["content-type"].startswith("text/event-stream")
+            c.post(f"/heads/{HEAD}/move", json={"pan_steps": 400})
+            end = time.monotonic() + 8
+            for line in resp.iter_lines():
+                if line.startswith("data: "):
+                    seen.append(json.loads(line[6:]))
+                    if seen[-1]["type"] == "move_completed" or time.monotonic() > end:
+                        break
+    kinds = [e["type"] for e in seen]
+    assert "move_started" in kinds and "state" in kinds and kinds[-1] == "move_completed"
+    done = seen[-1]
+    assert done["head"] == HEAD and done["position_steps"][0] == 400 and done["reason"] == "arrived"
+
+
+def test_system_endpoints(live):
+    c = live.client
+    assert c.get("/whoami").json() == {"role": "admin", "auth_required": False, "name": "local"}
+    h = httpx.get(live.url + "/healthz").json()
+    assert h["ok"] and h["heads"] == {HEAD: True} and h["database"] == "ok"
+    m = c.get("/metrics")
+    assert m.status_code == 200
+    assert f'pantilt_head_commands_total{{command="poll",head="{HEAD}"}}' in m.text
+    assert "pantilt_head_command_seconds_bucket" in m.text and "pantilt_head_reconnects" in m.text
+    c.post(f"/heads/{HEAD}/move", json={"pan_steps": 5})
+    log = c.get("/audit", params={"head": HEAD}).json()
+    assert log[0]["action"] == "move" and log[0]["who"] == "local"
+    assert httpx.get(live.url + "/").status_code == 200
+    spec = c.get("/openapi.json").json()
+    assert "/api/v1/heads/{head_id}/move" in spec["paths"]
