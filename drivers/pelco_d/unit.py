@@ -32,6 +32,9 @@ What Pelco-D can't do, and what this driver does instead:
   when it refuses a position beyond its limits; on real units it is the alarm
   inputs) is kept in ``health().extra["alarm"]``, not raised.
 
+Extras beyond ``PanTiltUnit``: ``set_preset``, ``clear_preset``, ``goto_preset``
+(the unit's own presets, 1..255).
+
 Several units with different addresses may share one transport (RS-485
 multi-drop, :func:`drivers.transport.shared_transport`): each command holds
 ``transport.exchange()`` for its whole request/reply, and replies from other
@@ -162,6 +165,7 @@ class PelcoDUnit(PanTiltUnit):
         self._target: list[int | None] | None = None   # absolute target in progress, per axis
         self._commanded: list[int | None] = [None, None]   # last absolute target sent, per axis (blind mode)
         self._velocity = (0.0, 0.0)
+        self._free_move = False          # a move to a target only the unit knows (go to preset)
         self._cmd_t = 0.0
         self._blind_until = 0.0
         self._health = Health(connected=False, extra={"address": address, "replies": self.replies,
@@ -333,6 +337,7 @@ class PelcoDUnit(PanTiltUnit):
                     if v is not None:
                         self._commanded[i] = v
                 self._velocity = (0.0, 0.0)
+                self._free_move = False
                 self._cmd_t = now
 
     def _estimate(self, pan, tilt) -> float:
@@ -394,6 +399,7 @@ class PelcoDUnit(PanTiltUnit):
         self._send(frame, retries=self.retries, what="the speed move")
         with self._state:
             self._target = None
+            self._free_move = False
             self._velocity = (float(pan), float(tilt)) if (pb or tb) else (0.0, 0.0)
             self._cmd_t = time.monotonic()
             if not (pb or tb):
@@ -405,8 +411,39 @@ class PelcoDUnit(PanTiltUnit):
         with self._state:
             self._target = None
             self._velocity = (0.0, 0.0)
+            self._free_move = False
             self._cmd_t = time.monotonic()
             self._blind_until = self._cmd_t + 0.5
+
+    # -- the unit's own presets (Pelco-D extras, not in PanTiltUnit) ------------------------
+    def _preset(self, preset) -> int:
+        if isinstance(preset, bool) or not isinstance(preset, int) or not 1 <= preset <= 255:
+            raise ConfigError(f"Pelco-D preset must be 1..255, not {preset!r}", "preset")
+        return preset
+
+    def set_preset(self, preset: int) -> None:
+        """Store the current position in the unit's preset ``preset`` (1..255; old units 1..32)."""
+        self._send(c.set_preset(self.address, self._preset(preset)), retries=self.retries, what="set preset")
+
+    def clear_preset(self, preset: int) -> None:
+        self._send(c.clear_preset(self.address, self._preset(preset)), retries=self.retries, what="clear preset")
+
+    def goto_preset(self, preset: int) -> None:
+        """Move to a preset stored in the unit (0x21: flip 180 degrees, 0x22: pan zero, on units that have them).
+
+        The target is the unit's secret, so limits can't be checked here, and
+        ``is_moving`` follows the position until it stops changing.
+        """
+        self._send(c.goto_preset(self.address, self._preset(preset)), retries=self.retries, what="go to preset")
+        with self._state:
+            self._target = None
+            self._velocity = (0.0, 0.0)
+            self._free_move = True
+            self._commanded = [None, None]       # wherever the preset is: unknown to a silent unit's host
+            self._cmd_t = time.monotonic()
+            self._blind_until = self._cmd_t + 1.2 * max(
+                self._limits.pan[1] - self._limits.pan[0], self._limits.tilt[1] - self._limits.tilt[0]
+            ) / self.max_speed + 0.5
 
     def set_speed(self, pan: float | None = None, tilt: float | None = None) -> None:
         raise ProtocolError("Pelco-D has no speed setting for position moves: the unit moves at its own rate "
@@ -441,6 +478,9 @@ class PelcoDUnit(PanTiltUnit):
                     return False
                 if any(self._velocity):
                     return changed or since < self.stall_s
+                if self._free_move:
+                    self._free_move = changed or since < self.stall_s
+                    return self._free_move
                 return changed
 
     def wait(self, timeout: float = 60.0, poll: float = 0.05) -> tuple[int, int]:

@@ -104,6 +104,22 @@ def test_velocity_halt_and_what_pelco_cant_do(unit, pelco):
         unit.set_speed(1000)
 
 
+def test_unit_presets(unit, pelco):
+    unit.move_to(-2500, 1200)
+    unit.wait(5)
+    unit.set_preset(5)
+    unit.move_to(0, 0)
+    unit.wait(5)
+    unit.goto_preset(5)
+    assert unit.is_moving()
+    assert unit.wait(5) == (-2500, 1200)
+    assert pelco.sim.head.steps() == pytest.approx((-2500, 1200))
+    unit.clear_preset(5)
+    assert 5 not in pelco.sim.engine.presets
+    with pytest.raises(ConfigError, match="preset"):
+        unit.goto_preset(0)
+
+
 def test_unit_side_refusal_does_not_hang(pelco):
     # the driver's default limits (a full turn) are wider than this unit's +-17000
     u = PelcoDUnit(Transport(pelco.url, timeout=0.5), address=1)
