@@ -72,9 +72,8 @@ def errors(T8, pan_scale, tilt_scale, truth):
             float(max(abs(pan_scale / truth.pan_scale - 1), abs(tilt_scale / truth.tilt_scale - 1))))
 
 
-def run_rig(truth, board, steps, noise, rng):
-    st = simulate_stations(truth, board, steps, noise_px=noise, rng=rng, min_corners=8)
-    res = calibrate(st, truth.image_size, board)
+def run_rig(truth, board, st, known_intrinsics: bool):
+    res = calibrate(st, truth.image_size, board, **({"K": truth.K, "dist": truth.dist} if known_intrinsics else {}))
     dec = res["decoupled"]
     out = {"paper (decoupled)": errors(dec["T_tilt_cam"], dec["pan"]["scale"], dec["tilt"]["scale"], truth),
            "joint": errors(res["T_tilt_cam"], res["pan"]["scale"], res["tilt"]["scale"], truth)}
@@ -99,18 +98,29 @@ def run_rig(truth, board, steps, noise, rng):
 def accuracy_table(args):
     base = load_rig(ROOT / "drivers/sim/rigs/ptu-d46.toml")
     rng = np.random.default_rng(20261213)
-    rows: dict[str, list] = {}
+    tables: dict[bool, dict[str, list]] = {False: {}, True: {}}
     for k in range(args.rigs):
         truth = random_rig_model(base.model(), rng, extended=bool(k % 2))
         steps = plan_steps(np.radians(PAN_RANGE_DEG), np.radians(TILT_RANGE_DEG), args.stations,
                            truth.pan_scale, truth.tilt_scale)
-        out, res = run_rig(truth, base.board, steps, args.noise, rng)
-        for name, e in out.items():
-            rows.setdefault(name, []).append(e)
+        st = simulate_stations(truth, base.board, steps, noise_px=args.noise, rng=rng, min_corners=8)
+        for known in (False, True):
+            out, r = run_rig(truth, base.board, st, known)
+            for name, e in out.items():
+                tables[known].setdefault(name, []).append(e)
+            if not known:
+                res = r
         print(f"  rig {k}: f={truth.K[0, 0]:.0f} d={1000 * truth.tilt_axis_offset:+.1f} mm "
               f"s={np.degrees(truth.tilt_axis_skew):+.2f} deg -> axis model {res['axis_model']}, "
               f"d={1000 * res['tilt_axis_offset']:+.1f} mm, rms {res['rms_px']:.3f} px, "
               f"check {'ok' if res['model_check']['ok'] else 'FAILED'}", flush=True)
+    for known in (False, True):
+        print_table(tables[known], args, "intrinsics known beforehand (an earlier intrinsics calibration; here the "
+                    "truth), same for every method" if known else "intrinsics from the run's own views "
+                    "(calibrateCamera; the joint fit refines them)")
+
+
+def print_table(rows, args, title):
     means = {}
     for name, es in rows.items():
         good = [e for e in es if e is not None]
@@ -120,7 +130,7 @@ def accuracy_table(args):
     best_t = min(cv_ok, key=lambda n: cv_ok[n][0][1])
     print(f"\nT8 and step-scale errors against the truth, mean over {args.rigs} rigs "
           f"(synthetic detections, {args.noise} px noise, {args.stations} stations, pan {PAN_RANGE_DEG} deg, "
-          f"tilt {TILT_RANGE_DEG} deg)")
+          f"tilt {TILT_RANGE_DEG} deg)\n{title}")
     print(f"{'method':20s} {'rot deg':>9s} {'t mm':>8s} {'scale rel':>10s} {'rot/best':>9s} {'t/best':>8s}  runs")
     for name, (m, ok, n) in means.items():
         if m is None:

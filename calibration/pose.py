@@ -55,43 +55,65 @@ def spread_ok(object_points, min_ratio: float = 0.1) -> bool:
     return bool(sv[0] > 0 and sv[1] / sv[0] >= min_ratio)
 
 
-def calibrate_intrinsics(detections, image_size, *, fix_k3: bool = True, fix_tangential: bool = False):
+#: chi-square at 99 % for 1 and 2 dof: distortion terms closer to 0 than this are not determined.
+CHI2_99 = {1: 6.63, 2: 9.21}
+
+
+def calibrate_intrinsics(detections, image_size, *, fix_k3: bool | None = True, fix_tangential: bool | None = None,
+                         return_info: bool = False):
     """Intrinsics from several views of the planar board.
 
     Parameters
     ----------
     detections : sequence of detections (``object_points`` (N, 3), ``pixels`` (N, 2))
     image_size : (width, height) pixels
-    fix_k3 : keep k3 = 0 (a 5th-order term the board's views rarely determine)
-    fix_tangential : keep p1 = p2 = 0
+    fix_k3 : keep k3 = 0 (True), fit it (False), or fit it and drop it again when the views
+        can't tell it from 0 (None)
+    fix_tangential : the same for p1, p2 (default None: tangential distortion trades against the
+        principal point, and so against T8's rotation, so it is kept only when it is measurable)
+    return_info : also return a dict of what was fixed and the intrinsics' standard deviations
 
     Returns
     -------
     K : (3, 3), dist : (5,) k1 k2 p1 p2 k3, rms_px : float (OpenCV's RMS reprojection)
+    [, info : {"fix_k3", "fix_tangential", "std": {"fx", ..., "k3"}}]
     """
     views = [d for d in detections if len(np.asarray(d.pixels).reshape(-1, 2)) >= MIN_CORNERS
              and spread_ok(d.object_points)]
     if len(views) < 3:
         raise CalibrationError(
             f"only {len(views)} views show at least {MIN_CORNERS} board corners spread over an area; "
-            "intrinsics need 3 or more "
-            "(move the board closer or widen the plan so more stations see it)")
+            "intrinsics need 3 or more (move the board closer or widen the plan so more stations see it)")
     # calibrateCamera wants float32 object points (N, 1, 3) and image points (N, 1, 2).
     obj = [np.asarray(d.object_points, dtype=np.float32).reshape(-1, 1, 3) for d in views]
     img = [np.asarray(d.pixels, dtype=np.float32).reshape(-1, 1, 2) for d in views]
-    flags = 0
-    if fix_k3:
-        flags |= cv2.CALIB_FIX_K3
-    if fix_tangential:
-        flags |= cv2.CALIB_ZERO_TANGENT_DIST
     w, h = int(image_size[0]), int(image_size[1])
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    try:
-        rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, (w, h), None, None, flags=flags, criteria=criteria)
-    except cv2.error as e:
-        raise CalibrationError(f"intrinsic calibration failed in OpenCV ({str(e).strip().splitlines()[-1]}); "
-                               "use more stations with larger parts of the board in view") from None
-    return np.asarray(K, dtype=float).reshape(3, 3), dist5(dist), float(rms)
+
+    def run(k3_fixed, tang_fixed):
+        flags = (cv2.CALIB_FIX_K3 if k3_fixed else 0) | (cv2.CALIB_ZERO_TANGENT_DIST if tang_fixed else 0)
+        try:
+            out = cv2.calibrateCameraExtended(obj, img, (w, h), None, None, flags=flags, criteria=criteria)
+        except cv2.error as e:
+            raise CalibrationError(f"intrinsic calibration failed in OpenCV ({str(e).strip().splitlines()[-1]}); "
+                                   "use more stations with larger parts of the board in view") from None
+        rms, K, dist, _, _, std = out[:6]
+        return float(rms), np.asarray(K, dtype=float).reshape(3, 3), dist5(dist), np.asarray(std, float).ravel()
+
+    k3_fixed = bool(fix_k3) if fix_k3 is not None else False
+    tang_fixed = bool(fix_tangential) if fix_tangential is not None else False
+    rms, K, dist, std = run(k3_fixed, tang_fixed)
+    # Drop terms the views don't determine (OpenCV's std order: fx fy cx cy k1 k2 p1 p2 k3 ...).
+    drop_k3 = fix_k3 is None and (dist[4] / max(std[8], 1e-300)) ** 2 < CHI2_99[1]
+    drop_t = fix_tangential is None and float(np.sum((dist[2:4] / np.maximum(std[6:8], 1e-300)) ** 2)) < CHI2_99[2]
+    if drop_k3 or drop_t:
+        k3_fixed, tang_fixed = k3_fixed or drop_k3, tang_fixed or drop_t
+        rms, K, dist, std = run(k3_fixed, tang_fixed)
+    if not return_info:
+        return K, dist, rms
+    names = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+    return K, dist, rms, {"fix_k3": k3_fixed, "fix_tangential": tang_fixed,
+                          "std": {n: float(v) for n, v in zip(names, std[:9])}}
 
 
 def dist5(dist) -> np.ndarray:

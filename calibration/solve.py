@@ -158,7 +158,7 @@ def _finite(x, default=None):
 def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, dist=None, head: str = "",
               nominal=None, progress: Callable[[float, str], None] | None = None,
               corner_noise_px: float | None = None, refine_intrinsics: bool | None = None,
-              axis_model: str = "auto", fix_k3: bool = True, fix_tangential: bool = False,
+              axis_model: str = "auto", fix_k3: bool | None = True, fix_tangential: bool | None = None,
               min_corners: int = MIN_CORNERS, max_residual_points: int = 3000) -> dict:
     """Calibrate a head from its stations; the spec section 4 result with the extras.
 
@@ -178,6 +178,8 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
     refine_intrinsics : refine K and dist jointly (default: only when they were not given)
     axis_model : "auto" (extended when the data can tell d, s from 0, else the paper's),
         "paper" or "extended"
+    fix_k3, fix_tangential : keep k3 / p1, p2 at 0 (True), fit them (False), or let the
+        intrinsics step decide from their significance (None); k3 is fixed by default
 
     Raises
     ------
@@ -212,10 +214,16 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
         K = np.asarray(K, float).reshape(3, 3)
         dist = pose.dist5(np.zeros(5) if dist is None else dist)
         intr_rms = None
+        # Refining given intrinsics: keep exactly-zero terms at zero when not told otherwise.
+        fix_k3 = bool(dist[4] == 0.0) if fix_k3 is None else fix_k3
+        fix_tangential = bool(np.all(dist[2:4] == 0.0)) if fix_tangential is None else fix_tangential
+        intr_info = {}
     else:
         report(0.05, "intrinsics")
-        K, dist, intr_rms = pose.calibrate_intrinsics([stations[i].detection for i in np.flatnonzero(usable)],
-                                                      image_size, fix_k3=fix_k3, fix_tangential=fix_tangential)
+        K, dist, intr_rms, intr_info = pose.calibrate_intrinsics(
+            [stations[i].detection for i in np.flatnonzero(usable)], image_size, fix_k3=fix_k3,
+            fix_tangential=fix_tangential, return_info=True)
+        fix_k3, fix_tangential = intr_info["fix_k3"], intr_info["fix_tangential"]
     if refine_intrinsics is None:
         refine_intrinsics = not given_K
 
@@ -360,7 +368,7 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
                  "T_base_world_spread_deg": float(np.degrees(t6_spread[:, 0].max())),
                  "T_base_world_spread_m": float(t6_spread[:, 1].max())},
         intrinsics={"source": "given" if given_K else "views", "refined": bool(refine_intrinsics),
-                    "rms_px": intr_rms},
+                    "rms_px": intr_rms, "fix_k3": bool(fix_k3), "fix_tangential": bool(fix_tangential)},
         board=None if board is None else {"type": board.type, "squares": list(board.squares),
                                           "square_length": board.square_length},
         warnings=warnings, refine={"nfev": fit.nfev, "parameters": list(fit.names), "loss": "soft_l1",

@@ -74,3 +74,16 @@ def test_too_few_corners_is_an_error(rig):
         pose.estimate_pose(det, truth.K, truth.dist)
     with pytest.raises(CalibrationError, match="intrinsics need 3"):
         pose.calibrate_intrinsics([det] * 5, truth.image_size)
+
+
+def test_tangential_distortion_kept_only_when_measurable(rig, data):
+    truth, st = data
+    K, dist, rms, info = pose.calibrate_intrinsics([s.detection for s in st], truth.image_size, return_info=True)
+    assert info["fix_tangential"] and info["fix_k3"] and np.all(dist[2:] == 0.0)
+    assert info["std"]["cx"] > 0
+    decentred = truth.copy(dist=np.array([-0.08, 0.03, 2e-3, -1.5e-3, 0.0]))
+    steps = [(s.pan_steps, s.tilt_steps) for s in st]
+    st2 = simulate_stations(decentred, rig.board, steps, noise_px=NOISE, rng=np.random.default_rng(4), min_corners=6)
+    K, dist, rms, info = pose.calibrate_intrinsics([s.detection for s in st2], truth.image_size, return_info=True)
+    assert not info["fix_tangential"]
+    assert np.allclose(dist[2:4], [2e-3, -1.5e-3], atol=4 * max(info["std"]["p1"], info["std"]["p2"]) + 1e-4)

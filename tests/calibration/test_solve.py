@@ -91,7 +91,7 @@ def test_given_intrinsics_are_kept(rig):
     truth = rig.model()
     res = calibrate(synth(rig, truth, plan(truth), seed=2), truth.image_size, rig.board, K=truth.K, dist=truth.dist)
     assert np.allclose(res["K"], truth.K) and np.allclose(res["dist"], truth.dist)
-    assert res["intrinsics"] == {"source": "given", "refined": False, "rms_px": None}
+    assert res["intrinsics"]["source"] == "given" and res["intrinsics"]["refined"] is False
     assert "fx" not in res["refine"]["parameters"]
     check_against_truth(res, truth, rot_deg=0.05, t_m=0.005, scale_rel=1e-3, t6_deg=0.05, t6_m=0.01)
 
