@@ -1,0 +1,138 @@
+"""The simulated camera over HTTP: real socket, PNG/JPEG decode, pose follows the SimHead."""
+
+import copy
+import socket
+import threading
+import time
+import tomllib
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from calibration.board import detect
+from drivers.sim.camera import Renderer
+from drivers.sim.camera_server import serve_camera
+from drivers.sim.motion import SimHead
+from drivers.sim.rig import rig_from_mapping
+from tests.conftest import RIGS
+
+
+def make_rig(noise=0.0, blur=0.0, settle_s=0.05):
+    data = tomllib.loads((RIGS / "ptu-d46.toml").read_text())
+    data["camera"].update(noise=noise, blur=blur)
+    data["head"]["settle_s"] = settle_s
+    return rig_from_mapping(data)
+
+
+@pytest.fixture
+def served():
+    rig = make_rig()
+    renderer = Renderer(rig)
+    head = SimHead(rig.head)
+    server = serve_camera(renderer, head, "127.0.0.1", 0)
+    host, port = server.server_address[:2]
+    with httpx.Client(base_url=f"http://{host}:{port}", timeout=10) as client:
+        yield rig, renderer, head, server, client
+    server.shutdown()
+
+
+def decode(resp):
+    assert resp.status_code == 200
+    return cv2.imdecode(np.frombuffer(resp.content, np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def test_png_and_jpeg_decode_to_the_camera_size(served):
+    rig, renderer, head, server, client = served
+    png = client.get("/snapshot.png")
+    assert png.headers["content-type"] == "image/png"
+    img = decode(png)
+    assert img.shape == (rig.camera.height, rig.camera.width) and img.dtype == np.uint8
+    # settled head, noise 0: the PNG is exactly the render at the head's true angles
+    assert np.array_equal(img, renderer.render(*head.angles()))
+    jpg = client.get("/snapshot.jpg")
+    assert jpg.headers["content-type"] == "image/jpeg"
+    j = decode(jpg)
+    assert j.shape == img.shape
+    assert np.abs(j.astype(int) - img.astype(int)).mean() < 3
+
+
+def test_index_and_unknown_paths(served):
+    *_, client = served
+    page = client.get("/")
+    assert page.status_code == 200 and "snapshot.png" in page.text and "1280x960" in page.text
+    missing = client.get("/nope")
+    assert missing.status_code == 404 and "/snapshot.png" in missing.text
+
+
+def test_pose_follows_the_head(served):
+    rig, renderer, head, server, client = served
+    model = rig.model()
+    # a pose that sees the board, reached by a real move of the simulated head
+    from scipy.optimize import least_squares
+    c = np.array([[rig.board.size[0] / 2, rig.board.size[1] / 2, 0.0]])
+    a0 = least_squares(lambda a: (model.project(c, a[0], a[1]) - model.principal_point).ravel(), [0.0, 0.0]).x
+    for d_pan_deg in (0.0, -6.0):
+        ps, ts = model.steps_from_angles(a0[0] + np.radians(d_pan_deg), a0[1])
+        with head.lock:
+            head.pan.move_to(round(float(ps)))
+            head.tilt.move_to(round(float(ts)))
+        assert head.wait_idle(timeout=10)
+        time.sleep(rig.head.settle_s + 0.02)
+        img = decode(client.get("/snapshot.png"))
+        pan, tilt = head.angles()
+        det = detect(img, rig.board)
+        assert len(det) > 60
+        e = np.linalg.norm(det.pixels - model.project(det.object_points, pan, tilt), axis=1)
+        assert np.median(e) < 0.1, f"image doesn't match the head's pose at pan offset {d_pan_deg}"
+    # and a stale pose would not match: 6 degrees of pan is ~115 px
+    e_old = np.linalg.norm(det.pixels - model.project(det.object_points, *a0), axis=1)
+    assert np.median(e_old) > 50
+
+
+def test_snapshot_during_a_move_shows_an_intermediate_pose(served):
+    rig, renderer, head, server, client = served
+    start = renderer.render(*head.angles())
+    with head.lock:
+        head.pan.speed = 200.0          # slow enough (~10 deg/s) that the move lasts
+        head.pan.move_to(head.pan.position() - 400)
+    end = renderer.render(*head.angles(head.clock() + 60))
+    time.sleep(0.5)
+    assert head.moving()
+    p_before = head.angles()[0]
+    img = decode(client.get("/snapshot.png")).astype(float)
+    p_after = head.angles()[0]
+    assert head.moving() and p_after < p_before
+    # neither where it started nor where it will stop
+    assert np.abs(img - start).mean() > 5 and np.abs(img - end).mean() > 5
+    # but the render at the instant (smeared over the 10 ms exposure) is close
+    mid = renderer.render(*head.angles())
+    assert np.abs(img - mid).mean() < np.abs(img - start).mean()
+    head.pan.halt()
+    head.wait_idle(timeout=10)
+
+
+def test_concurrent_clients_and_shutdown_frees_the_port(served):
+    rig, renderer, head, server, client = served
+    host, port = server.server_address[:2]
+    results = []
+
+    def fetch():
+        with httpx.Client(timeout=20) as c:
+            results.append(c.get(f"http://{host}:{port}/snapshot.jpg").status_code)
+
+    threads = [threading.Thread(target=fetch) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert results == [200, 200, 200]
+    server.shutdown()
+    with pytest.raises(httpx.ConnectError):
+        httpx.get(f"http://{host}:{port}/snapshot.png", timeout=2)
+    # the port can be bound again
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    s.bind((host, port))
+    s.close()
