@@ -56,10 +56,15 @@ def history(svc: ServiceDep, head: HeadDep, _who: ViewerDep):
              responses=ERR, summary="start an automated calibration run (the head is leased to it)")
 def start_run(body: CalibrationStartIn, svc: ServiceDep, head: HeadDep, who: AdminDep):
     from pantilt_service.calibration_run import plan_from_ranges
+    if head.resolution is None or head.limits is None:
+        from drivers.errors import UnavailableError
+        raise UnavailableError(f"head {head.id} has not been reached yet ({head.state().error}); can't plan a run")
     try:
-        plan = plan_from_ranges(tuple(body.pan_range_deg), tuple(body.tilt_range_deg), body.stations)
+        plan = plan_from_ranges(tuple(body.pan_range_deg), tuple(body.tilt_range_deg), body.stations,
+                                resolution=head.resolution)
     except (ValueError, TypeError) as e:
         raise ConfigError(f"the plan can't be made: {e}", "stations") from None
+    plan.check_limits(head.limits)   # a station outside the limits: 422 now, before anything moves
     rid = svc.start_run(head.id, body.model_dump(), who.name, plan, activate=body.activate)
     svc.store.audit(who.name, head.id, "calibrate", {"run": rid, **body.model_dump()})
     out = run_out(svc, rid)
