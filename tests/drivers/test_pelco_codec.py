@@ -206,6 +206,9 @@ def test_random_bytes_never_crash(buf):
 frames = st.builds(lambda a, c1, c2, d1, d2: c.Command(a, c1, c2, d1, d2),
                    st.integers(1, 255), st.integers(0, 255), st.integers(0, 255),
                    st.integers(0, 255), st.integers(0, 255))
+# Noise without 0xFF: a stray 0xFF right before a frame forges a valid checksum with
+# chance 1/256 whatever the decoder does (Pelco-D has no better framing), so such noise
+# can legitimately hide a frame; random bytes with 0xFF are covered by the no-crash test.
 noise = st.binary(max_size=20).map(lambda b: bytes(x for x in b if x != 0xFF))
 
 
