@@ -49,6 +49,7 @@ class Running:
         host, port = self.sim.start_tcp("127.0.0.1", 0)
         camera_factory = None
         try:
+            import drivers.camera  # noqa: F401  (the service's HTTP snapshot client)
             chost, cport = self.sim.start_camera("127.0.0.1", 0)
             camera = f"http://{chost}:{cport}/snapshot.png"
         except ImportError:

@@ -63,8 +63,6 @@ def test_page_loads_with_live_state_and_no_console_errors(page_factory, service)
     # the position dot sits inside the limits box
     assert page.locator("#limits-plot rect.limits").count() == 1
     assert page.locator("#limits-pos").count() == 1
-    page.wait_for_timeout(800)   # a few snapshot refreshes
-    pg.screenshot("operate")
     assert pg.errors == []
 
 
@@ -162,10 +160,14 @@ def test_clicking_the_image_centres_that_point(page_factory, service):
     with service.client("admin") as c:
         r = c.put("/heads/ptu1/calibration", json=truth)
         assert r.status_code == 200, r.text
+    with service.client("operator") as c:   # presets show on the limits plot of the screenshot
+        for name, pan, tilt in (("door", -40.0, 5.0), ("gate", 60.0, -12.0)):
+            assert c.post("/heads/ptu1/presets", json={"name": name, "pan_deg": pan, "tilt_deg": tilt}).status_code == 201
     move_api(service, pan_deg=0.0, tilt_deg=0.0)
     pg = page_factory("operator")
     page = pg.open()
     page.wait_for_function("document.getElementById('camera').naturalWidth > 0", timeout=15000)
+    page.wait_for_selector('#preset-list li[data-preset="gate"]')
     # the crosshair moves to the calibration's principal point
     cx, cy = model.principal_point
     page.wait_for_function(f"Math.abs(+document.getElementById('crosshair').getAttribute('cx') - {cx}) < 0.01")
@@ -188,6 +190,11 @@ def test_clicking_the_image_centres_that_point(page_factory, service):
     assert before > 250 and after < 5.0, (before, after, seen)
     toast = page.wait_for_selector(".toast:not(.error)")
     assert "board plane" in toast.inner_text()
+    page.wait_for_timeout(600)   # the image after the move
+    pg.screenshot("operate")
+    with service.client("operator") as c:
+        for name in ("door", "gate"):
+            assert c.delete(f"/heads/ptu1/presets/{name}").status_code == 204
     assert pg.errors == []
 
 

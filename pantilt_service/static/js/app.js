@@ -238,6 +238,10 @@ function start() {
   calibration.init();
   diagnostics.init();
   document.querySelectorAll("#tabs [data-tab]").forEach((b) => b.addEventListener("click", () => setTab(b.dataset.tab)));
+  window.addEventListener("hashchange", () => {
+    const t = location.hash.slice(1);
+    if (["operate", "calibration", "diagnostics"].includes(t) && t !== state.tab) setTab(t);
+  });
   const initialTab = location.hash.slice(1);
   setTab(["operate", "calibration", "diagnostics"].includes(initialTab) ? initialTab : "operate");
   bus.on("refresh-head", () => { if (state.selected) refreshHead(state.selected); });

@@ -354,7 +354,9 @@ function plotFrames(res) {
         const e = P(apply(f.T, [k === 0 ? axisLen : 0, k === 1 ? axisLen : 0, k === 2 ? axisLen : 0]));
         svg.el("line", { x1: o[0], y1: o[1], x2: e[0], y2: e[1], class: cls }, plot);
       });
-      svg.el("text", { x: o[0] + 5, y: o[1] - 5, class: "label", text: f.name === "world" ? (boardPoly ? "board" : "world") : f.name }, plot);
+      const below = f.name === "base";   // base and camera nearly coincide: put their names apart
+      svg.el("text", { x: o[0] + (below ? -6 : 6), y: o[1] + (below ? 14 : -6), "text-anchor": below ? "end" : "start",
+        class: "label", text: f.name === "world" ? (boardPoly ? "board" : "world") : f.name }, plot);
     }
   }
 }
@@ -362,9 +364,7 @@ function plotFrames(res) {
 function fillTable(res) {
   const dec = res.decoupled || {};
   const unc = res.uncertainty || {};
-  const tbody = $("result-table").querySelector("tbody");
-  tbody.replaceChildren();
-  const rows = [];
+  let rows = [];
   const n = (v, d = 3) => (Number.isFinite(v) ? svg.fmt(v, d) : "—");
   const kRow = (name, i, j, key) => rows.push([name, dec.K && dec.K[i][j], res.K && res.K[i][j], unc[key], 2]);
   kRow("fx (px)", 0, 0, "fx"); kRow("fy (px)", 1, 1, "fy"); kRow("cx (px)", 0, 2, "cx"); kRow("cy (px)", 1, 2, "cy");
@@ -382,18 +382,39 @@ function fillTable(res) {
     ["x", "y", "z"].forEach((c, i) => rows.push([`${name} r${c} (°)`, rd && rd[i] / DEG, rr && rr[i] / DEG,
       unc[`${key}_rotvec`] && unc[`${key}_rotvec`][i] / DEG, 4]));
   };
-  tRows("T_tilt_cam", "T_tilt_cam");
-  tRows("T_base_world", "T_base_world");
   if (Number.isFinite(res.tilt_axis_offset)) rows.push(["tilt axis offset (mm)", null, res.tilt_axis_offset * 1000, null, 3]);
   if (Number.isFinite(res.tilt_axis_skew)) rows.push(["tilt axis skew (°)", null, res.tilt_axis_skew / DEG, null, 4]);
   rows.push(["rms (px)", dec.rms_px, res.rms_px, null, 4]);
-  for (const [name, d, r, u, digits] of rows) {
-    tbody.append(h("tr", {}, h("td", {}, name), h("td", { class: "num" }, n(d, digits)), h("td", { class: "num" }, n(r, digits)),
-      h("td", { class: "num" }, Number.isFinite(u) ? "± " + svg.fmt(u, digits) : "")));
-  }
-  const meta = [`method ${res.method || "?"}`, `${res.stations ?? "?"} stations`, res.axis_model ? `axis model ${res.axis_model}` : null,
-    res.created ? new Date(res.created).toLocaleString() : null].filter(Boolean).join(" · ");
-  tbody.append(h("tr", {}, h("td", { colspan: 4, class: "hint" }, meta)));
+  const put = (table, list) => {
+    const tbody = $(table).querySelector("tbody");
+    tbody.replaceChildren();
+    for (const [name, d, r, u, digits] of list) {
+      tbody.append(h("tr", {}, h("td", {}, name), h("td", { class: "num" }, n(d, digits)), h("td", { class: "num" }, n(r, digits)),
+        h("td", { class: "num" }, Number.isFinite(u) ? "± " + svg.fmt(u, digits) : "")));
+    }
+  };
+  put("result-table", rows);
+  rows = [];
+  tRows("T_tilt_cam", "T_tilt_cam");
+  tRows("T_base_world", "T_base_world");
+  put("result-table-frames", rows);
+  fillSummary(res);
+}
+
+function fillSummary(res) {
+  const dl = $("result-summary");
+  dl.replaceChildren();
+  const add = (k, v, cls) => dl.append(h("dt", {}, k), h("dd", { class: cls }, v));
+  const sd = res.stations_detail || [];
+  const used = sd.filter((s) => s.used !== false).length;
+  add("method", `${res.method || "?"}${res.axis_model ? ", axis model " + res.axis_model : ""}`);
+  add("stations", sd.length ? `${used} used of ${sd.length}` : String(res.stations ?? "?"));
+  add("rms", `${Number.isFinite(res.rms_px) ? res.rms_px.toFixed(4) : "?"} px`, "num");
+  if (res.residuals && res.residuals.errors) add("corners", `${res.residuals.errors.length} residuals plotted`);
+  if (res.image_size) add("image", `${res.image_size[0]} × ${res.image_size[1]} px`);
+  if (res.created) add("created", new Date(res.created).toLocaleString());
+  if (res.model_check) add("model check", res.model_check.message || (res.model_check.ok ? "ok" : "failed"), res.model_check.ok ? "" : "error");
+  for (const w of res.warnings || []) add("warning", typeof w === "string" ? w : JSON.stringify(w), "error");
 }
 
 export function init() {
