@@ -92,7 +92,7 @@ def config_factory():
 
 
 class Live:
-    def __init__(self, app, token: str | None = None):
+    def __init__(self, app, token: str | None = None, log_level: str = "warning"):
         import uvicorn
 
         from pantilt_service.commands.serve import bind
@@ -100,7 +100,7 @@ class Live:
         self.sock = bind("127.0.0.1", 0)
         self.port = self.sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on",
+        self.server = uvicorn.Server(uvicorn.Config(app, log_level=log_level, lifespan="on",
                                                     timeout_graceful_shutdown=1))
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
         self.thread.start()
@@ -148,8 +148,9 @@ def serve_factory(tmp_path):
     from pantilt_service.app import create_app
     lives = []
 
-    def serve(config, db=None, token=None, **kw) -> Live:
-        live = Live(create_app(config, store_path=db or (tmp_path / "pantilt.db"), **kw), token=token)
+    def serve(config, db=None, token=None, log_level="warning", **kw) -> Live:
+        live = Live(create_app(config, store_path=db or (tmp_path / "pantilt.db"), **kw), token=token,
+                    log_level=log_level)
         lives.append(live)
         return live
     yield serve
