@@ -163,12 +163,12 @@ def plan_study(args):
     """The weak spot: T8's translation vs the step scales, for narrow and wide plans."""
     base = load_rig(ROOT / "drivers/sim/rigs/ptu-d46.toml")
     truth = base.model()
-    print("\nplan study, example rig (board 1.4 x 1.0 m at 2 m, f = 1100 px), mean over 3 seeds:")
+    print("\nplan study, example rig (board 1.4 x 1.0 m at 2 m, f = 1100 px), mean over 4 seeds:")
     print(f"{'pan deg':>8s} {'tilt deg':>8s} {'stations':>8s} {'corr(t8,scale)':>15s} {'t8 err mm':>10s} "
           f"{'t8 sigma mm':>11s} {'scale err':>10s} {'rot err deg':>11s}")
-    for pan, tilt, n in ((10, 7, 25), (20, 14, 25), (30, 20, 25), (40, 30, 25), (45, 30, 25), (40, 30, 40)):
+    for pan, tilt, n in ((10, 7, 25), (20, 14, 25), (35, 22, 25), (40, 30, 25), (45, 30, 25), (40, 30, 40)):
         acc = []
-        for seed in range(3):
+        for seed in range(4):
             steps = plan_steps(np.radians([-pan, pan]), np.radians([-tilt, tilt]), n, truth.pan_scale, truth.tilt_scale)
             st = simulate_stations(truth, base.board, steps, noise_px=args.noise, rng=np.random.default_rng(100 + seed),
                                    min_corners=8)

@@ -159,7 +159,7 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
               nominal=None, progress: Callable[[float, str], None] | None = None,
               corner_noise_px: float | None = None, refine_intrinsics: bool | None = None,
               axis_model: str = "auto", fix_k3: bool | None = True, fix_tangential: bool | None = None,
-              min_corners: int = MIN_CORNERS, max_residual_points: int = 3000) -> dict:
+              min_corners: int = MIN_CORNERS, max_residual_points: int = 2000) -> dict:
     """Calibrate a head from its stations; the spec section 4 result with the extras.
 
     Parameters

@@ -142,3 +142,16 @@ def test_end_to_end_rendered_images(rig, offset, skew):
     if offset:
         assert abs(res["tilt_axis_offset"] - offset) < max(5 * u["tilt_axis_offset"], 0.001)
         assert abs(res["tilt_axis_skew"] - skew) < max(5 * u["tilt_axis_skew"], 2e-4)
+
+
+def test_plan_layout():
+    steps = plan_steps(np.radians([-40, 40]), np.radians([-30, 30]), 25, 8.976e-4, 8.976e-4)
+    assert len(steps) == 25 and steps[0] == (0, 0)
+    pan_only = [s for s in steps[1:] if s[1] == 0]
+    tilt_only = [s for s in steps[1:] if s[0] == 0]
+    assert len(pan_only) == 6 and len(tilt_only) == 6
+    assert min(p for p, _ in steps) == round(np.radians(-40) / 8.976e-4)
+    assert max(t for _, t in steps) == round(np.radians(30) / 8.976e-4)
+    assert len(set(steps)) == len(steps)
+    with pytest.raises(CalibrationError, match="at least 9 stations"):
+        plan_steps(np.radians([-40, 40]), np.radians([-30, 30]), 8, 8.976e-4, 8.976e-4)
