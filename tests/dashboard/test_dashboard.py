@@ -101,6 +101,33 @@ def test_jog_buttons_and_arrow_keys_move_the_simulated_head(page_factory, servic
     assert pg.errors == []
 
 
+def test_halt_button_and_escape_stop_the_head(page_factory, service):
+    wait_idle(service)
+    pg = page_factory("operator")
+    page = pg.open()
+    # a continuous move that would run for 5 s on its own
+    with service.client("operator") as c:
+        assert c.post("/heads/ptu1/velocity", json={"pan_deg_s": 15.0, "timeout_s": 5.0}).status_code == 202
+    wait_until(lambda: service.sim.head.moving(), 2.0, what="the velocity move to start")
+    page.click("#halt")
+    t0 = time.monotonic()
+    wait_until(lambda: not service.sim.head.moving(), 1.0, what="HALT to stop the head")
+    assert time.monotonic() - t0 < 1.0
+    page.wait_for_selector(".toast.warn >> text=halted")
+    # Escape halts too, even while an arrow key is still held down
+    page.locator("#camera").hover()
+    page.keyboard.down("ArrowLeft")
+    wait_until(lambda: service.sim.head.moving(), 2.0, what="the jog to start")
+    page.wait_for_timeout(300)
+    page.keyboard.press("Escape")
+    t0 = time.monotonic()
+    wait_until(lambda: not service.sim.head.moving(), 1.0, what="Escape to stop the head")
+    page.wait_for_timeout(400)
+    assert not service.sim.head.moving()
+    page.keyboard.up("ArrowLeft")
+    assert pg.errors == []
+
+
 def test_go_to_presets_home_and_a_refusal_shown_with_its_reason(page_factory, service):
     pg = page_factory("operator")
     page = pg.open()

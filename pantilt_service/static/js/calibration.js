@@ -160,22 +160,21 @@ function renderHistory() {
   tbody.replaceChildren();
   const head = selectedHead();
   const active = head && head.calibration;
-  if (!history.length) tbody.append(h("tr", {}, h("td", { colspan: 7, class: "hint" }, "no runs or calibrations yet")));
+  if (!history.length) tbody.append(h("tr", {}, h("td", { colspan: 6, class: "hint" }, "no runs or calibrations yet")));
   for (const item of history) {
     const kind = kindOf(item);
     const cid = calibrationIdOf(item);
     const res = item.result || {};
     const rms = item.rms_px ?? res.rms_px;
-    const stations = item.stations ?? res.stations;
-    const isActive = !!active && (cid === active || item.active === true);
+    const isActive = kind !== "run" && !!active && (cid === active || item.active === true);
     const created = item.created || item.started || res.created || "";
     const tr = h("tr", { class: isActive ? "active" : "", dataset: { id: item.id } },
       h("td", {}, item.id, isActive ? h("span", { class: "pill ok", style: "margin-left:6px" }, "active") : null),
       h("td", {}, kind),
-      h("td", {}, item.state ? h("span", { class: "pill " + item.state }, item.state) : item.source || "stored"),
+      h("td", {}, item.state ? h("span", { class: "pill " + item.state }, item.state) : item.source || "stored",
+        kind === "run" && cid ? h("span", { class: "muted" }, ` → ${cid}${cid === active ? " (active)" : ""}`) : null),
       h("td", {}, created ? new Date(created).toLocaleString() : "—"),
       h("td", { class: "num" }, Number.isFinite(rms) ? rms.toFixed(3) : "—"),
-      h("td", { class: "num" }, typeof stations === "number" ? stations : Array.isArray(stations) ? stations.length : "—"),
       h("td", { class: "actions" },
         h("button", { class: "small secondary", onclick: () => view(item) }, "View"),
         cid && !isActive ? h("button", { class: "small", dataset: { role: "admin" }, onclick: () => activate(cid) }, "Activate") : null,
