@@ -334,8 +334,9 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
     keep = np.arange(M)
     if M > max_residual_points:
         keep = np.linspace(0, M - 1, max_residual_points).astype(int)
-    residuals = {"pixels": [[float(u), float(v)] for u, v in data.pixels[keep]],
-                 "errors": [[float(u), float(v)] for u, v in fit.errors[keep]],
+    # Rounded (0.01 px positions, 1e-4 px errors) so the record stays small for the database and API.
+    residuals = {"pixels": [[round(float(u), 2), round(float(v), 2)] for u, v in data.pixels[keep]],
+                 "errors": [[round(float(u), 4), round(float(v), 4)] for u, v in fit.errors[keep]],
                  "station": [int(idx[s]) for s in data.station[keep]]}
     warnings = []
     nominal_scales = _scales_from_nominal(nominal)
