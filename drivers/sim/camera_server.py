@@ -30,7 +30,6 @@ class CameraServer(ThreadingHTTPServer):
         self.renderer, self.head = renderer, head
         self.render_lock = threading.Lock()
         self.frames = 0
-        self._rng = np.random.default_rng()
         self._thread: threading.Thread | None = None
         super().__init__(address, _Handler)
 
@@ -43,7 +42,8 @@ class CameraServer(ThreadingHTTPServer):
     def snapshot(self) -> np.ndarray:
         """The grey image the camera sees now."""
         with self.render_lock:
-            img = self.renderer.render_head(self.head, rng=self._rng)
+            # the renderer's own (seeded) noise generator; renders are serialised, so one user at a time
+            img = self.renderer.render_head(self.head)
             self.frames += 1
             return img
 

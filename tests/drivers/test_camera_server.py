@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from calibration.board import detect
-from drivers.sim.camera import Renderer
+from drivers.sim.camera import BACKGROUND, Renderer
 from drivers.sim.camera_server import serve_camera
 from drivers.sim.motion import SimHead
 from drivers.sim.rig import rig_from_mapping
@@ -31,6 +31,7 @@ def served():
     rig = make_rig()
     renderer = Renderer(rig)
     head = SimHead(rig.head)
+    time.sleep(rig.head.settle_s)   # a head just made counts as just stopped: let it settle
     server = serve_camera(renderer, head, "127.0.0.1", 0)
     host, port = server.server_address[:2]
     with httpx.Client(base_url=f"http://{host}:{port}", timeout=10) as client:
@@ -91,24 +92,27 @@ def test_pose_follows_the_head(served):
     assert np.median(e_old) > 50
 
 
+def board_centroid_x(img) -> float:
+    """Column centroid of what isn't background: where the board is, robust to its periodic squares."""
+    mask = np.abs(img.astype(float) - BACKGROUND) > 20
+    return float(np.nonzero(mask)[1].mean())
+
+
 def test_snapshot_during_a_move_shows_an_intermediate_pose(served):
     rig, renderer, head, server, client = served
     start = renderer.render(*head.angles())
     with head.lock:
-        head.pan.speed = 200.0          # slow enough (~10 deg/s) that the move lasts
-        head.pan.move_to(head.pan.position() - 400)
+        head.pan.speed = 100.0          # slow (~5 deg/s) so that the move lasts 2 s
+        head.pan.move_to(head.pan.position() - 200)
     end = renderer.render(*head.angles(head.clock() + 60))
-    time.sleep(0.5)
+    time.sleep(0.6)
     assert head.moving()
-    p_before = head.angles()[0]
-    img = decode(client.get("/snapshot.png")).astype(float)
-    p_after = head.angles()[0]
-    assert head.moving() and p_after < p_before
-    # neither where it started nor where it will stop
-    assert np.abs(img - start).mean() > 5 and np.abs(img - end).mean() > 5
-    # but the render at the instant (smeared over the 10 ms exposure) is close
-    mid = renderer.render(*head.angles())
-    assert np.abs(img - mid).mean() < np.abs(img - start).mean()
+    img = decode(client.get("/snapshot.png"))
+    assert head.moving()
+    x0, x, x1 = board_centroid_x(start), board_centroid_x(img), board_centroid_x(end)
+    assert abs(x1 - x0) > 100
+    # neither where it started nor where it will stop, but on the way
+    assert min(x0, x1) + 10 < x < max(x0, x1) - 10, (x0, x, x1)
     head.pan.halt()
     head.wait_idle(timeout=10)
 
