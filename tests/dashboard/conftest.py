@@ -17,8 +17,6 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 RIG = ROOT / "drivers" / "sim" / "rigs" / "ptu-d46.toml"
-if not (ROOT / "drivers" / "flir_ptu" / "unit.py").exists():   # TEMPORARY until the FLIR driver lands
-    RIG = ROOT / "drivers" / "sim" / "rigs" / "pelco-d.toml"
 SCREENSHOTS = ROOT / "docs" / "screenshots"
 MAX_SCREENSHOT_BYTES = 280_000
 
@@ -47,14 +45,8 @@ class Running:
 
         self.sim = Simulator(str(rig))
         host, port = self.sim.start_tcp("127.0.0.1", 0)
-        camera_factory = None
-        try:
-            import drivers.camera  # noqa: F401  (the service's HTTP snapshot client)
-            chost, cport = self.sim.start_camera("127.0.0.1", 0)
-            camera = f"http://{chost}:{cport}/snapshot.png"
-        except ImportError:
-            # until the simulator's camera server lands: the same renderer, in process
-            camera, camera_factory = "sim-camera", _renderer_camera(self.sim)
+        chost, cport = self.sim.start_camera("127.0.0.1", 0)
+        camera = f"http://{chost}:{cport}/snapshot.png"
         rig_board = self.sim.rig.board
         mapping = {
             "server": {"host": "127.0.0.1", "port": 0, "database": str(tmp / "pantilt.db")},
@@ -69,7 +61,7 @@ class Running:
             "tokens": [{"token": t, "role": r} for r, t in (tokens or {}).items()],
         }
         self.config = config_from_mapping(mapping)
-        self.app = create_app(self.config, camera_factory=camera_factory)
+        self.app = create_app(self.config)
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind(("127.0.0.1", 0))
@@ -116,16 +108,6 @@ class Running:
             pass
         self.sim.close()
 
-
-
-def _renderer_camera(sim):
-    from drivers.sim.camera import Renderer
-    renderer = Renderer(sim.rig)
-
-    class _Camera:
-        def snapshot(self):
-            return renderer.render(*sim.head.angles())
-    return lambda source: _Camera()
 
 
 @pytest.fixture(scope="module")
