@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import socket
 import threading
 import time
 
 import serial
+from serial.urlhandler.protocol_socket import Serial as _SocketSerial
 
 from .errors import CommandTimeout, ConfigError, UnavailableError
 from .unit import FrameLog
@@ -369,11 +371,23 @@ class Transport:
 
     def _drop_port(self) -> None:
         port, self._port = self._port, None
-        if port is not None:
-            try:
+        if port is None:
+            return
+        try:
+            if type(port) is _SocketSerial and port._socket is not None:
+                # pyserial's socket close sleeps 0.3 s "for quick reconnects"; a device server
+                # (and our simulator) queues a reconnect in its backlog, so skip the wait
+                sock, port._socket = port._socket, None
+                port.is_open = False
+                try:
+                    sock.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+                sock.close()
+            else:
                 port.close()
-            except Exception:   # a broken port may fail to close; it is gone either way
-                pass
+        except Exception:   # a broken port may fail to close; it is gone either way
+            pass
 
 
 # -- several units on one port (RS-485 multi-drop) -----------------------------------------

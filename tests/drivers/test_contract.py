@@ -242,17 +242,17 @@ def test_set_speed_changes_move_duration(env):
     for speed in (400, 1600):
         u.set_speed(pan=speed, tilt=speed)
         t0 = time.monotonic()
-        u.move_to(pan=600 if speed == 400 else 0)
+        u.move_to(pan=400 if speed == 400 else 0)
         u.wait(timeout=20, poll=0.02)
         durations[speed] = time.monotonic() - t0
-    # 600 steps at 400 steps/s is at least 1.5 s; at 1600 steps/s well under 1 s
-    assert durations[400] > 1.4, durations
+    # 400 steps at 400 steps/s take at least 1 s; at 1600 steps/s much less
+    assert durations[400] > 0.95, durations
     assert durations[1600] < 0.8 * durations[400], durations
 
 
 def test_wait_times_out_clearly(env):
     u = env.unit
-    (plo, phi), _ = env.safe_box(0.45)
+    (plo, phi), _ = env.safe_box(0.2)
     u.move_to(pan=plo)
     u.wait(timeout=20)
     u.move_to(pan=phi)
