@@ -331,3 +331,29 @@ def test_shared_transport_one_port_reference_counted(echo):
     assert c is not a                            # the last close released the port
     c.open()
     c.close()
+
+
+def test_spy_url_wraps_a_real_port_and_logs_the_traffic(tmp_path):
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    os.close(slave)
+    log = tmp_path / "spy.txt"
+    t = Transport(f"spy://{path}?file={log}", timeout=0.5)
+    t.open()
+    try:
+        t.write(b"PP\r")
+        assert os.read(master, 16) == b"PP\r"
+        os.write(master, b"* 42\r\n")
+        got = b""
+        while len(got) < 6:
+            chunk = t.read(16, 0.5)
+            assert chunk
+            got += chunk
+        assert got == b"* 42\r\n"
+    finally:
+        t.close()
+        os.close(master)
+    text = log.read_text()
+    assert "TX   0000  50 50 0D" in text                 # the spy's hex dump, per direction
+    assert "RX" in text and "34 32 0D 0A" in text
