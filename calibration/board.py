@@ -7,6 +7,7 @@ Detection (image in, ids/object points/pixels out) is added below the spec.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -138,15 +139,18 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-_DETECTORS: dict = {}
+_DETECTORS = threading.local()
 
 
 def _charuco_detector(spec: BoardSpec):
-    # building the board and detector costs more than a detection; one per board spec
-    det = _DETECTORS.get(spec)
+    # building the board and detector costs more than a detection: keep one per board spec, and per
+    # thread, since OpenCV doesn't promise that one detector may serve two threads at once
+    cache = getattr(_DETECTORS, "by_spec", None)
+    if cache is None:
+        cache = _DETECTORS.by_spec = {}
+    det = cache.get(spec)
     if det is None:
-        det = cv2.aruco.CharucoDetector(spec.cv_board())
-        _DETECTORS[spec] = det
+        det = cache[spec] = cv2.aruco.CharucoDetector(spec.cv_board())
     return det
 
 
