@@ -47,6 +47,8 @@ PROTOCOLS: Mapping[str, type] = _LazyProtocols()
 
 # Pelco-D is the protocol whose units carry an address on a shared bus.
 _ADDRESSED = {"pelco-d"}
+# ... and the one whose units can't report their limits (the configuration's ``limits`` stand in).
+_REPORTS_NO_LIMITS = {"pelco-d"}
 
 
 def unit_class(protocol: str) -> type:
@@ -78,6 +80,17 @@ def open_unit(head_config, *, open: bool = False, **options) -> PanTiltUnit:
         kw["parity"] = get("parity")
     transport = shared_transport(port, **kw)
     address = get("address")
+    soft = get("limits")
+    if get("protocol") in _REPORTS_NO_LIMITS and "limits" not in options and soft is not None:
+        # a unit that can't report its limits takes the configuration's (pan_steps / tilt_steps)
+        given = {}
+        for axis in ("pan", "tilt"):
+            key = f"{axis}_steps"
+            v = soft.get(key) if isinstance(soft, Mapping) else getattr(soft, key, None)
+            if v is not None:
+                given[axis] = tuple(v)
+        if given:
+            options["limits"] = given
     if get("protocol") in _ADDRESSED:
         unit = cls(transport, address=1 if address is None else address, **options)
     else:

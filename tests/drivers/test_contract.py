@@ -291,3 +291,39 @@ def test_close_and_reopen(env):
     assert u.health().connected
     assert u.position() == target
     env.assert_true_position(*target)
+
+
+# -- the factory -----------------------------------------------------------------------------
+
+def test_registry_names_every_protocol_and_refuses_unknown_ones():
+    from drivers.errors import ConfigError
+    from drivers.registry import PROTOCOLS
+    assert set(PROTOCOLS) == {"flir-ptu", "pelco-d"}
+    assert all(issubclass(PROTOCOLS[name], PanTiltUnit) and PROTOCOLS[name].protocol == name for name in PROTOCOLS)
+    with pytest.raises(ConfigError, match="flir-ptu, pelco-d") as e:
+        open_unit({"protocol": "visca", "port": "socket://127.0.0.1:1"})
+    assert e.value.key == "protocol"
+    with pytest.raises(ConfigError) as e:
+        open_unit({"protocol": "pelco-d", "port": ""})
+    assert e.value.key == "port"
+
+
+def test_pelco_units_on_one_bus_share_the_port(start_sim):
+    h = start_sim("pelco-d", "tcp")
+    limits = {"pan": tuple(h.rig.head.pan_limits), "tilt": tuple(h.rig.head.tilt_limits)}
+    a = open_unit({**h.head_config(), "address": 1}, limits=limits)
+    b = open_unit({**h.head_config(), "address": 2, "limits": {"pan_steps": [-9000, 9000]}})
+    assert a.transport is b.transport
+    assert b.limits().pan == (-9000, 9000)          # a unit that can't report limits takes the config's
+    a.open()
+    try:
+        b.open()
+    except PanTiltError:
+        pass                                         # nobody answers at address 2 on this bus
+    a.move_to(500, 100)
+    assert a.wait(timeout=10) == (500, 100)
+    h.sim.head.wait_idle(2)
+    b.close()
+    assert a.health().connected and a.position() == (500, 100)
+    a.close()
+    assert not a.transport.connected
