@@ -116,6 +116,14 @@ def classify_error(message: str) -> tuple[str, str | None, float | None]:
     return kind, axis, limit
 
 
+_WHOLE_NUMBER_RE = re.compile(r"^[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?$")
+
+
+def is_number(text: str) -> bool:
+    """Whether ``text`` is one number and nothing else (a terse reply's value)."""
+    return bool(_WHOLE_NUMBER_RE.match(text.strip()))
+
+
 def last_number(text: bytes | str) -> float | None:
     """The last signed number standing as a word in ``text``, or None."""
     if isinstance(text, str):

@@ -93,6 +93,7 @@ class FlirPtuUnit(PanTiltUnit):
         self._velocity_mode = False
         self._last_position: tuple[int, int] | None = None
         self._stall: dict[str, tuple[int, float]] = {}
+        self._maybe_moving = True                # until a motion check has seen the head at rest
         self._suspect_left = 0                   # commands still confirmed after a sign of corruption
         # health counters
         self.commands = self.errors = self.timeouts = 0
@@ -189,7 +190,8 @@ class FlirPtuUnit(PanTiltUnit):
                 self._speed_bounds[a] = (lo, hi)
             self._resolution = Resolution.from_arcsec(res["pan"], res["tilt"])
             self._limits = Limits(pan=lim["pan"], tilt=lim["tilt"])
-        self._last_position = (self._number("PP"), self._number("TP"))
+        self._stall.clear()
+        self._motion()                           # position, and whether the head is at rest
 
     def _drain(self, max_wait: float, quiet: float = 0.12) -> None:
         """Read and drop whatever the unit sends (banner, stale replies) until it is quiet."""
@@ -364,36 +366,43 @@ class FlirPtuUnit(PanTiltUnit):
     def _number(self, command: str, *, confirm: bool | None = None, integer: bool = True, rate: float = 0.0):
         """A numeric query; confirmed by agreeing re-reads when asked or when the line is suspect.
 
-        ``rate`` (steps/s) is how fast the value may legitimately change between reads (a moving axis).
+        ``rate`` (steps/s) is how fast the value may legitimately change between reads
+        (a moving axis): then two consecutive reads must agree within what the axis
+        could have moved; a value at rest must come back the same twice.
         """
-        def once():
-            ok = self._run(command, retry=True)
-            if ok.number is None:
-                self._suspect()
-                raise _BadReply(f"FLIR PTU: the reply to {command} has no number: {ok.text!r}")
-            return ok.number, time.monotonic()
-
         def read():
             for attempt in range(1 + self.retries):
-                try:
-                    return once()
-                except _BadReply:
-                    if attempt == self.retries:
-                        raise
-                    self.retried += 1
+                ok = self._run(command, retry=True)
+                bad = _implausible(ok)
+                if bad is None:
+                    return ok.number, time.monotonic()
+                self._suspect()
+                if attempt == self.retries:
+                    raise _BadReply(f"FLIR PTU: the reply to {command} {bad}: {ok.text!r}")
+                self.retried += 1
 
         v, t = read()
-        if confirm or (confirm is None and self._confirming()):
-            for _ in range(3):
-                v2, t2 = read()
-                self.confirmed += 1
-                if abs(v2 - v) <= rate * (t2 - t) + (0.5 if integer else 1e-9 * max(1.0, abs(v))):
-                    v, t = v2, t2
-                    break
-                v, t = v2, t2
-            else:
-                raise ProtocolError(f"FLIR PTU: replies to {command} keep disagreeing; the line corrupts data")
-        return int(round(v)) if integer else v
+        if not (confirm or (confirm is None and self._confirming())):
+            return int(round(v)) if integer else v
+        eps = 0.5 if integer else 1e-9 * max(1.0, abs(v))
+        seen = [v]
+        for _ in range(4):
+            v2, t2 = read()
+            self.confirmed += 1
+            if rate > 0:
+                # dt is capped so that a slow (retried) read can't widen the window to any value
+                if abs(v2 - v) <= rate * min(t2 - t, 0.06) + eps:
+                    return int(round(v2)) if integer else v2
+            elif any(abs(v2 - s) <= eps for s in seen):
+                return int(round(v2)) if integer else v2
+            seen.append(v2)
+            v, t = v2, t2
+        raise ProtocolError(f"FLIR PTU: replies to {command} keep disagreeing ({', '.join(f'{x:g}' for x in seen)}); "
+                            f"the line corrupts data")
+
+    def _rate(self, axis: str) -> float:
+        """How fast a read of ``axis`` may change: 0 when the head is known to be at rest."""
+        return self._max_rate(axis) if self._maybe_moving else 0.0
 
     def _max_rate(self, axis: str) -> float:
         return float(self._speed_bounds.get(axis, (0, 0))[1]) * 1.2
@@ -401,8 +410,8 @@ class FlirPtuUnit(PanTiltUnit):
     # ================================================================== motion
     def position(self) -> tuple[int, int]:
         with self.t.exchange():
-            p = self._number("PP", rate=self._max_rate("pan"))
-            t = self._number("TP", rate=self._max_rate("tilt"))
+            p = self._number("PP", rate=self._rate("pan"))
+            t = self._number("TP", rate=self._rate("tilt"))
         self._last_position = (p, t)
         return p, t
 
@@ -433,6 +442,7 @@ class FlirPtuUnit(PanTiltUnit):
         with self.t.exchange():
             self._leave_velocity_mode()
             for axis, steps in targets.items():
+                self._maybe_moving = True
                 self._run(codec.axis_letter(axis) + "P", steps, retry=True)    # absolute: idempotent
         self._stall.clear()
 
@@ -454,6 +464,7 @@ class FlirPtuUnit(PanTiltUnit):
                                      f"unit's limits [{lo}, {hi}]", axis, new, (lo, hi))
                 plan[axis] = (base, d, new)
             for axis, (base, d, new) in plan.items():
+                self._maybe_moving = True
                 self._relative(axis, base, d, new)
         self._stall.clear()
 
@@ -498,6 +509,7 @@ class FlirPtuUnit(PanTiltUnit):
                     return
                 self._run("CV", retry=True)
                 self._velocity_mode = True
+            self._maybe_moving = True
             for axis, n in speeds.items():
                 self._run(codec.axis_letter(axis) + "S", n, retry=True)
         self._stall.clear()
@@ -547,7 +559,7 @@ class FlirPtuUnit(PanTiltUnit):
     def _motion(self) -> tuple[bool, tuple[int, int]]:
         """(moving, position) from one round of reads, holding the port once."""
         with self.t.exchange():
-            pos = (self._number("PP", rate=self._max_rate("pan")), self._number("TP", rate=self._max_rate("tilt")))
+            pos = (self._number("PP", rate=self._rate("pan")), self._number("TP", rate=self._rate("tilt")))
             if self._velocity_mode:
                 # in velocity mode the target means nothing: the current speed (PD/TD query) says it
                 cur = (self._number("PD"), self._number("TD"))
@@ -567,6 +579,7 @@ class FlirPtuUnit(PanTiltUnit):
                         moving = True
                     elif now - seen[1] < 1.0:
                         moving = True
+            self._maybe_moving = moving
         self._last_position = pos
         return moving, pos
 
@@ -590,6 +603,7 @@ class FlirPtuUnit(PanTiltUnit):
         The line is busy (and halt waits) for as long as that takes.
         """
         with self.t.exchange():
+            self._maybe_moving = True
             self._run("R", retry=False, timeout=self.reset_timeout)
             self._velocity_mode = False
             return self.position()
@@ -597,6 +611,17 @@ class FlirPtuUnit(PanTiltUnit):
     def home(self) -> None:
         """Move to (0, 0), the unit's home after reset."""
         self.move_to(0, 0)
+
+
+def _implausible(ok: Ok) -> str | None:
+    """Why a numeric reply can't be trusted (a line without checksum corrupts silently), or None."""
+    if ok.number is None:
+        return "has no number"
+    if any(not 32 <= ord(c) < 127 for c in ok.value or ""):
+        return "has corrupted characters"
+    if not any(c.isalpha() for c in ok.value) and not codec.is_number(ok.value):
+        return "is not a number"          # terse replies are the number alone
+    return None
 
 
 def _whole(value, what: str) -> int:
