@@ -85,7 +85,7 @@ class Plan:
         """Stations at the reference's pan (the reference included)."""
         return [s for s in self.stations if s[0] == self.reference[0]]
 
-    def check_limits(self, limits) -> None:
+    def check_limits(self, limits, what: str = "limits") -> None:
         """Refuse a plan with any station outside ``limits`` (drivers.unit.Limits), before anything moves."""
         from drivers.errors import LimitError
         for axis, k in (("pan", 0), ("tilt", 1)):
@@ -95,7 +95,7 @@ class Plan:
                 vals = [s[k] for s in bad]
                 worst = max(vals, key=lambda v: max(lo - v, v - hi))
                 raise LimitError(f"the plan's {axis} range [{min(s[k] for s in self.stations)}, "
-                                 f"{max(s[k] for s in self.stations)}] steps goes beyond the unit's {axis} limits "
+                                 f"{max(s[k] for s in self.stations)}] steps goes beyond the unit's {axis} {what} "
                                  f"[{lo}, {hi}] ({len(bad)} station(s), e.g. {worst}): narrow the {axis} range",
                                  axis, worst, (lo, hi))
 
@@ -108,6 +108,22 @@ class Plan:
         problems = _motion_problems(self.stations, self.reference, resolution)
         if problems:
             raise CalibrationError("the plan can't calibrate: " + "; ".join(problems))
+
+
+def _soft(soft_limits, hard):
+    """Soft limits as a drivers.unit.Limits (an axis without them keeps the unit's), or None."""
+    if soft_limits is None:
+        return None
+    from drivers.unit import Limits
+    if hasattr(soft_limits, "pan_steps"):
+        pan, tilt = soft_limits.pan_steps, soft_limits.tilt_steps
+    elif hasattr(soft_limits, "pan"):
+        pan, tilt = soft_limits.pan, soft_limits.tilt
+    else:
+        pan, tilt = soft_limits
+    if pan is None and tilt is None:
+        return None
+    return Limits(pan=tuple(pan) if pan is not None else hard.pan, tilt=tuple(tilt) if tilt is not None else hard.tilt)
 
 
 def _reference(pairs) -> tuple[int, int]:
@@ -267,7 +283,7 @@ def _intrinsics(intrinsics):
 def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str, intrinsics=None,
                     on_event: Callable[[dict], None] | None = None, cancel: threading.Event | None = None,
                     settle_s: float = 0.3, min_corners: int = 12, move_timeout_s: float = 120.0,
-                    detect: Callable | None = None) -> dict:
+                    soft_limits=None, detect: Callable | None = None) -> dict:
     """Drive a whole calibration run and return the result (spec section 4 plus extras).
 
     Parameters
@@ -283,6 +299,9 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     cancel : set it to stop the run between stations (raises :class:`CalibrationCancelled`)
     settle_s : wait after the head has stopped before capturing (vibration dies down)
     min_corners : stations seeing fewer board corners are skipped
+    soft_limits : optional narrower limits in steps (an object with ``.pan_steps``/``.tilt_steps`` like the
+        configuration's, or with ``.pan``/``.tilt``, or ((pan_lo, pan_hi), (tilt_lo, tilt_hi))); a unit that
+        can't report its own limits (Pelco-D) needs them
     detect : the detector, ``detect(image, board) -> Detection`` (default ``calibration.board.detect``)
 
     Raises
@@ -311,6 +330,9 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
         raise failed(f"the head is not answering ({e}): check its port, cable, power and baud rate") from e
     try:
         plan.check_limits(limits)
+        soft = _soft(soft_limits, limits)
+        if soft is not None:
+            plan.check_limits(soft, "soft limits")
     except LimitError as e:
         emit({"type": "failed", "progress": 0.0, "error": str(e), "cancelled": False})
         raise

@@ -92,7 +92,8 @@ def run(args) -> int:
         plan = plan_from_ranges(args.pan_range, args.tilt_range, args.stations, unit.resolution())
         camera = open_camera(head.camera)
         result = run_calibration(unit, camera, head.board, plan, head_id=head.id, intrinsics=intrinsics,
-                                 on_event=on_event, settle_s=args.settle, min_corners=args.min_corners)
+                                 on_event=on_event, settle_s=args.settle, min_corners=args.min_corners,
+                                 soft_limits=head.limits)
     finally:
         if bar is not None:
             bar.close()

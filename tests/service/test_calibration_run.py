@@ -107,6 +107,11 @@ def test_a_plan_beyond_the_limits_is_refused_before_anything_moves(sim_factory):
                             settle_s=0)
         assert e.value.axis == "pan" and e.value.requested == lim.pan[1] + 500
         assert [ev["type"] for ev in events] == ["failed"]
+        # and so is one beyond the installation's soft limits (a Pelco-D unit can't report its own)
+        ok_plan = Plan([(0, 0), (-2000, 0), (2000, 0), (0, -1000), (0, 1000), (1000, -1000)])
+        with pytest.raises(LimitError, match="beyond the unit's tilt soft limits"):
+            run_calibration(unit, NeverCamera(), sim.rig.board, ok_plan, head_id="p", settle_s=0,
+                            soft_limits=((-3000, 3000), (-500, 500)))
         # a one-axis plan is refused before moving, too
         with pytest.raises(CalibrationError, match="tilt axis never moves alone"):
             run_calibration(unit, NeverCamera(), sim.rig.board, Plan([(p, 0) for p in (-2000, 0, 2000, 3000)]),
