@@ -79,8 +79,9 @@ async def move(body: MoveIn, svc: ServiceDep, head: HeadDep, who: OperatorDep):
 async def velocity(body: VelocityIn, svc: ServiceDep, head: HeadDep, who: OperatorDep):
     head._check_lease(None)
     a = Angles(svc, head)
-    p = a.steps_per_s("pan", body.pan_deg_s) * (1 if body.pan_deg_s >= 0 else -1)
-    t = a.steps_per_s("tilt", body.tilt_deg_s) * (1 if body.tilt_deg_s >= 0 else -1)
+    # steps_per_s keeps the sign of deg_s already
+    p = a.steps_per_s("pan", body.pan_deg_s)
+    t = a.steps_per_s("tilt", body.tilt_deg_s)
     p, t = round(p, 3), round(t, 3)
     try:
         res = await sent(head.submit("velocity", p, t, body.timeout_s))
