@@ -168,8 +168,9 @@ def _refine(grey: np.ndarray, pixels: np.ndarray, spacing_px: float, clean_fract
     (0.07 px median -> 0.03 px on unblurred renders).
     """
     clean_px = clean_fraction * spacing_px
-    sigma = 1.0 if clean_px >= 5 else (0.6 if clean_px >= 3.5 else 0.0)
-    win = int(np.clip(np.floor(clean_px - 2 * sigma), 2, 8))
+    # measured on renders: sigma 1 with the window's edge near the ring's is best (30-55 px squares)
+    sigma = 1.0 if clean_px >= 2.5 else (0.6 if clean_px >= 1.5 else 0.0)
+    win = int(np.clip(np.floor(clean_px - 0.5), 2, 8))
     img = cv2.GaussianBlur(grey, (0, 0), sigma) if sigma else grey
     pts = pixels.reshape(-1, 1, 2).astype(np.float32).copy()
     return cv2.cornerSubPix(img, pts, (win, win), (-1, -1), _SUBPIX_CRITERIA).reshape(-1, 2).astype(float)
