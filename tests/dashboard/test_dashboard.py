@@ -7,6 +7,7 @@ happens: the simulator's true position, the service's state, what is drawn.
 from __future__ import annotations
 
 import math
+import re
 import time
 
 import numpy as np
@@ -98,6 +99,26 @@ def test_jog_buttons_and_arrow_keys_move_the_simulated_head(page_factory, servic
     state = wait_idle(service)
     page.wait_for_function(f"document.getElementById('tilt-steps').textContent.startsWith('{state['tilt']['steps']} ')",
                            timeout=5000)
+    assert pg.errors == []
+
+
+def test_jog_falls_back_to_post_velocity_when_the_socket_fails(page_factory, service):
+    wait_idle(service)
+    pg = page_factory("operator")
+    page = pg.page
+    # every jog socket is closed by the "network" before it reaches the service
+    page.route_web_socket(re.compile(r".*/jog.*"), lambda ws: ws.close(code=1011, reason="proxy says no"))
+    pg.open()
+    p0 = service.true_steps()[0]
+    left = page.locator('#jog-pad [data-jog="-1,0"]').bounding_box()
+    page.mouse.move(left["x"] + left["width"] / 2, left["y"] + left["height"] / 2)
+    page.mouse.down()
+    page.wait_for_timeout(1300)
+    assert service.sim.head.moving()   # past the 0.5 s velocity timeout: refreshed by the page
+    page.mouse.up()
+    assert "POST velocity" in page.inner_text("#jog-channel")
+    wait_until(lambda: not service.sim.head.moving(), 1.5, what="the head to stop after release")
+    assert service.true_steps()[0] < p0 - 20
     assert pg.errors == []
 
 

@@ -91,6 +91,8 @@ class Jog {
     this.wsHead = null;
     this.mode = "ws";          // "ws" or "velocity" after the socket failed
     this.inflight = false;
+    this.pending = false;
+    this.failedAt = 0;
     this.lastError = 0;
   }
 
@@ -105,25 +107,33 @@ class Jog {
     const ws = new WebSocket(withToken(`${proto}//${location.host}${BASE}/heads/${encodeURIComponent(headId)}/jog`));
     this.ws = ws; this.wsHead = headId;
     let opened = false;
-    const failTimer = setTimeout(() => { if (!opened) { ws.close(); this.fallback("the jog socket did not open"); } }, 1500);
+    const failTimer = setTimeout(() => {
+      if (opened || this.ws !== ws) return;
+      this.closeSocket();
+      this.fallback("the jog socket did not open");
+    }, 1500);
     ws.onopen = () => { opened = true; clearTimeout(failTimer); this.channel("via WebSocket"); this.send(); };
     ws.onmessage = (m) => {
       let msg; try { msg = JSON.parse(m.data); } catch (_) { return; }
       if (msg && (msg.detail || msg.error)) this.complain(msg.detail || msg.error);
     };
-    ws.onerror = () => { if (!opened) { clearTimeout(failTimer); this.fallback("the jog socket failed"); } };
+    ws.onerror = () => { /* onclose follows and decides */ };
     ws.onclose = (ev) => {
       clearTimeout(failTimer);
-      if (this.ws === ws) this.ws = null;
-      if (ev.code >= 4000 || ev.code === 1008) this.complain(ev.reason || `jog refused (${ev.code})`);
-      else if (opened && this.active()) this.channel("socket closed");
+      if (this.ws !== ws) return;   // replaced or closed by us
+      this.ws = null;
+      // refused (auth, unknown head): POST would be refused too, so say why and stop
+      if (ev.code >= 4000 || ev.code === 1008) { this.complain(ev.reason || `jog refused (${ev.code})`); return; }
+      // lost mid-jog or never opened: keep the operator in control over POST velocity
+      if (!opened || this.active()) this.fallback(opened ? "the jog socket closed" : "the jog socket failed");
     };
     return ws;
   }
 
   closeSocket() {
-    if (this.ws) { try { this.ws.close(); } catch (_) { /* closing anyway */ } }
+    const ws = this.ws;
     this.ws = null; this.wsHead = null;
+    if (ws) { try { ws.close(); } catch (_) { /* closing anyway */ } }
   }
 
   complain(text) {
@@ -135,6 +145,7 @@ class Jog {
   fallback(why) {
     if (this.mode === "velocity") return;
     this.mode = "velocity";
+    this.failedAt = Date.now();
     this.channel("via POST velocity (" + why + ")");
     if (this.active()) this.send();
   }
@@ -147,6 +158,8 @@ class Jog {
     const was = this.active();
     this.vec = [pan, tilt];
     if (this.active()) {
+      // a new jog tries the socket again once a failure is old news
+      if (!was && this.mode === "velocity" && Date.now() - this.failedAt > 30000) this.mode = "ws";
       if (this.mode === "ws") this.openSocket(head.id);
       this.send();
       if (!this.timer) this.timer = setInterval(() => this.send(), KEEPALIVE_MS);
@@ -172,14 +185,15 @@ class Jog {
       }
       return;
     }
-    if (this.inflight) return;
+    if (this.inflight) { this.pending = true; return; }   // the latest vector goes out when this one is done
+    this.pending = false;
     const max = head.max_speed_deg_s || 40;   // the service's full-stick jog rate
     this.inflight = true;
     api(`/heads/${encodeURIComponent(head.id)}/velocity`, {
       method: "POST", timeout: 2000,
       body: { pan_deg_s: pan * speed * max, tilt_deg_s: tilt * speed * max, timeout_s: 0.5 },
     }).catch((e) => { if (this.active()) this.complain(e.detail || e.message); })
-      .finally(() => { this.inflight = false; });
+      .finally(() => { this.inflight = false; if (this.pending) this.send(); });
   }
 
   release() { this.set(0, 0); }
@@ -213,7 +227,7 @@ function setupJog() {
     jog.set(...vecFromKeys());
   });
   window.addEventListener("blur", () => { held.clear(); jog.release(); });
-  bus.on("select", () => { jog.release(); jog.closeSocket(); jog.mode = "ws"; jog.channel(""); });
+  bus.on("select", () => { jog.release(); jog.closeSocket(); jog.mode = "ws"; jog.failedAt = 0; jog.channel(""); });
 }
 
 // -- commands ------------------------------------------------------------------------------
