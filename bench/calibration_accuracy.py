@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 from calibration import pose  # noqa: E402
 from calibration.model import T_base_tilt  # noqa: E402
 from calibration.solve import calibrate, plan_steps, simulate_stations  # noqa: E402
-from calibration.transforms import T_from_R_t, T_from_rotvec_t, Rx, matrix_from_rotvec, rotation_error_rad  # noqa: E402
+from calibration.transforms import T_from_R_t, Rx, matrix_from_rotvec, rotation_error_rad  # noqa: E402
 from drivers.sim.rig import load_rig  # noqa: E402
 
 OPENCV_METHODS = {"TSAI": cv2.CALIB_HAND_EYE_TSAI, "PARK": cv2.CALIB_HAND_EYE_PARK,

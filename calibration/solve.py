@@ -18,8 +18,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from . import handeye, pose, refine, step_angle
 from .board import BoardSpec
 from .errors import CalibrationError
+from .model import HeadModel, T_base_tilt
+from .result import result_from_model
 
 try:  # H4's detector record; the fields are the contract, so a stand-in is equivalent
     from .board import Detection  # type: ignore[attr-defined]
@@ -187,10 +190,6 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
         too few stations seeing the board, one axis only, too small a range (the message says
         what to change).
     """
-    from . import handeye, pose, refine, step_angle
-    from .model import HeadModel
-    from .result import result_from_model
-
     def report(fraction, message):
         if progress is not None:
             progress(float(fraction), message)
@@ -259,8 +258,7 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
     # 4. camera to tilt (paper 3.3) and world to base
     report(0.35, "camera-to-tilt (Tsai-Lenz)")
     handeye.check_motion(pan, tilt)
-    from .model import T_base_tilt as _T_base_tilt
-    T9 = _T_base_tilt(pan, tilt)
+    T9 = T_base_tilt(pan, tilt)
     he = handeye.hand_eye(T1, T9)
     T6, _, t6_spread = handeye.T_base_world_from_stations(T9, he.T_tilt_cam, T1)
     decoupled = HeadModel(K=K, dist=dist, image_size=image_size, pan_scale=pan_fit.scale,

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration import handeye, pose, refine
+from calibration import pose, refine
 from calibration.model import T_base_tilt
 from calibration.solve import calibrate, plan_steps, simulate_stations
 from calibration.transforms import T_from_R_t, rotation_error_rad

@@ -5,9 +5,8 @@ import pytest
 
 from calibration import pose, step_angle
 from calibration.errors import CalibrationError
-from calibration.model import HeadModel
 from calibration.solve import simulate_stations
-from calibration.transforms import Rz, T_from_rotvec_t, apply, invert
+from calibration.transforms import Rz, apply, invert
 from drivers.sim.rig import load_rig
 from tests.conftest import RIGS
 
