@@ -10,8 +10,12 @@ camera poses (IPPE + LM with the run's own intrinsics); OpenCV's methods get
 B from the paper's step-angle scales.
 
 Prints a table of errors against the truth (mean over rigs) and ratios to the best
-OpenCV method, the time of one 30-station solve, and (--plan-study) how the
-T8-translation / step-scale trade-off depends on the plan for the example rig.
+OpenCV method, once with the intrinsics from the run's own views and once with
+intrinsics known beforehand; "point px" is what matters for pointing: the RMS pixel
+error of the whole model predicting points around the board at 30 new poses (for
+OpenCV's methods: their T8 with the decoupled rest and T6 re-averaged). Then the
+time of one 30-station solve and (--plan-study) how the T8-translation /
+step-scale trade-off depends on the plan for the example rig.
 
     .venv/bin/python bench/calibration_accuracy.py [--rigs 6] [--noise 0.2] [--stations 25] [--plan-study]
 """
@@ -30,6 +34,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from calibration import pose  # noqa: E402
+from calibration.handeye import T_base_world_from_stations  # noqa: E402
+from calibration.result import model_from_result  # noqa: E402
 from calibration.model import T_base_tilt  # noqa: E402
 from calibration.solve import calibrate, plan_steps, simulate_stations  # noqa: E402
 from calibration.transforms import T_from_R_t, Rx, matrix_from_rotvec, rotation_error_rad  # noqa: E402
@@ -65,18 +71,35 @@ def random_rig_model(base, rng, extended: bool):
                   tilt_axis_skew=rng.normal(0, 0.003) if extended else 0.0)
 
 
-def errors(T8, pan_scale, tilt_scale, truth):
+def errors(T8, pan_scale, tilt_scale, truth, model=None):
+    """(T8 rotation deg, T8 translation mm, worst relative scale error, pointing px): the last is the RMS
+    pixel error of ``model`` predicting where points around the board appear at 30 new poses."""
     T8 = np.asarray(T8, float)
     return (float(np.degrees(rotation_error_rad(T8[:3, :3], truth.T_tilt_cam[:3, :3]))),
             float(1000 * np.linalg.norm(T8[:3, 3] - truth.T_tilt_cam[:3, 3])),
-            float(max(abs(pan_scale / truth.pan_scale - 1), abs(tilt_scale / truth.tilt_scale - 1))))
+            float(max(abs(pan_scale / truth.pan_scale - 1), abs(tilt_scale / truth.tilt_scale - 1))),
+            prediction_rms_px(model, truth) if model is not None else float("nan"))
+
+
+def prediction_rms_px(model, truth, n_poses: int = 30) -> float:
+    rng = np.random.default_rng(7)
+    pts = rng.uniform([-1.0, -1.0, -0.5], [2.4, 2.0, 0.5], (300, 3))
+    err = []
+    for ps, ts in zip(rng.uniform(-0.6, 0.6, n_poses) / truth.pan_scale, rng.uniform(-0.45, 0.45, n_poses) / truth.tilt_scale):
+        p_true = truth.project_steps(pts, ps, ts)
+        ok = np.all(np.isfinite(p_true), axis=1) & np.all((p_true > 0) & (p_true < truth.image_size), axis=1)
+        err.append(model.project_steps(pts[ok], ps, ts) - p_true[ok])
+    e = np.concatenate(err)
+    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
 
 
 def run_rig(truth, board, st, known_intrinsics: bool):
     res = calibrate(st, truth.image_size, board, **({"K": truth.K, "dist": truth.dist} if known_intrinsics else {}))
     dec = res["decoupled"]
-    out = {"paper (decoupled)": errors(dec["T_tilt_cam"], dec["pan"]["scale"], dec["tilt"]["scale"], truth),
-           "joint": errors(res["T_tilt_cam"], res["pan"]["scale"], res["tilt"]["scale"], truth)}
+    dec_model = model_from_result({**res, **dec, "tilt_axis_offset": 0.0, "tilt_axis_skew": 0.0})
+    out = {"paper (decoupled)": errors(dec["T_tilt_cam"], dec["pan"]["scale"], dec["tilt"]["scale"], truth, dec_model),
+           "joint": errors(res["T_tilt_cam"], res["pan"]["scale"], res["tilt"]["scale"], truth,
+                           model_from_result(res))}
     # Same poses as the decoupled method: its intrinsics, IPPE + LM per station.
     K, dist = np.array(dec["K"]), np.array(dec["dist"])
     used = [s for s, d in zip(st, res["stations_detail"]) if d["used"]]
@@ -91,7 +114,11 @@ def run_rig(truth, board, st, known_intrinsics: bool):
             ok = np.all(np.isfinite(T)) and abs(np.linalg.det(T[:3, :3]) - 1) < 1e-3
         except cv2.error:
             ok = False
-        out[f"opencv {name}"] = errors(T, ps, ts, truth) if ok else None
+        if ok:   # a whole model around OpenCV's T8: the decoupled rest, T6 re-averaged with this T8
+            T6, _, _ = T_base_world_from_stations(T9, T, T1)
+            out[f"opencv {name}"] = errors(T, ps, ts, truth, dec_model.copy(T_tilt_cam=T, T_base_world=T6))
+        else:
+            out[f"opencv {name}"] = None
     return out, res
 
 
@@ -131,12 +158,13 @@ def print_table(rows, args, title):
     print(f"\nT8 and step-scale errors against the truth, mean over {args.rigs} rigs "
           f"(synthetic detections, {args.noise} px noise, {args.stations} stations, pan {PAN_RANGE_DEG} deg, "
           f"tilt {TILT_RANGE_DEG} deg)\n{title}")
-    print(f"{'method':20s} {'rot deg':>9s} {'t mm':>8s} {'scale rel':>10s} {'rot/best':>9s} {'t/best':>8s}  runs")
+    print(f"{'method':20s} {'rot deg':>9s} {'t mm':>8s} {'scale rel':>10s} {'point px':>9s} {'rot/best':>9s} "
+          f"{'t/best':>8s}  runs")
     for name, (m, ok, n) in means.items():
         if m is None:
-            print(f"{name:20s} {'failed':>9s}{'':>37s}  0/{n}")
+            print(f"{name:20s} {'failed':>9s}{'':>47s}  0/{n}")
             continue
-        print(f"{name:20s} {m[0]:9.4f} {m[1]:8.3f} {m[2]:10.2e} {m[0] / cv_ok[best_rot][0][0]:9.2f} "
+        print(f"{name:20s} {m[0]:9.4f} {m[1]:8.3f} {m[2]:10.2e} {m[3]:9.3f} {m[0] / cv_ok[best_rot][0][0]:9.2f} "
               f"{m[1] / cv_ok[best_t][0][1]:8.2f}  {ok}/{n}")
     j = means["joint"][0]
     print(f"best OpenCV: rotation {best_rot}, translation {best_t}")
