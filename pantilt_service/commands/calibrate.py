@@ -90,6 +90,8 @@ def run(args) -> int:
     try:
         unit.open()
         plan = plan_from_ranges(args.pan_range, args.tilt_range, args.stations, unit.resolution())
+        # refuse ranges beyond the limits before the camera is even opened
+        plan.check_limits(unit.limits())
         camera = open_camera(head.camera)
         result = run_calibration(unit, camera, head.board, plan, head_id=head.id, intrinsics=intrinsics,
                                  on_event=on_event, settle_s=args.settle, min_corners=args.min_corners,

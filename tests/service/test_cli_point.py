@@ -152,3 +152,18 @@ def test_calibrate_then_point_at_world_points(sim_factory, tmp_path):
     r = pantilt("point", "--config", cfg, "--head", "h1", "--calibration", cal, "--world", 1, 1, 0,
                 "--pixel", 5000, 10, timeout=40)
     assert r.returncode == 1 and "outside the 1280x960 image" in r.stderr
+
+
+def test_calibrate_refuses_plans_that_cant_work_before_moving(sim_factory, tmp_path):
+    sim = sim_factory("pelco-d", camera=False)
+    sim.camera_url = "http://127.0.0.1:9/snapshot.png"       # never reached: the plan is refused first
+    cfg = config_file(tmp_path, sim)
+    cal = tmp_path / "cal.json"
+    r = pantilt("calibrate", "--config", cfg, "--head", "h1", "--out", cal, "--pan-range", -1, 1, "--no-progress",
+                timeout=40)
+    assert r.returncode == 1 and "widen the pan range" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = pantilt("calibrate", "--config", cfg, "--head", "h1", "--out", cal, "--pan-range", -175, 175,
+                "--no-progress", timeout=40)
+    assert r.returncode == 1 and "pan limits" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not cal.exists()
+    assert sim.true_steps() == pytest.approx((0, 0))
