@@ -221,3 +221,19 @@ def test_runs_that_cant_succeed_say_why(sim_factory):
         assert not any(e["type"] == "solving" for e in events)
     finally:
         unit.close()
+
+
+@pytest.mark.parametrize("protocol", ["pelco-d", "flir-ptu"])
+def test_a_head_that_stops_answering_fails_the_run_saying_so(sim_factory, protocol):
+    sim = sim_factory(protocol, camera=False)
+    unit = open_unit_for(sim)
+    try:
+        sim.sim.close()                      # the unit is gone (unplugged, powered off)
+        events = []
+        plan = Plan([(0, 0), (-2000, 0), (2000, 0), (0, -500), (0, 500), (1000, -500)])
+        with pytest.raises(CalibrationError, match="station 0: the head is not answering .*check its port"):
+            run_calibration(unit, NeverCamera(), sim.rig.board, plan, head_id="p", on_event=events.append,
+                            settle_s=0)
+        assert [e["type"] for e in events] == ["failed"] and "not answering" in events[0]["error"]
+    finally:
+        unit.close()
