@@ -17,6 +17,7 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 RIG = ROOT / "drivers" / "sim" / "rigs" / "ptu-d46.toml"
+PELCO_RIG = ROOT / "drivers" / "sim" / "rigs" / "pelco-d.toml"
 SCREENSHOTS = ROOT / "docs" / "screenshots"
 MAX_SCREENSHOT_BYTES = 280_000
 
@@ -37,27 +38,32 @@ def chromium_path() -> str | None:
 class Running:
     """The simulator and the service under uvicorn on 127.0.0.1, port 0, in a thread."""
 
-    def __init__(self, tmp: pathlib.Path, tokens: dict[str, str] | None = TOKENS, rig: pathlib.Path = RIG):
+    def __init__(self, tmp: pathlib.Path, tokens: dict[str, str] | None = TOKENS,
+                 rigs: dict[str, pathlib.Path] | None = None):
         from drivers.sim.simulator import Simulator
         from pantilt_service.app import create_app
         from pantilt_service.config import config_from_mapping
         import uvicorn
 
-        self.sim = Simulator(str(rig))
-        host, port = self.sim.start_tcp("127.0.0.1", 0)
-        chost, cport = self.sim.start_camera("127.0.0.1", 0)
-        camera = f"http://{chost}:{cport}/snapshot.png"
-        rig_board = self.sim.rig.board
+        rigs = rigs or {"ptu1": RIG, "pelco1": PELCO_RIG}
+        self.sims = {}
+        heads = []
+        for head_id, rig in rigs.items():
+            sim = self.sims[head_id] = Simulator(str(rig))
+            host, port = sim.start_tcp("127.0.0.1", 0)
+            chost, cport = sim.start_camera("127.0.0.1", 0)
+            b = sim.rig.board
+            heads.append({
+                "id": head_id, "protocol": sim.rig.head.protocol, "port": f"socket://{host}:{port}",
+                "baudrate": sim.rig.head.baudrate, "address": getattr(sim.rig.head, "address", 1) or 1,
+                "camera": f"http://{chost}:{cport}/snapshot.png",
+                "board": {"type": b.type, "squares": list(b.squares), "square_length": b.square_length,
+                          "marker_length": b.marker_length, "dictionary": b.dictionary},
+            })
+        self.sim = self.sims[next(iter(rigs))]   # the head the tests drive
         mapping = {
             "server": {"host": "127.0.0.1", "port": 0, "database": str(tmp / "pantilt.db")},
-            "heads": [{
-                "id": "ptu1", "protocol": self.sim.rig.head.protocol, "port": f"socket://{host}:{port}",
-                "baudrate": self.sim.rig.head.baudrate, "address": getattr(self.sim.rig.head, "address", 1) or 1,
-                "camera": camera,
-                "board": {"type": rig_board.type, "squares": list(rig_board.squares),
-                          "square_length": rig_board.square_length, "marker_length": rig_board.marker_length,
-                          "dictionary": rig_board.dictionary},
-            }],
+            "heads": heads,
             "tokens": [{"token": t, "role": r} for r, t in (tokens or {}).items()],
         }
         self.config = config_from_mapping(mapping)
@@ -84,16 +90,17 @@ class Running:
         headers = {"Authorization": f"Bearer {self.tokens[role]}"} if role and self.tokens else {}
         return httpx.Client(base_url=self.url + "/api/v1", headers=headers, timeout=10)
 
-    def wait_connected(self, timeout: float = 15.0) -> dict:
+    def wait_connected(self, timeout: float = 15.0) -> None:
         deadline = time.monotonic() + timeout
         with self.client() as c:
-            while True:
-                r = c.get("/heads/ptu1")
-                if r.status_code == 200 and r.json()["connected"] and r.json()["move_status"] == "IDLE":
-                    return r.json()
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"head never connected: {r.text}")
-                time.sleep(0.1)
+            for head_id in self.sims:
+                while True:
+                    r = c.get(f"/heads/{head_id}")
+                    if r.status_code == 200 and r.json()["connected"] and r.json()["move_status"] == "IDLE":
+                        break
+                    if time.monotonic() > deadline:
+                        raise RuntimeError(f"head {head_id} never connected: {r.text}")
+                    time.sleep(0.1)
 
     def true_steps(self) -> tuple[float, float]:
         """The simulated head's true position (steps, float) now."""
@@ -106,7 +113,8 @@ class Running:
             self._sock.close()
         except OSError:
             pass
-        self.sim.close()
+        for sim in self.sims.values():
+            sim.close()
 
 
 

@@ -67,6 +67,31 @@ def test_page_loads_with_live_state_and_no_console_errors(page_factory, service)
     assert pg.errors == []
 
 
+def test_every_head_is_listed_and_selecting_one_switches_the_console(page_factory, service):
+    with service.client("operator") as c:
+        assert c.post("/heads/pelco1/move", json={"pan_deg": 12.0, "tilt_deg": -3.0}).status_code == 202
+    pg = page_factory("operator")
+    page = pg.open()
+    assert page.locator("#head-list .head-item").count() == 2
+    assert "pelco-d" in page.inner_text("#head-pelco1")
+    # the other head's state is live in the list too
+    page.wait_for_function("document.getElementById('head-pelco1').textContent.includes('pan 12.00')", timeout=8000)
+    page.click("#head-pelco1")
+    page.wait_for_function("document.getElementById('head-title').textContent.startsWith('pelco1')")
+    page.wait_for_function("document.getElementById('pan-deg').textContent === '12.00'")
+    assert page.is_visible("#head-pelco1.selected")
+    # a jog now moves the Pelco head, not the PTU
+    ptu_before, pelco_before = service.true_steps(), service.sims["pelco1"].head.steps()
+    page.locator("#camera").hover()
+    page.keyboard.down("ArrowDown")
+    page.wait_for_timeout(700)
+    page.keyboard.up("ArrowDown")
+    wait_until(lambda: not service.sims["pelco1"].head.moving(), 2.0, what="the Pelco head to stop")
+    assert service.sims["pelco1"].head.steps()[1] < pelco_before[1] - 10
+    assert service.true_steps() == pytest.approx(ptu_before, abs=0.01)
+    assert pg.errors == []
+
+
 def test_jog_buttons_and_arrow_keys_move_the_simulated_head(page_factory, service):
     move_api(service, pan_deg=0.0, tilt_deg=0.0)
     pg = page_factory("operator")
@@ -300,6 +325,10 @@ def test_diagnostics_show_serial_frames_and_events(page_factory, service):
 
 @pytest.mark.slow
 def test_a_calibration_run_started_from_the_page_finishes_and_shows_its_plots(page_factory, service):
+    from calibration.result import result_from_model
+    truth = result_from_model(service.sim.rig.model(), head="ptu1", rms_px=0.0, stations=0, method="truth")
+    with service.client("admin") as c:   # an older calibration to switch back to from the history
+        older = c.put("/heads/ptu1/calibration", json=truth).json()["id"]
     move_api(service, pan_deg=0.0, tilt_deg=0.0)
     pg = page_factory("admin")
     page = pg.open("calibration")
@@ -342,4 +371,10 @@ def test_a_calibration_run_started_from_the_page_finishes_and_shows_its_plots(pa
     page.wait_for_selector(f'#history tbody tr[data-id="{run_id}"]')
     page.wait_for_selector(f'#history tbody tr.active[data-id="{run["calibration"]}"]')
     pg.screenshot("calibration", full_page=True)
+    # activate the older one from the history
+    page.click(f'#history tbody tr[data-id="{older}"] button:has-text("Activate")')
+    page.wait_for_selector(f'#history tbody tr.active[data-id="{older}"]')
+    with service.client() as c:
+        assert c.get("/heads/ptu1").json()["calibration"] == older
+    page.wait_for_function(f"document.getElementById('result-id').textContent === '{older}'")
     assert pg.errors == []
