@@ -153,6 +153,24 @@ def _reference(pan, tilt):
     return int(np.argmax(score))
 
 
+#: A station whose median corner error is this many times the typical station's (and above
+#: OUTLIER_MIN_PX) is left out.
+OUTLIER_FACTOR = 5.0
+OUTLIER_MIN_PX = 1.0
+
+
+def _station_rms(errors, station, n):
+    """RMS pixel error per station (n,) from corner errors (M, 2) and their station index (M,)."""
+    e2 = np.sum(np.asarray(errors) ** 2, axis=1)
+    return np.sqrt(np.bincount(station, weights=e2, minlength=n) / np.maximum(np.bincount(station, minlength=n), 1))
+
+
+def _station_median(errors, station, n):
+    """Median corner error distance per station (n,)."""
+    e = np.linalg.norm(np.asarray(errors), axis=1)
+    return np.array([np.median(e[station == k]) if np.any(station == k) else 0.0 for k in range(n)])
+
+
 def _finite(x, default=None):
     x = float(x)
     return x if np.isfinite(x) else default
@@ -268,19 +286,35 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
     report(0.45, "joint refinement")
     names = refine.layout(intrinsics=refine_intrinsics, fix_k3=fix_k3, fix_tangential=fix_tangential,
                           extended=axis_model == "extended")
-    data = refine.RefineData.from_stations(used, names, decoupled)
-    dec_err = refine.predict(decoupled, data) - data.pixels
+    all_data = refine.RefineData.from_stations(used, names, decoupled)
+    dec_err = refine.predict(decoupled, all_data) - all_data.pixels
     dec_rms = float(np.sqrt(np.mean(np.sum(dec_err ** 2, axis=1))))
-    if axis_model == "auto":
-        fit, chosen = refine.refine_with_axis_model(decoupled, data)
-    else:
-        fit, chosen = refine.refine(decoupled, data), axis_model
+    # A station whose corners all miss (the head was not where it said, a wrong detection) is
+    # left out and the fit repeated: the robust loss alone only limits the damage.
+    keep = np.arange(len(used))
+    rejected: dict[int, float] = {}
+    start = decoupled
+    for _ in range(3):
+        data = refine.RefineData.from_stations([used[k] for k in keep], names, decoupled)
+        if axis_model == "auto":
+            fit, chosen = refine.refine_with_axis_model(start, data)
+        else:
+            fit, chosen = refine.refine(start, data), axis_model
+        # The median corner error, so that a few bad corners (which the loss handles) don't condemn a station.
+        st_rms = _station_median(fit.errors, data.station, len(keep))
+        bad = st_rms > max(OUTLIER_FACTOR * float(np.median(st_rms)), OUTLIER_MIN_PX)
+        if not bad.any() or len(keep) - bad.sum() < MIN_STATIONS:
+            break
+        rejected.update({int(idx[keep[b]]): float(st_rms[b]) for b in np.flatnonzero(bad)})
+        keep = keep[~bad]
+        start = fit.model
     model = fit.model
+    idx_all, idx = idx, idx[keep]
     report(0.9, "model check")
 
     # 6. model check: the head model only adds constraints to the per-station pose fits, so with
     # the right model its RMS matches what those fits leave (the corner noise).
-    M, S = len(data.pixels), len(used)
+    M, S = len(data.pixels), len(idx)
     n = len(fit.names)
     if corner_noise_px is None:
         ss = sum(poses[i].rms_px ** 2 * poses[i].n for i in idx)  # sum of du^2 + dv^2
@@ -302,18 +336,17 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
                    "check the stations with the largest residuals")
 
     # 7. the record
-    per_station = np.zeros(len(stations))
-    st_err = np.sum(fit.errors ** 2, axis=1)
-    rms_by_used = np.sqrt(np.bincount(data.station, weights=st_err, minlength=S) /
-                          np.maximum(np.bincount(data.station, minlength=S), 1))
-    per_station[idx] = rms_by_used
+    per_station = np.full(len(stations), np.nan)
+    per_station[idx_all] = _station_rms(refine.predict(model, all_data) - all_data.pixels, all_data.station,
+                                        len(idx_all))
+    used_set = set(int(i) for i in idx)
     details = [{"index": int(i), "pan_steps": int(s.pan_steps), "tilt_steps": int(s.tilt_steps),
-                "corners": int(counts[i]), "rms_px": _finite(per_station[i]) if i in poses else None,
-                "used": bool(i in poses)} for i, s in enumerate(stations)]
+                "corners": int(counts[i]), "rms_px": _finite(per_station[i]),
+                "used": i in used_set, "rejected": i in rejected} for i, s in enumerate(stations)]
     step_fit = {name: {"steps": [float(v) for v in f.steps], "angles": [float(v) for v in f.angles],
                        "residuals": [float(v) for v in f.residuals], "scale": f.scale, "scale_std": f.scale_std,
                        "axis_world": [float(v) for v in f.axis_world],
-                       "stations": [int(idx[g]) for g in grp]}
+                       "stations": [int(idx_all[g]) for g in grp]}
                 for name, f, grp in (("pan", pan_fit, pan_group), ("tilt", tilt_fit, tilt_group))}
     std = fit.std
     unc = {"pan_scale": std["pan_scale"], "tilt_scale": std["tilt_scale"],
@@ -343,6 +376,10 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
             if nom and abs(got / nom - 1) > 0.05:
                 warnings.append(f"{name} scale {got:.6e} rad/step differs from the unit's nominal {nom:.6e} "
                                 f"by {100 * (got / nom - 1):+.1f}%")
+    for i, r in rejected.items():
+        warnings.append(f"station {i} (pan {stations[i].pan_steps}, tilt {stations[i].tilt_steps} steps) was left "
+                        f"out: its corners are {r:.1f} px (median) off the fit of the others (the head was not where it "
+                        "reported, or the detection is wrong)")
     ambiguous = [int(i) for i in idx if poses[i].ambiguous]
     if ambiguous:
         warnings.append(f"stations {ambiguous} had two nearly equal planar pose solutions (board seen face-on or "

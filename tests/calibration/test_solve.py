@@ -155,3 +155,18 @@ def test_plan_layout():
     assert len(set(steps)) == len(steps)
     with pytest.raises(CalibrationError, match="at least 9 stations"):
         plan_steps(np.radians([-40, 40]), np.radians([-30, 30]), 8, 8.976e-4, 8.976e-4)
+
+
+def test_a_station_where_the_head_was_not_is_left_out(rig):
+    """One station's steps are 30 off (1.5 deg, ~30 px): it is rejected and the rest calibrate cleanly."""
+    truth = rig.model()
+    st = synth(rig, truth, plan(truth), seed=4)
+    bad = 15
+    st[bad] = Station(st[bad].pan_steps + 30, st[bad].tilt_steps, st[bad].detection)
+    res = calibrate(st, truth.image_size, rig.board)
+    d = res["stations_detail"][bad]
+    assert d["rejected"] and not d["used"] and d["rms_px"] > 5
+    assert sum(x["rejected"] for x in res["stations_detail"]) == 1 and res["stations"] == len(st) - 1
+    assert any(f"station {bad} " in w and "left out" in w for w in res["warnings"])
+    assert res["model_check"]["ok"]
+    check_against_truth(res, truth, rot_deg=0.08, t_m=0.006, scale_rel=2e-3, t6_deg=0.08, t6_m=0.01)
