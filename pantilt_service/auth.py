@@ -79,16 +79,22 @@ def token_from(headers, query_params) -> str | None:
 
 
 _TOKEN_RE = re.compile(r"(token=)[^&\s\"]*", re.IGNORECASE)
+# uvicorn at log_level "debug" logs WebSocket request headers ("< authorization: Bearer ...")
+_BEARER_RE = re.compile(r"(bearer\s+)[^\s\"',]+", re.IGNORECASE)
+
+
+def _redact(s: str) -> str:
+    return _BEARER_RE.sub(r"\1***", _TOKEN_RE.sub(r"\1***", s))
 
 
 class RedactTokens(logging.Filter):
-    """Blank ``token=...`` in access-log lines."""
+    """Blank ``token=...`` and ``Bearer ...`` in log lines."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         if isinstance(record.args, tuple):
-            record.args = tuple(_TOKEN_RE.sub(r"\1***", a) if isinstance(a, str) else a for a in record.args)
-        if isinstance(record.msg, str) and "token=" in record.msg.lower():
-            record.msg = _TOKEN_RE.sub(r"\1***", record.msg)
+            record.args = tuple(_redact(a) if isinstance(a, str) else a for a in record.args)
+        if isinstance(record.msg, str):
+            record.msg = _redact(record.msg)
         return True
 
 
