@@ -319,6 +319,7 @@ def test_diagnostics_show_serial_frames_and_events(page_factory, service):
     page.wait_for_selector("#events tbody tr >> text=move_completed", timeout=5000)
     first = page.locator("#frames tbody tr.dir-tx").first
     assert first.locator("td.hex").inner_text().strip() != ""
+    page.wait_for_timeout(1200)   # the frames of the move too
     pg.screenshot("diagnostics")
     assert pg.errors == []
 

@@ -97,13 +97,13 @@ function coalesce(frames) {
   return out;
 }
 
-/** Printable ASCII as itself, CR/LF as ␍␊, other bytes as a middle dot. */
+/** Printable ASCII as itself, CR and LF as backslash escapes, other bytes as a middle dot (glyphs every font has). */
 function textOf(f) {
   if (!f.hex) return f.text || "";
   return f.hex.split(/\s+/).filter(Boolean).map((b) => {
     const c = parseInt(b, 16);
-    if (c === 13) return "␍";
-    if (c === 10) return "␊";
+    if (c === 13) return "\\r";
+    if (c === 10) return "\\n";
     return c >= 32 && c < 127 ? String.fromCharCode(c) : "·";
   }).join("");
 }
