@@ -766,6 +766,7 @@ class Service:
 
     def stop(self) -> None:
         for job in list(self.runs.values()):
+            job.shutdown = True     # recorded as interrupted, as a crash would leave it
             job.cancel.set()
         for job in list(self.runs.values()):
             if job.thread is not None:
@@ -865,6 +866,7 @@ class RunJob:
     def __init__(self, service: Service, rid: str, head: str, plan, activate: bool):
         self.service, self.id, self.head, self.plan, self.activate = service, rid, head, plan, activate
         self.cancel = threading.Event()
+        self.shutdown = False
         self.thread: threading.Thread | None = None
         self.progress = 0.0
 
@@ -915,8 +917,9 @@ class RunJob:
             cancelled = self.cancel.is_set() or isinstance(e, _Cancelled)
             if not cancelled and not isinstance(e, PanTiltError):
                 log.exception("run %s failed", self.id)
-            state = "cancelled" if cancelled else "failed"
-            msg = "cancelled" if cancelled else (str(e) or type(e).__name__)
+            state = "interrupted" if self.shutdown else "cancelled" if cancelled else "failed"
+            msg = ("the service stopped during the run" if self.shutdown else "cancelled" if cancelled
+                   else (str(e) or type(e).__name__))
             store.update_run(self.id, state=state, error=msg)
             self._emit({"type": "finished", "state": state, "error": msg})
         finally:

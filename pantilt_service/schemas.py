@@ -63,6 +63,7 @@ class HeadOut(BaseModel):
     limits: LimitsOut | None
     calibration: str | None
     degrees_from: Literal["calibration", "nominal", "none"]
+    max_speed_deg_s: float = Field(description="the full-stick speed of the jog channel")
 
 
 class ErrorOut(BaseModel):

@@ -8,6 +8,8 @@ from drivers.errors import UnavailableError
 
 from ..heads import HeadWorker, Service
 
+JOG_MAX_DEG_S = 40.0     # the jog channel's full stick
+
 
 class Angles:
     """One head's step model as the API uses it right now."""
@@ -68,4 +70,5 @@ def head_out(svc: Service, w: HeadWorker) -> dict:
             "move_status": s.move_status, "moving": s.moving, "position_source": s.position_source,
             "error": s.error, "time": s.time, "leased_by": w.leased_by,
             "pan": a.axis("pan", s.pan_steps), "tilt": a.axis("tilt", s.tilt_steps), "limits": limits,
-            "calibration": None if cal is None else cal["id"], "degrees_from": a.source}
+            "calibration": None if cal is None else cal["id"], "degrees_from": a.source,
+            "max_speed_deg_s": JOG_MAX_DEG_S}

@@ -192,3 +192,22 @@ def test_sigkill_during_a_run_marks_it_interrupted(tmp_path):
     assert any(a["action"] == "calibrate" for a in s.audit_log())
     assert s.integrity_check() == "ok"
     s.close()
+
+
+def test_graceful_stop_during_a_run_marks_it_interrupted(sim_factory, tmp_path):
+    from pantilt_service.app import create_app
+    from pantilt_service.store import Store
+    sim = sim_factory("flir-ptu")
+    db = tmp_path / "p.db"
+    live = Live(create_app(make_config([sim]), store_path=db))
+    try:
+        live.wait_connected(HEAD)
+        rid = live.client.post(f"/heads/{HEAD}/calibrations", json=SMALL).json()["id"]
+        time.sleep(0.5)
+    finally:
+        live.stop()
+    s = Store(db)
+    assert s.get_run(rid)["state"] == "interrupted" and s.interrupted == []   # recorded by the shutdown itself
+    s.close()
+    time.sleep(0.3)
+    assert not sim.sim.head.moving(time.monotonic())

@@ -16,12 +16,11 @@ from ...auth import Forbidden, Unauthorized, token_from
 from ...heads import COMMAND_WAIT_S, HeadWorker, Service, Superseded
 from ...schemas import ErrorOut, HaltOut, JogMessage, MoveIn, MoveOut, SpeedIn, SpeedOut, VelocityIn, VelocityOut
 from ..deps import HeadDep, OperatorDep, ServiceDep
-from ..units import Angles
+from ..units import JOG_MAX_DEG_S, Angles
 
 log = logging.getLogger("pantilt.api")
 router = APIRouter(tags=["moves"])
 
-JOG_MAX_DEG_S = 40.0     # full stick
 JOG_DEADMAN_S = 0.5
 
 ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut},
