@@ -341,3 +341,29 @@ def test_system_endpoints(live):
     assert httpx.get(live.url + "/").status_code == 200
     spec = c.get("/openapi.json").json()
     assert "/api/v1/heads/{head_id}/move" in spec["paths"]
+
+
+def test_flir_head_moves_speed_and_velocity(sim_factory, serve_factory, config_factory):
+    sim = sim_factory("flir-ptu", camera=False)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected("ptu1")
+    c = live.client
+    h = c.get("/heads/ptu1").json()
+    assert h["protocol"] == "flir-ptu" and h["limits"]["pan_steps"] == [-3090, 3090]
+    assert h["limits"]["resolution_deg"]["pan"] == pytest.approx(185.1428 / 3600, rel=1e-4)
+    r = c.put("/heads/ptu1/speed", json={"pan_deg_s": 50.0, "tilt_deg_s": 40.0})
+    assert r.status_code == 200, r.text
+    assert r.json()["pan_steps_s"] == pytest.approx(50.0 / (185.1428 / 3600), rel=1e-3)
+    r = c.post("/heads/ptu1/move", json={"pan_deg": 10.0, "tilt_deg": -5.0})
+    assert r.status_code == 202
+    target = r.json()["target"]
+    assert target["pan"]["steps"] == round(10.0 / (185.1428 / 3600)) and abs(target["pan"]["deg"] - 10.0) < 0.03
+    live.wait_idle("ptu1")
+    assert sim.true_steps() == pytest.approx((target["pan"]["steps"], target["tilt"]["steps"]), abs=0.5)
+    before = sim.true_steps()
+    r = c.post("/heads/ptu1/move", json={"tilt_steps": 605})
+    assert r.status_code == 422 and r.json()["limits"] == [-907, 604]
+    assert sim.true_steps() == before
+    assert c.post("/heads/ptu1/velocity", json={"pan_deg_s": -10, "timeout_s": 0.3}).status_code == 202
+    time.sleep(1.0)
+    assert not sim.sim.head.moving(time.monotonic()) and sim.true_steps()[0] < before[0] - 10
