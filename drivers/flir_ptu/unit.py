@@ -93,7 +93,8 @@ class FlirPtuUnit(PanTiltUnit):
         self._velocity_mode = False
         self._last_position: tuple[int, int] | None = None
         self._stall: dict[str, tuple[int, float]] = {}
-        self._maybe_moving = True                # until a motion check has seen the head at rest
+        self._maybe_moving_flag = True           # until a motion check has seen the head at rest
+        self._rest_values: dict[str, float] = {}  # last values read at rest (a prior against corruption)
         self._suspect_left = 0                   # commands still confirmed after a sign of corruption
         # health counters
         self.commands = self.errors = self.timeouts = 0
@@ -221,11 +222,12 @@ class FlirPtuUnit(PanTiltUnit):
         """A sign that the line corrupts data: confirm numeric replies for a while."""
         self._suspect_left = 400
 
-    def _ensure_ready(self) -> None:
+    def _ensure_ready(self, init_first: bool = True) -> None:
         if not self._open:
             raise UnavailableError(f"the FLIR PTU on {self.t.url} is closed")
         reopened = self.t.ensure_open(self.reply_timeout)
-        if self._initializing:
+        if self._initializing or not init_first:
+            # (a halt goes out before the bring-up: stopping comes first, the modes after)
             self._need_init = self._need_init or reopened     # finish this bring-up; redo it after
             return
         if reopened or self._need_init:
@@ -233,7 +235,7 @@ class FlirPtuUnit(PanTiltUnit):
             self._init_link(full=False)
 
     def _run(self, command: str, argument=None, *, retry: bool, timeout: float | None = None,
-             priority: bool = False) -> Ok:
+             priority: bool = False, init_first: bool = True) -> Ok:
         """Send one command and return its ``Ok``; unit refusals become ``UnitError``/``LimitError``.
 
         ``retry`` allows resending after a resync (queries and idempotent commands only).
@@ -247,7 +249,7 @@ class FlirPtuUnit(PanTiltUnit):
             for attempt in range(attempts):
                 last = attempt == attempts - 1
                 try:
-                    self._ensure_ready()
+                    self._ensure_ready(init_first)
                     self.commands += 1
                     if self._suspect_left > 0:
                         self._suspect_left -= 1
@@ -356,10 +358,18 @@ class FlirPtuUnit(PanTiltUnit):
         self.errors += 1
         self.last_error = f"{name}: {frame.message}"
         if frame.kind in ("max_position", "min_position", "speed"):
+            cmd = codec.parse_command(name)
+            requested = codec.parse_int(cmd.argument) if cmd is not None else None
             limit = None if frame.limit is None else int(frame.limit)
-            return LimitError(f"the FLIR PTU refused {name}: {frame.message}", frame.axis,
-                              codec.parse_int(codec.parse_command(name).argument) if codec.parse_command(name) else None,
-                              limit)
+            axis = frame.axis or (cmd.axis if cmd is not None else None)
+            known = getattr(self._limits, axis, None) if axis and self._limits else None
+            if frame.kind == "max_position":
+                limits = (known[0] if known else None, limit)
+            elif frame.kind == "min_position":
+                limits = (limit, known[1] if known else None)
+            else:
+                limits = self._speed_bounds.get(axis)
+            return LimitError(f"the FLIR PTU refused {name}: {frame.message}", axis, requested, limits)
         return UnitError(f"the FLIR PTU refused {name}: {frame.message}")
 
     # ------------------------------------------------------------------ numeric queries
@@ -383,22 +393,42 @@ class FlirPtuUnit(PanTiltUnit):
 
         v, t = read()
         if not (confirm or (confirm is None and self._confirming())):
-            return int(round(v)) if integer else v
+            return self._settle(command, v, integer, rate)
         eps = 0.5 if integer else 1e-9 * max(1.0, abs(v))
         seen = [v]
-        for _ in range(4):
+        prior = self._rest_values.get(command) if rate == 0 else None
+        for _ in range(5):
             v2, t2 = read()
             self.confirmed += 1
             if rate > 0:
                 # dt is capped so that a slow (retried) read can't widen the window to any value
                 if abs(v2 - v) <= rate * min(t2 - t, 0.06) + eps:
-                    return int(round(v2)) if integer else v2
-            elif any(abs(v2 - s) <= eps for s in seen):
-                return int(round(v2)) if integer else v2
+                    return self._settle(command, v2, integer, rate)
+            else:
+                agree = sum(abs(v2 - x) <= eps for x in seen) + 1
+                # at rest, a value that contradicts the last one read needs a third witness
+                need = 3 if prior is not None and abs(v2 - prior) > eps else 2
+                if agree >= need:
+                    return self._settle(command, v2, integer, rate)
             seen.append(v2)
             v, t = v2, t2
         raise ProtocolError(f"FLIR PTU: replies to {command} keep disagreeing ({', '.join(f'{x:g}' for x in seen)}); "
                             f"the line corrupts data")
+
+    def _settle(self, command: str, v: float, integer: bool, rate: float):
+        if rate == 0:
+            self._rest_values[command] = v
+        return int(round(v)) if integer else v
+
+    @property
+    def _maybe_moving(self) -> bool:
+        return self._maybe_moving_flag
+
+    @_maybe_moving.setter
+    def _maybe_moving(self, value: bool) -> None:
+        if value:
+            self._rest_values.clear()            # a motion command: old positions are no prior
+        self._maybe_moving_flag = value
 
     def _rate(self, axis: str) -> float:
         """How fast a read of ``axis`` may change: 0 when the head is known to be at rest."""
@@ -516,7 +546,7 @@ class FlirPtuUnit(PanTiltUnit):
 
     def halt(self) -> None:
         with self.t.exchange(priority=True):
-            self._run("H", retry=True, priority=True)
+            self._run("H", retry=True, priority=True, init_first=False)
 
     def set_speed(self, pan: float | None = None, tilt: float | None = None) -> None:
         values = {}

@@ -154,7 +154,7 @@ def test_the_units_own_refusal_keeps_its_text(start_sim, units):
     h.sim.engine.limit_mode = "U"
     with pytest.raises(LimitError, match="Maximum allowable Pan position is 100") as e:
         u.move_to(pan=500)
-    assert e.value.axis == "pan" and e.value.requested == 500
+    assert e.value.axis == "pan" and e.value.requested == 500 and e.value.limits == (-3090, 100)
     assert not h.sim.head.moving()
     h.sim.engine.limit_mode = "E"
     with pytest.raises(UnitError, match="Illegal Command Entered"):
@@ -350,6 +350,20 @@ def test_reconnect_after_the_link_drops(start_sim, units):
     u.move_to(-400, 0)
     assert u.wait(10) == (-400, 0)
     assert u.speeds()["pan"] == 1500
+
+
+def test_halt_after_a_drop_goes_out_before_the_bring_up(start_sim, units):
+    h = start_sim("flir-ptu", "tcp")
+    u = units(h)
+    u.open()
+    u.move_to(pan=3000)
+    h.sim.links[-1].close()
+    time.sleep(0.05)
+    seen = tokens_seen(h.sim.engine)
+    u.halt()
+    assert seen[0] == b"H"                     # stopping first; ED, FT and the re-reads after
+    assert u.wait(5)[0] < 3000
+    assert seen[1:3] == [b"ED", b"FT"]
 
 
 def test_moves_complete_through_repeated_disconnects(start_sim, units):
