@@ -342,10 +342,13 @@ def test_a_calibration_run_started_from_the_page_finishes_and_shows_its_plots(pa
     page.click("#run-start")
     page.wait_for_function("document.getElementById('run-id').textContent.startsWith('r-')")
     run_id = page.inner_text("#run-id")
-    # progress shows while it runs, with station images as they arrive
+    # progress shows while it runs, with station images as they arrive; the head is held by the run
     page.wait_for_selector("#run-stations-grid .station", timeout=60000)
+    assert page.is_disabled("#run-start") and not page.is_disabled("#run-cancel")
+    assert page.is_disabled('#jog-pad [data-jog="1,0"]') and not page.is_disabled("#halt")
     page.wait_for_function("document.getElementById('run-state').textContent === 'succeeded'", timeout=110000)
     page.wait_for_selector("#result-body:not([hidden])")
+    page.wait_for_function("!document.getElementById('run-start').disabled")
     with service.client() as c:
         run = c.get(f"/calibrations/{run_id}").json()
         head = c.get("/heads/ptu1").json()

@@ -79,7 +79,9 @@ function setRunState(r) {
   $("run-pct").textContent = `${Math.round(run.progress * 100)} %`;
   const done = FINAL.has(run.state);
   $("run-cancel").dataset.busy = done ? "1" : "0";
+  $("run-start").dataset.busy = done ? "0" : "1";   // one run at a time per head
   applyRole($("run-cancel").parentElement);
+  applyRole($("run-form"));
   if (r.error) $("run-message").textContent = r.error;
   if (done && !run.finished) {
     run.finished = true;
@@ -424,6 +426,8 @@ export function init() {
     $("run-id").textContent = "—";
     $("run-state").textContent = "idle"; $("run-state").className = "pill";
     $("run-bar").style.width = "0"; $("run-pct").textContent = "0 %";
+    $("run-start").dataset.busy = "0"; $("run-cancel").dataset.busy = "1";
+    applyRole($("view-calibration"));
     $("run-stations-grid").replaceChildren(); $("run-message").textContent = "";
     $("result-empty").hidden = false; $("result-body").hidden = true; $("result-id").textContent = "—";
     $("result-check").textContent = ""; $("result-check").className = "pill";

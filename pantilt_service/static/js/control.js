@@ -51,6 +51,16 @@ export function renderHead(head) {
     while (trail.length > 60) trail.shift();
   }
   drawLimits(head);
+  // while a calibration run holds the head, moves would be refused (409): say so instead; HALT stays
+  const leased = head.leased_by ? "1" : "0";
+  document.querySelectorAll(".control-card [data-role], .presets-card [data-role]").forEach((e) => {
+    e.dataset.busy = leased;
+  });
+  applyRole(document.querySelector(".side-col"));
+  applyRole(document.querySelector(".presets-card"));
+  const ch = $("jog-channel");
+  if (head.leased_by) ch.textContent = `held by calibration run ${head.leased_by}`;
+  else if (ch.textContent.startsWith("held by")) ch.textContent = "";
 }
 
 function drawLimits(head) {
