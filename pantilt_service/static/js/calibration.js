@@ -179,7 +179,7 @@ function renderHistory() {
       h("td", { class: "num" }, Number.isFinite(rms) ? rms.toFixed(3) : "—"),
       h("td", { class: "actions" },
         h("button", { class: "small secondary", onclick: () => view(item) }, "View"),
-        cid && !isActive ? h("button", { class: "small", dataset: { role: "admin" }, onclick: () => activate(cid) }, "Activate") : null,
+        cid && cid !== active ? h("button", { class: "small", dataset: { role: "admin" }, onclick: () => activate(cid) }, "Activate") : null,
         kind === "run" && !FINAL.has(item.state) && (!run || run.id !== item.id)
           ? h("button", { class: "small ghost", onclick: () => follow(item.id, item) }, "Follow") : null));
     tbody.append(tr);
