@@ -416,3 +416,48 @@ def test_garbage_gets_an_error_then_the_line_works(tcp_unit):
     raw.send(b"\x00\xff\x13" + b"Q" * 500 + b" ")
     assert raw.until() == b"! Illegal Command Entered\r\n"
     assert raw.ask(b"PP ") == b"* Current Pan position is 0\r\n"
+
+
+# --------------------------------------------------------------------------- the firmware never falls over
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+_token_text = st.text(alphabet="PTONXURSDABLHMCEFIVWUL_@0123456789-+ .,()xyz\x00\xff", min_size=1, max_size=12)
+
+
+class _RecordingLink:
+    """Collects what the engine writes; used only to fuzz the engine's command handling."""
+
+    def __init__(self):
+        self.out = bytearray()
+        self.closed = False
+
+    def write(self, data):
+        self.out += data
+
+    def read(self, timeout):
+        return b""
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(_token_text, min_size=1, max_size=8))
+def test_any_token_gets_one_well_formed_reply(make_rig, tokens):
+    from drivers.sim.flir_engine import FlirEngine
+    from drivers.sim.motion import SimHead
+    rig = make_rig("flir-ptu")
+    engine = FlirEngine(SimHead(rig.head), rig)
+    tk = codec.Tokenizer()
+    for text in tokens:
+        for tok in tk.feed(text.encode("latin-1") + b" "):
+            cmd = codec.parse_command(tok.raw)
+            if cmd is not None and cmd.name in ("A", "R", "RE", "RP", "RT", "_", "U"):
+                continue                         # blocking, or silencing: covered over TCP above
+            link = _RecordingLink()
+            engine._handle(tok, link, tk, [])
+            frames, rest = codec.decode_all(bytes(link.out))
+            assert rest == b""
+            replies = [f for f in frames if isinstance(f, (codec.Ok, codec.Error))]
+            assert len(replies) == 1, (tok, bytes(link.out))
+            if engine.limit_mode == "E":         # nothing gets past the soft limits while they're on
+                for st_ in engine.axes.values():
+                    lo, hi = st_.factory
+                    assert lo <= engine._desired(st_) <= hi
