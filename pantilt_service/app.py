@@ -24,6 +24,7 @@ from .auth import Auth, Forbidden, Unauthorized, install_log_redaction
 from .config import Config
 from .heads import BusyError, NoCalibration, Service, Superseded, Unsupported
 from .metrics import Metrics
+from .schemas import ErrorOut
 from .store import NotFound, Store
 
 log = logging.getLogger("pantilt.app")
@@ -62,7 +63,9 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
             service.stop()
             store.close()
 
+    # every 422 is ours ({"detail": str, "error", "errors"}), not FastAPI's default HTTPValidationError shape
     app = FastAPI(title="pantilt", version="1.0", description=DESCRIPTION, lifespan=lifespan,
+                  responses={422: {"model": ErrorOut, "description": "invalid request"}},
                   openapi_url=f"{API}/openapi.json", docs_url=f"{API}/docs", redoc_url=None)
     app.state.service = service
     app.state.store = store
