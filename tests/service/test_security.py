@@ -14,10 +14,15 @@ without tokens no non-loopback listen address is accepted, however it comes.
 
 from __future__ import annotations
 
+import collections
 import hashlib
+import json
 import logging
 import re
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -66,7 +71,7 @@ def _mutating(app):
 def secured(sim_factory, serve_factory, config_factory):
     from pantilt_service.api.routes.calibrations import RESULT_EXAMPLE
     from pantilt_service.config import TokenConfig
-    sim = sim_factory("flir-ptu", camera=False, max_speed=20000, acceleration=80000)
+    sim = sim_factory("flir-ptu", camera=True, max_speed=20000, acceleration=80000)
     cfg = config_factory([sim], tokens={VIEWER: "viewer", OPERATOR: "operator", ADMIN: "admin"})
     cfg.tokens.append(TokenConfig(role="admin", token_sha256=hashlib.sha256(HASHED.encode()).hexdigest(),
                                   name="hashed-admin"))
@@ -340,3 +345,39 @@ def test_demo_refuses_a_non_loopback_host(tmp_path, capsys):
     rc = main(["demo", "--host", "0.0.0.0", "--port", "0", "--database", str(tmp_path / "d.db")])
     assert rc == 1 and time.monotonic() - t0 < 15
     assert "loopback" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(120)
+def test_schemathesis_with_tokens_positive_and_negative(secured, tmp_path):
+    """``schemathesis run`` on the live URL with auth on: valid and invalid data, an admin token.
+
+    Extends ``test_schemathesis.py`` (no tokens, valid data only): negative data
+    reaches every validation path, whose 422s must match the documented schema,
+    and ``ignored_auth`` replays requests without the token, which must be refused.
+    """
+    live = secured
+    cfg = tmp_path / "schemathesis.toml"
+    cfg.write_text(f'[parameters]\n"path.head_id" = "{HEAD}"\n')
+    report = tmp_path / "st.ndjson"
+    exe = Path(sys.executable).with_name("schemathesis")
+    cmd = [str(exe), "--config-file", str(cfg), "run", live.url + "/api/v1/openapi.json",
+           "-H", f"Authorization: Bearer {HASHED}",
+           "--checks", "not_a_server_error,response_schema_conformance,ignored_auth",
+           "--mode", "all", "-n", "5", "--seed", "1", "-w", "1", "--request-timeout", "15",
+           "--phases", "examples,coverage,fuzzing", "--no-shrink",
+           "--exclude-path", "/api/v1/events", "--exclude-path-regex", r"calibrations/\{run_id\}/events",
+           "--exclude-path", "/api/v1/heads/{head_id}/calibrations",   # runs drive the head for long; test_runs.py
+           "--report", "ndjson", "--report-ndjson-path", str(report), "--output-truncate", "true"]
+    t0 = time.monotonic()
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=110, cwd=tmp_path)
+    took = time.monotonic() - t0
+    codes = collections.Counter(int(c) for c in re.findall(r'"status_code":(\d+)', report.read_text()))
+    tail = "\n".join(p.stdout.splitlines()[-60:])
+    print(f"\nschemathesis {took:.1f} s, exit {p.returncode}; status codes seen: {dict(sorted(codes.items()))}")
+    assert p.returncode == 0, tail + p.stderr[-2000:]
+    assert "passed" in p.stdout and "Tested:" in p.stdout, tail
+    assert not [c for c in codes if c >= 500], codes
+    assert sum(v for c, v in codes.items() if c < 300) > 20, codes      # it reached the real head
+    assert codes[401] > 0, codes                                          # ignored_auth really replayed
+    for s in SECRETS:
+        assert s not in p.stdout and s not in p.stderr
