@@ -54,7 +54,8 @@ async function loadRole() {
     state.authRequired = !!w.auth_required;
   } catch (e) {
     state.role = null;
-    if (e.status !== 401) showError(e, "whoami");
+    if (e.status === 401) state.authRequired = true;
+    else showError(e, "whoami");
   }
   renderRole();
 }
