@@ -179,14 +179,15 @@ def test_velocity_then_halt(env):
     time.sleep(0.5)
     assert u.is_moving()
     pan, tilt = u.position()
-    assert pan > 50 and tilt < -25
+    assert pan > 50 and tilt < -25, (pan, tilt, env.true_steps())
     if env.sim is not None:
         assert env.sim.head.moving()
     u.halt()
     stopped = u.wait(timeout=10)
     time.sleep(0.3)
-    assert u.position() == stopped
-    assert not u.is_moving()
+    after = u.position()
+    assert after == stopped, (stopped, after, env.true_steps())
+    assert not u.is_moving(), (after, env.true_steps())
     env.assert_true_position(*stopped)
     if env.sim is not None:
         assert not env.sim.head.moving()
