@@ -269,8 +269,9 @@ class FlirPtuUnit(PanTiltUnit):
                     self.retried += 1
                     continue
                 if isinstance(frame, Error):
-                    if frame.kind == "illegal_command" and retry and not last:
-                        # a valid command called illegal: it was garbled on the way (no checksum)
+                    if frame.kind in ("illegal_command", "other") and retry and not last:
+                        # a valid command called illegal, or an error text we don't know: either
+                        # direction of the line garbled it (no checksum); an idempotent command may go again
                         self._suspect()
                         self.retried += 1
                         self._resync()
@@ -332,6 +333,9 @@ class FlirPtuUnit(PanTiltUnit):
     def _is_ours(self, frame, name: str) -> bool:
         """A reply with echoed text must echo our command (else it's stale or corrupted)."""
         if not frame.echo:
+            return True
+        if not any(c.isalnum() for c in frame.echo):
+            self._suspect()                      # line noise in front of the reply, not an echo
             return True
         echoed = frame.echo.split()[-1].upper() if frame.echo.split() else ""
         if echoed == name.upper():
