@@ -520,15 +520,16 @@ class HeadWorker:
         return result
 
     def _deadman(self) -> None:
-        self._deadline = None
         try:
             self.unit.halt()
         except PanTiltError as e:
             self._count_error("deadman", e)
             self._fault(e)
+            # the head may still be spinning (the link was down): keep the dead-man armed until a halt gets through
+            self._deadline = time.monotonic() + 0.25
             return
-        finally:
-            self._set_state(velocity=False)
+        self._deadline = None
+        self._set_state(velocity=False)
         self._end_move("move_completed", "deadman")
         self._fast_until = time.monotonic() + 2.0
 
