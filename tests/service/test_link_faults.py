@@ -279,3 +279,115 @@ def test_simulator_killed_and_restarted_on_the_same_port(protocol, sim_factory, 
     assert not listener.is_alive()
     text = "\n".join(events)
     assert '"link_down"' in text and '"link_up"' in text, text[-2000:]
+
+
+class CuttableLink:
+    """A loopback TCP relay in front of the simulator (a serial device server whose network can drop).
+
+    ``cut()`` drops every connection and hangs up on new ones until ``restore()``;
+    the simulated head behind it keeps doing whatever it was doing.
+    """
+
+    def __init__(self, upstream_port: int):
+        import socket
+        self._socket = socket
+        self.upstream = upstream_port
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.listener.settimeout(0.1)
+        self.port = self.listener.getsockname()[1]
+        self.url = f"socket://127.0.0.1:{self.port}"
+        self.up = threading.Event()
+        self.up.set()
+        self._stop = threading.Event()
+        self._conns: list = []
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._accept, daemon=True)
+        self._thread.start()
+
+    def _accept(self):
+        while not self._stop.is_set():
+            try:
+                client, _ = self.listener.accept()
+            except (TimeoutError, OSError):
+                continue
+            if not self.up.is_set():
+                client.close()
+                continue
+            try:
+                server = self._socket.create_connection(("127.0.0.1", self.upstream), timeout=2)
+            except OSError:
+                client.close()
+                continue
+            with self._lock:
+                self._conns += [client, server]
+            for a, b in ((client, server), (server, client)):
+                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pump(a, b):
+        try:
+            while True:
+                data = a.recv(4096)
+                if not data:
+                    break
+                b.sendall(data)
+        except OSError:
+            pass
+        for s in (a, b):
+            try:
+                s.close()
+            except OSError:
+                pass
+
+    def cut(self):
+        self.up.clear()
+        with self._lock:
+            conns, self._conns = self._conns, []
+        for s in conns:
+            try:
+                s.shutdown(self._socket.SHUT_RDWR)
+                s.close()
+            except OSError:
+                pass
+
+    def restore(self):
+        self.up.set()
+
+    def close(self):
+        self._stop.set()
+        self.cut()
+        self._thread.join(2)
+        self.listener.close()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("protocol", ["flir-ptu", "pelco-d"])
+def test_deadman_stops_a_spinning_head_once_the_link_is_back(protocol, sim_factory, serve_factory, config_factory):
+    """The client's continuous move times out while the link is down: the head must not spin on afterwards."""
+    from conftest import Sim
+    sim = sim_factory(protocol, camera=False, **FAST)
+    relay = CuttableLink(int(sim.url.rsplit(":", 1)[1]))
+    try:
+        behind = Sim(sim.sim, relay.url, None, sim.rig)
+        live = serve_factory(config_factory([behind]))
+        head = HEADS[protocol]
+        live.wait_connected(head, 15)
+        r = live.client.post(f"/heads/{head}/velocity", json={"pan_deg_s": 4.0, "timeout_s": 1.0})
+        assert r.status_code == 202, r.text
+        _wait_for(lambda: sim.sim.head.moving(time.monotonic()), 3, "the head spinning")
+        relay.cut()                     # the link drops; the unit spins on by itself
+        time.sleep(2.5)                 # the dead-man passes while nothing can reach the unit
+        j = live.client.get(f"/heads/{head}").json()
+        assert j["connected"] is False and j["move_status"] == "UNKNOWN", j
+        assert sim.sim.head.moving(time.monotonic())
+        relay.restore()
+        _wait_for(lambda: not sim.sim.head.moving(time.monotonic()), 8,
+                  "the service halting the head once the link is back (its dead-man had expired)")
+        a = sim.true_steps()
+        time.sleep(0.5)
+        assert sim.true_steps() == a, "still moving"
+        j = _wait_for(lambda: (lambda j: j if j["connected"] and j["move_status"] == "IDLE" else None)(
+            live.client.get(f"/heads/{head}").json()), 5, "IDLE after the halt")
+        assert abs(j["pan"]["steps"] - round(a[0])) <= 1, (j, a)
+    finally:
+        relay.close()
