@@ -126,6 +126,11 @@ def _soft(soft_limits, hard):
     return Limits(pan=tuple(pan) if pan is not None else hard.pan, tilt=tuple(tilt) if tilt is not None else hard.tilt)
 
 
+def effective_limits(unit_limits, soft_limits):
+    """The limits a run keeps to: the configuration's soft limits where given, else the unit's."""
+    return _soft(soft_limits, unit_limits) or unit_limits
+
+
 def _reference(pairs) -> tuple[int, int]:
     """The station sharing its tilt with the most stations plus its pan with the most (as calibrate() picks)."""
     pan = np.array([p for p, _ in pairs])
@@ -200,6 +205,29 @@ def _short_order(ref, pan_only, tilt_only, mixed, scales):
         j = min(range(len(left)), key=lambda i: _dist(here, left[i], scales))
         order.append(left.pop(j))
     return order
+
+
+# Wide ranges keep T8's translation apart from the step scales (the weak spot of a head that only
+# rotates): on the example PTU, +-40/+-30 deg gives a correlation of 0.12 where +-10/+-7 gives 0.89
+# (bench/calibration_accuracy.py --plan-study).
+DEFAULT_PAN_RANGE_DEG = (-40.0, 40.0)
+DEFAULT_TILT_RANGE_DEG = (-30.0, 30.0)
+
+
+def default_ranges_deg(limits, resolution) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The default plan's (pan, tilt) ranges in degrees, narrowed to what the unit's limits allow.
+
+    ``limits`` has ``.pan``/``.tilt`` in steps (``drivers.unit.Limits``); ``resolution`` is radians per
+    step. Only defaults are narrowed: a range the caller gives is checked, never changed.
+    """
+    pan_lim, tilt_lim = limits.pan, limits.tilt
+    scales = _scales(resolution)
+    out = []
+    for (lo, hi), (slo, shi), scale in ((DEFAULT_PAN_RANGE_DEG, pan_lim, scales[0]),
+                                          (DEFAULT_TILT_RANGE_DEG, tilt_lim, scales[1])):
+        step_deg = math.degrees(scale)
+        out.append((max(lo, (slo + 1) * step_deg), min(hi, (shi - 1) * step_deg)))
+    return out[0], out[1]
 
 
 def plan_from_ranges(pan_range_deg, tilt_range_deg, stations: int = 25, resolution=None) -> Plan:

@@ -905,7 +905,7 @@ class RunJob:
             from pantilt_service.calibration_run import run_calibration
             unit = LeasedUnit(w, self.id, self.cancel)
             result = run_calibration(unit, w.camera, w.config.board, self.plan, head_id=self.head,
-                                     on_event=self.on_event, cancel=self.cancel)
+                                     on_event=self.on_event, cancel=self.cancel, soft_limits=w.config.limits)
             if self.cancel.is_set():
                 raise _Cancelled()
             result = _jsonable(result)

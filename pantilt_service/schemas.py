@@ -246,14 +246,17 @@ class PointOut(BaseModel):
 class CalibrationStartIn(_In):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"pan_range_deg": [-35, 35], "tilt_range_deg": [-22, 22], "stations": 25, "activate": True}]})
-    pan_range_deg: list[float] = Field([-35.0, 35.0], min_length=2, max_length=2)
-    tilt_range_deg: list[float] = Field([-22.0, 22.0], min_length=2, max_length=2)
+    # None: the default plan (+-40 / +-30 deg, narrowed to the head's limits)
+    pan_range_deg: list[float] | None = Field(None, min_length=2, max_length=2)
+    tilt_range_deg: list[float] | None = Field(None, min_length=2, max_length=2)
     stations: int = Field(25, ge=3, le=400)
     activate: bool = False
 
     @field_validator("pan_range_deg", "tilt_range_deg")
     @classmethod
     def _range(cls, v):
+        if v is None:
+            return v
         for x in v:
             if x != x or abs(x) > 360:
                 raise ValueError("range ends must be finite degrees within [-360, 360]")

@@ -17,8 +17,6 @@ from pathlib import Path
 
 from calibration.errors import ConfigError
 
-DEFAULT_PAN_RANGE = (-35.0, 35.0)
-DEFAULT_TILT_RANGE = (-22.0, 22.0)
 DEFAULT_STATIONS = 25
 
 
@@ -26,10 +24,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="the service configuration (TOML)")
     p.add_argument("--head", required=True, help="a configured head's id")
     p.add_argument("--out", required=True, help="where to write the calibration result (JSON)")
-    p.add_argument("--pan-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=DEFAULT_PAN_RANGE,
-                   help=f"pan range in degrees (default {DEFAULT_PAN_RANGE[0]:g} {DEFAULT_PAN_RANGE[1]:g})")
-    p.add_argument("--tilt-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=DEFAULT_TILT_RANGE,
-                   help=f"tilt range in degrees (default {DEFAULT_TILT_RANGE[0]:g} {DEFAULT_TILT_RANGE[1]:g})")
+    p.add_argument("--pan-range", type=float, nargs=2, metavar=("MIN", "MAX"),
+                   help="pan range in degrees (default -40 40, narrowed to the head's limits)")
+    p.add_argument("--tilt-range", type=float, nargs=2, metavar=("MIN", "MAX"),
+                   help="tilt range in degrees (default -30 30, narrowed to the head's limits)")
     p.add_argument("--stations", type=int, default=DEFAULT_STATIONS,
                    help=f"number of stations (default {DEFAULT_STATIONS}, at least 9)")
     p.add_argument("--intrinsics", metavar="CAL.json",
@@ -46,7 +44,7 @@ def run(args) -> int:
     from drivers.camera import open_camera
     from drivers.registry import open_unit
 
-    from ..calibration_run import plan_from_ranges, run_calibration, summary
+    from ..calibration_run import default_ranges_deg, effective_limits, plan_from_ranges, run_calibration, summary
     from ..config import load_config
 
     head = load_config(args.config).head(args.head)
@@ -54,7 +52,7 @@ def run(args) -> int:
         raise ConfigError(f"head '{head.id}' has no camera configured: calibration needs one "
                           "(heads.camera: a snapshot URL, a stream URL or a V4L2 index)", "heads.camera")
     for name, r in (("--pan-range", args.pan_range), ("--tilt-range", args.tilt_range)):
-        if not all(math.isfinite(v) for v in r):
+        if r is not None and not all(math.isfinite(v) for v in r):
             raise ConfigError(f"{name} must be two finite numbers of degrees", name)
     if not args.settle >= 0:
         raise ConfigError("--settle must not be negative", "settle")
@@ -89,9 +87,12 @@ def run(args) -> int:
     camera = None
     try:
         unit.open()
-        plan = plan_from_ranges(args.pan_range, args.tilt_range, args.stations, unit.resolution())
+        limits = effective_limits(unit.limits(), head.limits)
+        default_pan, default_tilt = default_ranges_deg(limits, unit.resolution())
+        plan = plan_from_ranges(args.pan_range or default_pan, args.tilt_range or default_tilt, args.stations,
+                                unit.resolution())
         # refuse ranges beyond the limits before the camera is even opened
-        plan.check_limits(unit.limits())
+        plan.check_limits(limits)
         camera = open_camera(head.camera)
         result = run_calibration(unit, camera, head.board, plan, head_id=head.id, intrinsics=intrinsics,
                                  on_event=on_event, settle_s=args.settle, min_corners=args.min_corners,

@@ -16,6 +16,7 @@ times f / depth, the principal point directly), plus 0.05 px.
 from __future__ import annotations
 
 import json
+import re
 import math
 import subprocess
 import sys
@@ -91,10 +92,12 @@ def test_calibrate_then_point_at_world_points(sim_factory, tmp_path):
     r = pantilt("calibrate", "--config", cfg, "--head", "h1", "--out", cal, "--stations", 16, "--settle", 0.1)
     assert r.returncode == 0, r.stderr
     line = r.stdout.strip()
-    assert len(line.splitlines()) == 1 and "16 stations" in line and str(cal) in line
+    assert len(line.splitlines()) == 1 and str(cal) in line
+    used = int(re.search(r"(\d+) stations", line).group(1))
+    assert 12 <= used <= 16          # the default plan's widest stations may see too little of the board
     assert "calibrating h1" in r.stderr and "100/100" in r.stderr        # the progress bar
     result = read_result(cal)
-    assert result["head"] == "h1"
+    assert result["head"] == "h1" and result["stations"] == used
 
     true = sim.rig.model()
     T_world_base = tf.invert(true.T_base_world)

@@ -55,18 +55,21 @@ def history(svc: ServiceDep, head: HeadDep, _who: ViewerDep):
 @router.post("/heads/{head_id}/calibrations", status_code=status.HTTP_202_ACCEPTED, response_model=RunOut,
              responses=ERR, summary="start an automated calibration run (the head is leased to it)")
 def start_run(body: CalibrationStartIn, svc: ServiceDep, head: HeadDep, who: AdminDep):
-    from pantilt_service.calibration_run import plan_from_ranges
+    from pantilt_service.calibration_run import default_ranges_deg, plan_from_ranges
     if head.resolution is None or head.limits is None:
         from drivers.errors import UnavailableError
         raise UnavailableError(f"head {head.id} has not been reached yet ({head.state().error}); can't plan a run")
+    default_pan, default_tilt = default_ranges_deg(head.limits, head.resolution)
+    params = {**body.model_dump(), "pan_range_deg": list(body.pan_range_deg or default_pan),
+              "tilt_range_deg": list(body.tilt_range_deg or default_tilt)}
     try:
-        plan = plan_from_ranges(tuple(body.pan_range_deg), tuple(body.tilt_range_deg), body.stations,
-                                resolution=head.resolution)
+        plan = plan_from_ranges(tuple(params["pan_range_deg"]), tuple(params["tilt_range_deg"]),
+                                body.stations, resolution=head.resolution)
     except (ValueError, TypeError) as e:
         raise ConfigError(f"the plan can't be made: {e}", "stations") from None
     plan.check_limits(head.limits)   # a station outside the limits: 422 now, before anything moves
-    rid = svc.start_run(head.id, body.model_dump(), who.name, plan, activate=body.activate)
-    svc.store.audit(who.name, head.id, "calibrate", {"run": rid, **body.model_dump()})
+    rid = svc.start_run(head.id, params, who.name, plan, activate=body.activate)
+    svc.store.audit(who.name, head.id, "calibrate", {"run": rid, **params})
     out = run_out(svc, rid)
     if out["state"] == "queued":
         out["state"] = "running"
