@@ -65,7 +65,9 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
 
     # every 422 is ours ({"detail": str, "error", "errors"}), not FastAPI's default HTTPValidationError shape
     app = FastAPI(title="pantilt", version="1.0", description=DESCRIPTION, lifespan=lifespan,
-                  responses={422: {"model": ErrorOut, "description": "invalid request"}},
+                  responses={401: {"model": ErrorOut, "description": "missing or wrong token"},
+                             403: {"model": ErrorOut, "description": "the token's role may not do this"},
+                             422: {"model": ErrorOut, "description": "invalid request"}},
                   openapi_url=f"{API}/openapi.json", docs_url=f"{API}/docs", redoc_url=None)
     app.state.service = service
     app.state.store = store

@@ -333,7 +333,9 @@ class HeadWorker:
     # -- camera ----------------------------------------------------------------------------------
     def snapshot(self) -> np.ndarray:
         if self.config.camera is None:
-            raise UnavailableError(f"head {self.id} has no camera configured")
+            # not an outage: there is no such image (404), so don't answer as if a server failed
+            from .store import NotFound
+            raise NotFound(f"head {self.id} has no camera configured (heads.camera)")
         with self._camera_lock:
             if self._camera is None:
                 try:

@@ -533,7 +533,7 @@ class FlirPtuUnit(PanTiltUnit):
             lo, hi = self.speed_bounds()[axis]
             if abs(n) > hi or 0 < abs(n) < lo:
                 raise LimitError(f"{axis} velocity {v:g} steps/s is outside the unit's speed bounds: "
-                                 f"0 or {lo}..{hi} in either direction", axis, v, (-hi, hi))
+                                 f"0 or {lo}..{hi} in either direction", axis, v, (lo, hi))
             speeds[axis] = n
         with self.t.exchange():
             if not self._velocity_mode:

@@ -63,8 +63,9 @@ def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
               "so it listens on loopback only", flush=True)
     if on_ready is not None:
         on_ready(host, port)
+    # ws_max_size: a jog message is a few dozen bytes; uvicorn's default would parse 16 MiB ones
     server = uvicorn.Server(uvicorn.Config(app, log_level=config.server.log_level, access_log=True,
-                                           timeout_graceful_shutdown=2))
+                                           timeout_graceful_shutdown=2, ws_max_size=1 << 16))
     try:
         server.run(sockets=[sock])
     finally:

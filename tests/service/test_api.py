@@ -24,7 +24,7 @@ def live(sim_factory, serve_factory, config_factory):
 @pytest.fixture(scope="module")
 def shared(tmp_path_factory):
     """One head and service for the refusal tests (they must leave the head where it was)."""
-    from conftest import Live, SimPool, make_config
+    from tests.service.conftest import Live, SimPool, make_config
 
     from pantilt_service.app import create_app
     pool = SimPool()
@@ -367,3 +367,12 @@ def test_flir_head_moves_speed_and_velocity(sim_factory, serve_factory, config_f
     assert c.post("/heads/ptu1/velocity", json={"pan_deg_s": -10, "timeout_s": 0.3}).status_code == 202
     time.sleep(1.0)
     assert not sim.sim.head.moving(time.monotonic()) and sim.true_steps()[0] < before[0] - 10
+
+
+def test_snapshot_of_a_head_without_camera_is_404_not_an_outage(sim_factory, serve_factory):
+    from tests.service.conftest import make_config
+    sim = sim_factory("pelco-d", camera=False)
+    live = serve_factory(make_config([sim]))
+    live.wait_connected(HEAD)
+    r = live.client.get(f"/heads/{HEAD}/snapshot")
+    assert r.status_code == 404 and "no camera" in r.json()["detail"] and r.json()["error"] == "not_found"

@@ -7,7 +7,7 @@ import time
 import httpx
 import pytest
 
-from conftest import Sim
+from tests.service.conftest import Sim
 
 
 def _wait(pred, timeout=10.0, what="condition"):

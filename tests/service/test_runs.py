@@ -15,7 +15,7 @@ import time
 import httpx
 import pytest
 
-from conftest import Live, make_config
+from tests.service.conftest import Live, make_config
 
 HEAD = "ptu1"
 SMALL = {"pan_range_deg": [-20, 20], "tilt_range_deg": [-12, 12], "stations": 9}
