@@ -19,8 +19,9 @@ chromium:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
 	  else echo "chromium missing: run 'sudo apt-get install -y chromium'" >&2; fi; }
 
+# Most tests wait on wire time, motion and timeouts rather than the CPU: four workers, a file each.
 test: install chromium
-	$(BIN)/python -m pytest -q -p no:cacheprovider
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n 4 --dist loadfile
 
 run: install
 	$(BIN)/pantilt demo
