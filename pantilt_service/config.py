@@ -10,12 +10,12 @@ from __future__ import annotations
 import hashlib
 import ipaddress
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from calibration.board import BoardSpec, board_spec_from_mapping
 from calibration.errors import ConfigError, reject_unknown_keys
+from drivers.tomlfile import load_toml
 
 ROLES = ("viewer", "operator", "admin")
 PARITIES = ("N", "E", "O", "M", "S")
@@ -129,15 +129,7 @@ def is_loopback(host: str) -> bool:
 def load_config(path: str | Path) -> Config:
     """Read and validate a configuration TOML file."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"configuration file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"configuration file {path} is not valid TOML: {e}") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"configuration file {path} is not UTF-8 text") from None
-    config = config_from_mapping(data)
+    config = config_from_mapping(load_toml(path, "configuration file"))
     config.source = str(path)
     db = Path(config.server.database)
     if not db.is_absolute():   # relative to the file, so a service started anywhere finds the same database

@@ -32,6 +32,7 @@ import numpy as np
 
 from calibration.errors import CalibrationError, ConfigError, PanTiltError
 from drivers.errors import CommandTimeout, LimitError, ProtocolError, UnavailableError
+from drivers.unit import PanTiltUnit
 
 from .config import Config, HeadConfig
 from .store import Store, now_iso
@@ -726,23 +727,10 @@ class LeasedUnit:
     def is_moving(self):
         return self._call("is_moving")
 
-    def wait(self, timeout: float = 60.0, poll: float = 0.05):
-        end = time.monotonic() + timeout
-        while True:
-            if not self.is_moving():
-                return self.position()
-            if time.monotonic() > end:
-                raise CommandTimeout(f"the head was still moving after {timeout:.1f} s")
-            time.sleep(poll)
-
-    def move_to_angles(self, pan=None, tilt=None):
-        r = self.resolution()
-        self.move_to(None if pan is None else round(pan / r.pan), None if tilt is None else round(tilt / r.tilt))
-
-    def position_angles(self):
-        r = self.resolution()
-        p, t = self.position()
-        return p * r.pan, t * r.tilt
+    # the device API's own polling and conversions work on any object with its methods
+    wait = PanTiltUnit.wait
+    move_to_angles = PanTiltUnit.move_to_angles
+    position_angles = PanTiltUnit.position_angles
 
 
 # -- the whole service's heads and runs -------------------------------------------------------------

@@ -7,7 +7,6 @@ are refused with a :class:`ConfigError` naming the key.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from calibration.board import BoardSpec, board_spec_from_mapping
 from calibration.errors import ConfigError, reject_unknown_keys
 from calibration.model import HeadModel
 from calibration.transforms import T_from_rotvec_t
+from drivers.tomlfile import load_toml
 
 PROTOCOLS = ("flir-ptu", "pelco-d")
 
@@ -90,14 +90,7 @@ class Rig:
 
 def load_rig(path: str | Path) -> Rig:
     """Read and validate a rig TOML file."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"rig file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"rig file {path} is not valid TOML: {e}") from None
-    rig = rig_from_mapping(data)
+    rig = rig_from_mapping(load_toml(path, "rig file"))
     rig.source = str(path)
     return rig
 
