@@ -179,6 +179,10 @@ class Transport:
                 self._open_port()
             except UnavailableError:
                 self._schedule_retry()
+                if self._shared:
+                    # a failed open is no user of the port: else the last close() never closes it
+                    self._refs = max(0, self._refs - 1)
+                    self._wanted = self._refs > 0
                 raise
 
     def close(self) -> None:
@@ -207,6 +211,10 @@ class Transport:
         with self._io:
             if self._port is not None:
                 return False
+            if not self._wanted:
+                # closed by its users (maybe while another thread was mid-command): a retry
+                # must not reopen it behind their back, leaking a port nobody will close
+                raise UnavailableError(f"{self.url} is closed")
             wait = self._next_attempt - time.monotonic()
             if wait > timeout:
                 raise UnavailableError(f"{self.url} is down ({self.last_error or 'not open'}); "

@@ -1,0 +1,88 @@
+"""Regression tests from a correctness review of drivers/: each shows one bug, against the simulator over TCP."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from drivers.errors import PanTiltError, UnavailableError
+from drivers.pelco_d.unit import PelcoDUnit
+from drivers.registry import open_unit
+from drivers.sim.simulator import Simulator
+from drivers.transport import Transport
+
+PELCO_LIMITS = {"pan": [-17000, 17000], "tilt": [-4500, 3000]}      # drivers/sim/rigs/pelco-d.toml
+
+
+def _served(url: str) -> bool:
+    """Whether a fresh client on ``url`` gets answers (the simulator serves one client at a time)."""
+    u = PelcoDUnit(Transport(url, timeout=0.5), address=1, limits=PELCO_LIMITS)
+    try:
+        u.open()
+        u.position()
+        return True
+    except PanTiltError:
+        return False
+    finally:
+        u.close()
+
+
+def test_failed_opens_of_a_shared_port_leave_no_reference_behind(start_sim):
+    # A head whose device server is down at start-up is opened again and again (the service
+    # retries with backoff). Each failed open must not count as a user of the shared port,
+    # or the unit's close() never really closes it and the port stays taken.
+    h = start_sim("pelco-d", "tcp")
+    port = int(h.url.rsplit(":", 1)[1])
+    h.sim.close()                                      # nothing listens: opens are refused
+    unit = open_unit(h.head_config(), limits=PELCO_LIMITS)
+    for _ in range(3):
+        with pytest.raises(UnavailableError):
+            unit.open()
+    sim = Simulator(h.rig)
+    sim.start_tcp("127.0.0.1", port)                   # the device server is back
+    try:
+        unit.open()
+        assert unit.position() == (0, 0)
+        unit.close()
+        assert not unit.transport.connected, "close() left the shared port open"
+        assert _served(h.url)
+    finally:
+        unit.close()
+        sim.close()
+
+
+def test_close_while_another_thread_polls_does_not_reopen_the_port(start_sim):
+    # The service closes a unit while its poller is mid-command: the poller's retry must not
+    # reopen the port behind close(), leaking a connection that nobody will ever close.
+    h = start_sim("pelco-d", "tcp")
+    for trial in range(6):                             # the close lands at a different point each time
+        t = Transport(h.url, timeout=0.5)
+        unit = PelcoDUnit(t, address=1, limits=PELCO_LIMITS)
+        unit.open()
+        stop = threading.Event()
+        errors: list[Exception] = []
+
+        def poll():
+            while not stop.is_set():
+                try:
+                    unit.position()
+                except PanTiltError as e:
+                    errors.append(e)
+                    return
+
+        th = threading.Thread(target=poll)
+        th.start()
+        try:
+            time.sleep(0.1 + 0.011 * trial)
+            unit.close()
+            th.join(3.0)
+            assert not th.is_alive()
+            assert not t.connected, f"trial {trial}: a retry reopened the port after close()"
+            assert errors and isinstance(errors[0], UnavailableError)
+        finally:
+            stop.set()
+            th.join(3.0)
+            t.close()
+    assert _served(h.url)
