@@ -132,6 +132,13 @@ def simulate_stations(model, board: BoardSpec, steps, *, noise_px: float = 0.2, 
 MIN_CORNERS = 8
 #: Fewest usable stations: 3 pan-only, 3 tilt-only (sharing a reference) and a few mixed.
 MIN_STATIONS = 7
+#: With intrinsics from the views, the joint refinement fits p1, p2 even when calibrateCamera's
+#: significance test dropped them: tangential distortion and the principal point together mimic a
+#: small rotation of the camera on the head (cx-T8 rotation correlation ~0.97), so a p1, p2 of a few
+#: 1e-4 that the views can't tell from 0, forced to 0, biases T8's rotation by several of its sigmas
+#: (a 20-seed study of one rig: 0.035 deg mean bias against a 0.009 deg sigma that only holds with
+#: the right p1, p2; fitting them: no bias, 0.03 deg sigma).
+JOINT_FITS_TANGENTIAL = True
 #: The model check passes when the joint RMS is within this factor of what the corner noise explains.
 MODEL_CHECK_RATIO = 1.25
 
@@ -200,7 +207,9 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
     axis_model : "auto" (extended when the data can tell d, s from 0, else the paper's),
         "paper" or "extended"
     fix_k3, fix_tangential : keep k3 / p1, p2 at 0 (True), fit them (False), or let the
-        intrinsics step decide from their significance (None); k3 is fixed by default
+        intrinsics step decide from their significance (None); k3 is fixed by default. With
+        intrinsics from the views and ``fix_tangential=None`` the joint refinement fits p1, p2
+        even when calibrateCamera dropped them (see ``JOINT_FITS_TANGENTIAL``)
 
     Raises
     ------
@@ -240,9 +249,13 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
         K, dist, intr_rms, intr_info = pose.calibrate_intrinsics(
             [stations[i].detection for i in np.flatnonzero(usable)], image_size, fix_k3=fix_k3,
             fix_tangential=fix_tangential, return_info=True)
+        joint_tangential_fixed = (bool(fix_tangential) if fix_tangential is not None
+                                  else intr_info["fix_tangential"] and not JOINT_FITS_TANGENTIAL)
         fix_k3, fix_tangential = intr_info["fix_k3"], intr_info["fix_tangential"]
     if refine_intrinsics is None:
         refine_intrinsics = not given_K
+    if given_K or not refine_intrinsics:
+        joint_tangential_fixed = fix_tangential
 
     # 2. a pose per station
     report(0.15, "camera pose per station")
@@ -284,7 +297,7 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
 
     # 5. joint refinement
     report(0.45, "joint refinement")
-    names = refine.layout(intrinsics=refine_intrinsics, fix_k3=fix_k3, fix_tangential=fix_tangential,
+    names = refine.layout(intrinsics=refine_intrinsics, fix_k3=fix_k3, fix_tangential=joint_tangential_fixed,
                           extended=axis_model == "extended")
     all_data = refine.RefineData.from_stations(used, names, decoupled)
     dec_err = refine.predict(decoupled, all_data) - all_data.pixels
@@ -404,7 +417,8 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
                  "T_base_world_spread_deg": float(np.degrees(t6_spread[:, 0].max())),
                  "T_base_world_spread_m": float(t6_spread[:, 1].max())},
         intrinsics={"source": "given" if given_K else "views", "refined": bool(refine_intrinsics),
-                    "rms_px": intr_rms, "fix_k3": bool(fix_k3), "fix_tangential": bool(fix_tangential)},
+                    "rms_px": intr_rms, "fix_k3": bool(fix_k3), "fix_tangential": bool(joint_tangential_fixed),
+                    "fix_tangential_views": bool(fix_tangential)},
         board=None if board is None else {"type": board.type, "squares": list(board.squares),
                                           "square_length": board.square_length},
         warnings=warnings, refine={"nfev": fit.nfev, "parameters": list(fit.names), "loss": "soft_l1",

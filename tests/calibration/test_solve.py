@@ -170,3 +170,21 @@ def test_a_station_where_the_head_was_not_is_left_out(rig):
     assert any(f"station {bad} " in w and "left out" in w for w in res["warnings"])
     assert res["model_check"]["ok"]
     check_against_truth(res, truth, rot_deg=0.08, t_m=0.006, scale_rel=2e-3, t6_deg=0.08, t6_m=0.01)
+
+
+def test_joint_fits_tangential_distortion_that_the_views_alone_drop(rig):
+    # p1, p2 of a few 1e-4 (0.3-0.5 px at the image edge): calibrateCamera's significance test can't
+    # tell them from 0 and drops them, but with p1, p2 at 0 the principal point shifts and T8's
+    # rotation follows it (~0.08 deg here, several sigma); the joint fit frees them again.
+    truth = rig.model().copy(dist=np.r_[rig.model().dist[:2], 3e-4, -4e-4, 0.0])
+    st = synth(rig, truth, plan(truth), seed=0)
+    res = calibrate(st, truth.image_size, rig.board)
+    forced = calibrate(st, truth.image_size, rig.board, fix_tangential=True)
+    assert res["intrinsics"]["fix_tangential_views"] is True and res["intrinsics"]["fix_tangential"] is False
+    assert {"p1", "p2"} <= set(res["refine"]["parameters"]) and "p1" not in forced["refine"]["parameters"]
+
+    def rot_err(r):
+        return np.degrees(rotation_error_rad(np.array(r["T_tilt_cam"])[:3, :3], truth.T_tilt_cam[:3, :3]))
+
+    assert rot_err(res) < 0.05 and rot_err(res) < 0.6 * rot_err(forced)
+    assert np.allclose(res["dist"][2:4], [3e-4, -4e-4], atol=2.5e-4)
