@@ -280,13 +280,25 @@ def decode_extended_reply(buf, address: int | None = None, opcode: int | None = 
     return _tail(buf, i), None
 
 
-def decode_general_reply(buf, command: bytes | Command) -> tuple[int, GeneralReply | None]:
+_REPLY_OPCODES = frozenset(REPLY_TO.values())
+
+
+def _extended_reply_start(buf, i: int) -> bool:
+    """``FF addr 00 59|5B|5D`` at ``i``: how a (late) extended position reply begins."""
+    return buf[i] == SYNC and buf[i + 2] == 0 and buf[i + 3] in _REPLY_OPCODES
+
+
+def decode_general_reply(buf, command: bytes | Command, final: bool = False) -> tuple[int, GeneralReply | None]:
     """Host side: the general reply to ``command`` (its address and checksum).
 
-    A complete echo of the command itself is skipped whole. A 4-byte frame has
-    only its checksum relation to our command to go by, so a mismatch shifts
+    A complete echo of the command itself is skipped whole, and so is a whole
+    extended position reply (a late answer to an earlier query). A 4-byte frame
+    has only its checksum relation to our command to go by, so a mismatch shifts
     by one byte (so does a reply for another address: its checksum relation is
-    to a command we can't know).
+    to a command we can't know). When our command's checksum is a reply opcode
+    (0x59/0x5B/0x5D), ``FF addr 00 ck`` is also how a late position reply
+    begins: it is held back until three more bytes tell which it is, or until
+    ``final`` (no more bytes came) says it was the general reply.
     """
     cmd = command.to_bytes() if isinstance(command, Command) else bytes(command)
     address, ck = cmd[1], cmd[6]
@@ -295,20 +307,28 @@ def decode_general_reply(buf, command: bytes | Command) -> tuple[int, GeneralRep
         if bytes(buf[i:i + FRAME_LEN]) == cmd:
             i += FRAME_LEN
             continue
+        if n - i >= FRAME_LEN and _extended_reply_start(buf, i) and _valid7(buf, i):
+            i += FRAME_LEN
+            continue
         if buf[i] == SYNC and buf[i + 1] == address and buf[i + 3] == (ck + buf[i + 2]) & 0xFF:
+            if _extended_reply_start(buf, i) and n - i < FRAME_LEN and not final:
+                return i, None                 # ambiguous so far: wait for more bytes
             return i + GENERAL_LEN, GeneralReply(address, buf[i + 2])
         i = _tail(buf, i + 1)
     return _tail(buf, i), None
 
 
-def decode_reply(buf, command: bytes | Command) -> tuple[int, Command | GeneralReply | None]:
-    """Host side, told the command it sent: position queries expect their extended reply, the rest the general one."""
+def decode_reply(buf, command: bytes | Command, final: bool = False) -> tuple[int, Command | GeneralReply | None]:
+    """Host side, told the command it sent: position queries expect their extended reply, the rest the general one.
+
+    ``final=True`` says no more bytes are coming (see :func:`decode_general_reply`).
+    """
     cmd = command.to_bytes() if isinstance(command, Command) else bytes(command)
     if len(cmd) != FRAME_LEN or not _valid7(cmd, 0):
         raise ValueError(f"not a valid Pelco-D command: {cmd.hex(' ')}")
     if cmd[3] in REPLY_TO and cmd[2] == 0:
         return decode_extended_reply(buf, cmd[1], REPLY_TO[cmd[3]])
-    return decode_general_reply(buf, cmd)
+    return decode_general_reply(buf, cmd, final)
 
 
 # -- positions -----------------------------------------------------------------------------

@@ -259,8 +259,12 @@ class PelcoDUnit(PanTiltUnit):
             return None
         buf = bytearray()
         end = time.monotonic() + self._reply_timeout()
+        # a held-back general reply (it could be the start of a late position reply) is ours
+        # once the line stays quiet for longer than the 3 bytes that would tell them apart
+        grace = 0.05 + 3 * 10 / max(t.baudrate, 300)
+        final = False
         while True:
-            used, reply = c.decode_reply(buf, frame)
+            used, reply = c.decode_reply(buf, frame, final)
             del buf[:used]
             if reply is not None:
                 self._health.last_ok = time.time()
@@ -273,7 +277,9 @@ class PelcoDUnit(PanTiltUnit):
                 got = f" (got {bytes(buf).hex(' ')})" if buf else ""
                 raise CommandTimeout(f"Pelco-D unit at address {self.address} gave no reply to {what} "
                                      f"within {self._reply_timeout():.2f} s{got}")
-            buf += t.read(64, left)
+            chunk = t.read(64, min(left, grace) if buf else left)
+            final = not chunk and bool(buf)
+            buf += chunk
 
     def _note_error(self, e: Exception) -> None:
         self._health.errors += 1

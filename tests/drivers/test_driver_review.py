@@ -86,3 +86,40 @@ def test_close_while_another_thread_polls_does_not_reopen_the_port(start_sim):
             th.join(3.0)
             t.close()
     assert _served(h.url)
+
+
+def test_pelco_late_position_reply_is_not_taken_for_a_commands_general_reply(start_sim):
+    # A position query times out (the unit answers late), and the next command's checksum
+    # happens to be the query reply's opcode: FF 01 00 59 (the first four bytes of the late
+    # pan reply FF 01 00 59 MSB LSB CK) then reads as that command's general reply with
+    # alarm 0, and the unit's real answer, here its refusal (alarm 0x01), is lost.
+    from drivers.errors import CommandTimeout
+    from drivers.pelco_d import codec as c
+    h = start_sim("pelco-d", "tcp", faults={"latency_ms": 300})
+    unit = PelcoDUnit(Transport(h.url, timeout=1.0), address=1, retries=0)   # default limits: wider than the rig's
+    unit.open()
+    try:
+        target = 17354                               # beyond the rig's 17000: the unit refuses it
+        assert c.set_pan_position(1, target)[6] == c.PAN_REPLY
+        unit.timeout = 0.15                          # shorter than the unit's latency
+        with pytest.raises(CommandTimeout):
+            unit.position()
+        unit.timeout = 1.0
+        unit.move_to(pan=target)
+        assert unit.health().extra["alarm"] == 0x01, "a late pan reply was paired with the set-pan command"
+        assert h.sim.head.steps()[0] == pytest.approx(0)
+    finally:
+        unit.close()
+
+
+def test_pelco_codec_tells_a_late_position_reply_from_a_general_reply():
+    from drivers.pelco_d import codec as c
+    cmd = c.set_pan_position(1, 17354)                # checksum 0x59, the pan reply's opcode
+    late = c.position_reply(1, c.PAN_REPLY, 0)        # FF 01 00 59 00 00 5A
+    mine = c.general_reply(1, cmd[6])                 # FF 01 00 59
+    assert mine == late[:4]
+    assert c.decode_reply(late[:4], cmd) == (0, None)                      # can't tell yet
+    assert c.decode_reply(late, cmd) == (7, None)                          # a whole late reply: skipped
+    assert c.decode_reply(late + mine, cmd) == (7, None)
+    assert c.decode_reply(mine, cmd, final=True) == (4, c.GeneralReply(1, 0))   # nothing followed: ours
+    assert c.decode_reply(c.general_reply(1, cmd[6], 1), cmd) == (4, c.GeneralReply(1, 1))
