@@ -161,6 +161,12 @@ class _Cmd:
     owner: str | None
     future: concurrent.futures.Future
     is_move: bool = False
+    epoch: int = 0          # the worker's halt count when it was queued
+
+    @property
+    def moves(self) -> bool:
+        """A command that makes the head move (a halt cancels it if it hasn't reached the wire)."""
+        return self.is_move or (self.kind == "call" and bool(self.args) and self.args[0] in _MOVE_CALLS)
 
 
 class HeadWorker:
@@ -195,6 +201,8 @@ class HeadWorker:
         self._camera = None
         self._camera_lock = threading.Lock()
         self.commands = 0
+        self._halts = 0            # halts so far: a move queued before the latest one is never sent
+        self._cmd_epoch = 0        # ... that of the command being executed
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
@@ -283,6 +291,7 @@ class HeadWorker:
         is_move = kind in ("move_to", "move_by", "velocity")
         cmd = _Cmd(kind, args, owner, concurrent.futures.Future(), is_move)
         with self._cond:
+            cmd.epoch = self._halts
             if is_move:
                 # ONVIF: the newest move wins; one still waiting for the wire is dropped
                 keep = collections.deque()
@@ -305,16 +314,21 @@ class HeadWorker:
             raise CommandTimeout(f"head {self.id}: the command was not sent within {timeout:.0f} s") from None
 
     def halt(self, reason: str = "halt") -> None:
-        """Stop now: drops pending moves and sends the halt ahead of anything waiting for the port."""
+        """Stop now: drops pending moves and sends the halt ahead of anything waiting for the port.
+
+        Every move queued before it (a calibration run's too) is cancelled, also one the worker
+        has already picked up but not yet sent. A halt that can't reach the unit leaves a
+        continuous move's dead-man armed, so the worker keeps trying to stop the head.
+        """
         with self._cond:
+            self._halts += 1
             keep = collections.deque()
             for c in self._queue:
-                if c.is_move:
+                if c.moves:
                     _fail(c.future, Superseded("cancelled by a halt"))
                 else:
                     keep.append(c)
             self._queue = keep
-        self._deadline = None
         unit = self.unit
         if unit is None or not self._unit_ready:
             raise UnavailableError(f"head {self.id} is not connected ({self.state().error or 'no link'})")
@@ -323,9 +337,14 @@ class HeadWorker:
             unit.halt()
         except PanTiltError as e:
             self._count_error("halt", e)
+            if self._deadline is not None:   # the head may still be spinning: the dead-man retries at once
+                self._deadline = time.monotonic()
+                with self._cond:
+                    self._cond.notify_all()
             raise
         finally:
             self._observe("halt", t0)
+        self._deadline = None
         self._end_move("move_aborted", reason)
         self._fast_until = time.monotonic() + 2.0
         with self._cond:
@@ -428,6 +447,9 @@ class HeadWorker:
         t0 = time.perf_counter()
         try:
             self._check_lease(cmd.owner)
+            self._cmd_epoch = cmd.epoch
+            if cmd.moves:
+                self._check_not_halted()
             if not self._unit_ready:
                 self._connect()
                 if not self._unit_ready:
@@ -445,6 +467,11 @@ class HeadWorker:
         finally:
             self._observe(cmd.kind, t0)
         cmd.future.set_result(result)
+
+    def _check_not_halted(self) -> None:
+        """Just before a move goes on the wire: refuse it when a halt came after it was queued."""
+        if self._cmd_epoch != self._halts:
+            raise Superseded("cancelled by a halt")
 
     def _ensure_position(self) -> tuple[int, int]:
         """The position, re-read from the unit when a fault left it unknown."""
@@ -467,6 +494,7 @@ class HeadWorker:
     def _do_move_to(self, pan, tilt):
         self._check_target(pan, tilt)
         self._ensure_position()
+        self._check_not_halted()
         self.unit.move_to(pan, tilt)
         self._started("absolute", pan, tilt)
         return {"pan_steps": pan, "tilt_steps": tilt}
@@ -481,6 +509,7 @@ class HeadWorker:
         self._check_target(pan, tilt)
         if pan is None and tilt is None:
             return {"pan_steps": p, "tilt_steps": t}
+        self._check_not_halted()
         self.unit.move_to(pan, tilt)
         self._started("relative", pan, tilt)
         return {"pan_steps": p if pan is None else pan, "tilt_steps": t if tilt is None else tilt}
@@ -492,6 +521,7 @@ class HeadWorker:
             self._end_move("move_completed", "stop")
             return {"stopped": True}
         self._ensure_position()
+        self._check_not_halted()
         self.unit.velocity(pan_sps, tilt_sps)
         self._deadline = time.monotonic() + float(timeout_s)
         if self._move is None or self._move["kind"] != "velocity":
@@ -515,6 +545,8 @@ class HeadWorker:
             raise ConfigError(f"unit method {name!r} is not available through the worker", "method")
         if name == "move_to":
             self._check_target(*args)
+        if name in _MOVE_CALLS:
+            self._check_not_halted()
         result = getattr(self.unit, name)(*args)
         if name in ("move_to", "move_by", "velocity"):
             self._started("call", *(args if name == "move_to" else (None, None)))
@@ -634,6 +666,7 @@ class HeadWorker:
             self.metrics.errors.labels(self.id, type(e).__name__).inc()
 
 
+_MOVE_CALLS = frozenset({"move_to", "move_by", "velocity"})
 _PROXY_METHODS = frozenset({"position", "move_to", "move_by", "velocity", "halt", "set_speed", "set_acceleration",
                             "is_moving", "limits", "resolution", "health"})
 
