@@ -97,6 +97,9 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
                            allow_methods=["GET", "POST", "PUT", "DELETE"], allow_headers=["Authorization",
                                                                                          "Content-Type"])
     app.add_middleware(BodyLimit, max_bytes=config.server.max_body_bytes)
+    if not app.state.auth.required:
+        # no tokens: anyone on this machine may drive the heads, but not any web page its browser shows
+        app.add_middleware(SameOrigin, trusted=config.server.cors_origins)
     app.mount("/", StaticFiles(directory=STATIC, html=True, check_dir=False), name="dashboard")
     return app
 
@@ -173,6 +176,52 @@ def install_error_handlers(app: FastAPI) -> None:
         return JSONResponse({"detail": "internal error (a bug; see the service log)", "error": "internal"},
                             status_code=500)
     app.add_exception_handler(Exception, bug)
+
+
+# -- cross-site requests ------------------------------------------------------------------------------
+
+class SameOrigin:
+    """Without tokens, refuse browser requests that change things from a foreign ``Origin`` (403).
+
+    A page on any site can make the browser send a body-less form POST (no CORS preflight) or open
+    a WebSocket (no CORS at all) to 127.0.0.1; with no token to present, only the Origin tells them
+    apart. Requests without an Origin (scripts, curl) and same-origin ones (the dashboard) pass, and
+    so do origins the configuration trusts (``server.cors_origins``).
+    """
+
+    SAFE = ("GET", "HEAD", "OPTIONS")
+
+    def __init__(self, app, trusted=()):
+        self.app, self.trusted = app, {o.rstrip("/").lower() for o in trusted}
+
+    async def __call__(self, scope, receive, send):
+        kind = scope["type"]
+        if kind == "websocket" or (kind == "http" and scope["method"] not in self.SAFE):
+            headers = dict(scope.get("headers") or [])
+            origin = headers.get(b"origin")
+            if origin is not None and not self._same(origin.decode("latin-1"), headers.get(b"host", b"")):
+                if kind == "websocket":
+                    return await send({"type": "websocket.close", "code": 4403})   # an HTTP 403 before accept
+                import json
+                payload = json.dumps({"detail": "cross-origin request refused: without tokens the API only "
+                                                "takes changes from its own origin (or server.cors_origins)",
+                                      "error": "forbidden"}).encode()
+                await send({"type": "http.response.start", "status": 403,
+                            "headers": [(b"content-type", b"application/json"),
+                                        (b"content-length", str(len(payload)).encode())]})
+                return await send({"type": "http.response.body", "body": payload})
+        return await self.app(scope, receive, send)
+
+    def _same(self, origin: str, host: bytes) -> bool:
+        from urllib.parse import urlsplit
+        origin = origin.strip().rstrip("/").lower()
+        if origin in self.trusted:
+            return True
+        try:
+            netloc = urlsplit(origin).netloc
+        except ValueError:
+            return False
+        return bool(netloc) and netloc == host.decode("latin-1").strip().lower()
 
 
 # -- request size -------------------------------------------------------------------------------------
