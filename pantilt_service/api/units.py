@@ -41,8 +41,13 @@ class Angles:
         return int(round(math.radians(ddeg) / scale))
 
     def steps_per_s(self, axis: str, deg_s: float) -> float:
+        """Signed: a calibrated axis whose steps run against its angle (scale < 0) turns the other way."""
         scale, _ = self._need(axis)
-        return math.radians(deg_s) / abs(scale)
+        return math.radians(deg_s) / scale
+
+    def speed_steps_per_s(self, axis: str, deg_s: float) -> float:
+        """A top speed (a magnitude): steps per second whatever the axis's sign."""
+        return abs(self.steps_per_s(axis, deg_s))
 
     def deg_per_step(self, axis: str) -> float | None:
         scale, _ = self._st(axis)

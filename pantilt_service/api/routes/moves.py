@@ -78,7 +78,7 @@ async def move(body: MoveIn, svc: ServiceDep, head: HeadDep, who: OperatorDep):
 async def velocity(body: VelocityIn, svc: ServiceDep, head: HeadDep, who: OperatorDep):
     head._check_lease(None)
     a = Angles(svc, head)
-    # steps_per_s keeps the sign of deg_s already
+    # signed through the active calibration: positive degrees per second turn towards positive degrees
     p = a.steps_per_s("pan", body.pan_deg_s)
     t = a.steps_per_s("tilt", body.tilt_deg_s)
     p, t = round(p, 3), round(t, 3)
@@ -111,8 +111,8 @@ async def home(svc: ServiceDep, head: HeadDep, who: OperatorDep):
 async def speed(body: SpeedIn, svc: ServiceDep, head: HeadDep, who: OperatorDep):
     head._check_lease(None)
     a = Angles(svc, head)
-    p = None if body.pan_deg_s is None else round(a.steps_per_s("pan", body.pan_deg_s), 3)
-    t = None if body.tilt_deg_s is None else round(a.steps_per_s("tilt", body.tilt_deg_s), 3)
+    p = None if body.pan_deg_s is None else round(a.speed_steps_per_s("pan", body.pan_deg_s), 3)
+    t = None if body.tilt_deg_s is None else round(a.speed_steps_per_s("tilt", body.tilt_deg_s), 3)
     await sent(head.submit("speed", p, t))
     svc.store.audit(who.name, head.id, "speed", body.model_dump(exclude_none=True))
     return {"accepted": True, "pan_steps_s": p, "tilt_steps_s": t}
@@ -167,8 +167,8 @@ async def jog(ws: WebSocket, head_id: str):
             a = Angles(svc, head)
             try:
                 head._check_lease(None)
-                p = a.steps_per_s("pan", JOG_MAX_DEG_S * msg.speed * abs(msg.pan)) * (1 if msg.pan >= 0 else -1)
-                t = a.steps_per_s("tilt", JOG_MAX_DEG_S * msg.speed * abs(msg.tilt)) * (1 if msg.tilt >= 0 else -1)
+                p = a.steps_per_s("pan", JOG_MAX_DEG_S * msg.speed * msg.pan)
+                t = a.steps_per_s("tilt", JOG_MAX_DEG_S * msg.speed * msg.tilt)
                 if p == 0 and t == 0 and not moving:
                     await ws.send_json({"type": "ok", "pan_steps_s": 0.0, "tilt_steps_s": 0.0})
                     continue

@@ -1,0 +1,61 @@
+"""Review finding (H12): continuous moves in degrees follow the active calibration's sign.
+
+A calibration may find an axis whose steps run against its angle (a negative scale; the spec
+allows any non-zero scale). Absolute and relative moves in degrees already go through it; a
+velocity in degrees per second must turn the head the same way, not the opposite.
+Real app under uvicorn, real simulator over TCP, real SQLite file (see conftest.py).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from tests.service.test_link_faults import FAST, _wait_for
+
+HEAD = "pelco1"
+
+
+@pytest.mark.timeout(60)
+def test_velocity_and_jog_in_degrees_follow_a_negative_calibrated_scale(sim_factory, serve_factory, config_factory):
+    from websockets.sync.client import connect
+
+    from pantilt_service.api.routes.calibrations import RESULT_EXAMPLE
+    sim = sim_factory("pelco-d", camera=False, **FAST)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD, 15)
+    c = live.client
+    cal = {**RESULT_EXAMPLE, "head": HEAD, "pan": {"scale": -1.745e-4, "offset": 0.0},
+           "tilt": {"scale": -1.745e-4, "offset": 0.0}}
+    r = c.put(f"/heads/{HEAD}/calibration", json=cal)
+    assert r.status_code == 200, r.text
+    assert c.get(f"/heads/{HEAD}").json()["degrees_from"] == "calibration"
+
+    def deg():
+        return c.get(f"/heads/{HEAD}").json()["pan"]["deg"]
+
+    live.wait_idle(HEAD)
+    d0 = deg()
+    r = c.post(f"/heads/{HEAD}/velocity", json={"pan_deg_s": 5.0, "timeout_s": 0.4})
+    assert r.status_code == 202, r.text
+    assert r.json()["pan_steps_s"] < 0       # positive degrees are negative steps on this head
+    live.wait_idle(HEAD)
+    d1 = deg()
+    assert d1 > d0 + 0.3, f"+5 deg/s took the head from {d0} to {d1} deg"
+    # a positive stick on the jog channel turns towards positive degrees too
+    url = live.url.replace("http", "ws") + f"/api/v1/heads/{HEAD}/jog"
+    with connect(url) as ws:
+        for _ in range(4):
+            ws.send(json.dumps({"pan": 1.0, "tilt": 0.0, "speed": 0.2}))
+            assert json.loads(ws.recv(2))["type"] == "ok"
+            time.sleep(0.1)
+    live.wait_idle(HEAD)
+    d2 = deg()
+    assert d2 > d1 + 0.3, f"a +pan jog took the head from {d1} to {d2} deg"
+    # top speeds stay positive whatever the sign
+    r = c.put(f"/heads/{HEAD}/speed", json={"pan_deg_s": 10.0})
+    assert r.status_code in (200, 422), r.text
+    if r.status_code == 200:
+        assert r.json()["pan_steps_s"] > 0
