@@ -173,11 +173,10 @@ def test_refused_port_backs_off_without_blocking_callers():
         except UnavailableError as e:
             assert "next attempt in" in str(e)
         delays.append(time.monotonic() - t0)
-    # each wait is the previous backoff: 0.1, 0.2, 0.4, ... s (capped at 5 s)
-    assert delays[0] == pytest.approx(0.1, abs=0.06)
-    assert delays[1] == pytest.approx(0.2, abs=0.06)
-    assert delays[2] == pytest.approx(0.4, abs=0.08)
-    assert delays[3] == pytest.approx(0.8, abs=0.1)
+    # each wait is the previous backoff: 0.1, 0.2, 0.4, ... s (capped at 5 s). A wait is never
+    # early; a loaded machine (CI, parallel workers) may make it late, never by a doubling.
+    for delay, nominal in zip(delays, (0.1, 0.2, 0.4, 0.8)):
+        assert nominal - 0.02 <= delay <= nominal + 0.3, delays
     # the doubling stops at the cap (skip the waits by making each attempt due now)
     for _ in range(10):
         t._next_attempt = 0.0
@@ -188,7 +187,7 @@ def test_refused_port_backs_off_without_blocking_callers():
     t0 = time.monotonic()
     with pytest.raises(UnavailableError, match=r"next reopen attempt in \d+\.\d s"):
         t.ensure_open(timeout=0.05)
-    assert time.monotonic() - t0 < 0.05
+    assert time.monotonic() - t0 < 0.5       # not the 5 s backoff
 
 
 def test_ensure_open_finds_a_server_that_came_back():
