@@ -14,6 +14,7 @@ from __future__ import annotations
 import abc
 import collections
 import math
+import numbers
 import threading
 import time
 from dataclasses import dataclass, field
@@ -169,6 +170,11 @@ class PanTiltUnit(abc.ABC):
     # -- radians through the nominal step model ----------------------------------------------
     def move_to_angles(self, pan: float | None = None, tilt: float | None = None) -> None:
         """Absolute move to joint angles (radians) through the unit's nominal resolution."""
+        from .errors import LimitError
+        for axis, v in (("pan", pan), ("tilt", tilt)):
+            # bool is an int (True would be a 1 rad move); NaN/inf would fail in round() with no axis named
+            if v is not None and (isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v)):
+                raise LimitError(f"{axis} angle must be a finite number of radians, not {v!r}", axis, v, None)
         r = self.resolution()
         self.move_to(None if pan is None else round(pan / r.pan), None if tilt is None else round(tilt / r.tilt))
 

@@ -112,6 +112,8 @@ class FlirPtuUnit(PanTiltUnit):
         return self._timeout if self._timeout is not None else self.t.timeout
 
     def open(self) -> None:
+        if self._open:
+            self.close()        # a re-open: one reference on a shared port, not one per call
         self.t.open()
         self._open = True
         try:

@@ -123,3 +123,40 @@ def test_pelco_codec_tells_a_late_position_reply_from_a_general_reply():
     assert c.decode_reply(late + mine, cmd) == (7, None)
     assert c.decode_reply(mine, cmd, final=True) == (4, c.GeneralReply(1, 0))   # nothing followed: ours
     assert c.decode_reply(c.general_reply(1, cmd[6], 1), cmd) == (4, c.GeneralReply(1, 1))
+
+
+@pytest.mark.parametrize("bad", [True, float("nan"), float("inf"), "0.1"])
+def test_move_to_angles_refuses_bool_nonfinite_and_text_before_sending(start_sim, bad):
+    # move_to_angles(pan=True) moved the head by 1 radian (bool is an int), NaN and inf
+    # raised a bare ValueError/OverflowError from round(), text a TypeError: none of them
+    # a PanTiltError naming the axis, and the bool one a move the caller didn't ask for.
+    from drivers.errors import LimitError
+    h = start_sim("flir-ptu", "tcp")
+    unit = open_unit(h.head_config(), open=True)
+    try:
+        sent = len([f for f in unit.frames.recent() if f.direction == "tx"])
+        with pytest.raises(LimitError) as e:
+            unit.move_to_angles(pan=bad, tilt=0.0)
+        assert e.value.axis == "pan"
+        assert len([f for f in unit.frames.recent() if f.direction == "tx"]) == sent
+        time.sleep(0.1)
+        assert h.sim.head.steps() == pytest.approx((0, 0))
+    finally:
+        unit.close()
+
+
+def test_flir_open_twice_then_close_releases_the_shared_port(start_sim):
+    # open() on a FLIR unit that is already open (the service re-opens a unit whose health
+    # says disconnected) took a second reference on the shared port: close() then left it open.
+    h = start_sim("flir-ptu", "tcp")
+    unit = open_unit(h.head_config())
+    unit.open()
+    unit.open()
+    assert unit.position() == (0, 0)
+    unit.close()
+    assert not unit.t.connected, "close() after a second open() left the shared port open"
+    other = open_unit(h.head_config(), open=True)    # the simulator serves one client at a time
+    try:
+        assert other.position() == (0, 0)
+    finally:
+        other.close()
