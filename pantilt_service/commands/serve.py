@@ -29,6 +29,9 @@ def run(args) -> int:
 def bind(host: str, port: int) -> socket.socket:
     """A listening socket (so port 0 gives a real port we can print before uvicorn starts)."""
     from calibration.errors import ConfigError
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        # (socket.bind would raise OverflowError, which is no OSError: a traceback instead of a reason)
+        raise ConfigError(f"can't listen on {host}:{port}: the port must be 0..65535", "server.port")
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
