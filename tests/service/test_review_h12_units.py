@@ -59,3 +59,20 @@ def test_velocity_and_jog_in_degrees_follow_a_negative_calibrated_scale(sim_fact
     assert r.status_code in (200, 422), r.text
     if r.status_code == 200:
         assert r.json()["pan_steps_s"] > 0
+
+
+@pytest.mark.timeout(60)
+def test_a_run_on_a_head_without_camera_is_refused_before_anything_moves(sim_factory, serve_factory,
+                                                                         config_factory):
+    sim = sim_factory("pelco-d", camera=False, **FAST)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD, 15)
+    live.wait_idle(HEAD)
+    start = sim.true_steps()
+    r = live.client.post(f"/heads/{HEAD}/calibrations", json={"stations": 9})
+    assert r.status_code == 422, r.text
+    assert "camera" in r.json()["detail"]
+    time.sleep(1.0)
+    assert sim.true_steps() == pytest.approx(start, abs=0.5), "the run moved a head it could never calibrate"
+    assert live.client.get(f"/heads/{HEAD}").json()["leased_by"] is None
+    assert live.client.get(f"/heads/{HEAD}/calibrations").json()["runs"] == []

@@ -56,6 +56,9 @@ def history(svc: ServiceDep, head: HeadDep, _who: ViewerDep):
              responses=ERR, summary="start an automated calibration run (the head is leased to it)")
 def start_run(body: CalibrationStartIn, svc: ServiceDep, head: HeadDep, who: AdminDep):
     from pantilt_service.calibration_run import default_ranges_deg, plan_from_ranges
+    if head.config.camera is None:   # refused before the head is leased or moved, as `pantilt calibrate` does
+        raise ConfigError(f"head {head.id} has no camera configured: a calibration run needs one "
+                          "(heads.camera: a snapshot URL, a stream URL or a V4L2 index)", "heads.camera")
     if head.resolution is None or head.limits is None:
         from drivers.errors import UnavailableError
         raise UnavailableError(f"head {head.id} has not been reached yet ({head.state().error}); can't plan a run")
