@@ -18,6 +18,7 @@ time of one 30-station solve and (--plan-study) how the T8-translation /
 step-scale trade-off depends on the plan for the example rig.
 
     .venv/bin/python bench/calibration_accuracy.py [--rigs 6] [--noise 0.2] [--stations 25] [--plan-study]
+        [--stations-study]
 """
 
 from __future__ import annotations
@@ -126,6 +127,7 @@ def accuracy_table(args):
     base = load_rig(ROOT / "drivers/sim/rigs/ptu-d46.toml")
     rng = np.random.default_rng(20261213)
     tables: dict[bool, dict[str, list]] = {False: {}, True: {}}
+    evidence: dict[bool, list] = {False: [], True: []}
     for k in range(args.rigs):
         truth = random_rig_model(base.model(), rng, extended=bool(k % 2))
         steps = plan_steps(np.radians(PAN_RANGE_DEG), np.radians(TILT_RANGE_DEG), args.stations,
@@ -135,6 +137,7 @@ def accuracy_table(args):
             out, r = run_rig(truth, base.board, st, known)
             for name, e in out.items():
                 tables[known].setdefault(name, []).append(e)
+            evidence[known].append(joint_evidence(r, out["joint"]))
             if not known:
                 res = r
         print(f"  rig {k}: f={truth.K[0, 0]:.0f} d={1000 * truth.tilt_axis_offset:+.1f} mm "
@@ -142,9 +145,30 @@ def accuracy_table(args):
               f"d={1000 * res['tilt_axis_offset']:+.1f} mm, rms {res['rms_px']:.3f} px, "
               f"check {'ok' if res['model_check']['ok'] else 'FAILED'}", flush=True)
     for known in (False, True):
-        print_table(tables[known], args, "intrinsics known beforehand (an earlier intrinsics calibration; here the "
-                    "truth), same for every method" if known else "intrinsics from the run's own views "
-                    "(calibrateCamera; the joint fit refines them)")
+        best_rot = print_table(tables[known], args, "intrinsics known beforehand (an earlier intrinsics calibration; "
+                               "here the truth), same for every method" if known else "intrinsics from the run's own "
+                               "views (calibrateCamera; the joint fit refines them)")
+        print_evidence(evidence[known], best_rot)
+
+
+def joint_evidence(res, err):
+    """What the joint fit says of its own T8 rotation: 1-sigma about the camera's x, y, z (deg), the
+    largest |correlation| of cx, cy with it (nan when the intrinsics were not refined), and |error| / sigma."""
+    u = res["uncertainty"]
+    sig = np.degrees(np.array(u["T_tilt_cam_rotation_cam"]))
+    return (*sig, float(np.linalg.norm(sig)), u.get("correlation_pp_t8_rotation", float("nan")),
+            err[0] / float(np.linalg.norm(sig)))
+
+
+def print_evidence(ev, best_rot):
+    """The joint's own uncertainty next to the rotation target: when its 1-sigma is above the target, the
+    data (not the solver) is the limit."""
+    m = np.mean(ev, axis=0)
+    target = best_rot / 5
+    print(f"joint's own 1-sigma T8 rotation (its covariance; about camera x {m[0]:.4f}, y {m[1]:.4f}, optical axis "
+          f"{m[2]:.4f} deg): {m[3]:.4f} deg rss = {m[3] / best_rot:.2f} of best OpenCV's error, against the target's "
+          f"{target:.4f} deg; its actual error is {m[5]:.2f} sigma (mean over rigs)"
+          + (f"; max |corr(cx or cy, T8 rotation)| {m[4]:.2f}" if np.isfinite(m[4]) else ""))
 
 
 def print_table(rows, args, title):
@@ -171,6 +195,7 @@ def print_table(rows, args, title):
     print(f"targets: joint rotation <= 1/5 of best OpenCV: {j[0] / cv_ok[best_rot][0][0]:.2f} "
           f"({'met' if j[0] <= cv_ok[best_rot][0][0] / 5 else 'NOT met'}); translation <= 1/2: "
           f"{j[1] / cv_ok[best_t][0][1]:.2f} ({'met' if j[1] <= cv_ok[best_t][0][1] / 2 else 'NOT met'})")
+    return float(cv_ok[best_rot][0][0])
 
 
 def timing(args):
@@ -214,12 +239,38 @@ def plan_study(args):
                   flush=True)
 
 
+def stations_study(args):
+    """Joint vs best OpenCV T8 rotation as the plan gets more stations (same ranges), with intrinsics from
+    the views: both get better with more corners, so the ratio tells whether the rotation target is a
+    matter of data or of method."""
+    base = load_rig(ROOT / "drivers/sim/rigs/ptu-d46.toml")
+    print(f"\nstations study, intrinsics from the views, mean over the first {args.rigs} rigs "
+          "(T8 rotation, deg):")
+    print(f"{'stations':>8s} {'joint err':>10s} {'joint sigma':>11s} {'best OpenCV':>11s} {'ratio':>6s} "
+          f"{'sigma/OpenCV':>12s}")
+    for n in (25, 50, 100):
+        rng = np.random.default_rng(20261213)
+        rows = []
+        for k in range(args.rigs):
+            truth = random_rig_model(base.model(), rng, extended=bool(k % 2))
+            steps = plan_steps(np.radians(PAN_RANGE_DEG), np.radians(TILT_RANGE_DEG), n, truth.pan_scale,
+                               truth.tilt_scale)
+            st = simulate_stations(truth, base.board, steps, noise_px=args.noise, rng=rng, min_corners=8)
+            out, res = run_rig(truth, base.board, st, False)
+            best = min(e[0] for name, e in out.items() if name.startswith("opencv") and e is not None)
+            rows.append((out["joint"][0], joint_evidence(res, out["joint"])[3], best))
+        j, sg, b = np.mean(rows, axis=0)
+        print(f"{n:8d} {j:10.4f} {sg:11.4f} {b:11.4f} {j / b:6.2f} {sg / b:12.2f}", flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rigs", type=int, default=6)
     ap.add_argument("--noise", type=float, default=0.2, help="pixel noise std (px)")
     ap.add_argument("--stations", type=int, default=25)
     ap.add_argument("--plan-study", action="store_true", help="also tabulate the T8/scale trade-off per plan")
+    ap.add_argument("--stations-study", action="store_true",
+                    help="also tabulate joint vs OpenCV T8 rotation for 25, 50, 100 stations")
     args = ap.parse_args(argv)
     print("calibration accuracy on SYNTHETIC detections (projected corners + Gaussian noise), not rendered images")
     t0 = time.perf_counter()
@@ -227,6 +278,8 @@ def main(argv=None):
     timing(args)
     if args.plan_study:
         plan_study(args)
+    if args.stations_study:
+        stations_study(args)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 
 

@@ -26,7 +26,7 @@ from scipy.optimize import least_squares
 
 from .errors import CalibrationError
 from .model import HeadModel, T_base_pan, T_pan_tilt, project_cam
-from .transforms import T_from_rotvec_t, invert, rotvec_t_from_T
+from .transforms import T_from_rotvec_t, invert, rotvec_t_from_T, skew
 
 INTRINSICS = ("fx", "fy", "cx", "cy")
 DISTORTION = ("k1", "k2", "p1", "p2", "k3")
@@ -148,6 +148,34 @@ class Refined:
     def correlation(self, a: str, b: str) -> float:
         i, j = self.names.index(a), self.names.index(b)
         return float(self.cov[i, j] / np.sqrt(self.cov[i, i] * self.cov[j, j]))
+
+    def body_rotation_cov(self, prefix: str = "T8") -> tuple[np.ndarray, tuple[str, ...]]:
+        """The covariance with ``prefix``'s Rodrigues-vector rows replaced by small rotations about
+        the transform's own (body) axes, named ``{prefix}_b0..2``.
+
+        For T8 = ``T_tilt_cam`` the body axes are the camera's: b0, b1 (about x, y) are what a
+        principal point shift mimics, b2 is about the optical axis. A Rodrigues vector near 90 deg
+        (a camera bolted forward) is not these angles, so its own sigmas mislead.
+
+        Returns
+        -------
+        cov : (n, n), names : (n,) with the three rotation names changed
+        """
+        idx = [self.names.index(f"{prefix}_r{k}") for k in range(3)]
+        A = np.eye(len(self.names))
+        A[np.ix_(idx, idx)] = right_jacobian(self.x[idx])
+        names = tuple(f"{prefix}_b{n[-1]}" if i in idx else n for i, n in enumerate(self.names))
+        return A @ self.cov @ A.T, names
+
+
+def right_jacobian(rotvec: np.ndarray) -> np.ndarray:
+    """J (3, 3) with Exp(r + dr) = Exp(r) @ Exp(J @ dr) to first order (SO(3)'s right Jacobian)."""
+    r = np.asarray(rotvec, float)
+    th = float(np.linalg.norm(r))
+    S = skew(r)
+    if th < 1e-6:
+        return np.eye(3) - 0.5 * S
+    return np.eye(3) - (1 - np.cos(th)) / th ** 2 * S + (th - np.sin(th)) / th ** 3 * (S @ S)
 
 
 def refine(model0: HeadModel, data: RefineData, *, loss: str = "soft_l1", f_scale: float = 1.0,

@@ -375,6 +375,16 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
     corr = np.array([[fit.correlation(f"T8_t{i}", sc) for sc in ("pan_scale", "tilt_scale")] for i in range(3)])
     unc["correlation_t8_scale"] = float(np.max(np.abs(corr)))
     unc["correlation_t8_scale_matrix"] = [[float(v) for v in row] for row in corr]   # rows t8 x,y,z; cols pan, tilt
+    # T8's rotation about the camera's own axes (x, y, z = optical axis), and how much of x, y the
+    # principal point could take instead: a cx shift of f * a looks like a turn by a about y.
+    bcov, bnames = fit.body_rotation_cov("T8")
+    bstd = np.sqrt(np.maximum(np.diag(bcov), 0.0))
+    unc["T_tilt_cam_rotation_cam"] = [float(bstd[bnames.index(f"T8_b{k}")]) for k in range(3)]
+    if "cx" in bnames:
+        ib = [bnames.index(f"T8_b{k}") for k in range(3)]
+        cpp = [[float(bcov[bnames.index(c), j] / (bstd[bnames.index(c)] * bstd[j])) for j in ib] for c in ("cx", "cy")]
+        unc["correlation_pp_t8_rotation_matrix"] = cpp   # rows cx, cy; cols rotation about cam x, y, z
+        unc["correlation_pp_t8_rotation"] = float(np.max(np.abs(cpp)))
     keep = np.arange(M)
     if M > max_residual_points:
         keep = np.linspace(0, M - 1, max_residual_points).astype(int)

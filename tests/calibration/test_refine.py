@@ -136,3 +136,31 @@ def test_refinement_needs_more_corners_than_unknowns(rig):
     data = refine.RefineData.from_stations(st, refine.layout(), m)
     with pytest.raises(CalibrationError, match="more corners than unknowns"):
         refine.refine(m, data)
+
+
+def test_right_jacobian_matches_finite_differences():
+    from calibration.transforms import matrix_from_rotvec, rotvec_from_matrix
+    for r in (np.array([-1.55, 0.03, 0.02]), np.array([0.3, -0.2, 2.5]), np.zeros(3)):
+        R0, h = matrix_from_rotvec(r), 1e-7
+        fd = np.stack([rotvec_from_matrix(R0.T @ matrix_from_rotvec(r + h * e)) / h for e in np.eye(3)], axis=1)
+        assert np.allclose(refine.right_jacobian(r), fd, atol=1e-6)
+
+
+def test_t8_rotation_sigma_about_camera_axes_is_what_the_error_scatters_by(rig):
+    """The reported 1-sigma of T8's rotation about the camera's x, y, z against the scatter over seeds,
+    and the principal point's near-degeneracy with the x, y turns (intrinsics from the views)."""
+    m = rig.model().copy(dist=np.r_[rig.model().dist[:2], 3e-4, -4e-4, 0.0])
+    errs, sig, corr = [], [], []
+    for seed in range(4):
+        res = calibrate(stations_for(rig, m, 40 + seed), m.image_size, rig.board)
+        R_err = m.T_tilt_cam[:3, :3].T @ np.array(res["T_tilt_cam"])[:3, :3]
+        errs.append(np.array([R_err[2, 1] - R_err[1, 2], R_err[0, 2] - R_err[2, 0], R_err[1, 0] - R_err[0, 1]]) / 2)
+        sig.append(res["uncertainty"]["T_tilt_cam_rotation_cam"])
+        corr.append(res["uncertainty"]["correlation_pp_t8_rotation"])
+    errs, sig = np.array(errs), np.mean(sig, axis=0)
+    # About the optical axis ~20x better determined than about x, y (a principal point shift can't mimic it).
+    assert sig[2] < 0.1 * min(sig[0], sig[1])
+    # The sigmas describe the scatter: RMS error / sigma within a factor 2.5 either way (4 seeds).
+    ratio = np.sqrt(np.mean(errs[:, :2] ** 2, axis=0)) / sig[:2]
+    assert np.all((ratio > 0.4) & (ratio < 2.5)), ratio
+    assert min(corr) > 0.9
