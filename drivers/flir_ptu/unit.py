@@ -166,6 +166,9 @@ class FlirPtuUnit(PanTiltUnit):
         self._initializing = True
         try:
             self._bring_up(full)
+        except BaseException:
+            self._need_init = True               # unfinished: the next command must redo it first
+            raise
         finally:
             self._initializing = False
 

@@ -160,3 +160,25 @@ def test_flir_open_twice_then_close_releases_the_shared_port(start_sim):
         assert other.position() == (0, 0)
     finally:
         other.close()
+
+
+def test_flir_bring_up_that_fails_after_a_reopen_is_redone_before_the_next_command(start_sim):
+    # After a reopen the unit's modes must be set again (ED, FT, speeds) and its state re-read
+    # before anything else goes out. When that bring-up itself failed (the unit didn't answer),
+    # the retry of the caller's command skipped it and sent the command into unknown modes.
+    h = start_sim("flir-ptu", "tcp")
+    unit = open_unit(h.head_config(timeout=0.3), open=True)
+    try:
+        h.sim.rig.faults.drop_rate = 1.0             # the unit's answers are lost ...
+        for link in list(h.sim.links):
+            link.close()                             # ... on the link that replaces this one
+        with pytest.raises(PanTiltError):
+            unit.position()
+        h.sim.rig.faults.drop_rate = 0.0
+        t0 = time.time()
+        assert unit.position() == (0, 0)
+        sent = [f.data.strip() for f in unit.frames.recent() if f.direction == "tx" and f.time >= t0]
+        assert sent[:2] == [b"ED", b"FT"], f"sent {sent[:4]} before bringing the unit into its modes"
+    finally:
+        h.sim.rig.faults.drop_rate = 0.0
+        unit.close()
