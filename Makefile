@@ -19,9 +19,12 @@ chromium:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
 	  else echo "chromium missing: run 'sudo apt-get install -y chromium'" >&2; fi; }
 
-# Most tests wait on wire time, motion and timeouts rather than the CPU: four workers, a file each.
+# Two passes: the CPU-bound tests on four workers, then the ones that measure wall-clock time
+# (marked `timing` in tests/conftest.py) on two, so they don't compete with rendering and solving.
+PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
 test: install chromium
-	$(BIN)/python -m pytest -q -p no:cacheprovider -n 4 --dist loadfile
+	$(PYTEST) -n 4 -m "not timing"
+	$(PYTEST) -n 2 -m timing
 
 run: install
 	$(BIN)/pantilt demo

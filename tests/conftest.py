@@ -6,3 +6,21 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 RIGS = ROOT / "drivers" / "sim" / "rigs"
+
+# Tests that measure wall-clock behaviour (wire pacing, backoff, halt latency, dead-man timeouts,
+# jog keep-alives). `make test` runs them in a second pass on fewer workers, apart from the
+# CPU-heavy rendering and calibration tests, so that a loaded machine doesn't make them lie.
+TIMING_MODULES = {
+    "tests.drivers.test_sim_server", "tests.drivers.test_transport", "tests.drivers.test_contract",
+    "tests.drivers.test_faults", "tests.drivers.test_flir_sim", "tests.drivers.test_flir_unit",
+    "tests.drivers.test_pelco_sim", "tests.drivers.test_pelco_unit", "tests.drivers.test_camera_server",
+    "tests.service.test_api", "tests.service.test_faults", "tests.service.test_link_faults",
+    "tests.service.test_load", "tests.dashboard.test_dashboard",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+    for item in items:
+        if item.module.__name__ in TIMING_MODULES:
+            item.add_marker(pytest.mark.timing)
