@@ -33,17 +33,26 @@ class Angles:
     def steps(self, axis: str, deg: float) -> int:
         """Absolute: the step count whose angle is ``deg``."""
         scale, offset = self._need(axis)
-        return int(round((math.radians(deg) - offset) / scale))
+        return int(round(self._finite(axis, deg, "deg", (math.radians(deg) - offset) / scale)))
 
     def dsteps(self, axis: str, ddeg: float) -> int:
         """Relative: how many steps make ``ddeg``."""
         scale, _ = self._need(axis)
-        return int(round(math.radians(ddeg) / scale))
+        return int(round(self._finite(axis, ddeg, "deg", math.radians(ddeg) / scale)))
 
     def steps_per_s(self, axis: str, deg_s: float) -> float:
         """Signed: a calibrated axis whose steps run against its angle (scale < 0) turns the other way."""
         scale, _ = self._need(axis)
-        return math.radians(deg_s) / scale
+        return self._finite(axis, deg_s, "deg/s", math.radians(deg_s) / scale)
+
+    def _finite(self, axis: str, value: float, unit: str, steps: float) -> float:
+        # a degenerate scale (e.g. a subnormal one in an uploaded calibration) makes any angle infinite steps
+        if not math.isfinite(steps):
+            from drivers.errors import LimitError
+            raise LimitError(f"{axis} {value:g} {unit} is no finite number of steps through the {self.source} "
+                             f"{axis} scale {self._st(axis)[0]!r} rad/step (head {self.head}); give steps, or "
+                             "activate a sound calibration", axis, value, None)
+        return steps
 
     def speed_steps_per_s(self, axis: str, deg_s: float) -> float:
         """A top speed (a magnitude): steps per second whatever the axis's sign."""

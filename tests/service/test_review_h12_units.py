@@ -76,3 +76,30 @@ def test_a_run_on_a_head_without_camera_is_refused_before_anything_moves(sim_fac
     assert sim.true_steps() == pytest.approx(start, abs=0.5), "the run moved a head it could never calibrate"
     assert live.client.get(f"/heads/{HEAD}").json()["leased_by"] is None
     assert live.client.get(f"/heads/{HEAD}/calibrations").json()["runs"] == []
+
+
+@pytest.mark.timeout(60)
+def test_degrees_through_a_degenerate_calibration_are_a_4xx_not_a_500(sim_factory, serve_factory, config_factory):
+    """A stored calibration with a tiny (subnormal) scale turns degrees into infinite steps: refuse, don't crash."""
+    from calibration.result import result_from_model
+    sim = sim_factory("pelco-d", camera=False, **FAST)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD, 15)
+    c = live.client
+    res = json.loads(json.dumps(result_from_model(sim.rig.model(), head=HEAD, rms_px=0.1, stations=20),
+                                default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o)))
+    r = c.put(f"/heads/{HEAD}/calibration", json={**res, "pan": {"scale": 5e-324, "offset": 0.0}})
+    if r.status_code == 422:      # refused at the door is fine too
+        return
+    assert r.status_code == 200, r.text
+    live.wait_idle(HEAD)
+    start = sim.true_steps()
+    for method, path, body in (("post", "/move", {"pan_deg": 10.0}), ("post", "/move", {"pan_deg": 1.0, "relative": True}),
+                               ("post", "/velocity", {"pan_deg_s": 5.0, "timeout_s": 0.3}),
+                               ("post", "/presets", {"name": "x", "pan_deg": 5.0})):
+        r = getattr(c, method)(f"/heads/{HEAD}{path}", json=body)
+        assert 400 <= r.status_code < 500, (path, body, r.status_code, r.text)
+        assert "pan" in r.json()["detail"], r.text
+    assert c.get(f"/heads/{HEAD}").status_code == 200
+    time.sleep(0.5)
+    assert sim.true_steps() == pytest.approx(start, abs=0.5)
