@@ -513,7 +513,8 @@ class FlirPtuUnit(PanTiltUnit):
         try:
             self._run(cmd, d, retry=False)
             return
-        except (CommandTimeout, _BadReply, UnavailableError) as e:
+        except (CommandTimeout, _BadReply, UnavailableError, UnitError) as e:
+            # (an error line may be a garbled "*": no checksum; the target tells whether it happened)
             failure = e
         try:
             now = self._number(cmd, confirm=True)
@@ -524,6 +525,8 @@ class FlirPtuUnit(PanTiltUnit):
             self.relative_verified += 1
             return
         if now == base:
+            if isinstance(failure, UnitError):
+                raise failure                    # the unit did refuse it
             raise type(failure)(f"{failure}; {cmd}{d:+d} was not resent (a relative move is not idempotent): "
                                 f"the {axis} target is still {base}") from failure
         raise ProtocolError(f"{cmd}{d:+d}: the {axis} target is {now}, neither {base} nor {new}; "

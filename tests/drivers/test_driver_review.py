@@ -182,3 +182,28 @@ def test_flir_bring_up_that_fails_after_a_reopen_is_redone_before_the_next_comma
     finally:
         h.sim.rig.faults.drop_rate = 0.0
         unit.close()
+
+
+def test_flir_relative_move_whose_ok_is_garbled_into_an_error_is_not_reported_refused(start_sim):
+    # The unit executes PO200 and answers "*"; the line garbles the star into "!" (one corrupted
+    # byte: the protocol has no checksum). The driver said "the unit refused PO200" while the head
+    # moved 200 steps: a caller that retries the refused relative move then moves it twice.
+    h = start_sim("flir-ptu", "tcp")
+    unit = open_unit(h.head_config(), open=True)
+    engine = h.sim.engine
+    real = engine._execute
+
+    def garble_po(cmd):
+        reply = real(cmd)
+        if cmd.name == "PO" and cmd.argument is not None:
+            return b"!" + reply[1:]                  # "*\r\n" as it arrives after the corruption
+        return reply
+
+    engine._execute = garble_po
+    try:
+        unit.move_by(pan=200)                        # happened: no refusal
+        assert unit.wait(10) == (200, 0)
+        assert unit.health().extra["relative_verified"] == 1
+    finally:
+        engine._execute = real
+        unit.close()
