@@ -103,3 +103,21 @@ def test_degrees_through_a_degenerate_calibration_are_a_4xx_not_a_500(sim_factor
     assert c.get(f"/heads/{HEAD}").status_code == 200
     time.sleep(0.5)
     assert sim.true_steps() == pytest.approx(start, abs=0.5)
+
+
+@pytest.mark.timeout(60)
+def test_another_heads_calibration_is_not_activated_here(sim_factory, serve_factory, config_factory):
+    """`pantilt point` refuses a calibration whose "head" is another head; the API's PUT must too."""
+    from calibration.result import result_from_model
+    sim = sim_factory("pelco-d", camera=False, **FAST)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD, 15)
+    c = live.client
+    res = json.loads(json.dumps(result_from_model(sim.rig.model(), head="ptu7", rms_px=0.1, stations=20),
+                                default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o)))
+    r = c.put(f"/heads/{HEAD}/calibration", json=res)
+    assert r.status_code == 422, r.text
+    assert "ptu7" in r.json()["detail"] and r.json().get("key") == "head"
+    assert c.get(f"/heads/{HEAD}/calibration").status_code == 404
+    assert c.get(f"/heads/{HEAD}/calibrations").json()["calibrations"] == []
+    assert c.put(f"/heads/{HEAD}/calibration", json={**res, "head": HEAD}).status_code == 200

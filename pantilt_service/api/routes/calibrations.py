@@ -112,6 +112,9 @@ def put_active(svc: ServiceDep, head: HeadDep, who: AdminDep,
         return row
     result = {k: v for k, v in body.items() if k != "id"}
     _validate(result)
+    if result.get("head") not in (None, "", head.id):   # another head's model would point this one wrong
+        raise ConfigError(f"this calibration is for head {result['head']!r}, not {head.id!r} "
+                          "(its 'head' field); calibrate this head, or correct the field", "head")
     try:
         from calibration.result import model_from_result
         model_from_result(result)
