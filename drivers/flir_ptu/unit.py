@@ -26,6 +26,7 @@ What this driver does about the complaints collected in
 from __future__ import annotations
 
 import math
+import numbers
 import time
 
 from . import codec
@@ -535,7 +536,7 @@ class FlirPtuUnit(PanTiltUnit):
     def velocity(self, pan: float = 0.0, tilt: float = 0.0) -> None:
         speeds = {}
         for axis, v in (("pan", pan), ("tilt", tilt)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
                 raise LimitError(f"{axis} velocity must be a finite number of steps/s, not {v!r}", axis, v, None)
             n = int(round(v))
             lo, hi = self.speed_bounds()[axis]
@@ -565,7 +566,7 @@ class FlirPtuUnit(PanTiltUnit):
         for axis, v in (("pan", pan), ("tilt", tilt)):
             if v is None:
                 continue
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
                 raise LimitError(f"{axis} speed must be a finite number of steps/s, not {v!r}", axis, v, None)
             n = int(round(v))
             lo, hi = self.speed_bounds()[axis]
@@ -584,7 +585,7 @@ class FlirPtuUnit(PanTiltUnit):
         for axis, v in (("pan", pan), ("tilt", tilt)):
             if v is None:
                 continue
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or round(v) < 1:
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or round(v) < 1:
                 raise LimitError(f"{axis} acceleration must be at least 1 step/s^2, not {v!r}", axis, v, (1, None))
             values[axis] = int(round(v))
         with self.t.exchange():
@@ -668,9 +669,9 @@ def _implausible(ok: Ok) -> str | None:
 
 def _whole(value, what: str) -> int:
     """A whole number of steps from an int or an integral float; a clear refusal otherwise."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):     # numpy ints and floats are numbers
         raise LimitError(f"{what} must be a whole number of steps, not {value!r}", what.split()[0], value, None)
-    if isinstance(value, float):
+    if not isinstance(value, numbers.Integral):
         if not math.isfinite(value):
             raise LimitError(f"{what} must be finite, not {value!r}", what.split()[0], value, None)
         value = round(value)

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import threading
 import time
 from collections.abc import Mapping
@@ -317,7 +318,7 @@ class PelcoDUnit(PanTiltUnit):
 
     # -- motion ----------------------------------------------------------------------------
     def _check(self, axis: str, value) -> int:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise LimitError(f"{axis} target must be a number of steps, not {value!r}", axis, value,
                              getattr(self._limits, axis))
         lo, hi = getattr(self._limits, axis)
@@ -370,7 +371,7 @@ class PelcoDUnit(PanTiltUnit):
 
     def move_by(self, pan: int = 0, tilt: int = 0) -> None:
         for axis, d in (("pan", pan), ("tilt", tilt)):
-            if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d):
+            if isinstance(d, bool) or not isinstance(d, numbers.Real) or not math.isfinite(d):
                 raise LimitError(f"{axis} offset must be a finite number of steps, not {d!r}", axis, d,
                                  getattr(self._limits, axis))
         if not pan and not tilt:
@@ -394,7 +395,7 @@ class PelcoDUnit(PanTiltUnit):
 
     def velocity(self, pan: float = 0.0, tilt: float = 0.0) -> None:
         for axis, v in (("pan", pan), ("tilt", tilt)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) \
                     or abs(v) > self.max_speed * (1 + 1e-9):
                 raise LimitError(f"{axis} speed {v!r} steps/s is beyond the head's {self.max_speed:g} steps/s",
                                  axis, v, (-self.max_speed, self.max_speed))

@@ -436,8 +436,12 @@ class FlirEngine:
             self._rebase(st)
             if n != 0 and b is not None:
                 # Soft limits hold in velocity mode too: run at |n| to the bound and stop there.
-                ax.speed = float(abs(n))
-                ax.move_to(b[1] if n > 0 else b[0])
+                bound = b[1] if n > 0 else b[0]
+                if (bound - ax.position()) * n <= 0:
+                    ax.halt()                    # at or past the bound already: nowhere to go, never backwards
+                else:
+                    ax.speed = float(abs(n))
+                    ax.move_to(bound)
             else:
                 ax.speed = float(st.upper)
                 st.velocity = float(n)

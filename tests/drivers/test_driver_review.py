@@ -207,3 +207,44 @@ def test_flir_relative_move_whose_ok_is_garbled_into_an_error_is_not_reported_re
     finally:
         engine._execute = real
         unit.close()
+
+
+@pytest.mark.parametrize("protocol", ["flir-ptu", "pelco-d"])
+def test_numpy_step_counts_are_numbers(start_sim, protocol):
+    # calibration.reposition.solve_batch returns int64 arrays; a target taken from one was
+    # refused as "must be a whole number of steps, not np.int64(300)".
+    import numpy as np
+    h = start_sim(protocol, "tcp")
+    unit = open_unit(h.head_config(), open=True)
+    try:
+        unit.move_to(np.int64(300), np.int32(-100))
+        assert unit.wait(10) == (300, -100)
+        unit.move_by(np.int64(50), np.int64(0))
+        assert unit.wait(10) == (350, -100)
+        unit.velocity(np.int64(0), np.int64(0))
+        with pytest.raises(PanTiltError):
+            unit.move_to(np.bool_(True), None)       # a flag is no step count
+    finally:
+        unit.close()
+
+
+def test_sim_velocity_beyond_a_user_limit_does_not_run_backwards(start_sim):
+    # Simulator: in velocity mode with soft limits on, PS<n> was a position move to the bound in
+    # n's direction; with the head already past that bound (user limits set after it got there)
+    # a positive velocity drove it the other way. A unit has nowhere to go: it stays.
+    h = start_sim("flir-ptu", "tcp")
+    unit = open_unit(h.head_config(), open=True)
+    try:
+        unit.move_to(1000, 0)
+        assert unit.wait(10) == (1000, 0)
+        h.sim.engine.axes["pan"].user = (-3090, 100)
+        h.sim.engine.limit_mode = "U"
+        unit.velocity(pan=500, tilt=0)
+        time.sleep(0.5)
+        assert h.sim.head.steps()[0] == pytest.approx(1000), "a positive velocity moved the head negative"
+        unit.velocity(pan=-500, tilt=0)              # back towards (and into) the limits: allowed
+        time.sleep(0.3)
+        assert h.sim.head.steps()[0] < 1000
+    finally:
+        unit.halt()
+        unit.close()
