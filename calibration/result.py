@@ -169,8 +169,28 @@ def validate_result(result: dict) -> None:
 
 # -- files --------------------------------------------------------------------------------
 
+def jsonable(x):
+    """numpy arrays/scalars -> lists/floats and non-finite floats -> None, so a result can be JSON.
+
+    A NaN (e.g. the standard deviation of a parameter the data can't determine) becomes null
+    rather than failing the write after a whole run.
+    """
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return jsonable(x.item())
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
 def write_result(path, result: dict) -> None:
     """Validate and write ``result`` as JSON atomically (temp file in the same directory + os.replace)."""
+    result = jsonable(result)
     validate_result(result)
     path = Path(path)
     text = json.dumps(result, indent=2, allow_nan=False)

@@ -31,6 +31,7 @@ from typing import Any, Callable
 import numpy as np
 
 from calibration.errors import CalibrationError, ConfigError, PanTiltError
+from calibration.result import jsonable
 from drivers.errors import CommandTimeout, LimitError, ProtocolError, UnavailableError
 from drivers.unit import PanTiltUnit
 
@@ -908,7 +909,7 @@ class RunJob:
                                   "event": event})
 
     def on_event(self, event: dict) -> None:
-        clean = _jsonable({k: v for k, v in event.items() if k not in ("image", "detection")})
+        clean = jsonable({k: v for k, v in event.items() if k not in ("image", "detection")})
         if event.get("type") == "station" and event.get("image") is not None:
             try:
                 jpeg = station_thumbnail(event["image"], event.get("detection"), self.service.worker(self.head)
@@ -931,7 +932,7 @@ class RunJob:
                                      on_event=self.on_event, cancel=self.cancel, soft_limits=w.config.limits)
             if self.cancel.is_set():
                 raise _Cancelled()
-            result = _jsonable(result)
+            result = jsonable(result)
             result.setdefault("head", self.head)
             cid = svc.store_calibration(self.head, result, source=self.id, activate=self.activate)
             store.update_run(self.id, state="succeeded", progress=1.0, calibration=cid)
@@ -973,18 +974,3 @@ def station_thumbnail(image: np.ndarray, detection, board, max_width: int = 640)
     if not ok:
         raise CalibrationError("could not encode the station image")
     return buf.tobytes()
-
-
-def _jsonable(x):
-    """numpy arrays/scalars -> lists/floats, so a result or event can be stored and sent as JSON."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x

@@ -85,12 +85,24 @@ def test_write_is_atomic_and_read_validates(tmp_path, result):
     with pytest.raises(ConfigError):
         write_result(path, bad)
     assert read_result(path) == result
-    # An unserialisable value fails before replacing the file, and cleans up.
-    with pytest.raises(ValueError):
-        write_result(path, dict(result, extra=float("nan")))
+    # An unserialisable value fails before replacing the file, and cleans up (NaN is written as null:
+    # see the next test).
+    with pytest.raises(TypeError):
+        write_result(path, dict(result, extra=object()))
     assert read_result(path) == result and len(os.listdir(tmp_path)) == 1
     (tmp_path / "broken.json").write_text("{not json")
     with pytest.raises(ConfigError, match="not valid JSON"):
         read_result(tmp_path / "broken.json")
     with pytest.raises(ConfigError, match="does not exist"):
         read_result(tmp_path / "missing.json")
+
+
+def test_an_undetermined_uncertainty_is_written_as_null_not_lost(tmp_path, result):
+    # after a whole run, a NaN standard deviation must not make the write fail
+    r = copy.deepcopy(result)
+    r["uncertainty"] = {"pan_scale": float("nan"), "tilt_scale": np.float64(1e-7), "fx": np.array([np.inf])}
+    path = tmp_path / "cal.json"
+    write_result(path, r)
+    back = json.loads(path.read_text())
+    assert back["uncertainty"] == {"pan_scale": None, "tilt_scale": 1e-7, "fx": [None]}
+    assert read_result(path)["K"] == result["K"]
