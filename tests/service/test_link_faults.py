@@ -214,12 +214,15 @@ def test_simulator_killed_and_restarted_on_the_same_port(protocol, sim_factory, 
     codes: collections.Counter = collections.Counter()
     events: list = []
     stop_events = threading.Event()
+    subscribed = threading.Event()
 
     def listen():
         try:
             with httpx.Client(base_url=live.url + "/api/v1", timeout=httpx.Timeout(5, read=30.0)) as c:
                 with c.stream("GET", "/events") as resp:
                     for line in resp.iter_lines():
+                        if line.startswith(": connected"):     # sent once the stream is subscribed
+                            subscribed.set()
                         if line.startswith("data:"):
                             events.append(line[5:].strip())
                         if stop_events.is_set():
@@ -228,6 +231,7 @@ def test_simulator_killed_and_restarted_on_the_same_port(protocol, sim_factory, 
             pass
     listener = threading.Thread(target=listen, daemon=True)
     listener.start()
+    assert subscribed.wait(10), "the event stream did not open"
 
     # kill the unit
     sim.sim.close()
