@@ -169,7 +169,14 @@ async def run_events(run_id: RunId, request: Request, svc: ServiceDep, _who: Vie
                 if ev.get("type") == "finished":
                     return
             if svc.store.get_run(run_id)["state"] in FINISHED:
-                return
+                # the run stores its state before its "finished" event: replay what came in between,
+                # and if the event isn't stored yet, wait for it below (the keep-alive branch ends a
+                # run that finished without one, e.g. interrupted by a crash)
+                for seq, e in svc.store.run_events(run_id, after=last):
+                    last = seq
+                    yield sse_format({**e, "run": run_id, "seq": seq}, seq)
+                    if e.get("type") == "finished":
+                        return
             while True:
                 ev = await sub.get(timeout=5.0)
                 if ev is None:
