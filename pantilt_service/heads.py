@@ -834,10 +834,12 @@ class Service:
         row = self.active_calibration(head_id)
         if row is None:
             return None
-        if head_id not in self._models:
+        # cached with the calibration's id, so an activation racing this read can't leave a stale model
+        cached = self._models.get(head_id)
+        if cached is None or cached[0] != row["id"]:
             from calibration.result import model_from_result
-            self._models[head_id] = model_from_result(row["result"])
-        return self._models[head_id]
+            cached = self._models[head_id] = (row["id"], model_from_result(row["result"]))
+        return cached[1]
 
     def scales(self, head_id: str) -> tuple[tuple[float, float], tuple[float, float], str]:
         """((pan_scale, pan_offset), (tilt_scale, tilt_offset)) radians, and where they come from."""
