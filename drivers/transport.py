@@ -109,6 +109,10 @@ class _FairLock:
         with self._cond:
             return len(self._queues[0]) + len(self._queues[1])
 
+    @property
+    def priority_waiting(self) -> bool:
+        return bool(self._queues[0])
+
 
 class Transport:
     """A serial link from a pyserial URL (see the module docstring).
@@ -329,6 +333,11 @@ class Transport:
     def waiting(self) -> int:
         """How many threads wait for :meth:`exchange` (diagnostics)."""
         return self._lock.waiting
+
+    @property
+    def priority_waiting(self) -> bool:
+        """Whether a ``priority=True`` exchange (a halt) waits for the port: the holder should not retry."""
+        return self._lock.priority_waiting
 
     # -- internals -----------------------------------------------------------------------
     def _require(self):

@@ -263,14 +263,14 @@ class FlirPtuUnit(PanTiltUnit):
                 except (CommandTimeout, _BadReply) as e:
                     self._note(e)
                     self._suspect()
-                    if last:
+                    if last or self._halt_waiting(priority):
                         raise
                     self.retried += 1
                     self._resync()
                     continue
                 except UnavailableError as e:
                     self._note(e)
-                    if last or not self._open:
+                    if last or not self._open or self._halt_waiting(priority):
                         raise
                     self.retried += 1
                     continue
@@ -287,6 +287,10 @@ class FlirPtuUnit(PanTiltUnit):
                 self.last_ok = time.time()
                 return frame
         raise AssertionError("unreachable")  # pragma: no cover
+
+    def _halt_waiting(self, priority: bool) -> bool:
+        # a halt queued for the port goes before our retries (and their resync drains)
+        return not priority and self.t.priority_waiting
 
     def _transact(self, wire: bytes, name: str, timeout: float):
         """Flush, write, and read until a reply frame (Ok or Error) or the deadline."""

@@ -247,8 +247,8 @@ class PelcoDUnit(PanTiltUnit):
                     return self._once(frame, what)
                 except (CommandTimeout, UnavailableError) as e:
                     self._note_error(e)
-                    if attempt >= retries:
-                        raise
+                    if attempt >= retries or (not priority and self.transport.priority_waiting):
+                        raise                    # (a halt waiting for the port goes before our retries)
                     attempt += 1
 
     def _once(self, frame: bytes, what: str):

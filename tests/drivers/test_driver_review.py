@@ -248,3 +248,40 @@ def test_sim_velocity_beyond_a_user_limit_does_not_run_backwards(start_sim):
     finally:
         unit.halt()
         unit.close()
+
+
+@pytest.mark.parametrize("protocol", ["flir-ptu", "pelco-d"])
+def test_halt_does_not_wait_behind_another_threads_retries(start_sim, protocol):
+    # A poller whose queries time out (a slow line) retried each one while holding the port;
+    # a halt queued behind it waited for every retry (and FLIR's resync drains) before going out.
+    # Retries now give way to a waiting halt: it waits for one attempt at most.
+    h = start_sim(protocol, "tcp")
+    unit = open_unit(h.head_config(timeout=0.25), **({"limits": PELCO_LIMITS} if protocol == "pelco-d" else {}))
+    unit.open()
+    h.sim.rig.faults.latency_ms = 500                # from now on every reply comes after the timeout
+    stop = threading.Event()
+
+    def poll():
+        while not stop.is_set():
+            try:
+                unit.position()
+            except PanTiltError:
+                pass
+
+    th = threading.Thread(target=poll)
+    th.start()
+    try:
+        time.sleep(0.4)                              # the poller is mid-retries
+        t0 = time.time()
+        try:
+            unit.halt()
+        except PanTiltError:
+            pass                                     # its reply is late too; what matters is when it went out
+        halt = b"H " if protocol == "flir-ptu" else bytes.fromhex("ff 01 00 00 00 00 01")
+        sent = [f.time for f in unit.frames.recent() if f.direction == "tx" and f.data == halt and f.time >= t0]
+        assert sent, "no halt was sent"
+        assert sent[0] - t0 < 0.6, f"the halt waited {sent[0] - t0:.2f} s behind the poller's retries"
+    finally:
+        stop.set()
+        th.join(10)
+        unit.close()
