@@ -13,9 +13,17 @@ What this driver does about the complaints collected in
   idempotent commands (``PP``/``TP``, speeds, modes, halt); a relative ``PO``/``TO``
   is never resent: when its reply is lost the target is read back to tell
   whether it happened;
-- limits (``PN``/``PX``/``TN``/``TX``), resolution (``PR``/``TR``) and speed bounds
-  (``PU``/``PL``) read from the unit; requests outside them are refused before
-  anything is sent;
+- limits, resolution (``PR``/``TR``) and speed bounds (``PU``/``PL``) read from
+  the unit; requests outside them are refused before anything is sent (a
+  two-axis move checks both axes first, so neither starts when one is refused).
+  The limits in force follow the unit's limit mode (``L``, read at every
+  bring-up): factory (``PN``/``PX``/``TN``/``TX``) when enabled (``LE``), the
+  user limits (``PNU``/``PXU``/``TNU``/``TXU``) when ``LU``, and still the factory
+  range when disabled (``LD``): the unit then stops at nothing but its hard
+  stops, so the driver keeps the factory range as the range it will drive to,
+  and refuses a velocity toward a factory limit the head is already at or past;
+  a velocity move away from them still runs until stopped (the service's
+  worker stops it before the limit);
 - ``A`` (await) is never used: it blocks the line, and halt with it; motion is
   polled from positions and targets instead;
 - when the line shows signs of corruption (noise, bad replies, timeouts) numeric
@@ -86,7 +94,9 @@ class FlirPtuUnit(PanTiltUnit):
         self._open = False
         self._need_init = False
         self._initializing = False
-        self._limits: Limits | None = None
+        self._limits: Limits | None = None       # the limits in force (per the unit's limit mode)
+        self._factory_limits: Limits | None = None
+        self.limit_mode: str | None = None       # "E" factory, "U" user, "D" disabled (from ``L``)
         self._resolution: Resolution | None = None
         self._speed_bounds: dict[str, tuple[int, int]] = {}
         self._speeds: dict[str, int] = {}         # what the caller set: re-applied after a reopen
@@ -138,13 +148,21 @@ class FlirPtuUnit(PanTiltUnit):
                    "banners": self.banners, "noise_bytes": self.noise_bytes, "unit_errors": self.unit_errors,
                    "confirmed_reads": self.confirmed, "relative_verified": self.relative_verified,
                    "confirming": self._confirming(), "velocity_mode": self._velocity_mode,
-                   "speed_bounds": dict(self._speed_bounds), "address": self.address})
+                   "speed_bounds": dict(self._speed_bounds), "address": self.address,
+                   "limit_mode": self.limit_mode,
+                   "factory_limits": None if self._factory_limits is None else
+                   {"pan": self._factory_limits.pan, "tilt": self._factory_limits.tilt}})
 
     @property
     def frames(self) -> FrameLog:
         return self.t.frames
 
     def limits(self) -> Limits:
+        """The limits in force: the user limits in user-limit mode (``LU``), else the factory ones.
+
+        With limits disabled (``LD``) this is still the factory range: the unit would
+        drive on to its hard stops, the driver refuses targets outside that range.
+        """
         self._require_info()
         return self._limits
 
@@ -196,9 +214,40 @@ class FlirPtuUnit(PanTiltUnit):
                 hi = self._number(codec.axis_letter(a) + "U", confirm=True)
                 self._speed_bounds[a] = (lo, hi)
             self._resolution = Resolution.from_arcsec(res["pan"], res["tilt"])
-            self._limits = Limits(pan=lim["pan"], tilt=lim["tilt"])
+            self._factory_limits = Limits(pan=lim["pan"], tilt=lim["tilt"])
+        # the limit mode every time: a unit that rebooted or was reconfigured may be in another one
+        self._limits = self._limits_in_force()
         self._stall.clear()
         self._motion()                           # position, and whether the head is at rest
+
+    def _limits_in_force(self) -> Limits:
+        """Read the limit mode (``L``) and, in user-limit mode, the user limits. Port held by the caller."""
+        try:
+            ok = self._run("L", retry=True)
+        except UnitError:
+            # firmware without the L query: its only limits are the factory ones it enforces
+            self.limit_mode = "E"
+            return self._factory_limits
+        mode = _limit_mode(ok.value or "")
+        if mode is None:
+            raise ProtocolError(f"FLIR PTU: can't tell the limit mode from the reply to L: {ok.text!r}")
+        self.limit_mode = mode
+        if mode != "U":
+            return self._factory_limits
+        user = {}
+        for a in AXES:
+            letter = codec.axis_letter(a)
+            lo, hi = (self._number(letter + "NU", confirm=True), self._number(letter + "XU", confirm=True))
+            f_lo, f_hi = getattr(self._factory_limits, a)
+            lo, hi = max(lo, f_lo), min(hi, f_hi)      # the unit never goes past its factory range
+            if not lo <= hi:
+                raise ProtocolError(f"the unit reported empty {a} user limits [{lo}, {hi}]")
+            user[a] = (lo, hi)
+        return Limits(pan=user["pan"], tilt=user["tilt"])
+
+    def _limits_name(self) -> str:
+        return {"U": "user limits", "D": "factory range (unit limits disabled)"}.get(self.limit_mode,
+                                                                                   "unit's limits")
 
     def _drain(self, max_wait: float, quiet: float = 0.12) -> None:
         """Read and drop whatever the unit sends (banner, stale replies) until it is quiet."""
@@ -468,7 +517,7 @@ class FlirPtuUnit(PanTiltUnit):
         steps = _whole(value, f"{axis} target")
         lo, hi = getattr(self.limits(), axis)
         if not lo <= steps <= hi:
-            raise LimitError(f"{axis} target {steps} steps is outside the unit's limits [{lo}, {hi}]",
+            raise LimitError(f"{axis} target {steps} steps is outside the {self._limits_name()} [{lo}, {hi}]",
                              axis, steps, (lo, hi))
         return steps
 
@@ -485,9 +534,21 @@ class FlirPtuUnit(PanTiltUnit):
             return
         with self.t.exchange():
             self._leave_velocity_mode()
+            started = []
             for axis, steps in targets.items():
                 self._maybe_moving = True
-                self._run(codec.axis_letter(axis) + "P", steps, retry=True)    # absolute: idempotent
+                try:
+                    self._run(codec.axis_letter(axis) + "P", steps, retry=True)    # absolute: idempotent
+                except (LimitError, UnitError):
+                    # the unit refused an axis the driver thought in range (its limits changed under us):
+                    # the request as a whole is refused, so an axis it already started must not go on
+                    for a in started:
+                        try:
+                            self._run("H" + codec.axis_letter(a), retry=True)
+                        except PanTiltError:
+                            pass
+                    raise
+                started.append(axis)
         self._stall.clear()
 
     def move_by(self, pan: int = 0, tilt: int = 0) -> None:
@@ -505,7 +566,7 @@ class FlirPtuUnit(PanTiltUnit):
                 lo, hi = getattr(lim, axis)
                 if not lo <= new <= hi:
                     raise LimitError(f"{axis} offset {d:+d} steps from {base} would reach {new}, outside the "
-                                     f"unit's limits [{lo}, {hi}]", axis, new, (lo, hi))
+                                     f"{self._limits_name()} [{lo}, {hi}]", axis, new, (lo, hi))
                 plan[axis] = (base, d, new)
             for axis, (base, d, new) in plan.items():
                 self._maybe_moving = True
@@ -549,6 +610,8 @@ class FlirPtuUnit(PanTiltUnit):
                                  f"0 or {lo}..{hi} in either direction", axis, v, (lo, hi))
             speeds[axis] = n
         with self.t.exchange():
+            if self.limit_mode == "D" and any(speeds.values()):
+                self._refuse_past_hard_range(speeds)
             if not self._velocity_mode:
                 if not any(speeds.values()):
                     # already stopped in position mode: stopping needs no mode change
@@ -560,6 +623,18 @@ class FlirPtuUnit(PanTiltUnit):
             for axis, n in speeds.items():
                 self._run(codec.axis_letter(axis) + "S", n, retry=True)
         self._stall.clear()
+
+    def _refuse_past_hard_range(self, speeds: dict[str, int]) -> None:
+        """Limits disabled: the unit would run on into its hard stop. Refuse a velocity that points
+        further out of the factory range from where the head is now (port held by the caller)."""
+        pos = {"pan": self._number("PP", rate=self._rate("pan")), "tilt": self._number("TP", rate=self._rate("tilt"))}
+        for axis, n in speeds.items():
+            lo, hi = getattr(self._factory_limits, axis)
+            if (n > 0 and pos[axis] >= hi) or (n < 0 and pos[axis] <= lo):
+                bound = hi if n > 0 else lo
+                raise LimitError(f"{axis} velocity {n:+d} steps/s points past the factory {axis} limit {bound} "
+                                 f"(the head is at {pos[axis]}; unit limits are disabled, so only its hard "
+                                 f"stop would end the move)", axis, n, (lo, hi))
 
     def halt(self) -> None:
         with self.t.exchange(priority=True):
@@ -680,3 +755,15 @@ def _whole(value, what: str) -> int:
             raise LimitError(f"{what} must be finite, not {value!r}", what.split()[0], value, None)
         value = round(value)
     return int(value)
+
+
+def _limit_mode(text: str) -> str | None:
+    """"E", "U" or "D" from the reply to ``L`` ("Limit bounds are ENABLED ..."), or None."""
+    low = text.lower()
+    if "user" in low:
+        return "U"
+    if "disabled" in low:
+        return "D"
+    if "enabled" in low:
+        return "E"
+    return None
