@@ -8,7 +8,12 @@ which takes the transport's priority lock, so it never waits behind the queue.
 The worker polls the unit in the background (fast while moving, slow when
 idle) and serves the state from memory. A continuous (velocity) move carries
 a dead-man deadline that the worker enforces: a lost client never leaves a
-head spinning.
+head spinning. It is also stopped, from 20 Hz polls, while it can still stop
+inside the head's limits (the unit's intersected with the configuration's
+soft limits), and a continuous move into a limit the head is already at is
+refused (``LimitError``, HTTP 422): Pelco-D speed moves otherwise run to the
+unit's hard stops. The stop is conservative (see ``_stop_distance``): a head
+stops short of the limit, by about lag * speed + speed^2 / (2 * 100 deg/s^2).
 
 A calibration run leases its head: other owners' moves get :class:`BusyError`
 (HTTP 409) while halt always works. Runs execute H6's
@@ -41,6 +46,10 @@ from .store import Store, now_iso
 log = logging.getLogger("pantilt.heads")
 
 POLL_MOVING_S = 0.12     # ~8 Hz while moving
+POLL_VELOCITY_S = 0.05   # 20 Hz while a continuous move runs: it is stopped before a limit from these reads
+#: Deceleration assumed when stopping a continuous move before a limit: low on purpose (a unit
+#: that stops faster stops short of the limit, never past it). Pelco-D can't report its own.
+STOP_DECEL_RAD_S2 = math.radians(100.0)
 POLL_IDLE_S = 0.6        # ~1.7 Hz idle
 OPEN_BACKOFF_S = (0.5, 10.0)
 COMMAND_WAIT_S = 10.0    # how long a caller waits for its command to reach the wire
@@ -199,6 +208,8 @@ class HeadWorker:
         self._deadline: float | None = None  # dead-man of the velocity move in flight (monotonic)
         self._fast_until = 0.0
         self._last_poll = 0.0
+        self._poll_s = 0.05                 # how long a poll takes (smoothed): the reads lag the head by it
+        self._seen: tuple[float, int, int] | None = None   # (monotonic, pan, tilt) of the last poll
         self._camera = None
         self._camera_lock = threading.Lock()
         self.commands = 0
@@ -395,7 +406,7 @@ class HeadWorker:
             self._connect()
         now = time.monotonic()
         fast = self._move is not None or self._deadline is not None or now < self._fast_until
-        interval = POLL_MOVING_S if fast else POLL_IDLE_S
+        interval = POLL_VELOCITY_S if self._deadline is not None else POLL_MOVING_S if fast else POLL_IDLE_S
         wait = max(0.0, self._last_poll + interval - now)
         if self._deadline is not None:
             wait = min(wait, max(0.0, self._deadline - now))
@@ -521,7 +532,14 @@ class HeadWorker:
             self._deadline = None
             self._end_move("move_completed", "stop")
             return {"stopped": True}
-        self._ensure_position()
+        # a recent position (the stop distance covers a poll's lag), else a fresh one
+        s = self.state()
+        if s.position_source == "unit" and s.pan_steps is not None and time.monotonic() - self._last_poll < 0.25:
+            p, t = s.pan_steps, s.tilt_steps
+        else:
+            p, t = self.unit.position()
+            self._set_state(pan_steps=p, tilt_steps=t, position_source="unit", connected=True, error=None)
+        self._check_velocity(pan_sps, tilt_sps, p, t)
         self._check_not_halted()
         self.unit.velocity(pan_sps, tilt_sps)
         self._deadline = time.monotonic() + float(timeout_s)
@@ -531,6 +549,79 @@ class HeadWorker:
             self._move["velocity"] = (pan_sps, tilt_sps)
         self._set_state(velocity=True)
         return {"stopped": False}
+
+    # -- continuous moves and the limits ---------------------------------------------------------
+    # A unit in velocity mode runs until told otherwise: Pelco-D knows no soft limits at all, and
+    # the config's [heads.limits] are narrower than any unit's. So the worker stops a continuous
+    # move itself, from its fast polls, while the head is still far enough from the limit to stop
+    # before it: position + lag * speed + speed^2 / (2 * decel) must stay inside the limit, where
+    # lag is two poll periods (the read is that old when the stop goes out) and decel is the low
+    # STOP_DECEL_RAD_S2; the speed is the larger of the one asked for (+20%: Pelco-D's speed bytes
+    # are coarse) and the one seen between polls.
+    def _stop_distance(self, axis: str, speed: float) -> float:
+        """Steps an axis at ``speed`` steps/s may still travel after a poll that saw it, until stopped."""
+        speed = abs(speed)
+        lag = 2.0 * (POLL_VELOCITY_S + self._poll_s)
+        res = getattr(self._resolution, axis, None) if self._resolution is not None else None
+        decel = STOP_DECEL_RAD_S2 / res if res else None
+        braking = speed * speed / (2.0 * decel) if decel else speed * lag
+        return speed * lag + braking
+
+    def _limit_ahead(self, axis: str, v: float, pos: float, seen_speed: float = 0.0):
+        """(bound, distance needed) when a move at ``v`` from ``pos`` can't stop inside the limit, else None."""
+        lim = self._limits
+        if lim is None or not v:
+            return None
+        lo, hi = getattr(lim, axis)
+        res = getattr(self._resolution, axis, None) if self._resolution is not None else None
+        if res and (hi - lo) * abs(res) >= 0.99 * 2 * math.pi:
+            return None     # a full turn (Pelco-D's default pan): positions wrap, there is no limit to run into
+        need = self._stop_distance(axis, max(abs(v) * 1.2, seen_speed))
+        if v > 0 and pos + need >= hi:
+            return hi, need
+        if v < 0 and pos - need <= lo:
+            return lo, need
+        return None
+
+    def _check_velocity(self, pan_sps, tilt_sps, p, t) -> None:
+        """Refuse a continuous move that points into a limit the head is at (or can't stop before)."""
+        for axis, v, pos in (("pan", pan_sps, p), ("tilt", tilt_sps, t)):
+            hit = self._limit_ahead(axis, v, pos)
+            if hit is not None:
+                bound, need = hit
+                lo_hi = getattr(self._limits, axis)
+                side = "upper" if v > 0 else "lower"
+                raise LimitError(f"{axis} velocity {v:+g} steps/s points into the {side} {axis} limit {bound} "
+                                 f"(limits [{lo_hi[0]}, {lo_hi[1]}]): the head is at {pos} steps and needs "
+                                 f"{need:.0f} steps to stop at that speed; turn the other way or go slower",
+                                 axis, v, tuple(lo_hi))
+
+    def _guard_limits(self, p: int, t: int, speeds: tuple[float, float]) -> None:
+        """During a continuous move: stop each axis that could no longer stop inside its limit."""
+        m = self._move
+        if m is None or m["kind"] != "velocity" or self._deadline is None or not m.get("velocity"):
+            return
+        v = list(m["velocity"])
+        stop = [self._limit_ahead(axis, v[i], (p, t)[i], speeds[i]) is not None for i, axis in enumerate(AXES)]
+        if not any(stop):
+            return
+        for i in range(2):
+            if stop[i]:
+                v[i] = 0.0
+        try:
+            if any(v):
+                self.unit.velocity(v[0], v[1])      # the other axis goes on
+                m["velocity"] = tuple(v)
+                return
+            self.unit.halt()
+        except PanTiltError as e:
+            self._count_error("limit_stop", e)
+            self._deadline = time.monotonic()      # the dead-man retries the stop at once
+            return
+        self._deadline = None
+        self._set_state(velocity=False)
+        self._end_move("move_completed", "limit")
+        self._fast_until = time.monotonic() + 2.0
 
     def _do_speed(self, pan_sps, tilt_sps):
         try:
@@ -610,6 +701,13 @@ class HeadWorker:
             return
         finally:
             self._observe("poll", t0)
+        now = time.monotonic()
+        self._poll_s = 0.7 * self._poll_s + 0.3 * (time.perf_counter() - t0)
+        seen, self._seen = self._seen, (now, p, t)
+        speeds = (0.0, 0.0)
+        if seen is not None and now - seen[0] > 1e-3:
+            speeds = (abs(p - seen[1]) / (now - seen[0]), abs(t - seen[2]) / (now - seen[0]))
+        self._guard_limits(p, t, speeds)
         was = self.state()
         self._set_state(connected=True, pan_steps=p, tilt_steps=t, moving=moving, position_source="unit",
                         error=None, velocity=self._deadline is not None)
@@ -667,6 +765,7 @@ class HeadWorker:
             self.metrics.errors.labels(self.id, type(e).__name__).inc()
 
 
+AXES = ("pan", "tilt")
 _MOVE_CALLS = frozenset({"move_to", "move_by", "velocity"})
 _PROXY_METHODS = frozenset({"position", "move_to", "move_by", "velocity", "halt", "set_speed", "set_acceleration",
                             "is_moving", "limits", "resolution", "health"})
