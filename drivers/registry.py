@@ -92,6 +92,9 @@ def open_unit(head_config, *, open: bool = False, **options) -> PanTiltUnit:
         if given:
             options["limits"] = given
     if get("protocol") in _ADDRESSED:
+        # heads on one bus share the first one's port (and its timeout): each keeps its own reply timeout
+        if get("timeout") is not None:
+            options.setdefault("timeout", get("timeout"))
         unit = cls(transport, address=1 if address is None else address, **options)
     else:
         # the configuration's address is a Pelco-D notion; FLIR's own multi-drop

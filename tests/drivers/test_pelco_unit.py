@@ -10,6 +10,7 @@ import pytest
 from drivers.errors import CommandTimeout, ConfigError, LimitError, ProtocolError
 from drivers.pelco_d import codec as c
 from drivers.pelco_d.unit import PelcoDUnit
+from drivers.registry import open_unit
 from drivers.transport import Transport, shared_transport
 from drivers.unit import Limits
 
@@ -196,6 +197,26 @@ def test_two_addresses_on_one_bus(start_sim):
         u1.close()
         u2.close()
     assert not bus.connected
+
+
+def test_heads_on_one_bus_keep_their_own_reply_timeouts(start_sim):
+    # the bus is opened with the first head's settings; the second head's timeout still holds for its replies
+    sim = start_sim("pelco-d", "tcp", address=2)
+    slow = open_unit({"protocol": "pelco-d", "port": sim.url, "baudrate": 9600, "address": 2, "timeout": 2.0},
+                     limits=RIG_LIMITS)
+    quick = open_unit({"protocol": "pelco-d", "port": sim.url, "baudrate": 9600, "address": 1, "timeout": 0.2},
+                      limits=RIG_LIMITS, retries=0)
+    assert quick.transport is slow.transport and slow.transport.timeout == 2.0
+    slow.open()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(CommandTimeout, match=r"address 1.*0\.20 s"):
+            quick.open()                              # nobody at address 1: its own 0.2 s, not the bus's 2 s
+        assert time.monotonic() - t0 < 1.0
+        assert slow.position() == (0, 0)
+    finally:
+        quick.close()
+        slow.close()
 
 
 def test_timeout_is_clear_and_bounded(pelco):
