@@ -485,10 +485,11 @@ class HeadWorker:
         if self._cmd_epoch != self._halts:
             raise Superseded("cancelled by a halt")
 
-    def _ensure_position(self) -> tuple[int, int]:
-        """The position, re-read from the unit when a fault left it unknown."""
+    def _ensure_position(self, max_age_s: float | None = None) -> tuple[int, int]:
+        """The position, re-read from the unit when a fault left it unknown (or it is older than ``max_age_s``)."""
         s = self.state()
-        if s.position_source != "unit" or s.pan_steps is None:
+        stale = max_age_s is not None and time.monotonic() - self._last_poll >= max_age_s
+        if s.position_source != "unit" or s.pan_steps is None or stale:
             p, t = self.unit.position()
             self._set_state(pan_steps=p, tilt_steps=t, position_source="unit", connected=True, error=None)
             return p, t
@@ -532,13 +533,7 @@ class HeadWorker:
             self._deadline = None
             self._end_move("move_completed", "stop")
             return {"stopped": True}
-        # a recent position (the stop distance covers a poll's lag), else a fresh one
-        s = self.state()
-        if s.position_source == "unit" and s.pan_steps is not None and time.monotonic() - self._last_poll < 0.25:
-            p, t = s.pan_steps, s.tilt_steps
-        else:
-            p, t = self.unit.position()
-            self._set_state(pan_steps=p, tilt_steps=t, position_source="unit", connected=True, error=None)
+        p, t = self._ensure_position(max_age_s=0.25)   # the stop distance covers a poll's lag, not more
         self._check_velocity(pan_sps, tilt_sps, p, t)
         self._check_not_halted()
         self.unit.velocity(pan_sps, tilt_sps)
@@ -562,7 +557,7 @@ class HeadWorker:
         """Steps an axis at ``speed`` steps/s may still travel after a poll that saw it, until stopped."""
         speed = abs(speed)
         lag = 2.0 * (POLL_VELOCITY_S + self._poll_s)
-        res = getattr(self._resolution, axis, None) if self._resolution is not None else None
+        res = getattr(self._resolution, axis, None)
         decel = STOP_DECEL_RAD_S2 / res if res else None
         braking = speed * speed / (2.0 * decel) if decel else speed * lag
         return speed * lag + braking
@@ -573,7 +568,7 @@ class HeadWorker:
         if lim is None or not v:
             return None
         lo, hi = getattr(lim, axis)
-        res = getattr(self._resolution, axis, None) if self._resolution is not None else None
+        res = getattr(self._resolution, axis, None)
         if res and (hi - lo) * abs(res) >= 0.99 * 2 * math.pi:
             return None     # a full turn (Pelco-D's default pan): positions wrap, there is no limit to run into
         need = self._stop_distance(axis, max(abs(v) * 1.2, seen_speed))
