@@ -67,3 +67,27 @@ def test_install_script_stages_a_working_install(tmp_path):
         v = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
         assert v.returncode == 0, v.stderr
     assert (root / "etc" / "pantilt" / "pantilt.toml").read_text() == (DEPLOY / "config" / "pelco-bus.toml").read_text()
+
+
+def test_nginx_site_uses_only_directives_debian_12_knows():
+    # Debian 12 ships nginx 1.22: `http2 on;` (1.25.1+) is an unknown directive there, so `nginx -t` fails.
+    text = (DEPLOY / "nginx-pantilt.conf").read_text()
+    directives = [line.split("#")[0].strip() for line in text.splitlines()]
+    assert "http2 on;" not in directives
+    assert "listen 443 ssl http2;" in directives
+
+
+@pytest.mark.skipif(shutil.which("nginx") is None, reason="nginx is not installed")
+def test_nginx_site_passes_nginx_t(tmp_path):
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-subj", "/CN=pantilt",
+                    "-keyout", str(tmp_path / "k.key"), "-out", str(tmp_path / "c.pem")],
+                   check=True, capture_output=True, timeout=60)
+    site = ((DEPLOY / "nginx-pantilt.conf").read_text()
+            .replace("/etc/ssl/certs/pantilt.example.org.pem", str(tmp_path / "c.pem"))
+            .replace("/etc/ssl/private/pantilt.example.org.key", str(tmp_path / "k.key")))
+    (tmp_path / "site.conf").write_text(site)
+    (tmp_path / "nginx.conf").write_text(f"pid {tmp_path}/nginx.pid;\nerror_log {tmp_path}/error.log;\nevents {{}}\n"
+                                         f"http {{ access_log off; include {tmp_path}/site.conf; }}\n")
+    r = subprocess.run(["nginx", "-t", "-c", str(tmp_path / "nginx.conf"), "-p", str(tmp_path)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
