@@ -67,6 +67,21 @@ def test_install_script_stages_a_working_install(tmp_path):
         v = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
         assert v.returncode == 0, v.stderr
     assert (root / "etc" / "pantilt" / "pantilt.toml").read_text() == (DEPLOY / "config" / "pelco-bus.toml").read_text()
+    # `pantilt demo` runs on the example rigs: they must be installed with the package, not only in the checkout
+    rigs = list((root / "opt" / "pantilt" / "lib").glob("python3*/site-packages/drivers/sim/rigs/ptu-d46.toml"))
+    assert rigs, "drivers/sim/rigs/*.toml missing from the installed package"
+
+
+def test_package_data_ships_the_demo_rigs():
+    # a non-editable install (deploy/install.sh) has only what package-data lists; `pantilt demo` loads these
+    import fnmatch
+    import tomllib
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    rigs = sorted((ROOT / "drivers" / "sim" / "rigs").glob("*.toml"))
+    assert rigs
+    for rig in rigs:
+        rel = rig.relative_to(ROOT / "drivers" / "sim").as_posix()
+        assert any(fnmatch.fnmatch(rel, pattern) for pattern in data.get("drivers.sim", [])), rel
 
 
 def test_nginx_site_uses_only_directives_debian_12_knows():
