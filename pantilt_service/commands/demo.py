@@ -16,21 +16,28 @@ RIG_FOR = {"flir-ptu": "ptu-d46.toml", "pelco-d": "pelco-d.toml"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--host", default="127.0.0.1", help="listen address (loopback: the demo has no tokens)")
-    p.add_argument("--port", type=int, default=8000, help="listen port (0 = any free port)")
-    p.add_argument("--protocol", choices=sorted(RIG_FOR), default="flir-ptu", help="what the simulated unit speaks")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="listen address (default %(default)s; loopback only: the demo has no tokens)")
+    p.add_argument("--port", type=int, default=8000, help="listen port (default %(default)s; 0 = any free port)")
+    p.add_argument("--protocol", choices=sorted(RIG_FOR), default="flir-ptu",
+                   help="what the simulated unit speaks (default %(default)s)")
     p.add_argument("--rig", help="a rig file instead of the example for --protocol")
     p.add_argument("--database", default="pantilt-demo.db", help="SQLite file (default ./pantilt-demo.db)")
 
 
 def demo_config(rig, serial_url: str, camera_url: str, *, host="127.0.0.1", port=8000, database="pantilt-demo.db"):
-    """The in-memory configuration of the demo's one head."""
-    from ..config import Config, HeadConfig, ServerConfig
+    """The in-memory configuration of the demo's one head.
+
+    The rig's limits are the head's: a Pelco-D unit can't report its own, and without them the
+    service would take the driver's defaults and accept moves the simulated unit then refuses.
+    """
+    from ..config import Config, HeadConfig, ServerConfig, SoftLimits
     h = rig.head
     head_id = "ptu1" if h.protocol == "flir-ptu" else "pelco1"
     return Config(server=ServerConfig(host=host, port=port, database=str(database)),
                   heads=[HeadConfig(id=head_id, protocol=h.protocol, port=serial_url, baudrate=h.baudrate,
                                     address=h.address, camera=camera_url, board=rig.board,
+                                    limits=SoftLimits(pan_steps=tuple(h.pan_limits), tilt_steps=tuple(h.tilt_limits)),
                                     name=f"simulated {h.protocol}")],
                   source="<demo>")
 
