@@ -100,6 +100,9 @@ def test_head_model_projection_closes_the_loop():
 
 
 def test_mean_rotation_of_noisy_copies():
+    # Its own generator: the module's depends on which tests ran before on this worker. The mean of 200
+    # copies with 0.01 rad noise per axis is off by ~0.07 deg (0.04 deg per axis); 0.1 deg failed ~12% of seeds.
+    local = np.random.default_rng(11)
     R = tf.matrix_from_rotvec([0.3, -0.2, 1.0])
-    Rs = np.stack([R @ tf.matrix_from_rotvec(rng.normal(scale=0.01, size=3)) for _ in range(200)])
-    assert np.degrees(tf.rotation_error_rad(tf.mean_rotation(Rs), R)) < 0.1
+    Rs = np.stack([R @ tf.matrix_from_rotvec(local.normal(scale=0.01, size=3)) for _ in range(200)])
+    assert np.degrees(tf.rotation_error_rad(tf.mean_rotation(Rs), R)) < 0.2
