@@ -167,6 +167,30 @@ class Refined:
         names = tuple(f"{prefix}_b{n[-1]}" if i in idx else n for i, n in enumerate(self.names))
         return A @ self.cov @ A.T, names
 
+    def body_rotation_std_given(self, given, prefix: str = "T8") -> list[float] | None:
+        """1-sigma (3,) of ``prefix``'s rotation about its body axes (see :meth:`body_rotation_cov`) had
+        the parameters ``given`` been known (held fixed) in the same data; None when none of them is free.
+
+        The conditional covariance, the inverse of the information matrix without ``given``'s rows
+        and columns: what the data could say of the rotation with a separate calibration of those.
+        """
+        cov, names = self.body_rotation_cov(prefix)
+        fixed = [i for i, n in enumerate(names) if n in set(given)]
+        if not fixed:
+            return None
+        free = [i for i in range(len(names)) if i not in fixed]
+        # On the correlation matrix: the parameters' scales (fx ~ 1e3 px, p1 ~ 1e-4) span too much for
+        # inverting the covariance itself.
+        d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+        info = np.linalg.inv(cov / np.outer(d, d))
+        cond = np.linalg.inv(info[np.ix_(free, free)])
+        sub = [names[i] for i in free]
+        out = []
+        for k in range(3):
+            j = sub.index(f"{prefix}_b{k}")
+            out.append(float(d[names.index(f"{prefix}_b{k}")] * np.sqrt(max(cond[j, j], 0.0))))
+        return out
+
 
 def right_jacobian(rotvec: np.ndarray) -> np.ndarray:
     """J (3, 3) with Exp(r + dr) = Exp(r) @ Exp(J @ dr) to first order (SO(3)'s right Jacobian)."""

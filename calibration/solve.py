@@ -385,6 +385,12 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
         cpp = [[float(bcov[bnames.index(c), j] / (bstd[bnames.index(c)] * bstd[j])) for j in ib] for c in ("cx", "cy")]
         unc["correlation_pp_t8_rotation_matrix"] = cpp   # rows cx, cy; cols rotation about cam x, y, z
         unc["correlation_pp_t8_rotation"] = float(np.max(np.abs(cpp)))
+        # The same 1-sigma had the intrinsics (all of K, dist), or only p1, p2, been known from a separate
+        # calibration: how much of it is the principal point / tangential distortion's near-degeneracy
+        # with the turn (with intrinsics from these views that, not the station plan, is the limit).
+        unc["T_tilt_cam_rotation_cam_given"] = {
+            k: v for k, v in (("intrinsics", fit.body_rotation_std_given(refine.INTRINSICS + refine.DISTORTION)),
+                              ("tangential", fit.body_rotation_std_given(("p1", "p2")))) if v is not None}
     keep = np.arange(M)
     if M > max_residual_points:
         keep = np.linspace(0, M - 1, max_residual_points).astype(int)

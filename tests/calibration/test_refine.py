@@ -164,3 +164,22 @@ def test_t8_rotation_sigma_about_camera_axes_is_what_the_error_scatters_by(rig):
     ratio = np.sqrt(np.mean(errs[:, :2] ** 2, axis=0)) / sig[:2]
     assert np.all((ratio > 0.4) & (ratio < 2.5)), ratio
     assert min(corr) > 0.9
+
+
+def test_t8_rotation_sigma_given_intrinsics_is_the_fit_with_them_fixed(rig):
+    """The conditional 1-sigma ("had the intrinsics been known") equals the sigma of the same data refitted with
+    those intrinsics given; with p1, p2 alone known most of the x, y uncertainty goes (their near-degeneracy
+    with the principal point and the turn)."""
+    m = rig.model().copy(dist=np.r_[rig.model().dist[:2], 3e-4, -4e-4, 0.0])
+    st = stations_for(rig, m, 7)
+    res = calibrate(st, m.image_size, rig.board)
+    u = res["uncertainty"]
+    sig = np.array(u["T_tilt_cam_rotation_cam"])
+    given = {k: np.array(v) for k, v in u["T_tilt_cam_rotation_cam_given"].items()}
+    fixed = calibrate(st, m.image_size, rig.board, K=res["K"], dist=res["dist"], fix_tangential=False, fix_k3=True)
+    assert fixed["intrinsics"]["refined"] is False
+    assert np.allclose(given["intrinsics"], fixed["uncertainty"]["T_tilt_cam_rotation_cam"], rtol=0.05)
+    assert np.all(given["intrinsics"] <= given["tangential"] + 1e-12) and np.all(given["tangential"] <= sig + 1e-12)
+    assert np.linalg.norm(given["tangential"][:2]) < 0.6 * np.linalg.norm(sig[:2])
+    # Intrinsics given: nothing to condition on.
+    assert "T_tilt_cam_rotation_cam_given" not in fixed["uncertainty"]
