@@ -18,7 +18,7 @@ time of one 30-station solve and (--plan-study) how the T8-translation /
 step-scale trade-off depends on the plan for the example rig.
 
     .venv/bin/python bench/calibration_accuracy.py [--rigs 6] [--noise 0.2] [--stations 25] [--plan-study]
-        [--stations-study]
+        [--stations-study] [--ranges-study]
 """
 
 from __future__ import annotations
@@ -156,8 +156,11 @@ def joint_evidence(res, err):
     largest |correlation| of cx, cy with it (nan when the intrinsics were not refined), and |error| / sigma."""
     u = res["uncertainty"]
     sig = np.degrees(np.array(u["T_tilt_cam_rotation_cam"]))
+    given = u.get("T_tilt_cam_rotation_cam_given", {})
+    rss = {k: float(np.degrees(np.linalg.norm(given[k]))) if k in given else float("nan")
+           for k in ("tangential", "intrinsics")}
     return (*sig, float(np.linalg.norm(sig)), u.get("correlation_pp_t8_rotation", float("nan")),
-            err[0] / float(np.linalg.norm(sig)))
+            err[0] / float(np.linalg.norm(sig)), rss["tangential"], rss["intrinsics"])
 
 
 def print_evidence(ev, best_rot):
@@ -169,6 +172,10 @@ def print_evidence(ev, best_rot):
           f"{m[2]:.4f} deg): {m[3]:.4f} deg rss = {m[3] / best_rot:.2f} of best OpenCV's error, against the target's "
           f"{target:.4f} deg; its actual error is {m[5]:.2f} sigma (mean over rigs)"
           + (f"; max |corr(cx or cy, T8 rotation)| {m[4]:.2f}" if np.isfinite(m[4]) else ""))
+    if np.isfinite(m[7]):
+        print(f"  the same data with p1, p2 known would give {m[6]:.4f} deg ({m[6] / best_rot:.2f} of best OpenCV's), "
+              f"with all intrinsics known {m[7]:.4f} deg ({m[7] / best_rot:.2f}): the principal point and tangential "
+              "distortion's near-degeneracy with the camera's turn about x, y is the limit, not the plan")
 
 
 def print_table(rows, args, title):
@@ -213,12 +220,13 @@ def timing(args):
 
 
 def plan_study(args):
-    """The weak spot: T8's translation vs the step scales, for narrow and wide plans."""
+    """The weak spot: T8's translation vs the step scales, for narrow and wide plans; and T8's rotation, whose
+    4-seed error is noisy: its 1-sigma (the joint's covariance) barely moves with the plan."""
     base = load_rig(ROOT / "drivers/sim/rigs/ptu-d46.toml")
     truth = base.model()
     print("\nplan study, example rig (board 1.4 x 1.0 m at 2 m, f = 1100 px), mean over 4 seeds:")
     print(f"{'pan deg':>8s} {'tilt deg':>8s} {'stations':>8s} {'corr(t8,scale)':>15s} {'t8 err mm':>10s} "
-          f"{'t8 sigma mm':>11s} {'scale err':>10s} {'rot err deg':>11s}")
+          f"{'t8 sigma mm':>11s} {'scale err':>10s} {'rot err deg':>11s} {'rot sigma deg':>13s}")
     for pan, tilt, n in ((10, 7, 25), (20, 14, 25), (35, 22, 25), (40, 30, 25), (45, 30, 25), (40, 30, 40)):
         acc = []
         for seed in range(4):
@@ -232,10 +240,12 @@ def plan_study(args):
                 break
             e = errors(res["T_tilt_cam"], res["pan"]["scale"], res["tilt"]["scale"], truth)
             u = res["uncertainty"]
-            acc.append((u["correlation_t8_scale"], e[1], 1000 * np.linalg.norm(u["T_tilt_cam_t"]), e[2], e[0]))
+            acc.append((u["correlation_t8_scale"], e[1], 1000 * np.linalg.norm(u["T_tilt_cam_t"]), e[2], e[0],
+                        float(np.degrees(np.linalg.norm(u["T_tilt_cam_rotation_cam"])))))
         else:
             a = np.mean(acc, axis=0)
-            print(f"{pan:8.0f} {tilt:8.0f} {n:8d} {a[0]:15.2f} {a[1]:10.2f} {a[2]:11.2f} {a[3]:10.1e} {a[4]:11.4f}",
+            print(f"{pan:8.0f} {tilt:8.0f} {n:8d} {a[0]:15.2f} {a[1]:10.2f} {a[2]:11.2f} {a[3]:10.1e} {a[4]:11.4f} "
+                  f"{a[5]:13.4f}",
                   flush=True)
 
 
@@ -263,6 +273,31 @@ def stations_study(args):
         print(f"{n:8d} {j:10.4f} {sg:11.4f} {b:11.4f} {j / b:6.2f} {sg / b:12.2f}", flush=True)
 
 
+def ranges_study(args):
+    """Joint vs best OpenCV T8 rotation (and the joint's translation, scale, pointing) for other default ranges,
+    intrinsics from the views, on the same rigs for every plan (rigs and noise drawn from separate streams)."""
+    base = load_rig(ROOT / "drivers/sim/rigs/ptu-d46.toml")
+    rng = np.random.default_rng(20261213)
+    truths = [random_rig_model(base.model(), rng, extended=bool(k % 2)) for k in range(args.rigs)]
+    print(f"\nranges study, intrinsics from the views, mean over {args.rigs} rigs (same rigs for every plan):")
+    print(f"{'pan deg':>8s} {'tilt deg':>8s} {'stations':>8s} {'seen':>5s} {'rot err':>8s} {'rot sigma':>9s} "
+          f"{'best OpenCV':>11s} {'ratio':>6s} {'t mm':>6s} {'t/best':>6s} {'scale rel':>9s} {'point px (median)':>17s}")
+    for pan, tilt, n in ((30, 20, 25), (35, 25, 25), (40, 30, 25), (45, 35, 25), (40, 30, 30)):
+        rows = []
+        for k, truth in enumerate(truths):
+            steps = plan_steps(np.radians([-pan, pan]), np.radians([-tilt, tilt]), n, truth.pan_scale, truth.tilt_scale)
+            st = simulate_stations(truth, base.board, steps, noise_px=args.noise, rng=np.random.default_rng(1000 + k),
+                                   min_corners=8)
+            out, res = run_rig(truth, base.board, st, False)
+            cv = [e for name, e in out.items() if name.startswith("opencv") and e is not None]
+            rows.append((len(st), *out["joint"], joint_evidence(res, out["joint"])[3], min(e[0] for e in cv),
+                         min(e[1] for e in cv)))
+        m = np.mean(rows, axis=0)
+        m[4] = np.median([r[4] for r in rows])   # a rig whose views miss an image corner extrapolates its distortion
+        print(f"{pan:8.0f} {tilt:8.0f} {n:8d} {m[0]:5.1f} {m[1]:8.4f} {m[5]:9.4f} {m[6]:11.4f} {m[1] / m[6]:6.2f} "
+              f"{m[2]:6.2f} {m[2] / m[7]:6.2f} {m[3]:9.2e} {m[4]:17.3f}", flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rigs", type=int, default=6)
@@ -271,6 +306,8 @@ def main(argv=None):
     ap.add_argument("--plan-study", action="store_true", help="also tabulate the T8/scale trade-off per plan")
     ap.add_argument("--stations-study", action="store_true",
                     help="also tabulate joint vs OpenCV T8 rotation for 25, 50, 100 stations")
+    ap.add_argument("--ranges-study", action="store_true",
+                    help="also tabulate joint vs OpenCV T8 rotation for other default pan/tilt ranges")
     args = ap.parse_args(argv)
     print("calibration accuracy on SYNTHETIC detections (projected corners + Gaussian noise), not rendered images")
     t0 = time.perf_counter()
@@ -280,6 +317,8 @@ def main(argv=None):
         plan_study(args)
     if args.stations_study:
         stations_study(args)
+    if args.ranges_study:
+        ranges_study(args)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 
 
