@@ -15,6 +15,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from calibration.errors import CalibrationError, ConfigError, PanTiltError, PointingError
@@ -63,12 +64,14 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
             service.stop()
             store.close()
 
-    # every 422 is ours ({"detail": str, "error", "errors"}), not FastAPI's default HTTPValidationError shape
-    app = FastAPI(title="pantilt", version="1.0", description=DESCRIPTION, lifespan=lifespan,
-                  responses={401: {"model": ErrorOut, "description": "missing or wrong token"},
-                             403: {"model": ErrorOut, "description": "the token's role may not do this"},
-                             422: {"model": ErrorOut, "description": "invalid request"}},
-                  openapi_url=f"{API}/openapi.json", docs_url=f"{API}/docs", redoc_url=None)
+    # every 422 is ours ({"detail": str, "error", "errors"}), not FastAPI's default HTTPValidationError shape;
+    # Swagger UI from the installed package, not a CDN: heads live on masts and lab networks without internet
+    app = FastAPIOffline(title="pantilt", version="1.0", description=DESCRIPTION, lifespan=lifespan,
+                         responses={401: {"model": ErrorOut, "description": "missing or wrong token"},
+                                    403: {"model": ErrorOut, "description": "the token's role may not do this"},
+                                    422: {"model": ErrorOut, "description": "invalid request"}},
+                         openapi_url=f"{API}/openapi.json", docs_url=f"{API}/docs", redoc_url=None,
+                         static_url=f"{API}/docs-assets")
     app.state.service = service
     app.state.store = store
     app.state.metrics = metrics
