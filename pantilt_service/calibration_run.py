@@ -308,6 +308,22 @@ def _intrinsics(intrinsics):
     return np.asarray(K, float).reshape(3, 3), np.asarray(dist, float)
 
 
+def _intrinsics_size(intrinsics) -> tuple[int, int] | None:
+    """The (width, height) the earlier calibration's intrinsics are for, when it says."""
+    size = intrinsics.get("image_size") if isinstance(intrinsics, dict) else getattr(intrinsics, "image_size", None)
+    try:
+        w, h = (int(v) for v in size)
+    except (TypeError, ValueError):
+        return None
+    return w, h
+
+
+def _size_mismatch(size, expected) -> str:
+    return (f"the camera gives {size[0]}x{size[1]} images, but the intrinsics kept from the earlier calibration "
+            f"are for {expected[0]}x{expected[1]}: estimate them from this run's views instead, or use a "
+            "calibration made at the camera's image size")
+
+
 def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str, intrinsics=None,
                     on_event: Callable[[dict], None] | None = None, cancel: threading.Event | None = None,
                     settle_s: float = 0.3, min_corners: int = 12, move_timeout_s: float = 120.0,
@@ -322,7 +338,8 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     plan : the stations
     head_id : recorded in the result
     intrinsics : an earlier calibration (result dict, HeadModel or (K, dist)) whose K and distortion
-        are kept; else they are estimated from the run's own views
+        are kept; else they are estimated from the run's own views. When it gives its image_size, a
+        camera with another one fails the run before anything moves, naming both sizes
     on_event : called with each progress event (see the module docstring)
     cancel : set it to stop the run between stations (raises :class:`CalibrationCancelled`)
     settle_s : wait after the head has stopped before capturing (vibration dies down)
@@ -369,6 +386,15 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     except CalibrationError as e:
         raise failed(str(e)) from None
     K, dist = _intrinsics(intrinsics)
+    expected_size = None if intrinsics is None else _intrinsics_size(intrinsics)
+    if expected_size is not None:   # one look before the first move: the wrong camera moves nothing
+        try:
+            first = np.asarray(camera.snapshot())
+        except (PanTiltError, OSError) as e:
+            raise failed(f"no image from the camera ({e}): check the camera source") from e
+        size = (int(first.shape[1]), int(first.shape[0]))
+        if size != expected_size:
+            raise failed(_size_mismatch(size, expected_size))
 
     stations: list = []
     image_size = None
@@ -407,6 +433,8 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
         image = np.asarray(image)
         size = (int(image.shape[1]), int(image.shape[0]))
         if image_size is None:
+            if expected_size is not None and size != expected_size:
+                raise failed(f"station {i}: " + _size_mismatch(size, expected_size))
             image_size = size
         elif size != image_size:
             raise failed(f"station {i}: the camera's image size changed from {image_size} to {size} during the run")

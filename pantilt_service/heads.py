@@ -951,7 +951,9 @@ class Service:
         return (res.pan, 0.0), (res.tilt, 0.0), "nominal"
 
     # -- runs ---------------------------------------------------------------------------------------
-    def start_run(self, head_id: str, params: dict, who: str, plan, *, activate: bool) -> str:
+    def start_run(self, head_id: str, params: dict, who: str, plan, *, activate: bool,
+                  intrinsics: tuple[str, dict] | None = None) -> str:
+        """Start a run; ``intrinsics`` is (calibration id, its result) whose K and distortion the run keeps."""
         w = self.worker(head_id)
         with self._runs_lock:
             for job in self.runs.values():
@@ -963,7 +965,7 @@ class Service:
                 raise UnavailableError(f"head {head_id} is not connected ({w.state().error})")
             rid = self.store.create_run(head_id, params, who)
             w.lease(rid)
-            job = RunJob(self, rid, head_id, plan, activate)
+            job = RunJob(self, rid, head_id, plan, activate, intrinsics)
             self.runs[rid] = job
         job.start()
         return rid
@@ -984,8 +986,10 @@ class Service:
 class RunJob:
     """One calibration run in a background thread."""
 
-    def __init__(self, service: Service, rid: str, head: str, plan, activate: bool):
+    def __init__(self, service: Service, rid: str, head: str, plan, activate: bool,
+                 intrinsics: tuple[str, dict] | None = None):
         self.service, self.id, self.head, self.plan, self.activate = service, rid, head, plan, activate
+        self.intrinsics = intrinsics   # (calibration id, its result): keep its K and distortion
         self.cancel = threading.Event()
         self.shutdown = False
         self.thread: threading.Thread | None = None
@@ -1025,10 +1029,13 @@ class RunJob:
             from pantilt_service.calibration_run import run_calibration
             unit = LeasedUnit(w, self.id, self.cancel)
             result = run_calibration(unit, w.camera, w.config.board, self.plan, head_id=self.head,
+                                     intrinsics=None if self.intrinsics is None else self.intrinsics[1],
                                      on_event=self.on_event, cancel=self.cancel, soft_limits=w.config.limits)
             if self.cancel.is_set():
                 raise _Cancelled()
             result = jsonable(result)
+            if self.intrinsics is not None:   # where K and dist came from (spec section 4: an extra field)
+                result["intrinsics_from"] = self.intrinsics[0]
             result.setdefault("head", self.head)
             cid = svc.store_calibration(self.head, result, source=self.id, activate=self.activate)
             store.update_run(self.id, state="succeeded", progress=1.0, calibration=cid)

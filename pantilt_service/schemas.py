@@ -245,12 +245,19 @@ class PointOut(BaseModel):
 
 class CalibrationStartIn(_In):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"pan_range_deg": [-35, 35], "tilt_range_deg": [-22, 22], "stations": 25, "activate": True}]})
+        {"pan_range_deg": [-35, 35], "tilt_range_deg": [-22, 22], "stations": 25, "activate": True},
+        {"stations": 25, "activate": True, "intrinsics_from": "c-17"}]})
     # None: the default plan (+-40 / +-30 deg, narrowed to the head's limits)
     pan_range_deg: list[float] | None = Field(None, min_length=2, max_length=2)
     tilt_range_deg: list[float] | None = Field(None, min_length=2, max_length=2)
     stations: int = Field(25, ge=3, le=400)
     activate: bool = False
+    intrinsics_from: str | None = Field(
+        None, min_length=1, max_length=32, examples=["c-17"],
+        description="keep K and distortion of this stored calibration of the same head (same image size) "
+                    "instead of estimating them from the run's views; after one long calibration (60+ "
+                    "stations) this makes later re-calibrations' camera-to-tilt rotation several times "
+                    "more precise")
 
     @field_validator("pan_range_deg", "tilt_range_deg")
     @classmethod

@@ -382,3 +382,29 @@ def test_a_calibration_run_started_from_the_page_finishes_and_shows_its_plots(pa
         assert c.get("/heads/ptu1").json()["calibration"] == older
     page.wait_for_function(f"document.getElementById('result-id').textContent === '{older}'")
     assert pg.errors == []
+
+
+def test_a_run_can_keep_the_intrinsics_of_a_stored_calibration(page_factory, service):
+    from calibration.result import result_from_model
+    truth = result_from_model(service.sim.rig.model(), head="ptu1", rms_px=0.05, stations=60, method="truth")
+    with service.client("admin") as c:
+        cid = c.put("/heads/ptu1/calibration", json=truth).json()["id"]
+    pg = page_factory("admin")
+    page = pg.open("calibration")
+    page.wait_for_selector(f'#run-intrinsics option[value="{cid}"]', state="attached")
+    assert page.input_value("#run-intrinsics") == ""   # the default: estimate them from the run's views
+    assert "estimate" in page.locator("#run-intrinsics option").first.inner_text()
+    page.select_option("#run-intrinsics", cid)
+    page.fill("#run-stations", "9")
+    page.uncheck("#run-activate")
+    page.click("#run-start")
+    page.wait_for_function("document.getElementById('run-id').textContent.startsWith('r-')")
+    run_id = page.inner_text("#run-id")
+    with service.client("admin") as c:
+        assert c.get(f"/calibrations/{run_id}").json()["params"]["intrinsics_from"] == cid
+        c.post(f"/calibrations/{run_id}/cancel")
+        wait_until(lambda: c.get(f"/calibrations/{run_id}").json()["state"] not in ("queued", "running"), 20,
+                   what="the run to end")
+        wait_until(lambda: c.get("/heads/ptu1").json()["leased_by"] is None, 10, what="the lease to end")
+    wait_idle(service)
+    assert pg.errors == []

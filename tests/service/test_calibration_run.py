@@ -237,3 +237,35 @@ def test_a_head_that_stops_answering_fails_the_run_saying_so(sim_factory, protoc
         assert [e["type"] for e in events] == ["failed"] and "not answering" in events[0]["error"]
     finally:
         unit.close()
+
+
+class SizedCamera:
+    """A camera giving blank images of one size, counting its snapshots."""
+
+    def __init__(self, w, h):
+        self.shape, self.calls = (h, w), 0
+
+    def snapshot(self):
+        self.calls += 1
+        return np.zeros(self.shape, np.uint8)
+
+
+def test_intrinsics_for_another_image_size_fail_the_run_before_anything_moves(sim_factory):
+    from calibration.result import result_from_model
+    sim = sim_factory("pelco-d", camera=False)
+    unit = open_unit_for(sim)
+    try:
+        plan = plan_from_ranges((-30, 30), (-20, 20), 12, unit.resolution())
+        earlier = result_from_model(sim.rig.model(), head="p", rms_px=0.1, stations=60)
+        camera = SizedCamera(640, 480)
+        events = []
+        with pytest.raises(CalibrationError, match="camera gives 640x480 images.* are for 1280x960"):
+            run_calibration(unit, camera, sim.rig.board, plan, head_id="p", intrinsics=earlier,
+                            on_event=events.append, settle_s=0)
+        assert camera.calls == 1 and [e["type"] for e in events] == ["failed"]
+        assert "640x480" in events[-1]["error"] and "1280x960" in events[-1]["error"]
+        time.sleep(0.2)
+        assert not sim.sim.head.moving(time.monotonic())
+        assert sim.true_steps() == pytest.approx((0, 0))
+    finally:
+        unit.close()

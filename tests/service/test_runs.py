@@ -13,6 +13,7 @@ import threading
 import time
 
 import httpx
+import numpy as np
 import pytest
 
 from tests.service.conftest import Live, make_config
@@ -211,3 +212,64 @@ def test_graceful_stop_during_a_run_marks_it_interrupted(sim_factory, tmp_path):
     s.close()
     time.sleep(0.3)
     assert not sim.sim.head.moving(time.monotonic())
+
+
+# -- intrinsics_from: keep K and distortion of a stored calibration -------------------------------
+
+def _stored_result(sim, head=HEAD, **changes):
+    from calibration.result import result_from_model
+    return {**result_from_model(sim.rig.model(), head=head, rms_px=0.1, stations=60), **changes}
+
+
+def test_a_run_keeps_the_intrinsics_of_a_stored_calibration(sim_factory, serve_factory, config_factory):
+    sim = sim_factory("flir-ptu")
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD)
+    c = live.client
+    stored = _stored_result(sim)
+    r = c.put(f"/heads/{HEAD}/calibration", json=stored)
+    assert r.status_code == 200, r.text
+    cid = r.json()["id"]
+    r = c.post(f"/heads/{HEAD}/calibrations", json={**SMALL, "intrinsics_from": cid})
+    assert r.status_code == 202, r.text
+    assert r.json()["params"]["intrinsics_from"] == cid
+    done = _wait_run(c, r.json()["id"])
+    assert done["state"] == "succeeded", done["error"]
+    res = done["result"]
+    assert res["intrinsics_from"] == cid and res["intrinsics"]["source"] == "given"
+    assert np.asarray(res["K"]) == pytest.approx(np.asarray(stored["K"]), rel=1e-12, abs=1e-12)
+    assert res["dist"] == pytest.approx(stored["dist"], abs=1e-12)
+    assert res["image_size"] == stored["image_size"]
+    assert res["pan"]["scale"] == pytest.approx(sim.rig.head.pan_scale, rel=2e-3)
+    assert c.get(f"/heads/{HEAD}/calibrations/{done['calibration']}").json()["intrinsics_from"] == cid
+
+
+def test_intrinsics_from_refusals_say_why_and_start_nothing(sim_factory, serve_factory, config_factory):
+    sim = sim_factory("flir-ptu")
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD)
+    c = live.client
+    store = live.service.store
+    own = store.add_calibration(HEAD, _stored_result(sim))
+    other = store.add_calibration("ptu9", _stored_result(sim, head="ptu9"))
+    small = store.add_calibration(HEAD, _stored_result(sim, image_size=[640, 480]))
+    broken = store.add_calibration(HEAD, _stored_result(sim, K=[[0, 0, 320], [0, 0, 240], [0, 0, 1]]))
+    before = sim.true_steps()
+    for cid, code, words in (("c-999", 404, ["c-999", own]), ("r-1", 404, ["r-1"]), ("", 422, []),
+                             (other, 422, [other, "ptu9", HEAD]),
+                             (small, 422, [small, "640x480", "1280x960"]),
+                             (broken, 422, [broken, "focal length"])):
+        r = c.post(f"/heads/{HEAD}/calibrations", json={**SMALL, "intrinsics_from": cid})
+        assert r.status_code == code, (cid, r.text)
+        assert r.status_code != 500
+        for w in words:
+            assert w in r.json()["detail"], (cid, w, r.text)
+        if code == 422 and cid:
+            assert r.json()["key"] == "intrinsics_from"
+    r = c.post(f"/heads/{HEAD}/calibrations", json={**SMALL, "intrinsics_from": 17})
+    assert r.status_code == 422
+    assert c.get(f"/heads/{HEAD}/calibrations").json()["runs"] == []
+    assert not any(a["action"] == "calibrate" for a in c.get("/audit").json())
+    assert c.get(f"/heads/{HEAD}").json()["leased_by"] is None
+    time.sleep(0.2)
+    assert sim.true_steps() == before

@@ -53,7 +53,13 @@ def history(svc: ServiceDep, head: HeadDep, _who: ViewerDep):
 
 
 @router.post("/heads/{head_id}/calibrations", status_code=status.HTTP_202_ACCEPTED, response_model=RunOut,
-             responses=ERR, summary="start an automated calibration run (the head is leased to it)")
+             responses=ERR, summary="start an automated calibration run (the head is leased to it)",
+             description="`intrinsics_from` (a stored calibration id such as `c-17`, of the same head and "
+                         "image size) keeps that calibration's K and distortion instead of estimating them "
+                         "from this run's views: after one long calibration (60+ stations), use it for "
+                         "re-calibrations after the camera is remounted; the camera-to-tilt rotation comes "
+                         "out several times more precise. Unknown id: 404; another head's calibration or "
+                         "another image size: 422; nothing moves then.")
 def start_run(body: CalibrationStartIn, svc: ServiceDep, head: HeadDep, who: AdminDep):
     from pantilt_service.calibration_run import default_ranges_deg, plan_from_ranges
     if head.config.camera is None:   # refused before the head is leased or moved, as `pantilt calibrate` does
@@ -65,18 +71,70 @@ def start_run(body: CalibrationStartIn, svc: ServiceDep, head: HeadDep, who: Adm
     default_pan, default_tilt = default_ranges_deg(head.limits, head.resolution)
     params = {**body.model_dump(), "pan_range_deg": list(body.pan_range_deg or default_pan),
               "tilt_range_deg": list(body.tilt_range_deg or default_tilt)}
+    if params["intrinsics_from"] is None:
+        del params["intrinsics_from"]
     try:
         plan = plan_from_ranges(tuple(params["pan_range_deg"]), tuple(params["tilt_range_deg"]),
                                 body.stations, resolution=head.resolution)
     except (ValueError, TypeError) as e:
         raise ConfigError(f"the plan can't be made: {e}", "stations") from None
     plan.check_limits(head.limits)   # a station outside the limits: 422 now, before anything moves
-    rid = svc.start_run(head.id, params, who.name, plan, activate=body.activate)
+    intrinsics = None
+    if body.intrinsics_from is not None:
+        intrinsics = _stored_intrinsics(svc, head, body.intrinsics_from)
+    rid = svc.start_run(head.id, params, who.name, plan, activate=body.activate,
+                        intrinsics=None if intrinsics is None else (body.intrinsics_from, intrinsics))
     svc.store.audit(who.name, head.id, "calibrate", {"run": rid, **params})
     out = run_out(svc, rid)
     if out["state"] == "queued":
         out["state"] = "running"
     return out
+
+
+def _stored_intrinsics(svc: Service, head, cid: str) -> dict:
+    """The stored calibration ``cid`` whose K and distortion a run keeps, refused (4xx) unless usable here.
+
+    Unknown id: 404, as activating one is. Another head's calibration: 422 (a camera moved to another
+    head would have to be uploaded to it). Its image size must be the camera's: checked on a snapshot
+    now when the camera answers, else by the run on its first image (the run fails naming both sizes).
+    """
+    import numpy as np
+
+    from pantilt_service.calibration_run import _intrinsics
+    try:
+        row = svc.store.get_calibration(cid)
+    except NotFound as e:
+        known = ", ".join(c["id"] for c in svc.store.list_calibrations(head.id)) or "none"
+        raise NotFound(f"intrinsics_from: {e} (head {head.id}'s stored calibrations: {known})") from None
+    if row["head"] != head.id:
+        raise ConfigError(f"intrinsics_from: calibration {cid} is of head {row['head']!r}, not {head.id!r}; "
+                          "keep the intrinsics of one of this head's calibrations (or upload the other one to "
+                          f"this head with PUT /heads/{head.id}/calibration first)", "intrinsics_from")
+    result = row["result"]
+    try:
+        K, dist = _intrinsics(result)
+        size = result.get("image_size")
+        if size is None:
+            raise ValueError("it has no image_size")
+        size = [int(v) for v in size]
+        if len(size) != 2 or min(size) <= 0:
+            raise ValueError(f"its image_size {result.get('image_size')!r} is not (width, height)")
+        if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist)) and K[0, 0] > 0 and K[1, 1] > 0):
+            raise ValueError("its K or dist is not finite, or a focal length is not positive")
+    except (CalibrationError, ValueError, TypeError) as e:
+        raise ConfigError(f"intrinsics_from: calibration {cid}'s intrinsics can't be used: {e}",
+                          "intrinsics_from") from None
+    try:
+        image = head.snapshot()
+        actual = [int(image.shape[1]), int(image.shape[0])]
+    except Exception:   # the camera doesn't answer now: the run checks its first image instead
+        actual = None
+    if actual is not None and actual != size:
+        raise ConfigError(f"intrinsics_from: calibration {cid} is for {size[0]}x{size[1]} images, but head "
+                          f"{head.id}'s camera gives {actual[0]}x{actual[1]}: estimate the intrinsics from the "
+                          "run's views (omit intrinsics_from), or pick a calibration made at this image size",
+                          "intrinsics_from")
+    return result
 
 
 @router.get("/heads/{head_id}/calibration", responses=ERR, summary="the active calibration (section 4 format)",

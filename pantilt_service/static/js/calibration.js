@@ -26,6 +26,7 @@ function setupForm() {
       stations: parseInt($("run-stations").value, 10),
       activate: $("run-activate").checked,
     };
+    if ($("run-intrinsics").value) body.intrinsics_from = $("run-intrinsics").value;
     const r = await attempt("calibration", () => api(`/heads/${enc(head.id)}/calibrations`, { method: "POST", body }));
     if (r && r.id) { toast(`calibration run ${r.id} started`); follow(r.id, r); }
   });
@@ -149,6 +150,22 @@ export async function loadHistory() {
     if (e.status !== 404) showError(e, "history");
   }
   renderHistory();
+  renderIntrinsicsChoice();
+}
+
+// the run form's choice: estimate K and distortion from the run's views, or keep a stored calibration's
+function renderIntrinsicsChoice() {
+  const select = $("run-intrinsics");
+  const keep = select.value;
+  const head = selectedHead();
+  const active = head && head.calibration;
+  const cals = history.filter((x) => kindOf(x) === "calibration");
+  select.replaceChildren(h("option", { value: "" }, "estimate from this run's views"),
+    ...cals.map((c) => h("option", { value: c.id },
+      `keep from ${c.id}${c.id === active || c.active ? " (active)" : ""}` +
+      `${Number.isFinite(c.rms_px) ? ` · ${c.rms_px.toFixed(3)} px` : ""}` +
+      `${c.created ? " · " + new Date(c.created).toLocaleDateString() : ""}`)));
+  select.value = cals.some((c) => c.id === keep) ? keep : "";
 }
 
 function kindOf(item) { return item.kind || (String(item.id).startsWith("r-") ? "run" : "calibration"); }
@@ -413,6 +430,8 @@ function fillSummary(res) {
   add("rms", `${Number.isFinite(res.rms_px) ? res.rms_px.toFixed(4) : "?"} px`, "num");
   if (res.residuals && res.residuals.errors) add("corners", `${res.residuals.errors.length} residuals plotted`);
   if (res.image_size) add("image", `${res.image_size[0]} × ${res.image_size[1]} px`);
+  add("intrinsics", res.intrinsics_from ? `kept from calibration ${res.intrinsics_from}`
+    : res.intrinsics && res.intrinsics.source === "given" ? "given" : "estimated from the run's views");
   if (res.created) add("created", new Date(res.created).toLocaleString());
   if (res.model_check) add("model check", res.model_check.message || (res.model_check.ok ? "ok" : "failed"), res.model_check.ok ? "" : "error");
   for (const w of res.warnings || []) add("warning", typeof w === "string" ? w : JSON.stringify(w), "error");
