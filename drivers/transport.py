@@ -288,6 +288,11 @@ class Transport:
                 self._flush_rx()
         return bytes(data)
 
+    def silence_hint(self) -> str:
+        """What to check when a unit sent nothing at all (appended to a timeout's message)."""
+        return (f"; nothing came back: check the unit's power and cable, its baud rate (this port: {self.baudrate}) "
+                f"and that no other program holds {self.url} (a device server or simulator serves one client at a time)")
+
     def reset_input(self) -> None:
         """Discard whatever has arrived and not been read (stale replies, line noise); logged as rx."""
         with self._io:

@@ -356,7 +356,7 @@ class FlirPtuUnit(PanTiltUnit):
                     used, frame = codec.decode(buf, final=True) if buf else (0, None)
                     if isinstance(frame, (Ok, Error)) and self._is_ours(frame, name):
                         return frame
-                    got = f"; got {buf[:60]!r}" if buf else ""
+                    got = f"; got {buf[:60]!r}" if buf else self.t.silence_hint()
                     raise CommandTimeout(f"FLIR PTU: no reply to {name} within {timeout:.2f} s{got}")
                 buf += self.t.read(4096, left)
                 continue

@@ -275,7 +275,7 @@ class PelcoDUnit(PanTiltUnit):
             left = end - time.monotonic()
             if left <= 0:
                 self._health.timeouts += 1
-                got = f" (got {bytes(buf).hex(' ')})" if buf else ""
+                got = f" (got {bytes(buf).hex(' ')})" if buf else t.silence_hint()
                 raise CommandTimeout(f"Pelco-D unit at address {self.address} gave no reply to {what} "
                                      f"within {self._reply_timeout():.2f} s{got}")
             chunk = t.read(64, min(left, grace) if buf else left)

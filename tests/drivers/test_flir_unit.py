@@ -111,9 +111,11 @@ def test_open_fails_clearly_when_nothing_answers(start_sim, units):
     h.sim.engine.unit_id, h.sim.engine.selected = 5, False     # a bus where another unit is selected
     u = units(h, timeout=0.2)
     t0 = time.monotonic()
-    with pytest.raises(CommandTimeout, match="ED"):
+    with pytest.raises(CommandTimeout, match="ED") as e:
         u.open()
     assert time.monotonic() - t0 < 5
+    # silence, not garbage: the message says what to check, the baud rate and the port among it
+    assert "nothing came back" in str(e.value) and "9600" in str(e.value) and h.url in str(e.value)
     assert not u.health().connected
 
 

@@ -227,6 +227,7 @@ def test_timeout_is_clear_and_bounded(pelco):
     elapsed = time.monotonic() - t0
     assert 0.4 < elapsed < 1.2                   # three attempts of 0.15 s
     assert "address 9" in str(e.value) and "replies='none'" in str(e.value)
+    assert "nothing came back" in str(e.value) and pelco.url in str(e.value)
     assert not u.transport.connected             # open() failed: the port is released
 
 
