@@ -91,6 +91,38 @@ def project_cam(points_cam: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.n
     return np.stack([u, v], axis=-1)
 
 
+def distortion_limit(dist) -> float:
+    """Normalised (undistorted) radius r up to which the radial distortion is monotonic, inf when always.
+
+    OpenCV's radial mapping ``r_d = r (1 + k1 r^2 + k2 r^4 + k3 r^6)`` is a polynomial: past the first
+    r where ``d r_d / d r = 1 + 3 k1 r^2 + 5 k2 r^4 + 7 k3 r^6`` reaches 0 it turns back, so a point
+    farther off axis than that maps *into* the image again (a ghost: the real lens shows it outside the
+    image or not at all). The model is invalid beyond this radius. Tangential terms (p1, p2, ~1e-3)
+    are left out of this test.
+    """
+    d = np.zeros(5)
+    dd = np.asarray(dist, dtype=float).ravel()[:5]
+    d[: len(dd)] = dd
+    k1, k2, _, _, k3 = d
+    coeffs = np.array([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0])   # in s = r^2
+    nz = np.flatnonzero(coeffs != 0.0)
+    coeffs = coeffs[nz[0]:]
+    if len(coeffs) < 2:
+        return float("inf")
+    s = np.roots(coeffs)
+    s = s[(np.abs(s.imag) <= 1e-9 * np.maximum(np.abs(s.real), 1.0)) & (s.real > 0)].real
+    return float(np.sqrt(s.min())) if len(s) else float("inf")
+
+
+def distorted_radius(r, dist):
+    """Distorted normalised radius r_d of undistorted normalised radius r (radial terms only)."""
+    d = np.zeros(5)
+    dd = np.asarray(dist, dtype=float).ravel()[:5]
+    d[: len(dd)] = dd
+    r2 = np.asarray(r, dtype=float) ** 2
+    return np.asarray(r, dtype=float) * (1.0 + r2 * (d[0] + r2 * (d[1] + r2 * d[4])))
+
+
 def ray_cam_from_pixel(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """Unit rays (..., 3) in the camera frame through pixels (..., 2), undistorted by OpenCV."""
     px = np.asarray(pixels, dtype=float)
@@ -166,10 +198,17 @@ class HeadModel:
     def project(self, points_world: np.ndarray, pan: float, tilt: float) -> np.ndarray:
         """Pixels (N, 2) of world points (N, 3) at joint angles (pan, tilt) radians.
 
-        Points behind the camera (z <= 0) give NaN pixels.
+        Points behind the camera (z <= 0) give NaN pixels, and so do points farther off the optical
+        axis than the distortion polynomial is monotonic (:func:`distortion_limit`): past it the
+        polynomial folds them back into the image, where the lens does not show them.
         """
         P = self.points_cam(points_world, pan, tilt)
-        px = project_cam(np.where(P[..., 2:3] > 0, P, np.nan), self.K, self.dist)
+        ok = P[..., 2] > 0
+        r_max = self.distortion_limit
+        if np.isfinite(r_max):
+            with np.errstate(invalid="ignore", divide="ignore"):
+                ok &= np.hypot(P[..., 0], P[..., 1]) < r_max * P[..., 2]
+        px = project_cam(np.where(ok[..., None], P, np.nan), self.K, self.dist)
         return px
 
     def project_steps(self, points_world: np.ndarray, pan_steps, tilt_steps) -> np.ndarray:
@@ -190,6 +229,11 @@ class HeadModel:
         """(origin_base (3,), unit directions_base (..., 3)) of the rays through pixels at a pose."""
         T = self.T_base_cam(pan, tilt)
         return T[:3, 3].copy(), self.ray_cam(pixels) @ T[:3, :3].T
+
+    @property
+    def distortion_limit(self) -> float:
+        """Normalised radius beyond which the distortion model folds back (inf: never); see :func:`distortion_limit`."""
+        return distortion_limit(self.dist)
 
     @property
     def principal_point(self) -> np.ndarray:

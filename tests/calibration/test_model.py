@@ -106,3 +106,31 @@ def test_mean_rotation_of_noisy_copies():
     R = tf.matrix_from_rotvec([0.3, -0.2, 1.0])
     Rs = np.stack([R @ tf.matrix_from_rotvec(local.normal(scale=0.01, size=3)) for _ in range(200)])
     assert np.degrees(tf.rotation_error_rad(tf.mean_rotation(Rs), R)) < 0.2
+
+
+def test_distortion_limit_is_where_the_radial_mapping_turns_back():
+    # k2 = k3 = 0: d r_d / d r = 1 + 3 k1 r^2 = 0 at r = sqrt(-1 / (3 k1))
+    assert m.distortion_limit([-0.1, 0, 0, 0, 0]) == pytest.approx(np.sqrt(1 / 0.3), rel=1e-9)
+    assert m.distortion_limit([0, 0, 0, 0, 0]) == np.inf
+    assert m.distortion_limit([0.05, 0.01, 0, 0, 0]) == np.inf        # pincushion: always increasing
+    for d in ([-0.0791, 0.0007, 0, 0, 0], [-0.2, 0.05, 0, 0, -0.01]):
+        r = m.distortion_limit(d)
+        rr = np.linspace(0, r, 2001)
+        assert np.all(np.diff(m.distorted_radius(rr, d)) > 0)
+        assert m.distorted_radius(r * 1.05, d) < m.distorted_radius(r, d)
+
+
+def test_head_model_projection_refuses_points_the_distortion_folds_back():
+    """A point ~74 deg off axis lands inside the image through k1 < 0's polynomial (r_d(3.5) = 0.48 for the
+    benchmark rig that made the pointing RMS 200 px): the lens doesn't show it there, so no pixel."""
+    from drivers.sim.rig import load_rig
+    from tests.conftest import RIGS
+    model = load_rig(RIGS / "ptu-d46.toml").model()
+    model = model.copy(dist=np.array([-0.0791, 0.0007, 0.0, 0.0, 0.0]))
+    T = model.T_cam_world(0.0, 0.0)
+    P_cam = np.array([[3.5 * 0.6, 3.5 * 0.8, 1.0], [0.3, 0.2, 1.0]])
+    P_world = (P_cam - T[:3, 3]) @ T[:3, :3]        # inverse of P_cam = R P_world + t
+    folded = m.project_cam(P_cam[0], model.K, model.dist)
+    assert np.all((folded > 0) & (folded < model.image_size))   # the bare polynomial puts it in the image
+    px = model.project(P_world, 0.0, 0.0)
+    assert np.all(np.isnan(px[0])) and np.allclose(px[1], m.project_cam(P_cam[1], model.K, model.dist))
