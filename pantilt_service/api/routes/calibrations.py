@@ -100,7 +100,7 @@ def _stored_intrinsics(svc: Service, head, cid: str) -> dict:
     """
     import numpy as np
 
-    from pantilt_service.calibration_run import _intrinsics
+    from pantilt_service.calibration_run import _intrinsics, _intrinsics_size
     try:
         row = svc.store.get_calibration(cid)
     except NotFound as e:
@@ -113,11 +113,8 @@ def _stored_intrinsics(svc: Service, head, cid: str) -> dict:
     result = row["result"]
     try:
         K, dist = _intrinsics(result)
-        size = result.get("image_size")
-        if size is None:
-            raise ValueError("it has no image_size")
-        size = [int(v) for v in size]
-        if len(size) != 2 or min(size) <= 0:
+        size = _intrinsics_size(result)
+        if size is None or min(size) <= 0:
             raise ValueError(f"its image_size {result.get('image_size')!r} is not (width, height)")
         if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist)) and K[0, 0] > 0 and K[1, 1] > 0):
             raise ValueError("its K or dist is not finite, or a focal length is not positive")
@@ -126,7 +123,7 @@ def _stored_intrinsics(svc: Service, head, cid: str) -> dict:
                           "intrinsics_from") from None
     try:
         image = head.snapshot()
-        actual = [int(image.shape[1]), int(image.shape[0])]
+        actual = (int(image.shape[1]), int(image.shape[0]))
     except Exception:   # the camera doesn't answer now: the run checks its first image instead
         actual = None
     if actual is not None and actual != size:
