@@ -12,6 +12,7 @@ then ``pixel = distort_and_project(K, dist, P_cam)`` (eq. 24).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -103,7 +104,11 @@ def distortion_limit(dist) -> float:
     d = np.zeros(5)
     dd = np.asarray(dist, dtype=float).ravel()[:5]
     d[: len(dd)] = dd
-    k1, k2, _, _, k3 = d
+    return _distortion_limit(float(d[0]), float(d[1]), float(d[4]))
+
+
+@lru_cache(maxsize=256)
+def _distortion_limit(k1: float, k2: float, k3: float) -> float:
     coeffs = np.array([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0])   # in s = r^2
     nz = np.flatnonzero(coeffs != 0.0)
     coeffs = coeffs[nz[0]:]

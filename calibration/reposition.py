@@ -37,7 +37,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .errors import PointingError
-from .model import HeadModel, tilt_axis
+from .model import HeadModel, distorted_radius, tilt_axis
 
 #: GN stops when the pixel residual is below this (px): far below any step quantisation.
 TOL_PX = 1e-7
@@ -70,13 +70,17 @@ class Solution:
     branch: str
     exact_steps: tuple[float, float] = (math.nan, math.nan)
     target_pixel: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    #: the target pixel is farther from the principal point than the calibration's detections reached
+    #: (the model's ``extra["coverage"]``): its distortion there is extrapolated
+    outside_coverage: bool = False
 
     def as_dict(self) -> dict:
         return {"pan_steps": int(self.pan_steps), "tilt_steps": int(self.tilt_steps),
                 "pan": float(self.pan), "tilt": float(self.tilt),
                 "predicted_pixel": [float(x) for x in self.predicted_pixel],
                 "error_px": float(self.error_px), "branch": self.branch,
-                "target_pixel": [float(x) for x in self.target_pixel]}
+                "target_pixel": [float(x) for x in self.target_pixel],
+                "outside_coverage": bool(self.outside_coverage)}
 
 
 @dataclass
@@ -98,6 +102,7 @@ class BatchSolution:
     target_pixel: np.ndarray     # (N, 2)
     ok: np.ndarray               # (N,) bool
     reasons: list
+    outside_coverage: np.ndarray | None = None   # (N,) bool, see Solution.outside_coverage
 
     def __len__(self) -> int:
         return len(self.ok)
@@ -109,7 +114,8 @@ class BatchSolution:
         return Solution(int(self.pan_steps[i]), int(self.tilt_steps[i]), float(self.pan[i]), float(self.tilt[i]),
                         self.predicted_pixel[i].copy(), float(self.error_px[i]), str(self.branch[i]),
                         (float(self.exact_steps[i, 0]), float(self.exact_steps[i, 1])),
-                        self.target_pixel[i].copy())
+                        self.target_pixel[i].copy(),
+                        bool(self.outside_coverage[i]) if self.outside_coverage is not None else False)
 
 
 # -- the forward model and its analytic Jacobian -----------------------------------------
@@ -157,6 +163,13 @@ class _Chain:
         T6 = model.T_base_world
         self.R6 = [[float(T6[i, j]) for j in range(3)] for i in range(3)]
         self.t6 = [float(v) for v in T6[:3, 3]]
+        # Distorted normalised radii: past valid_rd the distortion turns back (the model is invalid);
+        # past covered_rd the calibration's detections did not reach (extrapolated, flagged).
+        r_lim = model.distortion_limit
+        self.valid_rd = float(distorted_radius(r_lim, model.dist)) if math.isfinite(r_lim) else math.inf
+        cov = model.extra.get("coverage") if isinstance(model.extra, dict) else None
+        rc = cov.get("max_radius_norm") if isinstance(cov, dict) else None
+        self.covered_rd = float(rc) if rc is not None else math.inf
         # t8 seen from the camera, for the closed-form start: R8^T t8
         self.R8t_t8 = [sum(self.R8[i][j] * self.t8[i] for i in range(3)) for j in range(3)]
 
@@ -336,6 +349,20 @@ def _msg_outside(u, v, w, h):
     return f"pixel ({u:.1f}, {v:.1f}) is outside the {w}x{h} image"
 
 
+def _norm_radius(c, u, v):
+    """Distorted normalised radius of pixel (u, v) (floats or arrays)."""
+    y = (v - c.cy) / c.fy
+    x = (u - c.cx - c.skew_ * y) / c.fx
+    return (x * x + y * y) ** 0.5
+
+
+def _msg_invalid(c, u, v):
+    f = min(c.fx, c.fy)
+    return (f"pixel ({u:.1f}, {v:.1f}) is {_norm_radius(c, u, v) * f:.0f} px from the principal point, beyond the "
+            f"{c.valid_rd * f:.0f} px where the calibrated distortion stops increasing: the model is invalid there "
+            "(recalibrate with stations that put the board in the image corners)")
+
+
 def _msg_centre():
     return (f"the point is at the camera's optical centre (less than {MIN_DISTANCE * 1e3:.0f} mm from it): "
             "it can't be imaged")
@@ -460,6 +487,9 @@ def _solve_one(model, c, P_world, target, cur_steps, hard, soft) -> Solution:
         raise PointingError("the world point and the pixel must be finite numbers")
     if not (-0.5 <= tu <= w - 0.5 and -0.5 <= tv <= h - 0.5):
         raise PointingError(_msg_outside(tu, tv, w, h))
+    rt = _norm_radius(c, tu, tv)
+    if rt >= c.valid_rd:
+        raise PointingError(_msg_invalid(c, tu, tv))
     X, Y, Z = c.base_from_world(*(float(x) for x in P_world))
     cps, cts = float(cur_steps[0]), float(cur_steps[1])
     cur_pan = c.pan_scale * cps + c.pan_offset
@@ -529,7 +559,8 @@ def _solve_one(model, c, P_world, target, cur_steps, hard, soft) -> Solution:
         raise PointingError(_msg_rounding())
     e, nsp, nst, na, nb, u, v = pick
     return Solution(int(nsp), int(nst), na, nb, np.array([u, v]), e,
-                    "upright" if math.cos(bt) >= 0 else "flipped", (bsp, bst), np.array([tu, tv]))
+                    "upright" if math.cos(bt) >= 0 else "flipped", (bsp, bst), np.array([tu, tv]),
+                    bool(rt > c.covered_rd))
 
 
 # -- many targets: numpy arrays -----------------------------------------------------------
@@ -603,6 +634,9 @@ def _solve_core(model: HeadModel, points_world, pixels, current_steps, limits, s
     tu, tv = target[:, 0], target[:, 1]
     inside = (tu >= -0.5) & (tu <= w - 0.5) & (tv >= -0.5) & (tv <= h - 0.5)
     fail(~inside, lambda i: _msg_outside(tu[i], tv[i], w, h))
+    with np.errstate(invalid="ignore"):
+        rt = _norm_radius(c, tu, tv)
+    fail(rt >= c.valid_rd, lambda i: _msg_invalid(c, tu[i], tv[i]))
     Pw = np.where(finite[:, None], P_world, 0.0)
     X, Y, Z = c.base_from_world(Pw[:, 0], Pw[:, 1], Pw[:, 2])
     ox, oy, oz = c.centre_base(cur_pan, cur_tilt, xp)
@@ -693,7 +727,7 @@ def _solve_core(model: HeadModel, points_world, pixels, current_steps, limits, s
         error_px=np.where(ok, nerr[rows, pick], nan),
         branch=np.where(ok, np.where(np.cos(bt) >= 0, "upright", "flipped"), ""),
         exact_steps=np.where(ok[:, None], np.stack([bsp, bst], axis=1), nan),
-        target_pixel=target, ok=ok, reasons=reasons)
+        target_pixel=target, ok=ok, reasons=reasons, outside_coverage=ok & (rt > c.covered_rd))
 
 
 def solve(model: HeadModel, point_world, pixel=None, *, current_steps=None, limits=None,
@@ -756,6 +790,9 @@ def _check_pixel(model: HeadModel, pixel) -> np.ndarray:
     w, h = model.image_size
     if not (-0.5 <= px[0] <= w - 0.5 and -0.5 <= px[1] <= h - 0.5):
         raise PointingError(f"pixel ({px[0]:.1f}, {px[1]:.1f}) is outside the {w}x{h} image")
+    c = _Chain(model)
+    if _norm_radius(c, float(px[0]), float(px[1])) >= c.valid_rd:
+        raise PointingError(_msg_invalid(c, float(px[0]), float(px[1])))
     return px
 
 

@@ -67,7 +67,8 @@ def model_from_result(result: dict) -> HeadModel:
         pan_offset=float(result["pan"].get("offset", 0.0)), tilt_offset=float(result["tilt"].get("offset", 0.0)),
         T_tilt_cam=np.array(result["T_tilt_cam"], float), T_base_world=np.array(result["T_base_world"], float),
         tilt_axis_offset=float(result.get("tilt_axis_offset", 0.0)),
-        tilt_axis_skew=float(result.get("tilt_axis_skew", 0.0)))
+        tilt_axis_skew=float(result.get("tilt_axis_skew", 0.0)),
+        extra={"coverage": result["coverage"]} if isinstance(result.get("coverage"), dict) else {})
 
 
 # -- validation ---------------------------------------------------------------------------

@@ -18,6 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from . import coverage as coverage_mod
 from . import handeye, pose, refine, step_angle
 from .board import BoardSpec
 from .errors import CalibrationError
@@ -413,6 +414,10 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
     if ambiguous:
         warnings.append(f"stations {ambiguous} had two nearly equal planar pose solutions (board seen face-on or "
                         "far away); the better-fitting one was used")
+    # Where the detections were: the distortion is fitted there and only extrapolated beyond.
+    cov = coverage_mod.coverage(model, data.pixels)
+    if not cov["ok"]:
+        warnings.append(cov["message"])
     if fit.outliers:
         warnings.append(f"{fit.outliers} corners were more than 3 px off after the fit and were down-weighted")
     dec = result_from_model(decoupled, rms_px=dec_rms, stations=S, method="decoupled")
@@ -426,7 +431,9 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
         stations_detail=details, step_fit=step_fit, decoupled=dec, uncertainty=unc,
         extended_fit={k: float(v) for k, v in ext.items()},
         model_check={"ok": ok, "rms_px": fit.rms_px, "expected_px": expected, "ratio": _finite(ratio, 0.0),
-                     "corner_noise_px": sigma, "message": message},
+                     "corner_noise_px": sigma, "message": message,
+                     "coverage_ok": cov["ok"], "coverage_message": cov["message"]},
+        coverage=cov,
         residuals=residuals,
         handeye={"pairs": int(len(he.pairs)), "rotation_rms_deg": float(np.degrees(he.rotation_rms_rad)),
                  "translation_rms_m": he.translation_rms_m, "axis_spread": he.axis_spread,

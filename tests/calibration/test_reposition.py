@@ -302,3 +302,29 @@ def test_center_target_on_the_board_and_at_a_depth():
         rp.center_target(model, px, 0, 0, plane=(np.array([0, 0, 1.0]), -10.0))
     with pytest.raises(PointingError, match="outside"):
         rp.center_target(model, (-5, 3), 0, 0, depth=1.0)
+
+
+def test_pixels_where_the_distortion_folds_back_are_refused_and_uncovered_ones_flagged():
+    from calibration.coverage import coverage, valid_radius_px
+    rng = np.random.default_rng(SEED + 7)
+    model = random_head(rng, extended=False).copy(dist=np.array([-0.5, 0.0, 0.0, 0.0, 0.0]))
+    model.K[:2, :2] = np.diag([1000.0, 1000.0])
+    # r_d(r) = r - 0.5 r^3 peaks at r = 0.816, r_d = 0.544: 544 px out, inside the 1280 x 960 image's corners
+    assert valid_radius_px(model) == pytest.approx(544.3, abs=0.5)
+    cov = coverage(model, np.array([[model.K[0, 2], model.K[1, 2]]]))
+    assert not cov["distortion_monotonic_in_image"] and not cov["ok"] and "invalid" in cov["message"]
+    P = world_from_base(model, np.array([0.3, 2.0, 0.2]))
+    c = model.principal_point
+    with pytest.raises(PointingError, match="stops increasing"):
+        rp.solve(model, P, pixel=(5.0, 5.0))
+    b = rp.solve_batch(model, np.array([P, P]), np.array([(5.0, 5.0), c + 100]), errors="mask")
+    assert list(b.ok) == [False, True] and "stops increasing" in b.reasons[0]
+    with pytest.raises(PointingError, match="stops increasing"):
+        rp.ray_world_at(model, (5.0, 5.0), 0, 0)
+    # detections that reached 200 px: a target 300 px out is solved but flagged, one 100 px out is not
+    model.extra["coverage"] = {"max_radius_norm": 0.2}
+    s_in, s_out = rp.solve(model, P, pixel=c + (100, 0)), rp.solve(model, P, pixel=c + (300, 0))
+    assert not s_in.outside_coverage and s_out.outside_coverage and s_out.as_dict()["outside_coverage"]
+    assert s_out.error_px < 1.0
+    b = rp.solve_batch(model, np.array([P, P]), np.array([c + (100, 0), c + (300, 0)]))
+    assert list(b.outside_coverage) == [False, True] and b.solution(1).outside_coverage

@@ -188,3 +188,23 @@ def test_joint_fits_tangential_distortion_that_the_views_alone_drop(rig):
 
     assert rot_err(res) < 0.05 and rot_err(res) < 0.6 * rot_err(forced)
     assert np.allclose(res["dist"][2:4], [3e-4, -4e-4], atol=2.5e-4)
+
+
+def test_coverage_is_recorded_and_a_narrow_plan_warns_that_the_corners_are_extrapolated(rig):
+    """The result says how far out the detections reached; a plan that never puts the board in the image
+    corners (here +-10 x 7 deg) gets a coverage warning in the model check and the warnings."""
+    truth = rig.model()
+    wide = calibrate(synth(rig, truth, plan(truth)), truth.image_size, rig.board)
+    cov = wide["coverage"]
+    assert cov["ok"] and wide["model_check"]["coverage_ok"] and cov["distortion_monotonic_in_image"]
+    assert 0.9 <= cov["radius_fraction"] <= 1.0 and cov["corners_missing"] == []
+    assert np.array(cov["grid"]).shape == (6, 8)
+    json.dumps(wide, allow_nan=False)
+    narrow = calibrate(synth(rig, truth, plan(truth, pan=10, tilt=7), seed=3), truth.image_size, rig.board)
+    cov = narrow["coverage"]
+    assert not cov["ok"] and not narrow["model_check"]["coverage_ok"]
+    assert cov["radius_fraction"] < 0.9 and cov["corners_missing"]
+    assert cov["message"] in narrow["warnings"] and "extrapolated" in cov["message"]
+    assert narrow["model_check"]["coverage_message"] == cov["message"]
+    # the coverage rides into the model, so pointing can flag targets beyond it
+    assert model_from_result(narrow).extra["coverage"]["max_radius_norm"] == cov["max_radius_norm"]
