@@ -13,7 +13,9 @@ Prints a table of errors against the truth (mean over rigs) and ratios to the be
 OpenCV method, once with the intrinsics from the run's own views and once with
 intrinsics known beforehand; "point px" is what matters for pointing: the RMS pixel
 error of the whole model predicting points around the board at 30 new poses (for
-OpenCV's methods: their T8 with the decoupled rest and T6 re-averaged). Then the
+OpenCV's methods: their T8 with the decoupled rest and T6 re-averaged), over the points
+the true camera sees (the truth's projection refuses points past its distortion
+polynomial's turning radius, which it would otherwise fold back into the image). Then the
 time of one 30-station solve and (--plan-study) how the T8-translation /
 step-scale trade-off depends on the plan for the example rig.
 
@@ -281,7 +283,8 @@ def ranges_study(args):
     truths = [random_rig_model(base.model(), rng, extended=bool(k % 2)) for k in range(args.rigs)]
     print(f"\nranges study, intrinsics from the views, mean over {args.rigs} rigs (same rigs for every plan):")
     print(f"{'pan deg':>8s} {'tilt deg':>8s} {'stations':>8s} {'seen':>5s} {'rot err':>8s} {'rot sigma':>9s} "
-          f"{'best OpenCV':>11s} {'ratio':>6s} {'t mm':>6s} {'t/best':>6s} {'scale rel':>9s} {'point px (median)':>17s}")
+          f"{'best OpenCV':>11s} {'ratio':>6s} {'t mm':>6s} {'t/best':>6s} {'scale rel':>9s} {'point px':>8s} {'(max)':>7s} "
+          f"{'cover':>5s}")
     for pan, tilt, n in ((30, 20, 25), (35, 25, 25), (40, 30, 25), (45, 35, 25), (40, 30, 30)):
         rows = []
         for k, truth in enumerate(truths):
@@ -291,11 +294,14 @@ def ranges_study(args):
             out, res = run_rig(truth, base.board, st, False)
             cv = [e for name, e in out.items() if name.startswith("opencv") and e is not None]
             rows.append((len(st), *out["joint"], joint_evidence(res, out["joint"])[3], min(e[0] for e in cv),
-                         min(e[1] for e in cv)))
+                         min(e[1] for e in cv), res["coverage"]["radius_fraction"]))
+        # (The point px mean used to be a median: the truth's own distortion polynomial folded points
+        # 65-80 deg off axis back into the image, 200-1200 px "errors" on 2 of 12 rigs; HeadModel.project
+        # now refuses points past the polynomial's turning radius.)
         m = np.mean(rows, axis=0)
-        m[4] = np.median([r[4] for r in rows])   # a rig whose views miss an image corner extrapolates its distortion
+        worst = max(r[4] for r in rows)
         print(f"{pan:8.0f} {tilt:8.0f} {n:8d} {m[0]:5.1f} {m[1]:8.4f} {m[5]:9.4f} {m[6]:11.4f} {m[1] / m[6]:6.2f} "
-              f"{m[2]:6.2f} {m[2] / m[7]:6.2f} {m[3]:9.2e} {m[4]:17.3f}", flush=True)
+              f"{m[2]:6.2f} {m[2] / m[7]:6.2f} {m[3]:9.2e} {m[4]:8.3f} {worst:7.3f} {m[8]:5.2f}", flush=True)
 
 
 def main(argv=None):
