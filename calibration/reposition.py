@@ -796,6 +796,13 @@ def _check_pixel(model: HeadModel, pixel) -> np.ndarray:
     return px
 
 
+def pixel_outside_coverage(model: HeadModel, pixel) -> bool:
+    """Whether ``pixel`` (u, v) lies farther from the principal point than the calibration's detections
+    reached (the model's ``extra["coverage"]``), so the distortion there is extrapolated."""
+    c = _Chain(model)
+    return bool(_norm_radius(c, float(pixel[0]), float(pixel[1])) > c.covered_rd)
+
+
 def ray_world_at(model: HeadModel, pixel, pan_steps, tilt_steps) -> tuple[np.ndarray, np.ndarray]:
     """(origin_world (3,), unit direction_world (3,)) of the ray seen at ``pixel`` with the head at these steps."""
     px = _check_pixel(model, pixel)

@@ -239,6 +239,9 @@ class PointOut(BaseModel):
     error_px: float | None
     branch: Any = None
     world: list[float | None] | None = None
+    #: the target pixel lies farther out than the calibration's detections reached: the lens
+    #: distortion there is extrapolated, so the pixel may be off by more than error_px says
+    outside_coverage: bool = False
 
 
 # -- calibrations ----------------------------------------------------------------------------------

@@ -77,6 +77,7 @@ def run(args) -> int:
         "target_pixel": [round(float(v), 4) for v in sol.target_pixel],
         "error_px": round(float(sol.error_px), 4),
         "branch": sol.branch,
+        "outside_coverage": bool(sol.outside_coverage),   # the pixel is past where the calibration saw corners
         "world": [float(v) for v in args.world],
         "from_steps": [int(current[0]), int(current[1])],
         "final": {"pan": {"steps": int(final[0]), "deg": round(math.degrees(float(pan)), 6)},

@@ -281,9 +281,26 @@ def test_calibration_upload_activate_and_bad_bodies(live):
     assert j["error_px"] < 1.0
     _settle(live)
     assert live.sim.true_steps() == pytest.approx((j["pan"]["steps"], j["tilt"]["steps"]), abs=0.5)
+    assert j["outside_coverage"] is False       # a result that doesn't say how far its views reached
     K = live.sim.rig.camera.K
     r = c.post(f"/heads/{HEAD}/center", json={"pixel": [K[0][2] + 200, K[1][2] - 100]})
     assert r.status_code == 202, r.text
+    _settle(live)
+    # a calibration whose detections only reached 0.1 (normalised radius) from the principal point:
+    # a pixel 300 px out is extrapolated, and the answer says so; the principal point is not
+    narrow = {**result, "coverage": {"max_radius_norm": 0.1}}
+    assert c.put(f"/heads/{HEAD}/calibration", json=narrow).status_code == 200
+    r = c.post(f"/heads/{HEAD}/point", json={"world": board_centre, "pixel": [K[0][2] + 300, K[1][2]]})
+    assert r.status_code == 202, r.text
+    assert r.json()["outside_coverage"] is True
+    _settle(live)
+    r = c.post(f"/heads/{HEAD}/point", json={"world": board_centre})
+    assert r.status_code == 202 and r.json()["outside_coverage"] is False, r.text
+    _settle(live)
+    for pixel, outside in (([K[0][2] + 300, K[1][2]], True), ([K[0][2] + 20, K[1][2]], False)):
+        r = c.post(f"/heads/{HEAD}/center", json={"pixel": pixel, "depth": 2.0})
+        assert r.status_code == 202 and r.json()["outside_coverage"] is outside, (pixel, r.text)
+        _settle(live)
 
 
 def _np(x):

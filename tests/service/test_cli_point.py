@@ -130,6 +130,7 @@ def test_calibrate_then_point_at_world_points(sim_factory, tmp_path):
         assert sim.true_steps() == pytest.approx(steps, abs=1e-6), name
         target = np.array(pixel if pixel is not None else result["K"][0][2:3] + result["K"][1][2:3])
         assert np.allclose(out["target_pixel"], target)
+        assert out["outside_coverage"] is False, name     # every target pixel lies where the views reached
         # where the point really is, with the true model at the true pose
         seen = true.project(np.asarray(P)[None], *sim.sim.head.angles(time.monotonic()))[0]
         tol = out["error_px"] + calibration_bound_px(result, true, np.asarray(P), steps)

@@ -46,7 +46,8 @@ async def _go(svc, head, who, sol, action, detail, do_move: bool) -> dict:
     return {"accepted": True, "pan": a.axis("pan", pan), "tilt": a.axis("tilt", tilt),
             "predicted_pixel": [x if np.isfinite(x) else None for x in pp],
             "error_px": None if err is None or not np.isfinite(err) else float(err),
-            "branch": _plain(getattr(sol, "branch", None))}
+            "branch": _plain(getattr(sol, "branch", None)),
+            "outside_coverage": bool(getattr(sol, "outside_coverage", False))}
 
 
 def _plain(x):
@@ -73,7 +74,7 @@ async def point(body: PointIn, svc: ServiceDep, head: HeadDep, who: OperatorDep)
              responses=ERRORS, summary="bring what is at a pixel to the image centre")
 async def center(body: CenterIn, svc: ServiceDep, head: HeadDep, who: OperatorDep):
     model = _model(svc, head)
-    from calibration.reposition import center_target, solve
+    from calibration.reposition import center_target, pixel_outside_coverage, solve
     from drivers.errors import UnavailableError
     cur = _current(head)
     if cur is None:
@@ -88,4 +89,6 @@ async def center(body: CenterIn, svc: ServiceDep, head: HeadDep, who: OperatorDe
     P, sol = await run_in_threadpool(work)
     out = await _go(svc, head, who, sol, "center", body.model_dump(), body.move)
     out["world"] = [float(x) if np.isfinite(x) else None for x in np.asarray(P, float).ravel()]
+    # what the clicked pixel sees is read through the distortion there, extrapolated past the views
+    out["outside_coverage"] = out["outside_coverage"] or pixel_outside_coverage(model, pixel)
     return out

@@ -134,7 +134,8 @@ function setupClick() {
     if (r) {
       if (r.pan && r.tilt) state.lastTarget.set(head.id, { pan: r.pan, tilt: r.tilt });
       toast(`centring (${u.toFixed(0)}, ${v.toFixed(0)}) px, depth ${depth ? depth.toFixed(2) + " m" : "default"} (${why})` +
-        (r.error_px !== undefined ? `, predicted error ${(+r.error_px).toFixed(2)} px` : ""));
+        (r.error_px !== undefined ? `, predicted error ${(+r.error_px).toFixed(2)} px` : "") +
+        (r.outside_coverage ? "; that pixel lies beyond where the calibration saw the board: the lens model is extrapolated there" : ""));
     } else {
       clickMark = null;
       drawOverlay();
