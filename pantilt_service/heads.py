@@ -74,20 +74,38 @@ class Superseded(PanTiltError):
 # -- events ------------------------------------------------------------------------------------
 
 class EventBus:
-    """Fan-out of event dicts from any thread to asyncio subscribers (SSE) and sync listeners."""
+    """Fan-out of event dicts from any thread to asyncio subscribers (SSE) and sync listeners.
 
-    def __init__(self, maxsize: int = 1000):
+    Every event gets an ``event_id``, increasing (a run's own ``seq`` stays its own), and the last ``keep`` are kept, so a client that
+    reconnects (SSE ``Last-Event-ID``) gets what it missed. Numbers start from the boot time in
+    milliseconds: a client whose last number is from before a restart is told of the gap.
+    """
+
+    def __init__(self, maxsize: int = 1000, keep: int = 1000):
         self._subs: set[tuple[asyncio.AbstractEventLoop, asyncio.Queue]] = set()
         self._listeners: list[Callable[[dict], None]] = []
         self._lock = threading.Lock()
         self.maxsize = maxsize
+        self._seq = int(time.time() * 1000)
+        self._recent: collections.deque[dict] = collections.deque(maxlen=keep)
 
-    def subscribe(self) -> "Subscription":
+    def subscribe(self, after: int | None = None, last: int = 0) -> "Subscription":
+        """A live subscription; its ``backlog`` holds the kept events with ``event_id`` > ``after``
+        (or the ``last`` newest), taken under the same lock as publishing, so none is lost or doubled."""
         loop = asyncio.get_running_loop()
         q: asyncio.Queue = asyncio.Queue(self.maxsize)
         with self._lock:
             self._subs.add((loop, q))
-        return Subscription(self, loop, q)
+            if after is not None:
+                backlog = [e for e in self._recent if e["event_id"] > after]
+                oldest = self._recent[0]["event_id"] if self._recent else self._seq + 1
+                if after + 1 < oldest or after > self._seq:   # fell out of the buffer, or from before a restart
+                    backlog.insert(0, {"type": "gap", "after": after, "oldest": oldest, "time": now_iso(),
+                                       "detail": "events were missed: re-read the state (GET /heads)"})
+            else:
+                # history for a log view, marked so that a client doesn't take it for the state now
+                backlog = [{**e, "replayed": True} for e in list(self._recent)[-last:]] if last > 0 else []
+        return Subscription(self, loop, q, backlog)
 
     def _unsubscribe(self, loop, q) -> None:
         with self._lock:
@@ -100,6 +118,9 @@ class EventBus:
     def publish(self, event: dict) -> None:
         event.setdefault("time", now_iso())
         with self._lock:
+            self._seq += 1
+            event["event_id"] = self._seq
+            self._recent.append(event)
             subs, listeners = list(self._subs), list(self._listeners)
         for fn in listeners:
             try:
@@ -121,8 +142,9 @@ def _offer(q: asyncio.Queue, event: dict) -> None:
 
 
 class Subscription:
-    def __init__(self, bus: EventBus, loop, q: asyncio.Queue):
+    def __init__(self, bus: EventBus, loop, q: asyncio.Queue, backlog: list[dict] | None = None):
         self.bus, self.loop, self.queue = bus, loop, q
+        self.backlog = backlog or []
 
     async def get(self, timeout: float | None = None) -> dict | None:
         try:

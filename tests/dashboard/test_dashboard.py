@@ -324,6 +324,20 @@ def test_diagnostics_show_serial_frames_and_events(page_factory, service):
     assert pg.errors == []
 
 
+def test_the_event_log_starts_with_what_happened_before_the_page_opened(page_factory, service):
+    state = move_api(service, pan_deg=-6.0, tilt_deg=2.0)
+    pg = page_factory("viewer")
+    page = pg.open("diagnostics")
+    # the move finished before the page existed: its events come from the service's recent history
+    row = page.locator("#events tbody tr", has_text="move_completed").first
+    row.wait_for(timeout=5000)
+    assert "ptu1" in row.inner_text()
+    # ... and that history did not overwrite the live state: the readout is where the head is now
+    page.wait_for_function(f"document.getElementById('pan-steps').textContent.includes('{state['pan']['steps']}')",
+                           timeout=5000)
+    assert pg.errors == []
+
+
 @pytest.mark.slow
 def test_a_calibration_run_started_from_the_page_finishes_and_shows_its_plots(page_factory, service):
     from calibration.result import result_from_model

@@ -343,6 +343,53 @@ def test_events_stream_reports_moves(live):
     assert done["head"] == HEAD and done["position_steps"][0] == 400 and done["reason"] == "arrived"
 
 
+def _read_events(sc, until, headers=None, params=None, limit_s=8.0):
+    """Events (data, SSE id) from /events until ``until(event)`` is true or ``limit_s`` passes."""
+    got = []
+    with sc.stream("GET", "/events", headers=headers or {}, params={"head": HEAD, **(params or {})}) as resp:
+        assert resp.status_code == 200, resp.read()
+        end, sse_id = time.monotonic() + limit_s, None
+        for line in resp.iter_lines():
+            if line.startswith("id: "):
+                sse_id = int(line[4:])
+            elif line.startswith("data: "):
+                got.append((json.loads(line[6:]), sse_id))
+                if until(got[-1][0]):
+                    break
+            if time.monotonic() > end:
+                break
+    return got
+
+
+def test_events_missed_while_disconnected_are_replayed_on_reconnect(live):
+    c = live.client
+    with httpx.Client(base_url=live.url + "/api/v1", timeout=10) as sc:
+        # a client sees one event, then drops the connection
+        c.post(f"/heads/{HEAD}/move", json={"pan_steps": 150})
+        seen = _read_events(sc, lambda e: True, params={"replay": 1})
+        (last, last_id), = seen
+        assert last["event_id"] == last_id and last["replayed"] is True    # history, not news
+        # while it is away, a whole move happens
+        c.post(f"/heads/{HEAD}/move", json={"pan_steps": -150})
+        _settle(live)
+        # EventSource reconnects with Last-Event-ID: it gets what it missed, in order, nothing twice
+        missed = _read_events(sc, lambda e: e["type"] == "move_completed" and e["position_steps"][0] == -150,
+                              headers={"Last-Event-ID": str(last_id)})
+        ids = [e["event_id"] for e, _ in missed]
+        assert ids == sorted(ids) and ids[0] > last_id and len(set(ids)) == len(ids), ids
+        assert all(sse == e["event_id"] for e, sse in missed)
+        kinds = [e["type"] for e, _ in missed]
+        assert "move_started" in kinds and kinds[-1] == "move_completed", kinds
+        assert all(e["head"] == HEAD and "replayed" not in e for e, _ in missed)
+        # an id from before a restart (or long gone from the buffer) is told to re-read the state
+        (gap, _), = _read_events(sc, lambda e: True, params={"since": 1})
+        assert gap["type"] == "gap" and "re-read" in gap["detail"]
+        for bad in ({"since": -1}, {"replay": 5000}):
+            assert sc.get("/events", params=bad).status_code == 422, bad
+        r = sc.get("/events", headers={"Last-Event-ID": "yesterday"})
+        assert r.status_code == 422 and "Last-Event-ID" in r.json()["detail"]
+
+
 def test_system_endpoints(live):
     c = live.client
     assert c.get("/whoami").json() == {"role": "admin", "auth_required": False, "name": "local"}

@@ -94,6 +94,13 @@ def test_run_from_start_to_stored_result_with_events_then_restart(sim_factory, t
             replay = [json.loads(l[6:]) for l in sc.get(f"/calibrations/{rid}/events").text.splitlines()
                       if l.startswith("data: ")]
         assert [e["seq"] for e in replay] == [e["seq"] for e in events]
+        # a reconnecting EventSource (Last-Event-ID) gets only what came after what it has
+        with httpx.Client(base_url=live.url + "/api/v1", timeout=10) as sc:
+            rest = [json.loads(l[6:]) for l in sc.get(f"/calibrations/{rid}/events",
+                                                      headers={"Last-Event-ID": str(events[2]["seq"])}
+                                                      ).text.splitlines() if l.startswith("data: ")]
+            assert sc.get(f"/calibrations/{rid}/events", headers={"Last-Event-ID": "x"}).status_code == 422
+        assert [e["seq"] for e in rest] == [e["seq"] for e in events[3:]]
         assert c.get(f"/heads/{HEAD}").json()["leased_by"] is None
         assert c.post(f"/heads/{HEAD}/move", json={"pan_steps": 100}).status_code == 202
         assert c.post(f"/calibrations/{rid}/cancel").status_code == 409   # finished runs can't be cancelled

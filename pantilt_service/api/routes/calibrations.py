@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Path, Request, Response, status
+from fastapi import APIRouter, Body, Header, Path, Request, Response, status
 from fastapi.responses import StreamingResponse
 
 from calibration.errors import CalibrationError, ConfigError
@@ -211,14 +211,20 @@ def cancel_run(run_id: RunId, svc: ServiceDep, who: AdminDep):
 
 @router.get("/calibrations/{run_id}/events", responses={**ERR, 200: {"content": {"text/event-stream": {}}}},
             response_class=StreamingResponse, summary="a run's progress as Server-Sent Events (replayed, then live)")
-async def run_events(run_id: RunId, request: Request, svc: ServiceDep, _who: ViewerDep):
+async def run_events(run_id: RunId, request: Request, svc: ServiceDep, _who: ViewerDep,
+                     last_event_id: Annotated[str | None, Header(max_length=32, include_in_schema=False)] = None):
     svc.store.get_run(run_id)   # 404 before the stream starts
+    try:   # a reconnecting EventSource says what it has: replay from there, not from the start
+        after = 0 if last_event_id is None else max(0, int(last_event_id))
+    except ValueError:
+        raise ConfigError(f"Last-Event-ID must be a run event's seq (an integer), not {last_event_id!r}",
+                          "Last-Event-ID") from None
     sub = svc.bus.subscribe()
 
     async def gen():
         try:
-            last = 0
-            for seq, ev in svc.store.run_events(run_id):
+            last = after
+            for seq, ev in svc.store.run_events(run_id, after=after):
                 last = seq
                 yield sse_format({**ev, "run": run_id, "seq": seq}, seq)
                 if ev.get("type") == "finished":

@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import StreamingResponse
+
+from calibration.errors import ConfigError
 
 from ..deps import ServiceDep, ViewerDep
 
@@ -19,22 +21,42 @@ def sse_format(data: dict, event_id: int | None = None) -> str:
 
 
 @router.get("/events", response_class=StreamingResponse, responses={200: {"content": {"text/event-stream": {}}}},
-            summary="state changes, moves, link up/down and calibration progress, as Server-Sent Events")
+            summary="state changes, moves, link up/down and calibration progress, as Server-Sent Events",
+            description="Each event carries an increasing `event_id` (also the SSE `id:`). A client that "
+                        "reconnects with `Last-Event-ID` (browsers' EventSource does it itself) or `?since=N` "
+                        "first gets the kept events it missed (the last 1000); when they are no longer kept, or "
+                        "the service restarted since, a `{\"type\": \"gap\"}` event says to re-read the state. "
+                        "`?replay=N` starts with the N newest kept events (a log view's history).")
 async def events(request: Request, svc: ServiceDep, _who: ViewerDep,
-                 head: Annotated[str | None, Query(max_length=128, description="only this head's events")] = None):
-    sub = svc.bus.subscribe()
+                 head: Annotated[str | None, Query(max_length=128, description="only this head's events")] = None,
+                 since: Annotated[int | None, Query(ge=0, description="replay the kept events after this event_id")]
+                 = None,
+                 replay: Annotated[int, Query(ge=0, le=1000, description="start with the N newest kept events")] = 0,
+                 last_event_id: Annotated[str | None, Header(max_length=32, include_in_schema=False)] = None):
+    if since is None and last_event_id is not None:
+        try:
+            since = max(0, int(last_event_id))
+        except ValueError:
+            raise ConfigError(f"Last-Event-ID must be an event_id (an integer), not {last_event_id!r}",
+                              "Last-Event-ID") from None
+    sub = svc.bus.subscribe(after=since, last=replay)
+
+    def wanted(ev: dict) -> bool:
+        return head is None or ev.get("head") == head or ev.get("type") == "gap"
 
     async def gen():
         try:
             yield ": connected\n\n"
+            for ev in sub.backlog:
+                if wanted(ev):
+                    yield sse_format(ev, ev.get("event_id"))
             while True:
                 ev = await sub.get(timeout=15.0)
                 if ev is None:
                     yield ": keep-alive\n\n"
                     continue
-                if head is not None and ev.get("head") != head:
-                    continue
-                yield sse_format(ev)
+                if wanted(ev):
+                    yield sse_format(ev, ev.get("event_id"))
         finally:
             sub.close()
     return StreamingResponse(gen(), media_type="text/event-stream", headers={"Cache-Control": "no-store"})

@@ -181,6 +181,11 @@ async function refreshHead(id) {
 
 function onEvent(ev) {
   bus.emit("event", ev);
+  if (ev.replayed) return;            // history for the event log, not the state now
+  if (ev.type === "gap") {            // events were missed (e.g. the service restarted): re-read every head
+    for (const id of state.heads.keys()) refreshHead(id);
+    return;
+  }
   const id = ev.head;
   if (!id || !state.heads.has(id)) return;
   if (ev.type === "state") {
@@ -205,7 +210,8 @@ function onEvent(ev) {
 function openStream() {
   if (stream) stream.close();
   const st = $("service-state");
-  stream = events("/events", onEvent, (ok) => {
+  // the recent history fills the event log; on a reconnect EventSource's Last-Event-ID gets what was missed
+  stream = events("/events?replay=50", onEvent, (ok) => {
     st.textContent = ok ? "live" : "reconnecting…";
     st.className = "service-state " + (ok ? "ok" : "bad");
   });
