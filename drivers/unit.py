@@ -156,6 +156,12 @@ class PanTiltUnit(abc.ABC):
     def is_moving(self) -> bool:
         """Whether either axis is moving (as the unit reports or as inferred from positions)."""
 
+    def motion(self) -> tuple[bool, tuple[int, int]]:
+        """(moving, (pan, tilt) steps) in one round of reads; when it says stopped, the position is the final
+        one. Units whose motion check reads the position anyway override it, so a poll costs no second read."""
+        moving = self.is_moving()
+        return moving, self.position()
+
     def wait(self, timeout: float = 60.0, poll: float = 0.05) -> tuple[int, int]:
         """Block until the head has stopped; return the final position. ``CommandTimeout`` after ``timeout``."""
         from .errors import CommandTimeout

@@ -709,9 +709,9 @@ class HeadWorker:
         self._last_poll = time.monotonic()
         t0 = time.perf_counter()
         try:
-            # motion first: when it says stopped, the position read after it is the final one
-            moving = bool(self.unit.is_moving())
-            p, t = self.unit.position()
+            # one round of reads: when it says stopped, its position is the final one
+            moving, (p, t) = self.unit.motion()
+            moving = bool(moving)
         except PanTiltError as e:
             self._count_error("poll", e)
             self._fault(e)

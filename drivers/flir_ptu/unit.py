@@ -679,15 +679,20 @@ class FlirPtuUnit(PanTiltUnit):
 
     # ------------------------------------------------------------------ moving or not
     def _motion(self) -> tuple[bool, tuple[int, int]]:
-        """(moving, position) from one round of reads, holding the port once."""
+        """(moving, position) from one round of reads, holding the port once.
+
+        Speeds or targets are read before the positions: a head that has stopped (or arrived) by then
+        is reported stopped with its final position, never with one read just before it stopped.
+        """
         with self.t.exchange():
-            pos = (self._number("PP", rate=self._rate("pan")), self._number("TP", rate=self._rate("tilt")))
             if self._velocity_mode:
                 # in velocity mode the target means nothing: the current speed (PD/TD query) says it
                 cur = (self._number("PD"), self._number("TD"))
+                pos = (self._number("PP", rate=self._rate("pan")), self._number("TP", rate=self._rate("tilt")))
                 moving = any(cur)
             else:
                 tgt = (self._number("PO"), self._number("TO"))
+                pos = (self._number("PP", rate=self._rate("pan")), self._number("TP", rate=self._rate("tilt")))
                 moving = False
                 now = time.monotonic()
                 for axis, p, t in zip(AXES, pos, tgt):
@@ -707,6 +712,9 @@ class FlirPtuUnit(PanTiltUnit):
 
     def is_moving(self) -> bool:
         return self._motion()[0]
+
+    def motion(self) -> tuple[bool, tuple[int, int]]:
+        return self._motion()
 
     def wait(self, timeout: float = 60.0, poll: float = 0.05) -> tuple[int, int]:
         end = time.monotonic() + timeout

@@ -459,6 +459,14 @@ class PelcoDUnit(PanTiltUnit):
     def set_acceleration(self, pan: float | None = None, tilt: float | None = None) -> None:
         raise ProtocolError("Pelco-D has no acceleration command")
 
+    def motion(self) -> tuple[bool, tuple[int, int]]:
+        if self.replies == "none":
+            return super().motion()
+        with self.transport.exchange():
+            moving = self.is_moving()       # its last read is the position (the final one when it says stopped)
+            with self._state:
+                return moving, self._pos
+
     def is_moving(self) -> bool:
         now = time.monotonic()
         if self.replies == "none":
