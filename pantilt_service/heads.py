@@ -526,10 +526,24 @@ class HeadWorker:
                 raise LimitError(f"{axis} target {v} steps is outside the {axis} limits [{lo}, {hi}]",
                                  axis, v, (lo, hi))
 
+    def _stop_omitted_axes(self, pan, tilt) -> None:
+        """Before a position move that leaves an axis out while a continuous move runs: stop it first.
+
+        The position move ends the continuous one and its dead-man, and the omitted axis stays;
+        but Pelco-D's position command for one axis leaves a speed move on the other running, which
+        would then spin on, watched by nothing, to the hard stop.
+        """
+        if self._deadline is None or (pan is not None and tilt is not None):
+            return
+        self.unit.halt()
+        self._deadline = None
+        self._set_state(velocity=False)
+
     def _do_move_to(self, pan, tilt):
         self._check_target(pan, tilt)
         self._ensure_position()
         self._check_not_halted()
+        self._stop_omitted_axes(pan, tilt)
         self.unit.move_to(pan, tilt)
         self._started("absolute", pan, tilt)
         return {"pan_steps": pan, "tilt_steps": tilt}
@@ -545,6 +559,7 @@ class HeadWorker:
         if pan is None and tilt is None:
             return {"pan_steps": p, "tilt_steps": t}
         self._check_not_halted()
+        self._stop_omitted_axes(pan, tilt)
         self.unit.move_to(pan, tilt)
         self._started("relative", pan, tilt)
         return {"pan_steps": p if pan is None else pan, "tilt_steps": t if tilt is None else tilt}
@@ -656,6 +671,8 @@ class HeadWorker:
             self._check_target(*args)
         if name in _MOVE_CALLS:
             self._check_not_halted()
+        if name == "move_to":
+            self._stop_omitted_axes(*args)
         result = getattr(self.unit, name)(*args)
         if name in ("move_to", "move_by", "velocity"):
             self._started("call", *(args if name == "move_to" else (None, None)))

@@ -111,3 +111,35 @@ def test_a_velocity_into_a_limit_the_head_is_at_is_refused(protocol, sim_factory
     live.wait_idle(head, 15)
     assert sim.sim.head.wait_idle(3)
     assert sim.true_steps()[0] < hi - 20
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("body", [{"pan_steps": 100}, {"pan_steps": 50, "relative": True}],
+                         ids=["absolute", "relative"])
+@pytest.mark.parametrize("protocol", sorted(CASES))
+def test_a_position_move_naming_one_axis_stops_a_continuous_move_on_the_other(
+        protocol, body, sim_factory, serve_factory, config_factory):
+    """A pan-only move during a pan+tilt velocity move: the omitted tilt stays, it doesn't spin on.
+
+    The position move ends the continuous one (and its dead-man); Pelco-D's pan-position
+    command leaves a running tilt speed move alone, so the worker must stop that axis itself.
+    """
+    head = CASES[protocol][0]
+    sim = sim_factory(protocol, camera=False)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(head, 15)
+    c = live.client
+    r = c.post(f"/heads/{head}/velocity", json={"pan_deg_s": 5.0, "tilt_deg_s": 3.0, "timeout_s": 1.0})
+    assert r.status_code == 202, r.text
+    time.sleep(0.3)
+    r = c.post(f"/heads/{head}/move", json=body)
+    assert r.status_code == 202, r.text
+    # well past the 1 s dead-man the velocity move had: everything must have stopped
+    assert sim.sim.head.wait_idle(4), f"still moving at {sim.true_steps()} 4 s after a pan-only move"
+    tilt = sim.true_steps()[1]
+    time.sleep(0.5)
+    assert sim.true_steps()[1] == pytest.approx(tilt, abs=0.5), "the omitted tilt axis kept moving"
+    live.wait_idle(head, 10)
+    r = c.get(f"/heads/{head}").json()
+    assert r["move_status"] == "IDLE"
+    assert r["tilt"]["steps"] == pytest.approx(sim.true_steps()[1], abs=1)
