@@ -440,3 +440,27 @@ def test_closed_unit_refuses(start_sim, units):
     u.close()
     with pytest.raises(UnavailableError, match="closed"):
         u.position()
+
+
+def test_motion_reads_targets_before_positions_once(start_sim, units):
+    # the service polls with motion(): one round of four queries, the positions last, so that
+    # "stopped" always comes with the final position
+    h = start_sim("flir-ptu", "tcp")
+    u = units(h)
+    u.open()
+    seen = tokens_seen(h.sim.engine)
+    u.move_to(600, 0)
+    while True:
+        del seen[:]
+        moving, pos = u.motion()
+        assert [t.strip() for t in seen] == [b"PO", b"TO", b"PP", b"TP"]
+        if not moving:
+            break
+    assert pos == (600, 0) and h.sim.head.steps() == (pytest.approx(600), pytest.approx(0))
+    u.velocity(400, 0)
+    del seen[:]
+    assert u.motion()[0] is True and [t.strip() for t in seen] == [b"PD", b"TD", b"PP", b"TP"]
+    u.halt()
+    while u.motion()[0]:
+        pass
+    assert u.motion()[1][0] == pytest.approx(h.sim.head.steps()[0], abs=0.5)   # the unit reports whole steps

@@ -337,3 +337,17 @@ def test_bad_options_are_named(kwargs, key):
     with pytest.raises(ConfigError) as e:
         PelcoDUnit(Transport("socket://127.0.0.1:1"), **kwargs)
     assert e.value.key == key
+
+
+def test_motion_reads_the_position_once_when_fresh(unit, pelco):
+    # motion() gives the position its own check read: the service's poll costs no second read
+    unit.move_to(pan=900)
+    unit.position()
+    before = len(tx_frames(unit))
+    moving, pos = unit.motion()
+    sent = tx_frames(unit)[before:]
+    assert sent == [c.query_pan(1), c.query_tilt(1)], sent
+    assert moving and pos[0] < 900
+    assert unit.wait(5) == (900, 0)
+    moving, pos = unit.motion()
+    assert not moving and pos == (900, 0) and pelco.sim.head.steps()[0] == pytest.approx(900)
