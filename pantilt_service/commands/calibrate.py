@@ -105,4 +105,10 @@ def run(args) -> int:
         unit.close()
     write_result(out, result)
     print(f"{summary(result)}; written to {out}")
+    # what the fit noticed goes to stderr, so stdout stays the one line scripts read
+    check = result.get("model_check") or {}
+    if isinstance(check, dict) and not check.get("ok", True) and check.get("message"):
+        print(f"model check: {check['message']}", file=sys.stderr)
+    for w in result.get("warnings") or []:
+        print(f"warning: {w}", file=sys.stderr)
     return 0

@@ -171,3 +171,17 @@ def test_calibrate_refuses_plans_that_cant_work_before_moving(sim_factory, tmp_p
     assert r.returncode == 1 and "pan limits" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not cal.exists()
     assert sim.true_steps() == pytest.approx((0, 0))
+
+
+def test_calibrate_says_on_stderr_what_the_fit_warns_of(sim_factory, tmp_path):
+    # a narrow plan keeps the board near the image centre: the corners of the image are extrapolated
+    sim = sim_factory("flir-ptu", camera=True)
+    cfg = config_file(tmp_path, sim)
+    cal = tmp_path / "cal.json"
+    r = pantilt("calibrate", "--config", cfg, "--head", "h1", "--out", cal, "--pan-range", -10, 10,
+                "--tilt-range", -7, 7, "--stations", 12, "--settle", 0.05, "--no-progress", timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert len(r.stdout.strip().splitlines()) == 1                     # the one line scripts read
+    result = json.loads(cal.read_text())
+    assert result["model_check"]["coverage_ok"] is False
+    assert f"warning: {result['model_check']['coverage_message']}" in r.stderr.splitlines(), r.stderr
