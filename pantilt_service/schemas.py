@@ -19,6 +19,25 @@ DEG = Field(default=None, ge=-3600.0, le=3600.0, allow_inf_nan=False)
 class _In(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _no_booleans_for_numbers(cls, data):
+        # pydantic takes true for 1 in a number field: a client's bug that would move a head a step
+        # (or jog at full stick), so it is refused, naming the field
+        if isinstance(data, dict):
+            for k, v in data.items():
+                f = cls.model_fields.get(k)
+                if f is None or _takes_bool(f.annotation):
+                    continue
+                if isinstance(v, bool) or (isinstance(v, list) and any(isinstance(x, bool) for x in v)):
+                    raise ValueError(f"{k}: {v!r} is a boolean, not a number")
+        return data
+
+
+def _takes_bool(annotation) -> bool:
+    import typing
+    return annotation is bool or bool in typing.get_args(annotation)
+
 
 # -- state ---------------------------------------------------------------------------------------
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Header, Path, Request, Response, status
@@ -231,22 +232,28 @@ async def run_events(run_id: RunId, request: Request, svc: ServiceDep, _who: Vie
                     return
             if svc.store.get_run(run_id)["state"] in FINISHED:
                 # the run stores its state before its "finished" event: replay what came in between,
-                # and if the event isn't stored yet, wait for it below (the keep-alive branch ends a
+                # and if the event isn't stored yet, wait for it below (the periodic check ends a
                 # run that finished without one, e.g. interrupted by a crash)
                 for seq, e in svc.store.run_events(run_id, after=last):
                     last = seq
                     yield sse_format({**e, "run": run_id, "seq": seq}, seq)
                     if e.get("type") == "finished":
                         return
+                if any(e.get("type") == "finished" for _, e in svc.store.run_events(run_id)):
+                    return   # resumed after its last event (Last-Event-ID): nothing more will come
+            checked = time.monotonic()
             while True:
                 ev = await sub.get(timeout=5.0)
-                if ev is None:
+                # every 5 s, however busy the bus is with other events: did the run finish meanwhile?
+                if ev is None or time.monotonic() - checked >= 5.0:
+                    checked = time.monotonic()
                     yield ": keep-alive\n\n"
                     if svc.store.get_run(run_id)["state"] in FINISHED:
                         for seq, e in svc.store.run_events(run_id, after=last):
                             yield sse_format({**e, "run": run_id, "seq": seq}, seq)
                         return
-                    continue
+                    if ev is None:
+                        continue
                 if ev.get("type") != "calibration" or ev.get("run") != run_id or ev.get("seq", 0) <= last:
                     continue
                 last = ev["seq"]

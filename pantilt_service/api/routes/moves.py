@@ -129,10 +129,10 @@ async def jog(ws: WebSocket, head_id: str):
     svc: Service = app.state.service
     auth = app.state.auth
     head = svc.workers.get(head_id)
+    await ws.accept()   # a close before accepting reaches the client as a bare HTTP 403, not as 4404
     if head is None:
-        await ws.close(code=4404, reason=f"no head {head_id!r}")
+        await ws.close(code=4404, reason=f"no head {head_id!r}"[:120])
         return
-    await ws.accept()
     token = token_from(ws.headers, ws.query_params)
     who = None
     if token or not auth.required:
@@ -145,17 +145,28 @@ async def jog(ws: WebSocket, head_id: str):
     try:
         while True:
             try:
-                raw = await asyncio.wait_for(ws.receive_text(), JOG_DEADMAN_S)
+                frame = await asyncio.wait_for(ws.receive(), JOG_DEADMAN_S)
             except asyncio.TimeoutError:
                 # keep-alive stopped: the worker's dead-man stops the head; say so and keep listening
                 if moving:
                     moving = False
                     await ws.send_json({"type": "stopped", "reason": "keep-alive timeout"})
                 continue
+            if frame["type"] == "websocket.disconnect":
+                raise WebSocketDisconnect(frame.get("code", 1000), frame.get("reason"))
+            raw = frame.get("text")
+            if raw is None:
+                await ws.send_json({"type": "error", "error": "validation",
+                                    "detail": "send each jog message as a JSON text message, not a binary one"})
+                continue
             try:
                 msg = JogMessage.model_validate(json.loads(raw))
             except (ValueError, ValidationError) as e:
                 await ws.send_json({"type": "error", "error": "validation", "detail": _short(e)})
+                continue
+            except RecursionError:
+                await ws.send_json({"type": "error", "error": "validation",
+                                    "detail": "the message is nested too deeply to be a jog message"})
                 continue
             if who is None:
                 try:

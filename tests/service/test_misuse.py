@@ -1,0 +1,117 @@
+"""Clients misusing the API: garbage on the jog channel, booleans for numbers, streams that must end.
+
+Real app under uvicorn, real simulator over TCP, real SQLite file (see conftest.py).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import pytest
+
+from tests.service.test_link_faults import FAST
+
+HEAD = "pelco1"
+
+
+@pytest.fixture
+def live(sim_factory, serve_factory, config_factory):
+    sim = sim_factory("pelco-d", camera=False, **FAST)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD, 15)
+    live.wait_idle(HEAD)
+    live.sim = sim
+    return live
+
+
+@pytest.mark.timeout(60)
+def test_jog_channel_survives_garbage_and_answers_each_message(live):
+    """A binary frame or JSON nested past the parser's depth is an error message, not a dropped socket."""
+    from websockets.sync.client import connect
+    url = live.url.replace("http", "ws") + f"/api/v1/heads/{HEAD}/jog"
+    start = live.sim.true_steps()
+    with connect(url) as ws:
+        for bad in (b"\x00\x01 binary", '{"pan":' * 5000 + "1" + "}" * 5000, "[" * 100000):
+            ws.send(bad)
+            msg = json.loads(ws.recv(3))
+            assert msg["type"] == "error" and msg["error"] == "validation", msg
+        ws.send(json.dumps({"pan": 0.0, "tilt": 0.0}))
+        assert json.loads(ws.recv(3))["type"] == "ok"     # still open and listening
+    time.sleep(0.3)
+    assert live.sim.true_steps() == pytest.approx(start, abs=0.5)
+
+
+@pytest.mark.timeout(60)
+def test_jog_to_an_unknown_head_closes_with_4404(live):
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+    url = live.url.replace("http", "ws") + "/api/v1/heads/no-such-head/jog"
+    with connect(url) as ws:
+        with pytest.raises(ConnectionClosed) as e:
+            ws.recv(3)
+    assert e.value.rcvd is not None and e.value.rcvd.code == 4404, e.value
+    assert "no-such-head" in e.value.rcvd.reason
+
+
+@pytest.mark.timeout(60)
+def test_booleans_are_not_numbers(live):
+    """``true`` for a step count or a speed is a client bug: 422 naming the field, and nothing moves."""
+    from websockets.sync.client import connect
+    c = live.client
+    start = live.sim.true_steps()
+    for path, body, field in (("move", {"pan_steps": True}, "pan_steps"),
+                              ("move", {"tilt_deg": False, "relative": True}, "tilt_deg"),
+                              ("velocity", {"pan_deg_s": True, "timeout_s": 0.5}, "pan_deg_s"),
+                              ("velocity", {"pan_deg_s": 5.0, "timeout_s": True}, "timeout_s"),
+                              ("presets", {"name": "b", "pan_steps": True, "tilt_steps": 0}, "pan_steps")):
+        r = c.post(f"/heads/{HEAD}/{path}", json=body)
+        assert r.status_code == 422, (path, body, r.text)
+        assert field in r.json()["detail"], r.text
+    url = live.url.replace("http", "ws") + f"/api/v1/heads/{HEAD}/jog"
+    with connect(url) as ws:
+        ws.send(json.dumps({"pan": True, "speed": 1}))
+        msg = json.loads(ws.recv(3))
+        assert msg["type"] == "error" and "pan" in msg["detail"], msg
+    time.sleep(0.5)
+    assert live.sim.true_steps() == pytest.approx(start, abs=0.5), "a boolean moved the head"
+    # the real thing still works
+    assert c.post(f"/heads/{HEAD}/move", json={"pan_steps": 1, "relative": True}).status_code == 202
+
+
+@pytest.mark.timeout(60)
+def test_events_of_a_finished_run_end_while_other_events_flow(sim_factory, serve_factory, config_factory):
+    """A finished run's stream ends, even resumed past its last event while the bus is busy."""
+    sim = sim_factory("pelco-d", camera=True, **FAST)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD, 15)
+    c = live.client
+    r = c.post(f"/heads/{HEAD}/calibrations", json={"stations": 9})
+    assert r.status_code == 202, r.text
+    rid = r.json()["id"]
+    assert c.post(f"/calibrations/{rid}/cancel").status_code == 200
+    end = time.monotonic() + 10
+    while c.get(f"/calibrations/{rid}").json()["state"] not in ("cancelled", "failed", "succeeded"):
+        assert time.monotonic() < end
+        time.sleep(0.1)
+    stop = threading.Event()
+
+    def chatter():   # other heads' events, twice a second: never 5 s of silence on the bus
+        while not stop.is_set():
+            live.service.bus.publish({"type": "state", "head": "elsewhere"})
+            time.sleep(0.5)
+    t = threading.Thread(target=chatter, daemon=True)
+    t.start()
+    try:
+        for headers in ({}, {"Last-Event-ID": "999999999"}):
+            t0 = time.monotonic()
+            with c.stream("GET", f"/calibrations/{rid}/events", headers=headers, timeout=12) as r:
+                assert r.status_code == 200
+                body = r.read().decode()
+            assert time.monotonic() - t0 < 7, f"the stream of finished run {rid} did not end ({headers})"
+            if not headers:
+                assert '"type":"finished"' in body
+    finally:
+        stop.set()
+        t.join(2)
