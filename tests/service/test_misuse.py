@@ -115,3 +115,26 @@ def test_events_of_a_finished_run_end_while_other_events_flow(sim_factory, serve
     finally:
         stop.set()
         t.join(2)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("field, value", [
+    ("T_base_world", [[1, 0, 0, 1e308], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+    ("T_tilt_cam", [[1, 0, 0, 1e308], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+    ("pan", {"scale": 1e308, "offset": 0.0})])
+def test_pointing_through_an_absurd_calibration_is_a_4xx_not_a_500(live, field, value):
+    """An uploaded calibration whose numbers overflow: refused at upload, or pointing through it says why."""
+    from pantilt_service.api.routes.calibrations import RESULT_EXAMPLE
+    c = live.client
+    r = c.put(f"/heads/{HEAD}/calibration", json={**RESULT_EXAMPLE, "head": HEAD, field: value})
+    if r.status_code == 200:
+        for path, body in (("point", {"world": [0.7, 0.5, 0.0], "move": False}),
+                           ("point", {"world": [0.0, 0.0, 0.0], "move": False}),
+                           ("center", {"pixel": [640, 480], "move": False}),
+                           ("center", {"pixel": [0, 0], "depth": 1e-300, "move": False})):
+            r = c.post(f"/heads/{HEAD}/{path}", json=body)
+            assert r.status_code < 500, (path, body, r.text)
+            if r.status_code >= 400:
+                assert r.json()["detail"], r.text
+    else:
+        assert r.status_code == 422, r.text

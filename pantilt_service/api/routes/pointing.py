@@ -27,6 +27,24 @@ def _limits(head):
     return head.limits
 
 
+async def _solved(svc, head, fn):
+    """``fn()`` in a thread; the numbers of an absurd (e.g. uploaded) calibration blowing up are a 422."""
+    from calibration.errors import PanTiltError, PointingError
+
+    def guarded():
+        try:
+            return fn()
+        except PanTiltError:
+            raise
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as e:
+            row = svc.active_calibration(head.id)
+            cid = None if row is None else row["id"]
+            raise PointingError(f"the active calibration {cid} of head {head.id} gives no usable answer here "
+                                f"({type(e).__name__}: {e}); its numbers may be absurd: check or recalibrate "
+                                "it") from None
+    return await run_in_threadpool(guarded)
+
+
 def _current(head):
     s = head.state()
     if s.pan_steps is None or s.position_source != "unit":
@@ -63,8 +81,8 @@ async def point(body: PointIn, svc: ServiceDep, head: HeadDep, who: OperatorDep)
     from calibration.reposition import solve
     P = np.asarray(body.world, float)
     pixel = None if body.pixel is None else np.asarray(body.pixel, float)
-    sol = await run_in_threadpool(lambda: solve(model, P, pixel, current_steps=_current(head),
-                                                limits=_limits(head)))
+    sol = await _solved(svc, head, lambda: solve(model, P, pixel, current_steps=_current(head),
+                                                 limits=_limits(head)))
     out = await _go(svc, head, who, sol, "point", body.model_dump(), body.move)
     out["world"] = [float(x) for x in P]
     return out
@@ -86,7 +104,7 @@ async def center(body: CenterIn, svc: ServiceDep, head: HeadDep, who: OperatorDe
         P = center_target(model, pixel, cur[0], cur[1], depth=body.depth,
                           plane=None if body.depth is not None else "board")
         return P, solve(model, np.asarray(P, float), None, current_steps=cur, limits=_limits(head))
-    P, sol = await run_in_threadpool(work)
+    P, sol = await _solved(svc, head, work)
     out = await _go(svc, head, who, sol, "center", body.model_dump(), body.move)
     out["world"] = [float(x) if np.isfinite(x) else None for x in np.asarray(P, float).ravel()]
     # what the clicked pixel sees is read through the distortion there, extrapolated past the views
