@@ -170,7 +170,11 @@ def install_error_handlers(app: FastAPI) -> None:
     async def http(request: Request, e: StarletteHTTPException):
         kinds = {404: "not_found", 405: "method_not_allowed", 413: "too_large", 401: "unauthorized",
                  403: "forbidden"}
-        return JSONResponse({"detail": str(e.detail), "error": kinds.get(e.status_code, "http")},
+        detail, kind = str(e.detail), kinds.get(e.status_code, "http")
+        if e.status_code == 400 and e.__cause__ is not None:
+            # FastAPI's "There was an error parsing the body" hides why the JSON parser gave up: say it
+            detail, kind = _unparsable(e.__cause__), "invalid_json"
+        return JSONResponse({"detail": detail, "error": kind},
                             status_code=e.status_code, headers=getattr(e, "headers", None))
     app.add_exception_handler(StarletteHTTPException, http)
 
@@ -179,6 +183,18 @@ def install_error_handlers(app: FastAPI) -> None:
         return JSONResponse({"detail": "internal error (a bug; see the service log)", "error": "internal"},
                             status_code=500)
     app.add_exception_handler(Exception, bug)
+
+
+def _unparsable(cause: BaseException) -> str:
+    if isinstance(cause, RecursionError):
+        why = "it is nested too deeply"
+    elif isinstance(cause, UnicodeDecodeError):
+        why = f"it is not UTF-8 text (byte {cause.start})"
+    elif isinstance(cause, ValueError) and "digits" in str(cause):
+        why = "a number in it has too many digits"
+    else:
+        why = f"{type(cause).__name__}: {str(cause)[:200]}"
+    return f"the request body can't be parsed as JSON: {why}"
 
 
 # -- cross-site requests ------------------------------------------------------------------------------

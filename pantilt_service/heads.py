@@ -556,8 +556,8 @@ class HeadWorker:
         pan = None if not dpan else int(src[0] if src[0] is not None else p) + int(dpan)
         tilt = None if not dtilt else int(src[1] if src[1] is not None else t) + int(dtilt)
         self._check_target(pan, tilt)
-        if pan is None and tilt is None:
-            return {"pan_steps": p, "tilt_steps": t}
+        if pan is None and tilt is None:   # nothing to do: the head goes on to where it was going
+            return {"pan_steps": p if src[0] is None else src[0], "tilt_steps": t if src[1] is None else src[1]}
         self._check_not_halted()
         self._stop_omitted_axes(pan, tilt)
         self.unit.move_to(pan, tilt)

@@ -138,3 +138,32 @@ def test_pointing_through_an_absurd_calibration_is_a_4xx_not_a_500(live, field, 
                 assert r.json()["detail"], r.text
     else:
         assert r.status_code == 422, r.text
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("content, says", [
+    (b'{"pan_steps": 1' + b"0" * 5000 + b"}", "digits"),
+    (b"[" * 100000 + b"]" * 100000, "nested"),
+    (b'{"pan_steps": 1, "x": "\xff\xfe"}', "UTF-8")])
+def test_a_body_the_json_parser_gives_up_on_says_why(live, content, says):
+    r = live.client.post(f"/heads/{HEAD}/move", content=content, headers={"Content-Type": "application/json"})
+    assert 400 <= r.status_code < 500, r.text
+    assert says.lower() in r.json()["detail"].lower(), r.text
+
+
+@pytest.mark.timeout(60)
+def test_a_zero_relative_move_during_a_move_reports_the_move_going_on(sim_factory, serve_factory, config_factory):
+    """Nothing to do, so the head goes on to the target in flight: that is the target to report."""
+    sim = sim_factory("pelco-d", camera=False)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD, 15)
+    c = live.client
+    r = c.post(f"/heads/{HEAD}/move", json={"pan_steps": 2500, "tilt_steps": 300})
+    assert r.status_code == 202, r.text
+    time.sleep(0.3)
+    assert sim.sim.head.moving(time.monotonic())
+    r = c.post(f"/heads/{HEAD}/move", json={"pan_steps": 0, "tilt_steps": 0, "relative": True})
+    assert r.status_code == 202, r.text
+    assert r.json()["target"]["pan"]["steps"] == 2500 and r.json()["target"]["tilt"]["steps"] == 300, r.text
+    live.wait_idle(HEAD)
+    assert sim.true_steps() == pytest.approx((2500, 300), abs=0.5)
