@@ -237,6 +237,7 @@ class HeadWorker:
         self.commands = 0
         self._halts = 0            # halts so far: a move queued before the latest one is never sent
         self._cmd_epoch = 0        # ... that of the command being executed
+        self._moves_sent = 0       # moves put on the wire so far: which one is the newest
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
@@ -383,6 +384,19 @@ class HeadWorker:
         self._fast_until = time.monotonic() + 2.0
         with self._cond:
             self._cond.notify_all()
+
+    def halt_if_newest(self, move_seq: int | None, reason: str = "halt") -> bool:
+        """``halt`` unless a newer move than the one ``move_seq`` names went out (or waits) since.
+
+        For a client stopping its own continuous move (a jog socket closing): the newest move wins,
+        so another client's move that replaced it is not stopped.
+        """
+        with self._cond:
+            newer = move_seq is None or self._moves_sent != move_seq or any(c.moves for c in self._queue)
+        if newer:
+            return False
+        self.halt(reason)
+        return True
 
     # -- camera ----------------------------------------------------------------------------------
     def snapshot(self) -> np.ndarray:
@@ -579,8 +593,9 @@ class HeadWorker:
             self._started("velocity", None, None, velocity=(pan_sps, tilt_sps))
         else:
             self._move["velocity"] = (pan_sps, tilt_sps)
+            self._moves_sent += 1
         self._set_state(velocity=True)
-        return {"stopped": False}
+        return {"stopped": False, "move_seq": self._moves_sent}
 
     # -- continuous moves and the limits ---------------------------------------------------------
     # A unit in velocity mode runs until told otherwise: Pelco-D knows no soft limits at all, and
@@ -696,6 +711,7 @@ class HeadWorker:
 
     # -- moves and polling -------------------------------------------------------------------------
     def _started(self, kind, pan, tilt, velocity=None) -> None:
+        self._moves_sent += 1
         if self._move is not None:
             self._end_move("move_aborted", "superseded")
         if kind != "velocity" and self._deadline is not None:

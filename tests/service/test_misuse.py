@@ -167,3 +167,33 @@ def test_a_zero_relative_move_during_a_move_reports_the_move_going_on(sim_factor
     assert r.json()["target"]["pan"]["steps"] == 2500 and r.json()["target"]["tilt"]["steps"] == 300, r.text
     live.wait_idle(HEAD)
     assert sim.true_steps() == pytest.approx((2500, 300), abs=0.5)
+
+
+@pytest.mark.timeout(60)
+def test_closing_a_jog_socket_does_not_halt_a_newer_move_of_another_client(sim_factory, serve_factory,
+                                                                           config_factory):
+    """The newest move wins: a jog that was replaced by a REST move must not stop that move as it closes."""
+    from websockets.sync.client import connect
+    sim = sim_factory("pelco-d", camera=False)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD, 15)
+    url = live.url.replace("http", "ws") + f"/api/v1/heads/{HEAD}/jog"
+    with connect(url) as ws:
+        ws.send(json.dumps({"pan": 0.5, "speed": 0.5}))
+        assert json.loads(ws.recv(3))["type"] == "ok"
+        time.sleep(0.2)
+        r = live.client.post(f"/heads/{HEAD}/move", json={"pan_steps": -600, "tilt_steps": 100})
+        assert r.status_code == 202, r.text
+        time.sleep(0.05)
+    live.wait_idle(HEAD)
+    assert sim.sim.head.wait_idle(5)
+    assert sim.true_steps() == pytest.approx((-600, 100), abs=0.5), "the jog's close halted the newer move"
+    # a jog that is still the newest move is stopped at once by closing
+    with connect(url) as ws:
+        ws.send(json.dumps({"pan": 0.5, "speed": 0.5}))
+        assert json.loads(ws.recv(3))["type"] == "ok"
+        time.sleep(0.2)
+        assert sim.sim.head.moving(time.monotonic())
+    t0 = time.monotonic()
+    assert sim.sim.head.wait_idle(3)
+    assert time.monotonic() - t0 < 0.35, "closing the jog socket did not stop the head before its dead-man"

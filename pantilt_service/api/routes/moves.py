@@ -142,6 +142,7 @@ async def jog(ws: WebSocket, head_id: str):
             await ws.close(code=4401 if isinstance(e, Unauthorized) else 4403, reason=str(e))
             return
     moving = False
+    mine = None   # the worker's number of our last velocity move: closing stops it while it is the newest
     try:
         while True:
             try:
@@ -184,7 +185,8 @@ async def jog(ws: WebSocket, head_id: str):
                     await ws.send_json({"type": "ok", "pan_steps_s": 0.0, "tilt_steps_s": 0.0})
                     continue
                 try:
-                    await sent(head.submit("velocity", round(p, 3), round(t, 3), JOG_DEADMAN_S))
+                    res = await sent(head.submit("velocity", round(p, 3), round(t, 3), JOG_DEADMAN_S))
+                    mine = res.get("move_seq")
                 except Superseded:
                     pass
                 moving = not (p == 0 and t == 0)
@@ -195,8 +197,8 @@ async def jog(ws: WebSocket, head_id: str):
         pass
     finally:
         if moving:
-            try:
-                await run_in_threadpool(head.halt, "jog closed")
+            try:   # not when another client's newer move replaced ours: the newest move wins
+                await run_in_threadpool(head.halt_if_newest, mine, "jog closed")
             except PanTiltError:
                 pass
 
