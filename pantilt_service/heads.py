@@ -861,6 +861,7 @@ class LeasedUnit:
 
     def __init__(self, worker: HeadWorker, owner: str, cancel: threading.Event | None = None):
         self._w, self._owner, self._cancel = worker, owner, cancel
+        self._halts = worker._halts   # the worker's halt count when the run's last move was sent
 
     def _call(self, name, *args):
         if self._cancel is not None and self._cancel.is_set() and name not in ("halt",):
@@ -890,10 +891,20 @@ class LeasedUnit:
         return self._call("position")
 
     def move_to(self, pan=None, tilt=None):
+        self._halts = self._w._halts
         return self._call("move_to", pan, tilt)
 
     def move_by(self, pan=0, tilt=0):
+        self._halts = self._w._halts
         return self._call("move_by", pan, tilt)
+
+    def wait(self, *args, **kwargs):
+        """``PanTiltUnit.wait``; a halt (``POST /halt``) that stopped the move meanwhile ends the run."""
+        pos = PanTiltUnit.wait(self, *args, **kwargs)
+        if self._w._halts != self._halts and not (self._cancel is not None and self._cancel.is_set()):
+            raise CalibrationError(f"the head was halted (POST /heads/{self._w.id}/halt) during the run's move, at "
+                                   f"({pos[0]}, {pos[1]}) steps: the run stops there; start a new one")
+        return pos
 
     def velocity(self, pan=0.0, tilt=0.0):
         return self._call("velocity", pan, tilt)
@@ -911,7 +922,6 @@ class LeasedUnit:
         return self._call("is_moving")
 
     # the device API's own polling and conversions work on any object with its methods
-    wait = PanTiltUnit.wait
     move_to_angles = PanTiltUnit.move_to_angles
     position_angles = PanTiltUnit.position_angles
 

@@ -197,3 +197,30 @@ def test_closing_a_jog_socket_does_not_halt_a_newer_move_of_another_client(sim_f
     t0 = time.monotonic()
     assert sim.sim.head.wait_idle(3)
     assert time.monotonic() - t0 < 0.35, "closing the jog socket did not stop the head before its dead-man"
+
+
+@pytest.mark.timeout(90)
+def test_a_halt_during_a_run_ends_it_saying_it_was_halted(sim_factory, serve_factory, config_factory):
+    """An operator's halt stops the run's move: the run ends naming the halt, not 'an obstacle'."""
+    sim = sim_factory("pelco-d", camera=True)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD, 15)
+    c = live.client
+    r = c.post(f"/heads/{HEAD}/calibrations", json={"stations": 9})
+    assert r.status_code == 202, r.text
+    rid = r.json()["id"]
+    end = time.monotonic() + 20
+    while not sim.sim.head.moving(time.monotonic()):
+        assert time.monotonic() < end, "the run never moved the head"
+        time.sleep(0.01)
+    assert c.post(f"/heads/{HEAD}/halt").status_code == 200
+    while (run := c.get(f"/calibrations/{rid}").json())["state"] in ("queued", "running"):
+        assert time.monotonic() < end, "the run went on after the halt"
+        time.sleep(0.05)
+    assert run["state"] == "failed", run
+    assert "halt" in run["error"] and "obstacle" not in run["error"], run["error"]
+    assert sim.sim.head.wait_idle(3)
+    at = sim.true_steps()
+    time.sleep(0.5)
+    assert sim.true_steps() == pytest.approx(at, abs=0.5), "the head moved on after the halt"
+    assert c.get(f"/heads/{HEAD}").json()["leased_by"] is None
