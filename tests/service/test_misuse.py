@@ -224,3 +224,22 @@ def test_a_halt_during_a_run_ends_it_saying_it_was_halted(sim_factory, serve_fac
     time.sleep(0.5)
     assert sim.true_steps() == pytest.approx(at, abs=0.5), "the head moved on after the halt"
     assert c.get(f"/heads/{HEAD}").json()["leased_by"] is None
+
+
+@pytest.mark.timeout(60)
+def test_an_uploaded_calibration_nested_too_deep_is_refused_before_it_is_stored(live):
+    """JSON that parses but can't be served back (pydantic's serialisation depth) must not be stored."""
+    from pantilt_service.api.routes.calibrations import RESULT_EXAMPLE
+    c = live.client
+    notes = "x"
+    for _ in range(500):
+        notes = [notes]
+    r = c.put(f"/heads/{HEAD}/calibration", json={**RESULT_EXAMPLE, "head": HEAD, "notes": notes})
+    assert r.status_code == 422, r.text
+    assert "nested" in r.json()["detail"], r.text
+    assert c.get(f"/heads/{HEAD}/calibrations").json()["calibrations"] == []
+    assert c.get(f"/heads/{HEAD}/calibration").status_code == 404
+    # a sensible extra field is still kept
+    r = c.put(f"/heads/{HEAD}/calibration", json={**RESULT_EXAMPLE, "head": HEAD, "notes": {"by": ["me"]}})
+    assert r.status_code == 200, r.text
+    assert c.get(f"/heads/{HEAD}/calibration").json()["notes"] == {"by": ["me"]}

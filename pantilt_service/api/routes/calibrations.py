@@ -181,7 +181,25 @@ def put_active(svc: ServiceDep, head: HeadDep, who: AdminDep,
     return svc.store.get_calibration(cid)
 
 
+MAX_NESTING = 32   # a section 4 result is a few levels deep; far deeper can't even be served back (pydantic)
+
+
+def _nesting(obj) -> int:
+    """How deep lists and objects nest in ``obj`` (iteratively: no recursion limit to hit)."""
+    deepest, stack = 0, [(obj, 1)]
+    while stack:
+        x, d = stack.pop()
+        if isinstance(x, (dict, list)):
+            deepest = max(deepest, d)
+            if d <= MAX_NESTING:
+                stack.extend((v, d + 1) for v in (x.values() if isinstance(x, dict) else x))
+    return deepest
+
+
 def _validate(result: dict) -> None:
+    if _nesting(result) > MAX_NESTING:
+        raise ConfigError(f"the calibration result is nested more than {MAX_NESTING} levels deep: not a section 4 "
+                          "result (nor one it could be stored and served back as)", "calibration")
     try:
         from calibration.result import validate_result
     except ImportError:
