@@ -261,6 +261,8 @@ class PointOut(BaseModel):
     #: the target pixel lies farther out than the calibration's detections reached: the lens
     #: distortion there is extrapolated, so the pixel may be off by more than error_px says
     outside_coverage: bool = False
+    #: the move was replaced by a newer move (or a halt) before it was sent (ONVIF: the newest move wins)
+    superseded: bool = False
 
 
 # -- calibrations ----------------------------------------------------------------------------------

@@ -243,3 +243,35 @@ def test_an_uploaded_calibration_nested_too_deep_is_refused_before_it_is_stored(
     r = c.put(f"/heads/{HEAD}/calibration", json={**RESULT_EXAMPLE, "head": HEAD, "notes": {"by": ["me"]}})
     assert r.status_code == 200, r.text
     assert c.get(f"/heads/{HEAD}/calibration").json()["notes"] == {"by": ["me"]}
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("path, body", [("point", {"world": [0.7, 0.5, 0.0]}), ("center", {"pixel": [700, 500]})])
+def test_a_superseded_point_or_center_is_answered_as_a_superseded_move(sim_factory, serve_factory, config_factory,
+                                                                       path, body):
+    """Like move, home and preset go-to: 202 saying superseded (ONVIF: the newest move wins), not a 409."""
+    import concurrent.futures
+
+    from pantilt_service.api.routes.calibrations import RESULT_EXAMPLE
+    sim = sim_factory("pelco-d", camera=False, faults={"latency_ms": 250.0}, **FAST)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD, 15)
+    live.wait_idle(HEAD)
+    c = live.client
+    assert c.put(f"/heads/{HEAD}/calibration", json={**RESULT_EXAMPLE, "head": HEAD}).status_code == 200
+    w = live.service.worker(HEAD)
+    w.submit("call", "position")          # keeps the worker on the slow line for a while
+    with concurrent.futures.ThreadPoolExecutor(1) as ex:
+        import httpx
+        fut = ex.submit(httpx.post, f"{live.url}/api/v1/heads/{HEAD}/{path}", json=body, timeout=15)
+        end = time.monotonic() + 5
+        while not any(cmd.is_move for cmd in list(w._queue)):
+            assert time.monotonic() < end, "the pointing move was never queued"
+            time.sleep(0.002)
+        r = c.post(f"/heads/{HEAD}/move", json={"pan_steps": 10, "tilt_steps": 0})
+        assert r.status_code == 202, r.text
+        r = fut.result(15)
+    assert r.status_code == 202, r.text
+    assert r.json()["superseded"] is True and r.json()["accepted"] is True, r.text
+    live.wait_idle(HEAD)
+    assert sim.true_steps() == pytest.approx((10, 0), abs=0.5)

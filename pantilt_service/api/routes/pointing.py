@@ -6,7 +6,7 @@ import numpy as np
 from fastapi import APIRouter, status
 from starlette.concurrency import run_in_threadpool
 
-from ...heads import NoCalibration
+from ...heads import NoCalibration, Superseded
 from ...schemas import CenterIn, PointIn, PointOut
 from ..deps import HeadDep, OperatorDep, ServiceDep
 from ..units import Angles
@@ -55,17 +55,22 @@ def _current(head):
 async def _go(svc, head, who, sol, action, detail, do_move: bool) -> dict:
     a = Angles(svc, head)
     pan, tilt = int(sol.pan_steps), int(sol.tilt_steps)
+    superseded = False
     if do_move:
         head._check_lease(None)
-        await sent(head.submit("move_to", pan, tilt))
-    svc.store.audit(who.name, head.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move})
+        try:
+            await sent(head.submit("move_to", pan, tilt))
+        except Superseded:   # as for any move (ONVIF): accepted, then replaced by a newer one or a halt
+            superseded = True
+    svc.store.audit(who.name, head.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move,
+                                                **({"superseded": True} if superseded else {})})
     pp = [float(x) for x in np.asarray(sol.predicted_pixel, float).ravel()[:2]]
     err = getattr(sol, "error_px", None)
     return {"accepted": True, "pan": a.axis("pan", pan), "tilt": a.axis("tilt", tilt),
             "predicted_pixel": [x if np.isfinite(x) else None for x in pp],
             "error_px": None if err is None or not np.isfinite(err) else float(err),
             "branch": _plain(getattr(sol, "branch", None)),
-            "outside_coverage": bool(getattr(sol, "outside_coverage", False))}
+            "outside_coverage": bool(getattr(sol, "outside_coverage", False)), "superseded": superseded}
 
 
 def _plain(x):
