@@ -130,6 +130,9 @@ ERROR_MAP: list[tuple[type[BaseException], int, str]] = [
 ]
 
 
+MAX_ERRORS = 50   # validation errors listed in a 422 (a body of thousands of bad items would list them all)
+
+
 def status_for(e: BaseException) -> tuple[int, str]:
     for cls, code, kind in ERROR_MAP:
         if isinstance(e, cls):
@@ -162,9 +165,11 @@ def install_error_handlers(app: FastAPI) -> None:
             loc = ".".join(str(x) for x in err.get("loc", ()) if x != "body") or "body"
             parts.append(f"{loc}: {err.get('msg', 'invalid')}")
         clean = [{"loc": [str(x) for x in err.get("loc", ())], "msg": str(err.get("msg", "")),
-                  "type": str(err.get("type", ""))} for err in errs]
-        return JSONResponse({"detail": "; ".join(parts) or "invalid request", "error": "validation",
-                             "errors": clean}, status_code=422)
+                  "type": str(err.get("type", ""))} for err in errs[:MAX_ERRORS]]
+        body = {"detail": "; ".join(parts) or "invalid request", "error": "validation", "errors": clean}
+        if len(errs) > MAX_ERRORS:
+            body["errors_total"] = len(errs)
+        return JSONResponse(body, status_code=422)
     app.add_exception_handler(RequestValidationError, validation)
 
     async def http(request: Request, e: StarletteHTTPException):

@@ -16,6 +16,9 @@ STEPS = Field(default=None, ge=-10_000_000, le=10_000_000)
 DEG = Field(default=None, ge=-3600.0, le=3600.0, allow_inf_nan=False)
 
 
+MAX_UNKNOWN_FIELDS = 8
+
+
 class _In(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -25,6 +28,11 @@ class _In(BaseModel):
         # pydantic takes true for 1 in a number field: a client's bug that would move a head a step
         # (or jog at full stick), so it is refused, naming the field
         if isinstance(data, dict):
+            unknown = [k for k in data if k not in cls.model_fields]
+            if len(unknown) > MAX_UNKNOWN_FIELDS:   # one error, not one per field (a 1 MB body: 90 000)
+                names = ", ".join(repr(str(k)[:40]) for k in unknown[:5])
+                raise ValueError(f"{len(unknown)} unknown fields ({names}, ...); this body takes "
+                                 f"{', '.join(cls.model_fields)}")
             for k, v in data.items():
                 f = cls.model_fields.get(k)
                 if f is None or _takes_bool(f.annotation):

@@ -275,3 +275,17 @@ def test_a_superseded_point_or_center_is_answered_as_a_superseded_move(sim_facto
     assert r.json()["superseded"] is True and r.json()["accepted"] is True, r.text
     live.wait_idle(HEAD)
     assert sim.true_steps() == pytest.approx((10, 0), abs=0.5)
+
+
+@pytest.mark.timeout(60)
+def test_a_body_of_many_unknown_fields_is_one_short_422(live):
+    """90 000 unknown fields (1 MB) must not make 90 000 errors: 8 MB back and seconds of the event loop
+    (a halt waited behind two such requests for ~4 s)."""
+    body = "{" + ",".join(f'"k{i}":0' for i in range(90000)) + "}"
+    r = live.client.post(f"/heads/{HEAD}/move", content=body, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422, r.text[:300]
+    assert len(r.content) < 5000, f"{len(r.content)} bytes of errors"
+    assert "k0" in r.json()["detail"] and "90000" in r.json()["detail"], r.json()["detail"]
+    # and an ordinary typo still names the field
+    r = live.client.post(f"/heads/{HEAD}/move", json={"pan_step": 10})
+    assert r.status_code == 422 and "pan_step" in r.json()["detail"], r.text
