@@ -289,3 +289,32 @@ def test_a_body_of_many_unknown_fields_is_one_short_422(live):
     # and an ordinary typo still names the field
     r = live.client.post(f"/heads/{HEAD}/move", json={"pan_step": 10})
     assert r.status_code == 422 and "pan_step" in r.json()["detail"], r.text
+
+
+@pytest.mark.timeout(60)
+def test_a_filtered_event_stream_keeps_alive_while_other_heads_chatter(live, monkeypatch):
+    """``?head=`` drops the other heads' events; the stream must still send its keep-alive comments,
+    else a proxy's read timeout cuts a quiet head's stream while the bus is busy."""
+    from pantilt_service.api.routes import events
+    monkeypatch.setattr(events, "KEEPALIVE_S", 0.5)
+    stop = threading.Event()
+
+    def chatter():
+        while not stop.is_set():
+            live.service.bus.publish({"type": "state", "head": "elsewhere"})
+            time.sleep(0.1)
+    t = threading.Thread(target=chatter, daemon=True)
+    t.start()
+    try:
+        with live.client.stream("GET", "/events", params={"head": HEAD}, timeout=10) as r:
+            assert r.status_code == 200
+            t0, seen = time.monotonic(), 0
+            for line in r.iter_lines():
+                if line.startswith(": keep-alive"):
+                    seen += 1
+                    if seen == 2:
+                        break
+                assert time.monotonic() - t0 < 4, "no keep-alive while other heads' events flowed"
+    finally:
+        stop.set()
+        t.join(2)

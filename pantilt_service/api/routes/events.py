@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request
@@ -13,6 +14,8 @@ from calibration.errors import ConfigError
 from ..deps import ServiceDep, ViewerDep
 
 router = APIRouter(tags=["events"])
+
+KEEPALIVE_S = 15.0   # a comment line at least this often when nothing else was sent (proxies' read timeouts)
 
 
 def sse_format(data: dict, event_id: int | None = None) -> str:
@@ -50,13 +53,16 @@ async def events(request: Request, svc: ServiceDep, _who: ViewerDep,
             for ev in sub.backlog:
                 if wanted(ev):
                     yield sse_format(ev, ev.get("event_id"))
+            quiet_since = time.monotonic()
             while True:
-                ev = await sub.get(timeout=15.0)
-                if ev is None:
-                    yield ": keep-alive\n\n"
-                    continue
-                if wanted(ev):
+                ev = await sub.get(timeout=max(0.05, KEEPALIVE_S - (time.monotonic() - quiet_since)))
+                if ev is not None and wanted(ev):
                     yield sse_format(ev, ev.get("event_id"))
+                    quiet_since = time.monotonic()
+                elif time.monotonic() - quiet_since >= KEEPALIVE_S:
+                    # also while the bus is busy with events this stream filters out (?head=)
+                    yield ": keep-alive\n\n"
+                    quiet_since = time.monotonic()
         finally:
             sub.close()
     return StreamingResponse(gen(), media_type="text/event-stream", headers={"Cache-Control": "no-store"})
