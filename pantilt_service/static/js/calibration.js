@@ -9,6 +9,7 @@ import { DEG, T_base_cam, anglesFromSteps, apply, rotate, rotvecFromT } from "./
 const FINAL = new Set(["succeeded", "failed", "cancelled", "interrupted"]);
 let run = null;          // {id, state, progress, stream, poll}
 let history = [];
+let historyActive;       // the active calibration as the history listing itself said (undefined: it didn't)
 let shown = null;        // id of the result on screen
 
 const enc = encodeURIComponent;
@@ -138,15 +139,16 @@ export async function loadHistory() {
   if (!head) return;
   try {
     const r = await api(`/heads/${enc(head.id)}/calibrations`);
-    if (Array.isArray(r)) history = r;
+    if (Array.isArray(r)) { history = r; historyActive = undefined; }
     else {
+      historyActive = r.active ?? null;
       // {active, calibrations: [...], runs: [...]}: one table, newest first
       const runs = (r.runs || []).map((x) => Object.assign({ kind: "run" }, x));
       const cals = (r.calibrations || []).map((x) => Object.assign({ kind: "calibration" }, x, { active: x.active || x.id === r.active }));
       history = runs.concat(cals).sort((a, b) => String(b.created || "").localeCompare(String(a.created || "")));
     }
   } catch (e) {
-    history = [];
+    history = []; historyActive = undefined;
     if (e.status !== 404) showError(e, "history");
   }
   renderHistory();
@@ -178,7 +180,9 @@ function renderHistory() {
   const tbody = $("history").querySelector("tbody");
   tbody.replaceChildren();
   const head = selectedHead();
-  const active = head && head.calibration;
+  // the listing's own word on which one is active: the head's state here may not have caught up yet
+  // (a run that activates its result: the history and the head are re-read at the same time)
+  const active = historyActive !== undefined ? historyActive : head && head.calibration;
   if (!history.length) tbody.append(h("tr", {}, h("td", { colspan: 6, class: "hint" }, "no runs or calibrations yet")));
   for (const item of history) {
     const kind = kindOf(item);
@@ -459,8 +463,15 @@ export function init() {
     const head = selectedHead();
     if (cal && !shown && !run) showResult(cal, cal.id || (head && head.calibration));
   });
+  let headCalibration;
   bus.on("head", (head) => {
     if (head.id !== state.selected) return;
+    // activated elsewhere (another tab, the API, a run): the history's active row and buttons follow
+    if ("calibration" in head && head.calibration !== headCalibration) {
+      const first = headCalibration === undefined;
+      headCalibration = head.calibration;
+      if (!first && (head.calibration ?? null) !== (historyActive ?? null)) loadHistory();
+    }
     if (head.leased_by && (!run || run.id !== head.leased_by)) follow(head.leased_by);
   });
   bus.on("tab", (tab) => { if (tab === "calibration") loadHistory(); });
