@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import concurrent.futures
 import logging
 import math
@@ -521,6 +522,17 @@ class HeadWorker:
         if self._cmd_epoch != self._halts:
             raise Superseded("cancelled by a halt")
 
+    def _wire(self):
+        """The unit's port, held from the last halt check until the move is on the wire.
+
+        ``halt`` counts itself before it takes the port (with priority), so a halt either comes before
+        the check (the move is refused) or after the move is sent (and stops it); without holding the
+        port, one landing between the check and the send went out first and the move after it.
+        """
+        port = getattr(self.unit, "transport", None) or getattr(self.unit, "t", None)
+        exchange = getattr(port, "exchange", None)
+        return exchange() if callable(exchange) else contextlib.nullcontext()
+
     def _ensure_position(self, max_age_s: float | None = None) -> tuple[int, int]:
         """The position, re-read from the unit when a fault left it unknown (or it is older than ``max_age_s``)."""
         s = self.state()
@@ -556,10 +568,11 @@ class HeadWorker:
     def _do_move_to(self, pan, tilt):
         self._check_target(pan, tilt)
         self._ensure_position()
-        self._check_not_halted()
-        self._stop_omitted_axes(pan, tilt)
-        self.unit.move_to(pan, tilt)
-        self._started("absolute", pan, tilt)
+        with self._wire():
+            self._check_not_halted()
+            self._stop_omitted_axes(pan, tilt)
+            self.unit.move_to(pan, tilt)
+            self._started("absolute", pan, tilt)   # before a halt waiting for the port ends it
         return {"pan_steps": pan, "tilt_steps": tilt}
 
     def _do_move_by(self, dpan, dtilt):
@@ -572,10 +585,11 @@ class HeadWorker:
         self._check_target(pan, tilt)
         if pan is None and tilt is None:   # nothing to do: the head goes on to where it was going
             return {"pan_steps": p if src[0] is None else src[0], "tilt_steps": t if src[1] is None else src[1]}
-        self._check_not_halted()
-        self._stop_omitted_axes(pan, tilt)
-        self.unit.move_to(pan, tilt)
-        self._started("relative", pan, tilt)
+        with self._wire():
+            self._check_not_halted()
+            self._stop_omitted_axes(pan, tilt)
+            self.unit.move_to(pan, tilt)
+            self._started("relative", pan, tilt)
         return {"pan_steps": p if pan is None else pan, "tilt_steps": t if tilt is None else tilt}
 
     def _do_velocity(self, pan_sps, tilt_sps, timeout_s):
@@ -586,16 +600,18 @@ class HeadWorker:
             return {"stopped": True}
         p, t = self._ensure_position(max_age_s=0.25)   # the stop distance covers a poll's lag, not more
         self._check_velocity(pan_sps, tilt_sps, p, t)
-        self._check_not_halted()
-        self.unit.velocity(pan_sps, tilt_sps)
-        self._deadline = time.monotonic() + float(timeout_s)
-        if self._move is None or self._move["kind"] != "velocity":
-            self._started("velocity", None, None, velocity=(pan_sps, tilt_sps))
-        else:
-            self._move["velocity"] = (pan_sps, tilt_sps)
-            self._moves_sent += 1
-        self._set_state(velocity=True)
-        return {"stopped": False, "move_seq": self._moves_sent}
+        with self._wire():
+            self._check_not_halted()
+            self.unit.velocity(pan_sps, tilt_sps)
+            # all before a halt waiting for the port clears the dead-man and ends the move
+            self._deadline = time.monotonic() + float(timeout_s)
+            if self._move is None or self._move["kind"] != "velocity":
+                self._started("velocity", None, None, velocity=(pan_sps, tilt_sps))
+            else:
+                self._move["velocity"] = (pan_sps, tilt_sps)
+                self._moves_sent += 1
+            self._set_state(velocity=True)
+            return {"stopped": False, "move_seq": self._moves_sent}
 
     # -- continuous moves and the limits ---------------------------------------------------------
     # A unit in velocity mode runs until told otherwise: Pelco-D knows no soft limits at all, and
@@ -684,13 +700,14 @@ class HeadWorker:
             raise ConfigError(f"unit method {name!r} is not available through the worker", "method")
         if name == "move_to":
             self._check_target(*args)
-        if name in _MOVE_CALLS:
-            self._check_not_halted()
-        if name == "move_to":
-            self._stop_omitted_axes(*args)
-        result = getattr(self.unit, name)(*args)
-        if name in ("move_to", "move_by", "velocity"):
-            self._started("call", *(args if name == "move_to" else (None, None)))
+        with self._wire() if name in _MOVE_CALLS else contextlib.nullcontext():
+            if name in _MOVE_CALLS:
+                self._check_not_halted()
+            if name == "move_to":
+                self._stop_omitted_axes(*args)
+            result = getattr(self.unit, name)(*args)
+            if name in ("move_to", "move_by", "velocity"):
+                self._started("call", *(args if name == "move_to" else (None, None)))
         if name == "position":
             self._set_state(pan_steps=result[0], tilt_steps=result[1], position_source="unit", connected=True)
         return result

@@ -318,3 +318,41 @@ def test_a_filtered_event_stream_keeps_alive_while_other_heads_chatter(live, mon
     finally:
         stop.set()
         t.join(2)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("kind", ["velocity", "move_to"])
+def test_a_halt_between_the_workers_last_check_and_the_wire_still_stops_the_move(sim_factory, serve_factory,
+                                                                                config_factory, kind):
+    """The worker checks for a newer halt just before sending a move; a halt landing right after that
+    check went out first and the move after it: the head moved on after 'halted' (a velocity
+    move for its whole dead-man). The port stays held from the check until the move is sent."""
+    import concurrent.futures
+    sim = sim_factory("pelco-d", camera=False)
+    live = serve_factory(config_factory([sim]))
+    live.wait_connected(HEAD, 15)
+    live.wait_idle(HEAD)
+    w = live.service.worker(HEAD)
+    real = getattr(w.unit, kind)
+    inside = threading.Event()
+
+    def preempted(*args):   # the worker thread losing the CPU between the check and the send
+        inside.set()
+        time.sleep(0.3)
+        return real(*args)
+    setattr(w.unit, kind, preempted)
+    body = ({"pan_deg_s": 5.0, "timeout_s": 5.0} if kind == "velocity" else {"pan_steps": 3000, "tilt_steps": 0})
+    with concurrent.futures.ThreadPoolExecutor(1) as ex:
+        import httpx
+        fut = ex.submit(httpx.post, f"{live.url}/api/v1/heads/{HEAD}/{'velocity' if kind == 'velocity' else 'move'}",
+                        json=body, timeout=15)
+        assert inside.wait(5)
+        r = live.client.post(f"/heads/{HEAD}/halt")
+        assert r.status_code == 200, r.text
+        assert fut.result(15).status_code in (202, 409)
+    time.sleep(0.3)
+    at = sim.true_steps()
+    time.sleep(0.7)
+    assert sim.true_steps() == pytest.approx(at, abs=0.5), f"the head kept moving after the halt ({kind})"
+    assert not sim.sim.head.moving(time.monotonic())
+    live.wait_idle(HEAD, 5)   # and the worker knows it: no move left behind in flight, no dead-man armed
