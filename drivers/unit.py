@@ -111,6 +111,14 @@ class PanTiltUnit(abc.ABC):
     def frames(self) -> FrameLog:
         """Recent raw frames on this unit's port."""
 
+    #: the unit's ``drivers.transport.Transport`` (set by every subclass)
+    transport = None
+
+    def exchange(self):
+        """Hold this unit's port across several commands (reentrant): a halt from another thread goes
+        out after them, never between them."""
+        return self.transport.exchange()
+
     # -- what the unit is ------------------------------------------------------------------
     @abc.abstractmethod
     def limits(self) -> Limits:

@@ -529,9 +529,7 @@ class HeadWorker:
         the check (the move is refused) or after the move is sent (and stops it); without holding the
         port, one landing between the check and the send went out first and the move after it.
         """
-        port = getattr(self.unit, "transport", None) or getattr(self.unit, "t", None)
-        exchange = getattr(port, "exchange", None)
-        return exchange() if callable(exchange) else contextlib.nullcontext()
+        return self.unit.exchange()
 
     def _ensure_position(self, max_age_s: float | None = None) -> tuple[int, int]:
         """The position, re-read from the unit when a fault left it unknown (or it is older than ``max_age_s``)."""

@@ -84,7 +84,7 @@ class FlirPtuUnit(PanTiltUnit):
             raise ConfigError(f"timeout must be a positive number of seconds, not {timeout!r}", "timeout")
         if not isinstance(retries, int) or retries < 0:
             raise ConfigError(f"retries must be a whole number >= 0, not {retries!r}", "retries")
-        self.t = transport
+        self.t = self.transport = transport
         self.address = address
         self._timeout = timeout
         self.retries = retries
