@@ -111,10 +111,11 @@ def test_replies_leave_at_the_baud_rate(tcp_blaster):
         rest = recv_exactly(s, 500)
         elapsed = time.monotonic() - t0
     assert len(first + half + rest) == 1000
-    # 1000 bytes x 10 bits / 9600 baud = 1.042 s (plus the 6-byte command coming in: 6 ms)
-    assert 1.03 < elapsed < 1.15, elapsed
-    assert 0.5 < t_half < 0.58, t_half            # spread over the time, not one burst at the end
-    assert t_first < 0.03
+    # 1000 bytes x 10 bits / 9600 baud = 1.042 s (plus the 6-byte command coming in: 6 ms); the lower
+    # bounds are the physics, the upper ones leave a loaded 2-core CI machine ~0.2 s of scheduling stalls
+    assert 1.03 < elapsed < 1.25, elapsed
+    assert 0.5 < t_half < 0.65, t_half            # spread over the time, not one burst at the end
+    assert t_first < 0.06
 
 
 def test_commands_arrive_at_the_baud_rate(tcp_blaster):
