@@ -73,36 +73,80 @@ def model_from_result(result: dict) -> HeadModel:
 
 # -- validation ---------------------------------------------------------------------------
 
+# Plausibility bounds: generous, so that any real head and lens passes, but a value no calibration
+# could produce (a 1e308 translation, a step of a radian) is refused when the result is uploaded or
+# read, not later when pointing with it fails.
+PP_MARGIN = 0.25            # the principal point may lie this fraction of the image size outside it
+FOCAL_MAX = 1e4             # fx, fy at most this many times the image's larger side (a 0.006 deg view)
+IMAGE_SIDE_MAX = 1_000_000  # pixels
+# OpenCV's radial terms (k1 k2 k3, and k4 k5 k6 of the rational model, whose numerator and denominator
+# terms are often tens each and cancel) and the rest (p1 p2 tangential, s1..s4 thin prism, tauX tauY
+# sensor tilt in radians): real lenses give |k| < ~5 (wide angle, 5 terms) and |p|, |s|, |tau| < ~0.01.
+DIST_RADIAL = frozenset({0, 1, 4, 5, 6, 7})
+DIST_RADIAL_MAX = 100.0
+DIST_OTHER_MAX = 1.0
+SCALE_MIN, SCALE_MAX = 1e-7, 0.1   # |radians per step|: from 0.02 arcsec to 5.7 deg a step
+OFFSET_MAX = 1e3                   # |radians|
+ROTATION_TOL = 1e-6                # on R R^T = I and det R = +1
+TRANSLATION_MAX = {"T_tilt_cam": 1.0, "T_base_world": 1000.0}   # metres
+
+
+def _refuse(key: str, message: str):
+    raise ConfigError(f"calibration result field '{key}' {message}", key)
+
+
 def _num(v, key: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(f"calibration result field '{key}' must be a finite number, not {v!r}", key)
-    return float(v)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        _refuse(key, f"must be a finite number, not {v!r}")
+    try:
+        f = float(v)
+    except OverflowError:   # an int too large for a float
+        f = math.inf
+    if not math.isfinite(f):
+        _refuse(key, f"must be a finite number, not {v!r}")
+    return f
 
 
 def _array(v, shape, key: str) -> np.ndarray:
     try:
         a = np.array(v, dtype=float)
+    except OverflowError:
+        _refuse(key, f"has a number too large for a float: {v!r}")
     except (TypeError, ValueError):
-        raise ConfigError(f"calibration result field '{key}' must be numbers of shape {shape}", key) from None
+        _refuse(key, f"must be numbers of shape {shape}")
     if a.shape != shape:
-        raise ConfigError(f"calibration result field '{key}' must have shape {shape}, got {a.shape}", key)
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"calibration result field '{key}' has a non-finite value", key)
+        _refuse(key, f"must have shape {shape}, got {a.shape}")
+    bad = np.argwhere(~np.isfinite(a))
+    if bad.size:
+        i = tuple(int(x) for x in bad[0])
+        _refuse(key, f"has a non-finite value {a[i]!r} at {list(i)}")
     return a
 
 
 def _transform(v, key: str) -> None:
     T = _array(v, (4, 4), key)
     if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
-        raise ConfigError(f"calibration result field '{key}' must end with the row [0, 0, 0, 1]", key)
+        _refuse(key, f"must end with the row [0, 0, 0, 1], not {T[3].tolist()}")
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0.999:
-        raise ConfigError(f"calibration result field '{key}' is not a rigid transform (its 3x3 part is "
-                          "not a rotation)", key)
+    err = float(np.max(np.abs(R @ R.T - np.eye(3))))
+    det = float(np.linalg.det(R))
+    if not err <= ROTATION_TOL or not abs(det - 1.0) <= 3 * ROTATION_TOL:
+        _refuse(key, f"is not a rigid transform: its 3x3 part {R.tolist()} is not a rotation "
+                     f"(max |R R^T - I| = {err:.3g}, det = {det:.9g}; tolerance {ROTATION_TOL:g})")
+    t = T[:3, 3]
+    norm, bound = math.hypot(*t), TRANSLATION_MAX[key]   # hypot: no overflow on 1e308
+    if norm > bound:
+        _refuse(key, f"has a translation {t.tolist()} of {norm:.6g} m, more than the {bound:g} m a "
+                     "calibration can plausibly give")
 
 
 def validate_result(result: dict) -> None:
-    """Refuse anything that is not a usable spec section 4 result, naming the field.
+    """Refuse anything that is not a usable spec section 4 result, naming the field and its value.
+
+    Beyond the shape, the values must be plausible (see the bounds above): K with positive focal
+    lengths and the principal point in or near the image, modest distortion, step scales between
+    1e-7 and 0.1 rad, rotations orthonormal with det +1, translations under 1 m (T_tilt_cam) and
+    1 km (T_base_world).
 
     Raises
     ------
@@ -130,40 +174,59 @@ def validate_result(result: dict) -> None:
                           "created") from None
     size = result["image_size"]
     if (not isinstance(size, list) or len(size) != 2
-            or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
-        raise ConfigError(f"calibration result field 'image_size' must be [width, height] in pixels, not {size!r}",
-                          "image_size")
+            or not all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= IMAGE_SIDE_MAX for v in size)):
+        raise ConfigError(f"calibration result field 'image_size' must be [width, height] in pixels (each 1 to "
+                          f"{IMAGE_SIDE_MAX}), not {size!r}", "image_size")
     K = _array(result["K"], (3, 3), "K")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ConfigError(f"calibration result field 'K' has a non-positive focal length (fx={K[0, 0]}, "
-                          f"fy={K[1, 1]})", "K")
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if fx <= 0 or fy <= 0:
+        _refuse("K", f"has a non-positive focal length (fx={fx}, fy={fy})")
     if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
-        raise ConfigError("calibration result field 'K' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]", "K")
+        _refuse("K", f"must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], not {K.tolist()}")
+    w, h = size
+    if max(fx, fy) > FOCAL_MAX * max(w, h):
+        _refuse("K", f"has an implausible focal length (fx={fx}, fy={fy}) for a {w}x{h} image (at most "
+                     f"{FOCAL_MAX:g} x {max(w, h)} px)")
+    if abs(K[0, 1]) > fx:
+        _refuse("K", f"has an implausible skew s={K[0, 1]} (more than fx={fx})")
+    if not (-PP_MARGIN * w <= cx <= (1 + PP_MARGIN) * w and -PP_MARGIN * h <= cy <= (1 + PP_MARGIN) * h):
+        _refuse("K", f"has its principal point (cx={cx}, cy={cy}) outside the {w}x{h} image (allowed: "
+                     f"{-PP_MARGIN * w:g}..{(1 + PP_MARGIN) * w:g}, {-PP_MARGIN * h:g}..{(1 + PP_MARGIN) * h:g})")
     dist = result["dist"]
     if not isinstance(dist, list) or len(dist) not in (4, 5, 8, 12, 14):
-        raise ConfigError("calibration result field 'dist' must be a list of 5 numbers k1 k2 p1 p2 k3", "dist")
+        raise ConfigError("calibration result field 'dist' must be a list of 5 numbers k1 k2 p1 p2 k3 (or OpenCV's "
+                          f"4, 8, 12 or 14), not {dist!r}", "dist")
     for i, v in enumerate(dist):
-        _num(v, f"dist[{i}]")
+        d = _num(v, f"dist[{i}]")
+        bound = DIST_RADIAL_MAX if i in DIST_RADIAL else DIST_OTHER_MAX
+        if abs(d) >= bound:
+            _refuse(f"dist[{i}]", f"is {d!r}: no lens distorts that much (|coefficient| must be under {bound:g})")
     for axis in ("pan", "tilt"):
         a = result[axis]
         if not isinstance(a, dict) or "scale" not in a:
-            raise ConfigError(f"calibration result field '{axis}' must be {{\"scale\": ..., \"offset\": ...}}", axis)
+            raise ConfigError(f"calibration result field '{axis}' must be {{\"scale\": ..., \"offset\": ...}}, "
+                              f"not {a!r}", axis)
         scale = _num(a["scale"], f"{axis}.scale")
         if scale == 0:
-            raise ConfigError(f"calibration result field '{axis}.scale' must not be zero", f"{axis}.scale")
-        _num(a.get("offset", 0.0), f"{axis}.offset")
+            _refuse(f"{axis}.scale", "must not be zero")
+        if not SCALE_MIN <= abs(scale) <= SCALE_MAX:
+            _refuse(f"{axis}.scale", f"is {scale!r} rad/step: |scale| must be between {SCALE_MIN:g} and "
+                                     f"{SCALE_MAX:g} rad/step")
+        offset = _num(a.get("offset", 0.0), f"{axis}.offset")
+        if abs(offset) > OFFSET_MAX:
+            _refuse(f"{axis}.offset", f"is {offset!r} rad: |offset| must be at most {OFFSET_MAX:g} rad")
     _transform(result["T_tilt_cam"], "T_tilt_cam")
     _transform(result["T_base_world"], "T_base_world")
     if _num(result["rms_px"], "rms_px") < 0:
-        raise ConfigError("calibration result field 'rms_px' must not be negative", "rms_px")
+        _refuse("rms_px", f"must not be negative, not {result['rms_px']!r}")
     st = result["stations"]
     if isinstance(st, bool) or not isinstance(st, int) or st < 0:
         raise ConfigError(f"calibration result field 'stations' must be a whole number >= 0, not {st!r}", "stations")
     if not isinstance(result["method"], str):
-        raise ConfigError("calibration result field 'method' must be a string", "method")
-    for key in ("tilt_axis_offset", "tilt_axis_skew"):
-        if key in result:
-            _num(result[key], key)
+        raise ConfigError(f"calibration result field 'method' must be a string, not {result['method']!r}", "method")
+    for key, bound, unit in (("tilt_axis_offset", 1.0, "m"), ("tilt_axis_skew", 1.0, "rad")):
+        if key in result and abs(v := _num(result[key], key)) > bound:
+            _refuse(key, f"is {v!r} {unit}: it must be at most {bound:g} {unit} in size")
     if "axis_model" in result and result["axis_model"] not in ("paper", "extended"):
         raise ConfigError("calibration result field 'axis_model' must be 'paper' or 'extended'", "axis_model")
 

@@ -106,3 +106,75 @@ def test_an_undetermined_uncertainty_is_written_as_null_not_lost(tmp_path, resul
     back = json.loads(path.read_text())
     assert back["uncertainty"] == {"pan_scale": None, "tilt_scale": 1e-7, "fx": [None]}
     assert read_result(path)["K"] == result["K"]
+
+
+def _set_t(key, t):
+    return lambda r: [r[key][i].__setitem__(3, v) for i, v in enumerate(t)]
+
+
+# Plausibility: each refusal names the field and the offending value.
+@pytest.mark.parametrize("change, key, value", [
+    (lambda r: r["K"][0].__setitem__(0, 1e308), "K", "1e+308"),
+    (lambda r: r["K"][1].__setitem__(1, 0.0), "K", "fy=0.0"),
+    (lambda r: r["K"][0].__setitem__(2, float("inf")), "K", "inf"),
+    (lambda r: r["K"][0].__setitem__(2, 10 ** 400), "K", "too large"),
+    (lambda r: r["K"][0].__setitem__(2, 5000.0), "K", "cx=5000.0"),
+    (lambda r: r["K"][1].__setitem__(2, -400.0), "K", "cy=-400.0"),
+    (lambda r: r["K"][0].__setitem__(1, 1e6), "K", "1000000.0"),
+    (lambda r: r.update(image_size=[1280, 0]), "image_size", "[1280, 0]"),
+    (lambda r: r.update(image_size=[1280.0, 960]), "image_size", "1280.0"),
+    (lambda r: r.update(image_size=[10 ** 400, 960]), "image_size", "image_size"),
+    (lambda r: r["dist"].__setitem__(0, 1e308), "dist[0]", "1e+308"),
+    (lambda r: r["dist"].__setitem__(4, -250.0), "dist[4]", "-250.0"),
+    (lambda r: r["dist"].__setitem__(2, 3.0), "dist[2]", "3.0"),
+    (lambda r: r["dist"].__setitem__(1, float("nan")), "dist[1]", "nan"),
+    (lambda r: r["pan"].update(scale=1e308), "pan.scale", "1e+308"),
+    (lambda r: r["pan"].update(scale=-0.5), "pan.scale", "-0.5"),
+    (lambda r: r["tilt"].update(scale=1e-9), "tilt.scale", "1e-09"),
+    (lambda r: r["tilt"].update(scale=float("inf")), "tilt.scale", "inf"),
+    (lambda r: r["pan"].update(offset=float("nan")), "pan.offset", "nan"),
+    (lambda r: r["tilt"].update(offset=1e308), "tilt.offset", "1e+308"),
+    (_set_t("T_base_world", [1e308, 0.0, 0.0]), "T_base_world", "1e+308"),
+    (_set_t("T_base_world", [1500.0, 0.0, 0.0]), "T_base_world", "1500.0"),
+    (_set_t("T_tilt_cam", [0.0, 0.0, 1.5]), "T_tilt_cam", "1.5"),
+    (lambda r: r["T_tilt_cam"][1].__setitem__(3, float("inf")), "T_tilt_cam", "inf"),
+    (lambda r: r["T_tilt_cam"][0].__setitem__(0, r["T_tilt_cam"][0][0] + 1e-4), "T_tilt_cam", "R R^T"),
+    (lambda r: r.update(T_base_world=np.diag([-1.0, -1.0, -1.0, 1.0]).tolist()), "T_base_world", "det = -1"),
+    (lambda r: r["T_base_world"][3].__setitem__(3, 2.0), "T_base_world", "[0.0, 0.0, 0.0, 2.0]"),
+    (lambda r: r.update(tilt_axis_offset=1e308), "tilt_axis_offset", "1e+308"),
+    (lambda r: r.update(tilt_axis_skew=float("-inf")), "tilt_axis_skew", "-inf"),
+])
+def test_implausible_values_are_refused_naming_field_and_value(result, change, key, value, tmp_path):
+    bad = copy.deepcopy(result)
+    change(bad)
+    with pytest.raises(ConfigError) as e:
+        validate_result(bad)
+    assert e.value.key == key
+    assert f"'{key}'" in str(e.value) and value in str(e.value), str(e.value)
+    # model_from_result (the service's pointing, `pantilt point`) refuses it through the same check
+    with pytest.raises(ConfigError) as e2:
+        model_from_result(bad)
+    assert e2.value.key == key
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(bad))   # NaN/Infinity as Python's json writes them
+    with pytest.raises(ConfigError) as e3:
+        read_result(path)
+    assert e3.value.key == key
+
+
+@pytest.mark.parametrize("change", [
+    lambda r: r.update(dist=[-0.42, 0.23, 0.001, -0.0005, -0.07]),                  # wide angle, 5 terms
+    lambda r: r.update(dist=[15.2, -8.1, 0.0, 0.0, 3.3, 15.6, -6.9, 4.2]),         # OpenCV rational model
+    lambda r: r.update(dist=[-0.08, 0.03, 0.0, 0.0]),
+    lambda r: r["pan"].update(scale=-8.976e-4),                                    # a reversed axis
+    lambda r: r["tilt"].update(scale=2.0e-6, offset=-3.5),
+    lambda r: r["K"][0].__setitem__(2, -100.0),                                    # off-centre: within the margin
+    lambda r: r["K"][0].__setitem__(0, 60000.0),                                   # telephoto
+    _set_t("T_base_world", [-350.0, 820.0, 12.0]),
+    _set_t("T_tilt_cam", [0.3, -0.2, 0.5]),
+])
+def test_plausible_but_unusual_values_pass(result, change):
+    r = copy.deepcopy(result)
+    change(r)
+    validate_result(r)
+    model_from_result(r)

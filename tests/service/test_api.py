@@ -303,6 +303,64 @@ def test_calibration_upload_activate_and_bad_bodies(live):
         _settle(live)
 
 
+def _with(result, path, value):
+    """A deep copy of ``result`` with ``path`` (keys and indices) set to ``value``."""
+    out = json.loads(json.dumps(result))
+    obj = out
+    for k in path[:-1]:
+        obj = obj[k]
+    obj[path[-1]] = value
+    return out
+
+
+def test_implausible_calibration_upload_is_refused_and_the_active_one_stays(live):
+    c = live.client
+    from calibration.result import result_from_model
+    result = json.loads(json.dumps(result_from_model(live.sim.rig.model(), head=HEAD, rms_px=0.1, stations=20),
+                                   default=_np))
+    r = c.put(f"/heads/{HEAD}/calibration", json=result)
+    assert r.status_code == 200, r.text
+    cid = r.json()["id"]
+    stored = [x["id"] for x in c.get(f"/heads/{HEAD}/calibrations").json()["calibrations"]]
+    for path, value, key, shown in (
+            (("T_base_world", 0, 3), 1e308, "T_base_world", "1e+308"),
+            (("T_base_world", 1, 3), 2500.0, "T_base_world", "2500.0"),
+            (("T_tilt_cam", 2, 3), 3.0, "T_tilt_cam", "3.0"),
+            (("T_tilt_cam", 0, 0), 0.9, "T_tilt_cam", "not a rotation"),
+            (("T_base_world", 3), [0, 0, 1, 1], "T_base_world", "[0.0, 0.0, 1.0, 1.0]"),
+            (("pan", "scale"), 1e308, "pan.scale", "1e+308"),
+            (("tilt", "scale"), 1e-12, "tilt.scale", "1e-12"),
+            (("pan", "scale"), 0.5, "pan.scale", "0.5"),
+            (("tilt", "offset"), 1e300, "tilt.offset", "1e+300"),
+            (("K", 0, 0), 1e308, "K", "1e+308"),
+            (("K", 1, 1), -5.0, "K", "fy=-5.0"),
+            (("K", 0, 2), 9000.0, "K", "cx=9000.0"),
+            (("image_size",), [1280, -960], "image_size", "-960"),
+            (("image_size",), [1280, 960.5], "image_size", "960.5"),
+            (("dist", 0), 1e308, "dist[0]", "1e+308"),
+            (("dist", 3), 2.0, "dist[3]", "2.0")):
+        bad = _with(result, path, value)
+        r = c.put(f"/heads/{HEAD}/calibration", json=bad)
+        assert r.status_code == 422, (path, value, r.text)
+        j = r.json()
+        assert j["error"] == "invalid" and j["key"] == key, (path, j)
+        assert key in j["detail"] and shown in j["detail"], (path, j)
+    # a non-finite number (Python's json reads NaN and Infinity) and an int too large for a float
+    for text, key in (('"pan": {"scale": NaN, "offset": 0.0}', "pan.scale"),
+                      ('"tilt": {"scale": Infinity, "offset": 0.0}', "tilt.scale")):
+        body = json.dumps({k: v for k, v in result.items() if k != key.split(".")[0]})[:-1] + ", " + text + "}"
+        r = c.put(f"/heads/{HEAD}/calibration", content=body, headers={"Content-Type": "application/json"})
+        assert r.status_code == 422 and r.json().get("key") == key, r.text
+    big = json.dumps(result).replace('"stations": 20', '"stations": 20, "K": [[1' + "0" * 400 + ', 0, 645], '
+                                     '[0, 1100, 478], [0, 0, 1]]', 1)
+    r = c.put(f"/heads/{HEAD}/calibration", content=big, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and r.json().get("key") == "K", r.text
+    # nothing was stored, and the calibration that was active still is
+    assert c.get(f"/heads/{HEAD}/calibration").json()["id"] == cid
+    hist = c.get(f"/heads/{HEAD}/calibrations").json()
+    assert hist["active"] == cid and [x["id"] for x in hist["calibrations"]] == stored
+
+
 def _np(x):
     import numpy as np
     if isinstance(x, np.ndarray):
