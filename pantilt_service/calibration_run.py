@@ -25,7 +25,8 @@ from typing import Callable
 import numpy as np
 
 from calibration.board import BoardSpec
-from calibration.errors import CalibrationError, PanTiltError
+from calibration.errors import CalibrationError, ConfigError, PanTiltError
+from calibration.result import jsonable, validate_result
 
 #: Fewest stations on each single-axis sweep (with the shared reference): the step fit needs three.
 MIN_AXIS_STATIONS = 3
@@ -477,6 +478,10 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
                            nominal=(resolution.pan, resolution.tilt), progress=solve_progress)
     except CalibrationError as e:
         raise failed(str(e)) from None
+    try:   # a fit gone wild (e.g. a board seen at one distance only) must not become a stored, active result
+        validate_result(jsonable(result))
+    except ConfigError as e:
+        raise failed(f"the fit gave an implausible calibration: {e}; check the board settings and the plan") from None
     result.setdefault("plan", {"stations": [list(s) for s in plan.stations], "description": plan.description})
     result.setdefault("run", {"stations_planned": n, "stations_used": len(stations),
                               "skipped": n - len(stations), "duration_s": round(time.monotonic() - t_start, 3)})

@@ -269,3 +269,28 @@ def test_intrinsics_for_another_image_size_fail_the_run_before_anything_moves(si
         assert sim.true_steps() == pytest.approx((0, 0))
     finally:
         unit.close()
+
+
+def test_an_implausible_fit_fails_the_run_instead_of_becoming_a_result(sim_factory, monkeypatch):
+    # the solver itself never gives one on the simulator, so its answer is swapped for a wild one:
+    # what is under test is that the run refuses to hand such a result on (to be stored and activated)
+    import calibration.solve as solve
+    from drivers.camera import open_camera
+    real = solve.calibrate
+
+    def wild(*a, **kw):
+        result = real(*a, **kw)
+        result["pan"] = {**result["pan"], "scale": 1e308}
+        return result
+    monkeypatch.setattr(solve, "calibrate", wild)
+    sim = sim_factory("pelco-d", camera=True)
+    unit = open_unit_for(sim)
+    camera = open_camera(sim.camera_url)
+    events = []
+    try:
+        plan = plan_from_ranges((-30, 30), (-20, 20), 9, unit.resolution())
+        with pytest.raises(CalibrationError, match=r"implausible calibration.*pan\.scale.*1e\+308"):
+            run_calibration(unit, camera, sim.rig.board, plan, head_id="p", on_event=events.append, settle_s=0)
+        assert events[-1]["type"] == "failed" and "pan.scale" in events[-1]["error"]
+    finally:
+        unit.close()
