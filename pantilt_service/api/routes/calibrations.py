@@ -10,6 +10,7 @@ from fastapi import APIRouter, Body, Header, Path, Request, Response, status
 from fastapi.responses import StreamingResponse
 
 from calibration.errors import CalibrationError, ConfigError
+from calibration.result import validate_result
 
 from ...heads import Service
 from ...schemas import ActivatedOut, CalibrationStartIn, ErrorOut, HistoryOut, RunOut
@@ -99,9 +100,7 @@ def _stored_intrinsics(svc: Service, head, cid: str) -> dict:
     head would have to be uploaded to it). Its image size must be the camera's: checked on a snapshot
     now when the camera answers, else by the run on its first image (the run fails naming both sizes).
     """
-    import numpy as np
-
-    from pantilt_service.calibration_run import _intrinsics, _intrinsics_size
+    from pantilt_service.calibration_run import _intrinsics_size
     try:
         row = svc.store.get_calibration(cid)
     except NotFound as e:
@@ -112,16 +111,12 @@ def _stored_intrinsics(svc: Service, head, cid: str) -> dict:
                           "keep the intrinsics of one of this head's calibrations (or upload the other one to "
                           f"this head with PUT /heads/{head.id}/calibration first)", "intrinsics_from")
     result = row["result"]
-    try:
-        K, dist = _intrinsics(result)
-        size = _intrinsics_size(result)
-        if size is None or min(size) <= 0:
-            raise ValueError(f"its image_size {result.get('image_size')!r} is not (width, height)")
-        if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist)) and K[0, 0] > 0 and K[1, 1] > 0):
-            raise ValueError("its K or dist is not finite, or a focal length is not positive")
-    except (CalibrationError, ValueError, TypeError) as e:
+    try:   # stored before uploads were checked for plausibility, or by an older version
+        _validate(result)
+    except (ConfigError, CalibrationError) as e:
         raise ConfigError(f"intrinsics_from: calibration {cid}'s intrinsics can't be used: {e}",
                           "intrinsics_from") from None
+    size = _intrinsics_size(result)
     try:
         image = head.snapshot()
         actual = (int(image.shape[1]), int(image.shape[0]))
@@ -200,20 +195,12 @@ def _validate(result: dict) -> None:
     if _nesting(result) > MAX_NESTING:
         raise ConfigError(f"the calibration result is nested more than {MAX_NESTING} levels deep: not a section 4 "
                           "result (nor one it could be stored and served back as)", "calibration")
-    try:
-        from calibration.result import validate_result
-    except ImportError:
-        validate_result = None
-    if validate_result is not None:
-        try:
-            validate_result(result)
-        except (ConfigError, CalibrationError):
-            raise
-        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
-            raise ConfigError(f"not a calibration result: {e}", "calibration") from None
-    for key in ("K", "pan", "tilt", "T_tilt_cam", "T_base_world"):
-        if key not in result:
-            raise ConfigError(f"a calibration result needs '{key}'", key)
+    try:   # it names a missing field itself; what it didn't foresee still gets a 422, not a 500
+        validate_result(result)
+    except (ConfigError, CalibrationError):
+        raise
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+        raise ConfigError(f"not a calibration result: {e}", "calibration") from None
 
 
 @router.get("/calibrations/{run_id}", response_model=RunOut, responses=ERR, summary="a run's state, progress, result")
