@@ -563,14 +563,17 @@ class HeadWorker:
         self._deadline = None
         self._set_state(velocity=False)
 
-    def _do_move_to(self, pan, tilt):
-        self._check_target(pan, tilt)
-        self._ensure_position()
+    def _send_position_move(self, kind: str, pan, tilt) -> None:
         with self._wire():
             self._check_not_halted()
             self._stop_omitted_axes(pan, tilt)
             self.unit.move_to(pan, tilt)
-            self._started("absolute", pan, tilt)   # before a halt waiting for the port ends it
+            self._started(kind, pan, tilt)   # before a halt waiting for the port ends it
+
+    def _do_move_to(self, pan, tilt):
+        self._check_target(pan, tilt)
+        self._ensure_position()
+        self._send_position_move("absolute", pan, tilt)
         return {"pan_steps": pan, "tilt_steps": tilt}
 
     def _do_move_by(self, dpan, dtilt):
@@ -583,11 +586,7 @@ class HeadWorker:
         self._check_target(pan, tilt)
         if pan is None and tilt is None:   # nothing to do: the head goes on to where it was going
             return {"pan_steps": p if src[0] is None else src[0], "tilt_steps": t if src[1] is None else src[1]}
-        with self._wire():
-            self._check_not_halted()
-            self._stop_omitted_axes(pan, tilt)
-            self.unit.move_to(pan, tilt)
-            self._started("relative", pan, tilt)
+        self._send_position_move("relative", pan, tilt)
         return {"pan_steps": p if pan is None else pan, "tilt_steps": t if tilt is None else tilt}
 
     def _do_velocity(self, pan_sps, tilt_sps, timeout_s):
