@@ -43,23 +43,6 @@ def valid_radius_px(model: HeadModel) -> float:
     return float(distorted_radius(r_max, model.dist) * min(model.K[0, 0], model.K[1, 1]))
 
 
-def outside_valid(model: HeadModel, pixels) -> np.ndarray:
-    """True for pixels (N, 2) beyond the distorted radius where the distortion turns back."""
-    r_max = model.distortion_limit
-    n = _normalised(model, pixels)
-    if not np.isfinite(r_max):
-        return np.zeros(len(n), dtype=bool)
-    return np.hypot(n[:, 0], n[:, 1]) >= distorted_radius(r_max, model.dist)
-
-
-def outside_covered(coverage: dict | None, model: HeadModel, pixels) -> np.ndarray:
-    """True for pixels (N, 2) farther from the principal point than the calibration's detections reached."""
-    n = _normalised(model, pixels)
-    if not coverage or coverage.get("max_radius_norm") is None:
-        return np.zeros(len(n), dtype=bool)
-    return np.hypot(n[:, 0], n[:, 1]) > float(coverage["max_radius_norm"]) * (1 + 1e-9)
-
-
 def coverage(model: HeadModel, pixels) -> dict:
     """The record of what the detections ``pixels`` (N, 2) covered of ``model``'s image.
 
