@@ -249,13 +249,19 @@ def test_pointing_without_calibration_is_409(shared):
     assert r.status_code == 404
 
 
-def test_calibration_upload_activate_and_bad_bodies(live):
-    c = live.client
+def _upload_rig_truth(live):
+    """The simulator rig's true model as a section 4 result (JSON-clean), uploaded: (result, response)."""
     from calibration.result import result_from_model
     result = json.loads(json.dumps(result_from_model(live.sim.rig.model(), head=HEAD, rms_px=0.1, stations=20),
                                    default=_np))
-    r = c.put(f"/heads/{HEAD}/calibration", json=result)
+    r = live.client.put(f"/heads/{HEAD}/calibration", json=result)
     assert r.status_code == 200, r.text
+    return result, r
+
+
+def test_calibration_upload_activate_and_bad_bodies(live):
+    c = live.client
+    result, r = _upload_rig_truth(live)
     cid = r.json()["id"]
     assert r.json()["active"] and cid.startswith("c-")
     got = c.get(f"/heads/{HEAD}/calibration").json()
@@ -315,11 +321,7 @@ def _with(result, path, value):
 
 def test_implausible_calibration_upload_is_refused_and_the_active_one_stays(live):
     c = live.client
-    from calibration.result import result_from_model
-    result = json.loads(json.dumps(result_from_model(live.sim.rig.model(), head=HEAD, rms_px=0.1, stations=20),
-                                   default=_np))
-    r = c.put(f"/heads/{HEAD}/calibration", json=result)
-    assert r.status_code == 200, r.text
+    result, r = _upload_rig_truth(live)
     cid = r.json()["id"]
     stored = [x["id"] for x in c.get(f"/heads/{HEAD}/calibrations").json()["calibrations"]]
     for path, value, key, shown in (
