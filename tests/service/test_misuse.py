@@ -17,10 +17,19 @@ HEAD = "pelco1"
 
 
 @pytest.fixture
-def live(sim_factory, serve_factory, config_factory):
-    sim = sim_factory("pelco-d", camera=False, **FAST)
-    live = serve_factory(config_factory([sim]))
-    live.wait_connected(HEAD, 15)
+def serve_head(sim_factory, serve_factory, config_factory):
+    """Start a simulated Pelco-D head (options for the simulator) and the service on it: (sim, live)."""
+    def start(**sim_options):
+        sim = sim_factory("pelco-d", **sim_options)
+        live = serve_factory(config_factory([sim]))
+        live.wait_connected(HEAD, 15)
+        return sim, live
+    return start
+
+
+@pytest.fixture
+def live(serve_head):
+    sim, live = serve_head(camera=False, **FAST)
     live.wait_idle(HEAD)
     live.sim = sim
     return live
@@ -81,11 +90,9 @@ def test_booleans_are_not_numbers(live):
 
 
 @pytest.mark.timeout(60)
-def test_events_of_a_finished_run_end_while_other_events_flow(sim_factory, serve_factory, config_factory):
+def test_events_of_a_finished_run_end_while_other_events_flow(serve_head):
     """A finished run's stream ends, even resumed past its last event while the bus is busy."""
-    sim = sim_factory("pelco-d", camera=True, **FAST)
-    live = serve_factory(config_factory([sim]))
-    live.wait_connected(HEAD, 15)
+    sim, live = serve_head(camera=True, **FAST)
     c = live.client
     r = c.post(f"/heads/{HEAD}/calibrations", json={"stations": 9})
     assert r.status_code == 202, r.text
@@ -152,11 +159,9 @@ def test_a_body_the_json_parser_gives_up_on_says_why(live, content, says):
 
 
 @pytest.mark.timeout(60)
-def test_a_zero_relative_move_during_a_move_reports_the_move_going_on(sim_factory, serve_factory, config_factory):
+def test_a_zero_relative_move_during_a_move_reports_the_move_going_on(serve_head):
     """Nothing to do, so the head goes on to the target in flight: that is the target to report."""
-    sim = sim_factory("pelco-d", camera=False)
-    live = serve_factory(config_factory([sim]))
-    live.wait_connected(HEAD, 15)
+    sim, live = serve_head(camera=False)
     c = live.client
     r = c.post(f"/heads/{HEAD}/move", json={"pan_steps": 2500, "tilt_steps": 300})
     assert r.status_code == 202, r.text
@@ -170,13 +175,10 @@ def test_a_zero_relative_move_during_a_move_reports_the_move_going_on(sim_factor
 
 
 @pytest.mark.timeout(60)
-def test_closing_a_jog_socket_does_not_halt_a_newer_move_of_another_client(sim_factory, serve_factory,
-                                                                           config_factory):
+def test_closing_a_jog_socket_does_not_halt_a_newer_move_of_another_client(serve_head):
     """The newest move wins: a jog that was replaced by a REST move must not stop that move as it closes."""
     from websockets.sync.client import connect
-    sim = sim_factory("pelco-d", camera=False)
-    live = serve_factory(config_factory([sim]))
-    live.wait_connected(HEAD, 15)
+    sim, live = serve_head(camera=False)
     url = live.url.replace("http", "ws") + f"/api/v1/heads/{HEAD}/jog"
     with connect(url) as ws:
         ws.send(json.dumps({"pan": 0.5, "speed": 0.5}))
@@ -200,11 +202,9 @@ def test_closing_a_jog_socket_does_not_halt_a_newer_move_of_another_client(sim_f
 
 
 @pytest.mark.timeout(90)
-def test_a_halt_during_a_run_ends_it_saying_it_was_halted(sim_factory, serve_factory, config_factory):
+def test_a_halt_during_a_run_ends_it_saying_it_was_halted(serve_head):
     """An operator's halt stops the run's move: the run ends naming the halt, not 'an obstacle'."""
-    sim = sim_factory("pelco-d", camera=True)
-    live = serve_factory(config_factory([sim]))
-    live.wait_connected(HEAD, 15)
+    sim, live = serve_head(camera=True)
     c = live.client
     r = c.post(f"/heads/{HEAD}/calibrations", json={"stations": 9})
     assert r.status_code == 202, r.text
@@ -247,15 +247,12 @@ def test_an_uploaded_calibration_nested_too_deep_is_refused_before_it_is_stored(
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("path, body", [("point", {"world": [0.7, 0.5, 0.0]}), ("center", {"pixel": [700, 500]})])
-def test_a_superseded_point_or_center_is_answered_as_a_superseded_move(sim_factory, serve_factory, config_factory,
-                                                                       path, body):
+def test_a_superseded_point_or_center_is_answered_as_a_superseded_move(serve_head, path, body):
     """Like move, home and preset go-to: 202 saying superseded (ONVIF: the newest move wins), not a 409."""
     import concurrent.futures
 
     from pantilt_service.api.routes.calibrations import RESULT_EXAMPLE
-    sim = sim_factory("pelco-d", camera=False, faults={"latency_ms": 250.0}, **FAST)
-    live = serve_factory(config_factory([sim]))
-    live.wait_connected(HEAD, 15)
+    sim, live = serve_head(camera=False, faults={"latency_ms": 250.0}, **FAST)
     live.wait_idle(HEAD)
     c = live.client
     assert c.put(f"/heads/{HEAD}/calibration", json={**RESULT_EXAMPLE, "head": HEAD}).status_code == 200
@@ -322,15 +319,12 @@ def test_a_filtered_event_stream_keeps_alive_while_other_heads_chatter(live, mon
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("kind", ["velocity", "move_to"])
-def test_a_halt_between_the_workers_last_check_and_the_wire_still_stops_the_move(sim_factory, serve_factory,
-                                                                                config_factory, kind):
+def test_a_halt_between_the_workers_last_check_and_the_wire_still_stops_the_move(serve_head, kind):
     """The worker checks for a newer halt just before sending a move; a halt landing right after that
     check went out first and the move after it: the head moved on after 'halted' (a velocity
     move for its whole dead-man). The port stays held from the check until the move is sent."""
     import concurrent.futures
-    sim = sim_factory("pelco-d", camera=False)
-    live = serve_factory(config_factory([sim]))
-    live.wait_connected(HEAD, 15)
+    sim, live = serve_head(camera=False)
     live.wait_idle(HEAD)
     w = live.service.worker(HEAD)
     real = getattr(w.unit, kind)
