@@ -18,15 +18,14 @@ from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from calibration.errors import CalibrationError, ConfigError, PanTiltError, PointingError
-from drivers.errors import CommandTimeout, LimitError, ProtocolError, UnavailableError, UnitError
-
-from .auth import Auth, Forbidden, Unauthorized, install_log_redaction
+from .auth import Auth, install_log_redaction
 from .config import Config
-from .heads import BusyError, NoCalibration, Service, Superseded, Unsupported
+from .core.control import Control
+from .core.errors import ConfigError, LimitError, PanTiltError, error_kind
+from .heads import Service
 from .metrics import Metrics
 from .schemas import ErrorOut
-from .store import NotFound, Store
+from .store import Store
 
 log = logging.getLogger("pantilt.app")
 
@@ -52,6 +51,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     store = Store(store_path if store_path is not None else config.server.database)
     metrics = Metrics()
     service = Service(config, store, metrics=metrics, unit_factory=unit_factory, camera_factory=camera_factory)
+    control = Control(service)
     if store.interrupted:
         log.warning("runs interrupted by the last shutdown: %s", ", ".join(store.interrupted))
 
@@ -62,6 +62,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
             yield
         finally:
             service.stop()
+            control.close()
             store.close()
 
     # every 422 is ours ({"detail": str, "error", "errors"}), not FastAPI's default HTTPValidationError shape;
@@ -73,6 +74,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
                          openapi_url=f"{API}/openapi.json", docs_url=f"{API}/docs", redoc_url=None,
                          static_url=f"{API}/docs-assets")
     app.state.service = service
+    app.state.control = control
     app.state.store = store
     app.state.metrics = metrics
     app.state.auth = Auth(config.tokens)
@@ -109,35 +111,21 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
 
 # -- errors: one place ------------------------------------------------------------------------------
 
-# (exception class, HTTP status, "error" kind), most specific first
-ERROR_MAP: list[tuple[type[BaseException], int, str]] = [
-    (NotFound, 404, "not_found"),
-    (Unauthorized, 401, "unauthorized"),
-    (Forbidden, 403, "forbidden"),
-    (BusyError, 409, "busy"),
-    (NoCalibration, 409, "no_calibration"),
-    (Superseded, 409, "superseded"),
-    (LimitError, 422, "limit"),
-    (Unsupported, 422, "unsupported"),
-    (PointingError, 422, "pointing"),
-    (CalibrationError, 422, "calibration"),
-    (ConfigError, 422, "invalid"),
-    (CommandTimeout, 504, "timeout"),
-    (UnavailableError, 503, "unavailable"),
-    (UnitError, 422, "unit_refused"),
-    (ProtocolError, 502, "protocol"),
-    (PanTiltError, 400, "refused"),
-]
+# the core's error kinds (pantilt_service.core.errors.error_kind) as HTTP statuses
+STATUS_BY_KIND: dict[str, int] = {
+    "not_found": 404, "unauthorized": 401, "forbidden": 403, "busy": 409, "no_calibration": 409,
+    "superseded": 409, "expired": 409, "duplicate": 409, "limit": 422, "unsupported": 422, "pointing": 422,
+    "calibration": 422, "invalid": 422, "timeout": 504, "unavailable": 503, "unit_refused": 422,
+    "protocol": 502, "refused": 400, "internal": 500,
+}
 
 
 MAX_ERRORS = 50   # validation errors listed in a 422 (a body of thousands of bad items would list them all)
 
 
 def status_for(e: BaseException) -> tuple[int, str]:
-    for cls, code, kind in ERROR_MAP:
-        if isinstance(e, cls):
-            return code, kind
-    return 500, "internal"
+    kind = error_kind(e)
+    return STATUS_BY_KIND.get(kind, 500), kind
 
 
 def _body(e: BaseException, kind: str) -> dict:
@@ -155,8 +143,7 @@ def install_error_handlers(app: FastAPI) -> None:
         headers = {"WWW-Authenticate": "Bearer"} if code == 401 else None
         return JSONResponse(_body(e, kind), status_code=code, headers=headers)
 
-    for cls in (NotFound, Unauthorized, Forbidden, PanTiltError):
-        app.add_exception_handler(cls, domain)
+    app.add_exception_handler(PanTiltError, domain)
 
     async def validation(request: Request, e: RequestValidationError):
         errs = e.errors()

@@ -15,16 +15,9 @@ import re
 from dataclasses import dataclass
 
 from .config import ROLES, TokenConfig
+from .core.errors import Forbidden, Unauthorized
 
 RANK = {r: i for i, r in enumerate(ROLES)}
-
-
-class Unauthorized(Exception):
-    """No token, or one that isn't configured (401)."""
-
-
-class Forbidden(Exception):
-    """A valid token whose role is too low (403)."""
 
 
 @dataclass(frozen=True)

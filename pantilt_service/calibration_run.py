@@ -28,16 +28,14 @@ from calibration.board import BoardSpec
 from calibration.errors import CalibrationError, ConfigError, PanTiltError
 from calibration.result import jsonable, validate_result
 
+from .core.errors import CalibrationCancelled
+
 #: Fewest stations on each single-axis sweep (with the shared reference): the step fit needs three.
 MIN_AXIS_STATIONS = 3
 #: Narrowest joint range per axis a plan may cover (camera-to-tilt is undetermined below it).
 MIN_RANGE_DEG = 5.0
 #: Fraction of the progress bar spent moving and capturing; the solve takes the rest.
 CAPTURE_SHARE = 0.8
-
-
-class CalibrationCancelled(CalibrationError):
-    """The run was cancelled between stations; nothing was solved."""
 
 
 # -- the plan -----------------------------------------------------------------------------
@@ -309,7 +307,7 @@ def _intrinsics(intrinsics):
     return np.asarray(K, float).reshape(3, 3), np.asarray(dist, float)
 
 
-def _intrinsics_size(intrinsics) -> tuple[int, int] | None:
+def intrinsics_size(intrinsics) -> tuple[int, int] | None:
     """The (width, height) the earlier calibration's intrinsics are for, when it says."""
     size = intrinsics.get("image_size") if isinstance(intrinsics, dict) else getattr(intrinsics, "image_size", None)
     try:
@@ -387,7 +385,7 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     except CalibrationError as e:
         raise failed(str(e)) from None
     K, dist = _intrinsics(intrinsics)
-    expected_size = None if intrinsics is None else _intrinsics_size(intrinsics)
+    expected_size = None if intrinsics is None else intrinsics_size(intrinsics)
     if expected_size is not None:   # one look before the first move: the wrong camera moves nothing
         try:
             first = np.asarray(camera.snapshot())

@@ -42,6 +42,7 @@ from drivers.errors import CommandTimeout, LimitError, ProtocolError, Unavailabl
 from drivers.unit import PanTiltUnit
 
 from .config import Config, HeadConfig
+from .core.errors import BusyError, CalibrationCancelled, NoCalibration, NotFound, Superseded, Unsupported
 from .store import Store, now_iso
 
 log = logging.getLogger("pantilt.heads")
@@ -54,22 +55,6 @@ STOP_DECEL_RAD_S2 = math.radians(100.0)
 POLL_IDLE_S = 0.6        # ~1.7 Hz idle
 OPEN_BACKOFF_S = (0.5, 10.0)
 COMMAND_WAIT_S = 10.0    # how long a caller waits for its command to reach the wire
-
-
-class BusyError(PanTiltError):
-    """The head is leased (e.g. to a calibration run) or a run is already going."""
-
-
-class NoCalibration(PanTiltError):
-    """Pointing asked of a head without an active calibration (HTTP 409)."""
-
-
-class Unsupported(PanTiltError):
-    """The unit can't do what was asked (e.g. Pelco-D can't set the speed of position moves)."""
-
-
-class Superseded(PanTiltError):
-    """A pending move replaced by a newer one before it was sent (ONVIF: the last move wins)."""
 
 
 # -- events ------------------------------------------------------------------------------------
@@ -309,7 +294,7 @@ class HeadWorker:
             if self.leased_by == owner:
                 self.leased_by = None
 
-    def _check_lease(self, owner: str | None) -> None:
+    def check_lease(self, owner: str | None) -> None:
         held = self.leased_by
         if held is not None and held != owner:
             raise BusyError(f"head {self.id} is in use by calibration run {held}; halt still works")
@@ -321,7 +306,7 @@ class HeadWorker:
         kinds: move_to(pan, tilt), move_by(dpan, dtilt), velocity(pan_sps, tilt_sps, timeout_s),
         speed(pan_sps, tilt_sps), call(method_name, *args).
         """
-        self._check_lease(owner)
+        self.check_lease(owner)
         if self._stop.is_set():
             raise UnavailableError(f"head {self.id} is shutting down")
         is_move = kind in ("move_to", "move_by", "velocity")
@@ -403,7 +388,6 @@ class HeadWorker:
     def snapshot(self) -> np.ndarray:
         if self.config.camera is None:
             # not an outage: there is no such image (404), so don't answer as if a server failed
-            from .store import NotFound
             raise NotFound(f"head {self.id} has no camera configured (heads.camera)")
         with self._camera_lock:
             if self._camera is None:
@@ -495,7 +479,7 @@ class HeadWorker:
             return
         t0 = time.perf_counter()
         try:
-            self._check_lease(cmd.owner)
+            self.check_lease(cmd.owner)
             self._cmd_epoch = cmd.epoch
             if cmd.moves:
                 self._check_not_halted()
@@ -541,7 +525,7 @@ class HeadWorker:
             return p, t
         return s.pan_steps, s.tilt_steps
 
-    def _check_target(self, pan, tilt) -> None:
+    def check_target(self, pan, tilt) -> None:
         lim = self._limits
         if lim is None:
             return
@@ -571,7 +555,7 @@ class HeadWorker:
             self._started(kind, pan, tilt)   # before a halt waiting for the port ends it
 
     def _do_move_to(self, pan, tilt):
-        self._check_target(pan, tilt)
+        self.check_target(pan, tilt)
         self._ensure_position()
         self._send_position_move("absolute", pan, tilt)
         return {"pan_steps": pan, "tilt_steps": tilt}
@@ -583,7 +567,7 @@ class HeadWorker:
         src = self._move["target"] if self._move and self._move.get("target") else (p, t)
         pan = None if not dpan else int(src[0] if src[0] is not None else p) + int(dpan)
         tilt = None if not dtilt else int(src[1] if src[1] is not None else t) + int(dtilt)
-        self._check_target(pan, tilt)
+        self.check_target(pan, tilt)
         if pan is None and tilt is None:   # nothing to do: the head goes on to where it was going
             return {"pan_steps": p if src[0] is None else src[0], "tilt_steps": t if src[1] is None else src[1]}
         self._send_position_move("relative", pan, tilt)
@@ -696,7 +680,7 @@ class HeadWorker:
         if name not in _PROXY_METHODS:
             raise ConfigError(f"unit method {name!r} is not available through the worker", "method")
         if name == "move_to":
-            self._check_target(*args)
+            self.check_target(*args)
         with self._wire() if name in _MOVE_CALLS else contextlib.nullcontext():
             if name in _MOVE_CALLS:
                 self._check_not_halted()
@@ -879,7 +863,7 @@ class LeasedUnit:
 
     def _call(self, name, *args):
         if self._cancel is not None and self._cancel.is_set() and name not in ("halt",):
-            raise CalibrationError("the run was cancelled")
+            raise CalibrationCancelled("the run was cancelled")
         return self._w.run("call", name, *args, owner=self._owner)
 
     def open(self):
@@ -976,7 +960,6 @@ class Service:
         try:
             return self.workers[head_id]
         except KeyError:
-            from .store import NotFound
             known = ", ".join(self.workers) or "none"
             raise NotFound(f"no head {head_id!r} (known: {known})") from None
 
@@ -1031,7 +1014,8 @@ class Service:
 
     # -- runs ---------------------------------------------------------------------------------------
     def start_run(self, head_id: str, params: dict, who: str, plan, *, activate: bool,
-                  intrinsics: tuple[str, dict] | None = None) -> str:
+                  intrinsics: tuple[str, dict] | None = None, settle_s: float | None = None,
+                  min_corners: int | None = None) -> str:
         """Start a run; ``intrinsics`` is (calibration id, its result) whose K and distortion the run keeps."""
         w = self.worker(head_id)
         with self._runs_lock:
@@ -1044,7 +1028,7 @@ class Service:
                 raise UnavailableError(f"head {head_id} is not connected ({w.state().error})")
             rid = self.store.create_run(head_id, params, who)
             w.lease(rid)
-            job = RunJob(self, rid, head_id, plan, activate, intrinsics)
+            job = RunJob(self, rid, head_id, plan, activate, intrinsics, settle_s=settle_s, min_corners=min_corners)
             self.runs[rid] = job
         job.start()
         return rid
@@ -1066,9 +1050,11 @@ class RunJob:
     """One calibration run in a background thread."""
 
     def __init__(self, service: Service, rid: str, head: str, plan, activate: bool,
-                 intrinsics: tuple[str, dict] | None = None):
+                 intrinsics: tuple[str, dict] | None = None, *, settle_s: float | None = None,
+                 min_corners: int | None = None):
         self.service, self.id, self.head, self.plan, self.activate = service, rid, head, plan, activate
         self.intrinsics = intrinsics   # (calibration id, its result): keep its K and distortion
+        self.options = {k: v for k, v in (("settle_s", settle_s), ("min_corners", min_corners)) if v is not None}
         self.cancel = threading.Event()
         self.shutdown = False
         self.thread: threading.Thread | None = None
@@ -1109,9 +1095,10 @@ class RunJob:
             unit = LeasedUnit(w, self.id, self.cancel)
             result = run_calibration(unit, w.camera, w.config.board, self.plan, head_id=self.head,
                                      intrinsics=None if self.intrinsics is None else self.intrinsics[1],
-                                     on_event=self.on_event, cancel=self.cancel, soft_limits=w.config.limits)
+                                     on_event=self.on_event, cancel=self.cancel, soft_limits=w.config.limits,
+                                     **self.options)
             if self.cancel.is_set():
-                raise _Cancelled()
+                raise CalibrationCancelled("cancelled")
             result = jsonable(result)
             if self.intrinsics is not None:   # where K and dist came from (spec section 4: an extra field)
                 result["intrinsics_from"] = self.intrinsics[0]
@@ -1121,7 +1108,7 @@ class RunJob:
             self._emit({"type": "finished", "state": "succeeded", "progress": 1.0, "calibration": cid,
                         "activated": self.activate})
         except BaseException as e:
-            cancelled = self.cancel.is_set() or isinstance(e, _Cancelled)
+            cancelled = self.cancel.is_set() or isinstance(e, CalibrationCancelled)
             if not cancelled and not isinstance(e, PanTiltError):
                 log.exception("run %s failed", self.id)
             state = "interrupted" if self.shutdown else "cancelled" if cancelled else "failed"
@@ -1131,10 +1118,6 @@ class RunJob:
             self._emit({"type": "finished", "state": state, "error": msg})
         finally:
             w.release(self.id)
-
-
-class _Cancelled(Exception):
-    pass
 
 
 def station_thumbnail(image: np.ndarray, detection, board, max_width: int = 640) -> bytes:

@@ -19,6 +19,8 @@ from pathlib import Path
 
 from calibration.errors import ConfigError
 
+from .core.errors import NotFound
+
 MIGRATIONS: list[str] = [
     # 1: the first schema
     """
@@ -81,10 +83,6 @@ MIGRATIONS: list[str] = [
 
 RUN_STATES = ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")
 FINISHED = ("succeeded", "failed", "cancelled", "interrupted")
-
-
-class NotFound(LookupError):
-    """A stored thing that isn't there (mapped to 404)."""
 
 
 def now_iso() -> str:

@@ -8,6 +8,7 @@ from fastapi import Depends, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from ..auth import Principal, token_from
+from ..core.control import Control
 from ..heads import HeadWorker, Service
 from ..store import Store
 
@@ -20,6 +21,13 @@ def get_service(request: Request) -> Service:
 
 
 ServiceDep = Annotated[Service, Depends(get_service)]
+
+
+def get_control(request: Request) -> Control:
+    return request.app.state.control
+
+
+ControlDep = Annotated[Control, Depends(get_control)]
 
 
 def get_store(request: Request) -> Store:

@@ -9,13 +9,12 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Header, Path, Request, Response, status
 from fastapi.responses import StreamingResponse
 
-from calibration.errors import CalibrationError, ConfigError
-from calibration.result import validate_result
-
-from ...heads import Service
+from ...core.commands import CancelRun, StartRun
+from ...core.errors import ConfigError, NotFound
+from ...core.runs import check_result
 from ...schemas import ActivatedOut, CalibrationStartIn, ErrorOut, HistoryOut, RunOut
-from ...store import FINISHED, NotFound
-from ..deps import AdminDep, HeadDep, ServiceDep, ViewerDep
+from ...store import FINISHED
+from ..deps import AdminDep, ControlDep, HeadDep, ServiceDep, ViewerDep
 from .events import sse_format
 
 router = APIRouter(tags=["calibrations"])
@@ -30,18 +29,6 @@ RESULT_EXAMPLE = {"format": "pantilt-calibration/1", "head": "ptu1", "created": 
                   "T_tilt_cam": [[1, 0, 0, 0.02], [0, 0, 1, -0.01], [0, -1, 0, 0.03], [0, 0, 0, 1]],
                   "T_base_world": [[1, 0, 0, -0.7], [0, 0, 1, 2.0], [0, -1, 0, 0.5], [0, 0, 0, 1]],
                   "rms_px": 0.12, "stations": 23, "method": "joint"}
-
-
-def run_out(svc: Service, rid: str) -> dict:
-    run = svc.store.get_run(rid)
-    job = svc.runs.get(rid)
-    if job is not None and run["state"] == "running":
-        run["progress"] = max(run["progress"], job.progress)
-    result = None
-    if run["calibration"] is not None:
-        result = svc.store.get_calibration(run["calibration"])["result"]
-    return {**{k: run[k] for k in ("id", "head", "state", "progress", "error", "calibration", "created",
-                                   "finished", "params")}, "result": result}
 
 
 @router.get("/heads/{head_id}/calibrations", response_model=HistoryOut, responses=ERR,
@@ -62,72 +49,11 @@ def history(svc: ServiceDep, head: HeadDep, _who: ViewerDep):
                          "re-calibrations after the camera is remounted; the camera-to-tilt rotation comes "
                          "out several times more precise. Unknown id: 404; another head's calibration or "
                          "another image size: 422; nothing moves then.")
-def start_run(body: CalibrationStartIn, svc: ServiceDep, head: HeadDep, who: AdminDep):
-    from pantilt_service.calibration_run import default_ranges_deg, plan_from_ranges
-    if head.config.camera is None:   # refused before the head is leased or moved, as `pantilt calibrate` does
-        raise ConfigError(f"head {head.id} has no camera configured: a calibration run needs one "
-                          "(heads.camera: a snapshot URL, a stream URL or a V4L2 index)", "heads.camera")
-    if head.resolution is None or head.limits is None:
-        from drivers.errors import UnavailableError
-        raise UnavailableError(f"head {head.id} has not been reached yet ({head.state().error}); can't plan a run")
-    default_pan, default_tilt = default_ranges_deg(head.limits, head.resolution)
-    params = {**body.model_dump(), "pan_range_deg": list(body.pan_range_deg or default_pan),
-              "tilt_range_deg": list(body.tilt_range_deg or default_tilt)}
-    if params["intrinsics_from"] is None:
-        del params["intrinsics_from"]
-    try:
-        plan = plan_from_ranges(tuple(params["pan_range_deg"]), tuple(params["tilt_range_deg"]),
-                                body.stations, resolution=head.resolution)
-    except (ValueError, TypeError) as e:
-        raise ConfigError(f"the plan can't be made: {e}", "stations") from None
-    plan.check_limits(head.limits)   # a station outside the limits: 422 now, before anything moves
-    intrinsics = None
-    if body.intrinsics_from is not None:
-        intrinsics = _stored_intrinsics(svc, head, body.intrinsics_from)
-    rid = svc.start_run(head.id, params, who.name, plan, activate=body.activate,
-                        intrinsics=None if intrinsics is None else (body.intrinsics_from, intrinsics))
-    svc.store.audit(who.name, head.id, "calibrate", {"run": rid, **params})
-    out = run_out(svc, rid)
-    if out["state"] == "queued":
-        out["state"] = "running"
-    return out
-
-
-def _stored_intrinsics(svc: Service, head, cid: str) -> dict:
-    """The stored calibration ``cid`` whose K and distortion a run keeps, refused (4xx) unless usable here.
-
-    Unknown id: 404, as activating one is. Another head's calibration: 422 (a camera moved to another
-    head would have to be uploaded to it). Its image size must be the camera's: checked on a snapshot
-    now when the camera answers, else by the run on its first image (the run fails naming both sizes).
-    """
-    from pantilt_service.calibration_run import _intrinsics_size
-    try:
-        row = svc.store.get_calibration(cid)
-    except NotFound as e:
-        known = ", ".join(c["id"] for c in svc.store.list_calibrations(head.id)) or "none"
-        raise NotFound(f"intrinsics_from: {e} (head {head.id}'s stored calibrations: {known})") from None
-    if row["head"] != head.id:
-        raise ConfigError(f"intrinsics_from: calibration {cid} is of head {row['head']!r}, not {head.id!r}; "
-                          "keep the intrinsics of one of this head's calibrations (or upload the other one to "
-                          f"this head with PUT /heads/{head.id}/calibration first)", "intrinsics_from")
-    result = row["result"]
-    try:   # stored before uploads were checked for plausibility, or by an older version
-        _validate(result)
-    except (ConfigError, CalibrationError) as e:
-        raise ConfigError(f"intrinsics_from: calibration {cid}'s intrinsics can't be used: {e}",
-                          "intrinsics_from") from None
-    size = _intrinsics_size(result)
-    try:
-        image = head.snapshot()
-        actual = (int(image.shape[1]), int(image.shape[0]))
-    except Exception:   # the camera doesn't answer now: the run checks its first image instead
-        actual = None
-    if actual is not None and actual != size:
-        raise ConfigError(f"intrinsics_from: calibration {cid} is for {size[0]}x{size[1]} images, but head "
-                          f"{head.id}'s camera gives {actual[0]}x{actual[1]}: estimate the intrinsics from the "
-                          "run's views (omit intrinsics_from), or pick a calibration made at this image size",
-                          "intrinsics_from")
-    return result
+async def start_run(body: CalibrationStartIn, control: ControlDep, head: HeadDep, who: AdminDep):
+    cmd = StartRun(pan_range_deg=None if body.pan_range_deg is None else tuple(body.pan_range_deg),
+                   tilt_range_deg=None if body.tilt_range_deg is None else tuple(body.tilt_range_deg),
+                   stations=body.stations, activate=body.activate, intrinsics_from=body.intrinsics_from)
+    return (await control.execute(head.id, cmd, who)).as_dict()
 
 
 @router.get("/heads/{head_id}/calibration", responses=ERR, summary="the active calibration (section 4 format)",
@@ -162,7 +88,7 @@ def put_active(svc: ServiceDep, head: HeadDep, who: AdminDep,
         svc.store.audit(who.name, head.id, "activate", {"calibration": row["id"]})
         return row
     result = {k: v for k, v in body.items() if k != "id"}
-    _validate(result)
+    check_result(result)
     if result.get("head") not in (None, "", head.id):   # another head's model would point this one wrong
         raise ConfigError(f"this calibration is for head {result['head']!r}, not {head.id!r} "
                           "(its 'head' field); calibrate this head, or correct the field", "head")
@@ -176,43 +102,14 @@ def put_active(svc: ServiceDep, head: HeadDep, who: AdminDep,
     return svc.store.get_calibration(cid)
 
 
-MAX_NESTING = 32   # a section 4 result is a few levels deep; far deeper can't even be served back (pydantic)
-
-
-def _nesting(obj) -> int:
-    """How deep lists and objects nest in ``obj`` (iteratively: no recursion limit to hit)."""
-    deepest, stack = 0, [(obj, 1)]
-    while stack:
-        x, d = stack.pop()
-        if isinstance(x, (dict, list)):
-            deepest = max(deepest, d)
-            if d <= MAX_NESTING:
-                stack.extend((v, d + 1) for v in (x.values() if isinstance(x, dict) else x))
-    return deepest
-
-
-def _validate(result: dict) -> None:
-    if _nesting(result) > MAX_NESTING:
-        raise ConfigError(f"the calibration result is nested more than {MAX_NESTING} levels deep: not a section 4 "
-                          "result (nor one it could be stored and served back as)", "calibration")
-    try:   # it names a missing field itself; what it didn't foresee still gets a 422, not a 500
-        validate_result(result)
-    except (ConfigError, CalibrationError):
-        raise
-    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
-        raise ConfigError(f"not a calibration result: {e}", "calibration") from None
-
-
 @router.get("/calibrations/{run_id}", response_model=RunOut, responses=ERR, summary="a run's state, progress, result")
-def get_run(run_id: RunId, svc: ServiceDep, _who: ViewerDep):
-    return run_out(svc, run_id)
+def get_run(run_id: RunId, control: ControlDep, _who: ViewerDep):
+    return control.run_view(run_id)
 
 
 @router.post("/calibrations/{run_id}/cancel", response_model=RunOut, responses=ERR, summary="cancel a run")
-def cancel_run(run_id: RunId, svc: ServiceDep, who: AdminDep):
-    run = svc.cancel_run(run_id)
-    svc.store.audit(who.name, run["head"], "cancel", {"run": run_id})
-    return run_out(svc, run_id)
+async def cancel_run(run_id: RunId, control: ControlDep, who: AdminDep):
+    return (await control.execute(None, CancelRun(run_id), who)).as_dict()
 
 
 @router.get("/calibrations/{run_id}/events", responses={**ERR, 200: {"content": {"text/event-stream": {}}}},

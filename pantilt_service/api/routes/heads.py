@@ -12,21 +12,20 @@ from starlette.concurrency import run_in_threadpool
 from calibration.errors import CalibrationError
 
 from ...schemas import ErrorOut, FrameOut, HeadOut
-from ..deps import HeadDep, ServiceDep, ViewerDep
-from ..units import head_out
+from ..deps import ControlDep, HeadDep, ViewerDep
 
 router = APIRouter(tags=["heads"])
 
 
 @router.get("/heads", response_model=list[HeadOut], summary="every configured head with its state")
-def list_heads(svc: ServiceDep, _who: ViewerDep):
-    return [head_out(svc, w) for w in svc.workers.values()]
+def list_heads(control: ControlDep, _who: ViewerDep):
+    return [control.head_view(h) for h in control.head_ids()]
 
 
 @router.get("/heads/{head_id}", response_model=HeadOut, responses={404: {"model": ErrorOut}},
             summary="a head's state, from memory (polled in the background)")
-def get_head(svc: ServiceDep, head: HeadDep, _who: ViewerDep):
-    return head_out(svc, head)
+def get_head(control: ControlDep, head: HeadDep, _who: ViewerDep):
+    return control.head_view(head.id)
 
 
 @router.get("/heads/{head_id}/snapshot", response_class=Response, summary="the current camera image (JPEG)",

@@ -5,18 +5,18 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import uuid
 
-from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect, status
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 from pydantic import ValidationError
-from starlette.concurrency import run_in_threadpool
 
-from calibration.errors import PanTiltError
-
-from ...auth import Forbidden, Unauthorized, token_from
-from ...heads import COMMAND_WAIT_S, HeadWorker, Service, Superseded
+from ...auth import token_from
+from ...core.commands import Axis, Halt, Home, Meta, Move, SetSpeed, Velocity, required_role
+from ...core.control import Control
+from ...core.errors import Forbidden, PanTiltError, Unauthorized, error_kind
 from ...schemas import ErrorOut, HaltOut, JogMessage, MoveIn, MoveOut, SpeedIn, SpeedOut, VelocityIn, VelocityOut
-from ..deps import HeadDep, OperatorDep, ServiceDep
-from ..units import JOG_MAX_DEG_S, Angles
+from ..deps import ControlDep, HeadDep, OperatorDep
+from ..units import JOG_MAX_DEG_S
 
 log = logging.getLogger("pantilt.api")
 router = APIRouter(tags=["moves"])
@@ -27,95 +27,41 @@ ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": Err
           503: {"model": ErrorOut}, 504: {"model": ErrorOut}}
 
 
-async def sent(fut, timeout: float = COMMAND_WAIT_S):
-    """Wait (without blocking the loop) until the worker has put the command on the wire."""
-    from drivers.errors import CommandTimeout
-    try:
-        return await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
-    except asyncio.TimeoutError:
-        raise CommandTimeout(f"the command was not sent within {timeout:.0f} s") from None
-
-
-def _target(a: Angles, pan, tilt) -> dict:
-    return {"pan": a.axis("pan", pan), "tilt": a.axis("tilt", tilt)}
-
-
-async def move_steps(svc: Service, head: HeadWorker, who, pan, tilt, *, relative=False, action="move",
-                     detail=None) -> dict:
-    """Send an absolute (or relative) step move through the head's queue; the MoveOut reply."""
-    a = Angles(svc, head)
-    fut = head.submit("move_by" if relative else "move_to", pan, tilt)
-    try:
-        res = await sent(fut)
-    except Superseded:
-        svc.store.audit(who.name, head.id, action, {**(detail or {}), "superseded": True})
-        return {"accepted": True, "superseded": True, "target": _target(a, pan, tilt)}
-    svc.store.audit(who.name, head.id, action, {**(detail or {}), **res})
-    return {"accepted": True, "target": _target(a, res["pan_steps"], res["tilt_steps"])}
+def axis(deg, steps) -> Axis | None:
+    """One axis of a request body (pydantic has checked it gives at most one of the two)."""
+    return None if deg is None and steps is None else Axis(deg=deg, steps=steps)
 
 
 @router.post("/heads/{head_id}/move", status_code=status.HTTP_202_ACCEPTED, response_model=MoveOut,
              responses=ERRORS, summary="absolute or relative move, degrees or steps; returns once sent")
-async def move(body: MoveIn, svc: ServiceDep, head: HeadDep, who: OperatorDep):
-    head._check_lease(None)
-    a = Angles(svc, head)
-    if body.relative:
-        pan = body.pan_steps if body.pan_steps is not None else (
-            a.dsteps("pan", body.pan_deg) if body.pan_deg is not None else 0)
-        tilt = body.tilt_steps if body.tilt_steps is not None else (
-            a.dsteps("tilt", body.tilt_deg) if body.tilt_deg is not None else 0)
-    else:
-        pan = body.pan_steps if body.pan_steps is not None else (
-            a.steps("pan", body.pan_deg) if body.pan_deg is not None else None)
-        tilt = body.tilt_steps if body.tilt_steps is not None else (
-            a.steps("tilt", body.tilt_deg) if body.tilt_deg is not None else None)
-    return await move_steps(svc, head, who, pan, tilt, relative=body.relative,
-                            detail=body.model_dump(exclude_none=True))
+async def move(body: MoveIn, control: ControlDep, head: HeadDep, who: OperatorDep):
+    cmd = Move(axis(body.pan_deg, body.pan_steps), axis(body.tilt_deg, body.tilt_steps), relative=body.relative)
+    return (await control.execute(head.id, cmd, who)).as_dict()
 
 
 @router.post("/heads/{head_id}/velocity", status_code=status.HTTP_202_ACCEPTED, response_model=VelocityOut,
              responses=ERRORS, summary="continuous move; stops by itself after timeout_s without a newer one")
-async def velocity(body: VelocityIn, svc: ServiceDep, head: HeadDep, who: OperatorDep):
-    head._check_lease(None)
-    a = Angles(svc, head)
-    # signed through the active calibration: positive degrees per second turn towards positive degrees
-    p = a.steps_per_s("pan", body.pan_deg_s)
-    t = a.steps_per_s("tilt", body.tilt_deg_s)
-    p, t = round(p, 3), round(t, 3)
-    try:
-        res = await sent(head.submit("velocity", p, t, body.timeout_s))
-    except Superseded:
-        res = {"stopped": False}
-    svc.store.audit(who.name, head.id, "velocity", body.model_dump())
-    return {"accepted": True, "stopped": res["stopped"], "pan_steps_s": p, "tilt_steps_s": t,
-            "timeout_s": body.timeout_s}
+async def velocity(body: VelocityIn, control: ControlDep, head: HeadDep, who: OperatorDep):
+    cmd = Velocity(body.pan_deg_s, body.tilt_deg_s, body.timeout_s)
+    return (await control.execute(head.id, cmd, who)).as_dict()
 
 
 @router.post("/heads/{head_id}/halt", response_model=HaltOut, responses=ERRORS,
              summary="stop now; never queued behind other commands, works during a calibration run")
-async def halt(svc: ServiceDep, head: HeadDep, who: OperatorDep):
-    await run_in_threadpool(head.halt)
-    svc.store.audit(who.name, head.id, "halt")
-    return {"halted": True}
+async def halt(control: ControlDep, head: HeadDep, who: OperatorDep):
+    return (await control.execute(head.id, Halt(), who)).as_dict()
 
 
 @router.post("/heads/{head_id}/home", status_code=status.HTTP_202_ACCEPTED, response_model=MoveOut,
              responses=ERRORS, summary="move to step (0, 0)")
-async def home(svc: ServiceDep, head: HeadDep, who: OperatorDep):
-    head._check_lease(None)
-    return await move_steps(svc, head, who, 0, 0, action="home")
+async def home(control: ControlDep, head: HeadDep, who: OperatorDep):
+    return (await control.execute(head.id, Home(), who)).as_dict()
 
 
 @router.put("/heads/{head_id}/speed", response_model=SpeedOut, responses=ERRORS,
             summary="top speed of position moves")
-async def speed(body: SpeedIn, svc: ServiceDep, head: HeadDep, who: OperatorDep):
-    head._check_lease(None)
-    a = Angles(svc, head)
-    p = None if body.pan_deg_s is None else round(a.speed_steps_per_s("pan", body.pan_deg_s), 3)
-    t = None if body.tilt_deg_s is None else round(a.speed_steps_per_s("tilt", body.tilt_deg_s), 3)
-    await sent(head.submit("speed", p, t))
-    svc.store.audit(who.name, head.id, "speed", body.model_dump(exclude_none=True))
-    return {"accepted": True, "pan_steps_s": p, "tilt_steps_s": t}
+async def speed(body: SpeedIn, control: ControlDep, head: HeadDep, who: OperatorDep):
+    return (await control.execute(head.id, SetSpeed(body.pan_deg_s, body.tilt_deg_s), who)).as_dict()
 
 
 @router.websocket("/heads/{head_id}/jog")
@@ -124,31 +70,33 @@ async def jog(ws: WebSocket, head_id: str):
 
     Each message is a velocity command with a 500 ms dead-man, so the head
     stops by itself 500 ms after the last message; closing stops it at once.
+    An adapter over the core: it parses, authorises, calls ``control.execute``
+    and answers each message with the outcome or the refusal's error kind.
     """
-    app = ws.app
-    svc: Service = app.state.service
-    auth = app.state.auth
-    head = svc.workers.get(head_id)
+    control: Control = ws.app.state.control
+    auth = ws.app.state.auth
     await ws.accept()   # a close before accepting reaches the client as a bare HTTP 403, not as 4404
-    if head is None:
+    if head_id not in control.head_ids():
         await ws.close(code=4404, reason=f"no head {head_id!r}"[:120])
         return
+    role = required_role(Velocity())
     token = token_from(ws.headers, ws.query_params)
     who = None
     if token or not auth.required:
         try:
-            who = auth.require(token, "operator")
+            who = auth.require(token, role)
         except (Unauthorized, Forbidden) as e:
             await ws.close(code=4401 if isinstance(e, Unauthorized) else 4403, reason=str(e))
             return
+    meta = Meta(origin="jog", session=f"jog-{uuid.uuid4().hex}")
     moving = False
-    mine = None   # the worker's number of our last velocity move: closing stops it while it is the newest
+    mine = None   # the core's number of our last velocity move: closing stops it while it is the newest
     try:
         while True:
             try:
                 frame = await asyncio.wait_for(ws.receive(), JOG_DEADMAN_S)
             except asyncio.TimeoutError:
-                # keep-alive stopped: the worker's dead-man stops the head; say so and keep listening
+                # keep-alive stopped: the core's dead-man stops the head; say so and keep listening
                 if moving:
                     moving = False
                     await ws.send_json({"type": "stopped", "reason": "keep-alive timeout"})
@@ -171,34 +119,29 @@ async def jog(ws: WebSocket, head_id: str):
                 continue
             if who is None:
                 try:
-                    who = auth.require(msg.token, "operator")
+                    who = auth.require(msg.token, role)
                 except (Unauthorized, Forbidden) as e:
                     await ws.close(code=4401 if isinstance(e, Unauthorized) else 4403, reason=str(e))
                     return
-                svc.store.audit(who.name, head.id, "jog", {})
-            a = Angles(svc, head)
+            pan, tilt = JOG_MAX_DEG_S * msg.speed * msg.pan, JOG_MAX_DEG_S * msg.speed * msg.tilt
+            if pan == 0 and tilt == 0 and not moving:   # nothing to stop: nothing is sent
+                await ws.send_json({"type": "ok", "pan_steps_s": 0.0, "tilt_steps_s": 0.0})
+                continue
             try:
-                head._check_lease(None)
-                p = a.steps_per_s("pan", JOG_MAX_DEG_S * msg.speed * msg.pan)
-                t = a.steps_per_s("tilt", JOG_MAX_DEG_S * msg.speed * msg.tilt)
-                if p == 0 and t == 0 and not moving:
-                    await ws.send_json({"type": "ok", "pan_steps_s": 0.0, "tilt_steps_s": 0.0})
-                    continue
-                try:
-                    res = await sent(head.submit("velocity", round(p, 3), round(t, 3), JOG_DEADMAN_S))
-                    mine = res.get("move_seq")
-                except Superseded:
-                    pass
-                moving = not (p == 0 and t == 0)
-                await ws.send_json({"type": "ok", "pan_steps_s": round(p, 3), "tilt_steps_s": round(t, 3)})
+                out = await control.execute(head_id, Velocity(pan, tilt, JOG_DEADMAN_S), who, meta)
             except PanTiltError as e:
-                await ws.send_json({"type": "error", "error": type(e).__name__, "detail": str(e)})
+                await ws.send_json({"type": "error", "error": error_kind(e), "detail": str(e)})
+                continue
+            if out.move_seq is not None:
+                mine = out.move_seq
+            moving = not (pan == 0 and tilt == 0)
+            await ws.send_json({"type": "ok", "pan_steps_s": out.pan_steps_s, "tilt_steps_s": out.tilt_steps_s})
     except WebSocketDisconnect:
         pass
     finally:
         if moving:
             try:   # not when another client's newer move replaced ours: the newest move wins
-                await run_in_threadpool(head.halt_if_newest, mine, "jog closed")
+                await control.stop_if_newest_async(head_id, mine, "jog closed")
             except PanTiltError:
                 pass
 

@@ -1,0 +1,453 @@
+"""The head-control core: :class:`Control`, the one thing every front door calls.
+
+An adapter (REST routes, the jog socket, the CLI, ONVIF, MQTT) parses its
+input, authorises the caller with :func:`~pantilt_service.core.commands.required_role`,
+builds a command and a :class:`~pantilt_service.core.commands.Meta`, calls
+:meth:`Control.execute` and renders the outcome (or maps
+:func:`~pantilt_service.core.errors.error_kind` of the refusal). Everything
+else is here: degrees to steps, leases, limits, presets, pointing, runs,
+deadlines and duplicates, and the audit log.
+
+Halts go on a path of their own (:meth:`Control.halt_now`, a small executor
+no client request shares), never behind a thread pool a flood of requests can fill.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import concurrent.futures
+import logging
+import threading
+import time
+
+import numpy as np
+
+from . import commands as C
+from .angles import JOG_MAX_DEG_S, Angles
+from .errors import (Duplicate, Expired, Forbidden, NoCalibration, PanTiltError, PointingError, Superseded,
+                     UnavailableError, CommandTimeout)
+from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOutcome, PointOutcome, PresetOutcome,
+                       RunOutcome, SpeedOutcome, VelocityOutcome)
+from .runs import run_view, start_run
+
+log = logging.getLogger("pantilt.core")
+
+COMMAND_WAIT_S = 10.0      # how long a caller waits for its command to reach the wire
+REQUEST_IDS_KEPT = 1000    # per head
+REQUEST_ID_TTL_S = 600.0
+RANK = {"viewer": 0, "operator": 1, "admin": 2}
+
+
+def _av(a: Angles, axis: str, steps) -> AxisValue:
+    return AxisValue(steps, a.deg(axis, steps))
+
+
+class Control:
+    """The head-control port over a :class:`Service`; built by the app (``app.state.control``) or the CLI."""
+
+    def __init__(self, service, *, safety_threads: int = 2):
+        self.service = service
+        # halts, jog-close stops and run cancels only: nothing a client can flood waits here
+        self._safety = concurrent.futures.ThreadPoolExecutor(max_workers=safety_threads,
+                                                             thread_name_prefix="pantilt-safety")
+        self._ids: dict[str, collections.OrderedDict[str, float]] = {}
+        self._sessions: collections.OrderedDict[str, float] = collections.OrderedDict()
+        self._lock = threading.Lock()
+        self.audit_failures = 0
+        self._handlers = {
+            C.Move: self._move, C.Velocity: self._velocity, C.Halt: self._halt, C.Home: self._home,
+            C.SetSpeed: self._speed, C.GotoPreset: self._goto_preset, C.SavePreset: self._save_preset,
+            C.DeletePreset: self._delete_preset, C.Point: self._point, C.Center: self._center,
+            C.StartRun: self._start_run, C.CancelRun: self._cancel_run,
+        }
+
+    def close(self) -> None:
+        self._safety.shutdown(wait=False)
+
+    # -- what doors read ---------------------------------------------------------------------------
+    def head_ids(self) -> list[str]:
+        return list(self.service.workers)
+
+    def angles(self, head_id: str) -> Angles:
+        return Angles.of(self.service, head_id)
+
+    def head_view(self, head_id: str) -> dict:
+        """The GET /heads/{id} JSON (HeadOut)."""
+        svc = self.service
+        w = svc.worker(head_id)
+        s = w.state()
+        a = Angles.of(svc, w.id)
+        lim = w.limits
+        limits = None
+        if lim is not None:
+            limits = {"pan_steps": list(lim.pan), "tilt_steps": list(lim.tilt),
+                      "pan_deg": [a.deg("pan", v) for v in lim.pan], "tilt_deg": [a.deg("tilt", v) for v in lim.tilt],
+                      "resolution_deg": {"pan": a.deg_per_step("pan"), "tilt": a.deg_per_step("tilt")}}
+        cal = svc.active_calibration(w.id)
+        return {"id": w.id, "name": w.config.name, "protocol": w.config.protocol, "connected": s.connected,
+                "move_status": s.move_status, "moving": s.moving, "position_source": s.position_source,
+                "error": s.error, "time": s.time, "leased_by": w.leased_by,
+                "pan": a.axis("pan", s.pan_steps), "tilt": a.axis("tilt", s.tilt_steps), "limits": limits,
+                "calibration": None if cal is None else cal["id"], "degrees_from": a.source,
+                "max_speed_deg_s": JOG_MAX_DEG_S}
+
+    def head_info(self, head_id: str) -> HeadInfo:
+        svc = self.service
+        w = svc.worker(head_id)
+        a = Angles.of(svc, w.id)
+        lim = w.limits
+        cal = svc.active_calibration(w.id)
+        size = None
+        if cal is not None:
+            try:
+                size = tuple(int(v) for v in cal["result"]["image_size"])
+            except (KeyError, TypeError, ValueError):
+                size = None
+        return HeadInfo(
+            id=w.id, name=w.config.name, protocol=w.config.protocol,
+            pan_limits_steps=None if lim is None else tuple(lim.pan),
+            tilt_limits_steps=None if lim is None else tuple(lim.tilt),
+            pan_limits_deg=None if lim is None else tuple(a.deg("pan", v) for v in lim.pan),
+            tilt_limits_deg=None if lim is None else tuple(a.deg("tilt", v) for v in lim.tilt),
+            pan_deg_per_step=a.deg_per_step("pan"), tilt_deg_per_step=a.deg_per_step("tilt"),
+            max_speed_deg_s=JOG_MAX_DEG_S, degrees_from=a.source, image_size=size,
+            calibration=None if cal is None else cal["id"])
+
+    def presets(self, head_id: str) -> list[PresetOutcome]:
+        w = self.service.worker(head_id)
+        a = Angles.of(self.service, w.id)
+        return [self._preset_outcome(a, p) for p in self.service.store.list_presets(w.id)]
+
+    def subscribe(self, after: int | None = None, last: int = 0):
+        """An event subscription (see ``EventBus.subscribe``); from inside the event loop."""
+        return self.service.bus.subscribe(after=after, last=last)
+
+    def listen(self, fn) -> None:
+        """Call ``fn(event)`` for every event, from the publishing thread (keep it quick)."""
+        self.service.bus.listen(fn)
+
+    # -- commands ------------------------------------------------------------------------------------
+    async def execute(self, head_id: str, command, who, meta: C.Meta = C.Meta()):
+        """Run ``command`` on ``head_id`` for ``who`` (a Principal); its outcome, or a refusal raised.
+
+        ``head_id`` may be None for ``CancelRun``: the run names its head.
+        """
+        if head_id is None and isinstance(command, C.CancelRun):
+            head_id = self.service.store.get_run(command.run_id)["head"]
+        w = self.service.worker(head_id)
+        handler = self._handlers.get(type(command))
+        if handler is None:
+            C.required_role(command)   # names what it got
+        self._authorise(who, command)
+        self._admit(w.id, meta)
+        return await handler(w, command, who, meta)
+
+    def execute_sync(self, head_id: str, command, who, meta: C.Meta = C.Meta(), timeout: float = COMMAND_WAIT_S):
+        """``execute`` from a thread that runs no event loop (the CLI, an MQTT client's thread)."""
+        try:
+            asyncio.get_running_loop()
+        except RuntimeError:
+            pass
+        else:
+            raise RuntimeError("execute_sync called from an event loop's thread: await execute() instead")
+
+        async def bounded():
+            try:
+                return await asyncio.wait_for(self.execute(head_id, command, who, meta), timeout)
+            except asyncio.TimeoutError:
+                raise CommandTimeout(f"head {head_id}: the command did not finish within {timeout:.0f} s") from None
+        return asyncio.run(bounded())
+
+    def halt_now(self, head_id: str, who, reason: str = "halt", meta: C.Meta | None = None) -> HaltOutcome:
+        """Stop now, synchronously: pending moves are dropped and the halt goes ahead of anything on the port."""
+        w = self.service.worker(head_id)
+        if who is not None:
+            self._authorise(who, C.Halt(reason))
+        w.halt(reason)
+        self._audit(who, w.id, "halt", None, meta or C.Meta())
+        return HaltOutcome(True)
+
+    def stop_if_newest(self, head_id: str, move_seq: int | None, reason: str) -> bool:
+        """Stop a client's own continuous move (its socket closed, its session gone) while it is the newest."""
+        return self.service.worker(head_id).halt_if_newest(move_seq, reason)
+
+    async def stop_if_newest_async(self, head_id: str, move_seq: int | None, reason: str) -> bool:
+        """``stop_if_newest`` on the safety path, awaited from the event loop."""
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._safety, self.stop_if_newest, head_id, move_seq, reason)
+
+    # -- rules every command passes ------------------------------------------------------------------
+    def _authorise(self, who, command) -> None:
+        need = C.required_role(command)
+        if who is None or RANK.get(getattr(who, "role", None), -1) < RANK[need]:
+            raise Forbidden(f"this needs the {need} role; the caller has {getattr(who, 'role', None)}")
+
+    def _admit(self, head_id: str, meta: C.Meta) -> None:
+        """Expired and duplicated commands are refused here, before anything is queued."""
+        now = time.time()
+        if meta.expires_at is not None and now > meta.expires_at:
+            raise Expired(f"the command expired {now - meta.expires_at:.3f} s before it arrived (expires_at "
+                          f"{meta.expires_at}); nothing was done")
+        if meta.request_id is None:
+            return
+        with self._lock:
+            seen = self._ids.setdefault(head_id, collections.OrderedDict())
+            while seen and (len(seen) >= REQUEST_IDS_KEPT or next(iter(seen.values())) < now - REQUEST_ID_TTL_S):
+                seen.popitem(last=False)
+            if meta.request_id in seen:
+                raise Duplicate(f"request {meta.request_id!r} was already received for head {head_id}; "
+                                "it is not done twice")
+            seen[meta.request_id] = now
+
+    def _audit(self, who, head: str | None, action: str, detail: dict | None, meta: C.Meta) -> None:
+        """Record a command; a failing write is logged and counted, never the command's failure."""
+        if meta.session is not None:
+            with self._lock:
+                if meta.session in self._sessions:
+                    return
+                self._sessions[meta.session] = time.time()
+                while len(self._sessions) > 1000:
+                    self._sessions.popitem(last=False)
+        detail = dict(detail or {})
+        detail["origin"] = meta.origin
+        if meta.request_id is not None:
+            detail["request_id"] = meta.request_id
+        try:
+            self.service.store.audit(getattr(who, "name", None) or "service", head, action, detail)
+        except Exception:
+            self.audit_failures += 1
+            metrics = getattr(self.service, "metrics", None)
+            counter = getattr(metrics, "audit_failures", None)
+            if counter is not None:
+                counter.inc()
+            log.exception("audit record of %s on %s could not be written", action, head)
+
+    async def _sent(self, fut, timeout: float = COMMAND_WAIT_S):
+        """Wait (without blocking the loop) until the worker has put the command on the wire."""
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
+        except asyncio.TimeoutError:
+            raise CommandTimeout(f"the command was not sent within {timeout:.0f} s") from None
+
+    # -- moves ---------------------------------------------------------------------------------------
+    async def _send_move(self, w, a: Angles, who, meta, pan, tilt, *, relative=False, action="move",
+                         detail=None) -> MoveOutcome:
+        fut = w.submit("move_by" if relative else "move_to", pan, tilt)
+        try:
+            res = await self._sent(fut)
+        except Superseded:
+            self._audit(who, w.id, action, {**(detail or {}), "superseded": True}, meta)
+            return MoveOutcome(True, True, _av(a, "pan", pan), _av(a, "tilt", tilt))
+        self._audit(who, w.id, action, {**(detail or {}), **res}, meta)
+        return MoveOutcome(True, False, _av(a, "pan", res["pan_steps"]), _av(a, "tilt", res["tilt_steps"]))
+
+    @staticmethod
+    def _axis_detail(pan, tilt) -> dict:
+        d = {}
+        for axis, ax in (("pan", pan), ("tilt", tilt)):
+            if ax is not None and ax.deg is not None:
+                d[f"{axis}_deg"] = ax.deg
+        for axis, ax in (("pan", pan), ("tilt", tilt)):
+            if ax is not None and ax.steps is not None:
+                d[f"{axis}_steps"] = ax.steps
+        return d
+
+    async def _move(self, w, cmd: C.Move, who, meta) -> MoveOutcome:
+        w.check_lease(None)
+        a = Angles.of(self.service, w.id)
+        target = []
+        for axis, ax in (("pan", cmd.pan), ("tilt", cmd.tilt)):
+            if ax is None:
+                target.append(0 if cmd.relative else None)
+            elif ax.steps is not None:
+                target.append(ax.steps)
+            else:
+                target.append(a.dsteps(axis, ax.deg) if cmd.relative else a.steps(axis, ax.deg))
+        detail = {**self._axis_detail(cmd.pan, cmd.tilt), "relative": cmd.relative}
+        return await self._send_move(w, a, who, meta, target[0], target[1], relative=cmd.relative, detail=detail)
+
+    async def _home(self, w, cmd: C.Home, who, meta) -> MoveOutcome:
+        w.check_lease(None)
+        return await self._send_move(w, Angles.of(self.service, w.id), who, meta, 0, 0, action="home")
+
+    async def _goto_preset(self, w, cmd: C.GotoPreset, who, meta) -> MoveOutcome:
+        p = self.service.store.get_preset(w.id, cmd.name)
+        w.check_lease(None)
+        return await self._send_move(w, Angles.of(self.service, w.id), who, meta, p["pan_steps"], p["tilt_steps"],
+                                     action="preset_goto", detail={"name": cmd.name})
+
+    async def _velocity(self, w, cmd: C.Velocity, who, meta) -> VelocityOutcome:
+        w.check_lease(None)
+        a = Angles.of(self.service, w.id)
+        # signed through the active calibration: positive degrees per second turn towards positive degrees
+        p = round(a.steps_per_s("pan", cmd.pan_deg_s), 3)
+        t = round(a.steps_per_s("tilt", cmd.tilt_deg_s), 3)
+        seq = None
+        try:
+            res = await self._sent(w.submit("velocity", p, t, cmd.timeout_s))
+            seq = res.get("move_seq")
+        except Superseded:
+            res = {"stopped": False}
+        self._audit(who, w.id, "velocity", {"pan_deg_s": cmd.pan_deg_s, "tilt_deg_s": cmd.tilt_deg_s,
+                                            "timeout_s": cmd.timeout_s}, meta)
+        return VelocityOutcome(True, res["stopped"], p, t, cmd.timeout_s, seq)
+
+    async def _halt(self, w, cmd: C.Halt, who, meta) -> HaltOutcome:
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(self._safety, w.halt, cmd.reason)
+        self._audit(who, w.id, "halt", None, meta)
+        return HaltOutcome(True)
+
+    async def _speed(self, w, cmd: C.SetSpeed, who, meta) -> SpeedOutcome:
+        w.check_lease(None)
+        a = Angles.of(self.service, w.id)
+        p = None if cmd.pan_deg_s is None else round(a.speed_steps_per_s("pan", cmd.pan_deg_s), 3)
+        t = None if cmd.tilt_deg_s is None else round(a.speed_steps_per_s("tilt", cmd.tilt_deg_s), 3)
+        await self._sent(w.submit("speed", p, t))
+        self._audit(who, w.id, "speed", {k: v for k, v in (("pan_deg_s", cmd.pan_deg_s),
+                                                            ("tilt_deg_s", cmd.tilt_deg_s)) if v is not None}, meta)
+        return SpeedOutcome(True, p, t)
+
+    # -- presets -------------------------------------------------------------------------------------
+    @staticmethod
+    def _preset_outcome(a: Angles, p: dict) -> PresetOutcome:
+        return PresetOutcome(p["name"], _av(a, "pan", p["pan_steps"]), _av(a, "tilt", p["tilt_steps"]), p["created"])
+
+    async def _save_preset(self, w, cmd: C.SavePreset, who, meta) -> PresetOutcome:
+        a = Angles.of(self.service, w.id)
+        s = w.state()
+        values = {}
+        for axis, ax in (("pan", cmd.pan), ("tilt", cmd.tilt)):
+            steps = None
+            if ax is not None:
+                steps = ax.steps if ax.steps is not None else a.steps(axis, ax.deg)
+            if steps is None:
+                steps = getattr(s, f"{axis}_steps")
+                if steps is None or s.position_source != "unit":
+                    raise UnavailableError(f"head {w.id}'s {axis} position is unknown; give {axis}_steps or "
+                                           f"{axis}_deg")
+            values[axis] = steps
+        w.check_target(values["pan"], values["tilt"])   # a preset one can never go to is refused now
+        p = self.service.store.save_preset(w.id, cmd.name, values["pan"], values["tilt"])
+        self._audit(who, w.id, "preset_save", {"name": cmd.name, **values}, meta)
+        return self._preset_outcome(a, p)
+
+    async def _delete_preset(self, w, cmd: C.DeletePreset, who, meta) -> DeletedOutcome:
+        self.service.store.delete_preset(w.id, cmd.name)
+        self._audit(who, w.id, "preset_delete", {"name": cmd.name}, meta)
+        return DeletedOutcome(cmd.name)
+
+    # -- pointing ------------------------------------------------------------------------------------
+    def _model(self, w):
+        model = self.service.model(w.id)
+        if model is None:
+            raise NoCalibration(f"head {w.id} has no active calibration; run or activate one first "
+                                "(POST/PUT /heads/{id}/calibration)")
+        return model
+
+    async def _solved(self, w, fn):
+        """``fn()`` in a thread; the numbers of an absurd (e.g. uploaded) calibration blowing up are refused."""
+        svc = self.service
+
+        def guarded():
+            try:
+                return fn()
+            except PanTiltError:
+                raise
+            except (ArithmeticError, ValueError, np.linalg.LinAlgError) as e:
+                row = svc.active_calibration(w.id)
+                cid = None if row is None else row["id"]
+                raise PointingError(f"the active calibration {cid} of head {w.id} gives no usable answer here "
+                                    f"({type(e).__name__}: {e}); its numbers may be absurd: check or recalibrate "
+                                    "it") from None
+        return await asyncio.get_running_loop().run_in_executor(None, guarded)
+
+    @staticmethod
+    def _current(w):
+        s = w.state()
+        if s.pan_steps is None or s.position_source != "unit":
+            return None
+        return (s.pan_steps, s.tilt_steps)
+
+    async def _go(self, w, who, meta, sol, action, detail, do_move: bool, world, outside=False) -> PointOutcome:
+        a = Angles.of(self.service, w.id)
+        pan, tilt = int(sol.pan_steps), int(sol.tilt_steps)
+        superseded = False
+        if do_move:
+            w.check_lease(None)
+            try:
+                await self._sent(w.submit("move_to", pan, tilt))
+            except Superseded:   # as for any move: accepted, then replaced by a newer one or a halt
+                superseded = True
+        self._audit(who, w.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move,
+                                        **({"superseded": True} if superseded else {})}, meta)
+        pp = [float(x) for x in np.asarray(sol.predicted_pixel, float).ravel()[:2]]
+        err = getattr(sol, "error_px", None)
+        tp = getattr(sol, "target_pixel", None)
+        return PointOutcome(
+            accepted=True, superseded=superseded, pan=_av(a, "pan", pan), tilt=_av(a, "tilt", tilt),
+            predicted_pixel=[x if np.isfinite(x) else None for x in pp],
+            error_px=None if err is None or not np.isfinite(err) else float(err),
+            branch=_plain(getattr(sol, "branch", None)),
+            outside_coverage=bool(getattr(sol, "outside_coverage", False)) or outside,
+            world=[float(x) if np.isfinite(x) else None for x in np.asarray(world, float).ravel()],
+            target_pixel=None if tp is None else [float(x) for x in np.asarray(tp, float).ravel()[:2]])
+
+    async def _point(self, w, cmd: C.Point, who, meta) -> PointOutcome:
+        from calibration.reposition import solve
+        model = self._model(w)
+        P = np.asarray(cmd.world, float)
+        pixel = None if cmd.pixel is None else np.asarray(cmd.pixel, float)
+        cur = self._current(w)
+        sol = await self._solved(w, lambda: solve(model, P, pixel, current_steps=cur, limits=w.limits))
+        detail = {"world": list(cmd.world), "pixel": None if cmd.pixel is None else list(cmd.pixel), "move": cmd.move}
+        return await self._go(w, who, meta, sol, "point", detail, cmd.move, P)
+
+    async def _center(self, w, cmd: C.Center, who, meta) -> PointOutcome:
+        from calibration.reposition import center_target, pixel_outside_coverage, solve
+        model = self._model(w)
+        cur = self._current(w)
+        if cur is None:
+            raise UnavailableError(f"head {w.id}'s position is unknown; can't tell what the pixel looks at")
+        pixel = np.asarray(cmd.pixel, float)
+
+        def work():
+            # without a depth, what the pixel sees is taken to lie on the board's plane (world z = 0)
+            P = center_target(model, pixel, cur[0], cur[1], depth=cmd.depth,
+                              plane=None if cmd.depth is not None else "board")
+            return P, solve(model, np.asarray(P, float), None, current_steps=cur, limits=w.limits)
+        P, sol = await self._solved(w, work)
+        detail = {"pixel": list(cmd.pixel), "depth": cmd.depth, "move": cmd.move}
+        # what the clicked pixel sees is read through the distortion there, extrapolated past the views
+        return await self._go(w, who, meta, sol, "center", detail, cmd.move, P,
+                              outside=bool(pixel_outside_coverage(model, pixel)))
+
+    # -- runs ----------------------------------------------------------------------------------------
+    async def _start_run(self, w, cmd: C.StartRun, who, meta) -> RunOutcome:
+        loop = asyncio.get_running_loop()
+        name = getattr(who, "name", None) or "service"
+        # a snapshot (the kept intrinsics' image size) and the store: not on the event loop
+        rid = await loop.run_in_executor(None, start_run, self.service, w.id, cmd, name)
+        params = self.service.store.get_run(rid)["params"]
+        self._audit(who, w.id, "calibrate", {"run": rid, **params}, meta)
+        out = run_view(self.service, rid)
+        if out["state"] == "queued":
+            out["state"] = "running"
+        return RunOutcome(rid, out["state"], out)
+
+    async def _cancel_run(self, w, cmd: C.CancelRun, who, meta) -> RunOutcome:
+        loop = asyncio.get_running_loop()
+        run = await loop.run_in_executor(self._safety, self.service.cancel_run, cmd.run_id)
+        self._audit(who, run["head"], "cancel", {"run": cmd.run_id}, meta)
+        out = run_view(self.service, cmd.run_id)
+        return RunOutcome(cmd.run_id, out["state"], out)
+
+    def run_view(self, rid: str) -> dict:
+        return run_view(self.service, rid)
+
+
+def _plain(x):
+    if isinstance(x, (np.generic,)):
+        return x.item()
+    return x if isinstance(x, (int, float, str, type(None))) else str(x)

@@ -1,0 +1,128 @@
+"""Typed outcomes of head commands; ``as_dict()`` gives the REST API's JSON shape for each."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class AxisValue:
+    steps: int | None
+    deg: float | None
+
+    def as_dict(self) -> dict:
+        return {"steps": self.steps, "deg": self.deg}
+
+
+@dataclass(frozen=True)
+class MoveOutcome:
+    """Move, Home, GotoPreset: accepted; superseded when a newer move or a halt replaced it before the wire."""
+    accepted: bool
+    superseded: bool
+    pan: AxisValue
+    tilt: AxisValue
+
+    def as_dict(self) -> dict:
+        out = {"accepted": self.accepted, "target": {"pan": self.pan.as_dict(), "tilt": self.tilt.as_dict()}}
+        if self.superseded:
+            out["superseded"] = True
+        return out
+
+
+@dataclass(frozen=True)
+class VelocityOutcome:
+    accepted: bool
+    stopped: bool
+    pan_steps_s: float
+    tilt_steps_s: float
+    timeout_s: float
+    move_seq: int | None = None     # which move this is: stop_if_newest() stops only while it is the newest
+
+    def as_dict(self) -> dict:
+        return {"accepted": self.accepted, "stopped": self.stopped, "pan_steps_s": self.pan_steps_s,
+                "tilt_steps_s": self.tilt_steps_s, "timeout_s": self.timeout_s}
+
+
+@dataclass(frozen=True)
+class HaltOutcome:
+    halted: bool
+
+    def as_dict(self) -> dict:
+        return {"halted": self.halted}
+
+
+@dataclass(frozen=True)
+class SpeedOutcome:
+    accepted: bool
+    pan_steps_s: float | None
+    tilt_steps_s: float | None
+
+    def as_dict(self) -> dict:
+        return {"accepted": self.accepted, "pan_steps_s": self.pan_steps_s, "tilt_steps_s": self.tilt_steps_s}
+
+
+@dataclass(frozen=True)
+class PresetOutcome:
+    name: str
+    pan: AxisValue
+    tilt: AxisValue
+    created: str
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "pan": self.pan.as_dict(), "tilt": self.tilt.as_dict(), "created": self.created}
+
+
+@dataclass(frozen=True)
+class DeletedOutcome:
+    name: str
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "deleted": True}
+
+
+@dataclass(frozen=True)
+class PointOutcome:
+    accepted: bool
+    superseded: bool
+    pan: AxisValue
+    tilt: AxisValue
+    predicted_pixel: list
+    error_px: float | None
+    branch: object
+    outside_coverage: bool
+    world: list
+    uncalibrated: bool = False
+    target_pixel: list | None = None      # where the point was asked to appear (not in the REST shape)
+
+    def as_dict(self) -> dict:
+        return {"accepted": self.accepted, "pan": self.pan.as_dict(), "tilt": self.tilt.as_dict(),
+                "predicted_pixel": list(self.predicted_pixel), "error_px": self.error_px, "branch": self.branch,
+                "outside_coverage": self.outside_coverage, "superseded": self.superseded, "world": list(self.world)}
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    run_id: str
+    state: str
+    run: dict = field(default_factory=dict, compare=False)   # the RunOut JSON (state as the outcome says)
+
+    def as_dict(self) -> dict:
+        return {**self.run, "id": self.run_id, "state": self.state}
+
+
+@dataclass(frozen=True)
+class HeadInfo:
+    """What a door needs to describe a head (ONVIF's PTZ spaces, MQTT discovery, the CLI)."""
+    id: str
+    name: str | None
+    protocol: str
+    pan_limits_steps: tuple[int, int] | None
+    tilt_limits_steps: tuple[int, int] | None
+    pan_limits_deg: tuple[float | None, float | None] | None
+    tilt_limits_deg: tuple[float | None, float | None] | None
+    pan_deg_per_step: float | None
+    tilt_deg_per_step: float | None
+    max_speed_deg_s: float
+    degrees_from: str
+    image_size: tuple[int, int] | None
+    calibration: str | None

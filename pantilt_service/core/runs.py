@@ -1,0 +1,121 @@
+"""Calibration runs: the one way a run is started (REST, CLI and any other door) and how one is shown.
+
+:func:`start_run` checks what a run needs before the head is leased or moved (a camera, a
+reachable unit, a plan from the ranges that fits the limits, usable kept intrinsics), then
+hands the plan to the service, which runs it in a background :class:`RunJob`.
+"""
+
+from __future__ import annotations
+
+from .errors import CalibrationError, ConfigError, NotFound, UnavailableError
+
+DEFAULT_STATIONS = 25
+MAX_NESTING = 32   # a section 4 result is a few levels deep; far deeper can't even be served back (pydantic)
+
+
+def start_run(svc, head_id: str, cmd, who: str) -> str:
+    """Start the run ``cmd`` (a ``StartRun``) on ``head_id`` for ``who``; the run's id. Refusals raise first."""
+    from pantilt_service.calibration_run import default_ranges_deg, plan_from_ranges
+    w = svc.worker(head_id)
+    if w.config.camera is None:   # refused before the head is leased or moved
+        raise ConfigError(f"head {w.id} has no camera configured: a calibration run needs one "
+                          "(heads.camera: a snapshot URL, a stream URL or a V4L2 index)", "heads.camera")
+    if w.resolution is None or w.limits is None:
+        raise UnavailableError(f"head {w.id} has not been reached yet ({w.state().error}); can't plan a run")
+    default_pan, default_tilt = default_ranges_deg(w.limits, w.resolution)
+    stations = DEFAULT_STATIONS if cmd.stations is None else cmd.stations
+    params = {"pan_range_deg": list(cmd.pan_range_deg or default_pan),
+              "tilt_range_deg": list(cmd.tilt_range_deg or default_tilt),
+              "stations": stations, "activate": cmd.activate}
+    if cmd.intrinsics_from is not None:
+        params["intrinsics_from"] = cmd.intrinsics_from
+    for k in ("settle_s", "min_corners"):
+        if getattr(cmd, k) is not None:
+            params[k] = getattr(cmd, k)
+    try:
+        plan = plan_from_ranges(tuple(params["pan_range_deg"]), tuple(params["tilt_range_deg"]), stations,
+                                resolution=w.resolution)
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"the plan can't be made: {e}", "stations") from None
+    plan.check_limits(w.limits)   # a station outside the limits: refused now, before anything moves
+    intrinsics = None
+    if cmd.intrinsics_from is not None:
+        intrinsics = (cmd.intrinsics_from, stored_intrinsics(svc, w, cmd.intrinsics_from))
+    return svc.start_run(w.id, params, who, plan, activate=cmd.activate, intrinsics=intrinsics,
+                         settle_s=cmd.settle_s, min_corners=cmd.min_corners)
+
+
+def stored_intrinsics(svc, w, cid: str) -> dict:
+    """The stored calibration ``cid`` whose K and distortion a run keeps, refused unless usable here.
+
+    Unknown id: NotFound, as activating one is. Another head's calibration: ConfigError (a camera moved
+    to another head would have to be uploaded to it). Its image size must be the camera's: checked on a
+    snapshot now when the camera answers, else by the run on its first image (the run fails naming both).
+    """
+    from pantilt_service.calibration_run import intrinsics_size
+    try:
+        row = svc.store.get_calibration(cid)
+    except NotFound as e:
+        known = ", ".join(c["id"] for c in svc.store.list_calibrations(w.id)) or "none"
+        raise NotFound(f"intrinsics_from: {e} (head {w.id}'s stored calibrations: {known})") from None
+    if row["head"] != w.id:
+        raise ConfigError(f"intrinsics_from: calibration {cid} is of head {row['head']!r}, not {w.id!r}; "
+                          "keep the intrinsics of one of this head's calibrations (or upload the other one to "
+                          f"this head with PUT /heads/{w.id}/calibration first)", "intrinsics_from")
+    result = row["result"]
+    try:   # stored before uploads were checked for plausibility, or by an older version
+        check_result(result)
+    except (ConfigError, CalibrationError) as e:
+        raise ConfigError(f"intrinsics_from: calibration {cid}'s intrinsics can't be used: {e}",
+                          "intrinsics_from") from None
+    size = intrinsics_size(result)
+    try:
+        image = w.snapshot()
+        actual = (int(image.shape[1]), int(image.shape[0]))
+    except Exception:   # the camera doesn't answer now: the run checks its first image instead
+        actual = None
+    if actual is not None and actual != size:
+        raise ConfigError(f"intrinsics_from: calibration {cid} is for {size[0]}x{size[1]} images, but head "
+                          f"{w.id}'s camera gives {actual[0]}x{actual[1]}: estimate the intrinsics from the "
+                          "run's views (omit intrinsics_from), or pick a calibration made at this image size",
+                          "intrinsics_from")
+    return result
+
+
+def _nesting(obj) -> int:
+    """How deep lists and objects nest in ``obj`` (iteratively: no recursion limit to hit)."""
+    deepest, stack = 0, [(obj, 1)]
+    while stack:
+        x, d = stack.pop()
+        if isinstance(x, (dict, list)):
+            deepest = max(deepest, d)
+            if d <= MAX_NESTING:
+                stack.extend((v, d + 1) for v in (x.values() if isinstance(x, dict) else x))
+    return deepest
+
+
+def check_result(result: dict) -> None:
+    """A calibration result (spec section 4) fit to be stored or kept: ConfigError/CalibrationError naming why not."""
+    from calibration.result import validate_result
+    if _nesting(result) > MAX_NESTING:
+        raise ConfigError(f"the calibration result is nested more than {MAX_NESTING} levels deep: not a section 4 "
+                          "result (nor one it could be stored and served back as)", "calibration")
+    try:   # it names a missing field itself; what it didn't foresee is still a refusal, not a crash
+        validate_result(result)
+    except (ConfigError, CalibrationError):
+        raise
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+        raise ConfigError(f"not a calibration result: {e}", "calibration") from None
+
+
+def run_view(svc, rid: str) -> dict:
+    """A run as the API shows it (RunOut): the stored row, the live progress, the result once there is one."""
+    run = svc.store.get_run(rid)
+    job = svc.runs.get(rid)
+    if job is not None and run["state"] == "running":
+        run["progress"] = max(run["progress"], job.progress)
+    result = None
+    if run["calibration"] is not None:
+        result = svc.store.get_calibration(run["calibration"])["result"]
+    return {**{k: run[k] for k in ("id", "head", "state", "progress", "error", "calibration", "created",
+                                   "finished", "params")}, "result": result}
