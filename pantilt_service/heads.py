@@ -191,8 +191,11 @@ class HeadWorker:
     """The one thread that talks to a head's unit; see the module docstring."""
 
     def __init__(self, config: HeadConfig, bus: EventBus, *, metrics=None,
-                 unit_factory: Callable | None = None, camera_factory: Callable | None = None):
+                 unit_factory: Callable | None = None, camera_factory: Callable | None = None,
+                 stop_found_moving: bool = True):
         self.config = config
+        self.stop_found_moving = stop_found_moving
+        self._brought_up = False   # the first successful connection has been made
         self.id = config.id
         self.bus = bus
         self.metrics = metrics
@@ -224,6 +227,7 @@ class HeadWorker:
         self._halts = 0            # halts so far: a move queued before the latest one is never sent
         self._cmd_epoch = 0        # ... that of the command being executed
         self._moves_sent = 0       # moves put on the wire so far: which one is the newest
+        self._tried = threading.Event()   # set once the first connection attempt has ended, either way
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
@@ -281,6 +285,24 @@ class HeadWorker:
         h = self.unit.health()
         return {"connected": h.connected, "reconnects": h.reconnects, "commands": h.commands, "errors": h.errors,
                 "timeouts": h.timeouts, "last_error": h.last_error, "last_ok": h.last_ok}
+
+    def wait_ready(self, timeout: float = 10.0) -> None:
+        """Wait for the first connection attempt; UnavailableError naming why when the unit wasn't reached."""
+        self._tried.wait(timeout)
+        if not self._unit_ready:
+            raise UnavailableError(self.state().error or f"head {self.id} was not reached within {timeout:.0f} s")
+
+    def wait_idle(self, timeout: float) -> tuple[int, int]:
+        """Wait until the move in flight has ended and the head is still; its position then (steps)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            s = self.state()
+            if self._move is None and not s.moving and s.position_source == "unit":
+                return s.pan_steps, s.tilt_steps
+            if not s.connected and self._tried.is_set():
+                raise UnavailableError(s.error or f"head {self.id} is not connected")
+            time.sleep(0.02)
+        raise CommandTimeout(f"head {self.id} did not stop within {timeout:g} s")
 
     # -- leases ----------------------------------------------------------------------------------
     def lease(self, owner: str) -> None:
@@ -467,10 +489,37 @@ class HeadWorker:
             self._next_open = time.monotonic() + self._open_backoff
             self._open_backoff = min(self._open_backoff * 2, OPEN_BACKOFF_S[1])
             self._set_state(connected=False, position_source="unknown", error=str(e))
+            self._tried.set()
             return
         self._unit_ready = True
         self._open_backoff = OPEN_BACKOFF_S[0]
         self._poll()
+        if not self._brought_up:
+            self._brought_up = True
+            self._stop_if_found_moving()
+        self._tried.set()
+
+    def _stop_if_found_moving(self) -> None:
+        """At bring-up: a head moving that this process did not command (e.g. left jogging by a service
+        that crashed, its dead-man gone with it) is stopped, and an event says so."""
+        if not self.stop_found_moving or self._move is not None or self._deadline is not None:
+            return
+        s = self.state()
+        if not s.moving:
+            return
+        t0 = time.perf_counter()
+        try:
+            self.unit.halt()
+        except PanTiltError as e:
+            self._count_error("halt", e)
+            log.warning("head %s was found moving at start-up and could not be stopped: %s", self.id, e)
+            return
+        finally:
+            self._observe("halt", t0)
+        log.warning("head %s was found moving at start-up, not commanded by this service: halted", self.id)
+        self._fast_until = time.monotonic() + 2.0
+        self.bus.publish({"type": "move_aborted", "head": self.id, "reason": "found moving at start-up",
+                          "position_steps": [s.pan_steps, s.tilt_steps]})
 
     def _execute(self, cmd: _Cmd) -> None:
         if cmd.future.done():   # superseded while we were picking it up
@@ -929,13 +978,15 @@ class LeasedUnit:
 class Service:
     """Heads, runs, store and events for one app."""
 
-    def __init__(self, config: Config, store: Store, *, metrics=None, unit_factory=None, camera_factory=None):
+    def __init__(self, config: Config, store: Store, *, metrics=None, unit_factory=None, camera_factory=None,
+                 stop_found_moving: bool = True):
         self.config = config
         self.store = store
         self.metrics = metrics
         self.bus = EventBus()
         self.workers: dict[str, HeadWorker] = {
-            h.id: HeadWorker(h, self.bus, metrics=metrics, unit_factory=unit_factory, camera_factory=camera_factory)
+            h.id: HeadWorker(h, self.bus, metrics=metrics, unit_factory=unit_factory, camera_factory=camera_factory,
+                             stop_found_moving=stop_found_moving)
             for h in config.heads}
         self.runs: dict[str, "RunJob"] = {}
         self._runs_lock = threading.Lock()

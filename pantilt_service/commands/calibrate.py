@@ -3,6 +3,7 @@
 
 Drives a whole automated calibration run on a configured head (move, settle,
 capture, detect, solve: :func:`pantilt_service.calibration_run.run_calibration`),
+started through the core's one run-start path (:func:`pantilt_service.core.runs.start_run`),
 shows a progress bar on stderr, writes the result (spec section 4) atomically
 and prints a one-line summary. Exits non-zero with the reason when the run
 can't succeed.
@@ -41,13 +42,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from calibration.result import read_result, write_result
-    from drivers.camera import open_camera
-    from drivers.registry import open_unit
 
-    from ..calibration_run import default_ranges_deg, effective_limits, plan_from_ranges, run_calibration, summary
+    from ..calibration_run import summary
     from ..config import load_config
+    from ..core.commands import StartRun
+    from ..core.errors import CalibrationError
+    from ..core.local import CLI_META, cli_principal, local_control
 
-    head = load_config(args.config).head(args.head)
+    config = load_config(args.config)
+    head = config.head(args.head)
     if head.camera is None:
         raise ConfigError(f"head '{head.id}' has no camera configured: calibration needs one "
                           "(heads.camera: a snapshot URL, a stream URL or a V4L2 index)", "heads.camera")
@@ -66,11 +69,15 @@ def run(args) -> int:
         from tqdm import tqdm
         bar = tqdm(total=100, file=sys.stderr, unit="%", bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} [{elapsed}]{postfix}",
                    desc=f"calibrating {head.id}")
+    rid = None
 
-    def on_event(ev: dict) -> None:
-        if bar is None:
+    def on_event(event: dict) -> None:
+        if bar is None or event.get("type") != "calibration" or event.get("run") != rid:
             return
+        ev = event["event"]
         kind = ev["type"]
+        if kind in ("started", "finished"):
+            return
         if kind in ("station", "skipped"):
             note = f"station {ev['index'] + 1}: {ev['corners']} corners" + (" (skipped)" if kind == "skipped" else "")
         elif kind == "solving":
@@ -83,26 +90,29 @@ def run(args) -> int:
         bar.set_postfix_str(note[:60], refresh=False)
         bar.refresh()
 
-    unit = open_unit(head)
-    camera = None
     try:
-        unit.open()
-        limits = effective_limits(unit.limits(), head.limits)
-        default_pan, default_tilt = default_ranges_deg(limits, unit.resolution())
-        plan = plan_from_ranges(args.pan_range or default_pan, args.tilt_range or default_tilt, args.stations,
-                                unit.resolution())
-        # refuse ranges beyond the limits before the camera is even opened
-        plan.check_limits(limits)
-        camera = open_camera(head.camera)
-        result = run_calibration(unit, camera, head.board, plan, head_id=head.id, intrinsics=intrinsics,
-                                 on_event=on_event, settle_s=args.settle, min_corners=args.min_corners,
-                                 soft_limits=head.limits)
+        with local_control(config, head.id) as (control, service):
+            kept = None
+            if intrinsics is not None:   # the run keeps a stored calibration's intrinsics: store the file's
+                kept = service.store_calibration(head.id, {**intrinsics, "head": head.id}, source=str(args.intrinsics),
+                                                 activate=False)
+            control.listen(on_event)
+            # the one run-start path the API uses too: camera, plan from ranges within the limits, intrinsics
+            start = StartRun(pan_range_deg=None if args.pan_range is None else tuple(args.pan_range),
+                             tilt_range_deg=None if args.tilt_range is None else tuple(args.tilt_range),
+                             stations=args.stations, intrinsics_from=kept, settle_s=args.settle,
+                             min_corners=args.min_corners)
+            rid = control.execute_sync(head.id, start, cli_principal(), CLI_META, timeout=60.0).run_id
+            service.runs[rid].thread.join()
+            run = service.store.get_run(rid)
+            if run["state"] != "succeeded":
+                raise CalibrationError(run["error"] or f"the calibration run {run['state']}")
+            result = service.store.get_calibration(run["calibration"])["result"]
     finally:
         if bar is not None:
             bar.close()
-        if camera is not None and hasattr(camera, "close"):
-            camera.close()
-        unit.close()
+    if args.intrinsics:
+        result["intrinsics_from"] = str(args.intrinsics)
     write_result(out, result)
     print(f"{summary(result)}; written to {out}")
     # what the fit noticed goes to stderr, so stdout stays the one line scripts read

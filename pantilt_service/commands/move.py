@@ -1,6 +1,7 @@
 """``pantilt move --config C.toml --head ID (--pan DEG --tilt DEG | --pan-steps N --tilt-steps N)``.
 
-Moves a configured head through its driver and waits until it has stopped;
+Moves a configured head through the head-control core (the service's rules, one
+head, no server) and waits until it has stopped;
 prints the final position as JSON. Exits non-zero with the reason when the
 move can't be made (a limit, a timeout, the unit unavailable) or the head
 stopped somewhere else.
@@ -27,56 +28,48 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the head to stop (default 60)")
 
 
-def targets(args, resolution) -> tuple[int | None, int | None]:
-    """(pan, tilt) steps from the arguments; degrees through the unit's nominal resolution."""
+def axes(args):
+    """(pan, tilt) as the core's Axis values (None: the axis stays) from the arguments."""
+    from ..core.commands import Axis
     out = []
-    for axis, scale in (("pan", resolution.pan), ("tilt", resolution.tilt)):
+    for axis in ("pan", "tilt"):
         deg, steps = getattr(args, axis), getattr(args, f"{axis}_steps")
         if deg is not None and steps is not None:
             raise ConfigError(f"give --{axis} or --{axis}-steps, not both", axis)
-        if deg is not None:
-            if not math.isfinite(deg):
-                raise ConfigError(f"--{axis} must be a finite number of degrees", axis)
-            steps = round(math.radians(deg) / scale)
-        out.append(steps)
+        if deg is not None and not math.isfinite(deg):
+            raise ConfigError(f"--{axis} must be a finite number of degrees", axis)
+        out.append(None if deg is None and steps is None else Axis(deg=deg, steps=steps))
     if out == [None, None]:
         raise ConfigError("give --pan/--tilt (degrees) or --pan-steps/--tilt-steps", "pan")
     return out[0], out[1]
 
 
 def run(args) -> int:
-    from drivers.registry import open_unit
-
     from ..config import load_config
-    head = load_config(args.config).head(args.head)
+    from ..core.commands import Move
+    from ..core.local import CLI_META, cli_principal, local_control
+
+    config = load_config(args.config)
+    head = config.head(args.head)
     if not args.timeout > 0:
         raise ConfigError("--timeout must be positive", "timeout")
-    unit = open_unit(head)
-    try:
-        unit.open()
-        res = unit.resolution()
-        pan, tilt = targets(args, res)
-        if args.relative:
-            p0, t0 = unit.position()
-            pan = None if not pan else p0 + pan
-            tilt = None if not tilt else t0 + tilt
-        lim = unit.limits()
-        for axis, v, (lo, hi) in (("pan", pan, lim.pan), ("tilt", tilt, lim.tilt)):
-            if v is not None and not lo <= v <= hi:
-                from drivers.errors import LimitError
-                raise LimitError(f"{axis} target {v} steps is outside the {axis} limits [{lo}, {hi}]; not moved",
-                                 axis, v, (lo, hi))
-        unit.move_to(pan, tilt)
-        final = unit.wait(args.timeout)
-        missed = [(a, want, got) for a, want, got in (("pan", pan, final[0]), ("tilt", tilt, final[1]))
-                  if want is not None and want != got]
-        report = {"head": head.id, "pan": {"steps": final[0], "deg": round(math.degrees(final[0] * res.pan), 4)},
-                  "tilt": {"steps": final[1], "deg": round(math.degrees(final[1] * res.tilt), 4)},
-                  "target_steps": [pan, tilt]}
-        print(json.dumps(report))
-        if missed:
-            a, want, got = missed[0]
-            raise PanTiltError(f"the head stopped at {a} {got} steps, not at the target {want}")
-        return 0
-    finally:
-        unit.close()
+    pan_axis, tilt_axis = axes(args)
+    with local_control(config, head.id) as (control, service):
+        w = service.worker(head.id)
+        # the same rules as the service's: degrees, the limits (the unit's within the configured ones)
+        out = control.execute_sync(head.id, Move(pan_axis, tilt_axis, relative=args.relative), cli_principal(),
+                                   CLI_META)
+        pan = None if pan_axis is None else out.pan.steps
+        tilt = None if tilt_axis is None else out.tilt.steps
+        final = w.wait_idle(args.timeout)
+        res = w.resolution
+    missed = [(a, want, got) for a, want, got in (("pan", pan, final[0]), ("tilt", tilt, final[1]))
+              if want is not None and want != got]
+    report = {"head": head.id, "pan": {"steps": final[0], "deg": round(math.degrees(final[0] * res.pan), 4)},
+              "tilt": {"steps": final[1], "deg": round(math.degrees(final[1] * res.tilt), 4)},
+              "target_steps": [pan, tilt]}
+    print(json.dumps(report))
+    if missed:
+        a, want, got = missed[0]
+        raise PanTiltError(f"the head stopped at {a} {got} steps, not at the target {want}")
+    return 0

@@ -2,8 +2,8 @@
 
 Solves the repositioning problem (paper section 4, :mod:`calibration.reposition`)
 for a world point (metres, board frame) and a target pixel (default the
-principal point), within the unit's limits and the head's configured soft
-limits, nearest to where the head is now; moves there, waits until it has
+principal point) through the head-control core, within the unit's limits and the
+head's configured soft limits, nearest to where the head is now; moves there, waits until it has
 stopped and prints JSON with the steps, the angles (degrees, through the
 calibration) and the predicted pixel and its error.
 """
@@ -29,21 +29,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="solve and print, but don't move")
 
 
-def _soft_limits(head):
-    lim = getattr(head, "limits", None)
-    if lim is None or (lim.pan_steps is None and lim.tilt_steps is None):
-        return None
-    return (lim.pan_steps, lim.tilt_steps)
-
-
 def run(args) -> int:
-    from calibration.reposition import solve
     from calibration.result import model_from_result, read_result
-    from drivers.registry import open_unit
 
     from ..config import load_config
+    from ..core.commands import Point
+    from ..core.local import CLI_META, cli_principal, local_control
 
-    head = load_config(args.config).head(args.head)
+    config = load_config(args.config)
+    head = config.head(args.head)
     if not all(math.isfinite(v) for v in args.world):
         raise ConfigError("--world must be three finite numbers (metres)", "world")
     if args.pixel is not None and not all(math.isfinite(v) for v in args.pixel):
@@ -56,36 +50,34 @@ def run(args) -> int:
                           "calibration")
     model = model_from_result(result)
 
-    unit = open_unit(head)
-    try:
-        unit.open()
-        current = unit.position()
-        sol = solve(model, args.world, args.pixel, current_steps=current, limits=unit.limits(),
-                    soft_limits=_soft_limits(head))
-        final = current
-        if not args.dry_run:
-            unit.move_to(sol.pan_steps, sol.tilt_steps)
-            final = unit.wait(args.timeout)
-    finally:
-        unit.close()
-    pan, tilt = model.angles_from_steps(final[0], final[1])
+    cmd = Point(tuple(args.world), None if args.pixel is None else tuple(args.pixel), move=not args.dry_run)
+    with local_control(config, head.id) as (control, service):
+        w = service.worker(head.id)
+        # the file's calibration is the one the core points with (within the limits the service keeps to)
+        service.store_calibration(head.id, result, source=str(args.calibration), activate=True)
+        current = w.wait_idle(args.timeout)
+        out = control.execute_sync(head.id, cmd, cli_principal(), CLI_META)
+        final = w.wait_idle(args.timeout) if not args.dry_run else current
+    target = (out.pan.steps, out.tilt.steps)
+    pan, tilt = model.angles_from_steps(target[0], target[1])
+    fpan, ftilt = model.angles_from_steps(final[0], final[1])
     report = {
         "head": head.id,
-        "pan": {"steps": int(sol.pan_steps), "deg": round(math.degrees(sol.pan), 6)},
-        "tilt": {"steps": int(sol.tilt_steps), "deg": round(math.degrees(sol.tilt), 6)},
-        "predicted_pixel": [round(float(v), 4) for v in sol.predicted_pixel],
-        "target_pixel": [round(float(v), 4) for v in sol.target_pixel],
-        "error_px": round(float(sol.error_px), 4),
-        "branch": sol.branch,
-        "outside_coverage": bool(sol.outside_coverage),   # the pixel is past where the calibration saw corners
+        "pan": {"steps": int(target[0]), "deg": round(math.degrees(float(pan)), 6)},
+        "tilt": {"steps": int(target[1]), "deg": round(math.degrees(float(tilt)), 6)},
+        "predicted_pixel": [round(float(v), 4) for v in out.predicted_pixel],
+        "target_pixel": [round(float(v), 4) for v in out.target_pixel],
+        "error_px": round(float(out.error_px), 4),
+        "branch": out.branch,
+        "outside_coverage": bool(out.outside_coverage),   # the pixel is past where the calibration saw corners
         "world": [float(v) for v in args.world],
         "from_steps": [int(current[0]), int(current[1])],
-        "final": {"pan": {"steps": int(final[0]), "deg": round(math.degrees(float(pan)), 6)},
-                  "tilt": {"steps": int(final[1]), "deg": round(math.degrees(float(tilt)), 6)}},
+        "final": {"pan": {"steps": int(final[0]), "deg": round(math.degrees(float(fpan)), 6)},
+                  "tilt": {"steps": int(final[1]), "deg": round(math.degrees(float(ftilt)), 6)}},
         "moved": not args.dry_run,
     }
     print(json.dumps(report))
-    if not args.dry_run and (final[0], final[1]) != (sol.pan_steps, sol.tilt_steps):
+    if not args.dry_run and (final[0], final[1]) != target:
         raise PanTiltError(f"the head stopped at ({final[0]}, {final[1]}) steps, not at the target "
-                           f"({sol.pan_steps}, {sol.tilt_steps})")
+                           f"({target[0]}, {target[1]})")
     return 0

@@ -53,6 +53,27 @@ def test_jog_channel_survives_garbage_and_answers_each_message(live):
 
 
 @pytest.mark.timeout(60)
+def test_jog_reports_the_same_error_kinds_as_rest(live):
+    """A refused jog message names the refusal as REST does ("busy", "limit"), not a Python class name."""
+    from websockets.sync.client import connect
+    live.service.worker(HEAD).lease("r-test")      # as a calibration run holds it
+    try:
+        rest = live.client.post(f"/heads/{HEAD}/velocity", json={"pan_deg_s": 5.0})
+        assert rest.status_code == 409
+        url = live.url.replace("http", "ws") + f"/api/v1/heads/{HEAD}/jog"
+        start = live.sim.true_steps()
+        with connect(url) as ws:
+            ws.send(json.dumps({"pan": 1.0, "tilt": 0.0, "speed": 0.5}))
+            msg = json.loads(ws.recv(3))
+        assert msg["type"] == "error" and msg["error"] == rest.json()["error"] == "busy", msg
+        assert "r-test" in msg["detail"]
+        time.sleep(0.2)
+        assert live.sim.true_steps() == pytest.approx(start, abs=0.5)
+    finally:
+        live.service.worker(HEAD).release("r-test")
+
+
+@pytest.mark.timeout(60)
 def test_jog_to_an_unknown_head_closes_with_4404(live):
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
