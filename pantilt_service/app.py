@@ -22,7 +22,7 @@ from .auth import Auth, install_log_redaction
 from .config import Config
 from .core.control import Control
 from .core.errors import ConfigError, LimitError, PanTiltError, error_kind
-from .heads import Service
+from .core.service import Service
 from .metrics import Metrics
 from .schemas import ErrorOut
 from .store import Store

@@ -29,6 +29,7 @@ from calibration.errors import CalibrationError, ConfigError, PanTiltError
 from calibration.result import jsonable, validate_result
 
 from .core.errors import CalibrationCancelled
+from .core.guard import narrow_limits
 
 #: Fewest stations on each single-axis sweep (with the shared reference): the step fit needs three.
 MIN_AXIS_STATIONS = 3
@@ -109,25 +110,9 @@ class Plan:
             raise CalibrationError("the plan can't calibrate: " + "; ".join(problems))
 
 
-def _soft(soft_limits, hard):
-    """Soft limits as a drivers.unit.Limits (an axis without them keeps the unit's), or None."""
-    if soft_limits is None:
-        return None
-    from drivers.unit import Limits
-    if hasattr(soft_limits, "pan_steps"):
-        pan, tilt = soft_limits.pan_steps, soft_limits.tilt_steps
-    elif hasattr(soft_limits, "pan"):
-        pan, tilt = soft_limits.pan, soft_limits.tilt
-    else:
-        pan, tilt = soft_limits
-    if pan is None and tilt is None:
-        return None
-    return Limits(pan=tuple(pan) if pan is not None else hard.pan, tilt=tuple(tilt) if tilt is not None else hard.tilt)
-
-
 def effective_limits(unit_limits, soft_limits):
-    """The limits a run keeps to: the configuration's soft limits where given, else the unit's."""
-    return _soft(soft_limits, unit_limits) or unit_limits
+    """The limits a run keeps to: the unit's intersected with the configured soft limits (guard.narrow_limits)."""
+    return narrow_limits(unit_limits, soft_limits)
 
 
 def _reference(pairs) -> tuple[int, int]:
@@ -374,9 +359,8 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
         raise failed(f"the head is not answering ({e}): check its port, cable, power and baud rate") from e
     try:
         plan.check_limits(limits)
-        soft = _soft(soft_limits, limits)
-        if soft is not None:
-            plan.check_limits(soft, "soft limits")
+        if soft_limits is not None:
+            plan.check_limits(narrow_limits(limits, soft_limits), "soft limits")
     except LimitError as e:
         emit({"type": "failed", "progress": 0.0, "error": str(e), "cancelled": False})
         raise

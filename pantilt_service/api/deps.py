@@ -9,7 +9,8 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from ..auth import Principal, token_from
 from ..core.control import Control
-from ..heads import HeadWorker, Service
+from ..core.service import Service
+from ..core.worker import HeadWorker
 from ..store import Store
 
 # declared so the OpenAPI docs show the scheme; the token itself is read by token_from (header or ?token=)

@@ -26,7 +26,7 @@ def cli_principal():
 @contextlib.contextmanager
 def local_control(config, head_id: str, *, connect_timeout: float = 15.0):
     """``(control, service)`` for ``head_id`` of ``config``, connected; everything closed on exit."""
-    from pantilt_service.heads import Service
+    from .service import Service
     from pantilt_service.store import Store
 
     from .control import Control

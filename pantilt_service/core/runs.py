@@ -7,15 +7,24 @@ hands the plan to the service, which runs it in a background :class:`RunJob`.
 
 from __future__ import annotations
 
-from .errors import CalibrationError, ConfigError, NotFound, UnavailableError
+import logging
+import threading
 
+from calibration.result import jsonable
+from pantilt_service.calibration_run import (default_ranges_deg, intrinsics_size, plan_from_ranges,
+                                             run_calibration)
+
+from .errors import CalibrationCancelled, CalibrationError, ConfigError, NotFound, PanTiltError, UnavailableError
+from .leased import LeasedUnit
+from .thumbnails import station_thumbnail
+
+log = logging.getLogger("pantilt.runs")
 DEFAULT_STATIONS = 25
 MAX_NESTING = 32   # a section 4 result is a few levels deep; far deeper can't even be served back (pydantic)
 
 
 def start_run(svc, head_id: str, cmd, who: str) -> str:
     """Start the run ``cmd`` (a ``StartRun``) on ``head_id`` for ``who``; the run's id. Refusals raise first."""
-    from pantilt_service.calibration_run import default_ranges_deg, plan_from_ranges
     w = svc.worker(head_id)
     if w.config.camera is None:   # refused before the head is leased or moved
         raise ConfigError(f"head {w.id} has no camera configured: a calibration run needs one "
@@ -52,7 +61,6 @@ def stored_intrinsics(svc, w, cid: str) -> dict:
     to another head would have to be uploaded to it). Its image size must be the camera's: checked on a
     snapshot now when the camera answers, else by the run on its first image (the run fails naming both).
     """
-    from pantilt_service.calibration_run import intrinsics_size
     try:
         row = svc.store.get_calibration(cid)
     except NotFound as e:
@@ -119,3 +127,76 @@ def run_view(svc, rid: str) -> dict:
         result = svc.store.get_calibration(run["calibration"])["result"]
     return {**{k: run[k] for k in ("id", "head", "state", "progress", "error", "calibration", "created",
                                    "finished", "params")}, "result": result}
+
+
+class RunJob:
+    """One calibration run in a background thread."""
+
+    def __init__(self, service, rid: str, head: str, plan, activate: bool,
+                 intrinsics: tuple[str, dict] | None = None, *, settle_s: float | None = None,
+                 min_corners: int | None = None):
+        self.service, self.id, self.head, self.plan, self.activate = service, rid, head, plan, activate
+        self.intrinsics = intrinsics   # (calibration id, its result): keep its K and distortion
+        self.options = {k: v for k, v in (("settle_s", settle_s), ("min_corners", min_corners)) if v is not None}
+        self.cancel = threading.Event()
+        self.shutdown = False
+        self.thread: threading.Thread | None = None
+        self.progress = 0.0
+
+    def start(self) -> None:
+        self.thread = threading.Thread(target=self._run, name=f"run-{self.id}", daemon=True)
+        self.thread.start()
+
+    def _emit(self, event: dict) -> None:
+        store = self.service.store
+        seq = store.add_run_event(self.id, event)
+        if "progress" in event and isinstance(event["progress"], (int, float)):
+            self.progress = float(event["progress"])
+            store.update_run(self.id, progress=self.progress)
+        self.service.bus.publish({"type": "calibration", "head": self.head, "run": self.id, "seq": seq,
+                                  "event": event})
+
+    def on_event(self, event: dict) -> None:
+        clean = jsonable({k: v for k, v in event.items() if k not in ("image", "detection")})
+        if event.get("type") == "station" and event.get("image") is not None:
+            try:
+                jpeg = station_thumbnail(event["image"], event.get("detection"), self.service.worker(self.head)
+                                         .config.board)
+                self.service.store.put_station_image(self.id, int(event.get("index", 0)), jpeg)
+                clean["image_url"] = f"/api/v1/calibrations/{self.id}/stations/{int(event.get('index', 0))}/image"
+            except Exception:
+                log.exception("run %s: station thumbnail failed", self.id)
+        self._emit(clean)
+
+    def _run(self) -> None:
+        svc, store = self.service, self.service.store
+        w = svc.worker(self.head)
+        store.update_run(self.id, state="running")
+        self._emit({"type": "started", "progress": 0.0})
+        try:
+            unit = LeasedUnit(w, self.id, self.cancel)
+            result = run_calibration(unit, w.camera, w.config.board, self.plan, head_id=self.head,
+                                     intrinsics=None if self.intrinsics is None else self.intrinsics[1],
+                                     on_event=self.on_event, cancel=self.cancel, soft_limits=w.config.limits,
+                                     **self.options)
+            if self.cancel.is_set():
+                raise CalibrationCancelled("cancelled")
+            result = jsonable(result)
+            if self.intrinsics is not None:   # where K and dist came from (spec section 4: an extra field)
+                result["intrinsics_from"] = self.intrinsics[0]
+            result.setdefault("head", self.head)
+            cid = svc.store_calibration(self.head, result, source=self.id, activate=self.activate)
+            store.update_run(self.id, state="succeeded", progress=1.0, calibration=cid)
+            self._emit({"type": "finished", "state": "succeeded", "progress": 1.0, "calibration": cid,
+                        "activated": self.activate})
+        except BaseException as e:
+            cancelled = self.cancel.is_set() or isinstance(e, CalibrationCancelled)
+            if not cancelled and not isinstance(e, PanTiltError):
+                log.exception("run %s failed", self.id)
+            state = "interrupted" if self.shutdown else "cancelled" if cancelled else "failed"
+            msg = ("the service stopped during the run" if self.shutdown else "cancelled" if cancelled
+                   else (str(e) or type(e).__name__))
+            store.update_run(self.id, state=state, error=msg)
+            self._emit({"type": "finished", "state": state, "error": msg})
+        finally:
+            w.release(self.id)

@@ -3,7 +3,7 @@
 The real app under uvicorn on the simulator over TCP at 9600 baud. Pelco-D has no
 soft limits of its own and runs a speed move until its hard stop; a FLIR PTU stops
 at its own limits but not at the narrower ones of the configuration. The head's
-worker stops the move from its polls (``pantilt_service.heads``: position plus the
+worker stops the move from its polls (``pantilt_service.core.guard``: position plus the
 distance needed to stop must stay inside the limit), so the true position, sampled
 in the simulator every few milliseconds, never passes the limit: no overshoot
 margin is allowed.

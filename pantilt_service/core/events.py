@@ -1,0 +1,103 @@
+"""The event bus: state changes, moves, link up/down and run progress, to SSE clients and listeners."""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import threading
+import time
+from typing import Callable
+
+from pantilt_service.store import now_iso
+
+log = logging.getLogger("pantilt.events")
+
+
+class EventBus:
+    """Fan-out of event dicts from any thread to asyncio subscribers (SSE) and sync listeners.
+
+    Every event gets an ``event_id``, increasing (a run's own ``seq`` stays its own), and the last ``keep`` are kept, so a client that
+    reconnects (SSE ``Last-Event-ID``) gets what it missed. Numbers start from the boot time in
+    milliseconds: a client whose last number is from before a restart is told of the gap.
+    """
+
+    def __init__(self, maxsize: int = 1000, keep: int = 1000):
+        self._subs: set[tuple[asyncio.AbstractEventLoop, asyncio.Queue]] = set()
+        self._listeners: list[Callable[[dict], None]] = []
+        self._lock = threading.Lock()
+        self.maxsize = maxsize
+        self._seq = int(time.time() * 1000)
+        self._recent: collections.deque[dict] = collections.deque(maxlen=keep)
+
+    def subscribe(self, after: int | None = None, last: int = 0) -> "Subscription":
+        """A live subscription; its ``backlog`` holds the kept events with ``event_id`` > ``after``
+        (or the ``last`` newest), taken under the same lock as publishing, so none is lost or doubled."""
+        loop = asyncio.get_running_loop()
+        q: asyncio.Queue = asyncio.Queue(self.maxsize)
+        with self._lock:
+            self._subs.add((loop, q))
+            if after is not None:
+                backlog = [e for e in self._recent if e["event_id"] > after]
+                oldest = self._recent[0]["event_id"] if self._recent else self._seq + 1
+                if after + 1 < oldest or after > self._seq:   # fell out of the buffer, or from before a restart
+                    backlog.insert(0, {"type": "gap", "after": after, "oldest": oldest, "time": now_iso(),
+                                       "detail": "events were missed: re-read the state (GET /heads)"})
+            else:
+                # history for a log view, marked so that a client doesn't take it for the state now
+                backlog = [{**e, "replayed": True} for e in list(self._recent)[-last:]] if last > 0 else []
+        return Subscription(self, loop, q, backlog)
+
+    def unsubscribe(self, loop, q) -> None:
+        with self._lock:
+            self._subs.discard((loop, q))
+
+    def listen(self, fn: Callable[[dict], None]) -> None:
+        with self._lock:
+            self._listeners.append(fn)
+
+    def publish(self, event: dict) -> None:
+        event.setdefault("time", now_iso())
+        with self._lock:
+            self._seq += 1
+            event["event_id"] = self._seq
+            self._recent.append(event)
+            subs, listeners = list(self._subs), list(self._listeners)
+        for fn in listeners:
+            try:
+                fn(event)
+            except Exception:   # a listener's bug must not stop the head's worker
+                log.exception("event listener failed")
+        for loop, q in subs:
+            try:
+                loop.call_soon_threadsafe(_offer, q, event)
+            except RuntimeError:   # the loop is closed: that subscriber is gone
+                self.unsubscribe(loop, q)
+
+
+def _offer(q: asyncio.Queue, event: dict) -> None:
+    try:
+        q.put_nowait(event)
+    except asyncio.QueueFull:   # a slow client loses events rather than stalling everyone
+        pass
+
+
+class Subscription:
+    def __init__(self, bus: EventBus, loop, q: asyncio.Queue, backlog: list[dict] | None = None):
+        self.bus, self.loop, self.queue = bus, loop, q
+        self.backlog = backlog or []
+
+    async def get(self, timeout: float | None = None) -> dict | None:
+        try:
+            return await asyncio.wait_for(self.queue.get(), timeout)
+        except asyncio.TimeoutError:
+            return None
+
+    def close(self) -> None:
+        self.bus.unsubscribe(self.loop, self.queue)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,115 @@
+"""The motion guard: limits and stopping distances as pure functions (no unit, no worker, no clock).
+
+A unit in velocity mode runs until told otherwise: Pelco-D knows no soft limits at all, and the
+configuration's ``[heads.limits]`` are narrower than any unit's. So the worker stops a continuous
+move itself, from its fast polls, while the head is still far enough from the limit to stop before
+it: ``position + lag * speed + speed**2 / (2 * decel)`` must stay inside the limit, where ``lag`` is
+two poll periods (the read is that old when the stop goes out) and ``decel`` the low
+:data:`STOP_DECEL_RAD_S2`; the speed is the larger of the one asked for (+20%: Pelco-D's speed
+bytes are coarse) and the one seen between polls.
+
+Limits are ``drivers.unit.Limits`` (``.pan``/``.tilt`` as (lo, hi) steps); resolutions radians per
+step (``drivers.unit.Resolution`` or anything with ``.pan``/``.tilt``).
+"""
+
+from __future__ import annotations
+
+import math
+
+from .errors import LimitError
+
+#: Deceleration assumed when stopping a continuous move before a limit: low on purpose (a unit
+#: that stops faster stops short of the limit, never past it). Pelco-D can't report its own.
+STOP_DECEL_RAD_S2 = math.radians(100.0)
+#: The speed asked for is taken this much higher: Pelco-D's speed bytes are coarse.
+SPEED_MARGIN = 1.2
+AXES = ("pan", "tilt")
+
+
+def narrow_limits(unit_limits, soft):
+    """The unit's limits intersected with configured soft limits: the one rule for soft limits.
+
+    ``soft``: None, or an object with ``.pan_steps``/``.tilt_steps`` (the configuration's
+    ``[heads.limits]``), or with ``.pan``/``.tilt``, or a pair ((pan_lo, pan_hi), (tilt_lo, tilt_hi));
+    an axis given as None keeps the unit's. A soft limit wider than the unit's can't widen it.
+    """
+    from drivers.unit import Limits
+    if soft is None:
+        return unit_limits
+    if hasattr(soft, "pan_steps"):
+        pan, tilt = soft.pan_steps, soft.tilt_steps
+    elif hasattr(soft, "pan"):
+        pan, tilt = soft.pan, soft.tilt
+    else:
+        pan, tilt = soft
+
+    def cut(unit_lim, cfg):
+        if cfg is None:
+            return tuple(unit_lim)
+        return (max(unit_lim[0], cfg[0]), min(unit_lim[1], cfg[1]))
+    return Limits(cut(unit_limits.pan, pan), cut(unit_limits.tilt, tilt))
+
+
+def check_target(limits, pan, tilt) -> None:
+    """LimitError when a position target (steps; None = the axis stays) lies outside ``limits``."""
+    if limits is None:
+        return
+    for axis, v, (lo, hi) in (("pan", pan, limits.pan), ("tilt", tilt, limits.tilt)):
+        if v is not None and not lo <= v <= hi:
+            raise LimitError(f"{axis} target {v} steps is outside the {axis} limits [{lo}, {hi}]", axis, v, (lo, hi))
+
+
+def stop_lag(poll_period_s: float, poll_s: float) -> float:
+    """How old a position read can be when the stop it prompts goes out: two poll periods plus reads."""
+    return 2.0 * (poll_period_s + poll_s)
+
+
+def stop_distance(speed: float, lag_s: float, resolution_rad: float | None,
+                  decel_rad_s2: float = STOP_DECEL_RAD_S2) -> float:
+    """Steps an axis at ``speed`` steps/s may still travel after a read that saw it, until stopped.
+
+    Without a resolution the braking distance is taken as another ``lag_s`` at full speed.
+    """
+    speed = abs(speed)
+    decel = decel_rad_s2 / resolution_rad if resolution_rad else None
+    braking = speed * speed / (2.0 * decel) if decel else speed * lag_s
+    return speed * lag_s + braking
+
+
+def limit_ahead(limits, resolution, axis: str, v: float, pos: float, lag_s: float, seen_speed: float = 0.0):
+    """(bound, distance needed) when a move at ``v`` steps/s from ``pos`` can't stop inside the limit, else None.
+
+    An axis whose limits span a full turn (Pelco-D's default pan) wraps: there is no limit to run into.
+    """
+    if limits is None or not v:
+        return None
+    lo, hi = getattr(limits, axis)
+    res = getattr(resolution, axis, None)
+    if res and (hi - lo) * abs(res) >= 0.99 * 2 * math.pi:
+        return None
+    need = stop_distance(max(abs(v) * SPEED_MARGIN, seen_speed), lag_s, abs(res) if res else None)
+    if v > 0 and pos + need >= hi:
+        return hi, need
+    if v < 0 and pos - need <= lo:
+        return lo, need
+    return None
+
+
+def check_velocity(limits, resolution, pan_sps: float, tilt_sps: float, pan: float, tilt: float, lag_s: float) -> None:
+    """LimitError for a continuous move that points into a limit the head is at (or can't stop before)."""
+    for axis, v, pos in (("pan", pan_sps, pan), ("tilt", tilt_sps, tilt)):
+        hit = limit_ahead(limits, resolution, axis, v, pos, lag_s)
+        if hit is not None:
+            bound, need = hit
+            lo_hi = getattr(limits, axis)
+            side = "upper" if v > 0 else "lower"
+            raise LimitError(f"{axis} velocity {v:+g} steps/s points into the {side} {axis} limit {bound} "
+                             f"(limits [{lo_hi[0]}, {lo_hi[1]}]): the head is at {pos} steps and needs "
+                             f"{need:.0f} steps to stop at that speed; turn the other way or go slower",
+                             axis, v, tuple(lo_hi))
+
+
+def axes_to_stop(limits, resolution, velocity, position, seen_speeds, lag_s) -> tuple[bool, bool]:
+    """During a continuous move: which axes (pan, tilt) can no longer stop inside their limits."""
+    return tuple(limit_ahead(limits, resolution, axis, velocity[i], position[i], lag_s, seen_speeds[i]) is not None
+                 for i, axis in enumerate(AXES))

@@ -1,0 +1,221 @@
+"""What the worker learns from its unit and tells: polls, the head's state, move events, the stops.
+
+:class:`Polling` is the part of :class:`~pantilt_service.core.worker.HeadWorker` that runs between
+commands: it reads the unit (fast while moving, slow when idle), keeps the state served from
+memory, publishes move and link events, stops a continuous move before a limit
+(:mod:`pantilt_service.core.guard`) or when its dead-man runs out, and, at bring-up, stops a head
+found moving that this process did not command.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+from pantilt_service.store import now_iso
+
+from . import guard
+from .errors import CommandTimeout, PanTiltError, UnavailableError
+
+log = logging.getLogger("pantilt.heads")
+
+POLL_VELOCITY_S = 0.05   # 20 Hz while a continuous move runs: it is stopped before a limit from these reads
+
+
+@dataclass
+class HeadState:
+    """What the service knows of a head, served from memory."""
+    connected: bool = False
+    moving: bool = False
+    pan_steps: int | None = None
+    tilt_steps: int | None = None
+    position_source: str = "unknown"     # "unit" (read from it) or "unknown" (after a fault, until re-read)
+    error: str | None = None
+    time: str = field(default_factory=now_iso)
+    velocity: bool = False
+
+    @property
+    def move_status(self) -> str:
+        if not self.connected or self.position_source != "unit":
+            return "UNKNOWN"
+        return "MOVING" if self.moving else "IDLE"
+
+    def copy(self) -> "HeadState":
+        return HeadState(**self.__dict__)
+
+
+class Polling:
+    """Mixed into HeadWorker: the methods its thread runs between commands (they share its attributes)."""
+
+    def stop_lag(self) -> float:
+        """How old a read can be when the stop it prompts goes out (see guard.stop_lag)."""
+        return guard.stop_lag(POLL_VELOCITY_S, self._poll_s)
+
+    def _stop_if_found_moving(self) -> None:
+        """At bring-up: a head moving that this process did not command (e.g. left jogging by a service
+        that crashed, its dead-man gone with it) is stopped, and an event says so."""
+        if not self.stop_found_moving or self._move is not None or self._deadline is not None:
+            return
+        s = self.state()
+        if not s.moving:
+            return
+        t0 = time.perf_counter()
+        try:
+            self.unit.halt()
+        except PanTiltError as e:
+            self._count_error("halt", e)
+            log.warning("head %s was found moving at start-up and could not be stopped: %s", self.id, e)
+            return
+        finally:
+            self._observe("halt", t0)
+        log.warning("head %s was found moving at start-up, not commanded by this service: halted", self.id)
+        self._fast_until = time.monotonic() + 2.0
+        self.bus.publish({"type": "move_aborted", "head": self.id, "reason": "found moving at start-up",
+                          "position_steps": [s.pan_steps, s.tilt_steps]})
+
+    def _guard_limits(self, p: int, t: int, speeds: tuple[float, float]) -> None:
+        """During a continuous move: stop each axis that could no longer stop inside its limit."""
+        m = self._move
+        if m is None or m["kind"] != "velocity" or self._deadline is None or not m.get("velocity"):
+            return
+        v = list(m["velocity"])
+        stop = guard.axes_to_stop(self._limits, self._resolution, v, (p, t), speeds, self.stop_lag())
+        if not any(stop):
+            return
+        for i in range(2):
+            if stop[i]:
+                v[i] = 0.0
+        try:
+            if any(v):
+                self.unit.velocity(v[0], v[1])      # the other axis goes on
+                m["velocity"] = tuple(v)
+                return
+            self.unit.halt()
+        except PanTiltError as e:
+            self._count_error("limit_stop", e)
+            self._deadline = time.monotonic()      # the dead-man retries the stop at once
+            return
+        self._deadline = None
+        self._set_state(velocity=False)
+        self._end_move("move_completed", "limit")
+        self._fast_until = time.monotonic() + 2.0
+
+    def _deadman(self) -> None:
+        try:
+            self.unit.halt()
+        except PanTiltError as e:
+            self._count_error("deadman", e)
+            self._fault(e)
+            # the head may still be spinning (the link was down): keep the dead-man armed until a halt gets through
+            self._deadline = time.monotonic() + 0.25
+            return
+        self._deadline = None
+        self._set_state(velocity=False)
+        self._end_move("move_completed", "deadman")
+        self._fast_until = time.monotonic() + 2.0
+
+    # -- moves and polling -------------------------------------------------------------------------
+    def _started(self, kind, pan, tilt, velocity=None) -> None:
+        self._moves_sent += 1
+        if self._move is not None:
+            self._end_move("move_aborted", "superseded")
+        if kind != "velocity" and self._deadline is not None:
+            self._deadline = None   # a position move ends the continuous one
+        self._move = {"kind": kind, "target": (pan, tilt), "t0": time.monotonic(), "seen_moving": False,
+                      "velocity": velocity}
+        self._set_state(moving=True)
+        ev = {"type": "move_started", "head": self.id, "kind": kind}
+        if kind == "velocity":
+            ev["velocity_steps_s"] = list(velocity)
+        else:
+            ev["target_steps"] = [pan, tilt]
+        self.bus.publish(ev)
+
+    def _end_move(self, kind: str, reason: str) -> None:
+        m, self._move = self._move, None
+        if kind == "move_aborted" and m is None:
+            return
+        s = self.state()
+        ev = {"type": kind, "head": self.id, "reason": reason, "position_steps": [s.pan_steps, s.tilt_steps]}
+        if m is not None:
+            ev["kind"] = m["kind"]
+            if m["kind"] != "velocity":
+                ev["target_steps"] = list(m["target"])
+        self.bus.publish(ev)
+
+    def _poll(self) -> None:
+        self._last_poll = time.monotonic()
+        t0 = time.perf_counter()
+        try:
+            # one round of reads: when it says stopped, its position is the final one
+            moving, (p, t) = self.unit.motion()
+            moving = bool(moving)
+        except PanTiltError as e:
+            self._count_error("poll", e)
+            self._fault(e)
+            return
+        finally:
+            self._observe("poll", t0)
+        now = time.monotonic()
+        self._poll_s = 0.7 * self._poll_s + 0.3 * (time.perf_counter() - t0)
+        seen, self._seen = self._seen, (now, p, t)
+        speeds = (0.0, 0.0)
+        if seen is not None and now - seen[0] > 1e-3:
+            speeds = (abs(p - seen[1]) / (now - seen[0]), abs(t - seen[2]) / (now - seen[0]))
+        self._guard_limits(p, t, speeds)
+        was = self.state()
+        self._set_state(connected=True, pan_steps=p, tilt_steps=t, moving=moving, position_source="unit",
+                        error=None, velocity=self._deadline is not None)
+        if not was.connected or was.position_source != "unit":
+            self.bus.publish({"type": "link_up", "head": self.id})
+        if self.metrics is not None and self.unit is not None:
+            self.metrics.reconnects.labels(self.id).set(self.unit.health().reconnects)
+        m = self._move
+        if m is not None:
+            if moving:
+                m["seen_moving"] = True
+            elif m["kind"] != "velocity":
+                target = m["target"]
+                at_target = all(v is None or v == q for v, q in zip(target, (p, t)))
+                if at_target or m["seen_moving"] or time.monotonic() - m["t0"] > 1.0:
+                    self._end_move("move_completed", "arrived" if at_target else "stopped")
+            elif m["seen_moving"] and self._deadline is None:
+                self._end_move("move_completed", "stopped")
+        if (p, t, moving) != (was.pan_steps, was.tilt_steps, was.moving) or not was.connected:
+            self._publish_state()
+
+    def _fault(self, e: Exception) -> None:
+        was = self.state()
+        self._set_state(connected=False if isinstance(e, (UnavailableError, CommandTimeout)) else was.connected,
+                        position_source="unknown", error=str(e))
+        if self._move is not None:
+            self._end_move("move_aborted", f"link: {e}")
+        if was.connected:
+            if self.metrics is not None:
+                self.metrics.link_down.labels(self.id).inc()
+            self.bus.publish({"type": "link_down", "head": self.id, "error": str(e)})
+            self._publish_state()
+
+    def _set_state(self, **kw) -> None:
+        with self._state_lock:
+            for k, v in kw.items():
+                setattr(self._state, k, v)
+            self._state.time = now_iso()
+
+    def _publish_state(self) -> None:
+        s = self.state()
+        self.bus.publish({"type": "state", "head": self.id, "connected": s.connected, "moving": s.moving,
+                          "move_status": s.move_status, "pan_steps": s.pan_steps, "tilt_steps": s.tilt_steps,
+                          "position_source": s.position_source, "error": s.error})
+
+    # -- metrics ---------------------------------------------------------------------------------
+    def _observe(self, kind: str, t0: float) -> None:
+        self.commands += 1
+        if self.metrics is not None:
+            self.metrics.commands.labels(self.id, kind).inc()
+            self.metrics.latency.labels(self.id, kind).observe(time.perf_counter() - t0)
+
+    def _count_error(self, kind: str, e: Exception) -> None:
+        if self.metrics is not None:
+            self.metrics.errors.labels(self.id, type(e).__name__).inc()
