@@ -1,4 +1,8 @@
-"""FastAPI dependencies as ``Annotated`` aliases: the service, the store, a head, the caller's role."""
+"""FastAPI dependencies as ``Annotated`` aliases: the service, the store, a head, the caller's role.
+
+All ``async`` (none does I/O): FastAPI runs a plain ``def`` dependency in the shared thread pool,
+where a halt would wait behind whatever floods it (issue 17: camera snapshots).
+"""
 
 from __future__ import annotations
 
@@ -17,28 +21,28 @@ from ..store import Store
 _bearer = HTTPBearer(auto_error=False, description="a token from the configuration's [[tokens]]")
 
 
-def get_service(request: Request) -> Service:
+async def get_service(request: Request) -> Service:
     return request.app.state.service
 
 
 ServiceDep = Annotated[Service, Depends(get_service)]
 
 
-def get_control(request: Request) -> Control:
+async def get_control(request: Request) -> Control:
     return request.app.state.control
 
 
 ControlDep = Annotated[Control, Depends(get_control)]
 
 
-def get_store(request: Request) -> Store:
+async def get_store(request: Request) -> Store:
     return request.app.state.service.store
 
 
 StoreDep = Annotated[Store, Depends(get_store)]
 
 
-def get_head(svc: ServiceDep, head_id: Annotated[str, Path(description="a configured head's id", max_length=128)]
+async def get_head(svc: ServiceDep, head_id: Annotated[str, Path(description="a configured head's id", max_length=128)]
              ) -> HeadWorker:
     return svc.worker(head_id)
 
@@ -47,7 +51,7 @@ HeadDep = Annotated[HeadWorker, Depends(get_head)]
 
 
 def _role(role: str):
-    def dep(request: Request, _creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+    async def dep(request: Request, _creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
             ) -> Principal:
         return request.app.state.auth.require(token_from(request.headers, request.query_params), role)
     dep.__name__ = f"require_{role}"
