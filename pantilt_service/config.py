@@ -29,13 +29,9 @@ _TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
 
 
 def known_protocols() -> tuple[str, ...]:
-    """The protocols the drivers know (the registry's table, when it is importable)."""
-    try:
-        from drivers.registry import PROTOCOLS
-        return tuple(PROTOCOLS)
-    except ImportError:   # the registry not built yet: the protocols the simulator speaks
-        from drivers.sim.rig import PROTOCOLS
-        return tuple(PROTOCOLS)
+    """The protocols the drivers know (the registry's table)."""
+    from drivers.registry import PROTOCOLS
+    return tuple(PROTOCOLS)
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """``pantilt demo``: a simulated head and camera plus the service and dashboard, no hardware or config.
 
-The simulator (H1's ``drivers.sim.simulator.Simulator`` on the example rig)
+The simulator (``drivers.sim.simulator.Simulator`` on the example rig, the same one tests drive)
 listens on ephemeral loopback ports for the serial line (TCP, as a device
 server would give) and the camera; the service is configured in memory to
 reach them and keeps its SQLite file at ``--database`` (``./pantilt-demo.db``).

@@ -29,6 +29,7 @@ from typing import Callable
 
 import numpy as np
 
+from drivers.registry import open_unit
 from pantilt_service.config import HeadConfig
 from . import guard
 from .camera import HeadCamera
@@ -322,16 +323,13 @@ class HeadWorker(Polling):
     def _connect(self) -> None:
         try:
             if self.unit is None:
-                factory = self._unit_factory
-                if factory is None:
-                    from drivers.registry import open_unit as factory
-                self.unit = factory(self.config)
+                self.unit = (self._unit_factory or open_unit)(self.config)
             if not self.unit.health().connected:
                 self.unit.open()
             lim = self.unit.limits()
             self._resolution = self.unit.resolution()
             self._limits = guard.narrow_limits(lim, self.config.limits)
-        except (PanTiltError, ImportError, OSError) as e:
+        except (PanTiltError, ImportError, OSError) as e:   # a protocol package that fails to import, a bad port
             if not isinstance(e, PanTiltError):
                 e = UnavailableError(f"head {self.id}: the {self.config.protocol} driver can't be used: {e}")
             self._unit_ready = False
