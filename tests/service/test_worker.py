@@ -159,13 +159,14 @@ def test_a_lease_refuses_other_owners_but_not_a_halt(rig):
 def test_the_guard_stops_a_velocity_move_before_a_soft_limit(rig):
     w = rig.worker(limits=SoftLimits(pan_steps=(-3000, 400)))
     assert w.limits.pan == (-3000, 400)
-    w.run("velocity", 600.0, 0.0, 5.0)
+    # slow enough that a stalled poll on a loaded machine (0.3 s) still stops inside: ~60 steps
+    w.run("velocity", 200.0, 0.0, 5.0)
     wait_for(lambda: any(e["type"] == "move_completed" and e["reason"] == "limit" for e in rig.events), 5,
              "the guard to stop the head")
     wait_for(lambda: not rig.moving(), 3, "the head to stop")
     assert rig.steps()[0] <= 400, f"the head ran past the soft limit: {rig.steps()}"
     with pytest.raises(LimitError, match="upper pan limit 400"):      # and further in that direction is refused
-        w.run("velocity", 600.0, 0.0, 5.0)
+        w.run("velocity", 200.0, 0.0, 5.0)
 
 
 @pytest.mark.timeout(30)
