@@ -22,6 +22,7 @@ from calibration.errors import CalibrationError, ConfigError, PanTiltError, Poin
 from drivers.errors import CommandTimeout, LimitError, ProtocolError, UnavailableError, UnitError
 
 from .auth import Auth, Forbidden, Unauthorized, install_log_redaction
+from .camera_feed import CameraFeeds
 from .config import Config
 from .heads import BusyError, NoCalibration, Service, Superseded, Unsupported
 from .metrics import Metrics
@@ -52,6 +53,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     store = Store(store_path if store_path is not None else config.server.database)
     metrics = Metrics()
     service = Service(config, store, metrics=metrics, unit_factory=unit_factory, camera_factory=camera_factory)
+    feeds = CameraFeeds(lambda head_id: service.worker(head_id).snapshot)
     if store.interrupted:
         log.warning("runs interrupted by the last shutdown: %s", ", ".join(store.interrupted))
 
@@ -61,6 +63,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
         try:
             yield
         finally:
+            feeds.close()
             service.stop()
             store.close()
 
@@ -73,14 +76,16 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
                          openapi_url=f"{API}/openapi.json", docs_url=f"{API}/docs", redoc_url=None,
                          static_url=f"{API}/docs-assets")
     app.state.service = service
+    app.state.feeds = feeds
     app.state.store = store
     app.state.metrics = metrics
     app.state.auth = Auth(config.tokens)
     app.state.config = config
 
-    from .api.routes import calibrations, events, heads, moves, pointing, presets, system
-    for r in (heads, moves, presets, pointing, calibrations, events, system):
+    from .api.routes import calibrations, events, heads, moves, pointing, presets, system, video
+    for r in (heads, video, moves, presets, pointing, calibrations, events, system):
         app.include_router(r.router, prefix=API)
+    video.install_access_log_filter()
     # the usual places probes and scrapers look, too
     app.add_api_route("/healthz", system.healthz, include_in_schema=False)
     app.add_api_route("/metrics", system.metrics, include_in_schema=False)

@@ -1,7 +1,7 @@
 """Schemathesis against the service's own OpenAPI: no 5xx, no response that breaks the schema.
 
 Bounded: at most 20 generated examples per operation. Left out: the endless
-``GET /events`` stream, and starting calibration runs (each valid one would
+``GET /events`` and ``GET /heads/{id}/stream.mjpeg`` streams (test_video.py), and starting calibration runs (each valid one would
 drive the head for seconds; runs are tested in test_runs.py).
 """
 
@@ -36,7 +36,8 @@ def api_schema(tmp_path_factory):
     live.client.post(f"/heads/{HEAD}/presets", json={"name": "door", "pan_steps": 10, "tilt_steps": 5})
     _live["live"], _live["sim"] = live, sim
     schema = schemathesis.openapi.from_dict(live.app.openapi())
-    yield schema.exclude(path="/api/v1/events").exclude(method="POST", path="/api/v1/heads/{head_id}/calibrations")
+    yield (schema.exclude(path="/api/v1/events").exclude(path="/api/v1/heads/{head_id}/stream.mjpeg")
+           .exclude(method="POST", path="/api/v1/heads/{head_id}/calibrations"))
     live.stop()
     pool.close()
 

@@ -1,15 +1,10 @@
-"""Heads: list, state, snapshot, raw frames."""
+"""Heads: list, state, raw frames (camera images: video.py)."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-import cv2
-import numpy as np
-from fastapi import APIRouter, Query, Response
-from starlette.concurrency import run_in_threadpool
-
-from calibration.errors import CalibrationError
+from fastapi import APIRouter, Query
 
 from ...schemas import ErrorOut, FrameOut, HeadOut
 from ..deps import HeadDep, ServiceDep, ViewerDep
@@ -27,21 +22,6 @@ def list_heads(svc: ServiceDep, _who: ViewerDep):
             summary="a head's state, from memory (polled in the background)")
 def get_head(svc: ServiceDep, head: HeadDep, _who: ViewerDep):
     return head_out(svc, head)
-
-
-@router.get("/heads/{head_id}/snapshot", response_class=Response, summary="the current camera image (JPEG)",
-            responses={200: {"content": {"image/jpeg": {}}}, 503: {"model": ErrorOut}, 404: {"model": ErrorOut}})
-async def snapshot(head: HeadDep, _who: ViewerDep):
-    img = await run_in_threadpool(head.snapshot)
-    jpeg = await run_in_threadpool(encode_jpeg, img)
-    return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
-
-
-def encode_jpeg(img: np.ndarray, quality: int = 85) -> bytes:
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise CalibrationError("the camera image could not be encoded as JPEG")
-    return buf.tobytes()
 
 
 @router.get("/heads/{head_id}/frames", response_model=list[FrameOut],
