@@ -1089,7 +1089,9 @@ class RunJob:
 
     def on_event(self, event: dict) -> None:
         clean = jsonable({k: v for k, v in event.items() if k not in ("image", "detection")})
-        if event.get("type") == "station" and event.get("image") is not None:
+        if event.get("type") == "skipped":
+            clean["rejected"] = True   # its image is kept too: the operator sees why (its "reason")
+        if event.get("type") in ("station", "skipped") and event.get("image") is not None:
             try:
                 jpeg = station_thumbnail(event["image"], event.get("detection"), self.service.worker(self.head)
                                          .config.board)
