@@ -16,7 +16,8 @@ TIMING_MODULES = {
     "tests.drivers.test_pelco_sim", "tests.drivers.test_pelco_unit", "tests.drivers.test_camera_server",
     "tests.service.test_api", "tests.service.test_faults", "tests.service.test_link_faults",
     "tests.service.test_load", "tests.service.test_halt", "tests.drivers.test_driver_edge_cases",
-    "tests.dashboard.test_dashboard", "tests.dashboard.test_api_docs", "tests.drivers.test_flir_limit_modes", "tests.service.test_velocity_limits",
+    "tests.dashboard.test_dashboard", "tests.dashboard.test_api_docs", "tests.dashboard.test_camera",
+    "tests.dashboard.test_run_page", "tests.service.test_video", "tests.drivers.test_flir_limit_modes", "tests.service.test_velocity_limits",
     "tests.service.test_misuse",
 }
 

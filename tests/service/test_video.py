@@ -224,14 +224,15 @@ def test_the_access_log_has_no_line_per_snapshot_or_frame(serve_factory, sim_fac
         c = live.client
         for _ in range(5):
             assert c.get(f"/heads/{HEAD}/snapshot").status_code == 200
-        with c.stream("GET", f"/heads/{HEAD}/stream.mjpeg") as r:
-            assert len(read_mjpeg(r, 5)) == 5
         assert c.get(f"/heads/{HEAD}").status_code == 200
         assert c.get("/heads/nope/snapshot").status_code == 404
         time.sleep(0.3)
+        assert not [ln for ln in lines if f"/heads/{HEAD}/snapshot" in ln], lines
+        assert any(f"/heads/{HEAD} " in ln for ln in lines), lines             # other requests still are
+        assert any("/heads/nope/snapshot" in ln and "404" in ln for ln in lines), lines   # and failures
+        with c.stream("GET", f"/heads/{HEAD}/stream.mjpeg") as r:
+            assert len(read_mjpeg(r, 5)) == 5
+        time.sleep(0.3)
     finally:
         access.removeHandler(handler)
-    assert not [ln for ln in lines if f"/heads/{HEAD}/snapshot" in ln], lines
     assert len([ln for ln in lines if "stream.mjpeg" in ln]) == 1, lines   # once, when it opened
-    assert any(f"/heads/{HEAD} " in ln for ln in lines), lines             # other requests still are
-    assert any("/heads/nope/snapshot" in ln and "404" in ln for ln in lines), lines   # and failures

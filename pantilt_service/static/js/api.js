@@ -44,6 +44,20 @@ function detailText(body, status) {
  * ApiError. opts: method, body (JSON-serialised), timeout (ms), blob, signal.
  */
 export async function api(path, opts = {}) {
+  const res = await request(path, opts);
+  if (opts.blob) return res.blob();
+  if (res.status === 204) return null;
+  const type = res.headers.get("content-type") || "";
+  return type.includes("json") ? res.json() : res.text();
+}
+
+/**
+ * The response of a streaming GET (its body still to read), the token in the Authorization header.
+ * opts.timeout bounds the wait for the response to start; opts.signal ends the stream.
+ */
+export function openStream(path, opts = {}) { return request(path, opts); }
+
+async function request(path, opts) {
   const headers = {};
   const t = getToken();
   if (t) headers["Authorization"] = "Bearer " + t;
@@ -54,7 +68,10 @@ export async function api(path, opts = {}) {
   }
   const ctl = new AbortController();
   const timer = setTimeout(() => ctl.abort(), opts.timeout || 10000);
-  if (opts.signal) opts.signal.addEventListener("abort", () => ctl.abort());
+  if (opts.signal) {
+    if (opts.signal.aborted) ctl.abort();
+    opts.signal.addEventListener("abort", () => ctl.abort());
+  }
   let res;
   try {
     res = await fetch(BASE + path, { method: opts.method || "GET", headers, body, signal: ctl.signal, cache: "no-store" });
@@ -69,10 +86,7 @@ export async function api(path, opts = {}) {
     try { payload = await res.json(); } catch (_) { /* not JSON */ }
     throw new ApiError(res.status, detailText(payload, res.status), payload && payload.error);
   }
-  if (opts.blob) return res.blob();
-  if (res.status === 204) return null;
-  const type = res.headers.get("content-type") || "";
-  return type.includes("json") ? res.json() : res.text();
+  return res;
 }
 
 /** Server-Sent Events on path, reconnecting (EventSource does it itself). */

@@ -117,18 +117,23 @@ function onRunEvent(ev) {
 function addStation(ev) {
   const key = String(ev.index);
   if (run.stations.has(key)) return;
-  const skipped = ev.type === "skipped";
+  // rejected (too few corners seen): shown with its image, so the operator sees why
+  const rejected = ev.type === "skipped" || ev.rejected === true;
   const img = h("img", { alt: `station ${ev.index}` });
-  const card = h("div", { class: "station" + (skipped ? " skipped" : ""), dataset: { index: key } },
+  const card = h("div", { class: "station" + (rejected ? " rejected" : ""), dataset: { index: key },
+    title: rejected ? `station ${ev.index} rejected: ${ev.reason || "too few corners"}` : `station ${ev.index}` },
     img,
+    rejected ? h("span", { class: "badge" }, "rejected") : null,
     h("div", { class: "cap" }, h("span", {}, `#${ev.index}`),
-      skipped ? h("span", {}, ev.reason || "skipped") : h("span", {}, h("b", {}, ev.corners ?? "?"), " corners")));
+      h("span", { class: "reason" }, h("b", {}, ev.corners ?? "?"), " corners")));
   run.stations.set(key, card);
   $("run-stations-grid").append(card);
-  if (!skipped || ev.corners) {
-    api(`/calibrations/${enc(run.id)}/stations/${enc(ev.index)}/image`, { blob: true })
+  if (ev.image_url) {
+    api(ev.image_url.replace(/^\/api\/v1/, ""), { blob: true })
       .then((b) => { img.src = URL.createObjectURL(b); })
       .catch(() => { img.alt = "no image"; });
+  } else {
+    img.alt = "no image";
   }
 }
 

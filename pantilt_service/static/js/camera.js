@@ -1,15 +1,18 @@
-// The live camera: snapshots fetched back to back (a new one as soon as the last has
-// loaded, at most ~5 fps), a crosshair at the principal point, click to centre.
+// The live camera: the head's MJPEG stream (one connection, each frame as the camera gives it),
+// a crosshair at the principal point, click to centre.
 
-import { api, attempt, toast } from "./api.js";
+import { api, attempt, openStream, toast } from "./api.js";
 import { state, bus, $, selectedHead } from "./state.js";
-import { boardPlaneHit } from "./geom.js";
+import { parts } from "./mjpeg.js";
 import * as svg from "./svg.js";
 
-const MIN_INTERVAL_MS = 200;
+const RETRY_MS = 1500;
 let loopId = 0;
 let objectUrl = null;
 let frames = [];
+let shownHead = null;   // whose frame is on screen: a click centres that head only
+let pending = null;     // the newest frame not drawn yet (a frame arriving while one decodes replaces it)
+let decoding = false;
 let clickMark = null;   // [u, v] of the last click, drawn until the next move ends
 
 function imageSize() {
@@ -48,46 +51,83 @@ function drawOverlay() {
   }
 }
 
+function wanted(headId) {
+  return state.selected === headId && $("cam-live").checked && state.tab === "operate" && !document.hidden;
+}
+
 async function loop(id) {
   while (id === loopId) {
-    const head = selectedHead();
-    if (!head || !$("cam-live").checked || state.tab !== "operate" || document.hidden) {
+    const headId = state.selected;
+    if (!headId || !wanted(headId)) {
       await sleep(300);
       continue;
     }
-    const t0 = performance.now();
+    const ctl = new AbortController();
+    const watch = setInterval(() => { if (id !== loopId || !wanted(headId)) ctl.abort(); }, 250);
+    let why = "";
     try {
-      const blob = await api(`/heads/${encodeURIComponent(head.id)}/snapshot`, { blob: true, timeout: 5000 });
-      if (id !== loopId) break;
-      await show(blob);
-      frames.push(performance.now());
-      frames = frames.filter((t) => t > performance.now() - 3000);
-      $("cam-fps").textContent = frames.length > 1 ? `${(frames.length / 3).toFixed(1)} fps` : "";
+      const res = await openStream(`/heads/${encodeURIComponent(headId)}/stream.mjpeg`, { signal: ctl.signal, timeout: 15000 });
+      for await (const jpeg of parts(res)) {
+        if (ctl.signal.aborted) break;
+        offer(jpeg, headId, id);
+      }
+      why = "the camera stopped sending";
     } catch (e) {
-      $("camera-empty").hidden = false;
-      $("camera-empty").textContent = `no image: ${e.detail || e.message}`;
-      await sleep(1500);
+      why = e.detail || e.message;
+    } finally {
+      clearInterval(watch);
+      ctl.abort();   // ends the connection: the service stops reading the camera for us
     }
-    const dt = performance.now() - t0;
-    if (dt < MIN_INTERVAL_MS) await sleep(MIN_INTERVAL_MS - dt);
+    if (id !== loopId || !wanted(headId)) continue;   // unwatched: not a failure
+    $("camera-empty").hidden = false;
+    $("camera-empty").textContent = `no image: ${why}`;
+    await sleep(RETRY_MS);
   }
 }
 
-function show(blob) {
-  return new Promise((resolve) => {
-    const img = $("camera");
-    const url = URL.createObjectURL(blob);
-    const first = !img.naturalWidth;
-    img.onload = () => {
-      if (objectUrl) URL.revokeObjectURL(objectUrl);
-      objectUrl = url;
-      $("camera-empty").hidden = true;
-      if (first) drawOverlay();
-      resolve();
-    };
-    img.onerror = () => { URL.revokeObjectURL(url); resolve(); };
-    img.src = url;
-  });
+function offer(blob, headId, id) {
+  pending = { blob, headId, id };
+  if (!decoding) showNext();
+}
+
+function showNext() {
+  const next = pending;
+  pending = null;
+  if (!next || next.id !== loopId) { decoding = false; return; }
+  decoding = true;
+  const img = $("camera");
+  const url = URL.createObjectURL(next.blob);
+  img.onload = () => {
+    if (objectUrl) URL.revokeObjectURL(objectUrl);
+    objectUrl = url;
+    if (next.id !== loopId) { showNext(); return; }   // the head changed while it decoded: stays hidden
+    const resized = keepBox(img.naturalWidth, img.naturalHeight);
+    const first = shownHead !== next.headId;
+    shownHead = next.headId;
+    img.classList.remove("stale");
+    $("camera-empty").hidden = true;
+    if (first || resized) drawOverlay();
+    countFrame();
+    showNext();
+  };
+  img.onerror = () => { URL.revokeObjectURL(url); showNext(); };
+  img.src = url;
+}
+
+/** The image's box follows the camera's aspect, so nothing below it moves as frames come and go. */
+function keepBox(w, h) {
+  const wrap = $("camera-wrap");
+  const ratio = `${w} / ${h}`;
+  if (!w || !h || wrap.style.aspectRatio === ratio) return false;
+  wrap.style.aspectRatio = ratio;
+  return true;
+}
+
+function countFrame() {
+  const now = performance.now();
+  frames.push(now);
+  frames = frames.filter((t) => t > now - 3000);
+  $("cam-fps").textContent = frames.length > 1 ? `${(frames.length / 3).toFixed(1)} fps` : "";
 }
 
 function sleep(ms) { return new Promise((r) => setTimeout(r, ms)); }
@@ -100,40 +140,36 @@ export function pixelFromEvent(e) {
   return [((e.clientX - rect.left) / rect.width) * W, ((e.clientY - rect.top) / rect.height) * H];
 }
 
-function suggestedDepth(head, u, v) {
-  const mode = $("depth-mode").value;
-  if (mode === "none") return { depth: undefined, why: "service default" };
-  if (mode === "typed") {
-    const d = parseFloat($("depth-value").value);
-    return Number.isFinite(d) && d > 0 ? { depth: d, why: "typed" } : { depth: undefined, why: "service default" };
-  }
-  const cal = state.calibration;
-  if (cal && head.pan && head.tilt) {
-    try {
-      const hit = boardPlaneHit(cal, head.pan.steps, head.tilt.steps, u, v);
-      // the service takes depth as metres along the ray
-      if (hit) return { depth: hit.range, why: "board plane" };
-    } catch (_) { /* fall through to the typed value */ }
-  }
+/**
+ * The depth to send: only one the operator typed. In "board plane" mode none is sent and the
+ * service intersects the ray with the calibration's board plane, through the lens distortion.
+ */
+function typedDepth() {
+  if ($("depth-mode").value !== "typed") return { depth: undefined, why: "board plane" };
   const d = parseFloat($("depth-value").value);
-  return { depth: Number.isFinite(d) && d > 0 ? d : undefined, why: "typed (ray misses the board plane)" };
+  return Number.isFinite(d) && d > 0 ? { depth: d, why: "typed" } : null;
 }
 
 function setupClick() {
   $("camera").addEventListener("click", async (e) => {
     const head = selectedHead();
-    if (!head || !$("camera").naturalWidth) return;
+    if (!head || !$("camera").naturalWidth || shownHead !== head.id) return;   // not this head's image (yet)
+    const chosen = typedDepth();
+    if (!chosen) {
+      toast("type a depth in metres (a positive number), or choose \"board plane\"", "error", "centre");
+      return;
+    }
+    const { depth, why } = chosen;
     const [u, v] = pixelFromEvent(e);
     clickMark = [u, v];
     clickMark.sawMoving = false;
     drawOverlay();
-    const { depth, why } = suggestedDepth(head, u, v);
     const body = { pixel: [+u.toFixed(2), +v.toFixed(2)] };
     if (depth !== undefined) body.depth = +depth.toFixed(4);
     const r = await attempt("centre", () => api(`/heads/${encodeURIComponent(head.id)}/center`, { method: "POST", body }));
     if (r) {
       if (r.pan && r.tilt) state.lastTarget.set(head.id, { pan: r.pan, tilt: r.tilt });
-      toast(`centring (${u.toFixed(0)}, ${v.toFixed(0)}) px, depth ${depth ? depth.toFixed(2) + " m" : "default"} (${why})` +
+      toast(`centring (${u.toFixed(0)}, ${v.toFixed(0)}) px, ${depth ? `depth ${depth.toFixed(2)} m (${why})` : `where it meets the ${why}`}` +
         (r.error_px !== undefined ? `, predicted error ${(+r.error_px).toFixed(2)} px` : "") +
         (r.outside_coverage ? "; that pixel lies beyond where the calibration saw the board: the lens model is extrapolated there" : ""));
     } else {
@@ -147,7 +183,7 @@ function setupClick() {
 function updateHint() {
   const cal = state.calibration;
   const mode = $("depth-mode").value;
-  $("depth-value").disabled = mode === "none";
+  $("depth-value").disabled = mode !== "typed";
   $("camera-hint").textContent = cal
     ? `Click the image to centre that point. Crosshair: principal point of ${cal.id || "the active calibration"}.`
     : "Click the image to centre that point (needs an active calibration). Crosshair: image centre.";
@@ -158,13 +194,19 @@ export function init() {
   bus.on("select", () => {
     loopId += 1;
     clickMark = null;
-    const img = $("camera");
-    img.removeAttribute("src");
+    pending = null;
+    // the last head's frame is hidden, not removed: its box stays until this head's first frame
+    $("camera").classList.add("stale");
+    shownHead = null;
     $("camera-empty").hidden = false;
     $("camera-empty").textContent = "loading…";
     loop(loopId);
   });
-  bus.on("calibration", () => { drawOverlay(); updateHint(); });
+  bus.on("calibration", (cal) => {
+    if (!$("camera").naturalWidth && cal && cal.image_size) keepBox(cal.image_size[0], cal.image_size[1]);
+    drawOverlay();
+    updateHint();
+  });
   bus.on("head", (head) => {
     if (head.id !== state.selected || !clickMark) return;
     if (head.moving) clickMark.sawMoving = true;

@@ -1,16 +1,11 @@
-// The head model of calibration/model.py, just enough of it for drawing frames and for
-// suggesting a depth: 4x4 matrices as nested arrays, radians and metres.
+// The head model of calibration/model.py, just enough of it for drawing frames (the depth of a
+// clicked pixel is the service's to find, through the lens distortion): 4x4 matrices as nested
+// arrays, radians and metres.
 
 export const DEG = Math.PI / 180;
 
 export function matmul(A, B) {
   return A.map((row) => B[0].map((_, j) => row.reduce((s, a, k) => s + a * B[k][j], 0)));
-}
-
-export function invert(T) {
-  const R = [0, 1, 2].map((i) => [0, 1, 2].map((j) => T[j][i]));
-  const t = [0, 1, 2].map((i) => -(R[i][0] * T[0][3] + R[i][1] * T[1][3] + R[i][2] * T[2][3]));
-  return [[...R[0], t[0]], [...R[1], t[1]], [...R[2], t[2]], [0, 0, 0, 1]];
 }
 
 export function apply(T, p) {
@@ -51,29 +46,6 @@ export function anglesFromSteps(cal, panSteps, tiltSteps) {
 /** Camera to base at a pose, from a section-4 calibration. */
 export function T_base_cam(cal, pan, tilt) {
   return matmul(T_base_tilt(pan, tilt, cal.tilt_axis_offset || 0, cal.tilt_axis_skew || 0), cal.T_tilt_cam);
-}
-
-/** Unit-z ray (x, y, 1) in the camera frame through a pixel, ignoring distortion. */
-export function rayCam(K, u, v) {
-  const y = (v - K[1][2]) / K[1][1];
-  const x = (u - K[0][2] - K[0][1] * y) / K[0][0];
-  return [x, y, 1];
-}
-
-/**
- * Where the ray through pixel (u, v) meets the board plane (world z = 0): the camera-frame
- * depth (z) and the distance along the ray, or null when the plane is behind the camera.
- */
-export function boardPlaneHit(cal, panSteps, tiltSteps, u, v) {
-  const [pan, tilt] = anglesFromSteps(cal, panSteps, tiltSteps);
-  const T_world_cam = matmul(invert(cal.T_base_world), T_base_cam(cal, pan, tilt));
-  const r = rayCam(cal.K, u, v);
-  const d = rotate(T_world_cam, r);
-  const C = [T_world_cam[0][3], T_world_cam[1][3], T_world_cam[2][3]];
-  if (Math.abs(d[2]) < 1e-9) return null;
-  const s = -C[2] / d[2];
-  if (!(s > 0)) return null;
-  return { depth: s, range: s * Math.hypot(...r), point_world: [0, 1, 2].map((i) => C[i] + s * d[i]) };
 }
 
 /** Rotation vector (radians) of the rotation part of T, as in cv2.Rodrigues. */

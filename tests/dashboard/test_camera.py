@@ -1,0 +1,127 @@
+"""The Operate view's camera in headless Chromium: the live MJPEG stream, its box, click-to-centre's depth."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from tests.dashboard.test_dashboard import move_api, wait_idle, wait_until
+
+pytestmark = pytest.mark.timeout(120)
+
+LOADED = "document.getElementById('camera').naturalWidth > 0 && !document.getElementById('camera').classList.contains('stale')"
+
+
+def feed(service, head="ptu1"):
+    return service.app.state.feeds.get(head)
+
+
+def test_the_camera_is_one_live_stream_that_ends_when_nobody_looks(page_factory, service):
+    pg = page_factory("viewer")
+    page = pg.page
+    urls: list[str] = []
+    page.on("request", lambda r: urls.append(r.url))
+    pg.open()
+    page.wait_for_function(LOADED, timeout=15000)
+    # frames keep coming on that one connection
+    page.evaluate("""() => { window.__srcs = 0;
+        new MutationObserver(() => window.__srcs++).observe(document.getElementById('camera'),
+                                                            {attributes: true, attributeFilter: ['src']}); }""")
+    page.wait_for_function("window.__srcs >= 3", timeout=10000)
+    page.wait_for_function("document.getElementById('cam-fps').textContent.endsWith('fps')", timeout=5000)
+    streams = [u for u in urls if u.endswith("/heads/ptu1/stream.mjpeg")]
+    assert len(streams) == 1, urls
+    assert not [u for u in urls if "/snapshot" in u], "the page still polls snapshots"
+    assert not [u for u in urls if "token=" in u and "stream" in u], "the stream's token went into its URL"
+    assert feed(service).watchers == 1
+    # another tab: the page closes the stream, the service stops reading the camera for it
+    page.click("#tab-calibration")
+    wait_until(lambda: feed(service).watchers == 0, 5.0, what="the stream to close")
+    page.click("#tab-operate")
+    wait_until(lambda: feed(service).watchers == 1, 5.0, what="the stream to reopen")
+    page.wait_for_function("window.__srcs >= 6", timeout=10000)
+    # another head: its stream replaces this one
+    page.click("#head-pelco1")
+    wait_until(lambda: feed(service, "pelco1").watchers == 1 and feed(service).watchers == 0, 5.0,
+               what="the stream to follow the selected head")
+    page.wait_for_function(LOADED, timeout=15000)
+    assert pg.errors == []
+
+
+def test_the_image_keeps_its_box_when_the_head_is_reselected(page_factory, service):
+    pg = page_factory("viewer")
+    page = pg.open()
+    page.wait_for_function(LOADED, timeout=15000)
+    before = page.locator("#camera-wrap").bounding_box()["height"]
+    presets_y = page.locator(".presets-card").bounding_box()["y"]
+    assert before > 400
+    # every height the image's box takes from here on
+    page.evaluate("""() => { window.__heights = [];
+        const wrap = document.getElementById('camera-wrap'), img = document.getElementById('camera');
+        new ResizeObserver(() => window.__heights.push(wrap.getBoundingClientRect().height,
+                                                       img.getBoundingClientRect().height)).observe(wrap);
+        new ResizeObserver(() => window.__heights.push(img.getBoundingClientRect().height)).observe(img); }""")
+    for head in ("pelco1", "ptu1"):
+        page.click(f"#head-{head}")
+        page.wait_for_function(f"document.getElementById('head-title').textContent.startsWith('{head}')")
+        page.wait_for_function(LOADED, timeout=15000)
+        page.wait_for_timeout(300)
+    heights = page.evaluate("window.__heights")
+    assert heights and min(heights) == pytest.approx(before, abs=1.0), heights
+    assert page.locator(".presets-card").bounding_box()["y"] == pytest.approx(presets_y, abs=1.0)
+    assert pg.errors == []
+
+
+@pytest.fixture
+def calibrated(service):
+    from calibration.result import result_from_model
+    truth = result_from_model(service.sim.rig.model(), head="ptu1", rms_px=0.0, stations=0, method="truth")
+    with service.client("admin") as c:
+        assert c.put("/heads/ptu1/calibration", json=truth).status_code == 200
+    move_api(service, pan_deg=0.0, tilt_deg=0.0)
+    return service
+
+
+def click_pixel(page, service, pixel):
+    box = page.locator("#camera").bounding_box()
+    W, H = service.sim.rig.camera.width, service.sim.rig.camera.height
+    with page.expect_request(lambda r: r.url.endswith("/heads/ptu1/center") and r.method == "POST") as req:
+        page.mouse.click(box["x"] + pixel[0] / W * box["width"], box["y"] + pixel[1] / H * box["height"])
+    return req.value.post_data_json
+
+
+def test_board_plane_clicks_leave_the_depth_to_the_service(page_factory, calibrated):
+    service = calibrated
+    pg = page_factory("operator")
+    page = pg.open()
+    page.wait_for_function(LOADED, timeout=15000)
+    page.wait_for_function("document.getElementById('camera-hint').textContent.includes('principal point of')")
+    assert page.input_value("#depth-mode") == "plane"
+    body = click_pixel(page, service, (930.0, 310.0))
+    # the page's own depth ignored the lens distortion: it sends none, the service finds the board plane
+    assert set(body) == {"pixel"}, body
+    assert page.is_disabled("#depth-value")
+    assert body["pixel"] == pytest.approx([930.0, 310.0], abs=2.0)
+    page.wait_for_selector(".toast:not(.error) >> text=board plane")
+    wait_until(lambda: service.sim.head.moving(), 3.0, what="the centring move to start")
+    wait_idle(service)
+
+    # a typed depth is sent as typed
+    page.select_option("#depth-mode", "typed")
+    assert not page.is_disabled("#depth-value")
+    page.fill("#depth-value", "3.5")
+    body = click_pixel(page, service, (640.0, 480.0))
+    assert body["depth"] == 3.5
+    wait_idle(service)
+    # ... and a depth that isn't one is refused on the page: no request, no move
+    page.fill("#depth-value", "-1")
+    sent: list[str] = []
+    page.on("request", lambda r: sent.append(r.url) if r.url.endswith("/center") else None)
+    before = service.true_steps()
+    box = page.locator("#camera").bounding_box()
+    page.mouse.click(box["x"] + 20, box["y"] + 20)
+    page.wait_for_selector(".toast.error >> text=type a depth")
+    time.sleep(0.3)
+    assert sent == [] and service.true_steps() == pytest.approx(before, abs=0.01)
+    assert pg.errors == []
