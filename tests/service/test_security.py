@@ -367,6 +367,7 @@ def test_schemathesis_with_tokens_positive_and_negative(secured, tmp_path):
            "--phases", "examples,coverage,fuzzing", "--no-shrink",
            "--exclude-path", "/api/v1/events", "--exclude-path-regex", r"calibrations/\{run_id\}/events",
            "--exclude-path", "/api/v1/heads/{head_id}/calibrations",   # runs drive the head for long; test_runs.py
+           "--exclude-path", "/api/v1/heads/{head_id}/stream.mjpeg",   # endless, as the events are; test_video.py
            "--report", "ndjson", "--report-ndjson-path", str(report), "--output-truncate", "true"]
     t0 = time.monotonic()
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=110, cwd=tmp_path)
