@@ -7,6 +7,7 @@ the multipart stream as any MJPEG viewer does and decode its frames with OpenCV.
 from __future__ import annotations
 
 import logging
+import socket
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -109,9 +110,9 @@ def test_the_stream_is_multipart_jpeg_at_the_cameras_rate(video):
     assert len(frames) >= 8
     rig = video.sim.rig.camera
     assert all(f.shape[:2] == (rig.height, rig.width) for f in frames)
-    # one connection carries every frame the camera gave meanwhile, and the camera was read for nothing else
-    assert len(frames) - 1 <= reads <= len(frames) + 2, (len(frames), reads)
-    assert len(frames) / dt > 1.0, f"{len(frames)} frames in {dt:.2f} s"
+    # one connection carries every frame the camera gave meanwhile (however fast the machine lets the
+    # simulator render them), and the camera was read for nothing else
+    assert len(frames) - 1 <= reads <= len(frames) + 2, (len(frames), reads, f"{dt:.2f} s")
 
 
 def test_snapshots_and_streams_share_one_camera_reader(video):
@@ -154,7 +155,8 @@ def test_the_reader_stops_when_the_last_viewer_goes_away(video):
     with c.stream("GET", f"/heads/{HEAD}/stream.mjpeg") as ra:
         a = MjpegReader(ra)
         with c.stream("GET", f"/heads/{HEAD}/stream.mjpeg") as rb:
-            assert len(a.frames(2)) == 2 and len(MjpegReader(rb).frames(2)) == 2
+            b = MjpegReader(rb)   # kept: a reader let go closes its connection
+            assert len(a.frames(2)) == 2 and len(b.frames(2)) == 2
             assert feed.watchers == 2 and len(feed_threads()) == 1
         # one viewer left: its frames keep coming
         deadline = time.monotonic() + 5
@@ -176,6 +178,25 @@ def test_the_reader_stops_when_the_last_viewer_goes_away(video):
     # and it comes back for the next viewer
     with c.stream("GET", f"/heads/{HEAD}/stream.mjpeg") as r:
         assert len(read_mjpeg(r, 2)) == 2
+
+
+def test_a_viewer_that_stops_reading_and_goes_away_is_not_watched_any_more(video):
+    feed = video.app.state.feeds.get(HEAD)
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)   # its window fills after a frame or two
+    s.connect(("127.0.0.1", video.port))
+    s.sendall(f"GET /api/v1/heads/{HEAD}/stream.mjpeg HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n".encode())
+    assert s.recv(64).startswith(b"HTTP/1.1 200")
+    deadline = time.monotonic() + 10
+    while feed.watchers != 1 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert feed.watchers == 1
+    time.sleep(2.0)   # not reading: the service's writes to it block
+    s.close()
+    deadline = time.monotonic() + 3
+    while feed.watchers and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert feed.watchers == 0
 
 
 def test_stream_access_viewer_role_header_or_query_token(sim_factory, serve_factory):

@@ -75,8 +75,19 @@ async def stream(request: Request, head: HeadDep, _who: ViewerDep):
                 yield _part(frame)
                 last, last_ok = frame, time.monotonic()
 
-    return StreamingResponse(parts(), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}",
-                             headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+    return _ClosingStream(parts(), media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}",
+                          headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+
+
+class _ClosingStream(StreamingResponse):
+    """Closes its generator however the response ends: a client gone while a write was blocked leaves
+    it suspended at a ``yield``, and its watch would otherwise last until the garbage collector ran."""
+
+    async def __call__(self, scope, receive, send):
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            await self.body_iterator.aclose()
 
 
 # -- the access log ----------------------------------------------------------------------------------
