@@ -33,8 +33,16 @@ def test_the_camera_is_one_live_stream_that_ends_when_nobody_looks(page_factory,
     streams = [u for u in urls if u.endswith("/heads/ptu1/stream.mjpeg")]
     assert len(streams) == 1, urls
     assert not [u for u in urls if "/snapshot" in u], "the page still polls snapshots"
-    assert not [u for u in urls if "token=" in u and "stream" in u], "the stream's token went into its URL"
+    assert not [u for u in streams if "token=" in u], "the page put its token into the stream's URL"
     assert feed(service).watchers == 1
+    # any MJPEG viewer: Chromium's own <img> shows the stream (the token in the query: it sends no header)
+    page.evaluate("""(token) => { const i = document.createElement('img'); i.id = 'plain-mjpeg';
+        i.src = '/api/v1/heads/ptu1/stream.mjpeg?token=' + encodeURIComponent(token); document.body.append(i); }""",
+                  service.tokens["viewer"])
+    page.wait_for_function("document.getElementById('plain-mjpeg').naturalWidth === 1280", timeout=15000)
+    wait_until(lambda: feed(service).watchers == 2, 5.0, what="the <img> to watch")
+    page.evaluate("document.getElementById('plain-mjpeg').src = ''; document.getElementById('plain-mjpeg').remove()")
+    wait_until(lambda: feed(service).watchers == 1, 5.0, what="the <img>'s stream to close")
     # another tab: the page closes the stream, the service stops reading the camera for it
     page.click("#tab-calibration")
     wait_until(lambda: feed(service).watchers == 0, 5.0, what="the stream to close")
@@ -98,13 +106,14 @@ def test_board_plane_clicks_leave_the_depth_to_the_service(page_factory, calibra
     page.wait_for_function(LOADED, timeout=15000)
     page.wait_for_function("document.getElementById('camera-hint').textContent.includes('principal point of')")
     assert page.input_value("#depth-mode") == "plane"
+    start = service.true_steps()
     body = click_pixel(page, service, (930.0, 310.0))
     # the page's own depth ignored the lens distortion: it sends none, the service finds the board plane
     assert set(body) == {"pixel"}, body
     assert page.is_disabled("#depth-value")
     assert body["pixel"] == pytest.approx([930.0, 310.0], abs=2.0)
     page.wait_for_selector(".toast:not(.error) >> text=board plane")
-    wait_until(lambda: service.sim.head.moving(), 3.0, what="the centring move to start")
+    wait_until(lambda: service.true_steps() != pytest.approx(start, abs=5), 5.0, what="the centring move")
     wait_idle(service)
 
     # a typed depth is sent as typed
