@@ -263,7 +263,9 @@ def test_clicking_the_image_centres_that_point(page_factory, service):
     assert before > 250 and after < 5.0, (before, after, seen)
     toast = page.wait_for_selector(".toast:not(.error)")
     assert "board plane" in toast.inner_text()
-    page.wait_for_timeout(600)   # the image after the move
+    # two frames drawn after the move: the first may have been read while the head still moved
+    drawn = int(page.get_attribute("#camera", "data-frames"))
+    page.wait_for_function(f"+document.getElementById('camera').dataset.frames >= {drawn + 2}", timeout=15000)
     pg.screenshot("operate")
     with service.client("operator") as c:
         for name in ("door", "gate"):

@@ -124,6 +124,8 @@ function keepBox(w, h) {
 }
 
 function countFrame() {
+  const img = $("camera");
+  img.dataset.frames = String((+img.dataset.frames || 0) + 1);   // frames drawn (tests wait on it)
   const now = performance.now();
   frames.push(now);
   frames = frames.filter((t) => t > now - 3000);
