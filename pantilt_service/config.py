@@ -20,12 +20,15 @@ from drivers.tomlfile import load_toml
 ROLES = ("viewer", "operator", "admin")
 PARITIES = ("N", "E", "O", "M", "S")
 
-_TOP_KEYS = {"server", "heads", "tokens"}
+_TOP_KEYS = {"server", "heads", "tokens", "onvif"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
               "name"}
 _LIMIT_KEYS = {"pan_steps", "tilt_steps"}
 _TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
+_ONVIF_KEYS = {"port", "discovery", "users", "stream_uri", "stream_encoding"}
+_ONVIF_USER_KEYS = {"username", "password", "role"}
+STREAM_ENCODINGS = ("JPEG", "H264", "MPEG4")
 
 
 def known_protocols() -> tuple[str, ...]:
@@ -90,11 +93,37 @@ class TokenConfig:
 
 
 @dataclass
+class OnvifUserConfig:
+    """An ``[[onvif.users]]`` entry: WS-UsernameToken digests need the plain password."""
+    username: str
+    password: str
+    role: str
+
+    def __repr__(self) -> str:   # never show a password, even in a traceback
+        return f"OnvifUserConfig(username={self.username!r}, role={self.role!r})"
+
+
+@dataclass
+class OnvifConfig:
+    """``[onvif]`` (spec section 9); its listen address is ``server.host``.
+
+    ``stream_uri``: what GetStreamUri gives instead of the head's MJPEG stream (``{id}`` is the head id),
+    e.g. an RTSP restream; ``stream_encoding`` is then what that stream carries.
+    """
+    port: int = 8080
+    discovery: bool = True
+    users: list[OnvifUserConfig] = field(default_factory=list)
+    stream_uri: str | None = None
+    stream_encoding: str = "JPEG"
+
+
+@dataclass
 class Config:
     server: ServerConfig = field(default_factory=ServerConfig)
     heads: list[HeadConfig] = field(default_factory=list)
     tokens: list[TokenConfig] = field(default_factory=list)
     source: str = "<config>"
+    onvif: OnvifConfig | None = None
 
     def head(self, head_id: str) -> HeadConfig:
         for h in self.heads:
@@ -162,7 +191,8 @@ def config_from_mapping(data: dict) -> Config:
         if d in digests:
             raise ConfigError(f"tokens[{i}] is the same token as tokens[{digests[d]}]", f"tokens[{i}]")
         digests[d] = i
-    return Config(server, heads, tokens)
+    onvif = _onvif(data["onvif"], server) if "onvif" in data else None
+    return Config(server, heads, tokens, onvif=onvif)
 
 
 def _table(v, key: str) -> dict:
@@ -298,3 +328,47 @@ def _token(t, i: int) -> TokenConfig:
         raise ConfigError(f"{where}.token_sha256 must be 64 hexadecimal digits (a sha256 digest)",
                           f"{where}.token_sha256")
     return TokenConfig(role, token_sha256=h.lower(), name=name)
+
+
+def _onvif(t, server: ServerConfig) -> OnvifConfig:
+    t = _table(t, "onvif")
+    reject_unknown_keys(t, _ONVIF_KEYS, "onvif")
+    o = OnvifConfig()
+    o.port = _int(t, "port", "onvif", o.port, 0, 65535)
+    if o.port and o.port == server.port:
+        raise ConfigError(f"onvif.port {o.port} is server.port too; the ONVIF device needs a port of its own",
+                          "onvif.port")
+    if "discovery" in t and not isinstance(t["discovery"], bool):
+        raise ConfigError(f"onvif.discovery must be true or false, not {t['discovery']!r}", "onvif.discovery")
+    o.discovery = t.get("discovery", o.discovery)
+    o.stream_uri = _str(t, "stream_uri", "onvif", None)
+    enc = _str(t, "stream_encoding", "onvif", o.stream_encoding)
+    if enc not in STREAM_ENCODINGS:
+        raise ConfigError(f"onvif.stream_encoding must be one of {', '.join(STREAM_ENCODINGS)}, not {enc!r}",
+                          "onvif.stream_encoding")
+    if enc != "JPEG" and o.stream_uri is None:
+        raise ConfigError(f"onvif.stream_encoding {enc!r} needs onvif.stream_uri: the head's own stream is MJPEG",
+                          "onvif.stream_encoding")
+    o.stream_encoding = enc
+    users = t.get("users", [])
+    if not isinstance(users, list):
+        raise ConfigError("onvif.users must be an array of tables ([[onvif.users]])", "onvif.users")
+    seen: dict[str, int] = {}
+    for i, u in enumerate(users):
+        where = f"onvif.users[{i}]"
+        u = _table(u, where)
+        reject_unknown_keys(u, _ONVIF_USER_KEYS, where)
+        name = _str(u, "username", where, required=True)
+        if len(name) > 64 or any(c.isspace() for c in name):
+            raise ConfigError(f"{where}.username must be at most 64 characters without spaces", f"{where}.username")
+        if name in seen:
+            raise ConfigError(f"{where}.username {name!r} duplicates onvif.users[{seen[name]}]", f"{where}.username")
+        seen[name] = i
+        pw = u.get("password")
+        if not isinstance(pw, str) or len(pw) < 8:
+            raise ConfigError(f"{where}.password must be a string of at least 8 characters", f"{where}.password")
+        role = u.get("role")
+        if role not in ROLES:
+            raise ConfigError(f"{where}.role must be one of {', '.join(ROLES)}, not {role!r}", f"{where}.role")
+        o.users.append(OnvifUserConfig(name, pw, role))
+    return o
