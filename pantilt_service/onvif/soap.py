@@ -10,6 +10,8 @@ that carries a DTD at all is refused, since SOAP forbids one (SOAP 1.2 part 1,
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass
 
 from lxml import etree
@@ -173,3 +175,48 @@ def text_of(parent: etree._Element, tag: str) -> str | None:
     if child is None:
         return None
     return (child.text or "").strip()
+
+
+# -- XML Schema values ------------------------------------------------------------------------------
+
+_DURATION = re.compile(r"^(-)?P(?:(\d+)D)?(?:T(?:(\d+)H)?(?:(\d+)M)?(?:(\d+(?:\.\d+)?)S)?)?$")
+
+
+def parse_duration(s: str, what: str = "duration") -> float:
+    """An xs:duration without years or months ("PT1S", "PT0.5S", "P0DT0H1M") as seconds."""
+    t = s.strip()
+    m = _DURATION.match(t) if len(t) <= 64 else None
+    if not m or t in ("P", "PT", "-P") or t.endswith("T"):
+        raise SoapFault(f"{what} {t[:64]!r} is not an xs:duration such as PT1S or PT0.5S",
+                        subcodes=("ter:InvalidArgVal",))
+    neg, d, h, mi, sec = m.groups()
+    value = int(d or 0) * 86400 + int(h or 0) * 3600 + int(mi or 0) * 60 + float(sec or 0)
+    return -value if neg else value
+
+
+def format_duration(seconds: float) -> str:
+    return f"PT{seconds:g}S"
+
+
+def parse_bool(s: str | None, what: str, default: bool) -> bool:
+    if s is None:
+        return default
+    t = s.strip().lower()
+    if t in ("true", "1"):
+        return True
+    if t in ("false", "0"):
+        return False
+    raise SoapFault(f"{what} must be true or false, not {s[:32]!r}", subcodes=("ter:InvalidArgVal",))
+
+
+def parse_float(s: str | None, what: str) -> float:
+    """An xs:float attribute; NaN and infinities are refused (no head moves to them)."""
+    if s is None:
+        raise SoapFault(f"{what} is missing", subcodes=("ter:InvalidArgVal",))
+    try:
+        v = float(s.strip()) if len(s) <= 64 else float("nan")
+    except ValueError:
+        v = float("nan")
+    if not math.isfinite(v):
+        raise SoapFault(f"{what} must be a finite number, not {s[:32]!r}", subcodes=("ter:InvalidArgVal",))
+    return v
