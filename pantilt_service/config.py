@@ -23,7 +23,7 @@ PARITIES = ("N", "E", "O", "M", "S")
 _TOP_KEYS = {"server", "heads", "tokens", "onvif"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
-              "name"}
+              "name", "fov_deg"}
 _LIMIT_KEYS = {"pan_steps", "tilt_steps"}
 _TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
 _ONVIF_KEYS = {"port", "discovery", "users", "stream_uri", "stream_encoding"}
@@ -72,6 +72,7 @@ class HeadConfig:
     timeout: float = 1.0
     limits: SoftLimits | None = None
     name: str | None = None
+    fov_deg: tuple[float, float] | None = None     # nominal (horizontal, vertical) field of view, uncalibrated
 
 
 @dataclass
@@ -283,8 +284,15 @@ def _head(t, i: int) -> HeadConfig:
         raise ConfigError(f"{where}.timeout must be seconds in (0, 60], not {timeout!r}", f"{where}.timeout")
     limits = _soft_limits(t["limits"], f"{where}.limits") if "limits" in t else None
     name = _str(t, "name", where, None)
+    fov = t.get("fov_deg")
+    if fov is not None:
+        if not (isinstance(fov, list) and len(fov) == 2 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < 180 for v in fov)):
+            raise ConfigError(f"{where}.fov_deg must be [horizontal, vertical] degrees, each in (0, 180), "
+                              f"not {fov!r}", f"{where}.fov_deg")
+        fov = (float(fov[0]), float(fov[1]))
     return HeadConfig(head_id, protocol, port, baudrate, address, camera, board, parity, float(timeout), limits,
-                      name)
+                      name, fov)
 
 
 def _soft_limits(t, where: str) -> SoftLimits:
