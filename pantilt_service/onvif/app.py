@@ -1,0 +1,208 @@
+"""The ONVIF device as an ASGI app: ``create_onvif_app(control, device) -> Starlette``.
+
+Every POST under ``/onvif/`` is a SOAP call: read (at most ``MAX_REQUEST_BYTES``), parsed by
+the hardened parser, authenticated (WS-UsernameToken against ``[[onvif.users]]``; without users
+only loopback clients are served), dispatched by the body element's qualified name to one
+handler of ``device``, ``media`` or ``ptz``, and answered with a SOAP 1.2 envelope. Every refusal
+is a SOAP fault (``faults.py``), never a stack trace.
+
+The operations ONVIF lets anyone call before authenticating (Core spec 5.9.1, "PRE_AUTH":
+GetSystemDateAndTime so a client can fix its clock skew, GetServices, GetCapabilities,
+GetServiceCapabilities) answer without a token; everything else needs one when users are
+configured: viewer for reading, the core's ``required_role`` for commands.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import re
+import time
+from dataclasses import dataclass, field
+
+from lxml import etree
+from starlette.applications import Starlette
+from starlette.requests import Request
+from starlette.responses import Response
+from starlette.routing import Route
+
+from ..auth import Principal
+from ..core.commands import Meta, required_role
+from . import device as device_ops
+from . import media as media_ops
+from . import ptz as ptz_ops
+from .faults import SoapFault, fault_element, fault_for
+from .soap import MAX_REQUEST_BYTES, NS, Envelope, envelope, parse_envelope, text_of
+from .wsse import Authenticator, User
+
+log = logging.getLogger("pantilt.onvif")
+
+CONTENT_TYPE = "application/soap+xml; charset=utf-8"
+RANK = {"viewer": 0, "operator": 1, "admin": 2}
+PRE_AUTH = {(NS["tds"], "GetSystemDateAndTime"), (NS["tds"], "GetServices"), (NS["tds"], "GetCapabilities"),
+            (NS["tds"], "GetServiceCapabilities"), (NS["trt"], "GetServiceCapabilities"),
+            (NS["tptz"], "GetServiceCapabilities")}
+LOCAL = Principal("admin", "onvif:local")
+_HOST = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]{1,253})(:\d{1,5})?$")
+
+
+@dataclass
+class Device:
+    """What the device says about itself; built once by the server (``server.py``)."""
+    port: int                          # the ONVIF port (the service's own)
+    rest_port: int                     # where snapshots and streams are
+    host: str                          # the listen address; the Host header a client used wins in URLs
+    endpoint: str                      # urn:uuid:... (WS-Discovery endpoint reference, serial number)
+    stream_uri: str | None = None      # a template with {id}, instead of the head's MJPEG stream
+    stream_encoding: str = "JPEG"
+    fov_deg: dict = field(default_factory=dict)       # head id -> (h, v) nominal field of view
+    image_sizes: dict = field(default_factory=dict)   # head id -> (w, h) learnt from a snapshot
+    started: float = field(default_factory=time.time)
+
+    def base(self, host_header: str | None, port: int | None = None) -> str:
+        """``http://HOST:PORT`` as the client reached us (its Host header), else our listen address."""
+        port = self.port if port is None else port
+        host = self.host
+        if host_header and _HOST.match(host_header.strip()):
+            h = host_header.strip()
+            host = h.rsplit(":", 1)[0] if not h.endswith("]") and ":" in h else h
+        elif host in ("0.0.0.0", "", "::"):
+            host = "127.0.0.1"
+        if ":" in host and not host.startswith("["):
+            host = f"[{host}]"
+        return f"http://{host}:{port}"
+
+
+class Call:
+    """One SOAP call as a handler sees it."""
+
+    def __init__(self, control, device: Device, env: Envelope, who: Principal | None, client: str,
+                 host_header: str | None):
+        self.control, self.device, self.env, self.who = control, device, env, who
+        self.op = env.operation
+        self.client = client
+        self.host_header = host_header
+        message_id = env.header_block(NS["wsa"], "MessageID")
+        rid = (message_id.text or "").strip()[:128] if message_id is not None else None
+        # a client retrying the same WS-Addressing message gets Duplicate, not a second move
+        self.meta = Meta(request_id=rid or None, origin="onvif")
+
+    @property
+    def base(self) -> str:
+        return self.device.base(self.host_header)
+
+    def require(self, role: str) -> Principal:
+        if self.who is None:
+            raise SoapFault("this operation needs a WS-UsernameToken (PasswordDigest) of an [[onvif.users]] entry",
+                            subcodes=("ter:NotAuthorized",), kind="unauthorized")
+        if RANK[self.who.role] < RANK[role]:
+            raise SoapFault(f"this needs the {role} role; user {self.who.name} has {self.who.role}",
+                            subcodes=("ter:NotAuthorized",), kind="forbidden")
+        return self.who
+
+    def head(self, path: str = "tptz:ProfileToken") -> str:
+        """The head a profile (or node / configuration) token names: tokens are head ids."""
+        tag = path.partition(":")[2]
+        token = text_of(self.op, path)
+        if not token:
+            raise SoapFault(f"{tag} is missing", subcodes=("ter:InvalidArgVal", "ter:NoProfile"))
+        if token not in self.control.head_ids():
+            sub = {"NodeToken": "ter:NoEntity", "ConfigurationToken": "ter:NoConfig",
+                   "PTZConfigurationToken": "ter:NoConfig"}.get(tag, "ter:NoProfile")
+            raise SoapFault(f"no {tag} {token[:64]!r} here (this device's tokens are its heads' ids: "
+                            f"{', '.join(self.control.head_ids()) or 'none'})", subcodes=("ter:InvalidArgVal", sub))
+        return token
+
+    async def run(self, head: str, command, *, limit: str | None = None, not_found: str | None = None):
+        """Authorise ``command`` by the core's least role for it, then hand it to the core."""
+        self.require(required_role(command))
+        try:
+            return await self.control.execute(head, command, self.who, self.meta)
+        except SoapFault:
+            raise
+        except Exception as e:
+            raise fault_for(e, limit=limit, not_found=not_found) from None
+
+
+OPERATIONS = {**device_ops.OPERATIONS, **media_ops.OPERATIONS, **ptz_ops.OPERATIONS}
+
+
+def _loopback(host: str | None) -> bool:
+    try:
+        return host is not None and ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _soap(body: etree._Element | None, status: int = 200, headers=()) -> Response:
+    return Response(envelope(body, headers), status_code=status, media_type=CONTENT_TYPE)
+
+
+def _fault(f: SoapFault) -> Response:
+    return _soap(fault_element(f), f.http_status)
+
+
+async def _read(request: Request, limit: int) -> bytes:
+    declared = request.headers.get("content-length")
+    if declared is not None:
+        try:
+            if int(declared) > limit:
+                raise SoapFault(f"the request is {int(declared)} bytes; this device takes at most {limit}",
+                                subcodes=("ter:InvalidArgs",), http_status=413)
+        except ValueError:
+            raise SoapFault("bad Content-Length", subcodes=("ter:InvalidArgs",)) from None
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise SoapFault(f"the request is larger than {limit} bytes", subcodes=("ter:InvalidArgs",),
+                            http_status=413)
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def create_onvif_app(control, device: Device, users: list[User] | None = None, *,
+                     max_request_bytes: int = MAX_REQUEST_BYTES) -> Starlette:
+    auth = Authenticator(users or [])
+
+    async def soap(request: Request) -> Response:
+        client = request.client.host if request.client else None
+        try:
+            if not auth.required and not _loopback(client):
+                raise SoapFault("no [[onvif.users]] are configured, so this device serves only clients on its own "
+                                "machine", subcodes=("ter:NotAuthorized",), kind="forbidden")
+            if request.method != "POST":
+                raise SoapFault("SOAP requests are HTTP POSTs", subcodes=("ter:InvalidArgs",), http_status=405)
+            env = parse_envelope(await _read(request, max_request_bytes), limit=max_request_bytes)
+            key = (env.namespace, env.name)
+            entry = OPERATIONS.get(key)
+            if entry is None:
+                known = key[0] in (NS["tds"], NS["trt"], NS["tptz"])
+                raise SoapFault(f"optional action not implemented: {env.name}" if known else
+                                f"unknown operation {{{key[0][:100]}}}{key[1][:64]}",
+                                code="Receiver" if known else "Sender",
+                                subcodes=("ter:ActionNotSupported",) if known else ("ter:UnknownAction",),
+                                http_status=400)
+            handler, role = entry
+            if not auth.required:
+                who = LOCAL
+            elif key in PRE_AUTH:
+                who = None   # answered to anyone; a token on it (maybe from a skewed clock) is not checked
+            else:
+                who = auth.identify(env)
+            call = Call(control, device, env, who, client or "?", request.headers.get("host"))
+            if key not in PRE_AUTH:
+                call.require(role or "viewer")   # commands: the core's role for the command, in Call.run
+            result = await handler(call)
+        except SoapFault as f:
+            if f.kind not in (None, "unauthorized", "forbidden", "invalid", "not_found", "limit"):
+                log.info("onvif: %s from %s: %s", f.code, client, f.reason)
+            return _fault(f)
+        except Exception as e:   # a bug: still a SOAP fault, and logged
+            return _fault(fault_for(e))
+        if isinstance(result, tuple):
+            body, headers = result
+            return _soap(body, headers=headers)
+        return _soap(result)
+
+    return Starlette(routes=[Route("/onvif/{path:path}", soap, methods=["GET", "POST", "PUT", "DELETE"])])
