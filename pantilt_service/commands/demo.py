@@ -23,15 +23,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="what the simulated unit speaks (default %(default)s)")
     p.add_argument("--rig", help="a rig file instead of the example for --protocol")
     p.add_argument("--database", default="pantilt-demo.db", help="SQLite file (default ./pantilt-demo.db)")
+    p.add_argument("--onvif-port", type=int, default=None,
+                   help="the ONVIF device's port (default 8080, or any free port when that is taken or --port is 0; "
+                        "-1 = no ONVIF device)")
 
 
-def demo_config(rig, serial_url: str, camera_url: str, *, host="127.0.0.1", port=8000, database="pantilt-demo.db"):
+def demo_config(rig, serial_url: str, camera_url: str, *, host="127.0.0.1", port=8000, database="pantilt-demo.db",
+                onvif_port: int | None = None):
     """The in-memory configuration of the demo's one head.
 
     The rig's limits are the head's: a Pelco-D unit can't report its own, and without them the
     service would take the driver's defaults and accept moves the simulated unit then refuses.
+    ``onvif_port``: an ONVIF device on that port (no users: loopback clients only; no WS-Discovery,
+    whose multicast a loopback-only device couldn't answer anyway).
     """
-    from ..config import Config, HeadConfig, ServerConfig, SoftLimits
+    from ..config import Config, HeadConfig, OnvifConfig, ServerConfig, SoftLimits
     h = rig.head
     head_id = "ptu1" if h.protocol == "flir-ptu" else "pelco1"
     return Config(server=ServerConfig(host=host, port=port, database=str(database)),
@@ -39,7 +45,23 @@ def demo_config(rig, serial_url: str, camera_url: str, *, host="127.0.0.1", port
                                     address=h.address, camera=camera_url, board=rig.board,
                                     limits=SoftLimits(pan_steps=tuple(h.pan_limits), tilt_steps=tuple(h.tilt_limits)),
                                     name=f"simulated {h.protocol}")],
-                  source="<demo>")
+                  source="<demo>",
+                  onvif=None if onvif_port is None else OnvifConfig(port=onvif_port, discovery=False))
+
+
+def _onvif_port(args) -> int | None:
+    if args.onvif_port is not None:
+        return None if args.onvif_port == -1 else args.onvif_port
+    if args.port == 0:
+        return 0
+    from calibration.errors import ConfigError
+
+    from .serve import bind
+    try:
+        bind(args.host, 8080).close()
+    except ConfigError:   # taken (another demo?): any free port, printed at start like the rest
+        return 0
+    return 8080
 
 
 def run(args) -> int:
@@ -55,7 +77,8 @@ def run(args) -> int:
         print(f"pantilt demo: simulated {rig.head.protocol} on socket://{shost}:{sport}, "
               f"camera http://{chost}:{cport}/snapshot.png", flush=True)
         config = demo_config(rig, f"socket://{shost}:{sport}", f"http://{chost}:{cport}/snapshot.png",
-                             host=args.host, port=args.port, database=args.database)
+                             host=args.host, port=args.port, database=args.database,
+                             onvif_port=_onvif_port(args))
         return serve(config, banner="pantilt demo")
     finally:
         sim.close()

@@ -64,14 +64,31 @@ def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
     else:
         print(f"{banner}: no [[tokens]] configured: the API is open to anyone on this machine, "
               "so it listens on loopback only", flush=True)
+    onvif = None
+    if config.onvif is not None:
+        # the ONVIF device: its own server on its own thread, over the same core (spec section 9)
+        from ..onvif.server import OnvifServer
+        try:
+            onvif = OnvifServer(app.state.control, config, rest_port=port, log_level=config.server.log_level)
+        except BaseException:
+            sock.close()
+            raise
+        who = (f"WS-UsernameToken users: {', '.join(u.username for u in config.onvif.users)}" if config.onvif.users
+               else "no [[onvif.users]]: only clients on this machine are served")
+        disc = "WS-Discovery on UDP 3702" if onvif.discovery is not None else "WS-Discovery off"
+        print(f"{banner}: ONVIF device {onvif.url}  ({who}; {disc})", flush=True)
     if on_ready is not None:
         on_ready(host, port)
     # ws_max_size: a jog message is a few dozen bytes; uvicorn's default would parse 16 MiB ones
     server = uvicorn.Server(uvicorn.Config(app, log_level=config.server.log_level, access_log=True,
                                            timeout_graceful_shutdown=2, ws_max_size=1 << 16))
     try:
+        if onvif is not None:
+            onvif.start()
         server.run(sockets=[sock])
     finally:
+        if onvif is not None:
+            onvif.stop()
         sock.close()
     return 0
 
