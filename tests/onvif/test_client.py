@@ -109,7 +109,8 @@ def test_absolute_moves_land_on_target_and_move_status_is_idle_only_once_stopped
         cam, dev, media, ptz = await services(device)
         try:
             await ptz.AbsoluteMove({"ProfileToken": h, "Position": {"PanTilt": {"x": 0.3, "y": -0.2}}})
-            target = (round(lim["pan_steps"][0] + 1.3 / 2 * 6180), round(lim["tilt_steps"][0] + 0.8 / 2 * 1511))
+            (plo, phi), (tlo, thi) = lim["pan_steps"], lim["tilt_steps"]
+            target = (round(plo + 1.3 / 2 * (phi - plo)), round(tlo + 0.8 / 2 * (thi - tlo)))
             saw_moving = False
             end = time.monotonic() + 15
             while time.monotonic() < end:
@@ -124,7 +125,7 @@ def test_absolute_moves_land_on_target_and_move_status_is_idle_only_once_stopped
                 await asyncio.sleep(0.02)
             else:
                 raise AssertionError("never IDLE")
-            assert saw_moving        # 927 steps at 3000 steps/s: the first status after the move says MOVING
+            assert saw_moving        # ~900 steps at 3000 steps/s: the first status after the move says MOVING
             assert st.Position.PanTilt.x == pytest.approx(0.3, abs=1e-3)
             assert st.Position.PanTilt.y == pytest.approx(-0.2, abs=1e-3)
 
@@ -138,7 +139,7 @@ def test_absolute_moves_land_on_target_and_move_status_is_idle_only_once_stopped
             await ptz.AbsoluteMove({"ProfileToken": h, "Position": {"PanTilt": {"x": 0.9, "y": 0.0}}})
             await ptz.AbsoluteMove({"ProfileToken": h, "Position": {"PanTilt": {"x": 0.0, "y": 0.0}}})
             await idle(ptz, h)
-            assert device.true_steps()[0] == pytest.approx(round(lim["pan_steps"][0] + 0.5 * 6180), abs=0.5)
+            assert device.true_steps()[0] == pytest.approx(round(plo + 0.5 * (phi - plo)), abs=0.5)
 
             # outside the limits: refused before anything is sent, and the head stays put
             before = device.true_steps()
@@ -163,9 +164,11 @@ def test_relative_moves_in_generic_and_degree_spaces(device):
         try:
             await idle(ptz, h)
             p0, t0 = device.true_steps()
+            lim = device.live.client.get(f"/heads/{h}").json()["limits"]
+            pspan, tspan = (lim[k][1] - lim[k][0] for k in ("pan_steps", "tilt_steps"))
             await ptz.RelativeMove({"ProfileToken": h, "Translation": {"PanTilt": {"x": -0.05, "y": 0.02}}})
             await idle(ptz, h)
-            assert device.true_steps() == pytest.approx((p0 - round(0.05 * 6180), t0 + round(0.02 * 1511)), abs=0.5)
+            assert device.true_steps() == pytest.approx((p0 - round(0.05 * pspan), t0 + round(0.02 * tspan)), abs=0.5)
             deg0 = device.live.client.get(f"/heads/{h}").json()["pan"]["deg"]
             await ptz.RelativeMove({"ProfileToken": h,
                                     "Translation": {"PanTilt": {"x": 3.0, "y": 0.0, "space": DEG_TRANS}},
@@ -267,6 +270,130 @@ def test_presets_and_home(device):
             assert subcodes(e.value) == ["InvalidArgVal", "NoToken"]
             await asyncio.sleep(0.2)
             assert device.true_steps() == pytest.approx(here, abs=0.5)
+        finally:
+            await cam.close()
+    arun(body)
+
+
+def test_what_home_assistant_does_at_setup_and_on_its_ptz_service(device):
+    """Home Assistant's ONVIF integration, call for call (homeassistant/components/onvif/device.py): it lists
+    only H264 profiles, so the device is configured with an H264 restream (``[onvif] stream_uri``)."""
+    h = device.head
+    device.onvif.device.stream_uri, device.onvif.device.stream_encoding = "rtsp://127.0.0.1:8554/{id}", "H264"
+
+    async def body():
+        from onvif.exceptions import ONVIFError
+        cam = device.camera()
+        try:
+            await cam.update_xaddrs()
+            assert (await cam.get_capabilities())["Media"]["XAddr"]
+            dm = await cam.create_devicemgmt_service()
+            assert (await dm.GetSystemDateAndTime()).UTCDateTime is not None
+            assert (await dm.GetDeviceInformation()).Manufacturer == "pantilt"
+            with pytest.raises(Fault) as e:               # HA tolerates exactly this wording
+                await dm.GetNetworkInterfaces()
+            assert "not implemented" in e.value.message
+            media = await cam.create_media_service()
+            assert (await media.GetServiceCapabilities()).SnapshotUri is True
+            cam.get_definition("ptz")
+            with pytest.raises(ONVIFError):                # no imaging service: HA carries on without it
+                await cam.create_imaging_service()
+            profiles = [p for p in await media.GetProfiles() if p.VideoEncoderConfiguration.Encoding == "H264"]
+            assert [p.token for p in profiles] == [h]
+            p = profiles[0]
+            assert p.PTZConfiguration.DefaultRelativePanTiltTranslationSpace is not None
+            assert p.PTZConfiguration.DefaultAbsolutePantTiltPositionSpace is not None
+            ptz = await cam.create_ptz_service()
+            assert await ptz.GetPresets(p.token) == []      # (HA passes the token positionally)
+            req = media.create_type("GetStreamUri")
+            req.ProfileToken = p.token
+            req.StreamSetup = {"Stream": "RTP-Unicast", "Transport": {"Protocol": "RTSP"}}
+            assert (await media.GetStreamUri(req)).Uri == f"rtsp://127.0.0.1:8554/{h}"
+
+            # the onvif.ptz action: ContinuousMove, sleep continuous_duration, Stop
+            start = device.true_steps()
+            req = ptz.create_type("ContinuousMove")
+            req.ProfileToken = p.token
+            req.Velocity = {"PanTilt": {"x": -0.5, "y": 0.0}}
+            await ptz.ContinuousMove(req)
+            await asyncio.sleep(0.3)
+            await ptz.Stop({"ProfileToken": p.token, "PanTilt": True, "Zoom": False})
+            await idle(ptz, h)
+            assert device.true_steps()[0] < start[0] - 50
+            # RelativeMove and AbsoluteMove as HA sends them: with a Zoom and a Speed
+            for mode, key, value in (("RelativeMove", "Translation", 0.05), ("AbsoluteMove", "Position", 0.1)):
+                req = ptz.create_type(mode)
+                req.ProfileToken = p.token
+                setattr(req, key, {"PanTilt": {"x": value, "y": 0.0}, "Zoom": {"x": 0.0}})
+                req.Speed = {"PanTilt": {"x": 0.5, "y": 0.5}, "Zoom": {"x": 0.5}}
+                await getattr(ptz, mode)(req)
+                await idle(ptz, h)
+            lim = device.live.client.get(f"/heads/{h}").json()["limits"]["pan_steps"]
+            assert device.true_steps()[0] == pytest.approx(round(lim[0] + 1.1 / 2 * (lim[1] - lim[0])), abs=0.5)
+        finally:
+            await cam.close()
+    try:
+        arun(body)
+    finally:
+        device.onvif.device.stream_uri, device.onvif.device.stream_encoding = None, "JPEG"
+
+
+def test_what_frigate_does_for_ptz_and_autotracking(device):
+    """Frigate's OnvifController, call for call (frigate/ptz/onvif.py): pick the PTZ profile, find the FOV
+    space, build its RelativeMove from GetStatus's Position, move, check MoveStatus, stop, presets."""
+    h = device.head
+
+    async def body():
+        cam = device.camera()
+        try:
+            await cam.update_xaddrs()
+            media = await cam.create_media_service()
+            cam.get_definition("ptz")
+            profile = next(p for p in await media.GetProfiles() if p.VideoEncoderConfiguration and p.PTZConfiguration
+                           and p.PTZConfiguration.DefaultContinuousPanTiltVelocitySpace is not None)
+            configs = profile.PTZConfiguration
+            ptz = await cam.create_ptz_service()
+            request = ptz.create_type("GetConfigurationOptions")
+            request.ConfigurationToken = profile.PTZConfiguration.token
+            opts = await ptz.GetConfigurationOptions(request)
+            fov_id = next(i for i, s in enumerate(opts.Spaces.RelativePanTiltTranslationSpace)
+                          if "TranslationSpaceFov" in s["URI"])
+            caps = await ptz.GetServiceCapabilities(ptz.create_type("GetServiceCapabilities"))
+            assert caps._attr_1["MoveStatus"] == "true"
+            status_request = ptz.create_type("GetStatus")
+            status_request.ProfileToken = profile.token
+            status = await ptz.GetStatus(status_request)
+            move = ptz.create_type("RelativeMove")
+            move.ProfileToken = profile.token
+            move.Translation = status.Position
+            move.Translation.PanTilt.space = opts.Spaces.RelativePanTiltTranslationSpace[fov_id]["URI"]
+            if move["Translation"] is not None and "Zoom" in move["Translation"]:
+                del move["Translation"]["Zoom"]
+            move.Speed = configs.DefaultPTZSpeed
+            fov = opts.Spaces.RelativePanTiltTranslationSpace[fov_id]
+            assert (fov.XRange.Min, fov.XRange.Max, fov.YRange.Min, fov.YRange.Max) == (-1, 1, -1, 1)
+            move.Speed = {"PanTilt": {"x": 1, "y": 1}}
+            move.Translation.PanTilt.x, move.Translation.PanTilt.y = 0.2, -0.1
+            before = device.true_steps()
+            await ptz.RelativeMove(move)
+            assert (await ptz.GetStatus(status_request)).MoveStatus.PanTilt == "MOVING"
+            await idle(ptz, h)
+            after = device.true_steps()
+            assert after[0] < before[0] and after[1] < before[1]      # right (pan -) and down (tilt -), uncalibrated
+            # manual PTZ buttons: ContinuousMove right, then Stop with PanTilt and Zoom
+            cm = ptz.create_type("ContinuousMove")
+            cm.ProfileToken = profile.token
+            cm.Velocity = {"PanTilt": {"x": 0.5, "y": 0}}
+            await ptz.ContinuousMove(cm)
+            await asyncio.sleep(0.2)
+            await ptz.Stop({"ProfileToken": profile.token, "PanTilt": True, "Zoom": True})
+            await idle(ptz, h)
+            await ptz.SetPreset({"ProfileToken": profile.token, "PresetName": "home"})
+            presets = {(p.Name or f"preset {p['token']}").lower(): p["token"]
+                       for p in await ptz.GetPresets({"ProfileToken": profile.token})}
+            await ptz.GotoPreset({"ProfileToken": profile.token, "PresetToken": presets["home"]})
+            await idle(ptz, h)
+            await ptz.RemovePreset({"ProfileToken": profile.token, "PresetToken": "home"})
         finally:
             await cam.close()
     arun(body)
