@@ -56,7 +56,6 @@ class Device:
     stream_uri: str | None = None      # a template with {id}, instead of the head's MJPEG stream
     stream_encoding: str = "JPEG"
     fov_deg: dict = field(default_factory=dict)       # head id -> (h, v) nominal field of view
-    image_sizes: dict = field(default_factory=dict)   # head id -> (w, h) learnt from a snapshot
     started: float = field(default_factory=time.time)
 
     def base(self, host_header: str | None, port: int | None = None) -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from datetime import datetime, timezone
 
+from . import media, ptz
 from .faults import SoapFault
 from .soap import NS, el
 
@@ -118,7 +119,6 @@ async def get_service_capabilities(call):
 
 
 async def get_services(call):
-    from . import media, ptz
     include = (call.op.findtext(f"{{{NS['tds']}}}IncludeCapability") or "false").strip().lower() in ("true", "1")
     caps = {"device": device_service_capabilities, "media": media.service_capabilities,
             "ptz": ptz.service_capabilities}

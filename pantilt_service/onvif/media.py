@@ -8,43 +8,21 @@ stream carries) to its PTZ configuration. The images themselves come from the RE
 
 from __future__ import annotations
 
-import asyncio
-import logging
-
 from .faults import SoapFault
+from .ptz import configuration
 from .soap import NS, el
 
-log = logging.getLogger("pantilt.onvif")
 
-SNAPSHOT_WAIT_S = 5.0
-
-
-async def image_size(call, head: str) -> tuple[int, int] | None:
-    """The head's image size: its calibration's, else learnt once from a snapshot, else None."""
-    info = call.control.head_info(head)
-    if info.image_size:
-        return tuple(info.image_size)
-    known = call.device.image_sizes.get(head)
-    if known is not None:
-        return known
-    worker = call.control.service.worker(head)
-    if worker.config.camera is None:
-        return None
-    loop = asyncio.get_running_loop()
-    try:
-        img = await asyncio.wait_for(loop.run_in_executor(None, worker.snapshot), SNAPSHOT_WAIT_S)
-    except Exception as e:   # no camera reachable now: the profile says 0x0 until one is
-        log.info("onvif: head %s: image size unknown (%s)", head, e)
-        return None
-    size = (int(img.shape[1]), int(img.shape[0]))
-    call.device.image_sizes[head] = size
-    return size
+def image_size(call, head: str) -> tuple[int, int] | None:
+    """The head's image size as the core knows it (its calibration's), None before a calibration."""
+    size = call.control.head_info(head).image_size
+    return tuple(size) if size else None
 
 
 async def profile(call, head: str, tag: str = "trt:Profiles"):
-    from .ptz import configuration
     info = call.control.head_info(head)
-    w, h = await image_size(call, head) or (0, 0)
+    # 0 x 0 before a calibration says how large the images are (ONVIF has no 'unknown' here)
+    w, h = image_size(call, head) or (0, 0)
     name = info.name or head
     vsc = el("tt:VideoSourceConfiguration", el("tt:Name", text=f"{name} camera"), el("tt:UseCount", text=1),
              el("tt:SourceToken", text=f"vs-{head}"), el("tt:Bounds", x=0, y=0, width=w, height=h),
@@ -94,7 +72,7 @@ async def get_stream_uri(call):
 async def get_video_sources(call):
     out = el("trt:GetVideoSourcesResponse")
     for head in call.control.head_ids():
-        w, h = await image_size(call, head) or (0, 0)
+        w, h = image_size(call, head) or (0, 0)
         out.append(el("trt:VideoSources", el("tt:Framerate", text=10.0),
                       el("tt:Resolution", el("tt:Width", text=w), el("tt:Height", text=h)), token=f"vs-{head}"))
     return out

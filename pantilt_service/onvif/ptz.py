@@ -207,7 +207,6 @@ async def _fov_move(call, head: str, x: float, y: float):
     if not (-1.0 <= x <= 1.0 and -1.0 <= y <= 1.0):
         raise SoapFault(f"({x:g}, {y:g}) is outside TranslationSpaceFov's -1..1 (the image)",
                         subcodes=("ter:InvalidArgVal", "ter:InvalidTranslation"))
-    from .media import image_size
     info = call.control.head_info(head)
     if info.calibration is not None and info.image_size:
         u, v = S.fov_pixel(x, y, *info.image_size)
@@ -218,7 +217,7 @@ async def _fov_move(call, head: str, x: float, y: float):
     if tilt_deg is None:
         raise SoapFault(f"head {head}'s tilt is not known yet", code="Receiver",
                         subcodes=("ter:Action", "ter:Unavailable"), http_status=503, kind="unavailable")
-    fov = S.nominal_fov_deg(await image_size(call, head), call.device.fov_deg.get(head))
+    fov = S.nominal_fov_deg(info.image_size, call.device.fov_deg.get(head))
     dpan, dtilt = S.fov_turn(x, y, tilt_deg, fov)
     await call.run(head, Move(pan=Axis(deg=dpan), tilt=Axis(deg=dtilt), relative=True),
                    limit="ter:InvalidTranslation")

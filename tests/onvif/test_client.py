@@ -61,8 +61,6 @@ def test_device_media_and_ptz_describe_the_head(device):
 
             (p,) = await media.GetProfiles()                  # one profile per head, its token the head's id
             assert p.token == device.head
-            assert p.VideoEncoderConfiguration.Resolution.Width == device.sim.rig.camera.width
-            assert p.VideoEncoderConfiguration.Resolution.Height == device.sim.rig.camera.height
             pc = p.PTZConfiguration
             assert pc.NodeToken == device.head and pc.DefaultContinuousPanTiltVelocitySpace.endswith("VelocityGenericSpace")
             opts = await ptz.GetConfigurationOptions({"ConfigurationToken": pc.token})

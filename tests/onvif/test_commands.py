@@ -11,8 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
-
 from tests.onvif.conftest import PASSWORD, USER, arun
 
 ROOT = Path(__file__).resolve().parents[2]

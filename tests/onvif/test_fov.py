@@ -10,10 +10,9 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pytest
 from lxml import etree
 
-from tests.onvif.conftest import NS
+from tests.onvif.conftest import NS, fault_codes
 
 FOV = "http://www.onvif.org/ver10/tptz/PanTiltSpaces/TranslationSpaceFov"
 
@@ -63,6 +62,11 @@ def landed(dev, world) -> float:
 def test_a_fov_move_on_a_board_corner_brings_it_to_the_principal_point_with_the_calibration(onvif_factory):
     dev = onvif_factory(camera=False)
     cid = dev.upload_truth()
+    status, root = dev.soap("<trt:GetProfiles/>", path="media_service")
+    res = root.find("s:Body/{http://www.onvif.org/ver10/media/wsdl}GetProfilesResponse/"
+                    "{http://www.onvif.org/ver10/media/wsdl}Profiles/tt:VideoEncoderConfiguration/tt:Resolution", NS)
+    assert (int(res.findtext("tt:Width", namespaces=NS)), int(res.findtext("tt:Height", namespaces=NS))) == \
+        (dev.sim.rig.camera.width, dev.sim.rig.camera.height)       # the calibration's image size
     for start in ((0, 0), (400, -150)):
         dev.live.client.post(f"/heads/{dev.head}/move", json={"pan_steps": start[0], "tilt_steps": start[1]})
         settle(dev)
@@ -96,7 +100,6 @@ def test_fov_outside_the_image_is_refused_and_nothing_moves(onvif_factory):
     status, root = dev.soap(f'<tptz:RelativeMove><tptz:ProfileToken>{dev.head}</tptz:ProfileToken><tptz:Translation>'
                             f'<tt:PanTilt x="1.5" y="0" space="{FOV}"/></tptz:Translation></tptz:RelativeMove>')
     assert status == 400
-    from tests.onvif.conftest import fault_codes
     assert fault_codes(root) == ["Sender", "InvalidArgVal", "InvalidTranslation"]
     time.sleep(0.2)
     assert dev.true_steps() == before
