@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import socket
 import sys
 
@@ -79,9 +80,17 @@ def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
         print(f"{banner}: ONVIF device {onvif.url}  ({who}; {disc})", flush=True)
     if on_ready is not None:
         on_ready(host, port)
+    class Server(uvicorn.Server):
+        async def shutdown(self, sockets=None):
+            # the ONVIF device first, while the core it calls is still up (uvicorn re-raises SIGTERM
+            # once this returns, so nothing after server.run() would get to do it)
+            if onvif is not None:
+                await asyncio.to_thread(onvif.stop)
+            await super().shutdown(sockets=sockets)
+
     # ws_max_size: a jog message is a few dozen bytes; uvicorn's default would parse 16 MiB ones
-    server = uvicorn.Server(uvicorn.Config(app, log_level=config.server.log_level, access_log=True,
-                                           timeout_graceful_shutdown=2, ws_max_size=1 << 16))
+    server = Server(uvicorn.Config(app, log_level=config.server.log_level, access_log=True,
+                                   timeout_graceful_shutdown=2, ws_max_size=1 << 16))
     try:
         if onvif is not None:
             onvif.start()

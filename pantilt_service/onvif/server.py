@@ -77,9 +77,12 @@ class OnvifServer:
         return self
 
     def stop(self) -> None:
+        """Stop answering (idempotent)."""
         if self.discovery is not None:
             self.discovery.stop()
+            self.discovery = None
         self.server.should_exit = True
         if self._thread is not None:
             self._thread.join(10)
+            self._thread = None
         self.sock.close()

@@ -100,4 +100,6 @@ role = "operator"
             stop(p)
         pool.close()
     for p in procs:
-        assert p.returncode in (0, -15), p.stdout.read()
+        # uvicorn re-raises SIGTERM after its graceful shutdown: a clean exit is that signal's, not a crash
+        assert p.returncode == -15, p.stdout.read()
+        assert "Traceback" not in p.stdout.read()

@@ -86,3 +86,16 @@ def test_resolve_answers_for_our_endpoint_only(server):
     r = ask(srv.address, resolve(endpoint))
     assert r is not None and r.find(f"{{{S}}}Body/{{{WSD}}}ResolveMatches") is not None
     assert ask(srv.address, resolve(device_uuid("someone else")), timeout=0.3) is None
+
+
+def test_listening_on_all_interfaces_answers_with_the_address_the_probe_came_to():
+    # joined to the multicast group; the probe itself is sent unicast to loopback (nothing leaves the machine)
+    srv = DiscoveryServer(Responder(device_uuid("any"), SCOPES, lambda ip: f"http://{ip}:8080/onvif/device_service"),
+                          host="0.0.0.0", port=0)
+    srv.start()
+    try:
+        r = ask(("127.0.0.1", srv.address[1]), probe())
+        assert r is not None
+        assert r.findtext(f".//{{{WSD}}}XAddrs") == "http://127.0.0.1:8080/onvif/device_service"
+    finally:
+        srv.stop()
