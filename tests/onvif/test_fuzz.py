@@ -5,7 +5,6 @@
 from __future__ import annotations
 
 import resource
-import threading
 import time
 
 import httpx
@@ -146,25 +145,36 @@ def assert_fault_or_answer(r):
     assert root.tag == "{http://www.w3.org/2003/05/soap-envelope}Envelope"
 
 
-def test_stop_and_rest_halt_are_served_while_the_endpoint_is_flooded(dev):
+FLOOD = r"""
+import sys, httpx
+url, n = sys.argv[1], 0
+bodies = [open(p, "rb").read() for p in sys.argv[2:]]
+with httpx.Client(timeout=10) as c:
+    while True:
+        r = c.post(url, content=bodies[n % len(bodies)])
+        n += 1
+        if r.status_code >= 500:
+            print("5xx", r.status_code, flush=True)
+        elif n % 20 == 0:
+            print("ok", n, flush=True)
+"""
+
+
+def test_stop_and_rest_halt_are_served_while_the_endpoint_is_flooded(dev, tmp_path):
+    """Two other processes (as hostile clients are) flood the SOAP endpoint with bombs, huge and deep bodies."""
+    import subprocess
+    import sys
     h = dev.head
-    bodies = [billion_laughs(), hostile(h)["huge body"], hostile(h)["deep nesting"], b"garbage" * 1000]
-    stop_flood = threading.Event()
-    answered, bad = [0], []
-
-    def flood(i):
-        with httpx.Client(timeout=10) as c:
-            while not stop_flood.is_set():
-                r = c.post(f"http://127.0.0.1:{dev.port}/onvif/ptz_service", content=bodies[answered[0] % len(bodies)])
-                answered[0] += 1
-                if r.status_code >= 500:
-                    bad.append(r.status_code)
-
-    threads = [threading.Thread(target=flood, args=(i,), daemon=True) for i in range(4)]
-    for t in threads:
-        t.start()
+    files = []
+    for i, body in enumerate((billion_laughs(), hostile(h)["huge body"], hostile(h)["deep nesting"],
+                              b"garbage" * 1000)):
+        files.append(tmp_path / f"b{i}")
+        files[-1].write_bytes(body)
+    flood = [subprocess.Popen([sys.executable, "-c", FLOOD, f"http://127.0.0.1:{dev.port}/onvif/ptz_service",
+                               *map(str, files)], stdout=subprocess.PIPE, text=True) for _ in range(2)]
     try:
-        time.sleep(0.3)
+        for p in flood:       # both are hammering before the clock starts
+            assert p.stdout.readline().startswith("ok"), "the flood did not start"
         results = []
         for how in ("onvif", "rest"):
             status, _ = dev.soap(f'<tptz:ContinuousMove><tptz:ProfileToken>{h}</tptz:ProfileToken><tptz:Velocity>'
@@ -177,14 +187,14 @@ def test_stop_and_rest_halt_are_served_while_the_endpoint_is_flooded(dev):
                 status, _ = dev.soap(f"<tptz:Stop><tptz:ProfileToken>{h}</tptz:ProfileToken></tptz:Stop>")
             else:
                 status = dev.live.client.post(f"/heads/{h}/halt").status_code
-            results.append((how, status, time.perf_counter() - t0))
+            results.append((how, status, round(time.perf_counter() - t0, 3)))
             p = dev.true_steps()[0]
             time.sleep(0.3)
             assert abs(dev.true_steps()[0] - p) < 60, f"{how}: the head kept moving after the halt"
         for how, status, dt in results:
             assert status == 200 and dt < 0.5, results
     finally:
-        stop_flood.set()
-        for t in threads:
-            t.join(10)
-    assert answered[0] > 20 and not bad, (answered[0], bad)
+        for p in flood:
+            p.kill()
+    outputs = [p.communicate()[0] for p in flood]
+    assert not any("5xx" in o for o in outputs), outputs
