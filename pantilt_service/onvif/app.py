@@ -6,7 +6,7 @@ only loopback clients are served), dispatched by the body element's qualified na
 handler of ``device``, ``media`` or ``ptz``, and answered with a SOAP 1.2 envelope. Every refusal
 is a SOAP fault (``faults.py``), never a stack trace.
 
-The operations ONVIF lets anyone call before authenticating (Core spec 5.9.1, "PRE_AUTH":
+The operations ONVIF lets anyone call before authenticating (the Core specification's PRE_AUTH class:
 GetSystemDateAndTime so a client can fix its clock skew, GetServices, GetCapabilities,
 GetServiceCapabilities) answer without a token; everything else needs one when users are
 configured: viewer for reading, the core's ``required_role`` for commands.
@@ -17,7 +17,6 @@ from __future__ import annotations
 import ipaddress
 import logging
 import re
-import time
 from dataclasses import dataclass, field
 
 from lxml import etree
@@ -38,7 +37,6 @@ from .wsse import Authenticator, User
 log = logging.getLogger("pantilt.onvif")
 
 CONTENT_TYPE = "application/soap+xml; charset=utf-8"
-RANK = {"viewer": 0, "operator": 1, "admin": 2}
 PRE_AUTH = {(NS["tds"], "GetSystemDateAndTime"), (NS["tds"], "GetServices"), (NS["tds"], "GetCapabilities"),
             (NS["tds"], "GetServiceCapabilities"), (NS["trt"], "GetServiceCapabilities"),
             (NS["tptz"], "GetServiceCapabilities")}
@@ -56,7 +54,6 @@ class Device:
     stream_uri: str | None = None      # a template with {id}, instead of the head's MJPEG stream
     stream_encoding: str = "JPEG"
     fov_deg: dict = field(default_factory=dict)       # head id -> (h, v) nominal field of view
-    started: float = field(default_factory=time.time)
 
     def base(self, host_header: str | None, port: int | None = None) -> str:
         """``http://HOST:PORT`` as the client reached us (its Host header), else our listen address."""
@@ -75,11 +72,9 @@ class Device:
 class Call:
     """One SOAP call as a handler sees it."""
 
-    def __init__(self, control, device: Device, env: Envelope, who: Principal | None, client: str,
-                 host_header: str | None):
+    def __init__(self, control, device: Device, env: Envelope, who: Principal | None, host_header: str | None):
         self.control, self.device, self.env, self.who = control, device, env, who
         self.op = env.operation
-        self.client = client
         self.host_header = host_header
         message_id = env.header_block(NS["wsa"], "MessageID")
         rid = (message_id.text or "").strip()[:128] if message_id is not None else None
@@ -94,7 +89,7 @@ class Call:
         if self.who is None:
             raise SoapFault("this operation needs a WS-UsernameToken (PasswordDigest) of an [[onvif.users]] entry",
                             subcodes=("ter:NotAuthorized",), kind="unauthorized")
-        if RANK[self.who.role] < RANK[role]:
+        if not self.who.at_least(role):
             raise SoapFault(f"this needs the {role} role; user {self.who.name} has {self.who.role}",
                             subcodes=("ter:NotAuthorized",), kind="forbidden")
         return self.who
@@ -189,7 +184,7 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
                 who = None   # answered to anyone; a token on it (maybe from a skewed clock) is not checked
             else:
                 who = auth.identify(env)
-            call = Call(control, device, env, who, client or "?", request.headers.get("host"))
+            call = Call(control, device, env, who, request.headers.get("host"))
             if key not in PRE_AUTH:
                 call.require(role or "viewer")   # commands: the core's role for the command, in Call.run
             result = await handler(call)

@@ -1,11 +1,11 @@
-"""WS-Discovery (2005/04, as ONVIF Core 7 uses it): answer Probe and Resolve on UDP 3702.
+"""WS-Discovery (2005/04, as ONVIF uses it): answer Probe and Resolve on UDP 3702.
 
 Discovery tools and NVRs multicast a ``Probe`` (optionally naming the types
 they want, ``dn:NetworkVideoTransmitter``) to 239.255.255.250:3702; a matching
 device answers ``ProbeMatches`` unicast to the sender, with its endpoint
 reference (a stable ``urn:uuid:``), types, scopes and the device service
 address. ``Resolve`` asks for one endpoint reference and gets ``ResolveMatches``.
-Probes that don't match are not answered (WS-Discovery 5.3). Hello and Bye are
+Probes that don't match are not answered, as WS-Discovery has it. Hello and Bye are
 not sent: they are multicast announcements, optional for a device that answers probes.
 
 Requests go through the same hardened parser as the SOAP service, with a small size limit.

@@ -1,6 +1,6 @@
 """SOAP faults: the one place where a refusal becomes ONVIF's wire form.
 
-ONVIF (Core spec 5.11) names a fault by its SOAP code (``Sender``: the
+ONVIF's Core specification names a fault by its SOAP code (``Sender``: the
 request is wrong; ``Receiver``: the device can't do it now) and one or two
 ``ter:`` subcodes. :func:`fault_for` maps the core's error kinds
 (``pantilt_service.core.errors.error_kind``) to them; an operation whose

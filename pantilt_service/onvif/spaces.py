@@ -1,6 +1,6 @@
 """ONVIF PTZ coordinate spaces and their mapping onto a head (pure functions).
 
-- Generic spaces (ONVIF PTZ 5.7.1): positions -1..1 span the head's limits linearly (x = -1 the
+- Generic spaces: positions -1..1 span the head's limits linearly (x = -1 the
   lower pan limit, +1 the upper), translations -1..1 the full width of the limits, velocities
   -1..1 the head's top speed. Positive is the unit's own positive step direction.
 - Degree spaces: the head's degrees, the same numbers the REST API shows (through the active

@@ -1,4 +1,4 @@
-"""WS-UsernameToken authentication (OASIS UsernameToken Profile 1.0, as ONVIF Core 5.12 uses it).
+"""WS-UsernameToken authentication (OASIS UsernameToken Profile 1.0, as ONVIF uses it).
 
 A client proves it knows the password with ``PasswordDigest = Base64(SHA1(nonce + created + password))``.
 The device refuses a token whose ``Created`` is outside the clock-skew window

@@ -30,7 +30,7 @@ NS = {"s": "http://www.w3.org/2003/05/soap-envelope", "tt": "http://www.onvif.or
 
 
 def envelope(body: str, user: str | None = USER, password: str | None = PASSWORD, *, nonce: bytes | None = None,
-             created: str | None = None) -> str:
+             created: str | None = None, extra_header: str = "") -> str:
     """A SOAP 1.2 envelope around ``body`` (prefixes tptz, tt, trt, tds bound), signed with a digest."""
     import base64
     import os
@@ -48,6 +48,8 @@ def envelope(body: str, user: str | None = USER, password: str | None = PASSWORD
                   f'profile-1.0#PasswordDigest">{password_digest(nonce, created, password)}</wsse:Password>'
                   f'<wsse:Nonce>{base64.b64encode(nonce).decode()}</wsse:Nonce><wsu:Created>{created}</wsu:Created>'
                   '</wsse:UsernameToken></wsse:Security></s:Header>')
+    if extra_header:
+        header = (header[:-len("</s:Header>")] if header else "<s:Header>") + extra_header + "</s:Header>"
     return ('<?xml version="1.0" encoding="UTF-8"?><s:Envelope xmlns:s="http://www.w3.org/2003/05/soap-envelope" '
             'xmlns:tt="http://www.onvif.org/ver10/schema" xmlns:tptz="http://www.onvif.org/ver20/ptz/wsdl" '
             'xmlns:trt="http://www.onvif.org/ver10/media/wsdl" xmlns:tds="http://www.onvif.org/ver10/device/wsdl">'
@@ -99,12 +101,13 @@ class Device:
         return self.sim.true_steps()
 
     def soap(self, body: str, user: str | None = USER, password: str | None = PASSWORD, *, nonce: bytes | None = None,
-             created: str | None = None, path: str = "ptz_service", raw: bytes | None = None):
+             created: str | None = None, path: str = "ptz_service", raw: bytes | None = None, extra_header: str = ""):
         """POST a SOAP 1.2 request (``body``: the operation element) with a UsernameToken digest:
         (HTTP status, the parsed response envelope)."""
         import httpx
         from lxml import etree
-        data = raw if raw is not None else envelope(body, user, password, nonce=nonce, created=created).encode()
+        data = raw if raw is not None else envelope(body, user, password, nonce=nonce, created=created,
+                                                    extra_header=extra_header).encode()
         r = httpx.post(f"http://127.0.0.1:{self.port}/onvif/{path}", content=data, timeout=30,
                        headers={"Content-Type": "application/soap+xml; charset=utf-8"})
         return r.status_code, etree.fromstring(r.content)

@@ -71,6 +71,19 @@ def test_a_replayed_request_is_refused_and_moves_nothing(dev):
     still(dev, once)
 
 
+def test_a_retried_ws_addressing_message_is_done_once(dev):
+    """A client resending the same wsa:MessageID (with a fresh token) gets the core's Duplicate, not a second move."""
+    h = dev.head
+    mid = '<wsa:MessageID xmlns:wsa="http://www.w3.org/2005/08/addressing">urn:uuid:3b2f0c1e-retry</wsa:MessageID>'
+    status, _ = dev.soap(MOVE.format(h=h), extra_header=mid)
+    assert status == 200
+    dev.live.wait_idle(h)
+    once = dev.true_steps()
+    status, root = dev.soap(MOVE.format(h=h), extra_header=mid)
+    assert status == 400 and fault_codes(root) == ["Sender", "InvalidArgVal", "Duplicate"]
+    still(dev, once)
+
+
 def test_a_token_from_outside_the_clock_window_is_refused(dev):
     before = dev.true_steps()
     stale = (datetime.now(timezone.utc) - timedelta(minutes=10)).strftime("%Y-%m-%dT%H:%M:%SZ")
