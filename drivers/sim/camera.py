@@ -1,4 +1,4 @@
-"""The simulated camera: renders the rig's board as seen at given TRUE joint angles.
+"""The simulated camera: renders the rig's board (and its surroundings) as seen at given TRUE joint angles.
 
 Sub-pixel fidelity is the point (a calibration that succeeds here must
 succeed on real hardware), so the image is made by inverse mapping, not by
@@ -19,6 +19,12 @@ warping a texture forward:
 4. optical blur (Gaussian, ``camera.blur`` px) and grey-level noise
    (``camera.noise``).
 
+Behind the board is a uniform grey wall, or with the rig's ``[scene] texture``
+a textured surrounding (:mod:`drivers.sim.scene`), mapped the same way (its
+equirectangular coordinates on the 1x grid, upsampled) and composited with the
+board per subsample. Without a scene the image is exactly what it was before
+scenes existed.
+
 Steps 3-4 run in horizontal strips so memory stays small and cache-friendly.
 Conventions: OpenCV's pixel centres are integers (the model's K uses them),
 and ``cv2.remap`` samples texel ``i`` at coordinate ``i``, so texel edges lie
@@ -34,6 +40,8 @@ import numpy as np
 
 from calibration.board import BoardSpec
 from calibration.model import project_cam
+
+from . import scene
 
 #: grey levels of a printed board under even light, and of the wall behind it
 BLACK, WHITE, BACKGROUND = 25, 230, 128
@@ -134,7 +142,10 @@ def _cached_grid(K, dist, width, height):
 
 
 class Renderer:
-    """Renders ``rig.board`` through ``rig.model()`` (the truth) at true joint angles.
+    """Renders ``rig.board`` (and ``rig.scene``) through ``rig.model()`` (the truth) at true joint angles.
+
+    ``model`` may be replaced by another truth of the same camera (same K, dist), as
+    :meth:`drivers.sim.simulator.Simulator.disturb` does.
 
     Parameters
     ----------
@@ -169,6 +180,13 @@ class Renderer:
         # (H + 2, W + 2, 2) normalised coordinates of the padded pixel grid: pose-independent
         self._xy, self._xy_ok = _cached_grid(self.model.K, self.model.dist, self.width, self.height)
 
+        # the surroundings (rig [scene]); None: the board in front of a uniform wall
+        scene_rig = getattr(rig, "scene", None)
+        self.scene = scene_rig if scene_rig is not None and scene_rig.texture else None
+        if self.scene is not None:
+            self.env_texture = scene.environment_texture(self.scene.seed, scene.texture_width(self.model.K[0, 0]))
+            self._alpha = np.full(self.texture.shape, 255, np.uint8)   # where the board (with its margin) is
+
     # -- the exact render at true angles -------------------------------------------------
     def render(self, pan: float, tilt: float, rng: np.random.Generator | None = None) -> np.ndarray:
         """Grey image uint8 (height, width) at TRUE joint angles (pan, tilt) radians, with blur and noise."""
@@ -177,21 +195,31 @@ class Renderer:
 
     def render_clean(self, pan: float, tilt: float) -> np.ndarray:
         """As :meth:`render` without optical blur and noise, float32 (height, width) grey levels."""
-        T_cam_world = self.model.T_cam_world(pan, tilt)
+        model = self.model   # one truth per frame: Simulator.disturb may swap it meanwhile
+        T_cam_world = model.T_cam_world(pan, tilt)
+        if self.scene is not None:
+            return self._render_scene(T_cam_world, model.T_base_cam(pan, tilt))
         return self._render_T(T_cam_world)
 
-    def _render_T(self, T_cam_world: np.ndarray) -> np.ndarray:
+    def _board_coords(self, T_cam_world: np.ndarray):
+        """Board texture coordinates of the padded pixel grid at a pose, or None when no ray meets the board.
+
+        Returns
+        -------
+        tex : (H + 2, W + 2, 2) float32 (``_FAR`` where the ray misses the plane in front)
+        valid : (H + 2, W + 2) bool, row_hit : (H + 2,) bool, row_invalid : (H + 2,) bool
+        """
         H_cam_board = T_cam_world[:3][:, [0, 1, 3]]   # normalised camera coords ~ H @ (X, Y, 1)
         try:
             M = self.A_tex_world @ np.linalg.inv(H_cam_board)
         except np.linalg.LinAlgError:                # camera centre on the board plane: board seen edge-on
-            return np.full((self.height, self.width), float(BACKGROUND), np.float32)
+            return None
         x, y = self._xy[..., 0], self._xy[..., 1]
         # w = 1 / z_cam of the board point: positive only where the ray hits the plane in front
         w = M[2, 0] * x + M[2, 1] * y + M[2, 2]
         valid = self._xy_ok & (w > 1e-9)
         if not valid.any():
-            return np.full((self.height, self.width), float(BACKGROUND), np.float32)
+            return None
         ws = np.where(valid, w, 1.0)
         tex = np.empty(x.shape + (2,), np.float32)
         tex[..., 0] = (M[0, 0] * x + M[0, 1] * y + M[0, 2]) / ws
@@ -203,8 +231,13 @@ class Renderer:
 
         # quick reject: strips whose texture coordinates (and neighbours') miss the texture entirely
         inside = (tex[..., 0] > -2) & (tex[..., 0] < tw + 1) & (tex[..., 1] > -2) & (tex[..., 1] < th + 1)
-        row_hit = inside.any(axis=1)
-        row_invalid = (~valid).any(axis=1)
+        return tex, valid, inside.any(axis=1), (~valid).any(axis=1)
+
+    def _render_T(self, T_cam_world: np.ndarray) -> np.ndarray:
+        board = self._board_coords(T_cam_world)
+        if board is None:
+            return np.full((self.height, self.width), float(BACKGROUND), np.float32)
+        tex, valid, row_hit, row_invalid = board
 
         S, Hh, W = self.S, self.height, self.width
         out = np.full((Hh, W), float(BACKGROUND), np.float32)
@@ -225,6 +258,40 @@ class Renderer:
             sub = cv2.remap(self.texture, up, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                             borderValue=BACKGROUND)
             out[r0:r1] = cv2.resize(sub.astype(np.float32), (W, n), interpolation=cv2.INTER_AREA)
+        return out
+
+    def _render_scene(self, T_cam_world: np.ndarray, T_base_cam: np.ndarray) -> np.ndarray:
+        """As :meth:`_render_T`, with the rig's textured surroundings behind the board.
+
+        Board and surroundings are composited per subsample (the board texture's coverage, remapped
+        like the texture, says how much of each subsample is board), then box-averaged to pixels.
+        """
+        env_tw = self.env_texture.shape[1]
+        dirs = scene.directions_base(self._xy.astype(np.float64), T_base_cam, self.scene.distance)
+        env = scene.texture_coords(dirs, env_tw)
+        board = self._board_coords(T_cam_world)
+        S, Hh, W = self.S, self.height, self.width
+        out = np.empty((Hh, W), np.float32)
+        for r0 in range(0, Hh, self.strip_rows):
+            r1 = min(Hh, r0 + self.strip_rows)
+            n = r1 - r0
+            size = ((W + 2) * S, (n + 2) * S)
+            up = cv2.resize(env[r0:r1 + 2], size, interpolation=cv2.INTER_LINEAR)[S:-S, S:-S]
+            sub = cv2.remap(self.env_texture, up, None, cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_WRAP).astype(np.float32)
+            if board is not None and board[2][r0:r1 + 2].any():
+                tex, valid, _, row_invalid = board
+                bup = cv2.resize(tex[r0:r1 + 2], size, interpolation=cv2.INTER_LINEAR)[S:-S, S:-S]
+                if row_invalid[r0:r1 + 2].any():
+                    vs = cv2.resize(valid[r0:r1 + 2].astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[S:-S, S:-S]
+                    bup[vs < 0.999] = _FAR
+                ink = cv2.remap(self.texture, bup, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                borderValue=0).astype(np.float32)
+                alpha = cv2.remap(self._alpha, bup, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                  borderValue=0).astype(np.float32) * (1.0 / 255.0)
+                sub = ink + (1.0 - alpha) * sub
+            out[r0:r1] = cv2.resize(sub, (W, n), interpolation=cv2.INTER_AREA)
+        out[~self._xy_ok[1:-1, 1:-1]] = float(BACKGROUND)   # past the distortion's fold the lens shows nothing
         return out
 
     def _finish(self, img: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:

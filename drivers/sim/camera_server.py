@@ -5,10 +5,22 @@ head's pose at the instant of the request (with the settle and motion model
 of :meth:`drivers.sim.camera.Renderer.render_head`); ``GET /`` is a short
 text page. One render at a time: the renderer's buffers and the 2 cores are
 shared, and a real camera gives one frame at a time too.
+
+A server started by a :class:`~drivers.sim.simulator.Simulator` also lets a
+test change the head's truth over HTTP (JSON in, JSON out, loopback only like
+every simulator listener):
+
+- ``GET /sim/truth``: the truth now (``Simulator.truth``);
+- ``POST /sim/disturb`` with a JSON object of ``Simulator.disturb``'s keyword
+  arguments (``{"pan_scale_rel": 0.003}``, ``{"camera_rotvec_deg": [0, 0.2, 0]}``,
+  ``{"tilt_lost_steps": 10}``): applies it, answers the truth; an unknown key or
+  a bad value is a 400 naming it;
+- ``POST /sim/restore``: undoes every disturbance.
 """
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -16,6 +28,8 @@ from urllib.parse import urlsplit
 
 import cv2
 import numpy as np
+
+from calibration.errors import ConfigError
 
 JPEG_QUALITY = 92
 
@@ -26,8 +40,8 @@ class CameraServer(ThreadingHTTPServer):
     daemon_threads = True
     allow_reuse_address = True
 
-    def __init__(self, address, renderer, head):
-        self.renderer, self.head = renderer, head
+    def __init__(self, address, renderer, head, control=None):
+        self.renderer, self.head, self.control = renderer, head, control
         self.render_lock = threading.Lock()
         self.frames = 0
         self._thread: threading.Thread | None = None
@@ -80,6 +94,8 @@ class _Handler(BaseHTTPRequestHandler):
                 return self._send(500, b"could not encode the image\n", "text/plain")
             self._send(200, buf.tobytes(), ctype,
                        {"Cache-Control": "no-store", "X-Render-Seconds": f"{time.perf_counter() - t0:.3f}"})
+        elif path == "/sim/truth" and self.server.control is not None:
+            self._json(200, self.server.control.truth())
         elif path in ("/", "/index.html"):
             r = self.server.renderer
             pan, tilt = self.server.head.angles()
@@ -92,6 +108,34 @@ class _Handler(BaseHTTPRequestHandler):
             self._send(200, body, "text/plain; charset=utf-8")
         else:
             self._send(404, f"no such path {path!r}; try /snapshot.png or /snapshot.jpg\n".encode(), "text/plain")
+
+    def do_POST(self):  # noqa: N802
+        path = urlsplit(self.path).path
+        control = self.server.control
+        if control is None or path not in ("/sim/disturb", "/sim/restore"):
+            length = int(self.headers.get("Content-Length") or 0)
+            self.rfile.read(length)
+            return self._send(404, f"no such path {path!r} to POST to\n".encode(), "text/plain")
+        try:
+            length = int(self.headers.get("Content-Length") or 0)
+            body = json.loads(self.rfile.read(length) or b"{}") if length else {}
+        except (ValueError, UnicodeDecodeError) as e:
+            return self._json(400, {"error": f"the body must be a JSON object: {e}"})
+        if path == "/sim/restore":
+            return self._json(200, control.restore())
+        if not isinstance(body, dict):
+            return self._json(400, {"error": "the body must be a JSON object of disturbances"})
+        unknown = sorted(set(body) - set(control.DISTURBANCES))
+        if unknown:
+            return self._json(400, {"error": f"unknown disturbance '{unknown[0]}' (known: "
+                                             f"{', '.join(control.DISTURBANCES)})", "key": unknown[0]})
+        try:
+            return self._json(200, control.disturb(**body))
+        except ConfigError as e:
+            return self._json(400, {"error": str(e), "key": e.key})
+
+    def _json(self, code: int, obj) -> None:
+        self._send(code, (json.dumps(obj) + "\n").encode(), "application/json")
 
     def do_HEAD(self):  # noqa: N802
         self._send(405, b"", "text/plain")
@@ -110,10 +154,11 @@ class _Handler(BaseHTTPRequestHandler):
         pass
 
 
-def serve_camera(renderer, head, host: str = "127.0.0.1", port: int = 0) -> CameraServer:
+def serve_camera(renderer, head, host: str = "127.0.0.1", port: int = 0, control=None) -> CameraServer:
     """Serve ``renderer``'s view of ``head`` (a :class:`~drivers.sim.motion.SimHead`) over HTTP.
 
-    Returns the running server (``.server_address``, ``.url``, ``.shutdown()``);
+    ``control``: the :class:`~drivers.sim.simulator.Simulator` whose truth ``/sim/*`` changes (None:
+    no such endpoints). Returns the running server (``.server_address``, ``.url``, ``.shutdown()``);
     port 0 picks a free port.
     """
-    return CameraServer((host, int(port)), renderer, head).start()
+    return CameraServer((host, int(port)), renderer, head, control).start()

@@ -34,6 +34,9 @@ class Axis:
         self.speed, self.accel, self.limits = float(speed), float(accel), limits
         self._clock = clock
         self._seg = _Segment(clock(), 0.0, 0.0, 0.0)
+        # steps the motor lost: the true position minus the count (a simulated fault, see
+        # Simulator.disturb); re-homing (set_position) finds the true home again
+        self.slip = 0.0
 
     # -- state at time t -----------------------------------------------------------------
     def state(self, t: float | None = None) -> tuple[float, float]:
@@ -86,8 +89,9 @@ class Axis:
         self._seg = _Segment(t, p, v, min(max(stop, self.limits[0]), self.limits[1]))
 
     def set_position(self, p: float) -> None:
-        """Teleport (reset / re-home): the axis is at ``p`` and idle."""
+        """Teleport (reset / re-home): the axis is at ``p`` and idle, and no longer off by lost steps."""
         self._seg = _Segment(self._clock(), float(p), 0.0, float(p))
+        self.slip = 0.0
 
     def duration(self, distance: float) -> float:
         """Time a rest-to-rest move of ``distance`` steps takes."""
@@ -177,9 +181,18 @@ class SimHead:
 
     def angles(self, t: float | None = None) -> tuple[float, float]:
         """True joint angles (radians) at time ``t``: what the camera sees."""
-        p, q = self.steps(t)
+        with self.lock:
+            p, q = self.steps(t)
+            return self.true_angles(p, q)
+
+    def true_angles(self, pan_steps, tilt_steps) -> tuple[float, float]:
+        """The true joint angles (radians) where the axes are when they count these steps.
+
+        The rig's scales and offsets (eq. 8) applied to the count plus the steps each axis has lost.
+        """
         h = self.rig
-        return h.pan_scale * p + h.pan_offset, h.tilt_scale * q + h.tilt_offset
+        return (h.pan_scale * (pan_steps + self.pan.slip) + h.pan_offset,
+                h.tilt_scale * (tilt_steps + self.tilt.slip) + h.tilt_offset)
 
     def idle_for(self, t: float | None = None) -> float:
         """Seconds both axes have been at rest at time ``t`` (0.0 while moving); the camera's settle model.

@@ -25,7 +25,8 @@ _HEAD_KEYS = {"protocol", "pan_scale", "tilt_scale", "pan_offset", "tilt_offset"
               "pan_limits", "tilt_limits", "max_speed", "acceleration", "tilt_axis_offset", "tilt_axis_skew",
               "address", "baudrate", "settle_s"}
 _FAULT_KEYS = {"drop_rate", "corrupt_rate", "latency_ms", "disconnect_after_s"}
-_TOP_KEYS = {"camera", "head", "T_tilt_cam", "T_base_world", "board", "faults"}
+_SCENE_KEYS = {"texture", "seed", "distance"}
+_TOP_KEYS = {"camera", "head", "T_tilt_cam", "T_base_world", "board", "faults", "scene"}
 
 
 @dataclass
@@ -70,6 +71,20 @@ class Faults:
 
 
 @dataclass
+class SceneRig:
+    """What the camera sees besides the board (an extension of spec section 1, ``[scene]``).
+
+    ``texture``: a seeded, procedurally drawn surrounding on a sphere of radius ``distance`` metres
+    about the base's origin (``inf``: at infinity, so two views differ by a pure rotation exactly);
+    without it the board hangs in front of a uniform grey wall.
+    """
+
+    texture: bool = False
+    seed: int = 0
+    distance: float = 50.0
+
+
+@dataclass
 class Rig:
     camera: CameraRig
     head: HeadRig
@@ -78,6 +93,7 @@ class Rig:
     board: BoardSpec
     faults: Faults = field(default_factory=Faults)
     source: str = "<rig>"
+    scene: SceneRig = field(default_factory=SceneRig)
 
     def model(self) -> HeadModel:
         """The true head model this rig simulates."""
@@ -109,7 +125,7 @@ def rig_from_mapping(data: dict) -> Rig:
     T6 = _transform(data["T_base_world"], "T_base_world")
     board = board_spec_from_mapping(data["board"], "board")
     faults = _faults(data.get("faults", {}))
-    rig = Rig(camera, head, T8, T6, board, faults)
+    rig = Rig(camera, head, T8, T6, board, faults, scene=_scene(data.get("scene", {})))
     _check_board_visible(rig)
     return rig
 
@@ -259,6 +275,22 @@ def _faults(t: dict) -> Faults:
         if getattr(f, key) > 1:
             raise ConfigError(f"faults.{key} is a probability in [0, 1], not {getattr(f, key)}", f"faults.{key}")
     return f
+
+
+def _scene(t: dict) -> SceneRig:
+    if not isinstance(t, dict):
+        raise ConfigError("[scene] must be a table", "scene")
+    reject_unknown_keys(t, _SCENE_KEYS, "scene")
+    texture = t.get("texture", False)
+    if not isinstance(texture, bool):
+        raise ConfigError(f"scene.texture must be true or false, not {texture!r}", "scene.texture")
+    seed = _num(t, "seed", "scene", 0, nonneg=True, integer=True)
+    distance = t.get("distance", 50.0)
+    if isinstance(distance, bool) or not isinstance(distance, (int, float)) or math.isnan(distance) or distance < 1.0:
+        # within a metre the head's own lever arms (centimetres) make the views far from a pure rotation
+        raise ConfigError(f"scene.distance must be a number of metres >= 1 (or inf), not {distance!r}",
+                          "scene.distance")
+    return SceneRig(texture, int(seed), float(distance))
 
 
 def _check_board_visible(rig: Rig) -> None:

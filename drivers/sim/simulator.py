@@ -7,15 +7,25 @@ in-process ``sim://`` pyserial URL (:mod:`drivers.sim.protocol_sim`); the unit
 has one serial port, so whichever client comes first is served and the others
 wait until it leaves. :meth:`start_camera` serves snapshots of the board at
 the head's true pose.
+
+:meth:`disturb` changes the head's truth while it runs, as a knock or wear does
+to a real one (a step scale off, the camera turned in its mount, steps lost on
+an axis); :meth:`restore` undoes it. The camera server offers the same over
+HTTP (``POST /sim/disturb``, ``POST /sim/restore``, ``GET /sim/truth``), so a
+test can disturb a simulator it only reaches over the network.
 """
 
 from __future__ import annotations
 
 import importlib
+import math
 import random
 import threading
 
+import numpy as np
+
 from calibration.errors import ConfigError
+from calibration.transforms import T_from_R_t, matrix_from_rotvec
 
 from .motion import SimHead
 from .rig import Rig, load_rig
@@ -60,8 +70,12 @@ class Simulator:
         self._closing = threading.Event()
         self._servers: list = []
         self._cameras: list = []
+        self._renderer = None
         self.links: list[PacedLink] = []
         self.connections = 0
+        h = self.rig.head
+        self._original = (h.pan_scale, h.tilt_scale, self.rig.T_tilt_cam.copy())
+        self.disturbances: list[dict] = []
 
     def __enter__(self):
         return self
@@ -113,9 +127,96 @@ class Simulator:
         """Serve ``GET /snapshot.png`` and ``/snapshot.jpg`` at the head's true pose; returns (host, port)."""
         from .camera import Renderer
         from .camera_server import serve_camera
-        server = serve_camera(Renderer(self.rig), self.head, host, port)
+        server = serve_camera(Renderer(self.rig), self.head, host, port, control=self)
         self._cameras.append(server)
         return tuple(server.server_address[:2])
+
+    @property
+    def renderer(self):
+        """A renderer of this head's camera for in-process use (:meth:`render`); the camera servers have their own."""
+        if self._renderer is None:
+            from .camera import Renderer
+            self._renderer = Renderer(self.rig, seed=self.seed)
+        return self._renderer
+
+    def render(self, pan_steps: float, tilt_steps: float, rng=None):
+        """The settled image the camera gives with the axes counting these steps (the current truth:
+        disturbances and lost steps included); uint8 (height, width)."""
+        return self.renderer.render(*self.head.true_angles(pan_steps, tilt_steps), rng)
+
+    # -- the truth, and changing it ------------------------------------------------------
+    DISTURBANCES = ("pan_scale_rel", "tilt_scale_rel", "camera_rotvec_deg", "pan_lost_steps", "tilt_lost_steps")
+
+    def disturb(self, *, pan_scale_rel: float = 0.0, tilt_scale_rel: float = 0.0, camera_rotvec_deg=(0.0, 0.0, 0.0),
+                pan_lost_steps: float = 0.0, tilt_lost_steps: float = 0.0) -> dict:
+        """Change the head's truth now, on top of earlier disturbances; returns :meth:`truth`.
+
+        Parameters
+        ----------
+        pan_scale_rel, tilt_scale_rel : the axis's true radians per step become ``(1 + rel)`` times what
+            they were (so the true angle at a given count changes at once, in proportion to the count)
+        camera_rotvec_deg : the camera turns in its mount by this rotation vector (degrees) about its
+            own axes (x right, y down, z along the optical axis): ``T_tilt_cam @ Rot(rotvec)``
+        pan_lost_steps, tilt_lost_steps : the axis stops this many steps short of what it counts (true
+            position = count - lost); a reset of the unit (re-homing) finds them again
+
+        Raises
+        ------
+        ConfigError
+            a value that is not a finite number (or three of them), or a scale change of -100 % or more.
+        """
+        values = {"pan_scale_rel": pan_scale_rel, "tilt_scale_rel": tilt_scale_rel,
+                  "pan_lost_steps": pan_lost_steps, "tilt_lost_steps": tilt_lost_steps}
+        for key, v in values.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"disturbance {key} must be a finite number, not {v!r}", key)
+        for key in ("pan_scale_rel", "tilt_scale_rel"):
+            if values[key] <= -1.0:
+                raise ConfigError(f"disturbance {key} must be above -1 (a scale can't reach zero), not {values[key]!r}",
+                                  key)
+        rv = camera_rotvec_deg
+        if (not isinstance(rv, (list, tuple)) or len(rv) != 3
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in rv)):
+            raise ConfigError(f"disturbance camera_rotvec_deg must be three finite numbers (degrees), not {rv!r}",
+                              "camera_rotvec_deg")
+        h = self.rig.head
+        with self.head.lock:
+            h.pan_scale *= 1.0 + float(pan_scale_rel)
+            h.tilt_scale *= 1.0 + float(tilt_scale_rel)
+            if any(rv):
+                # a new array: models built from the rig before keep the truth they were built with
+                self.rig.T_tilt_cam = self.rig.T_tilt_cam @ T_from_R_t(matrix_from_rotvec(np.radians(np.array(rv, float))))
+            self.head.pan.slip -= float(pan_lost_steps)
+            self.head.tilt.slip -= float(tilt_lost_steps)
+            self.disturbances.append({**values, "camera_rotvec_deg": [float(x) for x in rv]})
+            self._refresh_renderers()
+        return self.truth()
+
+    def restore(self) -> dict:
+        """Undo every disturbance (and lost step): the rig's truth as it was built; returns :meth:`truth`."""
+        h = self.rig.head
+        with self.head.lock:
+            h.pan_scale, h.tilt_scale, T8 = self._original
+            self.rig.T_tilt_cam = T8.copy()
+            self.head.pan.slip = self.head.tilt.slip = 0.0
+            self.disturbances.clear()
+            self._refresh_renderers()
+        return self.truth()
+
+    def truth(self) -> dict:
+        """The head's truth now: scales and offsets (radians), T_tilt_cam, steps lost per axis, disturbances so far."""
+        h = self.rig.head
+        with self.head.lock:
+            return {"pan_scale": h.pan_scale, "tilt_scale": h.tilt_scale, "pan_offset": h.pan_offset,
+                    "tilt_offset": h.tilt_offset, "T_tilt_cam": [[float(v) for v in row] for row in self.rig.T_tilt_cam],
+                    "pan_lost_steps": -self.head.pan.slip, "tilt_lost_steps": -self.head.tilt.slip,
+                    "disturbances": [dict(d) for d in self.disturbances]}
+
+    def _refresh_renderers(self) -> None:
+        model = self.rig.model()
+        for r in [self._renderer] + [getattr(c, "renderer", None) for c in self._cameras]:
+            if r is not None:
+                r.model = model
 
     # -- lifetime ------------------------------------------------------------------------
     def close(self) -> None:
