@@ -17,6 +17,7 @@ test can disturb a simulator it only reaches over the network.
 
 from __future__ import annotations
 
+import copy
 import importlib
 import math
 import random
@@ -52,6 +53,7 @@ class Simulator:
     Attributes
     ----------
     rig : Rig
+        The simulator's own copy of the rig it was given: its truth, changed by :meth:`disturb`.
     head : SimHead
         The true mechanical state (tests read the true position here).
     engine
@@ -61,7 +63,8 @@ class Simulator:
     """
 
     def __init__(self, rig: Rig | str, *, seed: int = 0):
-        self.rig = load_rig(rig) if not isinstance(rig, Rig) else rig
+        # its own copy: disturb() changes this simulator's truth, never the caller's rig
+        self.rig = load_rig(rig) if not isinstance(rig, Rig) else copy.deepcopy(rig)
         self.head = SimHead(self.rig.head)
         self.engine = engine_class(self.rig.head.protocol)(self.head, self.rig)
         self.seed = seed
