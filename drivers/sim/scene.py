@@ -29,8 +29,9 @@ _TEXTURES: dict = {}
 
 
 def texture_width(fx: float) -> int:
-    """Equirectangular width (texels, a multiple of 64) giving about one texel per pixel at focal length ``fx``."""
-    w = int(math.ceil(2 * math.pi * float(fx) / 64.0)) * 64
+    """Equirectangular width (texels, a multiple of 128 so the background's coarsest grids tile it exactly)
+    giving about one texel per pixel at focal length ``fx``."""
+    w = int(math.ceil(2 * math.pi * float(fx) / 128.0)) * 128
     return int(np.clip(w, MIN_WIDTH, MAX_WIDTH))
 
 
@@ -65,13 +66,16 @@ def environment_texture(seed: int, width: int) -> np.ndarray:
     angles = rng.uniform(0, 2 * np.pi, n)
     aspects = rng.uniform(0.3, 1.0, n)
     for k in range(n):
-        s, g = float(sizes[k]), float(greys[k])
+        shape = _shape(int(kinds[k]), float(sizes[k]), float(aspects[k]), float(angles[k]), rng)
+        s = float(sizes[k])
         for dx in (0.0, -w, w):   # drawn again one turn over where it crosses the seam
             x = xs[k] + dx
             if x + 2 * s < 0 or x - 2 * s > w:
                 continue
-            _draw_shape(canvas, int(kinds[k]), x, float(ys[k]), s, float(aspects[k]), float(angles[k]), g, rng)
-    canvas = cv2.GaussianBlur(canvas, (0, 0), 0.6)   # no sharper than a lens gives: no aliasing when sampled
+            _draw(canvas, shape, x, float(ys[k]), float(greys[k]))
+    pad = 8   # blur across the seam as anywhere else: wrap the columns around first
+    wrapped = np.concatenate([canvas[:, -pad:], canvas, canvas[:, :pad]], axis=1)
+    canvas = cv2.GaussianBlur(wrapped, (0, 0), 0.6)[:, pad:-pad]   # no sharper than a lens gives: no aliasing
     out = np.clip(DARK + canvas.astype(np.float32) * ((LIGHT - DARK) / 255.0), 0, 255).round().astype(np.uint8)
     out.flags.writeable = False
     if len(_TEXTURES) >= 4:
@@ -87,19 +91,27 @@ def _pt(x, y):
     return int(round(x * (1 << _SHIFT))), int(round(y * (1 << _SHIFT)))
 
 
-def _draw_shape(img, kind, x, y, s, aspect, angle, grey, rng):
-    if kind == 0:      # a polygon: a rotated, irregular 3-6-gon
+def _shape(kind, s, aspect, angle, rng):
+    """A shape about the origin: ("poly", vertices (m, 2)), ("ellipse", axes, angle) or ("line", half vector, width)."""
+    if kind == 0:      # a rotated, irregular 3-6-gon
         m = int(rng.integers(3, 7))
         a = angle + np.sort(rng.uniform(0, 2 * np.pi, m))
         r = s * rng.uniform(0.5, 1.0, m)
-        pts = np.array([_pt(x + ri * np.cos(ai), y + aspect * ri * np.sin(ai)) for ri, ai in zip(r, a)], np.int32)
+        return "poly", np.stack([r * np.cos(a), aspect * r * np.sin(a)], axis=1)
+    if kind == 1:
+        return "ellipse", (s, s * aspect), math.degrees(angle)
+    return "line", s * np.array([np.cos(angle), np.sin(angle)]), max(1, int(round(s * aspect * 0.15)))
+
+
+def _draw(img, shape, x, y, grey):
+    if shape[0] == "poly":
+        pts = np.array([_pt(x + px, y + py) for px, py in shape[1]], np.int32)
         cv2.fillPoly(img, [pts], grey, cv2.LINE_AA, _SHIFT)
-    elif kind == 1:    # a filled ellipse
-        cv2.ellipse(img, _pt(x, y), _pt(s, s * aspect), math.degrees(angle), 0, 360, grey, -1, cv2.LINE_AA, _SHIFT)
-    else:              # a stroke
-        d = s * np.array([np.cos(angle), np.sin(angle)])
-        cv2.line(img, _pt(x - d[0], y - d[1]), _pt(x + d[0], y + d[1]), grey,
-                 max(1, int(round(s * aspect * 0.15))), cv2.LINE_AA, _SHIFT)
+    elif shape[0] == "ellipse":
+        cv2.ellipse(img, _pt(x, y), _pt(*shape[1]), shape[2], 0, 360, grey, -1, cv2.LINE_AA, _SHIFT)
+    else:
+        d = shape[1]
+        cv2.line(img, _pt(x - d[0], y - d[1]), _pt(x + d[0], y + d[1]), grey, shape[2], cv2.LINE_AA, _SHIFT)
 
 
 def directions_base(xy: np.ndarray, T_base_cam: np.ndarray, distance: float) -> np.ndarray:
