@@ -142,11 +142,15 @@ def relative_rotation(image_a, image_b, K, dist, *, method: str = "sift", ransac
     CalibrationError
         fewer than ``MIN_INLIERS`` features agree (the views don't overlap, or show no texture).
     """
-    K = np.asarray(K, float).reshape(3, 3)
-    f = float(0.5 * (K[0, 0] + K[1, 1]))
     fa = image_a if isinstance(image_a, tuple) else features(image_a, method=method, max_features=max_features)
     fb = image_b if isinstance(image_b, tuple) else features(image_b, method=method, max_features=max_features)
-    pa, pb = match(fa, fb, method=method)
+    return rotation_from_matches(*match(fa, fb, method=method), K, dist, ransac_px=ransac_px)
+
+
+def rotation_from_matches(pa: np.ndarray, pb: np.ndarray, K, dist, *, ransac_px: float = 1.0) -> RelativeRotation:
+    """As :func:`relative_rotation` from matched pixels (N, 2) in each view (outliers allowed)."""
+    K = np.asarray(K, float).reshape(3, 3)
+    f = float(0.5 * (K[0, 0] + K[1, 1]))
     n = len(pa)
     if n < MIN_INLIERS:
         raise CalibrationError(f"only {n} features match between the two views (at least {MIN_INLIERS} needed): "
@@ -235,7 +239,7 @@ def _inflation(r, w, n_params) -> float:
 
 def rotation_check(model: HeadModel, pairs: Sequence[tuple[View, View]], *, method: str = "sift",
                    ransac_px: float = 1.0, drift_px: float = 1.0, range_steps: dict | None = None,
-                   z_limit: float = Z_LIMIT) -> dict:
+                   z_limit: float = Z_LIMIT, uncertainty: dict | None = None) -> dict:
     """Per-axis step scale error and lost steps from pairs of views of any textured scene (no board).
 
     Parameters
@@ -246,14 +250,11 @@ def rotation_check(model: HeadModel, pairs: Sequence[tuple[View, View]], *, meth
     drift_px, range_steps : as in :func:`calibration.verify.verify`: drifted when a drift is
         significant (beyond ``z_limit`` sigmas) and would point more than ``drift_px`` off somewhere
         in ``range_steps`` (default: the pairs' own span)
+    uncertainty : the calibration result's ``uncertainty`` (its scale and focal length sigmas)
 
     Returns
     -------
-    dict: ``kind`` "rotation_check", ``pairs`` (per pair: steps, inliers, commanded and measured motion
-    in degrees, the angle between the measured and commanded rotations, what the axes leave
-    unexplained), ``drift`` and ``drift_std`` (``pan_scale_rel``, ``tilt_scale_rel``,
-    ``pan_lost_steps``, ``tilt_lost_steps``; None where the pairs can't tell), ``implied_px``,
-    ``verdict`` ("ok" / "drifted"), ``reasons``, ``message``.
+    :func:`drift_from_rotations`'s dict.
 
     Raises
     ------
@@ -262,8 +263,6 @@ def rotation_check(model: HeadModel, pairs: Sequence[tuple[View, View]], *, meth
     """
     if not pairs:
         raise CalibrationError("a rotation check needs at least one pair of views")
-    rows, d_steps, y, sig = [], [], [], []
-    scales = (model.pan_scale, model.tilt_scale)
     found: dict[int, tuple] = {}   # a view in several pairs is searched for features once
 
     def feats(view):
@@ -271,9 +270,33 @@ def rotation_check(model: HeadModel, pairs: Sequence[tuple[View, View]], *, meth
             found[id(view)] = features(view.image, method=method)
         return found[id(view)]
 
-    for a, b in pairs:
-        sa, sb = (a.pan_steps, a.tilt_steps), (b.pan_steps, b.tilt_steps)
-        rot = relative_rotation(feats(a), feats(b), model.K, model.dist, method=method, ransac_px=ransac_px)
+    rotations = [relative_rotation(feats(a), feats(b), model.K, model.dist, method=method, ransac_px=ransac_px)
+                 for a, b in pairs]
+    steps = [((a.pan_steps, a.tilt_steps), (b.pan_steps, b.tilt_steps)) for a, b in pairs]
+    return drift_from_rotations(model, steps, rotations, drift_px=drift_px, range_steps=range_steps, z_limit=z_limit,
+                                uncertainty=uncertainty)
+
+
+def drift_from_rotations(model: HeadModel, steps: Sequence, rotations: Sequence[RelativeRotation], *,
+                         drift_px: float = 1.0, range_steps: dict | None = None, z_limit: float = Z_LIMIT,
+                         uncertainty: dict | None = None) -> dict:
+    """The check's verdict from measured rotations: ``steps`` [((pan_a, tilt_a), (pan_b, tilt_b)), ...] and
+    a :class:`RelativeRotation` per pair.
+
+    Returns
+    -------
+    dict: ``kind`` "rotation_check", ``pairs`` (per pair: steps, inliers, commanded and measured motion
+    in degrees, the angle between the measured and commanded rotations, what the axes leave
+    unexplained), ``drift`` and ``drift_std`` (``pan_scale_rel``, ``tilt_scale_rel``,
+    ``pan_lost_steps``, ``tilt_lost_steps``; None where the pairs can't tell), ``significant``,
+    ``implied_px``, ``verdict`` ("ok" / "drifted"), ``reasons``, ``message``. ``uncertainty`` is the
+    calibration result's: its scale and focal length sigmas widen the scales' significance test.
+    """
+    if not rotations or len(steps) != len(rotations):
+        raise CalibrationError("a rotation check needs at least one pair of views, each with its rotation")
+    rows, d_steps, y, sig = [], [], [], []
+    scales = (model.pan_scale, model.tilt_scale)
+    for (sa, sb), rot in zip(steps, rotations):
         angles_b, cov, unexplained = measured_angles(model, sa, rot, sb)
         cmd_a = np.array(model.angles_from_steps(*sa))
         cmd_b = np.array(model.angles_from_steps(*sb))
@@ -299,8 +322,40 @@ def rotation_check(model: HeadModel, pairs: Sequence[tuple[View, View]], *, meth
     if range_steps is None:
         st = np.array([r["steps_a"] for r in rows] + [r["steps_b"] for r in rows], float)
         range_steps = {"pan": (st[:, 0].min(), st[:, 0].max()), "tilt": (st[:, 1].min(), st[:, 1].max())}
+    # What the calibration itself can't know shows up here as well: its scale's error, and its focal
+    # length's (a homography's rotation angle scales with f); a drift within those is not the head's.
+    cal = _calibration_std(model, uncertainty)
+    judged = _judge(model, drift, std, range_steps, drift_px, z_limit, cal,
+                    "the views' rotations show {parts}: enough to point up to {implied:.2f} px off within {within}")
+    return {"kind": "rotation_check", "pairs": rows, "drift": drift, "drift_std": std, **judged,
+            "message": "; ".join(judged["reasons"]) if judged["reasons"] else
+            f"the views turn as the steps say (drift under {drift_px:g} px over the range, or within noise)"}
+
+
+def _calibration_std(model: HeadModel, uncertainty: dict | None) -> dict:
+    """1-sigma of the check's numbers that the calibration's own uncertainty explains (zero without one)."""
+    out = {k: 0.0 for k in DRIFT_KEYS}
+    if not isinstance(uncertainty, dict):
+        return out
+
+    def rel(key, value):
+        v = uncertainty.get(key)
+        return v / value if isinstance(v, (int, float)) and math.isfinite(v) else 0.0
+
+    # pan moves the image along x (fx), tilt along y (fy)
+    out["pan_scale_rel"] = math.hypot(rel("pan_scale", model.pan_scale), rel("fx", model.K[0, 0]))
+    out["tilt_scale_rel"] = math.hypot(rel("tilt_scale", model.tilt_scale), rel("fy", model.K[1, 1]))
+    return out
+
+
+def _judge(model, drift, std, range_steps, drift_px, z_limit, cal, template) -> dict:
+    """Significance of each drift number (beyond ``z_limit`` of its sigma, with ``cal`` in quadrature),
+    the pointing error the significant ones imply over ``range_steps``, and the verdict."""
     range_steps = {k: (float(min(range_steps[k])), float(max(range_steps[k]))) for k in ("pan", "tilt")}
-    significant = {k: bool(drift[k] is not None and std[k] and abs(drift[k]) > z_limit * std[k]) for k in DRIFT_KEYS}
+    significant = {}
+    for k in DRIFT_KEYS:
+        sd = None if std[k] is None else math.hypot(std[k], cal.get(k, 0.0))
+        significant[k] = bool(drift[k] is not None and sd and abs(drift[k]) > z_limit * sd)
     vec = np.array([drift["pan_scale_rel"] if significant["pan_scale_rel"] else 0.0,
                     drift["tilt_scale_rel"] if significant["tilt_scale_rel"] else 0.0,
                     -model.pan_scale * drift["pan_lost_steps"] if significant["pan_lost_steps"] else 0.0,
@@ -308,16 +363,59 @@ def rotation_check(model: HeadModel, pairs: Sequence[tuple[View, View]], *, meth
     implied = implied_pointing_px(model, vec, range_steps)
     reasons = []
     if implied > drift_px:
-        parts = [f"{k} {drift[k]:+.3g} (+-{std[k]:.2g})" for k in DRIFT_KEYS if significant[k]]
-        reasons.append(f"the views' rotations show {', '.join(parts)}: enough to point up to {implied:.2f} px off "
-                       f"within pan {range_steps['pan'][0]:.0f}..{range_steps['pan'][1]:.0f}, tilt "
-                       f"{range_steps['tilt'][0]:.0f}..{range_steps['tilt'][1]:.0f} steps")
-    return {"kind": "rotation_check", "pairs": rows, "drift": drift, "drift_std": std,
-            "significant": significant, "implied_px": implied,
-            "range_steps": {k: list(v) for k, v in range_steps.items()}, "drift_px": float(drift_px),
-            "verdict": "drifted" if reasons else "ok", "reasons": reasons,
-            "message": "; ".join(reasons) if reasons else
-            f"the views turn as the steps say (drift under {drift_px:g} px over the range, or within noise)"}
+        parts = ", ".join(f"{k} {drift[k]:+.3g} (+-{std[k]:.2g})" for k in DRIFT_KEYS if significant[k])
+        within = (f"pan {range_steps['pan'][0]:.0f}..{range_steps['pan'][1]:.0f}, tilt "
+                  f"{range_steps['tilt'][0]:.0f}..{range_steps['tilt'][1]:.0f} steps")
+        reasons.append(template.format(parts=parts, implied=implied, within=within))
+    return {"significant": significant, "implied_px": implied, "range_steps": {k: list(v) for k, v in range_steps.items()},
+            "drift_px": float(drift_px), "verdict": "drifted" if reasons else "ok", "reasons": reasons}
+
+
+def rotation_change(model: HeadModel, reference: View, now: Sequence[View], baseline: dict, *, method: str = "sift",
+                    ransac_px: float = 1.0, drift_px: float = 1.0, range_steps: dict | None = None,
+                    z_limit: float = Z_LIMIT) -> dict:
+    """What changed since a baseline check: the board-free way to catch drift smaller than the calibration's error.
+
+    A check against the calibration alone (:func:`rotation_check`) also sees the calibration's own
+    errors (its scale, its focal length) and the scene's parallax (about lever arm / distance), all
+    constant for a head. Taken right after a calibration, a check of ``reference`` (a view, kept) with
+    views at other steps is the ``baseline``; later, ``now`` (views at the same or other steps) are
+    paired with that same reference view. The scale's change is ``now`` minus ``baseline``; the lost
+    steps come from the pairs across the two epochs (with a view now at the reference's steps among
+    ``now``, they are the axis's slip since, plus what a changed scale moves at the reference's count).
+
+    Returns
+    -------
+    dict: ``kind`` "rotation_change", ``change`` / ``change_std`` (``pan_scale_rel`` ... as in
+    :func:`rotation_check`), ``now`` (the check of the pairs), ``significant``, ``implied_px``,
+    ``verdict``, ``reasons``, ``message``.
+    """
+    check = rotation_check(model, [(reference, v) for v in now], method=method, ransac_px=ransac_px,
+                           drift_px=drift_px, range_steps=range_steps, z_limit=z_limit)
+    return change_from_checks(model, check, baseline, drift_px=drift_px, range_steps=range_steps, z_limit=z_limit)
+
+
+def change_from_checks(model: HeadModel, check: dict, baseline: dict, *, drift_px: float = 1.0,
+                       range_steps: dict | None = None, z_limit: float = Z_LIMIT) -> dict:
+    """:func:`rotation_change` from its two checks' results (``check``: the reference paired with views now)."""
+    change, std = {}, {}
+    for k in DRIFT_KEYS:
+        now_v, now_s = check["drift"][k], check["drift_std"][k]
+        if "scale" in k:
+            base_v, base_s = baseline["drift"].get(k), baseline["drift_std"].get(k)
+            ok = None not in (now_v, now_s, base_v, base_s)
+            change[k] = now_v - base_v if ok else None
+            std[k] = math.hypot(now_s, base_s) if ok else None
+        else:   # the cross-epoch pairs measure the steps lost since the reference directly
+            change[k], std[k] = now_v, now_s
+    if range_steps is None:
+        range_steps = check["range_steps"]
+    judged = _judge(model, change, std, range_steps, drift_px, z_limit, {},
+                    "since the baseline the views' rotations changed by {parts}: enough to point up to "
+                    "{implied:.2f} px off within {within}")
+    return {"kind": "rotation_change", "change": change, "change_std": std, "now": check, **judged,
+            "message": "; ".join(judged["reasons"]) if judged["reasons"] else
+            f"the views turn as they did at the baseline (change under {drift_px:g} px over the range, or within noise)"}
 
 
 def check_steps(model: HeadModel, centre_steps, *, fraction: float = 0.3, pan_limits=None, tilt_limits=None):

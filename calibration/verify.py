@@ -38,6 +38,7 @@ from .errors import CalibrationError, ConfigError
 from .model import HeadModel, project_cam
 from .refine import RefineData, predict
 from .result import model_from_result
+from .transforms import invert
 
 #: stations a verification plans (issue: "5 to 9 stations")
 MIN_STATIONS, MAX_STATIONS = 5, 9
@@ -110,17 +111,19 @@ def _angle_limits(model, pan_limits, tilt_limits):
 
 def _centring_start(model, centre, lim):
     """The pose on a coarse grid within the limits that brings the board's centre nearest the principal point."""
-    best, best_d = None, np.inf
-    for a in np.linspace(*lim[0], 37):
-        for b in np.linspace(*lim[1], 19):
-            px = model.project(centre, a, b)[0]
-            if np.all(np.isfinite(px)):
-                d = float(np.hypot(*(px - model.principal_point)))
-                if d < best_d:
-                    best, best_d = (a, b), d
-    if best is None:
+    a, b = np.meshgrid(np.linspace(*lim[0], 37), np.linspace(*lim[1], 19))
+    a, b = a.ravel(), b.ravel()
+    T = invert(model.T_base_cam(a, b)) @ model.T_base_world                   # (n, 4, 4) world to camera
+    P = np.einsum("nij,j->ni", T[:, :3, :3], centre[0]) + T[:, :3, 3]
+    ok = P[:, 2] > 0
+    if np.isfinite(model.distortion_limit):
+        ok &= np.hypot(P[:, 0], P[:, 1]) < model.distortion_limit * P[:, 2]
+    if not ok.any():
         raise CalibrationError("the calibration puts the board behind the camera at every pose within the limits")
-    return _solve_pixel(model, centre, model.principal_point, best, lim)
+    px = project_cam(np.where(ok[:, None], P, [0.0, 0.0, 1.0]), model.K, model.dist)
+    d = np.where(ok, np.hypot(*(px - model.principal_point).T), np.inf)
+    k = int(np.argmin(d))
+    return _solve_pixel(model, centre, model.principal_point, (a[k], b[k]), lim)
 
 
 def _solve_pixel(model, point, target, start, lim):
@@ -207,17 +210,15 @@ def implied_pointing_px(model: HeadModel, drift, range_steps) -> float:
     """The largest shift (px) of the image centre that ``drift`` causes over a 5 x 5 grid of ``range_steps``
     ({"pan": (lo, hi), "tilt": (lo, hi)} in steps): how far off the calibration would point there."""
     moved = drifted_model(model, drift)
-    pp = model.principal_point
-    worst = 0.0
-    for ps in np.linspace(*range_steps["pan"], 5):
-        for ts in np.linspace(*range_steps["tilt"], 5):
-            d_base = model.T_base_cam(*model.angles_from_steps(ps, ts))[:3, 2]   # the optical axis
-            R = moved.T_base_cam(*moved.angles_from_steps(ps, ts))[:3, :3]
-            d_cam = R.T @ d_base
-            if d_cam[2] <= 0:
-                return float("inf")
-            worst = max(worst, float(np.hypot(*(project_cam(d_cam, model.K, model.dist) - pp))))
-    return worst
+    ps, ts = np.meshgrid(np.linspace(*range_steps["pan"], 5), np.linspace(*range_steps["tilt"], 5))
+    ps, ts = ps.ravel(), ts.ravel()
+    d_base = model.T_base_cam(*model.angles_from_steps(ps, ts))[:, :3, 2]          # the optical axes (25, 3)
+    R = moved.T_base_cam(*moved.angles_from_steps(ps, ts))[:, :3, :3]
+    d_cam = np.einsum("nji,nj->ni", R, d_base)                                        # R^T d per pose
+    if np.any(d_cam[:, 2] <= 0):
+        return float("inf")
+    shift = project_cam(d_cam, model.K, model.dist) - model.principal_point
+    return float(np.max(np.hypot(shift[:, 0], shift[:, 1])))
 
 
 # -- the verification ---------------------------------------------------------------------
