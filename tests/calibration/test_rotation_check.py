@@ -10,7 +10,7 @@ import pytest
 
 from calibration.errors import CalibrationError, ConfigError
 from calibration.rotation_check import (RelativeRotation, View, check_steps, commanded_rotation, kabsch,
-                                        measured_angles, relative_rotation, rotation_check)
+                                        measured_angles, relative_rotation, rotation_change, rotation_check)
 from calibration.transforms import rotation_error_rad
 from drivers.sim.simulator import Simulator
 from tests.small_rigs import small_rig
@@ -97,6 +97,32 @@ def test_lost_steps_against_reference_views(rig, sim, steps, limits):
     one = rotation_check(rig.model(), [(now[0], now[2])], range_steps=limits)
     assert one["drift"]["pan_lost_steps"] is None and one["drift"]["pan_scale_rel"] is not None
     assert one["drift"]["tilt_scale_rel"] is None and one["drift"]["tilt_lost_steps"] is not None
+
+
+def test_a_calibrations_own_scale_error_is_not_a_change_since_the_baseline(rig, sim, steps, limits):
+    """The active calibration's pan scale is 0.2 % off (its own error, there from the start). Against the
+    calibration alone the check sees it (it is real: the head points off far from the board), and says so
+    unless the calibration's uncertainty covers it; against a baseline taken right after the
+    calibration nothing has changed, until the simulator's pan scale changes by 0.3 %."""
+    truth = rig.model()
+    active = truth.copy(pan_scale=truth.pan_scale * 1.002)
+    base = views(sim, steps, seed=7)
+    ref = base[0]
+    baseline = rotation_check(active, [(ref, v) for v in base[1:]], range_steps=limits)
+    assert baseline["drift"]["pan_scale_rel"] == pytest.approx(1 / 1.002 - 1, abs=6e-4)
+    assert baseline["verdict"] == "drifted"
+    loose = rotation_check(active, [(ref, v) for v in base[1:]], range_steps=limits,
+                           uncertainty={"pan_scale": 0.01 * active.pan_scale, "fx": 1.0})
+    assert not loose["significant"]["pan_scale_rel"] and loose["verdict"] == "ok"
+
+    same = rotation_change(active, ref, views(sim, steps, seed=8), baseline, range_steps=limits)
+    assert same["kind"] == "rotation_change" and same["verdict"] == "ok", same["message"]
+    assert abs(same["change"]["pan_scale_rel"]) < 6e-4 and abs(same["change"]["pan_lost_steps"]) < 0.2
+    moved = rotation_change(active, ref, views(sim, steps, seed=9, pan_scale_rel=0.003), baseline, range_steps=limits)
+    assert moved["change"]["pan_scale_rel"] == pytest.approx(0.003, abs=6e-4)
+    assert moved["verdict"] == "drifted" and moved["significant"]["pan_scale_rel"]
+    # the scale change also moves the reference pose's true angle (0.3 % of its 1800 steps): seen as lost steps
+    assert moved["change"]["pan_lost_steps"] == pytest.approx(-0.003 * AWAY[0], abs=0.3)
 
 
 def test_rotation_from_the_homography_matches_the_truth(rig, sim):
