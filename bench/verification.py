@@ -124,7 +124,8 @@ def boardfree_score(cal: dict, model: HeadModel, truth: HeadModel, now: HeadMode
     c = change["change"]
     vec = np.array([c["pan_scale_rel"], c["tilt_scale_rel"], -model.pan_scale * c["pan_lost_steps"],
                     -model.tilt_scale * c["tilt_lost_steps"]])
-    return implied_pointing_px(model, vec, limits), change["verdict"] == "drifted", check["verdict"] == "drifted", change
+    score = implied_pointing_px(model, vec, limits)
+    return score, change["verdict"] == "drifted", check["verdict"] == "drifted", change
 
 
 # -- the study ----------------------------------------------------------------------------
@@ -189,7 +190,8 @@ def study(args):
                 rates.append(hits / n)
                 vrates.append(verdicts / n)
             rows[kind] = (ladder, rates, vrates)
-        out[name] = (thr, float(np.mean(null_verdicts)), rows, time.perf_counter() - t0, len(null), float(np.mean(null_abs)))
+        out[name] = (thr, float(np.mean(null_verdicts)), rows, time.perf_counter() - t0, len(null),
+                     float(np.mean(null_abs)))
     return heads, solve_s, out
 
 

@@ -367,8 +367,8 @@ def _judge(model, drift, std, range_steps, drift_px, z_limit, cal, template) -> 
         within = (f"pan {range_steps['pan'][0]:.0f}..{range_steps['pan'][1]:.0f}, tilt "
                   f"{range_steps['tilt'][0]:.0f}..{range_steps['tilt'][1]:.0f} steps")
         reasons.append(template.format(parts=parts, implied=implied, within=within))
-    return {"significant": significant, "implied_px": implied, "range_steps": {k: list(v) for k, v in range_steps.items()},
-            "drift_px": float(drift_px), "verdict": "drifted" if reasons else "ok", "reasons": reasons}
+    return {"significant": significant, "implied_px": implied,
+            "range_steps": {k: list(v) for k, v in range_steps.items()}, "drift_px": float(drift_px), "verdict": "drifted" if reasons else "ok", "reasons": reasons}
 
 
 def rotation_change(model: HeadModel, reference: View, now: Sequence[View], baseline: dict, *, method: str = "sift",
@@ -415,7 +415,8 @@ def change_from_checks(model: HeadModel, check: dict, baseline: dict, *, drift_p
                     "{implied:.2f} px off within {within}")
     return {"kind": "rotation_change", "change": change, "change_std": std, "now": check, **judged,
             "message": "; ".join(judged["reasons"]) if judged["reasons"] else
-            f"the views turn as they did at the baseline (change under {drift_px:g} px over the range, or within noise)"}
+            f"the views turn as they did at the baseline (change under {drift_px:g} px over the range, "
+            "or within noise)"}
 
 
 def check_steps(model: HeadModel, centre_steps, *, fraction: float = 0.3, pan_limits=None, tilt_limits=None):

@@ -283,7 +283,8 @@ class Renderer:
                 tex, valid, _, row_invalid = board
                 bup = cv2.resize(tex[r0:r1 + 2], size, interpolation=cv2.INTER_LINEAR)[S:-S, S:-S]
                 if row_invalid[r0:r1 + 2].any():
-                    vs = cv2.resize(valid[r0:r1 + 2].astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[S:-S, S:-S]
+                    vs = cv2.resize(valid[r0:r1 + 2].astype(np.float32), size,
+                                    interpolation=cv2.INTER_LINEAR)[S:-S, S:-S]
                     bup[vs < 0.999] = _FAR
                 ink = cv2.remap(self.texture, bup, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                 borderValue=0).astype(np.float32)

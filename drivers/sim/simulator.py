@@ -188,7 +188,8 @@ class Simulator:
             h.tilt_scale *= 1.0 + float(tilt_scale_rel)
             if any(rv):
                 # a new array: models built from the rig before keep the truth they were built with
-                self.rig.T_tilt_cam = self.rig.T_tilt_cam @ T_from_R_t(matrix_from_rotvec(np.radians(np.array(rv, float))))
+                turn = T_from_R_t(matrix_from_rotvec(np.radians(np.array(rv, float))))
+                self.rig.T_tilt_cam = self.rig.T_tilt_cam @ turn
             self.head.pan.slip -= float(pan_lost_steps)
             self.head.tilt.slip -= float(tilt_lost_steps)
             self.disturbances.append({**values, "camera_rotvec_deg": [float(x) for x in rv]})
@@ -211,7 +212,8 @@ class Simulator:
         h = self.rig.head
         with self.head.lock:
             return {"pan_scale": h.pan_scale, "tilt_scale": h.tilt_scale, "pan_offset": h.pan_offset,
-                    "tilt_offset": h.tilt_offset, "T_tilt_cam": [[float(v) for v in row] for row in self.rig.T_tilt_cam],
+                    "tilt_offset": h.tilt_offset,
+                    "T_tilt_cam": [[float(v) for v in row] for row in self.rig.T_tilt_cam],
                     "pan_lost_steps": -self.head.pan.slip, "tilt_lost_steps": -self.head.tilt.slip,
                     "disturbances": [dict(d) for d in self.disturbances]}
 

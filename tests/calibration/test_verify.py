@@ -128,7 +128,8 @@ def test_an_unchanged_head_is_ok_and_its_pointing_error_is_the_calibrations_own(
     # ... and well above the detector's noise, which a free pose per station leaves
     assert r["reprojection_rms_px"] < 0.12
     # the drift fit finds the 1e-4 scale error (the truth's scale against the active one)
-    assert r["drift"]["pan_scale_rel"] == pytest.approx(1 / (1 + 1e-4) - 1, abs=4 * r["drift_std"]["pan_scale_rel"] + 2e-5)
+    assert r["drift"]["pan_scale_rel"] == pytest.approx(1 / (1 + 1e-4) - 1,
+                                                        abs=4 * r["drift_std"]["pan_scale_rel"] + 2e-5)
 
 
 def test_the_truth_as_calibration_points_within_the_detection_noise(rig, sim, plan, limits):

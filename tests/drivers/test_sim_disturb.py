@@ -58,8 +58,10 @@ def test_a_camera_turn_moves_the_image_by_the_turn(sim):
 
 
 def test_bad_disturbances_are_refused_by_name(sim):
-    for kwargs, key in (({"pan_scale_rel": float("nan")}, "pan_scale_rel"), ({"tilt_scale_rel": -1.0}, "tilt_scale_rel"),
-                        ({"pan_lost_steps": "3"}, "pan_lost_steps"), ({"camera_rotvec_deg": [0.1, 0.2]}, "camera_rotvec_deg"),
+    for kwargs, key in (({"pan_scale_rel": float("nan")}, "pan_scale_rel"),
+                        ({"tilt_scale_rel": -1.0}, "tilt_scale_rel"),
+                        ({"pan_lost_steps": "3"}, "pan_lost_steps"),
+                        ({"camera_rotvec_deg": [0.1, 0.2]}, "camera_rotvec_deg"),
                         ({"camera_rotvec_deg": [0, 0, True]}, "camera_rotvec_deg")):
         with pytest.raises(ConfigError) as e:
             sim.disturb(**kwargs)
