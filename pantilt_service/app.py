@@ -40,8 +40,9 @@ head's active calibration where there is one, else the unit's nominal resolution
 Moves follow ONVIF PTZ semantics: absolute, relative and continuous (velocity,
 always with a dead-man timeout), all non-blocking, the newest move overriding
 the last; `halt` is never queued. Errors are JSON `{"detail": reason, "error": kind}`.
-Auth: `Authorization: Bearer TOKEN` (SSE, WebSocket and images may use `?token=`);
-roles viewer < operator < admin.
+Auth: `Authorization: Bearer TOKEN`; event streams, the jog socket and images, which a
+browser opens without a header, take `?ticket=` from `POST /api/v1/tickets` (or `?token=`),
+and every other route refuses a credential in the URL. Roles viewer < operator < admin.
 """
 
 

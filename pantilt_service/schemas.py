@@ -369,6 +369,12 @@ class WhoAmI(BaseModel):
     name: str
 
 
+class TicketOut(BaseModel):
+    ticket: str = Field(description="use as ?ticket= on an event stream, the jog socket or an image, once")
+    role: Literal["viewer", "operator", "admin"]
+    expires_in_s: float
+
+
 class HealthOut(BaseModel):
     ok: bool
     heads: dict[str, bool]

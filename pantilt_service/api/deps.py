@@ -2,17 +2,23 @@
 
 from __future__ import annotations
 
+import re
 from typing import Annotated
 
 from fastapi import Depends, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from ..auth import Principal, token_from
+from ..auth import Principal, Unauthorized
 from ..heads import HeadWorker, Service
-from ..store import Store
+from ..store import NotFound, Store
 
-# declared so the OpenAPI docs show the scheme; the token itself is read by token_from (header or ?token=)
+# declared so the OpenAPI docs show the scheme; the credentials themselves are read by caller()
 _bearer = HTTPBearer(auto_error=False, description="a token from the configuration's [[tokens]]")
+
+# the routes a browser opens without being able to send a header (EventSource, WebSocket, <img>):
+# only these take ?ticket= (or ?token=); everywhere else a credential in the URL is refused
+URL_CREDENTIAL_PATHS = re.compile(r"/api/v1/(?:events|calibrations/[^/]+/events|calibrations/[^/]+/stations/[^/]+/image"
+                                  r"|heads/[^/]+/(?:jog|snapshot|stream\.mjpeg))")
 
 
 def get_service(request: Request) -> Service:
@@ -29,9 +35,31 @@ def get_store(request: Request) -> Store:
 StoreDep = Annotated[Store, Depends(get_store)]
 
 
-def get_head(svc: ServiceDep, head_id: Annotated[str, Path(description="a configured head's id", max_length=128)]
-             ) -> HeadWorker:
-    return svc.worker(head_id)
+def caller(request: Request) -> Principal:
+    """Who makes this request, worked out once per request (a ticket is spent by its first use)."""
+    known = getattr(request.state, "principal", None)
+    if isinstance(known, Unauthorized):
+        raise known
+    if known is not None:
+        return known
+    try:
+        known = request.app.state.auth.principal(request.headers, request.query_params,
+                                                 url_ok=URL_CREDENTIAL_PATHS.fullmatch(request.url.path) is not None)
+    except Unauthorized as e:
+        known = e
+        raise
+    finally:
+        request.state.principal = known
+    return known
+
+
+def get_head(request: Request, svc: ServiceDep,
+             head_id: Annotated[str, Path(description="a configured head's id", max_length=128)]) -> HeadWorker:
+    try:
+        return svc.worker(head_id)
+    except NotFound:
+        caller(request)   # the 404 names the configured heads: only to a caller with a valid token
+        raise
 
 
 HeadDep = Annotated[HeadWorker, Depends(get_head)]
@@ -40,7 +68,7 @@ HeadDep = Annotated[HeadWorker, Depends(get_head)]
 def _role(role: str):
     def dep(request: Request, _creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
             ) -> Principal:
-        return request.app.state.auth.require(token_from(request.headers, request.query_params), role)
+        return request.app.state.auth.allow(caller(request), role)
     dep.__name__ = f"require_{role}"
     return dep
 

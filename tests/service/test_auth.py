@@ -18,6 +18,7 @@ VIEWER, OPERATOR, ADMIN, HASHED = ("viewer-token-0123456789", "operator-token-01
 ADMIN_ONLY = {("POST", "/api/v1/heads/{head_id}/calibrations"), ("PUT", "/api/v1/heads/{head_id}/calibration"),
               ("POST", "/api/v1/calibrations/{run_id}/cancel"), ("GET", "/api/v1/audit")}
 OPEN = {("GET", "/api/v1/healthz")}
+VIEWER_MAY = {("POST", "/api/v1/tickets")}   # changes nothing: a viewer needs tickets for its event streams
 PARAMS = {"head_id": HEAD, "name": "door", "run_id": "r-1", "index": "0", "cal_id": "c-1"}
 
 
@@ -60,7 +61,8 @@ def test_every_endpoint_refuses_missing_wrong_and_weak_tokens(secured):
             r = c.request(method, url, json={}, headers={"Authorization": "Basic dXNlcjpwYXNz"})
             assert r.status_code == 401, (method, path)
             mutating = method != "GET"
-            needs = "admin" if (method, path) in ADMIN_ONLY else ("operator" if mutating else "viewer")
+            needs = ("admin" if (method, path) in ADMIN_ONLY else
+                     "operator" if mutating and (method, path) not in VIEWER_MAY else "viewer")
             weak = {"admin": [VIEWER, OPERATOR], "operator": [VIEWER], "viewer": []}[needs]
             for tok in weak:
                 r = c.request(method, url, json={}, headers={"Authorization": f"Bearer {tok}"})
@@ -76,7 +78,8 @@ def test_good_tokens_work_and_roles(secured):
             r = c.get("/whoami", headers={"Authorization": f"Bearer {tok}"})
             assert r.json()["role"] == role and r.json()["auth_required"] is True
         assert c.get(f"/heads/{HEAD}", headers={"Authorization": f"Bearer {VIEWER}"}).status_code == 200
-        assert c.get(f"/heads/{HEAD}", params={"token": VIEWER}).status_code == 200     # ?token= for SSE/img
+        r = c.get(f"/heads/{HEAD}", params={"token": VIEWER})    # ?token= only where a header can't go
+        assert r.status_code == 401 and "URL" in r.json()["detail"], r.text
         r = c.post(f"/heads/{HEAD}/move", json={"pan_steps": 50}, headers={"Authorization": f"Bearer {OPERATOR}"})
         assert r.status_code == 202
         audit = c.get("/audit", headers={"Authorization": f"Bearer {HASHED}"}).json()

@@ -51,7 +51,9 @@ BODIES = {
                                                        "stations": 6, "activate": True},
     ("PUT", "/api/v1/heads/{head_id}/calibration"): "ACTIVATE",
     ("POST", "/api/v1/calibrations/{run_id}/cancel"): None,
+    ("POST", "/api/v1/tickets"): None,
 }
+VIEWER_MAY = {("POST", "/api/v1/tickets")}   # a ticket changes nothing: viewers need them for event streams
 START = (900, 120)         # where the head is parked, so home and any move would show
 PRESET = (-1200, 60)       # the stored preset "door"
 
@@ -131,7 +133,7 @@ def test_every_mutating_route_refuses_before_any_side_effect(secured):
     with httpx.Client(base_url=live.url, timeout=15) as c:
         for method, path in routes:
             url, body = _url(live, path), _body(live, (method, path))
-            needs = "admin" if (method, path) in ADMIN_ONLY else "operator"
+            needs = "admin" if (method, path) in ADMIN_ONLY else "viewer" if (method, path) in VIEWER_MAY else "operator"
             unauthorized = [
                 {},                                             # no token
                 _auth("not-a-configured-token"),                # wrong
@@ -147,15 +149,17 @@ def test_every_mutating_route_refuses_before_any_side_effect(secured):
                 counts[401] += 1
             r = c.request(method, url, json=body, params={"token": "not-a-configured-token"})
             assert r.status_code == 401, (method, path, "?token=", r.status_code)
-            weak = [VIEWER] + ([OPERATOR] if needs == "admin" else [])
+            weak = {"admin": [VIEWER, OPERATOR], "operator": [VIEWER], "viewer": []}[needs]
             for tok in weak:
-                for kw in ({"headers": _auth(tok)}, {"params": {"token": tok}},
-                           # a weak header is not lifted by a strong query token
-                           {"headers": _auth(tok), "params": {"token": ADMIN}}):
-                    r = c.request(method, url, json=body, **kw)
-                    assert r.status_code == 403, (method, path, tok[:10], kw.keys(), r.status_code, r.text)
-                    assert r.json()["error"] == "forbidden" and needs in r.json()["detail"]
-                    counts[403] += 1
+                r = c.request(method, url, json=body, headers=_auth(tok))
+                assert r.status_code == 403, (method, path, tok[:10], r.status_code, r.text)
+                assert r.json()["error"] == "forbidden" and needs in r.json()["detail"]
+                counts[403] += 1
+            # a token in the URL is refused here whatever it is, and doesn't lift a weak header
+            for kw in ({"params": {"token": ADMIN}}, {"headers": _auth(VIEWER), "params": {"token": ADMIN}}):
+                r = c.request(method, url, json=body, **kw)
+                assert r.status_code == 401 and "URL" in r.json()["detail"], (method, path, r.status_code, r.text)
+                counts[401] += 1
             time.sleep(0.05)
     time.sleep(0.5)          # a command that slipped through would be on the wire by now
     after = _observable(live)

@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from calibration.errors import PanTiltError
 
-from ...auth import Forbidden, Unauthorized, token_from
+from ...auth import Forbidden, Unauthorized
 from ...heads import COMMAND_WAIT_S, HeadWorker, Service, Superseded
 from ...schemas import ErrorOut, HaltOut, JogMessage, MoveIn, MoveOut, SpeedIn, SpeedOut, VelocityIn, VelocityOut
 from ..deps import HeadDep, OperatorDep, ServiceDep
@@ -133,14 +133,11 @@ async def jog(ws: WebSocket, head_id: str):
     if head is None:
         await ws.close(code=4404, reason=f"no head {head_id!r}"[:120])
         return
-    token = token_from(ws.headers, ws.query_params)
-    who = None
-    if token or not auth.required:
-        try:
-            who = auth.require(token, "operator")
-        except (Unauthorized, Forbidden) as e:
-            await ws.close(code=4401 if isinstance(e, Unauthorized) else 4403, reason=str(e))
-            return
+    try:   # a header or ?ticket= (or ?token=); without either, the first message's token
+        who = auth.require_from(ws.headers, ws.query_params, "operator", url_ok=True)
+    except (Unauthorized, Forbidden) as e:
+        await ws.close(code=4401 if isinstance(e, Unauthorized) else 4403, reason=str(e)[:120])
+        return
     moving = False
     mine = None   # the worker's number of our last velocity move: closing stops it while it is the newest
     try:

@@ -1,13 +1,13 @@
-"""Who am I, health, metrics, audit log."""
+"""Who am I, URL tickets, health, metrics, audit log."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Query, Request, Response, status
 
 from ...metrics import CONTENT_TYPE
-from ...schemas import AuditOut, HealthOut, WhoAmI
+from ...schemas import AuditOut, HealthOut, TicketOut, WhoAmI
 from ..deps import AdminDep, ServiceDep, ViewerDep
 
 router = APIRouter(tags=["system"])
@@ -16,6 +16,17 @@ router = APIRouter(tags=["system"])
 @router.get("/whoami", response_model=WhoAmI, summary="the caller's role and whether tokens are required")
 def whoami(request: Request, who: ViewerDep):
     return {"role": who.role, "auth_required": request.app.state.auth.required, "name": who.name}
+
+
+@router.post("/tickets", response_model=TicketOut, status_code=status.HTTP_201_CREATED,
+             summary="a one-use ticket for the URLs a browser can't send a header to",
+             description="Sent with `Authorization: Bearer TOKEN`. The ticket carries the token's role and opens "
+                         "one event stream, jog socket or image as `?ticket=...` within `expires_in_s`; "
+                         "other routes refuse it (and any token in the URL). URLs end up in access and proxy "
+                         "logs: a spent ticket there is worth nothing.")
+def ticket(request: Request, who: ViewerDep):
+    tickets = request.app.state.auth.tickets
+    return {"ticket": tickets.issue(who), "role": who.role, "expires_in_s": tickets.ttl_s}
 
 
 @router.get("/healthz", response_model=HealthOut, summary="liveness: the service answers; per-head link state")

@@ -22,11 +22,14 @@ export function setToken(t) {
 const unauthorizedListeners = [];
 export function onUnauthorized(fn) { unauthorizedListeners.push(fn); }
 
-/** Add ?token= for the channels that cannot send headers (EventSource, WebSocket). */
-export function withToken(path) {
-  const t = getToken();
-  if (!t) return path;
-  return path + (path.includes("?") ? "&" : "?") + "token=" + encodeURIComponent(t);
+/**
+ * path with a one-use ?ticket= for what a browser opens without headers (EventSource): the token
+ * itself never goes into a URL, which proxies and logs keep. Without a token, path as it is.
+ */
+export async function withTicket(path) {
+  if (!getToken()) return path;
+  const t = await api("/tickets", { method: "POST" });
+  return path + (path.includes("?") ? "&" : "?") + "ticket=" + encodeURIComponent(t.ticket);
 }
 
 function detailText(body, status) {
@@ -75,17 +78,41 @@ export async function api(path, opts = {}) {
   return type.includes("json") ? res.json() : res.text();
 }
 
-/** Server-Sent Events on path, reconnecting (EventSource does it itself). */
+/**
+ * Server-Sent Events on path, reconnecting; returns {close()}. Without a token EventSource reconnects
+ * by itself. With one, its ticket is spent: each reconnect asks a new ticket and resumes after the
+ * last event seen (`since=`, for the streams that take it; a run's stream replays, and its handlers
+ * take repeats).
+ */
 export function events(path, onEvent, onState) {
-  const src = new EventSource(withToken(BASE + path));
-  src.onmessage = (m) => {
-    let ev;
-    try { ev = JSON.parse(m.data); } catch (_) { return; }
-    onEvent(ev);
+  let src = null, closed = false, lastId = null, timer = null;
+  const resumable = path.startsWith("/events");
+  const open = async () => {
+    let url = BASE + path;
+    if (lastId !== null && resumable) url = `${BASE}/events?since=${encodeURIComponent(lastId)}`;
+    try { url = await withTicket(url); } catch (_) {
+      if (onState) onState(false);
+      if (!closed) timer = setTimeout(open, 3000);
+      return;
+    }
+    if (closed) return;
+    const s = src = new EventSource(url);
+    s.onmessage = (m) => {
+      if (m.lastEventId) lastId = m.lastEventId;
+      let ev;
+      try { ev = JSON.parse(m.data); } catch (_) { return; }
+      onEvent(ev);
+    };
+    s.onopen = () => onState && onState(true);
+    s.onerror = () => {
+      if (onState) onState(false);
+      if (!getToken() && s.readyState !== EventSource.CLOSED) return;   // EventSource retries itself
+      s.close();
+      if (!closed && src === s) timer = setTimeout(open, 1000);
+    };
   };
-  src.onopen = () => onState && onState(true);
-  src.onerror = () => onState && onState(false);
-  return src;
+  open();
+  return { close() { closed = true; clearTimeout(timer); if (src) src.close(); } };
 }
 
 // -- toasts ---------------------------------------------------------------------------------

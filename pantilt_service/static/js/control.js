@@ -1,7 +1,7 @@
 // The selected head: live readout, limits plot, jog (WebSocket with a POST-velocity
 // fallback), go-to, home and presets.
 
-import { api, attempt, toast, withToken, BASE, showError } from "./api.js";
+import { api, attempt, toast, getToken, BASE, showError } from "./api.js";
 import { state, bus, $, h, deg, applyRole, may, selectedHead } from "./state.js";
 import * as svg from "./svg.js";
 
@@ -114,7 +114,8 @@ class Jog {
     if (this.ws && this.wsHead === headId && this.ws.readyState <= 1) return this.ws;
     this.closeSocket();
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
-    const ws = new WebSocket(withToken(`${proto}//${location.host}${BASE}/heads/${encodeURIComponent(headId)}/jog`));
+    // no credential in the URL: the token goes in the messages, inside the socket (proxies log URLs)
+    const ws = new WebSocket(`${proto}//${location.host}${BASE}/heads/${encodeURIComponent(headId)}/jog`);
     this.ws = ws; this.wsHead = headId;
     let opened = false;
     const failTimer = setTimeout(() => {
@@ -191,6 +192,8 @@ class Jog {
       const ws = this.ws;
       if (ws && ws.readyState === WebSocket.OPEN) {
         const msg = { pan, tilt, speed };
+        const token = getToken();
+        if (token) msg.token = token;
         ws.send(JSON.stringify(msg));
       }
       return;
