@@ -21,6 +21,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from calibration.errors import CalibrationError, ConfigError, PanTiltError, PointingError
 from drivers.errors import CommandTimeout, LimitError, ProtocolError, UnavailableError, UnitError
 
+from .api.guards import LoopbackHost
 from .auth import Auth, Forbidden, Unauthorized, install_log_redaction
 from .config import Config
 from .heads import BusyError, NoCalibration, Service, Superseded, Unsupported
@@ -102,8 +103,10 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
                                                                                          "Content-Type"])
     app.add_middleware(BodyLimit, max_bytes=config.server.max_body_bytes)
     if not app.state.auth.required:
-        # no tokens: anyone on this machine may drive the heads, but not any web page its browser shows
+        # no tokens: anyone on this machine may drive the heads, but not any web page its browser shows,
+        # neither from a foreign origin nor from one whose name was rebound to 127.0.0.1
         app.add_middleware(SameOrigin, trusted=config.server.cors_origins)
+        app.add_middleware(LoopbackHost, names=[config.server.host, *config.server.cors_origins])
     app.mount("/", StaticFiles(directory=STATIC, html=True, check_dir=False), name="dashboard")
     return app
 
