@@ -107,7 +107,21 @@ def _num(v, key: str) -> float:
     return f
 
 
+def _numbers_only(v, key: str) -> None:
+    """Refuse a string ("1100"), a boolean or a null where a matrix holds numbers, naming the element:
+    numpy would convert the first two, and the result would be stored and served back as the client sent it."""
+    todo = [(v, key)]
+    while todo:
+        x, where = todo.pop()
+        if isinstance(x, (list, tuple)):
+            todo.extend((y, f"{where}[{i}]") for i, y in enumerate(x))
+        elif isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)):
+            _refuse(key, f"must hold numbers: {where} is {type(x).__name__} {str(x)[:40]!r}" if x is not None
+                    else f"must hold numbers: {where} is null")
+
+
 def _array(v, shape, key: str) -> np.ndarray:
+    _numbers_only(v, key)
     try:
         a = np.array(v, dtype=float)
     except OverflowError:

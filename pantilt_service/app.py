@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import sqlite3
 from pathlib import Path
 
 from fastapi import FastAPI, Request
@@ -88,6 +89,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     app.add_api_route("/metrics", system.metrics, include_in_schema=False)
 
     install_error_handlers(app)
+    app.add_middleware(ContainBugs)
 
     @app.middleware("http")
     async def count(request: Request, call_next):
@@ -131,10 +133,18 @@ ERROR_MAP: list[tuple[type[BaseException], int, str]] = [
     (UnitError, 422, "unit_refused"),
     (ProtocolError, 502, "protocol"),
     (PanTiltError, 400, "refused"),
+    (sqlite3.Error, 503, "storage"),
 ]
 
 
 MAX_ERRORS = 50   # validation errors listed in a 422 (a body of thousands of bad items would list them all)
+MAX_ECHO = 120    # characters of a name or value a client sent that an error message repeats
+MAX_DETAIL = 2000
+
+
+def clip(s: str, n: int = MAX_ECHO) -> str:
+    """``s``, or its first ``n`` characters and how many more there were (a 900 kB field name)."""
+    return s if len(s) <= n else f"{s[:n]}... ({len(s) - n} more characters)"
 
 
 def status_for(e: BaseException) -> tuple[int, str]:
@@ -145,7 +155,10 @@ def status_for(e: BaseException) -> tuple[int, str]:
 
 
 def _body(e: BaseException, kind: str) -> dict:
-    body = {"detail": str(e) or type(e).__name__, "error": kind}
+    detail = str(e) or type(e).__name__
+    if isinstance(e, sqlite3.Error):
+        detail = f"the service's database can't be used: {detail}"
+    body = {"detail": clip(detail, MAX_DETAIL), "error": kind}
     if isinstance(e, LimitError):
         body.update(axis=e.axis, requested=e.requested, limits=list(e.limits) if e.limits is not None else None)
     if isinstance(e, ConfigError) and e.key:
@@ -159,16 +172,16 @@ def install_error_handlers(app: FastAPI) -> None:
         headers = {"WWW-Authenticate": "Bearer"} if code == 401 else None
         return JSONResponse(_body(e, kind), status_code=code, headers=headers)
 
-    for cls in (NotFound, Unauthorized, Forbidden, PanTiltError):
+    for cls in (NotFound, Unauthorized, Forbidden, PanTiltError, sqlite3.Error):
         app.add_exception_handler(cls, domain)
 
     async def validation(request: Request, e: RequestValidationError):
         errs = e.errors()
         parts = []
         for err in errs[:5]:
-            loc = ".".join(str(x) for x in err.get("loc", ()) if x != "body") or "body"
-            parts.append(f"{loc}: {err.get('msg', 'invalid')}")
-        clean = [{"loc": [str(x) for x in err.get("loc", ())], "msg": str(err.get("msg", "")),
+            loc = ".".join(clip(str(x)) for x in err.get("loc", ()) if x != "body") or "body"
+            parts.append(f"{loc}: {clip(str(err.get('msg', 'invalid')), 400)}")
+        clean = [{"loc": [clip(str(x)) for x in err.get("loc", ())], "msg": clip(str(err.get("msg", "")), 400),
                   "type": str(err.get("type", ""))} for err in errs[:MAX_ERRORS]]
         body = {"detail": "; ".join(parts) or "invalid request", "error": "validation", "errors": clean}
         if len(errs) > MAX_ERRORS:
@@ -183,15 +196,52 @@ def install_error_handlers(app: FastAPI) -> None:
         if e.status_code == 400 and e.__cause__ is not None:
             # FastAPI's "There was an error parsing the body" hides why the JSON parser gave up: say it
             detail, kind = _unparsable(e.__cause__), "invalid_json"
-        return JSONResponse({"detail": detail, "error": kind},
+        return JSONResponse({"detail": clip(detail, MAX_DETAIL), "error": kind},
                             status_code=e.status_code, headers=getattr(e, "headers", None))
     app.add_exception_handler(StarletteHTTPException, http)
 
     async def bug(request: Request, e: Exception):
         log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return JSONResponse({"detail": "internal error (a bug; see the service log)", "error": "internal"},
-                            status_code=500)
+        return _internal()
+    # the last resort, for a bug in a middleware outside ContainBugs (Starlette re-raises after it answers,
+    # and uvicorn then closes the connection)
     app.add_exception_handler(Exception, bug)
+
+
+def _internal() -> JSONResponse:
+    return JSONResponse({"detail": "internal error (a bug; see the service log)", "error": "internal"},
+                        status_code=500)
+
+
+class ContainBugs:
+    """A bug in a route is a 500 answer, and the client's keep-alive connection lives on.
+
+    An exception handler for ``Exception`` runs in Starlette's ServerErrorMiddleware, which re-raises
+    after answering so that the server logs it; uvicorn then closes the connection, and the client's
+    next request on it is reset. Caught here, inside that middleware, it goes no further. Only a
+    response already under way can't be replaced: then the connection has to go.
+    """
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        started = False
+
+        async def watched(message):
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+        try:
+            await self.app(scope, receive, watched)
+        except Exception:
+            if started:
+                raise
+            log.exception("unhandled error on %s %s", scope.get("method"), scope.get("path"))
+            await _internal()(scope, receive, send)
 
 
 def _unparsable(cause: BaseException) -> str:

@@ -182,7 +182,20 @@ class JogMessage(_In):
 
 # -- presets ---------------------------------------------------------------------------------------
 
-PRESET_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9 _.\-]{0,63}$")
+PRESET_NAME = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9 _.\-]{0,62}[A-Za-z0-9_.\-])?")
+
+
+def check_preset_name(v: str) -> str:
+    """A preset name, as typed: "door\\n" or " door" would be a second preset beside "door"."""
+    if PRESET_NAME.fullmatch(v):   # fullmatch: "$" would also match before a trailing newline
+        return v
+    bad = next((c for c in v if ord(c) < 32 or 127 <= ord(c) < 160), None)
+    if bad is not None:
+        raise ValueError(f"a preset name must not contain control characters (it has U+{ord(bad):04X})")
+    if v != v.strip():
+        raise ValueError("a preset name must not start or end with whitespace")
+    raise ValueError("a preset name is 1-64 letters, digits, space, '_', '.', '-' starting with a letter or "
+                     "digit and not ending with a space")
 
 
 class PresetIn(_In):
@@ -197,10 +210,7 @@ class PresetIn(_In):
     @field_validator("name")
     @classmethod
     def _name(cls, v: str) -> str:
-        if not PRESET_NAME.match(v):
-            raise ValueError("a preset name is 1-64 letters, digits, space, '_', '.', '-' starting with a "
-                             "letter or digit")
-        return v
+        return check_preset_name(v)
 
     @model_validator(mode="after")
     def _one_per_axis(self):

@@ -11,7 +11,10 @@ Ids are ``"c-N"`` for calibrations and ``"r-N"`` for runs (N the row id).
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
+import re
 import sqlite3
 import threading
 from datetime import datetime, timezone
@@ -91,20 +94,27 @@ def now_iso() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
+_ASCII_NUMBER = re.compile(r"[0-9]{1,19}")   # str.isdigit() takes '²' (int() then fails) and '١٢' (int() reads 12)
+
+
 def parse_id(value: str, prefix: str) -> int:
     """``"c-17"`` -> 17; anything else raises NotFound (an id that can't exist)."""
-    if isinstance(value, str) and value.startswith(prefix + "-") and value[len(prefix) + 1:].isdigit():
+    if isinstance(value, str) and value.startswith(prefix + "-") and _ASCII_NUMBER.fullmatch(value[len(prefix) + 1:]):
         n = int(value[len(prefix) + 1:])
         if 0 < n < 2 ** 63:
             return n
-    raise NotFound(f"no {'calibration' if prefix == 'c' else 'run'} {value!r} (ids look like '{prefix}-17')")
+    shown = repr(value[:40] + "..." if isinstance(value, str) and len(value) > 40 else value)
+    raise NotFound(f"no {'calibration' if prefix == 'c' else 'run'} {shown} (ids look like '{prefix}-17', "
+                   "ASCII digits)")
 
 
 class Store:
     """The database. ``Store(path)`` opens (creating and migrating) and recovers interrupted runs."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, *, on_audit_failure=None):
         self.path = str(path)
+        self.on_audit_failure = on_audit_failure   # called with the error when an audit record is lost
+        self.audit_failures = 0
         if self.path != ":memory:":
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()

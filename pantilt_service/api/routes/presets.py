@@ -5,17 +5,18 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Path, Response, status
+from pydantic import AfterValidator
 
 from drivers.errors import UnavailableError
 
-from ...schemas import ErrorOut, MoveOut, PresetIn, PresetOut
+from ...schemas import ErrorOut, MoveOut, PresetIn, PresetOut, check_preset_name
 from ..deps import HeadDep, OperatorDep, ServiceDep, ViewerDep
 from ..units import Angles
 from .moves import ERRORS, move_steps
 
 router = APIRouter(tags=["presets"])
 
-PresetName = Annotated[str, Path(min_length=1, max_length=64)]
+PresetName = Annotated[str, Path(min_length=1, max_length=64), AfterValidator(check_preset_name)]
 
 
 def _out(a: Angles, p: dict) -> dict:
