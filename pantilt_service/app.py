@@ -52,8 +52,9 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
                camera_factory=None) -> FastAPI:
     """The service for ``config``; the database at ``store_path`` (default: ``config.server.database``)."""
     install_log_redaction()
-    store = Store(store_path if store_path is not None else config.server.database)
     metrics = Metrics()
+    store = Store(store_path if store_path is not None else config.server.database,
+                  on_audit_failure=lambda e: metrics.audit_failures.inc())
     service = Service(config, store, metrics=metrics, unit_factory=unit_factory, camera_factory=camera_factory)
     if store.interrupted:
         log.warning("runs interrupted by the last shutdown: %s", ", ".join(store.interrupted))

@@ -23,6 +23,8 @@ class Metrics:
                                  buckets=(0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0))
         self.http = Counter("pantilt_http_responses", "HTTP responses by route and status",
                             ["method", "route", "status"], registry=r)
+        self.audit_failures = Counter("pantilt_audit_failures", "Audit records that could not be written "
+                                      "(the command they record went out all the same)", registry=r)
         self.connected = Gauge("pantilt_head_connected", "1 when the head answers", ["head"], registry=r)
 
     def render(self) -> bytes:

@@ -22,6 +22,8 @@ from pathlib import Path
 
 from calibration.errors import ConfigError
 
+log = logging.getLogger("pantilt.store")
+
 MIGRATIONS: list[str] = [
     # 1: the first schema
     """
@@ -79,6 +81,14 @@ MIGRATIONS: list[str] = [
         detail TEXT
     );
     CREATE INDEX audit_head ON audit(head, id);
+    """,
+    # 2: where /healthz tries a write, so that a full disk or a read-only file shows there
+    """
+    CREATE TABLE health (
+        id INTEGER PRIMARY KEY,
+        time TEXT NOT NULL,
+        probe BLOB
+    );
     """,
 ]
 
@@ -150,6 +160,24 @@ class Store:
                                  "WHERE state IN ('queued', 'running')", (now_iso(),))
         return [f"r-{r['id']}" for r in rows]
 
+    @contextlib.contextmanager
+    def _transaction(self):
+        """``BEGIN IMMEDIATE`` ... ``COMMIT``, rolled back on any error, which is the error raised: SQLite
+        itself rolls back on some (a full disk), and the ROLLBACK's own "no transaction is active" must
+        not replace the reason."""
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+                self._db.execute("COMMIT")
+            except BaseException:
+                if self._db.in_transaction:
+                    try:
+                        self._db.execute("ROLLBACK")
+                    except sqlite3.Error as e:
+                        log.warning("ROLLBACK after a failed transaction failed too: %s", e)
+                raise
+
     def _exec(self, sql: str, args=()) -> sqlite3.Cursor:
         with self._lock:
             return self._db.execute(sql, args)
@@ -174,6 +202,22 @@ class Store:
         except sqlite3.Error as e:
             return f"error: {e}"
 
+    HEALTH_PROBE_BYTES = 8192   # a write that needs pages of its own, as the next audit record may
+
+    def health(self) -> str:
+        """"ok" when the database takes a write (health checks); else "error: " and SQLite's reason.
+
+        The probe row is written and deleted in one transaction: the file doesn't grow, yet the
+        write needs free pages and room for the WAL, which a full disk or ``max_page_count`` deny."""
+        try:
+            with self._transaction() as db:
+                db.execute("INSERT INTO health (time, probe) VALUES (?, zeroblob(?))",
+                           (now_iso(), self.HEALTH_PROBE_BYTES))
+                db.execute("DELETE FROM health")
+            return "ok"
+        except sqlite3.Error as e:
+            return f"error: {e}"
+
     def integrity_check(self) -> str:
         return self._one("PRAGMA integrity_check")[0]
 
@@ -183,19 +227,13 @@ class Store:
         created = result.get("created") if isinstance(result.get("created"), str) else now_iso()
         rms = result.get("rms_px")
         rms = float(rms) if isinstance(rms, (int, float)) and not isinstance(rms, bool) else None
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                cur = self._db.execute("INSERT INTO calibrations (head, created, source, rms_px, json) "
-                                       "VALUES (?, ?, ?, ?, ?)", (head, created, source, rms, json.dumps(result)))
-                cid = cur.lastrowid
-                if activate:
-                    self._db.execute("UPDATE calibrations SET active=0 WHERE head=? AND active=1", (head,))
-                    self._db.execute("UPDATE calibrations SET active=1 WHERE id=?", (cid,))
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
+        with self._transaction() as db:
+            cur = db.execute("INSERT INTO calibrations (head, created, source, rms_px, json) "
+                             "VALUES (?, ?, ?, ?, ?)", (head, created, source, rms, json.dumps(result)))
+            cid = cur.lastrowid
+            if activate:
+                db.execute("UPDATE calibrations SET active=0 WHERE head=? AND active=1", (head,))
+                db.execute("UPDATE calibrations SET active=1 WHERE id=?", (cid,))
         return f"c-{cid}"
 
     def _calibration_row(self, r: sqlite3.Row, with_result: bool = True) -> dict:
@@ -223,14 +261,9 @@ class Store:
                 raise NotFound(f"no calibration {cid!r}")
             if r["head"] != head:
                 raise ConfigError(f"calibration {cid} belongs to head {r['head']!r}, not {head!r}", "id")
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                self._db.execute("UPDATE calibrations SET active=0 WHERE head=? AND active=1", (head,))
-                self._db.execute("UPDATE calibrations SET active=1 WHERE id=?", (n,))
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
+            with self._transaction() as db:
+                db.execute("UPDATE calibrations SET active=0 WHERE head=? AND active=1", (head,))
+                db.execute("UPDATE calibrations SET active=1 WHERE id=?", (n,))
         return self.get_calibration(cid)
 
     def list_calibrations(self, head: str) -> list[dict]:
@@ -321,9 +354,19 @@ class Store:
             raise NotFound(f"head {head!r} has no preset {name!r}")
 
     # -- audit ----------------------------------------------------------------------------------
-    def audit(self, who: str, head: str | None, action: str, detail: dict | None = None) -> None:
-        self._exec("INSERT INTO audit (time, who, head, action, detail) VALUES (?, ?, ?, ?, ?)",
-                   (now_iso(), who, head, action, json.dumps(detail) if detail is not None else None))
+    def audit(self, who: str, head: str | None, action: str, detail: dict | None = None) -> bool:
+        """Record who did what; False when it can't be written (a full disk): logged and counted, never
+        raised, because the command it records has already gone to the head and must be reported so."""
+        try:
+            self._exec("INSERT INTO audit (time, who, head, action, detail) VALUES (?, ?, ?, ?, ?)",
+                       (now_iso(), who, head, action, json.dumps(detail) if detail is not None else None))
+            return True
+        except Exception as e:
+            self.audit_failures += 1
+            log.error("audit record not written (%s): %s by %s on %s %s", e, action, who, head, detail)
+            if self.on_audit_failure is not None:
+                self.on_audit_failure(e)
+            return False
 
     def audit_log(self, head: str | None = None, limit: int = 100) -> list[dict]:
         if head is None:

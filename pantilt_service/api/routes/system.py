@@ -29,10 +29,14 @@ def ticket(request: Request, who: ViewerDep):
     return {"ticket": tickets.issue(who), "role": who.role, "expires_in_s": tickets.ttl_s}
 
 
-@router.get("/healthz", response_model=HealthOut, summary="liveness: the service answers; per-head link state")
-def healthz(svc: ServiceDep):
-    return {"ok": True, "heads": {h: w.state().connected for h, w in svc.workers.items()},
-            "database": svc.store.ping()}
+@router.get("/healthz", response_model=HealthOut, responses={503: {"model": HealthOut}},
+            summary="the service answers and its database takes a write (else 503); per-head link state")
+def healthz(svc: ServiceDep, response: Response):
+    database = svc.store.health()
+    ok = database == "ok"
+    if not ok:
+        response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
+    return {"ok": ok, "heads": {h: w.state().connected for h, w in svc.workers.items()}, "database": database}
 
 
 @router.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}},
