@@ -28,7 +28,8 @@ def test_demo_pelco_service_refuses_a_move_past_the_rigs_limit(tmp_path):
     try:
         host, port = sim.start_tcp("127.0.0.1", 0)
         config = demo_config(rig, f"socket://{host}:{port}", None, database=tmp_path / "d.db")
-        with TestClient(create_app(config)) as client:
+        # a loopback base URL: without tokens the service answers no other Host (such as "testserver")
+        with TestClient(create_app(config), base_url="http://127.0.0.1") as client:
             beyond = rig.head.pan_limits[1] + 100
             r = client.post("/api/v1/heads/pelco1/move", json={"pan_steps": beyond})
             assert r.status_code == 422, r.text
