@@ -40,9 +40,26 @@ def bind(host: str, port: int) -> socket.socket:
     except OSError as e:
         sock.close()
         raise ConfigError(f"can't listen on {host}:{port}: {e.strerror or e}", "server.port") from None
-    sock.listen(128)
+    sock.listen(1024)   # a burst of clients must not crowd out a halt's connect in a short queue
     sock.set_inheritable(True)
     return sock
+
+
+def uvicorn_config(app, *, log_level: str = "info", header_timeout_s: float | None = None,
+                   body_timeout_s: float | None = None, max_idle: int | None = None,
+                   limit_concurrency: int | None = None):
+    """How ``serve`` runs ``app`` under uvicorn: slow and idle clients bounded (see ``api.connections``)."""
+    import uvicorn
+
+    from ..api import connections as c
+    protocol = c.guarded_protocol(
+        header_timeout_s=c.HEADER_TIMEOUT_S if header_timeout_s is None else header_timeout_s,
+        body_timeout_s=c.BODY_TIMEOUT_S if body_timeout_s is None else body_timeout_s,
+        max_idle=c.MAX_IDLE if max_idle is None else max_idle)
+    # ws_max_size: a jog message is a few dozen bytes; uvicorn's default would parse 16 MiB ones
+    return uvicorn.Config(app, log_level=log_level, access_log=True, timeout_graceful_shutdown=2,
+                          ws_max_size=1 << 16, http=protocol,
+                          limit_concurrency=c.LIMIT_CONCURRENCY if limit_concurrency is None else limit_concurrency)
 
 
 def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
@@ -66,9 +83,7 @@ def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
               "so it listens on loopback only", flush=True)
     if on_ready is not None:
         on_ready(host, port)
-    # ws_max_size: a jog message is a few dozen bytes; uvicorn's default would parse 16 MiB ones
-    server = uvicorn.Server(uvicorn.Config(app, log_level=config.server.log_level, access_log=True,
-                                           timeout_graceful_shutdown=2, ws_max_size=1 << 16))
+    server = uvicorn.Server(uvicorn_config(app, log_level=config.server.log_level))
     try:
         server.run(sockets=[sock])
     finally:
