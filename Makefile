@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test run bench chromium clean
+.PHONY: install test run bench chromium nginx clean
 
 install: $(STAMP)
 
@@ -19,10 +19,17 @@ chromium:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
 	  else echo "chromium missing: run 'sudo apt-get install -y chromium'" >&2; fi; }
 
+# Debian's nginx runs the shipped site (deploy/nginx-pantilt.conf) in tests/deploy on loopback ports;
+# RUNLEVEL=1: the package must not start a system nginx on port 80.
+nginx:
+	@command -v nginx >/dev/null 2>&1 || test -x /usr/sbin/nginx || { \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && RUNLEVEL=1 DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx >/dev/null; \
+	  else echo "nginx missing: run 'sudo apt-get install -y nginx'" >&2; fi; }
+
 # Two passes: the CPU-bound tests on four workers, then the ones that measure wall-clock time
 # (marked `timing` in tests/conftest.py) on two, so they don't compete with rendering and solving.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
-test: install chromium
+test: install chromium nginx
 	$(PYTEST) -n 4 -m "not timing"
 	$(PYTEST) -n 2 -m timing
 
