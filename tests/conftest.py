@@ -17,7 +17,7 @@ TIMING_MODULES = {
     "tests.service.test_api", "tests.service.test_faults", "tests.service.test_link_faults",
     "tests.service.test_load", "tests.service.test_halt", "tests.drivers.test_driver_edge_cases",
     "tests.dashboard.test_dashboard", "tests.dashboard.test_api_docs", "tests.drivers.test_flir_limit_modes", "tests.service.test_velocity_limits",
-    "tests.service.test_misuse", "tests.service.test_slow_clients",
+    "tests.service.test_misuse", "tests.service.test_slow_clients", "tests.dashboard.test_url_credentials",
 }
 
 
