@@ -1,4 +1,8 @@
-"""FastAPI dependencies as ``Annotated`` aliases: the service, the store, a head, the caller's role."""
+"""FastAPI dependencies as ``Annotated`` aliases: the service, the store, a head, the caller's role.
+
+All ``async`` (none does I/O): FastAPI runs a plain ``def`` dependency in the shared thread pool,
+where a halt would wait behind whatever floods it.
+"""
 
 from __future__ import annotations
 
@@ -21,14 +25,14 @@ URL_CREDENTIAL_PATHS = re.compile(r"/api/v1/(?:events|calibrations/[^/]+/events|
                                   r"|heads/[^/]+/(?:jog|snapshot|stream\.mjpeg))")
 
 
-def get_service(request: Request) -> Service:
+async def get_service(request: Request) -> Service:
     return request.app.state.service
 
 
 ServiceDep = Annotated[Service, Depends(get_service)]
 
 
-def get_store(request: Request) -> Store:
+async def get_store(request: Request) -> Store:
     return request.app.state.service.store
 
 
@@ -42,19 +46,18 @@ def caller(request: Request) -> Principal:
         raise known
     if known is not None:
         return known
+    url_ok = URL_CREDENTIAL_PATHS.fullmatch(request.url.path) is not None
     try:
-        known = request.app.state.auth.principal(request.headers, request.query_params,
-                                                 url_ok=URL_CREDENTIAL_PATHS.fullmatch(request.url.path) is not None)
+        known = request.app.state.auth.principal(request.headers, request.query_params, url_ok=url_ok)
     except Unauthorized as e:
-        known = e
+        request.state.principal = e
         raise
-    finally:
-        request.state.principal = known
+    request.state.principal = known
     return known
 
 
-def get_head(request: Request, svc: ServiceDep,
-             head_id: Annotated[str, Path(description="a configured head's id", max_length=128)]) -> HeadWorker:
+async def get_head(request: Request, svc: ServiceDep,
+                   head_id: Annotated[str, Path(description="a configured head's id", max_length=128)]) -> HeadWorker:
     try:
         return svc.worker(head_id)
     except NotFound:
@@ -66,8 +69,8 @@ HeadDep = Annotated[HeadWorker, Depends(get_head)]
 
 
 def _role(role: str):
-    def dep(request: Request, _creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
-            ) -> Principal:
+    async def dep(request: Request, _creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+                  ) -> Principal:
         return request.app.state.auth.allow(caller(request), role)
     dep.__name__ = f"require_{role}"
     return dep

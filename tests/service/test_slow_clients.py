@@ -75,8 +75,9 @@ def _open_idle(port: int, n: int) -> list[socket.socket]:
 
 
 def _closed_by_peer(s: socket.socket) -> bool:
-    r, _, _ = select.select([s], [], [], 0)
-    if not r:
+    p = select.poll()   # (select() stops at descriptor 1024)
+    p.register(s, select.POLLIN)
+    if not p.poll(0):
         return False
     try:
         return s.recv(1) == b""
