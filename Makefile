@@ -41,6 +41,7 @@ bench: install
 	$(BIN)/python bench/reposition.py
 	$(BIN)/python bench/calibration_accuracy.py
 	$(BIN)/python bench/api_load.py
+	$(BIN)/python bench/halt_under_load.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
