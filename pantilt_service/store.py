@@ -194,14 +194,6 @@ class Store:
         with self._lock:
             self._db.close()
 
-    def ping(self) -> str:
-        """"ok" when the database answers (health checks)."""
-        try:
-            self._one("SELECT 1")
-            return "ok"
-        except sqlite3.Error as e:
-            return f"error: {e}"
-
     HEALTH_PROBE_BYTES = 8192   # a write that needs pages of its own, as the next audit record may
 
     def health(self) -> str:
