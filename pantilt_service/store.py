@@ -11,7 +11,10 @@ Ids are ``"c-N"`` for calibrations and ``"r-N"`` for runs (N the row id).
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
+import re
 import sqlite3
 import threading
 from datetime import datetime, timezone
@@ -20,6 +23,8 @@ from pathlib import Path
 from calibration.errors import ConfigError
 
 from .core.errors import NotFound
+
+log = logging.getLogger("pantilt.store")
 
 MIGRATIONS: list[str] = [
     # 1: the first schema
@@ -79,6 +84,14 @@ MIGRATIONS: list[str] = [
     );
     CREATE INDEX audit_head ON audit(head, id);
     """,
+    # 2: where /healthz tries a write, so that a full disk or a read-only file shows there
+    """
+    CREATE TABLE health (
+        id INTEGER PRIMARY KEY,
+        time TEXT NOT NULL,
+        probe BLOB
+    );
+    """,
 ]
 
 RUN_STATES = ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")
@@ -89,20 +102,27 @@ def now_iso() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
+_ASCII_NUMBER = re.compile(r"[0-9]{1,19}")   # str.isdigit() takes '²' (int() then fails) and '١٢' (int() reads 12)
+
+
 def parse_id(value: str, prefix: str) -> int:
     """``"c-17"`` -> 17; anything else raises NotFound (an id that can't exist)."""
-    if isinstance(value, str) and value.startswith(prefix + "-") and value[len(prefix) + 1:].isdigit():
+    if isinstance(value, str) and value.startswith(prefix + "-") and _ASCII_NUMBER.fullmatch(value[len(prefix) + 1:]):
         n = int(value[len(prefix) + 1:])
         if 0 < n < 2 ** 63:
             return n
-    raise NotFound(f"no {'calibration' if prefix == 'c' else 'run'} {value!r} (ids look like '{prefix}-17')")
+    shown = repr(value[:40] + "..." if isinstance(value, str) and len(value) > 40 else value)
+    raise NotFound(f"no {'calibration' if prefix == 'c' else 'run'} {shown} (ids look like '{prefix}-17', "
+                   "ASCII digits)")
 
 
 class Store:
     """The database. ``Store(path)`` opens (creating and migrating) and recovers interrupted runs."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, *, on_audit_failure=None):
         self.path = str(path)
+        self.on_audit_failure = on_audit_failure   # called with the error when an audit record is lost
+        self.audit_failures = 0
         if self.path != ":memory:":
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
@@ -138,6 +158,24 @@ class Store:
                                  "WHERE state IN ('queued', 'running')", (now_iso(),))
         return [f"r-{r['id']}" for r in rows]
 
+    @contextlib.contextmanager
+    def _transaction(self):
+        """``BEGIN IMMEDIATE`` ... ``COMMIT``, rolled back on any error, which is the error raised: SQLite
+        itself rolls back on some (a full disk), and the ROLLBACK's own "no transaction is active" must
+        not replace the reason."""
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+                self._db.execute("COMMIT")
+            except BaseException:
+                if self._db.in_transaction:
+                    try:
+                        self._db.execute("ROLLBACK")
+                    except sqlite3.Error as e:
+                        log.warning("ROLLBACK after a failed transaction failed too: %s", e)
+                raise
+
     def _exec(self, sql: str, args=()) -> sqlite3.Cursor:
         with self._lock:
             return self._db.execute(sql, args)
@@ -154,10 +192,18 @@ class Store:
         with self._lock:
             self._db.close()
 
-    def ping(self) -> str:
-        """"ok" when the database answers (health checks)."""
+    HEALTH_PROBE_BYTES = 8192   # a write that needs pages of its own, as the next audit record may
+
+    def health(self) -> str:
+        """"ok" when the database takes a write (health checks); else "error: " and SQLite's reason.
+
+        The probe row is written and deleted in one transaction: the file doesn't grow, yet the
+        write needs free pages and room for the WAL, which a full disk or ``max_page_count`` deny."""
         try:
-            self._one("SELECT 1")
+            with self._transaction() as db:
+                db.execute("INSERT INTO health (time, probe) VALUES (?, zeroblob(?))",
+                           (now_iso(), self.HEALTH_PROBE_BYTES))
+                db.execute("DELETE FROM health")
             return "ok"
         except sqlite3.Error as e:
             return f"error: {e}"
@@ -171,19 +217,13 @@ class Store:
         created = result.get("created") if isinstance(result.get("created"), str) else now_iso()
         rms = result.get("rms_px")
         rms = float(rms) if isinstance(rms, (int, float)) and not isinstance(rms, bool) else None
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                cur = self._db.execute("INSERT INTO calibrations (head, created, source, rms_px, json) "
-                                       "VALUES (?, ?, ?, ?, ?)", (head, created, source, rms, json.dumps(result)))
-                cid = cur.lastrowid
-                if activate:
-                    self._db.execute("UPDATE calibrations SET active=0 WHERE head=? AND active=1", (head,))
-                    self._db.execute("UPDATE calibrations SET active=1 WHERE id=?", (cid,))
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
+        with self._transaction() as db:
+            cur = db.execute("INSERT INTO calibrations (head, created, source, rms_px, json) "
+                             "VALUES (?, ?, ?, ?, ?)", (head, created, source, rms, json.dumps(result)))
+            cid = cur.lastrowid
+            if activate:
+                db.execute("UPDATE calibrations SET active=0 WHERE head=? AND active=1", (head,))
+                db.execute("UPDATE calibrations SET active=1 WHERE id=?", (cid,))
         return f"c-{cid}"
 
     def _calibration_row(self, r: sqlite3.Row, with_result: bool = True) -> dict:
@@ -211,14 +251,9 @@ class Store:
                 raise NotFound(f"no calibration {cid!r}")
             if r["head"] != head:
                 raise ConfigError(f"calibration {cid} belongs to head {r['head']!r}, not {head!r}", "id")
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                self._db.execute("UPDATE calibrations SET active=0 WHERE head=? AND active=1", (head,))
-                self._db.execute("UPDATE calibrations SET active=1 WHERE id=?", (n,))
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
+            with self._transaction() as db:
+                db.execute("UPDATE calibrations SET active=0 WHERE head=? AND active=1", (head,))
+                db.execute("UPDATE calibrations SET active=1 WHERE id=?", (n,))
         return self.get_calibration(cid)
 
     def list_calibrations(self, head: str) -> list[dict]:
@@ -309,9 +344,19 @@ class Store:
             raise NotFound(f"head {head!r} has no preset {name!r}")
 
     # -- audit ----------------------------------------------------------------------------------
-    def audit(self, who: str, head: str | None, action: str, detail: dict | None = None) -> None:
-        self._exec("INSERT INTO audit (time, who, head, action, detail) VALUES (?, ?, ?, ?, ?)",
-                   (now_iso(), who, head, action, json.dumps(detail) if detail is not None else None))
+    def audit(self, who: str, head: str | None, action: str, detail: dict | None = None) -> bool:
+        """Record who did what; False when it can't be written (a full disk): logged and counted, never
+        raised, because the command it records has already gone to the head and must be reported so."""
+        try:
+            self._exec("INSERT INTO audit (time, who, head, action, detail) VALUES (?, ?, ?, ?, ?)",
+                       (now_iso(), who, head, action, json.dumps(detail) if detail is not None else None))
+            return True
+        except Exception as e:
+            self.audit_failures += 1
+            log.error("audit record not written (%s): %s by %s on %s %s", e, action, who, head, detail)
+            if self.on_audit_failure is not None:
+                self.on_audit_failure(e)
+            return False
 
     def audit_log(self, head: str | None = None, limit: int = 100) -> list[dict]:
         if head is None:

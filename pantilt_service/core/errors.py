@@ -7,6 +7,8 @@ reported in its ``"error"`` field.
 
 from __future__ import annotations
 
+import sqlite3
+
 from calibration.errors import CalibrationError, ConfigError, PanTiltError, PointingError
 from drivers.errors import CommandTimeout, LimitError, ProtocolError, UnavailableError, UnitError
 
@@ -76,6 +78,7 @@ KINDS: list[tuple[type[BaseException], str]] = [
     (UnitError, "unit_refused"),
     (ProtocolError, "protocol"),
     (PanTiltError, "refused"),
+    (sqlite3.Error, "storage"),   # the database failed (e.g. a full disk): the service, not the caller
 ]
 
 

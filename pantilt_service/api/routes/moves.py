@@ -10,7 +10,6 @@ import uuid
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 from pydantic import ValidationError
 
-from ...auth import token_from
 from ...core.commands import Axis, Halt, Home, Meta, Move, SetSpeed, Velocity, required_role
 from ...core.control import Control
 from ...core.errors import Forbidden, PanTiltError, Unauthorized, error_kind
@@ -80,14 +79,11 @@ async def jog(ws: WebSocket, head_id: str):
         await ws.close(code=4404, reason=f"no head {head_id!r}"[:120])
         return
     role = required_role(Velocity())
-    token = token_from(ws.headers, ws.query_params)
-    who = None
-    if token or not auth.required:
-        try:
-            who = auth.require(token, role)
-        except (Unauthorized, Forbidden) as e:
-            await ws.close(code=4401 if isinstance(e, Unauthorized) else 4403, reason=str(e))
-            return
+    try:   # a header or ?ticket= (or ?token=); without either, the first message's token
+        who = auth.require_from(ws.headers, ws.query_params, role, url_ok=True)
+    except (Unauthorized, Forbidden) as e:
+        await ws.close(code=4401 if isinstance(e, Unauthorized) else 4403, reason=str(e)[:120])
+        return
     meta = Meta(origin="jog", session=f"jog-{uuid.uuid4().hex}")
     moving = False
     mine = None   # the core's number of our last velocity move: closing stops it while it is the newest

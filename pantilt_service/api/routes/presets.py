@@ -5,15 +5,16 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Path, Response, status
+from pydantic import AfterValidator
 
 from ...core.commands import DeletePreset, GotoPreset, SavePreset
-from ...schemas import ErrorOut, MoveOut, PresetIn, PresetOut
+from ...schemas import ErrorOut, MoveOut, PresetIn, PresetOut, check_preset_name
 from ..deps import ControlDep, HeadDep, OperatorDep, ViewerDep
 from .moves import ERRORS, axis
 
 router = APIRouter(tags=["presets"])
 
-PresetName = Annotated[str, Path(min_length=1, max_length=64)]
+PresetName = Annotated[str, Path(min_length=1, max_length=64), AfterValidator(check_preset_name)]
 
 
 @router.get("/heads/{head_id}/presets", response_model=list[PresetOut], responses={404: {"model": ErrorOut}})

@@ -1,13 +1,13 @@
-"""Who am I, health, metrics, audit log."""
+"""Who am I, URL tickets, health, metrics, audit log."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Query, Request, Response, status
 
 from ...metrics import CONTENT_TYPE
-from ...schemas import AuditOut, HealthOut, WhoAmI
+from ...schemas import AuditOut, HealthOut, TicketOut, WhoAmI
 from ..deps import AdminDep, ServiceDep, ViewerDep
 
 router = APIRouter(tags=["system"])
@@ -18,10 +18,25 @@ def whoami(request: Request, who: ViewerDep):
     return {"role": who.role, "auth_required": request.app.state.auth.required, "name": who.name}
 
 
-@router.get("/healthz", response_model=HealthOut, summary="liveness: the service answers; per-head link state")
-def healthz(svc: ServiceDep):
-    return {"ok": True, "heads": {h: w.state().connected for h, w in svc.workers.items()},
-            "database": svc.store.ping()}
+@router.post("/tickets", response_model=TicketOut, status_code=status.HTTP_201_CREATED,
+             summary="a one-use ticket for the URLs a browser can't send a header to",
+             description="Sent with `Authorization: Bearer TOKEN`. The ticket carries the token's role and opens "
+                         "one event stream, jog socket or image as `?ticket=...` within `expires_in_s`; "
+                         "other routes refuse it (and any token in the URL). URLs end up in access and proxy "
+                         "logs: a spent ticket there is worth nothing.")
+def ticket(request: Request, who: ViewerDep):
+    tickets = request.app.state.auth.tickets
+    return {"ticket": tickets.issue(who), "role": who.role, "expires_in_s": tickets.ttl_s}
+
+
+@router.get("/healthz", response_model=HealthOut, responses={503: {"model": HealthOut}},
+            summary="the service answers and its database takes a write (else 503); per-head link state")
+def healthz(svc: ServiceDep, response: Response):
+    database = svc.store.health()
+    ok = database == "ok"
+    if not ok:
+        response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
+    return {"ok": ok, "heads": {h: w.state().connected for h, w in svc.workers.items()}, "database": database}
 
 
 @router.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}},
