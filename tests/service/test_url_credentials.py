@@ -17,7 +17,7 @@ HEAD = "ptu1"
 VIEWER, OPERATOR, ADMIN = "url-viewer-tok-4c1d9e", "url-operator-tok-7a2b55", "url-admin-tok-e03f18"
 # where a browser opens a URL without headers: EventSource, <img>, WebSocket
 URL_ROUTES = {("GET", "/api/v1/events"), ("GET", "/api/v1/calibrations/{run_id}/events"),
-              ("GET", "/api/v1/heads/{head_id}/snapshot"),
+              ("GET", "/api/v1/heads/{head_id}/snapshot"), ("GET", "/api/v1/heads/{head_id}/stream.mjpeg"),
               ("GET", "/api/v1/calibrations/{run_id}/stations/{index}/image")}
 PARAMS = {"head_id": HEAD, "name": "door", "run_id": "r-1", "index": "0", "cal_id": "c-1"}
 
