@@ -100,12 +100,13 @@ class FlirEngine:
             link.write(BANNER)
         try:
             while not link.closed:
+                # a limit hit goes out when it happens: before the reply to whatever comes next,
+                # and within a read's timeout on an idle line, never only after a quiet spell
+                self._tick(link)
                 if not queue:
                     data = link.read(0.02)
-                    if not data:
-                        self._tick(link)
-                        continue
-                    queue.extend(tokenizer.feed(data))
+                    if data:
+                        queue.extend(tokenizer.feed(data))
                     continue
                 self._handle(queue.popleft(), link, tokenizer, queue)
         except EOFError:
@@ -121,10 +122,12 @@ class FlirEngine:
 
     def _wait_axes(self, names, link, tokenizer, queue) -> None:
         while any(self.head.axis(n).target is not None and self.head.axis(n).moving() for n in names):
+            self._tick(link)
             self._pump(link, tokenizer, queue)
+        self._tick(link)                 # (a hit that ended the wait goes out before its reply)
 
     def _tick(self, link) -> None:
-        """Idle work: the unsolicited limit-hit codes of an axis driven onto its hard stop."""
+        """The unsolicited limit-hit code of an axis driven onto its hard stop, once per stay there."""
         for st in self.axes.values():
             if not st.beyond:
                 continue

@@ -220,6 +220,46 @@ def test_limits_disabled_run_to_the_hard_stop_and_say_so(start_sim, connect):
     assert true_steps(handle)[0] == pytest.approx(300)
 
 
+@pytest.mark.parametrize("transport", ["tcp", "pty"])
+def test_limit_hit_code_comes_under_back_to_back_polling(start_sim, connect, transport):
+    """A real unit sends ``!P`` when the axis hits its stop, before its next reply: a host that
+    polls without pause (the line never idle) still gets it, once."""
+    handle = small_rig(start_sim, transport)
+    raw = connect(handle)
+    raw.ask(b"ED ")
+    raw.ask(b"FT ")
+    raw.ask(b"LD ")
+    assert raw.ask(b"PP1000 ") == b"*\r\n"
+    lines = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 1.0:                      # the move takes ~0.45 s; poll well past the stop
+        lines.append(raw.ask(b"PP "))
+    assert b"".join(lines).count(b"!P") == 1, lines
+    hit = next(i for i, line in enumerate(lines) if line.startswith(b"!P"))
+    values = [codec.decode(line.removeprefix(b"!P"))[1].int for line in lines]
+    assert values[hit] == 300 and all(v == 300 for v in values[hit:])
+    assert sum(v == 300 for v in values[:hit]) <= 2, values    # sent as it happens, not after a quiet spell
+    assert b"T" not in b"".join(lines).replace(b"!P", b"")        # no tilt code: tilt never moved
+
+
+def test_limit_hit_code_is_not_lost_to_a_command_that_arrives_first(start_sim, connect):
+    """Commands queued back to back, the last (``LE``) arriving after the stop: the ``!P`` goes
+    out before the reply to the command that follows the hit, and LE does not swallow it."""
+    handle = small_rig(start_sim)
+    raw = connect(handle)
+    raw.ask(b"ED ")
+    raw.ask(b"FT ")
+    raw.ask(b"LD ")
+    raw.send(b"PP1000 " + b"PP " * 200 + b"LE ")
+    out = bytearray()
+    while out.count(b"\r\n") < 202:
+        out += raw.until(b"\r\n", timeout=5)
+    assert raw.silent(0.3)
+    assert out.count(b"!P") == 1, bytes(out)
+    assert out.endswith(b"*\r\n") and out.index(b"!P") < len(out) - 3
+    assert true_steps(handle)[0] == pytest.approx(300)
+
+
 # --------------------------------------------------------------------------- motion
 def test_query_during_a_move_gives_the_intermediate_position(unit):
     raw, handle = unit
