@@ -293,8 +293,10 @@ class Transport:
         return (f"; nothing came back: check the unit's power and cable, its baud rate (this port: {self.baudrate}) "
                 f"and that no other program holds {self.url} (a device server or simulator serves one client at a time)")
 
-    def reset_input(self) -> None:
-        """Discard whatever has arrived and not been read (stale replies, line noise); logged as rx."""
+    def reset_input(self) -> bytes:
+        """Discard whatever has arrived and not been read (stale replies, line noise); logged as rx.
+
+        Returns what was discarded, so a protocol with unsolicited messages can look for them."""
         with self._io:
             port = self._require()
             try:
@@ -315,6 +317,7 @@ class Transport:
             self._flush_rx()
         if stale:
             self.frames.add("rx", bytes(stale))
+        return bytes(stale)
 
     @contextlib.contextmanager
     def exchange(self, priority: bool = False, timeout: float | None = None):

@@ -17,6 +17,7 @@ import math
 import numbers
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 
@@ -68,6 +69,27 @@ class FrameLog:
         return frames if n is None else frames[-n:]
 
 
+@dataclass(frozen=True)
+class Notice:
+    """Something the unit said by itself, between or inside replies (FLIR ``!P``, ``!T``, ``!D``...).
+
+    ``kind`` is "limit_hit", "cable_disconnect", "position_trigger" or "speed_trigger";
+    ``axis`` "pan"/"tilt" (None for the cable); ``side`` "min"/"max" for a limit hit when the
+    driver can tell from the motion it commanded (else None); ``code`` as on the wire; ``time``
+    is ``time.time()`` when the driver read it; ``position`` the axis's last known steps then.
+    """
+    kind: str
+    axis: str | None
+    side: str | None
+    code: str
+    time: float
+    position: int | None = None
+
+    def as_dict(self) -> dict:
+        return {"kind": self.kind, "axis": self.axis, "side": self.side, "code": self.code, "time": self.time,
+                "position": self.position}
+
+
 @dataclass
 class Health:
     """What a unit knows about its link."""
@@ -113,6 +135,22 @@ class PanTiltUnit(abc.ABC):
 
     #: the unit's ``drivers.transport.Transport`` (set by every subclass)
     transport = None
+
+    #: Called with each :class:`Notice` as the driver reads it, on the reading thread and with the
+    #: port held: hand it on (a queue, an event bus), don't call the unit from it.
+    on_notice: Callable[[Notice], None] | None = None
+
+    def notices(self) -> list[Notice]:
+        """The notices read since the last call, oldest first (and forgotten here). Units whose
+        protocol has no unsolicited messages always return []."""
+        return []
+
+    @property
+    def position_source(self) -> str:
+        """Where :meth:`position` comes from: "unit" (read from it), "estimated" (a unit that never
+        answers: worked out from the commands sent) or "unknown" (such a unit before its first
+        absolute move)."""
+        return "unit"
 
     def exchange(self):
         """Hold this unit's port across several commands (reentrant): a halt from another thread goes

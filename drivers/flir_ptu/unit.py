@@ -7,8 +7,15 @@ What this driver does about the complaints collected in
   rebooted) it drains the banner and sends ``ED`` and ``FT``, but parses every
   reply as if echo and verbose could still be on (:func:`codec.decode`);
 - one command on the wire at a time (``Transport.exchange``), input flushed
-  before each, a deadline per command (``CommandTimeout`` naming it), async
-  ``!P``/``!T`` codes, banners and garbage skipped;
+  before each, a deadline per command (``CommandTimeout`` naming it), banners
+  and garbage skipped;
+- the unit's unsolicited codes (``!P``/``!T`` limit hit, ``!D`` cable, ``#``/``$``
+  triggers) are picked out wherever they land (between replies, in the bytes a
+  flush discards, in the middle of a reply line) and kept as :class:`~drivers.unit.Notice`
+  records: :meth:`FlirPtuUnit.notices` hands them over, ``on_notice`` is called
+  with each. A limit hit says which side when the driver knows which way it sent
+  the axis (the code itself doesn't); the codes of a reset's limit search are its
+  reply, not notices;
 - retries after a resync (bare delimiter, drain) for queries and for
   idempotent commands (``PP``/``TP``, speeds, modes, halt); a relative ``PO``/``TO``
   is never resent: when its reply is lost the target is read back to tell
@@ -33,16 +40,20 @@ What this driver does about the complaints collected in
 
 from __future__ import annotations
 
+import collections
 import math
 import numbers
+import threading
 import time
 
 from . import codec
 from .codec import Async, Banner, Error, Ok
 from ..errors import CommandTimeout, ConfigError, LimitError, PanTiltError, ProtocolError, UnavailableError, UnitError
-from ..unit import FrameLog, Health, Limits, PanTiltUnit, Resolution
+from ..unit import FrameLog, Health, Limits, Notice, PanTiltUnit, Resolution
 
 AXES = ("pan", "tilt")
+_NOTICE_KINDS = {"!P": "limit_hit", "!T": "limit_hit", "!D": "cable_disconnect", "#P": "position_trigger",
+                 "#T": "position_trigger", "$P": "speed_trigger", "$T": "speed_trigger"}
 
 
 class _BadReply(ProtocolError):
@@ -107,10 +118,15 @@ class FlirPtuUnit(PanTiltUnit):
         self._maybe_moving_flag = True           # until a motion check has seen the head at rest
         self._rest_values: dict[str, float] = {}  # last values read at rest (a prior against corruption)
         self._suspect_left = 0                   # commands still confirmed after a sign of corruption
+        self._heading = {"pan": 0, "tilt": 0}    # sign of the last motion sent per axis (a limit hit's side)
+        self._in_reset = False                   # R's limit search: its !P/!T are its reply
+        self._notices: collections.deque[Notice] = collections.deque(maxlen=256)
+        self._notices_lock = threading.Lock()
+        self.on_notice = None
         # health counters
         self.commands = self.errors = self.timeouts = 0
         self.retried = self.resyncs = self.async_codes = self.banners = self.noise_bytes = 0
-        self.unit_errors = self.confirmed = self.relative_verified = 0
+        self.unit_errors = self.confirmed = self.relative_verified = self.limit_hits = 0
         self.last_error: str | None = None
         self.last_ok: float | None = None
 
@@ -146,6 +162,7 @@ class FlirPtuUnit(PanTiltUnit):
             errors=self.errors, timeouts=self.timeouts, last_error=self.last_error, last_ok=self.last_ok,
             extra={"retries": self.retried, "resyncs": self.resyncs, "async_codes": self.async_codes,
                    "banners": self.banners, "noise_bytes": self.noise_bytes, "unit_errors": self.unit_errors,
+                   "limit_hits": self.limit_hits,
                    "confirmed_reads": self.confirmed, "relative_verified": self.relative_verified,
                    "confirming": self._confirming(), "velocity_mode": self._velocity_mode,
                    "speed_bounds": dict(self._speed_bounds), "address": self.address,
@@ -263,11 +280,11 @@ class FlirPtuUnit(PanTiltUnit):
             buf += chunk
             if b"Initializing" in buf and buf.endswith((b"\r", b"\n")):
                 break
+        buf += self.t.reset_input()
         if buf:
-            frames, _ = codec.decode_all(buf, final=True)
+            frames = self._scan(buf)
             self.banners += sum(isinstance(f, Banner) for f in frames)
             self.noise_bytes += len(buf)
-        self.t.reset_input()
 
     # ================================================================== one command
     def _confirming(self) -> bool:
@@ -343,7 +360,7 @@ class FlirPtuUnit(PanTiltUnit):
 
     def _transact(self, wire: bytes, name: str, timeout: float):
         """Flush, write, and read until a reply frame (Ok or Error) or the deadline."""
-        self.t.reset_input()
+        self._scan(self.t.reset_input())         # stale bytes may hold a limit hit that came between replies
         self.t.write(wire)
         start = time.monotonic()
         deadline = start + timeout
@@ -370,20 +387,75 @@ class FlirPtuUnit(PanTiltUnit):
                     deadline = min(deadline, time.monotonic() + self._grace())
                 continue
             if isinstance(frame, Async):
-                self.async_codes += 1
+                self._async(frame.code)
                 continue
             if isinstance(frame, Banner):
                 self.banners += 1
                 self._need_init = True             # the unit has rebooted: its modes are the power-up ones
                 continue
-            if frame.asyncs:
-                self.async_codes += len(frame.asyncs)
+            for code in frame.asyncs:
+                self._async(code)
             if not self._is_ours(frame, name):
                 self.noise_bytes += len(chunk)
                 self._suspect()
                 deadline = min(deadline, time.monotonic() + self._grace())
                 continue
             return frame
+
+    # ------------------------------------------------------------------ unsolicited codes
+    def _scan(self, buf: bytes) -> list:
+        """The frames in bytes we are about to drop, their async codes noted."""
+        if not buf:
+            return []
+        frames, _ = codec.decode_all(buf, final=True)
+        for f in frames:
+            if isinstance(f, Async):
+                self._async(f.code)
+            else:
+                for code in getattr(f, "asyncs", ()):
+                    self._async(code)
+        return frames
+
+    def _async(self, code: str) -> None:
+        self.async_codes += 1
+        if self._in_reset:
+            return
+        axis = {"P": "pan", "T": "tilt"}.get(code[1:])
+        kind = _NOTICE_KINDS.get(code, "other")
+        position = None
+        if axis is not None and self._last_position is not None:
+            position = self._last_position[AXES.index(axis)]
+        side = self._side(axis, position) if kind == "limit_hit" else None
+        if kind == "limit_hit":
+            self.limit_hits += 1
+        notice = Notice(kind, axis, side, code, time.time(), position)
+        with self._notices_lock:
+            self._notices.append(notice)
+        callback = self.on_notice
+        if callback is not None:
+            try:
+                callback(notice)
+            except Exception:    # a listener's bug must not break the command that read the code
+                pass
+
+    def _side(self, axis: str | None, position: int | None) -> str | None:
+        """Which limit an axis hit: the way it was last sent, else the nearer factory limit."""
+        if axis is None:
+            return None
+        heading = self._heading.get(axis, 0)
+        if heading:
+            return "max" if heading > 0 else "min"
+        if position is not None and self._factory_limits is not None:
+            lo, hi = getattr(self._factory_limits, axis)
+            return "max" if hi - position <= position - lo else "min"
+        return None
+
+    def notices(self) -> list[Notice]:
+        """What the unit said by itself since the last call (limit hits first of all), oldest first."""
+        with self._notices_lock:
+            out = list(self._notices)
+            self._notices.clear()
+        return out
 
     def _grace(self) -> float:
         # long enough for a verbose reply line at the link's baud rate
@@ -521,6 +593,12 @@ class FlirPtuUnit(PanTiltUnit):
                              axis, steps, (lo, hi))
         return steps
 
+    def _head_towards(self, axis: str, target: int) -> None:
+        if self._last_position is not None:
+            here = self._last_position[AXES.index(axis)]
+            if target != here:
+                self._heading[axis] = 1 if target > here else -1
+
     def _leave_velocity_mode(self) -> None:
         if self._velocity_mode:
             self._run("CI", retry=True)
@@ -537,6 +615,7 @@ class FlirPtuUnit(PanTiltUnit):
             started = []
             for axis, steps in targets.items():
                 self._maybe_moving = True
+                self._head_towards(axis, steps)
                 try:
                     self._run(codec.axis_letter(axis) + "P", steps, retry=True)    # absolute: idempotent
                 except (LimitError, UnitError):
@@ -570,6 +649,7 @@ class FlirPtuUnit(PanTiltUnit):
                 plan[axis] = (base, d, new)
             for axis, (base, d, new) in plan.items():
                 self._maybe_moving = True
+                self._heading[axis] = 1 if d > 0 else -1
                 self._relative(axis, base, d, new)
         self._stall.clear()
 
@@ -621,6 +701,8 @@ class FlirPtuUnit(PanTiltUnit):
                 self._velocity_mode = True
             self._maybe_moving = True
             for axis, n in speeds.items():
+                if n:
+                    self._heading[axis] = 1 if n > 0 else -1
                 self._run(codec.axis_letter(axis) + "S", n, retry=True)
         self._stall.clear()
 
@@ -734,8 +816,13 @@ class FlirPtuUnit(PanTiltUnit):
         """
         with self.t.exchange():
             self._maybe_moving = True
-            self._run("R", retry=False, timeout=self.reset_timeout)
+            self._in_reset = True
+            try:
+                self._run("R", retry=False, timeout=self.reset_timeout)
+            finally:
+                self._in_reset = False
             self._velocity_mode = False
+            self._heading = {"pan": 0, "tilt": 0}
             return self.position()
 
     def home(self) -> None:

@@ -125,3 +125,60 @@ def test_limits_disabled_keep_the_factory_range_and_refuse_velocity_past_it(star
     assert h.sim.head.steps()[0] < 290
     u.halt()
     assert u.health().extra["limit_mode"] == "D"
+
+
+# --------------------------------------------------------------------------- the unit's own limit-hit codes
+def test_a_limit_hit_under_back_to_back_polling_is_one_notice_with_axis_and_side(start_sim, units):
+    h = start_sim("flir-ptu", "tcp", pan_limits=[-300, 300], tilt_limits=[-200, 150])
+    send_raw(h, b"LD")
+    u = units(h)
+    heard = []
+    u.on_notice = heard.append
+    u.open()
+    u.move_to(pan=300)                          # with limits off, the factory limit is the hard stop
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 1.0:          # poll without pause, as a host at full rate does
+        u.position()
+    got = u.notices()
+    assert [(n.kind, n.axis, n.side, n.code) for n in got] == [("limit_hit", "pan", "max", "!P")]
+    assert heard == got and 250 < got[0].position <= 300    # the last position read before the code
+    assert u.notices() == []                    # handed over once
+    u.move_to(tilt=-200)
+    assert u.wait(5)[1] == -200
+    time.sleep(0.1)
+    u.position()
+    assert [(n.axis, n.side, n.code) for n in u.notices()] == [("tilt", "min", "!T")]
+    assert u.health().extra["limit_hits"] == 2
+
+
+def test_a_limit_hit_waiting_in_the_input_is_not_flushed_away(start_sim, units):
+    """The code comes while the host is quiet; the flush before the next command must not lose it."""
+    h = start_sim("flir-ptu", "tcp", pan_limits=[-300, 300], tilt_limits=[-200, 150])
+    send_raw(h, b"LD")
+    u = units(h)
+    u.open()
+    u.velocity(pan=-1000)                       # velocity mode: on to the hard stop at -300
+    assert h.sim.head.wait_idle(3)
+    time.sleep(0.15)                            # the !P is sent now, and waits unread at the host
+    u.halt()
+    assert [(n.kind, n.axis, n.side) for n in u.notices()] == [("limit_hit", "pan", "min")]
+
+
+def test_a_limit_hit_inside_a_reply_line_is_a_notice(start_sim, units):
+    from tests.drivers.test_flir_unit import tamper_next_reply
+    h = start_sim("flir-ptu", "tcp")
+    u = units(h)
+    u.open()
+    h.sim.head.pan.set_position(3090)
+    u.position()
+    tamper_next_reply(h.sim, lambda data: data[:1] + b"!P" + data[1:])     # "*!P 3090\r\n"
+    assert u.position() == (3090, 0)
+    assert [(n.axis, n.side) for n in u.notices()] == [("pan", "max")]     # nearer limit: never sent either way
+
+
+def test_a_resets_limit_search_is_no_notice(start_sim, units):
+    h = start_sim("flir-ptu", "tcp", pan_limits=[-300, 300], tilt_limits=[-200, 150])
+    u = units(h)
+    u.open()
+    assert u.reset() == (0, 0)
+    assert u.notices() == [] and u.health().extra["limit_hits"] == 0
