@@ -23,8 +23,12 @@ Decoding contract (python-can / pymodbus style)::
 
 from __future__ import annotations
 
+import math
+import numbers
 import re
 from dataclasses import dataclass, field
+
+from ..errors import ConfigError
 
 DELIM = b" "
 LINE_END = b"\r\n"
@@ -135,6 +139,25 @@ def last_number(text: bytes | str) -> float | None:
 
 
 # ----------------------------------------------------------------------------- host side: encode
+def _argument(name: str, value) -> str:
+    """A command's argument as the unit reads it. Every FLIR argument is a whole number (positions,
+    speeds, accelerations in steps) or a mode letter; ``PP1000.7`` would be refused by the unit."""
+    if isinstance(value, bool):
+        raise TypeError("a FLIR argument is a number, not a bool")
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        if not math.isfinite(value):
+            raise ConfigError(f"{name}: a FLIR argument must be finite, not {value!r}", name)
+        if not float(value).is_integer():
+            raise ConfigError(f"{name}: FLIR arguments are whole numbers (steps, steps/s, steps/s^2); "
+                              f"{value!r} is not one", name)
+        return str(int(value))
+    if isinstance(value, str):
+        return value.upper()
+    raise TypeError(f"can't send {value!r} as a FLIR argument")
+
+
 def _fmt(value) -> str:
     if isinstance(value, bool):
         raise TypeError("a FLIR argument is a number, not a bool")
@@ -161,11 +184,13 @@ def encode(command: str, argument=None) -> bytes:
 
     >>> encode("pp", 1000), encode("TP"), encode("PO", -50)
     (b'PP1000 ', b'TP ', b'PO-50 ')
+
+    A fractional number (``PP1000.7``, which the unit refuses) raises ``ConfigError`` naming it.
     """
     name = command.strip().upper()
     if not name or any(c in name for c in " \r\n"):
         raise ValueError(f"not a FLIR command: {command!r}")
-    arg = "" if argument is None else _fmt(argument)
+    arg = "" if argument is None else _argument(name, argument)
     if any(c in arg for c in " \r\n"):
         raise ValueError(f"a FLIR argument can't contain a delimiter: {argument!r}")
     return (name + arg).encode("ascii") + DELIM

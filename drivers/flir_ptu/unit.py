@@ -842,13 +842,15 @@ def _implausible(ok: Ok) -> str | None:
 
 
 def _whole(value, what: str) -> int:
-    """A whole number of steps from an int or an integral float; a clear refusal otherwise."""
+    """A whole number of steps from an int or an integral float; a clear refusal otherwise
+    (a fraction is not rounded into a move nobody asked for)."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):     # numpy ints and floats are numbers
         raise LimitError(f"{what} must be a whole number of steps, not {value!r}", what.split()[0], value, None)
     if not isinstance(value, numbers.Integral):
         if not math.isfinite(value):
             raise LimitError(f"{what} must be finite, not {value!r}", what.split()[0], value, None)
-        value = round(value)
+        if not float(value).is_integer():
+            raise LimitError(f"{what} must be a whole number of steps, not {value!r}", what.split()[0], value, None)
     return int(value)
 
 

@@ -30,7 +30,11 @@ convert here:
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
+
+from ..errors import ConfigError
 
 SYNC = 0xFF
 FRAME_LEN = 7
@@ -333,9 +337,19 @@ def decode_reply(buf, command: bytes | Command, final: bool = False) -> tuple[in
 
 # -- positions -----------------------------------------------------------------------------
 
+def _whole(steps) -> int:
+    """Steps as an int; a fraction is refused, not truncated (1000.7 would go out as 1000)."""
+    if isinstance(steps, bool) or not isinstance(steps, numbers.Real):
+        raise ConfigError(f"a Pelco-D position is a whole number of steps (0.01 degree), not {steps!r}", "steps")
+    if not isinstance(steps, numbers.Integral) and not (math.isfinite(steps) and float(steps).is_integer()):
+        raise ConfigError(f"a Pelco-D position is a whole number of steps (0.01 degree); {steps!r} is not one",
+                          "steps")
+    return int(steps)
+
+
 def wire_from_pan(steps: int) -> int:
     """Signed pan steps (0.01 degree) to the wire's 0..35999."""
-    return int(steps) % WIRE_TURN
+    return _whole(steps) % WIRE_TURN
 
 
 def _unwrap(wire: int, limits: tuple[int, int] | None, near: float | None) -> int:
@@ -376,8 +390,8 @@ class TiltConvention:
 
     def wire_from_steps(self, steps: int) -> int:
         if self.kind == "wrap":
-            return int(steps) % WIRE_TURN
-        w = int(steps) + self.offset
+            return _whole(steps) % WIRE_TURN
+        w = _whole(steps) + self.offset
         if not 0 <= w < WIRE_TURN:
             raise ValueError(f"tilt {steps} steps is outside what the 'offset' convention can send "
                              f"({-self.offset}..{WIRE_TURN - 1 - self.offset})")

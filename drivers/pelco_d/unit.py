@@ -100,6 +100,12 @@ def _limits_from(value, tilt: c.TiltConvention) -> Limits:
     return Limits(**out)
 
 
+def _whole_offset(axis: str, value, lo: int, hi: int) -> None:
+    """Refuse a fractional step count (it would be rounded into a move nobody asked for)."""
+    if not isinstance(value, numbers.Integral) and not float(value).is_integer():
+        raise LimitError(f"{axis} must be a whole number of steps, not {value!r}", axis, value, (lo, hi))
+
+
 class PelcoDUnit(PanTiltUnit):
     """A Pelco-D receiver at ``address`` on ``transport`` (see the module docstring).
 
@@ -324,7 +330,8 @@ class PelcoDUnit(PanTiltUnit):
         lo, hi = getattr(self._limits, axis)
         if not math.isfinite(value) or not lo <= value <= hi:
             raise LimitError(f"{axis} {value} steps is outside the limits [{lo}, {hi}]", axis, value, (lo, hi))
-        return int(round(value))
+        _whole_offset(axis, value, lo, hi)
+        return int(value)
 
     def _absolute(self, pan: int | None, tilt: int | None, retries: int) -> None:
         with self.transport.exchange():
@@ -374,6 +381,7 @@ class PelcoDUnit(PanTiltUnit):
             if isinstance(d, bool) or not isinstance(d, numbers.Real) or not math.isfinite(d):
                 raise LimitError(f"{axis} offset must be a finite number of steps, not {d!r}", axis, d,
                                  getattr(self._limits, axis))
+            _whole_offset(axis, d, *getattr(self._limits, axis))
         if not pan and not tilt:
             return
         with self.transport.exchange():

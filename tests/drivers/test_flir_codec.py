@@ -23,6 +23,15 @@ def test_encode_refuses_what_the_unit_would_misread(bad):
         encode(*bad)
 
 
+@pytest.mark.parametrize("args", [("PP", 1000.7), ("TP", -0.5), ("PS", 1e-3), ("PO", 12.25)])
+def test_encode_refuses_a_fractional_argument_naming_it(args):
+    """``PP1000.7 `` would go out and the unit refuse it: every FLIR argument is a whole number."""
+    from drivers.errors import ConfigError
+    with pytest.raises(ConfigError, match=rf"{args[0]}.*{args[1]!r}") as e:
+        encode(*args)
+    assert e.value.key == args[0]
+
+
 # --------------------------------------------------------------------------- decode: reply forms
 def one(buf, final=False):
     frames, rest = decode_all(buf, final)

@@ -147,6 +147,21 @@ def test_limits_are_refused_before_anything_is_sent(start_sim, units):
     assert h.sim.head.steps() == (0.0, 0.0) and not h.sim.head.moving()
 
 
+@pytest.mark.parametrize("call", [lambda u: u.move_to(pan=1000.7), lambda u: u.move_to(tilt=-0.5),
+                                  lambda u: u.move_by(pan=12.25)])
+def test_a_fractional_position_is_refused_naming_it_and_nothing_is_sent(start_sim, units, call):
+    h = start_sim("flir-ptu", "tcp")
+    u = units(h)
+    u.open()
+    seen = tokens_seen(h.sim.engine)
+    with pytest.raises(LimitError, match=r"whole number of steps.*(1000\.7|-0\.5|12\.25)") as e:
+        call(u)
+    assert e.value.axis in ("pan", "tilt")
+    assert seen == []
+    u.move_to(pan=1000.0)                      # a whole number held in a float is a whole number
+    assert u.wait(5)[0] == 1000
+
+
 def test_the_units_own_refusal_keeps_its_text(start_sim, units):
     h = start_sim("flir-ptu", "tcp")
     u = units(h)

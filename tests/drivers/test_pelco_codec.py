@@ -160,6 +160,16 @@ def test_pan_wrap():
     assert c.pan_from_wire(19000, limits=(-20000, 20000), near=16000) == 19000
 
 
+@pytest.mark.parametrize("encode", [c.wire_from_pan, c.TiltConvention().wire_from_steps,
+                                    c.TiltConvention("offset").wire_from_steps])
+@pytest.mark.parametrize("value", [1000.7, -0.5])
+def test_position_encoders_refuse_a_fraction_naming_it(encode, value):
+    from drivers.errors import ConfigError
+    with pytest.raises(ConfigError, match=rf"whole.*{value}"):
+        encode(value)
+    assert encode(1000.0) == encode(1000)
+
+
 def test_tilt_conventions():
     wrap = c.TiltConvention()
     assert wrap.wire_from_steps(-1500) == 34500                     # outof-memory/pelco_control

@@ -76,6 +76,20 @@ def test_limits_refused_before_sending(unit, pelco):
     assert pelco.sim.head.steps() == (0.0, 0.0) and not pelco.sim.head.moving()
 
 
+@pytest.mark.parametrize("kwargs", [{"pan": 1000.7}, {"tilt": -0.5}])
+def test_a_fractional_position_is_refused_naming_it(unit, pelco, kwargs):
+    sent = len(tx_frames(unit))
+    (axis, value), = kwargs.items()
+    with pytest.raises(LimitError, match=rf"{axis}.*whole number of steps.*{value}") as e:
+        unit.move_to(**kwargs)
+    assert e.value.axis == axis and e.value.requested == value
+    with pytest.raises(LimitError, match="whole number"):
+        unit.move_by(**kwargs)
+    assert len(tx_frames(unit)) == sent
+    unit.move_to(pan=1000.0)
+    assert unit.wait(5) == (1000, 0)
+
+
 def test_relative_moves(unit, pelco):
     unit.move_to(1000, 1000)
     unit.wait(5)
