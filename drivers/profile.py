@@ -89,6 +89,23 @@ class Axis:
         """Teleport (reset / re-home): the axis is at ``p`` and idle."""
         self._seg = _Segment(self._clock(), float(p), 0.0, float(p))
 
+    def rest_time(self) -> float | None:
+        """When the current position move (or halt) comes to rest; None for a speed move, which
+        holds its speed until the hard stop. Within a segment an axis moves and then rests for
+        good, so bisection on :meth:`moving` finds it."""
+        s = self._seg
+        if s.target is None:
+            return None
+        # an upper bound: brake from v0, then a rest-to-rest move over the whole way back
+        lo = s.t0
+        hi = s.t0 + abs(s.v0) / self.accel + self.duration(abs(s.target - s.p0) + s.v0 * s.v0 / self.accel) + 1e-3
+        if not self.moving(lo):
+            return lo
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self.moving(mid) else (lo, mid)
+        return hi
+
     def duration(self, distance: float) -> float:
         """Time a rest-to-rest move of ``distance`` steps takes."""
         d, a, vm = abs(distance), self.accel, self.speed

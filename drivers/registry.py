@@ -58,18 +58,32 @@ def unit_class(protocol: str) -> type:
     return PROTOCOLS[protocol]
 
 
+def unit_options(protocol: str, table, where: str = "options") -> dict:
+    """A configuration's ``[heads.options]`` for ``protocol`` as the unit's constructor keywords.
+
+    ``ConfigError`` naming ``where.key``: an unknown key (with the keys the protocol
+    takes) or a value that makes no sense, so a configuration is refused when it is
+    loaded, not when its head is first opened.
+    """
+    return unit_class(protocol).parse_options(table, where)
+
+
 def open_unit(head_config, *, open: bool = False, **options) -> PanTiltUnit:
     """A unit for one configured head: any object with ``.protocol``, ``.port``, ``.baudrate``, ``.address``
-    (and optionally ``.timeout``, ``.parity``); a mapping with those keys works too.
+    (and optionally ``.timeout``, ``.parity``, ``.options``); a mapping with those keys works too.
 
     The port comes from :func:`drivers.transport.shared_transport`, so heads at
     different addresses on one RS-485 bus share it. The unit is returned
-    unopened (call ``.open()``, or pass ``open=True``); ``options`` go to the
-    unit's constructor.
+    unopened (call ``.open()``, or pass ``open=True``). The configuration's
+    ``options`` table (spec section 7, :func:`unit_options`) and then ``options``
+    given here (which win) go to the unit's constructor.
     """
     get = (lambda k, d=None: head_config.get(k, d)) if isinstance(head_config, Mapping) else \
           (lambda k, d=None: getattr(head_config, k, d))
     cls = unit_class(get("protocol"))
+    configured = get("options")
+    if configured:
+        options = {**cls.parse_options(configured, "options"), **options}
     port = get("port")
     if not isinstance(port, str) or not port:
         raise ConfigError(f"port must be a pyserial URL or device path, not {port!r}", "port")

@@ -17,8 +17,10 @@ import math
 import numbers
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+
+from calibration.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -103,10 +105,49 @@ class Health:
     extra: dict = field(default_factory=dict)
 
 
+def check_option_keys(table, allowed, where: str, protocol: str) -> dict:
+    """An options table as a dict; an unknown key is refused naming it and the keys ``protocol`` takes."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"[{where}] must be a table (a {protocol} unit takes {', '.join(allowed) or 'none'})",
+                          where)
+    for key in sorted(table):
+        if key not in allowed:
+            takes = f"takes {', '.join(allowed)}" if allowed else "takes no options"
+            raise ConfigError(f"unknown key '{where}.{key}': a {protocol} unit {takes}", f"{where}.{key}")
+    return dict(table)
+
+
+def under(e: ConfigError, where: str) -> ConfigError:
+    """The same refusal with its key under ``where`` (``tilt_offset`` -> ``heads[0].options.tilt_offset``)."""
+    if not e.key:
+        return ConfigError(f"{where}: {e}", where)
+    key = f"{where}.{e.key}"
+    text = str(e)
+    return ConfigError(text.replace(e.key, key, 1) if text.startswith(e.key) else f"{key}: {text}", key)
+
+
 class PanTiltUnit(abc.ABC):
     """A pan-tilt unit reached over a transport. Positions are in the unit's steps."""
 
     protocol: str = "?"
+
+    #: The keys a service configuration's ``[heads.options]`` may give this protocol's units.
+    CONFIG_OPTIONS: tuple[str, ...] = ()
+
+    @classmethod
+    def parse_options(cls, table, where: str = "options") -> dict:
+        """Constructor keywords from a configuration's options table, checked now: ``ConfigError``
+        naming ``where.key`` for an unknown key (with the keys this protocol takes) or a bad value."""
+        table = check_option_keys(table, cls.CONFIG_OPTIONS, where, cls.protocol)
+        try:
+            return cls._config_kwargs(table)
+        except ConfigError as e:
+            raise under(e, where) from None
+
+    @classmethod
+    def _config_kwargs(cls, table: dict) -> dict:
+        """The options table (known keys only) as constructor keywords; refuse bad values."""
+        return table
 
     # -- link ----------------------------------------------------------------------------
     @abc.abstractmethod

@@ -84,6 +84,20 @@ class FlirPtuUnit(PanTiltUnit):
     """
 
     protocol = "flir-ptu"
+    #: What a service configuration's ``[heads.options]`` may set (``unit_id``: the RS-485 unit ID,
+    #: the constructor's ``address``; the configuration's own ``address`` is Pelco-D's).
+    CONFIG_OPTIONS = ("unit_id", "retries", "confirm", "reset_timeout")
+
+    @classmethod
+    def _config_kwargs(cls, table: dict) -> dict:
+        kw = dict(table)
+        if "unit_id" in kw:
+            unit_id = kw.pop("unit_id")
+            if isinstance(unit_id, bool) or not isinstance(unit_id, int) or not 1 <= unit_id <= 127:
+                raise ConfigError(f"unit_id must be the unit's RS-485 ID, 1..127, not {unit_id!r}", "unit_id")
+            kw["address"] = unit_id
+        _check_settings(kw.get("retries", 2), kw.get("confirm"), kw.get("reset_timeout", 90.0))
+        return kw
 
     def __init__(self, transport, *, address: int | None = None, timeout: float | None = None, retries: int = 2,
                  confirm: bool | None = None, banner_wait: float = 1.0, reset_timeout: float = 90.0, **options):
@@ -93,8 +107,7 @@ class FlirPtuUnit(PanTiltUnit):
             raise ConfigError(f"a FLIR PTU unit ID (address) must be 1..127 or absent, not {address!r}", "address")
         if timeout is not None and not (isinstance(timeout, (int, float)) and timeout > 0):
             raise ConfigError(f"timeout must be a positive number of seconds, not {timeout!r}", "timeout")
-        if not isinstance(retries, int) or retries < 0:
-            raise ConfigError(f"retries must be a whole number >= 0, not {retries!r}", "retries")
+        _check_settings(retries, confirm, reset_timeout)
         self.t = self.transport = transport
         self.address = address
         self._timeout = timeout
@@ -828,6 +841,18 @@ class FlirPtuUnit(PanTiltUnit):
     def home(self) -> None:
         """Move to (0, 0), the unit's home after reset."""
         self.move_to(0, 0)
+
+
+def _check_settings(retries, confirm, reset_timeout) -> None:
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise ConfigError(f"retries must be a whole number >= 0, not {retries!r}", "retries")
+    if confirm not in (None, True, False):
+        raise ConfigError(f"confirm must be true (always re-read numbers), false (never) or absent "
+                          f"(while the line looks corrupt), not {confirm!r}", "confirm")
+    if isinstance(reset_timeout, bool) or not isinstance(reset_timeout, (int, float)) \
+            or not math.isfinite(reset_timeout) or reset_timeout <= 0:
+        raise ConfigError(f"reset_timeout must be a positive number of seconds, not {reset_timeout!r}",
+                          "reset_timeout")
 
 
 def _implausible(ok: Ok) -> str | None:

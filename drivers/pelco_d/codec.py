@@ -26,6 +26,9 @@ convert here:
   tilt is sent as 36000 - x): the same rule as pan. Convention ``"offset"``:
   ``wire = steps + tilt_offset`` (default offset 9000, so -90.00..+90.00
   degrees is 0..18000 on the wire), for units that count tilt from one end.
+- either axis may count the other way (``direction = -1``): its wire value is
+  then that of ``-steps``, under the same rules (:class:`AxisConvention`).
+  Steps keep the sense of the speed commands: + is right (0x02) and up (0x08).
 """
 
 from __future__ import annotations
@@ -209,7 +212,7 @@ def set_pan_position(address: int, wire: int) -> bytes:
 
 
 def set_tilt_position(address: int, wire: int) -> bytes:
-    """Absolute tilt, ``wire`` in hundredths of a degree 0..35999 (see ``TiltConvention``)."""
+    """Absolute tilt, ``wire`` in hundredths of a degree 0..35999 (see ``AxisConvention``)."""
     _byte(wire, "tilt position (hundredths of a degree)", WIRE_TURN - 1)
     return extended(address, SET_TILT, *_word(wire, "tilt position"))
 
@@ -377,40 +380,60 @@ def pan_from_wire(wire: int, limits: tuple[int, int] | None = None, near: float 
 
 
 @dataclass(frozen=True)
-class TiltConvention:
-    """How signed tilt steps appear on the wire: ``"wrap"`` (36000 - x for negative) or ``"offset"``."""
+class AxisConvention:
+    """How one axis's signed steps appear on the wire.
+
+    ``direction`` first (-1: the unit counts this axis the other way, so its wire value
+    is that of ``-steps``), then ``kind``: ``"wrap"`` (negative values are 36000 - x;
+    pan always, tilt by default) or ``"offset"`` (``wire = value + offset``, tilt only).
+    """
     kind: str = "wrap"
     offset: int = 9000
+    direction: int = 1
 
     def __post_init__(self):
         if self.kind not in ("wrap", "offset"):
             raise ValueError(f"tilt convention must be 'wrap' or 'offset', not {self.kind!r}")
-        if self.kind == "offset" and not 0 <= self.offset < WIRE_TURN:
+        if isinstance(self.offset, bool) or not isinstance(self.offset, int) or \
+                (self.kind == "offset" and not 0 <= self.offset < WIRE_TURN):
             raise ValueError(f"tilt offset must be 0..35999 hundredths of a degree, not {self.offset!r}")
+        if isinstance(self.direction, bool) or self.direction not in (1, -1):
+            raise ValueError(f"direction must be 1 or -1, not {self.direction!r}")
+
+    def sendable(self) -> tuple[int, int] | None:
+        """The steps the "offset" convention can send (None for "wrap": any)."""
+        if self.kind == "wrap":
+            return None
+        lo, hi = -self.offset, WIRE_TURN - 1 - self.offset
+        return (lo, hi) if self.direction == 1 else (-hi, -lo)
 
     def wire_from_steps(self, steps: int) -> int:
+        u = self.direction * _whole(steps)
         if self.kind == "wrap":
-            return _whole(steps) % WIRE_TURN
-        w = _whole(steps) + self.offset
+            return u % WIRE_TURN
+        w = u + self.offset
         if not 0 <= w < WIRE_TURN:
-            raise ValueError(f"tilt {steps} steps is outside what the 'offset' convention can send "
-                             f"({-self.offset}..{WIRE_TURN - 1 - self.offset})")
+            lo, hi = self.sendable()
+            raise ValueError(f"tilt {steps} steps is outside what the 'offset' convention can send ({lo}..{hi})")
         return w
 
     def steps_from_wire(self, wire: int, limits: tuple[int, int] | None = None, near: float | None = None) -> int:
-        if self.kind == "wrap":
-            return _unwrap(int(wire) % WIRE_TURN, limits, near)
-        return int(wire) - self.offset
+        d = self.direction
+        if self.kind == "offset":
+            return d * (int(wire) - self.offset)
+        if limits is not None and d == -1:
+            limits = (-limits[1], -limits[0])
+        return d * _unwrap(int(wire) % WIRE_TURN, limits, None if near is None else d * near)
 
 
-def tilt_convention(value) -> TiltConvention:
-    """A ``TiltConvention`` from itself, a name, or a mapping ``{"kind", "offset"}``."""
-    if isinstance(value, TiltConvention):
+def axis_convention(value, direction: int = 1) -> AxisConvention:
+    """An ``AxisConvention`` from itself, a name ("wrap"/"offset"), or a mapping ``{"kind", "offset", "direction"}``."""
+    if isinstance(value, AxisConvention):
         return value
     if isinstance(value, str):
-        return TiltConvention(value)
+        return AxisConvention(value, direction=direction)
     if isinstance(value, dict):
-        return TiltConvention(**value)
+        return AxisConvention(**{"direction": direction, **value})
     raise ValueError(f"tilt convention must be 'wrap' or 'offset', not {value!r}")
 
 

@@ -4,7 +4,9 @@ Steps are hundredths of a degree (36 arc-seconds), the unit of Pelco-D's
 absolute position commands 0x4B/0x4D and queries 0x51/0x53. Pan is signed
 steps in the configured limits (the wire's 0..35999 is read back as the
 value inside them); tilt follows ``tilt_convention`` (see
-:mod:`drivers.pelco_d.codec`).
+:mod:`drivers.pelco_d.codec`). Steps keep the sense of the speed commands
+(+ is right and up); a unit that counts an axis the other way is told with
+``pan_direction`` / ``tilt_direction`` = -1 (:mod:`drivers.pelco_d.options`).
 
 What Pelco-D can't do, and what this driver does instead:
 
@@ -21,13 +23,17 @@ What Pelco-D can't do, and what this driver does instead:
 - **Relative moves** are a position query and then an absolute command; the
   absolute command of a relative move is never resent on a missing reply.
   Queries, absolute moves, speed moves and stop are idempotent and retried.
-- **Silent units** (TX-only RS-485, many cameras): ``replies="none"`` sends
-  everything without waiting, and queries raise ``ProtocolError``;
+- **Silent units** (TX-only RS-485, many cameras): ``replies=False`` (or
+  ``"none"``) sends everything without waiting for an answer, and the position
+  is *estimated* from the commands sent (:mod:`drivers.pelco_d.estimate`, with
+  ``max_speed`` and ``acceleration``): ``position_source`` says "estimated"
+  (or "unknown" before an axis's first absolute move, when ``position`` refuses);
+  ``wait`` sleeps out the estimated move, and times out as any wait does.
   ``"extended-only"`` is for units that answer queries but not commands; the
-  default ``"general"`` expects the 4-byte general reply to every command.
+  default ``"general"`` (``True``) expects the 4-byte general reply to every command.
 - **Motion state** isn't reported: ``is_moving`` compares successive position
   queries with the last command (target reached, or no progress for
-  ``stall_s``). In blind mode it estimates the move's duration from ``max_speed``.
+  ``stall_s``); a silent unit's comes from the estimate.
 - **Alarms**: a nonzero alarm byte in a general reply (our simulator sets 0x01
   when it refuses a position beyond its limits; on real units it is the alarm
   inputs) is kept in ``health().extra["alarm"]``, not raised.
@@ -55,14 +61,15 @@ from calibration.errors import reject_unknown_keys
 from ..errors import CommandTimeout, ConfigError, LimitError, ProtocolError, UnavailableError
 from ..unit import FrameLog, Health, Limits, PanTiltUnit, Resolution
 from . import codec as c
+from . import options as o
+from .estimate import Estimate
 
 DEFAULT_LIMITS = Limits(pan=(-18000, 17999), tilt=(-9000, 9000))
-DEFAULT_MAX_SPEED = 10000.0          # steps/s (100 deg/s) at 0x40 turbo: a typical dome's top pan speed
-REPLY_MODES = ("general", "extended-only", "none")
-_OPTIONS = {"tilt_offset", "replies", "retries", "timeout", "stall_s"}
+_OPTIONS = {"tilt_offset", "pan_direction", "tilt_direction", "replies", "acceleration", "retries", "timeout",
+            "stall_s"}
 
 
-def _limits_from(value, tilt: c.TiltConvention) -> Limits:
+def _limits_from(value, tilt: c.AxisConvention) -> Limits:
     if value is None:
         lim = DEFAULT_LIMITS
     elif isinstance(value, Limits):
@@ -92,11 +99,13 @@ def _limits_from(value, tilt: c.TiltConvention) -> Limits:
             raise ConfigError(f"limits.{axis} [{lo}, {hi}] spans a turn or more: Pelco-D positions "
                               f"(0..35999 hundredths of a degree) could not be told apart", f"limits.{axis}")
         out[axis] = (lo, hi)
-    if tilt.kind == "offset":
+    sendable = tilt.sendable()
+    if sendable is not None:
         lo, hi = out["tilt"]
-        if lo < -tilt.offset or hi > c.WIRE_TURN - 1 - tilt.offset:
-            raise ConfigError(f"limits.tilt [{lo}, {hi}] can't be sent with tilt_offset {tilt.offset} "
-                              f"(wire 0..35999 is {-tilt.offset}..{c.WIRE_TURN - 1 - tilt.offset})", "limits.tilt")
+        if lo < sendable[0] or hi > sendable[1]:
+            raise ConfigError(f"limits.tilt [{lo}, {hi}] can't be sent with tilt_offset {tilt.offset}"
+                              f"{' and tilt_direction -1' if tilt.direction == -1 else ''} "
+                              f"(wire 0..35999 is {sendable[0]}..{sendable[1]})", "limits.tilt")
     return Limits(**out)
 
 
@@ -115,14 +124,18 @@ class PelcoDUnit(PanTiltUnit):
         The port (possibly shared with other addresses on the same bus).
     address : int
         1..255, the unit's DIP-switch address.
-    tilt_convention : {"wrap", "offset"} or TiltConvention
+    tilt_convention : {"wrap", "offset"} or AxisConvention
         How signed tilt appears on the wire; ``tilt_offset`` (default 9000) for "offset".
+    pan_direction, tilt_direction : {1, -1}
+        -1 for a unit that counts that axis the other way (its wire value is that of -steps).
     limits : Limits or {"pan": [lo, hi], "tilt": [lo, hi]}, optional
         Position limits in steps (Pelco-D can't report them).
     max_speed : float, optional
         The head's top speed in steps/s, which speed byte 0x40 means (default 10000).
-    replies : {"general", "extended-only", "none"}
-        What the unit answers.
+    acceleration : float, optional
+        The head's acceleration in steps/s^2 (only a silent unit's estimate uses it).
+    replies : bool or {"general", "extended-only", "none"}
+        What the unit answers (True: "general", False: "none").
     retries : int
         Extra attempts for idempotent commands and queries (default 2).
     timeout : float, optional
@@ -132,29 +145,31 @@ class PelcoDUnit(PanTiltUnit):
     """
 
     protocol = "pelco-d"
+    CONFIG_OPTIONS = o.CONFIG_KEYS
+
+    @classmethod
+    def _config_kwargs(cls, table: dict) -> dict:
+        o.behaviour(**{k: v for k, v in table.items() if k in o.UNIT_KEYS})      # refuse bad values now
+        for key, what in (("max_speed", "steps/s"), ("acceleration", "steps/s^2")):
+            if key in table:
+                o.positive(table[key], key, what)
+        return dict(table)
 
     def __init__(self, transport, *, address: int = 1, tilt_convention="wrap", limits=None,
                  max_speed: float | None = None, **options):
         reject_unknown_keys(options, _OPTIONS | {"address", "tilt_convention", "limits", "max_speed"}, "")
         if isinstance(address, bool) or not isinstance(address, int) or not 1 <= address <= 255:
             raise ConfigError(f"Pelco-D address must be 1..255, not {address!r}", "address")
-        try:
-            if isinstance(tilt_convention, str) and "tilt_offset" in options:
-                self._tilt = c.TiltConvention(tilt_convention, int(options["tilt_offset"]))
-            else:
-                self._tilt = c.tilt_convention(tilt_convention)
-        except (ValueError, TypeError) as e:
-            raise ConfigError(str(e), "tilt_convention") from None
+        ways = o.behaviour(tilt_convention, options.get("tilt_offset"), options.get("pan_direction", 1),
+                           options.get("tilt_direction", 1), options.get("replies", "general"))
+        self._pan, self._tilt, self.replies = ways.pan, ways.tilt, ways.replies
         self.transport = transport
         self.address = address
         self._limits = _limits_from(limits, self._tilt)
-        ms = DEFAULT_MAX_SPEED if max_speed is None else max_speed
-        if isinstance(ms, bool) or not isinstance(ms, (int, float)) or not math.isfinite(ms) or ms <= 0:
-            raise ConfigError(f"max_speed must be a positive number of steps/s, not {max_speed!r}", "max_speed")
-        self.max_speed = float(ms)
-        self.replies = options.get("replies", "general")
-        if self.replies not in REPLY_MODES:
-            raise ConfigError(f"replies must be one of {', '.join(REPLY_MODES)}, not {self.replies!r}", "replies")
+        self.max_speed = o.positive(o.DEFAULT_MAX_SPEED if max_speed is None else max_speed, "max_speed",
+                                    "steps/s")
+        accel = options.get("acceleration")
+        self.acceleration = None if accel is None else o.positive(accel, "acceleration", "steps/s^2")
         self.retries = options.get("retries", 2)
         if isinstance(self.retries, bool) or not isinstance(self.retries, int) or self.retries < 0:
             raise ConfigError(f"retries must be a whole number >= 0, not {self.retries!r}", "retries")
@@ -170,13 +185,14 @@ class PelcoDUnit(PanTiltUnit):
         self._pos_t = 0.0
         self._last_change = 0.0
         self._target: list[int | None] | None = None   # absolute target in progress, per axis
-        self._commanded: list[int | None] = [None, None]   # last absolute target sent, per axis (blind mode)
         self._velocity = (0.0, 0.0)
         self._free_move = False          # a move to a target only the unit knows (go to preset)
         self._cmd_t = 0.0
-        self._blind_until = 0.0
-        self._health = Health(connected=False, extra={"address": address, "replies": self.replies,
-                                                       "tilt_convention": self._tilt.kind, "alarm": 0})
+        self._est = Estimate(self._limits, self.max_speed, self.acceleration)    # a silent unit's position
+        self._health = Health(connected=False, extra={
+            "address": address, "replies": self.replies, "tilt_convention": self._tilt.kind,
+            "tilt_offset": self._tilt.offset if self._tilt.kind == "offset" else None,
+            "pan_direction": self._pan.direction, "tilt_direction": self._tilt.direction, "alarm": 0})
 
     def __repr__(self) -> str:
         return f"PelcoDUnit({self.transport!r}, address={self.address})"
@@ -193,7 +209,7 @@ class PelcoDUnit(PanTiltUnit):
                 self.position()
             except (CommandTimeout, UnavailableError) as e:
                 self.close()
-                hint = " (if it never answers, configure replies='none')" \
+                hint = " (if it never answers, configure replies = false)" \
                     if isinstance(e, CommandTimeout) else ""
                 raise type(e)(f"Pelco-D unit at address {self.address} on {self.transport.url}: {e}{hint}") from e
 
@@ -206,7 +222,14 @@ class PelcoDUnit(PanTiltUnit):
         h = self._health
         h.connected = bool(self._opened and self.transport.connected)
         h.reconnects = self.transport.reconnects
-        return dataclasses.replace(h, extra=dict(h.extra))
+        return dataclasses.replace(h, extra={**h.extra, "position_source": self.position_source})
+
+    @property
+    def position_source(self) -> str:
+        if self.replies != "none":
+            return "unit"
+        with self._state:
+            return "estimated" if all(self._est.known.values()) else "unknown"
 
     @property
     def frames(self) -> FrameLog:
@@ -293,16 +316,11 @@ class PelcoDUnit(PanTiltUnit):
         self._health.last_error = str(e)
 
     # -- position --------------------------------------------------------------------------
-    def _require_replies(self, what: str) -> None:
-        if self.replies == "none":
-            raise ProtocolError(f"Pelco-D unit at address {self.address} is configured with replies='none' "
-                                f"(a silent unit): it can't {what}")
-
     def _read_position(self) -> tuple[int, int]:
         near = self._pos
         lim = self._limits
         r = self._send(c.query_pan(self.address), retries=self.retries, what="the pan query", reread=False)
-        pan = c.pan_from_wire(r.value, lim.pan, None if near is None else near[0])
+        pan = self._pan.steps_from_wire(r.value, lim.pan, None if near is None else near[0])
         r = self._send(c.query_tilt(self.address), retries=self.retries, what="the tilt query", reread=False)
         tilt = self._tilt.steps_from_wire(r.value, lim.tilt, None if near is None else near[1])
         now = time.monotonic()
@@ -313,7 +331,8 @@ class PelcoDUnit(PanTiltUnit):
         return pan, tilt
 
     def position(self) -> tuple[int, int]:
-        self._require_replies("report its position")
+        if self.replies == "none":
+            return self._estimated_position()
         with self.transport.exchange():
             if not self._opened:
                 raise UnavailableError(f"Pelco-D unit at address {self.address} is not open")
@@ -323,6 +342,18 @@ class PelcoDUnit(PanTiltUnit):
             return pos
 
     # -- motion ----------------------------------------------------------------------------
+    def _estimated_position(self) -> tuple[int, int]:
+        if not self._opened:
+            raise UnavailableError(f"Pelco-D unit at address {self.address} is not open")
+        with self._state:
+            pos = tuple(self._est.position(a) for a in ("pan", "tilt"))
+        unknown = [a for a, p in zip(("pan", "tilt"), pos) if p is None]
+        if unknown:
+            raise ProtocolError(f"Pelco-D unit at address {self.address} never answers (replies off) and its "
+                                f"{' and '.join(unknown)} position is unknown until an absolute move is sent "
+                                f"on {'that axis' if len(unknown) == 1 else 'each axis'}")
+        return pos
+
     def _check(self, axis: str, value) -> int:
         if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise LimitError(f"{axis} target must be a number of steps, not {value!r}", axis, value,
@@ -336,7 +367,7 @@ class PelcoDUnit(PanTiltUnit):
     def _absolute(self, pan: int | None, tilt: int | None, retries: int) -> None:
         with self.transport.exchange():
             if pan is not None:
-                self._send(c.set_pan_position(self.address, c.wire_from_pan(pan)), retries=retries,
+                self._send(c.set_pan_position(self.address, self._pan.wire_from_steps(pan)), retries=retries,
                            what=f"set pan {pan}")
             if tilt is not None:
                 self._send(c.set_tilt_position(self.address, self._tilt.wire_from_steps(tilt)), retries=retries,
@@ -346,28 +377,12 @@ class PelcoDUnit(PanTiltUnit):
                 # an axis not given keeps the target it may still be moving to
                 prev = self._target or [None, None]
                 self._target = [pan if pan is not None else prev[0], tilt if tilt is not None else prev[1]]
-                self._blind_until = now + self._estimate(pan, tilt)
-                for i, v in enumerate((pan, tilt)):
+                for axis, v in (("pan", pan), ("tilt", tilt)):
                     if v is not None:
-                        self._commanded[i] = v
+                        self._est.move_to(axis, v)     # (the other axis's speed move, if any, goes on)
                 self._velocity = (0.0, 0.0)
                 self._free_move = False
                 self._cmd_t = now
-
-    def _estimate(self, pan, tilt) -> float:
-        """A generous guess of a move's duration, for units that never report (blind mode).
-
-        From the last known (or commanded) position, else across the whole range;
-        at ``max_speed`` with 20% and 0.5 s to spare for the unknown acceleration.
-        """
-        worst = 0.0
-        for i, (v, (lo, hi)) in enumerate(((pan, self._limits.pan), (tilt, self._limits.tilt))):
-            if v is None:
-                continue
-            start = self._commanded[i] if self.replies == "none" or self._pos is None else self._pos[i]
-            dist = (hi - lo) if start is None else abs(v - start)
-            worst = max(worst, dist / self.max_speed)
-        return 1.2 * worst + 0.5
 
     def move_to(self, pan: int | None = None, tilt: int | None = None) -> None:
         p = None if pan is None else self._check("pan", pan)
@@ -386,11 +401,13 @@ class PelcoDUnit(PanTiltUnit):
             return
         with self.transport.exchange():
             if self.replies == "none":
-                base = self._commanded
+                # from where the unit was last sent (the target of a move in progress)
+                with self._state:
+                    base = (self._est.target("pan"), self._est.target("tilt"))
                 if (pan and base[0] is None) or (tilt and base[1] is None):
-                    raise ProtocolError(f"Pelco-D unit at address {self.address} is silent (replies='none') and "
-                                        f"no absolute move has been sent yet: a relative move has nothing to "
-                                        f"start from")
+                    raise ProtocolError(f"Pelco-D unit at address {self.address} never answers (replies off) and "
+                                        f"no absolute move has been sent on that axis yet: a relative move has "
+                                        f"nothing to start from")
                 start = (base[0] or 0, base[1] or 0)
             else:
                 start = self.position()
@@ -417,8 +434,9 @@ class PelcoDUnit(PanTiltUnit):
             self._free_move = False
             self._velocity = (float(pan), float(tilt)) if (pb or tb) else (0.0, 0.0)
             self._cmd_t = time.monotonic()
-            if not (pb or tb):
-                self._blind_until = self._cmd_t + self.max_speed / 20000.0 + 0.2
+            # the unit runs at the speed its byte means, not the one asked for
+            self._est.velocity("pan", math.copysign(c.speed_from_byte(pb, self.max_speed), pan))
+            self._est.velocity("tilt", math.copysign(c.speed_from_byte(tb, self.max_speed), tilt))
 
     def halt(self) -> None:
         """Stop frame ahead of anything queued for the port (retried: stopping twice is harmless)."""
@@ -428,7 +446,8 @@ class PelcoDUnit(PanTiltUnit):
             self._velocity = (0.0, 0.0)
             self._free_move = False
             self._cmd_t = time.monotonic()
-            self._blind_until = self._cmd_t + 0.5
+            self._est.halt("pan")
+            self._est.halt("tilt")
 
     # -- the unit's own presets (Pelco-D extras, not in PanTiltUnit) ------------------------
     def _preset(self, preset) -> int:
@@ -454,11 +473,10 @@ class PelcoDUnit(PanTiltUnit):
             self._target = None
             self._velocity = (0.0, 0.0)
             self._free_move = True
-            self._commanded = [None, None]       # wherever the preset is: unknown to a silent unit's host
             self._cmd_t = time.monotonic()
-            self._blind_until = self._cmd_t + 1.2 * max(
-                self._limits.pan[1] - self._limits.pan[0], self._limits.tilt[1] - self._limits.tilt[0]
-            ) / self.max_speed + 0.5
+            # wherever the preset is: unknown to a silent unit's host, moving as long as the longest move
+            self._est.lose(1.2 * max(self._limits.pan[1] - self._limits.pan[0],
+                                     self._limits.tilt[1] - self._limits.tilt[0]) / self.max_speed + 0.5)
 
     def set_speed(self, pan: float | None = None, tilt: float | None = None) -> None:
         raise ProtocolError("Pelco-D has no speed setting for position moves: the unit moves at its own rate "
@@ -469,7 +487,9 @@ class PelcoDUnit(PanTiltUnit):
 
     def motion(self) -> tuple[bool, tuple[int, int]]:
         if self.replies == "none":
-            return super().motion()
+            with self._state:
+                moving = self._est.moving()
+            return moving, self._estimated_position()
         with self.transport.exchange():
             moving = self.is_moving()       # its last read is the position (the final one when it says stopped)
             with self._state:
@@ -479,7 +499,7 @@ class PelcoDUnit(PanTiltUnit):
         now = time.monotonic()
         if self.replies == "none":
             with self._state:
-                return any(self._velocity) or now < self._blind_until
+                return self._est.moving()
         with self.transport.exchange():
             with self._state:
                 old = self._pos is None or now - self._pos_t > self.stall_s
@@ -509,16 +529,16 @@ class PelcoDUnit(PanTiltUnit):
     def wait(self, timeout: float = 60.0, poll: float = 0.05) -> tuple[int, int]:
         if self.replies != "none":
             return super().wait(timeout, poll)
+        # nothing to ask: sleep out the estimated move (never longer than the timeout)
         with self._state:
-            if any(self._velocity):
-                raise ProtocolError(f"Pelco-D unit at address {self.address} is silent and in a speed move: "
-                                    f"it won't end by itself; halt() it")
-            left = self._blind_until - time.monotonic()
+            if self._est.speed_move():
+                raise ProtocolError(f"Pelco-D unit at address {self.address} never answers and is in a speed "
+                                    f"move: it won't end by itself; halt() it")
+            left = self._est.busy_until() - time.monotonic()
         if left > timeout:
-            raise CommandTimeout(f"the move's estimated {left:.1f} s is beyond the {timeout:.1f} s timeout")
+            time.sleep(max(0.0, timeout))
+            raise CommandTimeout(f"the head was still moving after {timeout:.1f} s (estimated: the unit never "
+                                 f"answers; about {left - timeout:.1f} s more)")
         if left > 0:
             time.sleep(left)
-        if None in self._commanded:
-            raise ProtocolError(f"Pelco-D unit at address {self.address} is silent (replies='none'): "
-                                f"its position is unknown")
-        return tuple(self._commanded)
+        return self._estimated_position()

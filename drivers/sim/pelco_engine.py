@@ -9,7 +9,14 @@ What it does, and where from (``reference/protocols.md`` 2 and 5.2):
 - Replies: the general response ``FF addr alarm ck`` to every command it
   accepts, and the extended reply ``FF addr 00 59|5B MSB LSB ck`` to the
   position queries 0x51/0x53 (0x55, zoom, answers 0x5D with 0: no lens). The
-  18-byte device query 0x45 is not answered (like the Bosch MIC-550).
+  18-byte device query 0x45 is not answered (like the Bosch MIC-550). The
+  rig's ``[head.options]`` ``replies`` makes it answer only queries
+  ("extended-only") or nothing at all (``false``, a TX-only line): it still acts.
+- How it counts: the rig's ``[head.options]`` (the keys of a service's
+  ``[heads.options]``, :mod:`drivers.pelco_d.options`): ``pan_direction`` /
+  ``tilt_direction`` -1 puts ``-steps`` on the wire for that axis (the speed
+  bits keep their sense: right 0x02 and up 0x08 still turn the head the way
+  the steps grow), ``tilt_convention`` / ``tilt_offset`` how tilt is written.
 - Speed moves: CMD2 right 0x02 / left 0x04 / up 0x08 / down 0x10, DATA1 pan
   speed, DATA2 tilt speed, through the codec's linear curve
   (``speed_from_byte``: steps/s = max_speed * byte / 64; 0x40 turbo = max_speed;
@@ -20,7 +27,7 @@ What it does, and where from (``reference/protocols.md`` 2 and 5.2):
 - Absolute positions 0x4B / 0x4D (hundredths of a degree): a trapezoidal move
   with the rig's speed and acceleration; queries during it report the
   intermediate position. Pan wraps at 36000; tilt uses the engine's
-  ``TiltConvention`` ("wrap" by default: negative tilt is 36000 - x). A target
+  ``AxisConvention`` ("wrap" by default: negative tilt is 36000 - x). A target
   outside the rig's limits is refused: no motion, and the general reply
   carries alarm 0x01 so that a host that reads replies can tell. (Real units
   differ here, most clamp or ignore silently; 0x01 is our choice.)
@@ -39,23 +46,28 @@ from __future__ import annotations
 import threading
 
 from drivers.pelco_d import codec as c
+from drivers.pelco_d.options import Behaviour
 
 ALARM_REFUSED = 0x01
 
 
 class PelcoEngine:
-    """One Pelco-D unit: ``serve(link)`` answers one connection until it closes."""
+    """One Pelco-D unit: ``serve(link)`` answers one connection until it closes.
+
+    ``behaviour`` (default: the rig's ``[head.options]``) says how it counts and what it answers.
+    """
 
     protocol = "pelco-d"
 
-    def __init__(self, head, rig, *, tilt_convention="wrap"):
+    def __init__(self, head, rig, *, behaviour: Behaviour | None = None):
         self.head = head
         hr = getattr(rig, "head", rig)          # a Rig or its HeadRig
         self.address = int(hr.address)
         self.max_speed = float(hr.max_speed)
         self.pan_limits = tuple(hr.pan_limits)
         self.tilt_limits = tuple(hr.tilt_limits)
-        self.tilt = c.tilt_convention(tilt_convention)
+        ways = behaviour or getattr(hr, "options", None) or Behaviour()
+        self.pan_convention, self.tilt_convention, self.replies = ways.pan, ways.tilt, ways.replies
         self.presets: dict[int, tuple[int, int]] = {}
         self.pan_zero = 0                        # true pan steps that read as 0 (set zero 0x49)
         self.ignored = 0                         # frames for other addresses
@@ -89,6 +101,12 @@ class PelcoEngine:
         if cmd.address != self.address:
             self.ignored += 1
             return None
+        reply = self._act(cmd)
+        if self.replies == "none" or (self.replies == "extended-only" and not _is_query(cmd)):
+            return None
+        return reply
+
+    def _act(self, cmd: c.Command) -> bytes | None:
         with self._lock, self.head.lock:
             if not cmd.extended:
                 self._speed_move(cmd)
@@ -132,9 +150,9 @@ class PelcoEngine:
     def _position_reply(self, op: int) -> bytes:
         pan, tilt = self.reported()
         if op == c.QUERY_PAN:
-            return c.position_reply(self.address, c.PAN_REPLY, c.wire_from_pan(pan))
+            return c.position_reply(self.address, c.PAN_REPLY, self.pan_convention.wire_from_steps(pan))
         if op == c.QUERY_TILT:
-            return c.position_reply(self.address, c.TILT_REPLY, self.tilt.wire_from_steps(tilt))
+            return c.position_reply(self.address, c.TILT_REPLY, self.tilt_convention.wire_from_steps(tilt))
         return c.position_reply(self.address, c.ZOOM_REPLY, 0)
 
     def _pan_limits_reported(self) -> tuple[int, int]:
@@ -150,13 +168,13 @@ class PelcoEngine:
     def _set_pan(self, wire: int) -> bool:
         if wire >= c.WIRE_TURN:
             return False
-        target = c.pan_from_wire(wire, self._pan_limits_reported(), near=self.reported()[0])
+        target = self.pan_convention.steps_from_wire(wire, self._pan_limits_reported(), near=self.reported()[0])
         return self._pan_target(target)
 
     def _set_tilt(self, wire: int) -> bool:
         if wire >= c.WIRE_TURN:
             return False
-        target = self.tilt.steps_from_wire(wire, self.tilt_limits, near=self.reported()[1])
+        target = self.tilt_convention.steps_from_wire(wire, self.tilt_limits, near=self.reported()[1])
         if not self.tilt_limits[0] <= target <= self.tilt_limits[1]:
             return False
         self.head.tilt.move_to(target)
@@ -193,3 +211,7 @@ class PelcoEngine:
                 axis.set_velocity(v)
             else:
                 axis.halt()
+
+
+def _is_query(cmd: c.Command) -> bool:
+    return cmd.extended and cmd.cmd2 in c.REPLY_TO

@@ -16,14 +16,16 @@ from calibration.board import BoardSpec, board_spec_from_mapping
 from calibration.errors import ConfigError, reject_unknown_keys
 from calibration.model import HeadModel
 from calibration.transforms import T_from_rotvec_t
+from drivers.pelco_d.options import Behaviour, unit_behaviour
 from drivers.tomlfile import load_toml
+from drivers.unit import check_option_keys
 
 PROTOCOLS = ("flir-ptu", "pelco-d")
 
 _CAMERA_KEYS = {"width", "height", "K", "dist", "noise", "blur"}
 _HEAD_KEYS = {"protocol", "pan_scale", "tilt_scale", "pan_offset", "tilt_offset", "nominal_resolution_arcsec",
               "pan_limits", "tilt_limits", "max_speed", "acceleration", "tilt_axis_offset", "tilt_axis_skew",
-              "address", "baudrate", "settle_s"}
+              "address", "baudrate", "settle_s", "options"}
 _FAULT_KEYS = {"drop_rate", "corrupt_rate", "latency_ms", "disconnect_after_s"}
 _TOP_KEYS = {"camera", "head", "T_tilt_cam", "T_base_world", "board", "faults"}
 
@@ -55,6 +57,7 @@ class HeadRig:
     address: int = 1
     baudrate: int = 9600
     settle_s: float = 0.05
+    options: Behaviour = field(default_factory=Behaviour)    # [head.options]: how a Pelco-D unit counts, answers
 
 
 @dataclass
@@ -201,6 +204,7 @@ def _head(t: dict) -> HeadRig:
         baudrate=_num(t, "baudrate", "head", 9600, positive=True, integer=True),
         settle_s=_num(t, "settle_s", "head", 0.05, nonneg=True),
     )
+    head.options = _head_options(t.get("options", {}), head)
     if abs(head.tilt_axis_skew) > math.radians(10):
         raise ConfigError(f"head.tilt_axis_skew {head.tilt_axis_skew} rad is more than 10 degrees off perpendicular",
                           "head.tilt_axis_skew")
@@ -216,6 +220,23 @@ def _head(t: dict) -> HeadRig:
             raise ConfigError(f"head.{axis}_limits span {math.degrees(span):.0f} degrees at this scale: "
                               f"more than two turns", f"head.{axis}_limits")
     return head
+
+
+def _head_options(t, head: HeadRig) -> Behaviour:
+    """``[head.options]``: the keys of a service's ``[heads.options]`` that say how the unit itself
+    behaves (a sub-table because ``head.tilt_offset`` already is the true angle at step 0)."""
+    if head.protocol != "pelco-d":
+        check_option_keys(t, (), "head.options", head.protocol)
+        return Behaviour()
+    ways = unit_behaviour(t, "head.options")
+    sendable = ways.tilt.sendable()
+    lo, hi = head.tilt_limits
+    if sendable is not None and not (sendable[0] <= lo and hi <= sendable[1]):
+        with_dir = " (with tilt_direction -1)" if ways.tilt.direction == -1 else ""
+        raise ConfigError(f"head.options.tilt_offset {ways.tilt.offset}{with_dir} can't write head.tilt_limits "
+                          f"[{lo}, {hi}]: the wire's 0..35999 covers {sendable[0]}..{sendable[1]}",
+                          "head.options.tilt_offset")
+    return ways
 
 
 def _transform(t: dict, where: str) -> np.ndarray:

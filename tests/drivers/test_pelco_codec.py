@@ -160,8 +160,8 @@ def test_pan_wrap():
     assert c.pan_from_wire(19000, limits=(-20000, 20000), near=16000) == 19000
 
 
-@pytest.mark.parametrize("encode", [c.wire_from_pan, c.TiltConvention().wire_from_steps,
-                                    c.TiltConvention("offset").wire_from_steps])
+@pytest.mark.parametrize("encode", [c.wire_from_pan, c.AxisConvention().wire_from_steps,
+                                    c.AxisConvention("offset").wire_from_steps])
 @pytest.mark.parametrize("value", [1000.7, -0.5])
 def test_position_encoders_refuse_a_fraction_naming_it(encode, value):
     from drivers.errors import ConfigError
@@ -171,17 +171,46 @@ def test_position_encoders_refuse_a_fraction_naming_it(encode, value):
 
 
 def test_tilt_conventions():
-    wrap = c.TiltConvention()
+    wrap = c.AxisConvention()
     assert wrap.wire_from_steps(-1500) == 34500                     # outof-memory/pelco_control
     assert wrap.steps_from_wire(34500) == -1500
     assert wrap.steps_from_wire(9000) == 9000
-    off = c.tilt_convention({"kind": "offset", "offset": 9000})
+    off = c.axis_convention({"kind": "offset", "offset": 9000})
     assert off.wire_from_steps(-9000) == 0 and off.wire_from_steps(4500) == 13500
     assert off.steps_from_wire(0) == -9000
     with pytest.raises(ValueError, match="offset"):
         off.wire_from_steps(-9001)
     with pytest.raises(ValueError, match="wrap"):
-        c.tilt_convention("upside-down")
+        c.axis_convention("upside-down")
+
+
+def test_axis_directions():
+    """-1: the unit counts the axis the other way; its wire value is that of -steps, either convention."""
+    rev = c.AxisConvention(direction=-1)
+    assert rev.wire_from_steps(1000) == 35000 and rev.steps_from_wire(35000) == 1000
+    assert rev.wire_from_steps(-1000) == 1000 and rev.steps_from_wire(1000) == -1000
+    # one widely used library sends +10 degrees tilt as what the default convention reads as -10
+    assert c.AxisConvention().steps_from_wire(rev.wire_from_steps(1000)) == -1000
+    # limits and the nearest-hint are mirrored too: a head with [-2000, 20000] reads 35000 as +1000...
+    assert rev.steps_from_wire(35000, limits=(-2000, 20000)) == 1000
+    # ... and 17000 (= -17000 counted the other way, outside) as +19000 (= wire -19000)
+    assert rev.steps_from_wire(17000, limits=(-2000, 20000)) == 19000
+    assert rev.steps_from_wire(17000, limits=(-20000, 20000), near=-16000) == -17000
+    off = c.AxisConvention("offset", 4500, -1)
+    assert off.wire_from_steps(300) == 4200 and off.steps_from_wire(4200) == 300
+    assert off.sendable() == (-31499, 4500) and c.AxisConvention("offset", 4500).sendable() == (-4500, 31499)
+    with pytest.raises(ValueError, match="-31499..4500"):
+        off.wire_from_steps(4501)
+    for bad in (0, 2, True, "-1"):
+        with pytest.raises(ValueError, match="direction"):
+            c.AxisConvention(direction=bad)
+
+
+@given(st.integers(-17999, 17999), st.sampled_from([1, -1]), st.sampled_from(["wrap", "offset"]))
+@settings(max_examples=200, deadline=None)
+def test_every_convention_round_trips_within_the_limits(steps, direction, kind):
+    conv = c.AxisConvention(kind, 18000, direction)
+    assert conv.steps_from_wire(conv.wire_from_steps(steps), limits=(-17999, 17999)) == steps
 
 
 def test_speed_curve():
@@ -259,5 +288,5 @@ def test_pan_roundtrip_in_full_turn_limits(steps):
 
 @given(st.integers(-17999, 18000))
 def test_tilt_wrap_roundtrip(steps):
-    t = c.TiltConvention()
+    t = c.AxisConvention()
     assert t.steps_from_wire(t.wire_from_steps(steps)) == steps

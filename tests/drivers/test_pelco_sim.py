@@ -91,7 +91,7 @@ class Raw:
         r = self.ask(c.query_tilt(address), 7)
         used, f = c.decode_extended_reply(r, address, c.TILT_REPLY)
         assert f is not None, r.hex(" ")
-        return c.TiltConvention().steps_from_wire(f.value)
+        return c.AxisConvention().steps_from_wire(f.value)
 
 
 @pytest.fixture(scope="module")
@@ -283,3 +283,65 @@ def test_over_a_pty(sim):
         assert r.ask(h("FF 01 00 51 00 00 52"), 7) == h("FF 01 00 59 23 28 A5")
     finally:
         os.close(fd)
+
+
+# -- how the unit counts and answers: the rig's [head.options] -------------------------------
+
+def options_sim(**options):
+    from tests.drivers.conftest import build_rig
+    return Sim(build_rig("pelco-d", options=options))
+
+
+def connect(s: Sim) -> Raw:
+    sock = socket.create_connection(s.address, timeout=2)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    return Raw(sock)
+
+
+@pytest.mark.parametrize("options, pan_wire, tilt_wire", [
+    ({}, 500, 36000 - 300),
+    ({"pan_direction": -1}, 36000 - 500, 36000 - 300),
+    ({"tilt_direction": -1}, 500, 300),               # "up" is negative on the wire: +10 deg sent as -10
+    ({"tilt_convention": "offset"}, 500, 9000 - 300),
+    ({"tilt_convention": "offset", "tilt_offset": 4500, "tilt_direction": -1}, 500, 4500 + 300),
+])
+def test_the_rigs_options_decide_the_wire_values(options, pan_wire, tilt_wire):
+    s = options_sim(**options)
+    raw = connect(s)
+    try:
+        # the head is truly at pan +500, tilt -300 (steps grow with right 0x02 / up 0x08)
+        s.head.pan.set_position(500)
+        s.head.tilt.set_position(-300)
+        assert raw.ask(c.query_pan(1), 7) == c.position_reply(1, c.PAN_REPLY, pan_wire)
+        assert raw.ask(c.query_tilt(1), 7) == c.position_reply(1, c.TILT_REPLY, tilt_wire)
+        # and a position command in the same wire terms goes there: the wire's negation is pan -500
+        raw.ask(c.set_pan_position(1, 36000 - pan_wire), 4)
+        _wait_idle(s)
+        assert s.head.steps()[0] == pytest.approx(-500)
+        # speed bits keep their sense whatever the counting: right still grows the steps
+        raw.ask(c.right(1, 0x10), 4)
+        time.sleep(0.2)
+        raw.ask(c.stop(1), 4)
+        _wait_idle(s)
+        assert s.head.steps()[0] > -500
+    finally:
+        raw.sock.close()
+        s.close()
+
+
+@pytest.mark.parametrize("replies, answers_query, answers_command", [
+    (False, False, False), ("extended-only", True, False), (True, True, True)])
+def test_a_unit_that_answers_less_still_acts(replies, answers_query, answers_command):
+    s = options_sim(replies=replies)
+    raw = connect(s)
+    try:
+        raw.send(c.set_pan_position(1, 1000))
+        assert (raw.recv(4, timeout=0.3) == c.general_reply(1, c.set_pan_position(1, 1000)[6])) is answers_command
+        _wait_idle(s)
+        assert s.head.steps()[0] == pytest.approx(1000)        # it moved all the same
+        raw.buf.clear()
+        raw.send(c.query_pan(1))
+        assert (raw.recv(7, timeout=0.3) == c.position_reply(1, c.PAN_REPLY, 1000)) is answers_query
+    finally:
+        raw.sock.close()
+        s.close()

@@ -240,7 +240,7 @@ def test_timeout_is_clear_and_bounded(pelco):
         u.open()
     elapsed = time.monotonic() - t0
     assert 0.4 < elapsed < 1.2                   # three attempts of 0.15 s
-    assert "address 9" in str(e.value) and "replies='none'" in str(e.value)
+    assert "address 9" in str(e.value) and "replies = false" in str(e.value)
     assert "nothing came back" in str(e.value) and pelco.url in str(e.value)
     assert not u.transport.connected             # open() failed: the port is released
 
@@ -290,25 +290,98 @@ def test_moves_complete_through_a_flaky_link(start_sim):
         u.close()
 
 
-def test_blind_mode(pelco):
-    u = PelcoDUnit(Transport(pelco.url, timeout=0.5), address=1, limits=RIG_LIMITS, replies="none")
+# --------------------------------------------------------------------------- a unit that never answers
+SILENT = {"replies": False}
+# narrower than the rig's: a first move's start is unknown, so it lasts as long as the longest move could
+SILENT_LIMITS = {"pan": [-5000, 9000], "tilt": [-2000, 2000]}
+
+
+def silent_unit(sim, **kw) -> PelcoDUnit:
+    h = sim.rig.head
+    return PelcoDUnit(Transport(sim.url, timeout=0.5), address=1, limits=SILENT_LIMITS, replies=False,
+                      max_speed=h.max_speed, acceleration=h.acceleration, **kw)
+
+
+def test_a_silent_unit_is_estimated_from_the_commands_sent(start_sim):
+    sim = start_sim("pelco-d", "tcp", options=SILENT)          # the simulated unit never answers
+    u = silent_unit(sim)
     u.open()
     try:
-        with pytest.raises(ProtocolError, match="replies='none'"):
+        assert u.position_source == "unknown"
+        with pytest.raises(ProtocolError, match="unknown until an absolute move"):
             u.position()
         with pytest.raises(ProtocolError, match="relative"):
             u.move_by(pan=10)
         t0 = time.monotonic()
         u.move_to(2000, 1000)
-        assert time.monotonic() - t0 < 0.3       # nothing awaited
+        assert time.monotonic() - t0 < 0.3                   # nothing awaited
+        assert u.position_source == "estimated" and u.health().extra["position_source"] == "estimated"
         assert u.is_moving()
-        assert u.wait(10) == (2000, 1000)
-        assert pelco.sim.head.steps() == pytest.approx((2000, 1000))
-        u.move_by(pan=-500)
-        u.wait(10)
-        assert pelco.sim.head.steps() == pytest.approx((1500, 1000))
+        assert u.wait(10) == (2000, 1000) == u.position()
+        assert sim.sim.head.steps() == pytest.approx((2000, 1000))
+        # from a known start, the estimate follows the trapezoid the head really moves by
+        u.move_to(pan=9000)
+        for _ in range(5):
+            time.sleep(0.15)
+            est, true = u.position()[0], sim.sim.head.steps()[0]
+            assert abs(est - true) < 150, (est, true)          # ~10 ms of the wire at up to 10000 steps/s
+        assert u.wait(10) == (9000, 1000)
+        u.move_by(pan=-500, tilt=-1500)
+        assert u.wait(10) == (8500, -500)
+        assert sim.sim.head.steps() == pytest.approx((8500, -500))
+        assert not [f for f in u.frames.recent() if f.direction == "rx"]      # never a byte back
     finally:
         u.close()
+
+
+def test_a_silent_units_speed_move_and_halt_are_estimated(start_sim):
+    sim = start_sim("pelco-d", "tcp", options=SILENT)
+    u = silent_unit(sim)
+    u.open()
+    try:
+        u.move_to(0, 0)
+        u.wait(10)
+        u.velocity(pan=400.0, tilt=-300.0)
+        time.sleep(0.5)
+        assert u.is_moving()
+        with pytest.raises(ProtocolError, match="halt"):
+            u.wait(1)                                         # a speed move never ends by itself
+        (p, t), (tp, tt) = u.position(), sim.sim.head.steps()
+        assert p > 150 and t < -100 and abs(p - tp) < 8 and abs(t - tt) < 8, ((p, t), (tp, tt))
+        u.halt()
+        stopped = u.wait(5)
+        assert not u.is_moving()
+        tp, tt = sim.sim.head.steps()
+        assert abs(stopped[0] - tp) < 8 and abs(stopped[1] - tt) < 8, (stopped, (tp, tt))
+        assert u.position_source == "estimated"
+        u.goto_preset(1)                                      # where only the unit knows
+        assert u.position_source == "unknown" and u.is_moving()
+    finally:
+        u.close()
+
+
+def test_a_silent_units_moves_time_out_and_never_hang(start_sim):
+    sim = start_sim("pelco-d", "tcp", options=SILENT)
+    u = silent_unit(sim)
+    u.open()
+    try:
+        u.move_to(-5000, 0)
+        u.wait(10)
+        u.move_to(pan=9000)                                   # ~1.9 s of travel
+        t0 = time.monotonic()
+        with pytest.raises(CommandTimeout, match="still moving after 0.3 s"):
+            u.wait(timeout=0.3)
+        assert 0.25 < time.monotonic() - t0 < 0.6
+        assert u.wait(10) == (9000, 0)
+        assert sim.sim.head.steps()[0] == pytest.approx(9000)
+    finally:
+        u.close()
+    # a unit configured to answer, on a line that never does: refused in bounded time, not hung
+    u = PelcoDUnit(Transport(sim.url, timeout=0.2), address=1, limits=RIG_LIMITS, retries=1)
+    t0 = time.monotonic()
+    with pytest.raises(CommandTimeout, match="replies = false"):
+        u.open()
+    assert time.monotonic() - t0 < 1.5
 
 
 def test_over_a_pty(start_sim):
@@ -325,7 +398,7 @@ def test_over_a_pty(start_sim):
 
 def test_offset_tilt_convention_on_the_wire(start_sim):
     sim = start_sim("pelco-d", "tcp")
-    sim.sim.engine.tilt = c.TiltConvention("offset", 9000)     # a unit that counts tilt from straight down
+    sim.sim.engine.tilt_convention = c.AxisConvention("offset", 9000)     # a unit that counts tilt from straight down
     u = PelcoDUnit(Transport(sim.url, timeout=0.5), tilt_convention="offset", limits=RIG_LIMITS)
     u.open()
     try:
@@ -334,6 +407,59 @@ def test_offset_tilt_convention_on_the_wire(start_sim):
         assert u.wait(5) == (0, -3000)
     finally:
         u.close()
+
+
+def test_directions_must_match_the_unit(start_sim):
+    """A unit that counts both axes the other way: read and moved right only when told so."""
+    sim = start_sim("pelco-d", "tcp", options={"pan_direction": -1, "tilt_direction": -1})
+    sim.sim.head.pan.set_position(500)
+    sim.sim.head.tilt.set_position(-300)
+    naive = PelcoDUnit(Transport(sim.url, timeout=0.5), limits=RIG_LIMITS)
+    naive.open()
+    try:
+        assert naive.position() == (-500, 300)                 # mirrored: the default reads it wrong
+    finally:
+        naive.close()
+    u = open_unit({**sim.head_config(), "options": {"pan_direction": -1, "tilt_direction": -1}}, limits=RIG_LIMITS)
+    u.open()
+    try:
+        assert u.position() == (500, -300)
+        u.move_to(1200, 800)
+        assert tx_frames(u)[-2:] == [c.set_pan_position(1, 36000 - 1200), c.set_tilt_position(1, 36000 - 800)]
+        assert u.wait(5) == (1200, 800)
+        assert sim.sim.head.steps() == pytest.approx((1200, 800))
+        assert (u.health().extra["pan_direction"], u.health().extra["tilt_direction"]) == (-1, -1)
+        u.velocity(pan=-500)                                   # speed moves keep their sense
+        time.sleep(0.3)
+        u.halt()
+        assert u.wait(5)[0] < 1150 and sim.sim.head.steps()[0] < 1150
+    finally:
+        u.close()
+
+
+def test_configuration_options_reach_the_unit_and_bad_ones_are_named(start_sim):
+    from drivers.registry import unit_options
+    sim = start_sim("pelco-d", "tcp")
+    u = open_unit({**sim.head_config(), "options": {"tilt_convention": "offset", "tilt_offset": 4500,
+                                                    "replies": True, "max_speed": 8000, "acceleration": 9000}},
+                  limits=RIG_LIMITS)
+    assert (u._tilt.kind, u._tilt.offset, u.replies, u.max_speed, u.acceleration) == \
+        ("offset", 4500, "general", 8000.0, 9000.0)
+    assert open_unit({**sim.head_config(), "options": {"replies": False}}).replies == "none"
+    with pytest.raises(ConfigError) as e:
+        unit_options("pelco-d", {"tilt_convetion": "wrap"}, "heads[0].options")
+    assert e.value.key == "heads[0].options.tilt_convetion"
+    assert "tilt_convention, tilt_offset, pan_direction, tilt_direction, replies, max_speed, acceleration" \
+        in str(e.value)
+    for table, key in (({"pan_direction": 2}, "pan_direction"), ({"replies": "maybe"}, "replies"),
+                       ({"max_speed": 0}, "max_speed"), ({"tilt_offset": 10}, "tilt_offset")):
+        with pytest.raises(ConfigError) as e:
+            unit_options("pelco-d", table, "heads[1].options")
+        assert e.value.key == f"heads[1].options.{key}" and f"heads[1].options.{key}" in str(e.value)
+    with pytest.raises(ConfigError, match="flir-ptu unit takes unit_id, retries, confirm, reset_timeout") as e:
+        unit_options("flir-ptu", {"tilt_direction": -1}, "heads[0].options")
+    assert e.value.key == "heads[0].options.tilt_direction"
+    assert unit_options("flir-ptu", {"unit_id": 3, "retries": 1}) == {"address": 3, "retries": 1}
 
 
 @pytest.mark.parametrize("kwargs, key", [
@@ -345,6 +471,11 @@ def test_offset_tilt_convention_on_the_wire(start_sim):
     ({"tilt_convention": "offset", "tilt_offset": 1000, "limits": {"tilt": [-2000, 100]}}, "limits.tilt"),
     ({"max_speed": -1}, "max_speed"),
     ({"replies": "sometimes"}, "replies"),
+    ({"pan_direction": 0}, "pan_direction"),
+    ({"tilt_direction": "-1"}, "tilt_direction"),
+    ({"tilt_convention": "offset", "tilt_offset": 9000, "tilt_direction": -1, "limits": {"tilt": [0, 9001]}},
+     "limits.tilt"),
+    ({"acceleration": 0}, "acceleration"),
     ({"colour": "red"}, "colour"),
 ])
 def test_bad_options_are_named(kwargs, key):

@@ -118,3 +118,47 @@ def test_fuzzed_rigs_load_or_fail_with_config_error(section, key, value):
     else:
         assert rig.camera.K[0, 0] > 0 and rig.head.pan_limits[0] < rig.head.pan_limits[1]
         assert math.isfinite(rig.head.pan_scale)
+
+
+# --------------------------------------------------------------------------- [head.options]
+PELCO = tomllib.loads((RIGS / "pelco-d.toml").read_text())
+
+
+def pelco_with(options):
+    data = copy.deepcopy(PELCO)
+    data["head"]["options"] = options
+    return data
+
+
+def test_pelco_head_options_are_read():
+    rig = rig_from_mapping(pelco_with({"tilt_convention": "offset", "tilt_offset": 4500, "pan_direction": -1,
+                                       "tilt_direction": -1, "replies": False}))
+    ways = rig.head.options
+    assert (ways.pan.direction, ways.tilt.direction, ways.tilt.kind, ways.tilt.offset) == (-1, -1, "offset", 4500)
+    assert ways.replies == "none" and ways.silent
+    assert rig.head.tilt_offset == 0.0            # head.tilt_offset stays the true angle at step 0
+    plain = rig_from_mapping(copy.deepcopy(PELCO)).head.options
+    assert (plain.pan.direction, plain.tilt.kind, plain.replies) == (1, "wrap", "general")
+
+
+@pytest.mark.parametrize("options, named, says", [
+    ({"colour": 1}, "head.options.colour", "pan_direction, tilt_direction, replies"),
+    ({"max_speed": 5}, "head.options.max_speed", "takes tilt_convention"),      # the rig gives the truth in [head]
+    ({"pan_direction": 0}, "head.options.pan_direction", "1 or -1"),
+    ({"tilt_direction": True}, "head.options.tilt_direction", "1 or -1"),
+    ({"tilt_convention": "upside-down"}, "head.options.tilt_convention", "'wrap'"),
+    ({"tilt_offset": 100}, "head.options.tilt_offset", "only used with tilt_convention = 'offset'"),
+    ({"tilt_convention": "offset", "tilt_offset": 1000}, "head.options.tilt_offset", "-1000..34999"),
+    ({"replies": "sometimes"}, "head.options.replies", "true, false"),
+    (5, "head.options", "must be a table"),
+])
+def test_bad_pelco_head_options_are_named(options, named, says):
+    with pytest.raises(ConfigError, match=says) as e:
+        rig_from_mapping(pelco_with(options))
+    assert e.value.key == named and named in str(e.value)
+
+
+def test_a_flir_rig_takes_no_head_options():
+    with pytest.raises(ConfigError, match="flir-ptu unit takes no options") as e:
+        rig_from_mapping(with_change("head.options", {"replies": False}))
+    assert e.value.key == "head.options.replies"
