@@ -15,6 +15,7 @@ from pathlib import Path
 
 from calibration.board import BoardSpec, board_spec_from_mapping
 from calibration.errors import ConfigError, reject_unknown_keys
+from drivers.registry import unit_options
 from drivers.tomlfile import load_toml
 
 ROLES = ("viewer", "operator", "admin")
@@ -23,7 +24,7 @@ PARITIES = ("N", "E", "O", "M", "S")
 _TOP_KEYS = {"server", "heads", "tokens"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
-              "name"}
+              "name", "options"}
 _LIMIT_KEYS = {"pan_steps", "tilt_steps"}
 _TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
 
@@ -57,7 +58,8 @@ class SoftLimits:
 
 @dataclass
 class HeadConfig:
-    """One ``[[heads]]`` entry; ``drivers.registry.open_unit`` reads protocol/port/baudrate/address/parity/timeout."""
+    """One ``[[heads]]`` entry; ``drivers.registry.open_unit`` reads protocol/port/baudrate/address/parity/timeout
+    and ``options`` (``[heads.options]``, spec section 7: the driver's own knobs, checked here by the driver)."""
     id: str
     protocol: str
     port: str
@@ -69,6 +71,7 @@ class HeadConfig:
     timeout: float = 1.0
     limits: SoftLimits | None = None
     name: str | None = None
+    options: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -253,8 +256,10 @@ def _head(t, i: int) -> HeadConfig:
         raise ConfigError(f"{where}.timeout must be seconds in (0, 60], not {timeout!r}", f"{where}.timeout")
     limits = _soft_limits(t["limits"], f"{where}.limits") if "limits" in t else None
     name = _str(t, "name", where, None)
+    options = t.get("options", {})
+    unit_options(protocol, options, f"{where}.options")     # unknown keys and bad values refused now, named
     return HeadConfig(head_id, protocol, port, baudrate, address, camera, board, parity, float(timeout), limits,
-                      name)
+                      name, dict(options))
 
 
 def _soft_limits(t, where: str) -> SoftLimits:
