@@ -106,6 +106,15 @@ def test_unknown_head_lists_known(tmp_path):
     (lambda d: d["heads"][0].update(board={"sqares": [9, 9]}), "heads[0].board.sqares"),
     (lambda d: d["heads"][0].update(limits={"pan_steps": [5, 1]}), "heads[0].limits.pan_steps"),
     (lambda d: d["heads"][0].update(limits={"roll": [5, 1]}), "heads[0].limits.roll"),
+    (lambda d: d["heads"][0].update(options={"tilt_direction": -1}), "heads[0].options.tilt_direction"),
+    (lambda d: d["heads"][0].update(options={"unit_id": 0}), "heads[0].options.unit_id"),
+    (lambda d: d["heads"][0].update(options=3), "heads[0].options"),
+    (lambda d: d["heads"][0].update(protocol="pelco-d", options={"tilt_direction": 0}),
+     "heads[0].options.tilt_direction"),
+    (lambda d: d["heads"][0].update(protocol="pelco-d", options={"replies": "no"}), "heads[0].options.replies"),
+    (lambda d: d["heads"][0].update(protocol="pelco-d", options={"tilt_offset": 9000}),
+     "heads[0].options.tilt_offset"),
+    (lambda d: d["heads"][0].update(protocol="pelco-d", options={"speed": 5}), "heads[0].options.speed"),
     (lambda d: d["heads"].append(dict(d["heads"][0])), "heads[1].id"),
     (lambda d: d.update(heads={"id": "x"}), "heads"),
     (lambda d: d.update(tokens=[{"role": "admin"}]), "tokens[0].token"),
@@ -125,6 +134,36 @@ def test_refusals_name_the_key(mutate, key):
         config_from_mapping(d)
     assert e.value.key == key
     assert key.split(".")[-1].split("[")[0] in str(e.value)
+
+
+def test_head_options_are_the_drivers_and_reach_it():
+    """spec section 7: [heads.options], passed through to the driver; its own keys only."""
+    from drivers.registry import open_unit
+    d = _base()
+    d["heads"].append({"id": "p", "protocol": "pelco-d", "port": "socket://127.0.0.1:2", "address": 3,
+                       "options": {"tilt_convention": "offset", "tilt_offset": 9000, "pan_direction": -1,
+                                   "tilt_direction": 1, "replies": False, "max_speed": 5000}})
+    d["heads"][0]["options"] = {"unit_id": 7, "retries": 1}
+    c = config_from_mapping(d)
+    assert c.head("h").options == {"unit_id": 7, "retries": 1}
+    assert c.head("p").options["replies"] is False and c.head("p").options["pan_direction"] == -1
+    assert config_from_mapping(_base()).head("h").options == {}
+    pelco = open_unit(c.head("p"))                 # unopened: nothing listens at that port
+    assert (pelco.replies, pelco.max_speed, pelco.position_source) == ("none", 5000.0, "unknown")
+    assert pelco.health().extra["pan_direction"] == -1 and pelco.health().extra["tilt_offset"] == 9000
+    assert open_unit(c.head("h")).address == 7 and open_unit(c.head("h")).retries == 1
+
+
+def test_an_unknown_option_names_the_key_and_what_the_protocol_takes():
+    d = _base()
+    d["heads"][0].update(protocol="pelco-d", options={"tilt_convension": "wrap"})
+    with pytest.raises(ConfigError) as e:
+        config_from_mapping(d)
+    assert e.value.key == "heads[0].options.tilt_convension"
+    assert "heads[0].options.tilt_convension" in str(e.value) and "pelco-d unit takes tilt_convention" in str(e.value)
+    d["heads"][0].update(protocol="flir-ptu", options={"replies": False})
+    with pytest.raises(ConfigError, match="flir-ptu unit takes unit_id, retries, confirm, reset_timeout"):
+        config_from_mapping(d)
 
 
 def test_token_never_in_error_message():
