@@ -1,11 +1,19 @@
 """ONE contract for every PanTiltUnit, run for each protocol over each transport.
 
-Parametrised over (flir-ptu, pelco-d) x (tcp, pty) against the simulator, and
-over a real port when ``PANTILT_HW_PORT`` and ``PANTILT_HW_PROTOCOL`` name one
+Parametrised over (flir-ptu, pelco-d) x (tcp, pty) against the simulator, then
+over TCP for the other ways a Pelco-D unit can count and answer (the rig's
+``[head.options]`` and the configuration's ``[heads.options]`` saying the same:
+tilt "offset" convention with both axes counted the other way, and a unit that
+never answers), and over a real port when ``PANTILT_HW_PORT`` and ``PANTILT_HW_PROTOCOL`` name one
 (optional ``PANTILT_HW_BAUD``, ``PANTILT_HW_ADDRESS``; the real head must be free
 to move within its limits). Units are built the way the service builds them,
 through ``drivers.registry.open_unit``. With the simulator, every claim the
 driver makes is checked against the simulated head's true position too.
+
+A unit that never answers (``replies = false``) knows its position only from
+the moves it was sent: tests that start by reading it first send it home
+(:meth:`Env.known_start`), and where a speed move ended by a halt its
+estimate is allowed a few steps (:attr:`Env.halt_tol`).
 """
 
 from __future__ import annotations
@@ -26,7 +34,18 @@ SETS_SPEED = {"flir-ptu": True, "pelco-d": False}
 # Pelco-D can't report limits: the configuration gives them (here: the rig's).
 LIMITS_FROM_CONFIG = {"flir-ptu": False, "pelco-d": True}
 
-CASES = [("flir-ptu", "tcp"), ("flir-ptu", "pty"), ("pelco-d", "tcp"), ("pelco-d", "pty"), ("hardware", "hw")]
+CASES = [("flir-ptu", "tcp"), ("flir-ptu", "pty"), ("pelco-d", "tcp"), ("pelco-d", "pty"),
+         ("pelco-d-offset-reversed", "tcp"), ("pelco-d-silent", "tcp"), ("hardware", "hw")]
+# How each Pelco-D variant counts and answers: the rig's [head.options] and the unit's [heads.options] alike,
+# and the rig's own [head] overrides. Between them every value of every option is run (wrap and offset,
+# directions +1 and -1, replies true and false) at the cost of two cases; each option alone is in
+# test_pelco_unit / test_pelco_sim. A silent unit's first move lasts as long as the longest could: small limits.
+PELCO_VARIANTS = {
+    "pelco-d": ({}, {}),
+    "pelco-d-offset-reversed": ({"tilt_convention": "offset", "tilt_offset": 4500, "pan_direction": -1,
+                                 "tilt_direction": -1}, {}),
+    "pelco-d-silent": ({"replies": False}, {"pan_limits": [-1500, 1500], "tilt_limits": [-1000, 1000]}),
+}
 
 
 class Env:
@@ -34,6 +53,15 @@ class Env:
 
     def __init__(self, unit: PanTiltUnit, protocol: str, sim=None, rig=None):
         self.unit, self.protocol, self.sim, self.rig = unit, protocol, sim, rig
+        self.estimated = unit.position_source != "unit"       # a unit that never answers
+        # a halted speed move: where an estimate may be off by the command's few milliseconds on the wire
+        self.halt_tol = 8.0 if self.estimated else 0.5
+
+    def known_start(self):
+        """A unit that never answers has no position until it is sent somewhere: send it home."""
+        if self.estimated:
+            self.unit.move_to(0, 0)
+            self.unit.wait(timeout=20)
 
     def true_steps(self) -> tuple[float, float] | None:
         return None if self.sim is None else self.sim.head.steps()
@@ -61,6 +89,14 @@ def _unit_options(protocol: str, rig) -> dict:
     return {}
 
 
+def _config_options(variant: str, rig) -> dict:
+    """The [heads.options] table a configuration gives this variant (a silent one: how fast it moves, too)."""
+    options = dict(PELCO_VARIANTS.get(variant, ({}, {}))[0])
+    if options.get("replies") is False:
+        options["acceleration"] = rig.head.acceleration
+    return options
+
+
 @pytest.fixture(params=CASES, ids=[f"{p}-{t}" for p, t in CASES])
 def env(request, start_sim):
     protocol, transport = request.param
@@ -74,8 +110,15 @@ def env(request, start_sim):
         unit.open()
         e = Env(unit, proto)
     else:
-        h = start_sim(protocol, transport)
-        unit = open_unit(h.head_config(timeout=0.5), **_unit_options(protocol, h.rig))
+        variant = protocol
+        if variant in PELCO_VARIANTS:
+            protocol = "pelco-d"
+            rig_options, head = PELCO_VARIANTS[variant]
+            h = start_sim(protocol, transport, **({"options": rig_options} if rig_options else {}), **head)
+        else:
+            h = start_sim(protocol, transport)
+        config = {**h.head_config(timeout=0.5), "options": _config_options(variant, h.rig)}
+        unit = open_unit(config, **_unit_options(protocol, h.rig))
         unit.open()
         e = Env(unit, protocol, h.sim, h.rig)
     yield e
@@ -102,6 +145,12 @@ def test_open_reads_limits_and_resolution(env):
 
 
 def test_position_is_the_heads(env):
+    if env.estimated:
+        assert env.unit.position_source == "unknown"
+        with pytest.raises(ProtocolError, match="unknown"):
+            env.unit.position()                          # never made up
+        env.known_start()
+        assert env.unit.position_source == "estimated"
     pan, tilt = env.unit.position()
     assert isinstance(pan, int) and isinstance(tilt, int)
     env.assert_true_position(pan, tilt)
@@ -147,6 +196,7 @@ def test_move_to_angles_through_the_nominal_resolution(env):
 
 def test_out_of_limit_move_is_refused_and_nothing_moves(env):
     u = env.unit
+    env.known_start()
     lim = u.limits()
     start = u.position()
     before = len(u.frames.recent())
@@ -188,7 +238,7 @@ def test_velocity_then_halt(env):
     after = u.position()
     assert after == stopped, (stopped, after, env.true_steps())
     assert not u.is_moving(), (after, env.true_steps())
-    env.assert_true_position(*stopped)
+    env.assert_true_position(*stopped, tol=env.halt_tol)
     if env.sim is not None:
         assert not env.sim.head.moving()
 
@@ -253,6 +303,7 @@ def test_set_speed_changes_move_duration(env):
 
 def test_wait_times_out_clearly(env):
     u = env.unit
+    env.known_start()
     (plo, phi), _ = env.safe_box(0.2)
     u.move_to(pan=plo)
     u.wait(timeout=20)
@@ -264,15 +315,22 @@ def test_wait_times_out_clearly(env):
 
 def test_health_counters_and_frames(env):
     u = env.unit
+    env.known_start()
     h0 = u.health()
     for _ in range(3):
         u.position()
     h1 = u.health()
-    assert h1.connected and h1.commands >= h0.commands + 3
-    assert h1.last_ok is not None and h1.last_ok >= time.time() - 5
-    assert h1.errors == h0.errors
     frames = u.frames.recent()
-    assert any(f.direction == "tx" for f in frames) and any(f.direction == "rx" for f in frames)
+    assert h1.errors == h0.errors
+    if env.estimated:
+        # nothing to ask: an estimate costs no command, and nothing ever comes back
+        assert h1.connected and h1.commands == h0.commands and h1.last_ok is None
+        assert h1.extra["position_source"] == "estimated"
+        assert any(f.direction == "tx" for f in frames) and not any(f.direction == "rx" for f in frames)
+    else:
+        assert h1.connected and h1.commands >= h0.commands + 3
+        assert h1.last_ok is not None and h1.last_ok >= time.time() - 5
+        assert any(f.direction == "tx" for f in frames) and any(f.direction == "rx" for f in frames)
     d = frames[-1].as_dict()
     assert set(d) == {"time", "dir", "hex", "text"}
     assert u.frames.recent(2) == frames[-2:]
