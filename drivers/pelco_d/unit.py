@@ -54,8 +54,6 @@ import math
 import numbers
 import threading
 import time
-from collections.abc import Mapping
-
 from calibration.errors import reject_unknown_keys
 
 from ..errors import CommandTimeout, ConfigError, LimitError, ProtocolError, UnavailableError
@@ -64,52 +62,11 @@ from . import codec as c
 from . import options as o
 from .estimate import Estimate
 
-DEFAULT_LIMITS = Limits(pan=(-18000, 17999), tilt=(-9000, 9000))
 _OPTIONS = {"tilt_offset", "pan_direction", "tilt_direction", "replies", "acceleration", "retries", "timeout",
             "stall_s"}
 
 
-def _limits_from(value, tilt: c.AxisConvention) -> Limits:
-    if value is None:
-        lim = DEFAULT_LIMITS
-    elif isinstance(value, Limits):
-        lim = value
-    elif isinstance(value, Mapping):
-        reject_unknown_keys(dict(value), {"pan", "tilt"}, "limits")
-        lim = Limits(pan=value.get("pan", DEFAULT_LIMITS.pan), tilt=value.get("tilt", DEFAULT_LIMITS.tilt))
-    else:
-        try:
-            pan, tilt_ = value
-        except (TypeError, ValueError):
-            raise ConfigError(f"limits must be {{'pan': [min, max], 'tilt': [min, max]}}, not {value!r}",
-                              "limits") from None
-        lim = Limits(pan=pan, tilt=tilt_)
-    out = {}
-    for axis in ("pan", "tilt"):
-        v = getattr(lim, axis)
-        try:
-            lo, hi = v
-        except (TypeError, ValueError):
-            raise ConfigError(f"limits.{axis} must be [min, max] in steps, not {v!r}", f"limits.{axis}") from None
-        if any(isinstance(x, bool) or not isinstance(x, int) for x in (lo, hi)):
-            raise ConfigError(f"limits.{axis} must be whole step counts, not {v!r}", f"limits.{axis}")
-        if lo >= hi:
-            raise ConfigError(f"limits.{axis} is inverted or empty: {lo} is not below {hi}", f"limits.{axis}")
-        if hi - lo >= c.WIRE_TURN:
-            raise ConfigError(f"limits.{axis} [{lo}, {hi}] spans a turn or more: Pelco-D positions "
-                              f"(0..35999 hundredths of a degree) could not be told apart", f"limits.{axis}")
-        out[axis] = (lo, hi)
-    sendable = tilt.sendable()
-    if sendable is not None:
-        lo, hi = out["tilt"]
-        if lo < sendable[0] or hi > sendable[1]:
-            raise ConfigError(f"limits.tilt [{lo}, {hi}] can't be sent with tilt_offset {tilt.offset}"
-                              f"{' and tilt_direction -1' if tilt.direction == -1 else ''} "
-                              f"(wire 0..35999 is {sendable[0]}..{sendable[1]})", "limits.tilt")
-    return Limits(**out)
-
-
-def _whole_offset(axis: str, value, lo: int, hi: int) -> None:
+def _whole_steps(axis: str, value, lo: int, hi: int) -> None:
     """Refuse a fractional step count (it would be rounded into a move nobody asked for)."""
     if not isinstance(value, numbers.Integral) and not float(value).is_integer():
         raise LimitError(f"{axis} must be a whole number of steps, not {value!r}", axis, value, (lo, hi))
@@ -165,7 +122,7 @@ class PelcoDUnit(PanTiltUnit):
         self._pan, self._tilt, self.replies = ways.pan, ways.tilt, ways.replies
         self.transport = transport
         self.address = address
-        self._limits = _limits_from(limits, self._tilt)
+        self._limits = o.limits_from(limits, self._tilt)
         self.max_speed = o.positive(o.DEFAULT_MAX_SPEED if max_speed is None else max_speed, "max_speed",
                                     "steps/s")
         accel = options.get("acceleration")
@@ -361,7 +318,7 @@ class PelcoDUnit(PanTiltUnit):
         lo, hi = getattr(self._limits, axis)
         if not math.isfinite(value) or not lo <= value <= hi:
             raise LimitError(f"{axis} {value} steps is outside the limits [{lo}, {hi}]", axis, value, (lo, hi))
-        _whole_offset(axis, value, lo, hi)
+        _whole_steps(axis, value, lo, hi)
         return int(value)
 
     def _absolute(self, pan: int | None, tilt: int | None, retries: int) -> None:
@@ -396,7 +353,7 @@ class PelcoDUnit(PanTiltUnit):
             if isinstance(d, bool) or not isinstance(d, numbers.Real) or not math.isfinite(d):
                 raise LimitError(f"{axis} offset must be a finite number of steps, not {d!r}", axis, d,
                                  getattr(self._limits, axis))
-            _whole_offset(axis, d, *getattr(self._limits, axis))
+            _whole_steps(axis, d, *getattr(self._limits, axis))
         if not pan and not tilt:
             return
         with self.transport.exchange():
