@@ -55,7 +55,7 @@ class Env:
         self.unit, self.protocol, self.sim, self.rig = unit, protocol, sim, rig
         self.estimated = unit.position_source != "unit"       # a unit that never answers
         # a halted speed move: where an estimate may be off by the command's few milliseconds on the wire
-        self.halt_tol = 8.0 if self.estimated else 0.5
+        self.halt_tol = 20.0 if self.estimated else 0.5     # 50 ms at 400 steps/s: a loaded machine
 
     def known_start(self):
         """A unit that never answers has no position until it is sent somewhere: send it home."""

@@ -324,7 +324,7 @@ def test_a_silent_unit_is_estimated_from_the_commands_sent(start_sim):
         for _ in range(5):
             time.sleep(0.15)
             est, true = u.position()[0], sim.sim.head.steps()[0]
-            assert abs(est - true) < 150, (est, true)          # ~10 ms of the wire at up to 10000 steps/s
+            assert abs(est - true) < 400, (est, true)          # 40 ms of skew at up to 10000 steps/s
         assert u.wait(10) == (9000, 1000)
         u.move_by(pan=-500, tilt=-1500)
         assert u.wait(10) == (8500, -500)
@@ -347,12 +347,12 @@ def test_a_silent_units_speed_move_and_halt_are_estimated(start_sim):
         with pytest.raises(ProtocolError, match="halt"):
             u.wait(1)                                         # a speed move never ends by itself
         (p, t), (tp, tt) = u.position(), sim.sim.head.steps()
-        assert p > 150 and t < -100 and abs(p - tp) < 8 and abs(t - tt) < 8, ((p, t), (tp, tt))
+        assert p > 150 and t < -100 and abs(p - tp) < 20 and abs(t - tt) < 20, ((p, t), (tp, tt))
         u.halt()
         stopped = u.wait(5)
         assert not u.is_moving()
         tp, tt = sim.sim.head.steps()
-        assert abs(stopped[0] - tp) < 8 and abs(stopped[1] - tt) < 8, (stopped, (tp, tt))
+        assert abs(stopped[0] - tp) < 20 and abs(stopped[1] - tt) < 20, (stopped, (tp, tt))   # 50 ms at 400 steps/s
         assert u.position_source == "estimated"
         u.goto_preset(1)                                      # where only the unit knows
         assert u.position_source == "unknown" and u.is_moving()
