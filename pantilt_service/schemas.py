@@ -81,7 +81,9 @@ class HeadOut(BaseModel):
     connected: bool
     move_status: Literal["IDLE", "MOVING", "UNKNOWN"]
     moving: bool
-    position_source: Literal["unit", "unknown"]
+    position_source: Literal["unit", "estimated", "unknown"] = Field(
+        description="unit: read from it; estimated: from the commands sent (a unit configured replies = false); "
+                    "unknown: after a fault until re-read")
     error: str | None
     time: str
     leased_by: str | None

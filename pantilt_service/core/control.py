@@ -324,7 +324,7 @@ class Control:
                 steps = ax.steps if ax.steps is not None else a.steps(axis, ax.deg)
             if steps is None:
                 steps = getattr(s, f"{axis}_steps")
-                if steps is None or s.position_source != "unit":
+                if steps is None or not s.position_known:
                     raise UnavailableError(f"head {w.id}'s {axis} position is unknown; give {axis}_steps or "
                                            f"{axis}_deg")
             values[axis] = steps
@@ -366,7 +366,7 @@ class Control:
     @staticmethod
     def _current(w):
         s = w.state()
-        if s.pan_steps is None or s.position_source != "unit":
+        if not s.position_known:
             return None
         return (s.pan_steps, s.tilt_steps)
 

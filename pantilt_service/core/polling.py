@@ -30,19 +30,33 @@ class HeadState:
     moving: bool = False
     pan_steps: int | None = None
     tilt_steps: int | None = None
-    position_source: str = "unknown"     # "unit" (read from it) or "unknown" (after a fault, until re-read)
+    #: "unit" (read from it), "estimated" (a unit that never answers: from the commands sent, see
+    #: drivers/pelco_d/estimate.py) or "unknown" (after a fault until re-read, or a silent unit before its first move)
+    position_source: str = "unknown"
     error: str | None = None
     time: str = field(default_factory=now_iso)
     velocity: bool = False
 
     @property
+    def position_known(self) -> bool:
+        return self.position_source in KNOWN_SOURCES and self.pan_steps is not None
+
+    @property
     def move_status(self) -> str:
-        if not self.connected or self.position_source != "unit":
+        if not self.connected or self.position_source not in KNOWN_SOURCES:
             return "UNKNOWN"
         return "MOVING" if self.moving else "IDLE"
 
     def copy(self) -> "HeadState":
         return HeadState(**self.__dict__)
+
+
+KNOWN_SOURCES = ("unit", "estimated")
+
+
+def position_source(unit) -> str:
+    """Where the unit's position comes from now (drivers: PanTiltUnit.position_source)."""
+    return getattr(unit, "position_source", "unit")
 
 
 class Polling:
@@ -148,26 +162,35 @@ class Polling:
         self._last_poll = time.monotonic()
         t0 = time.perf_counter()
         try:
-            # one round of reads: when it says stopped, its position is the final one
-            moving, (p, t) = self.unit.motion()
-            moving = bool(moving)
+            source = position_source(self.unit)
+            if source == "unknown":
+                # a unit that never answers, before its first absolute move: nothing to read or estimate yet
+                moving, (p, t) = bool(self.unit.is_moving()), (None, None)
+            else:
+                # one round of reads: when it says stopped, its position is the final one
+                moving, (p, t) = self.unit.motion()
+                moving = bool(moving)
+            notices = self.unit.notices()
         except PanTiltError as e:
             self._count_error("poll", e)
             self._fault(e)
             return
         finally:
             self._observe("poll", t0)
+        self._publish_notices(notices)
         now = time.monotonic()
         self._poll_s = 0.7 * self._poll_s + 0.3 * (time.perf_counter() - t0)
-        seen, self._seen = self._seen, (now, p, t)
-        speeds = (0.0, 0.0)
-        if seen is not None and now - seen[0] > 1e-3:
-            speeds = (abs(p - seen[1]) / (now - seen[0]), abs(t - seen[2]) / (now - seen[0]))
-        self._guard_limits(p, t, speeds)
+        if p is not None:
+            seen, self._seen = self._seen, (now, p, t)
+            speeds = (0.0, 0.0)
+            if seen is not None and now - seen[0] > 1e-3:
+                speeds = (abs(p - seen[1]) / (now - seen[0]), abs(t - seen[2]) / (now - seen[0]))
+            self._guard_limits(p, t, speeds)
         was = self.state()
-        self._set_state(connected=True, pan_steps=p, tilt_steps=t, moving=moving, position_source="unit",
+        self._set_state(connected=True, pan_steps=p, tilt_steps=t, moving=moving, position_source=source,
                         error=None, velocity=self._deadline is not None)
-        if not was.connected or was.position_source != "unit":
+        # back after a fault (which leaves the position unknown); a silent unit's "unknown" is no fault
+        if not was.connected or (was.position_source == "unknown" and was.error is not None):
             self.bus.publish({"type": "link_up", "head": self.id})
         if self.metrics is not None and self.unit is not None:
             self.metrics.reconnects.labels(self.id).set(self.unit.health().reconnects)
@@ -184,6 +207,13 @@ class Polling:
                 self._end_move("move_completed", "stopped")
         if (p, t, moving) != (was.pan_steps, was.tilt_steps, was.moving) or not was.connected:
             self._publish_state()
+
+    def _publish_notices(self, notices) -> None:
+        """What the unit said by itself (FLIR: an axis stopped at a limit, a cable came loose)."""
+        for n in notices:
+            d = n.as_dict()
+            self.bus.publish({**d, "type": "limit_hit" if d.get("kind") == "limit_hit" else "unit_notice",
+                              "head": self.id, "notice": d.get("kind")})
 
     def _fault(self, e: Exception) -> None:
         was = self.state()

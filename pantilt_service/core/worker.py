@@ -36,7 +36,7 @@ from .camera import HeadCamera
 from .errors import (BusyError, CommandTimeout, ConfigError, PanTiltError, ProtocolError, Superseded,
                      UnavailableError, Unsupported)
 from .events import EventBus
-from .polling import POLL_VELOCITY_S, HeadState, Polling
+from .polling import POLL_VELOCITY_S, HeadState, Polling, position_source
 
 log = logging.getLogger("pantilt.heads")
 
@@ -176,7 +176,7 @@ class HeadWorker(Polling):
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             s = self.state()
-            if self._move is None and not s.moving and s.position_source == "unit":
+            if self._move is None and not s.moving and s.position_known:
                 return s.pan_steps, s.tilt_steps
             if not s.connected and self._tried.is_set():
                 raise UnavailableError(s.error or f"head {self.id} is not connected")
@@ -393,9 +393,10 @@ class HeadWorker(Polling):
         """The position, re-read from the unit when a fault left it unknown (or it is older than ``max_age_s``)."""
         s = self.state()
         stale = max_age_s is not None and time.monotonic() - self._last_poll >= max_age_s
-        if s.position_source != "unit" or s.pan_steps is None or stale:
+        if not s.position_known or stale:
             p, t = self.unit.position()
-            self._set_state(pan_steps=p, tilt_steps=t, position_source="unit", connected=True, error=None)
+            self._set_state(pan_steps=p, tilt_steps=t, position_source=position_source(self.unit), connected=True,
+                            error=None)
             return p, t
         return s.pan_steps, s.tilt_steps
 
@@ -425,14 +426,18 @@ class HeadWorker(Polling):
 
     def _do_move_to(self, pan, tilt):
         self.check_target(pan, tilt)
-        self._ensure_position()
+        if position_source(self.unit) != "unknown":   # a silent unit's first absolute move is what makes it known
+            self._ensure_position()
         self._send_position_move("absolute", pan, tilt)
         return {"pan_steps": pan, "tilt_steps": tilt}
 
     def _do_move_by(self, dpan, dtilt):
         # sent as the absolute target it means: checked against the limits, and safe to retry
+        if position_source(self.unit) == "unknown":
+            raise UnavailableError(f"head {self.id}'s position is unknown (a unit that never answers, before its "
+                                   "first absolute move): move it to a position first")
         p, t = self.unit.position()
-        self._set_state(pan_steps=p, tilt_steps=t, position_source="unit")
+        self._set_state(pan_steps=p, tilt_steps=t, position_source=position_source(self.unit))
         src = self._move["target"] if self._move and self._move.get("target") else (p, t)
         pan = None if not dpan else int(src[0] if src[0] is not None else p) + int(dpan)
         tilt = None if not dtilt else int(src[1] if src[1] is not None else t) + int(dtilt)
@@ -486,7 +491,8 @@ class HeadWorker(Polling):
             if name in ("move_to", "move_by", "velocity"):
                 self._started("call", *(args if name == "move_to" else (None, None)))
         if name == "position":
-            self._set_state(pan_steps=result[0], tilt_steps=result[1], position_source="unit", connected=True)
+            self._set_state(pan_steps=result[0], tilt_steps=result[1], position_source=position_source(self.unit),
+                            connected=True)
         return result
 
 

@@ -186,3 +186,47 @@ def test_a_head_found_still_at_start_up_is_left_alone(rig):
     w = rig.worker()
     time.sleep(0.3)
     assert not sent(w, "H") and not any(e["type"] == "move_aborted" for e in rig.events)
+
+
+@pytest.mark.timeout(30)
+def test_a_limit_the_unit_reports_is_an_event(rig):
+    """With its limits disabled (LD) a FLIR unit says !P when an axis runs onto its hard stop: an event."""
+    rig.sim.engine.limit_mode = "D"      # as an `LD` from another program would leave it
+    w = rig.worker()
+    hi = rig.sim.head.axis("pan").limits[1]
+    w.run("move_to", hi, None)
+    wait_for(lambda: any(e["type"] == "limit_hit" for e in rig.events), 10, "a limit_hit event")
+    ev = next(e for e in rig.events if e["type"] == "limit_hit")
+    assert ev["head"] == "ptu1" and ev["axis"] == "pan" and ev["side"] == "max", ev
+
+
+@pytest.mark.timeout(60)
+def test_a_unit_that_never_answers_shows_an_estimated_position(tmp_path):
+    """Pelco-D with replies = false: unknown until the first absolute move, then estimated (not UNKNOWN)."""
+    rig_file = tmp_path / "silent.toml"
+    rig_file.write_text((RIGS / "pelco-d.toml").read_text() + "\n[head.options]\nreplies = false\n")
+    sim = Simulator(rig_file)
+    sid = f"test-worker-silent-{next(_ids)}"
+    protocol_sim.register(sid, sim)
+    bus = EventBus()
+    h = sim.rig.head
+    cfg = HeadConfig(id="pelco1", protocol="pelco-d", port=f"sim://?id={sid}", baudrate=h.baudrate,
+                     address=h.address, timeout=0.3,
+                     options={"replies": False, "max_speed": h.max_speed, "acceleration": h.acceleration})
+    w = HeadWorker(cfg, bus)
+    try:
+        w.start()
+        w.wait_ready(10)
+        wait_for(lambda: w.state().connected, 5, "the silent unit to count as connected")
+        assert w.state().position_source == "unknown" and w.state().move_status == "UNKNOWN"
+        w.run("move_to", 100, 50)
+        wait_for(lambda: w.state().position_source == "estimated" and not w.state().moving, 40,
+                 "an estimated position after the move")
+        s = w.state()
+        assert (s.pan_steps, s.tilt_steps) == (100, 50) and s.move_status == "IDLE"
+        p, t = sim.head.steps()
+        assert abs(p - 100) < 1 and abs(t - 50) < 1
+    finally:
+        w.stop()
+        protocol_sim.unregister(sid)
+        sim.close()
