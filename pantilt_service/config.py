@@ -20,12 +20,13 @@ from drivers.tomlfile import load_toml
 ROLES = ("viewer", "operator", "admin")
 PARITIES = ("N", "E", "O", "M", "S")
 
-_TOP_KEYS = {"server", "heads", "tokens"}
+_TOP_KEYS = {"server", "heads", "tokens", "mqtt"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
               "name"}
 _LIMIT_KEYS = {"pan_steps", "tilt_steps"}
 _TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
+_MQTT_KEYS = {"url", "site", "topic_prefix", "username", "password", "keepalive_s", "discovery_prefix", "ca_file"}
 
 
 def known_protocols() -> tuple[str, ...]:
@@ -90,11 +91,28 @@ class TokenConfig:
 
 
 @dataclass
+class MqttConfig:
+    """``[mqtt]`` (spec sections 7 and 10): this host's heads on a broker, as site ``site``."""
+    url: str
+    site: str
+    topic_prefix: str = "pantilt"
+    username: str | None = None
+    password: str | None = None
+    keepalive_s: int = 30
+    discovery_prefix: str | None = None   # Home Assistant MQTT discovery, off without it
+    ca_file: str | None = None            # mqtts:// with a private CA; the system's CAs without it
+
+    def __repr__(self) -> str:   # never show the password
+        return f"MqttConfig(url={self.url!r}, site={self.site!r}, username={self.username!r})"
+
+
+@dataclass
 class Config:
     server: ServerConfig = field(default_factory=ServerConfig)
     heads: list[HeadConfig] = field(default_factory=list)
     tokens: list[TokenConfig] = field(default_factory=list)
     source: str = "<config>"
+    mqtt: MqttConfig | None = None
 
     def head(self, head_id: str) -> HeadConfig:
         for h in self.heads:
@@ -162,7 +180,8 @@ def config_from_mapping(data: dict) -> Config:
         if d in digests:
             raise ConfigError(f"tokens[{i}] is the same token as tokens[{digests[d]}]", f"tokens[{i}]")
         digests[d] = i
-    return Config(server, heads, tokens)
+    mqtt = _mqtt(data["mqtt"]) if "mqtt" in data else None
+    return Config(server, heads, tokens, mqtt=mqtt)
 
 
 def _table(v, key: str) -> dict:
@@ -273,6 +292,42 @@ def _soft_limits(t, where: str) -> SoftLimits:
                                   f"{where}.{key}")
             setattr(out, key, (v[0], v[1]))
     return out
+
+
+def _mqtt(t) -> MqttConfig:
+    from urllib.parse import urlsplit
+    t = _table(t, "mqtt")
+    reject_unknown_keys(t, _MQTT_KEYS, "mqtt")
+    url = _str(t, "url", "mqtt", required=True)
+    try:
+        u = urlsplit(url)
+        u.port   # noqa: B018 (raises on a port that is no number)
+    except ValueError as e:
+        raise ConfigError(f"mqtt.url {url!r} is not a URL: {e}", "mqtt.url") from None
+    if u.scheme not in ("mqtt", "mqtts") or not u.hostname:
+        raise ConfigError(f"mqtt.url must be mqtt://HOST[:PORT] or mqtts://HOST[:PORT], not {url!r}", "mqtt.url")
+    if u.password:
+        raise ConfigError("mqtt.url must not hold a password: give mqtt.username and mqtt.password", "mqtt.url")
+    names = {}
+    for key in ("site", "topic_prefix", "discovery_prefix"):
+        v = _str(t, key, "mqtt", None, required=key == "site")
+        if v is not None and (not v[0].isalnum() or not all(c.isalnum() or c in "-_." for c in v)):
+            raise ConfigError(f"mqtt.{key} {v!r} may hold only letters, digits, '-', '_' and '.', starting with a "
+                              "letter or digit (it is a topic level)", f"mqtt.{key}")
+        names[key] = v
+    username = _str(t, "username", "mqtt", u.username)
+    password = t.get("password")
+    if password is not None and not isinstance(password, str):
+        raise ConfigError("mqtt.password must be a string", "mqtt.password")
+    if password is not None and username is None:
+        raise ConfigError("mqtt.password needs mqtt.username", "mqtt.username")
+    keepalive = _int(t, "keepalive_s", "mqtt", 30, 1, 3600)
+    ca_file = _str(t, "ca_file", "mqtt", None)
+    if ca_file is not None and not Path(ca_file).is_file():
+        raise ConfigError(f"mqtt.ca_file {ca_file!r} is not a file", "mqtt.ca_file")
+    return MqttConfig(url=url, site=names["site"], topic_prefix=names["topic_prefix"] or "pantilt",
+                      username=username, password=password, keepalive_s=keepalive,
+                      discovery_prefix=names["discovery_prefix"], ca_file=ca_file)
 
 
 def _token(t, i: int) -> TokenConfig:
