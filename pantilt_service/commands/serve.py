@@ -54,6 +54,9 @@ def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
     sock = bind(config.server.host, config.server.port)
     host, port = sock.getsockname()[:2]
     app = create_app(config)
+    if config.mqtt is not None:
+        from ..mqtt.adapter import attach
+        attach(app, config.mqtt)
     shown = f"[{host}]" if ":" in host else host
     print(f"{banner}: http://{shown}:{port}/  (API http://{shown}:{port}/api/v1/docs)", flush=True)
     print(f"{banner}: heads: {', '.join(h.id + ' ' + h.protocol + ' ' + h.port for h in config.heads) or 'none'}",
@@ -64,6 +67,10 @@ def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
     else:
         print(f"{banner}: no [[tokens]] configured: the API is open to anyone on this machine, "
               "so it listens on loopback only", flush=True)
+    if config.mqtt is not None:
+        m = config.mqtt
+        print(f"{banner}: MQTT {m.url} as site {m.site!r} ({m.topic_prefix}/{m.site}/...)"
+              + (f", Home Assistant discovery under {m.discovery_prefix}/" if m.discovery_prefix else ""), flush=True)
     if on_ready is not None:
         on_ready(host, port)
     # ws_max_size: a jog message is a few dozen bytes; uvicorn's default would parse 16 MiB ones

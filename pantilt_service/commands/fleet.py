@@ -1,0 +1,56 @@
+"""``pantilt fleet --mqtt URL [--host H --port P] [--config C.toml]``: every head on a broker, one front.
+
+The broker account (``mqtt://USER@HOST:PORT``; the password from ``PANTILT_MQTT_PASSWORD`` or the
+configuration's ``[mqtt]``) must be an operator's to send commands. ``--config`` gives the front's
+own ``[server]`` and ``[[tokens]]`` (without tokens it listens on loopback only) and may give
+``[mqtt]`` credentials, ``topic_prefix`` and ``ca_file``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mqtt", required=True, metavar="URL", help="the broker: mqtt://[USER@]HOST[:PORT] or mqtts://...")
+    p.add_argument("--host", help="listen address (default 127.0.0.1, or the configuration's server.host)")
+    p.add_argument("--port", type=int, help="listen port (default 8000, or the configuration's; 0 = any)")
+    p.add_argument("--config", help="tokens, server settings and [mqtt] credentials (TOML, spec section 3/7)")
+    p.add_argument("--prefix", help="topic prefix (default pantilt, or the configuration's mqtt.topic_prefix)")
+
+
+def run(args) -> int:
+    import uvicorn
+
+    from ..config import Config, ServerConfig, load_config
+    from ..fleet.app import create_fleet_app
+    from ..fleet.directory import FleetDirectory
+    from ..mqtt.client import BrokerAddress
+    from .serve import bind
+
+    config = load_config(args.config) if args.config else Config(server=ServerConfig())
+    if args.host:
+        config.server.host = args.host
+    if args.port is not None:
+        config.server.port = args.port
+    config.check_exposure()
+    m = config.mqtt
+    password = os.environ.get("PANTILT_MQTT_PASSWORD") or (m.password if m else None)
+    address = BrokerAddress.parse(args.mqtt, m.username if m else None, password)
+    prefix = args.prefix or (m.topic_prefix if m else "pantilt")
+    directory = FleetDirectory(args.mqtt, topic_prefix=prefix, username=address.username, password=address.password,
+                               ca_file=m.ca_file if m else None)
+    app = create_fleet_app(directory, tokens=config.tokens, cors_origins=config.server.cors_origins)
+    sock = bind(config.server.host, config.server.port)
+    host, port = sock.getsockname()[:2]
+    shown = f"[{host}]" if ":" in host else host
+    print(f"pantilt fleet: http://{shown}:{port}/  (API http://{shown}:{port}/api/v1/docs)", flush=True)
+    print(f"pantilt fleet: broker {address}, topics {prefix}/<site>/<head>/...", flush=True)
+    server = uvicorn.Server(uvicorn.Config(app, log_level=config.server.log_level, access_log=False,
+                                           timeout_graceful_shutdown=2))
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+    return 0

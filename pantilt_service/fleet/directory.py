@@ -1,0 +1,219 @@
+"""The fleet's view of the broker: every head's retained state, its site's availability, replies.
+
+A head is known by ``<site>:<head>``. Its view is the retained state (GET /heads/{id} on its
+host) with ``id`` the fleet id and ``site``, ``head``, ``available`` beside it; while its site is
+offline (the service's last will) ``connected`` is false: nobody is there to say otherwise.
+
+Commands go out at QoS 1 with a fresh request_id, an ``expires_at`` and the same MQTT 5 message
+expiry (a host that was away gets them too late to act on: refused, never executed), a response
+topic of this fleet's own and correlation data. The reply's status and body are the answer.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import threading
+import time
+import uuid
+
+from paho.mqtt.packettypes import PacketTypes
+
+from ..core.errors import CommandTimeout, NotFound, UnavailableError
+from ..heads import EventBus
+from ..mqtt.client import MqttLink, props
+from ..mqtt.topics import Topics
+
+log = logging.getLogger("pantilt.fleet")
+
+COMMAND_TIMEOUT_S = 10.0
+
+
+class FleetDirectory:
+    def __init__(self, url: str, *, topic_prefix: str = "pantilt", username: str | None = None,
+                 password: str | None = None, ca_file: str | None = None, client_id: str | None = None):
+        self.topics = Topics(topic_prefix)
+        self.link = MqttLink(url, client_id=client_id or f"pantilt-fleet-{uuid.uuid4().hex[:8]}",
+                             username=username, password=password, ca_file=ca_file, keepalive=15)
+        self.response_topic = f"{self.topics.response_base(self.link.address.username or 'anonymous')}/" \
+                              f"{self.link.client_id}"
+        self.bus = EventBus()
+        self._lock = threading.Lock()
+        self._states: dict[str, dict] = {}          # fleet id -> retained state
+        self._presets: dict[str, list] = {}
+        self._sites: dict[str, str] = {}            # site -> online / offline
+        self._pending: dict[str, tuple[asyncio.AbstractEventLoop, asyncio.Future]] = {}
+        self.link.subscribe(self.topics.all_availability(), self._on_availability)
+        self.link.subscribe(self.topics.all_states(), self._on_state)
+        self.link.subscribe(self.topics.all_presets(), self._on_presets)
+        self.link.subscribe(self.topics.all_events(), self._on_event, qos=0)
+        self.link.subscribe(self.response_topic, self._on_reply)
+
+    def start(self) -> "FleetDirectory":
+        self.link.start()
+        return self
+
+    def stop(self) -> None:
+        self.link.stop()
+
+    # -- reading -----------------------------------------------------------------------------
+    @staticmethod
+    def fleet_id(site: str, head: str) -> str:
+        return f"{site}:{head}"
+
+    def split(self, fid: str) -> tuple[str, str]:
+        with self._lock:
+            known = fid in self._states
+        if not known or ":" not in fid:
+            raise NotFound(f"no head {fid!r} on the broker (ids are <site>:<head>; known: "
+                           f"{', '.join(self.ids()[:20]) or 'none yet'})")
+        site, head = fid.split(":", 1)
+        return site, head
+
+    def ids(self) -> list[str]:
+        with self._lock:
+            return sorted(self._states)
+
+    def view(self, fid: str) -> dict:
+        self.split(fid)
+        with self._lock:
+            state, avail = dict(self._states[fid]), self._sites.get(fid.split(":", 1)[0])
+        return self._view(fid, state, avail)
+
+    def views(self) -> list[dict]:
+        with self._lock:
+            items = [(fid, dict(s), self._sites.get(fid.split(":", 1)[0])) for fid, s in sorted(self._states.items())]
+        return [self._view(*it) for it in items]
+
+    @staticmethod
+    def _view(fid: str, state: dict, availability: str | None) -> dict:
+        site, head = fid.split(":", 1)
+        available = availability == "online"
+        state.update(id=fid, site=site, head=head, available=available, availability=availability or "unknown")
+        if not available:
+            state["connected"] = False   # a retained state from a host that has gone: nobody vouches for it
+        return state
+
+    def presets(self, fid: str) -> list:
+        self.split(fid)
+        with self._lock:
+            return list(self._presets.get(fid, []))
+
+    def sites(self) -> dict[str, str]:
+        with self._lock:
+            return dict(self._sites)
+
+    # -- commands ----------------------------------------------------------------------------
+    async def command(self, fid: str, verb: str, body: dict | None, *, who: str | None = None,
+                      timeout: float = COMMAND_TIMEOUT_S) -> tuple[int, object]:
+        """Send ``verb`` with REST body ``body`` to head ``fid``; its reply's (status, body)."""
+        site, head = self.split(fid)
+        if not self.link.connected:
+            raise UnavailableError(f"the fleet is not connected to the broker {self.link.address} "
+                                   f"({self.link.last_error or 'connecting'}); nothing was sent")
+        rid = uuid.uuid4().hex
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        with self._lock:
+            self._pending[rid] = (loop, fut)
+        payload = dict(body or {}, request_id=rid, expires_at=round(time.time() + timeout, 3))
+        user = [("who", who[:64])] if who else None
+        pr = props(PacketTypes.PUBLISH, ResponseTopic=self.response_topic, CorrelationData=rid.encode(),
+                   MessageExpiryInterval=max(1, int(timeout)), UserProperty=user)
+        try:
+            self.link.publish(self.topics.cmd(site, head, verb), json.dumps(payload), qos=1, properties=pr)
+            reply = await asyncio.wait_for(fut, timeout + 0.5)
+        except asyncio.TimeoutError:
+            raise CommandTimeout(f"no reply from {fid} within {timeout:.0f} s (is site {site} online? it is "
+                                 f"{self.sites().get(site, 'unknown')}); the command expires unexecuted") from None
+        finally:
+            with self._lock:
+                self._pending.pop(rid, None)
+        return int(reply.get("status", 502)), reply.get("body")
+
+    # -- network thread ----------------------------------------------------------------------
+    def _on_reply(self, msg) -> None:
+        try:
+            reply = json.loads(msg.payload)
+        except ValueError:
+            return
+        if not isinstance(reply, dict):
+            return
+        with self._lock:
+            waiting = self._pending.get(str(reply.get("request_id")))
+        if waiting is not None:
+            loop, fut = waiting
+            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(reply))
+
+    def _on_availability(self, msg) -> None:
+        where = self.topics.parse(msg.topic)
+        if where is None:
+            return
+        site = where[0]
+        value = msg.payload.decode(errors="replace").strip() or "unknown"
+        with self._lock:
+            was = self._sites.get(site)
+            self._sites[site] = value
+            heads = [fid for fid in self._states if fid.split(":", 1)[0] == site]
+        if was != value:
+            self.bus.publish({"type": "availability", "site": site, "availability": value})
+            for fid in heads:
+                self._announce(fid)
+
+    def _on_state(self, msg) -> None:
+        where = self.topics.parse(msg.topic)
+        if where is None or where[1] is None:
+            return
+        fid = self.fleet_id(where[0], where[1])
+        if not msg.payload:   # the retained state cleared: the head is gone
+            with self._lock:
+                self._states.pop(fid, None)
+                self._presets.pop(fid, None)
+            self.bus.publish({"type": "head_removed", "head": fid})
+            return
+        try:
+            state = json.loads(msg.payload)
+        except ValueError:
+            log.warning("state of %s is not JSON", fid)
+            return
+        if not isinstance(state, dict):
+            return
+        with self._lock:
+            self._states[fid] = state
+        self._announce(fid)
+
+    def _announce(self, fid: str) -> None:
+        try:
+            view = self.view(fid)
+        except NotFound:
+            return
+        self.bus.publish({"type": "state", "head": fid, "state": view})
+
+    def _on_presets(self, msg) -> None:
+        where = self.topics.parse(msg.topic)
+        if where is None or where[1] is None:
+            return
+        try:
+            presets = json.loads(msg.payload) if msg.payload else []
+        except ValueError:
+            return
+        if isinstance(presets, list):
+            with self._lock:
+                self._presets[self.fleet_id(where[0], where[1])] = presets
+            self.bus.publish({"type": "presets", "head": self.fleet_id(where[0], where[1])})
+
+    def _on_event(self, msg) -> None:
+        where = self.topics.parse(msg.topic)
+        if where is None or where[1] is None:
+            return
+        try:
+            ev = json.loads(msg.payload)
+        except ValueError:
+            return
+        if not isinstance(ev, dict) or ev.get("type") == "state":   # state comes from the retained topic
+            return
+        ev = {k: v for k, v in ev.items() if k not in ("event_id",)}
+        ev["head"] = self.fleet_id(where[0], where[1])
+        ev["site"] = where[0]
+        self.bus.publish(ev)

@@ -1,0 +1,303 @@
+"""The MQTT door of one ``pantilt serve``: its heads on the broker as site ``[mqtt].site``.
+
+Publishes the service's availability (retained, ``offline`` as the last will), each head's state
+(retained, as GET /heads/{id}; on change, and all of it again after every reconnect), presets
+(retained), events, and takes commands on ``.../cmd/<verb>``, answering each on ``.../reply`` (and
+on an MQTT 5 response topic when the message names one).
+
+Threads, so that nothing slow stands in front of a halt:
+- paho's network thread only sorts messages: a halt goes straight to ``Control.halt_now`` there
+  and is answered at once; every other command goes to its head's lane;
+- one lane (a thread and a queue) per head executes that head's commands in order through
+  ``Control.execute_sync``; a halt also voids what its lane still holds (answered ``superseded``),
+  so a move sent before the halt can't start after it;
+- one publisher thread turns bus events into event and state messages (reading a head's state
+  touches the database: never in a head's worker thread or the network thread).
+
+Losing the broker stops none of this locally: REST and the heads carry on, paho reconnects, and
+the state is republished. The rules (roles, leases, limits, expiry, duplicates) are the core's.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+
+from ..auth import Principal
+from ..config import MqttConfig
+from ..core.errors import PanTiltError
+from . import wire
+from .client import MqttLink, props
+from .topics import Topics
+
+log = logging.getLogger("pantilt.mqtt")
+
+LANE_DEPTH = 64            # commands waiting per head before new ones are refused (busy)
+FULL_REFRESH_S = 1.0       # every head's state compared this often (changes no event announces)
+PRESETS_REFRESH_S = 5.0
+COMMAND_TIMEOUT_S = 10.0
+
+
+def _jsonb(obj) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), default=str).encode()
+
+
+class _Lane:
+    """One head's commands, in order, on a thread of their own."""
+
+    def __init__(self, adapter: "MqttAdapter", head: str):
+        self.adapter, self.head = adapter, head
+        self.q: queue.Queue = queue.Queue(LANE_DEPTH)
+        self.halts = 0          # halts seen; a queued command older than the newest halt is void
+        self.thread = threading.Thread(target=self._run, name=f"mqtt-lane-{head}", daemon=True)
+
+    def put(self, item: dict) -> bool:
+        item["halts"] = self.halts
+        try:
+            self.q.put_nowait(item)
+            return True
+        except queue.Full:
+            return False
+
+    def _run(self) -> None:
+        while True:
+            item = self.q.get()
+            if item is None:
+                return
+            try:
+                self.adapter._execute(self, item)
+            except Exception:
+                log.exception("MQTT command on %s failed", self.head)
+
+
+class MqttAdapter:
+    def __init__(self, cfg: MqttConfig, control, *, client_id: str | None = None):
+        self.cfg, self.control = cfg, control
+        self.site = cfg.site
+        self.topics = Topics(cfg.topic_prefix)
+        self.who = Principal("operator", f"mqtt:{cfg.site}")
+        self.link = MqttLink(cfg.url, client_id=client_id or f"pantilt-{cfg.site}", username=cfg.username,
+                             password=cfg.password, keepalive=cfg.keepalive_s, ca_file=cfg.ca_file,
+                             will=(self.topics.availability(cfg.site), "offline"))
+        self.heads = list(control.head_ids())
+        self._lanes = {h: _Lane(self, h) for h in self.heads}
+        self._pub: queue.Queue = queue.Queue()
+        self._states: dict[str, bytes] = {}
+        self._presets: dict[str, bytes] = {}
+        self._running = False
+        self._publisher = threading.Thread(target=self._publish_loop, name="mqtt-publisher", daemon=True)
+        self.discovery = None
+        if cfg.discovery_prefix:
+            from .discovery import Discovery
+            self.discovery = Discovery(cfg.discovery_prefix, self.topics, self.site)
+        self.link.subscribe(self.topics.site_commands(self.site), self._on_command, qos=1)
+        if self.discovery is not None:
+            self.link.subscribe(f"{cfg.discovery_prefix}/status", self._on_ha_status, qos=1)
+        self.link.on_connect(self._on_connect)
+        control.listen(self._on_event)
+
+    # -- life --------------------------------------------------------------------------------
+    def start(self) -> "MqttAdapter":
+        self._running = True
+        for lane in self._lanes.values():
+            lane.thread.start()
+        self._publisher.start()
+        self.link.start()
+        return self
+
+    def stop(self) -> None:
+        if not self._running:
+            return
+        self._running = False
+        self._pub.put(None)
+        for lane in self._lanes.values():
+            lane.q.put(None)
+        self._publisher.join(5)
+        for lane in self._lanes.values():
+            lane.thread.join(COMMAND_TIMEOUT_S)
+        self.link.stop(last=[(self.topics.availability(self.site), "offline", True)])
+
+    # -- network thread ----------------------------------------------------------------------
+    def _on_connect(self, session_present: bool) -> None:
+        self.link.publish(self.topics.availability(self.site), "online", qos=1, retain=True)
+        self._pub.put(("all",))
+
+    def _on_ha_status(self, msg) -> None:
+        if msg.payload.strip() == b"online":
+            self._pub.put(("discovery",))
+
+    def _on_command(self, msg) -> None:
+        received = time.time()
+        where = self.topics.parse(msg.topic)
+        if where is None or where[2] != "cmd" or where[0] != self.site:
+            return
+        head, verb = where[1], where[3]
+        p = msg.properties
+        item = {"head": head, "verb": verb, "payload": bytes(msg.payload), "received": received,
+                "correlation": getattr(p, "CorrelationData", None), "response": getattr(p, "ResponseTopic", None),
+                "expiry": getattr(p, "MessageExpiryInterval", None)}
+        lane = self._lanes.get(head)
+        if lane is None:
+            return self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), 404, {"detail": f"no head {head!r} at site {self.site} (heads: "
+                                                           f"{', '.join(self.heads) or 'none'})", "error": "not_found"})
+        if verb == "halt":
+            return self._halt(lane, item)
+        if not lane.put(item):
+            self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), 503, {"detail": f"head {head}: {LANE_DEPTH} commands are already waiting; "
+                                                    "this one was not taken", "error": "busy"})
+
+    def _halt(self, lane: _Lane, item: dict) -> None:
+        """Halt in the network thread: before anything queued, and voiding it."""
+        lane.halts += 1
+        try:
+            parsed = wire.parse("halt", item["payload"], correlation=item["correlation"])
+            rid, meta = parsed.request_id, parsed.meta
+        except wire.Refused as e:   # a halt halts whatever else its payload holds
+            from ..core.commands import Meta
+            rid, meta = e.request_id, Meta(origin="mqtt")
+        try:
+            out = self.control.halt_now(lane.head, self.who, "mqtt halt", meta)
+            self._reply(item, rid, 200, out.as_dict())
+        except PanTiltError as e:
+            self._reply(item, rid, *wire.error_body(e))
+
+    # -- lanes -------------------------------------------------------------------------------
+    def _execute(self, lane: _Lane, item: dict) -> None:
+        try:
+            parsed = wire.parse(item["verb"], item["payload"], correlation=item["correlation"],
+                                expiry_interval=item["expiry"], received_at=item["received"])
+        except wire.Refused as e:
+            return self._reply(item, e.request_id, wire.status_of(e.kind), e.body)
+        if item["halts"] != lane.halts:
+            return self._reply(item, parsed.request_id, wire.status_of("superseded"),
+                               {"detail": f"head {lane.head} was halted after this command arrived and before it "
+                                          "was executed; nothing was done", "error": "superseded"})
+        try:
+            out = self.control.execute_sync(lane.head, parsed.command, self.who, parsed.meta,
+                                            timeout=COMMAND_TIMEOUT_S)
+        except PanTiltError as e:
+            return self._reply(item, parsed.request_id, *wire.error_body(e))
+        except Exception as e:   # a bug: the caller hears of it, the lane goes on
+            log.exception("MQTT %s on %s", item["verb"], lane.head)
+            return self._reply(item, parsed.request_id, *wire.error_body(e))
+        self._reply(item, parsed.request_id, wire.ok_status(parsed.command), out.as_dict())
+        if item["verb"] == "preset":
+            self._pub.put(("presets", lane.head))
+
+    def _reply(self, item: dict, rid, status: int, body) -> None:
+        payload = wire.reply(rid, status, body)
+        self.link.publish(self.topics.reply(self.site, item["head"]), payload, qos=1)
+        if item.get("response"):
+            from paho.mqtt.packettypes import PacketTypes
+            pr = props(PacketTypes.PUBLISH, CorrelationData=item.get("correlation"))
+            self.link.publish(item["response"], payload, qos=1, properties=pr)
+
+    # -- state and events --------------------------------------------------------------------
+    def _on_event(self, ev: dict) -> None:
+        """From whatever thread published it (a head's worker): only queue it."""
+        if self._running and ev.get("head") in self._lanes:
+            self._pub.put(("event", ev))
+
+    def _publish_loop(self) -> None:
+        next_full = next_presets = 0.0
+        while True:
+            try:
+                items = [self._pub.get(timeout=0.25)]
+            except queue.Empty:
+                items = []
+            while True:
+                try:
+                    items.append(self._pub.get_nowait())
+                except queue.Empty:
+                    break
+            if None in items:
+                return
+            dirty, presets, force, discovery = set(), set(), False, False
+            for it in items:
+                if it[0] == "event":
+                    ev = it[1]
+                    if self.link.connected:
+                        self.link.publish(self.topics.events(self.site, ev["head"]), _jsonb(ev), qos=0)
+                    dirty.add(ev["head"])
+                elif it[0] == "all":
+                    force = True
+                elif it[0] == "presets":
+                    presets.add(it[1])
+                elif it[0] == "discovery":
+                    discovery = True
+            now = time.monotonic()
+            if force or now >= next_full:
+                dirty, next_full = set(self.heads), now + FULL_REFRESH_S
+            if force or now >= next_presets:
+                presets, next_presets = set(self.heads), now + PRESETS_REFRESH_S
+            for h in dirty:
+                self._publish_state(h, force)
+            for h in presets:
+                self._publish_presets(h, force or discovery)
+            if discovery and not force:
+                for h in self.heads:
+                    self._publish_discovery(h)
+
+    def _publish_state(self, head: str, force: bool) -> None:
+        if not self.link.connected:
+            return
+        try:
+            view = self.control.head_view(head)
+        except Exception:
+            log.exception("state of %s", head)
+            return
+        key = _jsonb({k: v for k, v in view.items() if k != "time"})
+        if force or self._states.get(head) != key:
+            self.link.publish(self.topics.state(self.site, head), _jsonb(view), qos=1, retain=True)
+            self._states[head] = key
+            if self.discovery is not None and force:
+                self._publish_discovery(head)
+
+    def _publish_presets(self, head: str, force: bool) -> None:
+        if not self.link.connected:
+            return
+        try:
+            presets = [p.as_dict() for p in self.control.presets(head)]
+        except Exception:
+            log.exception("presets of %s", head)
+            return
+        data = _jsonb(presets)
+        if force or self._presets.get(head) != data:
+            self.link.publish(self.topics.presets(self.site, head), data, qos=1, retain=True)
+            changed = self._presets.get(head) != data
+            self._presets[head] = data
+            if self.discovery is not None and changed:
+                self._publish_discovery(head)
+
+    def _publish_discovery(self, head: str) -> None:
+        try:
+            view = self.control.head_view(head)
+            presets = [p.name for p in self.control.presets(head)]
+        except Exception:
+            log.exception("discovery of %s", head)
+            return
+        for topic, payload in self.discovery.messages(head, view, presets):
+            self.link.publish(topic, payload, qos=1, retain=True)
+
+
+def attach(app, cfg: MqttConfig, **kw) -> MqttAdapter:
+    """Run an adapter with ``app``: started after the service's heads, stopped (``offline``) before them."""
+    import contextlib
+    adapter = MqttAdapter(cfg, app.state.control, **kw)
+    inner = app.router.lifespan_context
+
+    @contextlib.asynccontextmanager
+    async def lifespan(a):
+        async with inner(a) as state:
+            adapter.start()
+            try:
+                yield state
+            finally:
+                import asyncio
+                await asyncio.get_running_loop().run_in_executor(None, adapter.stop)
+    app.router.lifespan_context = lifespan
+    app.state.mqtt = adapter
+    return adapter

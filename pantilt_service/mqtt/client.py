@@ -1,0 +1,192 @@
+"""One MQTT 5 connection that keeps itself up (paho-mqtt 2.x), for the service and the fleet front.
+
+- ``mqtt://`` or ``mqtts://`` (TLS; the system's CAs or ``ca_file``), credentials from the
+  arguments or the URL's user part;
+- the session outlives reconnects (clean start only on the process's first connect, a session
+  expiry interval after it): what the broker queued for us at QoS 1 while the link was down
+  arrives after it, and a restarted process does not get its previous life's commands;
+- reconnects within ``max_backoff_s`` of the broker's return, subscriptions renewed each time,
+  and ``on_connect`` hooks run in paho's network thread, where the caller republishes its state.
+"""
+
+from __future__ import annotations
+
+import logging
+import ssl
+import threading
+import uuid
+from dataclasses import dataclass
+from typing import Callable
+from urllib.parse import unquote, urlsplit
+
+import paho.mqtt.client as paho
+from paho.mqtt.enums import CallbackAPIVersion, MQTTProtocolVersion
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
+
+from calibration.errors import ConfigError
+
+log = logging.getLogger("pantilt.mqtt")
+
+SESSION_EXPIRY_S = 300   # the broker keeps our subscriptions and queued commands this long after a drop
+
+
+@dataclass(frozen=True)
+class BrokerAddress:
+    host: str
+    port: int
+    tls: bool
+    username: str | None
+    password: str | None
+
+    @classmethod
+    def parse(cls, url: str, username: str | None = None, password: str | None = None) -> "BrokerAddress":
+        try:
+            u = urlsplit(url)
+            port = u.port
+        except ValueError as e:
+            raise ConfigError(f"MQTT URL {url!r}: {e}", "mqtt.url") from None
+        if u.scheme not in ("mqtt", "mqtts") or not u.hostname:
+            raise ConfigError(f"the MQTT URL must be mqtt://HOST[:PORT] or mqtts://HOST[:PORT], not {url!r}",
+                              "mqtt.url")
+        tls = u.scheme == "mqtts"
+        return cls(u.hostname, port or (8883 if tls else 1883), tls,
+                   username or (unquote(u.username) if u.username else None),
+                   password if password is not None else (unquote(u.password) if u.password else None))
+
+    def __str__(self) -> str:   # no password
+        return f"{'mqtts' if self.tls else 'mqtt'}://{self.username + '@' if self.username else ''}" \
+               f"{self.host}:{self.port}"
+
+
+def props(kind: int, **values) -> Properties:
+    """MQTT 5 properties of a packet type, e.g. ``props(PacketTypes.PUBLISH, MessageExpiryInterval=5)``."""
+    p = Properties(kind)
+    for k, v in values.items():
+        if v is not None:
+            setattr(p, k, v)
+    return p
+
+
+class MqttLink:
+    """A paho client on its own network thread; ``start()`` returns at once and keeps trying."""
+
+    def __init__(self, url: str, *, client_id: str | None = None, username: str | None = None,
+                 password: str | None = None, keepalive: int = 30, will: tuple[str, str] | None = None,
+                 ca_file: str | None = None, min_backoff_s: float = 0.2, max_backoff_s: float = 2.0,
+                 session_expiry_s: int = SESSION_EXPIRY_S):
+        self.address = BrokerAddress.parse(url, username, password)
+        self.client_id = client_id or f"pantilt-{uuid.uuid4().hex[:12]}"
+        self.keepalive = keepalive
+        self.session_expiry_s = session_expiry_s
+        c = self.client = paho.Client(CallbackAPIVersion.VERSION2, client_id=self.client_id,
+                                      protocol=MQTTProtocolVersion.MQTTv5)
+        if self.address.username:
+            c.username_pw_set(self.address.username, self.address.password)
+        if self.address.tls:
+            ctx = ssl.create_default_context(cafile=ca_file)
+            c.tls_set_context(ctx)
+        if will is not None:
+            c.will_set(will[0], will[1], qos=1, retain=True)
+        c.reconnect_delay_set(min_backoff_s, max_backoff_s)
+        c.max_queued_messages_set(10_000)
+        c.on_connect = self._on_connect
+        c.on_disconnect = self._on_disconnect
+        self._subs: dict[str, int] = {}
+        self._connect_hooks: list[Callable[[bool], None]] = []
+        self._disconnect_hooks: list[Callable[[], None]] = []
+        self._connected = threading.Event()
+        self._lock = threading.Lock()
+        self.connects = 0
+        self.last_error: str | None = None
+        self._stopping = False
+
+    # -- set-up ----------------------------------------------------------------------------
+    def on_connect(self, fn: Callable[[bool], None]) -> None:
+        """``fn(session_present)`` after every (re)connect, in the network thread."""
+        self._connect_hooks.append(fn)
+
+    def on_disconnect(self, fn: Callable[[], None]) -> None:
+        self._disconnect_hooks.append(fn)
+
+    def subscribe(self, topic: str, handler: Callable[[paho.MQTTMessage], None], qos: int = 1) -> None:
+        """Route messages matching ``topic`` to ``handler`` (network thread); renewed on reconnect."""
+        self.client.message_callback_add(topic, lambda _c, _u, msg: self._guard(handler, msg))
+        with self._lock:
+            self._subs[topic] = qos
+        if self.connected:
+            self.client.subscribe(topic, qos)
+
+    def _guard(self, handler, msg) -> None:
+        try:
+            handler(msg)
+        except Exception:   # a bug in one handler must not take down the network thread
+            log.exception("MQTT handler for %s failed", msg.topic)
+
+    def start(self) -> "MqttLink":
+        self.client.connect_async(self.address.host, self.address.port, self.keepalive,
+                                  clean_start=paho.MQTT_CLEAN_START_FIRST_ONLY,
+                                  properties=props(PacketTypes.CONNECT, SessionExpiryInterval=self.session_expiry_s))
+        self.client.loop_start()
+        return self
+
+    def stop(self, last: list[tuple[str, str, bool]] = (), timeout: float = 2.0) -> None:
+        """Publish ``last`` ((topic, payload, retain), QoS 1), wait for them briefly, disconnect.
+
+        A clean disconnect ends the session (expiry 0): nothing is queued for a stopped process.
+        """
+        self._stopping = True
+        if self.connected:
+            infos = [self.client.publish(t, p, qos=1, retain=r) for t, p, r in last]
+            for info in infos:
+                try:
+                    info.wait_for_publish(timeout)
+                except (RuntimeError, ValueError):
+                    pass
+            self.client.disconnect(properties=props(PacketTypes.DISCONNECT, SessionExpiryInterval=0))
+        self.client.loop_stop()
+
+    # -- state -----------------------------------------------------------------------------
+    @property
+    def connected(self) -> bool:
+        return self._connected.is_set()
+
+    def wait_connected(self, timeout: float) -> bool:
+        return self._connected.wait(timeout)
+
+    def publish(self, topic: str, payload: str | bytes, *, qos: int = 1, retain: bool = False,
+                properties: Properties | None = None):
+        return self.client.publish(topic, payload, qos=qos, retain=retain, properties=properties)
+
+    # -- paho callbacks (network thread) -----------------------------------------------------
+    def _on_connect(self, client, userdata, flags, reason_code, properties) -> None:
+        if reason_code.is_failure:
+            self.last_error = f"the broker refused the connection: {reason_code}"
+            log.warning("MQTT %s: %s", self.address, self.last_error)
+            return
+        self.connects += 1
+        self.last_error = None
+        with self._lock:
+            subs = list(self._subs.items())
+        if subs:
+            client.subscribe([(t, q) for t, q in subs])
+        self._connected.set()
+        log.info("MQTT connected to %s as %s (session %s)", self.address, self.client_id,
+                 "kept" if flags.session_present else "new")
+        for fn in self._connect_hooks:
+            try:
+                fn(bool(flags.session_present))
+            except Exception:
+                log.exception("MQTT on-connect hook failed")
+
+    def _on_disconnect(self, client, userdata, flags, reason_code, properties) -> None:
+        was = self.connected
+        self._connected.clear()
+        if was and not self._stopping:
+            self.last_error = f"disconnected: {reason_code}"
+            log.warning("MQTT %s: %s; reconnecting", self.address, self.last_error)
+        for fn in self._disconnect_hooks:
+            try:
+                fn()
+            except Exception:
+                log.exception("MQTT on-disconnect hook failed")

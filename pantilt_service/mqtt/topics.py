@@ -1,0 +1,89 @@
+"""The topic layout (spec section 10), in one place for the service, the fleet front and the tests.
+
+    <prefix>/<site>/availability          retained  online / offline (the service's last will)
+    <prefix>/<site>/<head>/state          retained  the head's state, as GET /heads/{id}
+    <prefix>/<site>/<head>/presets        retained  the head's presets, as GET /heads/{id}/presets
+    <prefix>/<site>/<head>/events                   the head's events, as on the SSE stream
+    <prefix>/<site>/<head>/cmd/<verb>               a command: the REST body (+ request_id, expires_at)
+    <prefix>/<site>/<head>/reply                    {"request_id", "status", "body"}
+    <prefix>/_reply/<account>/...                   MQTT 5 response topics (writable by services)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from calibration.errors import ConfigError
+
+#: the command verbs; a verb beyond these is refused in its reply
+VERBS = ("move", "halt", "home", "velocity", "preset", "point", "center")
+
+
+def check_name(value: str, what: str) -> str:
+    """A topic level: letters, digits, '-', '_', '.', starting with a letter or digit (no wildcards)."""
+    if not isinstance(value, str) or not value or not value[0].isalnum() \
+            or not all(c.isalnum() or c in "-_." for c in value):
+        raise ConfigError(f"{what} {value!r} may hold only letters, digits, '-', '_' and '.', starting with a "
+                          "letter or digit (it is a topic level)", what)
+    return value
+
+
+@dataclass(frozen=True)
+class Topics:
+    prefix: str = "pantilt"
+
+    # -- one site's topics -------------------------------------------------------------------
+    def availability(self, site: str) -> str:
+        return f"{self.prefix}/{site}/availability"
+
+    def state(self, site: str, head: str) -> str:
+        return f"{self.prefix}/{site}/{head}/state"
+
+    def presets(self, site: str, head: str) -> str:
+        return f"{self.prefix}/{site}/{head}/presets"
+
+    def events(self, site: str, head: str) -> str:
+        return f"{self.prefix}/{site}/{head}/events"
+
+    def cmd(self, site: str, head: str, verb: str) -> str:
+        return f"{self.prefix}/{site}/{head}/cmd/{verb}"
+
+    def reply(self, site: str, head: str) -> str:
+        return f"{self.prefix}/{site}/{head}/reply"
+
+    def site_commands(self, site: str) -> str:
+        """What a service subscribes to: every command to its heads."""
+        return f"{self.prefix}/{site}/+/cmd/+"
+
+    def response_base(self, account: str) -> str:
+        return f"{self.prefix}/_reply/{account}"
+
+    # -- the fleet's subscriptions -----------------------------------------------------------
+    def all_availability(self) -> str:
+        return f"{self.prefix}/+/availability"
+
+    def all_states(self) -> str:
+        return f"{self.prefix}/+/+/state"
+
+    def all_presets(self) -> str:
+        return f"{self.prefix}/+/+/presets"
+
+    def all_events(self) -> str:
+        return f"{self.prefix}/+/+/events"
+
+    # -- parsing ------------------------------------------------------------------------------
+    def parse(self, topic: str) -> tuple[str, str | None, str, str | None] | None:
+        """``(site, head, kind, verb)`` of one of our topics, else None.
+
+        kind is availability, state, presets, events, reply or cmd (verb set only for cmd).
+        """
+        if not topic.startswith(self.prefix + "/"):
+            return None
+        parts = topic[len(self.prefix) + 1:].split("/")
+        if len(parts) == 2 and parts[1] == "availability" and not parts[0].startswith("_"):
+            return parts[0], None, "availability", None
+        if len(parts) == 3 and parts[2] in ("state", "presets", "events", "reply") and not parts[0].startswith("_"):
+            return parts[0], parts[1], parts[2], None
+        if len(parts) == 4 and parts[2] == "cmd" and not parts[0].startswith("_"):
+            return parts[0], parts[1], "cmd", parts[3]
+        return None

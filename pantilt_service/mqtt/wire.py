@@ -1,0 +1,224 @@
+"""What travels on the command topics: a payload to a core command and its Meta, an outcome to a reply.
+
+A command's payload is the REST body of its verb, checked by the same pydantic models as REST
+(``pantilt_service.schemas``), plus ``"request_id"`` and ``"expires_at"`` (Unix seconds). MQTT 5
+correlation data stands in for a missing request_id, and a message expiry interval becomes an
+``expires_at`` counted from when the message arrived (the earlier of the two wins). The core, not
+this module, refuses the expired and the duplicated.
+
+A reply is ``{"request_id", "status", "body"}``: status as REST's HTTP status for the same thing
+(202 for an accepted move, 422 for a limit, 409 for a duplicate or an expired command ...), body
+the REST answer or the error (``{"detail", "error"}``). Kinds map to statuses in :data:`STATUS_BY_KIND`
+and only there.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from ..core import commands as C
+from ..core.errors import ConfigError, LimitError, error_kind
+from ..schemas import PRESET_NAME, CenterIn, MoveIn, PointIn, PresetIn, VelocityIn, _In
+
+STATUS_BY_KIND: dict[str, int] = {
+    "not_found": 404, "unauthorized": 401, "forbidden": 403, "busy": 409, "no_calibration": 409,
+    "superseded": 409, "expired": 409, "duplicate": 409, "limit": 422, "unsupported": 422, "pointing": 422,
+    "calibration": 422, "invalid": 422, "validation": 422, "invalid_json": 400, "too_large": 413, "unknown_verb": 404,
+    "timeout": 504, "unavailable": 503, "unit_refused": 422, "protocol": 502, "refused": 400, "internal": 500,
+}
+MAX_PAYLOAD = 64 * 1024          # a command is a few hundred bytes
+MAX_REQUEST_ID = 128
+MAX_ERRORS = 50
+
+
+class PresetName(_In):
+    """``cmd/preset`` going to (default) or deleting a stored preset: its name."""
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(min_length=1, max_length=64)
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if not PRESET_NAME.match(v):
+            raise ValueError("a preset name is 1-64 letters, digits, space, '_', '.', '-' starting with a "
+                             "letter or digit")
+        return v
+
+
+class Empty(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+@dataclass(frozen=True)
+class Parsed:
+    command: object          # a core command
+    meta: C.Meta
+    request_id: str | None
+
+
+class Refused(Exception):
+    """A command payload refused before the core saw it; ``reply`` is its reply body."""
+
+    def __init__(self, kind: str, detail: str, request_id: str | None = None, **extra):
+        super().__init__(detail)
+        self.kind, self.request_id = kind, request_id
+        self.body = {"detail": detail, "error": kind, **extra}
+
+
+def _axis(deg, steps) -> C.Axis | None:
+    return None if deg is None and steps is None else C.Axis(deg=deg, steps=steps)
+
+
+def _validate(model: type[BaseModel], body: dict, rid):
+    try:
+        return model.model_validate(body)
+    except ValidationError as e:
+        errs = e.errors()
+        parts = [f"{'.'.join(str(x) for x in err.get('loc', ())) or 'body'}: {err.get('msg', 'invalid')}"
+                 for err in errs[:5]]
+        clean = [{"loc": [str(x) for x in err.get("loc", ())], "msg": str(err.get("msg", "")),
+                  "type": str(err.get("type", ""))} for err in errs[:MAX_ERRORS]]
+        raise Refused("validation", "; ".join(parts) or "invalid command", rid, errors=clean) from None
+
+
+def command_for(verb: str, body: dict, rid=None):
+    """The core command of ``verb`` with REST body ``body`` (request_id and expires_at removed)."""
+    if verb == "move":
+        b = _validate(MoveIn, body, rid)
+        return C.Move(_axis(b.pan_deg, b.pan_steps), _axis(b.tilt_deg, b.tilt_steps), relative=b.relative)
+    if verb == "velocity":
+        b = _validate(VelocityIn, body, rid)
+        return C.Velocity(b.pan_deg_s, b.tilt_deg_s, b.timeout_s)
+    if verb == "home":
+        _validate(Empty, body, rid)
+        return C.Home()
+    if verb == "halt":
+        return C.Halt("mqtt")   # whatever else the body holds: a halt always halts
+    if verb == "point":
+        b = _validate(PointIn, body, rid)
+        return C.Point(tuple(b.world), None if b.pixel is None else tuple(b.pixel), move=b.move)
+    if verb == "center":
+        b = _validate(CenterIn, body, rid)
+        return C.Center(tuple(b.pixel), b.depth, move=b.move)
+    if verb == "preset":
+        body = dict(body)
+        action = body.pop("action", "goto")
+        if action == "goto":
+            return C.GotoPreset(_validate(PresetName, body, rid).name)
+        if action == "delete":
+            return C.DeletePreset(_validate(PresetName, body, rid).name)
+        if action == "save":
+            b = _validate(PresetIn, body, rid)
+            return C.SavePreset(b.name, _axis(b.pan_deg, b.pan_steps), _axis(b.tilt_deg, b.tilt_steps))
+        raise Refused("validation", f"action must be 'goto' (the default), 'save' or 'delete', not {action!r}", rid)
+    from .topics import VERBS
+    raise Refused("unknown_verb", f"no command {verb!r}; the verbs are {', '.join(VERBS)}", rid)
+
+
+def parse(verb: str, payload: bytes, *, correlation: bytes | None = None, expiry_interval: float | None = None,
+          received_at: float | None = None) -> Parsed:
+    """A command message to its core command and Meta; :class:`Refused` with the reply body when it is bad."""
+    rid = _correlation_id(correlation)
+    if len(payload) > MAX_PAYLOAD:
+        raise Refused("too_large", f"a command payload is at most {MAX_PAYLOAD} bytes, not {len(payload)}", rid)
+    body: object = {}
+    if payload.strip():
+        try:
+            body = json.loads(payload)
+        except RecursionError:
+            raise Refused("invalid_json", "the payload can't be parsed as JSON: it is nested too deeply", rid) \
+                from None
+        except UnicodeDecodeError as e:
+            raise Refused("invalid_json", f"the payload is not UTF-8 text (byte {e.start})", rid) from None
+        except ValueError as e:
+            raise Refused("invalid_json", f"the payload can't be parsed as JSON: {str(e)[:200]}", rid) from None
+    if not isinstance(body, dict):
+        raise Refused("validation", f"the payload must be a JSON object (the REST body), not {type(body).__name__}",
+                      rid)
+    body = dict(body)
+    if "request_id" in body:
+        rid = _request_id(body.pop("request_id"), rid)
+    expires_at = None
+    if "expires_at" in body:
+        expires_at = body.pop("expires_at")
+        if isinstance(expires_at, bool) or not isinstance(expires_at, (int, float)) or not math.isfinite(expires_at):
+            raise Refused("validation", f"expires_at must be Unix seconds (a finite number), not {expires_at!r}", rid)
+        expires_at = float(expires_at)
+    if expiry_interval is not None:
+        # the broker counts the interval down while it holds the message: what is left runs from now
+        by_broker = (received_at if received_at is not None else time.time()) + float(expiry_interval)
+        expires_at = by_broker if expires_at is None else min(expires_at, by_broker)
+    try:
+        command = command_for(verb, body, rid)
+    except ConfigError as e:   # a command's own shape check (the core's dataclasses)
+        raise Refused("validation", str(e), rid) from None
+    return Parsed(command, C.Meta(request_id=rid, expires_at=expires_at, origin="mqtt"), rid)
+
+
+def request_id_of(payload: bytes, correlation: bytes | None = None) -> str | None:
+    """The request_id of a command refused before it is parsed (best effort: None when there is none)."""
+    rid = _correlation_id(correlation)
+    if len(payload) <= MAX_PAYLOAD:
+        try:
+            body = json.loads(payload)
+            if isinstance(body, dict) and "request_id" in body:
+                rid = _request_id(body["request_id"], rid)
+        except (ValueError, RecursionError, Refused):
+            pass
+    return rid
+
+
+def _request_id(v, fallback):
+    if isinstance(v, bool) or not isinstance(v, (str, int)) or (isinstance(v, str) and not v) \
+            or len(str(v)) > MAX_REQUEST_ID:
+        raise Refused("validation", f"request_id must be a string or an integer of 1-{MAX_REQUEST_ID} characters, "
+                                    f"not {str(v)[:40]!r}", fallback)
+    return str(v)
+
+
+def _correlation_id(data: bytes | None) -> str | None:
+    if not data:
+        return None
+    try:
+        text = data.decode()
+    except UnicodeDecodeError:
+        text = "hex:" + data.hex()
+    return text[:MAX_REQUEST_ID]
+
+
+# -- replies -----------------------------------------------------------------------------------
+
+def status_of(kind: str) -> int:
+    return STATUS_BY_KIND.get(kind, 400)
+
+
+def ok_status(command) -> int:
+    if isinstance(command, C.Halt):
+        return 200
+    if isinstance(command, C.SavePreset):
+        return 201
+    if isinstance(command, C.DeletePreset):
+        return 200
+    return 202
+
+
+def reply(request_id: str | None, status: int, body) -> bytes:
+    return json.dumps({"request_id": request_id, "status": status, "body": body}, separators=(",", ":"),
+                      allow_nan=False, default=str).encode()
+
+
+def error_body(e: BaseException) -> tuple[int, dict]:
+    kind = error_kind(e)
+    body = {"detail": str(e) or type(e).__name__, "error": kind}
+    if isinstance(e, LimitError):
+        body.update(axis=e.axis, requested=e.requested, limits=list(e.limits) if e.limits is not None else None)
+    if isinstance(e, ConfigError) and getattr(e, "key", None):
+        body["key"] = e.key
+    if kind == "internal":
+        body["detail"] = "internal error (a bug; see the service log)"
+    return status_of(kind), body
