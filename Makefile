@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test run bench chromium clean
+.PHONY: install test run bench chromium mosquitto clean
 
 install: $(STAMP)
 
@@ -19,10 +19,17 @@ chromium:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
 	  else echo "chromium missing: run 'sudo apt-get install -y chromium'" >&2; fi; }
 
+# Debian's Mosquitto: the MQTT tests start their own broker (tests/mqtt), and so does `make run` when present.
+mosquitto:
+	@{ [ -x /usr/sbin/mosquitto ] || command -v mosquitto >/dev/null 2>&1; } && command -v mosquitto_passwd >/dev/null 2>&1 \
+	  && command -v mosquitto_pub >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto mosquitto-clients >/dev/null; \
+	  else echo "mosquitto missing: run 'sudo apt-get install -y mosquitto mosquitto-clients'" >&2; fi; }
+
 # Two passes: the CPU-bound tests on four workers, then the ones that measure wall-clock time
 # (marked `timing` in tests/conftest.py) on two, so they don't compete with rendering and solving.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
-test: install chromium
+test: install chromium mosquitto
 	$(PYTEST) -n 4 -m "not timing"
 	$(PYTEST) -n 2 -m timing
 
