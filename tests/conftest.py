@@ -18,6 +18,7 @@ TIMING_MODULES = {
     "tests.service.test_load", "tests.service.test_halt", "tests.drivers.test_driver_edge_cases",
     "tests.dashboard.test_dashboard", "tests.dashboard.test_api_docs", "tests.drivers.test_flir_limit_modes", "tests.service.test_velocity_limits",
     "tests.service.test_misuse",
+    "tests.mqtt.test_commands", "tests.mqtt.test_safety", "tests.mqtt.test_resilience", "tests.mqtt.test_fleet",
 }
 
 

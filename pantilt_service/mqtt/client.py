@@ -2,9 +2,11 @@
 
 - ``mqtt://`` or ``mqtts://`` (TLS; the system's CAs or ``ca_file``), credentials from the
   arguments or the URL's user part;
-- the session outlives reconnects (clean start only on the process's first connect, a session
-  expiry interval after it): what the broker queued for us at QoS 1 while the link was down
-  arrives after it, and a restarted process does not get its previous life's commands;
+- the session outlives reconnects and broker restarts (a session expiry interval, and never a
+  clean start: Mosquitto persists only sessions that did not start clean), so what the broker
+  queued for us at QoS 1 while the link was down arrives after it; a process starting first ends
+  its previous life's session (a throwaway clean connection), so it does not get that life's
+  commands;
 - reconnects within ``max_backoff_s`` of the broker's return, subscriptions renewed each time,
   and ``on_connect`` hooks run in paho's network thread, where the caller republishes its state.
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 import logging
 import ssl
 import threading
+import time
 import uuid
 from dataclasses import dataclass
 from typing import Callable
@@ -28,7 +31,7 @@ from calibration.errors import ConfigError
 
 log = logging.getLogger("pantilt.mqtt")
 
-SESSION_EXPIRY_S = 300   # the broker keeps our subscriptions and queued commands this long after a drop
+SESSION_EXPIRY_S = 120   # the broker keeps our subscriptions and queued commands this long after a drop
 
 
 @dataclass(frozen=True)
@@ -83,9 +86,9 @@ class MqttLink:
                                       protocol=MQTTProtocolVersion.MQTTv5)
         if self.address.username:
             c.username_pw_set(self.address.username, self.address.password)
-        if self.address.tls:
-            ctx = ssl.create_default_context(cafile=ca_file)
-            c.tls_set_context(ctx)
+        self._tls = ssl.create_default_context(cafile=ca_file) if self.address.tls else None
+        if self._tls is not None:
+            c.tls_set_context(self._tls)
         if will is not None:
             c.will_set(will[0], will[1], qos=1, retain=True)
         c.reconnect_delay_set(min_backoff_s, max_backoff_s)
@@ -124,18 +127,57 @@ class MqttLink:
             log.exception("MQTT handler for %s failed", msg.topic)
 
     def start(self) -> "MqttLink":
-        self.client.connect_async(self.address.host, self.address.port, self.keepalive,
-                                  clean_start=paho.MQTT_CLEAN_START_FIRST_ONLY,
-                                  properties=props(PacketTypes.CONNECT, SessionExpiryInterval=self.session_expiry_s))
-        self.client.loop_start()
+        """Connect in the background (ending a previous life's session first) and keep connected."""
+        def run():
+            self._end_old_session()
+            if self._stopping:
+                return
+            self.client.connect_async(self.address.host, self.address.port, self.keepalive, clean_start=False,
+                                      properties=props(PacketTypes.CONNECT,
+                                                       SessionExpiryInterval=self.session_expiry_s))
+            self.client.loop_start()
+        self._starter = threading.Thread(target=run, name=f"mqtt-start-{self.client_id}", daemon=True)
+        self._starter.start()
         return self
 
+    def _end_old_session(self, timeout: float = 3.0) -> None:
+        """A clean connection with our id and session expiry 0: the broker drops what it kept for us.
+
+        Best effort: a broker out of reach now gets our ordinary connection later, and a session it
+        still holds then is treated as a reconnect's (its queued commands carry their own expiry).
+        """
+        c = paho.Client(CallbackAPIVersion.VERSION2, client_id=self.client_id, protocol=MQTTProtocolVersion.MQTTv5)
+        if self.address.username:
+            c.username_pw_set(self.address.username, self.address.password)
+        if self.address.tls:
+            c.tls_set_context(self._tls)
+        done = threading.Event()
+        c.on_connect = lambda *a: done.set()
+        try:
+            c.connect(self.address.host, self.address.port, 10, clean_start=True,
+                      properties=props(PacketTypes.CONNECT, SessionExpiryInterval=0))
+            end = time.monotonic() + timeout
+            while not done.is_set() and time.monotonic() < end:
+                c.loop(0.1)
+            if done.is_set():
+                c.disconnect()
+                c.loop(0.1)
+        except (OSError, ValueError) as e:
+            log.info("MQTT %s: could not end the previous session first (%s)", self.address, e)
+        finally:
+            try:
+                c.socket() and c.socket().close()
+            except OSError:
+                pass
     def stop(self, last: list[tuple[str, str, bool]] = (), timeout: float = 2.0) -> None:
         """Publish ``last`` ((topic, payload, retain), QoS 1), wait for them briefly, disconnect.
 
         A clean disconnect ends the session (expiry 0): nothing is queued for a stopped process.
         """
         self._stopping = True
+        starter = getattr(self, "_starter", None)
+        if starter is not None:
+            starter.join(5)
         if self.connected:
             infos = [self.client.publish(t, p, qos=1, retain=r) for t, p, r in last]
             for info in infos:

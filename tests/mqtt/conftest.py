@@ -30,6 +30,13 @@ def accounts():
 
 
 @pytest.fixture
+def sim_factory():
+    pool = SimPool()
+    yield pool
+    pool.close()
+
+
+@pytest.fixture
 def broker(tmp_path):
     from pantilt_service.mqtt.broker import Mosquitto
     b = Mosquitto(tmp_path / "broker", accounts()).start()
