@@ -22,6 +22,7 @@ COMMANDS = {
     "point": "point a world point at a pixel with a calibration, and move there",
     "move": "move a configured head and wait until it stops",
     "status": "position and health of a configured head",
+    "fleet": "the REST API and dashboard for every head on an MQTT broker",
 }
 
 

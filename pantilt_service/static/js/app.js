@@ -6,9 +6,10 @@ import * as control from "./control.js";
 import * as camera from "./camera.js";
 import * as calibration from "./calibration.js";
 import * as diagnostics from "./diagnostics.js";
+import { FLEET_KEYS, fleetTags, fleetMode } from "./fleet.js";
 
 const STATE_KEYS = ["connected", "move_status", "moving", "pan", "tilt", "position_source", "error", "time",
-  "leased_by", "calibration", "limits", "protocol", "health", "reconnects"];
+  "leased_by", "calibration", "limits", "protocol", "health", "reconnects", ...FLEET_KEYS];
 let stream = null;
 let lastUpdate = new Map();
 let started = false;
@@ -52,6 +53,7 @@ async function loadRole() {
     const w = await api("/whoami");
     state.role = w.role || null;
     state.authRequired = !!w.auth_required;
+    if (w.fleet) fleetMode();
   } catch (e) {
     state.role = null;
     if (e.status === 401) state.authRequired = true;
@@ -144,7 +146,8 @@ function renderHeadItem(head) {
     h("div", { class: "tags" },
       h("span", { class: "pill " + (head.connected === false ? "UNKNOWN" : ms) }, ms),
       head.calibration ? h("span", { class: "pill ok", title: "active calibration" }, head.calibration) : h("span", { class: "pill" }, "uncalibrated"),
-      head.leased_by ? h("span", { class: "pill warn", title: "a calibration run holds this head" }, head.leased_by) : null));
+      head.leased_by ? h("span", { class: "pill warn", title: "a calibration run holds this head" }, head.leased_by) : null,
+      ...fleetTags(head)));
 }
 
 async function loadCalibration() {
