@@ -138,7 +138,7 @@ class MqttAdapter:
         p = msg.properties
         item = {"head": head, "verb": verb, "payload": bytes(msg.payload), "received": received,
                 "correlation": getattr(p, "CorrelationData", None), "response": getattr(p, "ResponseTopic", None),
-                "expiry": getattr(p, "MessageExpiryInterval", None)}
+                "expiry": getattr(p, "MessageExpiryInterval", None), "who": self._who(p)}
         lane = self._lanes.get(head)
         if lane is None:
             return self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), 404, {"detail": f"no head {head!r} at site {self.site} (heads: "
@@ -148,6 +148,13 @@ class MqttAdapter:
         if not lane.put(item):
             self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), 503, {"detail": f"head {head}: {LANE_DEPTH} commands are already waiting; "
                                                     "this one was not taken", "error": "busy"})
+
+    def _who(self, p) -> Principal:
+        """The operator account's word for who is behind it (the fleet passes its caller's name), for the audit."""
+        for k, v in getattr(p, "UserProperty", None) or ():
+            if k == "who" and v.isprintable():
+                return Principal("operator", f"mqtt:{v[:64]}")
+        return self.who
 
     def _halt(self, lane: _Lane, item: dict) -> None:
         """Halt in the network thread: before anything queued, and voiding it."""
@@ -159,7 +166,7 @@ class MqttAdapter:
             from ..core.commands import Meta
             rid, meta = e.request_id, Meta(origin="mqtt")
         try:
-            out = self.control.halt_now(lane.head, self.who, "mqtt halt", meta)
+            out = self.control.halt_now(lane.head, item["who"], "mqtt halt", meta)
             self._reply(item, rid, 200, out.as_dict())
         except PanTiltError as e:
             self._reply(item, rid, *wire.error_body(e))
@@ -176,7 +183,7 @@ class MqttAdapter:
                                {"detail": f"head {lane.head} was halted after this command arrived and before it "
                                           "was executed; nothing was done", "error": "superseded"})
         try:
-            out = self.control.execute_sync(lane.head, parsed.command, self.who, parsed.meta,
+            out = self.control.execute_sync(lane.head, parsed.command, item["who"], parsed.meta,
                                             timeout=COMMAND_TIMEOUT_S)
         except PanTiltError as e:
             return self._reply(item, parsed.request_id, *wire.error_body(e))

@@ -65,7 +65,7 @@ def test_the_fleet_lists_every_head_and_commands_them_over_mqtt(fleet):
     assert c.post("/heads/lab3:ptu1/halt").json() == {"halted": True}
     assert c.delete("/heads/lab3:ptu1/presets/gate").status_code == 204
     audit = hosts["lab3"].live.service.store.audit_log("ptu1", 20)
-    assert any(a["detail"] and a["detail"].get("origin") == "mqtt" for a in audit)
+    assert any(a["detail"] and a["detail"].get("origin") == "mqtt" and a["who"] == "mqtt:local" for a in audit)
 
     # a host that goes away: its heads stay listed, offline, and commands to them time out unexecuted
     hosts["lab2"].adapter.stop()
