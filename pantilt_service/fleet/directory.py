@@ -21,7 +21,7 @@ import uuid
 from paho.mqtt.packettypes import PacketTypes
 
 from ..core.errors import CommandTimeout, NotFound, UnavailableError
-from ..heads import EventBus
+from ..core.events import EventBus
 from ..mqtt.client import MqttLink, props
 from ..mqtt.topics import Topics
 
