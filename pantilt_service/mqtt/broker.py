@@ -70,6 +70,10 @@ def write_password_file(path: Path, accounts: list[Account]) -> None:
 
 
 def mosquitto_path() -> str | None:
+    """The broker binary: ``$PANTILT_MOSQUITTO`` when set (empty: none), else Debian's."""
+    if "PANTILT_MOSQUITTO" in os.environ:
+        exe = os.environ["PANTILT_MOSQUITTO"]
+        return exe if exe and os.access(exe, os.X_OK) else None
     return shutil.which("mosquitto") or (os.path.exists("/usr/sbin/mosquitto") and "/usr/sbin/mosquitto") or None
 
 
@@ -112,6 +116,7 @@ class Mosquitto:
             "autosave_interval 5",
             f"user {me}",                 # don't drop to 'mosquitto': it could not read our files
             "max_queued_messages 10000",
+            "set_tcp_nodelay true",       # a state or a reply goes out at once, not ~40 ms later (Nagle)
             f"log_dest file {self.dir / 'mosquitto.log'}",
             "log_type error", "log_type warning", "log_type notice", "log_type information",
             "connection_messages true",

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import logging
+import socket
 import ssl
 import threading
 import time
@@ -71,6 +72,14 @@ def props(kind: int, **values) -> Properties:
     return p
 
 
+def _no_delay(_client, _userdata, sock) -> None:
+    """Small messages out at once: Nagle's algorithm and delayed ACKs held a state or a reply ~40 ms."""
+    try:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    except (OSError, AttributeError):
+        pass
+
+
 class MqttLink:
     """A paho client on its own network thread; ``start()`` returns at once and keeps trying."""
 
@@ -93,6 +102,7 @@ class MqttLink:
             c.will_set(will[0], will[1], qos=1, retain=True)
         c.reconnect_delay_set(min_backoff_s, max_backoff_s)
         c.max_queued_messages_set(10_000)
+        c.on_socket_open = _no_delay
         c.on_connect = self._on_connect
         c.on_disconnect = self._on_disconnect
         self._subs: dict[str, int] = {}
