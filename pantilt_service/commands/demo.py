@@ -23,6 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="what the simulated unit speaks (default %(default)s)")
     p.add_argument("--rig", help="a rig file instead of the example for --protocol")
     p.add_argument("--database", default="pantilt-demo.db", help="SQLite file (default ./pantilt-demo.db)")
+    p.add_argument("--no-mqtt", action="store_true",
+                   help="don't start a Mosquitto for the demo (by default it does when Mosquitto is installed)")
 
 
 def demo_config(rig, serial_url: str, camera_url: str, *, host="127.0.0.1", port=8000, database="pantilt-demo.db"):
@@ -49,6 +51,7 @@ def run(args) -> int:
     from .serve import serve
     rig = load_rig(args.rig or RIGS / RIG_FOR[args.protocol])
     sim = Simulator(rig)
+    broker = None
     try:
         shost, sport = sim.start_tcp("127.0.0.1", 0)
         chost, cport = sim.start_camera("127.0.0.1", 0)
@@ -56,6 +59,13 @@ def run(args) -> int:
               f"camera http://{chost}:{cport}/snapshot.png", flush=True)
         config = demo_config(rig, f"socket://{shost}:{sport}", f"http://{chost}:{cport}/snapshot.png",
                              host=args.host, port=args.port, database=args.database)
+        if not getattr(args, "no_mqtt", False):
+            from ..mqtt.demo import start_demo_broker
+            started = start_demo_broker()
+            if started is not None:
+                broker, config.mqtt = started
         return serve(config, banner="pantilt demo")
     finally:
         sim.close()
+        if broker is not None:
+            broker.stop()
