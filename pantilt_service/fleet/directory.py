@@ -112,6 +112,9 @@ class FleetDirectory:
         if not self.link.connected:
             raise UnavailableError(f"the fleet is not connected to the broker {self.link.address} "
                                    f"({self.link.last_error or 'connecting'}); nothing was sent")
+        if self.sites().get(site) == "offline":
+            raise UnavailableError(f"site {site} is offline (its service's last will, or it stopped): nothing was "
+                                   f"sent to {fid}")
         rid = uuid.uuid4().hex
         loop = asyncio.get_running_loop()
         fut = loop.create_future()

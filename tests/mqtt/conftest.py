@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import json
-import queue
 import threading
 import time
 import uuid
@@ -112,7 +111,6 @@ class Client:
         from pantilt_service.mqtt.client import MqttLink
         self.link = MqttLink(f"mqtt://127.0.0.1:{broker.port}", username=user, password=PASSWORDS.get(user, user),
                              client_id=client_id or f"test-{user}-{uuid.uuid4().hex[:6]}", keepalive=5, **link)
-        self.messages: "queue.Queue" = queue.Queue()
         self.seen: list = []
         self._lock = threading.Lock()
         self._replies: dict[str, dict] = {}
@@ -133,7 +131,6 @@ class Client:
     def _got(self, msg):
         with self._lock:
             self.seen.append((msg.topic, bytes(msg.payload), msg.retain, msg.properties))
-        self.messages.put((msg.topic, bytes(msg.payload)))
         if msg.topic.endswith("/reply") or "/_reply/" in msg.topic:
             try:
                 r = json.loads(msg.payload)

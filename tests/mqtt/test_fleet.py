@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from tests.dashboard.conftest import CHROMIUM_ARGS, chromium_path
+from tests.dashboard.conftest import CHROMIUM_ARGS, MAX_SCREENSHOT_BYTES, SCREENSHOTS, chromium_path
 from tests.service.conftest import Live
 
 from .conftest import PASSWORDS, wait_for
@@ -67,11 +67,14 @@ def test_the_fleet_lists_every_head_and_commands_them_over_mqtt(fleet):
     audit = hosts["lab3"].live.service.store.audit_log("ptu1", 20)
     assert any(a["detail"] and a["detail"].get("origin") == "mqtt" and a["who"] == "mqtt:local" for a in audit)
 
-    # a host that goes away: its heads stay listed, offline, and commands to them time out unexecuted
+    # a host that goes away: its heads stay listed, offline, and commands to them are refused unsent
     hosts["lab2"].adapter.stop()
     wait_for(lambda: not c.get("/heads/lab2:pelco1").json()["available"], 5, what="lab2 offline")
     v = c.get("/heads/lab2:pelco1").json()
     assert v["availability"] == "offline" and v["connected"] is False
+    r = c.post("/heads/lab2:pelco1/move", json={"pan_deg": 3})
+    assert r.status_code == 503 and "offline" in r.json()["detail"]
+    assert hosts["lab2"].worker().state().pan_steps == 0
 
 
 def test_the_dashboard_lists_every_heads_site_and_moves_one_on_another_host(fleet, tmp_path):
@@ -93,8 +96,10 @@ def test_the_dashboard_lists_every_heads_site_and_moves_one_on_another_host(flee
             text = page.locator('[id="head-lab2:pelco1"]').inner_text()
             assert "lab2" in text and "online" in text and "pelco-d" in text
             assert page.title() == "pantilt · fleet"
+            assert "stay on each host" in page.locator("#camera-empty").inner_text()
             # select the head on the third host and send it somewhere
             page.click('[id="head-lab3:ptu1"]')
+            assert "stay on each host" in page.locator("#camera-empty").inner_text()
             page.wait_for_function("document.getElementById('pan-deg').textContent !== '—'")
             page.fill("#goto-pan", "12")
             page.fill("#goto-tilt", "-3")
@@ -111,7 +116,12 @@ def test_the_dashboard_lists_every_heads_site_and_moves_one_on_another_host(flee
             hosts["lab1"].adapter.stop()
             page.wait_for_function("document.getElementById('head-lab1:ptu1').innerText.includes('offline')",
                                    timeout=10000)
-            page.screenshot(path=str(tmp_path / "fleet.png"))
+            shot = SCREENSHOTS / "fleet.png"   # docs/fleet.md shows it
+            page.screenshot(path=str(shot))
+            if shot.stat().st_size > MAX_SCREENSHOT_BYTES:
+                from PIL import Image
+                with Image.open(shot) as im:
+                    im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(shot, optimize=True)
             assert not errors, errors
         finally:
             browser.close()

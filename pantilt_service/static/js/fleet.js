@@ -2,7 +2,10 @@
 // site and whether its host is online (the host's last will says offline); the camera, calibration
 // and diagnostics stay on the hosts' own dashboards.
 
-import { h, $ } from "./state.js";
+import { h, $, bus } from "./state.js";
+
+const NO_CAMERA = "camera images stay on each host: open its own dashboard";
+let on = false;
 
 /** Head fields only the fleet sends; the head list re-renders when they change. */
 export const FLEET_KEYS = ["site", "available", "availability"];
@@ -20,6 +23,8 @@ export function fleetTags(head) {
 
 /** The page as the fleet front: title, and only the operate tab (the rest lives on the hosts). */
 export function fleetMode() {
+  if (on) return;
+  on = true;
   document.body.classList.add("fleet");
   document.title = "pantilt · fleet";
   const small = document.querySelector(".brand small");
@@ -29,6 +34,7 @@ export function fleetMode() {
   });
   const live = $("cam-live");
   if (live) live.checked = false;   // images stay on the hosts
-  const empty = $("camera-empty");
-  if (empty) empty.textContent = "camera images stay on each host: open its own dashboard";
+  const say = () => { const empty = $("camera-empty"); if (empty) { empty.hidden = false; empty.textContent = NO_CAMERA; } };
+  say();
+  bus.on("select", say);   // after the camera's own "loading…"
 }
