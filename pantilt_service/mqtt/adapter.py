@@ -94,6 +94,8 @@ class MqttAdapter:
             from .discovery import Discovery
             self.discovery = Discovery(cfg.discovery_prefix, self.topics, self.site)
         self.link.subscribe(self.topics.site_commands(self.site), self._on_command, qos=1)
+        # retained state of heads this site no longer has (renamed, removed): cleared, or the fleet shows ghosts
+        self.link.subscribe(f"{self.topics.prefix}/{self.site}/+/state", self._on_own_retained, qos=1, no_local=True)
         if self.discovery is not None:
             self.link.subscribe(f"{cfg.discovery_prefix}/status", self._on_ha_status, qos=1)
         self.link.on_connect(self._on_connect)
@@ -124,6 +126,13 @@ class MqttAdapter:
     def _on_connect(self, session_present: bool) -> None:
         self.link.publish(self.topics.availability(self.site), "online", qos=1, retain=True)
         self._pub.put(("all",))
+
+    def _on_own_retained(self, msg) -> None:
+        where = self.topics.parse(msg.topic)
+        if msg.retain and msg.payload and where is not None and where[1] not in self._lanes:
+            log.info("clearing the retained state of %s/%s: no such head here now", self.site, where[1])
+            for topic in (self.topics.state(self.site, where[1]), self.topics.presets(self.site, where[1])):
+                self.link.publish(topic, b"", qos=1, retain=True)
 
     def _on_ha_status(self, msg) -> None:
         if msg.payload.strip() == b"online":

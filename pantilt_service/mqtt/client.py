@@ -27,6 +27,7 @@ import paho.mqtt.client as paho
 from paho.mqtt.enums import CallbackAPIVersion, MQTTProtocolVersion
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
+from paho.mqtt.subscribeoptions import SubscribeOptions
 
 from calibration.errors import ConfigError
 
@@ -105,7 +106,7 @@ class MqttLink:
         c.on_socket_open = _no_delay
         c.on_connect = self._on_connect
         c.on_disconnect = self._on_disconnect
-        self._subs: dict[str, int] = {}
+        self._subs: dict[str, SubscribeOptions] = {}
         self._connect_hooks: list[Callable[[bool], None]] = []
         self._disconnect_hooks: list[Callable[[], None]] = []
         self._connected = threading.Event()
@@ -122,13 +123,18 @@ class MqttLink:
     def on_disconnect(self, fn: Callable[[], None]) -> None:
         self._disconnect_hooks.append(fn)
 
-    def subscribe(self, topic: str, handler: Callable[[paho.MQTTMessage], None], qos: int = 1) -> None:
-        """Route messages matching ``topic`` to ``handler`` (network thread); renewed on reconnect."""
+    def subscribe(self, topic: str, handler: Callable[[paho.MQTTMessage], None], qos: int = 1,
+                  no_local: bool = False) -> None:
+        """Route messages matching ``topic`` to ``handler`` (network thread); renewed on reconnect.
+
+        ``no_local``: not our own publications (MQTT 5), only others' and the retained ones.
+        """
         self.client.message_callback_add(topic, lambda _c, _u, msg: self._guard(handler, msg))
+        options = SubscribeOptions(qos=qos, noLocal=no_local)
         with self._lock:
-            self._subs[topic] = qos
+            self._subs[topic] = options
         if self.connected:
-            self.client.subscribe(topic, qos)
+            self.client.subscribe(topic, options=options)
 
     def _guard(self, handler, msg) -> None:
         try:
@@ -221,7 +227,7 @@ class MqttLink:
         with self._lock:
             subs = list(self._subs.items())
         if subs:
-            client.subscribe([(t, q) for t, q in subs])
+            client.subscribe(subs)
         self._connected.set()
         log.info("MQTT connected to %s as %s (session %s)", self.address, self.client_id,
                  "kept" if flags.session_present else "new")

@@ -146,3 +146,16 @@ def test_broker_restart_mid_stream_loses_and_doubles_nothing_and_state_comes_bac
     again.retained(f"pantilt/lab1/{h}/presets", 5)
     assert again.retained("pantilt/lab1/availability", 5) == b"online"
     assert time.monotonic() - t0 < 5
+
+
+def test_a_head_no_longer_configured_is_cleared_from_the_broker(broker, client, mqtt_serve):
+    """A retained state from before a head was renamed or removed would show a ghost at the fleet."""
+    old = client("lab1")
+    old.publish("pantilt/lab1/oldhead/state", json.dumps({"id": "oldhead", "connected": True}), retain=True)
+    old.publish("pantilt/lab1/oldhead/presets", "[]", retain=True)
+    time.sleep(0.3)
+    mqtt_serve("lab1")
+    watch = client("viewer", "pantilt/lab1/+/state")
+    wait_for(lambda: not any(t == "pantilt/lab1/oldhead/state" for t, _p, _r, _pr in watch.seen)
+             and any(t == "pantilt/lab1/ptu1/state" for t, _p, _r, _pr in watch.seen), 5,
+             what="only the configured head retained")
