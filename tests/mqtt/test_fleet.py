@@ -125,3 +125,37 @@ def test_the_dashboard_lists_every_heads_site_and_moves_one_on_another_host(flee
             assert not errors, errors
         finally:
             browser.close()
+
+
+def test_pantilt_fleet_on_the_command_line(mqtt_serve, broker, tmp_path):
+    import os
+    import re
+    import subprocess
+    import sys
+    import threading
+
+    import httpx
+
+    from tests.conftest import ROOT
+    mqtt_serve("lab1")
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PANTILT_MQTT_PASSWORD=PASSWORDS["op"])
+    cmd = [sys.executable, "-m", "pantilt_service.cli", "fleet", "--mqtt", f"mqtt://op@127.0.0.1:{broker.port}"]
+    # an open API beyond loopback moves heads: refused without tokens
+    r = subprocess.run(cmd + ["--host", "0.0.0.0"], capture_output=True, text=True, env=env, timeout=60)
+    assert r.returncode == 1 and "server.host" in r.stderr and "tokens" in r.stderr, r.stderr
+    proc = subprocess.Popen(cmd + ["--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env)
+    try:
+        url = None
+        for line in proc.stdout:
+            m = re.search(r"(http://127\.0\.0\.1:\d+)/ ", line)
+            if m:
+                url = m.group(1)
+                break
+        assert url, "pantilt fleet did not start"
+        threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
+        wait_for(lambda: [h["id"] for h in httpx.get(f"{url}/api/v1/heads", timeout=5).json()] == ["lab1:ptu1"], 10,
+                 what="the fleet lists lab1:ptu1")
+    finally:
+        proc.terminate()
+        proc.wait(15)
