@@ -90,13 +90,16 @@ def _router(fleet: FleetDirectory) -> APIRouter:
         return [{"site": s, "availability": a, "heads": [i for i in fleet.ids() if i.split(":", 1)[0] == s]}
                 for s, a in sorted(fleet.sites().items())]
 
-    @r.get("/heads", response_model=list[FleetHeadOut], summary="every head on the broker, from its retained state")
+    # the hosts' own JSON as they sent it (a host of another version may have more fields, or fewer):
+    # the models document the shape, they don't filter it
+    @r.get("/heads", response_model=None, responses={200: {"model": list[FleetHeadOut]}},
+           summary="every head on the broker, from its retained state")
     def heads(_who: ViewerDep):
-        return fleet.views()
+        return JSONResponse(fleet.views())
 
-    @r.get("/heads/{head_id}", response_model=FleetHeadOut, responses={404: {"model": ErrorOut}})
+    @r.get("/heads/{head_id}", response_model=None, responses={200: {"model": FleetHeadOut}, 404: {"model": ErrorOut}})
     def head(head_id: FleetId, _who: ViewerDep):
-        return fleet.view(head_id)
+        return JSONResponse(fleet.view(head_id))
 
     @r.post("/heads/{head_id}/move", status_code=202, summary="forwarded to cmd/move")
     async def move(head_id: FleetId, body: MoveIn, who: OperatorDep):

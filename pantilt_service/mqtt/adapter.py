@@ -199,9 +199,9 @@ class MqttAdapter:
         except Exception as e:   # a bug: the caller hears of it, the lane goes on
             log.exception("MQTT %s on %s", item["verb"], lane.head)
             return self._reply(item, parsed.request_id, *wire.error_body(e))
+        if item["verb"] == "preset":   # the list first: a client re-reading it on the reply sees the change
+            self._publish_presets(lane.head, False)
         self._reply(item, parsed.request_id, wire.ok_status(parsed.command), out.as_dict())
-        if item["verb"] == "preset":
-            self._pub.put(("presets", lane.head))
 
     def _reply(self, item: dict, rid, status: int, body) -> None:
         payload = wire.reply(rid, status, body)

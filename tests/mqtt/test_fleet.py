@@ -55,8 +55,8 @@ def test_the_fleet_lists_every_head_and_commands_them_over_mqtt(fleet):
 
     # presets through the fleet: saved on the host, listed from its retained topic, gone to
     assert c.post("/heads/lab3:ptu1/presets", json={"name": "gate"}).status_code == 201
-    wait_for(lambda: [p["name"] for p in c.get("/heads/lab3:ptu1/presets").json()] == ["gate"], 5,
-             what="the preset listed")
+    # listed as soon as the save is answered (the host publishes the list before its reply)
+    assert [p["name"] for p in c.get("/heads/lab3:ptu1/presets").json()] == ["gate"]
     assert c.post("/heads/lab3:ptu1/home").status_code == 202
     hosts["lab3"].live.wait_idle("ptu1")
     assert c.post("/heads/lab3:ptu1/presets/gate/goto").status_code == 202
