@@ -159,3 +159,23 @@ def test_pantilt_fleet_on_the_command_line(mqtt_serve, broker, tmp_path):
     finally:
         proc.terminate()
         proc.wait(15)
+
+
+def test_a_host_of_another_version_is_listed_as_it_sent_its_state(broker, client):
+    """A state with fields this fleet does not know, or without some it does, is passed on, not a 500."""
+    import json
+
+    from pantilt_service.fleet.app import create_fleet_app
+    from pantilt_service.fleet.directory import FleetDirectory
+    other = client("lab3")
+    other.publish("pantilt/lab3/availability", "online", retain=True)
+    other.publish("pantilt/lab3/old/state", json.dumps({"id": "old", "connected": True, "zoom": 2}), retain=True)
+    live = Live(create_fleet_app(FleetDirectory(broker.url, username="op", password=PASSWORDS["op"])))
+    try:
+        wait_for(lambda: live.client.get("/heads").status_code == 200 and live.client.get("/heads").json(), 10,
+                 what="the head listed")
+        (h,) = live.client.get("/heads").json()
+        assert h["id"] == "lab3:old" and h["zoom"] == 2 and h["available"] is True
+        assert live.client.get("/heads/lab3:old").status_code == 200
+    finally:
+        live.stop()
