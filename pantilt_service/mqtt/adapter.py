@@ -115,8 +115,17 @@ class MqttAdapter:
             return
         self._running = False
         self._pub.put(None)
-        for lane in self._lanes.values():
-            lane.q.put(None)
+        for lane in self._lanes.values():   # what still waits is answered, not done (nor left to block us)
+            while True:
+                try:
+                    item = lane.q.get_nowait()
+                except queue.Empty:
+                    break
+                if item is not None:
+                    self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), 503,
+                                {"detail": f"site {self.site} is stopping: the command was not executed",
+                                 "error": "unavailable"})
+            lane.q.put_nowait(None)
         self._publisher.join(5)
         for lane in self._lanes.values():
             lane.thread.join(COMMAND_TIMEOUT_S)
@@ -149,14 +158,18 @@ class MqttAdapter:
                 "correlation": getattr(p, "CorrelationData", None), "response": getattr(p, "ResponseTopic", None),
                 "expiry": getattr(p, "MessageExpiryInterval", None), "who": self._who(p)}
         lane = self._lanes.get(head)
+        rid = wire.request_id_of(item["payload"], item["correlation"])
         if lane is None:
-            return self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), 404, {"detail": f"no head {head!r} at site {self.site} (heads: "
-                                                           f"{', '.join(self.heads) or 'none'})", "error": "not_found"})
-        if verb == "halt":
+            return self._reply(item, rid, 404, {"detail": f"no head {head!r} at site {self.site} (heads: "
+                                                          f"{', '.join(self.heads) or 'none'})", "error": "not_found"})
+        if verb == "halt":   # also while stopping: a halt always halts
             return self._halt(lane, item)
+        if not self._running:
+            return self._reply(item, rid, 503, {"detail": f"site {self.site} is stopping: the command was not "
+                                                          "executed", "error": "unavailable"})
         if not lane.put(item):
-            self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), 503, {"detail": f"head {head}: {LANE_DEPTH} commands are already waiting; "
-                                                    "this one was not taken", "error": "busy"})
+            self._reply(item, rid, 503, {"detail": f"head {head}: {LANE_DEPTH} commands are already waiting; "
+                                                   "this one was not taken", "error": "busy"})
 
     def _who(self, p) -> Principal:
         """The operator account's word for who is behind it (the fleet passes its caller's name), for the audit."""

@@ -121,3 +121,16 @@ def test_acls_refuse_a_viewers_command_and_other_sites_writes(host, client, brok
     # the viewer still reads everything
     v = client("viewer", f"pantilt/lab1/{host.head}/state")
     assert json.loads(v.retained(f"pantilt/lab1/{host.head}/state"))["id"] == host.head
+
+
+def test_a_halt_while_the_service_stops_still_halts(host, client):
+    """The adapter stops before the heads do; a halt in that moment is done, other commands are refused."""
+    c = client("op", "pantilt/lab1/+/reply")
+    host.adapter._running = False   # the state stop() puts it in before it disconnects
+    r = c.command("lab1", host.head, "move", {"pan_steps": 200})
+    assert r["status"] == 503 and r["body"]["error"] == "unavailable"
+    assert c.command("lab1", host.head, "halt")["status"] == 200
+    r = c.command("lab1", "nohead", "halt", {"request_id": "h-unknown"})
+    assert r["status"] == 404 and r["request_id"] == "h-unknown"
+    host.adapter._running = True
+    assert host.moves_on_wire() == []
