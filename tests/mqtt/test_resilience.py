@@ -159,3 +159,23 @@ def test_a_head_no_longer_configured_is_cleared_from_the_broker(broker, client, 
     wait_for(lambda: not any(t == "pantilt/lab1/oldhead/state" for t, _p, _r, _pr in watch.seen)
              and any(t == "pantilt/lab1/ptu1/state" for t, _p, _r, _pr in watch.seen), 5,
              what="only the configured head retained")
+
+
+def test_commands_queued_while_a_host_was_away_run_only_if_they_have_not_expired(mqtt_serve, client):
+    host = mqtt_serve("lab1")
+    c = client("op", "pantilt/lab1/+/reply", "pantilt/lab1/availability")
+    link = host.adapter.link.client
+    link.loop_stop()                  # the host's network goes: no DISCONNECT, the broker keeps its session
+    link.socket().close()
+    c.retained("pantilt/lab1/availability", 5, lambda p: p == b"offline")
+    c.publish("pantilt/lab1/ptu1/cmd/move", {"pan_steps": 300, "request_id": "stale", "expires_at": time.time() + 0.5})
+    c.publish("pantilt/lab1/ptu1/cmd/move", {"pan_steps": 120, "request_id": "fresh", "expires_at": time.time() + 30})
+    time.sleep(1.0)
+    link.reconnect()                  # back: the broker delivers what it queued
+    link.loop_start()
+    stale, fresh = c.wait_reply("stale"), c.wait_reply("fresh")
+    assert stale["status"] == 409 and stale["body"]["error"] == "expired", stale
+    assert fresh["status"] == 202, fresh
+    host.live.wait_idle("ptu1")
+    assert host.worker().state().pan_steps == 120
+    assert not any("300" in m for m in host.moves_on_wire())
