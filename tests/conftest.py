@@ -20,6 +20,7 @@ TIMING_MODULES = {
     "tests.service.test_misuse", "tests.service.test_worker", "tests.service.test_control",
     "tests.service.test_halt_path",
     "tests.mqtt.test_commands", "tests.mqtt.test_safety", "tests.mqtt.test_resilience", "tests.mqtt.test_fleet",
+    "tests.mqtt.test_discovery", "tests.mqtt.test_demo_mqtt",
 }
 
 

@@ -20,7 +20,7 @@ def run_demo(tmp_path, **env):
                              str(tmp_path / "demo.db")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONPATH=str(ROOT), **env), cwd=tmp_path)
     lines, url = [], None
-    end = time.monotonic() + 30
+    end = time.monotonic() + 90   # a loaded CI machine imports OpenCV and FastAPI slowly
     while time.monotonic() < end and url is None:
         line = proc.stdout.readline()
         if not line:
