@@ -47,7 +47,7 @@ def start_serve(config: Path) -> tuple[subprocess.Popen, str]:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "-m", "pantilt_service.cli", "serve", "--config", str(config)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=config.parent)
-    end = time.monotonic() + 30
+    end = time.monotonic() + 90   # a loaded CI machine imports OpenCV and FastAPI slowly
     while time.monotonic() < end:
         line = proc.stdout.readline()
         m = re.search(r"(http://127\.0\.0\.1:\d+)/ ", line)
