@@ -112,6 +112,7 @@ class Client:
         self.link = MqttLink(f"mqtt://127.0.0.1:{broker.port}", username=user, password=PASSWORDS.get(user, user),
                              client_id=client_id or f"test-{user}-{uuid.uuid4().hex[:6]}", keepalive=5, **link)
         self.seen: list = []
+        self.arrivals: list = []     # (topic, payload, retained, time.monotonic())
         self._lock = threading.Lock()
         self._replies: dict[str, dict] = {}
         self._cv = threading.Condition()
@@ -131,6 +132,7 @@ class Client:
     def _got(self, msg):
         with self._lock:
             self.seen.append((msg.topic, bytes(msg.payload), msg.retain, msg.properties))
+            self.arrivals.append((msg.topic, bytes(msg.payload), msg.retain, time.monotonic()))
         if msg.topic.endswith("/reply") or "/_reply/" in msg.topic:
             try:
                 r = json.loads(msg.payload)

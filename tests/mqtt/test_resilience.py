@@ -17,6 +17,9 @@ import pytest
 from .conftest import PASSWORDS, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
+# Debian 12's Mosquitto 2.0.11 checks for silent clients every few seconds: a frozen client's will came
+# 6.3-8.4 s after it froze at keep-alive 2 s (1.5 x 2 = 3 s), in eight runs on a loaded machine
+KEEPALIVE_SWEEP_S = 7.0
 
 
 def write_config(path: Path, sim, broker, site="lab1", keepalive=2) -> Path:
@@ -65,21 +68,38 @@ def test_the_last_will_marks_a_killed_service_offline_within_its_keepalive(tmp_p
     keepalive = 2
     sim = sim_factory("flir-ptu", camera=False)
     proc, url = start_serve(write_config(tmp_path / "lab1.toml", sim, broker, keepalive=keepalive))
+    watch = client("viewer", "pantilt/lab1/availability", "pantilt/lab1/ptu1/state")
+
+    def offline_after(t0, n):
+        """Seconds from t0 until the n-th 'offline' arrived."""
+        def nth():
+            got = [a for t, p, _r, a in watch.arrivals if t == "pantilt/lab1/availability" and p == b"offline"]
+            return got[n - 1] if len(got) >= n else None
+        return wait_for(nth, 20, what=f"offline #{n}") - t0
+
     try:
-        watch = client("viewer", "pantilt/lab1/availability", "pantilt/lab1/ptu1/state")
         watch.retained("pantilt/lab1/availability", 15, lambda p: p == b"online")
-        state = json.loads(watch.retained("pantilt/lab1/ptu1/state", 15,
-                                          lambda p: json.loads(p)["connected"]))
+        state = json.loads(watch.retained("pantilt/lab1/ptu1/state", 15, lambda p: json.loads(p)["connected"]))
         assert state["id"] == "ptu1" and state["move_status"] == "IDLE"
+        # frozen (a hung host, a cut cable: the socket stays open): the broker waits 1.5 x the keep-alive
+        os.kill(proc.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        frozen = offline_after(t0, 1)
+        os.kill(proc.pid, signal.SIGCONT)
+        watch.retained("pantilt/lab1/availability", 10, lambda p: p == b"online")   # it reconnects by itself
+        time.sleep(0.5)
+        # killed: the kernel closes its socket and the broker says so at once
         os.kill(proc.pid, signal.SIGKILL)
         t0 = time.monotonic()
-        watch.retained("pantilt/lab1/availability", 3 * keepalive, lambda p: p == b"offline")
-        took = time.monotonic() - t0
+        killed = offline_after(t0, 2)
     finally:
+        os.kill(proc.pid, signal.SIGCONT)
         proc.kill()
         proc.wait(5)
-    # the broker gives up on a silent client after 1.5 x its keep-alive
-    assert took <= 1.5 * keepalive + 0.75, f"offline after {took:.2f} s"
+    # Mosquitto 2.0 sweeps for silent clients every few seconds: 1.5 x the keep-alive, plus up to that sweep
+    assert 1.5 * keepalive - 0.2 <= frozen <= 1.5 * keepalive + KEEPALIVE_SWEEP_S, \
+        f"offline {frozen:.2f} s after the host froze"
+    assert killed <= 1.5 * keepalive, f"offline {killed:.2f} s after the kill"
     late = client("viewer", "pantilt/lab1/availability")
     assert late.retained("pantilt/lab1/availability", 5) == b"offline"   # retained for whoever comes later
 
