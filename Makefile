@@ -36,11 +36,12 @@ test: install chromium mosquitto
 run: install
 	$(BIN)/pantilt demo
 
-bench: install
+bench: install mosquitto
 	$(BIN)/python bench/driver_latency.py
 	$(BIN)/python bench/reposition.py
 	$(BIN)/python bench/calibration_accuracy.py
 	$(BIN)/python bench/api_load.py
+	$(BIN)/python bench/fleet.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
