@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import pytest
 
 from tests.dashboard.conftest import CHROMIUM_ARGS, MAX_SCREENSHOT_BYTES, SCREENSHOTS, chromium_path

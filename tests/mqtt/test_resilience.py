@@ -11,9 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-import httpx
-import pytest
-
 from .conftest import PASSWORDS, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
