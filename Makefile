@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test run bench chromium nginx clean
+.PHONY: install test run bench chromium nginx mosquitto clean
 
 install: $(STAMP)
 
@@ -26,22 +26,30 @@ nginx:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && RUNLEVEL=1 DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx >/dev/null; \
 	  else echo "nginx missing: run 'sudo apt-get install -y nginx'" >&2; fi; }
 
+# Debian's Mosquitto: the MQTT tests start their own broker (tests/mqtt), and so does `make run` when present.
+mosquitto:
+	@{ [ -x /usr/sbin/mosquitto ] || command -v mosquitto >/dev/null 2>&1; } && command -v mosquitto_passwd >/dev/null 2>&1 \
+	  && command -v mosquitto_pub >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto mosquitto-clients >/dev/null; \
+	  else echo "mosquitto missing: run 'sudo apt-get install -y mosquitto mosquitto-clients'" >&2; fi; }
+
 # Two passes: the CPU-bound tests on four workers, then the ones that measure wall-clock time
 # (marked `timing` in tests/conftest.py) on two, so they don't compete with rendering and solving.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
-test: install chromium nginx
+test: install chromium nginx mosquitto
 	$(PYTEST) -n 4 -m "not timing"
 	$(PYTEST) -n 2 -m timing
 
 run: install
 	$(BIN)/pantilt demo
 
-bench: install
+bench: install mosquitto
 	$(BIN)/python bench/driver_latency.py
 	$(BIN)/python bench/reposition.py
 	$(BIN)/python bench/calibration_accuracy.py
 	$(BIN)/python bench/api_load.py
 	$(BIN)/python bench/halt_under_load.py
+	$(BIN)/python bench/fleet.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

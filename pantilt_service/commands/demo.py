@@ -26,6 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--onvif-port", type=int, default=None,
                    help="the ONVIF device's port (default 8080, or any free port when that is taken or --port is 0; "
                         "-1 = no ONVIF device)")
+    p.add_argument("--no-mqtt", action="store_true",
+                   help="don't start a Mosquitto for the demo (by default it does when Mosquitto is installed)")
 
 
 def demo_config(rig, serial_url: str, camera_url: str, *, host="127.0.0.1", port=8000, database="pantilt-demo.db",
@@ -71,6 +73,7 @@ def run(args) -> int:
     from .serve import serve
     rig = load_rig(args.rig or RIGS / RIG_FOR[args.protocol])
     sim = Simulator(rig)
+    broker = None
     try:
         shost, sport = sim.start_tcp("127.0.0.1", 0)
         chost, cport = sim.start_camera("127.0.0.1", 0)
@@ -79,6 +82,13 @@ def run(args) -> int:
         config = demo_config(rig, f"socket://{shost}:{sport}", f"http://{chost}:{cport}/snapshot.png",
                              host=args.host, port=args.port, database=args.database,
                              onvif_port=_onvif_port(args))
+        if not getattr(args, "no_mqtt", False):
+            from ..mqtt.demo import start_demo_broker
+            started = start_demo_broker()
+            if started is not None:
+                broker, config.mqtt = started
         return serve(config, banner="pantilt demo")
     finally:
         sim.close()
+        if broker is not None:
+            broker.stop()
