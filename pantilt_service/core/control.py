@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextvars
 import concurrent.futures
 import logging
 import threading
@@ -32,6 +33,8 @@ from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOut
 from .runs import run_view, start_run
 
 log = logging.getLogger("pantilt.core")
+#: the head's halt count when the command being executed arrived (see ``Control.execute``)
+_arrived_at: contextvars.ContextVar[int | None] = contextvars.ContextVar("arrived_at", default=None)
 
 COMMAND_WAIT_S = 10.0      # how long a caller waits for its command to reach the wire
 REQUEST_IDS_KEPT = 1000    # per head
@@ -141,7 +144,12 @@ class Control:
             C.required_role(command)   # names what it got
         self._authorise(who, command)
         self._admit(w.id, meta)
-        return await handler(w, command, who, meta)
+        # a halt that lands while this command is still being worked out (a solve, a lookup) cancels it
+        token = _arrived_at.set(w.halt_count)
+        try:
+            return await handler(w, command, who, meta)
+        finally:
+            _arrived_at.reset(token)
 
     def execute_sync(self, head_id: str, command, who, meta: C.Meta = C.Meta(), timeout: float = COMMAND_WAIT_S):
         """``execute`` from a thread that runs no event loop (the CLI, an MQTT client's thread)."""
@@ -233,7 +241,7 @@ class Control:
     # -- moves ---------------------------------------------------------------------------------------
     async def _send_move(self, w, a: Angles, who, meta, pan, tilt, *, relative=False, action="move",
                          detail=None) -> MoveOutcome:
-        fut = w.submit("move_by" if relative else "move_to", pan, tilt)
+        fut = w.submit("move_by" if relative else "move_to", pan, tilt, epoch=_arrived_at.get())
         try:
             res = await self._sent(fut)
         except Superseded:
@@ -285,7 +293,7 @@ class Control:
         t = round(a.steps_per_s("tilt", cmd.tilt_deg_s), 3)
         seq = None
         try:
-            res = await self._sent(w.submit("velocity", p, t, cmd.timeout_s))
+            res = await self._sent(w.submit("velocity", p, t, cmd.timeout_s, epoch=_arrived_at.get()))
             seq = res.get("move_seq")
         except Superseded:
             res = {"stopped": False}
@@ -377,7 +385,7 @@ class Control:
         if do_move:
             w.check_lease(None)
             try:
-                await self._sent(w.submit("move_to", pan, tilt))
+                await self._sent(w.submit("move_to", pan, tilt, epoch=_arrived_at.get()))
             except Superseded:   # as for any move: accepted, then replaced by a newer one or a halt
                 superseded = True
         self._audit(who, w.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move,

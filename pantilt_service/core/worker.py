@@ -201,11 +201,13 @@ class HeadWorker(Polling):
             raise BusyError(f"head {self.id} is in use by calibration run {held}; halt still works")
 
     # -- commands --------------------------------------------------------------------------------
-    def submit(self, kind: str, *args, owner: str | None = None) -> concurrent.futures.Future:
+    def submit(self, kind: str, *args, owner: str | None = None, epoch: int | None = None
+               ) -> concurrent.futures.Future:
         """Queue a command; the future resolves when it has been sent (or fails with the reason).
 
         kinds: move_to(pan, tilt), move_by(dpan, dtilt), velocity(pan_sps, tilt_sps, timeout_s),
-        speed(pan_sps, tilt_sps), call(method_name, *args).
+        speed(pan_sps, tilt_sps), call(method_name, *args). ``epoch``: the ``halt_count`` when the
+        command arrived, if that was before now (a halt while its target was being solved cancels it).
         """
         self.check_lease(owner)
         if self._stop.is_set():
@@ -213,7 +215,7 @@ class HeadWorker(Polling):
         is_move = kind in ("move_to", "move_by", "velocity")
         cmd = _Cmd(kind, args, owner, concurrent.futures.Future(), is_move)
         with self._cond:
-            cmd.epoch = self._halts
+            cmd.epoch = self._halts if epoch is None else epoch
             if is_move:
                 # ONVIF: the newest move wins; one still waiting for the wire is dropped
                 keep = collections.deque()

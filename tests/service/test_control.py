@@ -139,3 +139,38 @@ def test_a_failing_audit_write_does_not_fail_a_command_that_reached_the_head(cor
     assert core.halt_now("ptu1", OPERATOR).halted and core.audit_failures == 2
     p = run(core.execute("ptu1", SavePreset("door", Axis(steps=100), Axis(steps=0)), OPERATOR, Meta()))
     assert p.name == "door" and p.pan.steps == 100
+
+
+@pytest.mark.timeout(30)
+def test_a_halt_while_a_point_is_being_solved_cancels_its_move(core, monkeypatch):
+    """The target is worked out before the move is queued: a halt in between still wins."""
+    import threading
+
+    import calibration.reposition as reposition
+    from pantilt_service.core.commands import Point
+    import json
+
+    from calibration.result import result_from_model
+    from tests.service.test_api import _np
+
+    truth = json.loads(json.dumps(result_from_model(core.sim.rig.model(), head="ptu1", rms_px=0.1, stations=20),
+                                  default=_np))
+    core.service.store_calibration("ptu1", truth, source="test", activate=True)
+    solving, real = threading.Event(), reposition.solve
+
+    def slow_solve(*args, **kwargs):
+        solving.set()
+        time.sleep(0.5)
+        return real(*args, **kwargs)
+    monkeypatch.setattr(reposition, "solve", slow_solve)
+
+    async def scenario():
+        task = asyncio.ensure_future(core.execute("ptu1", Point((0.2, 0.1, 0.0)), OPERATOR))
+        while not solving.is_set():
+            await asyncio.sleep(0.01)
+        core.halt_now("ptu1", OPERATOR)
+        return await task
+    out = run(scenario())
+    assert out.superseded, out
+    time.sleep(0.3)
+    assert moves_on_wire(core) == [] and not core.sim.head.moving(time.monotonic())
