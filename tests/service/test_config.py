@@ -75,6 +75,13 @@ def test_good_file_loads(tmp_path):
     c.check_exposure("0.0.0.0")   # tokens present: may listen beyond loopback
 
 
+def test_default_depth_m_defaults_to_ten_metres_and_is_read():
+    assert config_from_mapping(_base()).heads[0].default_depth_m == 10.0
+    d = _base()
+    d["heads"][0]["default_depth_m"] = 25
+    assert config_from_mapping(d).heads[0].default_depth_m == 25.0
+
+
 def test_unknown_head_lists_known(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text(GOOD)
@@ -106,6 +113,10 @@ def test_unknown_head_lists_known(tmp_path):
     (lambda d: d["heads"][0].update(board={"sqares": [9, 9]}), "heads[0].board.sqares"),
     (lambda d: d["heads"][0].update(limits={"pan_steps": [5, 1]}), "heads[0].limits.pan_steps"),
     (lambda d: d["heads"][0].update(limits={"roll": [5, 1]}), "heads[0].limits.roll"),
+    (lambda d: d["heads"][0].update(default_depth_m=0), "heads[0].default_depth_m"),
+    (lambda d: d["heads"][0].update(default_depth_m=-5.0), "heads[0].default_depth_m"),
+    (lambda d: d["heads"][0].update(default_depth_m="far"), "heads[0].default_depth_m"),
+    (lambda d: d["heads"][0].update(default_depth_m=float("inf")), "heads[0].default_depth_m"),
     (lambda d: d["heads"].append(dict(d["heads"][0])), "heads[1].id"),
     (lambda d: d.update(heads={"id": "x"}), "heads"),
     (lambda d: d.update(tokens=[{"role": "admin"}]), "tokens[0].token"),
