@@ -36,16 +36,50 @@ class Axis:
             raise ConfigError(f"steps must be a whole number, not {self.steps!r}", "steps")
 
 
+
+
+@dataclass(frozen=True)
+class SetSpeed:
+    """Top speed of position moves, degrees per second (positive magnitudes); an axis given as None keeps its own.
+
+    The unit keeps it for the moves that follow. Also the ``speed`` of a ``Move``, ``Home``,
+    ``GotoPreset`` or ``CenterFov``: set just before that move, through the same queue.
+    """
+    pan_deg_s: float | None = None
+    tilt_deg_s: float | None = None
+
+    def __post_init__(self):
+        _finite("pan_deg_s", self.pan_deg_s)
+        _finite("tilt_deg_s", self.tilt_deg_s)
+        if self.pan_deg_s is None and self.tilt_deg_s is None:
+            raise ConfigError("give pan_deg_s or tilt_deg_s", "pan_deg_s")
+        for name in ("pan_deg_s", "tilt_deg_s"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ConfigError(f"{name} is a speed: a positive number of degrees per second, not {v!r}", name)
+
+
+def _speed(value) -> None:
+    if value is not None and not isinstance(value, SetSpeed):
+        raise ConfigError(f"speed must be a SetSpeed (degrees per second per axis) or None, not {value!r}", "speed")
+
+
 @dataclass(frozen=True)
 class Move:
-    """Absolute (default) or relative; an omitted axis stays."""
+    """Absolute (default) or relative; an omitted axis stays.
+
+    ``speed``: the position-move speed to set first (see :class:`SetSpeed`); None moves at the
+    unit's current one. A unit that can't set it (Pelco-D) moves anyway, and the outcome says so.
+    """
     pan: Axis | None = None
     tilt: Axis | None = None
     relative: bool = False
+    speed: SetSpeed | None = None
 
     def __post_init__(self):
         if self.pan is None and self.tilt is None:
             raise ConfigError("give at least one of pan_deg, tilt_deg, pan_steps, tilt_steps", "pan")
+        _speed(self.speed)
 
 
 @dataclass(frozen=True)
@@ -70,25 +104,19 @@ class Halt:
 
 @dataclass(frozen=True)
 class Home:
-    pass
-
-
-@dataclass(frozen=True)
-class SetSpeed:
-    """Top speed of position moves, degrees per second (magnitudes)."""
-    pan_deg_s: float | None = None
-    tilt_deg_s: float | None = None
+    speed: SetSpeed | None = None       # as Move's
 
     def __post_init__(self):
-        _finite("pan_deg_s", self.pan_deg_s)
-        _finite("tilt_deg_s", self.tilt_deg_s)
-        if self.pan_deg_s is None and self.tilt_deg_s is None:
-            raise ConfigError("give pan_deg_s or tilt_deg_s", "pan_deg_s")
+        _speed(self.speed)
 
 
 @dataclass(frozen=True)
 class GotoPreset:
     name: str
+    speed: SetSpeed | None = None       # as Move's
+
+    def __post_init__(self):
+        _speed(self.speed)
 
 
 @dataclass(frozen=True)
@@ -125,9 +153,10 @@ class Point:
 
 @dataclass(frozen=True)
 class Center:
-    """Bring what is at a pixel to the image centre.
+    """Bring what is at a pixel to the image centre (needs an active calibration).
 
-    ``depth`` None: where the pixel's ray meets the board plane, distortion included.
+    ``depth`` None: where the pixel's ray meets the board plane (distortion included), else
+    ``default_depth_m`` along the ray (``heads.default_depth_m``: a ray that never meets the plane).
     """
     pixel: tuple[float, float]
     depth: float | None = None
@@ -141,6 +170,34 @@ class Center:
         _finite("depth", self.depth)
         if self.depth is not None and not self.depth > 0:
             raise ConfigError("depth must be positive metres", "depth")
+
+
+@dataclass(frozen=True)
+class CenterFov:
+    """Bring the image point (x, y) to the image centre; x, y in -1..1 across the image, x right, y up
+    (ONVIF's ``TranslationSpaceFov``: pixel u = (x + 1) / 2 * width, v = (1 - y) / 2 * height).
+
+    With an active calibration it is :class:`Center` at that pixel of the calibration's image size
+    (the same depth rule). Without one, the head turns by the angles a nominal lens puts the
+    point at (:mod:`pantilt_service.core.nominal`), and the outcome says ``uncalibrated``.
+    ``speed``: as Move's.
+    """
+    x: float
+    y: float
+    depth: float | None = None
+    move: bool = True
+    speed: SetSpeed | None = None
+
+    def __post_init__(self):
+        for name in ("x", "y"):
+            v = getattr(self, name)
+            _finite(name, v)
+            if v is None or not -1.0 <= v <= 1.0:
+                raise ConfigError(f"{name} {v!r} is outside -1..1 (the image)", name)
+        _finite("depth", self.depth)
+        if self.depth is not None and not self.depth > 0:
+            raise ConfigError("depth must be positive metres", "depth")
+        _speed(self.speed)
 
 
 @dataclass(frozen=True)
@@ -189,7 +246,7 @@ class Meta:
 ROLES_BY_COMMAND: dict[type, str] = {
     Move: "operator", Velocity: "operator", Halt: "operator", Home: "operator", SetSpeed: "operator",
     GotoPreset: "operator", SavePreset: "operator", DeletePreset: "operator", Point: "operator",
-    Center: "operator", StartRun: "admin", CancelRun: "admin",
+    Center: "operator", CenterFov: "operator", StartRun: "admin", CancelRun: "admin",
 }
 
 

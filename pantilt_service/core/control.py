@@ -17,18 +17,17 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import dataclasses
 import logging
 import threading
 import time
 
-import numpy as np
-
 from . import commands as C
 from .angles import JOG_MAX_DEG_S, Angles
-from .errors import (Duplicate, Expired, Forbidden, NoCalibration, PanTiltError, PointingError, Superseded,
-                     UnavailableError, CommandTimeout)
-from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOutcome, PointOutcome, PresetOutcome,
-                       RunOutcome, SpeedOutcome, VelocityOutcome)
+from .errors import CommandTimeout, Duplicate, Expired, Forbidden, Superseded, UnavailableError, Unsupported
+from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOutcome, PresetOutcome, RunOutcome,
+                       SpeedOutcome, VelocityOutcome)
+from .pointing import Pointing
 from .runs import run_view, start_run
 
 log = logging.getLogger("pantilt.core")
@@ -37,14 +36,18 @@ COMMAND_WAIT_S = 10.0      # how long a caller waits for its command to reach th
 REQUEST_IDS_KEPT = 1000    # per head
 REQUEST_ID_TTL_S = 600.0
 RANK = {"viewer": 0, "operator": 1, "admin": 2}
+IMAGE_SIZE_WAIT_S = 3.0    # head_info_async: how long a door waits for the camera's first image
 
 
 def _av(a: Angles, axis: str, steps) -> AxisValue:
     return AxisValue(steps, a.deg(axis, steps))
 
 
-class Control:
-    """The head-control port over a :class:`Service`; built by the app (``app.state.control``) or the CLI."""
+class Control(Pointing):
+    """The head-control port over a :class:`Service`; built by the app (``app.state.control``) or the CLI.
+
+    Pointing (``Point``, ``Center``, ``CenterFov``) is in :mod:`pantilt_service.core.pointing`.
+    """
 
     def __init__(self, service, *, safety_threads: int = 2):
         self.service = service
@@ -59,7 +62,7 @@ class Control:
             C.Move: self._move, C.Velocity: self._velocity, C.Halt: self._halt, C.Home: self._home,
             C.SetSpeed: self._speed, C.GotoPreset: self._goto_preset, C.SavePreset: self._save_preset,
             C.DeletePreset: self._delete_preset, C.Point: self._point, C.Center: self._center,
-            C.StartRun: self._start_run, C.CancelRun: self._cancel_run,
+            C.CenterFov: self._center_fov, C.StartRun: self._start_run, C.CancelRun: self._cancel_run,
         }
 
     def close(self) -> None:
@@ -93,6 +96,12 @@ class Control:
                 "max_speed_deg_s": JOG_MAX_DEG_S}
 
     def head_info(self, head_id: str) -> HeadInfo:
+        """What a door needs to describe the head; never waits on the unit or the camera.
+
+        ``image_size``: the active calibration's, else the camera's last image (the MJPEG feed's,
+        a snapshot's); when neither is known yet, one image is read in the background, so a later
+        call knows (:meth:`head_info_async` waits for it).
+        """
         svc = self.service
         w = svc.worker(head_id)
         a = Angles.of(svc, w.id)
@@ -104,6 +113,10 @@ class Control:
                 size = tuple(int(v) for v in cal["result"]["image_size"])
             except (KeyError, TypeError, ValueError):
                 size = None
+        if size is None:
+            size = w.camera.image_size
+            if size is None:
+                w.camera.probe()
         return HeadInfo(
             id=w.id, name=w.config.name, protocol=w.config.protocol,
             pan_limits_steps=None if lim is None else tuple(lim.pan),
@@ -112,7 +125,21 @@ class Control:
             tilt_limits_deg=None if lim is None else tuple(a.deg("tilt", v) for v in lim.tilt),
             pan_deg_per_step=a.deg_per_step("pan"), tilt_deg_per_step=a.deg_per_step("tilt"),
             max_speed_deg_s=JOG_MAX_DEG_S, degrees_from=a.source, image_size=size,
-            calibration=None if cal is None else cal["id"])
+            calibration=None if cal is None else cal["id"], fov_deg=w.config.fov_deg)
+
+    async def head_info_async(self, head_id: str, wait_s: float = IMAGE_SIZE_WAIT_S) -> HeadInfo:
+        """``head_info``, having waited up to ``wait_s`` for the camera's first image when its size is unknown."""
+        info = self.head_info(head_id)
+        if info.image_size is None:
+            fut = self.service.worker(head_id).camera.probe()
+            if fut is not None:
+                try:
+                    size = await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)), wait_s)
+                except asyncio.TimeoutError:
+                    size = None
+                if size is not None:
+                    info = dataclasses.replace(info, image_size=tuple(size))
+        return info
 
     def presets(self, head_id: str) -> list[PresetOutcome]:
         w = self.service.worker(head_id)
@@ -231,16 +258,43 @@ class Control:
             raise CommandTimeout(f"the command was not sent within {timeout:.0f} s") from None
 
     # -- moves ---------------------------------------------------------------------------------------
-    async def _send_move(self, w, a: Angles, who, meta, pan, tilt, *, relative=False, action="move",
-                         detail=None) -> MoveOutcome:
-        fut = w.submit("move_by" if relative else "move_to", pan, tilt)
+    async def _speed_first(self, w, a: Angles, speed: C.SetSpeed | None) -> SpeedOutcome | None:
+        """Set a move's speed through the queue before the move is queued (None: the command gave none).
+
+        A unit that can't set the speed of position moves (Pelco-D) is no refusal: the outcome says
+        so and the move goes at the unit's own speed. Any other refusal (a speed outside the unit's
+        bounds, the unit gone) refuses the command, before anything moves. A halt while the speed
+        was being set cancels the move (``Superseded``), as it would have had both been queued.
+        """
+        if speed is None:
+            return None
+        halts = w.halt_count
+        p = None if speed.pan_deg_s is None else round(a.speed_steps_per_s("pan", speed.pan_deg_s), 3)
+        t = None if speed.tilt_deg_s is None else round(a.speed_steps_per_s("tilt", speed.tilt_deg_s), 3)
         try:
-            res = await self._sent(fut)
+            await self._sent(w.submit("speed", p, t))
+            out = SpeedOutcome(True, p, t)
+        except Unsupported as e:
+            out = SpeedOutcome(False, None, None, note=f"{e}; the move goes at the unit's own speed")
+        if w.halt_count != halts:
+            raise Superseded("cancelled by a halt while its speed was being set")
+        return out
+
+    async def _send_move(self, w, a: Angles, who, meta, pan, tilt, *, relative=False, action="move",
+                         detail=None, speed: C.SetSpeed | None = None) -> MoveOutcome:
+        detail = dict(detail or {})
+        if speed is not None:
+            detail["speed_deg_s"] = [speed.pan_deg_s, speed.tilt_deg_s]
+        try:
+            sp = await self._speed_first(w, a, speed)
+            res = await self._sent(w.submit("move_by" if relative else "move_to", pan, tilt))
         except Superseded:
-            self._audit(who, w.id, action, {**(detail or {}), "superseded": True}, meta)
+            self._audit(who, w.id, action, {**detail, "superseded": True}, meta)
             return MoveOutcome(True, True, _av(a, "pan", pan), _av(a, "tilt", tilt))
-        self._audit(who, w.id, action, {**(detail or {}), **res}, meta)
-        return MoveOutcome(True, False, _av(a, "pan", res["pan_steps"]), _av(a, "tilt", res["tilt_steps"]))
+        if sp is not None and not sp.accepted:
+            detail["speed_applied"] = False
+        self._audit(who, w.id, action, {**detail, **res}, meta)
+        return MoveOutcome(True, False, _av(a, "pan", res["pan_steps"]), _av(a, "tilt", res["tilt_steps"]), sp)
 
     @staticmethod
     def _axis_detail(pan, tilt) -> dict:
@@ -265,17 +319,19 @@ class Control:
             else:
                 target.append(a.dsteps(axis, ax.deg) if cmd.relative else a.steps(axis, ax.deg))
         detail = {**self._axis_detail(cmd.pan, cmd.tilt), "relative": cmd.relative}
-        return await self._send_move(w, a, who, meta, target[0], target[1], relative=cmd.relative, detail=detail)
+        return await self._send_move(w, a, who, meta, target[0], target[1], relative=cmd.relative, detail=detail,
+                                     speed=cmd.speed)
 
     async def _home(self, w, cmd: C.Home, who, meta) -> MoveOutcome:
         w.check_lease(None)
-        return await self._send_move(w, Angles.of(self.service, w.id), who, meta, 0, 0, action="home")
+        return await self._send_move(w, Angles.of(self.service, w.id), who, meta, 0, 0, action="home",
+                                     speed=cmd.speed)
 
     async def _goto_preset(self, w, cmd: C.GotoPreset, who, meta) -> MoveOutcome:
         p = self.service.store.get_preset(w.id, cmd.name)
         w.check_lease(None)
         return await self._send_move(w, Angles.of(self.service, w.id), who, meta, p["pan_steps"], p["tilt_steps"],
-                                     action="preset_goto", detail={"name": cmd.name})
+                                     action="preset_goto", detail={"name": cmd.name}, speed=cmd.speed)
 
     async def _velocity(self, w, cmd: C.Velocity, who, meta) -> VelocityOutcome:
         w.check_lease(None)
@@ -338,91 +394,6 @@ class Control:
         self._audit(who, w.id, "preset_delete", {"name": cmd.name}, meta)
         return DeletedOutcome(cmd.name)
 
-    # -- pointing ------------------------------------------------------------------------------------
-    def _model(self, w):
-        model = self.service.model(w.id)
-        if model is None:
-            raise NoCalibration(f"head {w.id} has no active calibration; run or activate one first "
-                                "(POST/PUT /heads/{id}/calibration)")
-        return model
-
-    async def _solved(self, w, fn):
-        """``fn()`` in a thread; the numbers of an absurd (e.g. uploaded) calibration blowing up are refused."""
-        svc = self.service
-
-        def guarded():
-            try:
-                return fn()
-            except PanTiltError:
-                raise
-            except (ArithmeticError, ValueError, np.linalg.LinAlgError) as e:
-                row = svc.active_calibration(w.id)
-                cid = None if row is None else row["id"]
-                raise PointingError(f"the active calibration {cid} of head {w.id} gives no usable answer here "
-                                    f"({type(e).__name__}: {e}); its numbers may be absurd: check or recalibrate "
-                                    "it") from None
-        return await asyncio.get_running_loop().run_in_executor(None, guarded)
-
-    @staticmethod
-    def _current(w):
-        s = w.state()
-        if s.pan_steps is None or s.position_source != "unit":
-            return None
-        return (s.pan_steps, s.tilt_steps)
-
-    async def _go(self, w, who, meta, sol, action, detail, do_move: bool, world, outside=False) -> PointOutcome:
-        a = Angles.of(self.service, w.id)
-        pan, tilt = int(sol.pan_steps), int(sol.tilt_steps)
-        superseded = False
-        if do_move:
-            w.check_lease(None)
-            try:
-                await self._sent(w.submit("move_to", pan, tilt))
-            except Superseded:   # as for any move: accepted, then replaced by a newer one or a halt
-                superseded = True
-        self._audit(who, w.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move,
-                                        **({"superseded": True} if superseded else {})}, meta)
-        pp = [float(x) for x in np.asarray(sol.predicted_pixel, float).ravel()[:2]]
-        err = getattr(sol, "error_px", None)
-        tp = getattr(sol, "target_pixel", None)
-        return PointOutcome(
-            accepted=True, superseded=superseded, pan=_av(a, "pan", pan), tilt=_av(a, "tilt", tilt),
-            predicted_pixel=[x if np.isfinite(x) else None for x in pp],
-            error_px=None if err is None or not np.isfinite(err) else float(err),
-            branch=_plain(getattr(sol, "branch", None)),
-            outside_coverage=bool(getattr(sol, "outside_coverage", False)) or outside,
-            world=[float(x) if np.isfinite(x) else None for x in np.asarray(world, float).ravel()],
-            target_pixel=None if tp is None else [float(x) for x in np.asarray(tp, float).ravel()[:2]])
-
-    async def _point(self, w, cmd: C.Point, who, meta) -> PointOutcome:
-        from calibration.reposition import solve
-        model = self._model(w)
-        P = np.asarray(cmd.world, float)
-        pixel = None if cmd.pixel is None else np.asarray(cmd.pixel, float)
-        cur = self._current(w)
-        sol = await self._solved(w, lambda: solve(model, P, pixel, current_steps=cur, limits=w.limits))
-        detail = {"world": list(cmd.world), "pixel": None if cmd.pixel is None else list(cmd.pixel), "move": cmd.move}
-        return await self._go(w, who, meta, sol, "point", detail, cmd.move, P)
-
-    async def _center(self, w, cmd: C.Center, who, meta) -> PointOutcome:
-        from calibration.reposition import center_target, pixel_outside_coverage, solve
-        model = self._model(w)
-        cur = self._current(w)
-        if cur is None:
-            raise UnavailableError(f"head {w.id}'s position is unknown; can't tell what the pixel looks at")
-        pixel = np.asarray(cmd.pixel, float)
-
-        def work():
-            # without a depth, what the pixel sees is taken to lie on the board's plane (world z = 0)
-            P = center_target(model, pixel, cur[0], cur[1], depth=cmd.depth,
-                              plane=None if cmd.depth is not None else "board")
-            return P, solve(model, np.asarray(P, float), None, current_steps=cur, limits=w.limits)
-        P, sol = await self._solved(w, work)
-        detail = {"pixel": list(cmd.pixel), "depth": cmd.depth, "move": cmd.move}
-        # what the clicked pixel sees is read through the distortion there, extrapolated past the views
-        return await self._go(w, who, meta, sol, "center", detail, cmd.move, P,
-                              outside=bool(pixel_outside_coverage(model, pixel)))
-
     # -- runs ----------------------------------------------------------------------------------------
     async def _start_run(self, w, cmd: C.StartRun, who, meta) -> RunOutcome:
         loop = asyncio.get_running_loop()
@@ -446,8 +417,3 @@ class Control:
     def run_view(self, rid: str) -> dict:
         return run_view(self.service, rid)
 
-
-def _plain(x):
-    if isinstance(x, (np.generic,)):
-        return x.item()
-    return x if isinstance(x, (int, float, str, type(None))) else str(x)

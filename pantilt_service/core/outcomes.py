@@ -16,16 +16,23 @@ class AxisValue:
 
 @dataclass(frozen=True)
 class MoveOutcome:
-    """Move, Home, GotoPreset: accepted; superseded when a newer move or a halt replaced it before the wire."""
+    """Move, Home, GotoPreset: accepted; superseded when a newer move or a halt replaced it before the wire.
+
+    ``speed``: what became of the command's speed (None when it gave none); ``accepted`` False with
+    a ``note`` when the unit can't set one (Pelco-D): the move went at the unit's own speed.
+    """
     accepted: bool
     superseded: bool
     pan: AxisValue
     tilt: AxisValue
+    speed: "SpeedOutcome | None" = None
 
     def as_dict(self) -> dict:
         out = {"accepted": self.accepted, "target": {"pan": self.pan.as_dict(), "tilt": self.tilt.as_dict()}}
         if self.superseded:
             out["superseded"] = True
+        if self.speed is not None:
+            out["speed"] = self.speed.as_dict()
         return out
 
 
@@ -56,9 +63,13 @@ class SpeedOutcome:
     accepted: bool
     pan_steps_s: float | None
     tilt_steps_s: float | None
+    note: str | None = None     # why a move's speed was not applied (the unit can't set one)
 
     def as_dict(self) -> dict:
-        return {"accepted": self.accepted, "pan_steps_s": self.pan_steps_s, "tilt_steps_s": self.tilt_steps_s}
+        out = {"accepted": self.accepted, "pan_steps_s": self.pan_steps_s, "tilt_steps_s": self.tilt_steps_s}
+        if self.note is not None:
+            out["note"] = self.note
+        return out
 
 
 @dataclass(frozen=True)
@@ -82,6 +93,13 @@ class DeletedOutcome:
 
 @dataclass(frozen=True)
 class PointOutcome:
+    """Point, Center, CenterFov.
+
+    ``depth_from``: how far the centred thing was taken to be ("given", "board" plane, or
+    "default_depth": the head's ``default_depth_m``; None for Point). ``uncalibrated``: a CenterFov
+    without a calibration, turned through the nominal lens ``nominal_fov_deg`` (``world`` and
+    ``error_px`` are then None); ``note`` says what that assumed.
+    """
     accepted: bool
     superseded: bool
     pan: AxisValue
@@ -90,14 +108,24 @@ class PointOutcome:
     error_px: float | None
     branch: object
     outside_coverage: bool
-    world: list
+    world: list | None
     uncalibrated: bool = False
     target_pixel: list | None = None      # where the point was asked to appear (not in the REST shape)
+    depth_from: str | None = None
+    nominal_fov_deg: tuple[float, float] | None = None
+    note: str | None = None
+    speed: SpeedOutcome | None = None     # as MoveOutcome's
 
     def as_dict(self) -> dict:
-        return {"accepted": self.accepted, "pan": self.pan.as_dict(), "tilt": self.tilt.as_dict(),
-                "predicted_pixel": list(self.predicted_pixel), "error_px": self.error_px, "branch": self.branch,
-                "outside_coverage": self.outside_coverage, "superseded": self.superseded, "world": list(self.world)}
+        out = {"accepted": self.accepted, "pan": self.pan.as_dict(), "tilt": self.tilt.as_dict(),
+               "predicted_pixel": list(self.predicted_pixel), "error_px": self.error_px, "branch": self.branch,
+               "outside_coverage": self.outside_coverage, "superseded": self.superseded,
+               "world": None if self.world is None else list(self.world)}
+        if self.uncalibrated:
+            out.update(uncalibrated=True, nominal_fov_deg=list(self.nominal_fov_deg or ()), note=self.note)
+        if self.speed is not None:
+            out["speed"] = self.speed.as_dict()
+        return out
 
 
 @dataclass(frozen=True)
@@ -124,5 +152,6 @@ class HeadInfo:
     tilt_deg_per_step: float | None
     max_speed_deg_s: float
     degrees_from: str
-    image_size: tuple[int, int] | None
+    image_size: tuple[int, int] | None      # (width, height): the calibration's, else the camera's last image
     calibration: str | None
+    fov_deg: tuple[float, float] | None = None     # the nominal field of view uncalibrated moves assume
