@@ -17,7 +17,7 @@ from __future__ import annotations
 import ipaddress
 import logging
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from lxml import etree
 from starlette.applications import Starlette
@@ -53,7 +53,6 @@ class Device:
     endpoint: str                      # urn:uuid:... (WS-Discovery endpoint reference, serial number)
     stream_uri: str | None = None      # a template with {id}, instead of the head's MJPEG stream
     stream_encoding: str = "JPEG"
-    fov_deg: dict = field(default_factory=dict)       # head id -> (h, v) nominal field of view
 
     def base(self, host_header: str | None, port: int | None = None) -> str:
         """``http://HOST:PORT`` as the client reached us (its Host header), else our listen address."""

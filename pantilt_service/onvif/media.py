@@ -13,16 +13,17 @@ from .ptz import configuration
 from .soap import NS, el
 
 
-def image_size(call, head: str) -> tuple[int, int] | None:
-    """The head's image size as the core knows it (its calibration's), None before a calibration."""
-    size = call.control.head_info(head).image_size
+async def image_size(call, head: str) -> tuple[int, int] | None:
+    """The head's image size as the core knows it (its calibration's, else its camera's); None without a
+    camera that has given an image (the core reads one the first time, waiting a moment for it)."""
+    size = (await call.control.head_info_async(head)).image_size
     return tuple(size) if size else None
 
 
 async def profile(call, head: str, tag: str = "trt:Profiles"):
     info = call.control.head_info(head)
-    # 0 x 0 before a calibration says how large the images are (ONVIF has no 'unknown' here)
-    w, h = image_size(call, head) or (0, 0)
+    # 0 x 0 when the size can't be known (no camera, or it is down): ONVIF has no 'unknown' here
+    w, h = await image_size(call, head) or (0, 0)
     name = info.name or head
     vsc = el("tt:VideoSourceConfiguration", el("tt:Name", text=f"{name} camera"), el("tt:UseCount", text=1),
              el("tt:SourceToken", text=f"vs-{head}"), el("tt:Bounds", x=0, y=0, width=w, height=h),
@@ -72,7 +73,7 @@ async def get_stream_uri(call):
 async def get_video_sources(call):
     out = el("trt:GetVideoSourcesResponse")
     for head in call.control.head_ids():
-        w, h = image_size(call, head) or (0, 0)
+        w, h = await image_size(call, head) or (0, 0)
         out.append(el("trt:VideoSources", el("tt:Framerate", text=10.0),
                       el("tt:Resolution", el("tt:Width", text=w), el("tt:Height", text=h)), token=f"vs-{head}"))
     return out

@@ -3,16 +3,18 @@
 Each operation parses its request into one core command and renders the outcome: moves, presets,
 home and continuous moves go through ``control.execute`` (which checks leases, limits, the
 dead-man and duplicates); Stop is ``control.halt_now``, on the safety path. See ``spaces.py`` for
-how the ONVIF spaces map onto a head. Speeds given with absolute and relative moves are accepted
-and not applied: the head moves at its configured speed (ONVIF makes them optional).
+how the ONVIF spaces map onto a head. A ``Speed`` (GenericSpeedSpace 0..1 of the head's top speed)
+becomes the command's ``speed``, which the core sets before the move; a unit that can't set one
+(Pelco-D) moves anyway and the response's ``pt:Speed`` header says so. FOV-space RelativeMoves are
+the core's ``CenterFov``, calibrated or not (the core decides, and the ``pt:Pointing`` header says).
 """
 
 from __future__ import annotations
 
 from datetime import datetime, timezone
 
-from ..core.commands import Axis, Center, DeletePreset, GotoPreset, Halt, Home, Move, SavePreset, Velocity
-from ..core.commands import required_role
+from ..core.commands import (Axis, CenterFov, DeletePreset, GotoPreset, Halt, Home, Move, SavePreset, SetSpeed,
+                             Velocity, required_role)
 from ..schemas import PRESET_NAME
 from . import spaces as S
 from .faults import SoapFault, fault_for
@@ -150,15 +152,36 @@ def _pan_tilt(call, container: str):
             (pt.get("space") or "").strip() or None)
 
 
-def _check_speed(call) -> None:
-    """A Speed is optional and not applied (see the module docstring), but it has to make sense."""
+def _speed(call, head: str) -> SetSpeed | None:
+    """The request's Speed as the core's (degrees per second per axis); None without one.
+
+    GenericSpeedSpace: 0..1 of the head's top speed; 0 (or an absent axis) leaves that axis's speed.
+    """
     sp = call.op.find(q("tptz", "Speed"))
     pt = None if sp is None else sp.find(q("tt", "PanTilt"))
-    if pt is not None:
-        for a in ("x", "y"):
-            if pt.get(a) is not None and parse_float(pt.get(a), f"Speed.PanTilt {a}") < 0:
-                raise SoapFault("a Speed is a magnitude (0..1 in GenericSpeedSpace)",
-                                subcodes=("ter:InvalidArgVal", "ter:InvalidSpeed"))
+    if pt is None:   # none, or a zoom speed only (this head has no zoom)
+        return None
+    space = (pt.get("space") or "").strip() or None
+    if space not in (None, S.SPEED_GENERIC):
+        raise SoapFault(f"speed space {space[:200]!r} is not this head's: {S.SPEED_GENERIC}",
+                        subcodes=("ter:InvalidArgVal", "ter:SpaceNotSupported"))
+    top = call.control.head_info(head).max_speed_deg_s
+    deg_s = []
+    for a in ("x", "y"):
+        v = None if pt.get(a) is None else parse_float(pt.get(a), f"Speed.PanTilt {a}")
+        if v is not None and not 0.0 <= v <= 1.0:
+            raise SoapFault(f"Speed.PanTilt {a} = {v:g}: a speed in GenericSpeedSpace is 0..1",
+                            subcodes=("ter:InvalidArgVal", "ter:InvalidSpeed"))
+        deg_s.append(v * top if v else None)
+    return None if deg_s == [None, None] else SetSpeed(*deg_s)
+
+
+def _speed_header(outcome):
+    """``<pt:Speed applied="...">``: whether the unit took the request's Speed (none without one)."""
+    sp = getattr(outcome, "speed", None)
+    if sp is None:
+        return []
+    return [el("pt:Speed", text=sp.note, applied=sp.accepted)]
 
 
 def _no_pan_tilt(container: str) -> SoapFault:
@@ -173,79 +196,63 @@ def _unknown_space(space: str, allowed) -> SoapFault:
 
 async def absolute_move(call):
     head = call.head()
-    _check_speed(call)
+    speed = _speed(call, head)
     v = _pan_tilt(call, "Position")
     if v is None:
         raise _no_pan_tilt("Position")
     x, y, space = v
     if space in (None, S.POSITION_GENERIC):
         (plo, phi), (tlo, thi) = _limits(call, head)
-        cmd = Move(pan=Axis(steps=S.generic_to_steps(x, plo, phi)), tilt=Axis(steps=S.generic_to_steps(y, tlo, thi)))
+        cmd = Move(pan=Axis(steps=S.generic_to_steps(x, plo, phi)), tilt=Axis(steps=S.generic_to_steps(y, tlo, thi)),
+                   speed=speed)
     elif space == S.POSITION_DEGREES:
-        cmd = Move(pan=Axis(deg=x), tilt=Axis(deg=y))
+        cmd = Move(pan=Axis(deg=x), tilt=Axis(deg=y), speed=speed)
     else:
         raise _unknown_space(space, (S.POSITION_GENERIC, S.POSITION_DEGREES))
-    await call.run(head, cmd, limit="ter:InvalidPosition")
-    return el("tptz:AbsoluteMoveResponse")
+    out = await call.run(head, cmd, limit="ter:InvalidPosition")
+    return el("tptz:AbsoluteMoveResponse"), _speed_header(out)
 
 
-def _pointing_header(calibrated: bool, outcome=None, fov=None):
-    h = el("pt:Pointing", calibrated=calibrated)
-    if outcome is not None:
-        if outcome.error_px is not None:
-            h.set("errorPx", f"{outcome.error_px:.3f}")
-        if outcome.outside_coverage:
-            h.set("outsideCoverage", "true")
-    if fov is not None:
+def _pointing_header(outcome):
+    """``<pt:Pointing calibrated="...">``: how a FOV move was worked out (the core's outcome)."""
+    h = el("pt:Pointing", calibrated=not outcome.uncalibrated)
+    if outcome.error_px is not None:
+        h.set("errorPx", f"{outcome.error_px:.3f}")
+    if outcome.outside_coverage:
+        h.set("outsideCoverage", "true")
+    if outcome.uncalibrated:
+        fov = outcome.nominal_fov_deg
         h.set("nominalFovDeg", f"{fov[0]:.2f} {fov[1]:.2f}")
-        h.text = ("no active calibration: the move assumed a nominal field of view and MODEL.md's reference "
-                  "mounting; calibrate the head for exact FOV moves")
+        h.text = outcome.note
     return h
-
-
-async def _fov_move(call, head: str, x: float, y: float):
-    if not (-1.0 <= x <= 1.0 and -1.0 <= y <= 1.0):
-        raise SoapFault(f"({x:g}, {y:g}) is outside TranslationSpaceFov's -1..1 (the image)",
-                        subcodes=("ter:InvalidArgVal", "ter:InvalidTranslation"))
-    info = call.control.head_info(head)
-    if info.calibration is not None and info.image_size:
-        u, v = S.fov_pixel(x, y, *info.image_size)
-        out = await call.run(head, Center(pixel=(u, v)), limit="ter:InvalidTranslation")
-        return _pointing_header(True, out)
-    # no calibration: what the pixel sees is unknown, so turn by the angle a nominal lens puts it at
-    tilt_deg = call.control.head_view(head)["tilt"]["deg"]
-    if tilt_deg is None:
-        raise SoapFault(f"head {head}'s tilt is not known yet", code="Receiver",
-                        subcodes=("ter:Action", "ter:Unavailable"), http_status=503, kind="unavailable")
-    fov = S.nominal_fov_deg(info.image_size, call.device.fov_deg.get(head))
-    dpan, dtilt = S.fov_turn(x, y, tilt_deg, fov)
-    await call.run(head, Move(pan=Axis(deg=dpan), tilt=Axis(deg=dtilt), relative=True),
-                   limit="ter:InvalidTranslation")
-    return _pointing_header(False, fov=fov)
 
 
 async def relative_move(call):
     head = call.head()
-    _check_speed(call)
+    speed = _speed(call, head)
     v = _pan_tilt(call, "Translation")
     if v is None:
         raise _no_pan_tilt("Translation")
     x, y, space = v
     if space == S.TRANSLATION_FOV:
-        return el("tptz:RelativeMoveResponse"), [await _fov_move(call, head, x, y)]
+        if not (-1.0 <= x <= 1.0 and -1.0 <= y <= 1.0):
+            raise SoapFault(f"({x:g}, {y:g}) is outside TranslationSpaceFov's -1..1 (the image)",
+                            subcodes=("ter:InvalidArgVal", "ter:InvalidTranslation"))
+        out = await call.run(head, CenterFov(x, y, speed=speed), limit="ter:InvalidTranslation")
+        return el("tptz:RelativeMoveResponse"), [_pointing_header(out), *_speed_header(out)]
     if space in (None, S.TRANSLATION_GENERIC):
         (plo, phi), (tlo, thi) = _limits(call, head)
         dp, dt = S.generic_translation_steps(x, plo, phi), S.generic_translation_steps(y, tlo, thi)
-        cmd = Move(pan=Axis(steps=dp), tilt=Axis(steps=dt), relative=True) if dp or dt else None
+        cmd = Move(pan=Axis(steps=dp), tilt=Axis(steps=dt), relative=True, speed=speed) if dp or dt else None
     elif space == S.TRANSLATION_DEGREES:
-        cmd = Move(pan=Axis(deg=x), tilt=Axis(deg=y), relative=True) if x or y else None
+        cmd = Move(pan=Axis(deg=x), tilt=Axis(deg=y), relative=True, speed=speed) if x or y else None
     else:
         raise _unknown_space(space, (S.TRANSLATION_GENERIC, S.TRANSLATION_DEGREES, S.TRANSLATION_FOV))
     if cmd is None:   # a zero translation (clients send one with a zoom-only request): nothing to do
         call.require(required_role(Move(pan=Axis(steps=0))))
-    else:
-        await call.run(head, cmd, limit="ter:InvalidTranslation")
-    return el("tptz:RelativeMoveResponse")
+        return el("tptz:RelativeMoveResponse")
+    out = await call.run(head, cmd, limit="ter:InvalidTranslation")
+    return el("tptz:RelativeMoveResponse"), _speed_header(out)
 
 
 async def continuous_move(call):
@@ -340,9 +347,9 @@ def _preset_token(call) -> str:
 
 async def goto_preset(call):
     head = call.head()
-    _check_speed(call)
-    await call.run(head, GotoPreset(_preset_token(call)), not_found="ter:NoToken")
-    return el("tptz:GotoPresetResponse")
+    speed = _speed(call, head)
+    out = await call.run(head, GotoPreset(_preset_token(call), speed=speed), not_found="ter:NoToken")
+    return el("tptz:GotoPresetResponse"), _speed_header(out)
 
 
 async def remove_preset(call):
@@ -353,9 +360,8 @@ async def remove_preset(call):
 
 async def goto_home_position(call):
     head = call.head()
-    _check_speed(call)
-    await call.run(head, Home())
-    return el("tptz:GotoHomePositionResponse")
+    out = await call.run(head, Home(speed=_speed(call, head)))
+    return el("tptz:GotoHomePositionResponse"), _speed_header(out)
 
 
 async def set_home_position(call):

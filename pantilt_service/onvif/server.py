@@ -38,8 +38,7 @@ class OnvifServer:
         self.port = self.sock.getsockname()[1]
         endpoint = device_uuid(f"{config.source}:{self.port}")
         self.device = Device(port=self.port, rest_port=rest_port, host=self.host, endpoint=endpoint,
-                             stream_uri=o.stream_uri, stream_encoding=o.stream_encoding,
-                             fov_deg={h.id: h.fov_deg for h in config.heads if getattr(h, "fov_deg", None)})
+                             stream_uri=o.stream_uri, stream_encoding=o.stream_encoding)
         users = [User(u.username, u.password, u.role) for u in o.users]
         self.app = create_onvif_app(control, self.device, users)
         self.server = uvicorn.Server(uvicorn.Config(self.app, log_level=log_level, access_log=False, lifespan="off",
