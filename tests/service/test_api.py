@@ -309,6 +309,47 @@ def test_calibration_upload_activate_and_bad_bodies(live):
         _settle(live)
 
 
+def test_center_whose_ray_misses_the_board_plane_takes_the_heads_default_depth(sim_factory, serve_factory,
+                                                                               config_factory):
+    """Looking away from the board (pan 150 deg), no pixel's ray meets its plane: the core takes
+    heads.default_depth_m along the ray (it used to refuse the move); one that meets it still uses it."""
+    import numpy as np
+
+    from calibration.reposition import ray_world_at
+    sim = sim_factory("pelco-d", camera=False)
+    config = config_factory([sim])
+    config.heads[0].default_depth_m = 7.5
+    live = serve_factory(config)
+    live.sim = sim
+    live.wait_connected(HEAD)
+    _upload_rig_truth(live)
+    truth = sim.rig.model()
+    K = sim.rig.camera.K
+    pixel = [K[0][2] + 200, K[1][2] - 100]
+    c = live.client
+    assert c.post(f"/heads/{HEAD}/move", json={"pan_steps": 15000, "tilt_steps": 0}).status_code == 202
+    _settle(live)
+    steps = live.sim.true_steps()
+    origin, d = ray_world_at(truth, np.array(pixel, float), *steps)
+    assert -origin[2] / d[2] < 0, "the ray must miss the board plane here for this test to mean anything"
+    r = c.post(f"/heads/{HEAD}/center", json={"pixel": pixel})
+    assert r.status_code == 202, r.text
+    assert r.json()["world"] == pytest.approx(list(origin + 7.5 * d), abs=1e-6)
+    assert r.json()["error_px"] < 1.0
+    _settle(live)
+    # the point 7.5 m out along that ray is now on the principal point (the rig's truth says)
+    uv = np.asarray(truth.project_steps((origin + 7.5 * d)[None], *live.sim.true_steps()), float).reshape(2)
+    assert np.hypot(uv[0] - K[0][2], uv[1] - K[1][2]) < 1.5
+    # facing the board again, the ray meets its plane and that is the depth (not 7.5 m)
+    assert c.post(f"/heads/{HEAD}/move", json={"pan_steps": 0, "tilt_steps": 0}).status_code == 202
+    _settle(live)
+    origin, d = ray_world_at(truth, np.array(pixel, float), *live.sim.true_steps())
+    r = c.post(f"/heads/{HEAD}/center", json={"pixel": pixel, "move": False})
+    assert r.status_code == 202, r.text
+    assert r.json()["world"][2] == pytest.approx(0.0, abs=1e-9)
+    assert r.json()["world"] == pytest.approx(list(origin - origin[2] / d[2] * d), abs=1e-6)
+
+
 def _with(result, path, value):
     """A deep copy of ``result`` with ``path`` (keys and indices) set to ``value``."""
     out = json.loads(json.dumps(result))

@@ -2,7 +2,9 @@
 
 Deadlines and duplicates are refused before anything is queued (the unit's frame log shows no
 move went out), roles are the core's, refusals carry one error kind, and a failing audit write
-never turns a command that reached the head into an error.
+never turns a command that reached the head into an error. A move's speed is set on the unit
+before the move (a speed the unit refuses moves nothing); an uncalibrated FOV move turns through
+the nominal lens, the right way by the rig's truth.
 """
 
 from __future__ import annotations
@@ -18,10 +20,11 @@ from drivers.sim import protocol_sim
 from drivers.sim.simulator import Simulator
 from pantilt_service.auth import Principal
 from pantilt_service.config import Config, HeadConfig
-from pantilt_service.core.commands import (Axis, GotoPreset, Halt, Meta, Move, SavePreset, StartRun, Velocity,
-                                           required_role)
+from pantilt_service.core.commands import (Axis, Center, CenterFov, GotoPreset, Halt, Meta, Move, SavePreset, SetSpeed,
+                                           StartRun, Velocity, required_role)
 from pantilt_service.core.control import Control
-from pantilt_service.core.errors import Duplicate, Expired, Forbidden, LimitError, NotFound, error_kind
+from pantilt_service.core.errors import (Duplicate, Expired, Forbidden, LimitError, NoCalibration, NotFound,
+                                         error_kind)
 from pantilt_service.core.service import Service
 from pantilt_service.store import Store
 from tests.conftest import RIGS
@@ -139,3 +142,64 @@ def test_a_failing_audit_write_does_not_fail_a_command_that_reached_the_head(cor
     assert core.halt_now("ptu1", OPERATOR).halted and core.audit_failures == 2
     p = run(core.execute("ptu1", SavePreset("door", Axis(steps=100), Axis(steps=0)), OPERATOR, Meta()))
     assert p.name == "door" and p.pan.steps == 100
+
+
+@pytest.mark.timeout(30)
+def test_a_moves_speed_is_set_on_the_unit_first_and_a_refused_speed_moves_nothing(core):
+    axes = core.sim.engine.axes
+    top = axes["pan"].desired_speed
+    out = run(core.execute("ptu1", Move(Axis(steps=400), Axis(steps=-100), speed=SetSpeed(10.0, 5.0)), OPERATOR,
+                           Meta()))
+    deg_per_step = 185.1428 / 3600
+    assert out.speed.accepted and out.speed.pan_steps_s == pytest.approx(10.0 / deg_per_step, abs=0.01)
+    assert (axes["pan"].desired_speed, axes["tilt"].desired_speed) == (round(10.0 / deg_per_step),
+                                                                       round(5.0 / deg_per_step)) != (top, top)
+    core.service.worker("ptu1").wait_idle(10)
+    assert core.sim.head.steps(time.monotonic()) == pytest.approx((400, -100), abs=0.5)
+    # GotoPreset and a relative Move carry one too; a move without one keeps what the unit has
+    run(core.execute("ptu1", SavePreset("door", Axis(steps=0), Axis(steps=0)), OPERATOR, Meta()))
+    run(core.execute("ptu1", GotoPreset("door", speed=SetSpeed(pan_deg_s=20.0)), OPERATOR, Meta()))
+    assert axes["pan"].desired_speed == round(20.0 / deg_per_step)
+    core.service.worker("ptu1").wait_idle(10)
+    run(core.execute("ptu1", Move(Axis(steps=50), relative=True), OPERATOR, Meta()))
+    assert axes["pan"].desired_speed == round(20.0 / deg_per_step)
+    core.service.worker("ptu1").wait_idle(10)
+    sent = len(moves_on_wire(core))
+    # below the unit's lowest speed: refused by the unit, and the move is never sent
+    with pytest.raises(LimitError, match="speed"):
+        run(core.execute("ptu1", Move(Axis(steps=-600), speed=SetSpeed(0.1)), OPERATOR, Meta()))
+    time.sleep(0.3)
+    assert len(moves_on_wire(core)) == sent
+    assert core.sim.head.steps(time.monotonic())[0] == pytest.approx(50, abs=0.5)
+
+
+@pytest.mark.timeout(30)
+def test_an_uncalibrated_fov_move_turns_through_the_nominal_lens_the_right_way(core):
+    import math
+
+    import numpy as np
+
+    from calibration.reposition import ray_world_at
+    w = core.service.worker("ptu1")
+    w.config.fov_deg = (60.0, 45.0)
+    with pytest.raises(NoCalibration):   # Center itself still needs a calibration
+        run(core.execute("ptu1", Center((900.0, 480.0)), OPERATOR, Meta()))
+    truth = core.sim.rig.model()
+    cam = core.sim.rig.camera
+    start = core.sim.head.steps(time.monotonic())
+    # what the image point x = 0.5, y = 0.25 sees, 3 m out (the nominal lens ignores parallax)
+    u, v = 0.75 * cam.width, 0.375 * cam.height
+    origin, d = ray_world_at(truth, np.array([u, v]), *start)
+    P = origin + 3.0 * d
+    out = run(core.execute("ptu1", CenterFov(0.5, 0.25), OPERATOR, Meta(origin="mqtt")))
+    assert out.uncalibrated and out.nominal_fov_deg == (60.0, 45.0) and out.world is None
+    assert "no active calibration" in out.note
+    deg_per_step = 185.1428 / 3600
+    dpan = -math.degrees(math.atan(0.5 * math.tan(math.radians(30))))   # right of centre: negative pan
+    assert out.pan.steps == pytest.approx(start[0] + dpan / deg_per_step, abs=1.0)
+    assert out.tilt.steps > start[1]                                     # above the centre: tilt up
+    w.wait_idle(10)
+    uv = np.asarray(truth.project_steps(P[None], *core.sim.head.steps(time.monotonic())), float).reshape(2)
+    before = math.hypot(u - truth.K[0, 2], v - truth.K[1, 2])
+    assert math.hypot(uv[0] - truth.K[0, 2], uv[1] - truth.K[1, 2]) < 0.1 * before
+    assert core.service.store.audit_log("ptu1")[0]["detail"]["uncalibrated"] is True
