@@ -33,6 +33,7 @@ class HeadCamera:
         self._probe: concurrent.futures.Future | None = None
         self._probe_t = -PROBE_RETRY_S
         self._probe_lock = threading.Lock()
+        self._closed = False
 
     def snapshot(self) -> np.ndarray:
         if self.source is None:
@@ -67,7 +68,7 @@ class HeadCamera:
         None when there is no camera. While a read is going, the same future; after a failed one,
         that failure's until ``PROBE_RETRY_S`` has passed (a dead camera is not hammered).
         """
-        if self.source is None:
+        if self.source is None or self._closed:
             return None
         with self._probe_lock:
             fut = self._probe
@@ -83,12 +84,14 @@ class HeadCamera:
 
     def _read_size(self, fut: concurrent.futures.Future) -> None:
         try:
-            self.snapshot()
+            if not self._closed:
+                self.snapshot()
         except Exception as e:
             log.info("head %s: the camera's image size is not known yet: %s", self.head_id, e)
         fut.set_result(self.image_size)
 
     def close(self) -> None:
+        self._closed = True      # no background read reopens it after the service stopped
         with self._lock:
             if self._camera is not None and hasattr(self._camera, "close"):
                 try:
