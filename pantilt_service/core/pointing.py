@@ -24,7 +24,7 @@ from .angles import Angles
 from .errors import NoCalibration, PanTiltError, PointingError, Superseded, UnavailableError
 from .outcomes import AxisValue, PointOutcome
 
-IMAGE_SIZE_WAIT_S = 2.0    # how long an uncalibrated FOV move waits for the camera's first image (its aspect)
+FOV_IMAGE_WAIT_S = 2.0     # how long an uncalibrated FOV move waits for the camera's first image (its aspect)
 
 
 def seen_at(model, pixel, pan_steps, tilt_steps, *, depth: float | None, default_depth: float):
@@ -173,7 +173,7 @@ class Pointing:
         fov = w.config.fov_deg
         size = None
         if fov is None:   # the default lens takes the image's aspect: wait a moment for a first image
-            size = (await self.head_info_async(w.id, IMAGE_SIZE_WAIT_S)).image_size
+            size = (await self.head_info_async(w.id, FOV_IMAGE_WAIT_S)).image_size
         else:
             size = self.head_info(w.id).image_size
         fov = nominal.nominal_fov_deg(size, fov)
