@@ -24,7 +24,7 @@ PARITIES = ("N", "E", "O", "M", "S")
 _TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
-              "name", "fov_deg", "options"}
+              "name", "fov_deg", "options", "default_depth_m"}
 _LIMIT_KEYS = {"pan_steps", "tilt_steps"}
 _TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
 _ONVIF_KEYS = {"port", "discovery", "users", "stream_uri", "stream_encoding"}
@@ -73,6 +73,7 @@ class HeadConfig:
     name: str | None = None
     fov_deg: tuple[float, float] | None = None     # nominal (horizontal, vertical) field of view, uncalibrated
     options: dict = field(default_factory=dict)
+    default_depth_m: float = 10.0   # how far a clicked / FOV-space target is taken to be when its ray misses the board
 
 
 @dataclass
@@ -311,8 +312,12 @@ def _head(t, i: int) -> HeadConfig:
         fov = (float(fov[0]), float(fov[1]))
     options = t.get("options", {})
     unit_options(protocol, options, f"{where}.options")     # unknown keys and bad values refused now, named
+    depth = t.get("default_depth_m", 10.0)
+    if isinstance(depth, bool) or not isinstance(depth, (int, float)) or not math.isfinite(depth) or not depth > 0:
+        raise ConfigError(f"{where}.default_depth_m must be a positive number of metres, not {depth!r}",
+                          f"{where}.default_depth_m")
     return HeadConfig(head_id, protocol, port, baudrate, address, camera, board, parity, float(timeout), limits,
-                      name, fov, dict(options))
+                      name, fov, dict(options), float(depth))
 
 
 def _soft_limits(t, where: str) -> SoftLimits:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import contextlib
+import contextvars
 import logging
 import threading
 import time
@@ -39,6 +40,8 @@ from .events import EventBus
 from .polling import POLL_VELOCITY_S, HeadState, Polling, position_source
 
 log = logging.getLogger("pantilt.heads")
+#: (head id, its halt count) when the command being executed arrived at the core (``Control.execute``)
+ARRIVAL: contextvars.ContextVar[tuple[str, int] | None] = contextvars.ContextVar("arrival", default=None)
 
 POLL_MOVING_S = 0.12     # ~8 Hz while moving
 POLL_IDLE_S = 0.6        # ~1.7 Hz idle
@@ -201,13 +204,12 @@ class HeadWorker(Polling):
             raise BusyError(f"head {self.id} is in use by calibration run {held}; halt still works")
 
     # -- commands --------------------------------------------------------------------------------
-    def submit(self, kind: str, *args, owner: str | None = None, epoch: int | None = None
-               ) -> concurrent.futures.Future:
+    def submit(self, kind: str, *args, owner: str | None = None) -> concurrent.futures.Future:
         """Queue a command; the future resolves when it has been sent (or fails with the reason).
 
         kinds: move_to(pan, tilt), move_by(dpan, dtilt), velocity(pan_sps, tilt_sps, timeout_s),
-        speed(pan_sps, tilt_sps), call(method_name, *args). ``epoch``: the ``halt_count`` when the
-        command arrived, if that was before now (a halt while its target was being solved cancels it).
+        speed(pan_sps, tilt_sps), call(method_name, *args). Inside ``Control.execute`` a command counts
+        from the halts when it arrived (``ARRIVAL``), so a halt while its target was solved cancels it.
         """
         self.check_lease(owner)
         if self._stop.is_set():
@@ -215,7 +217,8 @@ class HeadWorker(Polling):
         is_move = kind in ("move_to", "move_by", "velocity")
         cmd = _Cmd(kind, args, owner, concurrent.futures.Future(), is_move)
         with self._cond:
-            cmd.epoch = self._halts if epoch is None else epoch
+            arrived = ARRIVAL.get()
+            cmd.epoch = arrived[1] if arrived is not None and arrived[0] == self.id else self._halts
             if is_move:
                 # ONVIF: the newest move wins; one still waiting for the wire is dropped
                 keep = collections.deque()

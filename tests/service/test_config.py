@@ -75,6 +75,13 @@ def test_good_file_loads(tmp_path):
     c.check_exposure("0.0.0.0")   # tokens present: may listen beyond loopback
 
 
+def test_default_depth_m_defaults_to_ten_metres_and_is_read():
+    assert config_from_mapping(_base()).heads[0].default_depth_m == 10.0
+    d = _base()
+    d["heads"][0]["default_depth_m"] = 25
+    assert config_from_mapping(d).heads[0].default_depth_m == 25.0
+
+
 def test_unknown_head_lists_known(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text(GOOD)
@@ -115,6 +122,10 @@ def test_unknown_head_lists_known(tmp_path):
     (lambda d: d["heads"][0].update(protocol="pelco-d", options={"tilt_offset": 9000}),
      "heads[0].options.tilt_offset"),
     (lambda d: d["heads"][0].update(protocol="pelco-d", options={"speed": 5}), "heads[0].options.speed"),
+    (lambda d: d["heads"][0].update(default_depth_m=0), "heads[0].default_depth_m"),
+    (lambda d: d["heads"][0].update(default_depth_m=-5.0), "heads[0].default_depth_m"),
+    (lambda d: d["heads"][0].update(default_depth_m="far"), "heads[0].default_depth_m"),
+    (lambda d: d["heads"][0].update(default_depth_m=float("inf")), "heads[0].default_depth_m"),
     (lambda d: d["heads"].append(dict(d["heads"][0])), "heads[1].id"),
     (lambda d: d.update(heads={"id": "x"}), "heads"),
     (lambda d: d.update(tokens=[{"role": "admin"}]), "tokens[0].token"),
