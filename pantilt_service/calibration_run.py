@@ -26,12 +26,12 @@ import numpy as np
 
 from calibration.board import BoardSpec
 from calibration.errors import CalibrationError, ConfigError, PanTiltError
+from calibration.plan import MIN_RANGE_DEG, plan_steps
+from calibration.plan import motion_problems as _motion_problems
+from calibration.plan import reference_station as _reference
+from calibration.plan import scales_from_nominal as _scales
 from calibration.result import jsonable, validate_result
 
-#: Fewest stations on each single-axis sweep (with the shared reference): the step fit needs three.
-MIN_AXIS_STATIONS = 3
-#: Narrowest joint range per axis a plan may cover (camera-to-tilt is undetermined below it).
-MIN_RANGE_DEG = 5.0
 #: Fraction of the progress bar spent moving and capturing; the solve takes the rest.
 CAPTURE_SHARE = 0.8
 
@@ -132,51 +132,6 @@ def effective_limits(unit_limits, soft_limits):
     return _soft(soft_limits, unit_limits) or unit_limits
 
 
-def _reference(pairs) -> tuple[int, int]:
-    """The station sharing its tilt with the most stations plus its pan with the most (as calibrate() picks)."""
-    pan = np.array([p for p, _ in pairs])
-    tilt = np.array([t for _, t in pairs])
-    score = [np.sum(tilt == tilt[i]) + np.sum(pan == pan[i]) for i in range(len(pairs))]
-    return pairs[int(np.argmax(score))]
-
-
-def _scales(resolution):
-    if resolution is None:
-        return None
-    if hasattr(resolution, "pan") and hasattr(resolution, "tilt"):
-        return float(resolution.pan), float(resolution.tilt)
-    p, t = resolution
-    return float(p), float(t)
-
-
-def _motion_problems(stations, reference, resolution) -> list[str]:
-    """What is missing for a calibration from these stations (empty when nothing)."""
-    ref_p, ref_t = reference
-    pan_only = sorted({p for p, t in stations if t == ref_t})
-    tilt_only = sorted({t for p, t in stations if p == ref_p})
-    mixed = [(p, t) for p, t in stations if p != ref_p and t != ref_t]
-    problems = []
-    scales = _scales(resolution)
-    for name, values, k in (("pan", pan_only, 0), ("tilt", tilt_only, 1)):
-        other = "tilt" if name == "pan" else "pan"
-        if len(values) < MIN_AXIS_STATIONS:
-            if len(values) <= 1:
-                problems.append(f"the {name} axis never moves alone (no {name}-only stations at the reference "
-                                f"{other} {reference[1 - k]} steps): add {name}-only stations, or give a {name} range")
-            else:
-                problems.append(f"only {len(values)} distinct {name} positions at the reference {other} "
-                                f"(at least {MIN_AXIS_STATIONS} needed): add {name}-only stations")
-        if scales is not None and len(values) >= 2:
-            span = math.degrees((values[-1] - values[0]) * scales[k])
-            if span < MIN_RANGE_DEG:
-                problems.append(f"the {name} range is only {span:.2f} deg (at least {MIN_RANGE_DEG:.0f} deg needed): "
-                                f"widen the {name} range")
-    if not problems and not mixed:
-        problems.append("no station moves both axes at once: add mixed stations (they fix the camera-to-tilt "
-                        "translation)")
-    return problems
-
-
 def _dist(a, b, scales) -> float:
     """Time-like distance between stations: the longer of the two axis moves (both axes run at once)."""
     sp, st = scales if scales is not None else (1.0, 1.0)
@@ -242,10 +197,9 @@ def plan_from_ranges(pan_range_deg, tilt_range_deg, stations: int = 25, resoluti
         steps are computed through it
 
     The layout (reference, single-axis sweeps, a Halton spread of mixed
-    stations) is :func:`calibration.solve.plan_steps`; this orders it so that
+    stations) is :func:`calibration.plan.plan_steps`; this orders it so that
     every move is short and checks it can calibrate.
     """
-    from calibration.solve import plan_steps
     scales = _scales(resolution)
     if scales is None:
         raise CalibrationError("plan_from_ranges needs the unit's resolution (radians per step) to turn degrees "
