@@ -40,7 +40,9 @@ from calibration import pose  # noqa: E402
 from calibration.handeye import T_base_world_from_stations  # noqa: E402
 from calibration.result import model_from_result  # noqa: E402
 from calibration.model import T_base_tilt  # noqa: E402
-from calibration.solve import calibrate, plan_steps, simulate_stations  # noqa: E402
+from calibration.plan import plan_steps  # noqa: E402
+from calibration.solve import calibrate  # noqa: E402
+from calibration.synthetic import simulate_stations  # noqa: E402
 from calibration.transforms import T_from_R_t, Rx, matrix_from_rotvec, rotation_error_rad  # noqa: E402
 from drivers.sim.rig import load_rig  # noqa: E402
 

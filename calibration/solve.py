@@ -6,33 +6,24 @@ T8 by the paper's Tsai-Lenz (3.3) -> T6 averaged over stations -> joint
 refinement of everything (the paper's discussion), with the extended axis model
 when the data can tell it from the paper's.
 
-Also here, because tests, the benchmark and the automated run share them: a
-default station plan (:func:`plan_steps`) and synthetic detections through a
-known model (:func:`simulate_stations`).
+The station plans are :mod:`calibration.plan`'s; synthetic stations for tests
+and benchmarks are :mod:`calibration.synthetic`'s.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
 from . import coverage as coverage_mod
 from . import handeye, pose, refine, step_angle
-from .board import BoardSpec
+from .board import BoardSpec, Detection
 from .errors import CalibrationError
 from .model import HeadModel, T_base_tilt
+from .plan import reference_index, scales_from_nominal
 from .result import result_from_model
-
-try:  # H4's detector record; the fields are the contract, so a stand-in is equivalent
-    from .board import Detection  # type: ignore[attr-defined]
-except ImportError:  # pragma: no cover - until calibration.board.Detection lands
-    @dataclass
-    class Detection:  # type: ignore[no-redef]
-        ids: np.ndarray            # (N,) corner ids, id = row * (cols - 1) + col
-        object_points: np.ndarray  # (N, 3) world (board) frame, metres
-        pixels: np.ndarray         # (N, 2)
 
 
 @dataclass
@@ -41,90 +32,7 @@ class Station:
 
     pan_steps: int
     tilt_steps: int
-    detection: Any   # ids (N,), object_points (N, 3), pixels (N, 2)
-
-
-# -- the default plan ---------------------------------------------------------------------
-
-def _halton(i: int, base: int) -> float:
-    f, r = 1.0, 0.0
-    while i > 0:
-        f /= base
-        r += f * (i % base)
-        i //= base
-    return r
-
-
-def plan_steps(pan_range, tilt_range, stations: int, pan_scale: float, tilt_scale: float):
-    """A station plan: pan only, then tilt only, then both (MODEL.md, paper 3.2-3.3).
-
-    Parameters
-    ----------
-    pan_range, tilt_range : (min, max) joint angles, radians
-    stations : total number of stations (>= 9)
-    pan_scale, tilt_scale : radians per step (nominal is fine)
-
-    Returns
-    -------
-    list of (pan_steps, tilt_steps) int pairs; the first is the reference (0, 0) when
-    0 lies in both ranges (else the ranges' midpoints), the pan-only stations share
-    its tilt and the tilt-only ones its pan; the mixed stations fill the rectangle
-    with a Halton sequence so they cover it evenly and deterministically.
-    """
-    stations = int(stations)
-    if stations < 9:
-        raise CalibrationError(f"a plan needs at least 9 stations (3 pan-only, 3 tilt-only, 3 mixed), not {stations}")
-    (p0, p1), (t0, t1) = sorted(map(float, pan_range)), sorted(map(float, tilt_range))
-    ref_p = 0.0 if p0 <= 0.0 <= p1 else 0.5 * (p0 + p1)
-    ref_t = 0.0 if t0 <= 0.0 <= t1 else 0.5 * (t0 + t1)
-    n_axis = max(3, stations // 4)
-    n_mix = stations - 1 - 2 * n_axis
-    if n_mix < 2:
-        n_axis, n_mix = 3, stations - 7
-    out = [(ref_p, ref_t)]
-    out += [(a, ref_t) for a in np.linspace(p0, p1, n_axis + 1) if a != ref_p][:n_axis]
-    out += [(ref_p, b) for b in np.linspace(t0, t1, n_axis + 1) if b != ref_t][:n_axis]
-    out += [(p0 + (p1 - p0) * _halton(k, 2), t0 + (t1 - t0) * _halton(k, 3)) for k in range(2, n_mix + 2)]
-    steps = [(int(round(a / pan_scale)), int(round(b / tilt_scale))) for a, b in out]
-    return steps
-
-
-# -- synthetic detections (tests, benchmark) ----------------------------------------------
-
-def simulate_stations(model, board: BoardSpec, steps, *, noise_px: float = 0.2, rng=None,
-                      margin_px: float = 3.0, min_corners: int = 0):
-    """Stations whose detections are the board's corners projected through ``model``.
-
-    Parameters
-    ----------
-    model : HeadModel, the truth
-    board : BoardSpec
-    steps : sequence of (pan_steps, tilt_steps)
-    noise_px : std of the Gaussian noise added to each pixel coordinate
-    rng : numpy Generator (seeded by the caller for reproducible tests)
-    margin_px : corners closer than this to the image border are not "detected" (partial views)
-    min_corners : stations seeing fewer corners are left out entirely
-
-    Returns
-    -------
-    list of :class:`Station`
-    """
-    rng = np.random.default_rng() if rng is None else rng
-    corners = board.corners_world()
-    ids = np.arange(len(corners))
-    w, h = model.image_size
-    out = []
-    for ps, ts in steps:
-        P = model.points_cam(corners, *model.angles_from_steps(ps, ts))
-        px = model.project_steps(corners, ps, ts)
-        ok = ((P[:, 2] > 0.05) & np.all(np.isfinite(px), axis=1)
-              & (px[:, 0] >= margin_px) & (px[:, 0] <= w - 1 - margin_px)
-              & (px[:, 1] >= margin_px) & (px[:, 1] <= h - 1 - margin_px))
-        if ok.sum() < min_corners:
-            continue
-        noisy = px[ok] + rng.normal(scale=noise_px, size=(ok.sum(), 2))
-        out.append(Station(int(ps), int(ts), Detection(ids=ids[ok], object_points=corners[ok].copy(), pixels=noisy)))
-    return out
+    detection: Detection   # or anything with ids (N,), object_points (N, 3), pixels (N, 2)
 
 
 # -- the pipeline -------------------------------------------------------------------------
@@ -142,23 +50,6 @@ MIN_STATIONS = 7
 JOINT_FITS_TANGENTIAL = True
 #: The model check passes when the joint RMS is within this factor of what the corner noise explains.
 MODEL_CHECK_RATIO = 1.25
-
-
-def _scales_from_nominal(nominal):
-    if nominal is None:
-        return None
-    if isinstance(nominal, dict):
-        return float(nominal.get("pan_scale", nominal.get("pan"))), float(nominal.get("tilt_scale", nominal.get("tilt")))
-    if hasattr(nominal, "pan_scale"):
-        return float(nominal.pan_scale), float(nominal.tilt_scale)
-    p, t = nominal
-    return float(p), float(t)
-
-
-def _reference(pan, tilt):
-    """Index of the station that shares its tilt with the most stations plus its pan with the most."""
-    score = [np.sum(tilt == tilt[i]) + np.sum(pan == pan[i]) for i in range(len(pan))]
-    return int(np.argmax(score))
 
 
 #: A station whose median corner error is this many times the typical station's (and above
@@ -276,7 +167,7 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
 
     # 3. step to angle per axis (paper 3.2), from the pan-only and tilt-only stations
     report(0.25, "step-to-angle per axis")
-    ref = _reference(ps, ts)
+    ref = reference_index(ps, ts)
     pan_group = np.flatnonzero(ts == ts[ref])
     tilt_group = np.flatnonzero(ps == ps[ref])
     fits = {}
@@ -400,7 +291,7 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
                  "errors": [[round(float(u), 4), round(float(v), 4)] for u, v in fit.errors[keep]],
                  "station": [int(idx[s]) for s in data.station[keep]]}
     warnings = []
-    nominal_scales = _scales_from_nominal(nominal)
+    nominal_scales = scales_from_nominal(nominal)
     if nominal_scales is not None:
         for name, got, nom in (("pan", model.pan_scale, nominal_scales[0]), ("tilt", model.tilt_scale, nominal_scales[1])):
             if nom and abs(got / nom - 1) > 0.05:

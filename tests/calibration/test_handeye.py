@@ -6,7 +6,8 @@ import pytest
 
 from calibration import handeye, pose
 from calibration.errors import CalibrationError
-from calibration.solve import plan_steps, simulate_stations
+from calibration.plan import plan_steps
+from calibration.synthetic import simulate_stations
 from calibration.transforms import T_from_R_t, rotation_error_rad
 from drivers.sim.rig import load_rig
 from tests.conftest import RIGS

@@ -5,7 +5,9 @@ import pytest
 
 from calibration import pose
 from calibration.errors import CalibrationError
-from calibration.solve import Detection, plan_steps, simulate_stations
+from calibration.board import Detection
+from calibration.plan import plan_steps
+from calibration.synthetic import simulate_stations
 from calibration.transforms import invert, rotation_error_rad
 from drivers.sim.rig import load_rig
 from tests.conftest import RIGS

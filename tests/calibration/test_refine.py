@@ -6,7 +6,9 @@ import pytest
 
 from calibration import pose, refine
 from calibration.model import T_base_tilt
-from calibration.solve import calibrate, plan_steps, simulate_stations
+from calibration.plan import plan_steps
+from calibration.solve import calibrate
+from calibration.synthetic import simulate_stations
 from calibration.transforms import T_from_R_t, rotation_error_rad
 from drivers.sim.rig import load_rig
 from tests.conftest import RIGS

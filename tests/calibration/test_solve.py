@@ -8,7 +8,10 @@ import pytest
 
 from calibration.errors import CalibrationError
 from calibration.result import model_from_result, validate_result
-from calibration.solve import Detection, Station, calibrate, plan_steps, simulate_stations
+from calibration.board import Detection
+from calibration.plan import plan_steps
+from calibration.solve import Station, calibrate
+from calibration.synthetic import simulate_stations
 from calibration.transforms import rotation_error_rad
 from drivers.sim.rig import load_rig
 from tests.conftest import RIGS

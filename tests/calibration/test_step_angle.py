@@ -5,7 +5,7 @@ import pytest
 
 from calibration import pose, step_angle
 from calibration.errors import CalibrationError
-from calibration.solve import simulate_stations
+from calibration.synthetic import simulate_stations
 from calibration.transforms import Rz, apply, invert
 from drivers.sim.rig import load_rig
 from tests.conftest import RIGS

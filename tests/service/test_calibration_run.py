@@ -49,7 +49,7 @@ def path_length(stations, scales):
 # -- plans (no motion) ----------------------------------------------------------------------
 
 def test_plan_moves_one_axis_then_both_in_short_moves():
-    from calibration.solve import plan_steps
+    from calibration.plan import plan_steps
     from drivers.unit import Resolution
     res = Resolution.from_arcsec(185.1428, 185.1428)
     plan = plan_from_ranges((-35, 35), (-22, 22), 25, res)
