@@ -116,6 +116,57 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
     stations = list(stations)
     if axis_model not in ("auto", "paper", "extended"):
         raise CalibrationError(f"axis_model must be 'auto', 'paper' or 'extended', not {axis_model!r}")
+    counts, usable = _usable(stations, min_corners, report)
+    intr = _intrinsics(stations, usable, image_size, K, dist, refine_intrinsics, fix_k3, fix_tangential, report)
+    report(0.15, "camera pose per station")
+    poses, idx = _poses(stations, usable, intr)
+    used = [stations[i] for i in idx]
+    T1 = np.array([poses[i].T_cam_world for i in idx])
+    ps = np.array([s.pan_steps for s in used], float)
+    ts = np.array([s.tilt_steps for s in used], float)
+    report(0.25, "step-to-angle per axis")
+    fits, groups = _step_fits(ps, ts, T1)
+    report(0.35, "camera-to-tilt (Tsai-Lenz)")
+    decoupled, he, t6_spread = _decoupled(intr, image_size, fits, ps, ts, T1)
+    report(0.45, "joint refinement")
+    joint = _joint(decoupled, used, idx, intr, axis_model)
+    report(0.9, "model check")
+    check = _model_check(joint, poses, intr, corner_noise_px)
+    model, fit, data = joint.model, joint.fit, joint.data
+    cov = coverage_mod.coverage(model, data.pixels)
+    dec = result_from_model(decoupled, rms_px=joint.decoupled_rms, stations=len(joint.idx), method="decoupled")
+    dec = {k: dec[k] for k in ("K", "dist", "pan", "tilt", "T_tilt_cam", "T_base_world", "rms_px")}
+    std = fit.std
+    ext = fit.extra.get("extended", {"d": model.tilt_axis_offset, "s": model.tilt_axis_skew,
+                                     "std_d": std.get("d", 0.0), "std_s": std.get("s", 0.0)})
+    report(1.0, "done")
+    return result_from_model(
+        model, head=head, rms_px=fit.rms_px, stations=len(joint.idx), method="joint",
+        axis_model=joint.axis_model,
+        stations_detail=_stations_detail(stations, counts, joint), step_fit=_step_fit_record(fits, groups, idx),
+        decoupled=dec, uncertainty=_uncertainty(fit),
+        extended_fit={k: float(v) for k, v in ext.items()},
+        model_check={**check, "coverage_ok": cov["ok"], "coverage_message": cov["message"]},
+        coverage=cov,
+        residuals=_residuals(joint, max_residual_points),
+        handeye={"pairs": int(len(he.pairs)), "rotation_rms_deg": float(np.degrees(he.rotation_rms_rad)),
+                 "translation_rms_m": he.translation_rms_m, "axis_spread": he.axis_spread,
+                 "T_base_world_spread_deg": float(np.degrees(t6_spread[:, 0].max())),
+                 "T_base_world_spread_m": float(t6_spread[:, 1].max())},
+        intrinsics={"source": "given" if intr.given else "views", "refined": bool(intr.refine),
+                    "rms_px": intr.rms_px, "fix_k3": bool(intr.fix_k3), "fix_tangential": bool(intr.joint_fix_tangential),
+                    "fix_tangential_views": bool(intr.fix_tangential)},
+        board=None if board is None else {"type": board.type, "squares": list(board.squares),
+                                          "square_length": board.square_length},
+        warnings=_warnings(stations, model, nominal, joint, poses, cov),
+        refine={"nfev": fit.nfev, "parameters": list(fit.names), "loss": "soft_l1",
+                "f_scale_px": 1.0, "outliers": fit.outliers})
+
+
+# -- the steps ------------------------------------------------------------------------------
+
+def _usable(stations, min_corners: int, report):
+    """Corners per station (n,) and which stations see enough of them (n,) bool; refuses too few."""
     counts = np.array([len(np.asarray(s.detection.pixels).reshape(-1, 2)) if s.detection is not None else 0
                        for s in stations])
     usable = counts >= min_corners
@@ -125,77 +176,118 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
             f"only {int(usable.sum())} of {len(stations)} stations see at least {min_corners} board corners; "
             f"calibration needs {MIN_STATIONS} or more: point the head at the board, move the board closer, "
             "or add stations")
+    return counts, usable
 
-    # 1. intrinsics
-    given_K = K is not None
-    if given_K:
+
+@dataclass
+class _Intrinsics:
+    """K and distortion the pipeline starts from, and which of their terms the joint fit frees."""
+
+    K: np.ndarray
+    dist: np.ndarray
+    given: bool                  # from an earlier calibration, not these views
+    refine: bool                 # refined in the joint fit
+    fix_k3: bool
+    fix_tangential: bool         # as the views (or the given dist) decided
+    joint_fix_tangential: bool   # in the joint fit
+    rms_px: float | None = None  # calibrateCamera's, with intrinsics from the views
+
+
+def _intrinsics(stations, usable, image_size, K, dist, refine, fix_k3, fix_tangential, report) -> _Intrinsics:
+    """Step 1: the given intrinsics, or calibrateCamera's from the usable stations' views."""
+    given = K is not None
+    if given:
         K = np.asarray(K, float).reshape(3, 3)
         dist = pose.dist5(np.zeros(5) if dist is None else dist)
-        intr_rms = None
+        rms = None
         # Refining given intrinsics: keep exactly-zero terms at zero when not told otherwise.
         fix_k3 = bool(dist[4] == 0.0) if fix_k3 is None else fix_k3
         fix_tangential = bool(np.all(dist[2:4] == 0.0)) if fix_tangential is None else fix_tangential
-        intr_info = {}
     else:
         report(0.05, "intrinsics")
-        K, dist, intr_rms, intr_info = pose.calibrate_intrinsics(
+        K, dist, rms, info = pose.calibrate_intrinsics(
             [stations[i].detection for i in np.flatnonzero(usable)], image_size, fix_k3=fix_k3,
             fix_tangential=fix_tangential, return_info=True)
-        joint_tangential_fixed = (bool(fix_tangential) if fix_tangential is not None
-                                  else intr_info["fix_tangential"] and not JOINT_FITS_TANGENTIAL)
-        fix_k3, fix_tangential = intr_info["fix_k3"], intr_info["fix_tangential"]
-    if refine_intrinsics is None:
-        refine_intrinsics = not given_K
-    if given_K or not refine_intrinsics:
-        joint_tangential_fixed = fix_tangential
+        joint_fixed = (bool(fix_tangential) if fix_tangential is not None
+                       else info["fix_tangential"] and not JOINT_FITS_TANGENTIAL)
+        fix_k3, fix_tangential = info["fix_k3"], info["fix_tangential"]
+    if refine is None:
+        refine = not given
+    if given or not refine:
+        joint_fixed = fix_tangential
+    return _Intrinsics(K, dist, given, refine, fix_k3, fix_tangential, joint_fixed, rms)
 
-    # 2. a pose per station
-    report(0.15, "camera pose per station")
+
+def _poses(stations, usable, intr: _Intrinsics):
+    """Step 2: the camera pose T1 of every usable station; ({index: Pose}, sorted indices (S,))."""
     poses: dict[int, pose.Pose] = {}
     for i in np.flatnonzero(usable):
         try:
-            poses[i] = pose.estimate_pose(stations[i].detection, K, dist)
+            poses[i] = pose.estimate_pose(stations[i].detection, intr.K, intr.dist)
         except CalibrationError:
             usable[i] = False
     idx = np.array(sorted(poses))
     if len(idx) < MIN_STATIONS:
         raise CalibrationError(f"only {len(idx)} stations give a camera pose; calibration needs {MIN_STATIONS}")
-    used = [stations[i] for i in idx]
-    T1 = np.array([poses[i].T_cam_world for i in idx])
-    ps = np.array([s.pan_steps for s in used], float)
-    ts = np.array([s.tilt_steps for s in used], float)
+    return poses, idx
 
-    # 3. step to angle per axis (paper 3.2), from the pan-only and tilt-only stations
-    report(0.25, "step-to-angle per axis")
+
+def _step_fits(ps, ts, T1):
+    """Step 3 (paper 3.2): step to angle per axis from the pan-only and tilt-only stations.
+
+    Returns ({"pan": AxisFit, "tilt": AxisFit}, {"pan": group, "tilt": group}), groups indexing ``ps``.
+    """
     ref = reference_index(ps, ts)
-    pan_group = np.flatnonzero(ts == ts[ref])
-    tilt_group = np.flatnonzero(ps == ps[ref])
+    groups = {"pan": np.flatnonzero(ts == ts[ref]), "tilt": np.flatnonzero(ps == ps[ref])}
     fits = {}
-    for name, group, steps in (("pan", pan_group, ps), ("tilt", tilt_group, ts)):
+    for name, steps in (("pan", ps), ("tilt", ts)):
+        group = groups[name]
         r = int(np.flatnonzero(group == ref)[0])
         fits[name] = step_angle.fit_axis(steps[group], T1[group], ref=r, name=name)
-    pan_fit, tilt_fit = fits["pan"], fits["tilt"]
-    pan = pan_fit.scale * ps
-    tilt = tilt_fit.scale * ts
+    return fits, groups
 
-    # 4. camera to tilt (paper 3.3) and world to base
-    report(0.35, "camera-to-tilt (Tsai-Lenz)")
+
+def _decoupled(intr: _Intrinsics, image_size, fits, ps, ts, T1):
+    """Step 4 (paper 3.3): T8 by Tsai-Lenz and T6 averaged over the stations; the decoupled model."""
+    pan = fits["pan"].scale * ps
+    tilt = fits["tilt"].scale * ts
     handeye.check_motion(pan, tilt)
     T9 = T_base_tilt(pan, tilt)
     he = handeye.hand_eye(T1, T9)
     T6, _, t6_spread = handeye.T_base_world_from_stations(T9, he.T_tilt_cam, T1)
-    decoupled = HeadModel(K=K, dist=dist, image_size=image_size, pan_scale=pan_fit.scale,
-                          tilt_scale=tilt_fit.scale, T_tilt_cam=he.T_tilt_cam, T_base_world=T6)
+    model = HeadModel(K=intr.K, dist=intr.dist, image_size=image_size, pan_scale=fits["pan"].scale,
+                      tilt_scale=fits["tilt"].scale, T_tilt_cam=he.T_tilt_cam, T_base_world=T6)
+    return model, he, t6_spread
 
-    # 5. joint refinement
-    report(0.45, "joint refinement")
-    names = refine.layout(intrinsics=refine_intrinsics, fix_k3=fix_k3, fix_tangential=joint_tangential_fixed,
+
+@dataclass
+class _Joint:
+    """The joint refinement's outcome."""
+
+    fit: refine.Refined
+    axis_model: str              # "paper" or "extended", as used
+    data: refine.RefineData      # the kept stations' corners
+    all_data: refine.RefineData  # every posed station's corners
+    idx_all: np.ndarray          # (S,) station indices with a pose
+    idx: np.ndarray              # (S',) those kept
+    rejected: dict               # station index -> its median corner error (px) when left out
+    decoupled_rms: float
+
+    @property
+    def model(self) -> HeadModel:
+        return self.fit.model
+
+
+def _joint(decoupled: HeadModel, used, idx, intr: _Intrinsics, axis_model: str) -> _Joint:
+    """Step 5: refine everything together; a station whose corners all miss is left out and the fit repeated.
+
+    (The head was not where it said, or a wrong detection: the robust loss alone only limits the damage.)
+    """
+    names = refine.layout(intrinsics=intr.refine, fix_k3=intr.fix_k3, fix_tangential=intr.joint_fix_tangential,
                           extended=axis_model == "extended")
     all_data = refine.RefineData.from_stations(used, names, decoupled)
     dec_err = refine.predict(decoupled, all_data) - all_data.pixels
     dec_rms = float(np.sqrt(np.mean(np.sum(dec_err ** 2, axis=1))))
-    # A station whose corners all miss (the head was not where it said, a wrong detection) is
-    # left out and the fit repeated: the robust loss alone only limits the damage.
     keep = np.arange(len(used))
     rejected: dict[int, float] = {}
     start = decoupled
@@ -213,17 +305,21 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
         rejected.update({int(idx[keep[b]]): float(st_rms[b]) for b in np.flatnonzero(bad)})
         keep = keep[~bad]
         start = fit.model
-    model = fit.model
-    idx_all, idx = idx, idx[keep]
-    report(0.9, "model check")
+    return _Joint(fit, chosen, data, all_data, idx, idx[keep], rejected, dec_rms)
 
-    # 6. model check: the head model only adds constraints to the per-station pose fits, so with
-    # the right model its RMS matches what those fits leave (the corner noise).
-    M, S = len(data.pixels), len(idx)
+
+def _model_check(joint: _Joint, poses, intr: _Intrinsics, corner_noise_px) -> dict:
+    """Step 6: does the joint RMS match what the corner noise explains?
+
+    The head model only adds constraints to the per-station pose fits, so with the right model its
+    RMS matches what those fits leave (the corner noise).
+    """
+    fit = joint.fit
+    M, S = len(joint.data.pixels), len(joint.idx)
     n = len(fit.names)
     if corner_noise_px is None:
-        ss = sum(poses[i].rms_px ** 2 * poses[i].n for i in idx)  # sum of du^2 + dv^2
-        sigma = float(np.sqrt(ss / max(2 * M - 6 * S - (9 if not given_K else 0), 1)))
+        ss = sum(poses[i].rms_px ** 2 * poses[i].n for i in joint.idx)  # sum of du^2 + dv^2
+        sigma = float(np.sqrt(ss / max(2 * M - 6 * S - (9 if not intr.given else 0), 1)))
         noise_source = "per-station pose fits"
     else:
         sigma = float(corner_noise_px)
@@ -239,20 +335,34 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
                    f"noise explains ({noise_source}): the head does not follow the model (play or backlash in "
                    "the axes, a board or camera that moved during the run, or wrong board dimensions); "
                    "check the stations with the largest residuals")
+    return {"ok": ok, "rms_px": fit.rms_px, "expected_px": expected, "ratio": _finite(ratio, 0.0),
+            "corner_noise_px": sigma, "message": message}
 
-    # 7. the record
+
+# -- the record ----------------------------------------------------------------------------
+
+def _stations_detail(stations, counts, joint: _Joint) -> list[dict]:
+    """One entry per input station: its corners, its RMS under the final model, used / rejected."""
+    all_data = joint.all_data
     per_station = np.full(len(stations), np.nan)
-    per_station[idx_all] = _station_rms(refine.predict(model, all_data) - all_data.pixels, all_data.station,
-                                        len(idx_all))
-    used_set = set(int(i) for i in idx)
-    details = [{"index": int(i), "pan_steps": int(s.pan_steps), "tilt_steps": int(s.tilt_steps),
-                "corners": int(counts[i]), "rms_px": _finite(per_station[i]),
-                "used": i in used_set, "rejected": i in rejected} for i, s in enumerate(stations)]
-    step_fit = {name: {"steps": [float(v) for v in f.steps], "angles": [float(v) for v in f.angles],
-                       "residuals": [float(v) for v in f.residuals], "scale": f.scale, "scale_std": f.scale_std,
-                       "axis_world": [float(v) for v in f.axis_world],
-                       "stations": [int(idx_all[g]) for g in grp]}
-                for name, f, grp in (("pan", pan_fit, pan_group), ("tilt", tilt_fit, tilt_group))}
+    per_station[joint.idx_all] = _station_rms(refine.predict(joint.model, all_data) - all_data.pixels,
+                                              all_data.station, len(joint.idx_all))
+    used_set = set(int(i) for i in joint.idx)
+    return [{"index": int(i), "pan_steps": int(s.pan_steps), "tilt_steps": int(s.tilt_steps),
+             "corners": int(counts[i]), "rms_px": _finite(per_station[i]),
+             "used": i in used_set, "rejected": i in joint.rejected} for i, s in enumerate(stations)]
+
+
+def _step_fit_record(fits, groups, idx_all) -> dict:
+    return {name: {"steps": [float(v) for v in f.steps], "angles": [float(v) for v in f.angles],
+                   "residuals": [float(v) for v in f.residuals], "scale": f.scale, "scale_std": f.scale_std,
+                   "axis_world": [float(v) for v in f.axis_world],
+                   "stations": [int(idx_all[g]) for g in groups[name]]}
+            for name, f in fits.items()}
+
+
+def _uncertainty(fit) -> dict:
+    """The joint fit's 1-sigma per parameter, and the correlations that limit T8."""
     std = fit.std
     unc = {"pan_scale": std["pan_scale"], "tilt_scale": std["tilt_scale"],
            "T_tilt_cam_rotvec": [std[f"T8_r{i}"] for i in range(3)],
@@ -283,13 +393,25 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
         unc["T_tilt_cam_rotation_cam_given"] = {
             k: v for k, v in (("intrinsics", fit.body_rotation_std_given(refine.INTRINSICS + refine.DISTORTION)),
                               ("tangential", fit.body_rotation_std_given(("p1", "p2")))) if v is not None}
+    return unc
+
+
+def _residuals(joint: _Joint, max_points: int) -> dict:
+    """Up to ``max_points`` corners' pixels and errors, rounded (0.01 px positions, 1e-4 px errors) so the
+    record stays small for the database and API."""
+    data, fit = joint.data, joint.fit
+    M = len(data.pixels)
     keep = np.arange(M)
-    if M > max_residual_points:
-        keep = np.linspace(0, M - 1, max_residual_points).astype(int)
-    # Rounded (0.01 px positions, 1e-4 px errors) so the record stays small for the database and API.
-    residuals = {"pixels": [[round(float(u), 2), round(float(v), 2)] for u, v in data.pixels[keep]],
-                 "errors": [[round(float(u), 4), round(float(v), 4)] for u, v in fit.errors[keep]],
-                 "station": [int(idx[s]) for s in data.station[keep]]}
+    if M > max_points:
+        keep = np.linspace(0, M - 1, max_points).astype(int)
+    return {"pixels": [[round(float(u), 2), round(float(v), 2)] for u, v in data.pixels[keep]],
+            "errors": [[round(float(u), 4), round(float(v), 4)] for u, v in fit.errors[keep]],
+            "station": [int(joint.idx[s]) for s in data.station[keep]]}
+
+
+def _warnings(stations, model: HeadModel, nominal, joint: _Joint, poses, cov) -> list[str]:
+    """What the operator should know of the fit: scales far from the unit's, stations left out, ambiguous
+    poses, corners beyond the detections, down-weighted corners."""
     warnings = []
     nominal_scales = scales_from_nominal(nominal)
     if nominal_scales is not None:
@@ -297,43 +419,17 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
             if nom and abs(got / nom - 1) > 0.05:
                 warnings.append(f"{name} scale {got:.6e} rad/step differs from the unit's nominal {nom:.6e} "
                                 f"by {100 * (got / nom - 1):+.1f}%")
-    for i, r in rejected.items():
+    for i, r in joint.rejected.items():
         warnings.append(f"station {i} (pan {stations[i].pan_steps}, tilt {stations[i].tilt_steps} steps) was left "
                         f"out: its corners are {r:.1f} px (median) off the fit of the others (the head was not where it "
                         "reported, or the detection is wrong)")
-    ambiguous = [int(i) for i in idx if poses[i].ambiguous]
+    ambiguous = [int(i) for i in joint.idx if poses[i].ambiguous]
     if ambiguous:
         warnings.append(f"stations {ambiguous} had two nearly equal planar pose solutions (board seen face-on or "
                         "far away); the better-fitting one was used")
     # Where the detections were: the distortion is fitted there and only extrapolated beyond.
-    cov = coverage_mod.coverage(model, data.pixels)
     if not cov["ok"]:
         warnings.append(cov["message"])
-    if fit.outliers:
-        warnings.append(f"{fit.outliers} corners were more than 3 px off after the fit and were down-weighted")
-    dec = result_from_model(decoupled, rms_px=dec_rms, stations=S, method="decoupled")
-    dec = {k: dec[k] for k in ("K", "dist", "pan", "tilt", "T_tilt_cam", "T_base_world", "rms_px")}
-    ext = fit.extra.get("extended", {"d": model.tilt_axis_offset, "s": model.tilt_axis_skew,
-                                     "std_d": std.get("d", 0.0), "std_s": std.get("s", 0.0)})
-    report(1.0, "done")
-    return result_from_model(
-        model, head=head, rms_px=fit.rms_px, stations=S, method="joint",
-        axis_model=chosen,
-        stations_detail=details, step_fit=step_fit, decoupled=dec, uncertainty=unc,
-        extended_fit={k: float(v) for k, v in ext.items()},
-        model_check={"ok": ok, "rms_px": fit.rms_px, "expected_px": expected, "ratio": _finite(ratio, 0.0),
-                     "corner_noise_px": sigma, "message": message,
-                     "coverage_ok": cov["ok"], "coverage_message": cov["message"]},
-        coverage=cov,
-        residuals=residuals,
-        handeye={"pairs": int(len(he.pairs)), "rotation_rms_deg": float(np.degrees(he.rotation_rms_rad)),
-                 "translation_rms_m": he.translation_rms_m, "axis_spread": he.axis_spread,
-                 "T_base_world_spread_deg": float(np.degrees(t6_spread[:, 0].max())),
-                 "T_base_world_spread_m": float(t6_spread[:, 1].max())},
-        intrinsics={"source": "given" if given_K else "views", "refined": bool(refine_intrinsics),
-                    "rms_px": intr_rms, "fix_k3": bool(fix_k3), "fix_tangential": bool(joint_tangential_fixed),
-                    "fix_tangential_views": bool(fix_tangential)},
-        board=None if board is None else {"type": board.type, "squares": list(board.squares),
-                                          "square_length": board.square_length},
-        warnings=warnings, refine={"nfev": fit.nfev, "parameters": list(fit.names), "loss": "soft_l1",
-                                   "f_scale_px": 1.0, "outliers": fit.outliers})
+    if joint.fit.outliers:
+        warnings.append(f"{joint.fit.outliers} corners were more than 3 px off after the fit and were down-weighted")
+    return warnings
