@@ -41,7 +41,8 @@ def scales_from_nominal(nominal) -> tuple[float, float] | None:
     if nominal is None:
         return None
     if isinstance(nominal, dict):
-        return float(nominal.get("pan_scale", nominal.get("pan"))), float(nominal.get("tilt_scale", nominal.get("tilt")))
+        return (float(nominal.get("pan_scale", nominal.get("pan"))),
+                float(nominal.get("tilt_scale", nominal.get("tilt"))))
     if hasattr(nominal, "pan_scale"):
         return float(nominal.pan_scale), float(nominal.tilt_scale)
     if hasattr(nominal, "pan") and hasattr(nominal, "tilt"):
