@@ -28,6 +28,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from calibration import reposition as rp  # noqa: E402
+from calibration.chain import SCALAR, Chain  # noqa: E402
 from calibration import transforms as tf  # noqa: E402
 from drivers.sim.rig import load_rig  # noqa: E402
 
@@ -41,6 +42,10 @@ def problems(model, n, rng):
     pts = tf.apply(tf.invert(model.T_base_world), d * dist[:, None])
     pix = rng.uniform([20, 20], [model.image_size[0] - 20, model.image_size[1] - 20], (n, 2))
     return pts, pix
+
+
+def wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def scipy_solve(model, P, px, x0, limits):
@@ -89,7 +94,7 @@ def main() -> int:
     rows = []
     for label, start in (("least_squares from current (0, 0)", "zero"),
                          ("least_squares from our closed-form start", "ours")):
-        c = rp._Chain(model)
+        c = Chain(model)
         x0s = []
         for P, px in zip(pts, pix):
             if start == "zero":
@@ -99,8 +104,8 @@ def main() -> int:
                 ray = model.ray_cam(px[None])[0]
                 # of the two branches' starts, the one within the limits nearest (0, 0), as solve() picks
                 best = None
-                for pa, ta in c.starts(X, Y, Z, *ray, rp._ScalarMath):
-                    pa, ta = rp._wrap1(pa), rp._wrap1(ta)
+                for pa, ta in c.starts(X, Y, Z, *ray, SCALAR):
+                    pa, ta = wrap(pa), wrap(ta)
                     sp, st = model.steps_from_angles(pa, ta)
                     inside = limits[0][0] <= sp <= limits[0][1] and limits[1][0] <= st <= limits[1][1]
                     cost = (not inside, max(abs(pa), abs(ta)))
