@@ -12,9 +12,14 @@ The solver (:mod:`calibration.solve`), the automated run
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
+from . import coverage
+from .chain import ARRAY, Chain
+from .coverage import GRID
 from .errors import CalibrationError
 
 #: Fewest stations on each single-axis sweep (with the shared reference): the step fit needs three.
@@ -187,3 +192,244 @@ def motion_problems(stations, reference, scales) -> list[str]:
         problems.append("no station moves both axes at once: add mixed stations (they fix the camera-to-tilt "
                         "translation)")
     return problems
+
+
+# -- stations that put the board in every part of the image --------------------------------------
+#
+# The distortion is only fitted where the detections are (calibration/coverage.py); a Halton spread
+# of stations that move both axes leaves the image corners to chance. Once the single-axis sweeps have
+# been seen, their decoupled model (calibration.solve.decoupled_model) predicts where the board will be
+# at any other station, and the stations that move both axes are chosen to put it in every cell of the
+# coverage grid and as far as it goes into each image corner; the rest are spread as before.
+
+#: The planner aims the detections this far toward each image corner (coverage.corner_reach; the
+#: calibration warns below coverage.MIN_CORNER_REACH), or as far as the ranges let the board go.
+REACH_GOAL = 0.95
+#: A station the planner expects to see fewer board corners than this is no use to it (the run skips
+#: stations below 12; the prediction is from a rough model).
+MIN_PLAN_CORNERS = 16
+#: Board points closer than this to the image border (px) are taken as not seen (a margin for the
+#: model's error: a marker cut by the border loses its corners).
+EDGE_MARGIN_PX = 3.0
+#: Candidate stations: a grid over the ranges about this far apart (radians); around the best station
+#: toward each image corner, one this many times finer.
+CANDIDATE_SPACING = math.radians(1.0)
+REFINE = 10
+
+
+@lru_cache(maxsize=16)
+def _board_points(board):
+    """The board points whose view decides which corners the detector finds: (points (P, 3), the inner
+    corners' count N (the first N points), needs (N, R) indices of the points each corner needs in view).
+
+    A ChArUco corner is interpolated from the markers on the squares touching it: it needs itself and
+    their corners. A chessboard is found whole or not at all: every corner needs every square's corner.
+    """
+    corners = board.corners_world()
+    n = len(corners)
+    if board.type == "chessboard":
+        cols, rows = board.squares
+        gx, gy = np.meshgrid(np.arange(cols + 1), np.arange(rows + 1))
+        outline = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1) * board.square_length
+        return np.vstack([corners, outline]), n, np.tile(np.arange(n + len(outline)), (n, 1))
+    markers = np.asarray(board.cv_board().getObjPoints(), dtype=float).reshape(-1, 4, 3)
+    centres = markers.mean(axis=1)[:, :2]
+    near = np.linalg.norm(corners[:, None, :2] - centres[None, :, :], axis=2) < 0.75 * board.square_length
+    width = 1 + 4 * int(near.sum(axis=1).max())
+    needs = np.empty((n, width), dtype=int)
+    for i, row in enumerate(near):
+        own = np.concatenate([[i], (n + 4 * np.flatnonzero(row)[:, None] + np.arange(4)).ravel()])
+        needs[i] = np.pad(own, (0, width - len(own)), mode="edge")
+    return np.vstack([corners, markers.reshape(-1, 3)]), n, needs
+
+
+def _visible(model, board, pan_steps, tilt_steps, margin_px: float):
+    """Which inner corners ``model`` expects found at each of K stations: (seen (K, N) bool, pixels (K, N, 2))."""
+    points, n, needs = _board_points(board)
+    c = Chain(model)
+    xp = ARRAY
+    X, Y, Z = c.base_from_world(points[:, 0], points[:, 1], points[:, 2])
+    pan, tilt = c.angles(np.asarray(pan_steps, float)[:, None], np.asarray(tilt_steps, float)[:, None])
+    P = c.cam(X, Y, Z, xp.cos(pan), xp.sin(pan), xp.cos(tilt), xp.sin(tilt))
+    w, h = model.image_size
+    with np.errstate(all="ignore"):
+        (u, v), _ = c.project(P)
+        ok = P[2] > 0
+        r_max = model.distortion_limit
+        if np.isfinite(r_max):     # past the fold the polynomial maps points back into the image: not seen
+            ok &= np.hypot(P[0], P[1]) < r_max * P[2]
+        ok &= (u >= margin_px) & (u <= w - 1 - margin_px) & (v >= margin_px) & (v <= h - 1 - margin_px)
+    return ok[:, needs].all(axis=2), np.stack([u[:, :n], v[:, :n]], axis=2)
+
+
+def predicted_detection(model, board, pan_steps, tilt_steps, margin_px: float = EDGE_MARGIN_PX):
+    """The board corners ``model`` expects the detector to find at these steps: (ids (N,), pixels (N, 2)).
+
+    A ChArUco corner counts when it and the markers of the squares touching it are in the image, whole
+    (the detector interpolates it from them); a chessboard is found whole or not at all.
+    """
+    seen, px = _visible(model, board, [pan_steps], [tilt_steps], margin_px)
+    ids = np.flatnonzero(seen[0])
+    return ids, px[0, ids]
+
+
+@dataclass
+class CoveragePlan:
+    """:func:`coverage_plan`'s stations and what they are expected to cover, with what was seen before."""
+
+    stations: list            # (pan_steps, tilt_steps) of the stations that move both axes
+    grid: np.ndarray          # (rows, cols) of coverage.GRID: 1 where a detection is expected
+    reach: np.ndarray         # (4,) expected reach toward each image corner (coverage.CORNER_NAMES)
+    unreachable: list         # (column, row) cells no station within the ranges puts the board in
+    left_out: list            # (column, row) cells that more stations would have covered
+    message: str              # why the plan can't cover the whole image ("" when it can)
+
+    def as_dict(self) -> dict:
+        return {"grid": self.grid.tolist(), "reach": [round(float(r), 3) for r in self.reach],
+                "unreachable_cells": [list(c) for c in self.unreachable],
+                "left_out_cells": [list(c) for c in self.left_out], "message": self.message}
+
+
+class _Candidates:
+    """Stations and what each is expected to add: cells (K, cells) bool, reach (K, 4), corners seen (K,)."""
+
+    def __init__(self, model, board, steps, min_corners: int):
+        steps = np.asarray(steps, dtype=int).reshape(-1, 2)
+        seen, px = _visible(model, board, steps[:, 0], steps[:, 1], EDGE_MARGIN_PX)
+        keep = seen.sum(axis=1) >= min_corners
+        self.steps, seen, px = steps[keep], seen[keep], px[keep]
+        self.count = seen.sum(axis=1)
+        w, h = model.image_size
+        gx, gy = GRID
+        col = np.clip((px[..., 0] + 0.5) / w * gx, 0, gx - 1).astype(int)
+        row = np.clip((px[..., 1] + 0.5) / h * gy, 0, gy - 1).astype(int)
+        self.cells = np.zeros((len(self.steps), gx * gy), dtype=bool)
+        k, i = np.nonzero(seen)
+        self.cells[k, row[k, i] * gx + col[k, i]] = True
+        # reach toward each image corner, as coverage.corner_reach measures it
+        K = model.K
+        y = (px[..., 1] - K[1, 2]) / K[1, 1]
+        x = (px[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+        r = np.hypot(x, y)
+        ic = coverage.image_corners(model.image_size)
+        cy = (ic[:, 1] - K[1, 2]) / K[1, 1]
+        cx = (ic[:, 0] - K[0, 2] - K[0, 1] * cy) / K[0, 0]
+        self.reach = np.zeros((len(self.steps), 4))
+        for q in range(4):
+            mine = seen & (np.sign(x) == np.sign(cx[q])) & (np.sign(y) == np.sign(cy[q]))
+            self.reach[:, q] = np.where(mine, r, 0.0).max(axis=1, initial=0.0) / np.hypot(cx[q], cy[q])
+
+
+def _cell_names(cells) -> str:
+    gx, gy = GRID
+    corner = {(0, 0): "top-left", (gx - 1, 0): "top-right", (0, gy - 1): "bottom-left",
+              (gx - 1, gy - 1): "bottom-right"}
+    return ", ".join(f"({c}, {r})" + (f" {corner[(c, r)]}" if (c, r) in corner else "") for c, r in cells)
+
+
+def coverage_plan(model, board, pan_range, tilt_range, count: int, scales, *, seen=(),
+                  min_corners: int = MIN_PLAN_CORNERS) -> CoveragePlan:
+    """``count`` stations moving both axes, within the ranges, that complete the coverage of the image.
+
+    Parameters
+    ----------
+    model : a HeadModel good enough to predict the board's projection (the sweeps' decoupled model)
+    board : the BoardSpec
+    pan_range, tilt_range : (min, max) joint angles, radians, as the plan was made with
+    count : how many stations to plan
+    scales : the unit's nominal radians per step (anything :func:`scales_from_nominal` takes): steps are
+        computed through them, as the rest of the plan's were, so the stations stay inside its ranges
+    seen : (M, 2) pixels already detected (the sweeps)
+    min_corners : stations expected to see fewer corners are not chosen
+
+    First the stations that reach furthest toward the image corners still short of :data:`REACH_GOAL`,
+    then those that cover the most grid cells still empty, the rest a Halton spread (as :func:`layout`)
+    of stations expected to see the board. What no station within the ranges can cover is named in
+    ``message``.
+    """
+    sp, st = scales_from_nominal(scales)
+    (p0, p1), (t0, t1) = sorted(map(float, pan_range)), sorted(map(float, tilt_range))
+    (rp, rt), _, _, _ = layout(pan_range, tilt_range, MIN_PLAN_STATIONS)
+    ref = (int(round(rp / sp)), int(round(rt / st)))
+    lo, hi = (math.ceil(p0 / sp), math.ceil(t0 / st)), (math.floor(p1 / sp), math.floor(t1 / st))
+
+    def mixed(a, b):
+        """Steps (K, 2) of angles, clipped to the ranges, without the ones on the reference's axes."""
+        s = np.stack([np.clip(np.round(np.ravel(a) / sp), lo[0], hi[0]),
+                      np.clip(np.round(np.ravel(b) / st), lo[1], hi[1])], axis=1).astype(int)
+        s = s[(s[:, 0] != ref[0]) & (s[:, 1] != ref[1])]
+        return s[np.sort(np.unique(s, axis=0, return_index=True)[1])]
+
+    a, b = np.meshgrid(np.linspace(p0, p1, int(math.ceil((p1 - p0) / CANDIDATE_SPACING)) + 1),
+                       np.linspace(t0, t1, int(math.ceil((t1 - t0) / CANDIDATE_SPACING)) + 1), indexing="ij")
+    cand = _Candidates(model, board, mixed(a, b), min_corners)
+    seen = np.asarray(seen, dtype=float).reshape(-1, 2)
+    covered = coverage.cells(model.image_size, seen).astype(bool).ravel()
+    reach = coverage.corner_reach(model, seen)
+    if len(cand.steps):   # toward each corner, finer around the station that gets nearest
+        fine = np.linspace(-CANDIDATE_SPACING, CANDIDATE_SPACING, 2 * REFINE + 1)
+        extra = []
+        for q in range(4):
+            ps, ts = cand.steps[int(np.argmax(cand.reach[:, q]))]
+            da, db = np.meshgrid(ps * sp + fine, ts * st + fine, indexing="ij")
+            extra.append(mixed(da, db))
+        more = _Candidates(model, board, np.vstack(extra), min_corners)
+        known = {tuple(s) for s in cand.steps}
+        new = np.array([tuple(s) not in known for s in more.steps], dtype=bool)
+        for name in ("steps", "count", "cells", "reach"):
+            setattr(cand, name, np.concatenate([getattr(cand, name), getattr(more, name)[new]]))
+    possible = covered | (cand.cells.any(axis=0) if len(cand.steps) else False)
+    best_reach = cand.reach.max(axis=0) if len(cand.steps) else np.zeros(4)
+    achievable = np.maximum(best_reach, reach)
+    # toward a corner that no station reaches REACH_GOAL in, as far as the best one goes
+    goal = np.minimum(REACH_GOAL, achievable) - 1e-9
+
+    chosen: list = []
+    free = np.ones(len(cand.steps), dtype=bool)
+    while len(chosen) < count and free.any():
+        reach_gain = ((cand.reach >= goal) & (reach < goal)).sum(axis=1)
+        cell_gain = (cand.cells & ~covered).sum(axis=1)
+        score = np.where(free, (reach_gain * 10_000 + cell_gain) * 10_000 + np.minimum(cand.count, 9_999), -1)
+        k = int(np.argmax(score))
+        if reach_gain[k] == 0 and cell_gain[k] == 0:
+            break
+        chosen.append(tuple(int(v) for v in cand.steps[k]))
+        free[k] = False
+        covered |= cand.cells[k]
+        reach = np.maximum(reach, cand.reach[k])
+
+    # the rest spread evenly, as the range plan does, where the board is expected to be seen
+    n_spare = count - len(chosen)
+    if n_spare > 0:
+        ks = np.arange(2, 2 + 20 * n_spare + 20)
+        halton = mixed(p0 + (p1 - p0) * np.array([_halton(int(k), 2) for k in ks]),
+                       t0 + (t1 - t0) * np.array([_halton(int(k), 3) for k in ks]))
+        looked = _Candidates(model, board, halton, min_corners)
+        spare = [s for s in map(tuple, looked.steps.tolist()) if s not in chosen][:n_spare]
+        spare += [s for s in map(tuple, halton.tolist()) if s not in chosen and s not in spare][:n_spare - len(spare)]
+        chosen += spare
+
+    gx, gy = GRID
+    cells = [(i % gx, i // gx) for i in range(gx * gy)]
+    unreachable = [c for i, c in enumerate(cells) if not covered[i] and not possible[i]]
+    left_out = [c for i, c in enumerate(cells) if not covered[i] and possible[i]]
+    ranges = (f"the pan {math.degrees(p0):g}..{math.degrees(p1):g} deg and tilt {math.degrees(t0):g}.."
+              f"{math.degrees(t1):g} deg ranges")
+    problems = []
+    if unreachable:
+        problems.append(f"{ranges} can't put the board in image cells {_cell_names(unreachable)} (column, row of "
+                        "the 8 x 6 coverage grid): the distortion there will be extrapolated; widen the ranges or "
+                        "move the board")
+    if left_out:
+        problems.append(f"{count} stations moving both axes are too few to put the board in image cells "
+                        f"{_cell_names(left_out)}: add stations")
+    want = coverage.MIN_CORNER_REACH
+    short = [(name, x) for name, x in zip(coverage.CORNER_NAMES, reach) if x < want]
+    if np.any(achievable < want):
+        problems.append(f"within {ranges} the board's corners can be seen only {coverage.reach_phrase(short)} "
+                        f"(the calibration wants {want:.0%} toward each)")
+    elif short:
+        problems.append(f"{count} stations moving both axes are too few to see the board's corners more than "
+                        f"{coverage.reach_phrase(short)} (the calibration wants {want:.0%} toward each): add stations")
+    return CoveragePlan(chosen[:count], covered.reshape(gy, gx).astype(int), reach, unreachable, left_out,
+                        "; ".join(problems))

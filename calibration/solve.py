@@ -164,6 +164,25 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
                 "f_scale_px": 1.0, "outliers": fit.outliers})
 
 
+def decoupled_model(stations, image_size, *, K=None, dist=None, min_corners: int = MIN_CORNERS) -> HeadModel:
+    """The paper's decoupled model (steps 1-4 of :func:`calibrate`, no joint refinement) from a few stations.
+
+    Enough to predict where the board will be seen at other stations: the automated run plans its
+    stations that move both axes from what its single-axis sweeps saw (:func:`calibration.plan.coverage_plan`).
+    ``K``, ``dist``: intrinsics to keep, else estimated from these views. Raises :class:`CalibrationError`
+    as :func:`calibrate` does when the stations are too few.
+    """
+    stations = list(stations)
+    counts, usable = _usable(stations, min_corners, lambda *_: None)
+    intr = _intrinsics(stations, usable, image_size, K, dist, False, True, None, lambda *_: None)
+    poses, idx = _poses(stations, usable, intr)
+    T1 = np.array([poses[i].T_cam_world for i in idx])
+    ps = np.array([stations[i].pan_steps for i in idx], float)
+    ts = np.array([stations[i].tilt_steps for i in idx], float)
+    fits, _ = _step_fits(ps, ts, T1)
+    return _decoupled(intr, image_size, fits, ps, ts, T1)[0]
+
+
 # -- the steps ------------------------------------------------------------------------------
 
 def _usable(stations, min_corners: int, report):
