@@ -20,7 +20,7 @@ time of one 30-station solve and (--plan-study) how the T8-translation /
 step-scale trade-off depends on the plan for the example rig.
 
     .venv/bin/python bench/calibration_accuracy.py [--rigs 6] [--noise 0.2] [--stations 25] [--plan-study]
-        [--stations-study] [--ranges-study]
+        [--stations-study] [--ranges-study] [--coverage-study [--coverage-rigs 12]] [--only coverage]
 """
 
 from __future__ import annotations
@@ -40,8 +40,10 @@ from calibration import pose  # noqa: E402
 from calibration.handeye import T_base_world_from_stations  # noqa: E402
 from calibration.result import model_from_result  # noqa: E402
 from calibration.model import T_base_tilt  # noqa: E402
+from calibration import coverage as coverage_mod  # noqa: E402
+from calibration import plan as plan_mod  # noqa: E402
 from calibration.plan import plan_steps  # noqa: E402
-from calibration.solve import calibrate  # noqa: E402
+from calibration.solve import calibrate, decoupled_model  # noqa: E402
 from calibration.synthetic import simulate_stations  # noqa: E402
 from calibration.transforms import T_from_R_t, Rx, matrix_from_rotvec, rotation_error_rad  # noqa: E402
 from drivers.sim.rig import load_rig  # noqa: E402
@@ -306,6 +308,96 @@ def ranges_study(args):
               f"{m[2]:6.2f} {m[2] / m[7]:6.2f} {m[3]:9.2e} {m[4]:8.3f} {worst:7.3f} {m[8]:5.2f}", flush=True)
 
 
+def corner_pixels(image_size, per_cell: int = 4, rng=None):
+    """Target pixels (M, 2) spread over the four corner cells of the coverage grid."""
+    rng = np.random.default_rng(3) if rng is None else rng
+    w, h = image_size
+    gx, gy = coverage_mod.GRID
+    cw, ch = w / gx, h / gy
+    out = []
+    for x0, y0 in ((0, 0), (w - cw, 0), (0, h - ch), (w - cw, h - ch)):
+        out.append(rng.uniform([x0, y0], [x0 + cw, y0 + ch], (per_cell, 2)) - 0.5)
+    return np.concatenate(out)
+
+
+def corner_error_px(model, truth, n_poses: int = 20) -> float:
+    """RMS px between where ``model`` and the truth see world points that the truth sees in the image's corner
+    cells (at 1-10 m, 20 poses): the pointing error where the distortion is least supported."""
+    rng = np.random.default_rng(11)
+    err = []
+    for ps, ts in zip(rng.uniform(-0.6, 0.6, n_poses) / truth.pan_scale, rng.uniform(-0.45, 0.45, n_poses) / truth.tilt_scale):
+        pan, tilt = truth.angles_from_steps(ps, ts)
+        px = corner_pixels(truth.image_size, rng=rng)
+        origin, d = truth.ray_world(px, pan, tilt)
+        P = origin + d * rng.uniform(1.0, 10.0, (len(px), 1))
+        e = model.project(P, *model.angles_from_steps(ps, ts)) - truth.project(P, pan, tilt)
+        err.append(e[np.all(np.isfinite(e), axis=1)])
+    e = np.concatenate(err)
+    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+
+
+def coverage_study(args):
+    """The default plan's coverage of the image before (Halton spread of the stations that move both axes) and
+    after (those planned from the decoupled model of the single-axis sweeps, calibration.plan.coverage_plan), on
+    the same seeded rigs and noise. Detections are where the ChArUco detector finds corners: those whose markers
+    are whole in the image (what rendered images give: the prediction matches the detector's corner counts)."""
+    base = load_rig(ROOT / "drivers/sim/rigs/ptu-d46.toml")
+    nominal = base.model()                         # the unit's nominal scales turn the plan's angles into steps
+    scales = (nominal.pan_scale, nominal.tilt_scale)
+    ranges = (plan_mod.DEFAULT_PAN_RANGE, plan_mod.DEFAULT_TILT_RANGE)
+    rng = np.random.default_rng(20261213)
+    truths = [random_rig_model(base.model(), rng, extended=bool(k % 2)) for k in range(args.coverage_rigs)]
+    print(f"\ncoverage study: default plan ({args.stations} stations, pan {np.degrees(ranges[0])} deg, tilt "
+          f"{np.degrees(ranges[1])} deg), {len(truths)} seeded rigs, {args.noise} px noise, detections where the "
+          "ChArUco detector finds corners (markers whole in the image)")
+    print("warns: the coverage warning (each image corner reached >= "
+          f"{coverage_mod.MIN_CORNER_REACH:.0%}); old rule: the one before it (farthest detection >= 90%)")
+    print(f"{'rig':>3s} {'plan':>6s} {'used':>4s} {'cells':>5s} {'reach min':>9s} {'reach max':>9s} "
+          f"{'warns':>5s} {'old rule':>8s} {'corner px':>9s} {'point px':>8s}  plan's own warning")
+    rows = {"before": [], "after": []}
+    for k, truth in enumerate(truths):
+        ref, pan_only, tilt_only, mixed = plan_mod.layout(*ranges, args.stations)
+        to_steps = [(int(round(a / scales[0])), int(round(b / scales[1]))) for a, b in [ref, *pan_only, *tilt_only]]
+        halton = [(int(round(a / scales[0])), int(round(b / scales[1]))) for a, b in mixed]
+
+        def look(steps, seed):
+            return simulate_stations(truth, base.board, steps, noise_px=args.noise, rng=np.random.default_rng(seed),
+                                     min_corners=12, whole_markers=True)
+        sweeps = look(to_steps, 500 + k)
+        plans = {"before": (halton, "")}
+        try:
+            nominal_k = decoupled_model(sweeps, truth.image_size)
+            cp = plan_mod.coverage_plan(nominal_k, base.board, *ranges, len(halton), scales,
+                                        seen=np.concatenate([s.detection.pixels for s in sweeps]))
+            plans["after"] = (cp.stations, cp.message)
+        except Exception as e:  # noqa: BLE001 - a plan that fails is a finding here
+            plans["after"] = (halton, f"planning failed: {e}")
+        for name, (steps, warning) in plans.items():
+            st = sweeps + look(steps, 900 + k)
+            res = calibrate(st, truth.image_size, base.board)
+            px = np.concatenate([s.detection.pixels for s in st])
+            reach = coverage_mod.corner_reach(truth, px)
+            cov = res["coverage"]
+            model = model_from_result(res)
+            row = (len(st), int(np.sum(cov["grid"])), reach.min(), reach.max(), not cov["ok"],
+                   corner_error_px(model, truth), prediction_rms_px(model, truth), cov["radius_fraction"] < 0.9)
+            rows[name].append(row)
+            print(f"{k:3d} {name:>6s} {row[0]:4d} {row[1]:5d} {row[2]:9.3f} {row[3]:9.3f} {'yes' if row[4] else 'no':>5s} "
+                  f"{'yes' if row[7] else 'no':>8s} {row[5]:9.3f} {row[6]:8.3f}  {warning[:90]}", flush=True)
+    print(f"\n{'plan':>6s} {'cells (of 48)':>13s} {'all cells':>9s} {'reach min':>9s} {'warning rate':>12s} "
+          f"{'old rule':>8s} {'corner px':>9s} {'point px':>8s}   (mean over {len(truths)} rigs)")
+    means = {}
+    for name, r in rows.items():
+        a = np.array(r, dtype=float)
+        means[name] = a.mean(axis=0)
+        print(f"{name:>6s} {means[name][1]:13.1f} {np.mean(a[:, 1] == 48):9.0%} {means[name][2]:9.3f} "
+              f"{means[name][4]:12.0%} {means[name][7]:8.0%} {means[name][5]:9.3f} {means[name][6]:8.3f}")
+    b, a = means["before"], means["after"]
+    print(f"after / before: corner px {a[5] / b[5]:.2f}, point px {a[6] / b[6]:.2f}, warning rate "
+          f"{a[4]:.0%} vs {b[4]:.0%}, all cells {np.mean(np.array(rows['after'])[:, 1] == 48):.0%} vs "
+          f"{np.mean(np.array(rows['before'])[:, 1] == 48):.0%}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rigs", type=int, default=6)
@@ -316,9 +408,18 @@ def main(argv=None):
                     help="also tabulate joint vs OpenCV T8 rotation for 25, 50, 100 stations")
     ap.add_argument("--ranges-study", action="store_true",
                     help="also tabulate joint vs OpenCV T8 rotation for other default pan/tilt ranges")
+    ap.add_argument("--coverage-study", action="store_true",
+                    help="also compare the image coverage of the default plan's Halton stations with the "
+                         "coverage-planned ones (calibration.plan.coverage_plan)")
+    ap.add_argument("--coverage-rigs", type=int, default=12, help="rigs in the coverage study (default 12)")
+    ap.add_argument("--only", choices=("coverage",), help="run only that study (skip the accuracy table)")
     args = ap.parse_args(argv)
     print("calibration accuracy on SYNTHETIC detections (projected corners + Gaussian noise), not rendered images")
     t0 = time.perf_counter()
+    if args.only == "coverage":
+        coverage_study(args)
+        print(f"\ntotal {time.perf_counter() - t0:.0f} s")
+        return
     accuracy_table(args)
     timing(args)
     if args.plan_study:
@@ -327,6 +428,8 @@ def main(argv=None):
         stations_study(args)
     if args.ranges_study:
         ranges_study(args)
+    if args.coverage_study:
+        coverage_study(args)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 
 
