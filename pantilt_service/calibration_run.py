@@ -48,11 +48,17 @@ class Plan:
 
     A good plan (see :func:`plan_from_ranges`) has a reference station, pan-only
     stations at its tilt, tilt-only stations at its pan, then mixed ones.
+
+    A plan from ranges knows them (``ranges``, radians) and how many stations its sweeps are
+    (``sweeps``): once the run has seen the sweeps it replaces the mixed stations, in place, by
+    ones that put the board in every part of the image (:func:`calibration.plan.coverage_plan`).
     """
 
     stations: list[tuple[int, int]]
     reference: tuple[int, int] | None = None
     description: str = ""
+    ranges: tuple | None = None
+    sweeps: int = 0
 
     def __post_init__(self):
         try:
@@ -232,7 +238,8 @@ def plan_from_ranges(pan_range_deg, tilt_range_deg, stations: int = 25, resoluti
     order = _short_order(ref, pan_only, tilt_only, mixed, scales)
     plan = Plan(order, reference=ref,
                 description=f"{len(order)} stations over pan {pan_range_deg[0]:g}..{pan_range_deg[1]:g} deg, "
-                            f"tilt {tilt_range_deg[0]:g}..{tilt_range_deg[1]:g} deg")
+                            f"tilt {tilt_range_deg[0]:g}..{tilt_range_deg[1]:g} deg",
+                ranges=tuple(ranges), sweeps=1 + len(pan_only) + len(tilt_only))
     plan.check_motion(scales)
     return plan
 
@@ -355,9 +362,13 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     image_size = None
     seen_any = 0
     t_start = time.monotonic()
+    planned = None
     for i, (ps, ts) in enumerate(plan.stations):
         if cancel is not None and cancel.is_set():
             raise failed(f"calibration cancelled after {i} of {n} stations", CalibrationCancelled, cancelled=True)
+        if plan.ranges is not None and i == plan.sweeps:
+            planned = _plan_for_coverage(plan, i, stations, image_size, board, K, dist, resolution)
+            ps, ts = plan.stations[i]
         try:
             unit.move_to(ps, ts)
             pos = unit.wait(timeout=move_timeout_s)
@@ -437,11 +448,36 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     except ConfigError as e:
         raise failed(f"the fit gave an implausible calibration: {e}; check the board settings and the plan") from None
     result.setdefault("plan", {"stations": [list(s) for s in plan.stations], "description": plan.description})
+    if planned is not None:
+        result["plan"]["coverage"] = planned
+        if planned.get("message"):
+            result.setdefault("warnings", []).append(f"plan: {planned['message']}")
     result.setdefault("run", {"stations_planned": n, "stations_used": len(stations),
                               "skipped": n - len(stations), "duration_s": round(time.monotonic() - t_start, 3)})
     emit({"type": "done", "progress": 1.0, "rms_px": result.get("rms_px"), "stations": len(stations),
           "message": f"calibrated from {len(stations)} of {n} stations, RMS {result.get('rms_px', float('nan')):.3f} px"})
     return result
+
+
+def _plan_for_coverage(plan: Plan, i: int, stations, image_size, board, K, dist, resolution) -> dict:
+    """Replace the plan's stations from ``i`` on (those moving both axes) by ones that, as the decoupled
+    model of the sweeps seen so far predicts, put the board in every cell of the image and as far into
+    its corners as it goes (:func:`calibration.plan.coverage_plan`). The plan's list changes in place (the
+    run iterates over it), inside the box of the stations already checked against the limits.
+    Returns the record for the result: what the new stations are expected to cover, or why they stay.
+    """
+    from calibration.plan import coverage_plan
+    from calibration.solve import decoupled_model
+    try:
+        model = decoupled_model(stations, image_size, K=K, dist=dist)
+        cp = coverage_plan(model, board, *plan.ranges, len(plan) - i, resolution,
+                           seen=np.concatenate([s.detection.pixels for s in stations]))
+    except CalibrationError as e:
+        return {"planned": False, "message": f"the stations moving both axes stay spread evenly: {e}"}
+    (p_lo, t_lo), (p_hi, t_hi) = np.min(plan.stations, axis=0), np.max(plan.stations, axis=0)
+    new = [(int(min(max(p, p_lo), p_hi)), int(min(max(t, t_lo), t_hi))) for p, t in cp.stations]
+    plan.stations[i:] = _short_order(plan.stations[i - 1], [], [], new, _scales(resolution))[1:]
+    return {"planned": True, **cp.as_dict()}
 
 
 def _halt(unit) -> None:

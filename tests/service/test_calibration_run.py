@@ -189,6 +189,38 @@ def test_a_run_recovers_the_rig(sim_factory, protocol, axes):
 
 @pytest.mark.slow
 @pytest.mark.timeout(90)
+def test_a_run_from_ranges_plans_its_mixed_stations_to_reach_the_image_corners(sim_factory):
+    """The default ranges on the typical rig: after the single-axis sweeps the run replaces the Halton
+    stations by ones planned from what the sweeps saw, within the plan's box; the result then covers
+    every cell of the image and reaches every corner far enough that the calibration doesn't warn."""
+    from calibration.coverage import MIN_CORNER_REACH
+    from drivers.camera import open_camera
+    sim = sim_factory("pelco-d", camera=True)
+    unit = open_unit_for(sim)
+    camera = open_camera(sim.camera_url)
+    events = []
+    try:
+        plan = plan_from_ranges((-40, 40), (-30, 30), 13, unit.resolution())
+        halton = list(plan.stations)
+        result = run_calibration(unit, camera, sim.rig.board, plan, head_id="p", on_event=events.append, settle_s=0)
+    finally:
+        unit.close()
+    visited = [(e["pan_steps"], e["tilt_steps"]) for e in events if e["type"] in ("station", "skipped")]
+    assert visited == plan.stations and len(plan) == 13 and result["plan"]["stations"] == [list(s) for s in visited]
+    n = plan.sweeps
+    assert n == 7 and plan.stations[:n] == halton[:n] and set(plan.stations[n:]) != set(halton[n:])
+    box = np.min(halton, axis=0), np.max(halton, axis=0)
+    assert all(np.all(box[0] <= s) and np.all(s <= box[1]) and 0 not in s for s in plan.stations[n:])
+    planned = result["plan"]["coverage"]
+    assert planned["planned"] and planned["message"] == "" and np.all(np.array(planned["grid"]) == 1)
+    cov = result["coverage"]
+    assert cov["ok"] and result["model_check"]["coverage_ok"], cov["message"]
+    assert np.all(np.array(cov["grid"]) == 1) and min(cov["corner_reach"].values()) >= MIN_CORNER_REACH
+    assert not any("extrapolated" in w or w.startswith("plan:") for w in result["warnings"]), result["warnings"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(90)
 def test_runs_that_cant_succeed_say_why(sim_factory):
     from drivers.camera import open_camera
     sim = sim_factory("pelco-d", camera=True)
