@@ -33,8 +33,10 @@ DEFAULT_STATIONS = 25
 # Wide ranges keep T8's translation apart from the step scales (the weak spot of a head that only
 # rotates): on the example PTU, +-40/+-30 deg gives a correlation of 0.12 where +-10/+-7 gives 0.89
 # (bench/calibration_accuracy.py --plan-study).
-DEFAULT_PAN_RANGE = (math.radians(-40.0), math.radians(40.0))
-DEFAULT_TILT_RANGE = (math.radians(-30.0), math.radians(30.0))
+DEFAULT_PAN_RANGE_DEG = (-40.0, 40.0)
+DEFAULT_TILT_RANGE_DEG = (-30.0, 30.0)
+DEFAULT_PAN_RANGE = tuple(math.radians(a) for a in DEFAULT_PAN_RANGE_DEG)
+DEFAULT_TILT_RANGE = tuple(math.radians(a) for a in DEFAULT_TILT_RANGE_DEG)
 
 
 def scales_from_nominal(nominal) -> tuple[float, float] | None:
@@ -72,34 +74,38 @@ def reference_station(pairs) -> tuple[int, int]:
     return pairs[reference_index([p for p, _ in pairs], [t for _, t in pairs])]
 
 
-def check_range(name: str, r) -> tuple[float, float]:
-    """A joint range (min, max) in radians, refused (CalibrationError, in degrees) when it can't calibrate."""
+def check_range(name: str, r, *, degrees: bool = False) -> tuple[float, float]:
+    """A joint range (min, max), radians (or ``degrees``), as radians; CalibrationError saying why it can't
+    calibrate (not two finite numbers, inverted, narrower than :data:`MIN_RANGE_DEG`)."""
+    unit = " in degrees" if degrees else ""
     try:
         lo, hi = (float(v) for v in r)
     except (TypeError, ValueError):
-        raise CalibrationError(f"the {name} range must be two numbers (min, max), not {r!r}") from None
+        raise CalibrationError(f"the {name} range must be two numbers (min, max){unit}, not {r!r}") from None
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise CalibrationError(f"the {name} range must be finite, not {r!r}")
-    dlo, dhi = math.degrees(lo), math.degrees(hi)
+    dlo, dhi = (lo, hi) if degrees else (math.degrees(lo), math.degrees(hi))
     if hi < lo:
         raise CalibrationError(f"the {name} range ({dlo:g}, {dhi:g}) is inverted: give (min, max)")
-    if dhi - dlo < MIN_RANGE_DEG - 1e-9:
+    if dhi - dlo < MIN_RANGE_DEG - (0.0 if degrees else 1e-9):
         raise CalibrationError(f"the {name} range ({dlo:g}, {dhi:g}) deg spans {dhi - dlo:.2f} deg; calibration "
                                f"needs at least {MIN_RANGE_DEG:.0f} deg on each axis: widen the {name} range")
-    return lo, hi
+    return (math.radians(lo), math.radians(hi)) if degrees else (lo, hi)
 
 
-def default_ranges(limits, scales) -> tuple[tuple[float, float], tuple[float, float]]:
-    """The default plan's (pan, tilt) ranges in radians, narrowed to what the unit's limits allow.
+def default_ranges(limits, scales, *, degrees: bool = False) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The default plan's (pan, tilt) ranges in radians (or ``degrees``), narrowed to what the unit's limits allow.
 
     ``limits``: ``.pan``/``.tilt`` (min, max) steps (``drivers.unit.Limits``); ``scales``: radians per
     step (anything :func:`scales_from_nominal` takes). Only defaults are narrowed: a range a caller
     gives is checked, never changed.
     """
     sp, st = scales_from_nominal(scales)
+    defaults = (DEFAULT_PAN_RANGE_DEG, DEFAULT_TILT_RANGE_DEG) if degrees else (DEFAULT_PAN_RANGE, DEFAULT_TILT_RANGE)
     out = []
-    for (lo, hi), (slo, shi), scale in ((DEFAULT_PAN_RANGE, limits.pan, sp), (DEFAULT_TILT_RANGE, limits.tilt, st)):
-        out.append((max(lo, (slo + 1) * scale), min(hi, (shi - 1) * scale)))
+    for (lo, hi), (slo, shi), scale in zip(defaults, (limits.pan, limits.tilt), (sp, st)):
+        step = math.degrees(scale) if degrees else scale
+        out.append((max(lo, (slo + 1) * step), min(hi, (shi - 1) * step)))
     return out[0], out[1]
 
 

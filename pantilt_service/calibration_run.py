@@ -26,7 +26,7 @@ import numpy as np
 
 from calibration.board import BoardSpec
 from calibration.errors import CalibrationError, ConfigError, PanTiltError
-from calibration.plan import MIN_RANGE_DEG, plan_steps
+from calibration.plan import check_range, default_ranges, plan_steps
 from calibration.plan import motion_problems as _motion_problems
 from calibration.plan import reference_station as _reference
 from calibration.plan import scales_from_nominal as _scales
@@ -169,27 +169,13 @@ def _short_order(ref, pan_only, tilt_only, mixed, scales):
     return order
 
 
-# Wide ranges keep T8's translation apart from the step scales (the weak spot of a head that only
-# rotates): on the example PTU, +-40/+-30 deg gives a correlation of 0.12 where +-10/+-7 gives 0.89
-# (bench/calibration_accuracy.py --plan-study).
-DEFAULT_PAN_RANGE_DEG = (-40.0, 40.0)
-DEFAULT_TILT_RANGE_DEG = (-30.0, 30.0)
-
-
 def default_ranges_deg(limits, resolution) -> tuple[tuple[float, float], tuple[float, float]]:
     """The default plan's (pan, tilt) ranges in degrees, narrowed to what the unit's limits allow.
 
     ``limits`` has ``.pan``/``.tilt`` in steps (``drivers.unit.Limits``); ``resolution`` is radians per
     step. Only defaults are narrowed: a range the caller gives is checked, never changed.
     """
-    pan_lim, tilt_lim = limits.pan, limits.tilt
-    scales = _scales(resolution)
-    out = []
-    for (lo, hi), (slo, shi), scale in ((DEFAULT_PAN_RANGE_DEG, pan_lim, scales[0]),
-                                          (DEFAULT_TILT_RANGE_DEG, tilt_lim, scales[1])):
-        step_deg = math.degrees(scale)
-        out.append((max(lo, (slo + 1) * step_deg), min(hi, (shi - 1) * step_deg)))
-    return out[0], out[1]
+    return default_ranges(limits, resolution, degrees=True)
 
 
 def plan_from_ranges(pan_range_deg, tilt_range_deg, stations: int = 25, resolution=None) -> Plan:
@@ -210,20 +196,7 @@ def plan_from_ranges(pan_range_deg, tilt_range_deg, stations: int = 25, resoluti
     if scales is None:
         raise CalibrationError("plan_from_ranges needs the unit's resolution (radians per step) to turn degrees "
                                "into steps")
-    ranges = []
-    for name, r in (("pan", pan_range_deg), ("tilt", tilt_range_deg)):
-        try:
-            lo, hi = (float(v) for v in r)
-        except (TypeError, ValueError):
-            raise CalibrationError(f"the {name} range must be two numbers (min, max) in degrees, not {r!r}") from None
-        if not (math.isfinite(lo) and math.isfinite(hi)):
-            raise CalibrationError(f"the {name} range must be finite, not {r!r}")
-        if hi < lo:
-            raise CalibrationError(f"the {name} range ({lo:g}, {hi:g}) is inverted: give (min, max)")
-        if hi - lo < MIN_RANGE_DEG:
-            raise CalibrationError(f"the {name} range ({lo:g}, {hi:g}) deg spans {hi - lo:.2f} deg; calibration "
-                                   f"needs at least {MIN_RANGE_DEG:.0f} deg on each axis: widen the {name} range")
-        ranges.append((math.radians(lo), math.radians(hi)))
+    ranges = [check_range(name, r, degrees=True) for name, r in (("pan", pan_range_deg), ("tilt", tilt_range_deg))]
     steps = plan_steps(ranges[0], ranges[1], int(stations), scales[0], scales[1])
     # rounding can merge stations; keep the first of each
     seen, uniq = set(), []
