@@ -164,18 +164,22 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
                 "f_scale_px": 1.0, "outliers": fit.outliers})
 
 
+#: Fewest stations for :func:`decoupled_model`: the reference and two more on each axis (the step fits).
+MIN_DECOUPLED_STATIONS = 5
+
+
 def decoupled_model(stations, image_size, *, K=None, dist=None, min_corners: int = MIN_CORNERS) -> HeadModel:
     """The paper's decoupled model (steps 1-4 of :func:`calibrate`, no joint refinement) from a few stations.
 
     Enough to predict where the board will be seen at other stations: the automated run plans its
     stations that move both axes from what its single-axis sweeps saw (:func:`calibration.plan.coverage_plan`).
     ``K``, ``dist``: intrinsics to keep, else estimated from these views. Raises :class:`CalibrationError`
-    as :func:`calibrate` does when the stations are too few.
+    as :func:`calibrate` does when the stations are too few (fewer than :data:`MIN_DECOUPLED_STATIONS`).
     """
     stations = list(stations)
-    counts, usable = _usable(stations, min_corners, lambda *_: None)
+    counts, usable = _usable(stations, min_corners, lambda *_: None, MIN_DECOUPLED_STATIONS)
     intr = _intrinsics(stations, usable, image_size, K, dist, False, True, None, lambda *_: None)
-    poses, idx = _poses(stations, usable, intr)
+    poses, idx = _poses(stations, usable, intr, MIN_DECOUPLED_STATIONS)
     T1 = np.array([poses[i].T_cam_world for i in idx])
     ps = np.array([stations[i].pan_steps for i in idx], float)
     ts = np.array([stations[i].tilt_steps for i in idx], float)
@@ -185,16 +189,16 @@ def decoupled_model(stations, image_size, *, K=None, dist=None, min_corners: int
 
 # -- the steps ------------------------------------------------------------------------------
 
-def _usable(stations, min_corners: int, report):
+def _usable(stations, min_corners: int, report, min_stations: int = MIN_STATIONS):
     """Corners per station (n,) and which stations see enough of them (n,) bool; refuses too few."""
     counts = np.array([len(np.asarray(s.detection.pixels).reshape(-1, 2)) if s.detection is not None else 0
                        for s in stations])
     usable = counts >= min_corners
     report(0.02, f"{int(usable.sum())} of {len(stations)} stations see at least {min_corners} corners")
-    if usable.sum() < MIN_STATIONS:
+    if usable.sum() < min_stations:
         raise CalibrationError(
             f"only {int(usable.sum())} of {len(stations)} stations see at least {min_corners} board corners; "
-            f"calibration needs {MIN_STATIONS} or more: point the head at the board, move the board closer, "
+            f"calibration needs {min_stations} or more: point the head at the board, move the board closer, "
             "or add stations")
     return counts, usable
 
@@ -238,7 +242,7 @@ def _intrinsics(stations, usable, image_size, K, dist, refine, fix_k3, fix_tange
     return _Intrinsics(K, dist, given, refine, fix_k3, fix_tangential, joint_fixed, rms)
 
 
-def _poses(stations, usable, intr: _Intrinsics):
+def _poses(stations, usable, intr: _Intrinsics, min_stations: int = MIN_STATIONS):
     """Step 2: the camera pose T1 of every usable station; ({index: Pose}, sorted indices (S,))."""
     poses: dict[int, pose.Pose] = {}
     for i in np.flatnonzero(usable):
@@ -247,8 +251,8 @@ def _poses(stations, usable, intr: _Intrinsics):
         except CalibrationError:
             usable[i] = False
     idx = np.array(sorted(poses))
-    if len(idx) < MIN_STATIONS:
-        raise CalibrationError(f"only {len(idx)} stations give a camera pose; calibration needs {MIN_STATIONS}")
+    if len(idx) < min_stations:
+        raise CalibrationError(f"only {len(idx)} stations give a camera pose; calibration needs {min_stations}")
     return poses, idx
 
 
