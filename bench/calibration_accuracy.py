@@ -42,6 +42,7 @@ from calibration.result import model_from_result  # noqa: E402
 from calibration.model import T_base_tilt  # noqa: E402
 from calibration import coverage as coverage_mod  # noqa: E402
 from calibration import plan as plan_mod  # noqa: E402
+from calibration.errors import CalibrationError  # noqa: E402
 from calibration.plan import plan_steps  # noqa: E402
 from calibration.solve import calibrate, decoupled_model  # noqa: E402
 from calibration.synthetic import simulate_stations  # noqa: E402
@@ -355,6 +356,7 @@ def coverage_study(args):
     print(f"{'rig':>3s} {'plan':>6s} {'used':>4s} {'cells':>5s} {'reach min':>9s} {'reach max':>9s} "
           f"{'warns':>5s} {'old rule':>8s} {'corner px':>9s} {'point px':>8s}  plan's own warning")
     rows = {"before": [], "after": []}
+    failed = {"before": 0, "after": 0}
     for k, truth in enumerate(truths):
         ref, pan_only, tilt_only, mixed = plan_mod.layout(*ranges, args.stations)
         to_steps = [(int(round(a / scales[0])), int(round(b / scales[1]))) for a, b in [ref, *pan_only, *tilt_only]]
@@ -374,7 +376,12 @@ def coverage_study(args):
             plans["after"] = (halton, f"planning failed: {e}")
         for name, (steps, warning) in plans.items():
             st = sweeps + look(steps, 900 + k)
-            res = calibrate(st, truth.image_size, base.board)
+            try:
+                res = calibrate(st, truth.image_size, base.board)
+            except CalibrationError as e:
+                failed[name] += 1
+                print(f"{k:3d} {name:>6s} {len(st):4d}  calibration failed: {e}"[:150], flush=True)
+                continue
             px = np.concatenate([s.detection.pixels for s in st])
             reach = coverage_mod.corner_reach(truth, px)
             cov = res["coverage"]
@@ -385,13 +392,17 @@ def coverage_study(args):
             print(f"{k:3d} {name:>6s} {row[0]:4d} {row[1]:5d} {row[2]:9.3f} {row[3]:9.3f} {'yes' if row[4] else 'no':>5s} "
                   f"{'yes' if row[7] else 'no':>8s} {row[5]:9.3f} {row[6]:8.3f}  {warning[:90]}", flush=True)
     print(f"\n{'plan':>6s} {'cells (of 48)':>13s} {'all cells':>9s} {'reach min':>9s} {'warning rate':>12s} "
-          f"{'old rule':>8s} {'corner px':>9s} {'point px':>8s}   (mean over {len(truths)} rigs)")
+          f"{'old rule':>8s} {'corner px':>9s} {'point px':>8s}   (mean over the rigs that calibrated)")
     means = {}
     for name, r in rows.items():
+        if not r:
+            print(f"{name:>6s} no rig calibrated")
+            return
         a = np.array(r, dtype=float)
         means[name] = a.mean(axis=0)
         print(f"{name:>6s} {means[name][1]:13.1f} {np.mean(a[:, 1] == 48):9.0%} {means[name][2]:9.3f} "
-              f"{means[name][4]:12.0%} {means[name][7]:8.0%} {means[name][5]:9.3f} {means[name][6]:8.3f}")
+              f"{means[name][4]:12.0%} {means[name][7]:8.0%} {means[name][5]:9.3f} {means[name][6]:8.3f}"
+              f"   {len(r)} of {len(truths)} rigs" + (f" ({failed[name]} failed to calibrate)" if failed[name] else ""))
     b, a = means["before"], means["after"]
     print(f"after / before: corner px {a[5] / b[5]:.2f}, point px {a[6] / b[6]:.2f}, warning rate "
           f"{a[4]:.0%} vs {b[4]:.0%}, all cells {np.mean(np.array(rows['after'])[:, 1] == 48):.0%} vs "
