@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import sqlite3
 from pathlib import Path
 
 from fastapi import FastAPI, Request
@@ -18,15 +19,16 @@ from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from calibration.errors import CalibrationError, ConfigError, PanTiltError, PointingError
-from drivers.errors import CommandTimeout, LimitError, ProtocolError, UnavailableError, UnitError
-
-from .auth import Auth, Forbidden, Unauthorized, install_log_redaction
+from .api.guards import LoopbackHost
+from .auth import Auth, install_log_redaction
+from .camera_feed import CameraFeeds
 from .config import Config
-from .heads import BusyError, NoCalibration, Service, Superseded, Unsupported
+from .core.control import Control
+from .core.errors import ConfigError, LimitError, PanTiltError, error_kind
+from .core.service import Service
 from .metrics import Metrics
 from .schemas import ErrorOut
-from .store import NotFound, Store
+from .store import Store
 
 log = logging.getLogger("pantilt.app")
 
@@ -40,8 +42,9 @@ head's active calibration where there is one, else the unit's nominal resolution
 Moves follow ONVIF PTZ semantics: absolute, relative and continuous (velocity,
 always with a dead-man timeout), all non-blocking, the newest move overriding
 the last; `halt` is never queued. Errors are JSON `{"detail": reason, "error": kind}`.
-Auth: `Authorization: Bearer TOKEN` (SSE, WebSocket and images may use `?token=`);
-roles viewer < operator < admin.
+Auth: `Authorization: Bearer TOKEN`; event streams, the jog socket and images, which a
+browser opens without a header, take `?ticket=` from `POST /api/v1/tickets` (or `?token=`),
+and every other route refuses a credential in the URL. Roles viewer < operator < admin.
 """
 
 
@@ -49,9 +52,12 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
                camera_factory=None) -> FastAPI:
     """The service for ``config``; the database at ``store_path`` (default: ``config.server.database``)."""
     install_log_redaction()
-    store = Store(store_path if store_path is not None else config.server.database)
     metrics = Metrics()
+    store = Store(store_path if store_path is not None else config.server.database,
+                  on_audit_failure=lambda e: metrics.audit_failures.inc())
     service = Service(config, store, metrics=metrics, unit_factory=unit_factory, camera_factory=camera_factory)
+    control = Control(service)
+    feeds = CameraFeeds(lambda head_id: service.worker(head_id).snapshot)
     if store.interrupted:
         log.warning("runs interrupted by the last shutdown: %s", ", ".join(store.interrupted))
 
@@ -61,7 +67,9 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
         try:
             yield
         finally:
+            feeds.close()
             service.stop()
+            control.close()
             store.close()
 
     # every 422 is ours ({"detail": str, "error", "errors"}), not FastAPI's default HTTPValidationError shape;
@@ -73,19 +81,23 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
                          openapi_url=f"{API}/openapi.json", docs_url=f"{API}/docs", redoc_url=None,
                          static_url=f"{API}/docs-assets")
     app.state.service = service
+    app.state.control = control
+    app.state.feeds = feeds
     app.state.store = store
     app.state.metrics = metrics
     app.state.auth = Auth(config.tokens)
     app.state.config = config
 
-    from .api.routes import calibrations, events, heads, moves, pointing, presets, system
-    for r in (heads, moves, presets, pointing, calibrations, events, system):
+    from .api.routes import calibrations, events, heads, moves, pointing, presets, system, video
+    for r in (heads, video, moves, presets, pointing, calibrations, events, system):
         app.include_router(r.router, prefix=API)
+    video.install_access_log_filter()
     # the usual places probes and scrapers look, too
     app.add_api_route("/healthz", system.healthz, include_in_schema=False)
     app.add_api_route("/metrics", system.metrics, include_in_schema=False)
 
     install_error_handlers(app)
+    app.add_middleware(ContainBugs)
 
     @app.middleware("http")
     async def count(request: Request, call_next):
@@ -101,47 +113,45 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
                                                                                          "Content-Type"])
     app.add_middleware(BodyLimit, max_bytes=config.server.max_body_bytes)
     if not app.state.auth.required:
-        # no tokens: anyone on this machine may drive the heads, but not any web page its browser shows
+        # no tokens: anyone on this machine may drive the heads, but not any web page its browser shows,
+        # neither from a foreign origin nor from one whose name was rebound to 127.0.0.1
         app.add_middleware(SameOrigin, trusted=config.server.cors_origins)
+        app.add_middleware(LoopbackHost, names=[config.server.host, *config.server.cors_origins])
     app.mount("/", StaticFiles(directory=STATIC, html=True, check_dir=False), name="dashboard")
     return app
 
 
 # -- errors: one place ------------------------------------------------------------------------------
 
-# (exception class, HTTP status, "error" kind), most specific first
-ERROR_MAP: list[tuple[type[BaseException], int, str]] = [
-    (NotFound, 404, "not_found"),
-    (Unauthorized, 401, "unauthorized"),
-    (Forbidden, 403, "forbidden"),
-    (BusyError, 409, "busy"),
-    (NoCalibration, 409, "no_calibration"),
-    (Superseded, 409, "superseded"),
-    (LimitError, 422, "limit"),
-    (Unsupported, 422, "unsupported"),
-    (PointingError, 422, "pointing"),
-    (CalibrationError, 422, "calibration"),
-    (ConfigError, 422, "invalid"),
-    (CommandTimeout, 504, "timeout"),
-    (UnavailableError, 503, "unavailable"),
-    (UnitError, 422, "unit_refused"),
-    (ProtocolError, 502, "protocol"),
-    (PanTiltError, 400, "refused"),
-]
+# the core's error kinds (pantilt_service.core.errors.error_kind) as HTTP statuses
+STATUS_BY_KIND: dict[str, int] = {
+    "not_found": 404, "unauthorized": 401, "forbidden": 403, "busy": 409, "no_calibration": 409,
+    "superseded": 409, "expired": 409, "duplicate": 409, "limit": 422, "unsupported": 422, "pointing": 422,
+    "calibration": 422, "invalid": 422, "timeout": 504, "unavailable": 503, "unit_refused": 422,
+    "protocol": 502, "refused": 400, "storage": 503, "internal": 500,
+}
 
 
 MAX_ERRORS = 50   # validation errors listed in a 422 (a body of thousands of bad items would list them all)
+MAX_ECHO = 120    # characters of a name or value a client sent that an error message repeats
+MAX_DETAIL = 2000
+
+
+def clip(s: str, n: int = MAX_ECHO) -> str:
+    """``s``, or its first ``n`` characters and how many more there were (a 900 kB field name)."""
+    return s if len(s) <= n else f"{s[:n]}... ({len(s) - n} more characters)"
 
 
 def status_for(e: BaseException) -> tuple[int, str]:
-    for cls, code, kind in ERROR_MAP:
-        if isinstance(e, cls):
-            return code, kind
-    return 500, "internal"
+    kind = error_kind(e)
+    return STATUS_BY_KIND.get(kind, 500), kind
 
 
 def _body(e: BaseException, kind: str) -> dict:
-    body = {"detail": str(e) or type(e).__name__, "error": kind}
+    detail = str(e) or type(e).__name__
+    if isinstance(e, sqlite3.Error):
+        detail = f"the service's database can't be used: {detail}"
+    body = {"detail": clip(detail, MAX_DETAIL), "error": kind}
     if isinstance(e, LimitError):
         body.update(axis=e.axis, requested=e.requested, limits=list(e.limits) if e.limits is not None else None)
     if isinstance(e, ConfigError) and e.key:
@@ -155,16 +165,16 @@ def install_error_handlers(app: FastAPI) -> None:
         headers = {"WWW-Authenticate": "Bearer"} if code == 401 else None
         return JSONResponse(_body(e, kind), status_code=code, headers=headers)
 
-    for cls in (NotFound, Unauthorized, Forbidden, PanTiltError):
+    for cls in (PanTiltError, sqlite3.Error):
         app.add_exception_handler(cls, domain)
 
     async def validation(request: Request, e: RequestValidationError):
         errs = e.errors()
         parts = []
         for err in errs[:5]:
-            loc = ".".join(str(x) for x in err.get("loc", ()) if x != "body") or "body"
-            parts.append(f"{loc}: {err.get('msg', 'invalid')}")
-        clean = [{"loc": [str(x) for x in err.get("loc", ())], "msg": str(err.get("msg", "")),
+            loc = ".".join(clip(str(x)) for x in err.get("loc", ()) if x != "body") or "body"
+            parts.append(f"{loc}: {clip(str(err.get('msg', 'invalid')), 400)}")
+        clean = [{"loc": [clip(str(x)) for x in err.get("loc", ())], "msg": clip(str(err.get("msg", "")), 400),
                   "type": str(err.get("type", ""))} for err in errs[:MAX_ERRORS]]
         body = {"detail": "; ".join(parts) or "invalid request", "error": "validation", "errors": clean}
         if len(errs) > MAX_ERRORS:
@@ -179,15 +189,52 @@ def install_error_handlers(app: FastAPI) -> None:
         if e.status_code == 400 and e.__cause__ is not None:
             # FastAPI's "There was an error parsing the body" hides why the JSON parser gave up: say it
             detail, kind = _unparsable(e.__cause__), "invalid_json"
-        return JSONResponse({"detail": detail, "error": kind},
+        return JSONResponse({"detail": clip(detail, MAX_DETAIL), "error": kind},
                             status_code=e.status_code, headers=getattr(e, "headers", None))
     app.add_exception_handler(StarletteHTTPException, http)
 
     async def bug(request: Request, e: Exception):
         log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return JSONResponse({"detail": "internal error (a bug; see the service log)", "error": "internal"},
-                            status_code=500)
+        return _internal()
+    # the last resort, for a bug in a middleware outside ContainBugs (Starlette re-raises after it answers,
+    # and uvicorn then closes the connection)
     app.add_exception_handler(Exception, bug)
+
+
+def _internal() -> JSONResponse:
+    return JSONResponse({"detail": "internal error (a bug; see the service log)", "error": "internal"},
+                        status_code=500)
+
+
+class ContainBugs:
+    """A bug in a route is a 500 answer, and the client's keep-alive connection lives on.
+
+    An exception handler for ``Exception`` runs in Starlette's ServerErrorMiddleware, which re-raises
+    after answering so that the server logs it; uvicorn then closes the connection, and the client's
+    next request on it is reset. Caught here, inside that middleware, it goes no further. Only a
+    response already under way can't be replaced: then the connection has to go.
+    """
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        started = False
+
+        async def watched(message):
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+        try:
+            await self.app(scope, receive, watched)
+        except Exception:
+            if started:
+                raise
+            log.exception("unhandled error on %s %s", scope.get("method"), scope.get("path"))
+            await _internal()(scope, receive, send)
 
 
 def _unparsable(cause: BaseException) -> str:

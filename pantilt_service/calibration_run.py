@@ -32,12 +32,11 @@ from calibration.plan import reference_station as _reference
 from calibration.plan import scales_from_nominal as _scales
 from calibration.result import jsonable, validate_result
 
+from .core.errors import CalibrationCancelled
+from .core.guard import narrow_limits
+
 #: Fraction of the progress bar spent moving and capturing; the solve takes the rest.
 CAPTURE_SHARE = 0.8
-
-
-class CalibrationCancelled(CalibrationError):
-    """The run was cancelled between stations; nothing was solved."""
 
 
 # -- the plan -----------------------------------------------------------------------------
@@ -117,25 +116,9 @@ class Plan:
             raise CalibrationError("the plan can't calibrate: " + "; ".join(problems))
 
 
-def _soft(soft_limits, hard):
-    """Soft limits as a drivers.unit.Limits (an axis without them keeps the unit's), or None."""
-    if soft_limits is None:
-        return None
-    from drivers.unit import Limits
-    if hasattr(soft_limits, "pan_steps"):
-        pan, tilt = soft_limits.pan_steps, soft_limits.tilt_steps
-    elif hasattr(soft_limits, "pan"):
-        pan, tilt = soft_limits.pan, soft_limits.tilt
-    else:
-        pan, tilt = soft_limits
-    if pan is None and tilt is None:
-        return None
-    return Limits(pan=tuple(pan) if pan is not None else hard.pan, tilt=tuple(tilt) if tilt is not None else hard.tilt)
-
-
 def effective_limits(unit_limits, soft_limits):
-    """The limits a run keeps to: the configuration's soft limits where given, else the unit's."""
-    return _soft(soft_limits, unit_limits) or unit_limits
+    """The limits a run keeps to: the unit's intersected with the configured soft limits (guard.narrow_limits)."""
+    return narrow_limits(unit_limits, soft_limits)
 
 
 def _dist(a, b, scales) -> float:
@@ -243,7 +226,7 @@ def _intrinsics(intrinsics):
     return np.asarray(K, float).reshape(3, 3), np.asarray(dist, float)
 
 
-def _intrinsics_size(intrinsics) -> tuple[int, int] | None:
+def intrinsics_size(intrinsics) -> tuple[int, int] | None:
     """The (width, height) the earlier calibration's intrinsics are for, when it says."""
     size = intrinsics.get("image_size") if isinstance(intrinsics, dict) else getattr(intrinsics, "image_size", None)
     try:
@@ -310,9 +293,8 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
         raise failed(f"the head is not answering ({e}): check its port, cable, power and baud rate") from e
     try:
         plan.check_limits(limits)
-        soft = _soft(soft_limits, limits)
-        if soft is not None:
-            plan.check_limits(soft, "soft limits")
+        if soft_limits is not None:
+            plan.check_limits(narrow_limits(limits, soft_limits), "soft limits")
     except LimitError as e:
         emit({"type": "failed", "progress": 0.0, "error": str(e), "cancelled": False})
         raise
@@ -321,7 +303,7 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     except CalibrationError as e:
         raise failed(str(e)) from None
     K, dist = _intrinsics(intrinsics)
-    expected_size = None if intrinsics is None else _intrinsics_size(intrinsics)
+    expected_size = None if intrinsics is None else intrinsics_size(intrinsics)
     if expected_size is not None:   # one look before the first move: the wrong camera moves nothing
         try:
             first = np.asarray(camera.snapshot())

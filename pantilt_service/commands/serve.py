@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import socket
 import sys
 
@@ -40,9 +41,26 @@ def bind(host: str, port: int) -> socket.socket:
     except OSError as e:
         sock.close()
         raise ConfigError(f"can't listen on {host}:{port}: {e.strerror or e}", "server.port") from None
-    sock.listen(128)
+    sock.listen(1024)   # a burst of clients must not crowd out a halt's connect in a short queue
     sock.set_inheritable(True)
     return sock
+
+
+def uvicorn_config(app, *, log_level: str = "info", header_timeout_s: float | None = None,
+                   body_timeout_s: float | None = None, max_idle: int | None = None,
+                   limit_concurrency: int | None = None):
+    """How ``serve`` runs ``app`` under uvicorn: slow and idle clients bounded (see ``api.connections``)."""
+    import uvicorn
+
+    from ..api import connections as c
+    protocol = c.guarded_protocol(
+        header_timeout_s=c.HEADER_TIMEOUT_S if header_timeout_s is None else header_timeout_s,
+        body_timeout_s=c.BODY_TIMEOUT_S if body_timeout_s is None else body_timeout_s,
+        max_idle=c.MAX_IDLE if max_idle is None else max_idle)
+    # ws_max_size: a jog message is a few dozen bytes; uvicorn's default would parse 16 MiB ones
+    return uvicorn.Config(app, log_level=log_level, access_log=True, timeout_graceful_shutdown=2,
+                          ws_max_size=1 << 16, http=protocol,
+                          limit_concurrency=c.LIMIT_CONCURRENCY if limit_concurrency is None else limit_concurrency)
 
 
 def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
@@ -64,14 +82,37 @@ def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
     else:
         print(f"{banner}: no [[tokens]] configured: the API is open to anyone on this machine, "
               "so it listens on loopback only", flush=True)
+    onvif = None
+    if config.onvif is not None:
+        # the ONVIF device: its own server on its own thread, over the same core (spec section 9)
+        from ..onvif.server import OnvifServer
+        try:
+            onvif = OnvifServer(app.state.control, config, rest_port=port, log_level=config.server.log_level)
+        except BaseException:
+            sock.close()
+            raise
+        who = (f"WS-UsernameToken users: {', '.join(u.username for u in config.onvif.users)}" if config.onvif.users
+               else "no [[onvif.users]]: only clients on this machine are served")
+        disc = "WS-Discovery on UDP 3702" if onvif.discovery is not None else "WS-Discovery off"
+        print(f"{banner}: ONVIF device {onvif.url}  ({who}; {disc})", flush=True)
     if on_ready is not None:
         on_ready(host, port)
-    # ws_max_size: a jog message is a few dozen bytes; uvicorn's default would parse 16 MiB ones
-    server = uvicorn.Server(uvicorn.Config(app, log_level=config.server.log_level, access_log=True,
-                                           timeout_graceful_shutdown=2, ws_max_size=1 << 16))
+    class Server(uvicorn.Server):
+        async def shutdown(self, sockets=None):
+            # the ONVIF device first, while the core it calls is still up (uvicorn re-raises SIGTERM
+            # once this returns, so nothing after server.run() would get to do it)
+            if onvif is not None:
+                await asyncio.to_thread(onvif.stop)
+            await super().shutdown(sockets=sockets)
+
+    server = Server(uvicorn_config(app, log_level=config.server.log_level))
     try:
+        if onvif is not None:
+            onvif.start()
         server.run(sockets=[sock])
     finally:
+        if onvif is not None:
+            onvif.stop()
         sock.close()
     return 0
 

@@ -1,0 +1,204 @@
+"""Calibration runs: the one way a run is started (REST, CLI and any other door) and how one is shown.
+
+:func:`start_run` checks what a run needs before the head is leased or moved (a camera, a
+reachable unit, a plan from the ranges that fits the limits, usable kept intrinsics), then
+hands the plan to the service, which runs it in a background :class:`RunJob`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from calibration.result import jsonable
+from pantilt_service.calibration_run import (default_ranges_deg, intrinsics_size, plan_from_ranges,
+                                             run_calibration)
+
+from .errors import CalibrationCancelled, CalibrationError, ConfigError, NotFound, PanTiltError, UnavailableError
+from .leased import LeasedUnit
+from .thumbnails import station_thumbnail
+
+log = logging.getLogger("pantilt.runs")
+DEFAULT_STATIONS = 25
+MAX_NESTING = 32   # a section 4 result is a few levels deep; far deeper can't even be served back (pydantic)
+
+
+def start_run(svc, head_id: str, cmd, who: str) -> str:
+    """Start the run ``cmd`` (a ``StartRun``) on ``head_id`` for ``who``; the run's id. Refusals raise first."""
+    w = svc.worker(head_id)
+    if w.config.camera is None:   # refused before the head is leased or moved
+        raise ConfigError(f"head {w.id} has no camera configured: a calibration run needs one "
+                          "(heads.camera: a snapshot URL, a stream URL or a V4L2 index)", "heads.camera")
+    if w.resolution is None or w.limits is None:
+        raise UnavailableError(f"head {w.id} has not been reached yet ({w.state().error}); can't plan a run")
+    default_pan, default_tilt = default_ranges_deg(w.limits, w.resolution)
+    stations = DEFAULT_STATIONS if cmd.stations is None else cmd.stations
+    params = {"pan_range_deg": list(cmd.pan_range_deg or default_pan),
+              "tilt_range_deg": list(cmd.tilt_range_deg or default_tilt),
+              "stations": stations, "activate": cmd.activate}
+    if cmd.intrinsics_from is not None:
+        params["intrinsics_from"] = cmd.intrinsics_from
+    for k in ("settle_s", "min_corners"):
+        if getattr(cmd, k) is not None:
+            params[k] = getattr(cmd, k)
+    try:
+        plan = plan_from_ranges(tuple(params["pan_range_deg"]), tuple(params["tilt_range_deg"]), stations,
+                                resolution=w.resolution)
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"the plan can't be made: {e}", "stations") from None
+    plan.check_limits(w.limits)   # a station outside the limits: refused now, before anything moves
+    intrinsics = None
+    if cmd.intrinsics_from is not None:
+        intrinsics = (cmd.intrinsics_from, stored_intrinsics(svc, w, cmd.intrinsics_from))
+    return svc.start_run(w.id, params, who, plan, activate=cmd.activate, intrinsics=intrinsics,
+                         settle_s=cmd.settle_s, min_corners=cmd.min_corners)
+
+
+def stored_intrinsics(svc, w, cid: str) -> dict:
+    """The stored calibration ``cid`` whose K and distortion a run keeps, refused unless usable here.
+
+    Unknown id: NotFound, as activating one is. Another head's calibration: ConfigError (a camera moved
+    to another head would have to be uploaded to it). Its image size must be the camera's: checked on a
+    snapshot now when the camera answers, else by the run on its first image (the run fails naming both).
+    """
+    try:
+        row = svc.store.get_calibration(cid)
+    except NotFound as e:
+        known = ", ".join(c["id"] for c in svc.store.list_calibrations(w.id)) or "none"
+        raise NotFound(f"intrinsics_from: {e} (head {w.id}'s stored calibrations: {known})") from None
+    if row["head"] != w.id:
+        raise ConfigError(f"intrinsics_from: calibration {cid} is of head {row['head']!r}, not {w.id!r}; "
+                          "keep the intrinsics of one of this head's calibrations (or upload the other one to "
+                          f"this head with PUT /heads/{w.id}/calibration first)", "intrinsics_from")
+    result = row["result"]
+    try:   # stored before uploads were checked for plausibility, or by an older version
+        check_result(result)
+    except (ConfigError, CalibrationError) as e:
+        raise ConfigError(f"intrinsics_from: calibration {cid}'s intrinsics can't be used: {e}",
+                          "intrinsics_from") from None
+    size = intrinsics_size(result)
+    try:
+        image = w.snapshot()
+        actual = (int(image.shape[1]), int(image.shape[0]))
+    except Exception:   # the camera doesn't answer now: the run checks its first image instead
+        actual = None
+    if actual is not None and actual != size:
+        raise ConfigError(f"intrinsics_from: calibration {cid} is for {size[0]}x{size[1]} images, but head "
+                          f"{w.id}'s camera gives {actual[0]}x{actual[1]}: estimate the intrinsics from the "
+                          "run's views (omit intrinsics_from), or pick a calibration made at this image size",
+                          "intrinsics_from")
+    return result
+
+
+def _nesting(obj) -> int:
+    """How deep lists and objects nest in ``obj`` (iteratively: no recursion limit to hit)."""
+    deepest, stack = 0, [(obj, 1)]
+    while stack:
+        x, d = stack.pop()
+        if isinstance(x, (dict, list)):
+            deepest = max(deepest, d)
+            if d <= MAX_NESTING:
+                stack.extend((v, d + 1) for v in (x.values() if isinstance(x, dict) else x))
+    return deepest
+
+
+def check_result(result: dict) -> None:
+    """A calibration result (spec section 4) fit to be stored or kept: ConfigError/CalibrationError naming why not."""
+    from calibration.result import validate_result
+    if _nesting(result) > MAX_NESTING:
+        raise ConfigError(f"the calibration result is nested more than {MAX_NESTING} levels deep: not a section 4 "
+                          "result (nor one it could be stored and served back as)", "calibration")
+    try:   # it names a missing field itself; what it didn't foresee is still a refusal, not a crash
+        validate_result(result)
+    except (ConfigError, CalibrationError):
+        raise
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+        raise ConfigError(f"not a calibration result: {e}", "calibration") from None
+
+
+def run_view(svc, rid: str) -> dict:
+    """A run as the API shows it (RunOut): the stored row, the live progress, the result once there is one."""
+    run = svc.store.get_run(rid)
+    job = svc.runs.get(rid)
+    if job is not None and run["state"] == "running":
+        run["progress"] = max(run["progress"], job.progress)
+    result = None
+    if run["calibration"] is not None:
+        result = svc.store.get_calibration(run["calibration"])["result"]
+    return {**{k: run[k] for k in ("id", "head", "state", "progress", "error", "calibration", "created",
+                                   "finished", "params")}, "result": result}
+
+
+class RunJob:
+    """One calibration run in a background thread."""
+
+    def __init__(self, service, rid: str, head: str, plan, activate: bool,
+                 intrinsics: tuple[str, dict] | None = None, *, settle_s: float | None = None,
+                 min_corners: int | None = None):
+        self.service, self.id, self.head, self.plan, self.activate = service, rid, head, plan, activate
+        self.intrinsics = intrinsics   # (calibration id, its result): keep its K and distortion
+        self.options = {k: v for k, v in (("settle_s", settle_s), ("min_corners", min_corners)) if v is not None}
+        self.cancel = threading.Event()
+        self.shutdown = False
+        self.thread: threading.Thread | None = None
+        self.progress = 0.0
+
+    def start(self) -> None:
+        self.thread = threading.Thread(target=self._run, name=f"run-{self.id}", daemon=True)
+        self.thread.start()
+
+    def _emit(self, event: dict) -> None:
+        store = self.service.store
+        seq = store.add_run_event(self.id, event)
+        if "progress" in event and isinstance(event["progress"], (int, float)):
+            self.progress = float(event["progress"])
+            store.update_run(self.id, progress=self.progress)
+        self.service.bus.publish({"type": "calibration", "head": self.head, "run": self.id, "seq": seq,
+                                  "event": event})
+
+    def on_event(self, event: dict) -> None:
+        clean = jsonable({k: v for k, v in event.items() if k not in ("image", "detection")})
+        if event.get("type") == "skipped":
+            clean["rejected"] = True   # its image is kept too: the operator sees why (its "reason")
+        if event.get("type") in ("station", "skipped") and event.get("image") is not None:
+            try:
+                jpeg = station_thumbnail(event["image"], event.get("detection"), self.service.worker(self.head)
+                                         .config.board)
+                self.service.store.put_station_image(self.id, int(event.get("index", 0)), jpeg)
+                clean["image_url"] = f"/api/v1/calibrations/{self.id}/stations/{int(event.get('index', 0))}/image"
+            except Exception:
+                log.exception("run %s: station thumbnail failed", self.id)
+        self._emit(clean)
+
+    def _run(self) -> None:
+        svc, store = self.service, self.service.store
+        w = svc.worker(self.head)
+        store.update_run(self.id, state="running")
+        self._emit({"type": "started", "progress": 0.0})
+        try:
+            unit = LeasedUnit(w, self.id, self.cancel)
+            result = run_calibration(unit, w.camera, w.config.board, self.plan, head_id=self.head,
+                                     intrinsics=None if self.intrinsics is None else self.intrinsics[1],
+                                     on_event=self.on_event, cancel=self.cancel, soft_limits=w.config.limits,
+                                     **self.options)
+            if self.cancel.is_set():
+                raise CalibrationCancelled("cancelled")
+            result = jsonable(result)
+            if self.intrinsics is not None:   # where K and dist came from (spec section 4: an extra field)
+                result["intrinsics_from"] = self.intrinsics[0]
+            result.setdefault("head", self.head)
+            cid = svc.store_calibration(self.head, result, source=self.id, activate=self.activate)
+            store.update_run(self.id, state="succeeded", progress=1.0, calibration=cid)
+            self._emit({"type": "finished", "state": "succeeded", "progress": 1.0, "calibration": cid,
+                        "activated": self.activate})
+        except BaseException as e:
+            cancelled = self.cancel.is_set() or isinstance(e, CalibrationCancelled)
+            if not cancelled and not isinstance(e, PanTiltError):
+                log.exception("run %s failed", self.id)
+            state = "interrupted" if self.shutdown else "cancelled" if cancelled else "failed"
+            msg = ("the service stopped during the run" if self.shutdown else "cancelled" if cancelled
+                   else (str(e) or type(e).__name__))
+            store.update_run(self.id, state=state, error=msg)
+            self._emit({"type": "finished", "state": state, "error": msg})
+        finally:
+            w.release(self.id)
