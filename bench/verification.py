@@ -49,10 +49,12 @@ from calibration_accuracy import random_rig_model  # noqa: E402
 from calibration.board import detect  # noqa: E402
 from calibration.errors import CalibrationError  # noqa: E402
 from calibration.model import HeadModel, project_cam  # noqa: E402
+from calibration.plan import plan_steps  # noqa: E402
 from calibration.result import model_from_result  # noqa: E402
 from calibration.rotation_check import (View, change_from_checks, check_steps, drift_from_rotations,  # noqa: E402
                                         rotation_check, rotation_from_matches)
-from calibration.solve import Station, calibrate, plan_steps, simulate_stations  # noqa: E402
+from calibration.solve import Station, calibrate  # noqa: E402
+from calibration.synthetic import simulate_stations  # noqa: E402
 from calibration.transforms import T_from_R_t, invert, matrix_from_rotvec  # noqa: E402
 from calibration.verify import implied_pointing_px, plan_verification, verify  # noqa: E402
 from drivers.sim.rig import SceneRig, load_rig  # noqa: E402

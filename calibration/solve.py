@@ -6,33 +6,24 @@ T8 by the paper's Tsai-Lenz (3.3) -> T6 averaged over stations -> joint
 refinement of everything (the paper's discussion), with the extended axis model
 when the data can tell it from the paper's.
 
-Also here, because tests, the benchmark and the automated run share them: a
-default station plan (:func:`plan_steps`) and synthetic detections through a
-known model (:func:`simulate_stations`).
+The station plans are :mod:`calibration.plan`'s; synthetic stations for tests
+and benchmarks are :mod:`calibration.synthetic`'s.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
 from . import coverage as coverage_mod
 from . import handeye, pose, refine, step_angle
-from .board import BoardSpec
+from .board import BoardSpec, Detection
 from .errors import CalibrationError
 from .model import HeadModel, T_base_tilt
+from .plan import reference_index, scales_from_nominal
 from .result import result_from_model
-
-try:  # H4's detector record; the fields are the contract, so a stand-in is equivalent
-    from .board import Detection  # type: ignore[attr-defined]
-except ImportError:  # pragma: no cover - until calibration.board.Detection lands
-    @dataclass
-    class Detection:  # type: ignore[no-redef]
-        ids: np.ndarray            # (N,) corner ids, id = row * (cols - 1) + col
-        object_points: np.ndarray  # (N, 3) world (board) frame, metres
-        pixels: np.ndarray         # (N, 2)
 
 
 @dataclass
@@ -41,90 +32,7 @@ class Station:
 
     pan_steps: int
     tilt_steps: int
-    detection: Any   # ids (N,), object_points (N, 3), pixels (N, 2)
-
-
-# -- the default plan ---------------------------------------------------------------------
-
-def _halton(i: int, base: int) -> float:
-    f, r = 1.0, 0.0
-    while i > 0:
-        f /= base
-        r += f * (i % base)
-        i //= base
-    return r
-
-
-def plan_steps(pan_range, tilt_range, stations: int, pan_scale: float, tilt_scale: float):
-    """A station plan: pan only, then tilt only, then both (MODEL.md, paper 3.2-3.3).
-
-    Parameters
-    ----------
-    pan_range, tilt_range : (min, max) joint angles, radians
-    stations : total number of stations (>= 9)
-    pan_scale, tilt_scale : radians per step (nominal is fine)
-
-    Returns
-    -------
-    list of (pan_steps, tilt_steps) int pairs; the first is the reference (0, 0) when
-    0 lies in both ranges (else the ranges' midpoints), the pan-only stations share
-    its tilt and the tilt-only ones its pan; the mixed stations fill the rectangle
-    with a Halton sequence so they cover it evenly and deterministically.
-    """
-    stations = int(stations)
-    if stations < 9:
-        raise CalibrationError(f"a plan needs at least 9 stations (3 pan-only, 3 tilt-only, 3 mixed), not {stations}")
-    (p0, p1), (t0, t1) = sorted(map(float, pan_range)), sorted(map(float, tilt_range))
-    ref_p = 0.0 if p0 <= 0.0 <= p1 else 0.5 * (p0 + p1)
-    ref_t = 0.0 if t0 <= 0.0 <= t1 else 0.5 * (t0 + t1)
-    n_axis = max(3, stations // 4)
-    n_mix = stations - 1 - 2 * n_axis
-    if n_mix < 2:
-        n_axis, n_mix = 3, stations - 7
-    out = [(ref_p, ref_t)]
-    out += [(a, ref_t) for a in np.linspace(p0, p1, n_axis + 1) if a != ref_p][:n_axis]
-    out += [(ref_p, b) for b in np.linspace(t0, t1, n_axis + 1) if b != ref_t][:n_axis]
-    out += [(p0 + (p1 - p0) * _halton(k, 2), t0 + (t1 - t0) * _halton(k, 3)) for k in range(2, n_mix + 2)]
-    steps = [(int(round(a / pan_scale)), int(round(b / tilt_scale))) for a, b in out]
-    return steps
-
-
-# -- synthetic detections (tests, benchmark) ----------------------------------------------
-
-def simulate_stations(model, board: BoardSpec, steps, *, noise_px: float = 0.2, rng=None,
-                      margin_px: float = 3.0, min_corners: int = 0):
-    """Stations whose detections are the board's corners projected through ``model``.
-
-    Parameters
-    ----------
-    model : HeadModel, the truth
-    board : BoardSpec
-    steps : sequence of (pan_steps, tilt_steps)
-    noise_px : std of the Gaussian noise added to each pixel coordinate
-    rng : numpy Generator (seeded by the caller for reproducible tests)
-    margin_px : corners closer than this to the image border are not "detected" (partial views)
-    min_corners : stations seeing fewer corners are left out entirely
-
-    Returns
-    -------
-    list of :class:`Station`
-    """
-    rng = np.random.default_rng() if rng is None else rng
-    corners = board.corners_world()
-    ids = np.arange(len(corners))
-    w, h = model.image_size
-    out = []
-    for ps, ts in steps:
-        P = model.points_cam(corners, *model.angles_from_steps(ps, ts))
-        px = model.project_steps(corners, ps, ts)
-        ok = ((P[:, 2] > 0.05) & np.all(np.isfinite(px), axis=1)
-              & (px[:, 0] >= margin_px) & (px[:, 0] <= w - 1 - margin_px)
-              & (px[:, 1] >= margin_px) & (px[:, 1] <= h - 1 - margin_px))
-        if ok.sum() < min_corners:
-            continue
-        noisy = px[ok] + rng.normal(scale=noise_px, size=(ok.sum(), 2))
-        out.append(Station(int(ps), int(ts), Detection(ids=ids[ok], object_points=corners[ok].copy(), pixels=noisy)))
-    return out
+    detection: Detection   # or anything with ids (N,), object_points (N, 3), pixels (N, 2)
 
 
 # -- the pipeline -------------------------------------------------------------------------
@@ -142,23 +50,6 @@ MIN_STATIONS = 7
 JOINT_FITS_TANGENTIAL = True
 #: The model check passes when the joint RMS is within this factor of what the corner noise explains.
 MODEL_CHECK_RATIO = 1.25
-
-
-def _scales_from_nominal(nominal):
-    if nominal is None:
-        return None
-    if isinstance(nominal, dict):
-        return float(nominal.get("pan_scale", nominal.get("pan"))), float(nominal.get("tilt_scale", nominal.get("tilt")))
-    if hasattr(nominal, "pan_scale"):
-        return float(nominal.pan_scale), float(nominal.tilt_scale)
-    p, t = nominal
-    return float(p), float(t)
-
-
-def _reference(pan, tilt):
-    """Index of the station that shares its tilt with the most stations plus its pan with the most."""
-    score = [np.sum(tilt == tilt[i]) + np.sum(pan == pan[i]) for i in range(len(pan))]
-    return int(np.argmax(score))
 
 
 #: A station whose median corner error is this many times the typical station's (and above
@@ -225,86 +116,202 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
     stations = list(stations)
     if axis_model not in ("auto", "paper", "extended"):
         raise CalibrationError(f"axis_model must be 'auto', 'paper' or 'extended', not {axis_model!r}")
-    counts = np.array([len(np.asarray(s.detection.pixels).reshape(-1, 2)) if s.detection is not None else 0
-                       for s in stations])
-    usable = counts >= min_corners
-    report(0.02, f"{int(usable.sum())} of {len(stations)} stations see at least {min_corners} corners")
-    if usable.sum() < MIN_STATIONS:
-        raise CalibrationError(
-            f"only {int(usable.sum())} of {len(stations)} stations see at least {min_corners} board corners; "
-            f"calibration needs {MIN_STATIONS} or more: point the head at the board, move the board closer, "
-            "or add stations")
-
-    # 1. intrinsics
-    given_K = K is not None
-    if given_K:
-        K = np.asarray(K, float).reshape(3, 3)
-        dist = pose.dist5(np.zeros(5) if dist is None else dist)
-        intr_rms = None
-        # Refining given intrinsics: keep exactly-zero terms at zero when not told otherwise.
-        fix_k3 = bool(dist[4] == 0.0) if fix_k3 is None else fix_k3
-        fix_tangential = bool(np.all(dist[2:4] == 0.0)) if fix_tangential is None else fix_tangential
-        intr_info = {}
-    else:
-        report(0.05, "intrinsics")
-        K, dist, intr_rms, intr_info = pose.calibrate_intrinsics(
-            [stations[i].detection for i in np.flatnonzero(usable)], image_size, fix_k3=fix_k3,
-            fix_tangential=fix_tangential, return_info=True)
-        joint_tangential_fixed = (bool(fix_tangential) if fix_tangential is not None
-                                  else intr_info["fix_tangential"] and not JOINT_FITS_TANGENTIAL)
-        fix_k3, fix_tangential = intr_info["fix_k3"], intr_info["fix_tangential"]
-    if refine_intrinsics is None:
-        refine_intrinsics = not given_K
-    if given_K or not refine_intrinsics:
-        joint_tangential_fixed = fix_tangential
-
-    # 2. a pose per station
+    counts, usable = _usable(stations, min_corners, report)
+    intr = _intrinsics(stations, usable, image_size, K, dist, refine_intrinsics, fix_k3, fix_tangential, report)
     report(0.15, "camera pose per station")
-    poses: dict[int, pose.Pose] = {}
-    for i in np.flatnonzero(usable):
-        try:
-            poses[i] = pose.estimate_pose(stations[i].detection, K, dist)
-        except CalibrationError:
-            usable[i] = False
-    idx = np.array(sorted(poses))
-    if len(idx) < MIN_STATIONS:
-        raise CalibrationError(f"only {len(idx)} stations give a camera pose; calibration needs {MIN_STATIONS}")
+    poses, idx = _poses(stations, usable, intr)
     used = [stations[i] for i in idx]
     T1 = np.array([poses[i].T_cam_world for i in idx])
     ps = np.array([s.pan_steps for s in used], float)
     ts = np.array([s.tilt_steps for s in used], float)
-
-    # 3. step to angle per axis (paper 3.2), from the pan-only and tilt-only stations
     report(0.25, "step-to-angle per axis")
-    ref = _reference(ps, ts)
-    pan_group = np.flatnonzero(ts == ts[ref])
-    tilt_group = np.flatnonzero(ps == ps[ref])
+    fits, groups = _step_fits(ps, ts, T1)
+    report(0.35, "camera-to-tilt (Tsai-Lenz)")
+    decoupled, he, t6_spread = _decoupled(intr, image_size, fits, ps, ts, T1)
+    report(0.45, "joint refinement")
+    joint = _joint(decoupled, used, idx, intr, axis_model)
+    report(0.9, "model check")
+    check = _model_check(joint, poses, intr, corner_noise_px)
+    model, fit, data = joint.model, joint.fit, joint.data
+    cov = coverage_mod.coverage(model, data.pixels)
+    dec = result_from_model(decoupled, rms_px=joint.decoupled_rms, stations=len(joint.idx), method="decoupled")
+    dec = {k: dec[k] for k in ("K", "dist", "pan", "tilt", "T_tilt_cam", "T_base_world", "rms_px")}
+    std = fit.std
+    ext = fit.extra.get("extended", {"d": model.tilt_axis_offset, "s": model.tilt_axis_skew,
+                                     "std_d": std.get("d", 0.0), "std_s": std.get("s", 0.0)})
+    report(1.0, "done")
+    return result_from_model(
+        model, head=head, rms_px=fit.rms_px, stations=len(joint.idx), method="joint",
+        axis_model=joint.axis_model,
+        stations_detail=_stations_detail(stations, counts, joint), step_fit=_step_fit_record(fits, groups, idx),
+        decoupled=dec, uncertainty=_uncertainty(fit),
+        extended_fit={k: float(v) for k, v in ext.items()},
+        model_check={**check, "coverage_ok": cov["ok"], "coverage_message": cov["message"]},
+        coverage=cov,
+        residuals=_residuals(joint, max_residual_points),
+        handeye={"pairs": int(len(he.pairs)), "rotation_rms_deg": float(np.degrees(he.rotation_rms_rad)),
+                 "translation_rms_m": he.translation_rms_m, "axis_spread": he.axis_spread,
+                 "T_base_world_spread_deg": float(np.degrees(t6_spread[:, 0].max())),
+                 "T_base_world_spread_m": float(t6_spread[:, 1].max())},
+        intrinsics={"source": "given" if intr.given else "views", "refined": bool(intr.refine),
+                    "rms_px": intr.rms_px, "fix_k3": bool(intr.fix_k3),
+                    "fix_tangential": bool(intr.joint_fix_tangential),
+                    "fix_tangential_views": bool(intr.fix_tangential)},
+        board=None if board is None else {"type": board.type, "squares": list(board.squares),
+                                          "square_length": board.square_length},
+        warnings=_warnings(stations, model, nominal, joint, poses, cov),
+        refine={"nfev": fit.nfev, "parameters": list(fit.names), "loss": "soft_l1",
+                "f_scale_px": 1.0, "outliers": fit.outliers})
+
+
+#: Fewest stations for :func:`decoupled_model`: the reference and two more on each axis (the step fits).
+MIN_DECOUPLED_STATIONS = 5
+
+
+def decoupled_model(stations, image_size, *, K=None, dist=None, min_corners: int = MIN_CORNERS) -> HeadModel:
+    """The paper's decoupled model (steps 1-4 of :func:`calibrate`, no joint refinement) from a few stations.
+
+    Enough to predict where the board will be seen at other stations: the automated run plans its
+    stations that move both axes from what its single-axis sweeps saw (:func:`calibration.plan.coverage_plan`).
+    ``K``, ``dist``: intrinsics to keep, else estimated from these views. Raises :class:`CalibrationError`
+    as :func:`calibrate` does when the stations are too few (fewer than :data:`MIN_DECOUPLED_STATIONS`).
+    """
+    stations = list(stations)
+    counts, usable = _usable(stations, min_corners, lambda *_: None, MIN_DECOUPLED_STATIONS)
+    intr = _intrinsics(stations, usable, image_size, K, dist, False, True, None, lambda *_: None)
+    poses, idx = _poses(stations, usable, intr, MIN_DECOUPLED_STATIONS)
+    T1 = np.array([poses[i].T_cam_world for i in idx])
+    ps = np.array([stations[i].pan_steps for i in idx], float)
+    ts = np.array([stations[i].tilt_steps for i in idx], float)
+    fits, _ = _step_fits(ps, ts, T1)
+    return _decoupled(intr, image_size, fits, ps, ts, T1)[0]
+
+
+# -- the steps ------------------------------------------------------------------------------
+
+def _usable(stations, min_corners: int, report, min_stations: int = MIN_STATIONS):
+    """Corners per station (n,) and which stations see enough of them (n,) bool; refuses too few."""
+    counts = np.array([len(np.asarray(s.detection.pixels).reshape(-1, 2)) if s.detection is not None else 0
+                       for s in stations])
+    usable = counts >= min_corners
+    report(0.02, f"{int(usable.sum())} of {len(stations)} stations see at least {min_corners} corners")
+    if usable.sum() < min_stations:
+        raise CalibrationError(
+            f"only {int(usable.sum())} of {len(stations)} stations see at least {min_corners} board corners; "
+            f"calibration needs {min_stations} or more: point the head at the board, move the board closer, "
+            "or add stations")
+    return counts, usable
+
+
+@dataclass
+class _Intrinsics:
+    """K and distortion the pipeline starts from, and which of their terms the joint fit frees."""
+
+    K: np.ndarray
+    dist: np.ndarray
+    given: bool                  # from an earlier calibration, not these views
+    refine: bool                 # refined in the joint fit
+    fix_k3: bool
+    fix_tangential: bool         # as the views (or the given dist) decided
+    joint_fix_tangential: bool   # in the joint fit
+    rms_px: float | None = None  # calibrateCamera's, with intrinsics from the views
+
+
+def _intrinsics(stations, usable, image_size, K, dist, refine, fix_k3, fix_tangential, report) -> _Intrinsics:
+    """Step 1: the given intrinsics, or calibrateCamera's from the usable stations' views."""
+    given = K is not None
+    if given:
+        K = np.asarray(K, float).reshape(3, 3)
+        dist = pose.dist5(np.zeros(5) if dist is None else dist)
+        rms = None
+        # Refining given intrinsics: keep exactly-zero terms at zero when not told otherwise.
+        fix_k3 = bool(dist[4] == 0.0) if fix_k3 is None else fix_k3
+        fix_tangential = bool(np.all(dist[2:4] == 0.0)) if fix_tangential is None else fix_tangential
+    else:
+        report(0.05, "intrinsics")
+        K, dist, rms, info = pose.calibrate_intrinsics(
+            [stations[i].detection for i in np.flatnonzero(usable)], image_size, fix_k3=fix_k3,
+            fix_tangential=fix_tangential, return_info=True)
+        joint_fixed = (bool(fix_tangential) if fix_tangential is not None
+                       else info["fix_tangential"] and not JOINT_FITS_TANGENTIAL)
+        fix_k3, fix_tangential = info["fix_k3"], info["fix_tangential"]
+    if refine is None:
+        refine = not given
+    if given or not refine:
+        joint_fixed = fix_tangential
+    return _Intrinsics(K, dist, given, refine, fix_k3, fix_tangential, joint_fixed, rms)
+
+
+def _poses(stations, usable, intr: _Intrinsics, min_stations: int = MIN_STATIONS):
+    """Step 2: the camera pose T1 of every usable station; ({index: Pose}, sorted indices (S,))."""
+    poses: dict[int, pose.Pose] = {}
+    for i in np.flatnonzero(usable):
+        try:
+            poses[i] = pose.estimate_pose(stations[i].detection, intr.K, intr.dist)
+        except CalibrationError:
+            usable[i] = False
+    idx = np.array(sorted(poses))
+    if len(idx) < min_stations:
+        raise CalibrationError(f"only {len(idx)} stations give a camera pose; calibration needs {min_stations}")
+    return poses, idx
+
+
+def _step_fits(ps, ts, T1):
+    """Step 3 (paper 3.2): step to angle per axis from the pan-only and tilt-only stations.
+
+    Returns ({"pan": AxisFit, "tilt": AxisFit}, {"pan": group, "tilt": group}), groups indexing ``ps``.
+    """
+    ref = reference_index(ps, ts)
+    groups = {"pan": np.flatnonzero(ts == ts[ref]), "tilt": np.flatnonzero(ps == ps[ref])}
     fits = {}
-    for name, group, steps in (("pan", pan_group, ps), ("tilt", tilt_group, ts)):
+    for name, steps in (("pan", ps), ("tilt", ts)):
+        group = groups[name]
         r = int(np.flatnonzero(group == ref)[0])
         fits[name] = step_angle.fit_axis(steps[group], T1[group], ref=r, name=name)
-    pan_fit, tilt_fit = fits["pan"], fits["tilt"]
-    pan = pan_fit.scale * ps
-    tilt = tilt_fit.scale * ts
+    return fits, groups
 
-    # 4. camera to tilt (paper 3.3) and world to base
-    report(0.35, "camera-to-tilt (Tsai-Lenz)")
+
+def _decoupled(intr: _Intrinsics, image_size, fits, ps, ts, T1):
+    """Step 4 (paper 3.3): T8 by Tsai-Lenz and T6 averaged over the stations; the decoupled model."""
+    pan = fits["pan"].scale * ps
+    tilt = fits["tilt"].scale * ts
     handeye.check_motion(pan, tilt)
     T9 = T_base_tilt(pan, tilt)
     he = handeye.hand_eye(T1, T9)
     T6, _, t6_spread = handeye.T_base_world_from_stations(T9, he.T_tilt_cam, T1)
-    decoupled = HeadModel(K=K, dist=dist, image_size=image_size, pan_scale=pan_fit.scale,
-                          tilt_scale=tilt_fit.scale, T_tilt_cam=he.T_tilt_cam, T_base_world=T6)
+    model = HeadModel(K=intr.K, dist=intr.dist, image_size=image_size, pan_scale=fits["pan"].scale,
+                      tilt_scale=fits["tilt"].scale, T_tilt_cam=he.T_tilt_cam, T_base_world=T6)
+    return model, he, t6_spread
 
-    # 5. joint refinement
-    report(0.45, "joint refinement")
-    names = refine.layout(intrinsics=refine_intrinsics, fix_k3=fix_k3, fix_tangential=joint_tangential_fixed,
+
+@dataclass
+class _Joint:
+    """The joint refinement's outcome."""
+
+    fit: refine.Refined
+    axis_model: str              # "paper" or "extended", as used
+    data: refine.RefineData      # the kept stations' corners
+    all_data: refine.RefineData  # every posed station's corners
+    idx_all: np.ndarray          # (S,) station indices with a pose
+    idx: np.ndarray              # (S',) those kept
+    rejected: dict               # station index -> its median corner error (px) when left out
+    decoupled_rms: float
+
+    @property
+    def model(self) -> HeadModel:
+        return self.fit.model
+
+
+def _joint(decoupled: HeadModel, used, idx, intr: _Intrinsics, axis_model: str) -> _Joint:
+    """Step 5: refine everything together; a station whose corners all miss is left out and the fit repeated.
+
+    (The head was not where it said, or a wrong detection: the robust loss alone only limits the damage.)
+    """
+    names = refine.layout(intrinsics=intr.refine, fix_k3=intr.fix_k3, fix_tangential=intr.joint_fix_tangential,
                           extended=axis_model == "extended")
     all_data = refine.RefineData.from_stations(used, names, decoupled)
     dec_err = refine.predict(decoupled, all_data) - all_data.pixels
     dec_rms = float(np.sqrt(np.mean(np.sum(dec_err ** 2, axis=1))))
-    # A station whose corners all miss (the head was not where it said, a wrong detection) is
-    # left out and the fit repeated: the robust loss alone only limits the damage.
     keep = np.arange(len(used))
     rejected: dict[int, float] = {}
     start = decoupled
@@ -322,17 +329,21 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
         rejected.update({int(idx[keep[b]]): float(st_rms[b]) for b in np.flatnonzero(bad)})
         keep = keep[~bad]
         start = fit.model
-    model = fit.model
-    idx_all, idx = idx, idx[keep]
-    report(0.9, "model check")
+    return _Joint(fit, chosen, data, all_data, idx, idx[keep], rejected, dec_rms)
 
-    # 6. model check: the head model only adds constraints to the per-station pose fits, so with
-    # the right model its RMS matches what those fits leave (the corner noise).
-    M, S = len(data.pixels), len(idx)
+
+def _model_check(joint: _Joint, poses, intr: _Intrinsics, corner_noise_px) -> dict:
+    """Step 6: does the joint RMS match what the corner noise explains?
+
+    The head model only adds constraints to the per-station pose fits, so with the right model its
+    RMS matches what those fits leave (the corner noise).
+    """
+    fit = joint.fit
+    M, S = len(joint.data.pixels), len(joint.idx)
     n = len(fit.names)
     if corner_noise_px is None:
-        ss = sum(poses[i].rms_px ** 2 * poses[i].n for i in idx)  # sum of du^2 + dv^2
-        sigma = float(np.sqrt(ss / max(2 * M - 6 * S - (9 if not given_K else 0), 1)))
+        ss = sum(poses[i].rms_px ** 2 * poses[i].n for i in joint.idx)  # sum of du^2 + dv^2
+        sigma = float(np.sqrt(ss / max(2 * M - 6 * S - (9 if not intr.given else 0), 1)))
         noise_source = "per-station pose fits"
     else:
         sigma = float(corner_noise_px)
@@ -348,20 +359,34 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
                    f"noise explains ({noise_source}): the head does not follow the model (play or backlash in "
                    "the axes, a board or camera that moved during the run, or wrong board dimensions); "
                    "check the stations with the largest residuals")
+    return {"ok": ok, "rms_px": fit.rms_px, "expected_px": expected, "ratio": _finite(ratio, 0.0),
+            "corner_noise_px": sigma, "message": message}
 
-    # 7. the record
+
+# -- the record ----------------------------------------------------------------------------
+
+def _stations_detail(stations, counts, joint: _Joint) -> list[dict]:
+    """One entry per input station: its corners, its RMS under the final model, used / rejected."""
+    all_data = joint.all_data
     per_station = np.full(len(stations), np.nan)
-    per_station[idx_all] = _station_rms(refine.predict(model, all_data) - all_data.pixels, all_data.station,
-                                        len(idx_all))
-    used_set = set(int(i) for i in idx)
-    details = [{"index": int(i), "pan_steps": int(s.pan_steps), "tilt_steps": int(s.tilt_steps),
-                "corners": int(counts[i]), "rms_px": _finite(per_station[i]),
-                "used": i in used_set, "rejected": i in rejected} for i, s in enumerate(stations)]
-    step_fit = {name: {"steps": [float(v) for v in f.steps], "angles": [float(v) for v in f.angles],
-                       "residuals": [float(v) for v in f.residuals], "scale": f.scale, "scale_std": f.scale_std,
-                       "axis_world": [float(v) for v in f.axis_world],
-                       "stations": [int(idx_all[g]) for g in grp]}
-                for name, f, grp in (("pan", pan_fit, pan_group), ("tilt", tilt_fit, tilt_group))}
+    per_station[joint.idx_all] = _station_rms(refine.predict(joint.model, all_data) - all_data.pixels,
+                                              all_data.station, len(joint.idx_all))
+    used_set = set(int(i) for i in joint.idx)
+    return [{"index": int(i), "pan_steps": int(s.pan_steps), "tilt_steps": int(s.tilt_steps),
+             "corners": int(counts[i]), "rms_px": _finite(per_station[i]),
+             "used": i in used_set, "rejected": i in joint.rejected} for i, s in enumerate(stations)]
+
+
+def _step_fit_record(fits, groups, idx_all) -> dict:
+    return {name: {"steps": [float(v) for v in f.steps], "angles": [float(v) for v in f.angles],
+                   "residuals": [float(v) for v in f.residuals], "scale": f.scale, "scale_std": f.scale_std,
+                   "axis_world": [float(v) for v in f.axis_world],
+                   "stations": [int(idx_all[g]) for g in groups[name]]}
+            for name, f in fits.items()}
+
+
+def _uncertainty(fit) -> dict:
+    """The joint fit's 1-sigma per parameter, and the correlations that limit T8."""
     std = fit.std
     unc = {"pan_scale": std["pan_scale"], "tilt_scale": std["tilt_scale"],
            "T_tilt_cam_rotvec": [std[f"T8_r{i}"] for i in range(3)],
@@ -392,57 +417,43 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
         unc["T_tilt_cam_rotation_cam_given"] = {
             k: v for k, v in (("intrinsics", fit.body_rotation_std_given(refine.INTRINSICS + refine.DISTORTION)),
                               ("tangential", fit.body_rotation_std_given(("p1", "p2")))) if v is not None}
+    return unc
+
+
+def _residuals(joint: _Joint, max_points: int) -> dict:
+    """Up to ``max_points`` corners' pixels and errors, rounded (0.01 px positions, 1e-4 px errors) so the
+    record stays small for the database and API."""
+    data, fit = joint.data, joint.fit
+    M = len(data.pixels)
     keep = np.arange(M)
-    if M > max_residual_points:
-        keep = np.linspace(0, M - 1, max_residual_points).astype(int)
-    # Rounded (0.01 px positions, 1e-4 px errors) so the record stays small for the database and API.
-    residuals = {"pixels": [[round(float(u), 2), round(float(v), 2)] for u, v in data.pixels[keep]],
-                 "errors": [[round(float(u), 4), round(float(v), 4)] for u, v in fit.errors[keep]],
-                 "station": [int(idx[s]) for s in data.station[keep]]}
+    if M > max_points:
+        keep = np.linspace(0, M - 1, max_points).astype(int)
+    return {"pixels": [[round(float(u), 2), round(float(v), 2)] for u, v in data.pixels[keep]],
+            "errors": [[round(float(u), 4), round(float(v), 4)] for u, v in fit.errors[keep]],
+            "station": [int(joint.idx[s]) for s in data.station[keep]]}
+
+
+def _warnings(stations, model: HeadModel, nominal, joint: _Joint, poses, cov) -> list[str]:
+    """What the operator should know of the fit: scales far from the unit's, stations left out, ambiguous
+    poses, corners beyond the detections, down-weighted corners."""
     warnings = []
-    nominal_scales = _scales_from_nominal(nominal)
+    nominal_scales = scales_from_nominal(nominal)
     if nominal_scales is not None:
         for name, got, nom in (("pan", model.pan_scale, nominal_scales[0]), ("tilt", model.tilt_scale, nominal_scales[1])):
             if nom and abs(got / nom - 1) > 0.05:
                 warnings.append(f"{name} scale {got:.6e} rad/step differs from the unit's nominal {nom:.6e} "
                                 f"by {100 * (got / nom - 1):+.1f}%")
-    for i, r in rejected.items():
+    for i, r in joint.rejected.items():
         warnings.append(f"station {i} (pan {stations[i].pan_steps}, tilt {stations[i].tilt_steps} steps) was left "
                         f"out: its corners are {r:.1f} px (median) off the fit of the others (the head was not where it "
                         "reported, or the detection is wrong)")
-    ambiguous = [int(i) for i in idx if poses[i].ambiguous]
+    ambiguous = [int(i) for i in joint.idx if poses[i].ambiguous]
     if ambiguous:
         warnings.append(f"stations {ambiguous} had two nearly equal planar pose solutions (board seen face-on or "
                         "far away); the better-fitting one was used")
     # Where the detections were: the distortion is fitted there and only extrapolated beyond.
-    cov = coverage_mod.coverage(model, data.pixels)
     if not cov["ok"]:
         warnings.append(cov["message"])
-    if fit.outliers:
-        warnings.append(f"{fit.outliers} corners were more than 3 px off after the fit and were down-weighted")
-    dec = result_from_model(decoupled, rms_px=dec_rms, stations=S, method="decoupled")
-    dec = {k: dec[k] for k in ("K", "dist", "pan", "tilt", "T_tilt_cam", "T_base_world", "rms_px")}
-    ext = fit.extra.get("extended", {"d": model.tilt_axis_offset, "s": model.tilt_axis_skew,
-                                     "std_d": std.get("d", 0.0), "std_s": std.get("s", 0.0)})
-    report(1.0, "done")
-    return result_from_model(
-        model, head=head, rms_px=fit.rms_px, stations=S, method="joint",
-        axis_model=chosen,
-        stations_detail=details, step_fit=step_fit, decoupled=dec, uncertainty=unc,
-        extended_fit={k: float(v) for k, v in ext.items()},
-        model_check={"ok": ok, "rms_px": fit.rms_px, "expected_px": expected, "ratio": _finite(ratio, 0.0),
-                     "corner_noise_px": sigma, "message": message,
-                     "coverage_ok": cov["ok"], "coverage_message": cov["message"]},
-        coverage=cov,
-        residuals=residuals,
-        handeye={"pairs": int(len(he.pairs)), "rotation_rms_deg": float(np.degrees(he.rotation_rms_rad)),
-                 "translation_rms_m": he.translation_rms_m, "axis_spread": he.axis_spread,
-                 "T_base_world_spread_deg": float(np.degrees(t6_spread[:, 0].max())),
-                 "T_base_world_spread_m": float(t6_spread[:, 1].max())},
-        intrinsics={"source": "given" if given_K else "views", "refined": bool(refine_intrinsics),
-                    "rms_px": intr_rms, "fix_k3": bool(fix_k3), "fix_tangential": bool(joint_tangential_fixed),
-                    "fix_tangential_views": bool(fix_tangential)},
-        board=None if board is None else {"type": board.type, "squares": list(board.squares),
-                                          "square_length": board.square_length},
-        warnings=warnings, refine={"nfev": fit.nfev, "parameters": list(fit.names), "loss": "soft_l1",
-                                   "f_scale_px": 1.0, "outliers": fit.outliers})
+    if joint.fit.outliers:
+        warnings.append(f"{joint.fit.outliers} corners were more than 3 px off after the fit and were down-weighted")
+    return warnings

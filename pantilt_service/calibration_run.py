@@ -26,15 +26,15 @@ import numpy as np
 
 from calibration.board import BoardSpec
 from calibration.errors import CalibrationError, ConfigError, PanTiltError
+from calibration.plan import check_range, default_ranges, plan_steps
+from calibration.plan import motion_problems as _motion_problems
+from calibration.plan import reference_station as _reference
+from calibration.plan import scales_from_nominal as _scales
 from calibration.result import jsonable, validate_result
 
 from .core.errors import CalibrationCancelled
 from .core.guard import narrow_limits
 
-#: Fewest stations on each single-axis sweep (with the shared reference): the step fit needs three.
-MIN_AXIS_STATIONS = 3
-#: Narrowest joint range per axis a plan may cover (camera-to-tilt is undetermined below it).
-MIN_RANGE_DEG = 5.0
 #: Fraction of the progress bar spent moving and capturing; the solve takes the rest.
 CAPTURE_SHARE = 0.8
 
@@ -47,11 +47,17 @@ class Plan:
 
     A good plan (see :func:`plan_from_ranges`) has a reference station, pan-only
     stations at its tilt, tilt-only stations at its pan, then mixed ones.
+
+    A plan from ranges knows them (``ranges``, radians) and how many stations its sweeps are
+    (``sweeps``): once the run has seen the sweeps it replaces the mixed stations, in place, by
+    ones that put the board in every part of the image (:func:`calibration.plan.coverage_plan`).
     """
 
     stations: list[tuple[int, int]]
     reference: tuple[int, int] | None = None
     description: str = ""
+    ranges: tuple | None = None
+    sweeps: int = 0
 
     def __post_init__(self):
         try:
@@ -115,51 +121,6 @@ def effective_limits(unit_limits, soft_limits):
     return narrow_limits(unit_limits, soft_limits)
 
 
-def _reference(pairs) -> tuple[int, int]:
-    """The station sharing its tilt with the most stations plus its pan with the most (as calibrate() picks)."""
-    pan = np.array([p for p, _ in pairs])
-    tilt = np.array([t for _, t in pairs])
-    score = [np.sum(tilt == tilt[i]) + np.sum(pan == pan[i]) for i in range(len(pairs))]
-    return pairs[int(np.argmax(score))]
-
-
-def _scales(resolution):
-    if resolution is None:
-        return None
-    if hasattr(resolution, "pan") and hasattr(resolution, "tilt"):
-        return float(resolution.pan), float(resolution.tilt)
-    p, t = resolution
-    return float(p), float(t)
-
-
-def _motion_problems(stations, reference, resolution) -> list[str]:
-    """What is missing for a calibration from these stations (empty when nothing)."""
-    ref_p, ref_t = reference
-    pan_only = sorted({p for p, t in stations if t == ref_t})
-    tilt_only = sorted({t for p, t in stations if p == ref_p})
-    mixed = [(p, t) for p, t in stations if p != ref_p and t != ref_t]
-    problems = []
-    scales = _scales(resolution)
-    for name, values, k in (("pan", pan_only, 0), ("tilt", tilt_only, 1)):
-        other = "tilt" if name == "pan" else "pan"
-        if len(values) < MIN_AXIS_STATIONS:
-            if len(values) <= 1:
-                problems.append(f"the {name} axis never moves alone (no {name}-only stations at the reference "
-                                f"{other} {reference[1 - k]} steps): add {name}-only stations, or give a {name} range")
-            else:
-                problems.append(f"only {len(values)} distinct {name} positions at the reference {other} "
-                                f"(at least {MIN_AXIS_STATIONS} needed): add {name}-only stations")
-        if scales is not None and len(values) >= 2:
-            span = math.degrees((values[-1] - values[0]) * scales[k])
-            if span < MIN_RANGE_DEG:
-                problems.append(f"the {name} range is only {span:.2f} deg (at least {MIN_RANGE_DEG:.0f} deg needed): "
-                                f"widen the {name} range")
-    if not problems and not mixed:
-        problems.append("no station moves both axes at once: add mixed stations (they fix the camera-to-tilt "
-                        "translation)")
-    return problems
-
-
 def _dist(a, b, scales) -> float:
     """Time-like distance between stations: the longer of the two axis moves (both axes run at once)."""
     sp, st = scales if scales is not None else (1.0, 1.0)
@@ -191,27 +152,13 @@ def _short_order(ref, pan_only, tilt_only, mixed, scales):
     return order
 
 
-# Wide ranges keep T8's translation apart from the step scales (the weak spot of a head that only
-# rotates): on the example PTU, +-40/+-30 deg gives a correlation of 0.12 where +-10/+-7 gives 0.89
-# (bench/calibration_accuracy.py --plan-study).
-DEFAULT_PAN_RANGE_DEG = (-40.0, 40.0)
-DEFAULT_TILT_RANGE_DEG = (-30.0, 30.0)
-
-
 def default_ranges_deg(limits, resolution) -> tuple[tuple[float, float], tuple[float, float]]:
     """The default plan's (pan, tilt) ranges in degrees, narrowed to what the unit's limits allow.
 
     ``limits`` has ``.pan``/``.tilt`` in steps (``drivers.unit.Limits``); ``resolution`` is radians per
     step. Only defaults are narrowed: a range the caller gives is checked, never changed.
     """
-    pan_lim, tilt_lim = limits.pan, limits.tilt
-    scales = _scales(resolution)
-    out = []
-    for (lo, hi), (slo, shi), scale in ((DEFAULT_PAN_RANGE_DEG, pan_lim, scales[0]),
-                                          (DEFAULT_TILT_RANGE_DEG, tilt_lim, scales[1])):
-        step_deg = math.degrees(scale)
-        out.append((max(lo, (slo + 1) * step_deg), min(hi, (shi - 1) * step_deg)))
-    return out[0], out[1]
+    return default_ranges(limits, resolution, degrees=True)
 
 
 def plan_from_ranges(pan_range_deg, tilt_range_deg, stations: int = 25, resolution=None) -> Plan:
@@ -225,28 +172,14 @@ def plan_from_ranges(pan_range_deg, tilt_range_deg, stations: int = 25, resoluti
         steps are computed through it
 
     The layout (reference, single-axis sweeps, a Halton spread of mixed
-    stations) is :func:`calibration.solve.plan_steps`; this orders it so that
+    stations) is :func:`calibration.plan.plan_steps`; this orders it so that
     every move is short and checks it can calibrate.
     """
-    from calibration.solve import plan_steps
     scales = _scales(resolution)
     if scales is None:
         raise CalibrationError("plan_from_ranges needs the unit's resolution (radians per step) to turn degrees "
                                "into steps")
-    ranges = []
-    for name, r in (("pan", pan_range_deg), ("tilt", tilt_range_deg)):
-        try:
-            lo, hi = (float(v) for v in r)
-        except (TypeError, ValueError):
-            raise CalibrationError(f"the {name} range must be two numbers (min, max) in degrees, not {r!r}") from None
-        if not (math.isfinite(lo) and math.isfinite(hi)):
-            raise CalibrationError(f"the {name} range must be finite, not {r!r}")
-        if hi < lo:
-            raise CalibrationError(f"the {name} range ({lo:g}, {hi:g}) is inverted: give (min, max)")
-        if hi - lo < MIN_RANGE_DEG:
-            raise CalibrationError(f"the {name} range ({lo:g}, {hi:g}) deg spans {hi - lo:.2f} deg; calibration "
-                                   f"needs at least {MIN_RANGE_DEG:.0f} deg on each axis: widen the {name} range")
-        ranges.append((math.radians(lo), math.radians(hi)))
+    ranges = [check_range(name, r, degrees=True) for name, r in (("pan", pan_range_deg), ("tilt", tilt_range_deg))]
     steps = plan_steps(ranges[0], ranges[1], int(stations), scales[0], scales[1])
     # rounding can merge stations; keep the first of each
     seen, uniq = set(), []
@@ -261,7 +194,8 @@ def plan_from_ranges(pan_range_deg, tilt_range_deg, stations: int = 25, resoluti
     order = _short_order(ref, pan_only, tilt_only, mixed, scales)
     plan = Plan(order, reference=ref,
                 description=f"{len(order)} stations over pan {pan_range_deg[0]:g}..{pan_range_deg[1]:g} deg, "
-                            f"tilt {tilt_range_deg[0]:g}..{tilt_range_deg[1]:g} deg")
+                            f"tilt {tilt_range_deg[0]:g}..{tilt_range_deg[1]:g} deg",
+                ranges=tuple(ranges), sweeps=1 + len(pan_only) + len(tilt_only))
     plan.check_motion(scales)
     return plan
 
@@ -383,9 +317,13 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     image_size = None
     seen_any = 0
     t_start = time.monotonic()
+    planned = None
     for i, (ps, ts) in enumerate(plan.stations):
         if cancel is not None and cancel.is_set():
             raise failed(f"calibration cancelled after {i} of {n} stations", CalibrationCancelled, cancelled=True)
+        if plan.ranges is not None and i == plan.sweeps:
+            planned = _plan_for_coverage(plan, i, stations, image_size, board, K, dist, resolution)
+            ps, ts = plan.stations[i]
         try:
             unit.move_to(ps, ts)
             pos = unit.wait(timeout=move_timeout_s)
@@ -465,11 +403,36 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     except ConfigError as e:
         raise failed(f"the fit gave an implausible calibration: {e}; check the board settings and the plan") from None
     result.setdefault("plan", {"stations": [list(s) for s in plan.stations], "description": plan.description})
+    if planned is not None:
+        result["plan"]["coverage"] = planned
+        if planned.get("message"):
+            result.setdefault("warnings", []).append(f"plan: {planned['message']}")
     result.setdefault("run", {"stations_planned": n, "stations_used": len(stations),
                               "skipped": n - len(stations), "duration_s": round(time.monotonic() - t_start, 3)})
     emit({"type": "done", "progress": 1.0, "rms_px": result.get("rms_px"), "stations": len(stations),
           "message": f"calibrated from {len(stations)} of {n} stations, RMS {result.get('rms_px', float('nan')):.3f} px"})
     return result
+
+
+def _plan_for_coverage(plan: Plan, i: int, stations, image_size, board, K, dist, resolution) -> dict:
+    """Replace the plan's stations from ``i`` on (those moving both axes) by ones that, as the decoupled
+    model of the sweeps seen so far predicts, put the board in every cell of the image and as far into
+    its corners as it goes (:func:`calibration.plan.coverage_plan`). The plan's list changes in place (the
+    run iterates over it), inside the box of the stations already checked against the limits.
+    Returns the record for the result: what the new stations are expected to cover, or why they stay.
+    """
+    from calibration.plan import coverage_plan
+    from calibration.solve import decoupled_model
+    try:
+        model = decoupled_model(stations, image_size, K=K, dist=dist)
+        cp = coverage_plan(model, board, *plan.ranges, len(plan) - i, resolution,
+                           seen=np.concatenate([s.detection.pixels for s in stations]))
+    except CalibrationError as e:
+        return {"planned": False, "message": f"the stations moving both axes stay spread evenly: {e}"}
+    (p_lo, t_lo), (p_hi, t_hi) = np.min(plan.stations, axis=0), np.max(plan.stations, axis=0)
+    new = [(int(min(max(p, p_lo), p_hi)), int(min(max(t, t_lo), t_hi))) for p, t in cp.stations]
+    plan.stations[i:] = _short_order(plan.stations[i - 1], [], [], new, _scales(resolution))[1:]
+    return {"planned": True, **cp.as_dict()}
 
 
 def _halt(unit) -> None:
