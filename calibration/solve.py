@@ -429,6 +429,9 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
         model, head=head, rms_px=fit.rms_px, stations=S, method="joint",
         axis_model=chosen,
         stations_detail=details, step_fit=step_fit, decoupled=dec, uncertainty=unc,
+        # the fit's whole parameter covariance (refine's names): what uses the calibration (triangulation)
+        # propagates it, correlations included (the principal point and T8's turn correlate ~0.97)
+        covariance={"parameters": list(fit.names), "matrix": [[float(v) for v in row] for row in fit.cov]},
         extended_fit={k: float(v) for k, v in ext.items()},
         model_check={"ok": ok, "rms_px": fit.rms_px, "expected_px": expected, "ratio": _finite(ratio, 0.0),
                      "corner_noise_px": sigma, "message": message,

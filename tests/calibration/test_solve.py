@@ -61,6 +61,13 @@ def test_calibrate_recovers_the_rig_and_writes_the_spec_result(rig):
     assert res["rms_px"] < res["decoupled"]["rms_px"]
     assert res["axis_model"] == "paper" and res["warnings"] == []
     assert 0 <= res["uncertainty"]["correlation_t8_scale"] <= 1
+    # the whole covariance rides along, in refine's names, its diagonal the sigmas above
+    cov = res["covariance"]
+    assert cov["parameters"] == res["refine"]["parameters"]
+    C = np.array(cov["matrix"])
+    assert C.shape == (len(cov["parameters"]),) * 2 and np.allclose(C, C.T)
+    i = cov["parameters"].index("T6_t1")
+    assert np.sqrt(C[i, i]) == pytest.approx(res["uncertainty"]["T_base_world_t"][1])
     fr = [f for f, _ in seen]
     assert fr == sorted(fr) and fr[-1] == 1.0
     # The step fits used the pan-only and tilt-only stations around the reference.
