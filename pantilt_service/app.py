@@ -80,8 +80,8 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     app.state.auth = Auth(config.tokens)
     app.state.config = config
 
-    from .api.routes import calibrations, events, heads, moves, pointing, presets, system
-    for r in (heads, moves, presets, pointing, calibrations, events, system):
+    from .api.routes import calibrations, events, heads, moves, pointing, presets, system, targets
+    for r in (heads, moves, presets, pointing, targets, calibrations, events, system):
         app.include_router(r.router, prefix=API)
     # the usual places probes and scrapers look, too
     app.add_api_route("/healthz", system.healthz, include_in_schema=False)

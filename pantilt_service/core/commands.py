@@ -170,6 +170,82 @@ class CancelRun:
 
 
 @dataclass(frozen=True)
+class Observation:
+    """One head's pixel of a target, seen at ``pan_steps``/``tilt_steps`` (None: where the head is now).
+
+    ``sigma_px``: the pixel's per-coordinate noise (None: the command's, else the calibration's RMS).
+    """
+    head: str
+    pixel: tuple[float, float]
+    pan_steps: int | None = None
+    tilt_steps: int | None = None
+    sigma_px: float | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.head, str) or not self.head:
+            raise ConfigError("an observation names its head", "head")
+        if len(self.pixel) != 2:
+            raise ConfigError("pixel is two numbers", "pixel")
+        for v in self.pixel:
+            _finite("pixel", v)
+        if (self.pan_steps is None) != (self.tilt_steps is None):
+            raise ConfigError(f"head {self.head}: give both pan_steps and tilt_steps, or neither (the head's "
+                              "current position)", "pan_steps")
+        for name in ("pan_steps", "tilt_steps"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
+                raise ConfigError(f"{name} must be a whole number, not {v!r}", name)
+        _sigma(self.sigma_px)
+
+
+def _sigma(v) -> None:
+    _finite("sigma_px", v)
+    if v is not None and not v > 0:
+        raise ConfigError(f"sigma_px must be a positive number of pixels, not {v!r}", "sigma_px")
+
+
+@dataclass(frozen=True)
+class Triangulate:
+    """The world point two or more heads see at their pixels (no head moves).
+
+    ``min_angle_deg``: refuse rays crossing at less than this (None: the default, 1 degree).
+    """
+    observations: tuple[Observation, ...]
+    sigma_px: float | None = None
+    min_angle_deg: float | None = None
+
+    def __post_init__(self):
+        if len(self.observations) < 2:
+            raise ConfigError(f"triangulation needs observations from two or more heads, got "
+                              f"{len(self.observations)}", "observations")
+        _sigma(self.sigma_px)
+        _finite("min_angle_deg", self.min_angle_deg)
+        if self.min_angle_deg is not None and not 0 < self.min_angle_deg < 90:
+            raise ConfigError(f"min_angle_deg must be in (0, 90) degrees, not {self.min_angle_deg!r}",
+                              "min_angle_deg")
+
+
+@dataclass(frozen=True)
+class Look:
+    """Every named head centres the world point (as ``Point`` each, in parallel)."""
+    world: tuple[float, float, float]
+    heads: tuple[str, ...]
+    move: bool = True
+
+    def __post_init__(self):
+        Point(tuple(self.world))          # the same checks of the point
+        if not self.heads:
+            raise ConfigError("name one or more heads to look", "heads")
+        if len(set(self.heads)) != len(self.heads):
+            dup = sorted({h for h in self.heads if self.heads.count(h) > 1})
+            raise ConfigError(f"head {dup[0]} is named twice", "heads")
+
+
+#: commands that name their heads inside (``Control.execute(None, command, ...)``)
+MULTI_HEAD = (Triangulate, Look)
+
+
+@dataclass(frozen=True)
 class Meta:
     """How a command arrived; the core enforces it the same for every door.
 
@@ -189,7 +265,7 @@ class Meta:
 ROLES_BY_COMMAND: dict[type, str] = {
     Move: "operator", Velocity: "operator", Halt: "operator", Home: "operator", SetSpeed: "operator",
     GotoPreset: "operator", SavePreset: "operator", DeletePreset: "operator", Point: "operator",
-    Center: "operator", StartRun: "admin", CancelRun: "admin",
+    Center: "operator", StartRun: "admin", CancelRun: "admin", Triangulate: "viewer", Look: "operator",
 }
 
 

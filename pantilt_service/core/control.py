@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from . import commands as C
+from . import targets
 from .angles import JOG_MAX_DEG_S, Angles
 from .errors import (Duplicate, Expired, Forbidden, NoCalibration, PanTiltError, PointingError, Superseded,
                      UnavailableError, CommandTimeout)
@@ -131,8 +132,11 @@ class Control:
     async def execute(self, head_id: str, command, who, meta: C.Meta = C.Meta()):
         """Run ``command`` on ``head_id`` for ``who`` (a Principal); its outcome, or a refusal raised.
 
-        ``head_id`` may be None for ``CancelRun``: the run names its head.
+        ``head_id`` may be None for ``CancelRun`` (the run names its head) and for the multi-head commands
+        ``Triangulate`` and ``Look`` (:mod:`.targets`).
         """
+        if head_id is None and isinstance(command, C.MULTI_HEAD):
+            return await targets.execute(self, command, who, meta)
         if head_id is None and isinstance(command, C.CancelRun):
             head_id = self.service.store.get_run(command.run_id)["head"]
         w = self.service.worker(head_id)

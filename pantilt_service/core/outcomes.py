@@ -126,3 +126,38 @@ class HeadInfo:
     degrees_from: str
     image_size: tuple[int, int] | None
     calibration: str | None
+
+
+@dataclass(frozen=True)
+class TriangulationOutcome:
+    """A triangulated world point (``calibration.triangulation.Triangulation.as_dict()``) and each
+    observation's steps (``steps_from``: "given" or "current")."""
+    result: dict
+    observations: list
+
+    def as_dict(self) -> dict:
+        return {**self.result, "observations": list(self.observations)}
+
+
+@dataclass(frozen=True)
+class HeadLook:
+    """One head's part of a Look: its PointOutcome, or why it refused (``error`` a kind, ``detail`` the reason)."""
+    head: str
+    outcome: PointOutcome | None = None
+    error: str | None = None
+    detail: str | None = None
+
+    def as_dict(self) -> dict:
+        if self.outcome is not None:
+            return {"head": self.head, **self.outcome.as_dict(), "error": None}
+        return {"head": self.head, "accepted": False, "superseded": False, "error": self.error,
+                "detail": self.detail}
+
+
+@dataclass(frozen=True)
+class LookOutcome:
+    world: list
+    heads: tuple[HeadLook, ...]
+
+    def as_dict(self) -> dict:
+        return {"world": list(self.world), "heads": [h.as_dict() for h in self.heads]}

@@ -1,0 +1,144 @@
+"""Several heads, one world (spec section 8): ``triangulate`` a target from their pixels, ``look`` at a point.
+
+Parse, authorise, one core call (``Control.execute(None, ...)``), render; the core checks everything else.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, status
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from ...core.commands import Look, Observation, Triangulate
+from ...schemas import STEPS, AxisValue, _In
+from ..deps import ControlDep, OperatorDep, ViewerDep
+from .moves import ERRORS
+
+router = APIRouter(tags=["targets"])
+
+MAX_OBSERVATIONS = 16
+MAX_HEADS = 32
+SIGMA = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False,
+              description="the pixel's noise, 1 sigma per coordinate (default: the calibration's RMS / sqrt 2)")
+
+
+def _coords(v, what):
+    if v is not None:
+        for x in v:
+            if x != x or abs(x) == float("inf") or abs(x) > 1e6:
+                raise ValueError(f"{what} must be finite numbers of magnitude <= 1e6")
+    return v
+
+
+class ObservationIn(_In):
+    head: str = Field(min_length=1, max_length=128)
+    pixel: list[float] = Field(min_length=2, max_length=2, description="where the head's image shows the target")
+    pan_steps: int | None = STEPS
+    tilt_steps: int | None = STEPS
+    sigma_px: float | None = SIGMA
+
+    @field_validator("pixel")
+    @classmethod
+    def _finite(cls, v):
+        return _coords(v, "pixel coordinates")
+
+
+class TriangulateIn(_In):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"observations": [{"head": "a", "pixel": [640, 480]}, {"head": "b", "pixel": [700, 500]}]},
+        {"observations": [{"head": "a", "pixel": [640, 480], "pan_steps": 120, "tilt_steps": -40},
+                          {"head": "b", "pixel": [700, 500]}], "sigma_px": 2.0}]})
+    observations: list[ObservationIn] = Field(min_length=2, max_length=MAX_OBSERVATIONS,
+                                              description="two or more heads' pixels of the same target; "
+                                                          "without pan_steps/tilt_steps, the head's current position")
+    sigma_px: float | None = SIGMA
+    min_angle_deg: float | None = Field(None, gt=0.0, lt=90.0, allow_inf_nan=False,
+                                        description="refuse rays crossing at less than this (default 1)")
+
+
+class ObservationOut(BaseModel):
+    head: str
+    pixel: list[float]
+    pan_steps: int
+    tilt_steps: int
+    steps_from: str = Field(description="'given' in the request, or the head's 'current' position")
+    calibration: str
+
+
+class TriangulationOut(BaseModel):
+    world: list[float] = Field(description="metres, world (board) frame")
+    covariance: list[list[float]] = Field(description="3x3, m^2: pixel noise and the calibrations' uncertainty")
+    residuals_px: list[float] = Field(description="per observation, |observed - predicted| pixels")
+    method: str
+    std_m: list[float]
+    covariance_pixels: list[list[float]]
+    covariance_calibration: list[list[float]]
+    residuals: list[list[float]]
+    chi2: float
+    dof: int
+    chi2_limit: float
+    angle_deg: float = Field(description="the widest angle at which two of the rays cross")
+    ranges_m: list[float]
+    linear: list[float] = Field(description="the midpoint of the undistorted rays (the start)")
+    iterations: int
+    heads: list[str]
+    sigma_px: list[float]
+    calibration_uncertainty: list[str] = Field(description="per observation: 'covariance', 'sigmas' or 'none'")
+    observations: list[ObservationOut]
+
+
+class LookIn(_In):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"world": [0.7, 0.5, -0.8], "heads": ["a", "b"]}]})
+    world: list[float] = Field(min_length=3, max_length=3, description="metres, world (board) frame")
+    heads: list[str] = Field(min_length=1, max_length=MAX_HEADS)
+    move: bool = True
+
+    @field_validator("world")
+    @classmethod
+    def _finite(cls, v):
+        return _coords(v, "coordinates")
+
+    @field_validator("heads")
+    @classmethod
+    def _names(cls, v):
+        for h in v:
+            if not 1 <= len(h) <= 128:
+                raise ValueError("head ids are 1 to 128 characters")
+        return v
+
+
+class HeadLookOut(BaseModel):
+    head: str
+    accepted: bool
+    superseded: bool = False
+    error: str | None = Field(None, description="the refusal's kind, as an error body's 'error'")
+    detail: str | None = None
+    pan: AxisValue | None = None
+    tilt: AxisValue | None = None
+    predicted_pixel: list[float | None] | None = None
+    error_px: float | None = None
+    branch: Any = None
+    outside_coverage: bool | None = None
+    world: list[float | None] | None = None
+
+
+class LookOut(BaseModel):
+    world: list[float]
+    heads: list[HeadLookOut]
+
+
+@router.post("/targets/triangulate", response_model=TriangulationOut, responses=ERRORS,
+             summary="the world point two or more heads see at their pixels, with its covariance")
+async def triangulate(body: TriangulateIn, control: ControlDep, who: ViewerDep):
+    cmd = Triangulate(tuple(Observation(o.head, tuple(o.pixel), o.pan_steps, o.tilt_steps, o.sigma_px)
+                            for o in body.observations), body.sigma_px, body.min_angle_deg)
+    return (await control.execute(None, cmd, who)).as_dict()
+
+
+@router.post("/targets/look", status_code=status.HTTP_202_ACCEPTED, response_model=LookOut, responses=ERRORS,
+             summary="every named head centres the world point, in parallel; answered per head")
+async def look(body: LookIn, control: ControlDep, who: OperatorDep):
+    cmd = Look(tuple(body.world), tuple(body.heads), body.move)
+    return (await control.execute(None, cmd, who)).as_dict()

@@ -1,0 +1,99 @@
+"""Commands over several heads: ``Triangulate`` (a world point from their pixels) and ``Look`` (all centre it).
+
+Reached through :meth:`Control.execute(None, command, who, meta) <pantilt_service.core.control.Control.execute>`;
+the heads are named inside the command. Every head is checked to exist before anything happens, so a
+typo in one name moves no head. ``Look`` is each head's own ``Point`` (limits, leases, branches,
+newest-move-wins and the audit as for one head), run in parallel; a head that refuses is reported
+beside the others, not as the whole command's failure.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import numpy as np
+
+from calibration import triangulation as tri
+
+from . import commands as C
+from .errors import Expired, NoCalibration, PanTiltError, PointingError, UnavailableError, error_kind
+from .outcomes import HeadLook, LookOutcome, TriangulationOutcome
+
+
+async def execute(control, command, who, meta: C.Meta):
+    """Run a multi-head command for ``who``; the role is checked here as for any command."""
+    control._authorise(who, command)
+    if meta.expires_at is not None and time.time() > meta.expires_at:
+        raise Expired(f"the command expired {time.time() - meta.expires_at:.3f} s before it arrived "
+                      f"(expires_at {meta.expires_at}); nothing was done")
+    if isinstance(command, C.Triangulate):
+        return await triangulate(control, command)
+    if isinstance(command, C.Look):
+        return await look(control, command, who, meta)
+    C.required_role(command)      # names what it got
+    raise TypeError(f"not a multi-head command: {type(command).__name__}")
+
+
+def _position(control, w, ob: C.Observation) -> tuple[tuple[int, int], str]:
+    if ob.pan_steps is not None:
+        return (ob.pan_steps, ob.tilt_steps), "given"
+    s = w.state()
+    if s.pan_steps is None or s.tilt_steps is None or s.position_source != "unit":
+        raise UnavailableError(f"head {w.id}'s position is unknown ({'not connected' if not s.connected else 'not read'}"
+                               f"); give pan_steps and tilt_steps of the image its pixel is from")
+    if s.moving:
+        raise UnavailableError(f"head {w.id} is moving, so where it is now says nothing of the image its pixel is "
+                               "from; give pan_steps and tilt_steps, or wait until it stops")
+    return (int(s.pan_steps), int(s.tilt_steps)), "current"
+
+
+async def triangulate(control, cmd: C.Triangulate) -> TriangulationOutcome:
+    svc = control.service
+    workers = [svc.worker(ob.head) for ob in cmd.observations]      # every name checked first
+    views, pixels, steps, used = [], [], [], []
+    for ob, w in zip(cmd.observations, workers):
+        row = svc.active_calibration(w.id)
+        model = svc.model(w.id)
+        if row is None or model is None:
+            raise NoCalibration(f"head {w.id} has no active calibration, so its pixel has no ray in the world; "
+                                "calibrate it (or activate one) first")
+        sigma = ob.sigma_px if ob.sigma_px is not None else cmd.sigma_px
+        views.append(tri.view_from_result(w.id, model, row["result"], sigma))
+        st, source = _position(control, w, ob)
+        pixels.append(ob.pixel)
+        steps.append(st)
+        used.append({"head": w.id, "pixel": [float(v) for v in ob.pixel], "pan_steps": st[0], "tilt_steps": st[1],
+                     "steps_from": source, "calibration": row["id"]})
+    min_angle = tri.MIN_ANGLE_DEG if cmd.min_angle_deg is None else cmd.min_angle_deg
+
+    def work():
+        try:
+            return tri.triangulate(views, np.array(pixels, float), np.array(steps, float), min_angle_deg=min_angle)
+        except PanTiltError:
+            raise
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as e:
+            cids = ", ".join(f"{u['head']}: {u['calibration']}" for u in used)
+            raise PointingError(f"the active calibrations ({cids}) give no usable answer for these pixels "
+                                f"({type(e).__name__}: {e}); check or recalibrate them") from None
+    t = await asyncio.get_running_loop().run_in_executor(None, work)
+    result = t.as_dict()
+    if not all(math.isfinite(v) for row in result["covariance"] for v in row):
+        raise PointingError(f"heads {', '.join(t.heads)} give no finite uncertainty for this point")
+    return TriangulationOutcome(result, used)
+
+
+async def look(control, cmd: C.Look, who, meta: C.Meta) -> LookOutcome:
+    svc = control.service
+    for h in cmd.heads:
+        svc.worker(h)                    # NotFound before any head moves
+    point = C.Point(tuple(float(v) for v in cmd.world), None, cmd.move)
+
+    async def one(head):
+        try:
+            return HeadLook(head, await control.execute(head, point, who, meta))
+        except PanTiltError as e:
+            return HeadLook(head, None, error_kind(e), str(e) or type(e).__name__)
+    parts = await asyncio.gather(*(one(h) for h in cmd.heads))
+    return LookOutcome([float(v) for v in cmd.world], tuple(parts))
