@@ -542,8 +542,11 @@ def triangulate_points(views, pixels, steps, *, max_iter: int = MAX_ITER) -> Poi
 # -- one point, with its refusals -------------------------------------------------------------------
 
 def _names(heads) -> str:
+    """'head a', 'heads a and b', 'heads a, b and c' (each head once)."""
     heads = list(dict.fromkeys(heads))
-    return heads[0] if len(heads) == 1 else ", ".join(heads[:-1]) + " and " + heads[-1]
+    if len(heads) == 1:
+        return f"head {heads[0]}"
+    return "heads " + ", ".join(heads[:-1]) + " and " + heads[-1]
 
 
 def refusal(points: Points, i: int = 0, *, min_angle_deg: float = MIN_ANGLE_DEG,
@@ -552,25 +555,25 @@ def refusal(points: Points, i: int = 0, *, min_angle_deg: float = MIN_ANGLE_DEG,
     heads = points.heads
     bad = [heads[h] for h in np.flatnonzero(~points.valid[i])]
     if bad:
-        return (f"the pixel of {'head' if len(bad) == 1 else 'heads'} {_names(bad)} is outside its image or "
+        return (f"the pixel of {_names(bad)} is outside its image or "
                 "where its lens model is not valid")
     if not points.angle_deg[i] >= min_angle_deg:
-        return (f"the rays of heads {_names(heads)} are nearly parallel (they cross at {points.angle_deg[i]:.2f} "
+        return (f"the rays of {_names(heads)} are nearly parallel (they cross at {points.angle_deg[i]:.2f} "
                 f"deg at most, less than {min_angle_deg:g} deg): the depth along them is undetermined; use heads "
                 "farther apart, or a target nearer them")
     behind = [heads[h] for h in np.flatnonzero(points.behind[i])]
     if behind:
-        return (f"the rays meet behind {'head' if len(behind) == 1 else 'heads'} {_names(behind)}: those pixels "
+        return (f"the rays meet behind {_names(behind)}: those pixels "
                 "are not of one point in front of every camera (a different target, or a calibration from "
                 "another place)")
     if not np.isfinite(points.world[i]).all():
-        return f"the rays of heads {_names(heads)} give no finite point"
+        return f"the rays of {_names(heads)} give no finite point"
     limit = points.chi2_limit(confidence)
     if not points.chi2[i] <= limit:
         res = np.linalg.norm(points.residuals[i], axis=1)
         worst = sorted(range(len(heads)), key=lambda h: -res[h] / points.sigma_px[h])
         each = ", ".join(f"{heads[h]} {res[h]:.2f} px (noise {points.sigma_px[h]:.2f} px)" for h in worst)
-        return (f"the rays of heads {_names(heads)} miss each other by more than the noise allows: residuals "
+        return (f"the rays of {_names(heads)} miss each other by more than the noise allows: residuals "
                 f"{each}; chi-square {points.chi2[i]:.1f} > {limit:.1f} ({points.dof} dof, {100 * confidence:g} %). "
                 "The pixels are not of the same target, or a head moved since its calibration")
     return None
