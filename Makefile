@@ -33,6 +33,7 @@ bench: install
 	$(BIN)/python bench/driver_latency.py
 	$(BIN)/python bench/reposition.py
 	$(BIN)/python bench/calibration_accuracy.py
+	$(BIN)/python bench/triangulation.py
 	$(BIN)/python bench/api_load.py
 
 clean:
