@@ -204,3 +204,36 @@ def test_look_answers_per_head_when_one_cannot(two):
     assert r.status_code == 202 and r.json()["heads"][0]["accepted"]
     time.sleep(0.3)
     assert np.linalg.norm(_truth_pixel(two, "side", P) - rig.camera.K[:2, 2]) <= _floor_px(rig) + 1e-6
+
+
+def test_a_late_or_repeated_look_moves_nobody(two):
+    from pantilt_service.auth import Principal
+    from pantilt_service.core.commands import Look, Meta, Observation, Triangulate
+    from pantilt_service.core.errors import Expired, Forbidden
+    control = two.app.state.control
+    op, viewer = Principal("operator", "op-test"), Principal("viewer", "v-test")
+    before = {h: _true_steps(two, h) for h in ("ptu", "side")}
+    target = (0.9, 0.3, -0.6)
+    with pytest.raises(Expired):
+        control.execute_sync(None, Look(target, ("ptu", "side")), op, Meta(expires_at=time.time() - 1))
+    with pytest.raises(Forbidden):
+        control.execute_sync(None, Look(target, ("ptu", "side")), viewer)
+    from calibration.reposition import solve
+    seen = {h: solve(two.rigs[h].model(), np.array(target)) for h in ("ptu", "side")}
+    obs = tuple(Observation(h, tuple(_truth_pixel(two, h, target, [s.pan_steps, s.tilt_steps])), s.pan_steps,
+                            s.tilt_steps) for h, s in seen.items())
+    assert np.linalg.norm(control.execute_sync(None, Triangulate(obs), viewer).result["world"] - np.array(target)) < 1e-6
+    time.sleep(0.3)
+    for h in ("ptu", "side"):
+        assert (_true_steps(two, h) == before[h]).all()
+    # a request id is each head's: the first look moves both, the same id again moves neither
+    first = control.execute_sync(None, Look(target, ("ptu", "side")), op, Meta(request_id="look-1"))
+    assert all(h.outcome is not None and h.outcome.accepted for h in first.heads)
+    for h in ("ptu", "side"):
+        two.wait_idle(h)
+    there = {h: _true_steps(two, h) for h in ("ptu", "side")}
+    again = control.execute_sync(None, Look((0.2, 0.2, -0.5), ("ptu", "side")), op, Meta(request_id="look-1"))
+    assert [h.error for h in again.heads] == ["duplicate", "duplicate"]
+    time.sleep(0.3)
+    for h in ("ptu", "side"):
+        assert (_true_steps(two, h) == there[h]).all()
