@@ -241,8 +241,37 @@ class Look:
             raise ConfigError(f"head {dup[0]} is named twice", "heads")
 
 
+@dataclass(frozen=True)
+class Ray:
+    """Where other heads see one head's pixel: its ray from ``near`` to ``far`` metres, as a curve in each
+    of ``heads``' images at their current positions, and the point on it each should centre (no head moves).
+
+    ``pan_steps``/``tilt_steps``: where ``head`` was when its image was taken (None: where it is now).
+    """
+    head: str
+    pixel: tuple[float, float]
+    heads: tuple[str, ...]
+    near: float = 0.5
+    far: float = 20.0
+    pan_steps: int | None = None
+    tilt_steps: int | None = None
+    samples: int = 64
+
+    def __post_init__(self):
+        Observation(self.head, tuple(self.pixel), self.pan_steps, self.tilt_steps)   # the same checks
+        _finite("near", self.near)
+        _finite("far", self.far)
+        if not 0 < self.near < self.far:
+            raise ConfigError(f"the working range must be 0 < near < far metres, not near={self.near!r}, "
+                              f"far={self.far!r}", "near")
+        if isinstance(self.samples, bool) or not isinstance(self.samples, int) or not 2 <= self.samples <= 1000:
+            raise ConfigError(f"samples must be a whole number from 2 to 1000, not {self.samples!r}", "samples")
+        if len(set(self.heads)) != len(self.heads):
+            raise ConfigError("a head is named twice", "heads")
+
+
 #: commands that name their heads inside (``Control.execute(None, command, ...)``)
-MULTI_HEAD = (Triangulate, Look)
+MULTI_HEAD = (Triangulate, Look, Ray)
 
 
 @dataclass(frozen=True)
@@ -266,6 +295,7 @@ ROLES_BY_COMMAND: dict[type, str] = {
     Move: "operator", Velocity: "operator", Halt: "operator", Home: "operator", SetSpeed: "operator",
     GotoPreset: "operator", SavePreset: "operator", DeletePreset: "operator", Point: "operator",
     Center: "operator", StartRun: "admin", CancelRun: "admin", Triangulate: "viewer", Look: "operator",
+    Ray: "viewer",
 }
 
 

@@ -161,3 +161,21 @@ class LookOutcome:
 
     def as_dict(self) -> dict:
         return {"world": list(self.world), "heads": [h.as_dict() for h in self.heads]}
+
+
+@dataclass(frozen=True)
+class RayOutcome:
+    """One head's ray (world frame) and, per other head, its image of the ray and where to look along it."""
+    head: str
+    pan_steps: int
+    tilt_steps: int
+    origin: list
+    direction: list
+    near: float
+    far: float
+    heads: list          # dicts: head, pan_steps, tilt_steps, camera_world, aim, curve, depths | head, error, detail
+
+    def as_dict(self) -> dict:
+        return {"head": self.head, "pan_steps": self.pan_steps, "tilt_steps": self.tilt_steps,
+                "origin": list(self.origin), "direction": list(self.direction), "near": self.near, "far": self.far,
+                "heads": list(self.heads)}

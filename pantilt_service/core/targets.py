@@ -19,7 +19,7 @@ from calibration import triangulation as tri
 
 from . import commands as C
 from .errors import Expired, NoCalibration, PanTiltError, PointingError, UnavailableError, error_kind
-from .outcomes import HeadLook, LookOutcome, TriangulationOutcome
+from .outcomes import HeadLook, LookOutcome, RayOutcome, TriangulationOutcome
 
 
 async def execute(control, command, who, meta: C.Meta):
@@ -32,11 +32,14 @@ async def execute(control, command, who, meta: C.Meta):
         return await triangulate(control, command)
     if isinstance(command, C.Look):
         return await look(control, command, who, meta)
+    if isinstance(command, C.Ray):
+        return await ray(control, command)
     C.required_role(command)      # names what it got
     raise TypeError(f"not a multi-head command: {type(command).__name__}")
 
 
-def _position(control, w, ob: C.Observation) -> tuple[tuple[int, int], str]:
+def _position(control, w, ob) -> tuple[tuple[int, int], str]:
+    """(steps, "given" | "current") of an observation (anything with pan_steps, tilt_steps)."""
     if ob.pan_steps is not None:
         return (ob.pan_steps, ob.tilt_steps), "given"
     s = w.state()
@@ -65,7 +68,7 @@ async def triangulate(control, cmd: C.Triangulate) -> TriangulationOutcome:
         pixels.append(ob.pixel)
         steps.append(st)
         used.append({"head": w.id, "pixel": [float(v) for v in ob.pixel], "pan_steps": st[0], "tilt_steps": st[1],
-                     "steps_from": source, "calibration": row["id"]})
+                     "steps_from": source, "calibration": row["id"], "camera_world": _centre(model, st)})
     min_angle = tri.MIN_ANGLE_DEG if cmd.min_angle_deg is None else cmd.min_angle_deg
 
     def work():
@@ -82,6 +85,53 @@ async def triangulate(control, cmd: C.Triangulate) -> TriangulationOutcome:
     if not all(math.isfinite(v) for row in result["covariance"] for v in row):
         raise PointingError(f"heads {', '.join(t.heads)} give no finite uncertainty for this point")
     return TriangulationOutcome(result, used)
+
+
+def _centre(model, steps) -> list[float]:
+    return [float(v) for v in np.linalg.inv(tri.T_cam_world_at(model, np.asarray(steps, float)[None])[0])[:3, 3]]
+
+
+def _calibrated(svc, w):
+    model = svc.model(w.id)
+    if model is None:
+        raise NoCalibration(f"head {w.id} has no active calibration, so it has no place in the world; calibrate it "
+                            "(or activate one) first")
+    return model
+
+
+async def ray(control, cmd: C.Ray) -> RayOutcome:
+    svc = control.service
+    wa = svc.worker(cmd.head)
+    others = [svc.worker(h) for h in cmd.heads]
+    model_a = _calibrated(svc, wa)
+    steps_a, _ = _position(control, wa, cmd)
+
+    def one(w):
+        try:
+            model_b = _calibrated(svc, w)
+            steps_b, _ = _position(control, w, C.Observation(w.id, (0.0, 0.0)))
+            curve, depths, _ = tri.epipolar_curve(model_a, cmd.pixel, steps_a, model_b, steps_b, near=cmd.near,
+                                                  far=cmd.far, samples=cmd.samples)
+            aim = tri.aim_along_ray(model_a, cmd.pixel, steps_a, model_b, steps_b, near=cmd.near, far=cmd.far)
+        except PanTiltError as e:
+            return {"head": w.id, "error": error_kind(e), "detail": str(e)}
+        return {"head": w.id, "pan_steps": steps_b[0], "tilt_steps": steps_b[1], "camera_world": _centre(model_b, steps_b),
+                "aim": [float(v) for v in aim],
+                "curve": [None if not np.isfinite(p).all() else [float(p[0]), float(p[1])] for p in curve],
+                "depths": [float(d) for d in depths]}
+
+    def work():
+        try:
+            origin, d = tri.ray_world(model_a, cmd.pixel, steps_a)
+            return origin, d, [one(w) for w in others]
+        except PanTiltError:
+            raise
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as e:
+            raise PointingError(f"the active calibrations give no usable ray for head {wa.id}'s pixel "
+                                f"({type(e).__name__}: {e}); check or recalibrate them") from None
+    origin, d, parts = await asyncio.get_running_loop().run_in_executor(None, work)
+    return RayOutcome(wa.id, int(steps_a[0]), int(steps_a[1]), [float(v) for v in origin], [float(v) for v in d],
+                      float(cmd.near), float(cmd.far), parts)
 
 
 async def look(control, cmd: C.Look, who, meta: C.Meta) -> LookOutcome:

@@ -237,3 +237,35 @@ def test_a_late_or_repeated_look_moves_nobody(two):
     time.sleep(0.3)
     for h in ("ptu", "side"):
         assert (_true_steps(two, h) == there[h]).all()
+
+
+def test_ray_shows_one_heads_pixel_in_the_other_and_where_to_look(two):
+    from calibration.reposition import solve
+    c = two.client
+    target = np.array([0.6, 0.55, -0.4])
+    sa = solve(two.rigs["ptu"].model(), target, np.array([500.0, 400.0]))
+    st_a = [sa.pan_steps, sa.tilt_steps]
+    pa = _truth_pixel(two, "ptu", target, st_a)
+    body = {"head": "ptu", "pixel": pa.tolist(), "pan_steps": st_a[0], "tilt_steps": st_a[1], "heads": ["side", "bare"],
+            "near": 0.3, "far": 6.0, "samples": 200}
+    r = c.post("/targets/ray", json=body, headers=VIEWER)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["pan_steps"] == st_a[0] and len(out["heads"]) == 2
+    side, bare = out["heads"]
+    assert bare["error"] == "no_calibration" and "bare" in bare["detail"]
+    # the ray passes the target, and in side's image the curve passes the target's pixel there
+    o, d = np.array(out["origin"]), np.array(out["direction"])
+    assert np.linalg.norm(np.cross(target - o, d)) < 1e-6
+    pts = np.array([p for p in side["curve"] if p is not None])
+    pb = _truth_pixel(two, "side", target, [side["pan_steps"], side["tilt_steps"]])
+    seg_a, seg_b = pts[:-1], pts[1:]
+    t = np.clip(np.einsum("ni,ni->n", pb - seg_a, seg_b - seg_a) / np.einsum("ni,ni->n", seg_b - seg_a, seg_b - seg_a),
+                0, 1)
+    assert np.min(np.linalg.norm(seg_a + t[:, None] * (seg_b - seg_a) - pb, axis=1)) < 0.5
+    assert side["camera_world"] == pytest.approx(sh.camera_centre_world(two.rigs["side"].model(), side["pan_steps"],
+                                                                        side["tilt_steps"]).tolist())
+    aim = np.array(side["aim"])
+    assert np.linalg.norm(np.cross(aim - o, d)) < 1e-6 and 0.3 <= np.dot(aim - o, d) <= 6.0
+    assert c.post("/targets/ray", json={**body, "near": 7.0}, headers=VIEWER).status_code == 422
+    assert c.post("/targets/ray", json={**body, "heads": ["nobody"]}, headers=VIEWER).status_code == 404

@@ -10,7 +10,7 @@ from typing import Any
 from fastapi import APIRouter, status
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from ...core.commands import Look, Observation, Triangulate
+from ...core.commands import Look, Observation, Ray, Triangulate
 from ...schemas import STEPS, AxisValue, _In
 from ..deps import ControlDep, OperatorDep, ViewerDep
 from .moves import ERRORS
@@ -64,6 +64,7 @@ class ObservationOut(BaseModel):
     tilt_steps: int
     steps_from: str = Field(description="'given' in the request, or the head's 'current' position")
     calibration: str
+    camera_world: list[float] = Field(description="the camera's optical centre then, metres, world frame")
 
 
 class TriangulationOut(BaseModel):
@@ -127,6 +128,56 @@ class HeadLookOut(BaseModel):
 class LookOut(BaseModel):
     world: list[float]
     heads: list[HeadLookOut]
+
+
+class RayIn(_In):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"head": "a", "pixel": [640, 480], "heads": ["b"], "near": 0.5, "far": 20}]})
+    head: str = Field(min_length=1, max_length=128, description="the head whose image shows the target")
+    pixel: list[float] = Field(min_length=2, max_length=2)
+    pan_steps: int | None = STEPS
+    tilt_steps: int | None = STEPS
+    heads: list[str] = Field(min_length=1, max_length=MAX_HEADS, description="the heads to show the ray to")
+    near: float = Field(0.5, gt=0.0, le=1e5, allow_inf_nan=False, description="metres from the camera along the ray")
+    far: float = Field(20.0, gt=0.0, le=1e5, allow_inf_nan=False)
+    samples: int = Field(64, ge=2, le=1000)
+
+    @field_validator("pixel")
+    @classmethod
+    def _finite(cls, v):
+        return _coords(v, "pixel coordinates")
+
+
+class RayHeadOut(BaseModel):
+    head: str
+    error: str | None = Field(None, description="the refusal's kind, when this head can't show the ray")
+    detail: str | None = None
+    pan_steps: int | None = None
+    tilt_steps: int | None = None
+    camera_world: list[float] | None = None
+    aim: list[float] | None = Field(None, description="the point on the ray to centre, to see the whole range")
+    curve: list[list[float] | None] | None = Field(None, description="the ray in this head's image at its current "
+                                                                     "position, through its distortion (null: not seen)")
+    depths: list[float] | None = None
+
+
+class RayOut(BaseModel):
+    head: str
+    pan_steps: int
+    tilt_steps: int
+    origin: list[float]
+    direction: list[float]
+    near: float
+    far: float
+    heads: list[RayHeadOut]
+
+
+@router.post("/targets/ray", response_model=RayOut, responses=ERRORS,
+             summary="one head's pixel as a curve in other heads' images (the epipolar curve), and where to look")
+async def ray(body: RayIn, control: ControlDep, who: ViewerDep):
+    cmd = Ray(body.head, tuple(body.pixel), tuple(body.heads), body.near, body.far, body.pan_steps, body.tilt_steps,
+              body.samples)
+    return (await control.execute(None, cmd, who)).as_dict()
 
 
 @router.post("/targets/triangulate", response_model=TriangulationOut, responses=ERRORS,
