@@ -6,6 +6,7 @@ import * as control from "./control.js";
 import * as camera from "./camera.js";
 import * as calibration from "./calibration.js";
 import * as diagnostics from "./diagnostics.js";
+import * as handoff from "./handoff.js";
 
 const STATE_KEYS = ["connected", "move_status", "moving", "pan", "tilt", "position_source", "error", "time",
   "leased_by", "calibration", "limits", "protocol", "health", "reconnects"];
@@ -244,6 +245,7 @@ function start() {
   camera.init();
   calibration.init();
   diagnostics.init();
+  handoff.init();
   document.querySelectorAll("#tabs [data-tab]").forEach((b) => b.addEventListener("click", () => setTab(b.dataset.tab)));
   window.addEventListener("hashchange", () => {
     const t = location.hash.slice(1);
