@@ -18,7 +18,7 @@ TIMING_MODULES = {
     "tests.service.test_load", "tests.service.test_halt", "tests.drivers.test_driver_edge_cases",
     "tests.dashboard.test_dashboard", "tests.dashboard.test_api_docs", "tests.drivers.test_flir_limit_modes", "tests.service.test_velocity_limits",
     "tests.service.test_misuse", "tests.service.test_worker", "tests.service.test_control",
-    "tests.service.test_halt_path",
+    "tests.service.test_halt_path", "tests.dashboard.test_handoff",
 }
 
 
