@@ -59,13 +59,12 @@ def layouts(base, rng):
     c = sh.camera_centre_world(far)
     back = c - BOARD_CENTRE
     back[1] = 0.0
-    out.append(("2 heads, one 4 m farther", [lens(rng, base), sh.moved_about(far, 0.0, BOARD_CENTRE,
-                                                                              shift_world=4.0 * back / np.linalg.norm(back))]))
+    farther = sh.moved_about(far, 0.0, BOARD_CENTRE, shift_world=4.0 * back / np.linalg.norm(back))
+    out.append(("2 heads, one 4 m farther", [lens(rng, base), farther]))
     for k in range(2):
         a1, a2 = rng.uniform(20, 50), -rng.uniform(20, 50)
-        out.append((f"3 heads {a1:.0f}/{a2:.0f} deg", [lens(rng, base),
-                                                       sh.moved_about(lens(rng, base), math.radians(a1), BOARD_CENTRE),
-                                                       sh.moved_about(lens(rng, base), math.radians(a2), BOARD_CENTRE)]))
+        heads = [lens(rng, base)] + [sh.moved_about(lens(rng, base), math.radians(a), BOARD_CENTRE) for a in (a1, a2)]
+        out.append((f"3 heads {a1:.0f}/{a2:.0f} deg", heads))
     return out
 
 
@@ -86,7 +85,9 @@ def targets(models, dist, n, rng):
     for m, st in zip(models, steps):
         px = tr.pixels_at_steps(m, P, st)
         w, h = m.image_size
-        ok &= np.isfinite(px).all(axis=1) & (px[:, 0] > 20) & (px[:, 0] < w - 20) & (px[:, 1] > 20) & (px[:, 1] < h - 20)
+        with np.errstate(invalid="ignore"):
+            ok &= np.isfinite(px).all(axis=1) & (px[:, 0] > 20) & (px[:, 0] < w - 20)
+            ok &= (px[:, 1] > 20) & (px[:, 1] < h - 20)
     P = P[ok][:n]
     return (P, steps) if len(P) == n else None
 
@@ -201,6 +202,7 @@ def run(quick: bool) -> int:
                 print(f"{name:28s} {dist:5.1f} {sigma:5.1f} {angle:6.1f} {1e3 * bound:9.3f} {r_ours:8.3f} "
                       f"{se_r:5.3f} {r_lin:8.3f} {r_mid:8.3f} {verdict:>16s} {100 * c1:5.1f}% {100 * c2:5.1f}%")
 
+    t1 = time.perf_counter()
     # with the calibrations' own errors as well: every calibration drawn from its covariance
     print("\nwith calibration errors (each head's calibration drawn from the covariance its calibration reports, "
           "0.3 px pixel noise, 2 m):")
@@ -210,8 +212,8 @@ def run(quick: bool) -> int:
         covs = [sh.calibration_covariance(m, rig.board, seed=k) for k, m in enumerate(models)]
         m2_all, m2_pix = [], []
         # few points a draw: the points of one draw share its calibration error, so the draws are the samples
-        for draw in range(60 if quick else 200):
-            sc = targets(models, 2.0, 5, rng)
+        for draw in range(50 if quick else 150):
+            sc = targets(models, 2.0, 6, rng)
             if sc is None:
                 break
             P, steps = sc
@@ -227,7 +229,7 @@ def run(quick: bool) -> int:
             continue
         a, p = np.concatenate(m2_all), np.concatenate(m2_pix)
         cal_cover.append((np.mean(a < Q68), np.mean(a < Q95)))
-        print(f"  {name:28s} {draw + 1:3d} draws x 5  propagated: in 1s {100 * np.mean(a < Q68):5.1f}%  in 2s "
+        print(f"  {name:28s} {draw + 1:3d} draws x 6  propagated: in 1s {100 * np.mean(a < Q68):5.1f}%  in 2s "
               f"{100 * np.mean(a < Q95):5.1f}%   pixel noise only: in 1s {100 * np.mean(p < Q68):5.1f}%  "
               f"in 2s {100 * np.mean(p < Q95):5.1f}%")
 
@@ -244,7 +246,8 @@ def run(quick: bool) -> int:
         c = np.array(cal_cover)
         print(f"  coverage, pixel noise + calibration errors: 1 sigma {100 * c[:, 0].mean():.1f}%, 2 sigma "
               f"{100 * c[:, 1].mean():.1f}%")
-    print(f"  time {time.perf_counter() - t0:.1f} s")
+    t2 = time.perf_counter()
+    print(f"  time {t2 - t0:.1f} s (accuracy {t1 - t0:.1f} s, calibration errors {t2 - t1:.1f} s)")
     return 0 if over_target == 0 and worse_than_linear == 0 else 1
 
 

@@ -44,8 +44,9 @@ def _position(control, w, ob) -> tuple[tuple[int, int], str]:
         return (ob.pan_steps, ob.tilt_steps), "given"
     s = w.state()
     if s.pan_steps is None or s.tilt_steps is None or s.position_source != "unit":
-        raise UnavailableError(f"head {w.id}'s position is unknown ({'not connected' if not s.connected else 'not read'}"
-                               f"); give pan_steps and tilt_steps of the image its pixel is from")
+        why = "not connected" if not s.connected else "not read"
+        raise UnavailableError(f"head {w.id}'s position is unknown ({why}); give pan_steps and tilt_steps of the "
+                               "image its pixel is from")
     if s.moving:
         raise UnavailableError(f"head {w.id} is moving, so where it is now says nothing of the image its pixel is "
                                "from; give pan_steps and tilt_steps, or wait until it stops")
@@ -115,8 +116,8 @@ async def ray(control, cmd: C.Ray) -> RayOutcome:
             aim = tri.aim_along_ray(model_a, cmd.pixel, steps_a, model_b, steps_b, near=cmd.near, far=cmd.far)
         except PanTiltError as e:
             return {"head": w.id, "error": error_kind(e), "detail": str(e)}
-        return {"head": w.id, "pan_steps": steps_b[0], "tilt_steps": steps_b[1], "camera_world": _centre(model_b, steps_b),
-                "aim": [float(v) for v in aim],
+        return {"head": w.id, "pan_steps": steps_b[0], "tilt_steps": steps_b[1],
+                "camera_world": _centre(model_b, steps_b), "aim": [float(v) for v in aim],
                 "curve": [None if not np.isfinite(p).all() else [float(p[0]), float(p[1])] for p in curve],
                 "depths": [float(d) for d in depths]}
 

@@ -125,7 +125,8 @@ def test_hand_off_from_one_head_to_the_other_and_back(browser, two):
             page.wait_for_selector(f"#handoff-tile-{hid} circle.handoff-target", timeout=10000)
             c = page.locator(f"#handoff-tile-{hid} circle.handoff-target")
             K = two.sims[hid].rig.camera.K
-            assert abs(float(c.get_attribute("cx")) - K[0, 2]) < 1.0 and abs(float(c.get_attribute("cy")) - K[1, 2]) < 1.0
+            drawn = [float(c.get_attribute("cx")), float(c.get_attribute("cy"))]
+            assert np.abs(np.array(drawn) - K[:2, 2]).max() < 1.0, (hid, drawn)
         page.wait_for_timeout(300)
         p.screenshot("handoff", clip=page.locator("#handoff-card").bounding_box(), full_page=True)
         assert not p.errors, p.errors

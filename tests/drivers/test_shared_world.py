@@ -9,7 +9,6 @@ import io
 
 import httpx
 import numpy as np
-import pytest
 from PIL import Image
 
 from calibration import synthetic_heads as sh

@@ -222,7 +222,8 @@ def test_a_late_or_repeated_look_moves_nobody(two):
     seen = {h: solve(two.rigs[h].model(), np.array(target)) for h in ("ptu", "side")}
     obs = tuple(Observation(h, tuple(_truth_pixel(two, h, target, [s.pan_steps, s.tilt_steps])), s.pan_steps,
                             s.tilt_steps) for h, s in seen.items())
-    assert np.linalg.norm(control.execute_sync(None, Triangulate(obs), viewer).result["world"] - np.array(target)) < 1e-6
+    got = control.execute_sync(None, Triangulate(obs), viewer).result["world"]
+    assert np.linalg.norm(np.array(got) - target) < 1e-6
     time.sleep(0.3)
     for h in ("ptu", "side"):
         assert (_true_steps(two, h) == before[h]).all()

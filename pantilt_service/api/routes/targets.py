@@ -156,8 +156,8 @@ class RayHeadOut(BaseModel):
     tilt_steps: int | None = None
     camera_world: list[float] | None = None
     aim: list[float] | None = Field(None, description="the point on the ray to centre, to see the whole range")
-    curve: list[list[float] | None] | None = Field(None, description="the ray in this head's image at its current "
-                                                                     "position, through its distortion (null: not seen)")
+    curve: list[list[float] | None] | None = Field(
+        None, description="the ray in this head's image at its current position, through its distortion (null: not seen)")
     depths: list[float] | None = None
 
 
