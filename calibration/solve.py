@@ -145,6 +145,9 @@ def calibrate(stations, image_size, board: BoardSpec | None = None, *, K=None, d
         axis_model=joint.axis_model,
         stations_detail=_stations_detail(stations, counts, joint), step_fit=_step_fit_record(fits, groups, idx),
         decoupled=dec, uncertainty=_uncertainty(fit),
+        # the fit's whole parameter covariance (refine's names): what uses the calibration (triangulation)
+        # propagates it, correlations included (the principal point and T8's turn correlate ~0.97)
+        covariance={"parameters": list(fit.names), "matrix": [[float(v) for v in row] for row in fit.cov]},
         extended_fit={k: float(v) for k, v in ext.items()},
         model_check={**check, "coverage_ok": cov["ok"], "coverage_message": cov["message"]},
         coverage=cov,

@@ -14,6 +14,7 @@ TIMING_MODULES = {
     "tests.dashboard.test_api_docs",
     "tests.dashboard.test_camera",
     "tests.dashboard.test_dashboard",
+    "tests.dashboard.test_handoff",
     "tests.dashboard.test_run_page",
     "tests.dashboard.test_url_credentials",
     "tests.drivers.test_camera_server",

@@ -23,6 +23,7 @@ import threading
 import time
 
 from . import commands as C
+from . import targets
 from .angles import JOG_MAX_DEG_S, Angles
 from .errors import CommandTimeout, Duplicate, Expired, Forbidden, Superseded, UnavailableError, Unsupported
 from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOutcome, PresetOutcome, RunOutcome,
@@ -159,8 +160,11 @@ class Control(Pointing):
     async def execute(self, head_id: str, command, who, meta: C.Meta = C.Meta()):
         """Run ``command`` on ``head_id`` for ``who`` (a Principal); its outcome, or a refusal raised.
 
-        ``head_id`` may be None for ``CancelRun``: the run names its head.
+        ``head_id`` may be None for ``CancelRun`` (the run names its head) and for the multi-head commands
+        ``Triangulate`` and ``Look`` (:mod:`.targets`).
         """
+        if head_id is None and isinstance(command, C.MULTI_HEAD):
+            return await targets.execute(self, command, who, meta)
         if head_id is None and isinstance(command, C.CancelRun):
             head_id = self.service.store.get_run(command.run_id)["head"]
         w = self.service.worker(head_id)

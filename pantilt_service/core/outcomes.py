@@ -155,3 +155,56 @@ class HeadInfo:
     image_size: tuple[int, int] | None      # (width, height): the calibration's, else the camera's last image
     calibration: str | None
     fov_deg: tuple[float, float] | None = None     # the nominal field of view uncalibrated moves assume
+
+
+@dataclass(frozen=True)
+class TriangulationOutcome:
+    """A triangulated world point (``calibration.triangulation.Triangulation.as_dict()``) and each
+    observation's steps (``steps_from``: "given" or "current")."""
+    result: dict
+    observations: list
+
+    def as_dict(self) -> dict:
+        return {**self.result, "observations": list(self.observations)}
+
+
+@dataclass(frozen=True)
+class HeadLook:
+    """One head's part of a Look: its PointOutcome, or why it refused (``error`` a kind, ``detail`` the reason)."""
+    head: str
+    outcome: PointOutcome | None = None
+    error: str | None = None
+    detail: str | None = None
+
+    def as_dict(self) -> dict:
+        if self.outcome is not None:
+            return {"head": self.head, **self.outcome.as_dict(), "error": None}
+        return {"head": self.head, "accepted": False, "superseded": False, "error": self.error,
+                "detail": self.detail}
+
+
+@dataclass(frozen=True)
+class LookOutcome:
+    world: list
+    heads: tuple[HeadLook, ...]
+
+    def as_dict(self) -> dict:
+        return {"world": list(self.world), "heads": [h.as_dict() for h in self.heads]}
+
+
+@dataclass(frozen=True)
+class RayOutcome:
+    """One head's ray (world frame) and, per other head, its image of the ray and where to look along it."""
+    head: str
+    pan_steps: int
+    tilt_steps: int
+    origin: list
+    direction: list
+    near: float
+    far: float
+    heads: list          # dicts: head, pan_steps, tilt_steps, camera_world, aim, curve, depths | head, error, detail
+
+    def as_dict(self) -> dict:
+        return {"head": self.head, "pan_steps": self.pan_steps, "tilt_steps": self.tilt_steps,
+                "origin": list(self.origin), "direction": list(self.direction), "near": self.near, "far": self.far,
+                "heads": list(self.heads)}
