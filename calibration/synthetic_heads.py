@@ -12,7 +12,8 @@ import numpy as np
 from . import refine
 from .board import BoardSpec
 from .model import HeadModel
-from .solve import plan_steps, simulate_stations
+from .plan import plan_steps
+from .synthetic import simulate_stations
 from .transforms import T_from_R_t, invert, matrix_about_axis
 from .triangulation import ParameterCovariance
 
