@@ -84,8 +84,8 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     app.state.auth = Auth(config.tokens)
     app.state.config = config
 
-    from .api.routes import calibrations, events, heads, moves, pointing, presets, system, video
-    for r in (heads, video, moves, presets, pointing, calibrations, events, system):
+    from .api.routes import calibrations, events, heads, moves, pointing, presets, schedules, system, video
+    for r in (heads, video, moves, presets, pointing, calibrations, schedules, events, system):
         app.include_router(r.router, prefix=API)
     video.install_access_log_filter()
     # the usual places probes and scrapers look, too

@@ -23,7 +23,7 @@ PARITIES = ("N", "E", "O", "M", "S")
 _TOP_KEYS = {"server", "heads", "tokens", "onvif"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
-              "name", "fov_deg"}
+              "name", "fov_deg", "schedules"}
 _LIMIT_KEYS = {"pan_steps", "tilt_steps"}
 _TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
 _ONVIF_KEYS = {"port", "discovery", "users", "stream_uri", "stream_encoding"}
@@ -69,6 +69,7 @@ class HeadConfig:
     limits: SoftLimits | None = None
     name: str | None = None
     fov_deg: tuple[float, float] | None = None     # nominal (horizontal, vertical) field of view, uncalibrated
+    schedules: list = field(default_factory=list)   # pantilt_service.schedules.Schedule: automated runs
 
 
 @dataclass
@@ -287,8 +288,10 @@ def _head(t, i: int) -> HeadConfig:
             raise ConfigError(f"{where}.fov_deg must be [horizontal, vertical] degrees, each in (0, 180), "
                               f"not {fov!r}", f"{where}.fov_deg")
         fov = (float(fov[0]), float(fov[1]))
+    from .schedules import parse_schedules
+    schedules = parse_schedules(t.get("schedules", []), f"{where}.schedules")
     return HeadConfig(head_id, protocol, port, baudrate, address, camera, board, parity, float(timeout), limits,
-                      name, fov)
+                      name, fov, schedules)
 
 
 def _soft_limits(t, where: str) -> SoftLimits:

@@ -24,6 +24,12 @@ class Metrics:
         self.http = Counter("pantilt_http_responses", "HTTP responses by route and status",
                             ["method", "route", "status"], registry=r)
         self.connected = Gauge("pantilt_head_connected", "1 when the head answers", ["head"], registry=r)
+        self.verification_error = Gauge("pantilt_verification_pointing_error_px",
+                                        "Median pointing error (px) of the last verification of the head's active "
+                                        "calibration (NaN: none yet)", ["head"], registry=r)
+        self.verification_drifted = Gauge("pantilt_verification_drifted",
+                                          "1 when the last verification of the active calibration said drifted, "
+                                          "0 when ok (NaN: none yet)", ["head"], registry=r)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -67,6 +67,18 @@ class LimitsOut(BaseModel):
     resolution_deg: ResolutionDeg
 
 
+class VerificationSummary(BaseModel):
+    verdict: Literal["ok", "drifted"] | None
+    median_px: float | None = Field(description="median pointing error, px (null: checked without the board)")
+    max_px: float | None = None
+    time: str
+    run: str | None
+    calibration: str | None
+    drift_px: float | None = Field(None, description="the threshold it was judged against, px")
+    message: str | None = None
+    method: str | None = Field(None, description="board, or board_free when no board was in view")
+
+
 class HeadOut(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "id": "ptu1", "protocol": "flir-ptu", "connected": True, "move_status": "IDLE", "moving": False,
@@ -91,6 +103,8 @@ class HeadOut(BaseModel):
     calibration: str | None
     degrees_from: Literal["calibration", "nominal", "none"]
     max_speed_deg_s: float = Field(description="the full-stick speed of the jog channel")
+    verification: VerificationSummary | None = Field(
+        None, description="the last verification of the active calibration (null: none yet)")
 
 
 class ErrorOut(BaseModel):
@@ -282,8 +296,17 @@ class CalibrationStartIn(_In):
     # None: the default plan (+-40 / +-30 deg, narrowed to the head's limits)
     pan_range_deg: list[float] | None = Field(None, min_length=2, max_length=2)
     tilt_range_deg: list[float] | None = Field(None, min_length=2, max_length=2)
-    stations: int = Field(25, ge=3, le=400)
+    kind: Literal["calibrate", "verify"] = Field(
+        "calibrate", description="calibrate (fit a calibration) or verify (check one at 5-9 stations, no fit)")
+    stations: int | None = Field(None, ge=3, le=400, description="default 25 (calibrate), 7 (verify: 5..9)")
     activate: bool = False
+    calibration: str | None = Field(None, min_length=1, max_length=32, examples=["c-17"],
+                                    description="verify: this stored calibration of the head (default: the active one)")
+    drift_px: float | None = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False,
+                                   description="verify: drifted above this median pointing error (default: the "
+                                               "head's verify schedule's drift_px, else 1 px)")
+    board_free: bool = Field(False, description="verify: also check the step maps by the rotation between views "
+                                                "of the scene (the first such run of a calibration takes a baseline)")
     intrinsics_from: str | None = Field(
         None, min_length=1, max_length=32, examples=["c-17"],
         description="keep K and distortion of this stored calibration of the same head (same image size) "
@@ -319,6 +342,7 @@ class RunOut(BaseModel):
     created: str
     finished: str | None
     params: dict
+    kind: Literal["calibrate", "verify"] = "calibrate"
 
 
 class CalibrationRow(BaseModel):

@@ -79,6 +79,45 @@ MIGRATIONS: list[str] = [
     );
     CREATE INDEX audit_head ON audit(head, id);
     """,
+    # 2: verification results (a verify run's result), per-head schedules set over the API, when each
+    # schedule last started, and the board-free check's baselines
+    """
+    CREATE TABLE verifications (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        run_id INTEGER NOT NULL UNIQUE REFERENCES runs(id),
+        head TEXT NOT NULL,
+        calibration_id INTEGER REFERENCES calibrations(id),
+        time TEXT NOT NULL,
+        verdict TEXT NOT NULL,
+        median_px REAL,
+        json TEXT NOT NULL
+    );
+    CREATE INDEX verifications_head ON verifications(head, id);
+    CREATE TABLE schedules (
+        head TEXT PRIMARY KEY,
+        json TEXT NOT NULL,
+        updated TEXT NOT NULL,
+        who TEXT
+    );
+    CREATE TABLE schedule_starts (
+        head TEXT NOT NULL,
+        signature TEXT NOT NULL,
+        started REAL NOT NULL,
+        PRIMARY KEY (head, signature)
+    );
+    CREATE TABLE rotation_baselines (
+        calibration_id INTEGER PRIMARY KEY REFERENCES calibrations(id),
+        run_id INTEGER REFERENCES runs(id),
+        time TEXT NOT NULL,
+        json TEXT NOT NULL
+    );
+    CREATE TABLE baseline_images (
+        calibration_id INTEGER NOT NULL REFERENCES calibrations(id),
+        idx INTEGER NOT NULL,
+        png BLOB NOT NULL,
+        PRIMARY KEY (calibration_id, idx)
+    );
+    """,
 ]
 
 RUN_STATES = ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")
@@ -288,6 +327,79 @@ class Store:
         if r is None:
             raise NotFound(f"run {rid} has no image for station {index}")
         return bytes(r["jpeg"])
+
+    # -- verifications, schedules, baselines ------------------------------------------------------
+    def add_verification(self, rid: str, head: str, calibration: str | None, result: dict) -> None:
+        median = (result.get("pointing_error_px") or {}).get("median")
+        self._exec("INSERT OR REPLACE INTO verifications (run_id, head, calibration_id, time, verdict, median_px, json) "
+                   "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                   (parse_id(rid, "r"), head, None if calibration is None else parse_id(calibration, "c"), now_iso(),
+                    str(result.get("verdict")), median if isinstance(median, (int, float)) else None,
+                    json.dumps(result)))
+
+    def _verification_row(self, r: sqlite3.Row, with_result: bool) -> dict:
+        d = {"run": f"r-{r['run_id']}", "head": r["head"], "time": r["time"], "verdict": r["verdict"],
+             "median_px": r["median_px"],
+             "calibration": None if r["calibration_id"] is None else f"c-{r['calibration_id']}"}
+        if with_result:
+            d["result"] = json.loads(r["json"])
+        return d
+
+    def run_verification(self, rid: str) -> dict | None:
+        r = self._one("SELECT * FROM verifications WHERE run_id=?", (parse_id(rid, "r"),))
+        return None if r is None else self._verification_row(r, True)
+
+    def list_verifications(self, head: str, limit: int = 500, calibration: str | None = None,
+                           with_result: bool = False) -> list[dict]:
+        """Newest first."""
+        if calibration is None:
+            rows = self._all("SELECT * FROM verifications WHERE head=? ORDER BY id DESC LIMIT ?", (head, limit))
+        else:
+            rows = self._all("SELECT * FROM verifications WHERE head=? AND calibration_id=? ORDER BY id DESC LIMIT ?",
+                             (head, parse_id(calibration, "c"), limit))
+        return [self._verification_row(r, with_result) for r in rows]
+
+    def put_schedules(self, head: str, schedules: list[dict], who: str | None) -> None:
+        self._exec("INSERT OR REPLACE INTO schedules (head, json, updated, who) VALUES (?, ?, ?, ?)",
+                   (head, json.dumps(schedules), now_iso(), who))
+
+    def get_schedules(self, head: str) -> dict | None:
+        """{"schedules": [...], "updated", "who"} as last PUT, or None (the configuration's apply)."""
+        r = self._one("SELECT * FROM schedules WHERE head=?", (head,))
+        return None if r is None else {"schedules": json.loads(r["json"]), "updated": r["updated"], "who": r["who"]}
+
+    def mark_schedule_start(self, head: str, signature: str, started: float) -> None:
+        self._exec("INSERT OR REPLACE INTO schedule_starts (head, signature, started) VALUES (?, ?, ?)",
+                   (head, signature, float(started)))
+
+    def schedule_start(self, head: str, signature: str) -> float | None:
+        r = self._one("SELECT started FROM schedule_starts WHERE head=? AND signature=?", (head, signature))
+        return None if r is None else float(r["started"])
+
+    def put_baseline(self, calibration: str, rid: str, baseline: dict, images: list[bytes]) -> None:
+        n = parse_id(calibration, "c")
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                self._db.execute("DELETE FROM baseline_images WHERE calibration_id=?", (n,))
+                self._db.execute("INSERT OR REPLACE INTO rotation_baselines (calibration_id, run_id, time, json) "
+                                 "VALUES (?, ?, ?, ?)", (n, parse_id(rid, "r"), now_iso(), json.dumps(baseline)))
+                for i, png in enumerate(images):
+                    self._db.execute("INSERT INTO baseline_images (calibration_id, idx, png) VALUES (?, ?, ?)",
+                                     (n, i, sqlite3.Binary(png)))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+
+    def get_baseline(self, calibration: str) -> tuple[dict, list[bytes]] | None:
+        """(baseline, its images as PNG) of the board-free check for ``calibration``, or None."""
+        n = parse_id(calibration, "c")
+        r = self._one("SELECT * FROM rotation_baselines WHERE calibration_id=?", (n,))
+        if r is None:
+            return None
+        imgs = self._all("SELECT png FROM baseline_images WHERE calibration_id=? ORDER BY idx", (n,))
+        return {**json.loads(r["json"]), "run": f"r-{r['run_id']}", "time": r["time"]}, [bytes(i["png"]) for i in imgs]
 
     # -- presets --------------------------------------------------------------------------------
     def save_preset(self, head: str, name: str, pan_steps: int, tilt_steps: int) -> dict:

@@ -143,12 +143,20 @@ class Center:
             raise ConfigError("depth must be positive metres", "depth")
 
 
+RUN_KINDS = ("calibrate", "verify")
+
+
 @dataclass(frozen=True)
 class StartRun:
-    """Start an automated calibration run; the head is leased to it.
+    """Start an automated run; the head is leased to it.
 
-    ``intrinsics_from``: a stored calibration id whose K and distortion the run keeps.
+    ``kind``: "calibrate" (fit a calibration) or "verify" (check one, spec section 8: no fit).
+    ``intrinsics_from``: a stored calibration id whose K and distortion the run keeps (calibrate).
     ``settle_s`` / ``min_corners``: None for the run's defaults.
+    ``calibration``: verify this stored calibration of the head instead of the active one.
+    ``drift_px``: verify's threshold (None: the head's verify schedule's, else 1 px).
+    ``board_free``: verify also by the rotation between views of the scene (needs a baseline, taken by
+    the first such verification of a calibration that says ok).
     """
     kind: str = "calibrate"
     pan_range_deg: tuple | None = None
@@ -158,10 +166,29 @@ class StartRun:
     intrinsics_from: str | None = None
     settle_s: float | None = None
     min_corners: int | None = None
+    calibration: str | None = None
+    drift_px: float | None = None
+    board_free: bool = False
 
     def __post_init__(self):
-        if self.kind != "calibrate":
-            raise ConfigError(f"unknown run kind {self.kind!r} (only 'calibrate')", "kind")
+        if self.kind not in RUN_KINDS:
+            raise ConfigError(f"unknown run kind {self.kind!r} (one of {', '.join(RUN_KINDS)})", "kind")
+        _finite("drift_px", self.drift_px)
+        if self.drift_px is not None and not self.drift_px > 0:
+            raise ConfigError(f"drift_px must be a positive number of pixels, not {self.drift_px!r}", "drift_px")
+        if self.kind == "verify":
+            for key in ("pan_range_deg", "tilt_range_deg", "intrinsics_from"):
+                if getattr(self, key) is not None:
+                    raise ConfigError(f"{key} is for calibration runs; a verification plans its own stations "
+                                      "from the calibration it checks", key)
+            if self.activate:
+                raise ConfigError("a verification fits nothing, so there is nothing to activate", "activate")
+        else:
+            for key in ("calibration", "drift_px"):
+                if getattr(self, key) is not None:
+                    raise ConfigError(f"{key} is for verification runs (\"kind\": \"verify\")", key)
+            if self.board_free:
+                raise ConfigError("board_free is for verification runs (\"kind\": \"verify\")", "board_free")
 
 
 @dataclass(frozen=True)

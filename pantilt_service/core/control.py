@@ -90,7 +90,7 @@ class Control:
                 "error": s.error, "time": s.time, "leased_by": w.leased_by,
                 "pan": a.axis("pan", s.pan_steps), "tilt": a.axis("tilt", s.tilt_steps), "limits": limits,
                 "calibration": None if cal is None else cal["id"], "degrees_from": a.source,
-                "max_speed_deg_s": JOG_MAX_DEG_S}
+                "max_speed_deg_s": JOG_MAX_DEG_S, "verification": svc.verifications.latest(w.id)}
 
     def head_info(self, head_id: str) -> HeadInfo:
         svc = self.service
@@ -445,6 +445,46 @@ class Control:
 
     def run_view(self, rid: str) -> dict:
         return run_view(self.service, rid)
+
+    # -- schedules and verifications (core/scheduler.py, core/verification.py) ---------------------
+    def schedules(self, head_id: str) -> list[dict]:
+        """The head's schedules with their status (``GET /heads/{id}/schedules``)."""
+        return self.service.scheduler.view(self.service.worker(head_id).id)
+
+    def put_schedules(self, head_id: str, items, who, meta: C.Meta = C.Meta()) -> list[dict]:
+        """Replace the head's schedules (admin; stored, so they survive a restart); ConfigError naming the key."""
+        w = self.service.worker(head_id)
+        self._need(who, "admin")
+        out = self.service.scheduler.put(w.id, items, getattr(who, "name", None))
+        self._audit(who, w.id, "schedules", {"count": len(out)}, meta)
+        return out
+
+    def run_schedule(self, head_id: str, index: int, who, meta: C.Meta = C.Meta()) -> dict:
+        """Start schedule ``index`` now (admin): without its quiet wait, never over a run going (BusyError)."""
+        w = self.service.worker(head_id)
+        self._need(who, "admin")
+        self._admit(w.id, meta)
+        out = self.service.scheduler.run_now(w.id, index, getattr(who, "name", None) or "service")
+        self._audit(who, w.id, "schedule_run", {"schedule": index, "run": out["run"]}, meta)
+        return {**out, "run_view": run_view(self.service, out["run"])}
+
+    def verifications(self, head_id: str, limit: int = 200) -> list[dict]:
+        """The head's verifications, newest first: run, time, calibration, verdict, median_px, drift, ..."""
+        w = self.service.worker(head_id)
+        out = []
+        for row in self.service.store.list_verifications(w.id, limit=limit, with_result=True):
+            r = row.pop("result")
+            pe = r.get("pointing_error_px") or {}
+            bf = r.get("board_free") if isinstance(r.get("board_free"), dict) else None
+            out.append({**row, "max_px": pe.get("max"), "drift_px": r.get("drift_px"), "drift": r.get("drift"),
+                        "method": r.get("method"), "message": r.get("message"),
+                        "board_free": None if bf is None else {k: bf.get(k) for k in ("verdict", "change",
+                                                                                        "baseline_taken")}})
+        return out
+
+    def _need(self, who, role: str) -> None:
+        if who is None or RANK.get(getattr(who, "role", None), -1) < RANK[role]:
+            raise Forbidden(f"this needs the {role} role; the caller has {getattr(who, 'role', None)}")
 
 
 def _plain(x):

@@ -23,19 +23,30 @@ DEFAULT_STATIONS = 25
 MAX_NESTING = 32   # a section 4 result is a few levels deep; far deeper can't even be served back (pydantic)
 
 
-def start_run(svc, head_id: str, cmd, who: str) -> str:
-    """Start the run ``cmd`` (a ``StartRun``) on ``head_id`` for ``who``; the run's id. Refusals raise first."""
-    w = svc.worker(head_id)
-    if w.config.camera is None:   # refused before the head is leased or moved
+def check_runnable(w) -> None:
+    """What every run needs before the head is leased or moved: a camera, a unit reached once."""
+    if w.config.camera is None:
         raise ConfigError(f"head {w.id} has no camera configured: a calibration run needs one "
                           "(heads.camera: a snapshot URL, a stream URL or a V4L2 index)", "heads.camera")
     if w.resolution is None or w.limits is None:
         raise UnavailableError(f"head {w.id} has not been reached yet ({w.state().error}); can't plan a run")
+
+
+def start_run(svc, head_id: str, cmd, who: str, *, extra: dict | None = None) -> str:
+    """Start the run ``cmd`` (a ``StartRun``) on ``head_id`` for ``who``; the run's id. Refusals raise first.
+
+    ``extra``: more to record in the run's params (what started it: a schedule's index and trigger).
+    """
+    if cmd.kind == "verify":
+        from .verification import start_verification
+        return start_verification(svc, head_id, cmd, who, extra=extra)
+    w = svc.worker(head_id)
+    check_runnable(w)   # refused before the head is leased or moved
     default_pan, default_tilt = default_ranges_deg(w.limits, w.resolution)
     stations = DEFAULT_STATIONS if cmd.stations is None else cmd.stations
     params = {"pan_range_deg": list(cmd.pan_range_deg or default_pan),
               "tilt_range_deg": list(cmd.tilt_range_deg or default_tilt),
-              "stations": stations, "activate": cmd.activate}
+              "stations": stations, "activate": cmd.activate, **(extra or {})}
     if cmd.intrinsics_from is not None:
         params["intrinsics_from"] = cmd.intrinsics_from
     for k in ("settle_s", "min_corners"):
@@ -122,11 +133,15 @@ def run_view(svc, rid: str) -> dict:
     job = svc.runs.get(rid)
     if job is not None and run["state"] == "running":
         run["progress"] = max(run["progress"], job.progress)
+    kind = run["params"].get("kind", "calibrate") if isinstance(run["params"], dict) else "calibrate"
     result = None
-    if run["calibration"] is not None:
+    if kind == "verify":
+        row = svc.store.run_verification(rid)
+        result = None if row is None else row["result"]
+    elif run["calibration"] is not None:
         result = svc.store.get_calibration(run["calibration"])["result"]
     return {**{k: run[k] for k in ("id", "head", "state", "progress", "error", "calibration", "created",
-                                   "finished", "params")}, "result": result}
+                                   "finished", "params")}, "kind": kind, "result": result}
 
 
 class RunJob:
@@ -170,27 +185,32 @@ class RunJob:
                 log.exception("run %s: station thumbnail failed", self.id)
         self._emit(clean)
 
+    def work(self, unit, w) -> dict:
+        """The run's work on the leased ``unit``; stores its outcome and returns what its "finished" event adds."""
+        svc = self.service
+        result = run_calibration(unit, w.camera, w.config.board, self.plan, head_id=self.head,
+                                 intrinsics=None if self.intrinsics is None else self.intrinsics[1],
+                                 on_event=self.on_event, cancel=self.cancel, soft_limits=w.config.limits,
+                                 **self.options)
+        if self.cancel.is_set():
+            raise CalibrationCancelled("cancelled")
+        result = jsonable(result)
+        if self.intrinsics is not None:   # where K and dist came from (spec section 4: an extra field)
+            result["intrinsics_from"] = self.intrinsics[0]
+        result.setdefault("head", self.head)
+        cid = svc.store_calibration(self.head, result, source=self.id, activate=self.activate)
+        svc.store.update_run(self.id, state="succeeded", progress=1.0, calibration=cid)
+        return {"calibration": cid, "activated": self.activate}
+
     def _run(self) -> None:
         svc, store = self.service, self.service.store
         w = svc.worker(self.head)
         store.update_run(self.id, state="running")
         self._emit({"type": "started", "progress": 0.0})
         try:
-            unit = LeasedUnit(w, self.id, self.cancel)
-            result = run_calibration(unit, w.camera, w.config.board, self.plan, head_id=self.head,
-                                     intrinsics=None if self.intrinsics is None else self.intrinsics[1],
-                                     on_event=self.on_event, cancel=self.cancel, soft_limits=w.config.limits,
-                                     **self.options)
-            if self.cancel.is_set():
-                raise CalibrationCancelled("cancelled")
-            result = jsonable(result)
-            if self.intrinsics is not None:   # where K and dist came from (spec section 4: an extra field)
-                result["intrinsics_from"] = self.intrinsics[0]
-            result.setdefault("head", self.head)
-            cid = svc.store_calibration(self.head, result, source=self.id, activate=self.activate)
-            store.update_run(self.id, state="succeeded", progress=1.0, calibration=cid)
-            self._emit({"type": "finished", "state": "succeeded", "progress": 1.0, "calibration": cid,
-                        "activated": self.activate})
+            finished = self.work(LeasedUnit(w, self.id, self.cancel), w)
+            store.update_run(self.id, state="succeeded", progress=1.0)
+            self._emit({"type": "finished", "state": "succeeded", "progress": 1.0, **finished})
         except BaseException as e:
             cancelled = self.cancel.is_set() or isinstance(e, CalibrationCancelled)
             if not cancelled and not isinstance(e, PanTiltError):

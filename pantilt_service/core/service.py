@@ -31,12 +31,19 @@ class Service:
         self._runs_lock = threading.Lock()
         self._active: dict[str, dict | None] = {}
         self._models: dict[str, Any] = {}
+        from .scheduler import Scheduler
+        from .verification import Verifications
+        self.verifications = Verifications(self)
+        self.scheduler = Scheduler(self)
 
     def start(self) -> None:
         for w in self.workers.values():
             w.start()
+        self.verifications.refresh_gauges()
+        self.scheduler.start()
 
     def stop(self) -> None:
+        self.scheduler.stop()
         for job in list(self.runs.values()):
             job.shutdown = True     # recorded as interrupted, as a crash would leave it
             job.cancel.set()
@@ -103,10 +110,13 @@ class Service:
         return (res.pan, 0.0), (res.tilt, 0.0), "nominal"
 
     # -- runs ---------------------------------------------------------------------------------------
-    def start_run(self, head_id: str, params: dict, who: str, plan, *, activate: bool,
+    def start_run(self, head_id: str, params: dict, who: str, plan, *, activate: bool = False,
                   intrinsics: tuple[str, dict] | None = None, settle_s: float | None = None,
-                  min_corners: int | None = None) -> str:
-        """Start a run; ``intrinsics`` is (calibration id, its result) whose K and distortion the run keeps."""
+                  min_corners: int | None = None, make_job=None) -> str:
+        """Start a run; ``intrinsics`` is (calibration id, its result) whose K and distortion the run keeps.
+
+        ``make_job``: ``make_job(service, run_id, head_id)`` builds the run's job (default: a calibration :class:`RunJob`).
+        """
         w = self.worker(head_id)
         with self._runs_lock:
             for job in self.runs.values():
@@ -118,7 +128,11 @@ class Service:
                 raise UnavailableError(f"head {head_id} is not connected ({w.state().error})")
             rid = self.store.create_run(head_id, params, who)
             w.lease(rid)
-            job = RunJob(self, rid, head_id, plan, activate, intrinsics, settle_s=settle_s, min_corners=min_corners)
+            if make_job is None:
+                job = RunJob(self, rid, head_id, plan, activate, intrinsics, settle_s=settle_s,
+                             min_corners=min_corners)
+            else:
+                job = make_job(self, rid, head_id)
             self.runs[rid] = job
         job.start()
         return rid

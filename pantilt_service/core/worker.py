@@ -89,6 +89,7 @@ class HeadWorker(Polling):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.leased_by: str | None = None
+        self.last_operator_move: float | None = None   # monotonic time of the last move not a run's
         self._lease_lock = threading.Lock()
         self._limits = None        # drivers.unit.Limits, intersected with the config's soft limits
         self._resolution = None
@@ -211,6 +212,8 @@ class HeadWorker(Polling):
         if self._stop.is_set():
             raise UnavailableError(f"head {self.id} is shutting down")
         is_move = kind in ("move_to", "move_by", "velocity")
+        if is_move and owner is None:   # a person (or a client) moving the head: scheduled runs wait a while
+            self.last_operator_move = time.monotonic()
         cmd = _Cmd(kind, args, owner, concurrent.futures.Future(), is_move)
         with self._cond:
             cmd.epoch = self._halts

@@ -42,17 +42,20 @@ def history(svc: ServiceDep, head: HeadDep, _who: ViewerDep):
 
 
 @router.post("/heads/{head_id}/calibrations", status_code=status.HTTP_202_ACCEPTED, response_model=RunOut,
-             responses=ERR, summary="start an automated calibration run (the head is leased to it)",
+             responses=ERR, summary="start an automated calibration or verification run (the head is leased to it)",
              description="`intrinsics_from` (a stored calibration id such as `c-17`, of the same head and "
                          "image size) keeps that calibration's K and distortion instead of estimating them "
                          "from this run's views: after one long calibration (60+ stations), use it for "
                          "re-calibrations after the camera is remounted; the camera-to-tilt rotation comes "
                          "out several times more precise. Unknown id: 404; another head's calibration or "
-                         "another image size: 422; nothing moves then.")
+                         "another image size: 422; nothing moves then. `\"kind\": \"verify\"` checks the active "
+                         "calibration (or `calibration`) at 5-9 stations without fitting anything (409 without "
+                         "one); its result is spec section 8's, in GET /calibrations/{run}.")
 async def start_run(body: CalibrationStartIn, control: ControlDep, head: HeadDep, who: AdminDep):
-    cmd = StartRun(pan_range_deg=None if body.pan_range_deg is None else tuple(body.pan_range_deg),
+    cmd = StartRun(kind=body.kind, pan_range_deg=None if body.pan_range_deg is None else tuple(body.pan_range_deg),
                    tilt_range_deg=None if body.tilt_range_deg is None else tuple(body.tilt_range_deg),
-                   stations=body.stations, activate=body.activate, intrinsics_from=body.intrinsics_from)
+                   stations=body.stations, activate=body.activate, intrinsics_from=body.intrinsics_from,
+                   calibration=body.calibration, drift_px=body.drift_px, board_free=body.board_free)
     return (await control.execute(head.id, cmd, who)).as_dict()
 
 

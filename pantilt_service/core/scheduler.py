@@ -1,0 +1,432 @@
+"""The scheduler: one thread that starts each head's scheduled runs when they are due, and acts on drift.
+
+Schedules (:mod:`pantilt_service.schedules`) come from the configuration's ``[[heads.schedules]]``
+unless a ``PUT /heads/{id}/schedules`` stored others (they survive a restart). A due schedule starts
+its run through the one run-start path (:func:`pantilt_service.core.runs.start_run`), so it takes the
+head's lease like any run. It waits, and says so in the schedule's status and a ``schedule`` event,
+while the head is leased (it never interrupts a run), unreachable, or was moved by an operator
+within the schedule's ``quiet`` time (default 5 minutes).
+
+What a run found is acted on in a chain of runs, each stored like any run:
+
+- verify, ``on_drift = "notify"``: the verification's event and gauges (core/verification.py) and a
+  ``drift`` event;
+- verify, ``on_drift = "recalibrate"``, or a ``calibrate`` schedule: a calibration run keeping the
+  active calibration's intrinsics (not activated), then a verification of the new calibration; the new
+  one is activated only when its model check passes and its verification is better than the drifted
+  one's (:func:`calibration.verify.improves`); otherwise the old one stays and a ``recalibration`` event
+  says why.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from datetime import datetime, timezone
+
+from pantilt_service.schedules import Schedule, next_due, parse_schedules
+
+from .commands import StartRun
+from .errors import BusyError, NotFound, PanTiltError
+
+log = logging.getLogger("pantilt.scheduler")
+
+TICK_S = 0.5
+WHO = "schedule"
+FINISHED = ("succeeded", "failed", "cancelled", "interrupted")
+RESET_REASON = "the unit came back after its link was down (a power cycle re-homes it)"
+
+
+def _iso(t: float | None) -> str | None:
+    if t is None:
+        return None
+    return datetime.fromtimestamp(t, timezone.utc).isoformat(timespec="seconds").replace("+00:00", "Z")
+
+
+class Scheduler:
+    """Starts due scheduled runs for every head of a :class:`~pantilt_service.core.service.Service`."""
+
+    def __init__(self, service, *, tick_s: float = TICK_S, clock=time.time):
+        self.service = service
+        self.tick_s = tick_s
+        self.clock = clock
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._schedules: dict[str, list[Schedule]] = {}
+        self._source: dict[str, str] = {}
+        self._anchor: dict[str, float] = {}
+        self._status: dict[tuple[str, int], dict] = {}
+        self._pending: dict[tuple[str, int], str] = {}
+        self._chains: dict[str, threading.Thread] = {}
+        self._down: set[str] = set()
+        service.bus.listen(self._on_event)
+
+    # -- the head's schedules -----------------------------------------------------------------------
+    def schedules(self, head_id: str) -> list[Schedule]:
+        with self._lock:
+            if head_id not in self._schedules:
+                w = self.service.worker(head_id)
+                stored = self.service.store.get_schedules(head_id)
+                if stored is None:
+                    self._schedules[head_id], self._source[head_id] = list(w.config.schedules), "config"
+                else:
+                    try:
+                        self._schedules[head_id] = parse_schedules(stored["schedules"], "schedules")
+                        self._source[head_id] = "stored"
+                    except PanTiltError as e:   # stored by an older version that took what this one refuses
+                        log.error("head %s: stored schedules can't be used (%s); the configuration's apply", head_id, e)
+                        self._schedules[head_id], self._source[head_id] = list(w.config.schedules), "config"
+                self._anchor.setdefault(head_id, self.clock())
+            return self._schedules[head_id]
+
+    def put(self, head_id: str, items, who: str | None) -> list[dict]:
+        """Replace the head's schedules (validated: ConfigError naming e.g. ``schedules[1].every``); the new view."""
+        self.service.worker(head_id)
+        parsed = parse_schedules(items, "schedules")
+        self.service.store.put_schedules(head_id, [s.as_dict() for s in parsed], who)
+        with self._lock:
+            self._schedules[head_id], self._source[head_id] = parsed, "stored"
+            self._anchor[head_id] = self.clock()
+            for key in [k for k in self._status if k[0] == head_id]:
+                self._status.pop(key)
+            for key in [k for k in self._pending if k[0] == head_id]:
+                self._pending.pop(key)
+        self.service.bus.publish({"type": "schedules", "head": head_id, "count": len(parsed), "who": who})
+        return self.view(head_id)
+
+    def view(self, head_id: str) -> list[dict]:
+        """The schedules as ``GET /heads/{id}/schedules`` shows them: section 7's keys, ``index`` and ``status``."""
+        out = []
+        now = self.clock()
+        for i, s in enumerate(self.schedules(head_id)):
+            with self._lock:
+                st = dict(self._status.get((head_id, i), {"state": "idle", "message": None}))
+                pending = self._pending.get((head_id, i))
+            last = self._last_start(head_id, i, s)
+            due = next_due(s, last, self._anchor.get(head_id, now))
+            st.update(source=self._source.get(head_id, "config"), last_started=_iso(last), next_due=_iso(due),
+                      pending=pending, enabled=s.enabled)
+            out.append({"index": i, **s.as_dict(), "status": st})
+        return out
+
+    # -- running --------------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._loop, name="pantilt-scheduler", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+
+    def run_now(self, head_id: str, index: int, who: str) -> dict:
+        """Start schedule ``index`` now (no quiet wait; a run going is still not interrupted): its first run."""
+        schedules = self.schedules(head_id)
+        if not 0 <= index < len(schedules):
+            raise NotFound(f"head {head_id} has no schedule {index} (it has {len(schedules)}: "
+                           f"0..{len(schedules) - 1})" if schedules else f"head {head_id} has no schedules")
+        with self._lock:
+            chain = self._chains.get(head_id)
+            if chain is not None and chain.is_alive():
+                raise BusyError(f"head {head_id}'s scheduled runs are going ({self._running_text(head_id)}); "
+                                "wait for them to end")
+        return self._launch(head_id, index, schedules[index], "run now", who)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.tick_s):
+            for head_id in list(self.service.workers):
+                try:
+                    self._tick(head_id)
+                except Exception:
+                    log.exception("scheduler: head %s", head_id)
+
+    def _tick(self, head_id: str) -> None:
+        self.service.verifications.latest(head_id)   # keeps the gauges with the active calibration
+        with self._lock:
+            chain = self._chains.get(head_id)
+        if chain is not None and chain.is_alive():
+            return
+        now = self.clock()
+        for i, s in enumerate(self.schedules(head_id)):
+            if not s.enabled:
+                continue
+            reason = self._due(head_id, i, s, now)
+            if reason is None:
+                continue
+            wait = self._blocker(head_id, s)
+            if wait is not None:
+                self._set_status(head_id, i, "waiting", wait, reason=reason)
+                continue
+            try:
+                self._launch(head_id, i, s, reason, WHO)
+            except PanTiltError as e:
+                # refused before anything moved (a run started meanwhile, no calibration, no plan): try later
+                self._set_status(head_id, i, "waiting", f"the run could not start: {e}", reason=reason)
+                continue
+            return   # one chain at a time per head
+
+    def _due(self, head_id: str, i: int, s: Schedule, now: float) -> str | None:
+        with self._lock:
+            pending = self._pending.get((head_id, i))
+        if pending is not None:
+            return f"after reset: {pending}"
+        due = next_due(s, self._last_start(head_id, i, s), self._anchor.get(head_id, now))
+        if due is not None and now >= due:
+            return f"every {s.every}" if s.every else f"cron {s.cron!r}"
+        return None
+
+    def _blocker(self, head_id: str, s: Schedule) -> str | None:
+        """Why a due schedule must wait now (None: it may start)."""
+        w = self.service.worker(head_id)
+        st = w.state()
+        if not st.connected:
+            return f"head {head_id} is not connected ({st.error}); the run waits for it"
+        if w.leased_by is not None:
+            return f"run {w.leased_by} is going; a scheduled run never interrupts one and waits for it to end"
+        last = w.last_operator_move
+        if last is not None and s.quiet_s > 0:
+            ago = time.monotonic() - last
+            if ago < s.quiet_s:
+                return (f"an operator moved the head {ago:.0f} s ago; the run waits until the head has been left "
+                        f"alone for {s.quiet}")
+        if s.kind == "verify" and self.service.active_calibration(head_id) is None:
+            return f"head {head_id} has no active calibration to verify"
+        return None
+
+    def _set_status(self, head_id: str, i: int, state: str, message: str | None, **extra) -> None:
+        with self._lock:
+            old = self._status.get((head_id, i), {})
+            changed = old.get("state") != state or old.get("message") != message
+            st = {**old, "state": state, "message": message, **extra}
+            if changed:
+                st["since"] = _iso(self.clock())
+            self._status[(head_id, i)] = st
+        if changed:
+            self.service.bus.publish({"type": "schedule", "head": head_id, "schedule": i, "state": state,
+                                      "message": message, **{k: v for k, v in extra.items() if k in ("run", "reason")}})
+
+    def _last_start(self, head_id: str, i: int, s: Schedule) -> float | None:
+        return self.service.store.schedule_start(head_id, f"{i}:{s.signature()}")
+
+    def _running_text(self, head_id: str) -> str:
+        with self._lock:
+            runs = [st.get("run") for (h, _), st in self._status.items() if h == head_id and st.get("state") == "running"]
+        return ", ".join(r for r in runs if r) or "starting"
+
+    # -- a chain of runs -------------------------------------------------------------------------------
+    def _launch(self, head_id: str, i: int, s: Schedule, reason: str, who: str) -> dict:
+        """Start the schedule's first run (refusals raise here, before anything moves) and the chain after it."""
+        svc = self.service
+        extra = {"schedule": i, "trigger": reason}
+        active = svc.active_calibration(head_id)
+        if s.kind == "verify" or active is not None:
+            first = self._start(head_id, self._verify_cmd(s), who, extra)
+            step = "verify"
+        else:
+            first = self._start(head_id, self._calibrate_cmd(head_id, s, None), who, extra)
+            step = "calibrate"
+        started = self.clock()
+        svc.store.mark_schedule_start(head_id, f"{i}:{s.signature()}", started)
+        with self._lock:
+            self._pending.pop((head_id, i), None)
+        self._set_status(head_id, i, "running", f"{s.describe()}: run {first} started ({reason})", run=first,
+                         reason=reason)
+        t = threading.Thread(target=self._chain, args=(head_id, i, s, extra, who, first, step),
+                             name=f"schedule-{head_id}-{i}", daemon=True)
+        with self._lock:
+            self._chains[head_id] = t
+        t.start()
+        return {"schedule": i, "run": first, "kind": s.kind, "trigger": reason}
+
+    def _start(self, head_id: str, cmd: StartRun, who: str, extra: dict) -> str:
+        from .runs import start_run
+        rid = start_run(self.service, head_id, cmd, who, extra=extra)
+        try:
+            self.service.store.audit(who, head_id, "verify" if cmd.kind == "verify" else "calibrate",
+                                     {"run": rid, "origin": "schedule", **extra})
+        except Exception:
+            log.exception("audit of scheduled run %s", rid)
+        return rid
+
+    def _verify_cmd(self, s: Schedule, calibration: str | None = None) -> StartRun:
+        return StartRun(kind="verify", stations=s.stations if s.kind == "verify" else None, drift_px=s.drift_px,
+                        board_free=s.board_free, calibration=calibration)
+
+    def _calibrate_cmd(self, head_id: str, s: Schedule, keep: str | None) -> StartRun:
+        """A calibration run like the active one's (its plan's ranges and stations), keeping ``keep``'s intrinsics."""
+        pan, tilt, stations = s.pan_range_deg, s.tilt_range_deg, s.calibrate_stations
+        if s.kind == "calibrate" and s.stations is not None:
+            stations = s.stations
+        active = self.service.active_calibration(head_id)
+        plan = (active or {}).get("result", {}).get("plan") if active else None
+        w = self.service.worker(head_id)
+        if isinstance(plan, dict) and isinstance(plan.get("stations"), list) and plan["stations"] and w.resolution:
+            try:
+                ps = [int(p) for p, _ in plan["stations"]]
+                ts = [int(t) for _, t in plan["stations"]]
+                deg = (math.degrees(w.resolution.pan), math.degrees(w.resolution.tilt))
+                pan = pan or (min(ps) * deg[0], max(ps) * deg[0])
+                tilt = tilt or (min(ts) * deg[1], max(ts) * deg[1])
+                stations = stations or len(plan["stations"])
+            except (TypeError, ValueError):
+                pass
+        return StartRun(kind="calibrate", pan_range_deg=pan, tilt_range_deg=tilt, stations=stations,
+                        activate=False, intrinsics_from=keep)
+
+    def _wait(self, rid: str) -> dict:
+        """The run's view once it has finished (or the scheduler stops)."""
+        job = self.service.runs.get(rid)
+        while job is not None and job.thread is not None and job.thread.is_alive():
+            job.thread.join(0.5)
+            if self._stop.is_set():
+                break
+        from .runs import run_view
+        return run_view(self.service, rid)
+
+    def _chain(self, head_id, i, s: Schedule, extra, who, first: str, step: str) -> None:
+        try:
+            self._follow(head_id, i, s, extra, who, first, step)
+        except Exception as e:
+            log.exception("scheduled runs of head %s, schedule %d", head_id, i)
+            self._set_status(head_id, i, "failed", f"{type(e).__name__}: {e}")
+
+    def _follow(self, head_id, i, s: Schedule, extra, who, first: str, step: str) -> None:
+        svc = self.service
+        run = self._wait(first)
+        if self._stop.is_set():
+            return
+        if run["state"] != "succeeded":
+            self._set_status(head_id, i, "failed", f"run {first} {run['state']}: {run['error']}", run=first)
+            return
+        if step == "calibrate":   # no calibration to compare with: activate on the model check alone
+            self._activate_fresh(head_id, i, run)
+            return
+        v = run["result"]
+        summary = {"verdict": v["verdict"], "median_px": (v.get("pointing_error_px") or {}).get("median"),
+                   "run": first, "calibration": v.get("calibration")}
+        recalibrate = s.kind == "calibrate" or (v["verdict"] == "drifted" and s.on_drift == "recalibrate")
+        if v["verdict"] == "drifted":
+            svc.bus.publish({"type": "drift", "head": head_id, "schedule": i, "run": first,
+                             "calibration": v.get("calibration"), "median_px": summary["median_px"],
+                             "action": "recalibrate" if recalibrate else "notify", "message": v.get("message")})
+        if not recalibrate:
+            self._set_status(head_id, i, "idle", f"run {first}: {v['verdict']} ({v.get('message')})", run=first,
+                             last=summary)
+            return
+        outcome = self._recalibrate(head_id, i, s, extra, who, v, first)
+        self._set_status(head_id, i, "idle", outcome["message"], run=outcome.get("run", first), last=summary,
+                         recalibration=outcome)
+
+    def _recalibrate(self, head_id, i, s: Schedule, extra, who, drifted: dict, vrun: str) -> dict:
+        """Calibrate keeping the intrinsics, verify the new calibration, activate it only if it is better."""
+        svc = self.service
+        old = drifted.get("calibration")
+        runs = [vrun]
+
+        def kept(why: str, **more) -> dict:
+            msg = f"calibration {old} stays active: {why}"
+            out = {"state": "kept", "calibration": old, "runs": runs, "message": msg, **more}
+            svc.bus.publish({"type": "recalibration", "head": head_id, "schedule": i, **out})
+            return out
+
+        active = svc.active_calibration(head_id)
+        if active is None or active["id"] != old:
+            return kept(f"the active calibration changed meanwhile (now {None if active is None else active['id']})")
+        try:
+            crid = self._start(head_id, self._calibrate_cmd(head_id, s, old), who, {**extra, "after": vrun})
+        except PanTiltError as e:
+            return kept(f"the calibration run could not start: {e}")
+        runs.append(crid)
+        self._set_status(head_id, i, "running", f"recalibrating: run {crid} (after {vrun} said drifted)", run=crid)
+        svc.bus.publish({"type": "recalibration", "head": head_id, "schedule": i, "state": "started", "run": crid,
+                         "calibration": old})
+        crun = self._wait(crid)
+        if self._stop.is_set():
+            return {"state": "stopped", "message": "the service stopped", "runs": runs}
+        if crun["state"] != "succeeded":
+            return kept(f"the calibration run {crid} {crun['state']}: {crun['error']}")
+        new = crun["calibration"]
+        check = (crun["result"] or {}).get("model_check") or {}
+        if not check.get("ok", True):
+            return kept(f"the new calibration {new}'s model check failed ({check.get('message') or check})",
+                        candidate=new)
+        try:
+            nrid = self._start(head_id, self._verify_cmd(s, new), who, {**extra, "after": crid})
+        except PanTiltError as e:
+            return kept(f"the new calibration {new} could not be verified: {e}", candidate=new)
+        runs.append(nrid)
+        self._set_status(head_id, i, "running", f"verifying the new calibration {new}: run {nrid}", run=nrid)
+        nrun = self._wait(nrid)
+        if self._stop.is_set():
+            return {"state": "stopped", "message": "the service stopped", "runs": runs}
+        if nrun["state"] != "succeeded":
+            return kept(f"the verification {nrid} of the new calibration {new} {nrun['state']}: {nrun['error']}",
+                        candidate=new)
+        from calibration.verify import improves
+        nv = nrun["result"]
+        before = (drifted.get("pointing_error_px") or {}).get("median")
+        after = (nv.get("pointing_error_px") or {}).get("median")
+        if drifted.get("pointing_error_px") is None or nv.get("pointing_error_px") is None:
+            return kept("a board-based verification of both is needed to compare them", candidate=new)
+        if not improves(nv, drifted):
+            return kept(f"the new calibration {new} is no better: its verification says {nv['verdict']} with a median "
+                        f"pointing error of {after:.2f} px, against {before:.2f} px ({drifted['verdict']}) for "
+                        f"{old}", candidate=new, median_px_before=before, median_px_after=after)
+        active = svc.active_calibration(head_id)
+        if active is None or active["id"] != old:
+            return kept(f"the active calibration changed meanwhile (now {None if active is None else active['id']})",
+                        candidate=new)
+        svc.activate(head_id, new)
+        svc.verifications.latest(head_id)
+        try:
+            svc.store.audit(WHO, head_id, "activate", {"calibration": new, "origin": "schedule", "replaced": old,
+                                                       "runs": runs})
+        except Exception:
+            log.exception("audit of the activation of %s", new)
+        out = {"state": "activated", "calibration": new, "replaced": old, "runs": runs, "run": nrid,
+               "median_px_before": before, "median_px_after": after,
+               "message": f"calibration {new} activated in place of {old}: median pointing error {after:.2f} px "
+                          f"(verification {nrid}) against {before:.2f} px before"}
+        svc.bus.publish({"type": "recalibration", "head": head_id, "schedule": i, **out})
+        return out
+
+    def _activate_fresh(self, head_id: str, i: int, run: dict) -> None:
+        new = run["calibration"]
+        check = (run["result"] or {}).get("model_check") or {}
+        if not check.get("ok", True):
+            msg = f"calibration {new} is not activated: its model check failed ({check.get('message') or check})"
+            state = "kept"
+        elif self.service.active_calibration(run["head"]) is not None:
+            msg, state = f"calibration {new} is not activated: another was activated meanwhile", "kept"
+        else:
+            self.service.activate(head_id, new)
+            msg, state = f"calibration {new} activated (the head had none)", "activated"
+        self.service.bus.publish({"type": "recalibration", "head": head_id, "schedule": i, "state": state,
+                                  "calibration": new, "runs": [run["id"]], "message": msg})
+        self._set_status(head_id, i, "idle", msg, run=run["id"])
+
+    # -- events ----------------------------------------------------------------------------------------
+    def _on_event(self, ev: dict) -> None:
+        """From the publishing thread: the unit's link coming back (a power cycle re-homes it), or a reset."""
+        kind, head = ev.get("type"), ev.get("head")
+        if kind == "link_down":
+            with self._lock:
+                self._down.add(head)
+            return
+        if kind == "link_up":
+            with self._lock:
+                if head not in self._down:
+                    return
+                self._down.discard(head)
+            reason = RESET_REASON
+        elif kind == "unit_reset":
+            reason = ev.get("reason") or "the unit was reset"
+        else:
+            return
+        with self._lock:
+            for i, s in enumerate(self._schedules.get(head, ())):
+                if s.after == "reset" and s.enabled:
+                    self._pending[(head, i)] = reason
