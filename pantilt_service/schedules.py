@@ -207,8 +207,9 @@ def parse_schedule(t, where: str) -> Schedule:
         raise ConfigError(f"{where} must be a table (an object) with the keys of a schedule", where)
     unknown = sorted(k for k in t if k not in KEYS and k not in READ_ONLY)
     if unknown:
-        raise ConfigError(f"{where} has unknown key(s) {', '.join(repr(str(k)[:40]) for k in unknown[:5])}; a schedule "
-                          f"takes {', '.join(KEYS)}", f"{where}.{unknown[0]}")
+        more = f" (and {', '.join(repr(str(k)[:40]) for k in unknown[1:5])})" if len(unknown) > 1 else ""
+        raise ConfigError(f"unknown key {where}.{str(unknown[0])[:40]}{more}; a schedule takes {', '.join(KEYS)}",
+                          f"{where}.{unknown[0]}")
     kind = t.get("kind", "verify")
     if kind not in KINDS:
         raise ConfigError(f"{where}.kind must be one of {', '.join(KINDS)}, not {kind!r}", f"{where}.kind")
@@ -217,14 +218,14 @@ def parse_schedule(t, where: str) -> Schedule:
     cron = t.get("cron")
     cron_spec = None if cron is None else parse_cron(cron, f"{where}.cron")
     if every is not None and cron is not None:
-        raise ConfigError(f"{where} has both every and cron; give one of them", f"{where}.cron")
+        raise ConfigError(f"{where}.cron and {where}.every are both set; give one of them", f"{where}.cron")
     after = t.get("after")
     if after is not None and after not in AFTER:
         raise ConfigError(f"{where}.after must be \"reset\" (run after the unit was reset or re-homed), "
                           f"not {after!r}", f"{where}.after")
     if every is None and cron is None and after is None:
-        raise ConfigError(f"{where} needs a trigger: every (\"6h\"), cron (\"0 3 * * *\") or after = \"reset\"",
-                          f"{where}.every")
+        raise ConfigError(f"{where}.every is missing, and so are .cron and .after: a schedule needs a trigger "
+                          "(every = \"6h\", cron = \"0 3 * * *\" or after = \"reset\")", f"{where}.every")
     stations = t.get("stations")
     lo, hi = VERIFY_STATIONS if kind == "verify" else (9, 400)
     if stations is not None and (isinstance(stations, bool) or not isinstance(stations, int)

@@ -39,6 +39,7 @@ TIMING_MODULES = {
     "tests.service.test_load",
     "tests.service.test_misuse",
     "tests.service.test_velocity_limits",
+    "tests.service.test_verification",
     "tests.service.test_video",
     "tests.service.test_worker",
 }

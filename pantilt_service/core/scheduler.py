@@ -36,7 +36,7 @@ log = logging.getLogger("pantilt.scheduler")
 TICK_S = 0.5
 WHO = "schedule"
 FINISHED = ("succeeded", "failed", "cancelled", "interrupted")
-RESET_REASON = "the unit came back after its link was down (a power cycle re-homes it)"
+RESET_REASON = "the unit answered again after its link was down (a power cycle re-homes it)"
 
 
 def _iso(t: float | None) -> str | None:
@@ -62,6 +62,7 @@ class Scheduler:
         self._pending: dict[tuple[str, int], str] = {}
         self._chains: dict[str, threading.Thread] = {}
         self._down: set[str] = set()
+        self._reconnects: dict[str, int] = {}
         service.bus.listen(self._on_event)
 
     # -- the head's schedules -----------------------------------------------------------------------
@@ -145,6 +146,7 @@ class Scheduler:
 
     def _tick(self, head_id: str) -> None:
         self.service.verifications.latest(head_id)   # keeps the gauges with the active calibration
+        self._watch_link(head_id)
         with self._lock:
             chain = self._chains.get(head_id)
         if chain is not None and chain.is_alive():
@@ -164,7 +166,8 @@ class Scheduler:
                 self._launch(head_id, i, s, reason, WHO)
             except PanTiltError as e:
                 # refused before anything moved (a run started meanwhile, no calibration, no plan): try later
-                self._set_status(head_id, i, "waiting", f"the run could not start: {e}", reason=reason)
+                why = self._blocker(head_id, s) if isinstance(e, BusyError) else None
+                self._set_status(head_id, i, "waiting", why or f"the run could not start: {e}", reason=reason)
                 continue
             return   # one chain at a time per head
 
@@ -408,6 +411,28 @@ class Scheduler:
                                   "calibration": new, "runs": [run["id"]], "message": msg})
         self._set_status(head_id, i, "idle", msg, run=run["id"])
 
+    # -- resets ----------------------------------------------------------------------------------------
+    def _watch_link(self, head_id: str) -> None:
+        """A link the transport reopened (a serial server's connection dropped as the unit lost power) is a
+        reset too, though the worker never saw it down."""
+        try:
+            n = self.service.worker(head_id).health().get("reconnects")
+        except Exception:   # a unit being replaced: the next tick looks again
+            return
+        if not isinstance(n, int):
+            return
+        with self._lock:
+            seen = self._reconnects.get(head_id)
+            self._reconnects[head_id] = n
+        if seen is not None and n > seen:
+            self._mark_reset(head_id, "the unit's link was reopened (a power cycle re-homes the unit)")
+
+    def _mark_reset(self, head_id: str, reason: str) -> None:
+        with self._lock:
+            for i, s in enumerate(self._schedules.get(head_id, ())):
+                if s.after == "reset" and s.enabled:
+                    self._pending[(head_id, i)] = reason
+
     # -- events ----------------------------------------------------------------------------------------
     def _on_event(self, ev: dict) -> None:
         """From the publishing thread: the unit's link coming back (a power cycle re-homes it), or a reset."""
@@ -426,7 +451,4 @@ class Scheduler:
             reason = ev.get("reason") or "the unit was reset"
         else:
             return
-        with self._lock:
-            for i, s in enumerate(self._schedules.get(head, ())):
-                if s.after == "reset" and s.enabled:
-                    self._pending[(head, i)] = reason
+        self._mark_reset(head, reason)

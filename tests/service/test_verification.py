@@ -17,19 +17,27 @@ import numpy as np
 import pytest
 
 from tests.service.conftest import Live, Sim, make_config
-from tests.small_rigs import small_rig
+from tests.small_rigs import small_rig_table
 
 HEAD = "ptu1"
 ADMIN, VIEWER = "admin-token-0123456789", "viewer-token-0123456789"
 
 
+#: a quicker head than the example's (its moves take a quarter of the time, the line 4x the bytes a second):
+#: runs of five stations in a few seconds
+FAST_HEAD = {"max_speed": 12000, "acceleration": 48000, "baudrate": 38400}
+
+
 @pytest.fixture
 def small_sim():
+    from drivers.sim.rig import rig_from_mapping
     from drivers.sim.simulator import Simulator
     started = []
 
-    def make(**rig):
-        r = small_rig(**rig)
+    def make(scene=None):
+        table = small_rig_table(scene=scene)
+        table["head"].update(FAST_HEAD)
+        r = rig_from_mapping(table)
         sim = Simulator(r)
         started.append(sim)
         h, p = sim.start_tcp("127.0.0.1", 0)
@@ -262,3 +270,166 @@ def wait_event(seen, kind, timeout=30, **match):
                 return ev
         time.sleep(0.1)
     raise AssertionError(f"no {kind} event {match} within {timeout} s: {seen}")
+
+
+def test_a_due_run_waits_for_the_operator_and_for_a_run_going_and_says_so(small_sim, serve_factory):
+    s = small_sim()
+    live = serve_factory(make_config([s]))
+    live.wait_connected(HEAD)
+    c = live.client
+    seen = []
+    live.service.bus.listen(lambda ev: seen.append({**ev, "t": time.monotonic()}) if ev.get("type") == "schedule"
+                            else None)
+    upload(live, s.rig.model())
+    assert c.post(f"/heads/{HEAD}/move", json={"pan_steps": 200}).status_code == 202
+    moved = time.monotonic()
+    r = c.put(f"/heads/{HEAD}/schedules", json=[{"every": "1s", "quiet": "4s", "stations": 5}])
+    assert r.status_code == 200, r.text
+    waiting = wait_event(seen, "schedule", state="waiting")
+    assert "operator moved the head" in waiting["message"] and "4s" in waiting["message"], waiting
+    status = c.get(f"/heads/{HEAD}/schedules").json()[0]["status"]
+    assert status["state"] == "waiting" and "operator" in status["message"]
+    running = wait_event(seen, "schedule", state="running", timeout=15)
+    assert running["t"] - moved >= 4.0          # not before the head was left alone for the quiet time
+    first = running["run"]
+    assert c.get(f"/calibrations/{first}").json()["params"]["trigger"] == "every 1s"
+    wait_run(c, first)
+
+    # a run going (here an admin's own verification) is never interrupted: the due schedule waits for it
+    seen.clear()
+    mine = c.post(f"/heads/{HEAD}/calibrations", json={"kind": "verify", "stations": 5})
+    assert mine.status_code == 202, mine.text
+    mine = mine.json()["id"]
+    waiting = wait_event(seen, "schedule", state="waiting")
+    assert f"run {mine} is going" in waiting["message"], waiting
+    assert c.post(f"/heads/{HEAD}/schedules/0/run").status_code == 409      # nor does run-now
+    done = wait_run(c, mine)
+    assert done["state"] == "succeeded"
+    nxt = wait_event(seen, "schedule", state="running", timeout=15)
+    assert run_number(nxt["run"]) > run_number(mine)
+    nxt_run = c.get(f"/calibrations/{nxt['run']}").json()
+    assert nxt_run["created"] >= done["finished"]
+
+
+def test_after_a_reset_the_head_is_verified(small_sim, serve_factory):
+    """The tilt axis loses 10 steps: drifted. The unit is power-cycled (its link drops and it re-homes, which
+    finds the lost steps): the schedule "after = reset" verifies it again, and the calibration holds."""
+    s = small_sim()
+    live = serve_factory(make_config([s]))
+    live.wait_connected(HEAD)
+    c = live.client
+    upload(live, s.rig.model())
+    assert c.put(f"/heads/{HEAD}/schedules", json=[{"after": "reset", "quiet": "0s", "stations": 5}]).status_code == 200
+    s.sim.disturb(tilt_lost_steps=10)
+    time.sleep(1.5)
+    assert c.get(f"/heads/{HEAD}/verifications").json() == []          # nothing is due without a reset
+    r = c.post(f"/heads/{HEAD}/schedules/0/run")
+    lost = wait_verification(c, 0)
+    assert lost["verdict"] == "drifted"
+
+    with s.sim.head.lock:                                              # the power cycle
+        s.sim.head.pan.set_position(0)
+        s.sim.head.tilt.set_position(0)
+    for link in list(s.sim.links):
+        link.close()
+    again = wait_verification(c, run_number(lost["run"]), timeout=40)
+    assert again["view"]["params"]["trigger"].startswith("after reset"), again["view"]["params"]
+    assert again["verdict"] == "ok", again["view"]["result"]["message"]
+    assert s.sim.truth()["tilt_lost_steps"] == 0
+
+
+def test_schedules_are_validated_kept_across_a_restart_and_only_admins_change_them(small_sim, tmp_path):
+    from pantilt_service.app import create_app
+    from pantilt_service.schedules import parse_schedule
+    s = small_sim()
+    config = make_config([s], tokens={ADMIN: "admin", VIEWER: "viewer"})
+    config.heads[0].schedules = [parse_schedule({"every": "6h", "stations": 7}, "heads[0].schedules[0]")]
+    db = tmp_path / "p.db"
+    live = Live(create_app(config, store_path=db), token=ADMIN)
+    try:
+        c = live.client
+        got = c.get(f"/heads/{HEAD}/schedules").json()
+        assert [{k: v for k, v in g.items() if k != "status"} for g in got] == [
+            {"index": 0, "kind": "verify", "every": "6h", "stations": 7, "on_drift": "notify", "drift_px": 1.0}]
+        assert got[0]["status"]["source"] == "config" and got[0]["status"]["next_due"] is not None
+        for bad, key in (([{"every": "6 hours"}], "schedules[0].every"), ([{"cron": "0 3 * *"}], "schedules[0].cron"),
+                         ([{"every": "1h"}, {"cron": "61 * * * *"}], "schedules[1].cron"),
+                         ([{"every": "1h", "on_drift": "panic"}], "schedules[0].on_drift"),
+                         ([{"every": "1h", "stations": 12}], "schedules[0].stations"),
+                         ([{"kind": "fit", "every": "1h"}], "schedules[0].kind"),
+                         ([{"stations": 7}], "schedules[0].every"), ({"every": "1h"}, "schedules"),
+                         ([{"every": "1h", "bogus": 1}], "schedules[0].bogus")):
+            r = c.put(f"/heads/{HEAD}/schedules", json=bad)
+            assert r.status_code == 422 and r.json()["key"] == key, (bad, r.text)
+        viewer = {"Authorization": f"Bearer {VIEWER}"}
+        assert c.put(f"/heads/{HEAD}/schedules", json=[], headers=viewer).status_code == 403
+        assert c.post(f"/heads/{HEAD}/schedules/0/run", headers=viewer).status_code == 403
+        assert c.get(f"/heads/{HEAD}/schedules", headers=viewer).status_code == 200
+        new = [{"kind": "verify", "cron": "30 2 * * mon-fri", "stations": 5, "on_drift": "recalibrate",
+                "drift_px": 0.8}, {"kind": "calibrate", "every": "7d", "quiet": "10m"}]
+        put = c.put(f"/heads/{HEAD}/schedules", json=new)
+        assert put.status_code == 200, put.text
+        assert c.put(f"/heads/{HEAD}/schedules", json=put.json()).status_code == 200   # what GET gives goes back
+        assert c.post(f"/heads/{HEAD}/schedules/2/run").status_code == 404
+        audit = c.get("/audit", params={"head": HEAD}).json()
+        assert audit[0]["action"] == "schedules" and audit[0]["who"] == "admin-test"
+    finally:
+        live.stop()
+    live = Live(create_app(config, store_path=db), token=ADMIN)      # the PUT outlasts a restart
+    try:
+        got = live.client.get(f"/heads/{HEAD}/schedules").json()
+        assert [{k: v for k, v in g.items() if k not in ("status", "index")} for g in got] == [
+            {**new[0]}, {"kind": "calibrate", "every": "7d", "quiet": "10m", "drift_px": 1.0}]
+        assert got[0]["status"]["source"] == "stored"
+    finally:
+        live.stop()
+
+
+def test_the_board_free_check_beside_the_board_and_without_it(small_sim, serve_factory, tmp_path):
+    """On the rig with a textured surrounding: the first board-free verification takes the baseline (views a
+    quarter turn away from the board); a 0.3 % pan scale change is then measured by both checks, side by side.
+    With the board gone (the service's board setting no longer finds one) the board-free check alone gives
+    the verdict."""
+    import dataclasses
+
+    from calibration.board import BoardSpec
+    from pantilt_service.app import create_app
+    s = small_sim(scene={"texture": True, "seed": 5})
+    db = tmp_path / "bf.db"
+    live = serve_factory(make_config([s]), db=db)
+    live.wait_connected(HEAD)
+    c = live.client
+    cid = upload(live, s.rig.model())
+    body = {"kind": "verify", "stations": 5, "board_free": True}
+    first = wait_run(c, c.post(f"/heads/{HEAD}/calibrations", json=body).json()["id"])
+    assert first["state"] == "succeeded", first["error"]
+    bf = first["result"]["board_free"]
+    assert bf["baseline_taken"] and first["result"]["verdict"] == "ok"
+    centre = bf["steps"][0]
+    assert 1650 < abs(centre[0]) < 1850 and len(bf["steps"]) == 5     # a quarter turn from the board
+
+    s.sim.disturb(pan_scale_rel=0.003)
+    moved = wait_run(c, c.post(f"/heads/{HEAD}/calibrations", json=body).json()["id"])
+    res = moved["result"]
+    assert res["verdict"] == "drifted" and res["method"] == "board"
+    assert res["drift"]["pan_scale_rel"] == pytest.approx(0.003, abs=3e-4)
+    assert res["board_free"]["verdict"] == "drifted" and res["board_free"]["baseline"] == first["id"]
+    assert res["board_free"]["change"]["pan_scale_rel"] == pytest.approx(0.003, abs=6e-4)
+    assert abs(res["board_free"]["change"]["tilt_scale_rel"]) < 6e-4
+    print(f"\n0.3 % pan scale: board {res['drift']['pan_scale_rel']:.5f} +- {res['drift_std']['pan_scale_rel']:.5f}, "
+          f"board-free {res['board_free']['change']['pan_scale_rel']:.5f} "
+          f"+- {res['board_free']['change_std']['pan_scale_rel']:.5f}")
+    s.sim.restore()
+    live.stop()
+
+    other = make_config([s])
+    other.heads[0].board = dataclasses.replace(BoardSpec(), dictionary="DICT_4X4_250")   # no such board in view
+    live = serve_factory(other, db=db)
+    live.wait_connected(HEAD)
+    blind = wait_run(live.client, live.client.post(f"/heads/{HEAD}/calibrations",
+                                                   json={"kind": "verify", "stations": 5}).json()["id"])
+    assert blind["state"] == "succeeded", blind["error"]
+    res = blind["result"]
+    assert res["method"] == "board_free" and res["pointing_error_px"] is None and res["calibration"] == cid
+    assert res["verdict"] == "ok" and "no board in view" in res["message"], res["message"]
+    assert abs(res["board_free"]["change"]["pan_scale_rel"]) < 6e-4

@@ -32,7 +32,7 @@ def get_schedules(control: ControlDep, head: HeadDep, _who: ViewerDep):
                         "`pan_range_deg`/`tilt_range_deg`/`calibrate_stations` (the calibration a recalibration "
                         "runs), `enabled`. What GET adds (`index`, `status`) is ignored.")
 async def put_schedules(control: ControlDep, head: HeadDep, who: AdminDep,
-                        body: Annotated[list[Any], Body(openapi_examples={"schedules": {"value": EXAMPLE}})]):
+                        body: Annotated[Any, Body(openapi_examples={"schedules": {"value": EXAMPLE}})]):
     return await asyncio.get_running_loop().run_in_executor(None, control.put_schedules, head.id, body, who)
 
 
