@@ -15,6 +15,7 @@ TIMING_MODULES = {
     "tests.dashboard.test_camera",
     "tests.dashboard.test_dashboard",
     "tests.dashboard.test_run_page",
+    "tests.dashboard.test_verification_panel",
     "tests.drivers.test_camera_server",
     "tests.drivers.test_contract",
     "tests.drivers.test_driver_edge_cases",

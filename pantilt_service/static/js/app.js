@@ -6,9 +6,10 @@ import * as control from "./control.js";
 import * as camera from "./camera.js";
 import * as calibration from "./calibration.js";
 import * as diagnostics from "./diagnostics.js";
+import * as verification from "./verification.js";
 
 const STATE_KEYS = ["connected", "move_status", "moving", "pan", "tilt", "position_source", "error", "time",
-  "leased_by", "calibration", "limits", "protocol", "health", "reconnects"];
+  "leased_by", "calibration", "limits", "protocol", "health", "reconnects", "verification"];
 let stream = null;
 let lastUpdate = new Map();
 let started = false;
@@ -137,6 +138,8 @@ function renderHeadItem(head) {
   const up = head.connected !== false;
   const ms = head.connected === false ? "OFFLINE" : head.move_status || (head.moving ? "MOVING" : "IDLE");
   li.classList.toggle("selected", head.id === state.selected);
+  const v = head.verification;
+  li.classList.toggle("drifted", !!v && v.verdict === "drifted");
   li.replaceChildren(
     h("div", { class: "name" }, h("span", { class: "dot " + (up ? "up" : "down"), title: up ? "link up" : "link down" }), head.id,
       h("span", { class: "proto" }, head.protocol || "")),
@@ -144,7 +147,9 @@ function renderHeadItem(head) {
     h("div", { class: "tags" },
       h("span", { class: "pill " + (head.connected === false ? "UNKNOWN" : ms) }, ms),
       head.calibration ? h("span", { class: "pill ok", title: "active calibration" }, head.calibration) : h("span", { class: "pill" }, "uncalibrated"),
-      head.leased_by ? h("span", { class: "pill warn", title: "a calibration run holds this head" }, head.leased_by) : null));
+      head.leased_by ? h("span", { class: "pill warn", title: "a calibration run holds this head" }, head.leased_by) : null,
+      v && v.verdict === "drifted" ? h("span", { class: "pill warn", title: v.message || "the last verification says drifted" },
+        `drifted ${Number.isFinite(v.median_px) ? v.median_px.toFixed(1) + " px" : ""}`) : null));
 }
 
 async function loadCalibration() {
@@ -200,6 +205,8 @@ function onEvent(ev) {
     mergeHead(id, { moving: true, move_status: "MOVING" });
   } else if (ev.type === "move_completed" || ev.type === "move_aborted") {
     refreshHead(id);
+  } else if (ev.type === "verification" || ev.type === "recalibration") {
+    refreshHead(id);
   } else if (ev.type === "calibration") {
     const inner = ev.event;
     if (inner === "activated" || (inner && inner.type === "finished") || ev.state === "succeeded") refreshHead(id);
@@ -244,6 +251,7 @@ function start() {
   camera.init();
   calibration.init();
   diagnostics.init();
+  verification.init();
   document.querySelectorAll("#tabs [data-tab]").forEach((b) => b.addEventListener("click", () => setTab(b.dataset.tab)));
   window.addEventListener("hashchange", () => {
     const t = location.hash.slice(1);

@@ -249,6 +249,7 @@ async function activate(cid) {
 // -- result --------------------------------------------------------------------------------
 
 export function showResult(res, id) {
+  if (res && res.kind === "verify") { bus.emit("verification-result", res, id); return; }   // js/verification.js
   shown = id;
   $("result-id").textContent = id || res.id || "";
   $("result-empty").hidden = true;
