@@ -33,7 +33,9 @@ def local_control(config, head_id: str, *, connect_timeout: float = 15.0):
     head = config.head(head_id)
     with tempfile.TemporaryDirectory(prefix="pantilt-cli-") as tmp:
         store = Store(Path(tmp) / "cli.db")
-        # an attended, short-lived command: a head someone else set moving is theirs, not stopped here
+        # an attended, short-lived command: a head someone else set moving is theirs, not stopped here;
+        # nor does it run the head's schedules (the service does)
+        head = dataclasses.replace(head, schedules=[])
         service = Service(dataclasses.replace(config, heads=[head]), store, stop_found_moving=False)
         control = Control(service)
         service.start()
