@@ -433,3 +433,25 @@ def test_the_board_free_check_beside_the_board_and_without_it(small_sim, serve_f
     assert res["method"] == "board_free" and res["pointing_error_px"] is None and res["calibration"] == cid
     assert res["verdict"] == "ok" and "no board in view" in res["message"], res["message"]
     assert abs(res["board_free"]["change"]["pan_scale_rel"]) < 6e-4
+
+
+def test_a_calibrate_schedule_on_an_uncalibrated_head_activates_a_calibration_that_passes_its_check(
+        small_sim, serve_factory):
+    s = small_sim()
+    live = serve_factory(make_config([s]))
+    live.wait_connected(HEAD)
+    c = live.client
+    seen = []
+    live.service.bus.listen(lambda ev: seen.append(ev) if ev.get("type") == "recalibration" else None)
+    assert c.put(f"/heads/{HEAD}/schedules", json=[{"kind": "calibrate", "cron": "0 3 * * sun", "stations": 9,
+                                                    "pan_range_deg": [-20, 20], "tilt_range_deg": [-12, 12]}]
+                 ).status_code == 200
+    r = c.post(f"/heads/{HEAD}/schedules/0/run")
+    assert r.status_code == 202 and r.json()["kind"] == "calibrate", r.text
+    assert r.json()["params"]["stations"] == 9 and r.json()["params"]["activate"] is False
+    done = wait_event(seen, "recalibration", timeout=60)
+    assert done["state"] == "activated", done
+    head = c.get(f"/heads/{HEAD}").json()
+    assert head["calibration"] == done["calibration"]
+    res = c.get(f"/heads/{HEAD}/calibration").json()
+    assert res["model_check"]["ok"] and res["pan"]["scale"] == pytest.approx(s.rig.head.pan_scale, rel=2e-3)
