@@ -31,7 +31,7 @@ DEFAULT_QUIET = "5m"
 MAX_DURATION_S = 366 * 86400.0
 
 _UNITS = {"s": 1.0, "m": 60.0, "h": 3600.0, "d": 86400.0}
-_DURATION = re.compile(r"(\d+(?:\.\d+)?)\s*([smhd])")
+_DURATION = re.compile(r"([0-9]+(?:\.[0-9]+)?)\s*([smhd])")
 
 
 def parse_duration(text, key: str, *, allow_zero: bool = False) -> float:
@@ -124,7 +124,7 @@ def _cron_field(part, name, lo, hi, names, key, text) -> set:
         low = v.lower()
         if names is not None and low in names:
             return names[low]
-        if not v.isdigit():
+        if not (v.isascii() and v.isdigit()):
             raise ConfigError(f"{key} {text!r}: the {name} field has {v!r}, not a number"
                               + (f" or a name ({', '.join(names)})" if names else ""), key)
         n = int(v)
@@ -136,7 +136,7 @@ def _cron_field(part, name, lo, hi, names, key, text) -> set:
     for item in part.split(","):
         rng, _, step = item.partition("/")
         if step:
-            if not step.isdigit() or int(step) == 0:
+            if not (step.isascii() and step.isdigit()) or int(step) == 0:
                 raise ConfigError(f"{key} {text!r}: the {name} field's step {step!r} must be a whole number >= 1",
                                   key)
         n = int(step) if step else 1

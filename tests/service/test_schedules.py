@@ -19,7 +19,7 @@ def test_durations():
     assert parse_duration("1h30m", "k") == 5400
     assert parse_duration(" 1.5h ", "k") == 5400
     assert parse_duration("45s", "k") == 45
-    for bad in ("", "6", "6 hours", "h", "1h 2x", "-1h", "0s", "400d", 6, None):
+    for bad in ("", "6", "6 hours", "h", "1h 2x", "-1h", "0s", "400d", 6, None, "\u0663h", "\u00b2h"):
         with pytest.raises(ConfigError) as e:
             parse_duration(bad, "heads[0].schedules[0].every")
         assert e.value.key == "heads[0].schedules[0].every"
@@ -64,6 +64,7 @@ def test_cron_matches_only_its_minutes():
     ("* * * 13 *", "month field's 13"), ("* * * * 8", "day of week field's 8"),
     ("*/0 * * * *", "step"), ("5-1 * * * *", "inverted"), ("a * * * *", "not a number"),
     ("* * * * funday", "not a number or a name"), ("1,,2 * * * *", "empty item"),
+    ("\u00b2 * * * *", "not a number"), ("*/\u0663 * * * *", "step"),      # digits int() can't take, or not ASCII
 ])
 def test_cron_errors_name_the_field(expr, says):
     with pytest.raises(ConfigError, match=says) as e:
