@@ -331,8 +331,8 @@ class Store:
     # -- verifications, schedules, baselines ------------------------------------------------------
     def add_verification(self, rid: str, head: str, calibration: str | None, result: dict) -> None:
         median = (result.get("pointing_error_px") or {}).get("median")
-        self._exec("INSERT OR REPLACE INTO verifications (run_id, head, calibration_id, time, verdict, median_px, json) "
-                   "VALUES (?, ?, ?, ?, ?, ?, ?)",
+        self._exec("INSERT OR REPLACE INTO verifications "
+                   "(run_id, head, calibration_id, time, verdict, median_px, json) VALUES (?, ?, ?, ?, ?, ?, ?)",
                    (parse_id(rid, "r"), head, None if calibration is None else parse_id(calibration, "c"), now_iso(),
                     str(result.get("verdict")), median if isinstance(median, (int, float)) else None,
                     json.dumps(result)))

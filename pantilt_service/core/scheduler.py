@@ -216,7 +216,8 @@ class Scheduler:
 
     def _running_text(self, head_id: str) -> str:
         with self._lock:
-            runs = [st.get("run") for (h, _), st in self._status.items() if h == head_id and st.get("state") == "running"]
+            runs = [st.get("run") for (h, _), st in self._status.items()
+                    if h == head_id and st.get("state") == "running"]
         return ", ".join(r for r in runs if r) or "starting"
 
     # -- a chain of runs -------------------------------------------------------------------------------

@@ -149,7 +149,8 @@ class VerifyJob(RunJob):
             steps = check_steps(model, self._centre(model, w), pan_limits=w.limits.pan, tilt_limits=w.limits.tilt)
             views = capture_views(unit, w.camera, steps, on_event=self.on_event, cancel=self.cancel, **opts)
             base = rotation_check(model, [(views[0], v) for v in views[1:]], drift_px=self.drift_px,
-                                  range_steps=limits_range(w), uncertainty=self.calibration["result"].get("uncertainty"))
+                                  range_steps=limits_range(w),
+                                  uncertainty=self.calibration["result"].get("uncertainty"))
             base = jsonable({**base, "steps": [list(s) for s in steps]})
             ok, png = cv2.imencode(".png", views[0].image)
             svc.store.put_baseline(cid, self.id, base, [png.tobytes()])

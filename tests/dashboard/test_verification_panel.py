@@ -7,7 +7,6 @@ run by the service itself."""
 from __future__ import annotations
 
 import re
-import time
 
 import pytest
 
@@ -91,7 +90,8 @@ def test_the_verification_card_plots_the_history_and_edits_and_runs_schedules(br
         sched.locator("button", has_text="Edit").click()
         page.fill("#sf-value", "2h")
         page.click("#sf-save")
-        page.wait_for_function("document.querySelector(\"#schedule-table tr[data-index='0']\").innerText.includes('every 2h')")
+        page.wait_for_function("document.querySelector(\"#schedule-table tr[data-index='0']\")"
+                               ".innerText.includes('every 2h')")
         with svc.client("admin") as c:
             assert c.get("/heads/ptu1/schedules").json()[0]["every"] == "2h"
         svc.sim.restore()

@@ -393,7 +393,6 @@ def test_the_board_free_check_beside_the_board_and_without_it(small_sim, serve_f
     import dataclasses
 
     from calibration.board import BoardSpec
-    from pantilt_service.app import create_app
     s = small_sim(scene={"texture": True, "seed": 5})
     db = tmp_path / "bf.db"
     live = serve_factory(make_config([s]), db=db)
@@ -414,8 +413,11 @@ def test_the_board_free_check_beside_the_board_and_without_it(small_sim, serve_f
     assert res["verdict"] == "drifted" and res["method"] == "board"
     assert res["drift"]["pan_scale_rel"] == pytest.approx(0.003, abs=3e-4)
     assert res["board_free"]["verdict"] == "drifted" and res["board_free"]["baseline"] == first["id"]
-    assert res["board_free"]["change"]["pan_scale_rel"] == pytest.approx(0.003, abs=6e-4)
-    assert abs(res["board_free"]["change"]["tilt_scale_rel"]) < 6e-4
+    # the board-free numbers are ~10x noisier than the board's (~150 features a view pair): within 4 sigma
+    change, std = res["board_free"]["change"], res["board_free"]["change_std"]
+    assert 1e-4 < std["pan_scale_rel"] < 6e-4 and 1e-4 < std["tilt_scale_rel"] < 6e-4
+    assert abs(change["pan_scale_rel"] - 0.003) < 4 * std["pan_scale_rel"]
+    assert abs(change["tilt_scale_rel"]) < 4 * std["tilt_scale_rel"]
     print(f"\n0.3 % pan scale: board {res['drift']['pan_scale_rel']:.5f} +- {res['drift_std']['pan_scale_rel']:.5f}, "
           f"board-free {res['board_free']['change']['pan_scale_rel']:.5f} "
           f"+- {res['board_free']['change_std']['pan_scale_rel']:.5f}")
@@ -432,7 +434,9 @@ def test_the_board_free_check_beside_the_board_and_without_it(small_sim, serve_f
     res = blind["result"]
     assert res["method"] == "board_free" and res["pointing_error_px"] is None and res["calibration"] == cid
     assert res["verdict"] == "ok" and "no board in view" in res["message"], res["message"]
-    assert abs(res["board_free"]["change"]["pan_scale_rel"]) < 6e-4
+    change, std = res["board_free"]["change"], res["board_free"]["change_std"]
+    assert abs(change["pan_scale_rel"]) < 4 * std["pan_scale_rel"]
+    assert abs(change["tilt_scale_rel"]) < 4 * std["tilt_scale_rel"]
 
 
 def test_a_calibrate_schedule_on_an_uncalibrated_head_activates_a_calibration_that_passes_its_check(
