@@ -24,7 +24,7 @@ PARITIES = ("N", "E", "O", "M", "S")
 _TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
-              "name", "fov_deg", "options", "default_depth_m"}
+              "name", "fov_deg", "options", "default_depth_m", "schedules"}
 _LIMIT_KEYS = {"pan_steps", "tilt_steps"}
 _TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
 _ONVIF_KEYS = {"port", "discovery", "users", "stream_uri", "stream_encoding"}
@@ -74,6 +74,7 @@ class HeadConfig:
     fov_deg: tuple[float, float] | None = None     # nominal (horizontal, vertical) field of view, uncalibrated
     options: dict = field(default_factory=dict)
     default_depth_m: float = 10.0   # how far a clicked / FOV-space target is taken to be when its ray misses the board
+    schedules: list = field(default_factory=list)   # pantilt_service.schedules.Schedule: automated runs
 
 
 @dataclass
@@ -316,8 +317,10 @@ def _head(t, i: int) -> HeadConfig:
     if isinstance(depth, bool) or not isinstance(depth, (int, float)) or not math.isfinite(depth) or not depth > 0:
         raise ConfigError(f"{where}.default_depth_m must be a positive number of metres, not {depth!r}",
                           f"{where}.default_depth_m")
+    from .schedules import parse_schedules
+    schedules = parse_schedules(t.get("schedules", []), f"{where}.schedules")
     return HeadConfig(head_id, protocol, port, baudrate, address, camera, board, parity, float(timeout), limits,
-                      name, fov, dict(options), float(depth))
+                      name, fov, dict(options), float(depth), schedules)
 
 
 def _soft_limits(t, where: str) -> SoftLimits:

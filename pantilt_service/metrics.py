@@ -26,6 +26,12 @@ class Metrics:
         self.audit_failures = Counter("pantilt_audit_failures", "Audit records that could not be written "
                                       "(the command they record went out all the same)", registry=r)
         self.connected = Gauge("pantilt_head_connected", "1 when the head answers", ["head"], registry=r)
+        self.verification_error = Gauge("pantilt_verification_pointing_error_px",
+                                        "Median pointing error (px) of the last verification of the head's active "
+                                        "calibration (NaN: none yet)", ["head"], registry=r)
+        self.verification_drifted = Gauge("pantilt_verification_drifted",
+                                          "1 when the last verification of the active calibration said drifted, "
+                                          "0 when ok (NaN: none yet)", ["head"], registry=r)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -17,6 +17,7 @@ TIMING_MODULES = {
     "tests.dashboard.test_handoff",
     "tests.dashboard.test_run_page",
     "tests.dashboard.test_url_credentials",
+    "tests.dashboard.test_verification_panel",
     "tests.drivers.test_camera_server",
     "tests.drivers.test_contract",
     "tests.drivers.test_driver_edge_cases",
@@ -48,6 +49,7 @@ TIMING_MODULES = {
     "tests.service.test_misuse",
     "tests.service.test_slow_clients",
     "tests.service.test_velocity_limits",
+    "tests.service.test_verification",
     "tests.service.test_video",
     "tests.service.test_worker",
 }
