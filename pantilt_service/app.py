@@ -88,8 +88,8 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     app.state.auth = Auth(config.tokens)
     app.state.config = config
 
-    from .api.routes import calibrations, events, heads, moves, pointing, presets, system, targets, video
-    for r in (heads, video, moves, presets, pointing, targets, calibrations, events, system):
+    from .api.routes import calibrations, events, heads, moves, pointing, presets, registrations, system, targets, video
+    for r in (heads, video, moves, presets, pointing, targets, calibrations, registrations, events, system):
         app.include_router(r.router, prefix=API)
     video.install_access_log_filter()
     # the usual places probes and scrapers look, too

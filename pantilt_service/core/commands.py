@@ -200,6 +200,10 @@ class CenterFov:
         _speed(self.speed)
 
 
+#: "register": re-estimate only T_base_world of the active calibration (core/registration_run.py)
+RUN_KINDS = ("calibrate", "register")
+
+
 @dataclass(frozen=True)
 class StartRun:
     """Start an automated calibration run; the head is leased to it.
@@ -217,8 +221,11 @@ class StartRun:
     min_corners: int | None = None
 
     def __post_init__(self):
-        if self.kind != "calibrate":
-            raise ConfigError(f"unknown run kind {self.kind!r} (only 'calibrate')", "kind")
+        if self.kind not in RUN_KINDS:
+            raise ConfigError(f"unknown run kind {self.kind!r} (one of {', '.join(map(repr, RUN_KINDS))})", "kind")
+        if self.kind == "register":
+            from calibration.registration import check_station_count
+            check_station_count(self.stations)
 
 
 @dataclass(frozen=True)
@@ -328,7 +335,29 @@ class Ray:
 
 
 #: commands that name their heads inside (``Control.execute(None, command, ...)``)
-MULTI_HEAD = (Triangulate, Look, Ray)
+@dataclass(frozen=True)
+class Register:
+    """A registration run (``StartRun(kind="register")``) on each named head, started together."""
+    heads: tuple[str, ...]
+    stations: int | None = None
+    activate: bool = False
+    settle_s: float | None = None
+    min_corners: int | None = None
+
+    def __post_init__(self):
+        if not self.heads:
+            raise ConfigError("name one or more heads to register", "heads")
+        if len(set(self.heads)) != len(self.heads):
+            dup = sorted({h for h in self.heads if self.heads.count(h) > 1})
+            raise ConfigError(f"head {dup[0]} is named twice", "heads")
+        self.run()   # the same checks as one head's
+
+    def run(self) -> StartRun:
+        return StartRun(kind="register", stations=self.stations, activate=self.activate, settle_s=self.settle_s,
+                        min_corners=self.min_corners)
+
+
+MULTI_HEAD = (Triangulate, Look, Ray, Register)
 
 
 @dataclass(frozen=True)
@@ -352,7 +381,7 @@ ROLES_BY_COMMAND: dict[type, str] = {
     Move: "operator", Velocity: "operator", Halt: "operator", Home: "operator", SetSpeed: "operator",
     GotoPreset: "operator", SavePreset: "operator", DeletePreset: "operator", Point: "operator",
     Center: "operator", CenterFov: "operator", StartRun: "admin", CancelRun: "admin", Triangulate: "viewer",
-    Look: "operator", Ray: "viewer",
+    Look: "operator", Ray: "viewer", Register: "admin",
 }
 
 

@@ -411,7 +411,7 @@ class Control(Pointing):
         # a snapshot (the kept intrinsics' image size) and the store: not on the event loop
         rid = await loop.run_in_executor(None, start_run, self.service, w.id, cmd, name)
         params = self.service.store.get_run(rid)["params"]
-        self._audit(who, w.id, "calibrate", {"run": rid, **params}, meta)
+        self._audit(who, w.id, cmd.kind, {"run": rid, **params}, meta)
         out = run_view(self.service, rid)
         if out["state"] == "queued":
             out["state"] = "running"

@@ -25,6 +25,9 @@ MAX_NESTING = 32   # a section 4 result is a few levels deep; far deeper can't e
 
 def start_run(svc, head_id: str, cmd, who: str) -> str:
     """Start the run ``cmd`` (a ``StartRun``) on ``head_id`` for ``who``; the run's id. Refusals raise first."""
+    if cmd.kind == "register":
+        from .registration_run import start_registration
+        return start_registration(svc, head_id, cmd, who)
     w = svc.worker(head_id)
     if w.config.camera is None:   # refused before the head is leased or moved
         raise ConfigError(f"head {w.id} has no camera configured: a calibration run needs one "

@@ -105,8 +105,10 @@ class Service:
     # -- runs ---------------------------------------------------------------------------------------
     def start_run(self, head_id: str, params: dict, who: str, plan, *, activate: bool,
                   intrinsics: tuple[str, dict] | None = None, settle_s: float | None = None,
-                  min_corners: int | None = None) -> str:
-        """Start a run; ``intrinsics`` is (calibration id, its result) whose K and distortion the run keeps."""
+                  min_corners: int | None = None, make_job=None) -> str:
+        """Start a run; ``intrinsics`` is (calibration id, its result) whose K and distortion the run keeps.
+
+        ``make_job(service, run_id)``: the job of another kind of run (default a calibration's ``RunJob``)."""
         w = self.worker(head_id)
         with self._runs_lock:
             for job in self.runs.values():
@@ -118,7 +120,8 @@ class Service:
                 raise UnavailableError(f"head {head_id} is not connected ({w.state().error})")
             rid = self.store.create_run(head_id, params, who)
             w.lease(rid)
-            job = RunJob(self, rid, head_id, plan, activate, intrinsics, settle_s=settle_s, min_corners=min_corners)
+            job = (RunJob(self, rid, head_id, plan, activate, intrinsics, settle_s=settle_s, min_corners=min_corners)
+                   if make_job is None else make_job(self, rid))
             self.runs[rid] = job
         job.start()
         return rid

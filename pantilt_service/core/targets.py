@@ -34,6 +34,9 @@ async def execute(control, command, who, meta: C.Meta):
         return await look(control, command, who, meta)
     if isinstance(command, C.Ray):
         return await ray(control, command)
+    if isinstance(command, C.Register):
+        from .registration_run import register_heads
+        return await register_heads(control, command, who, meta)
     C.required_role(command)      # names what it got
     raise TypeError(f"not a multi-head command: {type(command).__name__}")
 
