@@ -37,7 +37,8 @@ def api_schema(tmp_path_factory):
     _live["live"], _live["sim"] = live, sim
     schema = schemathesis.openapi.from_dict(live.app.openapi())
     yield (schema.exclude(path="/api/v1/events").exclude(path="/api/v1/heads/{head_id}/stream.mjpeg")
-           .exclude(method="POST", path="/api/v1/heads/{head_id}/calibrations"))
+           .exclude(method="POST", path="/api/v1/heads/{head_id}/calibrations")
+           .exclude(method="POST", path="/api/v1/registrations"))   # starts runs too: the head would stay leased
     live.stop()
     pool.close()
 
