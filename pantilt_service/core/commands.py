@@ -172,9 +172,6 @@ class Center:
             raise ConfigError("depth must be positive metres", "depth")
 
 
-RUN_KINDS = ("calibrate", "verify")
-
-
 @dataclass(frozen=True)
 class CenterFov:
     """Bring the image point (x, y) to the image centre; x, y in -1..1 across the image, x right, y up
@@ -203,11 +200,17 @@ class CenterFov:
         _speed(self.speed)
 
 
+#: "verify": check the active calibration (core/verification.py); "register": re-estimate only its
+#: T_base_world (core/registration_run.py)
+RUN_KINDS = ("calibrate", "verify", "register")
+
+
 @dataclass(frozen=True)
 class StartRun:
     """Start an automated run; the head is leased to it.
 
-    ``kind``: "calibrate" (fit a calibration) or "verify" (check one, spec section 8: no fit).
+    ``kind``: "calibrate" (fit a calibration), "verify" (check one, spec section 8: no fit) or "register"
+    (re-tie a moved head: only T_base_world is re-estimated, everything else kept).
     ``intrinsics_from``: a stored calibration id whose K and distortion the run keeps (calibrate).
     ``settle_s`` / ``min_corners``: None for the run's defaults.
     ``calibration``: verify this stored calibration of the head instead of the active one.
@@ -229,7 +232,7 @@ class StartRun:
 
     def __post_init__(self):
         if self.kind not in RUN_KINDS:
-            raise ConfigError(f"unknown run kind {self.kind!r} (one of {', '.join(RUN_KINDS)})", "kind")
+            raise ConfigError(f"unknown run kind {self.kind!r} (one of {', '.join(map(repr, RUN_KINDS))})", "kind")
         _finite("drift_px", self.drift_px)
         if self.drift_px is not None and not self.drift_px > 0:
             raise ConfigError(f"drift_px must be a positive number of pixels, not {self.drift_px!r}", "drift_px")
@@ -246,6 +249,9 @@ class StartRun:
                     raise ConfigError(f"{key} is for verification runs (\"kind\": \"verify\")", key)
             if self.board_free:
                 raise ConfigError("board_free is for verification runs (\"kind\": \"verify\")", "board_free")
+        if self.kind == "register":
+            from calibration.registration import check_station_count
+            check_station_count(self.stations)
 
 
 @dataclass(frozen=True)
@@ -355,7 +361,29 @@ class Ray:
 
 
 #: commands that name their heads inside (``Control.execute(None, command, ...)``)
-MULTI_HEAD = (Triangulate, Look, Ray)
+@dataclass(frozen=True)
+class Register:
+    """A registration run (``StartRun(kind="register")``) on each named head, started together."""
+    heads: tuple[str, ...]
+    stations: int | None = None
+    activate: bool = False
+    settle_s: float | None = None
+    min_corners: int | None = None
+
+    def __post_init__(self):
+        if not self.heads:
+            raise ConfigError("name one or more heads to register", "heads")
+        if len(set(self.heads)) != len(self.heads):
+            dup = sorted({h for h in self.heads if self.heads.count(h) > 1})
+            raise ConfigError(f"head {dup[0]} is named twice", "heads")
+        self.run()   # the same checks as one head's
+
+    def run(self) -> StartRun:
+        return StartRun(kind="register", stations=self.stations, activate=self.activate, settle_s=self.settle_s,
+                        min_corners=self.min_corners)
+
+
+MULTI_HEAD = (Triangulate, Look, Ray, Register)
 
 
 @dataclass(frozen=True)
@@ -379,7 +407,7 @@ ROLES_BY_COMMAND: dict[type, str] = {
     Move: "operator", Velocity: "operator", Halt: "operator", Home: "operator", SetSpeed: "operator",
     GotoPreset: "operator", SavePreset: "operator", DeletePreset: "operator", Point: "operator",
     Center: "operator", CenterFov: "operator", StartRun: "admin", CancelRun: "admin", Triangulate: "viewer",
-    Look: "operator", Ray: "viewer",
+    Look: "operator", Ray: "viewer", Register: "admin",
 }
 
 

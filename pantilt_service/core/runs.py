@@ -40,6 +40,9 @@ def start_run(svc, head_id: str, cmd, who: str, *, extra: dict | None = None) ->
     if cmd.kind == "verify":
         from .verification import start_verification
         return start_verification(svc, head_id, cmd, who, extra=extra)
+    if cmd.kind == "register":
+        from .registration_run import start_registration
+        return start_registration(svc, head_id, cmd, who)
     w = svc.worker(head_id)
     check_runnable(w)   # refused before the head is leased or moved
     default_pan, default_tilt = default_ranges_deg(w.limits, w.resolution)
