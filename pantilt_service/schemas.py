@@ -308,8 +308,9 @@ class CalibrationStartIn(_In):
     # None: the default plan (+-40 / +-30 deg, narrowed to the head's limits)
     pan_range_deg: list[float] | None = Field(None, min_length=2, max_length=2)
     tilt_range_deg: list[float] | None = Field(None, min_length=2, max_length=2)
-    kind: Literal["calibrate", "verify"] = Field(
-        "calibrate", description="calibrate (fit a calibration) or verify (check one at 5-9 stations, no fit)")
+    kind: Literal["calibrate", "verify", "register"] = Field(
+        "calibrate", description="calibrate (fit a calibration), verify (check one at 5-9 stations, no fit) or "
+                                 "register (re-estimate only where the head's base is, 3-6 stations)")
     stations: int | None = Field(None, ge=3, le=400, description="default 25 (calibrate), 7 (verify: 5..9)")
     activate: bool = False
     calibration: str | None = Field(None, min_length=1, max_length=32, examples=["c-17"],
@@ -354,7 +355,7 @@ class RunOut(BaseModel):
     created: str
     finished: str | None
     params: dict
-    kind: Literal["calibrate", "verify"] = "calibrate"
+    kind: Literal["calibrate", "verify", "register"] = "calibrate"
 
 
 class CalibrationRow(BaseModel):
