@@ -12,6 +12,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from .core import commands as C
+
 STEPS = Field(default=None, ge=-10_000_000, le=10_000_000)
 DEG = Field(default=None, ge=-3600.0, le=3600.0, allow_inf_nan=False)
 
@@ -19,7 +21,8 @@ DEG = Field(default=None, ge=-3600.0, le=3600.0, allow_inf_nan=False)
 MAX_UNKNOWN_FIELDS = 8
 
 
-class _In(BaseModel):
+class StrictIn(BaseModel):
+    """A request body: unknown fields and booleans given for numbers are refused, naming the field."""
     model_config = ConfigDict(extra="forbid")
 
     @model_validator(mode="before")
@@ -40,6 +43,11 @@ class _In(BaseModel):
                 if isinstance(v, bool) or (isinstance(v, list) and any(isinstance(x, bool) for x in v)):
                     raise ValueError(f"{k}: {v!r} is a boolean, not a number")
         return data
+
+
+def axis(deg, steps) -> C.Axis | None:
+    """One axis of a request body (its model has checked it gives at most one of the two)."""
+    return None if deg is None and steps is None else C.Axis(deg=deg, steps=steps)
 
 
 def _takes_bool(annotation) -> bool:
@@ -102,16 +110,34 @@ class ErrorOut(BaseModel):
 
 # -- moves ---------------------------------------------------------------------------------------
 
-class MoveIn(_In):
+class SpeedIn(StrictIn):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"pan_deg_s": 30.0, "tilt_deg_s": 20.0}]})
+    pan_deg_s: float | None = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False)
+    tilt_deg_s: float | None = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _some(self):
+        if self.pan_deg_s is None and self.tilt_deg_s is None:
+            raise ValueError("give pan_deg_s and/or tilt_deg_s")
+        return self
+
+    def command(self) -> C.SetSpeed:
+        return C.SetSpeed(self.pan_deg_s, self.tilt_deg_s)
+
+
+class MoveIn(StrictIn):
     """Absolute (default) or relative; per axis degrees or steps, not both; an omitted axis stays."""
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"pan_deg": 10.0, "tilt_deg": -5.0}, {"pan_steps": 195, "tilt_steps": -97},
-        {"pan_deg": 1.0, "relative": True}]})
+        {"pan_deg": 1.0, "relative": True}, {"pan_deg": 10.0, "speed": {"pan_deg_s": 20.0}}]})
     pan_deg: float | None = DEG
     tilt_deg: float | None = DEG
     pan_steps: int | None = STEPS
     tilt_steps: int | None = STEPS
     relative: bool = False
+    speed: SpeedIn | None = Field(None, description="degrees per second of this move (and the unit's later ones); "
+                                                    "a unit that can't set it (Pelco-D) moves at its own, and the "
+                                                    "answer's speed.note says so")
 
     @model_validator(mode="after")
     def _one_per_axis(self):
@@ -122,10 +148,21 @@ class MoveIn(_In):
             raise ValueError("give at least one of pan_deg, tilt_deg, pan_steps, tilt_steps")
         return self
 
+    def command(self) -> C.Move:
+        return C.Move(axis(self.pan_deg, self.pan_steps), axis(self.tilt_deg, self.tilt_steps), relative=self.relative,
+                      speed=None if self.speed is None else self.speed.command())
+
 
 class Target(BaseModel):
     pan: AxisValue
     tilt: AxisValue
+
+
+class SpeedOut(BaseModel):
+    accepted: bool
+    pan_steps_s: float | None
+    tilt_steps_s: float | None
+    note: str | None = Field(None, description="why the unit did not take it (a Pelco-D unit moves at its own speed)")
 
 
 class MoveOut(BaseModel):
@@ -134,9 +171,10 @@ class MoveOut(BaseModel):
     accepted: bool
     target: Target
     superseded: bool = False
+    speed: SpeedOut | None = Field(None, description="the move's speed as the unit took it (only with a speed)")
 
 
-class VelocityIn(_In):
+class VelocityIn(StrictIn):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"pan_deg_s": 5.0, "tilt_deg_s": 0.0, "timeout_s": 1.0}]})
     pan_deg_s: float = Field(0.0, ge=-1000.0, le=1000.0, allow_inf_nan=False)
@@ -153,29 +191,11 @@ class VelocityOut(BaseModel):
     timeout_s: float
 
 
-class SpeedIn(_In):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"pan_deg_s": 30.0, "tilt_deg_s": 20.0}]})
-    pan_deg_s: float | None = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False)
-    tilt_deg_s: float | None = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False)
-
-    @model_validator(mode="after")
-    def _some(self):
-        if self.pan_deg_s is None and self.tilt_deg_s is None:
-            raise ValueError("give pan_deg_s and/or tilt_deg_s")
-        return self
-
-
-class SpeedOut(BaseModel):
-    accepted: bool
-    pan_steps_s: float | None
-    tilt_steps_s: float | None
-
-
 class HaltOut(BaseModel):
     halted: bool
 
 
-class JogMessage(_In):
+class JogMessage(StrictIn):
     pan: float = Field(0.0, ge=-1.0, le=1.0, allow_inf_nan=False)
     tilt: float = Field(0.0, ge=-1.0, le=1.0, allow_inf_nan=False)
     speed: float = Field(0.5, ge=0.0, le=1.0, allow_inf_nan=False)
@@ -200,7 +220,7 @@ def check_preset_name(v: str) -> str:
                      "digit and not ending with a space")
 
 
-class PresetIn(_In):
+class PresetIn(StrictIn):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"name": "door"}, {"name": "gate", "pan_deg": 12.5, "tilt_deg": -3.0}]})
     name: str = Field(min_length=1, max_length=64)
@@ -221,6 +241,9 @@ class PresetIn(_In):
                 raise ValueError(f"give {axis}_deg or {axis}_steps, not both")
         return self
 
+    def command(self) -> C.SavePreset:
+        return C.SavePreset(self.name, axis(self.pan_deg, self.pan_steps), axis(self.tilt_deg, self.tilt_steps))
+
 
 class PresetOut(BaseModel):
     name: str
@@ -234,7 +257,7 @@ class PresetOut(BaseModel):
 Finite = Field(allow_inf_nan=False, ge=-1e6, le=1e6)
 
 
-class PointIn(_In):
+class PointIn(StrictIn):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"world": [0.7, 0.5, 0.0]}, {"world": [0.7, 0.5, 0.0], "pixel": [400, 300]}]})
     world: list[float] = Field(min_length=3, max_length=3, description="metres, world (board) frame")
@@ -251,7 +274,7 @@ class PointIn(_In):
         return v
 
 
-class CenterIn(_In):
+class CenterIn(StrictIn):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"pixel": [900, 300]},
                                                                               {"pixel": [900, 300], "depth": 2.5}]})
     pixel: list[float] = Field(min_length=2, max_length=2)
@@ -287,7 +310,7 @@ class PointOut(BaseModel):
 
 # -- calibrations ----------------------------------------------------------------------------------
 
-class CalibrationStartIn(_In):
+class CalibrationStartIn(StrictIn):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"pan_range_deg": [-35, 35], "tilt_range_deg": [-22, 22], "stations": 25, "activate": True},
         {"stations": 25, "activate": True, "intrinsics_from": "c-17"}]})

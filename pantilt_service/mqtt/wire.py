@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from ..core import commands as C
 from ..core.errors import ConfigError, LimitError, error_kind
-from ..schemas import PRESET_NAME, CenterIn, MoveIn, PointIn, PresetIn, VelocityIn, _In
+from ..schemas import PRESET_NAME, CenterIn, MoveIn, PointIn, PresetIn, SpeedIn, StrictIn, VelocityIn
 
 STATUS_BY_KIND: dict[str, int] = {
     "not_found": 404, "unauthorized": 401, "forbidden": 403, "busy": 409, "no_calibration": 409,
@@ -36,7 +36,7 @@ MAX_REQUEST_ID = 128
 MAX_ERRORS = 50
 
 
-class PresetName(_In):
+class PresetName(StrictIn):
     """``cmd/preset`` going to (default) or deleting a stored preset: its name."""
     model_config = ConfigDict(extra="forbid")
     name: str = Field(min_length=1, max_length=64)
@@ -48,6 +48,11 @@ class PresetName(_In):
             raise ValueError("a preset name is 1-64 letters, digits, space, '_', '.', '-' starting with a "
                              "letter or digit")
         return v
+
+
+class PresetGoto(PresetName):
+    """``cmd/preset`` going to a preset: its name, and optionally the speed to go at (as ``cmd/move``'s)."""
+    speed: SpeedIn | None = None
 
 
 class Empty(BaseModel):
@@ -70,10 +75,6 @@ class Refused(Exception):
         self.body = {"detail": detail, "error": kind, **extra}
 
 
-def _axis(deg, steps) -> C.Axis | None:
-    return None if deg is None and steps is None else C.Axis(deg=deg, steps=steps)
-
-
 def _validate(model: type[BaseModel], body: dict, rid):
     try:
         return model.model_validate(body)
@@ -89,8 +90,7 @@ def _validate(model: type[BaseModel], body: dict, rid):
 def command_for(verb: str, body: dict, rid=None):
     """The core command of ``verb`` with REST body ``body`` (request_id and expires_at removed)."""
     if verb == "move":
-        b = _validate(MoveIn, body, rid)
-        return C.Move(_axis(b.pan_deg, b.pan_steps), _axis(b.tilt_deg, b.tilt_steps), relative=b.relative)
+        return _validate(MoveIn, body, rid).command()
     if verb == "velocity":
         b = _validate(VelocityIn, body, rid)
         return C.Velocity(b.pan_deg_s, b.tilt_deg_s, b.timeout_s)
@@ -109,12 +109,12 @@ def command_for(verb: str, body: dict, rid=None):
         body = dict(body)
         action = body.pop("action", "goto")
         if action == "goto":
-            return C.GotoPreset(_validate(PresetName, body, rid).name)
+            b = _validate(PresetGoto, body, rid)
+            return C.GotoPreset(b.name, speed=None if b.speed is None else b.speed.command())
         if action == "delete":
             return C.DeletePreset(_validate(PresetName, body, rid).name)
         if action == "save":
-            b = _validate(PresetIn, body, rid)
-            return C.SavePreset(b.name, _axis(b.pan_deg, b.pan_steps), _axis(b.tilt_deg, b.tilt_steps))
+            return _validate(PresetIn, body, rid).command()
         raise Refused("validation", f"action must be 'goto' (the default), 'save' or 'delete', not {action!r}", rid)
     from .topics import VERBS
     raise Refused("unknown_verb", f"no command {verb!r}; the verbs are {', '.join(VERBS)}", rid)

@@ -142,3 +142,30 @@ def test_mosquitto_pub_and_sub_drive_a_head(host, broker):
         ["mosquitto_sub", *base, "-t", f"pantilt/lab1/{host.head}/state", "-C", "1", "-W", "5"],
         capture_output=True, text=True, timeout=10).stdout)["pan"]["steps"] == 321, 5, what="retained state 321")
     assert json.loads(state.stdout)["id"] == host.head
+
+
+def test_move_and_preset_goto_carry_a_speed_and_pelco_d_says_it_moves_at_its_own(mqtt_serve, client):
+    flir, pelco = mqtt_serve("lab1", "flir-ptu"), mqtt_serve("lab2", "pelco-d")
+    c = client("op", "pantilt/+/+/reply")
+    axes, res = flir.sims[0].sim.engine.axes, 185.1428 / 3600
+    r = c.command("lab1", flir.head, "move", {"pan_deg": 4.0, "speed": {"pan_deg_s": 20.0, "tilt_deg_s": 10.0}})
+    assert r["status"] == 202 and r["body"]["speed"]["accepted"] is True, r
+    assert (axes["pan"].desired_speed, axes["tilt"].desired_speed) == (round(20.0 / res), round(10.0 / res))
+    flir.live.wait_idle(flir.head)
+    assert c.command("lab1", flir.head, "preset", {"action": "save", "name": "door"})["status"] == 201
+    r = c.command("lab1", flir.head, "preset", {"name": "door", "speed": {"pan_deg_s": 30.0}})
+    assert r["status"] == 202 and r["body"]["speed"]["pan_steps_s"] == pytest.approx(30.0 / res, abs=0.01), r
+    assert axes["pan"].desired_speed == round(30.0 / res)
+    flir.live.wait_idle(flir.head)
+    # a speed where none belongs, or one that can't be, is refused by name and nothing is sent
+    sent = len(flir.moves_on_wire())
+    for verb, body in (("preset", {"action": "delete", "name": "door", "speed": {"pan_deg_s": 5.0}}),
+                       ("move", {"pan_deg": 1.0, "speed": {"pan_deg_s": -5.0}})):
+        r = c.command("lab1", flir.head, verb, body)
+        assert r["status"] == 422 and "speed" in r["body"]["detail"], r
+    assert len(flir.moves_on_wire()) == sent
+    # Pelco-D can't set a position move's speed: the move goes at the unit's own, and the reply says so
+    r = c.command("lab2", pelco.head, "move", {"pan_steps": 300, "speed": {"pan_deg_s": 20.0}})
+    assert r["status"] == 202 and r["body"]["speed"]["accepted"] is False and r["body"]["speed"]["note"], r
+    pelco.live.wait_idle(pelco.head)
+    assert pelco.worker().state().pan_steps == 300

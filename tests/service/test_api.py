@@ -534,6 +534,38 @@ def test_flir_head_moves_speed_and_velocity(sim_factory, serve_factory, config_f
     assert not sim.sim.head.moving(time.monotonic()) and sim.true_steps()[0] < before[0] - 10
 
 
+def test_a_move_may_carry_a_speed_and_a_pelco_head_says_it_moves_at_its_own(sim_factory, serve_factory,
+                                                                            config_factory):
+    flir, pelco = sim_factory("flir-ptu", camera=False), sim_factory("pelco-d", camera=False)
+    live = serve_factory(config_factory([flir, pelco], ids=["ptu1", "pelco1"]))
+    for h in ("ptu1", "pelco1"):
+        live.wait_connected(h)
+    c, res = live.client, 185.1428 / 3600
+    axes = flir.sim.engine.axes
+    r = c.post("/heads/ptu1/move", json={"pan_deg": 5.0, "speed": {"pan_deg_s": 20.0, "tilt_deg_s": 10.0}})
+    assert r.status_code == 202, r.text
+    sp = r.json()["speed"]
+    assert sp["accepted"] is True and sp["pan_steps_s"] == pytest.approx(20.0 / res, abs=0.01)
+    assert (axes["pan"].desired_speed, axes["tilt"].desired_speed) == (round(20.0 / res), round(10.0 / res))
+    live.wait_idle("ptu1")
+    assert flir.true_steps()[0] == pytest.approx(round(5.0 / res), abs=0.5)
+    # a speed the body can't mean is refused by name, and nothing moves
+    before = flir.true_steps()
+    for bad in ({"pan_deg": 1.0, "speed": {"pan_deg_s": 0}}, {"pan_deg": 1.0, "speed": {}},
+                {"pan_deg": 1.0, "speed": {"pan_deg_s": 5, "zoom": 1}}):
+        r = c.post("/heads/ptu1/move", json=bad)
+        assert r.status_code == 422 and "speed" in r.json()["detail"], (bad, r.text)
+    time.sleep(0.2)
+    assert flir.true_steps() == before
+    # Pelco-D can't set a position move's speed: the move goes anyway, and the answer says why
+    r = c.post("/heads/pelco1/move", json={"pan_steps": 300, "speed": {"pan_deg_s": 20.0}})
+    assert r.status_code == 202, r.text
+    assert r.json()["speed"]["accepted"] is False and r.json()["speed"]["note"]
+    live.wait_idle("pelco1")
+    assert pelco.true_steps()[0] == pytest.approx(300, abs=0.5)
+    assert c.post("/heads/ptu1/move", json={"pan_deg": 0.0}).json()["speed"] is None     # none asked, none said
+
+
 def test_snapshot_of_a_head_without_camera_is_404_not_an_outage(sim_factory, serve_factory):
     from tests.service.conftest import make_config
     sim = sim_factory("pelco-d", camera=False)

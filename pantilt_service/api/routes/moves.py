@@ -10,7 +10,7 @@ import uuid
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 from pydantic import ValidationError
 
-from ...core.commands import Axis, Halt, Home, Meta, Move, SetSpeed, Velocity, required_role
+from ...core.commands import Halt, Home, Meta, Velocity, required_role
 from ...core.control import Control
 from ...core.errors import Forbidden, PanTiltError, Unauthorized, error_kind
 from ...schemas import ErrorOut, HaltOut, JogMessage, MoveIn, MoveOut, SpeedIn, SpeedOut, VelocityIn, VelocityOut
@@ -26,16 +26,10 @@ ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": Err
           503: {"model": ErrorOut}, 504: {"model": ErrorOut}}
 
 
-def axis(deg, steps) -> Axis | None:
-    """One axis of a request body (pydantic has checked it gives at most one of the two)."""
-    return None if deg is None and steps is None else Axis(deg=deg, steps=steps)
-
-
 @router.post("/heads/{head_id}/move", status_code=status.HTTP_202_ACCEPTED, response_model=MoveOut,
-             responses=ERRORS, summary="absolute or relative move, degrees or steps; returns once sent")
+             responses=ERRORS, summary="absolute or relative move, degrees or steps, optionally at a speed; returns once sent")
 async def move(body: MoveIn, control: ControlDep, head: HeadDep, who: OperatorDep):
-    cmd = Move(axis(body.pan_deg, body.pan_steps), axis(body.tilt_deg, body.tilt_steps), relative=body.relative)
-    return (await control.execute(head.id, cmd, who)).as_dict()
+    return (await control.execute(head.id, body.command(), who)).as_dict()
 
 
 @router.post("/heads/{head_id}/velocity", status_code=status.HTTP_202_ACCEPTED, response_model=VelocityOut,
@@ -60,7 +54,7 @@ async def home(control: ControlDep, head: HeadDep, who: OperatorDep):
 @router.put("/heads/{head_id}/speed", response_model=SpeedOut, responses=ERRORS,
             summary="top speed of position moves")
 async def speed(body: SpeedIn, control: ControlDep, head: HeadDep, who: OperatorDep):
-    return (await control.execute(head.id, SetSpeed(body.pan_deg_s, body.tilt_deg_s), who)).as_dict()
+    return (await control.execute(head.id, body.command(), who)).as_dict()
 
 
 @router.websocket("/heads/{head_id}/jog")

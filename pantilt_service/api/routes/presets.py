@@ -7,10 +7,10 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Response, status
 from pydantic import AfterValidator
 
-from ...core.commands import DeletePreset, GotoPreset, SavePreset
+from ...core.commands import DeletePreset, GotoPreset
 from ...schemas import ErrorOut, MoveOut, PresetIn, PresetOut, check_preset_name
 from ..deps import ControlDep, HeadDep, OperatorDep, ViewerDep
-from .moves import ERRORS, axis
+from .moves import ERRORS
 
 router = APIRouter(tags=["presets"])
 
@@ -25,8 +25,7 @@ def list_presets(control: ControlDep, head: HeadDep, _who: ViewerDep):
 @router.post("/heads/{head_id}/presets", status_code=status.HTTP_201_CREATED, response_model=PresetOut,
              responses=ERRORS, summary="save a preset: the given position, or the current one")
 async def save_preset(body: PresetIn, control: ControlDep, head: HeadDep, who: OperatorDep):
-    cmd = SavePreset(body.name, axis(body.pan_deg, body.pan_steps), axis(body.tilt_deg, body.tilt_steps))
-    return (await control.execute(head.id, cmd, who)).as_dict()
+    return (await control.execute(head.id, body.command(), who)).as_dict()
 
 
 @router.post("/heads/{head_id}/presets/{name}/goto", status_code=status.HTTP_202_ACCEPTED, response_model=MoveOut,
