@@ -236,11 +236,15 @@ class Meta:
     origin: "rest" | "jog" | "cli" | "onvif" | "mqtt", recorded in the audit log.
     session: a continuous-control session (a jog socket, an ONVIF client's continuous moves):
         the audit log records its first command, not every keep-alive that follows.
+    halt_count: the head's ``Control.halt_count`` when the command reached its door, for a door
+        that queues commands before it calls ``execute`` (MQTT's per-head lanes): a halt since then
+        voids it (``Superseded``, never executed), as it voids the moves already queued in the core.
     """
     request_id: str | None = None
     expires_at: float | None = None
     origin: str = "rest"
     session: str | None = None
+    halt_count: int | None = None
 
 
 ROLES_BY_COMMAND: dict[type, str] = {

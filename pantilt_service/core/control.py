@@ -169,8 +169,9 @@ class Control(Pointing):
             C.required_role(command)   # names what it got
         self._authorise(who, command)
         self._admit(w.id, meta)
-        # a halt that lands while this command is still being worked out (a solve, a lookup) cancels it
-        token = ARRIVAL.set((w.id, w.halt_count))
+        # a halt that lands while this command is still being worked out (a solve, a lookup), or since it
+        # reached a door that queued it, cancels it
+        token = ARRIVAL.set((w.id, w.halt_count if meta.halt_count is None else meta.halt_count))
         try:
             return await handler(w, command, who, meta)
         finally:
@@ -191,6 +192,10 @@ class Control(Pointing):
             except asyncio.TimeoutError:
                 raise CommandTimeout(f"head {head_id}: the command did not finish within {timeout:.0f} s") from None
         return asyncio.run(bounded())
+
+    def halt_count(self, head_id: str) -> int:
+        """How many halts the head has had: a door that queues commands puts it in their ``Meta.halt_count``."""
+        return self.service.worker(head_id).halt_count
 
     def halt_now(self, head_id: str, who, reason: str = "halt", meta: C.Meta | None = None) -> HaltOutcome:
         """Stop now, synchronously: pending moves are dropped and the halt goes ahead of anything on the port."""
@@ -217,8 +222,11 @@ class Control(Pointing):
             raise Forbidden(f"this needs the {need} role; the caller has {getattr(who, 'role', None)}")
 
     def _admit(self, head_id: str, meta: C.Meta) -> None:
-        """Expired and duplicated commands are refused here, before anything is queued."""
+        """Expired, duplicated and halted-since-arrival commands are refused here, before anything is queued."""
         now = time.time()
+        if meta.halt_count is not None and meta.halt_count != self.service.worker(head_id).halt_count:
+            raise Superseded(f"head {head_id} was halted after this command arrived and before it was executed; "
+                             "nothing was done")
         if meta.expires_at is not None and now > meta.expires_at:
             raise Expired(f"the command expired {now - meta.expires_at:.3f} s before it arrived (expires_at "
                           f"{meta.expires_at}); nothing was done")

@@ -20,6 +20,7 @@ the state is republished. The rules (roles, leases, limits, expiry, duplicates) 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import queue
@@ -51,11 +52,9 @@ class _Lane:
     def __init__(self, adapter: "MqttAdapter", head: str):
         self.adapter, self.head = adapter, head
         self.q: queue.Queue = queue.Queue(LANE_DEPTH)
-        self.halts = 0          # halts seen; a queued command older than the newest halt is void
         self.thread = threading.Thread(target=self._run, name=f"mqtt-lane-{head}", daemon=True)
 
     def put(self, item: dict) -> bool:
-        item["halts"] = self.halts
         try:
             self.q.put_nowait(item)
             return True
@@ -162,6 +161,8 @@ class MqttAdapter:
         if lane is None:
             return self._reply(item, rid, 404, {"detail": f"no head {head!r} at site {self.site} (heads: "
                                                           f"{', '.join(self.heads) or 'none'})", "error": "not_found"})
+        # a halt after this arrival voids it while it waits in the lane: the core's rule (Meta.halt_count)
+        item["halt_count"] = self.control.halt_count(head)
         if verb == "halt":   # also while stopping: a halt always halts
             return self._halt(lane, item)
         if not self._running:
@@ -180,7 +181,6 @@ class MqttAdapter:
 
     def _halt(self, lane: _Lane, item: dict) -> None:
         """Halt in the network thread: before anything queued, and voiding it."""
-        lane.halts += 1
         try:
             parsed = wire.parse("halt", item["payload"], correlation=item["correlation"])
             rid, meta = parsed.request_id, parsed.meta
@@ -200,13 +200,9 @@ class MqttAdapter:
                                 expiry_interval=item["expiry"], received_at=item["received"])
         except wire.Refused as e:
             return self._reply(item, e.request_id, wire.status_of(e.kind), e.body)
-        if item["halts"] != lane.halts:
-            return self._reply(item, parsed.request_id, wire.status_of("superseded"),
-                               {"detail": f"head {lane.head} was halted after this command arrived and before it "
-                                          "was executed; nothing was done", "error": "superseded"})
+        meta = dataclasses.replace(parsed.meta, halt_count=item["halt_count"])
         try:
-            out = self.control.execute_sync(lane.head, parsed.command, item["who"], parsed.meta,
-                                            timeout=COMMAND_TIMEOUT_S)
+            out = self.control.execute_sync(lane.head, parsed.command, item["who"], meta, timeout=COMMAND_TIMEOUT_S)
         except PanTiltError as e:
             return self._reply(item, parsed.request_id, *wire.error_body(e))
         except Exception as e:   # a bug: the caller hears of it, the lane goes on

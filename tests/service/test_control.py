@@ -23,7 +23,7 @@ from pantilt_service.config import Config, HeadConfig
 from pantilt_service.core.commands import (Axis, Center, CenterFov, GotoPreset, Halt, Meta, Move, SavePreset, SetSpeed,
                                            StartRun, Velocity, required_role)
 from pantilt_service.core.control import Control
-from pantilt_service.core.errors import (Duplicate, Expired, Forbidden, LimitError, NoCalibration, NotFound,
+from pantilt_service.core.errors import (Duplicate, Expired, Forbidden, LimitError, NoCalibration, NotFound, Superseded,
                                          error_kind)
 from pantilt_service.core.service import Service
 from pantilt_service.store import Store
@@ -235,3 +235,17 @@ def test_an_uncalibrated_fov_move_turns_through_the_nominal_lens_the_right_way(c
     before = math.hypot(u - truth.K[0, 2], v - truth.K[1, 2])
     assert math.hypot(uv[0] - truth.K[0, 2], uv[1] - truth.K[1, 2]) < 0.1 * before
     assert core.service.store.audit_log("ptu1")[0]["detail"]["uncalibrated"] is True
+
+
+def test_a_command_a_door_held_while_a_halt_came_is_void_and_never_sent(core):
+    # a door that queues (MQTT's lanes) passes the halt count from when the command reached it
+    arrived = core.halt_count("ptu1")
+    core.halt_now("ptu1", OPERATOR, meta=Meta(origin="rest"))      # any door's halt, while it waits
+    with pytest.raises(Superseded, match="halted after this command arrived"):
+        run(core.execute("ptu1", Move(Axis(steps=500)), OPERATOR, Meta(origin="mqtt", halt_count=arrived)))
+    with pytest.raises(Superseded):
+        run(core.execute("ptu1", SavePreset("late"), OPERATOR, Meta(origin="mqtt", halt_count=arrived)))
+    time.sleep(0.3)
+    assert moves_on_wire(core) == [] and core.presets("ptu1") == []
+    out = run(core.execute("ptu1", Move(Axis(steps=50)), OPERATOR, Meta(halt_count=core.halt_count("ptu1"))))
+    assert out.accepted and not out.superseded
