@@ -15,7 +15,7 @@ from ...core.control import Control
 from ...core.errors import Forbidden, PanTiltError, Unauthorized, error_kind
 from ...schemas import ErrorOut, HaltOut, JogMessage, MoveIn, MoveOut, SpeedIn, SpeedOut, VelocityIn, VelocityOut
 from ..deps import ControlDep, HeadDep, OperatorDep
-from ..units import JOG_MAX_DEG_S
+from ...core.angles import JOG_MAX_DEG_S
 
 log = logging.getLogger("pantilt.api")
 router = APIRouter(tags=["moves"])
