@@ -18,13 +18,14 @@ import asyncio
 import os
 import re
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import httpx
+
+from _common import pct, started, stop_all
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,26 +44,7 @@ uvicorn.Server(uvicorn.Config(app, log_level="info", access_log=True)).run(socke
 '''
 
 
-def start(cmd, pattern=r"(http://127\.0\.0\.1:\d+)/ ", env=None, cwd=None):
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=cwd)
-    end = time.monotonic() + 30
-    while time.monotonic() < end:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        m = re.search(pattern, line)
-        if m:
-            # keep draining its output (the access log), or the pipe fills and the server stalls
-            import threading
-            threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
-            return proc, m.group(1)
-    proc.kill()
-    raise RuntimeError(f"{cmd[:4]} did not start")
-
-
-def pct(values, q):
-    v = sorted(values)
-    return v[min(len(v) - 1, int(round(q * (len(v) - 1))))] if v else float("nan")
+URL = r"(http://127\.0\.0\.1:\d+)/ "
 
 
 async def load(url: str, head: str, clients: int, seconds: float, moves: bool) -> dict:
@@ -131,9 +113,10 @@ def main(argv=None) -> int:
     head = "ptu1" if args.protocol == "flir-ptu" else "pelco1"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     with tempfile.TemporaryDirectory() as tmp:
-        svc, url = start([sys.executable, "-m", "pantilt_service.cli", "demo", "--port", "0", "--protocol",
-                          args.protocol, "--database", str(Path(tmp) / "bench.db")], env=env, cwd=tmp)
-        bare, bare_url = start([sys.executable, "-c", BARE], env=env)
+        svc, url = started([sys.executable, "-m", "pantilt_service.cli", "demo", "--port", "0", "--protocol",
+                            args.protocol, "--database", str(Path(tmp) / "bench.db")], URL, env=env, cwd=tmp,
+                           timeout=30)
+        bare, bare_url = started([sys.executable, "-c", BARE], URL, env=env, timeout=30)
         try:
             end = time.monotonic() + 15
             while not httpx.get(f"{url}/api/v1/heads/{head}").json()["connected"]:
@@ -145,12 +128,7 @@ def main(argv=None) -> int:
             s = asyncio.run(load(url, head, args.clients, args.seconds, True))
             b = asyncio.run(load(bare_url, head, args.clients, args.seconds, False))
         finally:
-            for p in (svc, bare):
-                p.terminate()
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            stop_all(svc, bare)
     print(f"api_load: {args.clients} concurrent readers of GET /heads/{head} for {args.seconds:g} s "
           f"({args.protocol} simulator, moves at 5 Hz alongside)")
     print(f"  service : {s['rps']:8.0f} req/s  p50 {s['p50_ms']:6.2f} ms  p99 {s['p99_ms']:6.2f} ms  "

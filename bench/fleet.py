@@ -20,7 +20,6 @@ import argparse
 import datetime as dt
 import json
 import os
-import re
 import statistics
 import subprocess
 import sys
@@ -31,10 +30,11 @@ from pathlib import Path
 
 import httpx
 
+from _common import pct, started, stop_all
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 RIG = ROOT / "drivers" / "sim" / "rigs" / "ptu-d46.toml"
-MOVE_FRAME = re.compile(r"^(PP|TP)-?\d+")
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 
 SIM_FARM = r'''
@@ -44,27 +44,6 @@ sims = [Simulator(sys.argv[2]) for _ in range(int(sys.argv[1]))]
 print(json.dumps([f"socket://%s:%d" % s.start_tcp("127.0.0.1", 0) for s in sims]), flush=True)
 sys.stdin.read()
 '''
-
-
-def started(cmd, pattern, env=ENV, cwd=None, stdin=None):
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=cwd,
-                            stdin=stdin)
-    end = time.monotonic() + 60
-    while time.monotonic() < end:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        m = re.search(pattern, line)
-        if m:
-            threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
-            return proc, m.group(1)
-    proc.kill()
-    raise RuntimeError(f"{cmd[:4]} did not start")
-
-
-def pct(values, q):
-    v = sorted(values)
-    return v[min(len(v) - 1, int(round(q * (len(v) - 1))))] if v else float("nan")
 
 
 def iso_s(t: str) -> float:
@@ -110,7 +89,7 @@ def run(n_hosts: int, per_host: int, samples: int, tmp: Path) -> dict:
     procs = []
     try:
         farm, urls = started([sys.executable, "-c", SIM_FARM, str(n_hosts * per_host), str(RIG)], r"^(\[.*\])$",
-                             stdin=subprocess.PIPE)
+                             env=ENV, stdin=subprocess.PIPE)
         procs.append(farm)
         urls = json.loads(urls)
         from drivers.sim.rig import load_rig
@@ -140,7 +119,7 @@ password = "{site}-password-0123"
 keepalive_s = 10
 ''')
             p, url = started([sys.executable, "-m", "pantilt_service.cli", "serve", "--config", str(cfg)],
-                             r"(http://127\.0\.0\.1:\d+)/ ")
+                             r"(http://127\.0\.0\.1:\d+)/ ", env=ENV)
             procs.append(p)
             hosts[site] = url
         fp, fleet = started([sys.executable, "-m", "pantilt_service.cli", "fleet", "--mqtt",
@@ -219,15 +198,7 @@ keepalive_s = 10
                 "state_host_ms": [1e3 * x for x in lat_host], "idle_cpu": idle_cpu, "busy_cpu": busy_cpu,
                 "moves": moves}
     finally:
-        for p in procs:
-            if p.stdin:
-                p.stdin.close()
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(*procs)
         broker.stop()
 
 

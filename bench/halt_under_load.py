@@ -31,9 +31,10 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
+
+from _common import stop_all
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -296,11 +297,7 @@ def main(argv=None) -> int:
                 res = phase(name, kinds, port, base, sim, halts, args.trials)
                 rows.append((name, res, time.monotonic() - t0))
         finally:
-            svc.terminate()
-            try:
-                svc.wait(10)
-            except subprocess.TimeoutExpired:
-                svc.kill()
+            stop_all(svc)
             sim.close()
 
     idle = {k: summary(rows[0][1], k) for k in ("respond", "unit", "rest")}

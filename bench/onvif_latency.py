@@ -25,12 +25,13 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 import httpx
+
+from _common import drain, stop_all
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -90,7 +91,7 @@ def start_service(cfg: Path):
     if not (rest and onvif):
         proc.kill()
         raise RuntimeError("pantilt serve did not start")
-    threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()   # keep draining the log
+    drain(proc)
     return proc, rest, onvif
 
 
@@ -201,11 +202,7 @@ def main(argv=None) -> int:
             lat = latencies(rest_url, onvif_url, args.samples)
             rps = asyncio.run(throughput(rest_url, onvif_url, args.clients, args.seconds))
         finally:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_all(proc)
 
     def med(k):
         return 1e3 * statistics.median(lat[k]) if lat[k] else float("nan")
