@@ -18,10 +18,8 @@ def host(mqtt_serve):
 
 
 def upload_truth(host):
-    from calibration.result import result_from_model
-    sim = host.sims[0]
-    result = json.loads(json.dumps(result_from_model(sim.rig.model(), head=host.head, rms_px=0.1, stations=20),
-                                   default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o)))
+    from tests.service.conftest import truth_result
+    result = truth_result(host.sims[0], host.head)
     r = host.live.client.put(f"/heads/{host.head}/calibration", json=result)
     assert r.status_code == 200, r.text
 

@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 from dataclasses import dataclass
 
 import pytest
 
-from tests.service.conftest import Live, SimPool, make_config
+from tests.service.conftest import Live, SimPool, make_config, truth_result
 
 USER, PASSWORD = "nvr", "nvr-operator-pw"
 VIEWER, VIEWER_PASSWORD = "watcher", "watcher-viewer-pw"
@@ -69,15 +68,6 @@ def arun(fn, *args, timeout: float = 60.0):
     return asyncio.run(asyncio.wait_for(fn(*args), timeout))
 
 
-def _np(x):
-    import numpy as np
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    raise TypeError(type(x))
-
-
 @dataclass
 class Device:
     sim: object
@@ -114,9 +104,7 @@ class Device:
 
     def upload_truth(self) -> str:
         """The simulator rig's true model as the head's active calibration (as tests/service/test_api.py does)."""
-        from calibration.result import result_from_model
-        result = json.loads(json.dumps(result_from_model(self.sim.rig.model(), head=self.head, rms_px=0.1,
-                                                         stations=20), default=_np))
+        result = truth_result(self.sim, self.head)
         r = self.live.client.put(f"/heads/{self.head}/calibration", json=result)
         assert r.status_code == 200, r.text
         return r.json()["id"]

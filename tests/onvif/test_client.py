@@ -7,6 +7,7 @@ what the service reports, and MoveStatus against them too: IDLE only once the he
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 
 import httpx
@@ -21,10 +22,16 @@ DEG_TRANS = "http://www.onvif.org/ver10/tptz/PanTiltSpaces/SphericalTranslationS
 DEG_VEL = "http://www.onvif.org/ver10/tptz/PanTiltSpaces/VelocitySpaceDegrees"
 
 
+@contextlib.asynccontextmanager
 async def services(dev):
+    """(camera, device management, media, PTZ) of the device, the camera closed on the way out."""
     cam = dev.camera()
-    await cam.update_xaddrs()
-    return cam, await cam.create_devicemgmt_service(), await cam.create_media_service(), await cam.create_ptz_service()
+    try:
+        await cam.update_xaddrs()
+        yield cam, await cam.create_devicemgmt_service(), await cam.create_media_service(), \
+            await cam.create_ptz_service()
+    finally:
+        await cam.close()
 
 
 async def idle(ptz, head, timeout=15.0):
@@ -48,8 +55,7 @@ def generic(steps, lim):
 
 def test_device_media_and_ptz_describe_the_head(device):
     async def body():
-        cam, dev, media, ptz = await services(device)
-        try:
+        async with services(device) as (cam, dev, media, ptz):
             ns = set(cam.xaddrs)
             assert {"http://www.onvif.org/ver10/media/wsdl", "http://www.onvif.org/ver20/ptz/wsdl"} <= ns
             info = await dev.GetDeviceInformation()
@@ -73,15 +79,12 @@ def test_device_media_and_ptz_describe_the_head(device):
             assert node.token == device.head and node.HomeSupported
             sc = await ptz.GetServiceCapabilities()
             assert sc._attr_1["MoveStatus"] == "true"                    # Frigate needs MoveStatus for autotracking
-        finally:
-            await cam.close()
     arun(body)
 
 
 def test_snapshot_uri_is_fetched_as_a_jpeg_and_the_stream_uri_names_the_head(device):
     async def body():
-        cam, dev, media, ptz = await services(device)
-        try:
+        async with services(device) as (cam, dev, media, ptz):
             uri = (await media.GetSnapshotUri({"ProfileToken": device.head})).Uri
             assert uri == f"{device.live.url}/api/v1/heads/{device.head}/snapshot"
             r = httpx.get(uri, timeout=10)
@@ -94,8 +97,6 @@ def test_snapshot_uri_is_fetched_as_a_jpeg_and_the_stream_uri_names_the_head(dev
             with pytest.raises(Fault) as e:
                 await media.GetSnapshotUri({"ProfileToken": "nope"})
             assert subcodes(e.value) == ["InvalidArgVal", "NoProfile"]
-        finally:
-            await cam.close()
     arun(body)
 
 
@@ -104,8 +105,7 @@ def test_absolute_moves_land_on_target_and_move_status_is_idle_only_once_stopped
     lim = device.live.client.get(f"/heads/{h}").json()["limits"]
 
     async def body():
-        cam, dev, media, ptz = await services(device)
-        try:
+        async with services(device) as (cam, dev, media, ptz):
             await ptz.AbsoluteMove({"ProfileToken": h, "Position": {"PanTilt": {"x": 0.3, "y": -0.2}}})
             (plo, phi), (tlo, thi) = lim["pan_steps"], lim["tilt_steps"]
             target = (round(plo + 1.3 / 2 * (phi - plo)), round(tlo + 0.8 / 2 * (thi - tlo)))
@@ -149,8 +149,6 @@ def test_absolute_moves_land_on_target_and_move_status_is_idle_only_once_stopped
             assert subcodes(e.value) == ["InvalidArgVal", "NoZoom"]
             await asyncio.sleep(0.2)
             assert device.true_steps() == before
-        finally:
-            await cam.close()
     arun(body)
 
 
@@ -158,8 +156,7 @@ def test_relative_moves_in_generic_and_degree_spaces(device):
     h = device.head
 
     async def body():
-        cam, dev, media, ptz = await services(device)
-        try:
+        async with services(device) as (cam, dev, media, ptz):
             await idle(ptz, h)
             p0, t0 = device.true_steps()
             lim = device.live.client.get(f"/heads/{h}").json()["limits"]
@@ -178,8 +175,6 @@ def test_relative_moves_in_generic_and_degree_spaces(device):
             await ptz.RelativeMove({"ProfileToken": h, "Translation": {"PanTilt": {"x": 0, "y": 0}, "Zoom": {"x": 0}}})
             await asyncio.sleep(0.2)
             assert device.true_steps() == before
-        finally:
-            await cam.close()
     arun(body)
 
 
@@ -187,8 +182,7 @@ def test_continuous_move_stops_by_its_timeout_and_stop_stops_at_once(device):
     h = device.head
 
     async def body():
-        cam, dev, media, ptz = await services(device)
-        try:
+        async with services(device) as (cam, dev, media, ptz):
             await idle(ptz, h)
             start = device.true_steps()
             t0 = time.monotonic()
@@ -225,8 +219,6 @@ def test_continuous_move_stops_by_its_timeout_and_stop_stops_at_once(device):
             with pytest.raises(Fault) as e:
                 await ptz.ContinuousMove({"ProfileToken": h, "Velocity": {"Zoom": {"x": 0.5}}})
             assert subcodes(e.value) == ["InvalidArgVal", "NoZoom"]
-        finally:
-            await cam.close()
     arun(body)
 
 
@@ -234,8 +226,7 @@ def test_presets_and_home(device):
     h = device.head
 
     async def body():
-        cam, dev, media, ptz = await services(device)
-        try:
+        async with services(device) as (cam, dev, media, ptz):
             await ptz.AbsoluteMove({"ProfileToken": h, "Position": {"PanTilt": {"x": -0.2, "y": 0.3}}})
             await idle(ptz, h)
             here = device.true_steps()
@@ -268,8 +259,6 @@ def test_presets_and_home(device):
             assert subcodes(e.value) == ["InvalidArgVal", "NoToken"]
             await asyncio.sleep(0.2)
             assert device.true_steps() == pytest.approx(here, abs=0.5)
-        finally:
-            await cam.close()
     arun(body)
 
 

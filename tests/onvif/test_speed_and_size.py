@@ -22,8 +22,7 @@ def test_profiles_give_the_cameras_image_size_before_any_calibration(onvif_facto
     size = (dev.sim.rig.camera.width, dev.sim.rig.camera.height)
 
     async def body():
-        cam, _, media, _ = await services(dev)
-        try:
+        async with services(dev) as (cam, _, media, _):
             (p,) = await media.GetProfiles()
             res = p.VideoEncoderConfiguration.Resolution
             assert (res.Width, res.Height) == size
@@ -31,8 +30,6 @@ def test_profiles_give_the_cameras_image_size_before_any_calibration(onvif_facto
             assert (b.width, b.height) == size
             (src,) = await media.GetVideoSources()
             assert (src.Resolution.Width, src.Resolution.Height) == size
-        finally:
-            await cam.close()
     arun(body)
     assert dev.control.head_info(dev.head).image_size == size     # kept: head_info no longer waits for it
 
@@ -45,8 +42,7 @@ def test_a_speed_sets_the_units_position_move_speed(onvif_factory):
     deg_per_step = dev.control.head_info(h).pan_deg_per_step
 
     async def body():
-        cam, _, _, ptz = await services(dev)
-        try:
+        async with services(dev) as (cam, _, _, ptz):
             await ptz.AbsoluteMove({"ProfileToken": h, "Position": {"PanTilt": {"x": 5.0, "y": -2.0, "space": DEG_POS}},
                                     "Speed": {"PanTilt": {"x": 0.25, "y": 0.5}}})
             assert (axes["pan"].desired_speed, axes["tilt"].desired_speed) == \
@@ -60,8 +56,6 @@ def test_a_speed_sets_the_units_position_move_speed(onvif_factory):
             assert subcodes(e.value) == ["InvalidArgVal", "InvalidSpeed"]
             time.sleep(0.2)
             assert dev.true_steps() == before and axes["pan"].desired_speed == round(0.25 * top / deg_per_step)
-        finally:
-            await cam.close()
     arun(body)
 
 

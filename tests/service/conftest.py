@@ -5,6 +5,7 @@
 - ``serve_factory(config, db_path) -> Live``: ``create_app`` under uvicorn on 127.0.0.1:0 in a thread;
   ``.url``, ``.client`` (httpx, base URL ``.../api/v1``), ``.app``, ``.stop()``.
 - ``make_config(sims, tokens=None, **server) -> Config``.
+- ``truth_result(sim, head) -> dict``: the rig's true model as a calibration result.
 Everything started is stopped at teardown.
 """
 
@@ -84,6 +85,15 @@ def make_config(sims, tokens=None, ids=None, **server):
                                 address=s.rig.head.address, camera=s.camera_url, board=s.rig.board, timeout=0.5))
     toks = [TokenConfig(role=r, token=t, name=f"{r}-test") for t, r in (tokens or {}).items()]
     return Config(server=ServerConfig(**server), heads=heads, tokens=toks)
+
+
+def truth_result(sim, head: str) -> dict:
+    """The simulator rig's true model as a section 4 result, JSON-clean (what a PUT /calibration takes)."""
+    import json
+
+    from calibration.result import result_from_model
+    return json.loads(json.dumps(result_from_model(sim.rig.model(), head=head, rms_px=0.1, stations=20),
+                                 default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o)))
 
 
 @pytest.fixture

@@ -251,9 +251,8 @@ def test_pointing_without_calibration_is_409(shared):
 
 def _upload_rig_truth(live):
     """The simulator rig's true model as a section 4 result (JSON-clean), uploaded: (result, response)."""
-    from calibration.result import result_from_model
-    result = json.loads(json.dumps(result_from_model(live.sim.rig.model(), head=HEAD, rms_px=0.1, stations=20),
-                                   default=_np))
+    from tests.service.conftest import truth_result
+    result = truth_result(live.sim, HEAD)
     r = live.client.put(f"/heads/{HEAD}/calibration", json=result)
     assert r.status_code == 200, r.text
     return result, r
@@ -402,15 +401,6 @@ def test_implausible_calibration_upload_is_refused_and_the_active_one_stays(live
     assert c.get(f"/heads/{HEAD}/calibration").json()["id"] == cid
     hist = c.get(f"/heads/{HEAD}/calibrations").json()
     assert hist["active"] == cid and [x["id"] for x in hist["calibrations"]] == stored
-
-
-def _np(x):
-    import numpy as np
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    raise TypeError(type(x))
 
 
 def test_runs_unknown_and_refusals(shared):

@@ -151,13 +151,8 @@ def test_a_halt_while_a_point_is_being_solved_cancels_its_move(core, monkeypatch
 
     import calibration.reposition as reposition
     from pantilt_service.core.commands import Point
-    import json
-
-    from calibration.result import result_from_model
-    from tests.service.test_api import _np
-
-    truth = json.loads(json.dumps(result_from_model(core.sim.rig.model(), head="ptu1", rms_px=0.1, stations=20),
-                                  default=_np))
+    from tests.service.conftest import truth_result
+    truth = truth_result(core.sim, "ptu1")
     core.service.store_calibration("ptu1", truth, source="test", activate=True)
     solving, real = threading.Event(), reposition.solve
 

@@ -81,13 +81,12 @@ def test_a_run_on_a_head_without_camera_is_refused_before_anything_moves(sim_fac
 @pytest.mark.timeout(60)
 def test_degrees_through_a_degenerate_calibration_are_a_4xx_not_a_500(sim_factory, serve_factory, config_factory):
     """A stored calibration with a tiny (subnormal) scale turns degrees into infinite steps: refuse, don't crash."""
-    from calibration.result import result_from_model
+    from tests.service.conftest import truth_result
     sim = sim_factory("pelco-d", camera=False, **FAST)
     live = serve_factory(config_factory([sim]))
     live.wait_connected(HEAD, 15)
     c = live.client
-    res = json.loads(json.dumps(result_from_model(sim.rig.model(), head=HEAD, rms_px=0.1, stations=20),
-                                default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o)))
+    res = truth_result(sim, HEAD)
     r = c.put(f"/heads/{HEAD}/calibration", json={**res, "pan": {"scale": 5e-324, "offset": 0.0}})
     if r.status_code == 422:      # refused at the door is fine too
         return
@@ -108,13 +107,12 @@ def test_degrees_through_a_degenerate_calibration_are_a_4xx_not_a_500(sim_factor
 @pytest.mark.timeout(60)
 def test_another_heads_calibration_is_not_activated_here(sim_factory, serve_factory, config_factory):
     """`pantilt point` refuses a calibration whose "head" is another head; the API's PUT must too."""
-    from calibration.result import result_from_model
+    from tests.service.conftest import truth_result
     sim = sim_factory("pelco-d", camera=False, **FAST)
     live = serve_factory(config_factory([sim]))
     live.wait_connected(HEAD, 15)
     c = live.client
-    res = json.loads(json.dumps(result_from_model(sim.rig.model(), head="ptu7", rms_px=0.1, stations=20),
-                                default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o)))
+    res = truth_result(sim, "ptu7")
     r = c.put(f"/heads/{HEAD}/calibration", json=res)
     assert r.status_code == 422, r.text
     assert "ptu7" in r.json()["detail"] and r.json().get("key") == "head"
