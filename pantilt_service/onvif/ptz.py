@@ -141,13 +141,14 @@ async def get_status(call):
 
 
 def _pan_tilt(call, container: str):
-    """(x, y, space) of the request's ``container``/tt:PanTilt; None when it has none (zoom only)."""
+    """(x, y, space) of the request's ``container``/tt:PanTilt; a NoZoom fault when it has none (zoom only)."""
     c = call.op.find(q("tptz", container))
     if c is None:
         raise SoapFault(f"{container} is missing", subcodes=("ter:InvalidArgVal",))
     pt = c.find(q("tt", "PanTilt"))
     if pt is None:
-        return None
+        raise SoapFault(f"{container} has no PanTilt: this head has no zoom, so there is nothing to move",
+                        subcodes=("ter:InvalidArgVal", "ter:NoZoom"))
     return (parse_float(pt.get("x"), f"{container}.PanTilt x"), parse_float(pt.get("y"), f"{container}.PanTilt y"),
             (pt.get("space") or "").strip() or None)
 
@@ -184,11 +185,6 @@ def _speed_header(outcome):
     return [el("pt:Speed", text=sp.note, applied=sp.accepted)]
 
 
-def _no_pan_tilt(container: str) -> SoapFault:
-    return SoapFault(f"{container} has no PanTilt: this head has no zoom, so there is nothing to move",
-                     subcodes=("ter:InvalidArgVal", "ter:NoZoom"))
-
-
 def _unknown_space(space: str, allowed) -> SoapFault:
     return SoapFault(f"space {space[:200]!r} is not one of this head's: {', '.join(allowed)}",
                      subcodes=("ter:InvalidArgVal", "ter:SpaceNotSupported"))
@@ -197,10 +193,7 @@ def _unknown_space(space: str, allowed) -> SoapFault:
 async def absolute_move(call):
     head = call.head()
     speed = _speed(call, head)
-    v = _pan_tilt(call, "Position")
-    if v is None:
-        raise _no_pan_tilt("Position")
-    x, y, space = v
+    x, y, space = _pan_tilt(call, "Position")
     if space in (None, S.POSITION_GENERIC):
         (plo, phi), (tlo, thi) = _limits(call, head)
         cmd = Move(pan=Axis(steps=S.generic_to_steps(x, plo, phi)), tilt=Axis(steps=S.generic_to_steps(y, tlo, thi)),
@@ -230,10 +223,7 @@ def _pointing_header(outcome):
 async def relative_move(call):
     head = call.head()
     speed = _speed(call, head)
-    v = _pan_tilt(call, "Translation")
-    if v is None:
-        raise _no_pan_tilt("Translation")
-    x, y, space = v
+    x, y, space = _pan_tilt(call, "Translation")
     if space == S.TRANSLATION_FOV:
         if not (-1.0 <= x <= 1.0 and -1.0 <= y <= 1.0):
             raise SoapFault(f"({x:g}, {y:g}) is outside TranslationSpaceFov's -1..1 (the image)",
@@ -257,10 +247,7 @@ async def relative_move(call):
 
 async def continuous_move(call):
     head = call.head()
-    v = _pan_tilt(call, "Velocity")
-    if v is None:
-        raise _no_pan_tilt("Velocity")
-    x, y, space = v
+    x, y, space = _pan_tilt(call, "Velocity")
     timeout = text_of(call.op, "tptz:Timeout")
     timeout_s = DEFAULT_TIMEOUT_S if not timeout else parse_duration(timeout, "Timeout")
     if not TIMEOUT_RANGE_S[0] <= timeout_s <= TIMEOUT_RANGE_S[1]:
