@@ -171,7 +171,7 @@ class Control(Pointing):
         handler = self._handlers.get(type(command))
         if handler is None:
             C.required_role(command)   # names what it got
-        self._authorise(who, command)
+        self.authorise(who, command)
         self._admit(w.id, meta)
         # a halt that lands while this command is still being worked out (a solve, a lookup), or since it
         # reached a door that queued it, cancels it
@@ -205,7 +205,7 @@ class Control(Pointing):
         """Stop now, synchronously: pending moves are dropped and the halt goes ahead of anything on the port."""
         w = self.service.worker(head_id)
         if who is not None:
-            self._authorise(who, C.Halt(reason))
+            self.authorise(who, C.Halt(reason))
         w.halt(reason)
         self._audit(who, w.id, "halt", None, meta or C.Meta())
         return HaltOutcome(True)
@@ -220,7 +220,8 @@ class Control(Pointing):
         return await loop.run_in_executor(self._safety, self.stop_if_newest, head_id, move_seq, reason)
 
     # -- rules every command passes ------------------------------------------------------------------
-    def _authorise(self, who, command) -> None:
+    def authorise(self, who, command) -> None:
+        """Forbidden unless ``who`` holds the role the core requires for ``command`` (``required_role``)."""
         need = C.required_role(command)
         if who is None or RANK.get(getattr(who, "role", None), -1) < RANK[need]:
             raise Forbidden(f"this needs the {need} role; the caller has {getattr(who, 'role', None)}")

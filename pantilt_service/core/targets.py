@@ -24,7 +24,7 @@ from .outcomes import HeadLook, LookOutcome, RayOutcome, TriangulationOutcome
 
 async def execute(control, command, who, meta: C.Meta):
     """Run a multi-head command for ``who``; the role is checked here as for any command."""
-    control._authorise(who, command)
+    control.authorise(who, command)
     if meta.expires_at is not None and time.time() > meta.expires_at:
         raise Expired(f"the command expired {time.time() - meta.expires_at:.3f} s before it arrived "
                       f"(expires_at {meta.expires_at}); nothing was done")

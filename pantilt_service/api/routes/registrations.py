@@ -9,7 +9,7 @@ from fastapi import APIRouter, status
 from pydantic import BaseModel, Field
 
 from ...core.commands import Register
-from ...schemas import RunOut, _In
+from ...schemas import RunOut, StrictIn
 from ..deps import AdminDep, ControlDep
 from .moves import ERRORS
 
@@ -17,7 +17,7 @@ router = APIRouter(tags=["calibrations"])
 MAX_HEADS = 32
 
 
-class RegistrationsIn(_In):
+class RegistrationsIn(StrictIn):
     heads: list[str] = Field(..., min_length=1, max_length=MAX_HEADS, description="the heads to register")
     stations: int | None = Field(None, description="stations per head, 3 to 6 (default 4)")
     activate: bool = Field(False, description="activate each new calibration when its run succeeds")

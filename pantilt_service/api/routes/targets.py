@@ -11,7 +11,7 @@ from fastapi import APIRouter, status
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ...core.commands import Look, Observation, Ray, Triangulate
-from ...schemas import STEPS, AxisValue, _In
+from ...schemas import STEPS, AxisValue, StrictIn
 from ..deps import ControlDep, OperatorDep, ViewerDep
 from .moves import ERRORS
 
@@ -31,7 +31,7 @@ def _coords(v, what):
     return v
 
 
-class ObservationIn(_In):
+class ObservationIn(StrictIn):
     head: str = Field(min_length=1, max_length=128)
     pixel: list[float] = Field(min_length=2, max_length=2, description="where the head's image shows the target")
     pan_steps: int | None = STEPS
@@ -44,7 +44,7 @@ class ObservationIn(_In):
         return _coords(v, "pixel coordinates")
 
 
-class TriangulateIn(_In):
+class TriangulateIn(StrictIn):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"observations": [{"head": "a", "pixel": [640, 480]}, {"head": "b", "pixel": [700, 500]}]},
         {"observations": [{"head": "a", "pixel": [640, 480], "pan_steps": 120, "tilt_steps": -40},
@@ -89,7 +89,7 @@ class TriangulationOut(BaseModel):
     observations: list[ObservationOut]
 
 
-class LookIn(_In):
+class LookIn(StrictIn):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"world": [0.7, 0.5, -0.8], "heads": ["a", "b"]}]})
     world: list[float] = Field(min_length=3, max_length=3, description="metres, world (board) frame")
@@ -130,7 +130,7 @@ class LookOut(BaseModel):
     heads: list[HeadLookOut]
 
 
-class RayIn(_In):
+class RayIn(StrictIn):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"head": "a", "pixel": [640, 480], "heads": ["b"], "near": 0.5, "far": 20}]})
     head: str = Field(min_length=1, max_length=128, description="the head whose image shows the target")
