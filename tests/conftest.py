@@ -15,6 +15,7 @@ TIMING_MODULES = {
     "tests.dashboard.test_camera",
     "tests.dashboard.test_dashboard",
     "tests.dashboard.test_handoff",
+    "tests.dashboard.test_registration_panel",
     "tests.dashboard.test_run_page",
     "tests.dashboard.test_url_credentials",
     "tests.dashboard.test_verification_panel",

@@ -9,6 +9,7 @@ import * as diagnostics from "./diagnostics.js";
 import { FLEET_KEYS, fleetTags, fleetMode } from "./fleet.js";
 import * as handoff from "./handoff.js";
 import * as verification from "./verification.js";
+import * as registration from "./registration.js";
 
 const STATE_KEYS = ["connected", "move_status", "moving", "pan", "tilt", "position_source", "error", "time",
   "leased_by", "calibration", "limits", "protocol", "health", "reconnects", "verification", ...FLEET_KEYS];
@@ -257,6 +258,7 @@ function start() {
   diagnostics.init();
   handoff.init();
   verification.init();
+  registration.init();
   document.querySelectorAll("#tabs [data-tab]").forEach((b) => b.addEventListener("click", () => setTab(b.dataset.tab)));
   window.addEventListener("hashchange", () => {
     const t = location.hash.slice(1);
