@@ -25,7 +25,8 @@ TURN_DEG, SHIFT_M = (0.0, 0.0, 1.5), (0.03, -0.02, 0.02)
 def reg_service(tmp_path_factory):
     from calibration.result import jsonable, result_from_model
     tmp = tmp_path_factory.mktemp("registration")
-    running = Running(tmp, rigs={"ptu1": small_rig_file(tmp / "small.toml")})
+    small = small_rig_file(tmp / "small.toml")
+    running = Running(tmp, rigs={"ptu1": small, "ptu2": small})
     with running.client("admin") as c:
         truth = jsonable(result_from_model(running.sim.rig.model(), head="ptu1", rms_px=0.05, stations=25))
         r = c.put("/heads/ptu1/calibration", json=truth)
@@ -35,10 +36,10 @@ def reg_service(tmp_path_factory):
     running.close()
 
 
-def carry_base(sim):
+def carry_base(sim, turn_deg=TURN_DEG, shift_m=SHIFT_M):
     """Turn and shift the simulated head's base in the world; how far its origin moved (m) and turned (deg)."""
     from calibration.transforms import T_from_R_t, invert, matrix_from_rotvec, rotation_error_rad
-    motion = T_from_R_t(matrix_from_rotvec(np.radians(TURN_DEG)), np.array(SHIFT_M, float))
+    motion = T_from_R_t(matrix_from_rotvec(np.radians(turn_deg)), np.array(shift_m, float))
     with sim.head.lock:
         old = sim.rig.T_base_world.copy()
         sim.rig.T_base_world = old @ invert(motion)
@@ -59,6 +60,8 @@ def test_an_admin_re_registers_a_moved_head_from_the_page(browser, reg_service):
         page.wait_for_function("document.querySelector(\"#register-heads label[data-head='ptu1'] input\") && "
                                "!document.querySelector(\"#register-heads label[data-head='ptu1'] input\").disabled")
         assert box.is_checked()                  # the selected, calibrated head is ticked
+        other = page.locator("#register-heads label[data-head='ptu2']")
+        assert other.locator("input").is_disabled() and "uncalibrated" in other.inner_text()
         box.uncheck()
         assert page.locator("#register-start").is_disabled()   # nothing ticked: nothing to start
         box.check()
@@ -103,6 +106,37 @@ def test_an_admin_re_registers_a_moved_head_from_the_page(browser, reg_service):
         assert pg.errors == [], pg.errors
     finally:
         pg.close()
+
+
+def test_a_run_that_fails_shows_its_error_on_the_head_row(browser, reg_service):
+    svc = reg_service
+    with svc.sim.head.lock:
+        saved = svc.sim.rig.T_base_world.copy()
+    carry_base(svc.sim, (0.0, 0.0, 120.0), (0.0, 0.0, 0.0))   # turned away: the board is nowhere the run looks
+    with svc.client("admin") as c:
+        before = c.get("/heads/ptu1/calibration").json()["id"]
+    pg = Page(browser, svc, "admin")
+    try:
+        page = pg.open("calibration")
+        page.wait_for_function("document.querySelector(\"#register-heads label[data-head='ptu1'] input\")?.checked")
+        page.click("#register-start")
+        page.wait_for_selector("#register-table tr[data-head='ptu1'][data-state='failed']", timeout=40000)
+        row = page.locator("#register-table tr[data-head='ptu1']")
+        outcome = row.locator("td.outcome")
+        assert "board is not in view" in outcome.inner_text(), outcome.inner_text()
+        assert "error" in (outcome.get_attribute("class") or "")
+        assert row.locator("td.moved").inner_text() == "—"
+        assert not page.locator("#register-start").is_disabled()   # the run is over: another may start
+        with svc.client("admin") as c:
+            run = c.get(f"/calibrations/{row.locator('td').nth(1).inner_text()}").json()
+            assert run["state"] == "failed" and run["error"] in outcome.inner_text()
+            assert c.get("/heads/ptu1/calibration").json()["id"] == before        # nothing activated
+        assert pg.errors == [], pg.errors
+    finally:
+        pg.close()
+        with svc.sim.head.lock:
+            svc.sim.rig.T_base_world = saved
+            svc.sim._refresh_renderers()
 
 
 def test_a_viewer_sees_the_card_with_its_controls_disabled(browser, reg_service):
