@@ -16,9 +16,12 @@ HEAD = "pelco1"
 VIEWER, OPERATOR, ADMIN, HASHED = ("viewer-token-0123456789", "operator-token-0123456789",
                                    "admin-token-0123456789abc", "hashed-admin-token-98765")
 ADMIN_ONLY = {("POST", "/api/v1/heads/{head_id}/calibrations"), ("PUT", "/api/v1/heads/{head_id}/calibration"),
-              ("POST", "/api/v1/calibrations/{run_id}/cancel"), ("GET", "/api/v1/audit")}
+              ("POST", "/api/v1/calibrations/{run_id}/cancel"), ("GET", "/api/v1/audit"),
+              ("PUT", "/api/v1/heads/{head_id}/schedules"), ("POST", "/api/v1/heads/{head_id}/schedules/{index}/run"),
+              ("POST", "/api/v1/registrations")}
 OPEN = {("GET", "/api/v1/healthz")}
-VIEWER_MAY = {("POST", "/api/v1/tickets")}   # changes nothing: a viewer needs tickets for its event streams
+# these change nothing: a viewer needs tickets for its event streams, and may triangulate and draw rays
+VIEWER_MAY = {("POST", "/api/v1/tickets"), ("POST", "/api/v1/targets/triangulate"), ("POST", "/api/v1/targets/ray")}
 PARAMS = {"head_id": HEAD, "name": "door", "run_id": "r-1", "index": "0", "cal_id": "c-1"}
 
 
@@ -67,7 +70,7 @@ def test_every_endpoint_refuses_missing_wrong_and_weak_tokens(secured):
             for tok in weak:
                 r = c.request(method, url, json={}, headers={"Authorization": f"Bearer {tok}"})
                 assert r.status_code == 403, (method, path, tok[:6], r.status_code)
-                assert r.json()["error"] == "forbidden" and needs in r.json()["detail"]
+                assert r.json()["error"] == "forbidden" and needs in r.json()["detail"], (method, path, r.json())
                 assert tok not in r.text
     assert secured.sim.true_steps() == (0, 0)      # nothing refused moved the head
 

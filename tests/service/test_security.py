@@ -34,7 +34,8 @@ VIEWER, OPERATOR, ADMIN = "sec-viewer-tok-5f1c2a", "sec-operator-tok-9b77e0", "s
 HASHED = "sec-hashed-admin-tok-e8a2"
 SECRETS = (VIEWER, OPERATOR, ADMIN, HASHED)
 ADMIN_ONLY = {("POST", "/api/v1/heads/{head_id}/calibrations"), ("PUT", "/api/v1/heads/{head_id}/calibration"),
-              ("POST", "/api/v1/calibrations/{run_id}/cancel")}
+              ("POST", "/api/v1/calibrations/{run_id}/cancel"), ("PUT", "/api/v1/heads/{head_id}/schedules"),
+              ("POST", "/api/v1/heads/{head_id}/schedules/{index}/run"), ("POST", "/api/v1/registrations")}
 # a body that would do something, for every mutating route; a new route without one fails the test
 BODIES = {
     ("POST", "/api/v1/heads/{head_id}/move"): {"pan_steps": 1700, "tilt_steps": -300},
@@ -52,8 +53,16 @@ BODIES = {
     ("PUT", "/api/v1/heads/{head_id}/calibration"): "ACTIVATE",
     ("POST", "/api/v1/calibrations/{run_id}/cancel"): None,
     ("POST", "/api/v1/tickets"): None,
+    ("PUT", "/api/v1/heads/{head_id}/schedules"): [{"kind": "verify", "every": "1m", "stations": 5}],
+    ("POST", "/api/v1/heads/{head_id}/schedules/{index}/run"): None,
+    ("POST", "/api/v1/registrations"): {"heads": [HEAD], "stations": 4, "activate": True},
+    ("POST", "/api/v1/targets/look"): {"world": [0.5, 0.4, 0.0], "heads": [HEAD]},
+    ("POST", "/api/v1/targets/triangulate"): {"observations": [{"head": HEAD, "pixel": [100.0, 100.0]},
+                                                                {"head": HEAD, "pixel": [110.0, 100.0]}]},
+    ("POST", "/api/v1/targets/ray"): {"head": HEAD, "pixel": [100.0, 100.0], "heads": [HEAD]},
 }
-VIEWER_MAY = {("POST", "/api/v1/tickets")}   # a ticket changes nothing: viewers need them for event streams
+# a ticket changes nothing (viewers need them for event streams); nor do a triangulation and a ray
+VIEWER_MAY = {("POST", "/api/v1/tickets"), ("POST", "/api/v1/targets/triangulate"), ("POST", "/api/v1/targets/ray")}   # a ticket changes nothing: viewers need them for event streams
 START = (900, 120)         # where the head is parked, so home and any move would show
 PRESET = (-1200, 60)       # the stored preset "door"
 
@@ -95,7 +104,7 @@ def secured(sim_factory, serve_factory, config_factory):
 
 
 def _url(live, path):
-    params = {"head_id": HEAD, "name": "door", "run_id": "r-1"}
+    params = {"head_id": HEAD, "name": "door", "run_id": "r-1", "index": "0"}
     return re.sub(r"\{(\w+)\}", lambda m: params[m.group(1)], path)
 
 
@@ -118,7 +127,8 @@ def _observable(live) -> dict:
             "active": svc.store.active_calibration(HEAD),
             "runs": [r["id"] for r in svc.store.list_runs(HEAD)],
             "audit": len(svc.store.audit_log(None, 1000)),
-            "leased": svc.worker(HEAD).leased_by}
+            "leased": svc.worker(HEAD).leased_by,
+            "schedules": svc.store.get_schedules(HEAD)}
 
 
 def test_every_mutating_route_refuses_before_any_side_effect(secured):
