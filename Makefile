@@ -48,6 +48,8 @@ bench: install mosquitto
 	$(BIN)/python bench/reposition.py
 	$(BIN)/python bench/calibration_accuracy.py
 	$(BIN)/python bench/triangulation.py
+	$(BIN)/python bench/verification.py
+	$(BIN)/python bench/onvif_latency.py
 	$(BIN)/python bench/api_load.py
 	$(BIN)/python bench/halt_under_load.py
 	$(BIN)/python bench/fleet.py
