@@ -125,7 +125,10 @@ def service(tmp_path_factory):
     running.close()
 
 
-@pytest.fixture(scope="session")
+# one browser per module, not per session: Playwright's sync API keeps an event loop running in the
+# worker's thread while it is open, and a later module of the same xdist worker that calls asyncio.run()
+# (the core's and ONVIF's tests) would fail on it
+@pytest.fixture(scope="module")
 def browser():
     path = chromium_path()
     if path is None:
