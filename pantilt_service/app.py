@@ -99,12 +99,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     install_error_handlers(app)
     app.add_middleware(ContainBugs)
 
-    @app.middleware("http")
-    async def count(request: Request, call_next):
-        response = await call_next(request)
-        route = request.scope.get("route")
-        metrics.http.labels(request.method, getattr(route, "path", "other"), str(response.status_code)).inc()
-        return response
+    app.add_middleware(CountResponses, counter=metrics.http)
 
     if config.server.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
@@ -235,6 +230,30 @@ class ContainBugs:
                 raise
             log.exception("unhandled error on %s %s", scope.get("method"), scope.get("path"))
             await _internal()(scope, receive, send)
+
+
+class CountResponses:
+    """Count each HTTP response by method, route and status (``pantilt_http_responses``).
+
+    Plain ASGI, not ``@app.middleware("http")``: Starlette's BaseHTTPMiddleware runs the route in a
+    task of its own and passes every body chunk through a memory stream, several event-loop turns per
+    chunk, which for 100 event streams at 17 events/s starved everything else on the loop, halts too.
+    Counted when the response starts (a stream is counted when it opens, as before).
+    """
+
+    def __init__(self, app, counter):
+        self.app, self.counter = app, counter
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+
+        async def counted(message):
+            if message["type"] == "http.response.start":
+                route = scope.get("route")   # set by the router before the endpoint runs
+                self.counter.labels(scope["method"], getattr(route, "path", "other"), str(message["status"])).inc()
+            await send(message)
+        await self.app(scope, receive, counted)
 
 
 def _unparsable(cause: BaseException) -> str:

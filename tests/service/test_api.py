@@ -462,6 +462,13 @@ def test_system_endpoints(live):
     c.post(f"/heads/{HEAD}/move", json={"pan_steps": 5})
     log = c.get("/audit", params={"head": HEAD}).json()
     assert log[0]["action"] == "move" and log[0]["who"] == "local"
+    # responses are counted by route and status (a stream when it opens)
+    with c.stream("GET", "/events") as r:
+        assert r.status_code == 200
+        m = c.get("/metrics").text
+    for method, route, code in (("POST", "/heads/{head_id}/move", "202"), ("GET", "/events", "200"),
+                                ("GET", "/whoami", "200")):
+        assert f'pantilt_http_responses_total{{method="{method}",route="{route}",status="{code}"}} 1.0' in m, route
     assert httpx.get(live.url + "/").status_code == 200
     spec = c.get("/openapi.json").json()
     assert "/api/v1/heads/{head_id}/move" in spec["paths"]
