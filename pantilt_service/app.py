@@ -20,6 +20,7 @@ from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .api.guards import LoopbackHost
+from .api.routes.events import SseCache
 from .auth import Auth, install_log_redaction
 from .camera_feed import CameraFeeds
 from .config import Config
@@ -83,6 +84,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     app.state.service = service
     app.state.control = control
     app.state.feeds = feeds
+    app.state.sse = SseCache()        # each event's SSE bytes, made once for every stream
     app.state.store = store
     app.state.metrics = metrics
     app.state.auth = Auth(config.tokens)

@@ -23,7 +23,10 @@ class EventBus:
     """
 
     def __init__(self, maxsize: int = 1000, keep: int = 1000):
-        self._subs: set[tuple[asyncio.AbstractEventLoop, asyncio.Queue]] = set()
+        self._subs: dict[asyncio.AbstractEventLoop, set[asyncio.Queue]] = {}
+        # (loop, its queues) as published to, rebuilt when a subscriber comes or goes: publishing
+        # copies nothing, and each event wakes each loop once however many subscribers it has
+        self._fanout: tuple[tuple[asyncio.AbstractEventLoop, tuple[asyncio.Queue, ...]], ...] = ()
         self._listeners: list[Callable[[dict], None]] = []
         self._lock = threading.Lock()
         self.maxsize = maxsize
@@ -36,7 +39,8 @@ class EventBus:
         loop = asyncio.get_running_loop()
         q: asyncio.Queue = asyncio.Queue(self.maxsize)
         with self._lock:
-            self._subs.add((loop, q))
+            self._subs.setdefault(loop, set()).add(q)
+            self._rebuild()
             if after is not None:
                 backlog = [e for e in self._recent if e["event_id"] > after]
                 oldest = self._recent[0]["event_id"] if self._recent else self._seq + 1
@@ -50,7 +54,25 @@ class EventBus:
 
     def unsubscribe(self, loop, q) -> None:
         with self._lock:
-            self._subs.discard((loop, q))
+            queues = self._subs.get(loop)
+            if queues is not None:
+                queues.discard(q)
+                if not queues:
+                    del self._subs[loop]
+            self._rebuild()
+
+    def _drop_loop(self, loop) -> None:
+        with self._lock:
+            self._subs.pop(loop, None)
+            self._rebuild()
+
+    def _rebuild(self) -> None:
+        # under self._lock
+        self._fanout = tuple((loop, tuple(qs)) for loop, qs in self._subs.items())
+
+    @property
+    def subscribers(self) -> int:
+        return sum(len(qs) for _, qs in self._fanout)
 
     def listen(self, fn: Callable[[dict], None]) -> None:
         with self._lock:
@@ -62,24 +84,25 @@ class EventBus:
             self._seq += 1
             event["event_id"] = self._seq
             self._recent.append(event)
-            subs, listeners = list(self._subs), list(self._listeners)
+            fanout, listeners = self._fanout, list(self._listeners)
         for fn in listeners:
             try:
                 fn(event)
             except Exception:   # a listener's bug must not stop the head's worker
                 log.exception("event listener failed")
-        for loop, q in subs:
+        for loop, queues in fanout:
             try:
-                loop.call_soon_threadsafe(_offer, q, event)
-            except RuntimeError:   # the loop is closed: that subscriber is gone
-                self.unsubscribe(loop, q)
+                loop.call_soon_threadsafe(_offer, queues, event)
+            except RuntimeError:   # the loop is closed: its subscribers are gone
+                self._drop_loop(loop)
 
 
-def _offer(q: asyncio.Queue, event: dict) -> None:
-    try:
-        q.put_nowait(event)
-    except asyncio.QueueFull:   # a slow client loses events rather than stalling everyone
-        pass
+def _offer(queues: tuple[asyncio.Queue, ...], event: dict) -> None:
+    for q in queues:
+        try:
+            q.put_nowait(event)
+        except asyncio.QueueFull:   # a slow client loses events rather than stalling everyone
+            pass
 
 
 class Subscription:
@@ -89,9 +112,24 @@ class Subscription:
 
     async def get(self, timeout: float | None = None) -> dict | None:
         try:
-            return await asyncio.wait_for(self.queue.get(), timeout)
-        except asyncio.TimeoutError:
+            return self.queue.get_nowait()
+        except asyncio.QueueEmpty:
+            pass
+        try:
+            # (not wait_for, which on 3.11 runs the get in a task of its own: two tasks woken per event)
+            async with asyncio.timeout(timeout):
+                return await self.queue.get()
+        except TimeoutError:
             return None
+
+    def pending(self) -> list[dict]:
+        """The events already queued, taken without waiting (a stream sends them in one write)."""
+        out = []
+        while True:
+            try:
+                out.append(self.queue.get_nowait())
+            except asyncio.QueueEmpty:
+                return out
 
     def close(self) -> None:
         self.bus.unsubscribe(self.loop, self.queue)

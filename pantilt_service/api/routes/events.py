@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import json
 import time
 from typing import Annotated
@@ -21,6 +22,34 @@ KEEPALIVE_S = 15.0   # a comment line at least this often when nothing else was 
 def sse_format(data: dict, event_id: int | None = None) -> str:
     head = f"id: {event_id}\n" if event_id is not None else ""
     return f"{head}data: {json.dumps(data, separators=(',', ':'))}\n\n"
+
+
+class SseCache:
+    """Each bus event's SSE bytes, made once however many streams send it.
+
+    The bus hands every subscriber the same event dict, so a hundred streams open while the head
+    moves (17 state events a second) would otherwise serialise each event a hundred times on the
+    event loop. Kept by ``event_id`` with the dict itself, so a replayed copy (``"replayed": true``)
+    or another app's event with the same number is made on its own. Used from the app's event loop only.
+    """
+
+    def __init__(self, size: int = 2048):
+        self.size = size
+        self._made: collections.OrderedDict[int, tuple[dict, bytes]] = collections.OrderedDict()
+        self.encoded = 0   # events serialised so far
+
+    def __call__(self, ev: dict) -> bytes:
+        eid = ev.get("event_id")
+        hit = self._made.get(eid) if eid is not None else None
+        if hit is not None and hit[0] is ev:
+            return hit[1]
+        self.encoded += 1
+        data = sse_format(ev, eid).encode()
+        if eid is not None:
+            self._made[eid] = (ev, data)
+            while len(self._made) > self.size:
+                self._made.popitem(last=False)
+        return data
 
 
 @router.get("/events", response_class=StreamingResponse, responses={200: {"content": {"text/event-stream": {}}}},
@@ -43,25 +72,27 @@ async def events(request: Request, svc: ServiceDep, _who: ViewerDep,
             raise ConfigError(f"Last-Event-ID must be an event_id (an integer), not {last_event_id!r}",
                               "Last-Event-ID") from None
     sub = svc.bus.subscribe(after=since, last=replay)
+    encode: SseCache = request.app.state.sse
 
     def wanted(ev: dict) -> bool:
         return head is None or ev.get("head") == head or ev.get("type") == "gap"
 
     async def gen():
         try:
-            yield ": connected\n\n"
-            for ev in sub.backlog:
-                if wanted(ev):
-                    yield sse_format(ev, ev.get("event_id"))
+            yield b": connected\n\n" + b"".join(encode(ev) for ev in sub.backlog if wanted(ev))
             quiet_since = time.monotonic()
             while True:
                 ev = await sub.get(timeout=max(0.05, KEEPALIVE_S - (time.monotonic() - quiet_since)))
-                if ev is not None and wanted(ev):
-                    yield sse_format(ev, ev.get("event_id"))
-                    quiet_since = time.monotonic()
-                elif time.monotonic() - quiet_since >= KEEPALIVE_S:
+                if ev is not None:
+                    # whatever else is queued goes in the same write: one send per wake-up, not per event
+                    chunk = b"".join(encode(e) for e in (ev, *sub.pending()) if wanted(e))
+                    if chunk:
+                        yield chunk
+                        quiet_since = time.monotonic()
+                        continue
+                if time.monotonic() - quiet_since >= KEEPALIVE_S:
                     # also while the bus is busy with events this stream filters out (?head=)
-                    yield ": keep-alive\n\n"
+                    yield b": keep-alive\n\n"
                     quiet_since = time.monotonic()
         finally:
             sub.close()
