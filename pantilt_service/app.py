@@ -21,6 +21,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .api.guards import LoopbackHost
 from .api.routes.events import SseCache
+from .api.routes.heads import HeadJson
 from .auth import Auth, install_log_redaction
 from .camera_feed import CameraFeeds
 from .config import Config
@@ -85,6 +86,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     app.state.control = control
     app.state.feeds = feeds
     app.state.sse = SseCache()        # each event's SSE bytes, made once for every stream
+    app.state.head_json = HeadJson()  # each head's state JSON, made once per change
     app.state.store = store
     app.state.metrics = metrics
     app.state.auth = Auth(config.tokens)

@@ -107,3 +107,27 @@ def test_the_bus_wakes_each_event_loop_once_per_event_however_many_subscribe():
         assert bus.subscribers == 0
     finally:
         loop.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_heads_state_is_rendered_once_per_change_for_any_number_of_readers(live):
+    from pantilt_service.schemas import HeadOut
+    render = live.app.state.head_json
+    before = render.rendered
+    with httpx.Client(base_url=live.url + "/api/v1", timeout=15) as c:
+        bodies = [c.get(f"/heads/{HEAD}").content for _ in range(30)]
+        listed = c.get("/heads")
+    # the idle head is polled every 0.6 s (each poll stamps the state's time): a few views at most
+    assert render.rendered - before == len(set(bodies)) <= 5, (render.rendered - before, len(set(bodies)))
+    view = json.loads(bodies[-1])
+    assert view == HeadOut.model_validate(view).model_dump(mode="json")     # the response model's shape
+    assert view["id"] == HEAD and view["connected"] is True and view["pan"]["steps"] is not None
+    assert listed.status_code == 200 and [h["id"] for h in listed.json()] == [HEAD]
+    assert listed.headers["content-type"] == "application/json"
+    # a change is seen at once
+    live.client.post(f"/heads/{HEAD}/move", json={"pan_steps": 300})
+    live.wait_idle(HEAD)
+    end = time.monotonic() + 5
+    while live.client.get(f"/heads/{HEAD}").json()["pan"]["steps"] != 300:
+        assert time.monotonic() < end, "the state read did not follow the move"
+        time.sleep(0.05)
