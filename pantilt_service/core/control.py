@@ -10,6 +10,9 @@ deadlines and duplicates, and the audit log.
 
 Halts go on a path of their own (:meth:`Control.halt_now`, a small executor
 no client request shares), never behind a thread pool a flood of requests can fill.
+Audit records are written by a thread of their own: a committed SQLite write waits
+for the disk, which on a busy machine takes tens of milliseconds the event loop (and
+a halt arriving meanwhile) must not wait for; a halt's record is written after its answer.
 """
 
 from __future__ import annotations
@@ -51,6 +54,8 @@ class Control:
         # halts, jog-close stops and run cancels only: nothing a client can flood waits here
         self._safety = concurrent.futures.ThreadPoolExecutor(max_workers=safety_threads,
                                                              thread_name_prefix="pantilt-safety")
+        # one thread, so records are written (and the audit log read) in the order commands were answered
+        self._recorder = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="pantilt-audit")
         self._ids: dict[str, collections.OrderedDict[str, float]] = {}
         self._sessions: collections.OrderedDict[str, float] = collections.OrderedDict()
         self._lock = threading.Lock()
@@ -64,6 +69,7 @@ class Control:
 
     def close(self) -> None:
         self._safety.shutdown(wait=False)
+        self._recorder.shutdown(wait=True)   # the records still to write, before the store closes
 
     # -- what doors read ---------------------------------------------------------------------------
     def head_ids(self) -> list[str]:
@@ -113,6 +119,10 @@ class Control:
             pan_deg_per_step=a.deg_per_step("pan"), tilt_deg_per_step=a.deg_per_step("tilt"),
             max_speed_deg_s=JOG_MAX_DEG_S, degrees_from=a.source, image_size=size,
             calibration=None if cal is None else cal["id"])
+
+    async def audit_log(self, head: str | None = None, limit: int = 100) -> list[dict]:
+        """The audit log, newest first, read after every record of a command answered so far."""
+        return await asyncio.wrap_future(self._recorder.submit(self.service.store.audit_log, head, limit))
 
     def presets(self, head_id: str) -> list[PresetOutcome]:
         w = self.service.worker(head_id)
@@ -201,11 +211,26 @@ class Control:
             seen[meta.request_id] = now
 
     def _audit(self, who, head: str | None, action: str, detail: dict | None, meta: C.Meta) -> None:
-        """Record a command; a failing write is logged and counted, never the command's failure."""
+        """Record a command and wait for it, from a thread without an event loop to keep free."""
+        row = self._audit_row(who, head, action, detail, meta)
+        if row is not None:
+            self._submit_audit(row).result()
+
+    async def _record(self, who, head: str | None, action: str, detail: dict | None, meta: C.Meta, *,
+                      wait: bool = True) -> None:
+        """Record a command from the event loop: written on the audit thread, awaited unless ``wait=False``."""
+        row = self._audit_row(who, head, action, detail, meta)
+        if row is not None:
+            fut = self._submit_audit(row)
+            if wait:
+                await asyncio.wrap_future(fut)
+
+    def _audit_row(self, who, head, action, detail, meta) -> tuple | None:
+        """What to write, or None: a session (a jog socket's stream of moves) is recorded once."""
         if meta.session is not None:
             with self._lock:
                 if meta.session in self._sessions:
-                    return
+                    return None
                 self._sessions[meta.session] = time.time()
                 while len(self._sessions) > 1000:
                     self._sessions.popitem(last=False)
@@ -213,8 +238,21 @@ class Control:
         detail["origin"] = meta.origin
         if meta.request_id is not None:
             detail["request_id"] = meta.request_id
+        return getattr(who, "name", None) or "service", head, action, detail
+
+    def _submit_audit(self, row: tuple) -> concurrent.futures.Future:
         try:
-            self.service.store.audit(getattr(who, "name", None) or "service", head, action, detail)
+            return self._recorder.submit(self._write_audit, *row)
+        except RuntimeError:   # closed (the service is stopping): written here, or counted as lost
+            done: concurrent.futures.Future = concurrent.futures.Future()
+            self._write_audit(*row)
+            done.set_result(None)
+            return done
+
+    def _write_audit(self, name: str, head: str | None, action: str, detail: dict) -> None:
+        """A failing write is logged and counted, never the failure of the command it records."""
+        try:
+            self.service.store.audit(name, head, action, detail)
         except Exception:
             self.audit_failures += 1
             metrics = getattr(self.service, "metrics", None)
@@ -237,9 +275,9 @@ class Control:
         try:
             res = await self._sent(fut)
         except Superseded:
-            self._audit(who, w.id, action, {**(detail or {}), "superseded": True}, meta)
+            await self._record(who, w.id, action, {**(detail or {}), "superseded": True}, meta)
             return MoveOutcome(True, True, _av(a, "pan", pan), _av(a, "tilt", tilt))
-        self._audit(who, w.id, action, {**(detail or {}), **res}, meta)
+        await self._record(who, w.id, action, {**(detail or {}), **res}, meta)
         return MoveOutcome(True, False, _av(a, "pan", res["pan_steps"]), _av(a, "tilt", res["tilt_steps"]))
 
     @staticmethod
@@ -289,14 +327,14 @@ class Control:
             seq = res.get("move_seq")
         except Superseded:
             res = {"stopped": False}
-        self._audit(who, w.id, "velocity", {"pan_deg_s": cmd.pan_deg_s, "tilt_deg_s": cmd.tilt_deg_s,
+        await self._record(who, w.id, "velocity", {"pan_deg_s": cmd.pan_deg_s, "tilt_deg_s": cmd.tilt_deg_s,
                                             "timeout_s": cmd.timeout_s}, meta)
         return VelocityOutcome(True, res["stopped"], p, t, cmd.timeout_s, seq)
 
     async def _halt(self, w, cmd: C.Halt, who, meta) -> HaltOutcome:
-        loop = asyncio.get_running_loop()
-        await loop.run_in_executor(self._safety, w.halt, cmd.reason)
-        self._audit(who, w.id, "halt", None, meta)
+        await asyncio.get_running_loop().run_in_executor(self._safety, w.halt, cmd.reason)
+        # the head has been told to stop: that is the answer, and its record follows (audit_log waits for it)
+        await self._record(who, w.id, "halt", None, meta, wait=False)
         return HaltOutcome(True)
 
     async def _speed(self, w, cmd: C.SetSpeed, who, meta) -> SpeedOutcome:
@@ -305,7 +343,7 @@ class Control:
         p = None if cmd.pan_deg_s is None else round(a.speed_steps_per_s("pan", cmd.pan_deg_s), 3)
         t = None if cmd.tilt_deg_s is None else round(a.speed_steps_per_s("tilt", cmd.tilt_deg_s), 3)
         await self._sent(w.submit("speed", p, t))
-        self._audit(who, w.id, "speed", {k: v for k, v in (("pan_deg_s", cmd.pan_deg_s),
+        await self._record(who, w.id, "speed", {k: v for k, v in (("pan_deg_s", cmd.pan_deg_s),
                                                             ("tilt_deg_s", cmd.tilt_deg_s)) if v is not None}, meta)
         return SpeedOutcome(True, p, t)
 
@@ -330,12 +368,12 @@ class Control:
             values[axis] = steps
         w.check_target(values["pan"], values["tilt"])   # a preset one can never go to is refused now
         p = self.service.store.save_preset(w.id, cmd.name, values["pan"], values["tilt"])
-        self._audit(who, w.id, "preset_save", {"name": cmd.name, **values}, meta)
+        await self._record(who, w.id, "preset_save", {"name": cmd.name, **values}, meta)
         return self._preset_outcome(a, p)
 
     async def _delete_preset(self, w, cmd: C.DeletePreset, who, meta) -> DeletedOutcome:
         self.service.store.delete_preset(w.id, cmd.name)
-        self._audit(who, w.id, "preset_delete", {"name": cmd.name}, meta)
+        await self._record(who, w.id, "preset_delete", {"name": cmd.name}, meta)
         return DeletedOutcome(cmd.name)
 
     # -- pointing ------------------------------------------------------------------------------------
@@ -380,7 +418,7 @@ class Control:
                 await self._sent(w.submit("move_to", pan, tilt))
             except Superseded:   # as for any move: accepted, then replaced by a newer one or a halt
                 superseded = True
-        self._audit(who, w.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move,
+        await self._record(who, w.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move,
                                         **({"superseded": True} if superseded else {})}, meta)
         pp = [float(x) for x in np.asarray(sol.predicted_pixel, float).ravel()[:2]]
         err = getattr(sol, "error_px", None)
@@ -430,7 +468,7 @@ class Control:
         # a snapshot (the kept intrinsics' image size) and the store: not on the event loop
         rid = await loop.run_in_executor(None, start_run, self.service, w.id, cmd, name)
         params = self.service.store.get_run(rid)["params"]
-        self._audit(who, w.id, "calibrate", {"run": rid, **params}, meta)
+        await self._record(who, w.id, "calibrate", {"run": rid, **params}, meta)
         out = run_view(self.service, rid)
         if out["state"] == "queued":
             out["state"] = "running"
@@ -439,7 +477,7 @@ class Control:
     async def _cancel_run(self, w, cmd: C.CancelRun, who, meta) -> RunOutcome:
         loop = asyncio.get_running_loop()
         run = await loop.run_in_executor(self._safety, self.service.cancel_run, cmd.run_id)
-        self._audit(who, run["head"], "cancel", {"run": cmd.run_id}, meta)
+        await self._record(who, run["head"], "cancel", {"run": cmd.run_id}, meta)
         out = run_view(self.service, cmd.run_id)
         return RunOutcome(cmd.run_id, out["state"], out)
 

@@ -137,6 +137,7 @@ def test_on_a_full_disk_commands_that_reached_the_head_are_reported_and_healthz_
     at = sim.true_steps()
     time.sleep(0.5)
     assert sim.true_steps() == pytest.approx(at, abs=0.5), "the halt did not stop the head"
+    assert c.get("/audit").status_code == 200   # (a halt's record follows its answer; reading the log waits for it)
     assert _failures(live) >= 3, "the lost audit records were not counted"
     assert len(_audits(store)) == audited
 

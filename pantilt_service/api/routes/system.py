@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query, Request, Response, status
 
 from ...metrics import CONTENT_TYPE
 from ...schemas import AuditOut, HealthOut, TicketOut, WhoAmI
-from ..deps import AdminDep, ServiceDep, ViewerDep
+from ..deps import AdminDep, ControlDep, ServiceDep, ViewerDep
 
 router = APIRouter(tags=["system"])
 
@@ -49,6 +49,6 @@ def metrics(request: Request, svc: ServiceDep, _who: ViewerDep):
 
 
 @router.get("/audit", response_model=list[AuditOut], summary="who did what, newest first")
-def audit(svc: ServiceDep, _who: AdminDep, head: Annotated[str | None, Query(max_length=128)] = None,
-          limit: Annotated[int, Query(ge=1, le=1000)] = 100):
-    return svc.store.audit_log(head, limit)
+async def audit(control: ControlDep, _who: AdminDep, head: Annotated[str | None, Query(max_length=128)] = None,
+                limit: Annotated[int, Query(ge=1, le=1000)] = 100):
+    return await control.audit_log(head, limit)
