@@ -41,6 +41,13 @@ def bind(host: str, port: int) -> socket.socket:
     except OSError as e:
         sock.close()
         raise ConfigError(f"can't listen on {host}:{port}: {e.strerror or e}", "server.port") from None
+    if hasattr(socket, "TCP_DEFER_ACCEPT"):
+        # (Linux) a connection is handed to the service once its request arrives, not when it opens: a
+        # flood of connections that never send anything then waits in the kernel, not in the accept
+        # queue ahead of a halt's connection; one silent this long is handed over all the same (after
+        # about 15 s), and the header timeout closes it
+        from ..api.connections import HEADER_TIMEOUT_S
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_DEFER_ACCEPT, int(HEADER_TIMEOUT_S))
     sock.listen(1024)   # a burst of clients must not crowd out a halt's connect in a short queue
     sock.set_inheritable(True)
     return sock

@@ -65,10 +65,17 @@ def served(sim_factory, config_factory, tmp_path):
         s.stop()
 
 
-def _open_idle(port: int, n: int) -> list[socket.socket]:
+def _open_idle(port: int, n: int, start: bytes = b"GET ") -> list[socket.socket]:
+    """``n`` connections that send ``start`` (the beginning of a request line) and then nothing more.
+
+    One that sends nothing at all is not handed to the service until it does (see
+    test_silent_connections_never_reach_the_service): these are the ones the guarded protocol bounds.
+    """
     socks = []
     for _ in range(n):
         s = socket.create_connection(("127.0.0.1", port), timeout=5)
+        if start:
+            s.sendall(start)
         s.setblocking(False)
         socks.append(s)
     return socks
@@ -111,6 +118,30 @@ def test_idle_connections_are_bounded_and_closed_and_halt_gets_through(served):
         while _count_closed(socks) + closed_at_once < 250:
             assert time.monotonic() < end, "idle connections outlived the header timeout"
             time.sleep(0.1)
+    finally:
+        for x in socks:
+            x.close()
+
+
+@pytest.mark.timeout(60)
+def test_silent_connections_never_reach_the_service(served):
+    """Issue 17: a flood of connections that never send a byte, reopened as they were closed, kept the
+    accept queue hundreds deep, and a halt's connection waited its turn behind them (2-10 s with other
+    floods about). Deferred accept (TCP_DEFER_ACCEPT): the kernel hands the service a connection only
+    once its request arrives, so the silent ones cost the service nothing and wait for nobody."""
+    s = served(header_timeout_s=10.0, max_idle=40)
+    state = s.server.server_state
+    socks = _open_idle(s.port, 400, start=b"")
+    try:
+        time.sleep(0.5)
+        assert len(state.connections) <= 2, f"{len(state.connections)} silent connections were accepted"
+        assert _count_closed(socks) == 0      # not refused either: a slow client's request still comes in
+        took = [_halt_time(s.url) for _ in range(3)]
+        assert max(took) < 1.0, took
+        socks[0].setblocking(True)
+        socks[0].sendall(f"GET /api/v1/heads/{HEAD} HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n".encode())
+        socks[0].settimeout(5)
+        assert socks[0].recv(4096).startswith(b"HTTP/1.1 200"), "a connection that spoke late was not served"
     finally:
         for x in socks:
             x.close()
