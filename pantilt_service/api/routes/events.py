@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import json
 import time
@@ -84,6 +85,10 @@ async def events(request: Request, svc: ServiceDep, _who: ViewerDep,
             while True:
                 ev = await sub.get(timeout=max(0.05, KEEPALIVE_S - (time.monotonic() - quiet_since)))
                 if ev is not None:
+                    # an event wakes every stream at once: each lets the event loop go round once before
+                    # it writes, so what was woken with them (a halt's answer: a halt's own events come
+                    # just before it) goes first, not after a hundred writes
+                    await asyncio.sleep(0)
                     # whatever else is queued goes in the same write: one send per wake-up, not per event
                     chunk = b"".join(encode(e) for e in (ev, *sub.pending()) if wanted(e))
                     if chunk:
