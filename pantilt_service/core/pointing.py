@@ -101,7 +101,7 @@ class Pointing:
                 await self._sent(w.submit("move_to", pan, tilt))
             except Superseded:   # as for any move: accepted, then replaced by a newer one or a halt
                 superseded = True
-        self._audit(who, w.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move,
+        await self._record(who, w.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move,
                                         **({"superseded": True} if superseded else {})}, meta)
         return superseded, sp
 
