@@ -105,33 +105,63 @@ def _offer(queues: tuple[asyncio.Queue, ...], event: dict) -> None:
             pass
 
 
+_RING = object()   # put in a subscription's queue when its wait has run out
+
+
 class Subscription:
     def __init__(self, bus: EventBus, loop, q: asyncio.Queue, backlog: list[dict] | None = None):
         self.bus, self.loop, self.queue = bus, loop, q
         self.backlog = backlog or []
+        self._due: float | None = None    # (loop time) when the current wait runs out
+        self._timer: asyncio.TimerHandle | None = None
 
     async def get(self, timeout: float | None = None) -> dict | None:
+        """The next event, or None once ``timeout`` seconds pass without one.
+
+        One timer per subscription, moved on only when it rings before the wait is due: a stream
+        that waits with a timeout for every event (a keep-alive's) would otherwise set and cancel a
+        timer per event, a hundred streams 17 times a second each.
+        """
+        if self.queue.empty() and timeout is not None:
+            self._due = self.loop.time() + timeout
+            if self._timer is None or self._timer.when() > self._due:
+                if self._timer is not None:
+                    self._timer.cancel()
+                self._timer = self.loop.call_at(self._due, self._ring)
+        else:
+            self._due = None
+        item = await self.queue.get()
+        self._due = None
+        return None if item is _RING else item
+
+    def _ring(self) -> None:
+        self._timer = None
+        if self._due is None:          # not waiting: nothing to end
+            return
+        if self.loop.time() < self._due:   # the wait was renewed since this timer was set
+            self._timer = self.loop.call_at(self._due, self._ring)
+            return
+        self._due = None
         try:
-            return self.queue.get_nowait()
-        except asyncio.QueueEmpty:
+            self.queue.put_nowait(_RING)
+        except asyncio.QueueFull:      # events are waiting: the wait ends with them
             pass
-        try:
-            # (not wait_for, which on 3.11 runs the get in a task of its own: two tasks woken per event)
-            async with asyncio.timeout(timeout):
-                return await self.queue.get()
-        except TimeoutError:
-            return None
 
     def pending(self) -> list[dict]:
         """The events already queued, taken without waiting (a stream sends them in one write)."""
         out = []
         while True:
             try:
-                out.append(self.queue.get_nowait())
+                item = self.queue.get_nowait()
             except asyncio.QueueEmpty:
                 return out
+            if item is not _RING:
+                out.append(item)
 
     def close(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
         self.bus.unsubscribe(self.loop, self.queue)
 
     def __enter__(self):

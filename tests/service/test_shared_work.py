@@ -131,3 +131,46 @@ def test_a_heads_state_is_rendered_once_per_change_for_any_number_of_readers(liv
     while live.client.get(f"/heads/{HEAD}").json()["pan"]["steps"] != 300:
         assert time.monotonic() < end, "the state read did not follow the move"
         time.sleep(0.05)
+
+
+def test_a_subscriptions_waits_share_one_timer_and_still_time_out():
+    """A stream waits for each event with a timeout (its keep-alive); setting and cancelling a timer
+    per event, a hundred streams 17 times a second each, was a twentieth of the event loop's work."""
+    from pantilt_service.core.events import EventBus
+    bus = EventBus()
+    loop = asyncio.new_event_loop()
+    timers = []
+    real = loop.call_at
+
+    def counted(*a, **kw):
+        timers.append(a)
+        return real(*a, **kw)
+    loop.call_at = counted
+
+    async def run():
+        sub = bus.subscribe()
+        got = []
+
+        async def feed():
+            for n in range(30):
+                await asyncio.sleep(0.01)
+                bus.publish({"type": "probe", "n": n})
+        feeding = asyncio.ensure_future(feed())
+        while len(got) < 30:
+            ev = await sub.get(timeout=5.0)
+            assert ev is not None, "timed out while events came"
+            got.append(ev["n"])
+        await feeding
+        t0 = loop.time()
+        assert await sub.get(timeout=0.2) is None            # nothing more: the wait runs out
+        waited = loop.time() - t0
+        sub.close()
+        return got, waited
+    try:
+        got, waited = loop.run_until_complete(run())
+    finally:
+        loop.close()
+    assert got == list(range(30))
+    assert 0.19 <= waited < 2.0, waited
+    waits = [t for t in timers if getattr(t[1], "__name__", "") != "_set_result_unless_cancelled"]   # (not sleep's)
+    assert len(waits) <= 3, f"{len(waits)} timers for 31 waits"
