@@ -39,6 +39,7 @@ TIMING_MODULES = {
     "tests.service.test_link_faults",
     "tests.service.test_load",
     "tests.service.test_misuse",
+    "tests.service.test_shared_work",
     "tests.service.test_slow_clients",
     "tests.service.test_velocity_limits",
     "tests.service.test_video",

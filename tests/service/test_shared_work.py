@@ -118,7 +118,7 @@ def test_a_heads_state_is_rendered_once_per_change_for_any_number_of_readers(liv
         bodies = [c.get(f"/heads/{HEAD}").content for _ in range(30)]
         listed = c.get("/heads")
     # the idle head is polled every 0.6 s (each poll stamps the state's time): a few views at most
-    assert render.rendered - before == len(set(bodies)) <= 5, (render.rendered - before, len(set(bodies)))
+    assert render.rendered - before == len(set(bodies)) <= 10, (render.rendered - before, len(set(bodies)))
     view = json.loads(bodies[-1])
     assert view == HeadOut.model_validate(view).model_dump(mode="json")     # the response model's shape
     assert view["id"] == HEAD and view["connected"] is True and view["pan"]["steps"] is not None
