@@ -328,7 +328,7 @@ class Control:
         except Superseded:
             res = {"stopped": False}
         await self._record(who, w.id, "velocity", {"pan_deg_s": cmd.pan_deg_s, "tilt_deg_s": cmd.tilt_deg_s,
-                                            "timeout_s": cmd.timeout_s}, meta)
+                                                   "timeout_s": cmd.timeout_s}, meta)
         return VelocityOutcome(True, res["stopped"], p, t, cmd.timeout_s, seq)
 
     async def _halt(self, w, cmd: C.Halt, who, meta) -> HaltOutcome:
@@ -344,7 +344,8 @@ class Control:
         t = None if cmd.tilt_deg_s is None else round(a.speed_steps_per_s("tilt", cmd.tilt_deg_s), 3)
         await self._sent(w.submit("speed", p, t))
         await self._record(who, w.id, "speed", {k: v for k, v in (("pan_deg_s", cmd.pan_deg_s),
-                                                            ("tilt_deg_s", cmd.tilt_deg_s)) if v is not None}, meta)
+                                                                   ("tilt_deg_s", cmd.tilt_deg_s)) if v is not None},
+                           meta)
         return SpeedOutcome(True, p, t)
 
     # -- presets -------------------------------------------------------------------------------------
@@ -419,7 +420,7 @@ class Control:
             except Superseded:   # as for any move: accepted, then replaced by a newer one or a halt
                 superseded = True
         await self._record(who, w.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move,
-                                        **({"superseded": True} if superseded else {})}, meta)
+                                               **({"superseded": True} if superseded else {})}, meta)
         pp = [float(x) for x in np.asarray(sol.predicted_pixel, float).ravel()[:2]]
         err = getattr(sol, "error_px", None)
         tp = getattr(sol, "target_pixel", None)
