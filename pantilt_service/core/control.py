@@ -403,7 +403,7 @@ class Control(Pointing):
         except Superseded:
             res = {"stopped": False}
         await self._record(who, w.id, "velocity", {"pan_deg_s": cmd.pan_deg_s, "tilt_deg_s": cmd.tilt_deg_s,
-                                            "timeout_s": cmd.timeout_s}, meta)
+                                                   "timeout_s": cmd.timeout_s}, meta)
         return VelocityOutcome(True, res["stopped"], p, t, cmd.timeout_s, seq)
 
     async def _halt(self, w, cmd: C.Halt, who, meta) -> HaltOutcome:
@@ -419,7 +419,8 @@ class Control(Pointing):
         t = None if cmd.tilt_deg_s is None else round(a.speed_steps_per_s("tilt", cmd.tilt_deg_s), 3)
         await self._sent(w.submit("speed", p, t))
         await self._record(who, w.id, "speed", {k: v for k, v in (("pan_deg_s", cmd.pan_deg_s),
-                                                            ("tilt_deg_s", cmd.tilt_deg_s)) if v is not None}, meta)
+                                                                   ("tilt_deg_s", cmd.tilt_deg_s)) if v is not None},
+                           meta)
         return SpeedOutcome(True, p, t)
 
     # -- presets -------------------------------------------------------------------------------------
