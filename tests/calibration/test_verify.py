@@ -8,7 +8,6 @@ verification sees only the commanded steps and the detections.
 import json
 import math
 
-import cv2
 import numpy as np
 import pytest
 
@@ -20,6 +19,7 @@ from calibration.transforms import T_from_R_t, matrix_from_rotvec
 from calibration.verify import DRIFT_KEYS, plan_verification, verify
 from drivers.sim.simulator import Simulator
 from tests.small_rigs import small_rig
+from tests.truth import projected_truth
 
 SPEC_KEYS = {"kind", "calibration", "stations", "pointing_error_px", "reprojection_rms_px", "drift", "verdict"}
 
@@ -77,22 +77,6 @@ def test_plan_has_the_asked_stations_with_the_board_spread_over_the_image(rig, p
         assert e.value.key == "stations"
 
 
-def projected_truth(rig, det, ps, ts):
-    """Where the rig's truth puts a detection's corners, composed here from the rig's own matrices
-    (not through HeadModel) and projected by OpenCV."""
-    h = rig.head
-    pan, tilt = h.pan_scale * ps + h.pan_offset, h.tilt_scale * ts + h.tilt_offset
-    c, s = math.cos(pan), math.sin(pan)
-    T5 = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
-    c, s = math.cos(tilt), math.sin(tilt)
-    T4 = np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
-    T_cam_world = np.linalg.inv(T5 @ T4 @ rig.T_tilt_cam) @ rig.T_base_world
-    rvec, _ = cv2.Rodrigues(T_cam_world[:3, :3])
-    px, _ = cv2.projectPoints(det.object_points.reshape(-1, 1, 3), rvec, T_cam_world[:3, 3], rig.camera.K,
-                              rig.camera.dist)
-    return px.reshape(-1, 2)
-
-
 def test_an_unchanged_head_is_ok_and_its_pointing_error_is_the_calibrations_own(rig, sim, plan, limits):
     """The active calibration is slightly off (as every calibration is): T8 turned 0.04 deg, the principal
     point 0.3 px off, the pan scale 1e-4 off. On an unchanged head the verification says ok, and the
@@ -118,7 +102,7 @@ def test_an_unchanged_head_is_ok_and_its_pointing_error_is_the_calibrations_own(
     independent = []
     for s, row in zip(stations, r["stations_detail"]):
         pred = active.project_steps(s.detection.object_points, s.pan_steps, s.tilt_steps)
-        e = np.linalg.norm(pred - projected_truth(rig, s.detection, s.pan_steps, s.tilt_steps), axis=1)
+        e = np.linalg.norm(pred - projected_truth(rig, s.detection.object_points, s.pan_steps, s.tilt_steps), axis=1)
         independent.append(e)
         assert row["pointing_median_px"] == pytest.approx(np.median(e), abs=0.06)
     independent = np.concatenate(independent)

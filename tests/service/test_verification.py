@@ -12,12 +12,12 @@ import json
 import math
 import time
 
-import cv2
 import numpy as np
 import pytest
 
 from tests.service.conftest import Live, Sim, make_config
 from tests.small_rigs import small_rig_table
+from tests.truth import projected_truth
 
 HEAD = "ptu1"
 ADMIN, VIEWER = "admin-token-0123456789", "viewer-token-0123456789"
@@ -85,21 +85,6 @@ def wait_verification(c, after_run: int, timeout=40) -> dict:
             return {**v, "view": c.get(f"/calibrations/{v['run']}").json()}
         time.sleep(0.2)
     raise AssertionError(f"no verification after run r-{after_run} within {timeout} s")
-
-
-def projected_truth(rig, object_points, ps, ts):
-    """Where the rig's truth puts board corners at these steps: composed from the rig's own matrices (not
-    HeadModel) and projected by OpenCV."""
-    h = rig.head
-    pan, tilt = h.pan_scale * ps + h.pan_offset, h.tilt_scale * ts + h.tilt_offset
-    c, s = math.cos(pan), math.sin(pan)
-    T5 = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
-    c, s = math.cos(tilt), math.sin(tilt)
-    T4 = np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
-    T_cam_world = np.linalg.inv(T5 @ T4 @ rig.T_tilt_cam) @ rig.T_base_world
-    rvec, _ = cv2.Rodrigues(T_cam_world[:3, :3])
-    px, _ = cv2.projectPoints(object_points.reshape(-1, 1, 3), rvec, T_cam_world[:3, 3], rig.camera.K, rig.camera.dist)
-    return px.reshape(-1, 2)
 
 
 def test_an_unchanged_head_verifies_ok_with_the_calibrations_own_pointing_error(small_sim, serve_factory):
