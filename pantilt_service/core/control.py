@@ -28,11 +28,12 @@ import time
 from . import commands as C
 from . import targets
 from .angles import JOG_MAX_DEG_S, Angles
-from .errors import CommandTimeout, Duplicate, Expired, Forbidden, Superseded, UnavailableError, Unsupported
+from .errors import (CommandTimeout, ConfigError, Duplicate, Expired, Forbidden, Superseded, UnavailableError,
+                     Unsupported)
 from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOutcome, PresetOutcome, RunOutcome,
                        SpeedOutcome, VelocityOutcome)
 from .pointing import Pointing
-from .runs import run_view, start_run
+from .runs import check_result, run_view, start_run
 from .worker import ARRIVAL
 
 log = logging.getLogger("pantilt.core")
@@ -496,6 +497,33 @@ class Control(Pointing):
         out = self.service.scheduler.run_now(w.id, index, getattr(who, "name", None) or "service")
         self._audit(who, w.id, "schedule_run", {"schedule": index, "run": out["run"]}, meta)
         return {**out, "run_view": run_view(self.service, out["run"])}
+
+    # -- the active calibration -----------------------------------------------------------------------
+    def activate_calibration(self, head_id: str, cid: str, who, meta: C.Meta = C.Meta()) -> dict:
+        """Make the stored calibration ``cid`` the head's active one (admin); its row."""
+        w = self.service.worker(head_id)
+        self._need(who, "admin")
+        row = self.service.activate(w.id, cid)
+        self._audit(who, w.id, "activate", {"calibration": row["id"]}, meta)
+        return row
+
+    def upload_calibration(self, head_id: str, result: dict, who, meta: C.Meta = C.Meta()) -> dict:
+        """Store a section 4 result and make it active (admin), refused (ConfigError naming the field) unless
+        plausible, this head's, and usable as a model; nothing is stored when refused. Its stored row."""
+        w = self.service.worker(head_id)
+        self._need(who, "admin")
+        check_result(result)
+        if result.get("head") not in (None, "", w.id):   # another head's model would point this one wrong
+            raise ConfigError(f"this calibration is for head {result['head']!r}, not {w.id!r} "
+                              "(its 'head' field); calibrate this head, or correct the field", "head")
+        try:
+            from calibration.result import model_from_result
+            model_from_result(result)
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            raise ConfigError(f"the calibration can't be used: {e}", "calibration") from None
+        cid = self.service.store_calibration(w.id, result, source="upload", activate=True)
+        self._audit(who, w.id, "activate", {"calibration": cid, "uploaded": True}, meta)
+        return self.service.store.get_calibration(cid)
 
     def verifications(self, head_id: str, limit: int = 200) -> list[dict]:
         """The head's verifications, newest first: run, time, calibration, verdict, median_px, drift, ..."""

@@ -11,7 +11,6 @@ from fastapi.responses import StreamingResponse
 
 from ...core.commands import CancelRun, StartRun
 from ...core.errors import ConfigError, NotFound
-from ...core.runs import check_result
 from ...schemas import ActivatedOut, CalibrationStartIn, ErrorOut, HistoryOut, RunOut
 from ...store import FINISHED
 from ..deps import AdminDep, ControlDep, HeadDep, ServiceDep, ViewerDep
@@ -79,7 +78,7 @@ def get_stored(cal_id: Annotated[str, Path(max_length=32)], svc: ServiceDep, hea
 
 @router.put("/heads/{head_id}/calibration", response_model=ActivatedOut, responses=ERR,
             summary="activate a stored calibration ({\"id\": \"c-17\"}), or store and activate a section 4 result")
-def put_active(svc: ServiceDep, head: HeadDep, who: AdminDep,
+def put_active(control: ControlDep, head: HeadDep, who: AdminDep,
                body: Annotated[dict[str, Any], Body(openapi_examples={
                    "by id": {"value": {"id": "c-17"}}, "a result": {"value": RESULT_EXAMPLE}})]):
     if "id" in body and "K" not in body:
@@ -87,22 +86,8 @@ def put_active(svc: ServiceDep, head: HeadDep, who: AdminDep,
             raise ConfigError(f"activation takes only 'id'; unexpected: {sorted(set(body) - {'id'})}", "id")
         if not isinstance(body["id"], str):
             raise ConfigError("id must be a calibration id such as 'c-17'", "id")
-        row = svc.activate(head.id, body["id"])
-        svc.store.audit(who.name, head.id, "activate", {"calibration": row["id"]})
-        return row
-    result = {k: v for k, v in body.items() if k != "id"}
-    check_result(result)
-    if result.get("head") not in (None, "", head.id):   # another head's model would point this one wrong
-        raise ConfigError(f"this calibration is for head {result['head']!r}, not {head.id!r} "
-                          "(its 'head' field); calibrate this head, or correct the field", "head")
-    try:
-        from calibration.result import model_from_result
-        model_from_result(result)
-    except (KeyError, TypeError, ValueError, IndexError) as e:
-        raise ConfigError(f"the calibration can't be used: {e}", "calibration") from None
-    cid = svc.store_calibration(head.id, result, source="upload", activate=True)
-    svc.store.audit(who.name, head.id, "activate", {"calibration": cid, "uploaded": True})
-    return svc.store.get_calibration(cid)
+        return control.activate_calibration(head.id, body["id"], who)
+    return control.upload_calibration(head.id, {k: v for k, v in body.items() if k != "id"}, who)
 
 
 @router.get("/calibrations/{run_id}", response_model=RunOut, responses=ERR, summary="a run's state, progress, result")
