@@ -131,6 +131,17 @@ MIGRATIONS: list[str] = [
         PRIMARY KEY (calibration_id, idx)
     );
     """,
+    # 4: keys a command may carry once only (request ids per head, ONVIF nonces), kept until they expire,
+    # so that a restart does not forget them and let a retained or sniffed command run again
+    """
+    CREATE TABLE once_keys (
+        scope TEXT NOT NULL,
+        key TEXT NOT NULL,
+        expires REAL NOT NULL,
+        PRIMARY KEY (scope, key)
+    );
+    CREATE INDEX once_keys_expires ON once_keys(expires);
+    """,
 ]
 
 RUN_STATES = ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")
@@ -249,6 +260,29 @@ class Store:
 
     def integrity_check(self) -> str:
         return self._one("PRAGMA integrity_check")[0]
+
+    # -- once-only keys ---------------------------------------------------------------------------
+    def claim_once(self, scope: str, key: str, expires: float, *, now: float | None = None) -> bool:
+        """Claim ``key`` in ``scope`` until ``expires`` (Unix seconds): True the first time, False while a
+        claim of it stands. Committed before it returns, so a process that dies right after still knows it.
+        Expired claims are dropped as new ones come (at most a few hundred a call)."""
+        import time as _time
+        now = _time.time() if now is None else now
+        with self._transaction() as db:
+            db.execute("DELETE FROM once_keys WHERE rowid IN (SELECT rowid FROM once_keys WHERE expires < ? "
+                       "LIMIT 256)", (now,))
+            row = db.execute("SELECT expires FROM once_keys WHERE scope=? AND key=?", (scope, key)).fetchone()
+            if row is not None and row[0] >= now:
+                return False
+            db.execute("INSERT OR REPLACE INTO once_keys (scope, key, expires) VALUES (?, ?, ?)",
+                       (scope, key, float(expires)))
+            return True
+
+    def once_keys_count(self, scope: str | None = None) -> int:
+        """How many claims are kept (in ``scope``, or in all)."""
+        if scope is None:
+            return self._one("SELECT COUNT(*) FROM once_keys")[0]
+        return self._one("SELECT COUNT(*) FROM once_keys WHERE scope=?", (scope,))[0]
 
     # -- calibrations ---------------------------------------------------------------------------
     def add_calibration(self, head: str, result: dict, *, source: str | None = None,

@@ -116,3 +116,18 @@ def test_sigkill_loses_nothing_committed(tmp_path):
     assert events[: last + 1] == list(range(last + 1))     # everything reported as written is there
     assert {p["name"] for p in s.list_presets("h1")} >= {f"p{i}" for i in range(0, last + 1, 10)}
     assert sqlite3.connect(db).execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+
+
+def test_claim_once_outlives_the_process_and_expires(tmp_path):
+    from pantilt_service.store import Store
+    path = tmp_path / "once.db"
+    s = Store(path)
+    assert s.claim_once("ptu1", "r-1", expires=2000.0, now=1000.0)
+    assert not s.claim_once("ptu1", "r-1", expires=2000.0, now=1500.0)
+    assert s.claim_once("ptu2", "r-1", expires=2000.0, now=1500.0)   # scopes are apart
+    s.close()
+    s = Store(path)   # a restart remembers what was claimed
+    assert not s.claim_once("ptu1", "r-1", expires=2000.0, now=1999.0)
+    assert s.claim_once("ptu1", "r-1", expires=3000.0, now=2001.0)   # once expired, it may come again
+    assert s.once_keys_count("ptu1") == 1
+    s.close()
