@@ -52,6 +52,12 @@ MIN_ANGLE_DEG = 1.0
 CONFIDENCE = 0.999
 #: pixel noise never taken below this (px): a calibration RMS of 0 is a synthetic one, not a promise
 MIN_SIGMA_PX = 0.05
+#: the noise (px, 1 sigma per coordinate) assumed of a pixel by where it came from, when the caller gives
+#: none: a detector's box or marker centre is good to about half a pixel (1 px leaves room for its worst
+#: frames), a person's click to a few. A calibration's corner noise (its RMS, 0.05-0.2 px) is far below
+#: either: assuming it refused 70 % of triangulations of pixels with 0.5 px of noise as rays that miss.
+PIXEL_NOISE_PX = {"detection": 1.0, "click": 3.0}
+DEFAULT_PIXEL_SOURCE = "detection"
 #: a point nearer a camera centre than this (m), or behind it, is no observation
 MIN_RANGE_M = 1e-3
 MAX_ITER = 30
@@ -139,21 +145,28 @@ def parameter_covariance(result: dict) -> ParameterCovariance | None:
     return ParameterCovariance(tuple(names), np.diag(var), "sigmas")
 
 
-def default_sigma_px(result: dict) -> float:
-    """Per-coordinate pixel noise from a calibration's reprojection RMS (``rms_px / sqrt 2``), floored."""
+def default_sigma_px(result: dict, source: str = DEFAULT_PIXEL_SOURCE) -> float:
+    """Per-coordinate pixel noise assumed for a pixel from ``source`` ("detection" or "click", see
+    :data:`PIXEL_NOISE_PX`) seen through a calibration: the source's noise, or the calibration's own
+    (``rms_px / sqrt 2``) where that is larger."""
+    if source not in PIXEL_NOISE_PX:
+        raise ConfigError(f"pixel_source must be one of {', '.join(sorted(PIXEL_NOISE_PX))}, not {source!r}",
+                          "pixel_source")
     try:
         rms = float(result.get("rms_px", 0.0))
     except (TypeError, ValueError):
         rms = 0.0
     if not math.isfinite(rms):
         rms = 0.0
-    return max(rms / math.sqrt(2.0), MIN_SIGMA_PX)
+    return max(rms / math.sqrt(2.0), PIXEL_NOISE_PX[source], MIN_SIGMA_PX)
 
 
-def view_from_result(head: str, model: HeadModel, result: dict, sigma_px: float | None = None) -> View:
-    """A :class:`View` of ``head`` from its calibration result (and the model built from it)."""
+def view_from_result(head: str, model: HeadModel, result: dict, sigma_px: float | None = None,
+                     source: str = DEFAULT_PIXEL_SOURCE) -> View:
+    """A :class:`View` of ``head`` from its calibration result (and the model built from it); without
+    ``sigma_px``, the noise :func:`default_sigma_px` assumes of a pixel from ``source``."""
     if sigma_px is None:
-        sigma_px = default_sigma_px(result)
+        sigma_px = default_sigma_px(result, source)
     elif not (math.isfinite(sigma_px) and sigma_px > 0):
         raise ConfigError(f"sigma_px of head {head} must be a positive number of pixels, not {sigma_px!r}",
                           "sigma_px")

@@ -263,13 +263,15 @@ class CancelRun:
 class Observation:
     """One head's pixel of a target, seen at ``pan_steps``/``tilt_steps`` (None: where the head is now).
 
-    ``sigma_px``: the pixel's per-coordinate noise (None: the command's, else the calibration's RMS).
+    ``sigma_px``: the pixel's per-coordinate noise (None: the command's, else what ``pixel_source``
+    says of it, "detection" or "click": ``calibration.triangulation.PIXEL_NOISE_PX``).
     """
     head: str
     pixel: tuple[float, float]
     pan_steps: int | None = None
     tilt_steps: int | None = None
     sigma_px: float | None = None
+    pixel_source: str | None = None
 
     def __post_init__(self):
         if not isinstance(self.head, str) or not self.head:
@@ -286,6 +288,14 @@ class Observation:
             if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
                 raise ConfigError(f"{name} must be a whole number, not {v!r}", name)
         _sigma(self.sigma_px)
+        _pixel_source(self.pixel_source)
+
+
+def _pixel_source(v) -> None:
+    from calibration.triangulation import PIXEL_NOISE_PX
+    if v is not None and v not in PIXEL_NOISE_PX:
+        raise ConfigError(f"pixel_source must be one of {', '.join(sorted(PIXEL_NOISE_PX))}, not {v!r}",
+                          "pixel_source")
 
 
 def _sigma(v) -> None:
@@ -303,12 +313,14 @@ class Triangulate:
     observations: tuple[Observation, ...]
     sigma_px: float | None = None
     min_angle_deg: float | None = None
+    pixel_source: str | None = None     # every observation's, unless it names its own
 
     def __post_init__(self):
         if len(self.observations) < 2:
             raise ConfigError(f"triangulation needs observations from two or more heads, got "
                               f"{len(self.observations)}", "observations")
         _sigma(self.sigma_px)
+        _pixel_source(self.pixel_source)
         _finite("min_angle_deg", self.min_angle_deg)
         if self.min_angle_deg is not None and not 0 < self.min_angle_deg < 90:
             raise ConfigError(f"min_angle_deg must be in (0, 90) degrees, not {self.min_angle_deg!r}",

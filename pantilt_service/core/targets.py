@@ -67,12 +67,14 @@ async def triangulate(control, cmd: C.Triangulate) -> TriangulationOutcome:
             raise NoCalibration(f"head {w.id} has no active calibration, so its pixel has no ray in the world; "
                                 "calibrate it (or activate one) first")
         sigma = ob.sigma_px if ob.sigma_px is not None else cmd.sigma_px
-        views.append(tri.view_from_result(w.id, model, row["result"], sigma))
-        st, source = _position(control, w, ob)
+        source = ob.pixel_source or cmd.pixel_source or tri.DEFAULT_PIXEL_SOURCE
+        views.append(tri.view_from_result(w.id, model, row["result"], sigma, source))
+        st, steps_from = _position(control, w, ob)
         pixels.append(ob.pixel)
         steps.append(st)
         used.append({"head": w.id, "pixel": [float(v) for v in ob.pixel], "pan_steps": st[0], "tilt_steps": st[1],
-                     "steps_from": source, "calibration": row["id"], "camera_world": _centre(model, st)})
+                     "steps_from": steps_from, "sigma_from": "given" if sigma is not None else source,
+                     "calibration": row["id"], "camera_world": _centre(model, st)})
     min_angle = tri.MIN_ANGLE_DEG if cmd.min_angle_deg is None else cmd.min_angle_deg
 
     def work():

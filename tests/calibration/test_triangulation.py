@@ -276,7 +276,12 @@ def test_views_from_calibration_results(world):
     m = models["a"]
     full = result_from_model(m, rms_px=0.28, stations=25, covariance=sh.covariance_field(covs["a"]))
     v = tr.view_from_result("a", m, full)
-    assert v.sigma_px == pytest.approx(0.28 / np.sqrt(2)) and v.calibration.source == "covariance"
+    assert v.sigma_px == tr.PIXEL_NOISE_PX["detection"] and v.calibration.source == "covariance"
+    assert tr.view_from_result("a", m, full, source="click").sigma_px == tr.PIXEL_NOISE_PX["click"]
+    noisy = result_from_model(m, rms_px=4.0, stations=25)   # a calibration noisier than the pixel's source
+    assert tr.view_from_result("a", m, noisy).sigma_px == pytest.approx(4.0 / np.sqrt(2))
+    with pytest.raises(ConfigError, match="pixel_source"):
+        tr.view_from_result("a", m, full, source="tap")
     assert v.calibration.names == covs["a"].names and np.allclose(v.calibration.matrix, covs["a"].matrix)
     std = dict(zip(covs["a"].names, covs["a"].std))
     sig = result_from_model(m, rms_px=0.0, stations=25, uncertainty={
@@ -285,7 +290,8 @@ def test_views_from_calibration_results(world):
         "T_tilt_cam_t": [std[f"T8_t{i}"] for i in range(3)], "T_base_world_rotvec": [std[f"T6_r{i}"] for i in range(3)],
         "T_base_world_t": [std[f"T6_t{i}"] for i in range(3)], "correlation_t8_scale": 0.1})
     v = tr.view_from_result("a", m, sig)
-    assert v.sigma_px == tr.MIN_SIGMA_PX and v.calibration.source == "sigmas" and len(v.calibration.names) == 18
+    assert v.sigma_px == tr.PIXEL_NOISE_PX["detection"] and v.calibration.source == "sigmas"
+    assert len(v.calibration.names) == 18
     assert np.allclose(np.diag(v.calibration.matrix), [std[n] ** 2 for n in v.calibration.names])
     assert tr.view_from_result("a", m, result_from_model(m, rms_px=0.2, stations=3)).calibration is None
     assert tr.view_from_result("a", m, full, sigma_px=2.0).sigma_px == 2.0

@@ -113,7 +113,8 @@ def test_look_brings_the_point_to_every_principal_point_and_triangulate_finds_it
     assert list(t)[:4] == ["world", "covariance", "residuals_px", "method"]
     assert max(t["residuals_px"]) < 1e-4 and t["heads"] == ["ptu", "side"]
     assert t["calibration_uncertainty"] == ["covariance", "none"]
-    assert t["sigma_px"] == pytest.approx([0.2 / np.sqrt(2)] * 2)
+    assert t["sigma_px"] == [1.0, 1.0]   # a detection's noise, not the calibration's 0.14 px
+    assert [o["sigma_from"] for o in t["observations"]] == ["detection", "detection"]
     assert [o["steps_from"] for o in t["observations"]] == ["current", "current"]
     assert [o["pan_steps"] for o in t["observations"]] == [int(_true_steps(two, h)[0]) for h in ("ptu", "side")]
     C = np.array(t["covariance"])
@@ -127,6 +128,34 @@ def test_look_brings_the_point_to_every_principal_point_and_triangulate_finds_it
     t = c.post("/targets/triangulate", json={"observations": obs, "sigma_px": 1.5}, headers=VIEWER).json()
     assert np.linalg.norm(np.array(t["world"]) - X) < 1e-6
     assert t["observations"][0]["steps_from"] == "given" and t["sigma_px"] == [1.5, 1.5]
+    assert [o["sigma_from"] for o in t["observations"]] == ["given", "given"]
+    obs[1] = {**obs[1], "pixel_source": "click"}
+    t = c.post("/targets/triangulate", json={"observations": obs}, headers=VIEWER).json()
+    assert t["sigma_px"] == [1.0, 3.0] and [o["sigma_from"] for o in t["observations"]] == ["detection", "click"]
+
+
+def test_pixels_with_a_good_detectors_noise_are_triangulated_not_refused(two):
+    """Issue 24: without sigma_px the service assumed the calibration's corner noise (0.14 px here), so
+    pixels with 0.5 px of noise were refused as rays that miss 70 % of the time; a detection's default
+    takes them, and the estimate still lands within its reported uncertainty."""
+    c = two.client
+    target = [0.7, 0.5, -0.5]
+    clean = {h: _truth_pixel(two, h, target) for h in ("ptu", "side")}
+    rng = np.random.default_rng(24)
+    refused, inside = 0, 0
+    n = 40
+    for _ in range(n):
+        obs = [{"head": h, "pixel": (clean[h] + rng.normal(0.0, 0.5, 2)).tolist()} for h in ("ptu", "side")]
+        r = c.post("/targets/triangulate", json={"observations": obs}, headers=VIEWER)
+        if r.status_code == 422 and r.json()["error"] == "pointing":
+            refused += 1
+            continue
+        assert r.status_code == 200, r.text
+        t = r.json()
+        e = np.array(t["world"]) - target
+        inside += float(e @ np.linalg.solve(np.array(t["covariance"]), e)) < 14.2   # chi-square 3 dof, 99.7 %
+    assert refused <= 1, f"{refused} of {n} refused"
+    assert inside >= n - refused - 1
 
 
 def test_triangulate_refusals_name_the_head(two):
@@ -149,12 +178,14 @@ def test_triangulate_refusals_name_the_head(two):
     assert r.status_code == 422
     r = post([good[0], {"head": "bare", "pixel": [600, 400]}])
     assert r.status_code == 409 and r.json()["error"] == "no_calibration" and "head bare" in r.json()["detail"]
-    # 4 px off the epipolar line at 0.14 px noise: the rays miss each other
-    off = [good[0], {"head": "side", "pixel": (np.array(good[1]["pixel"]) + [0.0, 4.0]).tolist()}]
+    assert post(good, pixel_source="tap").status_code == 422
+    # 8 px off the epipolar line at a detection's 1 px: the rays miss each other
+    off = [good[0], {"head": "side", "pixel": (np.array(good[1]["pixel"]) + [0.0, 8.0]).tolist()}]
     r = post(off)
     assert r.status_code == 422 and r.json()["error"] == "pointing"
     assert "ptu and side miss each other" in r.json()["detail"]
-    assert post(off, sigma_px=5.0).status_code == 200       # within a click's noise
+    assert post(off, sigma_px=5.0).status_code == 200
+    assert post(off, pixel_source="click").status_code == 200       # within a click's noise
     # a pixel outside the image
     r = post([good[0], {"head": "side", "pixel": [5000, 10]}])
     assert r.status_code == 422 and "head side" in r.json()["detail"]

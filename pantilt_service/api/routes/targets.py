@@ -5,7 +5,7 @@ Parse, authorise, one core call (``Control.execute(None, ...)``), render; the co
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import APIRouter, status
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -20,7 +20,11 @@ router = APIRouter(tags=["targets"])
 MAX_OBSERVATIONS = 16
 MAX_HEADS = 32
 SIGMA = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False,
-              description="the pixel's noise, 1 sigma per coordinate (default: the calibration's RMS / sqrt 2)")
+              description="the pixel's noise, 1 sigma per coordinate (default: what pixel_source says of it)")
+PixelSource = Literal["detection", "click"]
+SOURCE = Field(None, description="where the pixel comes from, for the noise assumed without sigma_px: "
+                                 "'detection' (1 px, the default) or 'click' (3 px); the calibration's own "
+                                 "noise where that is larger")
 
 
 def _coords(v, what):
@@ -37,6 +41,7 @@ class ObservationIn(StrictIn):
     pan_steps: int | None = STEPS
     tilt_steps: int | None = STEPS
     sigma_px: float | None = SIGMA
+    pixel_source: PixelSource | None = SOURCE
 
     @field_validator("pixel")
     @classmethod
@@ -53,6 +58,7 @@ class TriangulateIn(StrictIn):
                                               description="two or more heads' pixels of the same target; "
                                                           "without pan_steps/tilt_steps, the head's current position")
     sigma_px: float | None = SIGMA
+    pixel_source: PixelSource | None = SOURCE
     min_angle_deg: float | None = Field(None, gt=0.0, lt=90.0, allow_inf_nan=False,
                                         description="refuse rays crossing at less than this (default 1)")
 
@@ -63,6 +69,8 @@ class ObservationOut(BaseModel):
     pan_steps: int
     tilt_steps: int
     steps_from: str = Field(description="'given' in the request, or the head's 'current' position")
+    sigma_from: str = Field(description="how its pixel noise was chosen: 'given' (sigma_px), or the pixel_source "
+                                        "assumed ('detection', 'click')")
     calibration: str
     camera_world: list[float] = Field(description="the camera's optical centre then, metres, world frame")
 
@@ -183,8 +191,9 @@ async def ray(body: RayIn, control: ControlDep, who: ViewerDep):
 @router.post("/targets/triangulate", response_model=TriangulationOut, responses=ERRORS,
              summary="the world point two or more heads see at their pixels, with its covariance")
 async def triangulate(body: TriangulateIn, control: ControlDep, who: ViewerDep):
-    cmd = Triangulate(tuple(Observation(o.head, tuple(o.pixel), o.pan_steps, o.tilt_steps, o.sigma_px)
-                            for o in body.observations), body.sigma_px, body.min_angle_deg)
+    cmd = Triangulate(tuple(Observation(o.head, tuple(o.pixel), o.pan_steps, o.tilt_steps, o.sigma_px,
+                                        o.pixel_source) for o in body.observations),
+                      body.sigma_px, body.min_angle_deg, body.pixel_source)
     return (await control.execute(None, cmd, who)).as_dict()
 
 
