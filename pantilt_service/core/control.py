@@ -39,8 +39,7 @@ from .worker import ARRIVAL
 log = logging.getLogger("pantilt.core")
 
 COMMAND_WAIT_S = 10.0      # how long a caller waits for its command to reach the wire
-REQUEST_IDS_KEPT = 1000    # per head
-REQUEST_ID_TTL_S = 600.0
+REQUEST_ID_TTL_S = 600.0   # a request_id is remembered (in the store: through restarts) this long
 RANK = {"viewer": 0, "operator": 1, "admin": 2}
 IMAGE_SIZE_WAIT_S = 3.0    # head_info_async: how long a door waits for the camera's first image
 
@@ -62,7 +61,8 @@ class Control(Pointing):
                                                              thread_name_prefix="pantilt-safety")
         # one thread, so records are written (and the audit log read) in the order commands were answered
         self._recorder = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="pantilt-audit")
-        self._ids: dict[str, collections.OrderedDict[str, float]] = {}
+        # request ids are claimed in the store (a committed write, milliseconds on a busy disk): off the event loop
+        self._claims = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="pantilt-once")
         self._sessions: collections.OrderedDict[str, float] = collections.OrderedDict()
         self._lock = threading.Lock()
         self.audit_failures = 0
@@ -75,6 +75,7 @@ class Control(Pointing):
 
     def close(self) -> None:
         self._safety.shutdown(wait=False)
+        self._claims.shutdown(wait=True)
         self._recorder.shutdown(wait=True)   # the records still to write, before the store closes
 
     # -- what doors read ---------------------------------------------------------------------------
@@ -183,10 +184,13 @@ class Control(Pointing):
         if handler is None:
             C.required_role(command)   # names what it got
         self.authorise(who, command)
-        self._admit(w.id, meta)
-        # a halt that lands while this command is still being worked out (a solve, a lookup), or since it
-        # reached a door that queued it, cancels it
-        token = ARRIVAL.set((w.id, w.halt_count if meta.halt_count is None else meta.halt_count))
+        # a halt that lands while this command is still being admitted or worked out (a solve, a lookup), or
+        # since it reached a door that queued it, cancels it
+        arrival = (w.id, w.halt_count if meta.halt_count is None else meta.halt_count)
+        self._check_arrival(w.id, meta)
+        if meta.request_id is not None and not isinstance(command, C.Halt):
+            await asyncio.get_running_loop().run_in_executor(self._claims, self._claim_request, w.id, meta)
+        token = ARRIVAL.set(arrival)
         try:
             return await handler(w, command, who, meta)
         finally:
@@ -238,7 +242,16 @@ class Control(Pointing):
             raise Forbidden(f"this needs the {need} role; the caller has {getattr(who, 'role', None)}")
 
     def _admit(self, head_id: str, meta: C.Meta) -> None:
-        """Expired, duplicated and halted-since-arrival commands are refused here, before anything is queued."""
+        """Expired, duplicated and halted-since-arrival commands are refused here, before anything is queued.
+
+        Called from a thread without an event loop (the duplicate check waits for a committed write);
+        ``execute`` does the same in two steps, the write off its loop. A halt is never refused as a
+        duplicate there: halting twice is harmless, and a halt waits for no disk.
+        """
+        self._check_arrival(head_id, meta)
+        self._claim_request(head_id, meta)
+
+    def _check_arrival(self, head_id: str, meta: C.Meta) -> None:
         now = time.time()
         if meta.halt_count is not None and meta.halt_count != self.service.worker(head_id).halt_count:
             raise Superseded(f"head {head_id} was halted after this command arrived and before it was executed; "
@@ -246,16 +259,15 @@ class Control(Pointing):
         if meta.expires_at is not None and now > meta.expires_at:
             raise Expired(f"the command expired {now - meta.expires_at:.3f} s before it arrived (expires_at "
                           f"{meta.expires_at}); nothing was done")
+
+    def _claim_request(self, head_id: str, meta: C.Meta) -> None:
+        """A request_id is done once per head within REQUEST_ID_TTL_S, through restarts (``Store.claim_once``)."""
         if meta.request_id is None:
             return
-        with self._lock:
-            seen = self._ids.setdefault(head_id, collections.OrderedDict())
-            while seen and (len(seen) >= REQUEST_IDS_KEPT or next(iter(seen.values())) < now - REQUEST_ID_TTL_S):
-                seen.popitem(last=False)
-            if meta.request_id in seen:
-                raise Duplicate(f"request {meta.request_id!r} was already received for head {head_id}; "
-                                "it is not done twice")
-            seen[meta.request_id] = now
+        now = time.time()
+        if not self.service.store.claim_once(f"request:{head_id}", meta.request_id, now + REQUEST_ID_TTL_S, now=now):
+            raise Duplicate(f"request {meta.request_id!r} was already received for head {head_id}; "
+                            "it is not done twice")
 
     def _audit(self, who, head: str | None, action: str, detail: dict | None, meta: C.Meta) -> None:
         """Record a command and wait for it, from a thread without an event loop to keep free."""
