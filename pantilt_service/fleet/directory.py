@@ -4,9 +4,14 @@ A head is known by ``<site>:<head>``. Its view is the retained state (GET /heads
 host) with ``id`` the fleet id and ``site``, ``head``, ``available`` beside it; while its site is
 offline (the service's last will) ``connected`` is false: nobody is there to say otherwise.
 
-Commands go out at QoS 1 with a fresh request_id, an ``expires_at`` and the same MQTT 5 message
-expiry (a host that was away gets them too late to act on: refused, never executed), a response
-topic of this fleet's own and correlation data. The reply's status and body are the answer.
+Commands go out at QoS 1 with a fresh request_id, an MQTT 5 message expiry interval (the broker
+drops a command that waited too long; the host counts what is left from its arrival: no clock is
+shared between hosts, so a host whose clock runs ahead still takes them; no ``expires_at``),
+correlation data, and a response topic in the asked site's reply area
+(``<prefix>/_reply/<site>/<this fleet>``), which the broker's ACL lets only that site's account
+publish into. A reply counts only from there, for the site asked, with the request's correlation
+data and request_id: another site's account can't answer for it. A reply whose status is not an
+HTTP status is a ``ProtocolError`` (502), not a crash of the request.
 """
 
 from __future__ import annotations
@@ -15,12 +20,11 @@ import asyncio
 import json
 import logging
 import threading
-import time
 import uuid
 
 from paho.mqtt.packettypes import PacketTypes
 
-from ..core.errors import CommandTimeout, NotFound, UnavailableError
+from ..core.errors import CommandTimeout, NotFound, ProtocolError, UnavailableError
 from ..core.events import EventBus
 from ..mqtt.client import MqttLink, props
 from ..mqtt.topics import Topics
@@ -36,19 +40,18 @@ class FleetDirectory:
         self.topics = Topics(topic_prefix)
         self.link = MqttLink(url, client_id=client_id or f"pantilt-fleet-{uuid.uuid4().hex[:8]}",
                              username=username, password=password, ca_file=ca_file, keepalive=15)
-        self.response_topic = f"{self.topics.response_base(self.link.address.username or 'anonymous')}/" \
-                              f"{self.link.client_id}"
+        self.requester = self.link.client_id   # one topic level: this fleet's part of each site's reply area
         self.bus = EventBus()
         self._lock = threading.Lock()
         self._states: dict[str, dict] = {}          # fleet id -> retained state
         self._presets: dict[str, list] = {}
         self._sites: dict[str, str] = {}            # site -> online / offline
-        self._pending: dict[str, tuple[asyncio.AbstractEventLoop, asyncio.Future]] = {}
+        self._pending: dict[str, tuple[asyncio.AbstractEventLoop, asyncio.Future, str]] = {}   # rid -> .., site
         self.link.subscribe(self.topics.all_availability(), self._on_availability)
         self.link.subscribe(self.topics.all_states(), self._on_state)
         self.link.subscribe(self.topics.all_presets(), self._on_presets)
         self.link.subscribe(self.topics.all_events(), self._on_event, qos=0)
-        self.link.subscribe(self.response_topic, self._on_reply)
+        self.link.subscribe(self.topics.responses_for(self.requester), self._on_reply)
 
     def start(self) -> "FleetDirectory":
         self.link.start()
@@ -119,11 +122,11 @@ class FleetDirectory:
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
         with self._lock:
-            self._pending[rid] = (loop, fut)
-        payload = dict(body or {}, request_id=rid, expires_at=round(time.time() + timeout, 3))
+            self._pending[rid] = (loop, fut, site)
+        payload = dict(body or {}, request_id=rid)
         user = [("who", who[:64])] if who else None
-        pr = props(PacketTypes.PUBLISH, ResponseTopic=self.response_topic, CorrelationData=rid.encode(),
-                   MessageExpiryInterval=max(1, int(timeout)), UserProperty=user)
+        pr = props(PacketTypes.PUBLISH, ResponseTopic=self.topics.response_topic(site, self.requester),
+                   CorrelationData=rid.encode(), MessageExpiryInterval=max(1, int(timeout)), UserProperty=user)
         try:
             self.link.publish(self.topics.cmd(site, head, verb), json.dumps(payload), qos=1, properties=pr)
             reply = await asyncio.wait_for(fut, timeout + 0.5)
@@ -133,21 +136,33 @@ class FleetDirectory:
         finally:
             with self._lock:
                 self._pending.pop(rid, None)
-        return int(reply.get("status", 502)), reply.get("body")
+        status = reply.get("status")
+        if isinstance(status, bool) or not isinstance(status, int) or not 100 <= status <= 599:
+            raise ProtocolError(f"site {site} answered {verb} on {fid} with a malformed reply: its status "
+                                f"{str(status)[:40]!r} is not an HTTP status; the command may have been executed")
+        return status, reply.get("body")
 
     # -- network thread ----------------------------------------------------------------------
     def _on_reply(self, msg) -> None:
+        """A reply counts only from the site asked: its reply area, its correlation data, its request_id."""
+        site = self.topics.responder(msg.topic)
+        correlation = getattr(msg.properties, "CorrelationData", None)
         try:
+            rid = correlation.decode() if correlation else None
             reply = json.loads(msg.payload)
-        except ValueError:
-            return
-        if not isinstance(reply, dict):
+        except ValueError:   # UnicodeDecodeError too
+            log.warning("a reply on %s that is not ours or not JSON: dropped", msg.topic)
             return
         with self._lock:
-            waiting = self._pending.get(str(reply.get("request_id")))
-        if waiting is not None:
-            loop, fut = waiting
-            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(reply))
+            waiting = self._pending.get(rid) if rid is not None else None
+        if waiting is None:
+            return
+        loop, fut, asked = waiting
+        if site != asked or not isinstance(reply, dict) or str(reply.get("request_id")) != rid:
+            log.warning("a reply to %s on %s is not from site %s's reply area, or not for that request: dropped",
+                        rid, msg.topic, asked)
+            return
+        loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(reply))
 
     def _on_availability(self, msg) -> None:
         where = self.topics.parse(msg.topic)

@@ -6,8 +6,9 @@ Publishes the service's availability (retained, ``offline`` as the last will), e
 on an MQTT 5 response topic when the message names one).
 
 Threads, so that nothing slow stands in front of a halt:
-- paho's network thread only sorts messages: a halt goes straight to ``Control.halt_now`` there
-  and is answered at once; every other command goes to its head's lane;
+- paho's network thread only sorts messages: an oversized, retained or wrongly addressed command is
+  answered there and never queued; a halt goes straight to ``Control.halt_now`` there and is
+  answered at once; every other command goes to its head's lane;
 - one lane (a thread and a queue) per head executes that head's commands in order through
   ``Control.execute_sync``; a halt also voids what its lane still holds (answered ``superseded``),
   so a move sent before the halt can't start after it;
@@ -16,6 +17,12 @@ Threads, so that nothing slow stands in front of a halt:
 
 Losing the broker stops none of this locally: REST and the heads carry on, paho reconnects, and
 the state is republished. The rules (roles, leases, limits, expiry, duplicates) are the core's.
+
+A retained command is never executed, a halt neither: the broker would hand it to every new
+subscription, so it would run again on every reconnect and every restart. It is answered
+(``refused``) and, the service's account being allowed to write its own site, cleared. The
+subscription keeps the retain flag of live messages too (MQTT 5 retain-as-published), and leaves
+out the service's own publications, its clearing among them.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ from ..config import MqttConfig
 from ..core.errors import PanTiltError
 from . import wire
 from .client import MqttLink, props
+from .identity import site_client_id
 from .topics import Topics
 
 log = logging.getLogger("pantilt.mqtt")
@@ -78,9 +86,10 @@ class MqttAdapter:
         self.site = cfg.site
         self.topics = Topics(cfg.topic_prefix)
         self.who = Principal("operator", f"mqtt:{cfg.site}")
-        self.link = MqttLink(cfg.url, client_id=client_id or f"pantilt-{cfg.site}", username=cfg.username,
+        client_id = client_id or site_client_id(cfg.site, getattr(control.service.store, "path", None))
+        self.link = MqttLink(cfg.url, client_id=client_id, username=cfg.username,
                              password=cfg.password, keepalive=cfg.keepalive_s, ca_file=cfg.ca_file,
-                             will=(self.topics.availability(cfg.site), "offline"))
+                             will=(self.topics.availability(cfg.site), "offline"), max_packet_size=wire.MAX_PACKET)
         self.heads = list(control.head_ids())
         self._lanes = {h: _Lane(self, h) for h in self.heads}
         self._pub: queue.Queue = queue.Queue()
@@ -92,7 +101,8 @@ class MqttAdapter:
         if cfg.discovery_prefix:
             from .discovery import Discovery
             self.discovery = Discovery(cfg.discovery_prefix, self.topics, self.site)
-        self.link.subscribe(self.topics.site_commands(self.site), self._on_command, qos=1)
+        self.link.subscribe(self.topics.site_commands(self.site), self._on_command, qos=1, no_local=True,
+                            retain_as_published=True)
         # retained state of heads this site no longer has (renamed, removed): cleared, or the fleet shows ghosts
         self.link.subscribe(f"{self.topics.prefix}/{self.site}/+/state", self._on_own_retained, qos=1, no_local=True)
         if self.discovery is not None:
@@ -153,9 +163,30 @@ class MqttAdapter:
             return
         head, verb = where[1], where[3]
         p = msg.properties
-        item = {"head": head, "verb": verb, "payload": bytes(msg.payload), "received": received,
+        item = {"head": head, "verb": verb, "payload": msg.payload, "received": received,
                 "correlation": getattr(p, "CorrelationData", None), "response": getattr(p, "ResponseTopic", None),
                 "expiry": getattr(p, "MessageExpiryInterval", None), "who": self._who(p)}
+        response = item["response"]
+        if response is not None and not self._answerable(response):
+            item["response"] = None   # never published into: it could be a state, availability or HA topic
+        # measured before anything is copied, parsed or queued: an oversized payload never waits in a lane
+        if len(item["payload"]) > wire.MAX_PAYLOAD:
+            item["payload"] = b""
+            return self._refuse_at_door(item, "too_large", f"a command payload is at most {wire.MAX_PAYLOAD} bytes, "
+                                                           f"not {len(msg.payload)}; it was not executed")
+        item["payload"] = bytes(item["payload"])
+        if msg.retain:
+            if not msg.payload:   # someone clearing a retained command: nothing to answer
+                return
+            log.warning("clearing a retained command on %s: commands are never retained", msg.topic)
+            self.link.publish(msg.topic, b"", qos=1, retain=True)
+            return self._refuse_at_door(item, "refused", "a retained command is never executed (it would run again "
+                                                         "on every reconnect and restart); publish commands without "
+                                                         "the retain flag")
+        if response is not None and item["response"] is None:
+            return self._refuse_at_door(item, "validation", f"the response topic must be under "
+                                                            f"{self.topics.reply_area(self.site)} (this site's reply "
+                                                            "area); the command was not executed")
         lane = self._lanes.get(head)
         rid = wire.request_id_of(item["payload"], item["correlation"])
         if lane is None:
@@ -171,6 +202,15 @@ class MqttAdapter:
         if not lane.put(item):
             self._reply(item, rid, 503, {"detail": f"head {head}: {LANE_DEPTH} commands are already waiting; "
                                                    "this one was not taken", "error": "busy"})
+
+    def _answerable(self, response_topic: str) -> bool:
+        area = self.topics.reply_area(self.site)
+        return response_topic.startswith(area) and len(response_topic) > len(area) \
+            and not any(c in response_topic for c in "+#\0")
+
+    def _refuse_at_door(self, item: dict, kind: str, detail: str) -> None:
+        self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), wire.status_of(kind),
+                    {"detail": detail, "error": kind})
 
     def _who(self, p) -> Principal:
         """The operator account's word for who is behind it (the fleet passes its caller's name), for the audit."""

@@ -1,7 +1,8 @@
 """A Mosquitto broker of our own: accounts, ACLs and the process (tests, ``make run``'s demo, bench).
 
 The ACL is the fleet's authorisation: every account may read the fleet's topics, a service account
-may write its own site's topics (and replies to MQTT 5 response topics under ``<prefix>/_reply/``),
+may write its own site's topics (and replies to MQTT 5 response topics in its own reply area,
+``<prefix>/_reply/<site>/``, so a reply there can only be from that site),
 and only operator accounts may publish commands (``<prefix>/+/+/cmd/#``). ``deploy/mosquitto/`` is
 the same layout written out for a real site.
 """
@@ -49,7 +50,7 @@ def acl_text(accounts: list[Account], prefix: str = "pantilt", discovery_prefix:
         lines += [f"user {a.username}", f"topic read {prefix}/#"]
         if a.role == "service":
             lines += [f"topic readwrite {prefix}/{a.site}/#",
-                      f"topic write {prefix}/_reply/#",
+                      f"topic write {prefix}/_reply/{a.site}/#",
                       f"topic readwrite {discovery_prefix}/+/pantilt_{a.site}/#",
                       f"topic read {discovery_prefix}/status"]
         elif a.role == "operator":

@@ -87,11 +87,13 @@ class MqttLink:
     def __init__(self, url: str, *, client_id: str | None = None, username: str | None = None,
                  password: str | None = None, keepalive: int = 30, will: tuple[str, str] | None = None,
                  ca_file: str | None = None, min_backoff_s: float = 0.2, max_backoff_s: float = 2.0,
-                 session_expiry_s: int = SESSION_EXPIRY_S):
+                 session_expiry_s: int = SESSION_EXPIRY_S, max_packet_size: int | None = None):
         self.address = BrokerAddress.parse(url, username, password)
         self.client_id = client_id or f"pantilt-{uuid.uuid4().hex[:12]}"
         self.keepalive = keepalive
         self.session_expiry_s = session_expiry_s
+        # MQTT 5: the broker does not send us a packet over this (it never reaches our network thread)
+        self.max_packet_size = max_packet_size
         c = self.client = paho.Client(CallbackAPIVersion.VERSION2, client_id=self.client_id,
                                       protocol=MQTTProtocolVersion.MQTTv5)
         if self.address.username:
@@ -124,13 +126,15 @@ class MqttLink:
         self._disconnect_hooks.append(fn)
 
     def subscribe(self, topic: str, handler: Callable[[paho.MQTTMessage], None], qos: int = 1,
-                  no_local: bool = False) -> None:
+                  no_local: bool = False, retain_as_published: bool = False) -> None:
         """Route messages matching ``topic`` to ``handler`` (network thread); renewed on reconnect.
 
         ``no_local``: not our own publications (MQTT 5), only others' and the retained ones.
+        ``retain_as_published``: a message published with the retain flag keeps it when it is forwarded
+        live too (MQTT 5), not only when the broker hands it out as stored.
         """
         self.client.message_callback_add(topic, lambda _c, _u, msg: self._guard(handler, msg))
-        options = SubscribeOptions(qos=qos, noLocal=no_local)
+        options = SubscribeOptions(qos=qos, noLocal=no_local, retainAsPublished=retain_as_published)
         with self._lock:
             self._subs[topic] = options
         if self.connected:
@@ -150,7 +154,8 @@ class MqttLink:
                 return
             self.client.connect_async(self.address.host, self.address.port, self.keepalive, clean_start=False,
                                       properties=props(PacketTypes.CONNECT,
-                                                       SessionExpiryInterval=self.session_expiry_s))
+                                                       SessionExpiryInterval=self.session_expiry_s,
+                                                       MaximumPacketSize=self.max_packet_size))
             self.client.loop_start()
         self._starter = threading.Thread(target=run, name=f"mqtt-start-{self.client_id}", daemon=True)
         self._starter.start()

@@ -6,7 +6,8 @@
     <prefix>/<site>/<head>/events                   the head's events, as on the SSE stream
     <prefix>/<site>/<head>/cmd/<verb>               a command: the REST body (+ request_id, expires_at)
     <prefix>/<site>/<head>/reply                    {"request_id", "status", "body"}
-    <prefix>/_reply/<account>/...                   MQTT 5 response topics (writable by services)
+    <prefix>/_reply/<site>/...                      MQTT 5 response topics: each site writes only its own
+                                                    (the ACL), so a reply there can only be from that site
 """
 
 from __future__ import annotations
@@ -55,8 +56,25 @@ class Topics:
         """What a service subscribes to: every command to its heads."""
         return f"{self.prefix}/{site}/+/cmd/+"
 
-    def response_base(self, account: str) -> str:
-        return f"{self.prefix}/_reply/{account}"
+    def reply_area(self, site: str) -> str:
+        """Where ``site`` may answer on an MQTT 5 response topic (the only place its service publishes one)."""
+        return f"{self.prefix}/_reply/{site}/"
+
+    def response_topic(self, site: str, requester: str) -> str:
+        """The response topic a requester names for a command to ``site``."""
+        return f"{self.reply_area(site)}{requester}"
+
+    def responses_for(self, requester: str) -> str:
+        """What a requester subscribes to: its responses from every site."""
+        return f"{self.prefix}/_reply/+/{requester}"
+
+    def responder(self, topic: str) -> str | None:
+        """The site a response topic belongs to (the only account the ACL lets publish there), else None."""
+        head = f"{self.prefix}/_reply/"
+        if not topic.startswith(head):
+            return None
+        site = topic[len(head):].split("/", 1)[0]
+        return site or None
 
     # -- the fleet's subscriptions -----------------------------------------------------------
     def all_availability(self) -> str:

@@ -3,8 +3,11 @@
 A command's payload is the REST body of its verb, checked by the same pydantic models as REST
 (``pantilt_service.schemas``), plus ``"request_id"`` and ``"expires_at"`` (Unix seconds). MQTT 5
 correlation data stands in for a missing request_id, and a message expiry interval becomes an
-``expires_at`` counted from when the message arrived (the earlier of the two wins). The core, not
-this module, refuses the expired and the duplicated.
+``expires_at`` counted from when the message arrived. With an expiry interval an ``expires_at`` in
+the payload is ignored: the interval needs no clock shared between hosts (the broker counts it
+down while it holds the message and drops the message when it runs out), while an absolute time
+from a host whose clock runs ahead would refuse every command. The core, not this module,
+refuses the expired and the duplicated.
 
 A reply is ``{"request_id", "status", "body"}``: status as REST's HTTP status for the same thing
 (202 for an accepted move, 422 for a limit, 409 for a duplicate or an expired command ...), body
@@ -32,6 +35,7 @@ STATUS_BY_KIND: dict[str, int] = {
     "timeout": 504, "unavailable": 503, "unit_refused": 422, "protocol": 502, "refused": 400, "internal": 500,
 }
 MAX_PAYLOAD = 64 * 1024          # a command is a few hundred bytes
+MAX_PACKET = 256 * 1024          # what a service takes from the broker at all (its presets list is the largest)
 MAX_REQUEST_ID = 128
 MAX_ERRORS = 50
 
@@ -150,9 +154,8 @@ def parse(verb: str, payload: bytes, *, correlation: bytes | None = None, expiry
             raise Refused("validation", f"expires_at must be Unix seconds (a finite number), not {expires_at!r}", rid)
         expires_at = float(expires_at)
     if expiry_interval is not None:
-        # the broker counts the interval down while it holds the message: what is left runs from now
-        by_broker = (received_at if received_at is not None else time.time()) + float(expiry_interval)
-        expires_at = by_broker if expires_at is None else min(expires_at, by_broker)
+        # the broker counts the interval down while it holds the message: what is left runs from its arrival
+        expires_at = (received_at if received_at is not None else time.time()) + float(expiry_interval)
     try:
         command = command_for(verb, body, rid)
     except ConfigError as e:   # a command's own shape check (the core's dataclasses)
