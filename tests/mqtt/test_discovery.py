@@ -2,9 +2,18 @@
 
 from __future__ import annotations
 
+import datetime
 import json
 
+import jinja2
+
 from .conftest import wait_for
+
+
+def press(button) -> str:
+    """What Home Assistant publishes when the button is pressed: its command template rendered (Jinja2)."""
+    now = lambda: datetime.datetime.now(datetime.timezone.utc)   # noqa: E731 - HA's now()
+    return jinja2.Environment().from_string(button["command_template"]).render(now=now)
 
 
 def configs(c) -> dict[str, dict | None]:
@@ -31,7 +40,7 @@ def test_each_head_is_a_device_with_sensors_and_buttons_that_work(mqtt_serve, cl
     state = json.loads(ha.retained("pantilt/lab1/ptu1/state"))
     assert pan["value_template"] == "{{ value_json.pan.deg }}" and isinstance(state["pan"]["deg"], float)
 
-    # a preset saved becomes a button; pressing it (HA publishes payload_press) goes there
+    # a preset saved becomes a button; pressing it (HA renders its command template) goes there
     r = ha.command("lab1", "ptu1", "move", {"pan_steps": 150})
     host.live.wait_idle("ptu1")
     assert ha.command("lab1", "ptu1", "preset", {"action": "save", "name": "gate 2"})["status"] == 201
@@ -40,10 +49,10 @@ def test_each_head_is_a_device_with_sensors_and_buttons_that_work(mqtt_serve, cl
     topic, button = next((t, v) for t, v in configs(ha).items() if "ptu1_preset_gate_2" in t and v)
     assert ha.command("lab1", "ptu1", "home")["status"] == 202
     host.live.wait_idle("ptu1")
-    ha.publish(button["command_topic"], button["payload_press"])
+    ha.publish(button["command_topic"], press(button))
     wait_for(lambda: host.worker().state().pan_steps == 150, 10, what="the preset button moved the head")
     halt = cfg["button/ptu1_halt"]
-    ha.publish(halt["command_topic"], halt["payload_press"])
+    ha.publish(halt["command_topic"], press(halt))
     wait_for(lambda: any(json.loads(p).get("body") == {"halted": True} for t, p, _r, _p in list(ha.seen)
                          if t.endswith("/reply")), 5, what="the halt button's reply")
     # deleted: its button is removed (an empty retained config)
