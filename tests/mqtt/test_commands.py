@@ -109,7 +109,7 @@ def test_response_topic_and_correlation_data_are_honoured(host, client):
     from paho.mqtt.packettypes import PacketTypes
 
     from pantilt_service.mqtt.client import props
-    mine = "pantilt/_reply/op/test-client"
+    mine = "pantilt/_reply/lab1/test-client"   # the site's reply area
     c = client("op", mine)
     corr = b"\x00\xffcorr"
     c.publish(f"pantilt/lab1/{host.head}/cmd/move", {"pan_deg": 2.0, "request_id": "rt-1"},
