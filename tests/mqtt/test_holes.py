@@ -170,12 +170,10 @@ def test_an_oversized_payload_is_answered_at_the_door_not_after_the_lane(site, c
     c.publish(cmd_topic(site), {"pan_steps": 0, "request_id": "slow-big"})
     wait_for(slow.first.is_set, 5, what="the slow command started")
     big = json.dumps({"pan_steps": 10, "pad": "x" * (MAX_PAYLOAD + 10)})
-    t0 = time.monotonic()
     c.publish(cmd_topic(site), big, properties=props(PacketTypes.PUBLISH, CorrelationData=b"big-1"))
     r = c.wait_reply("big-1")
-    took = time.monotonic() - t0
     assert r["status"] == 413 and r["body"]["error"] == "too_large", r
-    assert took < 1.0, f"the oversized payload was answered after {took:.2f} s: it waited in the lane"
+    assert not c.replies_to("slow-big"), "the oversized payload was answered after the lane's command: it waited there"
     assert c.wait_reply("slow-big")["status"] == 202
 
 
