@@ -328,6 +328,12 @@ def main(argv=None) -> int:
         print(f"  {name:<14} {cells[0]:>27}   {cells[1]:>24}   {cells[2]:>16}   {note}   [{took:.0f} s]")
     print(f"  target: halt answered within {TARGET_RATIO:g}x the idle median and under {TARGET_MS:g} ms (max) under "
           f"every flood: {'met' if worst else 'NOT met'}")
+    # the wire's own limit: the halt frame and its reply at the line's rate (10 bits a byte); request ->
+    # unit at idle is that plus HTTP, the worker and at most one poll query already on the wire
+    wire_ms = 1000.0 * 10 * (len(b"H ") + len(b"* \r\n")) / rig.head.baudrate
+    if idle["unit"]:
+        print(f"  halt frame + reply on the wire at {rig.head.baudrate} baud: {wire_ms:.1f} ms; request -> unit at "
+              f"idle {idle['unit'][0]:.1f} ms = {idle['unit'][0] / wire_ms:.1f}x the wire (target 3x)")
     return 1 if broken else 0   # a missed target is a figure to report; a halt refused is a failure
 
 

@@ -101,6 +101,26 @@ class _FairLock:
     def held_by_me(self) -> bool:
         return self._owner == threading.get_ident()
 
+    def yield_to_priority(self) -> bool:
+        """Between two commands of a held exchange: when a priority waiter (a halt) is queued, hand it
+        the lock, then take it back ahead of every ordinary waiter. True when it did."""
+        me = threading.get_ident()
+        with self._cond:
+            if self._owner != me or not self._queues[0]:
+                return False
+            depth, ticket = self._depth, object()
+            self._owner, self._depth = None, 0
+            self._queues[1].appendleft(ticket)
+            self._cond.notify_all()
+            try:
+                while not (self._owner is None and self._head() is ticket):
+                    self._cond.wait()
+                self._owner, self._depth = me, depth
+            finally:
+                self._queues[1].remove(ticket) if ticket in self._queues[1] else None
+                self._cond.notify_all()
+            return True
+
     def depth_is_one(self) -> bool:
         return self._owner == threading.get_ident() and self._depth == 1
 
@@ -341,6 +361,13 @@ class Transport:
     def waiting(self) -> int:
         """How many threads wait for :meth:`exchange` (diagnostics)."""
         return self._lock.waiting
+
+    def yield_to_priority(self) -> bool:
+        """Within an exchange, between two complete commands: let a waiting halt have the port now,
+        and get it back before any ordinary waiter. True when a halt went meanwhile, so what was read
+        before it may be stale. A poll of several queries holds the port for all of them (tens of
+        milliseconds at 9600 baud), and a halt must not wait for the rest of it."""
+        return self._lock.yield_to_priority()
 
     @property
     def priority_waiting(self) -> bool:

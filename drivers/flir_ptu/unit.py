@@ -586,17 +586,36 @@ class FlirPtuUnit(PanTiltUnit):
         return float(self._speed_bounds.get(axis, (0, 0))[1]) * 1.2
 
     # ================================================================== motion
-    def position(self) -> tuple[int, int]:
+    def _round(self, *commands: str) -> list:
+        """The numeric queries ``commands`` read in one hold of the port.
+
+        A halt waiting for the port goes between two of them rather than after all (four queries
+        are ~40 ms at 9600 baud, the halt frame 2 ms); a round a halt came into is read again from
+        its start, since what it read before the halt says nothing of the head after it.
+        """
+        rates = {"PP": "pan", "TP": "tilt"}
         with self.t.exchange():
-            p = self._number("PP", rate=self._rate("pan"))
-            t = self._number("TP", rate=self._rate("tilt"))
+            for _ in range(3):
+                values = []
+                for command in commands:
+                    if self.t.yield_to_priority() and values:
+                        break
+                    axis = rates.get(command)
+                    values.append(self._number(command, rate=0.0 if axis is None else self._rate(axis)))
+                else:
+                    return values
+            # halts one after another: the round is read once more, to its end (the halts went first)
+            return [self._number(c, rate=0.0 if rates.get(c) is None else self._rate(rates[c])) for c in commands]
+
+    def position(self) -> tuple[int, int]:
+        p, t = self._round("PP", "TP")
         self._last_position = (p, t)
         return p, t
 
     def targets(self) -> tuple[int, int]:
         """The unit's desired (target) position per axis (the ``PO``/``TO`` query)."""
-        with self.t.exchange():
-            return self._number("PO"), self._number("TO")
+        po, to = self._round("PO", "TO")
+        return po, to
 
     def _check_position(self, axis: str, value) -> int:
         steps = _whole(value, f"{axis} target")
@@ -782,12 +801,12 @@ class FlirPtuUnit(PanTiltUnit):
         with self.t.exchange():
             if self._velocity_mode:
                 # in velocity mode the target means nothing: the current speed (PD/TD query) says it
-                cur = (self._number("PD"), self._number("TD"))
-                pos = (self._number("PP", rate=self._rate("pan")), self._number("TP", rate=self._rate("tilt")))
-                moving = any(cur)
+                pd, td, pp, tp = self._round("PD", "TD", "PP", "TP")
+                pos = (pp, tp)
+                moving = bool(pd or td)
             else:
-                tgt = (self._number("PO"), self._number("TO"))
-                pos = (self._number("PP", rate=self._rate("pan")), self._number("TP", rate=self._rate("tilt")))
+                po, to, pp, tp = self._round("PO", "TO", "PP", "TP")
+                tgt, pos = (po, to), (pp, tp)
                 moving = False
                 now = time.monotonic()
                 for axis, p, t in zip(AXES, pos, tgt):

@@ -274,10 +274,16 @@ class PelcoDUnit(PanTiltUnit):
 
     # -- position --------------------------------------------------------------------------
     def _read_position(self) -> tuple[int, int]:
+        """Pan then tilt, the port held for both; a halt waiting for it goes between the two queries,
+        and the pan is then read again (where it was before the halt is not where it is)."""
         near = self._pos
         lim = self._limits
-        r = self._send(c.query_pan(self.address), retries=self.retries, what="the pan query", reread=False)
-        pan = self._pan.steps_from_wire(r.value, lim.pan, None if near is None else near[0])
+        self.transport.yield_to_priority()
+        for _ in range(3):
+            r = self._send(c.query_pan(self.address), retries=self.retries, what="the pan query", reread=False)
+            pan = self._pan.steps_from_wire(r.value, lim.pan, None if near is None else near[0])
+            if not self.transport.yield_to_priority():
+                break
         r = self._send(c.query_tilt(self.address), retries=self.retries, what="the tilt query", reread=False)
         tilt = self._tilt.steps_from_wire(r.value, lim.tilt, None if near is None else near[1])
         now = time.monotonic()
