@@ -14,6 +14,7 @@ configured: viewer for reading, the core's ``required_role`` for commands.
 
 from __future__ import annotations
 
+import asyncio
 import ipaddress
 import logging
 import re
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 
 from lxml import etree
 from starlette.applications import Starlette
+from starlette.background import BackgroundTask
 from starlette.requests import Request
 from starlette.responses import Response
 from starlette.routing import Route
@@ -40,6 +42,8 @@ CONTENT_TYPE = "application/soap+xml; charset=utf-8"
 PRE_AUTH = {(NS["tds"], "GetSystemDateAndTime"), (NS["tds"], "GetServices"), (NS["tds"], "GetCapabilities"),
             (NS["tds"], "GetServiceCapabilities"), (NS["trt"], "GetServiceCapabilities"),
             (NS["tptz"], "GetServiceCapabilities")}
+# answered before its nonce is claimed in the store: a halt waits for no disk (a replay only halts again)
+HALT_FIRST = {(NS["tptz"], "Stop")}
 LOCAL = Principal("admin", "onvif:local")
 _HOST = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]{1,253})(:\d{1,5})?$")
 
@@ -155,8 +159,22 @@ async def _read(request: Request, limit: int) -> bytes:
 
 
 def create_onvif_app(control, device: Device, users: list[User] | None = None, *,
-                     max_request_bytes: int = MAX_REQUEST_BYTES) -> Starlette:
-    auth = Authenticator(users or [])
+                     max_request_bytes: int = MAX_REQUEST_BYTES, nonce_store=None) -> Starlette:
+    """``nonce_store``: where accepted nonces outlive the process (default: the service's store)."""
+    if nonce_store is None:
+        nonce_store = getattr(getattr(control, "service", None), "store", None)
+    auth = Authenticator(users or [], store=nonce_store)
+
+    async def claim(token) -> None:
+        # a committed SQLite write: off this loop, so other requests (and a Stop) don't wait for the disk
+        if token is not None:
+            await asyncio.to_thread(auth.claim, token)
+
+    async def claim_after_halt(token, client) -> None:
+        try:
+            await claim(token)
+        except Exception as e:   # a replay after a restart only halted again, which is all a Stop does
+            log.info("onvif: Stop from %s: its nonce claim failed after the halt: %s", client, e)
 
     async def soap(request: Request) -> Response:
         client = request.client.host if request.client else None
@@ -177,25 +195,33 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
                                 subcodes=("ter:ActionNotSupported",) if known else ("ter:UnknownAction",),
                                 http_status=400)
             handler, role = entry
+            token = None
             if not auth.required:
                 who = LOCAL
             elif key in PRE_AUTH:
                 who = None   # answered to anyone; a token on it (maybe from a skewed clock) is not checked
             else:
-                who = auth.identify(env)
+                token = auth.verify(env)
+                who = None if token is None else token.principal
             call = Call(control, device, env, who, request.headers.get("host"))
             if key not in PRE_AUTH:
                 call.require(role or "viewer")   # commands: the core's role for the command, in Call.run
-            result = await handler(call)
+            after = None
+            if key in HALT_FIRST:
+                result = await handler(call)
+                after = BackgroundTask(claim_after_halt, token, client)   # once the answer is out
+            else:
+                await claim(token)
+                result = await handler(call)
         except SoapFault as f:
             if f.kind not in (None, "unauthorized", "forbidden", "invalid", "not_found", "limit"):
                 log.info("onvif: %s from %s: %s", f.code, client, f.reason)
             return _fault(f)
         except Exception as e:   # a bug: still a SOAP fault, and logged
             return _fault(fault_for(e))
-        if isinstance(result, tuple):
-            body, headers = result
-            return _soap(body, headers=headers)
-        return _soap(result)
+        body, headers = result if isinstance(result, tuple) else (result, ())
+        response = _soap(body, headers=headers)
+        response.background = after
+        return response
 
     return Starlette(routes=[Route("/onvif/{path:path}", soap, methods=["GET", "POST", "PUT", "DELETE"])])

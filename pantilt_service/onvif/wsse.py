@@ -2,11 +2,22 @@
 
 A client proves it knows the password with ``PasswordDigest = Base64(SHA1(nonce + created + password))``.
 The device refuses a token whose ``Created`` is outside the clock-skew window
-(``SKEW_S`` either way) and one whose nonce it has already accepted inside that
-window (a replay). Only nonces of tokens that verified are remembered, so a
-stranger can't fill the cache; the cache is bounded, and when it is full the
-oldest nonce is dropped and every token created at or before it is refused from
-then on (it could be a replay of a dropped nonce), so the bound never opens a hole.
+(``SKEW_S`` into the past, ``FUTURE_SKEW_S`` into the future) and one whose nonce it
+has already accepted inside that window (a replay). A token is remembered until its
+``Created`` leaves the window (``Created + SKEW_S``), whenever it was dated.
+
+Where the nonces are kept:
+
+- **In memory, per user** (:class:`NonceCache`, one per ``[[onvif.users]]`` entry): only
+  nonces of tokens that verified are remembered, so a stranger can't fill a room, and one
+  user can fill only their own. A room is bounded; when it is full the oldest nonce is
+  dropped and every token of that user created at or before it is refused from then on
+  (it could be a replay of a dropped nonce), so the bound never opens a hole, and the
+  user who filled it is the only one it locks out.
+- **In the store** (``Store.claim_once(scope="onvif:<user>", key=nonce, expires)``): a
+  committed write, so a token sniffed before a restart is still refused after it. It waits
+  for the disk, so a door runs :meth:`Authenticator.claim` off its event loop.
+
 ``PasswordText`` is refused: it would put the password on the wire in clear.
 """
 
@@ -28,8 +39,9 @@ from ..auth import Principal
 from .faults import SoapFault
 from .soap import NS, Envelope
 
-SKEW_S = 300.0            # how far a client's clock may be from ours, either way
-NONCE_CACHE = 65536       # accepted nonces remembered (each lives 2 * SKEW_S at most)
+SKEW_S = 300.0            # how far behind ours a client's clock (plus the request's way here) may be
+FUTURE_SKEW_S = 300.0     # ... and how far ahead
+NONCE_CACHE = 16384       # accepted nonces remembered per user (about 50 requests/s for SKEW_S)
 MAX_NONCE_BYTES = 128
 MAX_FIELD_CHARS = 256
 
@@ -59,7 +71,7 @@ def _refuse(reason: str) -> SoapFault:
 class NonceCache:
     """Nonces accepted within the window; bounded, failing closed when full (see the module docstring)."""
 
-    def __init__(self, size: int = NONCE_CACHE, lifetime_s: float = 2 * SKEW_S):
+    def __init__(self, size: int = NONCE_CACHE, lifetime_s: float = SKEW_S):
         self.size, self.lifetime_s = size, lifetime_s
         self._seen: dict[bytes, float] = {}
         self._heap: list[tuple[float, bytes]] = []     # (created, nonce), oldest first
@@ -69,6 +81,7 @@ class NonceCache:
     def add(self, nonce: bytes, created: float, now: float) -> bool:
         """Record ``nonce``; False when it was seen already (or can't be told from a dropped one)."""
         with self._lock:
+            # a nonce created before now - lifetime is refused by the window: no need to remember it
             while self._heap and self._heap[0][0] < now - self.lifetime_s:
                 _, old = heapq.heappop(self._heap)
                 self._seen.pop(old, None)
@@ -99,21 +112,53 @@ def parse_created(s: str) -> float:
     return dt.timestamp()
 
 
-class Authenticator:
-    """Who sent a request, from its ``wsse:Security`` header, against ``[[onvif.users]]``."""
+@dataclass(frozen=True)
+class Token:
+    """A UsernameToken that verified, before its nonce is claimed in the store."""
+    principal: Principal
+    scope: str          # "onvif:<user>"
+    nonce: str          # hex
+    expires: float      # Unix seconds: when Created leaves the window
 
-    def __init__(self, users: list[User], *, skew_s: float = SKEW_S, cache_size: int = NONCE_CACHE, clock=time.time):
+
+class Authenticator:
+    """Who sent a request, from its ``wsse:Security`` header, against ``[[onvif.users]]``.
+
+    ``store``: anything with ``claim_once(scope, key, expires) -> bool`` (the service's ``Store``), where
+    accepted nonces outlive the process; None keeps them in memory only.
+    """
+
+    def __init__(self, users: list[User], *, skew_s: float = SKEW_S, future_skew_s: float = FUTURE_SKEW_S,
+                 cache_size: int = NONCE_CACHE, clock=time.time, store=None):
         self.users = {u.username: u for u in users}
-        self.skew_s = skew_s
+        self.skew_s, self.future_skew_s = skew_s, future_skew_s
         self.clock = clock
-        self.nonces = NonceCache(cache_size, 2 * skew_s)
+        self.store = store
+        self.nonces = {name: NonceCache(cache_size, skew_s) for name in self.users}
 
     @property
     def required(self) -> bool:
         return bool(self.users)
 
     def identify(self, env: Envelope) -> Principal | None:
-        """The caller, None when the request carries no UsernameToken; a NotAuthorized fault when one fails."""
+        """The caller, None when the request carries no UsernameToken; a NotAuthorized fault when one fails.
+
+        Claims the nonce in the store on the calling thread: from an event loop, use :meth:`verify`
+        there and :meth:`claim` on another thread.
+        """
+        token = self.verify(env)
+        if token is None:
+            return None
+        self.claim(token)
+        return token.principal
+
+    def claim(self, token: Token) -> None:
+        """Remember ``token``'s nonce in the store (a committed write); a NotAuthorized fault for a replay."""
+        if self.store is not None and not self.store.claim_once(token.scope, token.nonce, token.expires):
+            raise _refuse("this Nonce was already used (a replayed request)")
+
+    def verify(self, env: Envelope) -> Token | None:
+        """The token's checks that need no disk: digest, window and the user's in-memory nonces."""
         sec = env.header_block(NS["wsse"], "Security")
         if sec is None:
             return None
@@ -152,13 +197,15 @@ class Authenticator:
         if user is None or not ok:
             raise _refuse("the username or password is not valid")
         now = self.clock()
-        if abs(now - t_created) > self.skew_s:
+        if not -self.future_skew_s <= now - t_created <= self.skew_s:
             raise _refuse(f"wsu:Created {created[:64]} is {now - t_created:+.0f} s from this device's clock "
-                          f"(the window is {self.skew_s:.0f} s); synchronise the clocks "
-                          "(GetSystemDateAndTime answers without authentication)")
-        if not self.nonces.add(nonce, t_created, now):
+                          f"(the window is {self.skew_s:.0f} s back, {self.future_skew_s:.0f} s ahead); synchronise "
+                          "the clocks (GetSystemDateAndTime answers without authentication)")
+        if not self.nonces[user.username].add(nonce, t_created, now):
             raise _refuse("this Nonce was already used (a replayed request)")
-        return Principal(user.role, f"onvif:{user.username}")
+        # remembered until Created leaves the window, however far ahead it was dated
+        return Token(Principal(user.role, f"onvif:{user.username}"), f"onvif:{user.username}", nonce.hex(),
+                     t_created + self.skew_s + 1.0)
 
 
 def _field(tok: etree._Element, prefix: str, name: str) -> str | None:
