@@ -41,6 +41,7 @@ TIMING_MODULES = {
     "tests.onvif.test_client",
     "tests.onvif.test_discovery",
     "tests.onvif.test_fuzz",
+    "tests.onvif.test_loop",
     "tests.service.test_api",
     "tests.service.test_control",
     "tests.service.test_faults",

@@ -225,6 +225,16 @@ class Control(Pointing):
         self._audit(who, w.id, "halt", None, meta or C.Meta())
         return HaltOutcome(True)
 
+    async def halt_now_async(self, head_id: str, who, reason: str = "halt", meta: C.Meta | None = None) -> HaltOutcome:
+        """``halt_now`` from an event loop: the halt on the safety path, answered once it went out; its
+        record follows (``audit_log`` waits for it), so neither the loop nor the answer waits for the disk."""
+        w = self.service.worker(head_id)
+        if who is not None:
+            self.authorise(who, C.Halt(reason))
+        await asyncio.get_running_loop().run_in_executor(self._safety, w.halt, reason)
+        await self._record(who, w.id, "halt", None, meta or C.Meta(), wait=False)
+        return HaltOutcome(True)
+
     def stop_if_newest(self, head_id: str, move_seq: int | None, reason: str) -> bool:
         """Stop a client's own continuous move (its socket closed, its session gone) while it is the newest."""
         return self.service.worker(head_id).halt_if_newest(move_seq, reason)
@@ -319,6 +329,14 @@ class Control(Pointing):
             if counter is not None:
                 counter.inc()
             log.exception("audit record of %s on %s could not be written", action, head)
+
+    async def _store_write(self, fn, *args):
+        """A committed store write from the event loop, on the audit thread (in order with the records)."""
+        try:
+            fut = self._recorder.submit(fn, *args)
+        except RuntimeError:   # closed (the service is stopping)
+            return fn(*args)
+        return await asyncio.wrap_future(fut)
 
     async def _sent(self, fut, timeout: float = COMMAND_WAIT_S):
         """Wait (without blocking the loop) until the worker has put the command on the wire."""
@@ -456,12 +474,12 @@ class Control(Pointing):
                                            f"{axis}_deg")
             values[axis] = steps
         w.check_target(values["pan"], values["tilt"])   # a preset one can never go to is refused now
-        p = self.service.store.save_preset(w.id, cmd.name, values["pan"], values["tilt"])
+        p = await self._store_write(self.service.store.save_preset, w.id, cmd.name, values["pan"], values["tilt"])
         await self._record(who, w.id, "preset_save", {"name": cmd.name, **values}, meta)
         return self._preset_outcome(a, p)
 
     async def _delete_preset(self, w, cmd: C.DeletePreset, who, meta) -> DeletedOutcome:
-        self.service.store.delete_preset(w.id, cmd.name)
+        await self._store_write(self.service.store.delete_preset, w.id, cmd.name)
         await self._record(who, w.id, "preset_delete", {"name": cmd.name}, meta)
         return DeletedOutcome(cmd.name)
 

@@ -2,7 +2,7 @@
 
 Each operation parses its request into one core command and renders the outcome: moves, presets,
 home and continuous moves go through ``control.execute`` (which checks leases, limits, the
-dead-man and duplicates); Stop is ``control.halt_now``, on the safety path. See ``spaces.py`` for
+dead-man and duplicates); Stop is ``control.halt_now_async``, on the safety path. See ``spaces.py`` for
 how the ONVIF spaces map onto a head. A ``Speed`` (GenericSpeedSpace 0..1 of the head's top speed)
 becomes the command's ``speed``, which the core sets before the move; a unit that can't set one
 (Pelco-D) moves anyway and the response's ``pt:Speed`` header says so. FOV-space RelativeMoves are
@@ -270,7 +270,8 @@ async def stop(call):
     who = call.require(required_role(Halt()))
     if pan_tilt:   # (Zoom alone: this head has none, nothing to stop)
         try:
-            call.control.halt_now(head, who, "onvif stop", call.meta)
+            # on the core's safety path, answered once the halt went out (its audit record follows)
+            await call.control.halt_now_async(head, who, "onvif stop", call.meta)
         except Exception as e:
             raise fault_for(e) from None
     return el("tptz:StopResponse")
