@@ -9,6 +9,8 @@ Probes that don't match are not answered, as WS-Discovery has it. Hello and Bye 
 not sent: they are multicast announcements, optional for a device that answers probes.
 
 Requests go through the same hardened parser as the SOAP service, with a small size limit.
+Only sources on this host's own networks (or an allow-list) are answered, at a bounded rate
+(``discovery_gate.py``): an answer is several times its probe's size, and UDP sources can be forged.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import uuid
 
 from lxml import etree
 
+from .discovery_gate import SourceGate
 from .faults import SoapFault
 from .soap import NS, SOAP12, parse_envelope
 
@@ -105,6 +108,8 @@ class Responder:
         if op.namespace != WSD:
             return None
         message_id = self._header_text(env, "MessageID")
+        if message_id is None:   # required by WS-Addressing (the answer relates to it); a bare probe is the
+            return None          # smallest datagram to amplify, and no client sends one
         if op.localname == "Probe":
             if not (_types_match(env.operation.find(f"{{{WSD}}}Types"))
                     and _scopes_match(env.operation.find(f"{{{WSD}}}Scopes"), self.scopes)):
@@ -159,19 +164,19 @@ def local_ip_for(peer: str, default: str) -> str:
 
 
 class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, responder: Responder, host: str):
-        self.responder, self.host = responder, host
+    def __init__(self, responder: Responder, host: str, gate: SourceGate):
+        self.responder, self.host, self.gate = responder, host, gate
         self.transport = None
 
     def connection_made(self, transport):
         self.transport = transport
 
     def datagram_received(self, data: bytes, addr):
-        if len(data) > MAX_DATAGRAM:
+        if len(data) > MAX_DATAGRAM or not self.gate.local(addr[0]):
             return
         local = self.host if self.host not in ("", "0.0.0.0") else local_ip_for(addr[0], "127.0.0.1")
         answer = self.responder.reply(data, local)
-        if answer is not None and self.transport is not None:
+        if answer is not None and self.transport is not None and self.gate.admit(addr[0]):
             self.transport.sendto(answer, addr)
 
 
@@ -181,10 +186,13 @@ class DiscoveryServer:
     ``host`` is the ONVIF service's listen address: a loopback one gets a loopback-only
     listener (unicast probes; nothing on the network can reach a loopback service anyway);
     otherwise the socket listens on all interfaces on ``port`` and joins the multicast group.
+    ``gate`` says who is answered, how often (default: :class:`SourceGate`, this host's networks).
     """
 
-    def __init__(self, responder: Responder, host: str = "127.0.0.1", port: int = PORT):
+    def __init__(self, responder: Responder, host: str = "127.0.0.1", port: int = PORT,
+                 gate: SourceGate | None = None):
         self.responder, self.host, self.port = responder, host, port
+        self.gate = gate if gate is not None else SourceGate()
         self.address: tuple[str, int] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -222,7 +230,7 @@ class DiscoveryServer:
         def run():
             self._loop = asyncio.new_event_loop()
             self._loop.run_until_complete(self._loop.create_datagram_endpoint(
-                lambda: _Protocol(self.responder, self.host), sock=self._sock))
+                lambda: _Protocol(self.responder, self.host, self.gate), sock=self._sock))
             ready.set()
             self._loop.run_forever()
             self._loop.close()
