@@ -87,6 +87,11 @@ class VerificationSummary(BaseModel):
     method: str | None = Field(None, description="board, or board_free when no board was in view")
 
 
+class ViewSigns(BaseModel):
+    pan: Literal[1, -1] = Field(description="the sign of a pan-step change that turns the view right")
+    tilt: Literal[1, -1] = Field(description="the sign of a tilt-step change that turns the view up")
+
+
 class HeadOut(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "id": "ptu1", "protocol": "flir-ptu", "connected": True, "move_status": "IDLE", "moving": False,
@@ -94,7 +99,7 @@ class HeadOut(BaseModel):
         "pan": {"steps": 195, "deg": 10.02}, "tilt": {"steps": -97, "deg": -4.99},
         "limits": {"pan_steps": [-3090, 3090], "tilt_steps": [-907, 604], "pan_deg": [-158.9, 158.9],
                    "tilt_deg": [-46.65, 31.06], "resolution_deg": {"pan": 0.0514, "tilt": 0.0514}},
-        "calibration": "c-17", "degrees_from": "calibration"}]})
+        "calibration": "c-17", "degrees_from": "calibration", "view_signs": {"pan": -1, "tilt": 1}}]})
     id: str
     name: str | None = None
     protocol: str
@@ -115,6 +120,9 @@ class HeadOut(BaseModel):
     max_speed_deg_s: float = Field(description="the full-stick speed of the jog channel")
     verification: VerificationSummary | None = Field(
         None, description="the last verification of the active calibration (null: none yet)")
+    view_signs: ViewSigns | None = Field(
+        None, description="which step directions turn the view right and up, as the image shows them (through "
+                          "the active calibration, else the nominal head): what every door's right and up mean")
 
 
 class ErrorOut(BaseModel):

@@ -26,7 +26,7 @@ import threading
 import time
 
 from . import commands as C
-from . import targets
+from . import nominal, targets, view
 from .angles import JOG_MAX_DEG_S, Angles
 from .errors import (CommandTimeout, ConfigError, Duplicate, Expired, Forbidden, Superseded, UnavailableError,
                      Unsupported)
@@ -66,6 +66,7 @@ class Control(Pointing):
         self._sessions: collections.OrderedDict[str, float] = collections.OrderedDict()
         self._lock = threading.Lock()
         self.audit_failures = 0
+        self._signs: dict[str, tuple[tuple, dict]] = {}   # head -> (what they were worked out from, signs)
         self._handlers = {
             C.Move: self._move, C.Velocity: self._velocity, C.Halt: self._halt, C.Home: self._home,
             C.SetSpeed: self._speed, C.GotoPreset: self._goto_preset, C.SavePreset: self._save_preset,
@@ -103,7 +104,32 @@ class Control(Pointing):
                 "error": s.error, "time": s.time, "leased_by": w.leased_by,
                 "pan": a.axis("pan", s.pan_steps), "tilt": a.axis("tilt", s.tilt_steps), "limits": limits,
                 "calibration": None if cal is None else cal["id"], "degrees_from": a.source,
-                "max_speed_deg_s": JOG_MAX_DEG_S, "verification": svc.verifications.latest(w.id)}
+                "max_speed_deg_s": JOG_MAX_DEG_S, "verification": svc.verifications.latest(w.id),
+                "view_signs": self._view_signs(w, a, None if cal is None else cal["id"], s.pan_steps, s.tilt_steps)}
+
+    def view_signs(self, head_id: str) -> dict:
+        """``{"pan": +1|-1, "tilt": +1|-1}``: the step directions that turn the head's view right and up
+        (``core/view.py``), where it is now; what every door's "right" and "up" mean."""
+        w = self.service.worker(head_id)
+        s = w.state()
+        cal = self.service.active_calibration(w.id)
+        return self._view_signs(w, Angles.of(self.service, w.id), None if cal is None else cal["id"],
+                                s.pan_steps, s.tilt_steps)
+
+    def _view_signs(self, w, a: Angles, cid, pan_steps, tilt_steps) -> dict:
+        sense = nominal.view_sense(w.config)
+        # they change only with the model, or over degrees of travel: worked out again per degree moved
+
+        def degree(steps, scale):
+            return None if steps is None else steps // (max(1, int(0.0175 / abs(scale))) if scale else 1)
+        key = (cid, a.pan_scale, a.tilt_scale, sense, degree(pan_steps, a.pan_scale), degree(tilt_steps, a.tilt_scale))
+        hit = self._signs.get(w.id)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        model = self.service.model(w.id) if cid is not None else None
+        signs = view.head_view_signs(model, (a.pan_scale, a.tilt_scale), sense, pan_steps, tilt_steps)
+        self._signs[w.id] = (key, signs)
+        return signs
 
     def head_info(self, head_id: str) -> HeadInfo:
         """What a door needs to describe the head; never waits on the unit or the camera.
