@@ -116,10 +116,17 @@ def _limits(call, head: str):
     return info.pan_limits_steps, info.tilt_limits_steps
 
 
-def _position(call, head: str, pan_steps, tilt_steps):
+def _signs(call, head: str) -> tuple[int, int]:
+    """The step directions that turn the view right and up (the core's): the generic spaces' x and y."""
+    s = call.control.view_signs(head)
+    return s["pan"], s["tilt"]
+
+
+def _position(call, head: str, pan_steps, tilt_steps, signs=None):
     (plo, phi), (tlo, thi) = _limits(call, head)
-    return el("tt:PanTilt", x=S.steps_to_generic(pan_steps, plo, phi), y=S.steps_to_generic(tilt_steps, tlo, thi),
-              space=S.POSITION_GENERIC)
+    sx, sy = signs or _signs(call, head)
+    return el("tt:PanTilt", x=S.steps_to_generic(pan_steps, plo, phi, sx),
+              y=S.steps_to_generic(tilt_steps, tlo, thi, sy), space=S.POSITION_GENERIC)
 
 
 def _utc() -> str:
@@ -196,8 +203,9 @@ async def absolute_move(call):
     x, y, space = _pan_tilt(call, "Position")
     if space in (None, S.POSITION_GENERIC):
         (plo, phi), (tlo, thi) = _limits(call, head)
-        cmd = Move(pan=Axis(steps=S.generic_to_steps(x, plo, phi)), tilt=Axis(steps=S.generic_to_steps(y, tlo, thi)),
-                   speed=speed)
+        sx, sy = _signs(call, head)
+        cmd = Move(pan=Axis(steps=S.generic_to_steps(x, plo, phi, sx)),
+                   tilt=Axis(steps=S.generic_to_steps(y, tlo, thi, sy)), speed=speed)
     elif space == S.POSITION_DEGREES:
         cmd = Move(pan=Axis(deg=x), tilt=Axis(deg=y), speed=speed)
     else:
@@ -232,7 +240,8 @@ async def relative_move(call):
         return el("tptz:RelativeMoveResponse"), [_pointing_header(out), *_speed_header(out)]
     if space in (None, S.TRANSLATION_GENERIC):
         (plo, phi), (tlo, thi) = _limits(call, head)
-        dp, dt = S.generic_translation_steps(x, plo, phi), S.generic_translation_steps(y, tlo, thi)
+        sx, sy = _signs(call, head)
+        dp, dt = S.generic_translation_steps(x, plo, phi, sx), S.generic_translation_steps(y, tlo, thi, sy)
         cmd = Move(pan=Axis(steps=dp), tilt=Axis(steps=dt), relative=True, speed=speed) if dp or dt else None
     elif space == S.TRANSLATION_DEGREES:
         cmd = Move(pan=Axis(deg=x), tilt=Axis(deg=y), relative=True, speed=speed) if x or y else None
@@ -255,7 +264,10 @@ async def continuous_move(call):
                         subcodes=("ter:InvalidArgVal", "ter:TimeoutNotSupported"))
     if space in (None, S.VELOCITY_GENERIC):
         top = call.control.head_info(head).max_speed_deg_s
-        cmd = Velocity(pan_deg_s=x * top, tilt_deg_s=y * top, timeout_s=timeout_s)
+        sx, sy = _signs(call, head)
+        a = call.control.angles(head)
+        cmd = Velocity(pan_deg_s=S.generic_velocity_deg_s(x, top, sx, a.pan_scale),
+                       tilt_deg_s=S.generic_velocity_deg_s(y, top, sy, a.tilt_scale), timeout_s=timeout_s)
     elif space == S.VELOCITY_DEGREES:
         cmd = Velocity(pan_deg_s=x, tilt_deg_s=y, timeout_s=timeout_s)
     else:
@@ -289,10 +301,11 @@ def _preset_name(name: str, what: str) -> str:
 async def get_presets(call):
     head = call.head()
     out = el("tptz:GetPresetsResponse")
+    signs = _signs(call, head)
     for p in call.control.presets(head):
         pos = None
         if p.pan.steps is not None and p.tilt.steps is not None:
-            pos = el("tt:PTZPosition", _position(call, head, p.pan.steps, p.tilt.steps))
+            pos = el("tt:PTZPosition", _position(call, head, p.pan.steps, p.tilt.steps, signs))
         out.append(el("tptz:Preset", el("tt:Name", text=p.name), pos, token=p.name))
     return out
 

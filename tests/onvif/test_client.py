@@ -108,7 +108,9 @@ def test_absolute_moves_land_on_target_and_move_status_is_idle_only_once_stopped
         async with services(device) as (cam, dev, media, ptz):
             await ptz.AbsoluteMove({"ProfileToken": h, "Position": {"PanTilt": {"x": 0.3, "y": -0.2}}})
             (plo, phi), (tlo, thi) = lim["pan_steps"], lim["tilt_steps"]
-            target = (round(plo + 1.3 / 2 * (phi - plo)), round(tlo + 0.8 / 2 * (thi - tlo)))
+            # generic x turns the view right: on this FLIR head (positive pan turns the view left) x = +1 is
+            # the lower pan limit; y = +1 is up, the upper tilt limit (tests/onvif/test_view_directions.py)
+            target = (round(plo + (1 - 0.3) / 2 * (phi - plo)), round(tlo + 0.8 / 2 * (thi - tlo)))
             saw_moving = False
             end = time.monotonic() + 15
             while time.monotonic() < end:
@@ -163,7 +165,8 @@ def test_relative_moves_in_generic_and_degree_spaces(device):
             pspan, tspan = (lim[k][1] - lim[k][0] for k in ("pan_steps", "tilt_steps"))
             await ptz.RelativeMove({"ProfileToken": h, "Translation": {"PanTilt": {"x": -0.05, "y": 0.02}}})
             await idle(ptz, h)
-            assert device.true_steps() == pytest.approx((p0 - round(0.05 * pspan), t0 + round(0.02 * tspan)), abs=0.5)
+            # x = -0.05 turns the view left: positive pan steps on this head
+            assert device.true_steps() == pytest.approx((p0 + round(0.05 * pspan), t0 + round(0.02 * tspan)), abs=0.5)
             deg0 = device.live.client.get(f"/heads/{h}").json()["pan"]["deg"]
             await ptz.RelativeMove({"ProfileToken": h,
                                     "Translation": {"PanTilt": {"x": 3.0, "y": 0.0, "space": DEG_TRANS}},
@@ -306,7 +309,7 @@ def test_what_home_assistant_does_at_setup_and_on_its_ptz_service(device):
             await asyncio.sleep(0.3)
             await ptz.Stop({"ProfileToken": p.token, "PanTilt": True, "Zoom": False})
             await idle(ptz, h)
-            assert device.true_steps()[0] < start[0] - 50
+            assert device.true_steps()[0] > start[0] + 50     # LEFT: positive pan steps on this FLIR head
             # RelativeMove and AbsoluteMove as HA sends them: with a Zoom and a Speed
             for mode, key, value in (("RelativeMove", "Translation", 0.05), ("AbsoluteMove", "Position", 0.1)):
                 req = ptz.create_type(mode)
@@ -316,7 +319,7 @@ def test_what_home_assistant_does_at_setup_and_on_its_ptz_service(device):
                 await getattr(ptz, mode)(req)
                 await idle(ptz, h)
             lim = device.live.client.get(f"/heads/{h}").json()["limits"]["pan_steps"]
-            assert device.true_steps()[0] == pytest.approx(round(lim[0] + 1.1 / 2 * (lim[1] - lim[0])), abs=0.5)
+            assert device.true_steps()[0] == pytest.approx(round(lim[0] + (1 - 0.1) / 2 * (lim[1] - lim[0])), abs=0.5)
         finally:
             await cam.close()
     try:
