@@ -15,8 +15,8 @@ import pytest
 
 from tests.onvif.conftest import NS, serving
 
-HOLD_S = 1.5
-PROMPT_S = 0.5
+HOLD_S = 3.0     # how long the disk is held in the claim test: longer than PROMPT_S, so a wait behind it shows
+PROMPT_S = 2.0   # "at once" on a loaded 2-core machine; what used to wait, waited the store's 10 s busy timeout
 
 
 @contextlib.contextmanager
@@ -91,7 +91,7 @@ def test_a_stop_is_answered_and_the_head_halted_before_its_record_reaches_the_di
 
 
 def test_nonce_claims_wait_for_the_disk_off_the_loop(onvif_factory):
-    dev = onvif_factory()
+    dev = onvif_factory()   # with users: every authenticated request claims its nonce
     body = f"<tptz:GetStatus><tptz:ProfileToken>{dev.head}</tptz:ProfileToken></tptz:GetStatus>"
     with disk_held(dev):
         asking, asked = in_thread(dev.soap, body)
