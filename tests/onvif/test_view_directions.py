@@ -26,7 +26,7 @@ SHIFT_PX = 25.0                                  # a move here shifts the board 
 
 
 @contextlib.contextmanager
-def device(tmp_path, protocol: str, camera_rotvec=None):
+def simulated_device(tmp_path, protocol: str, camera_rotvec=None):
     """One simulated head (its rig's camera optionally remounted) with REST and ONVIF on loopback."""
     from drivers.sim.rig import rig_from_mapping
     from drivers.sim.simulator import Simulator
@@ -60,8 +60,8 @@ def device(tmp_path, protocol: str, camera_rotvec=None):
 @pytest.fixture(scope="module")
 def heads(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("view")
-    with device(tmp, "flir-ptu") as flir, device(tmp, "pelco-d") as pelco, \
-            device(tmp, "flir-ptu", CAMERA_UPSIDE_DOWN) as hung:
+    with simulated_device(tmp, "flir-ptu") as flir, simulated_device(tmp, "pelco-d") as pelco, \
+            simulated_device(tmp, "flir-ptu", CAMERA_UPSIDE_DOWN) as hung:
         yield {"flir": flir, "pelco": pelco, "hung": hung}
 
 
