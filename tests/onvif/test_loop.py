@@ -90,8 +90,8 @@ def test_a_stop_is_answered_and_the_head_halted_before_its_record_reaches_the_di
     assert any(r["action"] == "halt" and r["detail"]["origin"] == "onvif" for r in records), "its record followed"
 
 
-def test_nonce_claims_wait_for_the_disk_off_the_loop(onvif_factory):
-    dev = onvif_factory()   # with users: every authenticated request claims its nonce
+def test_nonce_claims_wait_for_the_disk_off_the_loop(device):
+    dev = device   # with users: every authenticated request claims its nonce
     body = f"<tptz:GetStatus><tptz:ProfileToken>{dev.head}</tptz:ProfileToken></tptz:GetStatus>"
     with disk_held(dev):
         asking, asked = in_thread(dev.soap, body)
