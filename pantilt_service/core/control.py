@@ -122,7 +122,8 @@ class Control(Pointing):
 
         def degree(steps, scale):
             return None if steps is None else steps // (max(1, int(0.0175 / abs(scale))) if scale else 1)
-        key = (cid, a.pan_scale, a.tilt_scale, sense, degree(pan_steps, a.pan_scale), degree(tilt_steps, a.tilt_scale))
+        key = (cid, a.pan_scale, a.tilt_scale, sense,
+               degree(pan_steps, a.pan_scale), degree(tilt_steps, a.tilt_scale))
         hit = self._signs.get(w.id)
         if hit is not None and hit[0] == key:
             return hit[1]
