@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test run bench chromium nginx mosquitto clean
+.PHONY: install test run bench chromium nginx mosquitto hamlib clean
 
 install: $(STAMP)
 
@@ -33,10 +33,17 @@ mosquitto:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto mosquitto-clients >/dev/null; \
 	  else echo "mosquitto missing: run 'sudo apt-get install -y mosquitto mosquitto-clients'" >&2; fi; }
 
+# Debian's hamlib: its own client (rotctl -m 2) drives the rotator door and its own daemon
+# (rotctld -m 1) is the reference for the replies' shapes (tests/service/test_rotctld.py).
+hamlib:
+	@command -v rotctl >/dev/null 2>&1 && command -v rotctld >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libhamlib-utils >/dev/null; \
+	  else echo "hamlib missing: run 'sudo apt-get install -y libhamlib-utils'" >&2; fi; }
+
 # Two passes: the CPU-bound tests on four workers, then the ones that measure wall-clock time
 # (marked `timing` in tests/conftest.py) on two, so they don't compete with rendering and solving.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
-test: install chromium nginx mosquitto
+test: install chromium nginx mosquitto hamlib
 	$(PYTEST) -n 4 -m "not timing"
 	$(PYTEST) -n 2 -m timing
 

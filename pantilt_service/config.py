@@ -21,7 +21,7 @@ from drivers.tomlfile import load_toml
 ROLES = ("viewer", "operator", "admin")
 PARITIES = ("N", "E", "O", "M", "S")
 
-_TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt"}
+_TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt", "rotctld"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
               "name", "fov_deg", "options", "default_depth_m", "schedules"}
@@ -30,6 +30,7 @@ _TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
 _ONVIF_KEYS = {"port", "discovery", "users", "stream_uri", "stream_encoding"}
 _ONVIF_USER_KEYS = {"username", "password", "role"}
 STREAM_ENCODINGS = ("JPEG", "H264", "MPEG4")
+_ROTCTLD_KEYS = {"port", "head", "azimuth_offset_deg", "host"}
 _MQTT_KEYS = {"url", "site", "topic_prefix", "username", "password", "keepalive_s", "discovery_prefix", "ca_file"}
 
 
@@ -137,6 +138,18 @@ class MqttConfig:
 
 
 @dataclass
+class RotctldConfig:
+    """``[rotctld]`` (spec section 14): hamlib's rotator protocol steering one head.
+
+    ``host``: the listen address, loopback by default: the protocol has no credentials, so whoever
+    reaches the port steers the head."""
+    head: str
+    port: int = 4533
+    azimuth_offset_deg: float = 0.0
+    host: str = "127.0.0.1"
+
+
+@dataclass
 class Config:
     server: ServerConfig = field(default_factory=ServerConfig)
     heads: list[HeadConfig] = field(default_factory=list)
@@ -144,6 +157,7 @@ class Config:
     source: str = "<config>"
     onvif: OnvifConfig | None = None
     mqtt: MqttConfig | None = None
+    rotctld: RotctldConfig | None = None
 
     def head(self, head_id: str) -> HeadConfig:
         for h in self.heads:
@@ -213,7 +227,32 @@ def config_from_mapping(data: dict) -> Config:
         digests[d] = i
     onvif = _onvif(data["onvif"], server) if "onvif" in data else None
     mqtt = _mqtt(data["mqtt"]) if "mqtt" in data else None
-    return Config(server, heads, tokens, onvif=onvif, mqtt=mqtt)
+    rotctld = _rotctld(data["rotctld"], heads, server) if "rotctld" in data else None
+    return Config(server, heads, tokens, onvif=onvif, mqtt=mqtt, rotctld=rotctld)
+
+
+def _rotctld(t, heads, server: ServerConfig) -> RotctldConfig:
+    t = _table(t, "rotctld")
+    reject_unknown_keys(t, _ROTCTLD_KEYS, "rotctld")
+    ids = [h.id for h in heads]
+    head = _str(t, "head", "rotctld", ids[0] if len(ids) == 1 else None)
+    if head is None:
+        raise ConfigError(f"rotctld.head is missing: it names the head the rotator protocol steers (one of "
+                          f"{', '.join(ids) or 'no heads configured'})", "rotctld.head")
+    if head not in ids:
+        raise ConfigError(f"rotctld.head {head!r} is no configured head ({', '.join(ids) or 'none'})",
+                          "rotctld.head")
+    r = RotctldConfig(head=head, port=_int(t, "port", "rotctld", 4533, 0, 65535),
+                      host=_str(t, "host", "rotctld", "127.0.0.1"))
+    if r.port and r.port == server.port:
+        raise ConfigError(f"rotctld.port {r.port} is server.port too; the rotator door needs a port of its own",
+                          "rotctld.port")
+    off = t.get("azimuth_offset_deg", 0.0)
+    if isinstance(off, bool) or not isinstance(off, (int, float)) or not math.isfinite(off):
+        raise ConfigError(f"rotctld.azimuth_offset_deg must be a number of degrees, not {off!r}",
+                          "rotctld.azimuth_offset_deg")
+    r.azimuth_offset_deg = float(off)
+    return r
 
 
 def _table(v, key: str) -> dict:
