@@ -3,7 +3,7 @@
 Gpredict (satellite passes), sun trackers and ``rotctl -m 2`` connect, ask ``\\dump_state`` and then
 poll ``p`` and send ``P az el`` about once a second. Each line is one core command: ``P`` a ``Move`` in
 degrees (through the calibration, within the limits; the newest move wins, so a tracker's stream of
-targets never queues), ``S`` the halt (``Control.halt_now``, on the safety path, never behind a move),
+targets never queues), ``S`` the halt (``Control.halt_now_async``, on the safety executor, never behind a move),
 ``K`` a ``Home``, ``M`` a ``Velocity`` whose dead-man is the core's longest (``M`` has no keep-alive:
 the head stops 10 s after the last one unless ``S`` comes first). The protocol has no credentials, so
 the door listens on loopback unless told otherwise and acts as an operator named "rotctld".
@@ -168,7 +168,7 @@ class RotctldDoor:
         return P.reply(r)
 
     async def _stop(self, r: P.Request) -> bytes:
-        self.control.halt_now(self.head, WHO, "rotctld stop", C.Meta(origin="rotctld"))
+        await self.control.halt_now_async(self.head, WHO, "rotctld stop", C.Meta(origin="rotctld"))
         return P.reply(r)
 
     async def _park(self, r: P.Request) -> bytes:
