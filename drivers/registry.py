@@ -1,6 +1,6 @@
 """The table of protocols and the one factory that builds a unit from a head's configuration.
 
-Adding a protocol (VISCA, say) means one module with a ``PanTiltUnit`` subclass
+Adding a protocol means one module with a ``PanTiltUnit`` subclass
 and one row here. Unit classes are imported on first use, so this module (and
 everything that imports it) loads even where a protocol's package is broken
 or missing.
@@ -22,6 +22,7 @@ class _LazyProtocols(Mapping):
     _paths = {
         "flir-ptu": "drivers.flir_ptu.unit:FlirPtuUnit",
         "pelco-d": "drivers.pelco_d.unit:PelcoDUnit",
+        "visca": "drivers.visca.unit:ViscaUnit",
     }
 
     def __init__(self):
@@ -45,10 +46,10 @@ class _LazyProtocols(Mapping):
 
 PROTOCOLS: Mapping[str, type] = _LazyProtocols()
 
-# Pelco-D is the protocol whose units carry an address on a shared bus.
-_ADDRESSED = {"pelco-d"}
-# ... and the one whose units can't report their limits (the configuration's ``limits`` stand in).
-_REPORTS_NO_LIMITS = {"pelco-d"}
+# The protocols whose units carry an address on a shared bus (Pelco-D RS-485, a VISCA daisy chain) ...
+_ADDRESSED = {"pelco-d", "visca"}
+# ... and those whose units can't report their limits (the configuration's ``limits`` stand in).
+_REPORTS_NO_LIMITS = {"pelco-d", "visca"}
 
 
 def unit_class(protocol: str) -> type:

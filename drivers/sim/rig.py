@@ -20,13 +20,14 @@ from drivers.pelco_d.options import Behaviour, unit_behaviour
 from drivers.tomlfile import load_toml
 from drivers.unit import check_option_keys
 
-PROTOCOLS = ("flir-ptu", "pelco-d")
+PROTOCOLS = ("flir-ptu", "pelco-d", "visca")
 
 _CAMERA_KEYS = {"width", "height", "K", "dist", "noise", "blur"}
 _HEAD_KEYS = {"protocol", "pan_scale", "tilt_scale", "pan_offset", "tilt_offset", "nominal_resolution_arcsec",
               "pan_limits", "tilt_limits", "max_speed", "acceleration", "tilt_axis_offset", "tilt_axis_skew",
               "address", "baudrate", "settle_s", "options"}
-_FAULT_KEYS = {"drop_rate", "corrupt_rate", "latency_ms", "disconnect_after_s"}
+_FAULT_KEYS = {"drop_rate", "corrupt_rate", "latency_ms", "disconnect_after_s",
+               "datagram_loss", "datagram_duplicate", "datagram_reorder", "reorder_ms"}
 _SCENE_KEYS = {"texture", "seed", "distance"}
 _TOP_KEYS = {"camera", "head", "T_tilt_cam", "T_base_world", "board", "faults", "scene"}
 
@@ -67,10 +68,17 @@ class Faults:
     corrupt_rate: float = 0.0
     latency_ms: float = 0.0
     disconnect_after_s: float = 0.0
+    # VISCA over IP (drivers/sim/visca_ip.py), per datagram each way: lost, delivered twice, held back
+    # up to reorder_ms so that later ones overtake it
+    datagram_loss: float = 0.0
+    datagram_duplicate: float = 0.0
+    datagram_reorder: float = 0.0
+    reorder_ms: float = 30.0
 
     @property
     def any(self) -> bool:
-        return bool(self.drop_rate or self.corrupt_rate or self.latency_ms or self.disconnect_after_s)
+        return bool(self.drop_rate or self.corrupt_rate or self.latency_ms or self.disconnect_after_s
+                    or self.datagram_loss or self.datagram_duplicate or self.datagram_reorder)
 
 
 @dataclass
@@ -229,6 +237,9 @@ def _head(t: dict) -> HeadRig:
                           "head.tilt_axis_offset")
     if not 1 <= head.address <= 255:
         raise ConfigError(f"head.address must be 1..255, not {head.address}", "head.address")
+    if protocol == "visca" and not 1 <= head.address <= 7:
+        raise ConfigError(f"head.address of a VISCA camera must be 1..7 (a daisy chain), not {head.address}",
+                          "head.address")
     for axis in ("pan", "tilt"):
         lo, hi = getattr(head, f"{axis}_limits")
         span = (hi - lo) * getattr(head, f"{axis}_scale")
@@ -291,8 +302,12 @@ def _faults(t: dict) -> Faults:
     f = Faults(drop_rate=_num(t, "drop_rate", "faults", 0.0, nonneg=True),
                corrupt_rate=_num(t, "corrupt_rate", "faults", 0.0, nonneg=True),
                latency_ms=_num(t, "latency_ms", "faults", 0.0, nonneg=True),
-               disconnect_after_s=_num(t, "disconnect_after_s", "faults", 0.0, nonneg=True))
-    for key in ("drop_rate", "corrupt_rate"):
+               disconnect_after_s=_num(t, "disconnect_after_s", "faults", 0.0, nonneg=True),
+               datagram_loss=_num(t, "datagram_loss", "faults", 0.0, nonneg=True),
+               datagram_duplicate=_num(t, "datagram_duplicate", "faults", 0.0, nonneg=True),
+               datagram_reorder=_num(t, "datagram_reorder", "faults", 0.0, nonneg=True),
+               reorder_ms=_num(t, "reorder_ms", "faults", 30.0, nonneg=True))
+    for key in ("drop_rate", "corrupt_rate", "datagram_loss", "datagram_duplicate", "datagram_reorder"):
         if getattr(f, key) > 1:
             raise ConfigError(f"faults.{key} is a probability in [0, 1], not {getattr(f, key)}", f"faults.{key}")
     return f

@@ -35,6 +35,7 @@ from .server import PacedLink, PtyServer, TcpServer, run_engine
 ENGINES = {
     "flir-ptu": "drivers.sim.flir_engine:FlirEngine",
     "pelco-d": "drivers.sim.pelco_engine:PelcoEngine",
+    "visca": "drivers.sim.visca_engine:ViscaEngine",
 }
 
 
@@ -115,6 +116,18 @@ class Simulator:
         """Listen on TCP (reach it with pyserial's ``socket://HOST:PORT``); returns the bound (host, port)."""
         server = TcpServer(self.serve_link, lambda fd, sock: self.make_link(fd, sock, name=f"tcp {host}:{port}"),
                            host, port)
+        self._servers.append(server)
+        return server.address[0], server.address[1]
+
+    def start_udp(self, host: str = "127.0.0.1", port: int = 0) -> tuple[str, int]:
+        """Serve VISCA over IP on UDP (reach it with ``visca-udp://HOST:PORT``); returns the bound (host, port).
+
+        Only a VISCA camera has one; it runs beside the serial port (the rig's datagram faults apply)."""
+        if self.rig.head.protocol != "visca":
+            raise ConfigError(f"only a VISCA camera speaks VISCA over IP, not a {self.rig.head.protocol} unit",
+                              "head.protocol")
+        from .visca_ip import UdpServer
+        server = UdpServer(self.engine, self.rig.faults, random.Random(self._rng.getrandbits(64)), host, port)
         self._servers.append(server)
         return server.address[0], server.address[1]
 
