@@ -3,8 +3,8 @@
 - ``make_rig(protocol, faults=None, **head_overrides) -> Rig``: an example rig
   (``drivers/sim/rigs``), modified and re-validated.
 - ``start_sim(protocol_or_rig, transport="tcp", *, faults=None, seed=0, **head_overrides) -> SimHandle``:
-  a running :class:`~drivers.sim.simulator.Simulator` with ``.url`` (``socket://127.0.0.1:PORT``
-  or the pty path), ``.sim`` (read the true position at ``.sim.head``), ``.rig``,
+  a running :class:`~drivers.sim.simulator.Simulator` with ``.url`` (``socket://127.0.0.1:PORT``,
+  the pty path, or ``visca-udp://127.0.0.1:PORT`` for a VISCA camera's VISCA over IP), ``.sim`` (read the true position at ``.sim.head``), ``.rig``,
   ``.protocol`` and ``.head_config()`` (what ``drivers.registry.open_unit`` takes).
   Everything started is closed at teardown.
 - ``sim_tcp`` / ``sim_pty``: ``start_sim`` for the FLIR PTU rig, for quick use.
@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 RIG_DIR = Path(__file__).resolve().parents[2] / "drivers" / "sim" / "rigs"
-RIG_FILES = {"flir-ptu": RIG_DIR / "ptu-d46.toml", "pelco-d": RIG_DIR / "pelco-d.toml"}
+RIG_FILES = {"flir-ptu": RIG_DIR / "ptu-d46.toml", "pelco-d": RIG_DIR / "pelco-d.toml", "visca": RIG_DIR / "visca.toml"}
 
 
 def rig_table(protocol: str) -> dict:
@@ -83,8 +83,11 @@ def start_sim():
             url = f"socket://{host}:{port}"
         elif transport == "pty":
             url = sim.start_pty()
+        elif transport == "udp":
+            host, port = sim.start_udp("127.0.0.1", 0)
+            url = f"visca-udp://{host}:{port}"
         else:
-            raise ValueError(f"transport must be 'tcp' or 'pty', not {transport!r}")
+            raise ValueError(f"transport must be 'tcp', 'pty' or 'udp', not {transport!r}")
         return SimHandle(sim, url, transport, rig)
 
     yield start

@@ -30,12 +30,13 @@ from drivers.registry import open_unit
 from drivers.unit import Limits, PanTiltUnit
 
 # What the protocol itself can't do (documented by each unit): Pelco-D has no speed for position moves.
-SETS_SPEED = {"flir-ptu": True, "pelco-d": False}
-# Pelco-D can't report limits: the configuration gives them (here: the rig's).
-LIMITS_FROM_CONFIG = {"flir-ptu": False, "pelco-d": True}
+SETS_SPEED = {"flir-ptu": True, "pelco-d": False, "visca": True}
+# Pelco-D and VISCA can't report limits: the configuration gives them (here: the rig's).
+LIMITS_FROM_CONFIG = {"flir-ptu": False, "pelco-d": True, "visca": True}
 
 CASES = [("flir-ptu", "tcp"), ("flir-ptu", "pty"), ("pelco-d", "tcp"), ("pelco-d", "pty"),
-         ("pelco-d-offset-reversed", "tcp"), ("pelco-d-silent", "tcp"), ("hardware", "hw")]
+         ("pelco-d-offset-reversed", "tcp"), ("pelco-d-silent", "tcp"),
+         ("visca", "pty"), ("visca-over-tcp", "tcp"), ("visca-ip-lossy", "udp"), ("hardware", "hw")]
 # How each Pelco-D variant counts and answers: the rig's [head.options] and the unit's [heads.options] alike,
 # and the rig's own [head] overrides. Between them every value of every option is run (wrap and offset,
 # directions +1 and -1, replies true and false) at the cost of two cases; each option alone is in
@@ -45,6 +46,15 @@ PELCO_VARIANTS = {
     "pelco-d-offset-reversed": ({"tilt_convention": "offset", "tilt_offset": 4500, "pan_direction": -1,
                                  "tilt_direction": -1}, {}),
     "pelco-d-silent": ({"replies": False}, {"pan_limits": [-1500, 1500], "tilt_limits": [-1000, 1000]}),
+}
+
+# VISCA: serial at 9600 baud (a pty), raw VISCA over TCP (PTZOptics' port 5678: no UART behind it, so
+# the link is paced far above one), and VISCA over IP on a link that loses, duplicates and reorders
+# 1 % of its datagrams each way (the camera executes each sequence number once: no move twice).
+VISCA_VARIANTS = {
+    "visca": {},
+    "visca-over-tcp": {"baudrate": 1_000_000},
+    "visca-ip-lossy": {"faults": {"datagram_loss": 0.01, "datagram_duplicate": 0.01, "datagram_reorder": 0.01}},
 }
 
 
@@ -83,7 +93,7 @@ class Env:
 
 
 def _unit_options(protocol: str, rig) -> dict:
-    if protocol == "pelco-d":
+    if protocol in ("pelco-d", "visca"):
         return {"limits": Limits(pan=tuple(rig.head.pan_limits), tilt=tuple(rig.head.tilt_limits)),
                 "max_speed": rig.head.max_speed}
     return {}
@@ -111,7 +121,10 @@ def env(request, start_sim):
         e = Env(unit, proto)
     else:
         variant = protocol
-        if variant in PELCO_VARIANTS:
+        if variant in VISCA_VARIANTS:
+            protocol = "visca"
+            h = start_sim(protocol, transport, **VISCA_VARIANTS[variant])
+        elif variant in PELCO_VARIANTS:
             protocol = "pelco-d"
             rig_options, head = PELCO_VARIANTS[variant]
             h = start_sim(protocol, transport, **({"options": rig_options} if rig_options else {}), **head)
@@ -357,10 +370,10 @@ def test_close_and_reopen(env):
 def test_registry_names_every_protocol_and_refuses_unknown_ones():
     from drivers.errors import ConfigError
     from drivers.registry import PROTOCOLS
-    assert set(PROTOCOLS) == {"flir-ptu", "pelco-d"}
+    assert set(PROTOCOLS) == {"flir-ptu", "pelco-d", "visca"}
     assert all(issubclass(PROTOCOLS[name], PanTiltUnit) and PROTOCOLS[name].protocol == name for name in PROTOCOLS)
-    with pytest.raises(ConfigError, match="flir-ptu, pelco-d") as e:
-        open_unit({"protocol": "visca", "port": "socket://127.0.0.1:1"})
+    with pytest.raises(ConfigError, match="flir-ptu, pelco-d, visca") as e:
+        open_unit({"protocol": "ptz-optics", "port": "socket://127.0.0.1:1"})
     assert e.value.key == "protocol"
     with pytest.raises(ConfigError) as e:
         open_unit({"protocol": "pelco-d", "port": ""})
