@@ -76,6 +76,7 @@ class Simulator:
         self._cameras: list = []
         self._renderer = None
         self.links: list[PacedLink] = []
+        self.udp_servers: list = []             # VISCA over IP ports (counters: dropped, duplicated, replayed...)
         self.connections = 0
         h = self.rig.head
         self._original = (h.pan_scale, h.tilt_scale, self.rig.T_tilt_cam.copy())
@@ -129,6 +130,7 @@ class Simulator:
         from .visca_ip import UdpServer
         server = UdpServer(self.engine, self.rig.faults, random.Random(self._rng.getrandbits(64)), host, port)
         self._servers.append(server)
+        self.udp_servers.append(server)
         return server.address[0], server.address[1]
 
     def start_pty(self) -> str:

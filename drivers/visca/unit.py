@@ -426,15 +426,16 @@ class ViscaUnit(PanTiltUnit):
 
     # -- commands that move ------------------------------------------------------------------
     def _move_command(self, packet: bytes, what: str, expect: str = "move", *, retries: int | None = None,
-                      priority: bool = False) -> c.Reply:
-        """A command that takes a socket; on "buffer full" cancel both sockets and send it once more."""
+                      priority: bool = False, again: bytes | None = None) -> c.Reply:
+        """A command that takes a socket; on "buffer full" cancel both sockets (the head stops) and send
+        ``again`` (default: the same packet) once more."""
         with self.transport.exchange(priority=priority):
             try:
                 return self._send(packet, what, expect, retries=retries, priority=priority)
             except _BufferFull:
                 self._cancel_all()
                 try:
-                    return self._send(packet, what, expect, retries=retries, priority=priority)
+                    return self._send(again or packet, what, expect, retries=retries, priority=priority)
                 except _BufferFull:
                     raise UnitError(f"VISCA camera {self.address}: command buffer still full after cancelling "
                                     f"both sockets; {what} was not executed") from None
@@ -499,8 +500,11 @@ class ViscaUnit(PanTiltUnit):
                                      f"{e.limits}", axis, v, e.limits) from None
             packet = c.relative(self.address, int(pan), int(tilt), *self._speed_bytes)
             try:
-                # on serial a lost reply leaves the camera's state unknown: never resent there
-                reply = self._move_command(packet, f"the move by {pan}, {tilt}", retries=0)
+                # on serial a lost reply leaves the camera's state unknown: never resent there; over IP
+                # it goes again under its own sequence number, which the camera executes once
+                # after a buffer full, the cancel stopped the move this one was to add to: go to the target
+                reply = self._move_command(packet, f"the move by {pan}, {tilt}", retries=None if self.ip else 0,
+                                           again=c.absolute(self.address, *target, *self._speed_bytes))
             except CommandTimeout as e:
                 raise CommandTimeout(f"{e}; the relative move was not resent (it may have started)") from None
             self._started(reply, (int(target[0]), int(target[1])))
