@@ -50,7 +50,7 @@ from . import codec as c
 
 DEFAULT_LIMITS = Limits(pan=(-2267, 2267), tilt=(-400, 1200))       # EVI-D70: F725..08DB, FE70..04B0
 DEFAULT_RESOLUTION_ARCSEC = 270.0                                    # EVI-D70: 0.075 degree a count
-DEFAULT_MAX_SPEED = 2400.0                                           # counts/s at speed byte 0x18
+DEFAULT_MAX_SPEED = 4800.0                                           # counts/s at speed byte 0x18
 _OPTIONS = ("nominal_resolution_arcsec", "max_speed", "retries", "retransmit_ms", "address_set", "stall_s")
 _STALLED_S = 1.0
 
@@ -127,6 +127,7 @@ class ViscaUnit(PanTiltUnit):
         self._move_socket: int | None = None          # the socket of the move in progress
         self._target: tuple[int, int] | None = None
         self._jog = False
+        self._settling = False                        # stopped by a drive/halt: moving until the position holds
         self._pos: tuple[int, int] | None = None
         self._last_change = 0.0
         self._rxbuf = bytearray()
@@ -456,8 +457,9 @@ class ViscaUnit(PanTiltUnit):
                 self._move_socket = reply.socket
             else:
                 self._move_socket = None
-            if target is None and not jog:
-                self._last_change = time.monotonic()     # settling after a stop: see is_moving
+            self._settling = target is None and not jog
+            if self._settling:
+                self._last_change = time.monotonic()     # braking after a stop: see _moving
 
     def _check_target(self, axis: str, value) -> int:
         lo, hi = getattr(self._limits, axis)
@@ -605,7 +607,10 @@ class ViscaUnit(PanTiltUnit):
                     self._move_socket = None
                     return False
                 return True
-            return now - self._last_change < self.stall_s
+            if self._settling and now - self._last_change < self.stall_s:
+                return True
+            self._settling = False
+            return False
 
 
 def _limits_from(limits) -> Limits:
