@@ -87,7 +87,7 @@ def test_position_inquiry_is_answered_without_ack_negative_positions_included(si
 
 def test_move_is_acked_at_once_and_completes_when_the_head_is_at_rest(sim, wire):
     t0 = time.monotonic()
-    wire.send(c.absolute(1, 600, -300, 0x0C, 0x0A))           # 1200 counts/s pan, 1000 tilt
+    wire.send(c.absolute(1, 600, -300, 0x06, 0x05))           # 1200 counts/s pan, 1000 tilt
     assert wire.packets() == [h("9041ff")]
     assert sim.head.moving()
     assert wire.packets(1, 3.0) == [h("9051ff")]
@@ -100,7 +100,7 @@ def test_move_is_acked_at_once_and_completes_when_the_head_is_at_rest(sim, wire)
 
 
 def test_two_sockets_then_buffer_full_and_nothing_executed(sim, wire):
-    wire.send(c.absolute(1, 2000, 0, 1, 1))                   # slow: 100 counts/s
+    wire.send(c.absolute(1, 2000, 0, 1, 1))                   # slow: 200 counts/s
     wire.send(c.absolute(1, -2000, 0, 1, 1))
     assert wire.packets(2) == [h("9041ff"), h("9042ff")]
     wire.send(c.absolute(1, 500, 500))
@@ -121,7 +121,7 @@ def test_drive_completes_at_once_and_stop_brakes(sim, wire):
     assert wire.packets(2) == [h("9041ff"), h("9051ff")]
     time.sleep(0.2)
     p, t = sim.head.steps()
-    assert p > 30 and t < -15 and sim.head.moving()
+    assert p > 60 and t < -30 and sim.head.moving()
     wire.send(c.stop(1))
     assert wire.packets(2) == [h("9041ff"), h("9051ff")]
     assert sim.head.wait_idle(1)

@@ -107,10 +107,10 @@ def test_both_sockets_busy_a_move_and_a_halt_still_go_through(sim, serial_unit):
 def test_speeds_and_limits_are_checked_before_anything_is_sent(serial_unit):
     u = serial_unit
     sent = sum(f.direction == "tx" for f in u.frames.recent())
-    with pytest.raises(LimitError, match="pan speed 2500"):
-        u.velocity(pan=2500)
+    with pytest.raises(LimitError, match="pan speed 5000"):
+        u.velocity(pan=5000)
     with pytest.raises(LimitError, match="tilt speed"):
-        u.velocity(tilt=2100)                          # tilt tops out at byte 0x14: 2000 counts/s
+        u.velocity(tilt=4100)                          # tilt tops out at byte 0x14: 4000 counts/s
     with pytest.raises(LimitError, match="whole number"):
         u.move_to(pan=10.5)
     with pytest.raises(LimitError) as e:
@@ -120,7 +120,7 @@ def test_speeds_and_limits_are_checked_before_anything_is_sent(serial_unit):
         u.set_acceleration(pan=100)
     assert sum(f.direction == "tx" for f in u.frames.recent()) == sent
     u.set_speed(pan=1234, tilt=50)
-    assert u.speeds() == (1200.0, 100.0)               # the bytes the camera takes: 0x0C and 0x01
+    assert u.speeds() == (1200.0, 200.0)               # the bytes the camera takes: 0x06 and 0x01
     assert u.max_speed_bytes() == (0x18, 0x14)
 
 
