@@ -206,3 +206,26 @@ def test_ip_camera_is_address_one_and_refuses_unknown_types(udp):
     bad = (0x0300).to_bytes(2, "big") + sent[2:]
     assert udp(c.IP_CONTROL, 10, b"\x07") == [c.IpPacket(c.IP_CONTROL_REPLY, 10, c.IP_ERR_MESSAGE)]
     assert c.decode_ip(bad)[1] is None
+
+
+def test_pantilt_sim_serves_visca_over_ip():
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "-m", "pantilt_service.cli", "sim", "--rig",
+                             str(root / "drivers" / "sim" / "rigs" / "visca.toml"), "--serial", "udp://127.0.0.1:0",
+                             "--camera", "none"], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline().strip()
+        assert line.startswith("serial udp://127.0.0.1:"), (line, proc.stderr.read() if proc.poll() else "")
+        host, port = line[len("serial udp://"):].rsplit(":", 1)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.settimeout(5)
+            sock.sendto(c.ip_packet(c.IP_CONTROL, 1, c.IP_RESET), (host, int(port)))
+            assert c.decode_ip(sock.recv(64))[1] == c.IpPacket(c.IP_CONTROL_REPLY, 1, c.IP_RESET)
+    finally:
+        proc.terminate()
+        proc.wait(5)
+        proc.stdout.close()
+        proc.stderr.close()
