@@ -1,6 +1,6 @@
 """Driver latency against the physical limit of the wire: ``python bench/driver_latency.py``.
 
-For each protocol, the simulator serves the example rig over real TCP at
+For each protocol (FLIR PTU, Pelco-D, VISCA), the simulator serves the example rig over real TCP at
 9600 baud (its link paces both directions at 10 bits a byte, as a UART), and
 the driver (built by ``drivers.registry.open_unit``, as the service builds it)
 reads the position:
@@ -12,6 +12,10 @@ reads the position:
 - their ratio (target: the driver adds under 20 %, ratio < 1.20);
 - position queries per second that a busy port sustains with 4 threads
   hammering it, beside the wire's own maximum.
+
+VISCA runs twice: serial VISCA over the paced TCP link like the others, and
+VISCA over IP (``visca-udp://``, UDP on loopback with no UART behind it), whose
+row has no wire time: it shows what the driver itself costs per exchange.
 
 Runs in well under a minute; ``--quick`` for a smoke run.
 """
@@ -33,7 +37,11 @@ from drivers.sim.rig import load_rig  # noqa: E402
 from drivers.sim.simulator import Simulator  # noqa: E402
 from drivers.unit import Limits  # noqa: E402
 
-RIGS = {"flir-ptu": ROOT / "drivers/sim/rigs/ptu-d46.toml", "pelco-d": ROOT / "drivers/sim/rigs/pelco-d.toml"}
+RIGS = {"flir-ptu": ROOT / "drivers/sim/rigs/ptu-d46.toml", "pelco-d": ROOT / "drivers/sim/rigs/pelco-d.toml",
+        "visca": ROOT / "drivers/sim/rigs/visca.toml"}
+# VISCA is also measured over IP (UDP, no UART): the wire time there is the datagrams' bytes on loopback,
+# next to nothing, so its row shows the driver's own cost per exchange rather than a ratio to a UART
+CASES = [("flir-ptu", "tcp"), ("pelco-d", "tcp"), ("visca", "tcp"), ("visca", "udp")]
 TARGET_RATIO = 1.20
 
 
@@ -41,15 +49,20 @@ def _bytes_of(frames, since: float) -> int:
     return sum(len(f.data) for f in frames.recent() if f.time >= since)
 
 
-def measure(protocol: str, queries: int, busy_s: float, threads: int = 4) -> dict:
+def measure(protocol: str, queries: int, busy_s: float, threads: int = 4, link: str = "tcp") -> dict:
     rig = load_rig(RIGS[protocol])
     baud = rig.head.baudrate
     with Simulator(rig) as sim:
-        host, port = sim.start_tcp("127.0.0.1", 0)
+        if link == "udp":
+            host, port = sim.start_udp("127.0.0.1", 0)
+            url = f"visca-udp://{host}:{port}"
+        else:
+            host, port = sim.start_tcp("127.0.0.1", 0)
+            url = f"socket://{host}:{port}"
         options = {}
-        if protocol == "pelco-d":
+        if protocol in ("pelco-d", "visca"):
             options = {"limits": Limits(pan=tuple(rig.head.pan_limits), tilt=tuple(rig.head.tilt_limits))}
-        unit = open_unit({"protocol": protocol, "port": f"socket://{host}:{port}", "baudrate": baud,
+        unit = open_unit({"protocol": protocol, "port": url, "baudrate": baud,
                           "address": rig.head.address, "timeout": 1.0}, **options)
         unit.open()
         try:
@@ -61,7 +74,7 @@ def measure(protocol: str, queries: int, busy_s: float, threads: int = 4) -> dic
                 t0 = time.perf_counter()
                 unit.position()
                 rtts.append(time.perf_counter() - t0)
-                wire.append(_bytes_of(unit.frames, t_wall) * 10 / baud)
+                wire.append(_bytes_of(unit.frames, t_wall) * 10 / baud if link != "udp" else float("nan"))
             # a busy port: several threads asking at once (the port serialises them)
             count = [0] * threads
             stop = threading.Event()
@@ -84,8 +97,13 @@ def measure(protocol: str, queries: int, busy_s: float, threads: int = 4) -> dic
         finally:
             unit.close()
     rtt_med = statistics.median(rtts)
+    name = protocol if link == "tcp" else f"{protocol}/{link}"
+    if link == "udp":
+        return {"protocol": name, "baud": 0, "bytes": 0, "rtt_ms": rtt_med * 1e3,
+                "rtt_p95_ms": sorted(rtts)[int(0.95 * (len(rtts) - 1))] * 1e3, "wire_ms": float("nan"),
+                "ratio": float("nan"), "rate": rate, "wire_rate": float("nan"), "errors": errors}
     wire_med = statistics.median(wire)
-    return {"protocol": protocol, "baud": baud, "bytes": round(wire_med * baud / 10), "rtt_ms": rtt_med * 1e3,
+    return {"protocol": name, "baud": baud, "bytes": round(wire_med * baud / 10), "rtt_ms": rtt_med * 1e3,
             "rtt_p95_ms": sorted(rtts)[int(0.95 * (len(rtts) - 1))] * 1e3, "wire_ms": wire_med * 1e3,
             "ratio": rtt_med / wire_med, "rate": rate, "wire_rate": 1.0 / wire_med, "errors": errors}
 
@@ -98,7 +116,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         args.queries, args.busy = 20, 0.5
-    rows = [measure(p, args.queries, args.busy) for p in RIGS]
+    rows = [measure(p, args.queries, args.busy, link=link) for p, link in CASES]
     print(f"driver latency: position() through the driver vs the bytes alone on the wire "
           f"({args.queries} queries; busy port: 4 threads for {args.busy:.1f} s)")
     head = (f"{'protocol':<10} {'baud':>5} {'bytes':>5} {'wire ms':>8} {'rtt ms':>8} {'p95 ms':>8} "
@@ -109,7 +127,7 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"{r['protocol']:<10} {r['baud']:>5} {r['bytes']:>5} {r['wire_ms']:>8.2f} {r['rtt_ms']:>8.2f} "
               f"{r['rtt_p95_ms']:>8.2f} {r['ratio']:>6.3f} {r['rate']:>7.1f} {r['wire_rate']:>8.1f} {r['errors']:>6}")
-        ok &= r["ratio"] < TARGET_RATIO
+        ok &= r["ratio"] < TARGET_RATIO or r["baud"] == 0
     print(f"target: ratio < {TARGET_RATIO:.2f} (the driver adds under 20 % to the wire time): "
           f"{'met' if ok else 'NOT met'}")
     return 0
