@@ -15,7 +15,7 @@ from pathlib import Path
 
 from calibration.board import BoardSpec, board_spec_from_mapping
 from calibration.errors import ConfigError, reject_unknown_keys
-from drivers.registry import unit_options
+from drivers.registry import unit_class, unit_options
 from drivers.tomlfile import load_toml
 
 ROLES = ("viewer", "operator", "admin")
@@ -286,6 +286,10 @@ def _head(t, i: int) -> HeadConfig:
     port = _str(t, "port", where, required=True)
     baudrate = _int(t, "baudrate", where, 9600, 1)
     address = _int(t, "address", where, 1, 1, 255)
+    addresses = getattr(unit_class(protocol), "ADDRESSES", None)     # a protocol's own range (VISCA: 1..7)
+    if addresses is not None and address not in addresses:
+        raise ConfigError(f"{where}.address must be {addresses[0]}..{addresses[-1]} for a {protocol} unit, "
+                          f"not {address}", f"{where}.address")
     camera = t.get("camera")
     if camera is not None:
         if isinstance(camera, bool) or not isinstance(camera, (str, int)) or (isinstance(camera, str)

@@ -76,6 +76,7 @@ class ViscaUnit(PanTiltUnit):
 
     protocol = "visca"
     CONFIG_OPTIONS = _OPTIONS
+    ADDRESSES = c.ADDRESSES             # a daisy chain: 1..7 (checked when a configuration is loaded)
 
     @classmethod
     def _config_kwargs(cls, table: dict) -> dict:
@@ -104,7 +105,7 @@ class ViscaUnit(PanTiltUnit):
         self._check(options)
         self.transport = transport
         self.ip = str(transport.url).lower().startswith("visca-udp://")
-        if isinstance(address, bool) or not isinstance(address, int) or not 1 <= address <= 7:
+        if isinstance(address, bool) or not isinstance(address, int) or address not in self.ADDRESSES:
             raise ConfigError(f"a VISCA camera's address is 1..7 (a daisy chain), not {address!r}", "address")
         self.address = 1 if self.ip else address          # VISCA over IP fixes it at 1
         self._limits = _limits_from(limits)

@@ -4,7 +4,8 @@
   (``drivers/sim/rigs``), modified and re-validated.
 - ``start_sim(protocol_or_rig, transport="tcp", *, faults=None, seed=0, **head_overrides) -> SimHandle``:
   a running :class:`~drivers.sim.simulator.Simulator` with ``.url`` (``socket://127.0.0.1:PORT``,
-  the pty path, or ``visca-udp://127.0.0.1:PORT`` for a VISCA camera's VISCA over IP), ``.sim`` (read the true position at ``.sim.head``), ``.rig``,
+  the pty path, or with transport "udp" ``visca-udp://127.0.0.1:PORT``, a VISCA camera's VISCA over IP),
+  ``.sim`` (read the true position at ``.sim.head``), ``.rig``,
   ``.protocol`` and ``.head_config()`` (what ``drivers.registry.open_unit`` takes).
   Everything started is closed at teardown.
 - ``sim_tcp`` / ``sim_pty``: ``start_sim`` for the FLIR PTU rig, for quick use.
@@ -20,7 +21,8 @@ from pathlib import Path
 import pytest
 
 RIG_DIR = Path(__file__).resolve().parents[2] / "drivers" / "sim" / "rigs"
-RIG_FILES = {"flir-ptu": RIG_DIR / "ptu-d46.toml", "pelco-d": RIG_DIR / "pelco-d.toml", "visca": RIG_DIR / "visca.toml"}
+RIG_FILES = {"flir-ptu": RIG_DIR / "ptu-d46.toml", "pelco-d": RIG_DIR / "pelco-d.toml",
+             "visca": RIG_DIR / "visca.toml"}
 
 
 def rig_table(protocol: str) -> dict:

@@ -61,7 +61,7 @@ def test_unknown_keys_are_named(path, value, named):
     ("head.pan_limits", [3090, -3090], "head.pan_limits"),
     ("head.tilt_limits", [10, 10], "head.tilt_limits"),
     ("head.pan_scale", -1e-3, "head.pan_scale"),
-    ("head.protocol", "visca", "head.protocol"),
+    ("head.protocol", "pelco-p", "head.protocol"),
     ("head.max_speed", 0, "head.max_speed"),
     ("head.address", 300, "head.address"),
     ("head.pan_scale", KeyError, "head.pan_scale"),

@@ -138,3 +138,17 @@ def test_configuration_options():
                    "options": {"nominal_resolution_arcsec": 180.0}, "limits": {"pan_steps": [-100, 100]}})
     assert u.address == 3 and u.limits().pan == (-100, 100)
     assert u.resolution().pan == pytest.approx(0.05 * 3.141592653589793 / 180)
+
+
+def test_a_service_configuration_takes_a_visca_head_and_refuses_its_mistakes_by_name():
+    from pantilt_service.config import config_from_mapping
+    head = {"id": "cam1", "protocol": "visca", "port": "visca-udp://192.0.2.7:52381", "address": 1,
+            "options": {"nominal_resolution_arcsec": 270.0}}
+    cfg = config_from_mapping({"heads": [head]})
+    assert cfg.heads[0].protocol == "visca" and cfg.heads[0].options == {"nominal_resolution_arcsec": 270.0}
+    with pytest.raises(ConfigError, match=r"heads\[0\].address must be 1..7") as e:
+        config_from_mapping({"heads": [{**head, "address": 9}]})
+    assert e.value.key == "heads[0].address"
+    with pytest.raises(ConfigError) as e:
+        config_from_mapping({"heads": [{**head, "options": {"step_mode": "half"}}]})
+    assert e.value.key == "heads[0].options.step_mode"

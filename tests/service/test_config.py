@@ -98,7 +98,7 @@ def test_unknown_head_lists_known(tmp_path):
     (lambda d: d["heads"][0].pop("id"), "heads[0].id"),
     (lambda d: d["heads"][0].update(id="a/b"), "heads[0].id"),
     (lambda d: d["heads"][0].pop("port"), "heads[0].port"),
-    (lambda d: d["heads"][0].update(protocol="visca"), "heads[0].protocol"),
+    (lambda d: d["heads"][0].update(protocol="pelco-p"), "heads[0].protocol"),
     (lambda d: d["heads"][0].pop("protocol"), "heads[0].protocol"),
     (lambda d: d["heads"][0].update(address=0), "heads[0].address"),
     (lambda d: d["heads"][0].update(address=256), "heads[0].address"),
