@@ -4,7 +4,9 @@ Parametrised over (flir-ptu, pelco-d) x (tcp, pty) against the simulator, then
 over TCP for the other ways a Pelco-D unit can count and answer (the rig's
 ``[head.options]`` and the configuration's ``[heads.options]`` saying the same:
 tilt "offset" convention with both axes counted the other way, and a unit that
-never answers), and over a real port when ``PANTILT_HW_PORT`` and ``PANTILT_HW_PROTOCOL`` name one
+never answers), VISCA three ways (serial at 9600 baud on a pty, raw VISCA over
+TCP, VISCA over IP on a link losing, duplicating and reordering 1 % of its
+datagrams), and over a real port when ``PANTILT_HW_PORT`` and ``PANTILT_HW_PROTOCOL`` name one
 (optional ``PANTILT_HW_BAUD``, ``PANTILT_HW_ADDRESS``; the real head must be free
 to move within its limits). Units are built the way the service builds them,
 through ``drivers.registry.open_unit``. With the simulator, every claim the
