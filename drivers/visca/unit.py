@@ -459,8 +459,8 @@ class ViscaUnit(PanTiltUnit):
             else:
                 self._move_socket = None
             self._settling = target is None and not jog
-            if self._settling:
-                self._last_change = time.monotonic()     # braking after a stop: see _moving
+            # a stop brakes, a move sets off: either way "hasn't moved for a while" counts from now (_moving)
+            self._last_change = time.monotonic()
 
     def _check_target(self, axis: str, value) -> int:
         lo, hi = getattr(self._limits, axis)
