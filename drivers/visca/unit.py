@@ -13,7 +13,8 @@ says how big, 270 by default). What VISCA can't say, and what this driver does:
 - **Motion state**: a move command's Completion (``z0 5y FF``, on the socket its
   ACK named) says the move ended; the driver reads it whenever it reads the
   port. A Completion lost on a lossy link is covered by the position: a move
-  has also ended when the head is at its target, or hasn't moved for 1 s.
+  has also ended when the count has read its target for ``stall_s``, or hasn't
+  changed for 1 s (stopped short).
   After a jog or a halt, the head has stopped once its position holds for ``stall_s``.
 - **Two sockets**: with both busy the camera answers "buffer full" and executes
   nothing; the driver then cancels both (the head stops) and sends the command
@@ -38,7 +39,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-import random
 import threading
 import time
 
@@ -47,6 +47,7 @@ from calibration.errors import reject_unknown_keys
 from ..errors import CommandTimeout, ConfigError, LimitError, ProtocolError, UnavailableError, UnitError
 from ..unit import FrameLog, Health, Limits, PanTiltUnit, Resolution
 from . import codec as c
+from .wire import Wire
 
 DEFAULT_LIMITS = Limits(pan=(-2267, 2267), tilt=(-400, 1200))       # EVI-D70: F725..08DB, FE70..04B0
 DEFAULT_RESOLUTION_ARCSEC = 270.0                                    # EVI-D70: 0.075 degree a count
@@ -121,7 +122,6 @@ class ViscaUnit(PanTiltUnit):
         self.timeout = timeout
         self._opened = False
         self._fresh = True                            # bring-up due before the next command
-        self._seq = random.randrange(1, 1 << 30)      # a new process never reuses an old session's numbers
         self._speed_bytes = (c.PAN_SPEED_MAX, c.TILT_SPEED_MAX)
         self._state = threading.RLock()
         self._busy: set[int] = set()                  # sockets holding our move commands (ACKed, not completed)
@@ -129,13 +129,15 @@ class ViscaUnit(PanTiltUnit):
         self._target: tuple[int, int] | None = None
         self._jog = False
         self._settling = False                        # stopped by a drive/halt: moving until the position holds
+        self._at_target_since: float | None = None    # when the count first read the move's target
         self._pos: tuple[int, int] | None = None
         self._last_change = 0.0
-        self._rxbuf = bytearray()
         self._health = Health(connected=False, extra={
             "address": self.address, "transport": "ip" if self.ip else "serial", "retransmissions": 0,
             "retries": 0, "resets": 0, "buffer_full": 0, "completions": 0, "stale_replies": 0,
             "unit_errors": 0, "network_changes": 0})
+        self.wire = Wire(transport, self.address, ip=self.ip, retransmit_s=self.retransmit_s, busy=self._busy,
+                         stats=self._health.extra, reply_timeout=self._reply_timeout, on_async=self._async)
 
     def __repr__(self) -> str:
         return f"ViscaUnit({self.transport!r}, address={self.address})"
@@ -177,17 +179,13 @@ class ViscaUnit(PanTiltUnit):
     def _reply_timeout(self) -> float:
         return float(self.timeout if self.timeout is not None else self.transport.timeout)
 
-    def _next_seq(self) -> int:
-        self._seq = (self._seq + 1) % c.SEQ_MOD
-        return self._seq
-
     def _bring_up(self) -> None:
         with self._state:
             self._busy.clear()
             self._move_socket, self._jog = None, False
-        self._rxbuf.clear()
+        self.wire.rxbuf.clear()
         if self.ip:
-            self._ip_reset()
+            self.wire.ip_reset()
         if self.address_set and not self.ip:
             self._once(c.address_set(), "address set", "address_set", c.IP_SETTING, retries=self.retries)
         try:
@@ -221,9 +219,9 @@ class ViscaUnit(PanTiltUnit):
         while True:
             try:
                 if self.ip:
-                    reply = self._exchange_ip(packet, what, expect, ip_type, retries)
+                    reply = self.wire.exchange_ip(packet, what, expect, ip_type, retries)
                 else:
-                    reply = self._exchange_serial(packet, what, expect)
+                    reply = self.wire.exchange_serial(packet, what, expect)
                 return self._judge(reply, what)
             except CommandTimeout:
                 self._health.timeouts += 1
@@ -242,171 +240,6 @@ class ViscaUnit(PanTiltUnit):
             self._health.extra["unit_errors"] += 1
             raise UnitError(f"VISCA camera {self.address} refused {what}: {reply.error_name}")
         return reply
-
-    # serial: replies are matched by kind and socket, in order
-    def _exchange_serial(self, packet: bytes, what: str, expect: str) -> c.Reply:
-        t = self.transport
-        self._absorb(t.reset_input())
-        t.write(packet)
-        end = time.monotonic() + self._reply_timeout()
-        acked: int | None = None
-        while True:
-            while True:
-                used, reply = c.decode_reply(self._rxbuf)
-                if not used:
-                    break
-                del self._rxbuf[:used]
-                if reply is None:
-                    continue
-                answer = self._answer(reply, expect, packet, acked)
-                if answer == "ack":
-                    acked = reply.socket
-                elif answer:
-                    return reply if acked is None or reply.kind == "error" else c.Reply(reply.sender, "ack", acked)
-                else:
-                    self._async(reply)
-            if acked is not None and expect == "move":
-                return c.Reply(self.address, "ack", acked)
-            left = end - time.monotonic()
-            if left <= 0:
-                got = f" (got {bytes(self._rxbuf).hex(' ')})" if self._rxbuf else t.silence_hint()
-                raise CommandTimeout(f"VISCA camera {self.address} gave no reply to {what} within "
-                                     f"{self._reply_timeout():.2f} s{got}")
-            self._rxbuf += t.read(64, left)
-
-    def _answer(self, r: c.Reply, expect: str, packet: bytes, acked: int | None):
-        """Whether ``r`` answers the command in flight: "ack" (more to come), True (the answer) or False."""
-        if expect == "address_set":
-            return r.kind == "address_set"
-        if r.sender != self.address:
-            return False
-        if r.kind == "error":
-            if expect == "cancel":
-                return r.socket == packet[1] & 0x0F
-            return r.socket == 0 or (expect in ("move", "drive") and r.code == c.ERR_NOT_EXECUTABLE)
-        if expect == "inquiry":
-            return r.kind == "completion" and r.socket == 0 and bool(r.data)
-        if expect == "clear":
-            return r.kind == "completion" and r.socket == 0 and not r.data
-        if expect in ("move", "drive"):
-            if r.kind == "ack" and acked is None:
-                # (even on a socket thought busy: its Completion was lost, and the camera has freed it)
-                return "ack" if expect == "drive" else True
-            # a drive completes at once; some cameras skip its ACK (obs-ptz tolerates it)
-            return expect == "drive" and r.kind == "completion" and r.socket in c.SOCKETS and \
-                (r.socket == acked or (acked is None and r.socket not in self._busy))
-        return False
-
-    # VISCA over IP: replies carry the command's sequence number
-    def _exchange_ip(self, packet: bytes, what: str, expect: str, ip_type: int, retransmissions: int) -> c.Reply:
-        t = self.transport
-        end = time.monotonic() + self._reply_timeout()
-        inquiry = expect == "inquiry"
-        seq = self._next_seq()
-        datagram = c.ip_packet(c.IP_INQUIRY if inquiry else ip_type, seq, packet)
-        acked: int | None = None
-        sent = 0
-        while True:
-            self._absorb_ip(t.reset_input())
-            if sent:
-                self._health.extra["retransmissions"] += 1
-                if inquiry:          # asked again under a new number: a fresh answer, not a kept one
-                    seq = self._next_seq()
-                    datagram = c.ip_packet(c.IP_INQUIRY, seq, packet)
-            t.write(datagram)
-            sent += 1
-            resend = min(end, time.monotonic() + self.retransmit_s)
-            while True:
-                msg = self._next_ip(resend)
-                if msg is None:
-                    break
-                if msg.seq != seq:
-                    if msg.type == c.IP_REPLY:
-                        r = c.parse_reply(msg.payload)
-                        if r is not None:
-                            self._async(r)
-                    self._health.extra["stale_replies"] += 1
-                    continue
-                if msg.type == c.IP_CONTROL_REPLY:
-                    if msg.payload == c.IP_ERR_SEQUENCE:
-                        # the camera lost our session (it restarted): nothing was executed
-                        self._ip_reset()
-                        seq = self._next_seq()
-                        datagram = c.ip_packet(c.IP_INQUIRY if inquiry else ip_type, seq, packet)
-                        sent = 0
-                        break
-                    raise ProtocolError(f"VISCA camera {self.address} refused the message for {what} "
-                                        f"(control reply {msg.payload.hex(' ')})")
-                r = c.parse_reply(msg.payload)
-                if r is None:
-                    continue
-                answer = self._answer(r, expect, packet, acked)
-                if answer == "ack":
-                    acked = r.socket
-                    continue
-                if answer:
-                    return r if acked is None or r.kind == "error" else c.Reply(r.sender, "ack", acked)
-                self._async(r)
-            if acked is not None:               # a drive's ACK came and its Completion was lost: enough
-                return c.Reply(self.address, "ack", acked)
-            if time.monotonic() >= end or sent > retransmissions:
-                raise CommandTimeout(f"VISCA camera {self.address} gave no reply to {what} within "
-                                     f"{self._reply_timeout():.2f} s ({sent} sends){t.silence_hint()}")
-
-    def _next_ip(self, until: float) -> c.IpPacket | None:
-        while True:
-            used, msg = c.decode_ip(self._rxbuf)
-            if used:
-                del self._rxbuf[:used]
-                if msg is not None:
-                    return msg
-                continue
-            left = until - time.monotonic()
-            if left <= 0:
-                return None
-            self._rxbuf += self.transport.read(512, left)
-
-    def _ip_reset(self) -> None:
-        """RESET the camera's sequence state for us (retransmitted until it is acknowledged)."""
-        t = self.transport
-        end = time.monotonic() + self._reply_timeout()
-        seq = self._next_seq()
-        datagram = c.ip_packet(c.IP_CONTROL, seq, c.IP_RESET)
-        while time.monotonic() < end:
-            self._absorb_ip(t.reset_input())
-            t.write(datagram)
-            resend = min(end, time.monotonic() + self.retransmit_s)
-            while True:
-                msg = self._next_ip(resend)
-                if msg is None:
-                    break
-                if msg.type == c.IP_CONTROL_REPLY and msg.seq == seq and msg.payload == c.IP_RESET:
-                    self._health.extra["resets"] += 1
-                    return
-        raise CommandTimeout(f"VISCA camera on {t.url} did not acknowledge the sequence RESET within "
-                             f"{self._reply_timeout():.2f} s{t.silence_hint()}")
-
-    def _absorb(self, stale: bytes) -> None:
-        buf = bytearray(stale)
-        while True:
-            used, reply = c.decode_reply(buf)
-            if not used:
-                return
-            del buf[:used]
-            if reply is not None:
-                self._async(reply)
-
-    def _absorb_ip(self, stale: bytes) -> None:
-        buf = bytearray(stale)
-        while True:
-            used, msg = c.decode_ip(buf)
-            if not used:
-                return
-            del buf[:used]
-            if msg is not None and msg.type == c.IP_REPLY:
-                r = c.parse_reply(msg.payload)
-                if r is not None:
-                    self._async(r)
 
     def _async(self, r: c.Reply) -> None:
         """A reply to nothing in flight: the Completion of an earlier move, or the camera restarting."""
@@ -459,6 +292,7 @@ class ViscaUnit(PanTiltUnit):
             else:
                 self._move_socket = None
             self._settling = target is None and not jog
+            self._at_target_since = None
             # a stop brakes, a move sets off: either way "hasn't moved for a while" counts from now (_moving)
             self._last_change = time.monotonic()
 
@@ -603,11 +437,18 @@ class ViscaUnit(PanTiltUnit):
             if self._jog:
                 return True
             if self._move_socket is not None:
-                if pos == self._target or now - self._last_change > _STALLED_S:
-                    # at the target (its Completion is on its way, or was lost), or stopped short
-                    self._move_socket = None
-                    return False
-                return True
+                if pos == self._target:
+                    # the count rounds to the target a little before the head stops: the Completion
+                    # says when; only when it doesn't come (lost on a lossy link) does the count, held
+                    if self._at_target_since is None:
+                        self._at_target_since = now
+                    if now - self._at_target_since < self.stall_s:
+                        return True
+                elif now - self._last_change <= _STALLED_S:
+                    self._at_target_since = None
+                    return True
+                self._move_socket = None               # at the target, or stopped short of it
+                return False
             if self._settling and now - self._last_change < self.stall_s:
                 return True
             self._settling = False
