@@ -27,6 +27,8 @@ says how big, 270 by default). What VISCA can't say, and what this driver does:
   its answer is fresh. A control reply "abnormal sequence number" (the camera
   lost our session) is answered with a RESET and the command goes again: the
   camera executed nothing.
+- **No checksum** on serial: while the line has shown damage lately, every
+  position read is confirmed by a second one that agrees.
 - **Bring-up** (``open`` and after a lost link): over IP a RESET of the sequence
   number; then IF_Clear to this camera (an error reply is tolerated, as the
   Birddog P100 of misterhay issue #25 rejects it), then the position.
@@ -54,6 +56,8 @@ DEFAULT_RESOLUTION_ARCSEC = 270.0                                    # EVI-D70: 
 DEFAULT_MAX_SPEED = 4800.0                                           # counts/s at speed byte 0x18
 _OPTIONS = ("nominal_resolution_arcsec", "max_speed", "retries", "retransmit_ms", "address_set", "stall_s")
 _STALLED_S = 1.0
+_CONFIRM_FOR = 400          # commands after a sign of line damage during which position reads are confirmed
+_CONFIRM_WINDOW_S = 0.06    # two reads of a moving head may differ by what it moves in this long
 
 
 class _BufferFull(Exception):
@@ -130,12 +134,13 @@ class ViscaUnit(PanTiltUnit):
         self._jog = False
         self._settling = False                        # stopped by a drive/halt: moving until the position holds
         self._at_target_since: float | None = None    # when the count first read the move's target
+        self._confirm_until = 0                       # confirm position reads until this many commands
         self._pos: tuple[int, int] | None = None
         self._last_change = 0.0
         self._health = Health(connected=False, extra={
             "address": self.address, "transport": "ip" if self.ip else "serial", "retransmissions": 0,
             "retries": 0, "resets": 0, "buffer_full": 0, "completions": 0, "stale_replies": 0,
-            "unit_errors": 0, "network_changes": 0})
+            "unit_errors": 0, "network_changes": 0, "noise": 0, "confirmed_reads": 0})
         self.wire = Wire(transport, self.address, ip=self.ip, retransmit_s=self.retransmit_s, busy=self._busy,
                          stats=self._health.extra, reply_timeout=self._reply_timeout, on_async=self._async)
 
@@ -402,16 +407,50 @@ class ViscaUnit(PanTiltUnit):
 
     # -- reading -------------------------------------------------------------------------
     def _read_position(self) -> tuple[int, int]:
-        r = self._send(c.position_inquiry(self.address), "the position inquiry", "inquiry")
-        try:
-            pos = c.position_from(r)
-        except ValueError as e:
-            raise ProtocolError(f"VISCA camera {self.address}: bad position reply: {e}") from None
+        """The position; while the line has shown damage lately, confirmed by a second read that agrees
+        (VISCA has no checksum: a corrupted nibble is a wrong position that looks right)."""
+        with self.transport.exchange():
+            pos = self._read_once()
+            if not self.ip and self._health.commands < self._confirm_until:     # (UDP has its checksum)
+                slack = 0 if self._at_rest() else self.max_speed * _CONFIRM_WINDOW_S
+                for _ in range(3):
+                    again = self._read_once()
+                    if max(abs(again[0] - pos[0]), abs(again[1] - pos[1])) <= slack:
+                        pos = again
+                        break
+                    pos = again
+                else:
+                    raise ProtocolError(f"VISCA camera {self.address}: position reads disagree on a damaged line")
+                self._health.extra["confirmed_reads"] += 1
         with self._state:
             if pos != self._pos:
                 self._last_change = time.monotonic()
             self._pos = pos
         return pos
+
+    def _read_once(self) -> tuple[int, int]:
+        seen = self._damage_seen()
+        try:
+            for attempt in range(self.retries + 1):
+                r = self._send(c.position_inquiry(self.address), "the position inquiry", "inquiry")
+                try:
+                    return c.position_from(r)
+                except ValueError as e:     # a byte lost on the line: no checksum says so, the length does
+                    self._health.errors += 1
+                    self._health.last_error = f"bad position reply: {e}"
+                    if attempt == self.retries:
+                        raise ProtocolError(f"VISCA camera {self.address}: bad position reply: {e}") from None
+        finally:
+            if self._damage_seen() != seen:
+                self._confirm_until = self._health.commands + _CONFIRM_FOR
+
+    def _damage_seen(self) -> int:
+        x = self._health.extra
+        return self._health.errors + self._health.timeouts + x["retries"] + x["noise"]
+
+    def _at_rest(self) -> bool:
+        with self._state:
+            return not (self._jog or self._move_socket is not None or self._settling)
 
     def position(self) -> tuple[int, int]:
         return self._read_position()

@@ -51,6 +51,7 @@ class Wire:
                     break
                 del self.rxbuf[:used]
                 if reply is None:
+                    self.stats["noise"] += 1        # bytes no reply explains: the line is damaging them
                     continue
                 answer = self.answer(reply, expect, packet, acked)
                 if answer == "ack":

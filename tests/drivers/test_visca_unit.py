@@ -29,8 +29,8 @@ def sim():
     s.close()
 
 
-def _unit(url, **options):
-    u = open_unit({"protocol": "visca", "port": url, "baudrate": 1_000_000, "address": 1, "timeout": 1.0},
+def _unit(url, timeout=1.0, **options):
+    u = open_unit({"protocol": "visca", "port": url, "baudrate": 1_000_000, "address": 1, "timeout": timeout},
                   limits=LIMITS, **options)
     u.open()
     return u
@@ -152,3 +152,25 @@ def test_a_service_configuration_takes_a_visca_head_and_refuses_its_mistakes_by_
     with pytest.raises(ConfigError) as e:
         config_from_mapping({"heads": [{**head, "options": {"step_mode": "half"}}]})
     assert e.value.key == "heads[0].options.step_mode"
+
+
+def test_a_damaging_serial_line_never_gives_a_wrong_position():
+    """VISCA has no checksum: a corrupted nibble reads as another position. Once the line shows damage
+    (noise, timeouts, short replies) every read is confirmed by a second one that agrees."""
+    rig = build_rig("visca", faults={"corrupt_rate": 0.01}, baudrate=1_000_000)
+    with Simulator(rig, seed=1) as sim:
+        sim.head.pan.set_position(-1234)
+        sim.head.tilt.set_position(-321)
+        u = _unit("socket://{}:{}".format(*sim.start_tcp()), timeout=0.05)   # replies take ~1 ms here
+        try:
+            reads = []
+            for _ in range(300):
+                try:
+                    reads.append(u.position())
+                except ProtocolError:
+                    pass                    # a clear failure is allowed; a wrong answer is not
+        finally:
+            u.close()
+    assert len(reads) >= 290
+    assert set(reads) == {(-1234, -321)}
+    assert u.health().extra["confirmed_reads"] > 250
