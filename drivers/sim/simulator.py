@@ -35,6 +35,7 @@ from .server import PacedLink, PtyServer, TcpServer, run_engine
 ENGINES = {
     "flir-ptu": "drivers.sim.flir_engine:FlirEngine",
     "pelco-d": "drivers.sim.pelco_engine:PelcoEngine",
+    "visca": "drivers.sim.visca_engine:ViscaEngine",
 }
 
 
@@ -75,6 +76,7 @@ class Simulator:
         self._cameras: list = []
         self._renderer = None
         self.links: list[PacedLink] = []
+        self.udp_servers: list = []             # VISCA over IP ports (counters: dropped, duplicated, replayed...)
         self.connections = 0
         h = self.rig.head
         self._original = (h.pan_scale, h.tilt_scale, self.rig.T_tilt_cam.copy())
@@ -116,6 +118,19 @@ class Simulator:
         server = TcpServer(self.serve_link, lambda fd, sock: self.make_link(fd, sock, name=f"tcp {host}:{port}"),
                            host, port)
         self._servers.append(server)
+        return server.address[0], server.address[1]
+
+    def start_udp(self, host: str = "127.0.0.1", port: int = 0) -> tuple[str, int]:
+        """Serve VISCA over IP on UDP (reach it with ``visca-udp://HOST:PORT``); returns the bound (host, port).
+
+        Only a VISCA camera has one; it runs beside the serial port (the rig's datagram faults apply)."""
+        if self.rig.head.protocol != "visca":
+            raise ConfigError(f"only a VISCA camera speaks VISCA over IP, not a {self.rig.head.protocol} unit",
+                              "head.protocol")
+        from .visca_ip import UdpServer
+        server = UdpServer(self.engine, self.rig.faults, random.Random(self._rng.getrandbits(64)), host, port)
+        self._servers.append(server)
+        self.udp_servers.append(server)
         return server.address[0], server.address[1]
 
     def start_pty(self) -> str:
