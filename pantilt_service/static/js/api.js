@@ -131,6 +131,18 @@ export function events(path, onEvent, onState) {
 
 // -- toasts ---------------------------------------------------------------------------------
 
+// the control last pressed: a jog button takes no focus (its pointerdown is cancelled)
+let lastPressed = null;
+document.addEventListener("pointerdown", (e) => { lastPressed = e.target; }, true);
+
+/** In one column, toasts go to the half of the screen away from the control just used (css/app.css). */
+function placeToasts(box) {
+  const focused = document.activeElement && document.activeElement !== document.body ? document.activeElement : null;
+  const el = focused || lastPressed;
+  const r = el && el.isConnected ? el.getBoundingClientRect() : null;
+  box.classList.toggle("top", !!r && (r.top + r.bottom) / 2 > window.innerHeight / 2);
+}
+
 export function toast(message, kind = "info", title = "") {
   const box = document.getElementById("toasts");
   if (!box) return;
@@ -142,8 +154,9 @@ export function toast(message, kind = "info", title = "") {
     el.appendChild(b);
   }
   el.appendChild(document.createTextNode(message));
+  placeToasts(box);
   box.appendChild(el);
-  while (box.children.length > 5) box.firstChild.remove();
+  while (box.children.length > 3) box.firstChild.remove();
   setTimeout(() => el.remove(), kind === "error" ? 8000 : 4000);
   el.addEventListener("click", () => el.remove());
 }

@@ -69,11 +69,21 @@ function renderRole() {
   const badge = $("role-badge");
   badge.textContent = state.role || "signed out";
   badge.className = "role-badge " + (state.role || "");
-  const may = { viewer: "You may watch; moving needs an operator token.",
+  const may = { viewer: "You may watch. Moving and HALT need an operator token: a viewer can't stop a head, so a viewer token handed round can't keep one halted.",
     operator: "You may move, point and keep presets; calibrating needs an admin token.",
     admin: "You may do everything." };
   $("role-hint").textContent = state.role ? may[state.role] || "" : "Sign in with a token to see the heads.";
-  $("token-button").textContent = getToken() ? "Token ✓" : "Token";
+  // a token the service refused is not a sign-in: the button and the status say so
+  const refused = !!getToken() && !state.role && state.authRequired;
+  const button = $("token-button");
+  button.textContent = !getToken() ? "Token" : refused ? "Token refused" : "Token ✓";
+  button.classList.toggle("refused", refused);
+  if (refused || (state.authRequired && !getToken())) {
+    if (stream) { stream.close(); stream = null; }
+    const st = $("service-state");
+    st.textContent = refused ? "token refused" : "signed out";
+    st.className = "service-state bad";
+  }
   applyRole();
 }
 

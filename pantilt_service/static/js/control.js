@@ -93,6 +93,13 @@ function drawLimits(head) {
 
 // -- jog -----------------------------------------------------------------------------------
 
+/** The sign of a step change that turns the view right (pan) or up (tilt): the service's
+ *  view_signs; +1 while a service does not say. */
+export function viewSign(head, axis) {
+  const s = head && head.view_signs && head.view_signs[axis];
+  return s === -1 ? -1 : 1;
+}
+
 class Jog {
   constructor() {
     this.vec = [0, 0];
@@ -187,7 +194,8 @@ class Jog {
   send() {
     const head = selectedHead();
     if (!head) return;
-    const [pan, tilt] = this.vec, speed = this.speed();
+    // this.vec is what the operator asked for (right, up) as seen in the image; the unit's steps may run the other way
+    const pan = this.vec[0] * viewSign(head, "pan"), tilt = this.vec[1] * viewSign(head, "tilt"), speed = this.speed();
     if (this.mode === "ws") {
       const ws = this.ws;
       if (ws && ws.readyState === WebSocket.OPEN) {
@@ -224,8 +232,17 @@ function setupJog() {
     const [p, t] = b.dataset.jog.split(",").map(Number);
     if (!p && !t) { b.addEventListener("click", () => { jog.release(); halt(); }); return; }
     b.addEventListener("pointerdown", (e) => { e.preventDefault(); b.setPointerCapture(e.pointerId); jog.set(p, t); });
-    for (const ev of ["pointerup", "pointercancel", "lostpointercapture"]) b.addEventListener(ev, () => jog.release());
+    for (const ev of ["pointerup", "pointercancel", "lostpointercapture", "blur"]) b.addEventListener(ev, () => jog.release());
+    // Enter and Space held on a focused arrow jog as a held pointer does (a click would be one tap of nothing)
+    b.addEventListener("keydown", (e) => {
+      if (e.key !== "Enter" && e.key !== " ") return;
+      e.preventDefault();
+      if (!e.repeat) jog.set(p, t);
+    });
+    b.addEventListener("keyup", (e) => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); jog.release(); } });
   });
+  // picking a speed leaves the focus on the select, whose own arrow keys would change the speed, not jog
+  $("jog-speed").addEventListener("change", () => $("jog-pad").focus({ preventScroll: true }));
   const typing = (e) => e.target && (["INPUT", "SELECT", "TEXTAREA"].includes(e.target.tagName) || e.target.isContentEditable);
   document.addEventListener("keydown", (e) => {
     if (e.key === "Escape") { jog.release(); halt(); return; }
@@ -248,6 +265,10 @@ function setupJog() {
 export async function halt() {
   const head = selectedHead();
   if (!head) return;
+  if (!may("operator")) {   // the service refuses a viewer's halt (docs/architecture.md, "Who may halt")
+    toast("HALT needs an operator token: a viewer may watch but not stop the head. Ask an operator.", "warn", "not halted");
+    return;
+  }
   try {
     await api(`/heads/${encodeURIComponent(head.id)}/halt`, { method: "POST", timeout: 3000 });
     toast(`${head.id} halted`, "warn");
@@ -269,8 +290,11 @@ function setupGoto() {
     const pan = $("goto-pan").value, tilt = $("goto-tilt").value;
     const body = {};
     const num = (s) => (unit === "steps" ? parseInt(s, 10) : parseFloat(s));
-    if (pan !== "") body[`pan_${unit}`] = num(pan);
-    if (tilt !== "") body[`tilt_${unit}`] = num(tilt);
+    // relative: "right" and "up" as seen in the image, whichever way the unit counts its steps
+    const head = selectedHead();
+    const sign = (axis) => (rel ? viewSign(head, axis) : 1);
+    if (pan !== "") body[`pan_${unit}`] = sign("pan") * num(pan);
+    if (tilt !== "") body[`tilt_${unit}`] = sign("tilt") * num(tilt);
     if (rel) body.relative = true;
     move(body, "go to");
   });
@@ -286,6 +310,8 @@ function setupGoto() {
   $("goto-relative").addEventListener("change", () => {
     const rel = $("goto-relative").checked;
     $("goto-pan").required = !rel; $("goto-tilt").required = !rel;
+    $("goto-pan-name").textContent = rel ? "right" : "pan";
+    $("goto-tilt-name").textContent = rel ? "up" : "tilt";
   });
   $("home").addEventListener("click", async () => {
     const head = selectedHead();

@@ -52,7 +52,10 @@ function build() {
 function hint() {
   const el = $("handoff-hint");
   if (!el) return;
-  $("handoff-body").hidden = calibratedIds().length < 2;
+  const few = calibratedIds().length < 2;
+  $("handoff-body").hidden = few;
+  // folded to its title and why while it can't be used: its tools would only take room on the first screen
+  $("handoff-card").classList.toggle("folded", few);
   if (calibratedIds().length < 2) el.textContent = "Hand-off needs two or more calibrated heads that saw the board in one place.";
   else if (!first) el.textContent = "Click a target in one head's image: the other heads turn to look along its ray.";
   else if (!result) el.textContent = `Ray of ${first.head} set. Click the target where it lies on the curve in another head's image to triangulate it.`;
