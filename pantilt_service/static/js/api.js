@@ -143,7 +143,8 @@ function placeToasts(box) {
   box.classList.toggle("top", !!r && (r.top + r.bottom) / 2 > window.innerHeight / 2);
 }
 
-export function toast(message, kind = "info", title = "") {
+/** action: {label, run} for a button in the toast (an undo); the toast then stays 10 s. */
+export function toast(message, kind = "info", title = "", action = null) {
   const box = document.getElementById("toasts");
   if (!box) return;
   const el = document.createElement("div");
@@ -154,10 +155,17 @@ export function toast(message, kind = "info", title = "") {
     el.appendChild(b);
   }
   el.appendChild(document.createTextNode(message));
+  if (action) {
+    const b = document.createElement("button");
+    b.className = "small toast-action";
+    b.textContent = action.label;
+    b.addEventListener("click", (e) => { e.stopPropagation(); el.remove(); action.run(); });
+    el.appendChild(b);
+  }
   placeToasts(box);
   box.appendChild(el);
   while (box.children.length > 3) box.firstChild.remove();
-  setTimeout(() => el.remove(), kind === "error" ? 8000 : 4000);
+  setTimeout(() => el.remove(), action ? 10000 : kind === "error" ? 8000 : 4000);
   el.addEventListener("click", () => el.remove());
 }
 

@@ -136,7 +136,10 @@ async function loadHeads() {
   state.heads.clear();
   for (const head of list) {
     state.heads.set(head.id, head);
-    ul.append(h("li", { class: "head-item", id: `head-${head.id}`, dataset: { head: head.id }, onclick: () => select(head.id) }));
+    // a button to the keyboard too: Tab reaches it, Enter or Space selects it
+    ul.append(h("li", { class: "head-item", id: `head-${head.id}`, dataset: { head: head.id }, tabindex: "0", role: "button",
+      onclick: () => select(head.id),
+      onkeydown: (e) => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); select(head.id); } } }));
     renderHeadItem(head);
   }
   if (!list.length) ul.append(h("li", { class: "hint" }, "no heads configured"));
@@ -152,10 +155,13 @@ function renderHeadItem(head) {
   const up = head.connected !== false;
   const ms = head.connected === false ? "OFFLINE" : head.move_status || (head.moving ? "MOVING" : "IDLE");
   li.classList.toggle("selected", head.id === state.selected);
+  li.setAttribute("aria-pressed", head.id === state.selected ? "true" : "false");
+  li.setAttribute("aria-label", `${head.id}${head.id === state.selected ? ", selected" : ""}: ${up ? "link up" : "link down"}, ${ms}`);
   const v = head.verification;
   li.classList.toggle("drifted", !!v && v.verdict === "drifted");
   li.replaceChildren(
-    h("div", { class: "name" }, h("span", { class: "dot " + (up ? "up" : "down"), title: up ? "link up" : "link down" }), head.id,
+    h("div", { class: "name" }, h("span", { class: "dot " + (up ? "up" : "down"), title: up ? "link up" : "link down" }, up ? "" : "✕"), head.id,
+      head.id === state.selected ? h("span", { class: "sel-mark", "aria-hidden": "true" }, "◂") : null,
       h("span", { class: "proto" }, head.protocol || "")),
     h("div", { class: "pos" }, head.pan ? `pan ${deg(head.pan.deg)}°  tilt ${deg(head.tilt.deg)}°` : "position unknown"),
     h("div", { class: "tags" },
@@ -183,7 +189,7 @@ async function select(id, initial = false) {
   if (state.selected === id && !initial) return;
   state.selected = id;
   sessionStorage.setItem("pantilt.head", id);
-  for (const li of document.querySelectorAll(".head-item")) li.classList.toggle("selected", li.dataset.head === id);
+  for (const head of state.heads.values()) renderHeadItem(head);
   await loadCalibration();
   bus.emit("select", id);
   const head = selectedHead();
@@ -243,8 +249,13 @@ function openStream() {
 
 function setTab(tab) {
   state.tab = tab;
-  document.querySelectorAll("#tabs [data-tab]").forEach((b) => b.classList.toggle("active", b.dataset.tab === tab));
-  document.querySelectorAll(".view").forEach((v) => v.classList.toggle("active", v.id === `view-${tab}`));
+  document.querySelectorAll("#tabs [data-tab]").forEach((b) => {
+    const on = b.dataset.tab === tab;
+    b.classList.toggle("active", on);
+    b.setAttribute("aria-selected", on ? "true" : "false");
+    b.tabIndex = on ? 0 : -1;   // one tab stop for the tab list; the arrow keys move along it
+  });
+  document.querySelectorAll(".view").forEach((v) => { v.classList.toggle("active", v.id === `view-${tab}`); v.hidden = v.id !== `view-${tab}`; });
   if (location.hash !== "#" + tab) history.replaceState(null, "", "#" + tab);
   bus.emit("tab", tab);
 }
@@ -270,6 +281,16 @@ function start() {
   verification.init();
   registration.init();
   document.querySelectorAll("#tabs [data-tab]").forEach((b) => b.addEventListener("click", () => setTab(b.dataset.tab)));
+  $("tabs").addEventListener("keydown", (e) => {
+    if (e.key !== "ArrowLeft" && e.key !== "ArrowRight") return;
+    e.preventDefault();
+    e.stopPropagation();   // not a jog
+    const tabs = [...document.querySelectorAll("#tabs [data-tab]")];
+    const i = tabs.findIndex((b) => b.dataset.tab === state.tab);
+    const next = tabs[(i + (e.key === "ArrowRight" ? 1 : tabs.length - 1)) % tabs.length];
+    setTab(next.dataset.tab);
+    next.focus();
+  });
   window.addEventListener("hashchange", () => {
     const t = location.hash.slice(1);
     if (["operate", "calibration", "diagnostics"].includes(t) && t !== state.tab) setTab(t);

@@ -43,12 +43,13 @@ function stopFollowing() {
   if (!run) return;
   if (run.stream) run.stream.close();
   clearInterval(run.poll);
+  clearInterval(run.clock);
 }
 
 /** Watch run `id`: its SSE events, plus a slow poll of its state in case events are missed. */
 export function follow(id, initial = null) {
   stopFollowing();
-  run = { id, state: "queued", progress: 0, stations: new Map() };
+  run = { id, state: "queued", progress: 0, stations: new Map(), since: null, ended: null };
   $("run-id").textContent = id;
   $("run-stations-grid").replaceChildren();
   $("run-message").textContent = "";
@@ -56,7 +57,27 @@ export function follow(id, initial = null) {
   const mine = run;
   mine.stream = events(`/calibrations/${enc(id)}/events`, (ev) => { if (run === mine) onRunEvent(ev); });
   mine.poll = setInterval(() => refreshRun(mine), 2000);
+  mine.clock = setInterval(() => { if (run === mine) showTimes(); }, 1000);
   refreshRun(mine);
+}
+
+function clockText(s) {
+  if (!Number.isFinite(s) || s < 0) return "—";
+  s = Math.round(s);
+  const m = Math.floor(s / 60), sec = s % 60;
+  return m >= 60 ? `${Math.floor(m / 60)} h ${String(m % 60).padStart(2, "0")} min` : m ? `${m} min ${String(sec).padStart(2, "0")} s` : `${sec} s`;
+}
+
+/** Elapsed since the run was created, and what is left at this rate (after the first progress). */
+function showTimes() {
+  if (!run) return;
+  const end = run.ended || Date.now();
+  const elapsed = run.since ? (end - run.since) / 1000 : NaN;
+  const done = FINAL.has(run.state);
+  const p = run.progress;
+  const left = done ? 0 : p > 0.02 && p < 1 ? elapsed * (1 - p) / p : NaN;
+  $("run-elapsed").textContent = `elapsed ${clockText(elapsed)}`;
+  $("run-remaining").textContent = done ? run.state : `remaining ${Number.isFinite(left) ? "about " + clockText(left) : "—"}`;
 }
 
 async function refreshRun(mine) {
@@ -74,11 +95,16 @@ function setRunState(r) {
   const before = run.state;
   if (r.state) run.state = r.state;
   if (Number.isFinite(r.progress)) run.progress = Math.max(run.progress, r.progress);
+  // the service's clock for the start, the page's for now: a run seen after a reload keeps its age
+  if (r.created && !run.since) run.since = Date.parse(r.created) || null;
+  if (!run.since) run.since = Date.now();
+  if (FINAL.has(run.state) && !run.ended) run.ended = (r.finished && Date.parse(r.finished)) || Date.now();
   const pill = $("run-state");
   pill.textContent = run.state;
   pill.className = "pill " + run.state;
   $("run-bar").style.width = `${(run.progress * 100).toFixed(1)}%`;
   $("run-pct").textContent = `${Math.round(run.progress * 100)} %`;
+  showTimes();
   const done = FINAL.has(run.state);
   $("run-cancel").dataset.busy = done ? "1" : "0";
   $("run-start").dataset.busy = done ? "0" : "1";   // one run at a time per head
@@ -90,15 +116,15 @@ function setRunState(r) {
     stopFollowing();
     if (run.state === "succeeded") {
       $("run-message").textContent = "finished";
-      if (r.result) showResult(r.result, run.id);
+      if (r.result) showResult(r.result, r.calibration || run.id);
       else refreshRun(run);
     } else if (before !== run.state) {
       toast(`run ${run.id} ${run.state}${r.error ? ": " + r.error : ""}`, run.state === "cancelled" ? "warn" : "error");
     }
     loadHistory();
     bus.emit("refresh-head");
-  } else if (done && r.result && shown !== run.id) {
-    showResult(r.result, run.id);
+  } else if (done && r.result && shown !== (r.calibration || run.id)) {
+    showResult(r.result, r.calibration || run.id);
   }
 }
 
@@ -204,8 +230,8 @@ function renderHistory() {
       h("td", {}, created ? new Date(created).toLocaleString() : "—"),
       h("td", { class: "num" }, Number.isFinite(rms) ? rms.toFixed(3) : "—"),
       h("td", { class: "actions" },
-        h("button", { class: "small secondary", onclick: () => view(item) }, "View"),
-        cid && cid !== active ? h("button", { class: "small", dataset: { role: "admin" }, onclick: () => activate(cid) }, "Activate") : null,
+        h("button", { class: "small secondary", "aria-label": `view ${item.id}`, onclick: () => view(item) }, "View"),
+        cid && cid !== active ? h("button", { class: "small", dataset: { role: "admin" }, "aria-label": `activate ${cid}`, onclick: () => activate(cid) }, "Activate") : null,
         kind === "run" && !FINAL.has(item.state) && (!run || run.id !== item.id)
           ? h("button", { class: "small ghost", onclick: () => follow(item.id, item) }, "Follow") : null));
     tbody.append(tr);
@@ -455,6 +481,7 @@ export function init() {
     $("run-id").textContent = "—";
     $("run-state").textContent = "idle"; $("run-state").className = "pill";
     $("run-bar").style.width = "0"; $("run-pct").textContent = "0 %";
+    $("run-elapsed").textContent = "elapsed —"; $("run-remaining").textContent = "remaining —";
     $("run-start").dataset.busy = "0"; $("run-cancel").dataset.busy = "1";
     applyRole($("view-calibration"));
     $("run-stations-grid").replaceChildren(); $("run-message").textContent = "";

@@ -73,10 +73,13 @@ function drawLimits(head) {
     xLabel: "pan (°)", yLabel: "tilt (°)", margin: { l: 40, b: 28, t: 6, r: 8 } });
   if (lim) svg.el("rect", { x: a.x(pl[0]), y: a.y(tl[1]), width: a.x(pl[1]) - a.x(pl[0]), height: a.y(tl[0]) - a.y(tl[1]), class: "limits" }, plot);
   else svg.el("text", { x: a.plot[2] - 6, y: a.plot[1] + 14, "text-anchor": "end", text: "limits unknown" }, plot);
+  const placed = [];
   for (const p of presets) {
     const x = a.x(p.pan.deg), y = a.y(p.tilt.deg);
-    svg.el("path", { d: `M${x} ${y - 4}L${x + 4} ${y}L${x} ${y + 4}L${x - 4} ${y}Z`, class: "preset" }, plot);
-    svg.el("text", { x: x + 6, y: y + 3.5, text: p.name }, plot);
+    const mark = svg.el("path", { d: `M${x} ${y - 4}L${x + 4} ${y}L${x} ${y + 4}L${x - 4} ${y}Z`, class: "preset" }, plot);
+    svg.el("title", { text: p.name }, mark);
+    const label = placeLabel(p.name, x, y, placed, a.plot);
+    if (label) svg.el("text", { x: label.x, y: label.y + 8.5, text: p.name, class: "preset-label" }, plot);
   }
   if (trail.length > 1) {
     svg.el("polyline", { points: trail.map(([p, t]) => `${a.x(p)},${a.y(t)}`).join(" "), fill: "none", stroke: "#fbbf2466", "stroke-width": 1 }, plot);
@@ -89,6 +92,20 @@ function drawLimits(head) {
     svg.el("line", { x1: a.plot[0], x2: a.plot[2], y1: y, y2: y, stroke: "#fbbf2440" }, plot);
     svg.el("circle", { cx: x, cy: y, r: 5, class: "pos", id: "limits-pos" }, plot);
   }
+}
+
+/** A free spot for a label of `text` beside the mark at (x, y): right, left, above or below it, clear of
+ *  the labels already placed and inside the plot; null when none is (the mark keeps its tooltip). */
+function placeLabel(text, x, y, placed, [x0, y0, x1, y1]) {
+  const w = text.length * 6 + 2, hgt = 11;
+  const tries = [[x + 6, y - 5.5], [x - 6 - w, y - 5.5], [x - w / 2, y - 6 - hgt], [x - w / 2, y + 6]];
+  for (const [lx, ly] of tries) {
+    const box = { x: lx, y: ly, w, h: hgt };
+    const inside = lx >= x0 && ly >= y0 - 6 && lx + w <= x1 + 8 && ly + hgt <= y1;
+    const clear = placed.every((b) => lx + w <= b.x || b.x + b.w <= lx || ly + hgt <= b.y || b.y + b.h <= ly);
+    if (inside && clear) { placed.push(box); return box; }
+  }
+  return null;
 }
 
 // -- jog -----------------------------------------------------------------------------------
@@ -344,26 +361,70 @@ function renderPresets() {
     ul.append(h("li", { dataset: { preset: p.name } },
       h("span", { class: "pname", title: p.name }, p.name),
       h("span", { class: "ppos" }, `${deg(p.pan.deg, 1)}°, ${deg(p.tilt.deg, 1)}°`),
-      h("button", { class: "small", dataset: { role: "operator" }, title: "go to this preset", onclick: async () => {
+      h("button", { class: "small", dataset: { role: "operator" }, title: "go to this preset", "aria-label": `go to preset ${p.name}`, onclick: async () => {
         const r = await attempt("preset", () => api(`/heads/${id}/presets/${name}/goto`, { method: "POST" }));
         if (r && r.target) state.lastTarget.set(state.selected, r.target);
       } }, "Go"),
-      h("button", { class: "small ghost", dataset: { role: "operator" }, title: "delete this preset", onclick: async () => {
-        const ok = await attempt("delete preset", () => api(`/heads/${id}/presets/${name}`, { method: "DELETE" }));
-        if (ok !== undefined) loadPresets();
-      } }, "✕")));
+      h("button", { class: "small ghost", dataset: { role: "operator" }, title: "delete this preset",
+        "aria-label": `delete preset ${p.name}`, onclick: () => deletePreset(p) }, "✕")));
   }
   applyRole(ul);
 }
 
+/** Delete now, and offer to put it back where it was (its steps) for a while. */
+async function deletePreset(p) {
+  const head = selectedHead();
+  if (!head) return;
+  const id = encodeURIComponent(head.id);
+  const ok = await attempt("delete preset", () => api(`/heads/${id}/presets/${encodeURIComponent(p.name)}`, { method: "DELETE" }));
+  if (ok === undefined) return;
+  loadPresets();
+  toast(`preset "${p.name}" deleted`, "warn", "", { label: "Undo", run: async () => {
+    const r = await attempt("undo delete", () => api(`/heads/${id}/presets`, { method: "POST",
+      body: { name: p.name, pan_steps: p.pan.steps, tilt_steps: p.tilt.steps } }));
+    if (r !== undefined) { toast(`preset "${p.name}" restored`); loadPresets(); }
+  } });
+}
+
+const PRESET_NAME_MAX = 64;   // schemas.py PresetIn.name
+
+function presetMessage(text, bad = false) {
+  const m = $("preset-message");
+  m.textContent = text;
+  m.classList.toggle("error", bad);
+  $("preset-name").setAttribute("aria-invalid", bad ? "true" : "false");
+}
+
 function setupPresets() {
+  let replacing = null;   // the existing name the operator was asked about
+  const resetAsk = () => { replacing = null; $("preset-save").textContent = "Save here"; };
+  $("preset-name").addEventListener("input", () => { resetAsk(); presetMessage(""); });
+  bus.on("select", () => { resetAsk(); presetMessage(""); });
   $("preset-form").addEventListener("submit", async (e) => {
     e.preventDefault();
     const head = selectedHead();
+    if (!head) return;
     const name = $("preset-name").value.trim();
-    if (!head || !name) return;
+    if (!name) { presetMessage("Give the preset a name.", true); return; }
+    if (name.length > PRESET_NAME_MAX) {
+      presetMessage(`A preset name has at most ${PRESET_NAME_MAX} characters; this one has ${name.length}.`, true);
+      return;
+    }
+    const existing = presets.find((p) => p.name === name);
+    if (existing && replacing !== name) {
+      replacing = name;
+      $("preset-save").textContent = "Replace";
+      presetMessage(`"${name}" exists (pan ${deg(existing.pan.deg, 1)}°, tilt ${deg(existing.tilt.deg, 1)}°): Replace to move it here, or pick another name.`, true);
+      return;
+    }
     const r = await attempt("save preset", () => api(`/heads/${encodeURIComponent(head.id)}/presets`, { method: "POST", body: { name } }));
-    if (r !== undefined) { $("preset-name").value = ""; toast(`preset "${name}" saved`); loadPresets(); }
+    if (r !== undefined) {
+      $("preset-name").value = "";
+      resetAsk();
+      presetMessage("");
+      toast(existing ? `preset "${name}" replaced` : `preset "${name}" saved`);
+      loadPresets();
+    }
   });
 }
 

@@ -13,24 +13,58 @@ let framesError = false;
 const PROBLEMS = new Set(["link_down", "move_aborted", "error", "failed"]);
 const NOTICES = new Set(["link_up"]);
 
-function describe(ev) {
-  if (ev.type === "calibration") {
-    const e = ev.event;
-    if (typeof e === "string") return `${e} ${ev.calibration || ""}`.trim();
-    if (e && typeof e === "object") {
-      const bits = [ev.run, e.type, e.index !== undefined ? `station ${e.index}` : null,
-        Number.isFinite(e.progress) ? `${Math.round(e.progress * 100)} %` : null, e.state, e.error, e.calibration];
-      return bits.filter((b) => b !== null && b !== undefined && b !== "").join(" · ");
+// an event as one line in the operator's words: what happened and where the head was, in degrees
+const MOVE_KIND = { absolute: "moving to", relative: "moving by", preset: "going to preset", home: "going home",
+  point: "pointing to", center: "centring on" };
+const STOP_REASON = { arrived: "arrived at", halt: "stopped by HALT at", superseded: "replaced by a newer move at",
+  deadman: "stopped (the keep-alives ended) at", limit: "stopped at a limit,", stopped: "stopped at", stop: "stopped at" };
+
+function where(head, pair) {
+  if (!Array.isArray(pair) || !Number.isFinite(pair[0])) return "";
+  const r = head && head.limits && head.limits.resolution_deg;
+  if (r && r.pan && r.tilt) return `pan ${(pair[0] * r.pan).toFixed(2)}°, tilt ${(pair[1] * r.tilt).toFixed(2)}° (${pair[0]}, ${pair[1]} steps)`;
+  return `pan ${pair[0]}, tilt ${pair[1]} steps`;
+}
+
+function runLine(ev) {
+  const e = ev.event;
+  if (typeof e === "string") return `${e} ${ev.calibration || ""}`.trim();
+  if (!e || typeof e !== "object") return `run ${ev.run || ""}`.trim();
+  const what = { station: `station ${e.index} done`, skipped: `station ${e.index} rejected${e.reason ? " (" + e.reason + ")" : ""}`,
+    started: "started", solving: "solving", finished: `finished: ${e.state || "done"}`, failed: "failed" }[e.type] || e.type;
+  const bits = [`run ${ev.run || e.run || ""}`.trim() + ":", what,
+    Number.isFinite(e.progress) && e.type !== "finished" ? `(${Math.round(e.progress * 100)} %)` : null,
+    e.calibration ? `calibration ${e.calibration}` : null, e.error || null];
+  return bits.filter(Boolean).join(" ");
+}
+
+const PLAIN_SKIP = new Set(["type", "head", "time", "event_id", "replayed", "state", "limits"]);
+
+export function describe(ev) {
+  const head = state.heads.get(ev.head);
+  switch (ev.type) {
+    case "calibration": return runLine(ev);
+    case "move_started":
+      if (ev.kind === "velocity") return "jogging" + (Array.isArray(ev.velocity_steps_s) ? ` at ${ev.velocity_steps_s.map((v) => Math.round(v)).join(", ")} steps/s` : "");
+      return `${MOVE_KIND[ev.kind] || (ev.kind || "move") + " to"} ${where(head, ev.target_steps)}`.trim();
+    case "move_completed":
+    case "move_aborted": {
+      const verb = STOP_REASON[ev.reason] || (ev.type === "move_aborted" ? `stopped (${ev.reason || "aborted"})` : "done at");
+      return `${verb} ${where(head, ev.position_steps)}`.trim();
     }
+    case "link_up": return "link up: the unit answers";
+    case "link_down": return `link down${ev.error || ev.detail ? ": " + (ev.error || ev.detail) : ""}`;
+    case "schedules": return `schedules saved (${ev.count ?? "?"})${ev.who ? " by " + ev.who : ""}`;
+    case "state": return ev.error ? `error: ${ev.error}` : ev.connected === false ? "unit not answering" : "state";
+    default: break;
   }
-  const skip = new Set(["type", "head", "time"]);
+  // anything else: its fields as "name value", never a dump of nested objects or ids
   const parts = [];
   for (const [k, v] of Object.entries(ev)) {
-    if (skip.has(k) || v === null || v === undefined) continue;
-    if (typeof v === "object") {
-      if (v && "deg" in v) parts.push(`${k} ${(+v.deg).toFixed(2)}°`);
-      else if (k !== "limits" && k !== "state") parts.push(`${k} ${JSON.stringify(v).slice(0, 60)}`);
-    } else parts.push(`${k} ${typeof v === "number" && !Number.isInteger(v) ? v.toFixed(3) : v}`);
+    if (PLAIN_SKIP.has(k) || v === null || v === undefined || v === "") continue;
+    const name = k.replace(/_/g, " ");
+    if (typeof v === "object") { if (v && "deg" in v) parts.push(`${name} ${(+v.deg).toFixed(2)}°`); }
+    else parts.push(`${name} ${typeof v === "number" && !Number.isInteger(v) ? v.toFixed(3) : v}`);
   }
   return parts.join(", ");
 }

@@ -34,8 +34,8 @@ function build() {
   card.replaceChildren(
     h("div", { class: "card-head" },
       h("h3", {}, "Hand-off ", h("span", { class: "muted" }, "several heads, one world")),
-      h("label", { class: "inline" }, "range", h("input", { id: "handoff-near", type: "number", step: "0.1", min: "0.05", value: "0.5", class: "narrow" }),
-        "–", h("input", { id: "handoff-far", type: "number", step: "0.5", min: "0.1", value: "8", class: "narrow" }), "m"),
+      h("label", { class: "inline" }, "range", h("input", { id: "handoff-near", type: "number", step: "0.1", min: "0.05", value: "0.5", class: "narrow", "aria-label": "range from (m)" }),
+        "–", h("input", { id: "handoff-far", type: "number", step: "0.5", min: "0.1", value: "8", class: "narrow", "aria-label": "range to (m)" }), "m"),
       h("label", { class: "inline", title: "how precisely you click: the pixels' noise, 1 sigma" }, "click ±",
         h("input", { id: "handoff-sigma", type: "number", step: "0.5", min: "0.1", value: "3", class: "narrow" }), "px"),
       h("button", { class: "ghost small", id: "handoff-clear", onclick: clear }, "clear")),

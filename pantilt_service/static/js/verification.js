@@ -2,7 +2,7 @@
 // threshold), the drift verdicts, and its schedules (edit, run now). Lives in the Calibration view.
 
 import { api, attempt, toast } from "./api.js";
-import { state, bus, $, h, applyRole, selectedHead } from "./state.js";
+import { state, bus, $, h, applyRole, may, selectedHead } from "./state.js";
 import * as svg from "./svg.js";
 
 const enc = encodeURIComponent;
@@ -26,7 +26,7 @@ function build() {
       h("div", { class: "verify-tools" }, stations,
         h("label", { class: "inline", title: "also check the step maps from the rotation between views of the scene (the first such run takes the baseline)" },
           h("input", { type: "checkbox", id: "verify-board-free" }), "board-free"),
-        h("button", { id: "verify-now", dataset: { role: "admin" }, onclick: verifyNow }, "Verify now"))),
+        h("button", { id: "verify-now", dataset: { role: "admin" }, "aria-describedby": "verify-message", onclick: verifyNow }, "Verify now"))),
     h("p", { class: "hint", id: "verify-message" }),
     h("div", { class: "verify-grid" },
       h("figure", {}, h("figcaption", {}, "Median pointing error of each verification (px); dashed: the drift threshold"),
@@ -48,18 +48,55 @@ function svgEl(id, viewBox) {
 }
 
 function scheduleForm() {
-  const sel = (id, options) => h("select", { id }, ...options.map(([v, t]) => h("option", { value: v }, t)));
+  const sel = (id, options, onchange) => h("select", { id, onchange }, ...options.map(([v, t]) => h("option", { value: v }, t)));
   return h("form", { id: "schedule-form", class: "schedule-form", hidden: true, onsubmit: saveSchedule },
-    h("label", {}, "kind", sel("sf-kind", [["verify", "verify"], ["calibrate", "calibrate"]])),
-    h("label", {}, "when", sel("sf-trigger", [["every", "every"], ["cron", "cron (m h dom mon dow)"], ["after", "after a reset"]])),
-    h("label", {}, "value", h("input", { id: "sf-value", placeholder: "6h  ·  0 3 * * *", size: 14 })),
-    h("label", {}, "stations", h("input", { id: "sf-stations", type: "number", min: 5, max: 400, placeholder: "7" })),
+    h("label", {}, "kind", sel("sf-kind", [["verify", "verify"], ["calibrate", "calibrate"]], stationBounds)),
+    h("label", {}, "when", sel("sf-trigger", [["every", "every"], ["cron", "cron (m h dom mon dow)"], ["after", "after a reset"]], checkInterval)),
+    h("label", {}, "value", h("input", { id: "sf-value", placeholder: "6h  ·  0 3 * * *", size: 14, oninput: checkInterval,
+      title: `an interval of ${MIN_EVERY_TEXT} or more ("30m", "6h", "1d"), or a cron line` })),
+    h("label", {}, "stations", h("input", { id: "sf-stations", type: "number", min: 5, max: 9, placeholder: "7" })),
     h("label", {}, "on drift", sel("sf-on-drift", [["notify", "notify"], ["recalibrate", "recalibrate"]])),
     h("label", {}, "threshold px", h("input", { id: "sf-drift", type: "number", step: "any", min: 0.01, value: 1 })),
     h("label", {}, "quiet", h("input", { id: "sf-quiet", placeholder: "5m", size: 5 })),
     h("div", { class: "row end" },
       h("button", { type: "button", class: "ghost small", onclick: closeForm }, "Cancel"),
       h("button", { type: "submit", class: "small", id: "sf-save", dataset: { role: "admin" } }, "Save")));
+}
+
+// -- what the service accepts (schedules.py), so the form offers nothing it would refuse ----------
+
+const STATIONS = { verify: [5, 9], calibrate: [9, 400] };   // schedules.py VERIFY_STATIONS, a calibrate schedule's
+const MIN_EVERY_S = 300;                                     // the shortest interval the service runs
+const MIN_EVERY_TEXT = "5 minutes";
+const UNIT_S = { s: 1, m: 60, h: 3600, d: 86400 };
+
+/** Seconds in "90m", "1h30m", "45s" (schedules.parse_duration), or NaN. */
+export function durationSeconds(text) {
+  const s = String(text || "").trim().toLowerCase();
+  const re = /([0-9]+(?:\.[0-9]+)?)\s*([smhd])\s*/gy;
+  let total = 0, m, pos = 0;
+  while ((m = re.exec(s))) { total += parseFloat(m[1]) * UNIT_S[m[2]]; pos = re.lastIndex; }
+  return pos > 0 && pos === s.length ? total : NaN;
+}
+
+function stationBounds() {
+  const [lo, hi] = STATIONS[$("sf-kind").value] || STATIONS.verify;
+  const input = $("sf-stations");
+  input.min = lo; input.max = hi;
+  input.title = `${lo} to ${hi} stations for a ${$("sf-kind").value} schedule`;
+}
+
+function checkInterval() {
+  const input = $("sf-value");
+  let why = "";
+  if ($("sf-trigger").value === "every") {
+    const secs = durationSeconds(input.value);
+    if (!input.value.trim()) why = "Give an interval such as 30m, 6h or 1d.";
+    else if (!Number.isFinite(secs)) why = `"${input.value.trim()}" is not an interval: numbers with s, m, h or d, such as 30m, 6h or 1h30m.`;
+    else if (secs < MIN_EVERY_S) why = `Every ${input.value.trim()} is too often: schedules run at most every ${MIN_EVERY_TEXT}.`;
+  }
+  input.setCustomValidity(why);
+  return why;
 }
 
 // -- loading -----------------------------------------------------------------------------------
@@ -105,7 +142,13 @@ function render() {
   plot();
   renderVerdicts();
   renderSchedules();
+  // nothing to verify without an active calibration: disabled, and the message beside it says why
+  const now = $("verify-now");
+  const can = !!(head && head.calibration);
+  now.dataset.busy = can ? "0" : "1";
+  now.dataset.title = can ? "check the active calibration at a few stations (no fit)" : "needs an active calibration: run or activate one first";
   applyRole($("verify-card"));
+  if (!can && may("admin")) now.title = now.dataset.title;
 }
 
 function timeUnit(spanMs) {
@@ -203,9 +246,9 @@ function renderSchedules() {
         st.message ? h("span", { class: "muted" }, " " + st.message) : null),
       h("td", {}, st.next_due ? new Date(st.next_due).toLocaleString() : st.pending ? "now" : "—"),
       h("td", { class: "actions" },
-        h("button", { class: "small", dataset: { role: "admin" }, onclick: () => runNow(s.index) }, "Run now"),
-        h("button", { class: "small secondary", dataset: { role: "admin" }, onclick: () => openForm(s.index) }, "Edit"),
-        h("button", { class: "small ghost", dataset: { role: "admin" }, onclick: () => removeSchedule(s.index) }, "Remove"))));
+        h("button", { class: "small", dataset: { role: "admin" }, "aria-label": `run schedule ${s.index} now`, onclick: () => runNow(s.index) }, "Run now"),
+        h("button", { class: "small secondary", dataset: { role: "admin" }, "aria-label": `edit schedule ${s.index}`, onclick: () => openForm(s.index) }, "Edit"),
+        h("button", { class: "small ghost", dataset: { role: "admin" }, "aria-label": `remove schedule ${s.index}`, onclick: () => removeSchedule(s.index) }, "Remove"))));
   }
   tbody.append(h("tr", {}, h("td", { colspan: 9 },
     schedules.length ? null : h("span", { class: "hint" }, "no schedules "),
@@ -252,6 +295,8 @@ function openForm(index) {
   $("sf-on-drift").value = s.on_drift || "notify";
   $("sf-drift").value = s.drift_px ?? 1;
   $("sf-quiet").value = s.quiet || "";
+  stationBounds();
+  checkInterval();
   $("schedule-form").hidden = false;
   $("sf-save").textContent = index >= 0 ? `Save schedule ${index}` : "Add";
   applyRole($("schedule-form"));
@@ -262,6 +307,7 @@ function closeForm() { editing = null; $("schedule-form").hidden = true; }
 async function saveSchedule(e) {
   e.preventDefault();
   if (editing === null) return;
+  if (checkInterval() || !e.target.checkValidity()) { e.target.reportValidity(); return; }
   const old = editing >= 0 ? plain(schedules[editing]) : {};
   const s = {};
   for (const k of ["pan_range_deg", "tilt_range_deg", "calibrate_stations", "board_free", "enabled"]) if (k in old) s[k] = old[k];
