@@ -198,7 +198,8 @@ def test_error_toasts_leave_the_controls_free(page_factory, service):
     for width, height in ((1280, 720), (390, 844)):
         page.set_viewport_size({"width": width, "height": height})
         page.evaluate("document.getElementById('toasts').replaceChildren()")
-        page.locator("#goto-go").scroll_into_view_if_needed()
+        # the go-to at the foot of the screen, where an operator scrolling down to it has it
+        page.evaluate("document.getElementById('goto-form').scrollIntoView({block: 'end'})")
         page.fill("#goto-pan", "500")
         page.fill("#goto-tilt", "0")
         page.click("#goto-go")
