@@ -78,8 +78,12 @@ function drawLimits(head) {
     const x = a.x(p.pan.deg), y = a.y(p.tilt.deg);
     const mark = svg.el("path", { d: `M${x} ${y - 4}L${x + 4} ${y}L${x} ${y + 4}L${x - 4} ${y}Z`, class: "preset" }, plot);
     svg.el("title", { text: p.name }, mark);
-    const label = placeLabel(p.name, x, y, placed, a.plot);
-    if (label) svg.el("text", { x: label.x, y: label.y + 8.5, text: p.name, class: "preset-label" }, plot);
+    const t = svg.el("text", { text: p.name, class: "preset-label" }, plot);
+    const size = t.getBBox();   // 0 x 0 while the view is hidden: then an estimate from the length
+    const label = placeLabel(size.width || p.name.length * 6.2, size.height || 13, x, y, placed, a.plot);
+    if (!label) { t.remove(); continue; }
+    t.setAttribute("x", label.x);
+    t.setAttribute("y", label.y + label.h * 0.75);   // the baseline: ~3/4 down the line box
   }
   if (trail.length > 1) {
     svg.el("polyline", { points: trail.map(([p, t]) => `${a.x(p)},${a.y(t)}`).join(" "), fill: "none", stroke: "#fbbf2466", "stroke-width": 1 }, plot);
@@ -94,11 +98,11 @@ function drawLimits(head) {
   }
 }
 
-/** A free spot for a label of `text` beside the mark at (x, y): right, left, above or below it, clear of
+/** A free spot for a w x hgt label beside the mark at (x, y): right, left, above or below it, clear of
  *  the labels already placed and inside the plot; null when none is (the mark keeps its tooltip). */
-function placeLabel(text, x, y, placed, [x0, y0, x1, y1]) {
-  const w = text.length * 6 + 2, hgt = 11;
-  const tries = [[x + 6, y - 5.5], [x - 6 - w, y - 5.5], [x - w / 2, y - 6 - hgt], [x - w / 2, y + 6]];
+function placeLabel(w, hgt, x, y, placed, [x0, y0, x1, y1]) {
+  w += 2;
+  const tries = [[x + 6, y - hgt / 2], [x - 6 - w, y - hgt / 2], [x - w / 2, y - 5 - hgt], [x - w / 2, y + 5]];
   for (const [lx, ly] of tries) {
     const box = { x: lx, y: ly, w, h: hgt };
     const inside = lx >= x0 && ly >= y0 - 6 && lx + w <= x1 + 8 && ly + hgt <= y1;
@@ -283,7 +287,7 @@ export async function halt() {
   const head = selectedHead();
   if (!head) return;
   if (!may("operator")) {   // the service refuses a viewer's halt (docs/architecture.md, "Who may halt")
-    toast("HALT needs an operator token: a viewer may watch but not stop the head. Ask an operator.", "warn", "not halted");
+    toast(`HALT needs an operator token (you are ${state.role || "not signed in"}): ask an operator to stop the head.`, "warn", "not halted");
     return;
   }
   try {
