@@ -36,6 +36,13 @@ def wait_idle(service, timeout=15.0):
         return wait_until(idle, timeout, what="the head to stop")
 
 
+def view_signs(service, head="ptu1") -> dict:
+    """The sign of a step change that turns the head's view right/up, as the service reports it (+1 while it
+    does not): the page's arrows are in the view's sense, so a test of steps goes by it."""
+    with service.client() as c:
+        return {"pan": 1, "tilt": 1, **(c.get(f"/heads/{head}").json().get("view_signs") or {})}
+
+
 def move_api(service, **body):
     with service.client("operator") as c:
         r = c.post("/heads/ptu1/move", json=body)
@@ -87,7 +94,7 @@ def test_every_head_is_listed_and_selecting_one_switches_the_console(page_factor
     page.wait_for_timeout(700)
     page.keyboard.up("ArrowDown")
     wait_until(lambda: not service.sims["pelco1"].head.moving(), 2.0, what="the Pelco head to stop")
-    assert service.sims["pelco1"].head.steps()[1] < pelco_before[1] - 10
+    assert view_signs(service, "pelco1")["tilt"] * (service.sims["pelco1"].head.steps()[1] - pelco_before[1]) < -10
     assert service.true_steps() == pytest.approx(ptu_before, abs=0.01)
     assert pg.errors == []
 
@@ -107,7 +114,8 @@ def test_jog_buttons_and_arrow_keys_move_the_simulated_head(page_factory, servic
     assert service.sim.head.moving()
     p_late = service.true_steps()[0]
     page.mouse.up()
-    assert p_early > p0 + 5 and p_late > p_early + 20, (p0, p_early, p_late)
+    sign = view_signs(service)
+    assert sign["pan"] * (p_early - p0) > 5 and sign["pan"] * (p_late - p_early) > 20, (p0, p_early, p_late)
     assert "WebSocket" in page.inner_text("#jog-channel")
     t_release = time.monotonic()
     wait_until(lambda: not service.sim.head.moving(), 2.0, what="the head to stop after release")
@@ -119,7 +127,7 @@ def test_jog_buttons_and_arrow_keys_move_the_simulated_head(page_factory, servic
     page.wait_for_timeout(900)
     page.keyboard.up("ArrowUp")
     wait_until(lambda: not service.sim.head.moving(), 2.0, what="the head to stop after the key")
-    assert service.true_steps()[1] > t_before + 20
+    assert sign["tilt"] * (service.true_steps()[1] - t_before) > 20
     # the page's readout follows the head
     state = wait_idle(service)
     page.wait_for_function(f"document.getElementById('tilt-steps').textContent.startsWith('{state['tilt']['steps']} ')",
@@ -143,7 +151,7 @@ def test_jog_falls_back_to_post_velocity_when_the_socket_fails(page_factory, ser
     page.mouse.up()
     assert "POST velocity" in page.inner_text("#jog-channel")
     wait_until(lambda: not service.sim.head.moving(), 1.5, what="the head to stop after release")
-    assert service.true_steps()[0] < p0 - 20
+    assert view_signs(service)["pan"] * (service.true_steps()[0] - p0) < -20
     assert pg.errors == []
 
 
@@ -360,6 +368,10 @@ def test_a_calibration_run_started_from_the_page_finishes_and_shows_its_plots(pa
     run_id = page.inner_text("#run-id")
     # progress shows while it runs, with station images as they arrive; the head is held by the run
     page.wait_for_selector("#run-stations-grid .station", timeout=60000)
+    # ... and how long it has taken and about how long it will take
+    page.wait_for_function("/^elapsed \\d+ s|^elapsed \\d+ min/.test(document.getElementById('run-elapsed').textContent)")
+    page.wait_for_function("document.getElementById('run-remaining').textContent.startsWith('remaining about ')",
+                           timeout=30000)
     assert page.is_disabled("#run-start") and not page.is_disabled("#run-cancel")
     assert page.is_disabled('#jog-pad [data-jog="1,0"]') and not page.is_disabled("#halt")
     page.wait_for_function("document.getElementById('run-state').textContent === 'succeeded'", timeout=110000)
@@ -370,6 +382,11 @@ def test_a_calibration_run_started_from_the_page_finishes_and_shows_its_plots(pa
         head = c.get("/heads/ptu1").json()
     assert run["state"] == "succeeded"
     assert head["calibration"] == run["calibration"]
+    # the result card names the calibration as the history and the head list do (c-N), not the run
+    assert run["calibration"].startswith("c-")
+    page.wait_for_function(f"document.getElementById('result-id').textContent === '{run['calibration']}'")
+    assert page.inner_text("#run-remaining") == "succeeded"
+    assert page.inner_text("#run-elapsed").startswith("elapsed ")
     res = run["result"]
     assert page.inner_text("#run-pct") == "100 %"
     assert page.locator("#run-stations-grid .station").count() >= len([s for s in res["stations_detail"] if s["used"]])
