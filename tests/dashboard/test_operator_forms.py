@@ -126,7 +126,8 @@ def test_presets_ask_before_replacing_undo_a_delete_and_name_bad_names(page_fact
     boxes = page.evaluate("[...document.querySelectorAll('#limits-plot text.preset-label')].map(t => t.getBBox())"
                           ".map(b => [b.x, b.y, b.x + b.width, b.y + b.height])")
     assert len(boxes) >= 2
-    for i, p in enumerate(boxes):
+    boxes.append(page.evaluate("(b => [b.x, b.y, b.x + b.width, b.y + b.height])(document.getElementById('limits-pos').getBBox())"))
+    for i, p in enumerate(boxes):   # nor over the head's own position (the last box)
         for q in boxes[i + 1:]:
             assert p[2] <= q[0] or q[2] <= p[0] or p[3] <= q[1] or q[3] <= p[1], (p, q)
     with service.client("operator") as c:

@@ -73,7 +73,8 @@ function drawLimits(head) {
     xLabel: "pan (°)", yLabel: "tilt (°)", margin: { l: 40, b: 28, t: 6, r: 8 } });
   if (lim) svg.el("rect", { x: a.x(pl[0]), y: a.y(tl[1]), width: a.x(pl[1]) - a.x(pl[0]), height: a.y(tl[0]) - a.y(tl[1]), class: "limits" }, plot);
   else svg.el("text", { x: a.plot[2] - 6, y: a.plot[1] + 14, "text-anchor": "end", text: "limits unknown" }, plot);
-  const placed = [];
+  const placed = [];   // the head's own dot first: a label never hides where the head is
+  if (head.pan && head.tilt) placed.push({ x: a.x(head.pan.deg) - 6, y: a.y(head.tilt.deg) - 6, w: 12, h: 12 });
   for (const p of presets) {
     const x = a.x(p.pan.deg), y = a.y(p.tilt.deg);
     const mark = svg.el("path", { d: `M${x} ${y - 4}L${x + 4} ${y}L${x} ${y + 4}L${x - 4} ${y}Z`, class: "preset" }, plot);
