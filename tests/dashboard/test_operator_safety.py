@@ -47,19 +47,27 @@ def with_view_signs(page, service):
     Bridge while the service's `view_signs` (core/view.py, worked on in parallel) is not on this branch: a
     head state without the field gets the rig's truth added on its way to the page. Once the service says,
     this only checks it and passes the answer through."""
+    from playwright.sync_api import Error as PlaywrightError
     truth = true_view_signs(service.sim)
 
     def fill(route):
-        response = route.fetch()
-        body = response.json()
+        try:
+            response = route.fetch()
+            body = response.json()
+        except PlaywrightError:   # the page closed while its poll was on the way
+            return
         if "view_signs" in body:
             assert body["view_signs"] == truth, (body["view_signs"], truth)
         else:
             body["view_signs"] = truth
         route.fulfill(response=response, body=json.dumps(body))
     def fill_list(route):
-        response = route.fetch()
-        heads = [dict(h, view_signs=h.get("view_signs", truth)) if h["id"] == "ptu1" else h for h in response.json()]
+        try:
+            response = route.fetch()
+            listed = response.json()
+        except PlaywrightError:
+            return
+        heads = [dict(h, view_signs=h.get("view_signs", truth)) if h["id"] == "ptu1" else h for h in listed]
         route.fulfill(response=response, body=json.dumps(heads))
     page.route("**/api/v1/heads/ptu1", fill)
     page.route("**/api/v1/heads", fill_list)
