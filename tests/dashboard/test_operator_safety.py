@@ -7,8 +7,6 @@ own geometry (tests/truth.py), so "the view turned right" means the board moved 
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
@@ -41,37 +39,12 @@ def true_view_signs(sim) -> dict:
     return {"pan": 1 if at(100, 0)[0] < x0 else -1, "tilt": 1 if at(0, 100)[1] > y0 else -1}
 
 
-def with_view_signs(page, service):
-    """The head's view_signs as the service reports them, checked against the rig's truth.
-
-    Bridge while the service's `view_signs` (core/view.py, worked on in parallel) is not on this branch: a
-    head state without the field gets the rig's truth added on its way to the page. Once the service says,
-    this only checks it and passes the answer through."""
-    from playwright.sync_api import Error as PlaywrightError
-    truth = true_view_signs(service.sim)
-
-    def fill(route):
-        try:
-            response = route.fetch()
-            body = response.json()
-        except PlaywrightError:   # the page closed while its poll was on the way
-            return
-        if "view_signs" in body:
-            assert body["view_signs"] == truth, (body["view_signs"], truth)
-        else:
-            body["view_signs"] = truth
-        route.fulfill(response=response, body=json.dumps(body))
-    def fill_list(route):
-        try:
-            response = route.fetch()
-            listed = response.json()
-        except PlaywrightError:
-            return
-        heads = [dict(h, view_signs=h.get("view_signs", truth)) if h["id"] == "ptu1" else h for h in listed]
-        route.fulfill(response=response, body=json.dumps(heads))
-    page.route("**/api/v1/heads/ptu1", fill)
-    page.route("**/api/v1/heads", fill_list)
-    return truth
+def service_view_signs(service) -> dict:
+    """The head's view_signs as the service reports them (core/view.py), checked against the rig's truth."""
+    with service.client() as c:
+        reported = c.get("/heads/ptu1").json()["view_signs"]
+    assert reported == true_view_signs(service.sim), reported
+    return reported
 
 
 def hold(page, selector, ms=450):
@@ -107,8 +80,8 @@ def test_halt_stays_in_view_and_stops_the_head_at_the_bottom_of_long_pages(page_
 
 def test_the_arrows_and_a_relative_go_to_turn_the_view_the_way_they_point(page_factory, service):
     move_api(service, pan_deg=0.0, tilt_deg=0.0)
+    signs = service_view_signs(service)
     pg = page_factory("operator")
-    signs = with_view_signs(pg.page, service)
     assert signs["pan"] == -1, "the FLIR rig's +pan turns its view left: the case this test is about"
     page = pg.open()
     page.wait_for_function("document.getElementById('jog-channel') !== null")
@@ -139,8 +112,8 @@ def test_the_arrows_and_a_relative_go_to_turn_the_view_the_way_they_point(page_f
 
 def test_jog_from_the_keyboard_enter_space_and_arrows_after_a_speed_is_picked(page_factory, service):
     move_api(service, pan_deg=0.0, tilt_deg=0.0)
+    signs = service_view_signs(service)
     pg = page_factory("operator")
-    signs = with_view_signs(pg.page, service)
     page = pg.open()
     # Enter held on ◀ jogs left while held, as a held click does
     x0, _ = board_centre_px(service.sim)

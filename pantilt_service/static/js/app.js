@@ -12,7 +12,7 @@ import * as verification from "./verification.js";
 import * as registration from "./registration.js";
 
 const STATE_KEYS = ["connected", "move_status", "moving", "pan", "tilt", "position_source", "error", "time",
-  "leased_by", "calibration", "limits", "protocol", "health", "reconnects", "verification", ...FLEET_KEYS];
+  "leased_by", "calibration", "limits", "protocol", "health", "reconnects", "verification", "view_signs", ...FLEET_KEYS];
 let stream = null;
 let lastUpdate = new Map();
 let started = false;
