@@ -131,7 +131,20 @@ export function events(path, onEvent, onState) {
 
 // -- toasts ---------------------------------------------------------------------------------
 
-export function toast(message, kind = "info", title = "") {
+// the control last pressed: a jog button takes no focus (its pointerdown is cancelled)
+let lastPressed = null;
+document.addEventListener("pointerdown", (e) => { lastPressed = e.target; }, true);
+
+/** In one column, toasts go to the half of the screen away from the control just used (css/app.css). */
+function placeToasts(box) {
+  const focused = document.activeElement && document.activeElement !== document.body ? document.activeElement : null;
+  const el = focused || lastPressed;
+  const r = el && el.isConnected ? el.getBoundingClientRect() : null;
+  box.classList.toggle("top", !!r && (r.top + r.bottom) / 2 > window.innerHeight / 2);
+}
+
+/** action: {label, run} for a button in the toast (an undo); the toast then stays 10 s. */
+export function toast(message, kind = "info", title = "", action = null) {
   const box = document.getElementById("toasts");
   if (!box) return;
   const el = document.createElement("div");
@@ -142,9 +155,17 @@ export function toast(message, kind = "info", title = "") {
     el.appendChild(b);
   }
   el.appendChild(document.createTextNode(message));
+  if (action) {
+    const b = document.createElement("button");
+    b.className = "small toast-action";
+    b.textContent = action.label;
+    b.addEventListener("click", (e) => { e.stopPropagation(); el.remove(); action.run(); });
+    el.appendChild(b);
+  }
+  placeToasts(box);
   box.appendChild(el);
-  while (box.children.length > 5) box.firstChild.remove();
-  setTimeout(() => el.remove(), kind === "error" ? 8000 : 4000);
+  while (box.children.length > 3) box.firstChild.remove();
+  setTimeout(() => el.remove(), action ? 10000 : kind === "error" ? 8000 : 4000);
   el.addEventListener("click", () => el.remove());
 }
 

@@ -73,10 +73,18 @@ function drawLimits(head) {
     xLabel: "pan (°)", yLabel: "tilt (°)", margin: { l: 40, b: 28, t: 6, r: 8 } });
   if (lim) svg.el("rect", { x: a.x(pl[0]), y: a.y(tl[1]), width: a.x(pl[1]) - a.x(pl[0]), height: a.y(tl[0]) - a.y(tl[1]), class: "limits" }, plot);
   else svg.el("text", { x: a.plot[2] - 6, y: a.plot[1] + 14, "text-anchor": "end", text: "limits unknown" }, plot);
+  const placed = [];   // the head's own dot first: a label never hides where the head is
+  if (head.pan && head.tilt) placed.push({ x: a.x(head.pan.deg) - 6, y: a.y(head.tilt.deg) - 6, w: 12, h: 12 });
   for (const p of presets) {
     const x = a.x(p.pan.deg), y = a.y(p.tilt.deg);
-    svg.el("path", { d: `M${x} ${y - 4}L${x + 4} ${y}L${x} ${y + 4}L${x - 4} ${y}Z`, class: "preset" }, plot);
-    svg.el("text", { x: x + 6, y: y + 3.5, text: p.name }, plot);
+    const mark = svg.el("path", { d: `M${x} ${y - 4}L${x + 4} ${y}L${x} ${y + 4}L${x - 4} ${y}Z`, class: "preset" }, plot);
+    svg.el("title", { text: p.name }, mark);
+    const t = svg.el("text", { text: p.name, class: "preset-label" }, plot);
+    const size = t.getBBox();   // 0 x 0 while the view is hidden: then an estimate from the length
+    const label = placeLabel(size.width || p.name.length * 6.2, size.height || 13, x, y, placed, a.plot);
+    if (!label) { t.remove(); continue; }
+    t.setAttribute("x", label.x);
+    t.setAttribute("y", label.y + label.h * 0.75);   // the baseline: ~3/4 down the line box
   }
   if (trail.length > 1) {
     svg.el("polyline", { points: trail.map(([p, t]) => `${a.x(p)},${a.y(t)}`).join(" "), fill: "none", stroke: "#fbbf2466", "stroke-width": 1 }, plot);
@@ -91,7 +99,28 @@ function drawLimits(head) {
   }
 }
 
+/** A free spot for a w x hgt label beside the mark at (x, y): right, left, above or below it, clear of
+ *  the labels already placed and inside the plot; null when none is (the mark keeps its tooltip). */
+function placeLabel(w, hgt, x, y, placed, [x0, y0, x1, y1]) {
+  w += 2;
+  const tries = [[x + 6, y - hgt / 2], [x - 6 - w, y - hgt / 2], [x - w / 2, y - 5 - hgt], [x - w / 2, y + 5]];
+  for (const [lx, ly] of tries) {
+    const box = { x: lx, y: ly, w, h: hgt };
+    const inside = lx >= x0 && ly >= y0 - 6 && lx + w <= x1 + 8 && ly + hgt <= y1;
+    const clear = placed.every((b) => lx + w <= b.x || b.x + b.w <= lx || ly + hgt <= b.y || b.y + b.h <= ly);
+    if (inside && clear) { placed.push(box); return box; }
+  }
+  return null;
+}
+
 // -- jog -----------------------------------------------------------------------------------
+
+/** The sign of a step change that turns the view right (pan) or up (tilt): the service's
+ *  view_signs; +1 while a service does not say. */
+export function viewSign(head, axis) {
+  const s = head && head.view_signs && head.view_signs[axis];
+  return s === -1 ? -1 : 1;
+}
 
 class Jog {
   constructor() {
@@ -187,7 +216,8 @@ class Jog {
   send() {
     const head = selectedHead();
     if (!head) return;
-    const [pan, tilt] = this.vec, speed = this.speed();
+    // this.vec is what the operator asked for (right, up) as seen in the image; the unit's steps may run the other way
+    const pan = this.vec[0] * viewSign(head, "pan"), tilt = this.vec[1] * viewSign(head, "tilt"), speed = this.speed();
     if (this.mode === "ws") {
       const ws = this.ws;
       if (ws && ws.readyState === WebSocket.OPEN) {
@@ -224,8 +254,17 @@ function setupJog() {
     const [p, t] = b.dataset.jog.split(",").map(Number);
     if (!p && !t) { b.addEventListener("click", () => { jog.release(); halt(); }); return; }
     b.addEventListener("pointerdown", (e) => { e.preventDefault(); b.setPointerCapture(e.pointerId); jog.set(p, t); });
-    for (const ev of ["pointerup", "pointercancel", "lostpointercapture"]) b.addEventListener(ev, () => jog.release());
+    for (const ev of ["pointerup", "pointercancel", "lostpointercapture", "blur"]) b.addEventListener(ev, () => jog.release());
+    // Enter and Space held on a focused arrow jog as a held pointer does (a click would be one tap of nothing)
+    b.addEventListener("keydown", (e) => {
+      if (e.key !== "Enter" && e.key !== " ") return;
+      e.preventDefault();
+      if (!e.repeat) jog.set(p, t);
+    });
+    b.addEventListener("keyup", (e) => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); jog.release(); } });
   });
+  // picking a speed leaves the focus on the select, whose own arrow keys would change the speed, not jog
+  $("jog-speed").addEventListener("change", () => $("jog-pad").focus({ preventScroll: true }));
   const typing = (e) => e.target && (["INPUT", "SELECT", "TEXTAREA"].includes(e.target.tagName) || e.target.isContentEditable);
   document.addEventListener("keydown", (e) => {
     if (e.key === "Escape") { jog.release(); halt(); return; }
@@ -248,6 +287,10 @@ function setupJog() {
 export async function halt() {
   const head = selectedHead();
   if (!head) return;
+  if (!may("operator")) {   // the service refuses a viewer's halt (docs/architecture.md, "Who may halt")
+    toast(`HALT needs an operator token (you are ${state.role || "not signed in"}): ask an operator to stop the head.`, "warn", "not halted");
+    return;
+  }
   try {
     await api(`/heads/${encodeURIComponent(head.id)}/halt`, { method: "POST", timeout: 3000 });
     toast(`${head.id} halted`, "warn");
@@ -269,8 +312,11 @@ function setupGoto() {
     const pan = $("goto-pan").value, tilt = $("goto-tilt").value;
     const body = {};
     const num = (s) => (unit === "steps" ? parseInt(s, 10) : parseFloat(s));
-    if (pan !== "") body[`pan_${unit}`] = num(pan);
-    if (tilt !== "") body[`tilt_${unit}`] = num(tilt);
+    // relative: "right" and "up" as seen in the image, whichever way the unit counts its steps
+    const head = selectedHead();
+    const sign = (axis) => (rel ? viewSign(head, axis) : 1);
+    if (pan !== "") body[`pan_${unit}`] = sign("pan") * num(pan);
+    if (tilt !== "") body[`tilt_${unit}`] = sign("tilt") * num(tilt);
     if (rel) body.relative = true;
     move(body, "go to");
   });
@@ -286,6 +332,8 @@ function setupGoto() {
   $("goto-relative").addEventListener("change", () => {
     const rel = $("goto-relative").checked;
     $("goto-pan").required = !rel; $("goto-tilt").required = !rel;
+    $("goto-pan-name").textContent = rel ? "right" : "pan";
+    $("goto-tilt-name").textContent = rel ? "up" : "tilt";
   });
   $("home").addEventListener("click", async () => {
     const head = selectedHead();
@@ -318,26 +366,70 @@ function renderPresets() {
     ul.append(h("li", { dataset: { preset: p.name } },
       h("span", { class: "pname", title: p.name }, p.name),
       h("span", { class: "ppos" }, `${deg(p.pan.deg, 1)}°, ${deg(p.tilt.deg, 1)}°`),
-      h("button", { class: "small", dataset: { role: "operator" }, title: "go to this preset", onclick: async () => {
+      h("button", { class: "small", dataset: { role: "operator" }, title: "go to this preset", "aria-label": `go to preset ${p.name}`, onclick: async () => {
         const r = await attempt("preset", () => api(`/heads/${id}/presets/${name}/goto`, { method: "POST" }));
         if (r && r.target) state.lastTarget.set(state.selected, r.target);
       } }, "Go"),
-      h("button", { class: "small ghost", dataset: { role: "operator" }, title: "delete this preset", onclick: async () => {
-        const ok = await attempt("delete preset", () => api(`/heads/${id}/presets/${name}`, { method: "DELETE" }));
-        if (ok !== undefined) loadPresets();
-      } }, "✕")));
+      h("button", { class: "small ghost", dataset: { role: "operator" }, title: "delete this preset",
+        "aria-label": `delete preset ${p.name}`, onclick: () => deletePreset(p) }, "✕")));
   }
   applyRole(ul);
 }
 
+/** Delete now, and offer to put it back where it was (its steps) for a while. */
+async function deletePreset(p) {
+  const head = selectedHead();
+  if (!head) return;
+  const id = encodeURIComponent(head.id);
+  const ok = await attempt("delete preset", () => api(`/heads/${id}/presets/${encodeURIComponent(p.name)}`, { method: "DELETE" }));
+  if (ok === undefined) return;
+  loadPresets();
+  toast(`preset "${p.name}" deleted`, "warn", "", { label: "Undo", run: async () => {
+    const r = await attempt("undo delete", () => api(`/heads/${id}/presets`, { method: "POST",
+      body: { name: p.name, pan_steps: p.pan.steps, tilt_steps: p.tilt.steps } }));
+    if (r !== undefined) { toast(`preset "${p.name}" restored`); loadPresets(); }
+  } });
+}
+
+const PRESET_NAME_MAX = 64;   // schemas.py PresetIn.name
+
+function presetMessage(text, bad = false) {
+  const m = $("preset-message");
+  m.textContent = text;
+  m.classList.toggle("error", bad);
+  $("preset-name").setAttribute("aria-invalid", bad ? "true" : "false");
+}
+
 function setupPresets() {
+  let replacing = null;   // the existing name the operator was asked about
+  const resetAsk = () => { replacing = null; $("preset-save").textContent = "Save here"; };
+  $("preset-name").addEventListener("input", () => { resetAsk(); presetMessage(""); });
+  bus.on("select", () => { resetAsk(); presetMessage(""); });
   $("preset-form").addEventListener("submit", async (e) => {
     e.preventDefault();
     const head = selectedHead();
+    if (!head) return;
     const name = $("preset-name").value.trim();
-    if (!head || !name) return;
+    if (!name) { presetMessage("Give the preset a name.", true); return; }
+    if (name.length > PRESET_NAME_MAX) {
+      presetMessage(`A preset name has at most ${PRESET_NAME_MAX} characters; this one has ${name.length}.`, true);
+      return;
+    }
+    const existing = presets.find((p) => p.name === name);
+    if (existing && replacing !== name) {
+      replacing = name;
+      $("preset-save").textContent = "Replace";
+      presetMessage(`"${name}" exists (pan ${deg(existing.pan.deg, 1)}°, tilt ${deg(existing.tilt.deg, 1)}°): Replace to move it here, or pick another name.`, true);
+      return;
+    }
     const r = await attempt("save preset", () => api(`/heads/${encodeURIComponent(head.id)}/presets`, { method: "POST", body: { name } }));
-    if (r !== undefined) { $("preset-name").value = ""; toast(`preset "${name}" saved`); loadPresets(); }
+    if (r !== undefined) {
+      $("preset-name").value = "";
+      resetAsk();
+      presetMessage("");
+      toast(existing ? `preset "${name}" replaced` : `preset "${name}" saved`);
+      loadPresets();
+    }
   });
 }
 
