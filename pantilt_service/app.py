@@ -9,15 +9,11 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import sqlite3
 from pathlib import Path
 
-from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
-from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .api.guards import LoopbackHost
 from .api.routes.events import SseCache
@@ -26,8 +22,8 @@ from .auth import Auth, install_log_redaction
 from .camera_feed import CameraFeeds
 from .config import Config
 from .core.control import Control
-from .core.errors import ConfigError, LimitError, PanTiltError, error_kind
 from .core.service import Service
+from .edge.http_errors import install_error_handlers, internal_response
 from .metrics import Metrics
 from .schemas import ErrorOut
 from .store import Store
@@ -121,89 +117,9 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     return app
 
 
-# -- errors: one place ------------------------------------------------------------------------------
+# -- errors: rendered by the edge, from the one error table (pantilt_service/edge/error_table.py) ----------
 
-# the core's error kinds (pantilt_service.core.errors.error_kind) as HTTP statuses
-STATUS_BY_KIND: dict[str, int] = {
-    "not_found": 404, "unauthorized": 401, "forbidden": 403, "busy": 409, "no_calibration": 409,
-    "superseded": 409, "expired": 409, "duplicate": 409, "limit": 422, "unsupported": 422, "pointing": 422,
-    "calibration": 422, "invalid": 422, "timeout": 504, "unavailable": 503, "unit_refused": 422,
-    "protocol": 502, "refused": 400, "storage": 503, "internal": 500,
-}
-
-
-MAX_ERRORS = 50   # validation errors listed in a 422 (a body of thousands of bad items would list them all)
-MAX_ECHO = 120    # characters of a name or value a client sent that an error message repeats
-MAX_DETAIL = 2000
-
-
-def clip(s: str, n: int = MAX_ECHO) -> str:
-    """``s``, or its first ``n`` characters and how many more there were (a 900 kB field name)."""
-    return s if len(s) <= n else f"{s[:n]}... ({len(s) - n} more characters)"
-
-
-def status_for(e: BaseException) -> tuple[int, str]:
-    kind = error_kind(e)
-    return STATUS_BY_KIND.get(kind, 500), kind
-
-
-def _body(e: BaseException, kind: str) -> dict:
-    detail = str(e) or type(e).__name__
-    if isinstance(e, sqlite3.Error):
-        detail = f"the service's database can't be used: {detail}"
-    body = {"detail": clip(detail, MAX_DETAIL), "error": kind}
-    if isinstance(e, LimitError):
-        body.update(axis=e.axis, requested=e.requested, limits=list(e.limits) if e.limits is not None else None)
-    if isinstance(e, ConfigError) and e.key:
-        body["key"] = e.key
-    return body
-
-
-def install_error_handlers(app: FastAPI) -> None:
-    async def domain(request: Request, e: Exception):
-        code, kind = status_for(e)
-        headers = {"WWW-Authenticate": "Bearer"} if code == 401 else None
-        return JSONResponse(_body(e, kind), status_code=code, headers=headers)
-
-    for cls in (PanTiltError, sqlite3.Error):
-        app.add_exception_handler(cls, domain)
-
-    async def validation(request: Request, e: RequestValidationError):
-        errs = e.errors()
-        parts = []
-        for err in errs[:5]:
-            loc = ".".join(clip(str(x)) for x in err.get("loc", ()) if x != "body") or "body"
-            parts.append(f"{loc}: {clip(str(err.get('msg', 'invalid')), 400)}")
-        clean = [{"loc": [clip(str(x)) for x in err.get("loc", ())], "msg": clip(str(err.get("msg", "")), 400),
-                  "type": str(err.get("type", ""))} for err in errs[:MAX_ERRORS]]
-        body = {"detail": "; ".join(parts) or "invalid request", "error": "validation", "errors": clean}
-        if len(errs) > MAX_ERRORS:
-            body["errors_total"] = len(errs)
-        return JSONResponse(body, status_code=422)
-    app.add_exception_handler(RequestValidationError, validation)
-
-    async def http(request: Request, e: StarletteHTTPException):
-        kinds = {404: "not_found", 405: "method_not_allowed", 413: "too_large", 401: "unauthorized",
-                 403: "forbidden"}
-        detail, kind = str(e.detail), kinds.get(e.status_code, "http")
-        if e.status_code == 400 and e.__cause__ is not None:
-            # FastAPI's "There was an error parsing the body" hides why the JSON parser gave up: say it
-            detail, kind = _unparsable(e.__cause__), "invalid_json"
-        return JSONResponse({"detail": clip(detail, MAX_DETAIL), "error": kind},
-                            status_code=e.status_code, headers=getattr(e, "headers", None))
-    app.add_exception_handler(StarletteHTTPException, http)
-
-    async def bug(request: Request, e: Exception):
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return _internal()
-    # the last resort, for a bug in a middleware outside ContainBugs (Starlette re-raises after it answers,
-    # and uvicorn then closes the connection)
-    app.add_exception_handler(Exception, bug)
-
-
-def _internal() -> JSONResponse:
-    return JSONResponse({"detail": "internal error (a bug; see the service log)", "error": "internal"},
-                        status_code=500)
+_internal = internal_response
 
 
 class ContainBugs:
@@ -259,18 +175,6 @@ class CountResponses:
                 self.counter.labels(scope["method"], getattr(route, "path", "other"), str(message["status"])).inc()
             await send(message)
         await self.app(scope, receive, counted)
-
-
-def _unparsable(cause: BaseException) -> str:
-    if isinstance(cause, RecursionError):
-        why = "it is nested too deeply"
-    elif isinstance(cause, UnicodeDecodeError):
-        why = f"it is not UTF-8 text (byte {cause.start})"
-    elif isinstance(cause, ValueError) and "digits" in str(cause):
-        why = "a number in it has too many digits"
-    else:
-        why = f"{type(cause).__name__}: {str(cause)[:200]}"
-    return f"the request body can't be parsed as JSON: {why}"
 
 
 # -- cross-site requests ------------------------------------------------------------------------------

@@ -11,8 +11,9 @@ refuses the expired and the duplicated.
 
 A reply is ``{"request_id", "status", "body"}``: status as REST's HTTP status for the same thing
 (202 for an accepted move, 422 for a limit, 409 for a duplicate or an expired command ...), body
-the REST answer or the error (``{"detail", "error"}``). Kinds map to statuses in :data:`STATUS_BY_KIND`
-and only there.
+the REST answer or the error (``{"detail", "error"}``). Kinds map to statuses
+in the one error table
+(``pantilt_service.edge.error_table``), and only there.
 """
 
 from __future__ import annotations
@@ -22,36 +23,25 @@ import math
 import time
 from dataclasses import dataclass
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ..core import commands as C
-from ..core.errors import ConfigError, LimitError, error_kind
-from ..schemas import PRESET_NAME, CenterIn, MoveIn, PointIn, PresetIn, SpeedIn, StrictIn, VelocityIn
+from ..core.errors import ConfigError
+from ..edge.error_table import error_body as refusal_body
+from ..edge.error_table import wire
+from ..edge.validation import validation_body
+from ..schemas import CenterIn, MoveIn, PointIn, PresetIn, SpeedIn, StrictIn, VelocityIn
 
-STATUS_BY_KIND: dict[str, int] = {
-    "not_found": 404, "unauthorized": 401, "forbidden": 403, "busy": 409, "no_calibration": 409,
-    "superseded": 409, "expired": 409, "duplicate": 409, "limit": 422, "unsupported": 422, "pointing": 422,
-    "calibration": 422, "invalid": 422, "validation": 422, "invalid_json": 400, "too_large": 413, "unknown_verb": 404,
-    "timeout": 504, "unavailable": 503, "unit_refused": 422, "protocol": 502, "refused": 400, "internal": 500,
-}
 MAX_PAYLOAD = 64 * 1024          # a command is a few hundred bytes
 MAX_PACKET = 256 * 1024          # what a service takes from the broker at all (its presets list is the largest)
 MAX_REQUEST_ID = 128
-MAX_ERRORS = 50
 
 
 class PresetName(StrictIn):
-    """``cmd/preset`` going to (default) or deleting a stored preset: its name."""
+    """``cmd/preset`` going to (default) or deleting a stored preset: its name, whatever it is stored under
+    (the core's rule for names is for saving new ones)."""
     model_config = ConfigDict(extra="forbid")
-    name: str = Field(min_length=1, max_length=64)
-
-    @field_validator("name")
-    @classmethod
-    def _name(cls, v: str) -> str:
-        if not PRESET_NAME.match(v):
-            raise ValueError("a preset name is 1-64 letters, digits, space, '_', '.', '-' starting with a "
-                             "letter or digit")
-        return v
+    name: str = Field(min_length=1)
 
 
 class PresetGoto(PresetName):
@@ -83,12 +73,9 @@ def _validate(model: type[BaseModel], body: dict, rid):
     try:
         return model.model_validate(body)
     except ValidationError as e:
-        errs = e.errors()
-        parts = [f"{'.'.join(str(x) for x in err.get('loc', ())) or 'body'}: {err.get('msg', 'invalid')}"
-                 for err in errs[:5]]
-        clean = [{"loc": [str(x) for x in err.get("loc", ())], "msg": str(err.get("msg", "")),
-                  "type": str(err.get("type", ""))} for err in errs[:MAX_ERRORS]]
-        raise Refused("validation", "; ".join(parts) or "invalid command", rid, errors=clean) from None
+        b = validation_body(e.errors(), fallback="invalid command")
+        raise Refused("validation", b["detail"], rid, **{k: v for k, v in b.items() if k not in ("detail", "error")}) \
+            from None
 
 
 def command_for(verb: str, body: dict, rid=None):
@@ -197,7 +184,7 @@ def _correlation_id(data: bytes | None) -> str | None:
 # -- replies -----------------------------------------------------------------------------------
 
 def status_of(kind: str) -> int:
-    return STATUS_BY_KIND.get(kind, 400)
+    return wire(kind).mqtt
 
 
 def ok_status(command) -> int:
@@ -216,12 +203,6 @@ def reply(request_id: str | None, status: int, body) -> bytes:
 
 
 def error_body(e: BaseException) -> tuple[int, dict]:
-    kind = error_kind(e)
-    body = {"detail": str(e) or type(e).__name__, "error": kind}
-    if isinstance(e, LimitError):
-        body.update(axis=e.axis, requested=e.requested, limits=list(e.limits) if e.limits is not None else None)
-    if isinstance(e, ConfigError) and getattr(e, "key", None):
-        body["key"] = e.key
-    if kind == "internal":
-        body["detail"] = "internal error (a bug; see the service log)"
+    """A core refusal (or a bug) as a reply's status and body, as REST would answer it."""
+    kind, body = refusal_body(e)
     return status_of(kind), body

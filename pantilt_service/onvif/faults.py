@@ -2,8 +2,8 @@
 
 ONVIF's Core specification names a fault by its SOAP code (``Sender``: the
 request is wrong; ``Receiver``: the device can't do it now) and one or two
-``ter:`` subcodes. :func:`fault_for` maps the core's error kinds
-(``pantilt_service.core.errors.error_kind``) to them; an operation whose
+``ter:`` subcodes. :func:`fault_for` renders the core's error kinds as the one error table
+(``pantilt_service.edge.error_table``) has them; an operation whose
 refusal has a more precise ONVIF subcode (a limit is ``ter:InvalidPosition`` for
 an absolute move but ``ter:InvalidVelocity`` for a continuous one) passes it in.
 
@@ -37,51 +37,25 @@ class SoapFault(Exception):
         return f"SoapFault({self.code}/{'/'.join(self.subcodes)}: {self.reason!r})"
 
 
-# error kind -> (SOAP code, subcodes, HTTP status)
-KIND_FAULTS: dict[str, tuple[str, tuple[str, ...], int]] = {
-    "not_found": ("Sender", ("ter:InvalidArgVal", "ter:NoEntity"), 400),
-    "unauthorized": ("Sender", ("ter:NotAuthorized",), 400),
-    "forbidden": ("Sender", ("ter:NotAuthorized",), 400),
-    "busy": ("Receiver", ("ter:Action", "ter:Busy"), 409),
-    "no_calibration": ("Receiver", ("ter:Action", "ter:NoCalibration"), 409),
-    "superseded": ("Receiver", ("ter:Action", "ter:Superseded"), 409),
-    "expired": ("Sender", ("ter:InvalidArgVal", "ter:Expired"), 400),
-    "duplicate": ("Sender", ("ter:InvalidArgVal", "ter:Duplicate"), 400),
-    "limit": ("Sender", ("ter:InvalidArgVal", "ter:InvalidPosition"), 400),
-    "unsupported": ("Receiver", ("ter:ActionNotSupported",), 400),
-    "pointing": ("Sender", ("ter:InvalidArgVal", "ter:InvalidTranslation"), 400),
-    "calibration": ("Receiver", ("ter:Action",), 409),
-    "invalid": ("Sender", ("ter:InvalidArgVal",), 400),
-    "timeout": ("Receiver", ("ter:Action", "ter:Timeout"), 504),
-    "unavailable": ("Receiver", ("ter:Action", "ter:Unavailable"), 503),
-    "unit_refused": ("Receiver", ("ter:Action", "ter:UnitRefused"), 409),
-    "protocol": ("Receiver", ("ter:Action", "ter:Protocol"), 502),
-    "refused": ("Receiver", ("ter:Action",), 409),
-    "internal": ("Receiver", ("ter:Action",), 500),
-}
-
-
 def fault_for(e: BaseException, *, limit: str | None = None, not_found: str | None = None) -> SoapFault:
-    """The fault for exception ``e`` (a core refusal, or a bug).
+    """The fault for exception ``e`` (a core refusal, or a bug), as the one error table has its kind.
 
     ``limit`` / ``not_found``: the ONVIF second-level subcode this operation gives those kinds
     (e.g. "ter:InvalidVelocity", "ter:NoToken").
     """
     if isinstance(e, SoapFault):
         return e
-    from ..core.errors import error_kind
-    kind = error_kind(e)
-    code, subcodes, status = KIND_FAULTS[kind]
+    from ..edge.error_table import detail_of, error_body, wire
+    kind, _ = error_body(e)
+    w = wire(kind)
+    subcodes = w.soap_subcodes
     if kind == "limit" and limit:
         subcodes = (subcodes[0], limit)
     if kind == "not_found" and not_found:
         subcodes = (subcodes[0], not_found)
     if kind == "internal":
         log.error("onvif: unexpected error", exc_info=e)
-        reason = "internal error (a bug; see the service log)"
-    else:
-        reason = str(e) or type(e).__name__
-    return SoapFault(reason, code=code, subcodes=subcodes, http_status=status, kind=kind)
+    return SoapFault(detail_of(e, kind), code=w.soap_code, subcodes=subcodes, http_status=w.soap_http, kind=kind)
 
 
 def fault_element(f: SoapFault) -> etree._Element:
