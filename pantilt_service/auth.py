@@ -26,10 +26,9 @@ import time
 from dataclasses import dataclass
 from urllib.parse import unquote
 
-from .config import ROLES, TokenConfig
-from .core.errors import Forbidden, Unauthorized
-
-RANK = {r: i for i, r in enumerate(ROLES)}
+from .config import TokenConfig
+from .core.errors import Unauthorized
+from .core.roles import allows, require_role
 TICKET_TTL_S = 60.0
 MAX_TICKETS = 10_000   # outstanding at once; the oldest goes first (a token holder asking in a loop)
 
@@ -44,7 +43,7 @@ class Principal:
     name: str     # what the audit log records: the token's name or its role, never the token
 
     def at_least(self, role: str) -> bool:
-        return RANK[self.role] >= RANK[role]
+        return allows(self.role, role)
 
 
 @dataclass(frozen=True)
@@ -153,9 +152,7 @@ class Auth:
 
     @staticmethod
     def allow(who: Principal, role: str) -> Principal:
-        if not who.at_least(role):
-            raise Forbidden(f"this needs the {role} role; the token has {who.role}")
-        return who
+        return require_role(who, role, "the token")
 
     def require(self, token: str | None, role: str) -> Principal:
         return self.allow(self.identify(token), role)

@@ -7,12 +7,12 @@ than a silently ignored value.
 
 from __future__ import annotations
 
-import re
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from .core import commands as C
+from .core.errors import ConfigError
 
 STEPS = Field(default=None, ge=-10_000_000, le=10_000_000)
 DEG = Field(default=None, ge=-3600.0, le=3600.0, allow_inf_nan=False)
@@ -201,7 +201,7 @@ class VelocityIn(StrictIn):
         {"pan_deg_s": 5.0, "tilt_deg_s": 0.0, "timeout_s": 1.0}]})
     pan_deg_s: float = Field(0.0, ge=-1000.0, le=1000.0, allow_inf_nan=False)
     tilt_deg_s: float = Field(0.0, ge=-1000.0, le=1000.0, allow_inf_nan=False)
-    timeout_s: float = Field(1.0, gt=0.0, le=10.0, allow_inf_nan=False,
+    timeout_s: float = Field(1.0, ge=C.DEADMAN_RANGE_S[0], le=C.DEADMAN_RANGE_S[1], allow_inf_nan=False,
                              description="the dead-man: the head stops when no newer velocity command comes in time")
 
 
@@ -226,26 +226,18 @@ class JogMessage(StrictIn):
 
 # -- presets ---------------------------------------------------------------------------------------
 
-PRESET_NAME = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9 _.\-]{0,62}[A-Za-z0-9_.\-])?")
-
-
 def check_preset_name(v: str) -> str:
-    """A preset name, as typed: "door\\n" or " door" would be a second preset beside "door"."""
-    if PRESET_NAME.fullmatch(v):   # fullmatch: "$" would also match before a trailing newline
-        return v
-    bad = next((c for c in v if ord(c) < 32 or 127 <= ord(c) < 160), None)
-    if bad is not None:
-        raise ValueError(f"a preset name must not contain control characters (it has U+{ord(bad):04X})")
-    if v != v.strip():
-        raise ValueError("a preset name must not start or end with whitespace")
-    raise ValueError("a preset name is 1-64 letters, digits, space, '_', '.', '-' starting with a letter or "
-                     "digit and not ending with a space")
+    """The core's preset-name rule (``core.commands.check_preset_name``) as a pydantic validator."""
+    try:
+        return C.check_preset_name(v)
+    except ConfigError as e:
+        raise ValueError(str(e)) from None
 
 
 class PresetIn(StrictIn):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"name": "door"}, {"name": "gate", "pan_deg": 12.5, "tilt_deg": -3.0}]})
-    name: str = Field(min_length=1, max_length=64)
+    name: str
     pan_deg: float | None = DEG
     tilt_deg: float | None = DEG
     pan_steps: int | None = STEPS

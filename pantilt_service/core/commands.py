@@ -9,6 +9,7 @@ naming the field), so every door refuses the same malformed command the same way
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 
 from .errors import ConfigError
@@ -82,6 +83,11 @@ class Move:
         _speed(self.speed)
 
 
+#: a continuous move's dead-man, seconds (inclusive): shorter than a network hiccup would stop a jog that
+#: is fine, longer lets a head run on after its client is gone
+DEADMAN_RANGE_S = (0.1, 10.0)
+
+
 @dataclass(frozen=True)
 class Velocity:
     """A continuous move with a dead-man: the head stops ``timeout_s`` after the newest one."""
@@ -93,8 +99,10 @@ class Velocity:
         _finite("pan_deg_s", self.pan_deg_s)
         _finite("tilt_deg_s", self.tilt_deg_s)
         _finite("timeout_s", self.timeout_s)
-        if not 0 < self.timeout_s <= 10.0:
-            raise ConfigError(f"timeout_s must be in (0, 10] seconds, not {self.timeout_s!r}", "timeout_s")
+        lo, hi = DEADMAN_RANGE_S
+        if not lo <= self.timeout_s <= hi:
+            raise ConfigError(f"the dead-man timeout_s is {lo:g} to {hi:g} seconds, not {self.timeout_s!r}",
+                              "timeout_s")
 
 
 @dataclass(frozen=True)
@@ -110,26 +118,69 @@ class Home:
         _speed(self.speed)
 
 
+# -- presets ---------------------------------------------------------------------------------------
+
+MAX_PRESETS = 100          # per head
+MAX_PRESET_NAME = 64       # characters
+PRESET_NAME = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9 _.\-]{0,62}[A-Za-z0-9_.\-])?")
+
+
+def check_preset_name(name) -> str:
+    """The name a new preset may be saved under, as typed ("door\\n" or " door" would be a second preset
+    beside "door"); a ConfigError saying what is wrong with it otherwise."""
+    if not isinstance(name, str):
+        raise ConfigError(f"a preset name is text, not {type(name).__name__}", "name")
+    if PRESET_NAME.fullmatch(name):   # fullmatch: "$" would also match before a trailing newline
+        return name
+    if not name.strip():
+        raise ConfigError("a preset needs a name (it is blank)", "name")
+    if len(name) > MAX_PRESET_NAME:
+        raise ConfigError(f"a preset name is at most {MAX_PRESET_NAME} characters; this one has {len(name)}", "name")
+    bad = next((c for c in name if ord(c) < 32 or 127 <= ord(c) < 160), None)
+    if bad is not None:
+        raise ConfigError(f"a preset name must not contain control characters (it has U+{ord(bad):04X})", "name")
+    if name != name.strip():
+        raise ConfigError("a preset name must not start or end with a space", "name")
+    raise ConfigError(f"a preset name is letters, digits, space, '_', '.', '-', starting with a letter or digit "
+                      f"(not {name[:80]!r})", "name")
+
+
+def _stored_name(name) -> None:
+    """Going to or deleting a preset takes any name one is stored under, even one the rule now refuses."""
+    if not isinstance(name, str) or not name:
+        raise ConfigError("name the preset", "name")
+
+
 @dataclass(frozen=True)
 class GotoPreset:
     name: str
     speed: SetSpeed | None = None       # as Move's
 
     def __post_init__(self):
+        _stored_name(self.name)
         _speed(self.speed)
 
 
 @dataclass(frozen=True)
 class SavePreset:
-    """Save a preset: the given axes, the current position for an axis given as None."""
+    """Save a preset: the given axes, the current position for an axis given as None.
+
+    At most :data:`MAX_PRESETS` per head; a new one's name passes :func:`check_preset_name`.
+    """
     name: str
     pan: Axis | None = None
     tilt: Axis | None = None
+
+    def __post_init__(self):
+        check_preset_name(self.name)
 
 
 @dataclass(frozen=True)
 class DeletePreset:
     name: str
+
+    def __post_init__(self):
+        _stored_name(self.name)
 
 
 @dataclass(frozen=True)
@@ -428,8 +479,9 @@ ROLES_BY_COMMAND: dict[type, str] = {
 
 
 def required_role(command) -> str:
-    """The least role that may give ``command`` (viewer < operator < admin)."""
+    """The least role that may give ``command`` (or a command of that class): viewer < operator < admin."""
+    cls = command if isinstance(command, type) else type(command)
     try:
-        return ROLES_BY_COMMAND[type(command)]
+        return ROLES_BY_COMMAND[cls]
     except KeyError:
-        raise ConfigError(f"not a head command: {type(command).__name__}", "command") from None
+        raise ConfigError(f"not a head command: {cls.__name__}", "command") from None

@@ -28,11 +28,12 @@ import time
 from . import commands as C
 from . import nominal, targets, view
 from .angles import JOG_MAX_DEG_S, Angles
-from .errors import (CommandTimeout, ConfigError, Duplicate, Expired, Forbidden, Superseded, UnavailableError,
-                     Unsupported)
+from .errors import (CommandTimeout, ConfigError, Duplicate, Expired, Superseded, TooMany,
+                     UnavailableError, Unsupported)
 from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOutcome, PresetOutcome, RunOutcome,
                        SpeedOutcome, VelocityOutcome)
 from .pointing import Pointing
+from .roles import require_role
 from .runs import check_result, run_view, start_run
 from .worker import ARRIVAL
 
@@ -40,7 +41,6 @@ log = logging.getLogger("pantilt.core")
 
 COMMAND_WAIT_S = 10.0      # how long a caller waits for its command to reach the wire
 REQUEST_ID_TTL_S = 600.0   # a request_id is remembered (in the store: through restarts) this long
-RANK = {"viewer": 0, "operator": 1, "admin": 2}
 IMAGE_SIZE_WAIT_S = 3.0    # head_info_async: how long a door waits for the camera's first image
 
 
@@ -274,9 +274,7 @@ class Control(Pointing):
     # -- rules every command passes ------------------------------------------------------------------
     def authorise(self, who, command) -> None:
         """Forbidden unless ``who`` holds the role the core requires for ``command`` (``required_role``)."""
-        need = C.required_role(command)
-        if who is None or RANK.get(getattr(who, "role", None), -1) < RANK[need]:
-            raise Forbidden(f"this needs the {need} role; the caller has {getattr(who, 'role', None)}")
+        require_role(who, C.required_role(command))
 
     def _admit(self, head_id: str, meta: C.Meta) -> None:
         """Expired, duplicated and halted-since-arrival commands are refused here, before anything is queued.
@@ -501,9 +499,18 @@ class Control(Pointing):
                                            f"{axis}_deg")
             values[axis] = steps
         w.check_target(values["pan"], values["tilt"])   # a preset one can never go to is refused now
-        p = await self._store_write(self.service.store.save_preset, w.id, cmd.name, values["pan"], values["tilt"])
+        p = await self._store_write(self._save_capped, w.id, cmd.name, values["pan"], values["tilt"])
         await self._record(who, w.id, "preset_save", {"name": cmd.name, **values}, meta)
         return self._preset_outcome(a, p)
+
+    def _save_capped(self, head_id: str, name: str, pan: int, tilt: int) -> dict:
+        """Save a preset unless it would be one more than a head keeps (on the store's thread: the count and
+        the write in order with other saves)."""
+        names = {p["name"] for p in self.service.store.list_presets(head_id)}
+        if name not in names and len(names) >= C.MAX_PRESETS:
+            raise TooMany(f"head {head_id} has {len(names)} presets, as many as it keeps; delete one first "
+                          "(saving under an existing name replaces that one)")
+        return self.service.store.save_preset(head_id, name, pan, tilt)
 
     async def _delete_preset(self, w, cmd: C.DeletePreset, who, meta) -> DeletedOutcome:
         await self._store_write(self.service.store.delete_preset, w.id, cmd.name)
@@ -596,7 +603,7 @@ class Control(Pointing):
                                                                                         "baseline_taken")}})
         return out
 
-    def _need(self, who, role: str) -> None:
-        if who is None or RANK.get(getattr(who, "role", None), -1) < RANK[role]:
-            raise Forbidden(f"this needs the {role} role; the caller has {getattr(who, 'role', None)}")
+    @staticmethod
+    def _need(who, role: str) -> None:
+        require_role(who, role)
 

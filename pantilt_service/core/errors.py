@@ -13,7 +13,7 @@ from calibration.errors import CalibrationError, ConfigError, PanTiltError, Poin
 from drivers.errors import CommandTimeout, LimitError, ProtocolError, UnavailableError, UnitError
 
 __all__ = ["PanTiltError", "NotFound", "Unauthorized", "Forbidden", "BusyError", "NoCalibration", "Unsupported",
-           "Superseded", "Expired", "Duplicate", "CalibrationCancelled", "LimitError", "PointingError",
+           "Superseded", "Expired", "Duplicate", "TooMany", "CalibrationCancelled", "LimitError", "PointingError",
            "CalibrationError", "ConfigError", "CommandTimeout", "UnavailableError", "UnitError", "ProtocolError",
            "error_kind", "KINDS"]
 
@@ -54,6 +54,10 @@ class Duplicate(PanTiltError):
     """A second command with a ``Meta.request_id`` already seen for the head: never executed."""
 
 
+class TooMany(PanTiltError):
+    """Something a head keeps a bounded number of (its presets) is full: remove one first."""
+
+
 class CalibrationCancelled(CalibrationError):
     """A calibration run was cancelled (by a caller, or by the service stopping); nothing was solved."""
 
@@ -68,6 +72,7 @@ KINDS: list[tuple[type[BaseException], str]] = [
     (Superseded, "superseded"),
     (Expired, "expired"),
     (Duplicate, "duplicate"),
+    (TooMany, "too_many"),
     (LimitError, "limit"),
     (Unsupported, "unsupported"),
     (PointingError, "pointing"),

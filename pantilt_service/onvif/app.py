@@ -29,6 +29,8 @@ from starlette.routing import Route
 
 from ..auth import Principal
 from ..core.commands import Meta, required_role
+from ..core.errors import Forbidden
+from ..core.roles import require_role
 from . import device as device_ops
 from . import media as media_ops
 from . import ptz as ptz_ops
@@ -92,10 +94,10 @@ class Call:
         if self.who is None:
             raise SoapFault("this operation needs a WS-UsernameToken (PasswordDigest) of an [[onvif.users]] entry",
                             subcodes=("ter:NotAuthorized",), kind="unauthorized")
-        if not self.who.at_least(role):
-            raise SoapFault(f"this needs the {role} role; user {self.who.name} has {self.who.role}",
-                            subcodes=("ter:NotAuthorized",), kind="forbidden")
-        return self.who
+        try:
+            return require_role(self.who, role, f"user {self.who.name}")
+        except Forbidden as e:
+            raise fault_for(e) from None
 
     def head(self, path: str = "tptz:ProfileToken") -> str:
         """The head a profile (or node / configuration) token names: tokens are head ids."""

@@ -13,16 +13,15 @@ from __future__ import annotations
 
 from datetime import datetime, timezone
 
-from ..core.commands import (Axis, CenterFov, DeletePreset, GotoPreset, Halt, Home, Move, SavePreset, SetSpeed,
-                             Velocity, required_role)
-from ..schemas import PRESET_NAME
+from ..core.commands import (DEADMAN_RANGE_S, MAX_PRESETS, Axis, CenterFov, DeletePreset, GotoPreset, Halt, Home, Move, SavePreset,
+                             SetSpeed, Velocity, required_role)
+from ..core.errors import ConfigError
 from . import spaces as S
 from .faults import SoapFault, fault_for
 from .soap import NS, el, format_duration, parse_bool, parse_duration, parse_float, q, text_of
 
 DEFAULT_TIMEOUT_S = 5.0       # a ContinuousMove without Timeout stops after this (DefaultPTZTimeout)
-TIMEOUT_RANGE_S = (0.1, 10.0)  # what the core's dead-man takes
-MAX_PRESETS = 100
+TIMEOUT_RANGE_S = DEADMAN_RANGE_S  # the core's dead-man range, advertised as PTZTimeout
 
 
 def _range(tag: str, lo, hi):
@@ -259,19 +258,20 @@ async def continuous_move(call):
     x, y, space = _pan_tilt(call, "Velocity")
     timeout = text_of(call.op, "tptz:Timeout")
     timeout_s = DEFAULT_TIMEOUT_S if not timeout else parse_duration(timeout, "Timeout")
-    if not TIMEOUT_RANGE_S[0] <= timeout_s <= TIMEOUT_RANGE_S[1]:
-        raise SoapFault(f"Timeout {timeout} is outside this head's PT{TIMEOUT_RANGE_S[0]:g}S..PT{TIMEOUT_RANGE_S[1]:g}S",
-                        subcodes=("ter:InvalidArgVal", "ter:TimeoutNotSupported"))
     if space in (None, S.VELOCITY_GENERIC):
         top = call.control.head_info(head).max_speed_deg_s
         sx, sy = _signs(call, head)
         a = call.control.angles(head)
-        cmd = Velocity(pan_deg_s=S.generic_velocity_deg_s(x, top, sx, a.pan_scale),
-                       tilt_deg_s=S.generic_velocity_deg_s(y, top, sy, a.tilt_scale), timeout_s=timeout_s)
-    elif space == S.VELOCITY_DEGREES:
-        cmd = Velocity(pan_deg_s=x, tilt_deg_s=y, timeout_s=timeout_s)
-    else:
+        x, y = S.generic_velocity_deg_s(x, top, sx, a.pan_scale), S.generic_velocity_deg_s(y, top, sy, a.tilt_scale)
+    elif space != S.VELOCITY_DEGREES:
         raise _unknown_space(space, (S.VELOCITY_GENERIC, S.VELOCITY_DEGREES))
+    try:
+        cmd = Velocity(pan_deg_s=x, tilt_deg_s=y, timeout_s=timeout_s)
+    except ConfigError as e:
+        if e.key != "timeout_s":
+            raise fault_for(e) from None
+        raise SoapFault(f"Timeout {timeout} is outside this head's PT{TIMEOUT_RANGE_S[0]:g}S..PT{TIMEOUT_RANGE_S[1]:g}S",
+                        subcodes=("ter:InvalidArgVal", "ter:TimeoutNotSupported")) from None
     await call.run(head, cmd, limit="ter:InvalidVelocity")
     return el("tptz:ContinuousMoveResponse")
 
@@ -291,11 +291,12 @@ async def stop(call):
 
 # -- presets ------------------------------------------------------------------------------------------
 
-def _preset_name(name: str, what: str) -> str:
-    if not PRESET_NAME.match(name):
-        raise SoapFault(f"{what} {name[:80]!r}: a preset name is 1-64 letters, digits, space, '_', '.', '-' "
-                        "starting with a letter or digit", subcodes=("ter:InvalidArgVal", "ter:InvalidPresetName"))
-    return name
+def _new_preset(name: str) -> SavePreset:
+    """The core's command, its name refused with ONVIF's own subcode for a bad preset name."""
+    try:
+        return SavePreset(name)
+    except ConfigError as e:
+        raise SoapFault(f"PresetName: {e}", subcodes=("ter:InvalidArgVal", "ter:InvalidPresetName")) from None
 
 
 async def get_presets(call):
@@ -312,6 +313,7 @@ async def get_presets(call):
 
 async def set_preset(call):
     head = call.head()
+    call.require(required_role(SavePreset))
     name = text_of(call.op, "tptz:PresetName") or None
     token = text_of(call.op, "tptz:PresetToken") or None
     existing = {p.name for p in call.control.presets(head)}
@@ -331,11 +333,7 @@ async def set_preset(call):
         while f"preset-{n}" in existing:
             n += 1
         name = f"preset-{n}"
-    _preset_name(name, "PresetName")
-    if token is None and len(existing) >= MAX_PRESETS:
-        raise SoapFault(f"head {head} has {MAX_PRESETS} presets already", code="Receiver",
-                        subcodes=("ter:Action", "ter:TooManyPresets"), http_status=409)
-    out = await call.run(head, SavePreset(name))
+    out = await call.run(head, _new_preset(name))
     return el("tptz:SetPresetResponse", el("tptz:PresetToken", text=out.name))
 
 

@@ -5,16 +5,16 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Path, Response, status
-from pydantic import AfterValidator
 
 from ...core.commands import DeletePreset, GotoPreset
-from ...schemas import ErrorOut, MoveOut, PresetIn, PresetOut, check_preset_name
+from ...schemas import ErrorOut, MoveOut, PresetIn, PresetOut
 from ..deps import ControlDep, HeadDep, OperatorDep, ViewerDep
 from .moves import ERRORS
 
 router = APIRouter(tags=["presets"])
 
-PresetName = Annotated[str, Path(min_length=1, max_length=64), AfterValidator(check_preset_name)]
+# any name a preset is stored under: one saved under a rule since tightened can still be gone to and deleted
+PresetName = Annotated[str, Path(min_length=1)]
 
 
 @router.get("/heads/{head_id}/presets", response_model=list[PresetOut], responses={404: {"model": ErrorOut}})
