@@ -93,9 +93,10 @@ def run(args) -> int:
     try:
         with local_control(config, head.id) as (control, service):
             kept = None
-            if intrinsics is not None:   # the run keeps a stored calibration's intrinsics: store the file's
-                kept = service.store_calibration(head.id, {**intrinsics, "head": head.id}, source=str(args.intrinsics),
-                                                 activate=False)
+            if intrinsics is not None:   # the run keeps a stored calibration's intrinsics: store the file's,
+                # through the checks REST's upload makes (another head's camera is not this one's)
+                kept = control.upload_calibration(head.id, intrinsics, cli_principal(), CLI_META, activate=False,
+                                                  source=str(args.intrinsics))["id"]
             control.listen(on_event)
             # the one run-start path the API uses too: camera, plan from ranges within the limits, intrinsics
             start = StartRun(pan_range_deg=None if args.pan_range is None else tuple(args.pan_range),

@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from calibration.result import model_from_result, read_result
+    from calibration.result import read_result
 
     from ..config import load_config
     from ..core.commands import Point
@@ -45,16 +45,14 @@ def run(args) -> int:
     if not args.timeout > 0:
         raise ConfigError("--timeout must be positive", "timeout")
     result = read_result(args.calibration)
-    if result.get("head") not in (None, "", head.id):
-        raise ConfigError(f"the calibration {args.calibration} is for head '{result['head']}', not '{head.id}'",
-                          "calibration")
-    model = model_from_result(result)
 
     cmd = Point(tuple(args.world), None if args.pixel is None else tuple(args.pixel), move=not args.dry_run)
     with local_control(config, head.id) as (control, service):
         w = service.worker(head.id)
-        # the file's calibration is the one the core points with (within the limits the service keeps to)
-        service.store_calibration(head.id, result, source=str(args.calibration), activate=True)
+        # the file's calibration is the one the core points with (within the limits the service keeps to),
+        # through the checks REST's upload makes
+        control.upload_calibration(head.id, result, cli_principal(), CLI_META, source=str(args.calibration))
+        model = service.model(head.id)
         current = w.wait_idle(args.timeout)
         out = control.execute_sync(head.id, cmd, cli_principal(), CLI_META)
         final = w.wait_idle(args.timeout) if not args.dry_run else current

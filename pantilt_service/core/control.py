@@ -571,9 +571,12 @@ class Control(Pointing):
         self._audit(who, w.id, "activate", {"calibration": row["id"]}, meta)
         return row
 
-    def upload_calibration(self, head_id: str, result: dict, who, meta: C.Meta = C.Meta()) -> dict:
-        """Store a section 4 result and make it active (admin), refused (ConfigError naming the field) unless
-        plausible, this head's, and usable as a model; nothing is stored when refused. Its stored row."""
+    def upload_calibration(self, head_id: str, result: dict, who, meta: C.Meta = C.Meta(), *, activate: bool = True,
+                           source: str = "upload") -> dict:
+        """Store a section 4 result (admin), active unless ``activate`` is False (the CLI keeping a file's
+        intrinsics for a run); refused (ConfigError naming the field) unless plausible, this head's, and
+        usable as a model; nothing is stored when refused. Its stored row. Every door that brings a
+        calibration from outside (REST's PUT, the CLI's files) comes through here."""
         w = self.service.worker(head_id)
         self._need(who, "admin")
         check_result(result)
@@ -585,8 +588,9 @@ class Control(Pointing):
             model_from_result(result)
         except (KeyError, TypeError, ValueError, IndexError) as e:
             raise ConfigError(f"the calibration can't be used: {e}", "calibration") from None
-        cid = self.service.store_calibration(w.id, result, source="upload", activate=True)
-        self._audit(who, w.id, "activate", {"calibration": cid, "uploaded": True}, meta)
+        cid = self.service.store_calibration(w.id, result, source=source, activate=activate)
+        self._audit(who, w.id, "activate" if activate else "calibration_stored", {"calibration": cid, "uploaded": True,
+                                                                                  "source": source}, meta)
         return self.service.store.get_calibration(cid)
 
     def verifications(self, head_id: str, limit: int = 200) -> list[dict]:

@@ -102,3 +102,21 @@ def test_the_dead_man_range_is_the_cores_on_every_door(device, timeout_s):
         r = device.live.client.post(f"/heads/{device.head}/velocity", json={"pan_deg_s": 0.0, "timeout_s": ok})
         assert r.status_code == 202, r.text
     device.live.client.post(f"/heads/{device.head}/halt")
+
+
+def test_roles_are_ranked_and_preset_names_ruled_in_one_place():
+    """viewer < operator < admin is ranked once (core/roles.py) and the preset-name pattern is written once
+    (core/commands.py): a door with its own copy drifts from the others, as ONVIF's re.match did."""
+    import re
+    from pathlib import Path
+    pkg = Path(__file__).resolve().parents[2] / "pantilt_service"
+    rank_tables, name_rules = [], []
+    for f in sorted(pkg.rglob("*.py")):
+        text = f.read_text()
+        where = f.relative_to(pkg).as_posix()
+        if re.search(r"^\s*RANK\s*[:=]", text, re.M) or re.search(r"""["']viewer["']\s*:\s*0""", text):
+            rank_tables.append(where)
+        if "[A-Za-z0-9 _." in text:
+            name_rules.append(where)
+    assert rank_tables == ["core/roles.py"]
+    assert name_rules == ["core/commands.py"]
