@@ -8,7 +8,10 @@ A credential in a URL ends up in access logs, proxy logs and browser history,
 so only the routes a browser can't send a header to (event streams, the jog
 socket, images) take one, and there preferably a *ticket*: a random string
 from ``POST /api/v1/tickets`` (sent with the bearer header) that carries the
-token's role, opens one such URL within ``TICKET_TTL_S`` and is then spent.
+token's role, opens one such URL within ``TICKET_TTL_S`` and is then spent. A
+ticket is for what it was asked for (a :class:`Purpose`: one path, or one kind of
+URL: event streams, the jog socket, snapshots and images, MJPEG streams) and opens
+nothing else, so one read from a log or a page's history can't be spent elsewhere.
 A token or ticket never appears in a log line or an error message: every log
 record of the process is redacted as it is made (:func:`install_log_redaction`).
 """
@@ -27,10 +30,20 @@ from dataclasses import dataclass
 from urllib.parse import unquote
 
 from .config import TokenConfig
-from .core.errors import Unauthorized
+from .core.errors import ConfigError, Unauthorized
 from .core.roles import allows, require_role
 TICKET_TTL_S = 60.0
 MAX_TICKETS = 10_000   # outstanding at once; the oldest goes first (a token holder asking in a loop)
+
+#: the URLs that take a ticket, by kind (what ``POST /tickets`` is asked for)
+TICKET_KINDS: dict[str, str] = {
+    "events": r"/api/v1/(?:events|calibrations/[^/]+/events)",
+    "jog": r"/api/v1/heads/[^/]+/jog",
+    "snapshot": r"/api/v1/(?:heads/[^/]+/snapshot|calibrations/[^/]+/stations/[^/]+/image)",
+    "stream": r"/api/v1/heads/[^/]+/stream\.mjpeg",
+}
+URL_CREDENTIAL_PATHS = re.compile("|".join(f"(?:{p})" for p in TICKET_KINDS.values()))
+DEFAULT_TICKET_KIND = "events"   # what a ticket asked for without saying opens (the dashboard's first use)
 
 URL_REFUSED = ("a token or ticket in the URL is refused on this route: URLs are kept in access logs, proxy "
                "logs and browser history. Send 'Authorization: Bearer TOKEN' (only event streams, the jog "
@@ -80,34 +93,72 @@ def presented(headers, query_params) -> Presented:
     return Presented(bearer, bool(h), tuple(tokens), tuple(tickets))
 
 
+@dataclass(frozen=True)
+class Purpose:
+    """What a ticket opens: exactly ``path``, or any URL of ``kind`` (a key of :data:`TICKET_KINDS`)."""
+    kind: str | None = None
+    path: str | None = None
+
+    @classmethod
+    def of(cls, kind: str | None = None, path: str | None = None) -> "Purpose":
+        """The purpose a caller asked for; ConfigError (a 422) naming what is wrong with it."""
+        if kind is not None and path is not None:
+            raise ConfigError("say what the ticket is for with kind or path, not both", "kind")
+        if path is not None:
+            path = path.split("?", 1)[0]
+            if not URL_CREDENTIAL_PATHS.fullmatch(path):
+                raise ConfigError(f"{path[:200]!r} takes the Authorization header, not a ticket: tickets are for "
+                                  f"{', '.join(TICKET_KINDS)} URLs under /api/v1", "path")
+            return cls(path=path)
+        kind = DEFAULT_TICKET_KIND if kind is None else kind
+        if kind not in TICKET_KINDS:
+            raise ConfigError(f"a ticket is for one of {', '.join(TICKET_KINDS)}, not {str(kind)[:40]!r}", "kind")
+        return cls(kind=kind)
+
+    def opens(self, path: str | None) -> bool:
+        if path is None:
+            return False
+        if self.path is not None:
+            return path == self.path
+        return re.fullmatch(TICKET_KINDS[self.kind], path) is not None
+
+    def __str__(self) -> str:
+        return self.path if self.path is not None else f"{self.kind} URLs"
+
+
 class Tickets:
-    """One-use tickets for URLs, each carrying the role of the token that asked for it."""
+    """One-use tickets for URLs, each carrying the role of the token that asked for it and its purpose."""
 
     def __init__(self, ttl_s: float = TICKET_TTL_S, clock=time.monotonic):
         self.ttl_s, self._clock = ttl_s, clock
-        self._live: collections.OrderedDict[bytes, tuple[float, Principal]] = collections.OrderedDict()
+        self._live: collections.OrderedDict[bytes, tuple[float, Principal, Purpose]] = collections.OrderedDict()
         self._lock = threading.Lock()
 
     @staticmethod
     def _key(ticket: str) -> bytes:   # looked up by digest: the dict never compares secrets
         return hashlib.sha256(ticket.encode("utf-8", "surrogateescape")).digest()
 
-    def issue(self, who: Principal) -> str:
+    def issue(self, who: Principal, purpose: Purpose = Purpose(DEFAULT_TICKET_KIND)) -> str:
         ticket = secrets.token_urlsafe(24)
         now = self._clock()
         with self._lock:
             while self._live and (len(self._live) >= MAX_TICKETS or next(iter(self._live.values()))[0] <= now):
                 self._live.popitem(last=False)
-            self._live[self._key(ticket)] = (now + self.ttl_s, who)
+            self._live[self._key(ticket)] = (now + self.ttl_s, who, purpose)
         return ticket
 
-    def redeem(self, ticket: str) -> Principal:
+    def redeem(self, ticket: str, path: str | None) -> Principal:
+        """The ticket's principal if it opens ``path``; spent either way (one seen on the wrong URL has leaked)."""
         with self._lock:
             entry = self._live.pop(self._key(ticket), None)
         if entry is None or entry[0] <= self._clock():
             raise Unauthorized(f"the ticket is not valid: unknown, used or expired (a ticket opens one URL "
                                f"within {self.ttl_s:g} s; ask POST /api/v1/tickets for another)")
-        return entry[1]
+        _, who, purpose = entry
+        if not purpose.opens(path):
+            raise Unauthorized(f"the ticket was issued for {purpose}, not for {str(path)[:200]}; ask POST "
+                               "/api/v1/tickets for one with this URL's path (or its kind)")
+        return who
 
 
 class Auth:
@@ -134,9 +185,10 @@ class Auth:
             raise Unauthorized("the bearer token is not valid")
         return found
 
-    def principal(self, headers, query_params, *, url_ok: bool) -> Principal:
-        """Who makes a request; ``url_ok``: the route takes ``?ticket=`` / ``?token=`` (a browser can't
-        send it a header). The header wins over the URL; a URL credential elsewhere is refused."""
+    def principal(self, headers, query_params, *, url_ok: bool, path: str | None = None) -> Principal:
+        """Who makes a request to ``path``; ``url_ok``: the route takes ``?ticket=`` / ``?token=`` (a browser
+        can't send it a header). The header wins over the URL; a URL credential elsewhere is refused; a
+        ticket opens only the path or kind it was issued for."""
         p = presented(headers, query_params)
         if p.in_url and not url_ok:
             raise Unauthorized(URL_REFUSED)
@@ -147,7 +199,7 @@ class Auth:
         if len(p.tokens) + len(p.tickets) > 1:
             raise Unauthorized("the URL carries more than one token or ticket; give one")
         if p.tickets:
-            return self.tickets.redeem(p.tickets[0])
+            return self.tickets.redeem(p.tickets[0], path)
         return self.identify(p.tokens[0] if p.tokens else None)
 
     @staticmethod
@@ -157,12 +209,13 @@ class Auth:
     def require(self, token: str | None, role: str) -> Principal:
         return self.allow(self.identify(token), role)
 
-    def require_from(self, headers, query_params, role: str, *, url_ok: bool) -> Principal | None:
+    def require_from(self, headers, query_params, role: str, *, url_ok: bool, path: str | None = None
+                     ) -> Principal | None:
         """:meth:`principal` and the role check; None when nothing is presented and tokens are required
         (the jog socket then takes the token from its first message)."""
         if self._entries and not presented(headers, query_params).any:
             return None
-        return self.allow(self.principal(headers, query_params, url_ok=url_ok), role)
+        return self.allow(self.principal(headers, query_params, url_ok=url_ok, path=path), role)
 
 
 # -- logs ----------------------------------------------------------------------------------------------

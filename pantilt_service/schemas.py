@@ -429,10 +429,20 @@ class WhoAmI(BaseModel):
     name: str
 
 
+class TicketIn(StrictIn):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"path": "/api/v1/heads/ptu1/jog"}, {"kind": "events"}]})
+    kind: Literal["events", "jog", "snapshot", "stream"] | None = Field(
+        None, description="any URL of this kind (without kind or path: events)")
+    path: str | None = Field(None, max_length=512, description="this URL's path only (a query is ignored)")
+
+
 class TicketOut(BaseModel):
-    ticket: str = Field(description="use as ?ticket= on an event stream, the jog socket or an image, once")
+    ticket: str = Field(description="use as ?ticket= on the URL it was asked for, once")
     role: Literal["viewer", "operator", "admin"]
     expires_in_s: float
+    kind: str | None = Field(None, description="the kind of URL it opens (or null: only path)")
+    path: str | None = Field(None, description="the one path it opens (or null: any URL of kind)")
 
 
 class HealthOut(BaseModel):

@@ -6,13 +6,12 @@ where a halt would wait behind whatever floods it (issue 17: camera snapshots).
 
 from __future__ import annotations
 
-import re
 from typing import Annotated
 
 from fastapi import Depends, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from ..auth import Principal, Unauthorized
+from ..auth import URL_CREDENTIAL_PATHS, Principal, Unauthorized
 from ..core.control import Control
 from ..core.errors import NotFound
 from ..core.service import Service
@@ -24,8 +23,7 @@ _bearer = HTTPBearer(auto_error=False, description="a token from the configurati
 
 # the routes a browser opens without being able to send a header (EventSource, WebSocket, <img>):
 # only these take ?ticket= (or ?token=); everywhere else a credential in the URL is refused
-URL_CREDENTIAL_PATHS = re.compile(r"/api/v1/(?:events|calibrations/[^/]+/events|calibrations/[^/]+/stations/[^/]+/image"
-                                  r"|heads/[^/]+/(?:jog|snapshot|stream\.mjpeg))")
+# (auth.TICKET_KINDS: the same paths, by the kind a ticket is asked for)
 
 
 async def get_service(request: Request) -> Service:
@@ -58,7 +56,8 @@ def caller(request: Request) -> Principal:
         return known
     url_ok = URL_CREDENTIAL_PATHS.fullmatch(request.url.path) is not None
     try:
-        known = request.app.state.auth.principal(request.headers, request.query_params, url_ok=url_ok)
+        known = request.app.state.auth.principal(request.headers, request.query_params, url_ok=url_ok,
+                                                 path=request.url.path)
     except Unauthorized as e:
         request.state.principal = e
         raise

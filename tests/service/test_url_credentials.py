@@ -36,8 +36,9 @@ def secured(sim_factory, serve_factory, config_factory):
     return live
 
 
-def _ticket(live, tok) -> str:
-    r = httpx.post(live.url + "/api/v1/tickets", headers=_auth(tok), timeout=10)
+def _ticket(live, tok, kind=None) -> str:
+    r = httpx.post(live.url + "/api/v1/tickets", headers=_auth(tok), timeout=10,
+                   **({} if kind is None else {"json": {"kind": kind}}))
     assert r.status_code == 201, r.text
     return r.json()["ticket"]
 
@@ -75,7 +76,7 @@ def test_url_routes_take_a_token_or_a_one_use_ticket_of_the_tokens_role(secured)
     snap = f"/heads/{HEAD}/snapshot"
     assert c.get(snap, params={"token": VIEWER}).status_code == 200          # older clients
     assert c.get(f"{snap}?%74oken={VIEWER}").status_code == 200              # the same name, encoded
-    t = _ticket(live, VIEWER)
+    t = _ticket(live, VIEWER, "snapshot")
     r = c.get(snap, params={"ticket": t})
     assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
     r = c.get(snap, params={"ticket": t})                                    # spent
@@ -89,12 +90,12 @@ def test_url_routes_take_a_token_or_a_one_use_ticket_of_the_tokens_role(secured)
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
     ws_url = live.url.replace("http", "ws") + f"/api/v1/heads/{HEAD}/jog"
-    with connect(ws_url + "?ticket=" + _ticket(live, VIEWER)) as ws:
+    with connect(ws_url + "?ticket=" + _ticket(live, VIEWER, "jog")) as ws:
         with pytest.raises(ConnectionClosed) as e:
             ws.send(json.dumps({"pan": 0.5}))
             ws.recv(3)
     assert e.value.rcvd.code == 4403
-    with connect(ws_url + "?ticket=" + _ticket(live, OPERATOR)) as ws:
+    with connect(ws_url + "?ticket=" + _ticket(live, OPERATOR, "jog")) as ws:
         ws.send(json.dumps({"pan": 0.0, "tilt": 0.0}))
         assert json.loads(ws.recv(3))["type"] == "ok"
     # a ticket is asked for with the header; the tickets route itself takes no URL credential
@@ -105,7 +106,7 @@ def test_url_routes_take_a_token_or_a_one_use_ticket_of_the_tokens_role(secured)
     r = c.post("/tickets", headers=_auth(OPERATOR))
     assert r.json()["role"] == "operator" and 0 < r.json()["expires_in_s"] <= 120
     # two credentials in one URL: refused, not guessed between
-    r = c.get(snap, params=[("ticket", _ticket(live, VIEWER)), ("token", VIEWER)])
+    r = c.get(snap, params=[("ticket", _ticket(live, VIEWER, "snapshot")), ("token", VIEWER)])
     assert r.status_code == 401
     c.close()
 
@@ -114,7 +115,7 @@ def test_url_routes_take_a_token_or_a_one_use_ticket_of_the_tokens_role(secured)
 def test_a_ticket_expires(secured):
     live = secured
     live.app.state.auth.tickets.ttl_s = 0.3
-    t = _ticket(live, VIEWER)
+    t = _ticket(live, VIEWER, "snapshot")
     time.sleep(0.5)
     r = httpx.get(live.url + f"/api/v1/heads/{HEAD}/snapshot", params={"ticket": t}, timeout=10)
     assert r.status_code == 401 and "expired" in r.json()["detail"]

@@ -74,7 +74,7 @@ async def jog(ws: WebSocket, head_id: str):
         return
     role = required_role(Velocity())
     try:   # a header or ?ticket= (or ?token=); without either, the first message's token
-        who = auth.require_from(ws.headers, ws.query_params, role, url_ok=True)
+        who = auth.require_from(ws.headers, ws.query_params, role, url_ok=True, path=ws.url.path)
     except (Unauthorized, Forbidden) as e:
         await ws.close(code=4401 if isinstance(e, Unauthorized) else 4403, reason=str(e)[:120])
         return

@@ -24,11 +24,12 @@ export function onUnauthorized(fn) { unauthorizedListeners.push(fn); }
 
 /**
  * path with a one-use ?ticket= for what a browser opens without headers (EventSource): the token
- * itself never goes into a URL, which proxies and logs keep. Without a token, path as it is.
+ * itself never goes into a URL, which proxies and logs keep. The ticket is asked for this path and
+ * opens nothing else. Without a token, path as it is.
  */
 export async function withTicket(path) {
   if (!getToken()) return path;
-  const t = await api("/tickets", { method: "POST" });
+  const t = await api("/tickets", { method: "POST", body: { path: path.split("?")[0] } });
   return path + (path.includes("?") ? "&" : "?") + "ticket=" + encodeURIComponent(t.ticket);
 }
 
