@@ -21,6 +21,7 @@ from .errors import CommandTimeout, PanTiltError, UnavailableError
 log = logging.getLogger("pantilt.heads")
 
 POLL_VELOCITY_S = 0.05   # 20 Hz while a continuous move runs: it is stopped before a limit from these reads
+REST_WAIT_S = 3.0        # a halted move's move_aborted waits at most this long for a read of the head at rest
 
 
 @dataclass
@@ -85,8 +86,7 @@ class Polling:
             self._observe("halt", t0)
         log.warning("head %s was found moving at start-up, not commanded by this service: halted", self.id)
         self._fast_until = time.monotonic() + 2.0
-        self.bus.publish({"type": "move_aborted", "head": self.id, "reason": "found moving at start-up",
-                          "position_steps": [s.pan_steps, s.tilt_steps]})
+        self._abort_move("found moving at start-up", always=True)
 
     def _guard_limits(self, p: int, t: int, speeds: tuple[float, float]) -> None:
         """During a continuous move: stop each axis that could no longer stop inside its limit."""
@@ -132,6 +132,7 @@ class Polling:
     # -- moves and polling -------------------------------------------------------------------------
     def _started(self, kind, pan, tilt, velocity=None) -> None:
         self._moves_sent += 1
+        self._publish_rest(force=True)   # a halted move's end, before the next move's start
         if self._move is not None:
             self._end_move("move_aborted", "superseded")
         if kind != "velocity" and self._deadline is not None:
@@ -146,6 +147,39 @@ class Polling:
             ev["target_steps"] = [pan, tilt]
         self.bus.publish(ev)
 
+    def _abort_move(self, reason: str, *, always: bool = False) -> None:
+        """A halted move (or one found running) ends now; its ``move_aborted`` goes out once a poll begun
+        after the halt sees the head at rest, with where it came to rest: the last read before the halt
+        lags the head, and the head brakes on after it."""
+        m, self._move = self._move, None
+        if m is None and not always:
+            return
+        ev = {"type": "move_aborted", "head": self.id, "reason": reason}
+        if m is not None:
+            ev["kind"] = m["kind"]
+            if m["kind"] != "velocity":
+                ev["target_steps"] = list(m["target"])
+        with self._cond:
+            earlier, self._resting = self._resting, (time.monotonic(), ev)
+        if earlier is not None:   # halted again while braking: the first halt's move ended here
+            s = self.state()
+            self.bus.publish({**earlier[1], "position_steps": [s.pan_steps, s.tilt_steps]})
+
+    def _publish_rest(self, poll_started: float | None = None, moving: bool = True, *, force: bool = False) -> None:
+        """The pending ``move_aborted`` with the position just read, when that read says the head rests
+        (or it waited ``REST_WAIT_S``, or ``force``: a new move, a fault)."""
+        with self._cond:
+            pending = self._resting
+            if pending is None:
+                return
+            since, ev = pending
+            if not force and (poll_started is None or poll_started < since
+                              or (moving and time.monotonic() - since < REST_WAIT_S)):
+                return
+            self._resting = None
+        s = self.state()
+        self.bus.publish({**ev, "position_steps": [s.pan_steps, s.tilt_steps]})
+
     def _end_move(self, kind: str, reason: str) -> None:
         m, self._move = self._move, None
         if kind == "move_aborted" and m is None:
@@ -159,7 +193,7 @@ class Polling:
         self.bus.publish(ev)
 
     def _poll(self) -> None:
-        self._last_poll = time.monotonic()
+        self._last_poll = started = time.monotonic()
         t0 = time.perf_counter()
         try:
             source = position_source(self.unit)
@@ -192,6 +226,7 @@ class Polling:
         # back after a fault (which leaves the position unknown); a silent unit's "unknown" is no fault
         if not was.connected or (was.position_source == "unknown" and was.error is not None):
             self.bus.publish({"type": "link_up", "head": self.id})
+        self._publish_rest(started, moving)
         if self.metrics is not None and self.unit is not None:
             self.metrics.reconnects.labels(self.id).set(self.unit.health().reconnects)
         m = self._move
@@ -219,6 +254,7 @@ class Polling:
         was = self.state()
         self._set_state(connected=False if isinstance(e, (UnavailableError, CommandTimeout)) else was.connected,
                         position_source="unknown", error=str(e))
+        self._publish_rest(force=True)
         if self._move is not None:
             self._end_move("move_aborted", f"link: {e}")
         if was.connected:

@@ -98,6 +98,7 @@ class HeadWorker(Polling):
         self._resolution = None
         self._move: dict | None = None      # the move in flight: {"kind", "target", "t0", "seen_moving"}
         self._deadline: float | None = None  # dead-man of the velocity move in flight (monotonic)
+        self._resting: tuple[float, dict] | None = None   # a halted move's move_aborted, waiting for the head to rest
         self._fast_until = 0.0
         self._last_poll = 0.0
         self._poll_s = 0.05                 # how long a poll takes (smoothed): the reads lag the head by it
@@ -275,8 +276,8 @@ class HeadWorker(Polling):
         finally:
             self._observe("halt", t0)
         self._deadline = None
-        self._end_move("move_aborted", reason)
         self._fast_until = time.monotonic() + 2.0
+        self._abort_move(reason)
         with self._cond:
             self._cond.notify_all()
 
@@ -306,7 +307,8 @@ class HeadWorker(Polling):
         if not self._unit_ready and time.monotonic() >= self._next_open:
             self._connect()
         now = time.monotonic()
-        fast = self._move is not None or self._deadline is not None or now < self._fast_until
+        fast = self._move is not None or self._deadline is not None or now < self._fast_until \
+            or self._resting is not None
         interval = POLL_VELOCITY_S if self._deadline is not None else POLL_MOVING_S if fast else POLL_IDLE_S
         wait = max(0.0, self._last_poll + interval - now)
         if self._deadline is not None:
