@@ -140,7 +140,7 @@ def check_preset_name(name) -> str:
     if bad is not None:
         raise ConfigError(f"a preset name must not contain control characters (it has U+{ord(bad):04X})", "name")
     if name != name.strip():
-        raise ConfigError("a preset name must not start or end with a space", "name")
+        raise ConfigError("a preset name must not start or end with whitespace", "name")
     raise ConfigError(f"a preset name is letters, digits, space, '_', '.', '-', starting with a letter or digit "
                       f"(not {name[:80]!r})", "name")
 

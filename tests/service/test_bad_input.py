@@ -100,10 +100,12 @@ def test_preset_names_with_control_characters_or_outer_whitespace_are_refused(li
     assert r.status_code == 422, r.text
     assert "name" in r.json()["detail"] and ("control" in r.json()["detail"] or "whitespace" in r.json()["detail"])
     from urllib.parse import quote
+    # going to or deleting takes any name a preset is stored under (tests/service/test_core_rules.py):
+    # this one is not stored, so there is nothing to go to
     for method, path in (("POST", f"/heads/{HEAD}/presets/{quote(name)}/goto"),
                          ("DELETE", f"/heads/{HEAD}/presets/{quote(name)}")):
         r = c.request(method, path)
-        assert r.status_code == 422, (method, path, r.status_code, r.text)
+        assert r.status_code == 404 and r.json()["error"] == "not_found", (method, path, r.status_code, r.text)
     assert [p["name"] for p in c.get(f"/heads/{HEAD}/presets").json()] == ["door"]
     assert c.post(f"/heads/{HEAD}/presets", json={"name": "door 2.b_c-d", "pan_steps": 1, "tilt_steps": 0}
                   ).status_code == 201
