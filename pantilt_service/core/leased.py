@@ -62,8 +62,8 @@ class LeasedUnit:
         """``PanTiltUnit.wait``; a halt (``POST /halt``) that stopped the move meanwhile ends the run."""
         pos = PanTiltUnit.wait(self, *args, **kwargs)
         if self._w.halt_count != self._halts and not (self._cancel is not None and self._cancel.is_set()):
-            raise CalibrationError(f"the head was halted (POST /heads/{self._w.id}/halt) during the run's move, at "
-                                   f"({pos[0]}, {pos[1]}) steps: the run stops there; start a new one")
+            raise CalibrationError(f"the head was halted during the run's move, at ({pos[0]}, {pos[1]}) steps: "
+                                   "the run stops there; start a new one")
         return pos
 
     def velocity(self, pan=0.0, tilt=0.0):

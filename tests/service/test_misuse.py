@@ -240,6 +240,7 @@ def test_a_halt_during_a_run_ends_it_saying_it_was_halted(serve_head):
         time.sleep(0.05)
     assert run["state"] == "failed", run
     assert "halt" in run["error"] and "obstacle" not in run["error"], run["error"]
+    assert "POST /" not in run["error"], "a route is no word an operator (or an ONVIF, MQTT user) halted by"
     assert sim.sim.head.wait_idle(3)
     at = sim.true_steps()
     time.sleep(0.5)
