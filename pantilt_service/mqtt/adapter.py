@@ -131,9 +131,9 @@ class MqttAdapter:
                 except queue.Empty:
                     break
                 if item is not None:
-                    self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), 503,
-                                {"detail": f"site {self.site} is stopping: the command was not executed",
-                                 "error": "unavailable"})
+                    self._reply(item, wire.request_id_of(item["payload"], item["correlation"]),
+                                *wire.refusal("unavailable", f"site {self.site} is stopping: the command was not "
+                                                             "executed"))
             lane.q.put_nowait(None)
         self._publisher.join(5)
         for lane in self._lanes.values():
@@ -190,18 +190,18 @@ class MqttAdapter:
         lane = self._lanes.get(head)
         rid = wire.request_id_of(item["payload"], item["correlation"])
         if lane is None:
-            return self._reply(item, rid, 404, {"detail": f"no head {head!r} at site {self.site} (heads: "
-                                                          f"{', '.join(self.heads) or 'none'})", "error": "not_found"})
+            return self._reply(item, rid, *wire.refusal("not_found", f"no head {head!r} at site {self.site} (heads: "
+                                                                     f"{', '.join(self.heads) or 'none'})"))
         # a halt after this arrival voids it while it waits in the lane: the core's rule (Meta.halt_count)
         item["halt_count"] = self.control.halt_count(head)
         if verb == "halt":   # also while stopping: a halt always halts
             return self._halt(lane, item)
         if not self._running:
-            return self._reply(item, rid, 503, {"detail": f"site {self.site} is stopping: the command was not "
-                                                          "executed", "error": "unavailable"})
+            return self._reply(item, rid, *wire.refusal("unavailable", f"site {self.site} is stopping: the command "
+                                                                       "was not executed"))
         if not lane.put(item):
-            self._reply(item, rid, 503, {"detail": f"head {head}: {LANE_DEPTH} commands are already waiting; "
-                                                   "this one was not taken", "error": "busy"})
+            self._reply(item, rid, *wire.refusal("busy", f"head {head}: {LANE_DEPTH} commands are already waiting; "
+                                                         "this one was not taken"))
 
     def _answerable(self, response_topic: str) -> bool:
         area = self.topics.reply_area(self.site)

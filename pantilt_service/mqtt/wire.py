@@ -187,6 +187,11 @@ def status_of(kind: str) -> int:
     return wire(kind).mqtt
 
 
+def refusal(kind: str, detail: str) -> tuple[int, dict]:
+    """A refusal the adapter makes itself (no such head, stopping, a full lane): the table's status."""
+    return status_of(kind), {"detail": detail, "error": kind}
+
+
 def ok_status(command) -> int:
     if isinstance(command, C.Halt):
         return 200

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 from datetime import datetime, timezone
 
-from ..core.commands import (DEADMAN_RANGE_S, MAX_PRESETS, Axis, CenterFov, DeletePreset, GotoPreset, Halt, Home, Move, SavePreset,
-                             SetSpeed, Velocity, required_role)
+from ..core.commands import (DEADMAN_RANGE_S, MAX_PRESETS, Axis, CenterFov, DeletePreset, GotoPreset, Halt, Home,
+                             Move, SavePreset, SetSpeed, Velocity, required_role)
 from ..core.errors import ConfigError
 from . import spaces as S
 from .faults import SoapFault, fault_for
@@ -270,7 +270,8 @@ async def continuous_move(call):
     except ConfigError as e:
         if e.key != "timeout_s":
             raise fault_for(e) from None
-        raise SoapFault(f"Timeout {timeout} is outside this head's PT{TIMEOUT_RANGE_S[0]:g}S..PT{TIMEOUT_RANGE_S[1]:g}S",
+        lo, hi = TIMEOUT_RANGE_S
+        raise SoapFault(f"Timeout {timeout} is outside this head's PT{lo:g}S..PT{hi:g}S",
                         subcodes=("ter:InvalidArgVal", "ter:TimeoutNotSupported")) from None
     await call.run(head, cmd, limit="ter:InvalidVelocity")
     return el("tptz:ContinuousMoveResponse")
