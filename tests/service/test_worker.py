@@ -176,8 +176,11 @@ def test_a_head_found_moving_at_start_up_is_stopped(rig):
     wait_for(rig.moving, 2, "the simulated head to move")
     w = rig.worker()
     wait_for(lambda: not rig.moving(), 3, "the worker to stop the head it found moving")
+    # said once a read sees it at rest, with where it came to rest
+    wait_for(lambda: any(e["type"] == "move_aborted" for e in rig.events), 5, "the move_aborted event")
     ev = [e for e in rig.events if e["type"] == "move_aborted"]
-    assert ev and ev[0]["reason"] == "found moving at start-up" and ev[0]["head"] == "ptu1", rig.events
+    assert ev[0]["reason"] == "found moving at start-up" and ev[0]["head"] == "ptu1", rig.events
+    assert ev[0]["position_steps"][0] == pytest.approx(rig.steps()[0], abs=1.0), (ev, rig.steps())
     assert sent(w, "H")
 
 
