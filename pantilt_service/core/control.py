@@ -22,18 +22,18 @@ import collections
 import concurrent.futures
 import dataclasses
 import logging
-import re
 import threading
 import time
 
 from . import commands as C
 from . import nominal, targets, view
 from .angles import JOG_MAX_DEG_S, Angles
-from .errors import (CommandTimeout, ConfigError, Duplicate, Expired, LimitError, Superseded, TooMany,
+from .errors import (CommandTimeout, ConfigError, Duplicate, Expired, Superseded, TooMany,
                      UnavailableError, Unsupported)
 from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOutcome, PresetOutcome, RunOutcome,
                        SpeedOutcome, VelocityOutcome)
 from .pointing import Pointing
+from .refusal_words import limit_in_degrees, schedule_words
 from .roles import require_role
 from .runs import check_result, run_view, start_run
 from .worker import ARRIVAL
@@ -47,32 +47,6 @@ IMAGE_SIZE_WAIT_S = 3.0    # head_info_async: how long a door waits for the came
 
 def _av(a: Angles, axis: str, steps) -> AxisValue:
     return AxisValue(steps, a.deg(axis, steps))
-
-
-def _schedule_words(message: str) -> str:
-    """A schedule refusal as the operator counts: "schedule 2: every '1s' ..." for "schedules[1].every '1s' ..."."""
-    return re.sub(r"\bschedules\[(\d+)\](?:\.(\w+))?",
-                  lambda m: f"schedule {int(m[1]) + 1}" + (f": {m[2]}" if m[2] else ""), message)
-
-
-def _check_degrees(w, a: Angles, axes) -> None:
-    """A target asked for in degrees and outside the limits is refused in degrees (steps beside them):
-    "tilt -80 deg is below the tilt limit -46.6 deg". ``axes``: (axis, Axis or None, target steps)."""
-    lim = w.limits
-    if lim is None:
-        return
-    for axis, ax, steps in axes:
-        if ax is None or ax.deg is None or steps is None:
-            continue
-        lo, hi = getattr(lim, axis)
-        if lo <= steps <= hi:
-            continue
-        dlo, dhi = sorted((a.deg(axis, lo), a.deg(axis, hi)))
-        where = (f"below the {axis} limit {dlo:.1f} deg" if ax.deg < dlo else
-                 f"above the {axis} limit {dhi:.1f} deg" if ax.deg > dhi else
-                 f"just outside the {axis} limits {dlo:.1f} to {dhi:.1f} deg")
-        raise LimitError(f"{axis} {ax.deg:g} deg is {where} (the {axis} limits are {dlo:.1f} to {dhi:.1f} deg, "
-                         f"{lo} to {hi} steps; {ax.deg:g} deg is {steps} steps)", axis, steps, (lo, hi))
 
 
 class Control(Pointing):
@@ -459,7 +433,7 @@ class Control(Pointing):
             else:
                 target.append(a.dsteps(axis, ax.deg) if cmd.relative else a.steps(axis, ax.deg))
         if not cmd.relative:
-            _check_degrees(w, a, (("pan", cmd.pan, target[0]), ("tilt", cmd.tilt, target[1])))
+            limit_in_degrees(w.limits, a, (("pan", cmd.pan, target[0]), ("tilt", cmd.tilt, target[1])))
         detail = {**self._axis_detail(cmd.pan, cmd.tilt), "relative": cmd.relative}
         return await self._send_move(w, a, who, meta, target[0], target[1], relative=cmd.relative, detail=detail,
                                      speed=cmd.speed)
@@ -527,7 +501,7 @@ class Control(Pointing):
                     raise UnavailableError(f"head {w.id}'s {axis} position is unknown; give {axis}_steps or "
                                            f"{axis}_deg")
             values[axis] = steps
-        _check_degrees(w, a, (("pan", cmd.pan, values["pan"]), ("tilt", cmd.tilt, values["tilt"])))
+        limit_in_degrees(w.limits, a, (("pan", cmd.pan, values["pan"]), ("tilt", cmd.tilt, values["tilt"])))
         w.check_target(values["pan"], values["tilt"])   # a preset one can never go to is refused now
         p = await self._store_write(self._save_capped, w.id, cmd.name, values["pan"], values["tilt"])
         await self._record(who, w.id, "preset_save", {"name": cmd.name, **values}, meta)
@@ -582,7 +556,7 @@ class Control(Pointing):
         try:
             out = self.service.scheduler.put(w.id, items, getattr(who, "name", None))
         except ConfigError as e:   # "schedules[1].every ..." is where the parser looked; people count from 1
-            raise ConfigError(_schedule_words(str(e)), e.key) from None
+            raise ConfigError(schedule_words(str(e)), e.key) from None
         self._audit(who, w.id, "schedules", {"count": len(out)}, meta)
         return out
 

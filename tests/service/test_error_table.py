@@ -51,8 +51,10 @@ def test_every_kind_is_mapped_for_every_door(error, kind):
     assert status == row.mqtt and body["error"] == kind
     # a refusal the caller caused is never a 5xx; one the service can't help (the unit, the disk, a bug) never 4xx
     assert (row.http >= 500) == (kind in ("timeout", "unavailable", "protocol", "storage", "internal"))
-    assert row.soap_code == ("Sender" if row.http < 500 and kind not in (
-        "busy", "no_calibration", "superseded", "too_many", "unsupported", "calibration", "unit_refused", "refused") else "Receiver")
+    # a well-formed request the device can't do now is the Receiver's (busy, a full preset list, ...)
+    now_impossible = ("busy", "no_calibration", "superseded", "too_many", "unsupported", "calibration",
+                      "unit_refused", "refused")
+    assert row.soap_code == ("Sender" if row.http < 500 and kind not in now_impossible else "Receiver")
 
 
 def test_the_doors_own_kinds_are_mapped_too():
