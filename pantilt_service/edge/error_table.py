@@ -4,7 +4,8 @@ A kind is what :func:`pantilt_service.core.errors.error_kind` names a core refus
 "limit", "storage", ... and "internal" for a bug), or a refusal only a door can make before the
 core sees anything (a body that isn't JSON, a payload too large, an unknown MQTT verb). For each,
 :data:`TABLE` holds the HTTP status REST answers, the SOAP fault ONVIF answers (code, ``ter:``
-subcodes, the HTTP status of the fault) and the ``status`` of an MQTT reply. Doors read it here
+subcodes, the HTTP status of the fault), the ``status`` of an MQTT reply and hamlib's error a
+rotctld client gets. Doors read it here
 and nowhere else, so a kind added to the core is refused alike by every door, and the test that
 every kind is in the table (tests/service/test_error_table.py) keeps it so.
 
@@ -28,15 +29,17 @@ class Wire:
     soap_subcodes: tuple[str, ...]   # ONVIF Core's ter: subcodes (an operation may refine the second)
     soap_http: int                   # the fault's HTTP status (400 for Sender, SOAP's HTTP binding)
     mqtt: int                        # an MQTT reply's "status": REST's status for the same thing
+    rotctld: str                     # hamlib's error (a key of rotctld.protocol.RPRT), sent as "RPRT -N"
 
     @property
     def is_sender(self) -> bool:
         return self.soap_code == "Sender"
 
 
-def _w(http: int, code: str, subcodes: tuple[str, ...], soap_http: int | None = None, mqtt: int | None = None) -> Wire:
+def _w(http: int, code: str, subcodes: tuple[str, ...], rotctld: str, soap_http: int | None = None,
+       mqtt: int | None = None) -> Wire:
     return Wire(http, code, subcodes, soap_http if soap_http is not None else (400 if code == "Sender" else http),
-                mqtt if mqtt is not None else http)
+                mqtt if mqtt is not None else http, rotctld)
 
 
 _ARG = "ter:InvalidArgVal"
@@ -44,36 +47,36 @@ _ACTION = "ter:Action"
 
 #: kind -> its wire forms. The core's kinds (core/errors.py KINDS), "internal", then the doors' own.
 TABLE: dict[str, Wire] = {
-    "not_found": _w(404, "Sender", (_ARG, "ter:NoEntity")),
-    "unauthorized": _w(401, "Sender", ("ter:NotAuthorized",)),
-    "forbidden": _w(403, "Sender", ("ter:NotAuthorized",)),
-    "busy": _w(409, "Receiver", (_ACTION, "ter:Busy")),
-    "no_calibration": _w(409, "Receiver", (_ACTION, "ter:NoCalibration")),
-    "superseded": _w(409, "Receiver", (_ACTION, "ter:Superseded")),
-    "expired": _w(409, "Sender", (_ARG, "ter:Expired")),
-    "duplicate": _w(409, "Sender", (_ARG, "ter:Duplicate")),
-    "too_many": _w(409, "Receiver", (_ACTION, "ter:TooManyPresets")),
-    "limit": _w(422, "Sender", (_ARG, "ter:InvalidPosition")),
-    "unsupported": _w(422, "Receiver", ("ter:ActionNotSupported",), soap_http=400),
-    "pointing": _w(422, "Sender", (_ARG, "ter:InvalidTranslation")),
-    "calibration": _w(422, "Receiver", (_ACTION,), soap_http=409),
-    "invalid": _w(422, "Sender", (_ARG,)),
-    "timeout": _w(504, "Receiver", (_ACTION, "ter:Timeout")),
-    "unavailable": _w(503, "Receiver", (_ACTION, "ter:Unavailable")),
-    "unit_refused": _w(422, "Receiver", (_ACTION, "ter:UnitRefused"), soap_http=409),
-    "protocol": _w(502, "Receiver", (_ACTION, "ter:Protocol")),
-    "refused": _w(400, "Receiver", (_ACTION,), soap_http=409),
+    "not_found": _w(404, "Sender", (_ARG, "ter:NoEntity"), "invalid"),
+    "unauthorized": _w(401, "Sender", ("ter:NotAuthorized",), "rejected"),
+    "forbidden": _w(403, "Sender", ("ter:NotAuthorized",), "rejected"),
+    "busy": _w(409, "Receiver", (_ACTION, "ter:Busy"), "busy"),
+    "no_calibration": _w(409, "Receiver", (_ACTION, "ter:NoCalibration"), "unavailable"),
+    "superseded": _w(409, "Receiver", (_ACTION, "ter:Superseded"), "rejected"),
+    "expired": _w(409, "Sender", (_ARG, "ter:Expired"), "rejected"),
+    "duplicate": _w(409, "Sender", (_ARG, "ter:Duplicate"), "rejected"),
+    "too_many": _w(409, "Receiver", (_ACTION, "ter:TooManyPresets"), "rejected"),
+    "limit": _w(422, "Sender", (_ARG, "ter:InvalidPosition"), "invalid"),
+    "unsupported": _w(422, "Receiver", ("ter:ActionNotSupported",), "not_implemented", soap_http=400),
+    "pointing": _w(422, "Sender", (_ARG, "ter:InvalidTranslation"), "invalid"),
+    "calibration": _w(422, "Receiver", (_ACTION,), "rejected", soap_http=409),
+    "invalid": _w(422, "Sender", (_ARG,), "invalid"),
+    "timeout": _w(504, "Receiver", (_ACTION, "ter:Timeout"), "timeout"),
+    "unavailable": _w(503, "Receiver", (_ACTION, "ter:Unavailable"), "unavailable"),
+    "unit_refused": _w(422, "Receiver", (_ACTION, "ter:UnitRefused"), "rejected", soap_http=409),
+    "protocol": _w(502, "Receiver", (_ACTION, "ter:Protocol"), "protocol"),
+    "refused": _w(400, "Receiver", (_ACTION,), "rejected", soap_http=409),
     # the service's own database failed (a full disk, a read-only file): not the caller's fault, try later
-    "storage": _w(503, "Receiver", (_ACTION, "ter:Storage")),
-    "internal": _w(500, "Receiver", (_ACTION,)),
+    "storage": _w(503, "Receiver", (_ACTION, "ter:Storage"), "io"),
+    "internal": _w(500, "Receiver", (_ACTION,), "internal"),
     # refusals a door makes before the core sees anything
-    "validation": _w(422, "Sender", (_ARG,)),
-    "invalid_json": _w(400, "Sender", (_ARG,)),
-    "too_large": _w(413, "Sender", (_ARG, "ter:TooLarge"), soap_http=413),
-    "misdirected": _w(421, "Sender", ("ter:NotAuthorized",), soap_http=421),
-    "unknown_verb": _w(404, "Sender", ("ter:ActionNotSupported",)),
-    "method_not_allowed": _w(405, "Sender", ("ter:ActionNotSupported",), soap_http=405),
-    "bad_request": _w(400, "Sender", (_ARG,)),
+    "validation": _w(422, "Sender", (_ARG,), "invalid"),
+    "invalid_json": _w(400, "Sender", (_ARG,), "protocol"),
+    "too_large": _w(413, "Sender", (_ARG, "ter:TooLarge"), "invalid", soap_http=413),
+    "misdirected": _w(421, "Sender", ("ter:NotAuthorized",), "rejected", soap_http=421),
+    "unknown_verb": _w(404, "Sender", ("ter:ActionNotSupported",), "not_implemented"),
+    "method_not_allowed": _w(405, "Sender", ("ter:ActionNotSupported",), "not_implemented", soap_http=405),
+    "bad_request": _w(400, "Sender", (_ARG,), "invalid"),
 }
 
 #: the kinds the core can raise (core/errors.py), and "internal" for a bug

@@ -22,22 +22,12 @@ import threading
 from ..auth import Principal
 from ..core import commands as C
 from ..core.errors import error_kind
+from ..edge.error_table import wire
 from . import protocol as P
 from .azel import azel_from_pan_tilt, azel_limits, pan_tilt_from_azel
 
 log = logging.getLogger("pantilt.rotctld")
 
-#: the core's error kinds as hamlib's RPRT numbers (what a tracker can tell apart: bad argument,
-#: rejected, busy, not available, timed out, I/O)
-RPRT_BY_KIND = {
-    "limit": P.RPRT["invalid"], "invalid": P.RPRT["invalid"], "pointing": P.RPRT["invalid"],
-    "not_found": P.RPRT["invalid"], "unsupported": P.RPRT["not_implemented"],
-    "busy": P.RPRT["busy"], "unavailable": P.RPRT["unavailable"], "no_calibration": P.RPRT["unavailable"],
-    "timeout": P.RPRT["timeout"], "protocol": P.RPRT["protocol"], "unit_refused": P.RPRT["rejected"],
-    "forbidden": P.RPRT["rejected"], "unauthorized": P.RPRT["rejected"], "superseded": P.RPRT["rejected"],
-    "expired": P.RPRT["rejected"], "duplicate": P.RPRT["rejected"], "calibration": P.RPRT["rejected"],
-    "refused": P.RPRT["rejected"], "storage": P.RPRT["io"], "internal": P.RPRT["internal"],
-}
 WHO = Principal(role="operator", name="rotctld")
 MAX_CLIENTS = 16
 IDLE_S = 300.0            # Gpredict polls every second or so; a client silent this long has gone
@@ -144,7 +134,7 @@ class RotctldDoor:
             if kind == "internal":
                 raise
             log.info("rotctld: %s refused (%s): %s", request.name, kind, e)
-            return P.reply(request, code=RPRT_BY_KIND.get(kind, P.RPRT["rejected"]))
+            return P.reply(request, code=P.RPRT[wire(kind).rotctld])   # the one error table
 
     # -- the commands -------------------------------------------------------------------------------
     def _signs(self, view: dict) -> dict:

@@ -1,5 +1,6 @@
-"""The one error table: every kind the core can raise is mapped for every door, and a database failure
-is the service's fault on each (REST 503, a SOAP Receiver fault with 503, an MQTT reply 503).
+"""The one error table: every kind the core can raise is mapped for every door (REST, ONVIF, MQTT,
+rotctld), and a database failure is the service's fault on each (REST 503, a SOAP Receiver fault with
+503, an MQTT reply 503).
 
 The real paths: one simulated FLIR head served by the real app under uvicorn with its database on a
 4 MiB tmpfs, the ONVIF door beside it and the MQTT adapter on a real Mosquitto; the disk is filled
@@ -49,6 +50,8 @@ def test_every_kind_is_mapped_for_every_door(error, kind):
         (row.soap_code, row.soap_subcodes, row.soap_http, kind)
     status, body = error_body(error)
     assert status == row.mqtt and body["error"] == kind
+    from pantilt_service.rotctld.protocol import RPRT
+    assert RPRT[row.rotctld] < 0                               # hamlib's errors are negative; 0 is ok
     # a refusal the caller caused is never a 5xx; one the service can't help (the unit, the disk, a bug) never 4xx
     assert (row.http >= 500) == (kind in ("timeout", "unavailable", "protocol", "storage", "internal"))
     # a well-formed request the device can't do now is the Receiver's (busy, a full preset list, ...)
