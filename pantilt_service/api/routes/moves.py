@@ -13,6 +13,7 @@ from pydantic import ValidationError
 from ...core.commands import Halt, Home, Meta, Velocity, required_role
 from ...core.control import Control
 from ...core.errors import Forbidden, PanTiltError, Unauthorized, error_kind
+from ...edge.validation import validation_body
 from ...schemas import ErrorOut, HaltOut, JogMessage, MoveIn, MoveOut, SpeedIn, SpeedOut, VelocityIn, VelocityOut
 from ..deps import ControlDep, HeadDep, OperatorDep
 from ...core.angles import JOG_MAX_DEG_S
@@ -137,6 +138,6 @@ async def jog(ws: WebSocket, head_id: str):
 
 
 def _short(e: Exception) -> str:
-    if isinstance(e, ValidationError):
-        return "; ".join(f"{'.'.join(str(x) for x in err['loc']) or 'body'}: {err['msg']}" for err in e.errors())
+    if isinstance(e, ValidationError):   # worded as REST's 422 and MQTT's replies are (edge/validation.py)
+        return validation_body(e.errors(), fallback="invalid message")["detail"]
     return str(e)
