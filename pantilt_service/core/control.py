@@ -28,11 +28,13 @@ import time
 from . import commands as C
 from . import nominal, targets, view
 from .angles import JOG_MAX_DEG_S, Angles
-from .errors import (CommandTimeout, ConfigError, Duplicate, Expired, Forbidden, Superseded, UnavailableError,
-                     Unsupported)
+from .errors import (CommandTimeout, ConfigError, Duplicate, Expired, Superseded, TooMany,
+                     UnavailableError, Unsupported)
 from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOutcome, PresetOutcome, RunOutcome,
                        SpeedOutcome, VelocityOutcome)
 from .pointing import Pointing
+from .refusal_words import limit_in_degrees, schedule_words
+from .roles import require_role
 from .runs import check_result, run_view, start_run
 from .worker import ARRIVAL
 
@@ -40,7 +42,6 @@ log = logging.getLogger("pantilt.core")
 
 COMMAND_WAIT_S = 10.0      # how long a caller waits for its command to reach the wire
 REQUEST_ID_TTL_S = 600.0   # a request_id is remembered (in the store: through restarts) this long
-RANK = {"viewer": 0, "operator": 1, "admin": 2}
 IMAGE_SIZE_WAIT_S = 3.0    # head_info_async: how long a door waits for the camera's first image
 
 
@@ -274,9 +275,7 @@ class Control(Pointing):
     # -- rules every command passes ------------------------------------------------------------------
     def authorise(self, who, command) -> None:
         """Forbidden unless ``who`` holds the role the core requires for ``command`` (``required_role``)."""
-        need = C.required_role(command)
-        if who is None or RANK.get(getattr(who, "role", None), -1) < RANK[need]:
-            raise Forbidden(f"this needs the {need} role; the caller has {getattr(who, 'role', None)}")
+        require_role(who, C.required_role(command))
 
     def _admit(self, head_id: str, meta: C.Meta) -> None:
         """Expired, duplicated and halted-since-arrival commands are refused here, before anything is queued.
@@ -433,6 +432,8 @@ class Control(Pointing):
                 target.append(ax.steps)
             else:
                 target.append(a.dsteps(axis, ax.deg) if cmd.relative else a.steps(axis, ax.deg))
+        if not cmd.relative:
+            limit_in_degrees(w.limits, a, (("pan", cmd.pan, target[0]), ("tilt", cmd.tilt, target[1])))
         detail = {**self._axis_detail(cmd.pan, cmd.tilt), "relative": cmd.relative}
         return await self._send_move(w, a, who, meta, target[0], target[1], relative=cmd.relative, detail=detail,
                                      speed=cmd.speed)
@@ -500,10 +501,20 @@ class Control(Pointing):
                     raise UnavailableError(f"head {w.id}'s {axis} position is unknown; give {axis}_steps or "
                                            f"{axis}_deg")
             values[axis] = steps
+        limit_in_degrees(w.limits, a, (("pan", cmd.pan, values["pan"]), ("tilt", cmd.tilt, values["tilt"])))
         w.check_target(values["pan"], values["tilt"])   # a preset one can never go to is refused now
-        p = await self._store_write(self.service.store.save_preset, w.id, cmd.name, values["pan"], values["tilt"])
+        p = await self._store_write(self._save_capped, w.id, cmd.name, values["pan"], values["tilt"])
         await self._record(who, w.id, "preset_save", {"name": cmd.name, **values}, meta)
         return self._preset_outcome(a, p)
+
+    def _save_capped(self, head_id: str, name: str, pan: int, tilt: int) -> dict:
+        """Save a preset unless it would be one more than a head keeps (on the store's thread: the count and
+        the write in order with other saves)."""
+        names = {p["name"] for p in self.service.store.list_presets(head_id)}
+        if name not in names and len(names) >= C.MAX_PRESETS:
+            raise TooMany(f"head {head_id} has {len(names)} presets, as many as it keeps; delete one first "
+                          "(saving under an existing name replaces that one)")
+        return self.service.store.save_preset(head_id, name, pan, tilt)
 
     async def _delete_preset(self, w, cmd: C.DeletePreset, who, meta) -> DeletedOutcome:
         await self._store_write(self.service.store.delete_preset, w.id, cmd.name)
@@ -542,7 +553,10 @@ class Control(Pointing):
         """Replace the head's schedules (admin; stored, so they survive a restart); ConfigError naming the key."""
         w = self.service.worker(head_id)
         self._need(who, "admin")
-        out = self.service.scheduler.put(w.id, items, getattr(who, "name", None))
+        try:
+            out = self.service.scheduler.put(w.id, items, getattr(who, "name", None))
+        except ConfigError as e:   # "schedules[1].every ..." is where the parser looked; people count from 1
+            raise ConfigError(schedule_words(str(e)), e.key) from None
         self._audit(who, w.id, "schedules", {"count": len(out)}, meta)
         return out
 
@@ -564,9 +578,12 @@ class Control(Pointing):
         self._audit(who, w.id, "activate", {"calibration": row["id"]}, meta)
         return row
 
-    def upload_calibration(self, head_id: str, result: dict, who, meta: C.Meta = C.Meta()) -> dict:
-        """Store a section 4 result and make it active (admin), refused (ConfigError naming the field) unless
-        plausible, this head's, and usable as a model; nothing is stored when refused. Its stored row."""
+    def upload_calibration(self, head_id: str, result: dict, who, meta: C.Meta = C.Meta(), *, activate: bool = True,
+                           source: str = "upload") -> dict:
+        """Store a section 4 result (admin), active unless ``activate`` is False (the CLI keeping a file's
+        intrinsics for a run); refused (ConfigError naming the field) unless plausible, this head's, and
+        usable as a model; nothing is stored when refused. Its stored row. Every door that brings a
+        calibration from outside (REST's PUT, the CLI's files) comes through here."""
         w = self.service.worker(head_id)
         self._need(who, "admin")
         check_result(result)
@@ -578,8 +595,9 @@ class Control(Pointing):
             model_from_result(result)
         except (KeyError, TypeError, ValueError, IndexError) as e:
             raise ConfigError(f"the calibration can't be used: {e}", "calibration") from None
-        cid = self.service.store_calibration(w.id, result, source="upload", activate=True)
-        self._audit(who, w.id, "activate", {"calibration": cid, "uploaded": True}, meta)
+        cid = self.service.store_calibration(w.id, result, source=source, activate=activate)
+        self._audit(who, w.id, "activate" if activate else "calibration_stored", {"calibration": cid, "uploaded": True,
+                                                                                  "source": source}, meta)
         return self.service.store.get_calibration(cid)
 
     def verifications(self, head_id: str, limit: int = 200) -> list[dict]:
@@ -596,7 +614,7 @@ class Control(Pointing):
                                                                                         "baseline_taken")}})
         return out
 
-    def _need(self, who, role: str) -> None:
-        if who is None or RANK.get(getattr(who, "role", None), -1) < RANK[role]:
-            raise Forbidden(f"this needs the {role} role; the caller has {getattr(who, 'role', None)}")
+    @staticmethod
+    def _need(who, role: str) -> None:
+        require_role(who, role)
 
