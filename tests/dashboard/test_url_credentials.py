@@ -37,7 +37,7 @@ def test_no_token_in_any_url_the_dashboard_opens(page_factory, service):
     page.wait_for_timeout(700)
     page.mouse.up()
     _wait(lambda: not service.sim.head.moving(), 3, "the head to stop")
-    assert service.true_steps()[0] > p0 + 10, "the jog did not move the head"
+    assert abs(service.true_steps()[0] - p0) > 10, "the jog did not move the head"   # (its sign: view_signs)
     assert "WebSocket" in page.inner_text("#jog-channel")
     streams = [u for u in urls if "/api/v1/events" in u]
     assert streams and all("ticket=" in u for u in streams), streams
