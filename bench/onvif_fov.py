@@ -45,7 +45,7 @@ class Running:
         import uvicorn
 
         from pantilt_service.app import create_app
-        from pantilt_service.commands.serve import bind
+        from pantilt_service.edge.http import bind
         from pantilt_service.config import Config, HeadConfig, OnvifConfig, ServerConfig
         from pantilt_service.onvif.server import OnvifServer
         config = Config(server=ServerConfig(database=str(tmp / "fov.db")), onvif=OnvifConfig(port=0, discovery=False),

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 from calibration.errors import PanTiltError
@@ -48,10 +49,18 @@ def main(argv: list[str] | None = None) -> int:
     if args._module is None:
         print(f"pantilt {args.command}: not available in this build", file=sys.stderr)
         return 2
+    from .compose import Signalled
     try:
         return int(args._module.run(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except Signalled as s:
+        if s.signum == signal.SIGINT:
+            return 130
+        # everything is down: end as the signal's, as a process without a handler for it would
+        signal.signal(s.signum, signal.SIG_DFL)
+        signal.raise_signal(s.signum)
+        return 128 + s.signum
     except PanTiltError as e:
         print(f"pantilt {args.command}: {e}", file=sys.stderr)
         return 1

@@ -22,7 +22,8 @@ ROLES = ("viewer", "operator", "admin")
 PARITIES = ("N", "E", "O", "M", "S")
 
 _TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt", "rotctld"}
-_SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level"}
+_SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level", "header_timeout_s",
+                "body_timeout_s", "max_idle_connections", "max_connections"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
               "name", "fov_deg", "options", "default_depth_m", "schedules"}
 _LIMIT_KEYS = {"pan_steps", "tilt_steps"}
@@ -48,6 +49,11 @@ class ServerConfig:
     cors_origins: list[str] = field(default_factory=list)
     max_body_bytes: int = 1 << 20
     log_level: str = "info"
+    # every HTTP door's listener (REST, ONVIF, the fleet front): slow and idle clients (edge/connections.py)
+    header_timeout_s: float = 10.0       # a connection's request headers must arrive within this
+    body_timeout_s: float = 30.0         # ... and its body within this of the headers
+    max_idle_connections: int = 100      # connections waiting for a request; a new one closes the oldest
+    max_connections: int = 500           # beyond this, 503 (a halt never)
 
 
 @dataclass
@@ -304,6 +310,13 @@ def _server(t) -> ServerConfig:
         raise ConfigError(f"server.log_level must be debug, info, warning, error or critical, not {level!r}",
                           "server.log_level")
     s.log_level = level.lower()
+    for key in ("header_timeout_s", "body_timeout_s"):
+        v = t.get(key, getattr(s, key))
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0.1 <= v <= 3600:
+            raise ConfigError(f"server.{key} must be a number of seconds in 0.1..3600, not {v!r}", f"server.{key}")
+        setattr(s, key, float(v))
+    s.max_idle_connections = _int(t, "max_idle_connections", "server", s.max_idle_connections, 1, 100_000)
+    s.max_connections = _int(t, "max_connections", "server", s.max_connections, 1, 100_000)
     return s
 
 

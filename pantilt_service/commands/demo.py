@@ -58,7 +58,7 @@ def _onvif_port(args) -> int | None:
         return 0
     from calibration.errors import ConfigError
 
-    from .serve import bind
+    from ..edge.http import bind
     try:
         bind(args.host, 8080).close()
     except ConfigError:   # taken (another demo?): any free port, printed at start like the rest

@@ -21,13 +21,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    import uvicorn
-
+    from .. import compose
     from ..config import Config, ServerConfig, load_config
-    from ..fleet.app import create_fleet_app
+    from ..edge.http import Limits, bind
+    from ..fleet.app import fleet_door
     from ..fleet.directory import FleetDirectory
     from ..mqtt.client import BrokerAddress
-    from .serve import bind
 
     config = load_config(args.config) if args.config else Config(server=ServerConfig())
     if args.host:
@@ -41,16 +40,14 @@ def run(args) -> int:
     prefix = args.prefix or (m.topic_prefix if m else "pantilt")
     directory = FleetDirectory(args.mqtt, topic_prefix=prefix, username=address.username, password=address.password,
                                ca_file=m.ca_file if m else None)
-    app = create_fleet_app(directory, tokens=config.tokens, cors_origins=config.server.cors_origins)
-    sock = bind(config.server.host, config.server.port)
-    host, port = sock.getsockname()[:2]
-    shown = f"[{host}]" if ":" in host else host
-    print(f"pantilt fleet: http://{shown}:{port}/  (API http://{shown}:{port}/api/v1/docs)", flush=True)
-    print(f"pantilt fleet: broker {address}, topics {prefix}/<site>/<head>/...", flush=True)
-    server = uvicorn.Server(uvicorn.Config(app, log_level=config.server.log_level, access_log=False,
-                                           timeout_graceful_shutdown=2))
+    limits = Limits.from_server(config.server)
+    sock = bind(config.server.host, config.server.port, defer_accept_s=limits.header_timeout_s)
     try:
-        server.run(sockets=[sock])
-    finally:
+        door = fleet_door(directory, sock, tokens=config.tokens, cors_origins=config.server.cors_origins,
+                          limits=limits, log_level=config.server.log_level)
+    except BaseException:
         sock.close()
-    return 0
+        raise
+    print(f"pantilt fleet: {door.url}/  (API {door.url}/api/v1/docs)", flush=True)
+    print(f"pantilt fleet: broker {address}, topics {prefix}/<site>/<head>/...", flush=True)
+    return compose.serve(None, [door])

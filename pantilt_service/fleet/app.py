@@ -14,14 +14,16 @@ from typing import Annotated
 
 from fastapi import APIRouter, FastAPI, Header, Path, Query, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
-from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 
-from ..api.deps import OperatorDep, ViewerDep
-from ..api.routes.events import KEEPALIVE_S, sse_format
-from ..app import STATIC, BodyLimit, SameOrigin, install_error_handlers
 from ..auth import Auth, install_log_redaction
 from ..core.errors import ConfigError, NotFound
+from ..dashboard import mount_dashboard
+from ..edge import http as edge
+from ..edge.http_errors import install_error_handlers
+from ..edge.sse import KEEPALIVE_S, sse_format
+from ..edge.who import OperatorDep, ViewerDep, ticket_route
+from ..metrics import CONTENT_TYPE, Metrics
 from ..schemas import CenterIn, ErrorOut, HeadOut, MoveIn, PointIn, PresetIn, VelocityIn
 from .directory import FleetDirectory
 
@@ -37,7 +39,10 @@ class FleetHeadOut(HeadOut):
     availability: str
 
 
-def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), max_body_bytes=1 << 16) -> FastAPI:
+def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), max_body_bytes=1 << 16,
+                     host: str = "127.0.0.1") -> FastAPI:
+    """The fleet front over ``directory``; ``host``: its listen address (a Host name it answers to
+    without tokens, beside the loopback ones and ``cors_origins``)."""
     install_log_redaction()
 
     @contextlib.asynccontextmanager
@@ -54,13 +59,25 @@ def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), m
                          static_url=f"{API}/docs-assets")
     app.state.fleet = directory
     app.state.auth = Auth(list(tokens))
+    app.state.metrics = Metrics()
     app.include_router(_router(directory), prefix=API)
     install_error_handlers(app)
-    app.add_middleware(BodyLimit, max_bytes=max_body_bytes)
-    if not app.state.auth.required:
-        app.add_middleware(SameOrigin, trusted=list(cors_origins))
-    app.mount("/", StaticFiles(directory=STATIC, html=True, check_dir=False), name="dashboard")
+    # the host's edge: without tokens every head of every site answers only to loopback names and
+    # changes come only from the front's own origin (DNS rebinding, cross-site form posts)
+    edge.install(app, edge.EdgePolicy(open=not app.state.auth.required, names=[host],
+                                      trusted_origins=list(cors_origins), max_body_bytes=max_body_bytes),
+                 counter=app.state.metrics.http)
+    mount_dashboard(app)
     return app
+
+
+def fleet_door(directory: FleetDirectory, sock, *, tokens=(), cors_origins=(), limits: edge.Limits | None = None,
+               log_level: str = "info") -> edge.HttpDoor:
+    """The fleet front as a door on ``sock`` (``edge.http.bind``): the slow-client guards, and a halt
+    (``POST .../halt``) exempt from the load limit, as on a host."""
+    host = sock.getsockname()[0]
+    app = create_fleet_app(directory, tokens=tokens, cors_origins=cors_origins, host=host)
+    return edge.HttpDoor("fleet", app, sock, limits=limits, log_level=log_level, lifespan="on")
 
 
 def _answer(status: int, body) -> JSONResponse:
@@ -80,6 +97,14 @@ def _router(fleet: FleetDirectory) -> APIRouter:
     def whoami(request: Request, who: ViewerDep):
         return {"role": who.role, "auth_required": request.app.state.auth.required, "name": who.name,
                 "fleet": True}
+
+    ticket_route(r, description="As on a host: sent with `Authorization: Bearer TOKEN`, the ticket carries the "
+                                "token's role and opens the event stream once as `?ticket=...` within `expires_in_s`.")
+
+    @r.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}},
+           summary="Prometheus metrics of the front (its HTTP responses)")
+    def metrics(request: Request, _who: ViewerDep):
+        return Response(request.app.state.metrics.render(), media_type=CONTENT_TYPE)
 
     @r.get("/healthz")
     def healthz():

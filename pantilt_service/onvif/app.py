@@ -31,6 +31,8 @@ from ..auth import Principal
 from ..core.commands import Meta, required_role
 from ..core.errors import Forbidden
 from ..core.roles import require_role
+from ..edge import http as edge
+from ..edge.connections import over_limit
 from . import device as device_ops
 from . import media as media_ops
 from . import ptz as ptz_ops
@@ -160,9 +162,30 @@ async def _read(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
+STOP = (NS["tptz"], "Stop")
+# the edge's refusals (edge.refusal) as SOAP faults: (code, subcodes)
+EDGE_FAULTS = {"misdirected": ("Sender", ("ter:NotAuthorized",)), "forbidden": ("Sender", ("ter:NotAuthorized",)),
+               "too_large": ("Sender", ("ter:InvalidArgs",)), "bad_request": ("Sender", ("ter:InvalidArgs",))}
+
+
+def edge_refusal(status: int, kind: str, detail: str) -> tuple[str, bytes]:
+    """A refusal of the HTTP edge (a rebound Host, a foreign Origin, a bug) as this door's SOAP fault."""
+    code, subcodes = EDGE_FAULTS.get(kind, ("Receiver", ("ter:Action",)))
+    return CONTENT_TYPE, envelope(fault_element(SoapFault(detail, code=code, subcodes=subcodes, http_status=status,
+                                                          kind=kind)))
+
+
+def is_halt(method: bytes, path: bytes) -> bool:
+    """Which requests may be a halt (PTZ Stop is told by the body): every SOAP POST, checked in ``soap``."""
+    return method == b"POST" and path.startswith(b"/onvif/")
+
+
 def create_onvif_app(control, device: Device, users: list[User] | None = None, *,
-                     max_request_bytes: int = MAX_REQUEST_BYTES, nonce_store=None) -> Starlette:
-    """``nonce_store``: where accepted nonces outlive the process (default: the service's store)."""
+                     max_request_bytes: int = MAX_REQUEST_BYTES, nonce_store=None, names=(), trusted_origins=(),
+                     counter=None) -> Starlette:
+    """``nonce_store``: where accepted nonces outlive the process (default: the service's store);
+    ``names``: the Host names (beside loopback ones) served without users; ``trusted_origins``: the
+    origins (beside its own) a browser may change things from without users (``server.cors_origins``)."""
     if nonce_store is None:
         nonce_store = getattr(getattr(control, "service", None), "store", None)
     auth = Authenticator(users or [], store=nonce_store)
@@ -188,6 +211,10 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
                 raise SoapFault("SOAP requests are HTTP POSTs", subcodes=("ter:InvalidArgs",), http_status=405)
             env = parse_envelope(await _read(request, max_request_bytes), limit=max_request_bytes)
             key = (env.namespace, env.name)
+            if over_limit(request.scope) and key != STOP:
+                raise SoapFault("this device is at its connection limit: only PTZ Stop is served now; try again",
+                                code="Receiver", subcodes=("ter:Action", "ter:Busy"), http_status=503,
+                                kind="unavailable")
             entry = OPERATIONS.get(key)
             if entry is None:
                 known = key[0] in (NS["tds"], NS["trt"], NS["tptz"])
@@ -226,4 +253,10 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
         response.background = after
         return response
 
-    return Starlette(routes=[Route("/onvif/{path:path}", soap, methods=["GET", "POST", "PUT", "DELETE"])])
+    app = Starlette(routes=[Route("/onvif/{path:path}", soap, methods=["GET", "POST", "PUT", "DELETE"])])
+    # without users: the loopback-peer rule above, and the edge's Host and Origin rules for a browser on
+    # this machine (a text/plain POST of a ContinuousMove needs no preflight)
+    edge.install(app, edge.EdgePolicy(open=not auth.required, names=list(names),
+                                      trusted_origins=list(trusted_origins), max_body_bytes=max_request_bytes),
+                 counter=counter, render=edge_refusal)
+    return app

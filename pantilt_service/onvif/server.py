@@ -1,5 +1,6 @@
-"""Run the ONVIF device beside the REST service: its own uvicorn server (and WS-Discovery
-listener) on threads of their own, in the same process, over the same core object.
+"""Run the ONVIF device beside the REST service: a door of its own (``edge.http.HttpDoor``: its own
+uvicorn server and event loop on a thread, with the edge's slow-client guards) and WS-Discovery, in
+the same process, over the same core object.
 
 Its own event loop means a flood of SOAP requests can't slow the REST API, and Stop's
 ``halt_now`` (synchronous, a few milliseconds on the serial line) holds up only this loop.
@@ -8,10 +9,9 @@ Its own event loop means a flood of SOAP requests can't slow the REST API, and S
 from __future__ import annotations
 
 import logging
-import threading
-import time
 
-from .app import Device, create_onvif_app
+from ..edge import http as edge
+from .app import Device, create_onvif_app, is_halt
 from .device import SCOPES
 from .discovery import PORT as DISCOVERY_PORT
 from .discovery import DiscoveryServer, Responder, device_uuid
@@ -20,57 +20,53 @@ from .wsse import User
 log = logging.getLogger("pantilt.onvif")
 
 
-class OnvifServer:
-    """``OnvifServer(control, config, rest_port=...)``; ``start()``, ``url``, ``stop()``.
+class OnvifServer(edge.HttpDoor):
+    """``OnvifServer(control, config, rest_port=...)``; ``start()``, ``url``, ``stop()``, ``health()``.
 
     ``host``/``port`` default to ``server.host`` and ``[onvif] port``; ``discovery_port`` is
-    WS-Discovery's 3702 (tests give 0, any free port).
+    WS-Discovery's 3702 (tests give 0, any free port); ``limits``: the slow-client guards
+    (``edge.http.Limits``; tests shorten them); ``counter``: where responses are counted.
     """
 
     def __init__(self, control, config, *, rest_port: int, host: str | None = None, port: int | None = None,
-                 discovery_port: int = DISCOVERY_PORT, log_level: str = "warning"):
-        import uvicorn
-
-        from ..commands.serve import bind
+                 discovery_port: int = DISCOVERY_PORT, log_level: str = "warning",
+                 limits: edge.Limits | None = None, counter=None):
         o = config.onvif
-        self.host = host if host is not None else config.server.host
-        self.sock = bind(self.host, o.port if port is None else port)
-        self.port = self.sock.getsockname()[1]
-        endpoint = device_uuid(f"{config.source}:{self.port}")
-        self.device = Device(port=self.port, rest_port=rest_port, host=self.host, endpoint=endpoint,
-                             stream_uri=o.stream_uri, stream_encoding=o.stream_encoding)
-        users = [User(u.username, u.password, u.role) for u in o.users]
-        self.app = create_onvif_app(control, self.device, users)
-        self.server = uvicorn.Server(uvicorn.Config(self.app, log_level=log_level, access_log=False, lifespan="off",
-                                                    timeout_graceful_shutdown=1))
+        host = host if host is not None else config.server.host
+        limits = limits or edge.Limits.from_server(config.server)
+        sock = edge.bind(host, o.port if port is None else port, defer_accept_s=limits.header_timeout_s)
+        try:
+            port = sock.getsockname()[1]
+            endpoint = device_uuid(f"{config.source}:{port}")
+            self.device = Device(port=port, rest_port=rest_port, host=host, endpoint=endpoint,
+                                 stream_uri=o.stream_uri, stream_encoding=o.stream_encoding)
+            users = [User(u.username, u.password, u.role) for u in o.users]
+            app = create_onvif_app(control, self.device, users, names=[host],
+                                   trusted_origins=config.server.cors_origins, counter=counter)
+            super().__init__("onvif", app, sock, limits=limits, is_halt=is_halt, log_level=log_level)
+        except BaseException:
+            sock.close()
+            raise
         self.discovery = None
         if o.discovery:
-            shown = f"[{self.host}]" if ":" in self.host else self.host
+            shown = f"[{host}]" if ":" in host else host
 
             def xaddrs(local_ip: str) -> str:
-                ip = local_ip if self.host in ("0.0.0.0", "", "::") else shown
+                ip = local_ip if host in ("0.0.0.0", "", "::") else shown
                 return f"http://{ip}:{self.port}/onvif/device_service"
             try:
-                self.discovery = DiscoveryServer(Responder(endpoint, SCOPES, xaddrs), host=self.host,
+                self.discovery = DiscoveryServer(Responder(endpoint, SCOPES, xaddrs), host=host,
                                                  port=discovery_port)
             except OSError as e:   # another discovery daemon holding 3702 must not stop the service
-                log.warning("onvif: WS-Discovery off: can't listen on UDP %s:%s (%s)", self.host, discovery_port,
+                log.warning("onvif: WS-Discovery off: can't listen on UDP %s:%s (%s)", host, discovery_port,
                             e.strerror or e)
-        self._thread: threading.Thread | None = None
 
     @property
     def url(self) -> str:
         return f"{self.device.base(None)}/onvif/device_service"
 
     def start(self, timeout: float = 10.0) -> "OnvifServer":
-        self._thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
-                                        name="onvif-http", daemon=True)
-        self._thread.start()
-        end = time.monotonic() + timeout
-        while not self.server.started:
-            if time.monotonic() > end or not self._thread.is_alive():
-                raise RuntimeError("the ONVIF server did not start")
-            time.sleep(0.01)
+        super().start(timeout)
         if self.discovery is not None:
             self.discovery.start()
         return self
@@ -80,8 +76,7 @@ class OnvifServer:
         if self.discovery is not None:
             self.discovery.stop()
             self.discovery = None
-        self.server.should_exit = True
-        if self._thread is not None:
-            self._thread.join(10)
-            self._thread = None
-        self.sock.close()
+        super().stop()
+
+    def health(self) -> dict:
+        return {**super().health(), "url": self.url, "discovery": self.discovery is not None}

@@ -116,7 +116,7 @@ def test_without_users_only_loopback_clients_are_served(dev):
 
     async def ask(client):
         async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app, client=client),
-                                     base_url="http://device") as c:
+                                     base_url="http://127.0.0.1") as c:   # (a loopback Host: see tests/onvif/test_edge.py)
             r = await c.post("/onvif/ptz_service", content=body)
             return r.status_code, etree.fromstring(r.content)
     status, root = asyncio.run(ask(("127.0.0.1", 40000)))

@@ -1,6 +1,6 @@
 """Slow and idle clients: connections that never send a request, dribble headers or a body.
 
-Real sockets on 127.0.0.1 against the service as ``pantilt serve`` runs it (``serve.uvicorn_config``:
+Real sockets on 127.0.0.1 against the service as ``pantilt serve`` runs it (``edge.http.server_config``:
 the guarded HTTP protocol, the concurrency limit), in-process with short timeouts, and once
 against ``pantilt demo`` itself with the shipped defaults.
 """
@@ -26,12 +26,12 @@ class Served:
     def __init__(self, app, **limits):
         import uvicorn
 
-        from pantilt_service.commands.serve import bind, uvicorn_config
+        from pantilt_service.edge.http import Limits, bind, server_config
         self.app = app
         self.sock = bind("127.0.0.1", 0)
         self.port = self.sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn_config(app, log_level="warning", **limits))
+        self.server = uvicorn.Server(server_config(app, log_level="warning", limits=Limits(**limits)))
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
         self.thread.start()
         end = time.monotonic() + 10
@@ -223,7 +223,7 @@ def test_beyond_the_concurrency_limit_requests_get_503_but_a_halt_never(served):
 
 @pytest.mark.timeout(90)
 def test_pantilt_demo_closes_half_open_connections_with_its_defaults(tmp_path):
-    from pantilt_service.api import connections
+    from pantilt_service.edge import connections
     exe = [sys.executable, "-m", "pantilt_service.cli", "demo", "--port", "0", "--database", str(tmp_path / "d.db")]
     from tests.conftest import ROOT
     p = subprocess.Popen(exe, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import json
 import time
 from typing import Annotated
 
@@ -13,16 +12,10 @@ from fastapi.responses import StreamingResponse
 
 from calibration.errors import ConfigError
 
+from ...edge.sse import KEEPALIVE_S, sse_format
 from ..deps import ServiceDep, ViewerDep
 
 router = APIRouter(tags=["events"])
-
-KEEPALIVE_S = 15.0   # a comment line at least this often when nothing else was sent (proxies' read timeouts)
-
-
-def sse_format(data: dict, event_id: int | None = None) -> str:
-    head = f"id: {event_id}\n" if event_id is not None else ""
-    return f"{head}data: {json.dumps(data, separators=(',', ':'))}\n\n"
 
 
 class SseCache:

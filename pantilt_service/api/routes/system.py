@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Query, Request, Response, status
+from fastapi import APIRouter, Query, Request, Response, status
 
-from ...auth import Purpose
+from ...edge.who import ticket_route
 from ...metrics import CONTENT_TYPE
-from ...schemas import AuditOut, HealthOut, TicketIn, TicketOut, WhoAmI
+from ...schemas import AuditOut, HealthOut, WhoAmI
 from ..deps import AdminDep, ControlDep, ServiceDep, ViewerDep
 
 router = APIRouter(tags=["system"])
@@ -19,20 +19,12 @@ def whoami(request: Request, who: ViewerDep):
     return {"role": who.role, "auth_required": request.app.state.auth.required, "name": who.name}
 
 
-@router.post("/tickets", response_model=TicketOut, status_code=status.HTTP_201_CREATED,
-             summary="a one-use ticket for the URLs a browser can't send a header to",
-             description="Sent with `Authorization: Bearer TOKEN`, and what the ticket is for: `{\"path\": "
-                         "\"/api/v1/heads/ptu1/jog\"}` (that URL only) or `{\"kind\": \"jog\"}` (events, jog, "
-                         "snapshot, stream); without a body, event streams. The ticket carries the token's role "
-                         "and opens one such URL as `?ticket=...` within `expires_in_s`; other URLs refuse it "
-                         "(and any token in the URL). URLs end up in access and proxy logs: a spent ticket there "
-                         "is worth nothing.")
-def ticket(request: Request, who: ViewerDep, body: Annotated[TicketIn | None, Body()] = None):
-    body = body or TicketIn()
-    purpose = Purpose.of(body.kind, body.path)
-    tickets = request.app.state.auth.tickets
-    return {"ticket": tickets.issue(who, purpose), "role": who.role, "expires_in_s": tickets.ttl_s,
-            "kind": purpose.kind, "path": purpose.path}
+ticket_route(router, description="Sent with `Authorization: Bearer TOKEN`, and what the ticket is for: "
+                                  "`{\"path\": \"/api/v1/heads/ptu1/jog\"}` (that URL only) or `{\"kind\": \"jog\"}` "
+                                  "(events, jog, snapshot, stream); without a body, event streams. The ticket carries "
+                                  "the token's role and opens one such URL as `?ticket=...` within `expires_in_s`; "
+                                  "other URLs refuse it (and any token in the URL). URLs end up in access and proxy "
+                                  "logs: a spent ticket there is worth nothing.")
 
 
 @router.get("/healthz", response_model=HealthOut, responses={503: {"model": HealthOut}},

@@ -8,12 +8,18 @@ last response) and its body within ``body_timeout_s`` of the headers; at most ``
 connections may wait for a request at once (a new one closes the oldest waiting, so a flood can't
 take the descriptors a halt needs). uvicorn's ``limit_concurrency`` answers 503 beyond a number of
 connections and requests, except to a halt, which is never refused for load.
+
+What a halt is, is the door's to say (``is_halt(method, path)``, from the request line: REST's
+``POST .../halt``). A door whose halt can only be told by its body (ONVIF's PTZ Stop, a SOAP
+operation) says "maybe" for its path, gets the request even when over the limit, and finds in
+``over_limit(scope)`` that it must refuse anything that is not a halt.
 """
 
 from __future__ import annotations
 
 import collections
 import logging
+from typing import Callable
 
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
@@ -24,10 +30,24 @@ BODY_TIMEOUT_S = 30.0
 MAX_IDLE = 100
 LIMIT_CONCURRENCY = 500
 
+OVER_LIMIT = "pantilt.over_limit"   # a scope key: the request was let through the load limit as a possible halt
+
+
+def rest_halt(method: bytes, path: bytes) -> bool:
+    """REST's (and the fleet's) halt: ``POST /api/v1/heads/{id}/halt``."""
+    return method == b"POST" and path.endswith(b"/halt")
+
+
+def over_limit(scope) -> bool:
+    """True when this request came in beyond the load limit, let through only because it may be a halt."""
+    return bool(scope.get(OVER_LIMIT))
+
 
 def guarded_protocol(*, header_timeout_s: float = HEADER_TIMEOUT_S, body_timeout_s: float = BODY_TIMEOUT_S,
-                     max_idle: int = MAX_IDLE) -> type:
-    """A protocol class for ``uvicorn.Config(http=...)``; each call makes one with its own idle set."""
+                     max_idle: int = MAX_IDLE, is_halt: Callable[[bytes, bytes], bool] = rest_halt) -> type:
+    """A protocol class for ``uvicorn.Config(http=...)``; each call makes one with its own idle set.
+
+    ``is_halt(method, path)``: the door's halt, never refused for load."""
     waiting: collections.OrderedDict = collections.OrderedDict()   # protocol -> None, oldest first
 
     class Guarded(HttpToolsProtocol):
@@ -66,9 +86,11 @@ def guarded_protocol(*, header_timeout_s: float = HEADER_TIMEOUT_S, body_timeout
             self._disarm()
             waiting.pop(self, None)
             upgrade = self.parser.should_upgrade() and self._should_upgrade()
-            halt = self.parser.get_method() == b"POST" and self.url.split(b"?")[0].endswith(b"/halt")
-            if halt and self.limit_concurrency is not None:
-                limit, self.limit_concurrency = self.limit_concurrency, None   # a halt is never refused for load
+            limit = self.limit_concurrency
+            halt = not upgrade and is_halt(self.parser.get_method(), self.url.split(b"?")[0])
+            if halt and limit is not None:
+                self.scope[OVER_LIMIT] = len(self.connections) >= limit or len(self.tasks) >= limit
+                self.limit_concurrency = None   # a halt is never refused for load
                 try:
                     super().on_headers_complete()
                 finally:

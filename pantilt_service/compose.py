@@ -1,0 +1,106 @@
+"""The composition root: the core built once from the configuration, and the doors composed over it.
+
+``build_core(config)`` makes the store, the metrics, the service (one worker per head) and the
+``Control`` every door calls; ``serve(core, doors)`` starts the core, then each door (REST, ONVIF,
+MQTT, the fleet front: anything that follows ``edge.door.Door``), waits for SIGINT/SIGTERM, and
+stops the doors in reverse before the core, so no door is left calling a core that is gone. The
+CLI only parses its arguments, picks the doors and calls ``serve``; doors never import each other.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import Config
+
+log = logging.getLogger("pantilt.compose")
+
+
+@dataclass
+class Core:
+    """What every door is built over; ``start()`` brings the heads up, ``stop()`` takes everything down."""
+    config: Config
+    store: object
+    metrics: object
+    service: object
+    control: object
+
+    def start(self) -> None:
+        self.service.start()
+
+    def stop(self) -> None:
+        try:
+            self.service.stop()
+        finally:
+            self.control.close()
+            self.store.close()
+
+
+def build_core(config: Config, *, store_path: str | Path | None = None, unit_factory=None,
+               camera_factory=None) -> Core:
+    """The core for ``config``, its database at ``store_path`` (default ``config.server.database``); not started."""
+    from .core.control import Control
+    from .core.service import Service
+    from .metrics import Metrics
+    from .store import Store
+    metrics = Metrics()
+    store = Store(store_path if store_path is not None else config.server.database,
+                  on_audit_failure=lambda e: metrics.audit_failures.inc())
+    service = Service(config, store, metrics=metrics, unit_factory=unit_factory, camera_factory=camera_factory)
+    if store.interrupted:
+        log.warning("runs interrupted by the last shutdown: %s", ", ".join(store.interrupted))
+    return Core(config, store, metrics, service, Control(service))
+
+
+class Signalled(BaseException):
+    """Raised by :func:`serve` after a clean shutdown that a signal asked for, so that the process can
+    end as that signal's (``cli.main``: SIGTERM's exit status is what supervisors expect of a clean stop)."""
+
+    def __init__(self, signum: int):
+        super().__init__(f"stopped by signal {signum}")
+        self.signum = signum
+
+
+def serve(core: Core | None, doors, *, stop: threading.Event | None = None) -> int:
+    """Start ``core`` (None: a front without a core of its own, the fleet's) and ``doors`` in order, run
+    until SIGINT/SIGTERM (then :class:`Signalled` is raised once all is down) or ``stop`` is set, and stop
+    the doors in reverse and the core last."""
+    stop = stop or threading.Event()
+    previous, caught = {}, []
+
+    def on_signal(signum, frame):
+        caught.append(signum)
+        stop.set()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+    started = []
+    try:
+        if core is not None:
+            core.start()
+        for door in doors:
+            door.start()
+            started.append(door)
+        while not stop.wait(0.5):
+            for door in started:
+                h = door.health()
+                if not h.get("serving", True):
+                    log.error("the %s door stopped serving: shutting down", door.name)
+                    stop.set()
+    finally:
+        for door in reversed(started):
+            try:
+                door.stop()
+            except Exception:
+                log.exception("stopping the %s door failed", door.name)
+        if core is not None:
+            core.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if caught:
+        raise Signalled(caught[0])
+    return 0

@@ -1,0 +1,32 @@
+"""The MQTT door as the composition root sees it (``edge.door.Door``): the adapter over the core.
+
+Its edge is the broker's: accounts, ACLs and client ids are checked there (``deploy/mosquitto/``),
+not by an HTTP listener, so this wrapper only starts, stops and reports the adapter.
+"""
+
+from __future__ import annotations
+
+from ..config import MqttConfig
+from .adapter import MqttAdapter
+
+
+class MqttDoor:
+    name = "mqtt"
+
+    def __init__(self, control, cfg: MqttConfig, **kw):
+        self.cfg = cfg
+        self.adapter = MqttAdapter(cfg, control, **kw)
+        self._started = False
+
+    def start(self) -> "MqttDoor":
+        self.adapter.start()
+        self._started = True
+        return self
+
+    def stop(self) -> None:
+        self.adapter.stop()
+
+    def health(self) -> dict:
+        # a broker that went away is no reason to stop the process: paho reconnects, REST carries on
+        return {"door": self.name, "serving": self._started, "broker": self.adapter.link.connected,
+                "url": self.cfg.url}
