@@ -1,9 +1,13 @@
-"""``pantilt demo``: a simulated head and camera plus the service and dashboard, no hardware or config.
+"""``pantilt demo``: simulated heads and cameras plus the service and dashboard, no hardware or config.
 
-The simulator (``drivers.sim.simulator.Simulator`` on the example rig, the same one tests drive)
-listens on ephemeral loopback ports for the serial line (TCP, as a device
-server would give) and the camera; the service is configured in memory to
-reach them and keeps its SQLite file at ``--database`` (``./pantilt-demo.db``).
+Two heads look at one board in one world (``make run``): the FLIR PTU of ``ptu-d46.toml`` and the
+Pelco-D dome of ``pelco-d-side.toml``, 40 degrees round it, so the hand-off, triangulation and
+registration have the two heads they need. Each simulator (``drivers.sim.simulator.Simulator``, the
+one the tests drive) listens on ephemeral loopback ports for its serial line (TCP, as a device server
+would give) and its camera; the service is configured in memory to reach them and keeps its SQLite
+file at ``--database`` (``./pantilt-demo.db``). A head without a calibration there starts with its
+simulator's true model as one (source ``demo-truth``, said at start), so the world works at once;
+a calibration run from the page replaces it. ``--protocol`` or ``--rig`` runs one head instead.
 """
 
 from __future__ import annotations
@@ -13,15 +17,19 @@ from pathlib import Path
 
 RIGS = Path(__file__).resolve().parents[2] / "drivers" / "sim" / "rigs"
 RIG_FOR = {"flir-ptu": "ptu-d46.toml", "pelco-d": "pelco-d.toml"}
+TWO_HEADS = ("ptu-d46.toml", "pelco-d-side.toml")   # one board, one world, 40 degrees apart
+TRUTH_SOURCE = "demo-truth"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1",
                    help="listen address (default %(default)s; loopback only: the demo has no tokens)")
     p.add_argument("--port", type=int, default=8000, help="listen port (default %(default)s; 0 = any free port)")
-    p.add_argument("--protocol", choices=sorted(RIG_FOR), default="flir-ptu",
-                   help="what the simulated unit speaks (default %(default)s)")
-    p.add_argument("--rig", help="a rig file instead of the example for --protocol")
+    p.add_argument("--protocol", choices=sorted(RIG_FOR), default=None,
+                   help="one simulated head speaking this (default: two heads, a FLIR PTU and a Pelco-D dome)")
+    p.add_argument("--rig", help="one head, from this rig file")
+    p.add_argument("--uncalibrated", action="store_true",
+                   help="start the heads without their simulators' true model as a calibration")
     p.add_argument("--database", default="pantilt-demo.db", help="SQLite file (default ./pantilt-demo.db)")
     p.add_argument("--onvif-port", type=int, default=None,
                    help="the ONVIF device's port (default 8080, or any free port when that is taken or --port is 0; "
@@ -31,8 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def demo_config(rig, serial_url: str, camera_url: str, *, host="127.0.0.1", port=8000, database="pantilt-demo.db",
-                onvif_port: int | None = None):
-    """The in-memory configuration of the demo's one head.
+                onvif_port: int | None = None, more=()):
+    """The in-memory configuration of the demo's heads: ``rig`` at those URLs, then each of ``more``
+    (``(rig, serial_url, camera_url)``).
 
     The rig's limits are the head's: a Pelco-D unit can't report its own, and without them the
     service would take the driver's defaults and accept moves the simulated unit then refuses.
@@ -40,15 +49,39 @@ def demo_config(rig, serial_url: str, camera_url: str, *, host="127.0.0.1", port
     whose multicast a loopback-only device couldn't answer anyway).
     """
     from ..config import Config, HeadConfig, OnvifConfig, ServerConfig, SoftLimits
-    h = rig.head
-    head_id = "ptu1" if h.protocol == "flir-ptu" else "pelco1"
-    return Config(server=ServerConfig(host=host, port=port, database=str(database)),
-                  heads=[HeadConfig(id=head_id, protocol=h.protocol, port=serial_url, baudrate=h.baudrate,
-                                    address=h.address, camera=camera_url, board=rig.board,
-                                    limits=SoftLimits(pan_steps=tuple(h.pan_limits), tilt_steps=tuple(h.tilt_limits)),
-                                    name=f"simulated {h.protocol}")],
+    heads = []
+    for r, serial, camera in ((rig, serial_url, camera_url), *more):
+        h = r.head
+        stem = "ptu" if h.protocol == "flir-ptu" else "pelco" if h.protocol == "pelco-d" else h.protocol
+        n = 1 + sum(x.id.startswith(stem) for x in heads)
+        heads.append(HeadConfig(id=f"{stem}{n}", protocol=h.protocol, port=serial, baudrate=h.baudrate,
+                                address=h.address, camera=camera, board=r.board,
+                                limits=SoftLimits(pan_steps=tuple(h.pan_limits), tilt_steps=tuple(h.tilt_limits)),
+                                name=f"simulated {h.protocol}"))
+    return Config(server=ServerConfig(host=host, port=port, database=str(database)), heads=heads,
                   source="<demo>",
                   onvif=None if onvif_port is None else OnvifConfig(port=onvif_port, discovery=False))
+
+
+def calibrate_with_truth(database, heads_and_rigs) -> list[str]:
+    """Store each rig's true model as its head's active calibration where the head has none; the ids."""
+    import json
+
+    from calibration.result import result_from_model
+
+    from ..store import Store
+    store = Store(database)
+    done = []
+    try:
+        for head, rig in heads_and_rigs:
+            if store.active_calibration(head) is not None:
+                continue
+            result = json.loads(json.dumps(result_from_model(rig.model(), head=head, rms_px=0.1, stations=25),
+                                           default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o)))
+            done.append(store.add_calibration(head, result, source=TRUTH_SOURCE, activate=True))
+    finally:
+        store.close()
+    return done
 
 
 def _onvif_port(args) -> int | None:
@@ -71,17 +104,28 @@ def run(args) -> int:
     from drivers.sim.simulator import Simulator
 
     from .serve import serve
-    rig = load_rig(args.rig or RIGS / RIG_FOR[args.protocol])
-    sim = Simulator(rig)
+    if args.rig or args.protocol:
+        rigs = [load_rig(args.rig or RIGS / RIG_FOR[args.protocol])]
+    else:
+        rigs = [load_rig(RIGS / name) for name in TWO_HEADS]
+    sims = [Simulator(rig) for rig in rigs]
     broker = None
     try:
-        shost, sport = sim.start_tcp("127.0.0.1", 0)
-        chost, cport = sim.start_camera("127.0.0.1", 0)
-        print(f"pantilt demo: simulated {rig.head.protocol} on socket://{shost}:{sport}, "
-              f"camera http://{chost}:{cport}/snapshot.png", flush=True)
-        config = demo_config(rig, f"socket://{shost}:{sport}", f"http://{chost}:{cport}/snapshot.png",
-                             host=args.host, port=args.port, database=args.database,
-                             onvif_port=_onvif_port(args))
+        urls = []
+        for rig, sim in zip(rigs, sims):
+            shost, sport = sim.start_tcp("127.0.0.1", 0)
+            chost, cport = sim.start_camera("127.0.0.1", 0)
+            urls.append((rig, f"socket://{shost}:{sport}", f"http://{chost}:{cport}/snapshot.png"))
+            print(f"pantilt demo: simulated {rig.head.protocol} on socket://{shost}:{sport}, "
+                  f"camera http://{chost}:{cport}/snapshot.png", flush=True)
+        config = demo_config(*urls[0], host=args.host, port=args.port, database=args.database,
+                             onvif_port=_onvif_port(args), more=urls[1:])
+        if not getattr(args, "uncalibrated", False):
+            ids = calibrate_with_truth(config.server.database, [(h.id, r) for h, r in zip(config.heads, rigs)])
+            if ids:
+                print(f"pantilt demo: {', '.join(ids)}: the simulators' true models as calibrations (source "
+                      f"{TRUTH_SOURCE!r}), so pointing, the hand-off and triangulation work at once; a calibration "
+                      "run from the page makes a real one (--uncalibrated starts without)", flush=True)
         if not getattr(args, "no_mqtt", False):
             from ..mqtt.demo import start_demo_broker
             started = start_demo_broker()
@@ -89,6 +133,7 @@ def run(args) -> int:
                 broker, config.mqtt = started
         return serve(config, banner="pantilt demo")
     finally:
-        sim.close()
+        for sim in sims:
+            sim.close()
         if broker is not None:
             broker.stop()
