@@ -396,6 +396,8 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     try:
         result = calibrate(stations, image_size, board, K=K, dist=dist, head=head_id,
                            nominal=(resolution.pan, resolution.tilt), progress=solve_progress)
+    except CalibrationCancelled:   # stopped from its progress reports (a halt): not a failed fit
+        raise
     except CalibrationError as e:
         raise failed(str(e)) from None
     try:   # a fit gone wild (e.g. a board seen at one distance only) must not become a stored, active result

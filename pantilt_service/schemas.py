@@ -379,6 +379,8 @@ class RunOut(BaseModel):
     finished: str | None
     params: dict
     kind: Literal["calibrate", "verify", "register"] = "calibrate"
+    halted: bool = Field(False, description="a halt ended the run (its state is then cancelled, and its error "
+                                            "says what the run was doing)")
 
 
 class CalibrationRow(BaseModel):
@@ -399,6 +401,7 @@ class RunRow(BaseModel):
     calibration: str | None
     created: str
     finished: str | None
+    halted: bool = False
 
 
 class HistoryOut(BaseModel):

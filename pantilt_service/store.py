@@ -142,6 +142,10 @@ MIGRATIONS: list[str] = [
     );
     CREATE INDEX once_keys_expires ON once_keys(expires);
     """,
+    # 5: a run a halt ended (state "cancelled", the error saying in which phase): clients tell it from a cancel
+    """
+    ALTER TABLE runs ADD COLUMN halted INTEGER NOT NULL DEFAULT 0;
+    """,
 ]
 
 RUN_STATES = ("queued", "running", "succeeded", "failed", "cancelled", "interrupted")
@@ -340,8 +344,11 @@ class Store:
         return f"r-{cur.lastrowid}"
 
     def update_run(self, rid: str, *, state: str | None = None, progress: float | None = None,
-                   error: str | None = None, calibration: str | None = None) -> None:
+                   error: str | None = None, calibration: str | None = None, halted: bool | None = None) -> None:
         sets, args = [], []
+        if halted is not None:
+            sets.append("halted=?")
+            args.append(1 if halted else 0)
         if state is not None:
             assert state in RUN_STATES, state
             sets.append("state=?")
@@ -366,7 +373,7 @@ class Store:
                 "error": r["error"],
                 "calibration": None if r["calibration_id"] is None else f"c-{r['calibration_id']}",
                 "params": json.loads(r["params"]), "who": r["who"], "created": r["created"],
-                "finished": r["finished"]}
+                "finished": r["finished"], "halted": bool(r["halted"])}
 
     def get_run(self, rid: str) -> dict:
         r = self._one("SELECT * FROM runs WHERE id=?", (parse_id(rid, "r"),))

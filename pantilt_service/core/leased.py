@@ -6,8 +6,15 @@ import threading
 
 from drivers.unit import PanTiltUnit
 
-from .errors import CalibrationCancelled, CalibrationError
-from .worker import HeadWorker
+from .errors import CalibrationCancelled
+from .worker import ARRIVAL, HeadWorker
+
+#: halts a run makes itself (a move that timed out) or that a cancel sends: they end the run as failed or cancelled
+OWN_HALTS = frozenset({"run", "cancel"})
+
+
+class RunHalted(CalibrationCancelled):
+    """A halt (any door's, ``Control.halt_now`` or the worker's) came during the run: it ends there, as halted."""
 
 
 class LeasedUnit:
@@ -19,14 +26,22 @@ class LeasedUnit:
 
     protocol = "proxy"
 
-    def __init__(self, worker: HeadWorker, owner: str, cancel: threading.Event | None = None):
+    def __init__(self, worker: HeadWorker, owner: str, cancel: threading.Event | None = None, *,
+                 halts_from: int | None = None):
         self._w, self._owner, self._cancel = worker, owner, cancel
-        self._halts = worker.halt_count   # the worker's halt count when the run's last move was sent
+        # the worker's halt count when the run began: every command the run sends counts from it, so the
+        # worker refuses a move once any halt came since (checked under the port, as a halt takes it)
+        self._halts_from = worker.halt_count if halts_from is None else halts_from
+        self.moving_to: tuple | None = None   # the target of the run's move in flight, until its wait returns
 
     def _call(self, name, *args):
         if self._cancel is not None and self._cancel.is_set() and name not in ("halt",):
             raise CalibrationCancelled("the run was cancelled")
-        return self._w.run("call", name, *args, owner=self._owner)
+        token = ARRIVAL.set((self._w.id, self._halts_from))
+        try:
+            return self._w.run("call", name, *args, owner=self._owner)
+        finally:
+            ARRIVAL.reset(token)
 
     def open(self):
         pass
@@ -51,19 +66,19 @@ class LeasedUnit:
         return self._call("position")
 
     def move_to(self, pan=None, tilt=None):
-        self._halts = self._w.halt_count
+        self.moving_to = (pan, tilt)
         return self._call("move_to", pan, tilt)
 
     def move_by(self, pan=0, tilt=0):
-        self._halts = self._w.halt_count
+        self.moving_to = (pan, tilt)
         return self._call("move_by", pan, tilt)
 
     def wait(self, *args, **kwargs):
-        """``PanTiltUnit.wait``; a halt (``POST /halt``) that stopped the move meanwhile ends the run."""
+        """``PanTiltUnit.wait``; a halt that stopped the move meanwhile ends the run (``RunHalted``)."""
         pos = PanTiltUnit.wait(self, *args, **kwargs)
-        if self._w.halt_count != self._halts and not (self._cancel is not None and self._cancel.is_set()):
-            raise CalibrationError(f"the head was halted during the run's move, at ({pos[0]}, {pos[1]}) steps: "
-                                   "the run stops there; start a new one")
+        self.moving_to = None
+        if self._w.halt_count != self._halts_from:
+            raise RunHalted(f"the head was halted during the run's move, at ({pos[0]}, {pos[1]}) steps")
         return pos
 
     def velocity(self, pan=0.0, tilt=0.0):

@@ -20,7 +20,6 @@ from calibration.result import jsonable, model_from_result, validate_result
 
 from .errors import CalibrationCancelled, NoCalibration, UnavailableError
 from .guard import narrow_limits
-from .leased import LeasedUnit
 from .runs import RunJob, check_result
 
 #: Fraction of the progress bar spent moving and capturing.
@@ -125,50 +124,35 @@ class RegistrationJob(RunJob):
                 stations.append(s)
         return stations, tried + list(plan)
 
-    def _run(self) -> None:
-        svc, store = self.service, self.service.store
-        w = svc.worker(self.head)
-        store.update_run(self.id, state="running")
-        self._emit({"type": "started", "progress": 0.0, "kind": "register", "registered_from": self.from_id})
-        t0 = time.monotonic()
-        try:
-            unit = LeasedUnit(w, self.id, self.cancel)
-            model = model_from_result(self.from_result)
-            limits = narrow_limits(unit.limits(), w.config.limits)
-            stations, visited = self._stations(unit, w, model, limits)
-            self._emit({"type": "solving", "progress": CAPTURE_SHARE,
-                        "message": f"registering from {len(stations)} stations"})
-            reg = register(model, stations)
-            result = jsonable(registered_result(self.from_result, reg, registered_from=self.from_id))
-            result["head"] = self.head
-            result["registration"].update({"visited": [list(s) for s in visited],
-                                           "duration_s": round(time.monotonic() - t0, 3)})
-            try:
-                validate_result(result)
-            except ConfigError as e:
-                raise CalibrationError(f"the registration gave an implausible T_base_world: {e}") from None
-            if self.cancel.is_set():
-                raise CalibrationCancelled("cancelled")
-            cid = svc.store_calibration(self.head, result, source=self.id, activate=self.activate)
-            store.update_run(self.id, state="succeeded", progress=1.0, calibration=cid)
-            self._emit({"type": "finished", "state": "succeeded", "progress": 1.0, "calibration": cid,
-                        "activated": self.activate, "rms_px": reg.rms_px, "moved_deg": reg.moved_deg,
-                        "moved_m": reg.moved_m})
-        except BaseException as e:
-            self._fail(e)
-        finally:
-            w.release(self.id)
+    @property
+    def stations_planned(self) -> int:
+        return self.n
 
-    def _fail(self, e: BaseException) -> None:
-        import logging
-        cancelled = self.cancel.is_set() or isinstance(e, CalibrationCancelled)
-        if not cancelled and not isinstance(e, PanTiltError):
-            logging.getLogger("pantilt.runs").exception("run %s failed", self.id)
-        state = "interrupted" if self.shutdown else "cancelled" if cancelled else "failed"
-        msg = ("the service stopped during the run" if self.shutdown else "cancelled" if cancelled
-               else (str(e) or type(e).__name__))
-        self.service.store.update_run(self.id, state=state, error=msg)
-        self._emit({"type": "finished", "state": state, "error": msg})
+    def started_event(self) -> dict:
+        return {"type": "started", "progress": 0.0, "kind": "register", "registered_from": self.from_id}
+
+    def work(self, unit, w) -> dict:
+        t0 = time.monotonic()
+        model = model_from_result(self.from_result)
+        limits = narrow_limits(unit.limits(), w.config.limits)
+        stations, visited = self._stations(unit, w, model, limits)
+        self.on_event({"type": "solving", "progress": CAPTURE_SHARE,
+                       "message": f"registering from {len(stations)} stations"})
+        reg = register(model, stations)
+        result = jsonable(registered_result(self.from_result, reg, registered_from=self.from_id))
+        result["head"] = self.head
+        result["registration"].update({"visited": [list(s) for s in visited],
+                                       "duration_s": round(time.monotonic() - t0, 3)})
+        try:
+            validate_result(result)
+        except ConfigError as e:
+            raise CalibrationError(f"the registration gave an implausible T_base_world: {e}") from None
+        if self.cancel.is_set():
+            raise CalibrationCancelled("cancelled")
+        cid = self.service.store_calibration(self.head, result, source=self.id, activate=self.activate)
+        self.service.store.update_run(self.id, state="succeeded", progress=1.0, calibration=cid)
+        return {"calibration": cid, "activated": self.activate, "rms_px": reg.rms_px, "moved_deg": reg.moved_deg,
+                "moved_m": reg.moved_m}
 
 
 # -- several heads at once -----------------------------------------------------------------

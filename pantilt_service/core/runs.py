@@ -15,7 +15,7 @@ from pantilt_service.calibration_run import (default_ranges_deg, intrinsics_size
                                              run_calibration)
 
 from .errors import CalibrationCancelled, CalibrationError, ConfigError, NotFound, PanTiltError, UnavailableError
-from .leased import LeasedUnit
+from .leased import OWN_HALTS, LeasedUnit, RunHalted
 from .thumbnails import station_thumbnail
 
 log = logging.getLogger("pantilt.runs")
@@ -136,6 +136,10 @@ def run_view(svc, rid: str) -> dict:
     job = svc.runs.get(rid)
     if job is not None and run["state"] == "running":
         run["progress"] = max(run["progress"], job.progress)
+    if job is not None and job.ended is not None and run["state"] in ("queued", "running"):
+        # the job ended but the database took no record of it (a write failed): say what happened
+        run["state"], run["error"], run["halted"] = job.ended
+        run["error"] = f"{run['error']} (not stored: the database refused the run's end)"
     kind = run["params"].get("kind", "calibrate") if isinstance(run["params"], dict) else "calibrate"
     result = None
     if kind == "verify":
@@ -144,11 +148,17 @@ def run_view(svc, rid: str) -> dict:
     elif run["calibration"] is not None:
         result = svc.store.get_calibration(run["calibration"])["result"]
     return {**{k: run[k] for k in ("id", "head", "state", "progress", "error", "calibration", "created",
-                                   "finished", "params")}, "kind": kind, "result": result}
+                                   "finished", "params", "halted")}, "kind": kind, "result": result}
 
 
 class RunJob:
-    """One calibration run in a background thread."""
+    """One run in a background thread under the head's lease: the job base every run kind's job extends.
+
+    A kind's job gives :meth:`work` (drive the leased unit, store the outcome, return what the
+    "finished" event adds) and, when it says more at its start, :meth:`started_event`. The base keeps
+    what every kind must do alike: the run's state and events, the lease released on every path (a
+    database error included), and a halt from any door ending the run in whatever phase it is.
+    """
 
     def __init__(self, service, rid: str, head: str, plan, activate: bool,
                  intrinsics: tuple[str, dict] | None = None, *, settle_s: float | None = None,
@@ -160,10 +170,41 @@ class RunJob:
         self.shutdown = False
         self.thread: threading.Thread | None = None
         self.progress = 0.0
+        self.halted: str | None = None      # the reason of the halt that ended the run (any door's)
+        self.halts_from = 0                 # the head's halt count when the run began
+        self._halt_phase = ""               # what the run was doing when the halt came
+        self._station = 0                   # stations captured so far (the one it is at or going to: next)
+        self._solving = False
+        self._unit: LeasedUnit | None = None
+        self._unlisten = None
+        self.ended: tuple[str, str | None, bool] | None = None   # (state, error, halted) once the job is over
+
+    @property
+    def stations_planned(self) -> int | None:
+        return None if self.plan is None else len(self.plan)
 
     def start(self) -> None:
+        w = self.service.worker(self.head)
+        self._unlisten = w.on_halt(self._on_halt)
+        self.halts_from = w.halt_count
         self.thread = threading.Thread(target=self._run, name=f"run-{self.id}", daemon=True)
         self.thread.start()
+
+    def _on_halt(self, reason: str) -> None:
+        """From the halting thread, under the worker's lock: note it and stop the run; nothing that waits."""
+        if reason in OWN_HALTS or self.halted is not None or self.cancel.is_set():
+            return
+        unit = self._unit
+        n = self.stations_planned
+        at = f"station {self._station + 1}" + (f" of {n}" if n else "")
+        if self._solving:
+            self._halt_phase = "while the run was solving"
+        elif unit is not None and unit.moving_to is not None:
+            self._halt_phase = f"during the move to {at}"
+        else:
+            self._halt_phase = f"while the head rested at {at}"
+        self.halted = reason
+        self.cancel.set()
 
     def _emit(self, event: dict) -> None:
         store = self.service.store
@@ -175,10 +216,15 @@ class RunJob:
                                   "event": event})
 
     def on_event(self, event: dict) -> None:
+        kind = event.get("type")
+        if kind in ("station", "skipped"):
+            self._station = int(event.get("index", self._station)) + 1
+        elif kind in ("solving", "verifying"):
+            self._solving = True
         clean = jsonable({k: v for k, v in event.items() if k not in ("image", "detection")})
-        if event.get("type") == "skipped":
+        if kind == "skipped":
             clean["rejected"] = True   # its image is kept too: the operator sees why (its "reason")
-        if event.get("type") in ("station", "skipped") and event.get("image") is not None:
+        if kind in ("station", "skipped") and event.get("image") is not None:
             try:
                 jpeg = station_thumbnail(event["image"], event.get("detection"), self.service.worker(self.head)
                                          .config.board)
@@ -187,6 +233,13 @@ class RunJob:
             except Exception:
                 log.exception("run %s: station thumbnail failed", self.id)
         self._emit(clean)
+        if self.halted is not None and kind in ("solving", "verifying"):
+            # the solve has no moves to refuse: its progress reports are where it stops
+            raise RunHalted(f"halted {self._halt_phase}")
+
+    def started_event(self) -> dict:
+        """The run's first event (a kind adds what it starts from)."""
+        return {"type": "started", "progress": 0.0}
 
     def work(self, unit, w) -> dict:
         """The run's work on the leased ``unit``; stores its outcome and returns what its "finished" event adds."""
@@ -206,22 +259,43 @@ class RunJob:
         return {"calibration": cid, "activated": self.activate}
 
     def _run(self) -> None:
-        svc, store = self.service, self.service.store
-        w = svc.worker(self.head)
-        store.update_run(self.id, state="running")
-        self._emit({"type": "started", "progress": 0.0})
+        w = self.service.worker(self.head)
         try:
-            finished = self.work(LeasedUnit(w, self.id, self.cancel), w)
-            store.update_run(self.id, state="succeeded", progress=1.0)
-            self._emit({"type": "finished", "state": "succeeded", "progress": 1.0, **finished})
-        except BaseException as e:
-            cancelled = self.cancel.is_set() or isinstance(e, CalibrationCancelled)
-            if not cancelled and not isinstance(e, PanTiltError):
-                log.exception("run %s failed", self.id)
-            state = "interrupted" if self.shutdown else "cancelled" if cancelled else "failed"
-            msg = ("the service stopped during the run" if self.shutdown else "cancelled" if cancelled
-                   else (str(e) or type(e).__name__))
-            store.update_run(self.id, state=state, error=msg)
-            self._emit({"type": "finished", "state": state, "error": msg})
-        finally:
+            try:
+                self.service.store.update_run(self.id, state="running")
+                self._emit(self.started_event())
+                self._unit = LeasedUnit(w, self.id, self.cancel, halts_from=self.halts_from)
+                finished = self.work(self._unit, w)
+                self.ended = ("succeeded", None, False)
+                self.service.store.update_run(self.id, state="succeeded", progress=1.0)
+                self._emit({"type": "finished", "state": "succeeded", "progress": 1.0, **finished})
+            except BaseException as e:
+                self._end(e)
+        finally:   # whatever failed above (the database too), the head is the operators' again
+            if self._unlisten is not None:
+                self._unlisten()
             w.release(self.id)
+
+    def _end(self, e: BaseException) -> None:
+        """Record how the run ended: interrupted (the service stopped), halted, cancelled or failed."""
+        halted = self.halted is not None and not self.shutdown
+        cancelled = self.cancel.is_set() or isinstance(e, CalibrationCancelled)
+        if not cancelled and not isinstance(e, PanTiltError):
+            log.error("run %s failed", self.id, exc_info=e)
+        state = "interrupted" if self.shutdown else "cancelled" if cancelled else "failed"
+        if self.shutdown:
+            msg = "the service stopped during the run"
+        elif halted:
+            msg = (f"halted ({self.halted}) {self._halt_phase}: the run ends there and stores nothing; the head "
+                   "stays where the halt left it (start a new run to calibrate)")
+        else:
+            msg = "cancelled" if cancelled else (str(e) or type(e).__name__)
+        self.ended = (state, msg, halted)
+        try:
+            self.service.store.update_run(self.id, state=state, error=msg, halted=halted)
+        except Exception:
+            log.exception("run %s: its end (%s) could not be stored", self.id, state)
+        try:
+            self._emit({"type": "finished", "state": state, "error": msg, "halted": halted})
+        except Exception:
+            log.exception("run %s: its finished event could not be stored", self.id)

@@ -30,6 +30,7 @@ from pantilt_service.schedules import Schedule, next_due, parse_schedules
 
 from .commands import StartRun
 from .errors import BusyError, NotFound, PanTiltError
+from .leased import OWN_HALTS
 
 log = logging.getLogger("pantilt.scheduler")
 
@@ -63,7 +64,11 @@ class Scheduler:
         self._chains: dict[str, threading.Thread] = {}
         self._down: set[str] = set()
         self._reconnects: dict[str, int] = {}
+        self._halts_lock = threading.Lock()   # taken by halt listeners under a worker's lock: nothing else inside
+        self._halts: dict[str, tuple[int, float]] = {}   # head -> (operator halts so far, monotonic time of the last)
         service.bus.listen(self._on_event)
+        for w in service.workers.values():
+            w.on_halt(lambda reason, head=w.id: self._on_halt(head, reason))
 
     # -- the head's schedules -----------------------------------------------------------------------
     def schedules(self, head_id: str) -> list[Schedule]:
@@ -195,6 +200,12 @@ class Scheduler:
             if ago < s.quiet_s:
                 return (f"an operator moved the head {ago:.0f} s ago; the run waits until the head has been left "
                         f"alone for {s.quiet}")
+        halted = self._last_halt(head_id)
+        if halted is not None and s.quiet_s > 0:
+            ago = time.monotonic() - halted
+            if ago < s.quiet_s:
+                return (f"the head was halted {ago:.0f} s ago; the run waits until the head has been left alone "
+                        f"for {s.quiet}")
         if s.kind == "verify" and self.service.active_calibration(head_id) is None:
             return f"head {head_id} has no active calibration to verify"
         return None
@@ -214,6 +225,25 @@ class Scheduler:
     def _last_start(self, head_id: str, i: int, s: Schedule) -> float | None:
         return self.service.store.schedule_start(head_id, f"{i}:{s.signature()}")
 
+    # -- halts -----------------------------------------------------------------------------------------
+    def _on_halt(self, head_id: str, reason: str) -> None:
+        """A halt of the head (any door's; not a run's own nor a cancel's): the chain going stops before its next
+        run, and due runs wait the quiet time, as after an operator's move."""
+        if reason in OWN_HALTS:
+            return
+        with self._halts_lock:
+            n, _ = self._halts.get(head_id, (0, 0.0))
+            self._halts[head_id] = (n + 1, time.monotonic())
+
+    def _halt_count(self, head_id: str) -> int:
+        with self._halts_lock:
+            return self._halts.get(head_id, (0, 0.0))[0]
+
+    def _last_halt(self, head_id: str) -> float | None:
+        with self._halts_lock:
+            got = self._halts.get(head_id)
+        return None if got is None else got[1]
+
     def _running_text(self, head_id: str) -> str:
         with self._lock:
             runs = [st.get("run") for (h, _), st in self._status.items()
@@ -225,6 +255,7 @@ class Scheduler:
         """Start the schedule's first run (refusals raise here, before anything moves) and the chain after it."""
         svc = self.service
         extra = {"schedule": i, "trigger": reason}
+        halts = self._halt_count(head_id)   # a halt from here on ends the chain before its next run
         active = svc.active_calibration(head_id)
         if s.kind == "verify" or active is not None:
             first = self._start(head_id, self._verify_cmd(s), who, extra)
@@ -238,7 +269,7 @@ class Scheduler:
             self._pending.pop((head_id, i), None)
         self._set_status(head_id, i, "running", f"{s.describe()}: run {first} started ({reason})", run=first,
                          reason=reason)
-        t = threading.Thread(target=self._chain, args=(head_id, i, s, extra, who, first, step),
+        t = threading.Thread(target=self._chain, args=(head_id, i, s, extra, who, first, step, halts),
                              name=f"schedule-{head_id}-{i}", daemon=True)
         with self._lock:
             self._chains[head_id] = t
@@ -290,17 +321,26 @@ class Scheduler:
         from .runs import run_view
         return run_view(self.service, rid)
 
-    def _chain(self, head_id, i, s: Schedule, extra, who, first: str, step: str) -> None:
+    def _chain(self, head_id, i, s: Schedule, extra, who, first: str, step: str, halts: int) -> None:
         try:
-            self._follow(head_id, i, s, extra, who, first, step)
+            self._follow(head_id, i, s, extra, who, first, step, halts)
         except Exception as e:
             log.exception("scheduled runs of head %s, schedule %d", head_id, i)
             self._set_status(head_id, i, "failed", f"{type(e).__name__}: {e}")
 
-    def _follow(self, head_id, i, s: Schedule, extra, who, first: str, step: str) -> None:
+    def _halted_since(self, head_id: str, halts: int) -> bool:
+        return self._halt_count(head_id) != halts
+
+    def _follow(self, head_id, i, s: Schedule, extra, who, first: str, step: str, halts: int) -> None:
         svc = self.service
         run = self._wait(first)
         if self._stop.is_set():
+            return
+        if run.get("halted") or (run["state"] == "succeeded" and self._halted_since(head_id, halts)):
+            why = (f"run {first} was halted ({run['error']})" if run.get("halted")
+                   else f"the head was halted after run {first}")
+            self._set_status(head_id, i, "idle", f"{why}; the schedule's runs stop there until it is next due",
+                             run=first, halted=True)
             return
         if run["state"] != "succeeded":
             self._set_status(head_id, i, "failed", f"run {first} {run['state']}: {run['error']}", run=first)
@@ -320,25 +360,38 @@ class Scheduler:
             self._set_status(head_id, i, "idle", f"run {first}: {v['verdict']} ({v.get('message')})", run=first,
                              last=summary)
             return
-        outcome = self._recalibrate(head_id, i, s, extra, who, v, first)
+        outcome = self._recalibrate(head_id, i, s, extra, who, v, first, halts)
         self._set_status(head_id, i, "idle", outcome["message"], run=outcome.get("run", first), last=summary,
                          recalibration=outcome)
 
-    def _recalibrate(self, head_id, i, s: Schedule, extra, who, drifted: dict, vrun: str) -> dict:
+    def _recalibrate(self, head_id, i, s: Schedule, extra, who, drifted: dict, vrun: str, halts: int) -> dict:
         """Calibrate keeping the intrinsics, verify the new calibration, activate it only if it is better."""
         svc = self.service
         old = drifted.get("calibration")
         runs = [vrun]
 
-        def kept(why: str, **more) -> dict:
+        def kept(why: str, state: str = "kept", **more) -> dict:
             msg = f"calibration {old} stays active: {why}"
-            out = {"state": "kept", "calibration": old, "runs": runs, "message": msg, **more}
+            out = {"state": state, "calibration": old, "runs": runs, "message": msg, **more}
             svc.bus.publish({"type": "recalibration", "head": head_id, "schedule": i, **out})
             return out
+
+        def halted(run_id: str, run: dict | None = None, **more) -> dict | None:
+            """The chain's end when the head was halted since it began (the run ``run_id`` halted, or after it)."""
+            if run is not None and run.get("halted"):
+                return kept(f"run {run_id} was halted ({run['error']}); the recalibration stops there", "halted",
+                            **more)
+            if self._halted_since(head_id, halts):
+                return kept(f"the head was halted after run {run_id}; the recalibration stops there", "halted",
+                            **more)
+            return None
 
         active = svc.active_calibration(head_id)
         if active is None or active["id"] != old:
             return kept(f"the active calibration changed meanwhile (now {None if active is None else active['id']})")
+        stop = halted(vrun)
+        if stop is not None:
+            return stop
         try:
             crid = self._start(head_id, self._calibrate_cmd(head_id, s, old), who, {**extra, "after": vrun})
         except PanTiltError as e:
@@ -350,6 +403,9 @@ class Scheduler:
         crun = self._wait(crid)
         if self._stop.is_set():
             return {"state": "stopped", "message": "the service stopped", "runs": runs}
+        stop = halted(crid, crun)
+        if stop is not None:
+            return stop
         if crun["state"] != "succeeded":
             return kept(f"the calibration run {crid} {crun['state']}: {crun['error']}")
         new = crun["calibration"]
@@ -366,6 +422,9 @@ class Scheduler:
         nrun = self._wait(nrid)
         if self._stop.is_set():
             return {"state": "stopped", "message": "the service stopped", "runs": runs}
+        stop = halted(nrid, nrun, candidate=new)
+        if stop is not None:
+            return stop
         if nrun["state"] != "succeeded":
             return kept(f"the verification {nrid} of the new calibration {new} {nrun['state']}: {nrun['error']}",
                         candidate=new)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 from typing import Any
 
@@ -12,6 +13,8 @@ from .errors import BusyError, NotFound, PanTiltError, UnavailableError
 from .events import EventBus
 from .runs import RunJob
 from .worker import HeadWorker
+
+log = logging.getLogger("pantilt.runs")
 
 
 class Service:
@@ -128,19 +131,28 @@ class Service:
                 raise UnavailableError(f"head {head_id} is not connected ({w.state().error})")
             rid = self.store.create_run(head_id, params, who)
             w.lease(rid)
-            if make_job is None:
-                job = RunJob(self, rid, head_id, plan, activate, intrinsics, settle_s=settle_s,
-                             min_corners=min_corners)
-            else:
-                job = make_job(self, rid, head_id)
-            self.runs[rid] = job
-        job.start()
+            try:
+                if make_job is None:
+                    job = RunJob(self, rid, head_id, plan, activate, intrinsics, settle_s=settle_s,
+                                 min_corners=min_corners)
+                else:
+                    job = make_job(self, rid, head_id)
+                self.runs[rid] = job
+                job.start()
+            except BaseException as e:   # the job never ran: its lease must not outlive it
+                self.runs.pop(rid, None)
+                w.release(rid)
+                try:
+                    self.store.update_run(rid, state="failed", error=f"the run could not start: {e}")
+                except Exception:
+                    log.exception("run %s: its failure to start could not be stored", rid)
+                raise
         return rid
 
     def cancel_run(self, rid: str) -> dict:
         run = self.store.get_run(rid)
         job = self.runs.get(rid)
-        if job is None or run["state"] not in ("queued", "running"):
+        if job is None or run["state"] not in ("queued", "running") or job.ended is not None:
             raise BusyError(f"run {rid} is {run['state']}; only a queued or running run can be cancelled")
         job.cancel.set()
         try:

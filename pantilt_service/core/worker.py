@@ -109,6 +109,7 @@ class HeadWorker(Polling):
         self._cmd_epoch = 0        # ... that of the command being executed
         self._moves_sent = 0       # moves put on the wire so far: which one is the newest
         self._tried = threading.Event()   # set once the first connection attempt has ended, either way
+        self._halt_listeners: list[Callable[[str], None]] = []
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
@@ -153,6 +154,19 @@ class HeadWorker(Polling):
 
     def snapshot(self) -> np.ndarray:
         return self.camera.snapshot()
+
+    def on_halt(self, listener: Callable[[str], None]) -> Callable[[], None]:
+        """Call ``listener(reason)`` at every halt, before it is counted and sent (a run leasing the head ends
+        on it, whatever it is doing then). It runs under the worker's queue lock: it must only take note
+        (set an event), never wait. Returns the function that removes it."""
+        with self._cond:
+            self._halt_listeners.append(listener)
+
+        def remove() -> None:
+            with self._cond:
+                if listener in self._halt_listeners:
+                    self._halt_listeners.remove(listener)
+        return remove
 
     @property
     def resolution(self):
@@ -252,6 +266,13 @@ class HeadWorker(Polling):
         continuous move's dead-man armed, so the worker keeps trying to stop the head.
         """
         with self._cond:
+            # told before the halt is counted, so whatever the count refuses from here on (a run's next move)
+            # finds its run already ending; and even when the unit can't be reached
+            for listener in list(self._halt_listeners):
+                try:
+                    listener(reason)
+                except Exception:
+                    log.exception("head %s: a halt listener failed", self.id)
             self._halts += 1
             keep = collections.deque()
             for c in self._queue:
