@@ -55,105 +55,78 @@ def parse_duration(text, key: str, *, allow_zero: bool = False) -> float:
 
 # -- cron ---------------------------------------------------------------------------------------
 
-_CRON_FIELDS = (("minute", 0, 59), ("hour", 0, 23), ("day of month", 1, 31), ("month", 1, 12),
-                ("day of week", 0, 7))
-_MONTHS = {m: i + 1 for i, m in enumerate(("jan", "feb", "mar", "apr", "may", "jun", "jul", "aug", "sep", "oct",
-                                           "nov", "dec"))}
-_DAYS = {d: i for i, d in enumerate(("sun", "mon", "tue", "wed", "thu", "fri", "sat"))}
+#: the shortest time between two runs a schedule may ask for: each run leases the head for a minute or more,
+#: and a head kept leased (or an event log filled with "waiting") is no longer the operators'
+MIN_INTERVAL_S = 300.0
+_CRON_FIELDS = (("minute", "0-59"), ("hour", "0-23"), ("day-of-month", "1-31"), ("month", "1-12 or jan-dec"),
+                ("day-of-week", "0-7 or sun-sat"))
 
 
-@dataclass(frozen=True)
 class Cron:
-    """A parsed crontab(5) time: the sets of minutes, hours, days of month, months and days of week
-    (0 = Sunday) it matches. When both day fields are restricted, a day matches either (as cron does)."""
-    minutes: frozenset
-    hours: frozenset
-    days: frozenset
-    months: frozenset
-    weekdays: frozenset
-    days_any: bool
-    weekdays_any: bool
+    """A crontab(5) time (five fields, local time) read by cronsim (a well-kept parser and evaluator): which
+    whole minutes match, and the first one after a time."""
 
-    def day_matches(self, d) -> bool:
-        if d.month not in self.months:
-            return False
-        dom = d.day in self.days
-        dow = (d.isoweekday() % 7) in self.weekdays
-        if self.days_any or self.weekdays_any:
-            return dom and dow
-        return dom or dow
-
-    def matches(self, t: datetime) -> bool:
-        return self.day_matches(t) and t.hour in self.hours and t.minute in self.minutes
+    def __init__(self, text: str):
+        from cronsim import CronSim
+        self.text = text
+        self._sim = CronSim
+        parsed = CronSim(text, datetime(2000, 1, 1))   # refuses what can't be (a field, or 30 February)
+        self.minutes, self.hours = frozenset(parsed.minutes), frozenset(parsed.hours)
 
     def next_after(self, t: datetime) -> datetime | None:
-        """The first whole minute strictly after ``t`` that matches (None if none within 8 years)."""
-        start = (t.replace(second=0, microsecond=0) + timedelta(minutes=1))
-        day = start.replace(hour=0, minute=0)
-        for k in range(8 * 366 + 1):
-            d = day + timedelta(days=k)
-            if not self.day_matches(d):
-                continue
-            for h in sorted(self.hours):
-                for m in sorted(self.minutes):
-                    c = d.replace(hour=h, minute=m)
-                    if c >= start:
-                        return c
-        return None
+        """The first whole minute strictly after ``t`` that matches (None: none before the year 9999)."""
+        try:
+            return next(self._sim(self.text, t.replace(second=0, microsecond=0)))
+        except (StopIteration, OverflowError, ValueError):
+            return None
+
+    def matches(self, t: datetime) -> bool:
+        return self.next_after(t.replace(second=0, microsecond=0) - timedelta(minutes=1)) == \
+            t.replace(second=0, microsecond=0)
+
+    def shortest_gap_s(self) -> float:
+        """The shortest time between two matches: within a day, and across midnight when two days in a row match."""
+        times = sorted(h * 60 + m for h in self.hours for m in self.minutes)
+        gaps = [b - a for a, b in zip(times, times[1:])]
+        across = times[0] + 1440 - times[-1]
+        if 60.0 * across < MIN_INTERVAL_S and (not gaps or across < min(gaps)):
+            days = self._sim(f"0 0 {' '.join(self.text.split()[2:])}", datetime(2000, 1, 1))
+            last = None
+            for _ in range(3000):   # eight years of matching days at most: a pair of consecutive ones, or none
+                try:
+                    d = next(days)
+                except (StopIteration, OverflowError, ValueError):
+                    break
+                if last is not None and d - last == timedelta(days=1):
+                    gaps.append(across)
+                    break
+                last = d
+        return 60.0 * min(gaps) if gaps else 86400.0
 
 
 def parse_cron(text, key: str) -> Cron:
-    """A five-field cron expression ("m h dom mon dow": ``*``, ``a``, ``a-b``, ``*/n``, ``a-b/n``, lists with ``,``;
-    month and weekday names); ConfigError naming ``key`` and the field that is wrong."""
+    """A five-field cron expression ("m h dom mon dow", as crontab(5)); ConfigError naming ``key`` and the field
+    that is wrong (a day-of-month that never falls in the months given, such as 30 February, too)."""
+    from cronsim import CronSimError
     if not isinstance(text, str):
         raise ConfigError(f"{key} must be a cron expression such as \"0 3 * * *\", not {text!r}", key)
     parts = text.split()
     if len(parts) != 5:
         raise ConfigError(f"{key} {text!r} must have five fields (minute hour day-of-month month day-of-week), "
                           f"not {len(parts)}", key)
-    sets = []
-    for part, (name, lo, hi), names in zip(parts, _CRON_FIELDS, (None, None, None, _MONTHS, _DAYS)):
-        sets.append(_cron_field(part, name, lo, hi, names, key, text))
-    weekdays = frozenset(0 if d == 7 else d for d in sets[4])
-    return Cron(frozenset(sets[0]), frozenset(sets[1]), frozenset(sets[2]), frozenset(sets[3]), weekdays,
-                days_any=parts[2].startswith("*"), weekdays_any=parts[4].startswith("*"))
-
-
-def _cron_field(part, name, lo, hi, names, key, text) -> set:
-    def value(v: str) -> int:
-        low = v.lower()
-        if names is not None and low in names:
-            return names[low]
-        if not (v.isascii() and v.isdigit()):
-            raise ConfigError(f"{key} {text!r}: the {name} field has {v!r}, not a number"
-                              + (f" or a name ({', '.join(names)})" if names else ""), key)
-        n = int(v)
-        if not lo <= n <= hi:
-            raise ConfigError(f"{key} {text!r}: the {name} field's {n} is outside {lo}-{hi}", key)
-        return n
-
-    out: set = set()
-    for item in part.split(","):
-        rng, _, step = item.partition("/")
-        if step:
-            if not (step.isascii() and step.isdigit()) or int(step) == 0:
-                raise ConfigError(f"{key} {text!r}: the {name} field's step {step!r} must be a whole number >= 1",
-                                  key)
-        n = int(step) if step else 1
-        if rng == "*":
-            a, b = lo, hi
-        elif "-" in rng:
-            x, _, y = rng.partition("-")
-            a, b = value(x), value(y)
-            if a > b:
-                raise ConfigError(f"{key} {text!r}: the {name} field's range {rng!r} is inverted", key)
-        elif rng:
-            a = value(rng)
-            b = hi if step else a
-        else:
-            raise ConfigError(f"{key} {text!r}: the {name} field has an empty item", key)
-        out.update(range(a, b + 1, n))
-    return out
+    if not text.isascii():
+        raise ConfigError(f"{key} {text!r}: a cron field is not a number (ASCII digits), a range or a name", key)
+    try:
+        return Cron(" ".join(parts))
+    except CronSimError as e:
+        reason = str(e).lower()
+        for name, values in _CRON_FIELDS:
+            if name in reason:
+                more = (" or never falls in the months given (such as 30 February)" if name == "day-of-month"
+                        else "")
+                raise ConfigError(f"{key} {text!r}: the {name} field is not valid{more}: use {values}, *, a-b, "
+                                  "*/n, a-b/n or lists with ','", key) from None
+        raise ConfigError(f"{key} {text!r} is not a cron expression: {e}", key) from None
 
 
 # -- schedules ------------------------------------------------------------------------------------
@@ -201,6 +174,17 @@ class Schedule:
         return f"{self.kind} " + " and ".join(w for w in when if w)
 
 
+def _operator_words(where: str) -> str:
+    """A key as the operator counts: ``heads[0].schedules[1].cron`` is "head 1's schedule 2's cron",
+    ``schedules[1]`` "schedule 2"; a key without a place in a list stays as it is."""
+    found = re.findall(r"(heads|schedules)\[([0-9]+)\]", where)
+    if not found:
+        return where
+    words = "'s ".join(f"{'head' if name == 'heads' else 'schedule'} {int(i) + 1}" for name, i in found)
+    field = re.sub(r"^.*\]\.?", "", where)
+    return f"{words}'s {field}" if field else words
+
+
 def parse_schedule(t, where: str) -> Schedule:
     """Validate one schedule table (TOML) or object (JSON); every error names its key (``where.key``)."""
     if not isinstance(t, dict):
@@ -215,8 +199,18 @@ def parse_schedule(t, where: str) -> Schedule:
         raise ConfigError(f"{where}.kind must be one of {', '.join(KINDS)}, not {kind!r}", f"{where}.kind")
     every = t.get("every")
     every_s = None if every is None else parse_duration(every, f"{where}.every")
+    if every_s is not None and every_s < MIN_INTERVAL_S:
+        raise ConfigError(f"{_operator_words(where)}: every = {every!r} is too often; a scheduled run leases the "
+                          f"head, so runs may come at most every {MIN_INTERVAL_S / 60:g} minutes (such as "
+                          "\"30m\", \"6h\" or \"7d\")", f"{where}.every")
     cron = t.get("cron")
     cron_spec = None if cron is None else parse_cron(cron, f"{where}.cron")
+    if cron_spec is not None and cron_spec.shortest_gap_s() < MIN_INTERVAL_S:
+        gap = cron_spec.shortest_gap_s() / 60
+        raise ConfigError(f"{_operator_words(where)}: cron = {cron!r} starts runs {gap:g} minute{'' if gap == 1 else 's'} "
+                          f"apart; a scheduled run leases the head, so runs may come at most every "
+                          f"{MIN_INTERVAL_S / 60:g} minutes (such as \"*/30 * * * *\" or \"0 3 * * *\")",
+                          f"{where}.cron")
     if every is not None and cron is not None:
         raise ConfigError(f"{where}.cron and {where}.every are both set; give one of them", f"{where}.cron")
     after = t.get("after")

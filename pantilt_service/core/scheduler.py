@@ -40,6 +40,17 @@ FINISHED = ("succeeded", "failed", "cancelled", "interrupted")
 RESET_REASON = "the unit answered again after its link was down (a power cycle re-homes it)"
 
 
+def clock_keys(schedules: list[Schedule]) -> list[str]:
+    """Each schedule's key: what it is (its signature), and which of equal ones it is."""
+    seen: dict[str, int] = {}
+    keys = []
+    for s in schedules:
+        sig = s.signature()
+        keys.append(f"{sig}#{seen.get(sig, 0)}")
+        seen[sig] = seen.get(sig, 0) + 1
+    return keys
+
+
 def _iso(t: float | None) -> str | None:
     if t is None:
         return None
@@ -58,7 +69,12 @@ class Scheduler:
         self._thread: threading.Thread | None = None
         self._schedules: dict[str, list[Schedule]] = {}
         self._source: dict[str, str] = {}
-        self._anchor: dict[str, float] = {}
+        # each schedule's clock is kept under its key (what it is, not where it is in the list): saving the
+        # list with one changed restarts that one's, not the others'
+        self._keys: dict[str, list[str]] = {}
+        self._anchor: dict[tuple[str, str], float] = {}     # (head, key) -> when it came into force
+        self._last: dict[tuple[str, str], float | None] = {}   # (head, key) -> its last start (read once)
+        self._due: dict[tuple[str, str], tuple] = {}        # (head, key) -> (last, anchor, next due)
         self._status: dict[tuple[str, int], dict] = {}
         self._pending: dict[tuple[str, int], str] = {}
         self._chains: dict[str, threading.Thread] = {}
@@ -85,7 +101,10 @@ class Scheduler:
                     except PanTiltError as e:   # stored by an older version that took what this one refuses
                         log.error("head %s: stored schedules can't be used (%s); the configuration's apply", head_id, e)
                         self._schedules[head_id], self._source[head_id] = list(w.config.schedules), "config"
-                self._anchor.setdefault(head_id, self.clock())
+                self._keys[head_id] = clock_keys(self._schedules[head_id])
+                now = self.clock()
+                for k in self._keys[head_id]:
+                    self._anchor.setdefault((head_id, k), now)
             return self._schedules[head_id]
 
     def put(self, head_id: str, items, who: str | None) -> list[dict]:
@@ -93,13 +112,28 @@ class Scheduler:
         self.service.worker(head_id)
         parsed = parse_schedules(items, "schedules")
         self.service.store.put_schedules(head_id, [s.as_dict() for s in parsed], who)
+        self.schedules(head_id)
         with self._lock:
-            self._schedules[head_id], self._source[head_id] = parsed, "stored"
-            self._anchor[head_id] = self.clock()
+            old = {k: i for i, k in enumerate(self._keys.get(head_id, []))}
+            keys = clock_keys(parsed)
+            status, pending = {}, {}
+            now = self.clock()
+            for j, k in enumerate(keys):
+                if k in old:   # unchanged: its clock, status and pending reset go on
+                    i = old[k]
+                    if (head_id, i) in self._status:
+                        status[(head_id, j)] = self._status[(head_id, i)]
+                    if (head_id, i) in self._pending:
+                        pending[(head_id, j)] = self._pending[(head_id, i)]
+                else:
+                    self._anchor[(head_id, k)] = now
             for key in [k for k in self._status if k[0] == head_id]:
                 self._status.pop(key)
             for key in [k for k in self._pending if k[0] == head_id]:
                 self._pending.pop(key)
+            self._status.update(status)
+            self._pending.update(pending)
+            self._schedules[head_id], self._source[head_id], self._keys[head_id] = parsed, "stored", keys
         self.service.bus.publish({"type": "schedules", "head": head_id, "count": len(parsed), "who": who})
         return self.view(head_id)
 
@@ -112,7 +146,7 @@ class Scheduler:
                 st = dict(self._status.get((head_id, i), {"state": "idle", "message": None}))
                 pending = self._pending.get((head_id, i))
             last = self._last_start(head_id, i, s)
-            due = next_due(s, last, self._anchor.get(head_id, now))
+            due = self._next_due(head_id, i, s, now)
             st.update(source=self._source.get(head_id, "config"), last_started=_iso(last), next_due=_iso(due),
                       pending=pending, enabled=s.enabled)
             out.append({"index": i, **s.as_dict(), "status": st})
@@ -181,7 +215,7 @@ class Scheduler:
             pending = self._pending.get((head_id, i))
         if pending is not None:
             return f"after reset: {pending}"
-        due = next_due(s, self._last_start(head_id, i, s), self._anchor.get(head_id, now))
+        due = self._next_due(head_id, i, s, now)
         if due is not None and now >= due:
             return f"every {s.every}" if s.every else f"cron {s.cron!r}"
         return None
@@ -222,8 +256,38 @@ class Scheduler:
             self.service.bus.publish({"type": "schedule", "head": head_id, "schedule": i, "state": state,
                                       "message": message, **{k: v for k, v in extra.items() if k in ("run", "reason")}})
 
+    def _key(self, head_id: str, i: int, s: Schedule) -> str:
+        with self._lock:
+            keys = self._keys.get(head_id)
+            return keys[i] if keys is not None and i < len(keys) else clock_keys([s])[0]
+
     def _last_start(self, head_id: str, i: int, s: Schedule) -> float | None:
-        return self.service.store.schedule_start(head_id, f"{i}:{s.signature()}")
+        """When the schedule last started (kept in the store over restarts; read from it once)."""
+        k = self._key(head_id, i, s)
+        with self._lock:
+            if (head_id, k) in self._last:
+                return self._last[(head_id, k)]
+        store = self.service.store
+        last = store.schedule_start(head_id, k)
+        if last is None:   # kept by an older version under the schedule's place in the list
+            last = store.schedule_start(head_id, f"{i}:{s.signature()}")
+        with self._lock:
+            self._last[(head_id, k)] = last
+        return last
+
+    def _next_due(self, head_id: str, i: int, s: Schedule, now: float) -> float | None:
+        """``next_due``, worked out again only when the last start or the anchor changed (not every tick)."""
+        k = self._key(head_id, i, s)
+        last = self._last_start(head_id, i, s)
+        with self._lock:
+            anchor = self._anchor.setdefault((head_id, k), now)
+            cached = self._due.get((head_id, k))
+        if cached is not None and cached[:2] == (last, anchor):
+            return cached[2]
+        due = next_due(s, last, anchor)
+        with self._lock:
+            self._due[(head_id, k)] = (last, anchor, due)
+        return due
 
     # -- halts -----------------------------------------------------------------------------------------
     def _on_halt(self, head_id: str, reason: str) -> None:
@@ -264,7 +328,10 @@ class Scheduler:
             first = self._start(head_id, self._calibrate_cmd(head_id, s, None), who, extra)
             step = "calibrate"
         started = self.clock()
-        svc.store.mark_schedule_start(head_id, f"{i}:{s.signature()}", started)
+        k = self._key(head_id, i, s)
+        svc.store.mark_schedule_start(head_id, k, started)
+        with self._lock:
+            self._last[(head_id, k)] = started
         with self._lock:
             self._pending.pop((head_id, i), None)
         self._set_status(head_id, i, "running", f"{s.describe()}: run {first} started ({reason})", run=first,

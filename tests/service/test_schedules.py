@@ -59,12 +59,14 @@ def test_cron_matches_only_its_minutes():
 
 
 @pytest.mark.parametrize("expr, says", [
-    ("0 3 * *", "five fields"), ("0 24 * * *", "hour field's 24 is outside 0-23"),
-    ("60 * * * *", "minute field's 60"), ("* * 0 * *", "day of month field's 0"),
-    ("* * * 13 *", "month field's 13"), ("* * * * 8", "day of week field's 8"),
-    ("*/0 * * * *", "step"), ("5-1 * * * *", "inverted"), ("a * * * *", "not a number"),
-    ("* * * * funday", "not a number or a name"), ("1,,2 * * * *", "empty item"),
-    ("\u00b2 * * * *", "not a number"), ("*/\u0663 * * * *", "step"),      # digits int() can't take, or not ASCII
+    ("0 3 * *", "five fields"), ("0 24 * * *", "hour field"),
+    ("60 * * * *", "minute field"), ("* * 0 * *", "day-of-month field"),
+    ("* * * 13 *", "month field"), ("* * * * 8", "day-of-week field"),
+    ("*/0 * * * *", "minute field"), ("5-1 * * * *", "minute field"), ("a * * * *", "minute field"),
+    ("* * * * funday", "day-of-week field"), ("1,,2 * * * *", "minute field"),
+    ("\u00b2 * * * *", "not a number"), ("*/\u0663 * * * *", "not a number"),      # digits int() can't take, or not ASCII
+    ("0 0 30 2 *", "never falls in the months given"),   # a cron that never matches is refused, not rescanned
+    ("0 0 31 4,6,9,11 *", "never falls in the months given"),
 ])
 def test_cron_errors_name_the_field(expr, says):
     with pytest.raises(ConfigError, match=says) as e:
@@ -111,3 +113,22 @@ def test_schedules_in_the_configuration_file(tmp_path):
             load_config(path)
         assert e.value.key == key, (body, e.value)
         assert key in str(e.value)
+
+
+@pytest.mark.parametrize("schedule, says", [
+    ({"every": "1s"}, "every = '1s' is too often"), ({"every": "4m59s"}, "too often"),
+    ({"cron": "* * * * *"}, "1 minute apart"), ({"cron": "*/4 * * * *"}, "4 minutes apart"),
+    ({"cron": "0,3 9 * * *"}, "3 minutes apart"),
+    ({"cron": "0,58 0,23 * * *"}, "2 minutes apart"),      # 23:58 and the next day's 00:00
+])
+def test_schedules_that_would_keep_the_head_leased_are_refused_naming_the_key(schedule, says):
+    with pytest.raises(ConfigError, match=says) as e:
+        parse_schedule(schedule, "schedules[1]")
+    assert str(e.value).startswith("schedule 2: ")               # as the operator counts, not a path
+    assert e.value.key == f"schedules[1].{next(iter(schedule))}"
+
+
+def test_schedules_five_minutes_apart_or_more_are_taken():
+    for ok in ({"every": "5m"}, {"cron": "*/5 * * * *"}, {"cron": "0,58 0,23 * * mon"},   # Monday 23:58, Tuesday no
+               {"cron": "0 3 * * *"}, {"cron": "0 0 29 2 *"}):
+        parse_schedule(ok, "schedules[0]")

@@ -53,7 +53,7 @@ BODIES = {
     ("PUT", "/api/v1/heads/{head_id}/calibration"): "ACTIVATE",
     ("POST", "/api/v1/calibrations/{run_id}/cancel"): None,
     ("POST", "/api/v1/tickets"): None,
-    ("PUT", "/api/v1/heads/{head_id}/schedules"): [{"kind": "verify", "every": "1m", "stations": 5}],
+    ("PUT", "/api/v1/heads/{head_id}/schedules"): [{"kind": "verify", "every": "30m", "stations": 5}],
     ("POST", "/api/v1/heads/{head_id}/schedules/{index}/run"): None,
     ("POST", "/api/v1/registrations"): {"heads": [HEAD], "stations": 4, "activate": True},
     ("POST", "/api/v1/targets/look"): {"world": [0.5, 0.4, 0.0], "heads": [HEAD]},

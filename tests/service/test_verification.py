@@ -178,10 +178,9 @@ def test_a_scheduled_verification_catches_a_change_of_the_truth(small_sim, serve
     assert before["view"]["params"]["schedule"] == 0 and before["view"]["params"]["trigger"] == "run now"
 
     s.sim.disturb(**disturbance)
-    r = c.put(f"/heads/{HEAD}/schedules", json=[{**schedule, "every": "1s"}])
-    assert r.status_code == 200 and r.json()[0]["every"] == "1s", r.text
+    live.service.scheduler.clock = lambda: time.time() + 3700     # an hour and more later: the schedule is due
     after = wait_verification(c, run_number(before["run"]))      # the schedule's own, after the change
-    assert after["view"]["params"]["trigger"] == "every 1s"
+    assert after["view"]["params"]["trigger"] == "every 1h"
     res = after["view"]["result"]
     assert after["verdict"] == "drifted", res["message"]
     assert check(res["drift"]), res["drift"]
@@ -268,8 +267,9 @@ def test_a_due_run_waits_for_the_operator_and_for_a_run_going_and_says_so(small_
     upload(live, s.rig.model())
     assert c.post(f"/heads/{HEAD}/move", json={"pan_steps": 200}).status_code == 202
     moved = time.monotonic()
-    r = c.put(f"/heads/{HEAD}/schedules", json=[{"every": "1s", "quiet": "4s", "stations": 5}])
+    r = c.put(f"/heads/{HEAD}/schedules", json=[{"every": "5m", "quiet": "4s", "stations": 5}])
     assert r.status_code == 200, r.text
+    live.service.scheduler.clock = lambda: time.time() + 301     # five minutes later: due
     waiting = wait_event(seen, "schedule", state="waiting")
     assert "operator moved the head" in waiting["message"] and "4s" in waiting["message"], waiting
     status = c.get(f"/heads/{HEAD}/schedules").json()[0]["status"]
@@ -277,8 +277,9 @@ def test_a_due_run_waits_for_the_operator_and_for_a_run_going_and_says_so(small_
     running = wait_event(seen, "schedule", state="running", timeout=15)
     assert running["t"] - moved >= 4.0          # not before the head was left alone for the quiet time
     first = running["run"]
-    assert c.get(f"/calibrations/{first}").json()["params"]["trigger"] == "every 1s"
+    assert c.get(f"/calibrations/{first}").json()["params"]["trigger"] == "every 5m"
     wait_run(c, first)
+    live.service.scheduler.clock = lambda: time.time() + 700     # and five minutes after that run: due again
 
     # a run going (here an admin's own verification) is never interrupted: the due schedule waits for it
     seen.clear()
