@@ -32,14 +32,15 @@ def check_runnable(w) -> None:
         raise UnavailableError(f"head {w.id} has not been reached yet ({w.state().error}); can't plan a run")
 
 
-def start_run(svc, head_id: str, cmd, who: str, *, extra: dict | None = None) -> str:
+def start_run(svc, head_id: str, cmd, who: str, *, extra: dict | None = None, **options) -> str:
     """Start the run ``cmd`` (a ``StartRun``) on ``head_id`` for ``who``; the run's id. Refusals raise first.
 
     ``extra``: more to record in the run's params (what started it: a schedule's index and trigger).
+    ``options``: a kind's own (verify: ``stations_at``).
     """
     if cmd.kind == "verify":
         from .verification import start_verification
-        return start_verification(svc, head_id, cmd, who, extra=extra)
+        return start_verification(svc, head_id, cmd, who, extra=extra, **options)
     if cmd.kind == "register":
         from .registration_run import start_registration
         return start_registration(svc, head_id, cmd, who)

@@ -31,6 +31,7 @@ from pantilt_service.schedules import Schedule, next_due, parse_schedules
 from .commands import StartRun
 from .errors import BusyError, NotFound, PanTiltError
 from .leased import OWN_HALTS
+from .verification import activation_refusal, median_on_common_stations, stations_of
 
 log = logging.getLogger("pantilt.scheduler")
 
@@ -343,9 +344,9 @@ class Scheduler:
         t.start()
         return {"schedule": i, "run": first, "kind": s.kind, "trigger": reason}
 
-    def _start(self, head_id: str, cmd: StartRun, who: str, extra: dict) -> str:
+    def _start(self, head_id: str, cmd: StartRun, who: str, extra: dict, **options) -> str:
         from .runs import start_run
-        rid = start_run(self.service, head_id, cmd, who, extra=extra)
+        rid = start_run(self.service, head_id, cmd, who, extra=extra, **options)
         try:
             self.service.store.audit(who, head_id, "verify" if cmd.kind == "verify" else "calibrate",
                                      {"run": rid, "origin": "schedule", **extra})
@@ -476,12 +477,12 @@ class Scheduler:
         if crun["state"] != "succeeded":
             return kept(f"the calibration run {crid} {crun['state']}: {crun['error']}")
         new = crun["calibration"]
-        check = (crun["result"] or {}).get("model_check") or {}
-        if not check.get("ok", True):
-            return kept(f"the new calibration {new}'s model check failed ({check.get('message') or check})",
-                        candidate=new)
-        try:
-            nrid = self._start(head_id, self._verify_cmd(s, new), who, {**extra, "after": crid})
+        refusal = activation_refusal(crun["result"])
+        if refusal is not None:
+            return kept(f"the new calibration {new} is not used: {refusal}", candidate=new)
+        try:   # where the drifted one was checked: the two verifications compare on the same stations
+            nrid = self._start(head_id, self._verify_cmd(s, new), who, {**extra, "after": crid},
+                               stations_at=stations_of(drifted) or None)
         except PanTiltError as e:
             return kept(f"the new calibration {new} could not be verified: {e}", candidate=new)
         runs.append(nrid)
@@ -495,16 +496,19 @@ class Scheduler:
         if nrun["state"] != "succeeded":
             return kept(f"the verification {nrid} of the new calibration {new} {nrun['state']}: {nrun['error']}",
                         candidate=new)
-        from calibration.verify import improves
         nv = nrun["result"]
-        before = (drifted.get("pointing_error_px") or {}).get("median")
-        after = (nv.get("pointing_error_px") or {}).get("median")
         if drifted.get("pointing_error_px") is None or nv.get("pointing_error_px") is None:
             return kept("a board-based verification of both is needed to compare them", candidate=new)
-        if not improves(nv, drifted):
+        common = median_on_common_stations(nv, drifted)
+        if common is None:
+            return kept(f"the verifications of {old} and {new} share fewer than three stations that saw the board, "
+                        "so they don't compare", candidate=new)
+        after, before, n_common = common
+        if nv.get("verdict") != "ok" or not after < before:
             return kept(f"the new calibration {new} is no better: its verification says {nv['verdict']} with a median "
                         f"pointing error of {after:.2f} px, against {before:.2f} px ({drifted['verdict']}) for "
-                        f"{old}", candidate=new, median_px_before=before, median_px_after=after)
+                        f"{old} at the same {n_common} stations", candidate=new, median_px_before=before,
+                        median_px_after=after)
         active = svc.active_calibration(head_id)
         if active is None or active["id"] != old:
             return kept(f"the active calibration changed meanwhile (now {None if active is None else active['id']})",
@@ -517,18 +521,17 @@ class Scheduler:
         except Exception:
             log.exception("audit of the activation of %s", new)
         out = {"state": "activated", "calibration": new, "replaced": old, "runs": runs, "run": nrid,
-               "median_px_before": before, "median_px_after": after,
+               "median_px_before": before, "median_px_after": after, "stations_compared": n_common,
                "message": f"calibration {new} activated in place of {old}: median pointing error {after:.2f} px "
-                          f"(verification {nrid}) against {before:.2f} px before"}
+                          f"(verification {nrid}) against {before:.2f} px before, at the same {n_common} stations"}
         svc.bus.publish({"type": "recalibration", "head": head_id, "schedule": i, **out})
         return out
 
     def _activate_fresh(self, head_id: str, i: int, run: dict) -> None:
         new = run["calibration"]
-        check = (run["result"] or {}).get("model_check") or {}
-        if not check.get("ok", True):
-            msg = f"calibration {new} is not activated: its model check failed ({check.get('message') or check})"
-            state = "kept"
+        refusal = activation_refusal(run["result"])
+        if refusal is not None:
+            msg, state = f"calibration {new} is not activated: {refusal}", "kept"
         elif self.service.active_calibration(run["head"]) is not None:
             msg, state = f"calibration {new} is not activated: another was activated meanwhile", "kept"
         else:

@@ -62,8 +62,13 @@ def calibration_to_verify(svc, w, cid: str | None) -> dict:
     return row
 
 
-def start_verification(svc, head_id: str, cmd, who: str, *, extra: dict | None = None) -> str:
-    """Start a verification run (``cmd`` a ``StartRun`` of kind "verify"); its id. Refusals raise first."""
+def start_verification(svc, head_id: str, cmd, who: str, *, extra: dict | None = None,
+                       stations_at: list | None = None) -> str:
+    """Start a verification run (``cmd`` a ``StartRun`` of kind "verify"); its id. Refusals raise first.
+
+    ``stations_at``: visit these (pan_steps, tilt_steps) instead of a plan from the calibration (a scheduled
+    recalibration checks the new calibration where the drifted one was checked, so the two compare).
+    """
     from calibration.verify import plan_verification
     w = svc.worker(head_id)
     check_runnable(w)
@@ -74,7 +79,14 @@ def start_verification(svc, head_id: str, cmd, who: str, *, extra: dict | None =
         raise ConfigError(f"calibration {row['id']} can't be used: {e}", "calibration") from None
     stations = DEFAULT_STATIONS if cmd.stations is None else cmd.stations
     # ConfigError naming "stations" outside 5..9; CalibrationError when the board is in no view
-    plan = plan_verification(model, w.config.board, stations, pan_limits=w.limits.pan, tilt_limits=w.limits.tilt)
+    if stations_at is not None:
+        plan = [(int(p), int(t)) for p, t in stations_at]
+        stations = len(plan)
+        for p, t in plan:
+            w.check_target(p, t)   # LimitError before anything moves
+    else:
+        plan = plan_verification(model, w.config.board, stations, pan_limits=w.limits.pan,
+                                 tilt_limits=w.limits.tilt)
     drift_px = cmd.drift_px if cmd.drift_px is not None else default_drift_px(svc, w.id)
     params = {"kind": "verify", "stations": stations, "calibration": row["id"], "drift_px": drift_px,
               "board_free": bool(cmd.board_free), **(extra or {})}
@@ -87,6 +99,34 @@ def start_verification(svc, head_id: str, cmd, who: str, *, extra: dict | None =
         return VerifyJob(service, rid, head, calibration=row, plan=plan, drift_px=drift_px,
                          board_free=bool(cmd.board_free), options=options)
     return svc.start_run(w.id, params, who, plan, make_job=job)
+
+
+def stations_of(result: dict) -> list[tuple[int, int]]:
+    """Where a verification looked (every station it visited, in order)."""
+    return [(int(r["pan_steps"]), int(r["tilt_steps"])) for r in result.get("stations_detail") or []]
+
+
+def median_on_common_stations(new: dict, old: dict) -> tuple[float, float, int] | None:
+    """(new median, old median, stations): the medians of the per-station pointing errors over the stations both
+    verifications used; None when they share fewer than three (their medians would not compare)."""
+    def used(result):
+        return {(int(r["pan_steps"]), int(r["tilt_steps"])): float(r["pointing_median_px"])
+                for r in result.get("stations_detail") or [] if r.get("used") and r.get("pointing_median_px") is not None}
+    a, b = used(new), used(old)
+    common = sorted(set(a) & set(b))
+    if len(common) < 3:
+        return None
+    return (float(np.median([a[k] for k in common])), float(np.median([b[k] for k in common])), len(common))
+
+
+def activation_refusal(result: dict | None) -> str | None:
+    """Why a fresh calibration must not be activated by a schedule (its model check, its coverage), or None."""
+    check = (result or {}).get("model_check") or {}
+    if not check.get("ok", True):
+        return f"its model check failed ({check.get('message') or check})"
+    if check.get("coverage_ok") is False:
+        return f"its detections don't cover the image ({check.get('coverage_message') or 'coverage check failed'})"
+    return None
 
 
 class VerifyJob(RunJob):

@@ -241,7 +241,12 @@ def test_recalibrate_restores_pointing_and_keeps_the_old_calibration_when_the_ne
     # back to the pointing error from before the knock (both are the detection noise, ~0.05 px)
     assert after["pointing_error_px"]["median"] < before["median_px"] + 0.05
     assert head["verification"]["run"] == check_run and head["verification"]["verdict"] == "ok"
-    assert done["median_px_before"] > 1.0 and done["median_px_after"] == after["pointing_error_px"]["median"]
+    assert done["median_px_before"] > 1.0 and done["median_px_after"] < before["median_px"] + 0.05
+    # the new calibration was checked where the drifted one was: the medians compare on the same stations
+    drifted_at = [(r["pan_steps"], r["tilt_steps"]) for r in
+                  c.get(f"/calibrations/{verify_run}").json()["result"]["stations_detail"]]
+    assert [(r["pan_steps"], r["tilt_steps"]) for r in after["stations_detail"]] == drifted_at
+    assert done["stations_compared"] >= 3
     status = c.get(f"/heads/{HEAD}/schedules").json()[0]["status"]
     assert status["state"] == "idle" and status["recalibration"]["state"] == "activated"
 
