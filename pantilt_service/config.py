@@ -21,7 +21,8 @@ from drivers.tomlfile import load_toml
 ROLES = ("viewer", "operator", "admin")
 PARITIES = ("N", "E", "O", "M", "S")
 
-_TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt", "rotctld"}
+_TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt", "rotctld", "retention"}
+_RETENTION_KEYS = {"runs_days", "station_images_days", "audit_days"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
               "name", "fov_deg", "options", "default_depth_m", "schedules"}
@@ -48,6 +49,16 @@ class ServerConfig:
     cors_origins: list[str] = field(default_factory=list)
     max_body_bytes: int = 1 << 20
     log_level: str = "info"
+
+
+@dataclass
+class RetentionConfig:
+    """``[retention]`` (spec section 7, extended): how many days the service keeps finished runs (with their
+    events and verification results), their station images, and audit records; 0 keeps them for ever.
+    A running run, and the run of any calibration still stored, are never pruned."""
+    runs_days: int = 365
+    station_images_days: int = 90
+    audit_days: int = 365
 
 
 @dataclass
@@ -158,6 +169,7 @@ class Config:
     onvif: OnvifConfig | None = None
     mqtt: MqttConfig | None = None
     rotctld: RotctldConfig | None = None
+    retention: RetentionConfig = field(default_factory=RetentionConfig)
 
     def head(self, head_id: str) -> HeadConfig:
         for h in self.heads:
@@ -228,7 +240,8 @@ def config_from_mapping(data: dict) -> Config:
     onvif = _onvif(data["onvif"], server) if "onvif" in data else None
     mqtt = _mqtt(data["mqtt"]) if "mqtt" in data else None
     rotctld = _rotctld(data["rotctld"], heads, server) if "rotctld" in data else None
-    return Config(server, heads, tokens, onvif=onvif, mqtt=mqtt, rotctld=rotctld)
+    return Config(server, heads, tokens, onvif=onvif, mqtt=mqtt, rotctld=rotctld,
+                  retention=_retention(data.get("retention", {})))
 
 
 def _rotctld(t, heads, server: ServerConfig) -> RotctldConfig:
@@ -284,6 +297,15 @@ def _int(t: dict, key: str, where: str, default: int, lo: int | None = None, hi:
         rng = f"{lo}..{hi}" if hi is not None else f">= {lo}"
         raise ConfigError(f"{full} must be in {rng}, not {v}", full)
     return v
+
+
+def _retention(t) -> RetentionConfig:
+    t = _table(t, "retention")
+    reject_unknown_keys(t, _RETENTION_KEYS, "retention")
+    r = RetentionConfig()
+    for key in _RETENTION_KEYS:
+        setattr(r, key, _int(t, key, "retention", getattr(r, key), 0, 100 * 366))
+    return r
 
 
 def _server(t) -> ServerConfig:

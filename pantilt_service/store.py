@@ -477,6 +477,49 @@ class Store:
         imgs = self._all("SELECT png FROM baseline_images WHERE calibration_id=? ORDER BY idx", (n,))
         return {**json.loads(r["json"]), "run": f"r-{r['run_id']}", "time": r["time"]}, [bytes(i["png"]) for i in imgs]
 
+    # -- retention ------------------------------------------------------------------------------
+    def prune(self, *, runs_before: str | None = None, images_before: str | None = None,
+              audit_before: str | None = None, batch: int = 500) -> dict:
+        """Delete what is older than each ISO time given (None keeps it): finished runs with their events,
+        station images and verification results; station images alone; audit records. Never a queued or
+        running run, nor the run of a calibration (calibrations are kept), nor one a board-free baseline came
+        from, nor a head's newest verification (what its card shows).
+        Each kind in transactions of at most ``batch`` runs or rows, so a writer waits milliseconds, not
+        minutes. Returns how many of each were deleted."""
+        counts = {"runs": 0, "station_images": 0, "audit": 0}
+        keep = ("state NOT IN ('queued', 'running') AND calibration_id IS NULL "
+                "AND ('r-' || id) NOT IN (SELECT source FROM calibrations WHERE source IS NOT NULL) "
+                "AND id NOT IN (SELECT run_id FROM rotation_baselines WHERE run_id IS NOT NULL) "
+                "AND id NOT IN (SELECT MAX(run_id) FROM verifications GROUP BY head)")
+        while runs_before is not None:
+            with self._transaction() as db:
+                ids = [r[0] for r in db.execute(
+                    f"SELECT id FROM runs WHERE created < ? AND {keep} ORDER BY id LIMIT ?",
+                    (runs_before, batch)).fetchall()]
+                if not ids:
+                    break
+                marks = ",".join("?" * len(ids))
+                for table in ("run_events", "station_images", "verifications"):
+                    db.execute(f"DELETE FROM {table} WHERE run_id IN ({marks})", ids)
+                db.execute(f"DELETE FROM runs WHERE id IN ({marks})", ids)
+                counts["runs"] += len(ids)
+        while images_before is not None:
+            with self._transaction() as db:
+                cur = db.execute("DELETE FROM station_images WHERE rowid IN (SELECT s.rowid FROM station_images s "
+                                 "JOIN runs r ON r.id = s.run_id WHERE r.created < ? AND r.state NOT IN "
+                                 "('queued', 'running') LIMIT ?)", (images_before, batch))
+                if cur.rowcount <= 0:
+                    break
+                counts["station_images"] += cur.rowcount
+        while audit_before is not None:
+            with self._transaction() as db:
+                cur = db.execute("DELETE FROM audit WHERE id IN (SELECT id FROM audit WHERE time < ? ORDER BY id "
+                                 "LIMIT ?)", (audit_before, batch))
+                if cur.rowcount <= 0:
+                    break
+                counts["audit"] += cur.rowcount
+        return counts
+
     # -- presets --------------------------------------------------------------------------------
     def save_preset(self, head: str, name: str, pan_steps: int, tilt_steps: int) -> dict:
         self._exec("INSERT OR REPLACE INTO presets (head, name, pan_steps, tilt_steps, created) "

@@ -34,19 +34,23 @@ class Service:
         self._runs_lock = threading.Lock()
         self._active: dict[str, dict | None] = {}
         self._models: dict[str, Any] = {}
+        from .retention import Retention
         from .scheduler import Scheduler
         from .verification import Verifications
         self.verifications = Verifications(self)
         self.scheduler = Scheduler(self)
+        self.retention = Retention(store, config.retention)
 
     def start(self) -> None:
         for w in self.workers.values():
             w.start()
         self.verifications.refresh_gauges()
         self.scheduler.start()
+        self.retention.start()
 
     def stop(self) -> None:
         self.scheduler.stop()
+        self.retention.stop()
         for job in list(self.runs.values()):
             job.shutdown = True     # recorded as interrupted, as a crash would leave it
             job.cancel.set()
