@@ -6,7 +6,7 @@ that move both axes (they fix the camera-to-tilt translation). Angles are
 radians here; a plan is a list of whole (pan_steps, tilt_steps) pairs.
 
 The solver (:mod:`calibration.solve`), the automated run
-(``pantilt_service.calibration_run``), the tests and the benchmark share these.
+(``pantilt_service.core.runs.calibration_procedure``), the tests and the benchmark share these.
 """
 
 from __future__ import annotations

@@ -86,7 +86,7 @@ class HeadConfig:
     fov_deg: tuple[float, float] | None = None     # nominal (horizontal, vertical) field of view, uncalibrated
     options: dict = field(default_factory=dict)
     default_depth_m: float = 10.0   # how far a clicked / FOV-space target is taken to be when its ray misses the board
-    schedules: list = field(default_factory=list)   # pantilt_service.schedules.Schedule: automated runs
+    schedules: list = field(default_factory=list)   # [[heads.schedules]] tables: the core's scheduler reads them
 
 
 @dataclass
@@ -382,10 +382,11 @@ def _head(t, i: int) -> HeadConfig:
     if isinstance(depth, bool) or not isinstance(depth, (int, float)) or not math.isfinite(depth) or not depth > 0:
         raise ConfigError(f"{where}.default_depth_m must be a positive number of metres, not {depth!r}",
                           f"{where}.default_depth_m")
-    from .schedules import parse_schedules
-    schedules = parse_schedules(t.get("schedules", []), f"{where}.schedules")
+    schedules = t.get("schedules", [])   # the tables as written; the core's scheduler validates them at start
+    if not isinstance(schedules, list):
+        raise ConfigError(f"{where}.schedules must be an array of tables ([[heads.schedules]])", f"{where}.schedules")
     return HeadConfig(head_id, protocol, port, baudrate, address, camera, board, parity, float(timeout), limits,
-                      name, fov, dict(options), float(depth), schedules)
+                      name, fov, dict(options), float(depth), list(schedules))
 
 
 def _soft_limits(t, where: str) -> SoftLimits:

@@ -13,6 +13,10 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from .core import commands as C
 from .core.errors import ConfigError
+from .core.runs.registry import KIND_NAMES
+
+#: the run kinds, as the core's table lists them (core/runs/registry.py)
+RunKindName = Literal[KIND_NAMES]
 
 STEPS = Field(default=None, ge=-10_000_000, le=10_000_000)
 DEG = Field(default=None, ge=-3600.0, le=3600.0, allow_inf_nan=False)
@@ -331,7 +335,7 @@ class CalibrationStartIn(StrictIn):
     # None: the default plan (+-40 / +-30 deg, narrowed to the head's limits)
     pan_range_deg: list[float] | None = Field(None, min_length=2, max_length=2)
     tilt_range_deg: list[float] | None = Field(None, min_length=2, max_length=2)
-    kind: Literal["calibrate", "verify", "register"] = Field(
+    kind: RunKindName = Field(
         "calibrate", description="calibrate (fit a calibration), verify (check one at 5-9 stations, no fit) or "
                                  "register (re-estimate only where the head's base is, 3-6 stations)")
     stations: int | None = Field(None, ge=3, le=400, description="default 25 (calibrate), 7 (verify: 5..9)")
@@ -378,7 +382,7 @@ class RunOut(BaseModel):
     created: str
     finished: str | None
     params: dict
-    kind: Literal["calibrate", "verify", "register"] = "calibrate"
+    kind: RunKindName = "calibrate"
     halted: bool = Field(False, description="a halt ended the run (its state is then cancelled, and its error "
                                             "says what the run was doing)")
 

@@ -17,12 +17,12 @@ import logging
 import re
 import sqlite3
 import threading
-from datetime import datetime, timezone
 from pathlib import Path
 
 from calibration.errors import ConfigError
 
 from .core.errors import NotFound
+from .core.ports import now_iso
 
 log = logging.getLogger("pantilt.store")
 
@@ -152,8 +152,7 @@ RUN_STATES = ("queued", "running", "succeeded", "failed", "cancelled", "interrup
 FINISHED = ("succeeded", "failed", "cancelled", "interrupted")
 
 
-def now_iso() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+__all__ = ["Store", "now_iso", "parse_id", "MIGRATIONS", "RUN_STATES", "FINISHED"]
 
 
 _ASCII_NUMBER = re.compile(r"[0-9]{1,19}")   # str.isdigit() takes '²' (int() then fails) and '١٢' (int() reads 12)

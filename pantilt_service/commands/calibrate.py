@@ -2,7 +2,7 @@
 [--stations N] [--intrinsics CAL.json]``.
 
 Drives a whole automated calibration run on a configured head (move, settle,
-capture, detect, solve: :func:`pantilt_service.calibration_run.run_calibration`),
+capture, detect, solve: :func:`pantilt_service.core.runs.calibration_procedure.run_calibration`),
 started through the core's one run-start path (:func:`pantilt_service.core.runs.start_run`),
 shows a progress bar on stderr, writes the result (spec section 4) atomically
 and prints a one-line summary. Exits non-zero with the reason when the run
@@ -43,7 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from calibration.result import read_result, write_result
 
-    from ..calibration_run import summary
+    from ..core.runs.calibration_procedure import summary
     from ..config import load_config
     from ..core.commands import StartRun
     from ..core.errors import CalibrationError

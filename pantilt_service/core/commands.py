@@ -251,8 +251,8 @@ class CenterFov:
         _speed(self.speed)
 
 
-#: "verify": check the active calibration (core/verification.py); "register": re-estimate only its
-#: T_base_world (core/registration_run.py)
+#: "verify": check the active calibration (core/runs/verify.py); "register": re-estimate only its
+#: T_base_world (core/runs/register.py)
 RUN_KINDS = ("calibrate", "verify", "register")
 
 

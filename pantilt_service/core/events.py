@@ -9,7 +9,7 @@ import threading
 import time
 from typing import Callable
 
-from pantilt_service.store import now_iso
+from .ports import now_iso
 
 log = logging.getLogger("pantilt.events")
 

@@ -13,7 +13,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 
-from pantilt_service.store import now_iso
+from .ports import now_iso
 
 from . import guard
 from .errors import CommandTimeout, PanTiltError, UnavailableError

@@ -1,6 +1,6 @@
 """The scheduler: one thread that starts each head's scheduled runs when they are due, and acts on drift.
 
-Schedules (:mod:`pantilt_service.schedules`) come from the configuration's ``[[heads.schedules]]``
+Schedules (:mod:`pantilt_service.core.schedules`) come from the configuration's ``[[heads.schedules]]``
 unless a ``PUT /heads/{id}/schedules`` stored others (they survive a restart). A due schedule starts
 its run through the one run-start path (:func:`pantilt_service.core.runs.start_run`), so it takes the
 head's lease like any run. It waits, and says so in the schedule's status and a ``schedule`` event,
@@ -26,12 +26,12 @@ import threading
 import time
 from datetime import datetime, timezone
 
-from pantilt_service.schedules import Schedule, next_due, parse_schedules
 
 from .commands import StartRun
 from .errors import BusyError, NotFound, PanTiltError
 from .leased import OWN_HALTS
-from .verification import activation_refusal, median_on_common_stations, stations_of
+from .runs.verify import activation_refusal, median_on_common_stations, stations_of
+from .schedules import Schedule, next_due, parse_schedules
 
 log = logging.getLogger("pantilt.scheduler")
 
@@ -39,6 +39,11 @@ TICK_S = 0.5
 WHO = "schedule"
 FINISHED = ("succeeded", "failed", "cancelled", "interrupted")
 RESET_REASON = "the unit answered again after its link was down (a power cycle re-homes it)"
+
+
+def configured_schedules(config) -> dict[str, list[Schedule]]:
+    """Each head's ``[[heads.schedules]]`` of ``config``, validated (ConfigError naming ``heads[0].schedules[1].cron``)."""
+    return {h.id: parse_schedules(h.schedules, f"heads[{i}].schedules") for i, h in enumerate(config.heads)}
 
 
 def clock_keys(schedules: list[Schedule]) -> list[str]:
@@ -75,7 +80,7 @@ class Scheduler:
         self._keys: dict[str, list[str]] = {}
         self._anchor: dict[tuple[str, str], float] = {}     # (head, key) -> when it came into force
         self._last: dict[tuple[str, str], float | None] = {}   # (head, key) -> its last start (read once)
-        self._due: dict[tuple[str, str], tuple] = {}        # (head, key) -> (last, anchor, next due)
+        self._due_cache: dict[tuple[str, str], tuple] = {}  # (head, key) -> (last, anchor, next due)
         self._status: dict[tuple[str, int], dict] = {}
         self._pending: dict[tuple[str, int], str] = {}
         self._chains: dict[str, threading.Thread] = {}
@@ -86,6 +91,8 @@ class Scheduler:
         service.bus.listen(self._on_event)
         for w in service.workers.values():
             w.on_halt(lambda reason, head=w.id: self._on_halt(head, reason))
+        # the configuration's [[heads.schedules]], validated now: a service does not start with a bad one
+        self._configured: dict[str, list[Schedule]] = configured_schedules(service.config)
 
     # -- the head's schedules -----------------------------------------------------------------------
     def schedules(self, head_id: str) -> list[Schedule]:
@@ -94,14 +101,15 @@ class Scheduler:
                 w = self.service.worker(head_id)
                 stored = self.service.store.get_schedules(head_id)
                 if stored is None:
-                    self._schedules[head_id], self._source[head_id] = list(w.config.schedules), "config"
+                    self._schedules[head_id], self._source[head_id] = list(self._configured.get(w.id, [])), "config"
                 else:
                     try:
                         self._schedules[head_id] = parse_schedules(stored["schedules"], "schedules")
                         self._source[head_id] = "stored"
                     except PanTiltError as e:   # stored by an older version that took what this one refuses
                         log.error("head %s: stored schedules can't be used (%s); the configuration's apply", head_id, e)
-                        self._schedules[head_id], self._source[head_id] = list(w.config.schedules), "config"
+                        self._schedules[head_id], self._source[head_id] = \
+                            list(self._configured.get(w.id, [])), "config"
                 self._keys[head_id] = clock_keys(self._schedules[head_id])
                 now = self.clock()
                 for k in self._keys[head_id]:
@@ -282,12 +290,12 @@ class Scheduler:
         last = self._last_start(head_id, i, s)
         with self._lock:
             anchor = self._anchor.setdefault((head_id, k), now)
-            cached = self._due.get((head_id, k))
+            cached = self._due_cache.get((head_id, k))
         if cached is not None and cached[:2] == (last, anchor):
             return cached[2]
         due = next_due(s, last, anchor)
         with self._lock:
-            self._due[(head_id, k)] = (last, anchor, due)
+            self._due_cache[(head_id, k)] = (last, anchor, due)
         return due
 
     # -- halts -----------------------------------------------------------------------------------------
@@ -477,7 +485,7 @@ class Scheduler:
         if crun["state"] != "succeeded":
             return kept(f"the calibration run {crid} {crun['state']}: {crun['error']}")
         new = crun["calibration"]
-        refusal = activation_refusal(crun["result"])
+        refusal = activation_refusal(crun["result"], intrinsics_of=active["result"])
         if refusal is not None:
             return kept(f"the new calibration {new} is not used: {refusal}", candidate=new)
         try:   # where the drifted one was checked: the two verifications compare on the same stations
@@ -529,9 +537,10 @@ class Scheduler:
 
     def _activate_fresh(self, head_id: str, i: int, run: dict) -> None:
         new = run["calibration"]
-        refusal = activation_refusal(run["result"])
-        if refusal is not None:
-            msg, state = f"calibration {new} is not activated: {refusal}", "kept"
+        check = (run["result"] or {}).get("model_check") or {}
+        if not check.get("ok", True):   # a head without any calibration: its coverage warning is no reason to wait
+            msg = f"calibration {new} is not activated: its model check failed ({check.get('message') or check})"
+            state = "kept"
         elif self.service.active_calibration(run["head"]) is not None:
             msg, state = f"calibration {new} is not activated: another was activated meanwhile", "kept"
         else:

@@ -7,11 +7,10 @@ import threading
 from typing import Any
 
 from pantilt_service.config import Config
-from pantilt_service.store import Store
 
 from .errors import BusyError, NotFound, PanTiltError, UnavailableError
 from .events import EventBus
-from .runs import RunJob
+from .ports import Store
 from .worker import HeadWorker
 
 log = logging.getLogger("pantilt.runs")
@@ -30,13 +29,13 @@ class Service:
             h.id: HeadWorker(h, self.bus, metrics=metrics, unit_factory=unit_factory, camera_factory=camera_factory,
                              stop_found_moving=stop_found_moving)
             for h in config.heads}
-        self.runs: dict[str, "RunJob"] = {}
+        self.runs: dict = {}   # run id -> its job (a runs.job.RunJob)
         self._runs_lock = threading.Lock()
         self._active: dict[str, dict | None] = {}
         self._models: dict[str, Any] = {}
         from .retention import Retention
         from .scheduler import Scheduler
-        from .verification import Verifications
+        from .runs.verify import Verifications
         self.verifications = Verifications(self)
         self.scheduler = Scheduler(self)
         self.retention = Retention(store, config.retention)
@@ -117,13 +116,9 @@ class Service:
         return (res.pan, 0.0), (res.tilt, 0.0), "nominal"
 
     # -- runs ---------------------------------------------------------------------------------------
-    def start_run(self, head_id: str, params: dict, who: str, plan, *, activate: bool = False,
-                  intrinsics: tuple[str, dict] | None = None, settle_s: float | None = None,
-                  min_corners: int | None = None, make_job=None) -> str:
-        """Start a run; ``intrinsics`` is (calibration id, its result) whose K and distortion the run keeps.
-
-        ``make_job``: ``make_job(service, run_id, head_id)`` builds the run's job (default: a calibration :class:`RunJob`).
-        """
+    def start_run(self, head_id: str, params: dict, who: str, *, make_job) -> str:
+        """Lease the head to a new run and start the job ``make_job(service, run_id, head_id)`` builds (a kind's
+        :class:`~pantilt_service.core.runs.job.RunJob`); the run's id."""
         w = self.worker(head_id)
         with self._runs_lock:
             for job in self.runs.values():
@@ -136,11 +131,7 @@ class Service:
             rid = self.store.create_run(head_id, params, who)
             w.lease(rid)
             try:
-                if make_job is None:
-                    job = RunJob(self, rid, head_id, plan, activate, intrinsics, settle_s=settle_s,
-                                 min_corners=min_corners)
-                else:
-                    job = make_job(self, rid, head_id)
+                job = make_job(self, rid, head_id)
                 self.runs[rid] = job
                 job.start()
             except BaseException as e:   # the job never ran: its lease must not outlive it

@@ -35,7 +35,7 @@ async def execute(control, command, who, meta: C.Meta):
     if isinstance(command, C.Ray):
         return await ray(control, command)
     if isinstance(command, C.Register):
-        from .registration_run import register_heads
+        from .runs.register import register_heads
         return await register_heads(control, command, who, meta)
     C.required_role(command)      # names what it got
     raise TypeError(f"not a multi-head command: {type(command).__name__}")

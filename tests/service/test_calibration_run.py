@@ -21,7 +21,7 @@ import pytest
 from calibration import transforms as tf
 from calibration.errors import CalibrationError
 from drivers.errors import LimitError
-from pantilt_service.calibration_run import (CalibrationCancelled, Plan, plan_from_ranges, run_calibration,
+from pantilt_service.core.runs.calibration_procedure import (CalibrationCancelled, Plan, plan_from_ranges, run_calibration,
                                              summary)
 
 

@@ -26,7 +26,7 @@ def test_narrow_limits_intersects_every_spelling_of_soft_limits():
 
 def test_a_calibration_run_keeps_to_the_intersection_not_to_wider_soft_limits():
     """calibration_run used to *replace* the unit's limits by the soft ones: wider soft limits widened them."""
-    from pantilt_service.calibration_run import effective_limits
+    from pantilt_service.core.runs.calibration_procedure import effective_limits
     wide_pan = SoftLimits(pan_steps=(-5000, 5000), tilt_steps=(-100, 100))
     assert effective_limits(UNIT, wide_pan) == Limits((-3000, 3000), (-100, 100))
 

@@ -3,7 +3,7 @@ its own model and coverage checks, and a better median pointing error on the sta
 
 from __future__ import annotations
 
-from pantilt_service.core.verification import activation_refusal, median_on_common_stations, stations_of
+from pantilt_service.core.runs.verify import activation_refusal, median_on_common_stations, stations_of
 
 
 def station(p, t, median, used=True):
@@ -17,6 +17,10 @@ def test_a_calibration_whose_detections_dont_cover_the_image_is_not_activated():
     thin = {"model_check": {"ok": True, "coverage_ok": False, "coverage_message": "top-left corner reached 60%"}}
     assert "top-left corner reached 60%" in activation_refusal(thin)
     assert "model check failed" in activation_refusal({"model_check": {"ok": False, "message": "fold"}})
+    # a recalibration that kept another calibration's lens: that lens's coverage is what counts
+    kept = {"intrinsics_from": "c-1", "model_check": {"ok": True, "coverage_ok": False}}
+    assert activation_refusal(kept, intrinsics_of={"model_check": {"ok": True, "coverage_ok": True}}) is None
+    assert "whose lens it kept" in activation_refusal(ok | {"intrinsics_from": "c-1"}, intrinsics_of=thin)
 
 
 def test_medians_compare_on_the_stations_both_verifications_used():
@@ -28,3 +32,12 @@ def test_medians_compare_on_the_stations_both_verifications_used():
     assert n == 3 and before == 2.0 and after == 0.1
     assert median_on_common_stations({"stations_detail": new["stations_detail"][:2]}, old) is None
     assert stations_of(old) == [(0, 0), (100, 0), (0, 50), (-100, 0)]
+
+
+def test_the_run_kinds_are_one_table_the_schemas_and_commands_agree_with():
+    from pantilt_service.core.commands import RUN_KINDS
+    from pantilt_service.core.runs import KIND_NAMES, KINDS
+    from pantilt_service.schemas import CalibrationStartIn, RunOut
+    assert set(KIND_NAMES) == set(RUN_KINDS) == set(KINDS)
+    for model in (CalibrationStartIn, RunOut):
+        assert model.model_json_schema()["properties"]["kind"]["enum"] == list(KIND_NAMES)

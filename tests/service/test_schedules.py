@@ -8,8 +8,9 @@ from datetime import datetime
 import pytest
 
 from pantilt_service.config import load_config
+from pantilt_service.core.scheduler import configured_schedules
 from pantilt_service.core.errors import ConfigError
-from pantilt_service.schedules import next_due, parse_cron, parse_duration, parse_schedule
+from pantilt_service.core.schedules import next_due, parse_cron, parse_duration, parse_schedule
 
 
 def test_durations():
@@ -92,7 +93,7 @@ def test_schedules_in_the_configuration_file(tmp_path):
                     'on_drift = "recalibrate"\ndrift_px = 1.0\n'
                     '[[heads.schedules]]\nkind = "verify"\nafter = "reset"\nquiet = "2m"\n'
                     '[[heads.schedules]]\nkind = "calibrate"\ncron = "0 3 * * sun"\n')
-    s = load_config(path).heads[0].schedules
+    s = configured_schedules(load_config(path))["ptu1"]
     assert [x.kind for x in s] == ["verify", "verify", "calibrate"]
     assert s[0].every_s == 86400 and s[0].on_drift == "recalibrate" and s[0].stations == 7
     assert s[1].after == "reset" and s[1].quiet_s == 120 and s[1].every is None
@@ -110,7 +111,7 @@ def test_schedules_in_the_configuration_file(tmp_path):
                       ('every = "1h"\npan_range_deg = [20, -20]\n', "heads[0].schedules[0].pan_range_deg")):
         path.write_text(head + "[[heads.schedules]]\n" + body)
         with pytest.raises(ConfigError) as e:
-            load_config(path)
+            configured_schedules(load_config(path))   # what the service does as it starts
         assert e.value.key == key, (body, e.value)
         assert key in str(e.value)
 

@@ -5,7 +5,7 @@
 :func:`calibration.verify.plan_verification`, detects the board at each and hands the stations to
 :func:`calibration.verify.verify`. :func:`capture_views` takes the images of the board-free check
 (:mod:`calibration.rotation_check`) the same way. Progress goes to ``on_event(dict)`` with the
-event types of :mod:`pantilt_service.calibration_run` ("station", "skipped", "verifying", "done",
+event types of :mod:`.calibration_procedure` ("station", "skipped", "verifying", "done",
 "failed"; station events carry "image" and "detection", which a service strips).
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from calibration.errors import CalibrationError, PanTiltError
 
-from .core.errors import CalibrationCancelled
+from ..errors import CalibrationCancelled
 
 #: fraction of the progress bar spent capturing the board's stations (the rest: the check, views)
 CAPTURE_SHARE = 0.8

@@ -18,16 +18,17 @@ from calibration.errors import CalibrationError, ConfigError, PanTiltError
 from calibration.registration import check_station_count, plan_registration, register, registered_result
 from calibration.result import jsonable, model_from_result, validate_result
 
-from .errors import CalibrationCancelled, NoCalibration, UnavailableError
-from .guard import narrow_limits
-from .runs import RunJob, check_result
+from ..errors import CalibrationCancelled, NoCalibration, UnavailableError
+from ..guard import narrow_limits
+from .job import RunJob, check_result
 
+NAME = "register"
 #: Fraction of the progress bar spent moving and capturing.
 CAPTURE_SHARE = 0.9
 SETTLE_S, MIN_CORNERS = 0.3, 12
 
 
-def start_registration(svc, head_id: str, cmd, who: str) -> str:
+def start_registration(svc, head_id: str, cmd, who: str, *, extra: dict | None = None) -> str:
     """Start a registration run on ``head_id``; its id. Refused (nothing leased or moved) without a camera,
     an unreached unit, an active calibration, or with options a registration doesn't take."""
     w = svc.worker(head_id)
@@ -46,7 +47,8 @@ def start_registration(svc, head_id: str, cmd, who: str) -> str:
                             f"(POST /heads/{w.id}/calibrations)")
     check_result(active["result"])
     stations = check_station_count(cmd.stations)
-    params = {"kind": "register", "stations": stations, "activate": cmd.activate, "registered_from": active["id"]}
+    params = {"kind": "register", "stations": stations, "activate": cmd.activate, "registered_from": active["id"],
+              **(extra or {})}
     for k in ("settle_s", "min_corners"):
         if getattr(cmd, k) is not None:
             params[k] = getattr(cmd, k)
@@ -55,7 +57,12 @@ def start_registration(svc, head_id: str, cmd, who: str) -> str:
         return RegistrationJob(service, rid, w.id, active["id"], active["result"], stations, cmd.activate,
                                settle_s=SETTLE_S if cmd.settle_s is None else cmd.settle_s,
                                min_corners=MIN_CORNERS if cmd.min_corners is None else cmd.min_corners)
-    return svc.start_run(w.id, params, who, None, activate=cmd.activate, make_job=make_job)
+    return svc.start_run(w.id, params, who, make_job=make_job)
+
+
+def result(svc, run: dict) -> dict | None:
+    """The run's result: the registered calibration (section 4 with ``registration``), once stored."""
+    return None if run["calibration"] is None else svc.store.get_calibration(run["calibration"])["result"]
 
 
 class RegistrationJob(RunJob):
@@ -183,7 +190,7 @@ async def register_heads(control, cmd, who, meta) -> RegistrationsOutcome:
     (its own role, lease and refusals); an unknown head refuses the whole command before any run starts."""
     import asyncio
 
-    from .errors import error_kind
+    from ..errors import error_kind
     for h in cmd.heads:
         control.service.worker(h)        # NotFound before any head is leased
     run = cmd.run()

@@ -32,8 +32,8 @@ from calibration.plan import reference_station as _reference
 from calibration.plan import scales_from_nominal as _scales
 from calibration.result import jsonable, validate_result
 
-from .core.errors import CalibrationCancelled
-from .core.guard import narrow_limits
+from ..errors import CalibrationCancelled
+from ..guard import narrow_limits
 
 #: Fraction of the progress bar spent moving and capturing; the solve takes the rest.
 CAPTURE_SHARE = 0.8

@@ -1,8 +1,8 @@
-"""Calibration runs: the one way a run is started (REST, CLI and any other door) and how one is shown.
+"""The job base every run kind's job extends, and what every run needs before it starts.
 
-:func:`start_run` checks what a run needs before the head is leased or moved (a camera, a
-reachable unit, a plan from the ranges that fits the limits, usable kept intrinsics), then
-hands the plan to the service, which runs it in a background :class:`RunJob`.
+A run is one :class:`RunJob` in a background thread under the head's lease. A kind (calibrate, verify,
+register: one module each beside this one, listed in :mod:`.registry`) gives its ``work``; the base keeps
+its state and events, releases the lease on every path, and ends it on any halt, in whatever phase.
 """
 
 from __future__ import annotations
@@ -11,15 +11,12 @@ import logging
 import threading
 
 from calibration.result import jsonable
-from pantilt_service.calibration_run import (default_ranges_deg, intrinsics_size, plan_from_ranges,
-                                             run_calibration)
 
-from .errors import CalibrationCancelled, CalibrationError, ConfigError, NotFound, PanTiltError, UnavailableError
-from .leased import OWN_HALTS, LeasedUnit, RunHalted
-from .thumbnails import station_thumbnail
+from ..errors import CalibrationCancelled, CalibrationError, ConfigError, PanTiltError, UnavailableError
+from ..leased import OWN_HALTS, LeasedUnit, RunHalted
+from ..thumbnails import station_thumbnail
 
 log = logging.getLogger("pantilt.runs")
-DEFAULT_STATIONS = 25
 MAX_NESTING = 32   # a section 4 result is a few levels deep; far deeper can't even be served back (pydantic)
 
 
@@ -30,79 +27,6 @@ def check_runnable(w) -> None:
                           "(heads.camera: a snapshot URL, a stream URL or a V4L2 index)", "heads.camera")
     if w.resolution is None or w.limits is None:
         raise UnavailableError(f"head {w.id} has not been reached yet ({w.state().error}); can't plan a run")
-
-
-def start_run(svc, head_id: str, cmd, who: str, *, extra: dict | None = None, **options) -> str:
-    """Start the run ``cmd`` (a ``StartRun``) on ``head_id`` for ``who``; the run's id. Refusals raise first.
-
-    ``extra``: more to record in the run's params (what started it: a schedule's index and trigger).
-    ``options``: a kind's own (verify: ``stations_at``).
-    """
-    if cmd.kind == "verify":
-        from .verification import start_verification
-        return start_verification(svc, head_id, cmd, who, extra=extra, **options)
-    if cmd.kind == "register":
-        from .registration_run import start_registration
-        return start_registration(svc, head_id, cmd, who)
-    w = svc.worker(head_id)
-    check_runnable(w)   # refused before the head is leased or moved
-    default_pan, default_tilt = default_ranges_deg(w.limits, w.resolution)
-    stations = DEFAULT_STATIONS if cmd.stations is None else cmd.stations
-    params = {"pan_range_deg": list(cmd.pan_range_deg or default_pan),
-              "tilt_range_deg": list(cmd.tilt_range_deg or default_tilt),
-              "stations": stations, "activate": cmd.activate, **(extra or {})}
-    if cmd.intrinsics_from is not None:
-        params["intrinsics_from"] = cmd.intrinsics_from
-    for k in ("settle_s", "min_corners"):
-        if getattr(cmd, k) is not None:
-            params[k] = getattr(cmd, k)
-    try:
-        plan = plan_from_ranges(tuple(params["pan_range_deg"]), tuple(params["tilt_range_deg"]), stations,
-                                resolution=w.resolution)
-    except (ValueError, TypeError) as e:
-        raise ConfigError(f"the plan can't be made: {e}", "stations") from None
-    plan.check_limits(w.limits)   # a station outside the limits: refused now, before anything moves
-    intrinsics = None
-    if cmd.intrinsics_from is not None:
-        intrinsics = (cmd.intrinsics_from, stored_intrinsics(svc, w, cmd.intrinsics_from))
-    return svc.start_run(w.id, params, who, plan, activate=cmd.activate, intrinsics=intrinsics,
-                         settle_s=cmd.settle_s, min_corners=cmd.min_corners)
-
-
-def stored_intrinsics(svc, w, cid: str) -> dict:
-    """The stored calibration ``cid`` whose K and distortion a run keeps, refused unless usable here.
-
-    Unknown id: NotFound, as activating one is. Another head's calibration: ConfigError (a camera moved
-    to another head would have to be uploaded to it). Its image size must be the camera's: checked on a
-    snapshot now when the camera answers, else by the run on its first image (the run fails naming both).
-    """
-    try:
-        row = svc.store.get_calibration(cid)
-    except NotFound as e:
-        known = ", ".join(c["id"] for c in svc.store.list_calibrations(w.id)) or "none"
-        raise NotFound(f"intrinsics_from: {e} (head {w.id}'s stored calibrations: {known})") from None
-    if row["head"] != w.id:
-        raise ConfigError(f"intrinsics_from: calibration {cid} is of head {row['head']!r}, not {w.id!r}; "
-                          "keep the intrinsics of one of this head's calibrations (or upload the other one to "
-                          f"this head with PUT /heads/{w.id}/calibration first)", "intrinsics_from")
-    result = row["result"]
-    try:   # stored before uploads were checked for plausibility, or by an older version
-        check_result(result)
-    except (ConfigError, CalibrationError) as e:
-        raise ConfigError(f"intrinsics_from: calibration {cid}'s intrinsics can't be used: {e}",
-                          "intrinsics_from") from None
-    size = intrinsics_size(result)
-    try:
-        image = w.snapshot()
-        actual = (int(image.shape[1]), int(image.shape[0]))
-    except Exception:   # the camera doesn't answer now: the run checks its first image instead
-        actual = None
-    if actual is not None and actual != size:
-        raise ConfigError(f"intrinsics_from: calibration {cid} is for {size[0]}x{size[1]} images, but head "
-                          f"{w.id}'s camera gives {actual[0]}x{actual[1]}: estimate the intrinsics from the "
-                          "run's views (omit intrinsics_from), or pick a calibration made at this image size",
-                          "intrinsics_from")
-    return result
 
 
 def _nesting(obj) -> int:
@@ -129,27 +53,6 @@ def check_result(result: dict) -> None:
         raise
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
         raise ConfigError(f"not a calibration result: {e}", "calibration") from None
-
-
-def run_view(svc, rid: str) -> dict:
-    """A run as the API shows it (RunOut): the stored row, the live progress, the result once there is one."""
-    run = svc.store.get_run(rid)
-    job = svc.runs.get(rid)
-    if job is not None and run["state"] == "running":
-        run["progress"] = max(run["progress"], job.progress)
-    if job is not None and job.ended is not None and run["state"] in ("queued", "running"):
-        # the job ended but the database took no record of it (a write failed): say what happened
-        run["state"], run["error"], run["halted"] = job.ended
-        run["error"] = f"{run['error']} (not stored: the database refused the run's end)"
-    kind = run["params"].get("kind", "calibrate") if isinstance(run["params"], dict) else "calibrate"
-    result = None
-    if kind == "verify":
-        row = svc.store.run_verification(rid)
-        result = None if row is None else row["result"]
-    elif run["calibration"] is not None:
-        result = svc.store.get_calibration(run["calibration"])["result"]
-    return {**{k: run[k] for k in ("id", "head", "state", "progress", "error", "calibration", "created",
-                                   "finished", "params", "halted")}, "kind": kind, "result": result}
 
 
 class RunJob:
@@ -243,21 +146,9 @@ class RunJob:
         return {"type": "started", "progress": 0.0}
 
     def work(self, unit, w) -> dict:
-        """The run's work on the leased ``unit``; stores its outcome and returns what its "finished" event adds."""
-        svc = self.service
-        result = run_calibration(unit, w.camera, w.config.board, self.plan, head_id=self.head,
-                                 intrinsics=None if self.intrinsics is None else self.intrinsics[1],
-                                 on_event=self.on_event, cancel=self.cancel, soft_limits=w.config.limits,
-                                 **self.options)
-        if self.cancel.is_set():
-            raise CalibrationCancelled("cancelled")
-        result = jsonable(result)
-        if self.intrinsics is not None:   # where K and dist came from (spec section 4: an extra field)
-            result["intrinsics_from"] = self.intrinsics[0]
-        result.setdefault("head", self.head)
-        cid = svc.store_calibration(self.head, result, source=self.id, activate=self.activate)
-        svc.store.update_run(self.id, state="succeeded", progress=1.0, calibration=cid)
-        return {"calibration": cid, "activated": self.activate}
+        """The run's work on the leased ``unit`` (each kind's own); stores its outcome and returns what its
+        "finished" event adds."""
+        raise NotImplementedError
 
     def _run(self) -> None:
         w = self.service.worker(self.head)

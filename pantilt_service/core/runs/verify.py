@@ -23,9 +23,10 @@ import numpy as np
 
 from calibration.result import jsonable, model_from_result
 
-from .errors import CalibrationCancelled, CalibrationError, ConfigError, NoCalibration
-from .runs import RunJob, check_runnable
+from ..errors import CalibrationCancelled, CalibrationError, ConfigError, NoCalibration
+from .job import RunJob, check_runnable
 
+NAME = "verify"
 log = logging.getLogger("pantilt.verification")
 
 DEFAULT_STATIONS = 7
@@ -36,9 +37,7 @@ BOARD_FREE_TURN_RAD = math.pi / 2
 
 def default_drift_px(svc, head_id: str) -> float:
     """The head's threshold: its first verify schedule's drift_px, else 1 px (spec section 7)."""
-    scheduler = getattr(svc, "scheduler", None)
-    schedules = scheduler.schedules(head_id) if scheduler is not None else svc.worker(head_id).config.schedules
-    for s in schedules:
+    for s in svc.scheduler.schedules(head_id):
         if s.kind == "verify":
             return s.drift_px
     return DEFAULT_DRIFT_PX
@@ -98,7 +97,13 @@ def start_verification(svc, head_id: str, cmd, who: str, *, extra: dict | None =
     def job(service, rid, head):
         return VerifyJob(service, rid, head, calibration=row, plan=plan, drift_px=drift_px,
                          board_free=bool(cmd.board_free), options=options)
-    return svc.start_run(w.id, params, who, plan, make_job=job)
+    return svc.start_run(w.id, params, who, make_job=job)
+
+
+def result(svc, run: dict) -> dict | None:
+    """The run's result as GET /calibrations/{run} shows it: spec section 8's, once it is stored."""
+    row = svc.store.run_verification(run["id"])
+    return None if row is None else row["result"]
 
 
 def stations_of(result: dict) -> list[tuple[int, int]]:
@@ -119,13 +124,18 @@ def median_on_common_stations(new: dict, old: dict) -> tuple[float, float, int] 
     return (float(np.median([a[k] for k in common])), float(np.median([b[k] for k in common])), len(common))
 
 
-def activation_refusal(result: dict | None) -> str | None:
-    """Why a fresh calibration must not be activated by a schedule (its model check, its coverage), or None."""
+def activation_refusal(result: dict | None, *, intrinsics_of: dict | None = None) -> str | None:
+    """Why a scheduled recalibration's calibration must not replace the active one, or None: its model check,
+    and the coverage of the detections its lens model rests on: its own, or, when it kept the intrinsics of
+    another calibration (``intrinsics_of``, that calibration's result), that one's."""
     check = (result or {}).get("model_check") or {}
     if not check.get("ok", True):
         return f"its model check failed ({check.get('message') or check})"
-    if check.get("coverage_ok") is False:
-        return f"its detections don't cover the image ({check.get('coverage_message') or 'coverage check failed'})"
+    lens = check if (result or {}).get("intrinsics_from") is None or intrinsics_of is None else \
+        (intrinsics_of.get("model_check") or {})
+    if lens.get("coverage_ok") is False:
+        whose = "its detections don't" if lens is check else "the detections of the calibration whose lens it kept don't"
+        return f"{whose} cover the image ({lens.get('coverage_message') or 'coverage check failed'})"
     return None
 
 
@@ -139,7 +149,7 @@ class VerifyJob(RunJob):
         self.options = options
 
     def work(self, unit, w) -> dict:
-        from pantilt_service.verification_run import run_verification
+        from .verification_procedure import run_verification
         svc, cid = self.service, self.calibration["id"]
         cal = self.calibration["result"]
         result, no_board = run_verification(unit, w.camera, w.config.board, cal, self.plan, calibration_id=cid,
@@ -172,7 +182,7 @@ class VerifyJob(RunJob):
     def _board_free(self, unit, w, board_result, no_board) -> dict:
         """Compare views now with the calibration's baseline; without one, take it (when the board says ok)."""
         from calibration.rotation_check import View, check_steps, rotation_change, rotation_check
-        from pantilt_service.verification_run import capture_views
+        from .verification_procedure import capture_views
         svc, cid = self.service, self.calibration["id"]
         model = model_from_result(self.calibration["result"])
         stored = svc.store.get_baseline(cid)
@@ -279,7 +289,7 @@ class Verifications:
 
 
 def _summary(row: dict, result: dict) -> dict:
-    from pantilt_service.store import now_iso
+    from ..ports import now_iso
     pe = result.get("pointing_error_px") or {}
     return {"verdict": result.get("verdict"), "median_px": pe.get("median"), "max_px": pe.get("max"),
             "time": row.get("time") or now_iso(), "run": row.get("run"), "calibration": row.get("calibration"),
