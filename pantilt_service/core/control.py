@@ -544,7 +544,7 @@ class Control(Pointing):
     def run_view(self, rid: str) -> dict:
         return run_view(self.service, rid)
 
-    # -- schedules and verifications (core/scheduler.py, core/verification.py) ---------------------
+    # -- schedules and verifications (core/scheduler.py, core/runs/verify.py) ---------------------
     def schedules(self, head_id: str) -> list[dict]:
         """The head's schedules with their status (``GET /heads/{id}/schedules``)."""
         return self.service.scheduler.view(self.service.worker(head_id).id)

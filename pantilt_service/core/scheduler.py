@@ -9,7 +9,7 @@ within the schedule's ``quiet`` time (default 5 minutes).
 
 What a run found is acted on in a chain of runs, each stored like any run:
 
-- verify, ``on_drift = "notify"``: the verification's event and gauges (core/verification.py) and a
+- verify, ``on_drift = "notify"``: the verification's event and gauges (core/runs/verify.py) and a
   ``drift`` event;
 - verify, ``on_drift = "recalibrate"``, or a ``calibrate`` schedule: a calibration run keeping the
   active calibration's intrinsics (not activated), then a verification of the new calibration; the new

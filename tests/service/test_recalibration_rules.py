@@ -1,4 +1,4 @@
-"""What a scheduled recalibration must show before its calibration replaces the drifted one (core/verification.py):
+"""What a scheduled recalibration must show before its calibration replaces the drifted one (core/runs/verify.py):
 its own model and coverage checks, and a better median pointing error on the stations both verifications used."""
 
 from __future__ import annotations

@@ -9,7 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-from . import calibrate, register, verify
+from .calibrate import NAME as CALIBRATE, result as calibrate_result, start as calibrate_start
+from .register import NAME as REGISTER, result as register_result, start_registration
+from .verify import NAME as VERIFY, result as verify_result, start_verification
 
 
 @dataclass(frozen=True)
@@ -20,16 +22,16 @@ class RunKind:
 
 
 KINDS: dict[str, RunKind] = {k.name: k for k in (
-    RunKind(calibrate.NAME, calibrate.start, calibrate.result),
-    RunKind(verify.NAME, verify.start_verification, verify.result),
-    RunKind(register.NAME, register.start_registration, register.result),
+    RunKind(CALIBRATE, calibrate_start, calibrate_result),
+    RunKind(VERIFY, start_verification, verify_result),
+    RunKind(REGISTER, start_registration, register_result),
 )}
 KIND_NAMES: tuple[str, ...] = tuple(KINDS)
 
 
 def kind_of(run: dict) -> str:
     params = run.get("params")
-    return params.get("kind", calibrate.NAME) if isinstance(params, dict) else calibrate.NAME
+    return params.get("kind", CALIBRATE) if isinstance(params, dict) else CALIBRATE
 
 
 def start_run(svc, head_id: str, cmd, who: str, *, extra: dict | None = None, **options) -> str:
