@@ -331,10 +331,9 @@ def test_after_a_reset_the_head_is_verified(small_sim, serve_factory):
 
 def test_schedules_are_validated_kept_across_a_restart_and_only_admins_change_them(small_sim, tmp_path):
     from pantilt_service.app import create_app
-    from pantilt_service.core.schedules import parse_schedule
     s = small_sim()
     config = make_config([s], tokens={ADMIN: "admin", VIEWER: "viewer"})
-    config.heads[0].schedules = [parse_schedule({"every": "6h", "stations": 7}, "heads[0].schedules[0]")]
+    config.heads[0].schedules = [{"every": "6h", "stations": 7}]   # [[heads.schedules]] as the file has it
     db = tmp_path / "p.db"
     live = Live(create_app(config, store_path=db), token=ADMIN)
     try:
