@@ -50,6 +50,7 @@ TIMING_MODULES = {
     "tests.service.test_faults",
     "tests.service.test_halt",
     "tests.service.test_halt_path",
+    "tests.service.test_halt_runs",
     "tests.service.test_link_faults",
     "tests.service.test_load",
     "tests.service.test_misuse",
