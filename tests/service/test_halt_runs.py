@@ -254,3 +254,34 @@ def test_a_halt_during_a_schedules_recalibration_ends_the_run_and_the_chain(live
     assert [r["id"] for r in runs_after(c, first)] == [cal]   # the new calibration's verification never started
     assert head_state(c)["calibration"] == drifted_head
     released(live)
+
+
+# -- other doors: the same halt, the same end ------------------------------------------------------------
+
+def test_an_onvif_stop_ends_a_run_as_a_rest_halt_does(live, rig, events):
+    """An NVR's PTZ Stop (ONVIF, loopback without users) while the head rests at a station."""
+    import httpx
+
+    from pantilt_service.config import OnvifConfig
+    from pantilt_service.onvif.server import OnvifServer
+    from tests.onvif.conftest import envelope
+    config = make_config([rig])
+    config.onvif = OnvifConfig(port=0, discovery=False, users=[])
+    srv = OnvifServer(live.app.state.control, config, rest_port=live.port, host="127.0.0.1", port=0).start()
+    try:
+        c = live.client
+        rid = c.post(f"/heads/{HEAD}/calibrations", json=RANGES).json()["id"]
+        after_first_station(events, rid, "move_completed")
+        t = time.time()
+        stop = envelope(f"<tptz:Stop><tptz:ProfileToken>{HEAD}</tptz:ProfileToken><tptz:PanTilt>true</tptz:PanTilt>"
+                        "</tptz:Stop>", user=None)
+        r = httpx.post(f"http://127.0.0.1:{srv.port}/onvif/ptz_service", content=stop.encode(), timeout=10,
+                       headers={"Content-Type": "application/soap+xml; charset=utf-8"})
+        assert r.status_code == 200, r.text
+        run = finished(c, rid, timeout=3.0)
+        assert_halted(run)
+        assert "onvif" in run["error"], run["error"]
+        assert_nothing_moves_after(live, rig, t)
+    finally:
+        srv.stop()
+    released(live)

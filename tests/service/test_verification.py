@@ -284,13 +284,13 @@ def test_a_due_run_waits_for_the_operator_and_for_a_run_going_and_says_so(small_
     first = running["run"]
     assert c.get(f"/calibrations/{first}").json()["params"]["trigger"] == "every 5m"
     wait_run(c, first)
-    live.service.scheduler.clock = lambda: time.time() + 700     # and five minutes after that run: due again
 
     # a run going (here an admin's own verification) is never interrupted: the due schedule waits for it
     seen.clear()
     mine = c.post(f"/heads/{HEAD}/calibrations", json={"kind": "verify", "stations": 5})
     assert mine.status_code == 202, mine.text
     mine = mine.json()["id"]
+    live.service.scheduler.clock = lambda: time.time() + 700     # five minutes after the first: due again, meanwhile
     waiting = wait_event(seen, "schedule", state="waiting")
     assert f"run {mine} is going" in waiting["message"], waiting
     assert c.post(f"/heads/{HEAD}/schedules/0/run").status_code == 409      # nor does run-now
