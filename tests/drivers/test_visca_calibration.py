@@ -15,7 +15,7 @@ from calibration import transforms as tf
 from drivers.camera import open_camera
 from drivers.registry import open_unit
 from drivers.sim.simulator import Simulator
-from pantilt_service.calibration_run import plan_from_ranges, run_calibration
+from pantilt_service.core.runs.calibration_procedure import plan_from_ranges, run_calibration
 from tests.drivers.conftest import build_rig
 
 
