@@ -37,6 +37,7 @@ TIMING_MODULES = {
     "tests.mqtt.test_demo_mqtt",
     "tests.mqtt.test_discovery",
     "tests.mqtt.test_fleet",
+    "tests.mqtt.test_halt_runs_mqtt",
     "tests.mqtt.test_holes",
     "tests.mqtt.test_resilience",
     "tests.mqtt.test_safety",
