@@ -16,7 +16,7 @@ HEAD = "ptu1"
 def live(tmp_path_factory):
     from pantilt_service.app import create_app
     pool = SimPool()
-    sim = pool("flir-ptu", camera=False)
+    sim = pool("flir-ptu", camera=False, baudrate=38400)
     lv = Live(create_app(make_config([sim]), store_path=tmp_path_factory.mktemp("sched") / "pantilt.db"))
     lv.wait_connected(HEAD)
     yield lv
