@@ -21,7 +21,8 @@ from drivers.tomlfile import load_toml
 ROLES = ("viewer", "operator", "admin")
 PARITIES = ("N", "E", "O", "M", "S")
 
-_TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt", "rotctld"}
+_TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt", "rotctld", "retention"}
+_RETENTION_KEYS = {"runs_days", "station_images_days", "audit_days"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level", "header_timeout_s",
                 "body_timeout_s", "max_idle_connections", "max_connections"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
@@ -57,6 +58,16 @@ class ServerConfig:
 
 
 @dataclass
+class RetentionConfig:
+    """``[retention]`` (spec section 7, extended): how many days the service keeps finished runs (with their
+    events and verification results), their station images, and audit records; 0 keeps them for ever.
+    A running run, and the run of any calibration still stored, are never pruned."""
+    runs_days: int = 365
+    station_images_days: int = 90
+    audit_days: int = 365
+
+
+@dataclass
 class SoftLimits:
     """Limits (steps, inclusive) narrower than the unit's own; None leaves an axis to the unit."""
     pan_steps: tuple[int, int] | None = None
@@ -81,7 +92,7 @@ class HeadConfig:
     fov_deg: tuple[float, float] | None = None     # nominal (horizontal, vertical) field of view, uncalibrated
     options: dict = field(default_factory=dict)
     default_depth_m: float = 10.0   # how far a clicked / FOV-space target is taken to be when its ray misses the board
-    schedules: list = field(default_factory=list)   # pantilt_service.schedules.Schedule: automated runs
+    schedules: list = field(default_factory=list)   # [[heads.schedules]] tables: the core's scheduler reads them
 
 
 @dataclass
@@ -164,6 +175,7 @@ class Config:
     onvif: OnvifConfig | None = None
     mqtt: MqttConfig | None = None
     rotctld: RotctldConfig | None = None
+    retention: RetentionConfig = field(default_factory=RetentionConfig)
 
     def head(self, head_id: str) -> HeadConfig:
         for h in self.heads:
@@ -234,7 +246,8 @@ def config_from_mapping(data: dict) -> Config:
     onvif = _onvif(data["onvif"], server) if "onvif" in data else None
     mqtt = _mqtt(data["mqtt"]) if "mqtt" in data else None
     rotctld = _rotctld(data["rotctld"], heads, server) if "rotctld" in data else None
-    return Config(server, heads, tokens, onvif=onvif, mqtt=mqtt, rotctld=rotctld)
+    return Config(server, heads, tokens, onvif=onvif, mqtt=mqtt, rotctld=rotctld,
+                  retention=_retention(data.get("retention", {})))
 
 
 def _rotctld(t, heads, server: ServerConfig) -> RotctldConfig:
@@ -290,6 +303,15 @@ def _int(t: dict, key: str, where: str, default: int, lo: int | None = None, hi:
         rng = f"{lo}..{hi}" if hi is not None else f">= {lo}"
         raise ConfigError(f"{full} must be in {rng}, not {v}", full)
     return v
+
+
+def _retention(t) -> RetentionConfig:
+    t = _table(t, "retention")
+    reject_unknown_keys(t, _RETENTION_KEYS, "retention")
+    r = RetentionConfig()
+    for key in _RETENTION_KEYS:
+        setattr(r, key, _int(t, key, "retention", getattr(r, key), 0, 100 * 366))
+    return r
 
 
 def _server(t) -> ServerConfig:
@@ -373,10 +395,11 @@ def _head(t, i: int) -> HeadConfig:
     if isinstance(depth, bool) or not isinstance(depth, (int, float)) or not math.isfinite(depth) or not depth > 0:
         raise ConfigError(f"{where}.default_depth_m must be a positive number of metres, not {depth!r}",
                           f"{where}.default_depth_m")
-    from .schedules import parse_schedules
-    schedules = parse_schedules(t.get("schedules", []), f"{where}.schedules")
+    schedules = t.get("schedules", [])   # the tables as written; the core's scheduler validates them at start
+    if not isinstance(schedules, list):
+        raise ConfigError(f"{where}.schedules must be an array of tables ([[heads.schedules]])", f"{where}.schedules")
     return HeadConfig(head_id, protocol, port, baudrate, address, camera, board, parity, float(timeout), limits,
-                      name, fov, dict(options), float(depth), schedules)
+                      name, fov, dict(options), float(depth), list(schedules))
 
 
 def _soft_limits(t, where: str) -> SoftLimits:

@@ -1,42 +1,51 @@
 """The scheduler: one thread that starts each head's scheduled runs when they are due, and acts on drift.
 
-Schedules (:mod:`pantilt_service.schedules`) come from the configuration's ``[[heads.schedules]]``
+Schedules (:mod:`pantilt_service.core.schedules`) come from the configuration's ``[[heads.schedules]]``
 unless a ``PUT /heads/{id}/schedules`` stored others (they survive a restart). A due schedule starts
 its run through the one run-start path (:func:`pantilt_service.core.runs.start_run`), so it takes the
 head's lease like any run. It waits, and says so in the schedule's status and a ``schedule`` event,
 while the head is leased (it never interrupts a run), unreachable, or was moved by an operator
 within the schedule's ``quiet`` time (default 5 minutes).
 
-What a run found is acted on in a chain of runs, each stored like any run:
-
-- verify, ``on_drift = "notify"``: the verification's event and gauges (core/verification.py) and a
-  ``drift`` event;
-- verify, ``on_drift = "recalibrate"``, or a ``calibrate`` schedule: a calibration run keeping the
-  active calibration's intrinsics (not activated), then a verification of the new calibration; the new
-  one is activated only when its model check passes and its verification is better than the drifted
-  one's (:func:`calibration.verify.improves`); otherwise the old one stays and a ``recalibration`` event
-  says why.
+What a run found is acted on in a chain of runs, each stored like any run
+(:mod:`pantilt_service.core.schedule_chains`). A halt of the head (any door's) ends a chain before its
+next run, and due runs wait the ``quiet`` time after it as after an operator's move.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from datetime import datetime, timezone
 
-from pantilt_service.schedules import Schedule, next_due, parse_schedules
-
 from .commands import StartRun
 from .errors import BusyError, NotFound, PanTiltError
+from .leased import OWN_HALTS
+from .schedule_chains import WHO, ScheduleChains
+from .schedules import Schedule, next_due, parse_schedules
 
 log = logging.getLogger("pantilt.scheduler")
 
 TICK_S = 0.5
-WHO = "schedule"
 FINISHED = ("succeeded", "failed", "cancelled", "interrupted")
 RESET_REASON = "the unit answered again after its link was down (a power cycle re-homes it)"
+
+
+def configured_schedules(config) -> dict[str, list[Schedule]]:
+    """Each head's ``[[heads.schedules]]`` of ``config``, validated (ConfigError naming ``heads[0].schedules[1].cron``)."""
+    return {h.id: parse_schedules(h.schedules, f"heads[{i}].schedules") for i, h in enumerate(config.heads)}
+
+
+def clock_keys(schedules: list[Schedule]) -> list[str]:
+    """Each schedule's key: what it is (its signature), and which of equal ones it is."""
+    seen: dict[str, int] = {}
+    keys = []
+    for s in schedules:
+        sig = s.signature()
+        keys.append(f"{sig}#{seen.get(sig, 0)}")
+        seen[sig] = seen.get(sig, 0) + 1
+    return keys
 
 
 def _iso(t: float | None) -> str | None:
@@ -45,7 +54,7 @@ def _iso(t: float | None) -> str | None:
     return datetime.fromtimestamp(t, timezone.utc).isoformat(timespec="seconds").replace("+00:00", "Z")
 
 
-class Scheduler:
+class Scheduler(ScheduleChains):
     """Starts due scheduled runs for every head of a :class:`~pantilt_service.core.service.Service`."""
 
     def __init__(self, service, *, tick_s: float = TICK_S, clock=time.time):
@@ -57,13 +66,24 @@ class Scheduler:
         self._thread: threading.Thread | None = None
         self._schedules: dict[str, list[Schedule]] = {}
         self._source: dict[str, str] = {}
-        self._anchor: dict[str, float] = {}
+        # each schedule's clock is kept under its key (what it is, not where it is in the list): saving the
+        # list with one changed restarts that one's, not the others'
+        self._keys: dict[str, list[str]] = {}
+        self._anchor: dict[tuple[str, str], float] = {}     # (head, key) -> when it came into force
+        self._last: dict[tuple[str, str], float | None] = {}   # (head, key) -> its last start (read once)
+        self._due_cache: dict[tuple[str, str], tuple] = {}  # (head, key) -> (last, anchor, next due)
         self._status: dict[tuple[str, int], dict] = {}
         self._pending: dict[tuple[str, int], str] = {}
         self._chains: dict[str, threading.Thread] = {}
         self._down: set[str] = set()
         self._reconnects: dict[str, int] = {}
+        self._halts_lock = threading.Lock()   # taken by halt listeners under a worker's lock: nothing else inside
+        self._halts: dict[str, tuple[int, float]] = {}   # head -> (operator halts so far, monotonic time of the last)
         service.bus.listen(self._on_event)
+        for w in service.workers.values():
+            w.on_halt(lambda reason, head=w.id: self._on_halt(head, reason))
+        # the configuration's [[heads.schedules]], validated now: a service does not start with a bad one
+        self._configured: dict[str, list[Schedule]] = configured_schedules(service.config)
 
     # -- the head's schedules -----------------------------------------------------------------------
     def schedules(self, head_id: str) -> list[Schedule]:
@@ -72,15 +92,19 @@ class Scheduler:
                 w = self.service.worker(head_id)
                 stored = self.service.store.get_schedules(head_id)
                 if stored is None:
-                    self._schedules[head_id], self._source[head_id] = list(w.config.schedules), "config"
+                    self._schedules[head_id], self._source[head_id] = list(self._configured.get(w.id, [])), "config"
                 else:
                     try:
                         self._schedules[head_id] = parse_schedules(stored["schedules"], "schedules")
                         self._source[head_id] = "stored"
                     except PanTiltError as e:   # stored by an older version that took what this one refuses
                         log.error("head %s: stored schedules can't be used (%s); the configuration's apply", head_id, e)
-                        self._schedules[head_id], self._source[head_id] = list(w.config.schedules), "config"
-                self._anchor.setdefault(head_id, self.clock())
+                        self._schedules[head_id], self._source[head_id] = \
+                            list(self._configured.get(w.id, [])), "config"
+                self._keys[head_id] = clock_keys(self._schedules[head_id])
+                now = self.clock()
+                for k in self._keys[head_id]:
+                    self._anchor.setdefault((head_id, k), now)
             return self._schedules[head_id]
 
     def put(self, head_id: str, items, who: str | None) -> list[dict]:
@@ -88,13 +112,28 @@ class Scheduler:
         self.service.worker(head_id)
         parsed = parse_schedules(items, "schedules")
         self.service.store.put_schedules(head_id, [s.as_dict() for s in parsed], who)
+        self.schedules(head_id)
         with self._lock:
-            self._schedules[head_id], self._source[head_id] = parsed, "stored"
-            self._anchor[head_id] = self.clock()
+            old = {k: i for i, k in enumerate(self._keys.get(head_id, []))}
+            keys = clock_keys(parsed)
+            status, pending = {}, {}
+            now = self.clock()
+            for j, k in enumerate(keys):
+                if k in old:   # unchanged: its clock, status and pending reset go on
+                    i = old[k]
+                    if (head_id, i) in self._status:
+                        status[(head_id, j)] = self._status[(head_id, i)]
+                    if (head_id, i) in self._pending:
+                        pending[(head_id, j)] = self._pending[(head_id, i)]
+                else:
+                    self._anchor[(head_id, k)] = now
             for key in [k for k in self._status if k[0] == head_id]:
                 self._status.pop(key)
             for key in [k for k in self._pending if k[0] == head_id]:
                 self._pending.pop(key)
+            self._status.update(status)
+            self._pending.update(pending)
+            self._schedules[head_id], self._source[head_id], self._keys[head_id] = parsed, "stored", keys
         self.service.bus.publish({"type": "schedules", "head": head_id, "count": len(parsed), "who": who})
         return self.view(head_id)
 
@@ -107,7 +146,7 @@ class Scheduler:
                 st = dict(self._status.get((head_id, i), {"state": "idle", "message": None}))
                 pending = self._pending.get((head_id, i))
             last = self._last_start(head_id, i, s)
-            due = next_due(s, last, self._anchor.get(head_id, now))
+            due = self._next_due(head_id, i, s, now)
             st.update(source=self._source.get(head_id, "config"), last_started=_iso(last), next_due=_iso(due),
                       pending=pending, enabled=s.enabled)
             out.append({"index": i, **s.as_dict(), "status": st})
@@ -176,7 +215,7 @@ class Scheduler:
             pending = self._pending.get((head_id, i))
         if pending is not None:
             return f"after reset: {pending}"
-        due = next_due(s, self._last_start(head_id, i, s), self._anchor.get(head_id, now))
+        due = self._next_due(head_id, i, s, now)
         if due is not None and now >= due:
             return f"every {s.every}" if s.every else f"cron {s.cron!r}"
         return None
@@ -195,6 +234,12 @@ class Scheduler:
             if ago < s.quiet_s:
                 return (f"an operator moved the head {ago:.0f} s ago; the run waits until the head has been left "
                         f"alone for {s.quiet}")
+        halted = self._last_halt(head_id)
+        if halted is not None and s.quiet_s > 0:
+            ago = time.monotonic() - halted
+            if ago < s.quiet_s:
+                return (f"the head was halted {ago:.0f} s ago; the run waits until the head has been left alone "
+                        f"for {s.quiet}")
         if s.kind == "verify" and self.service.active_calibration(head_id) is None:
             return f"head {head_id} has no active calibration to verify"
         return None
@@ -211,8 +256,57 @@ class Scheduler:
             self.service.bus.publish({"type": "schedule", "head": head_id, "schedule": i, "state": state,
                                       "message": message, **{k: v for k, v in extra.items() if k in ("run", "reason")}})
 
+    def _key(self, head_id: str, i: int, s: Schedule) -> str:
+        with self._lock:
+            keys = self._keys.get(head_id)
+            return keys[i] if keys is not None and i < len(keys) else clock_keys([s])[0]
+
     def _last_start(self, head_id: str, i: int, s: Schedule) -> float | None:
-        return self.service.store.schedule_start(head_id, f"{i}:{s.signature()}")
+        """When the schedule last started (kept in the store over restarts; read from it once)."""
+        k = self._key(head_id, i, s)
+        with self._lock:
+            if (head_id, k) in self._last:
+                return self._last[(head_id, k)]
+        store = self.service.store
+        last = store.schedule_start(head_id, k)
+        if last is None:   # kept by an older version under the schedule's place in the list
+            last = store.schedule_start(head_id, f"{i}:{s.signature()}")
+        with self._lock:
+            self._last[(head_id, k)] = last
+        return last
+
+    def _next_due(self, head_id: str, i: int, s: Schedule, now: float) -> float | None:
+        """``next_due``, worked out again only when the last start or the anchor changed (not every tick)."""
+        k = self._key(head_id, i, s)
+        last = self._last_start(head_id, i, s)
+        with self._lock:
+            anchor = self._anchor.setdefault((head_id, k), now)
+            cached = self._due_cache.get((head_id, k))
+        if cached is not None and cached[:2] == (last, anchor):
+            return cached[2]
+        due = next_due(s, last, anchor)
+        with self._lock:
+            self._due_cache[(head_id, k)] = (last, anchor, due)
+        return due
+
+    # -- halts -----------------------------------------------------------------------------------------
+    def _on_halt(self, head_id: str, reason: str) -> None:
+        """A halt of the head (any door's; not a run's own nor a cancel's): the chain going stops before its next
+        run, and due runs wait the quiet time, as after an operator's move."""
+        if reason in OWN_HALTS:
+            return
+        with self._halts_lock:
+            n, _ = self._halts.get(head_id, (0, 0.0))
+            self._halts[head_id] = (n + 1, time.monotonic())
+
+    def _halt_count(self, head_id: str) -> int:
+        with self._halts_lock:
+            return self._halts.get(head_id, (0, 0.0))[0]
+
+    def _last_halt(self, head_id: str) -> float | None:
+        with self._halts_lock:
+            got = self._halts.get(head_id)
+        return None if got is None else got[1]
 
     def _running_text(self, head_id: str) -> str:
         with self._lock:
@@ -225,6 +319,7 @@ class Scheduler:
         """Start the schedule's first run (refusals raise here, before anything moves) and the chain after it."""
         svc = self.service
         extra = {"schedule": i, "trigger": reason}
+        halts = self._halt_count(head_id)   # a halt from here on ends the chain before its next run
         active = svc.active_calibration(head_id)
         if s.kind == "verify" or active is not None:
             first = self._start(head_id, self._verify_cmd(s), who, extra)
@@ -233,184 +328,30 @@ class Scheduler:
             first = self._start(head_id, self._calibrate_cmd(head_id, s, None), who, extra)
             step = "calibrate"
         started = self.clock()
-        svc.store.mark_schedule_start(head_id, f"{i}:{s.signature()}", started)
+        k = self._key(head_id, i, s)
+        svc.store.mark_schedule_start(head_id, k, started)
+        with self._lock:
+            self._last[(head_id, k)] = started
         with self._lock:
             self._pending.pop((head_id, i), None)
         self._set_status(head_id, i, "running", f"{s.describe()}: run {first} started ({reason})", run=first,
                          reason=reason)
-        t = threading.Thread(target=self._chain, args=(head_id, i, s, extra, who, first, step),
+        t = threading.Thread(target=self._chain, args=(head_id, i, s, extra, who, first, step, halts),
                              name=f"schedule-{head_id}-{i}", daemon=True)
         with self._lock:
             self._chains[head_id] = t
         t.start()
         return {"schedule": i, "run": first, "kind": s.kind, "trigger": reason}
 
-    def _start(self, head_id: str, cmd: StartRun, who: str, extra: dict) -> str:
+    def _start(self, head_id: str, cmd: StartRun, who: str, extra: dict, **options) -> str:
         from .runs import start_run
-        rid = start_run(self.service, head_id, cmd, who, extra=extra)
+        rid = start_run(self.service, head_id, cmd, who, extra=extra, **options)
         try:
             self.service.store.audit(who, head_id, "verify" if cmd.kind == "verify" else "calibrate",
                                      {"run": rid, "origin": "schedule", **extra})
         except Exception:
             log.exception("audit of scheduled run %s", rid)
         return rid
-
-    def _verify_cmd(self, s: Schedule, calibration: str | None = None) -> StartRun:
-        return StartRun(kind="verify", stations=s.stations if s.kind == "verify" else None, drift_px=s.drift_px,
-                        board_free=s.board_free, calibration=calibration)
-
-    def _calibrate_cmd(self, head_id: str, s: Schedule, keep: str | None) -> StartRun:
-        """A calibration run like the active one's (its plan's ranges and stations), keeping ``keep``'s intrinsics."""
-        pan, tilt, stations = s.pan_range_deg, s.tilt_range_deg, s.calibrate_stations
-        if s.kind == "calibrate" and s.stations is not None:
-            stations = s.stations
-        active = self.service.active_calibration(head_id)
-        plan = (active or {}).get("result", {}).get("plan") if active else None
-        w = self.service.worker(head_id)
-        if isinstance(plan, dict) and isinstance(plan.get("stations"), list) and plan["stations"] and w.resolution:
-            try:
-                ps = [int(p) for p, _ in plan["stations"]]
-                ts = [int(t) for _, t in plan["stations"]]
-                deg = (math.degrees(w.resolution.pan), math.degrees(w.resolution.tilt))
-                pan = pan or (min(ps) * deg[0], max(ps) * deg[0])
-                tilt = tilt or (min(ts) * deg[1], max(ts) * deg[1])
-                stations = stations or len(plan["stations"])
-            except (TypeError, ValueError):
-                pass
-        return StartRun(kind="calibrate", pan_range_deg=pan, tilt_range_deg=tilt, stations=stations,
-                        activate=False, intrinsics_from=keep)
-
-    def _wait(self, rid: str) -> dict:
-        """The run's view once it has finished (or the scheduler stops)."""
-        job = self.service.runs.get(rid)
-        while job is not None and job.thread is not None and job.thread.is_alive():
-            job.thread.join(0.5)
-            if self._stop.is_set():
-                break
-        from .runs import run_view
-        return run_view(self.service, rid)
-
-    def _chain(self, head_id, i, s: Schedule, extra, who, first: str, step: str) -> None:
-        try:
-            self._follow(head_id, i, s, extra, who, first, step)
-        except Exception as e:
-            log.exception("scheduled runs of head %s, schedule %d", head_id, i)
-            self._set_status(head_id, i, "failed", f"{type(e).__name__}: {e}")
-
-    def _follow(self, head_id, i, s: Schedule, extra, who, first: str, step: str) -> None:
-        svc = self.service
-        run = self._wait(first)
-        if self._stop.is_set():
-            return
-        if run["state"] != "succeeded":
-            self._set_status(head_id, i, "failed", f"run {first} {run['state']}: {run['error']}", run=first)
-            return
-        if step == "calibrate":   # no calibration to compare with: activate on the model check alone
-            self._activate_fresh(head_id, i, run)
-            return
-        v = run["result"]
-        summary = {"verdict": v["verdict"], "median_px": (v.get("pointing_error_px") or {}).get("median"),
-                   "run": first, "calibration": v.get("calibration")}
-        recalibrate = s.kind == "calibrate" or (v["verdict"] == "drifted" and s.on_drift == "recalibrate")
-        if v["verdict"] == "drifted":
-            svc.bus.publish({"type": "drift", "head": head_id, "schedule": i, "run": first,
-                             "calibration": v.get("calibration"), "median_px": summary["median_px"],
-                             "action": "recalibrate" if recalibrate else "notify", "message": v.get("message")})
-        if not recalibrate:
-            self._set_status(head_id, i, "idle", f"run {first}: {v['verdict']} ({v.get('message')})", run=first,
-                             last=summary)
-            return
-        outcome = self._recalibrate(head_id, i, s, extra, who, v, first)
-        self._set_status(head_id, i, "idle", outcome["message"], run=outcome.get("run", first), last=summary,
-                         recalibration=outcome)
-
-    def _recalibrate(self, head_id, i, s: Schedule, extra, who, drifted: dict, vrun: str) -> dict:
-        """Calibrate keeping the intrinsics, verify the new calibration, activate it only if it is better."""
-        svc = self.service
-        old = drifted.get("calibration")
-        runs = [vrun]
-
-        def kept(why: str, **more) -> dict:
-            msg = f"calibration {old} stays active: {why}"
-            out = {"state": "kept", "calibration": old, "runs": runs, "message": msg, **more}
-            svc.bus.publish({"type": "recalibration", "head": head_id, "schedule": i, **out})
-            return out
-
-        active = svc.active_calibration(head_id)
-        if active is None or active["id"] != old:
-            return kept(f"the active calibration changed meanwhile (now {None if active is None else active['id']})")
-        try:
-            crid = self._start(head_id, self._calibrate_cmd(head_id, s, old), who, {**extra, "after": vrun})
-        except PanTiltError as e:
-            return kept(f"the calibration run could not start: {e}")
-        runs.append(crid)
-        self._set_status(head_id, i, "running", f"recalibrating: run {crid} (after {vrun} said drifted)", run=crid)
-        svc.bus.publish({"type": "recalibration", "head": head_id, "schedule": i, "state": "started", "run": crid,
-                         "calibration": old})
-        crun = self._wait(crid)
-        if self._stop.is_set():
-            return {"state": "stopped", "message": "the service stopped", "runs": runs}
-        if crun["state"] != "succeeded":
-            return kept(f"the calibration run {crid} {crun['state']}: {crun['error']}")
-        new = crun["calibration"]
-        check = (crun["result"] or {}).get("model_check") or {}
-        if not check.get("ok", True):
-            return kept(f"the new calibration {new}'s model check failed ({check.get('message') or check})",
-                        candidate=new)
-        try:
-            nrid = self._start(head_id, self._verify_cmd(s, new), who, {**extra, "after": crid})
-        except PanTiltError as e:
-            return kept(f"the new calibration {new} could not be verified: {e}", candidate=new)
-        runs.append(nrid)
-        self._set_status(head_id, i, "running", f"verifying the new calibration {new}: run {nrid}", run=nrid)
-        nrun = self._wait(nrid)
-        if self._stop.is_set():
-            return {"state": "stopped", "message": "the service stopped", "runs": runs}
-        if nrun["state"] != "succeeded":
-            return kept(f"the verification {nrid} of the new calibration {new} {nrun['state']}: {nrun['error']}",
-                        candidate=new)
-        from calibration.verify import improves
-        nv = nrun["result"]
-        before = (drifted.get("pointing_error_px") or {}).get("median")
-        after = (nv.get("pointing_error_px") or {}).get("median")
-        if drifted.get("pointing_error_px") is None or nv.get("pointing_error_px") is None:
-            return kept("a board-based verification of both is needed to compare them", candidate=new)
-        if not improves(nv, drifted):
-            return kept(f"the new calibration {new} is no better: its verification says {nv['verdict']} with a median "
-                        f"pointing error of {after:.2f} px, against {before:.2f} px ({drifted['verdict']}) for "
-                        f"{old}", candidate=new, median_px_before=before, median_px_after=after)
-        active = svc.active_calibration(head_id)
-        if active is None or active["id"] != old:
-            return kept(f"the active calibration changed meanwhile (now {None if active is None else active['id']})",
-                        candidate=new)
-        svc.activate(head_id, new)
-        svc.verifications.latest(head_id)
-        try:
-            svc.store.audit(WHO, head_id, "activate", {"calibration": new, "origin": "schedule", "replaced": old,
-                                                       "runs": runs})
-        except Exception:
-            log.exception("audit of the activation of %s", new)
-        out = {"state": "activated", "calibration": new, "replaced": old, "runs": runs, "run": nrid,
-               "median_px_before": before, "median_px_after": after,
-               "message": f"calibration {new} activated in place of {old}: median pointing error {after:.2f} px "
-                          f"(verification {nrid}) against {before:.2f} px before"}
-        svc.bus.publish({"type": "recalibration", "head": head_id, "schedule": i, **out})
-        return out
-
-    def _activate_fresh(self, head_id: str, i: int, run: dict) -> None:
-        new = run["calibration"]
-        check = (run["result"] or {}).get("model_check") or {}
-        if not check.get("ok", True):
-            msg = f"calibration {new} is not activated: its model check failed ({check.get('message') or check})"
-            state = "kept"
-        elif self.service.active_calibration(run["head"]) is not None:
-            msg, state = f"calibration {new} is not activated: another was activated meanwhile", "kept"
-        else:
-            self.service.activate(head_id, new)
-            msg, state = f"calibration {new} activated (the head had none)", "activated"
-        self.service.bus.publish({"type": "recalibration", "head": head_id, "schedule": i, "state": state,
-                                  "calibration": new, "runs": [run["id"]], "message": msg})
-        self._set_status(head_id, i, "idle", msg, run=run["id"])
 
     # -- resets ----------------------------------------------------------------------------------------
     def _watch_link(self, head_id: str) -> None:

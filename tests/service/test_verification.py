@@ -178,10 +178,9 @@ def test_a_scheduled_verification_catches_a_change_of_the_truth(small_sim, serve
     assert before["view"]["params"]["schedule"] == 0 and before["view"]["params"]["trigger"] == "run now"
 
     s.sim.disturb(**disturbance)
-    r = c.put(f"/heads/{HEAD}/schedules", json=[{**schedule, "every": "1s"}])
-    assert r.status_code == 200 and r.json()[0]["every"] == "1s", r.text
+    live.service.scheduler.clock = lambda: time.time() + 3700     # an hour and more later: the schedule is due
     after = wait_verification(c, run_number(before["run"]))      # the schedule's own, after the change
-    assert after["view"]["params"]["trigger"] == "every 1s"
+    assert after["view"]["params"]["trigger"] == "every 1h"
     res = after["view"]["result"]
     assert after["verdict"] == "drifted", res["message"]
     assert check(res["drift"]), res["drift"]
@@ -242,7 +241,12 @@ def test_recalibrate_restores_pointing_and_keeps_the_old_calibration_when_the_ne
     # back to the pointing error from before the knock (both are the detection noise, ~0.05 px)
     assert after["pointing_error_px"]["median"] < before["median_px"] + 0.05
     assert head["verification"]["run"] == check_run and head["verification"]["verdict"] == "ok"
-    assert done["median_px_before"] > 1.0 and done["median_px_after"] == after["pointing_error_px"]["median"]
+    assert done["median_px_before"] > 1.0 and done["median_px_after"] < before["median_px"] + 0.05
+    # the new calibration was checked where the drifted one was: the medians compare on the same stations
+    drifted_at = [(r["pan_steps"], r["tilt_steps"]) for r in
+                  c.get(f"/calibrations/{verify_run}").json()["result"]["stations_detail"]]
+    assert [(r["pan_steps"], r["tilt_steps"]) for r in after["stations_detail"]] == drifted_at
+    assert done["stations_compared"] >= 3
     status = c.get(f"/heads/{HEAD}/schedules").json()[0]["status"]
     assert status["state"] == "idle" and status["recalibration"]["state"] == "activated"
 
@@ -268,8 +272,9 @@ def test_a_due_run_waits_for_the_operator_and_for_a_run_going_and_says_so(small_
     upload(live, s.rig.model())
     assert c.post(f"/heads/{HEAD}/move", json={"pan_steps": 200}).status_code == 202
     moved = time.monotonic()
-    r = c.put(f"/heads/{HEAD}/schedules", json=[{"every": "1s", "quiet": "4s", "stations": 5}])
+    r = c.put(f"/heads/{HEAD}/schedules", json=[{"every": "5m", "quiet": "4s", "stations": 5}])
     assert r.status_code == 200, r.text
+    live.service.scheduler.clock = lambda: time.time() + 301     # five minutes later: due
     waiting = wait_event(seen, "schedule", state="waiting")
     assert "operator moved the head" in waiting["message"] and "4s" in waiting["message"], waiting
     status = c.get(f"/heads/{HEAD}/schedules").json()[0]["status"]
@@ -277,7 +282,7 @@ def test_a_due_run_waits_for_the_operator_and_for_a_run_going_and_says_so(small_
     running = wait_event(seen, "schedule", state="running", timeout=15)
     assert running["t"] - moved >= 4.0          # not before the head was left alone for the quiet time
     first = running["run"]
-    assert c.get(f"/calibrations/{first}").json()["params"]["trigger"] == "every 1s"
+    assert c.get(f"/calibrations/{first}").json()["params"]["trigger"] == "every 5m"
     wait_run(c, first)
 
     # a run going (here an admin's own verification) is never interrupted: the due schedule waits for it
@@ -285,6 +290,7 @@ def test_a_due_run_waits_for_the_operator_and_for_a_run_going_and_says_so(small_
     mine = c.post(f"/heads/{HEAD}/calibrations", json={"kind": "verify", "stations": 5})
     assert mine.status_code == 202, mine.text
     mine = mine.json()["id"]
+    live.service.scheduler.clock = lambda: time.time() + 700     # five minutes after the first: due again, meanwhile
     waiting = wait_event(seen, "schedule", state="waiting")
     assert f"run {mine} is going" in waiting["message"], waiting
     assert c.post(f"/heads/{HEAD}/schedules/0/run").status_code == 409      # nor does run-now
@@ -325,10 +331,9 @@ def test_after_a_reset_the_head_is_verified(small_sim, serve_factory):
 
 def test_schedules_are_validated_kept_across_a_restart_and_only_admins_change_them(small_sim, tmp_path):
     from pantilt_service.app import create_app
-    from pantilt_service.schedules import parse_schedule
     s = small_sim()
     config = make_config([s], tokens={ADMIN: "admin", VIEWER: "viewer"})
-    config.heads[0].schedules = [parse_schedule({"every": "6h", "stations": 7}, "heads[0].schedules[0]")]
+    config.heads[0].schedules = [{"every": "6h", "stations": 7}]   # [[heads.schedules]] as the file has it
     db = tmp_path / "p.db"
     live = Live(create_app(config, store_path=db), token=ADMIN)
     try:

@@ -32,8 +32,8 @@ from calibration.plan import reference_station as _reference
 from calibration.plan import scales_from_nominal as _scales
 from calibration.result import jsonable, validate_result
 
-from .core.errors import CalibrationCancelled
-from .core.guard import narrow_limits
+from ..errors import CalibrationCancelled
+from ..guard import narrow_limits
 
 #: Fraction of the progress bar spent moving and capturing; the solve takes the rest.
 CAPTURE_SHARE = 0.8
@@ -396,6 +396,8 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     try:
         result = calibrate(stations, image_size, board, K=K, dist=dist, head=head_id,
                            nominal=(resolution.pan, resolution.tilt), progress=solve_progress)
+    except CalibrationCancelled:   # stopped from its progress reports (a halt): not a failed fit
+        raise
     except CalibrationError as e:
         raise failed(str(e)) from None
     try:   # a fit gone wild (e.g. a board seen at one distance only) must not become a stored, active result
