@@ -148,6 +148,23 @@ class HeadWorker(Polling):
         return self._limits
 
     @property
+    def queued(self) -> int:
+        """Commands waiting for the worker (not yet picked up)."""
+        with self._cond:
+            return len(self._queue)
+
+    @property
+    def pending_moves(self) -> int:
+        """Moves waiting for the wire (a newer move or a halt drops them)."""
+        with self._cond:
+            return sum(1 for c in self._queue if c.moves)
+
+    @property
+    def busy(self) -> bool:
+        """A move is in flight (position or continuous, its dead-man armed) or waits for the wire."""
+        return self._move is not None or self._deadline is not None or self.pending_moves > 0
+
+    @property
     def halt_count(self) -> int:
         """Halts so far: a caller that remembers it can tell whether a halt came since."""
         return self._halts

@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import pathlib
 import shutil
-import socket
-import threading
-import time
 
 import pytest
+
+from tests.harness import Harness, wait_for
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 RIG = ROOT / "drivers" / "sim" / "rigs" / "ptu-d46.toml"
@@ -36,53 +35,21 @@ def chromium_path() -> str | None:
 
 
 class Running:
-    """The simulator and the service under uvicorn on 127.0.0.1, port 0, in a thread."""
+    """The simulators (``rigs``: head id -> rig file) and the service, on the shared harness
+    (tests/harness.py): uvicorn on 127.0.0.1, port 0, in a thread."""
 
     def __init__(self, tmp: pathlib.Path, tokens: dict[str, str] | None = TOKENS,
                  rigs: dict[str, pathlib.Path] | None = None):
-        from drivers.sim.simulator import Simulator
-        from pantilt_service.app import create_app
-        from pantilt_service.config import config_from_mapping
-        import uvicorn
-
         rigs = rigs or {"ptu1": RIG, "pelco1": PELCO_RIG}
-        self.sims = {}
-        heads = []
-        for head_id, rig in rigs.items():
-            sim = self.sims[head_id] = Simulator(str(rig))
-            host, port = sim.start_tcp("127.0.0.1", 0)
-            chost, cport = sim.start_camera("127.0.0.1", 0)
-            b = sim.rig.board
-            heads.append({
-                "id": head_id, "protocol": sim.rig.head.protocol, "port": f"socket://{host}:{port}",
-                "baudrate": sim.rig.head.baudrate, "address": getattr(sim.rig.head, "address", 1) or 1,
-                "camera": f"http://{chost}:{cport}/snapshot.png",
-                "board": {"type": b.type, "squares": list(b.squares), "square_length": b.square_length,
-                          "marker_length": b.marker_length, "dictionary": b.dictionary},
-            })
-        self.sim = self.sims[next(iter(rigs))]   # the head the tests drive
-        mapping = {
-            "server": {"host": "127.0.0.1", "port": 0, "database": str(tmp / "pantilt.db")},
-            "heads": heads,
-            "tokens": [{"token": t, "role": r} for r, t in (tokens or {}).items()],
-        }
-        self.config = config_from_mapping(mapping)
-        self.app = create_app(self.config)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind(("127.0.0.1", 0))
-        self.port = sock.getsockname()[1]
-        self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", lifespan="on"))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, daemon=True)
-        self.thread.start()
-        self._sock = sock
-        deadline = time.monotonic() + 15
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("the service did not start")
-            time.sleep(0.02)
-        self.url = f"http://127.0.0.1:{self.port}"
+        self.harness = Harness(tmp)
+        sims = [self.harness.sim(rig=rig) for rig in rigs.values()]
         self.tokens = tokens or {}
+        self.stack = self.harness.stack(sims=sims, ids=list(rigs), tokens={t: r for r, t in self.tokens.items()},
+                                        wait=False)
+        self.sims = {head_id: s.sim for head_id, s in zip(rigs, sims)}
+        self.sim = self.sims[next(iter(rigs))]   # the head the tests drive
+        self.config, self.app, self.server = self.stack.config, self.stack.live.app, self.stack.live.server
+        self.port, self.url = self.stack.live.port, self.stack.url
         self.wait_connected()
 
     def client(self, role: str | None = "admin"):
@@ -91,31 +58,20 @@ class Running:
         return httpx.Client(base_url=self.url + "/api/v1", headers=headers, timeout=10)
 
     def wait_connected(self, timeout: float = 15.0) -> None:
-        deadline = time.monotonic() + timeout
+        """Every head connected and idle, as its REST view says."""
         with self.client() as c:
             for head_id in self.sims:
-                while True:
+                def ready():
                     r = c.get(f"/heads/{head_id}")
-                    if r.status_code == 200 and r.json()["connected"] and r.json()["move_status"] == "IDLE":
-                        break
-                    if time.monotonic() > deadline:
-                        raise RuntimeError(f"head {head_id} never connected: {r.text}")
-                    time.sleep(0.1)
+                    return r.status_code == 200 and r.json()["connected"] and r.json()["move_status"] == "IDLE"
+                wait_for(ready, timeout, step=0.05, what=f"head {head_id} connected")
 
     def true_steps(self) -> tuple[float, float]:
         """The simulated head's true position (steps, float) now."""
         return self.sim.head.steps()
 
     def close(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(10)
-        try:
-            self._sock.close()
-        except OSError:
-            pass
-        for sim in self.sims.values():
-            sim.close()
-
+        self.harness.close()
 
 
 @pytest.fixture(scope="module")

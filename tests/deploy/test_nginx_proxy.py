@@ -28,7 +28,7 @@ def _free_port() -> int:
 @pytest.mark.timeout(90)
 @pytest.mark.skipif(shutil.which("nginx") is None, reason="nginx is not installed (make test installs it)")
 def test_the_nginx_site_logs_no_query_strings(tmp_path):
-    from tests.service.conftest import Live, SimPool, make_config
+    from tests.harness import Live, SimPool, make_config
     from pantilt_service.app import create_app
     sims = SimPool()
     sim = sims("flir-ptu", camera=True)

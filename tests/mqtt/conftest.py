@@ -16,7 +16,7 @@ import uuid
 
 import pytest
 
-from tests.service.conftest import Live, SimPool, make_config
+from tests.harness import Harness, Live, SimPool, wait_for  # noqa: F401 (wait_for: re-exported)
 
 PASSWORDS = {"lab1": "lab1-secret-0123", "lab2": "lab2-secret-0123", "lab3": "lab3-secret-0123",
              "op": "operator-secret-0123", "viewer": "viewer-secret-0123"}
@@ -78,30 +78,14 @@ class Host:
 
 @pytest.fixture
 def mqtt_serve(broker, tmp_path):
-    from pantilt_service.app import create_app
-    from pantilt_service.mqtt.adapter import attach
-    pools, lives = [], []
+    h = Harness(tmp_path)
 
     def serve(site="lab1", protocol="flir-ptu", n=1, **mqtt) -> Host:
-        pool = SimPool()
-        pools.append(pool)
-        sims = [pool(protocol, camera=False) for _ in range(n)]
-        config = make_config(sims)
-        config.mqtt = mqtt_config(broker, site, **mqtt)
-        app = create_app(config, store_path=tmp_path / f"{site}.db")
-        adapter = attach(app, config.mqtt, client_id=f"pantilt-{site}-{uuid.uuid4().hex[:6]}")
-        live = Live(app)
-        lives.append(live)
-        heads = [h.id for h in config.heads]
-        for h in heads:
-            live.wait_connected(h)
-        assert adapter.link.wait_connected(10), adapter.link.last_error
-        return Host(live, sims, adapter, heads)
+        stack = h.stack([protocol] * n, camera=False, mqtt=mqtt_config(broker, site, **mqtt),
+                        mqtt_client_id=f"pantilt-{site}-{uuid.uuid4().hex[:6]}", db=tmp_path / f"{site}.db")
+        return Host(stack.live, stack.sims, stack.adapter, stack.heads)
     yield serve
-    for live in lives:
-        live.stop()
-    for pool in pools:
-        pool.close()
+    h.close()
 
 
 class Client:
@@ -195,13 +179,3 @@ def client(broker):
     yield make
     for c in made:
         c.close()
-
-
-def wait_for(cond, timeout=10.0, step=0.02, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = cond()
-        if v:
-            return v
-        time.sleep(step)
-    raise AssertionError(f"{what} not met within {timeout} s")

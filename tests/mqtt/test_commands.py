@@ -18,7 +18,7 @@ def host(mqtt_serve):
 
 
 def upload_truth(host):
-    from tests.service.conftest import truth_result
+    from tests.harness import truth_result
     result = truth_result(host.sims[0], host.head)
     r = host.live.client.put(f"/heads/{host.head}/calibration", json=result)
     assert r.status_code == 200, r.text

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from tests.dashboard.conftest import CHROMIUM_ARGS, MAX_SCREENSHOT_BYTES, SCREENSHOTS, chromium_path
-from tests.service.conftest import Live
+from tests.harness import Live
 
 from .conftest import PASSWORDS, wait_for
 

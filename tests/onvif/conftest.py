@@ -2,7 +2,7 @@
 third-party client NVRs use (onvif-zeep-async's ``ONVIFCamera`` with the WSDLs it ships).
 
 - ``onvif_factory(protocol="flir-ptu", users=USERS, **onvif) -> Device``: ``.sim``, ``.live`` (the REST
-  service, see tests/service/conftest.py), ``.onvif`` (the OnvifServer), ``.port``, ``.head``,
+  service, see tests/harness.py), ``.onvif`` (the OnvifServer), ``.port``, ``.head``,
   ``.control``, ``.camera(user, password)`` (an ONVIFCamera, to be used inside ``arun``).
 - ``arun(coro_fn, *args)``: run an async test body on a fresh event loop.
 Everything started is stopped at teardown.
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from tests.service.conftest import Live, SimPool, make_config, truth_result
+from tests.harness import Live, harness, truth_result
 
 USER, PASSWORD = "nvr", "nvr-operator-pw"
 VIEWER, VIEWER_PASSWORD = "watcher", "watcher-viewer-pw"
@@ -113,32 +113,14 @@ class Device:
 @contextlib.contextmanager
 def serving(tmp_dir):
     """A factory ``start(protocol=..., users=..., fov_deg=..., **onvif) -> Device``; all stopped on exit."""
-    from pantilt_service.app import create_app
-    from pantilt_service.config import OnvifConfig, OnvifUserConfig
-    from pantilt_service.onvif.server import OnvifServer
-    pool, started = SimPool(), []
-
-    def start(protocol: str = "flir-ptu", users=USERS, fov_deg=None, camera=True, **onvif) -> Device:
-        sim = pool(protocol, camera=camera)
-        config = make_config([sim])
-        if fov_deg is not None:
-            config.heads[0].fov_deg = fov_deg
-        config.onvif = OnvifConfig(port=0, discovery=False,
-                                   users=[OnvifUserConfig(u, p, r) for u, p, r in users], **onvif)
-        live = Live(create_app(config, store_path=tmp_dir / f"pantilt-{len(started)}.db"))
-        started.append(live)
-        head = config.heads[0].id
-        live.wait_connected(head)
-        srv = OnvifServer(live.app.state.control, config, rest_port=live.port, host="127.0.0.1", port=0).start()
-        started.append(srv)
-        return Device(sim, live, srv, head)
-
-    try:
+    with harness(tmp_dir) as h:
+        def start(protocol: str = "flir-ptu", users=USERS, fov_deg=None, camera=True, **onvif) -> Device:
+            def configure(config):
+                if fov_deg is not None:
+                    config.heads[0].fov_deg = fov_deg
+            stack = h.stack((protocol,), camera=camera, onvif={"users": users, **onvif}, configure=configure)
+            return Device(stack.sim, stack.live, stack.onvif, stack.head)
         yield start
-    finally:
-        for s in reversed(started):
-            s.stop()
-        pool.close()
 
 
 @pytest.fixture

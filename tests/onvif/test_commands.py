@@ -62,7 +62,7 @@ async def profiles(port: int, user, password):
 
 
 def test_serve_with_onvif_and_demo_each_run_an_onvif_device(tmp_path):
-    from tests.service.conftest import SimPool
+    from tests.harness import SimPool
     pool = SimPool()
     procs = []
     try:

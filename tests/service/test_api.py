@@ -24,7 +24,7 @@ def live(sim_factory, serve_factory, config_factory):
 @pytest.fixture(scope="module")
 def shared(tmp_path_factory):
     """One head and service for the refusal tests (they must leave the head where it was)."""
-    from tests.service.conftest import Live, SimPool, make_config
+    from tests.harness import Live, SimPool, make_config
 
     from pantilt_service.app import create_app
     pool = SimPool()
@@ -251,7 +251,7 @@ def test_pointing_without_calibration_is_409(shared):
 
 def _upload_rig_truth(live):
     """The simulator rig's true model as a section 4 result (JSON-clean), uploaded: (result, response)."""
-    from tests.service.conftest import truth_result
+    from tests.harness import truth_result
     result = truth_result(live.sim, HEAD)
     r = live.client.put(f"/heads/{HEAD}/calibration", json=result)
     assert r.status_code == 200, r.text
@@ -564,7 +564,7 @@ def test_a_move_may_carry_a_speed_and_a_pelco_head_says_it_moves_at_its_own(sim_
 
 
 def test_snapshot_of_a_head_without_camera_is_404_not_an_outage(sim_factory, serve_factory):
-    from tests.service.conftest import make_config
+    from tests.harness import make_config
     sim = sim_factory("pelco-d", camera=False)
     live = serve_factory(make_config([sim]))
     live.wait_connected(HEAD)

@@ -151,7 +151,7 @@ def test_a_halt_while_a_point_is_being_solved_cancels_its_move(core, monkeypatch
 
     import calibration.reposition as reposition
     from pantilt_service.core.commands import Point
-    from tests.service.conftest import truth_result
+    from tests.harness import truth_result
     truth = truth_result(core.sim, "ptu1")
     core.service.store_calibration("ptu1", truth, source="test", activate=True)
     solving, real = threading.Event(), reposition.solve

@@ -81,7 +81,7 @@ def test_a_run_on_a_head_without_camera_is_refused_before_anything_moves(sim_fac
 @pytest.mark.timeout(60)
 def test_degrees_through_a_degenerate_calibration_are_a_4xx_not_a_500(sim_factory, serve_factory, config_factory):
     """A stored calibration with a tiny (subnormal) scale turns degrees into infinite steps: refuse, don't crash."""
-    from tests.service.conftest import truth_result
+    from tests.harness import truth_result
     sim = sim_factory("pelco-d", camera=False, **FAST)
     live = serve_factory(config_factory([sim]))
     live.wait_connected(HEAD, 15)
@@ -107,7 +107,7 @@ def test_degrees_through_a_degenerate_calibration_are_a_4xx_not_a_500(sim_factor
 @pytest.mark.timeout(60)
 def test_another_heads_calibration_is_not_activated_here(sim_factory, serve_factory, config_factory):
     """`pantilt point` refuses a calibration whose "head" is another head; the API's PUT must too."""
-    from tests.service.conftest import truth_result
+    from tests.harness import truth_result
     sim = sim_factory("pelco-d", camera=False, **FAST)
     live = serve_factory(config_factory([sim]))
     live.wait_connected(HEAD, 15)

@@ -7,7 +7,7 @@ import time
 import httpx
 import pytest
 
-from tests.service.conftest import Sim
+from tests.harness import Sim
 
 
 def _wait(pred, timeout=10.0, what="condition"):

@@ -21,7 +21,7 @@ def test_halt_during_an_outage_keeps_the_deadman_armed(sim_factory, serve_factor
 
     Otherwise the head, still spinning by itself, spins on for ever once the link is back.
     """
-    from tests.service.conftest import Sim
+    from tests.harness import Sim
     sim = sim_factory("pelco-d", camera=False, **FAST)
     relay = CuttableLink(int(sim.url.rsplit(":", 1)[1]))
     try:

@@ -265,7 +265,7 @@ def test_simulator_killed_and_restarted_on_the_same_port(protocol, sim_factory, 
     sim2 = Simulator(sim.rig, seed=1)
     sim_factory.started.append(sim2)
     sim2.start_tcp("127.0.0.1", port)
-    from tests.service.conftest import Sim
+    from tests.harness import Sim
     back = Sim(sim2, sim.url, None, sim.rig)
     up = _wait_for(lambda: (lambda j: j if j["connected"] and j["position_source"] == "unit" else None)(
         live.client.get(f"/heads/{head}").json()), 20, "the service reconnecting by itself")
@@ -368,7 +368,7 @@ class CuttableLink:
 @pytest.mark.parametrize("protocol", ["flir-ptu", "pelco-d"])
 def test_deadman_stops_a_spinning_head_once_the_link_is_back(protocol, sim_factory, serve_factory, config_factory):
     """The client's continuous move times out while the link is down: the head must not spin on afterwards."""
-    from tests.service.conftest import Sim
+    from tests.harness import Sim
     sim = sim_factory(protocol, camera=False, **FAST)
     relay = CuttableLink(int(sim.url.rsplit(":", 1)[1]))
     try:

@@ -18,7 +18,7 @@ from calibration.result import model_from_result, result_from_model
 from calibration.transforms import T_from_R_t, invert, matrix_from_rotvec, rotation_error_rad
 from drivers.sim.rig import load_rig
 from tests.conftest import RIGS
-from tests.service.conftest import Sim, make_config
+from tests.harness import Sim, make_config
 
 TOKENS = {"adm-tok": "admin", "view-tok": "viewer"}
 ADMIN = {"Authorization": "Bearer adm-tok"}

@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.service.conftest import Live, make_config
+from tests.harness import Live, make_config
 
 HEAD = "ptu1"
 SMALL = {"pan_range_deg": [-20, 20], "tilt_range_deg": [-12, 12], "stations": 9}

@@ -15,7 +15,7 @@ import schemathesis
 from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import not_a_server_error, response_schema_conformance
 
-from tests.service.conftest import Live, SimPool, make_config
+from tests.harness import Live, SimPool, make_config
 
 HEAD = "pelco1"
 _live = {}

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.service.conftest import Live, Sim, make_config
+from tests.harness import Live, Sim, make_config
 from tests.small_rigs import small_rig_table
 from tests.truth import projected_truth
 

@@ -17,7 +17,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.service.conftest import make_config
+from tests.harness import make_config
 
 HEAD = "pelco1"
 TOKENS = {"viewer-token-0123456789": "viewer", "admin-token-0123456789abc": "admin"}
