@@ -409,6 +409,16 @@ class Transport:
             self.frames.add("rx", bytes(self._rx_pending))
             self._rx_pending.clear()
 
+    @property
+    def next_attempt_in(self) -> float:
+        """Seconds until a lost or unopened port may be reopened (0: now)."""
+        return max(0.0, self._next_attempt - time.monotonic())
+
+    def retry_now(self) -> None:
+        """Make the next reopen attempt due now (someone fixed the cable: don't sit out the backoff);
+        the backoff itself grows on as before if that attempt fails."""
+        self._next_attempt = 0.0
+
     def _schedule_retry(self) -> None:
         self._next_attempt = time.monotonic() + self._backoff
         self._backoff = min(self._backoff * 2, BACKOFF_MAX_S)

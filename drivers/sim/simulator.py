@@ -232,6 +232,15 @@ class Simulator:
                     "pan_lost_steps": -self.head.pan.slip, "tilt_lost_steps": -self.head.tilt.slip,
                     "disturbances": [dict(d) for d in self.disturbances]}
 
+    def place_base(self, T_base_world) -> np.ndarray:
+        """Carry the head's base to ``T_base_world`` (4x4, world from base) in the world, as a person moving
+        its mast would: its camera sees the world from there on; a copy of the place it left."""
+        with self.head.lock:
+            old = self.rig.T_base_world.copy()
+            self.rig.T_base_world = np.array(T_base_world, float)
+            self._refresh_renderers()
+        return old
+
     def _refresh_renderers(self) -> None:
         model = self.rig.model()
         for r in [self._renderer] + [getattr(c, "renderer", None) for c in self._cameras]:

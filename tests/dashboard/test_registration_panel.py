@@ -40,10 +40,8 @@ def carry_base(sim, turn_deg=TURN_DEG, shift_m=SHIFT_M):
     """Turn and shift the simulated head's base in the world; how far its origin moved (m) and turned (deg)."""
     from calibration.transforms import T_from_R_t, invert, matrix_from_rotvec, rotation_error_rad
     motion = T_from_R_t(matrix_from_rotvec(np.radians(turn_deg)), np.array(shift_m, float))
-    with sim.head.lock:
-        old = sim.rig.T_base_world.copy()
-        sim.rig.T_base_world = old @ invert(motion)
-        sim._refresh_renderers()
+    old = sim.rig.T_base_world.copy()
+    sim.place_base(old @ invert(motion))
     new = sim.rig.T_base_world
     turn = float(np.degrees(rotation_error_rad(new[:3, :3], old[:3, :3])))
     shift = float(np.linalg.norm(invert(new)[:3, 3] - invert(old)[:3, 3]))
@@ -134,9 +132,7 @@ def test_a_run_that_fails_shows_its_error_on_the_head_row(browser, reg_service):
         assert pg.errors == [], pg.errors
     finally:
         pg.close()
-        with svc.sim.head.lock:
-            svc.sim.rig.T_base_world = saved
-            svc.sim._refresh_renderers()
+        svc.sim.place_base(saved)
 
 
 def test_a_viewer_sees_the_card_with_its_controls_disabled(browser, reg_service):

@@ -179,10 +179,10 @@ def test_refused_port_backs_off_without_blocking_callers():
         assert nominal - 0.02 <= delay <= nominal + 0.3, delays
     # the doubling stops at the cap (skip the waits by making each attempt due now)
     for _ in range(10):
-        t._next_attempt = 0.0
+        t.retry_now()
         with pytest.raises(UnavailableError):
             t.ensure_open(timeout=0.0)
-    assert t._next_attempt - time.monotonic() == pytest.approx(BACKOFF_MAX_S, abs=0.1)
+    assert t.next_attempt_in == pytest.approx(BACKOFF_MAX_S, abs=0.1)
     # a caller with a short timeout is told when the next attempt is, at once
     t0 = time.monotonic()
     with pytest.raises(UnavailableError, match=r"next reopen attempt in \d+\.\d s"):

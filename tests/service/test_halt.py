@@ -54,7 +54,7 @@ def _latency_live(sim_factory, serve_factory, config_factory):
 def _wait_running(fut, w, timeout=5.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        if fut.running() and not w._queue:
+        if fut.running() and not w.queued:
             return
         time.sleep(0.005)
     raise AssertionError("the worker did not pick the command up")

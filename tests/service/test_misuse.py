@@ -284,7 +284,7 @@ def test_a_superseded_point_or_center_is_answered_as_a_superseded_move(serve_hea
         import httpx
         fut = ex.submit(httpx.post, f"{live.url}/api/v1/heads/{HEAD}/{path}", json=body, timeout=15)
         end = time.monotonic() + 5
-        while not any(cmd.is_move for cmd in list(w._queue)):
+        while not w.pending_moves:
             assert time.monotonic() < end, "the pointing move was never queued"
             time.sleep(0.002)
         r = c.post(f"/heads/{HEAD}/move", json={"pan_steps": 10, "tilt_steps": 0})

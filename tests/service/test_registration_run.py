@@ -33,9 +33,7 @@ def _np(x):
 def move_base(sim, rotvec_deg, shift_m):
     """Carry the simulated head: its base turns and shifts in the world (the truth the camera renders)."""
     motion = T_from_R_t(matrix_from_rotvec(np.radians(rotvec_deg)), np.array(shift_m, float))
-    with sim.head.lock:
-        sim.rig.T_base_world = sim.rig.T_base_world @ invert(motion)
-        sim._refresh_renderers()
+    sim.place_base(sim.rig.T_base_world @ invert(motion))
     return sim.rig.model()
 
 

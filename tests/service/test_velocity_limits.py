@@ -103,7 +103,7 @@ def test_a_velocity_into_a_limit_the_head_is_at_is_refused(protocol, sim_factory
     finally:
         w.stop()
     assert w.hi <= hi + 0.5 and w.lo >= hi - 1, f"the head moved ({w.lo:.0f}..{w.hi:.0f}) on a refused velocity"
-    assert live.service.worker(head)._deadline is None
+    assert not live.service.worker(head).busy   # no move in flight, no dead-man armed
 
     # inward is fine
     r = c.post(f"/heads/{head}/velocity", json={"pan_deg_s": -speed / 2, "timeout_s": 0.4})

@@ -30,7 +30,7 @@ class CountingCameras:
         self.reads = 0
         self.concurrent = 0
         self.most_concurrent = 0
-        self._lock = threading.Lock()
+        self.lock = threading.Lock()
 
     def __call__(self, source):
         from drivers.camera import open_camera
@@ -38,14 +38,14 @@ class CountingCameras:
 
         class Counted:
             def snapshot(self):
-                with counter._lock:
+                with counter.lock:
                     counter.reads += 1
                     counter.concurrent += 1
                     counter.most_concurrent = max(counter.most_concurrent, counter.concurrent)
                 try:
                     return cam.snapshot()
                 finally:
-                    with counter._lock:
+                    with counter.lock:
                         counter.concurrent -= 1
 
             def close(self):
