@@ -8,10 +8,13 @@ if str(ROOT) not in sys.path:
 RIGS = ROOT / "drivers" / "sim" / "rigs"
 
 # Tests that measure wall-clock behaviour (wire pacing, backoff, halt latency, dead-man timeouts,
-# jog keep-alives). `make test` runs them in a second pass on fewer workers, apart from the
-# CPU-heavy rendering and calibration tests, so that a loaded machine doesn't make them lie.
+# jog keep-alives, "nothing moved within t"). `make test` runs them in a second pass, apart from the
+# CPU-heavy rendering and calibration tests, so that a loaded machine doesn't make them lie. A module
+# that only waits for things with generous timeouts (a run to end, a demo to start) and asserts no
+# durations belongs in the first pass: its waiting hides in the CPU pass's, and its CPU (verification
+# runs, a browser) stays off the timers of this one.
 TIMING_MODULES = {
-    "tests.dashboard.test_api_docs",
+    "tests.dashboard.test_api_docs",     # Swagger UI drawn within 15 s: not under the CPU pass
     "tests.dashboard.test_camera",
     "tests.dashboard.test_dashboard",
     "tests.dashboard.test_handoff",
@@ -21,7 +24,6 @@ TIMING_MODULES = {
     "tests.dashboard.test_registration_panel",
     "tests.dashboard.test_run_page",
     "tests.dashboard.test_url_credentials",
-    "tests.dashboard.test_verification_panel",
     "tests.drivers.test_camera_server",
     "tests.drivers.test_contract",
     "tests.drivers.test_driver_edge_cases",
@@ -34,8 +36,6 @@ TIMING_MODULES = {
     "tests.drivers.test_sim_server",
     "tests.drivers.test_transport",
     "tests.mqtt.test_commands",
-    "tests.mqtt.test_demo_mqtt",
-    "tests.mqtt.test_discovery",
     "tests.mqtt.test_fleet",
     "tests.mqtt.test_fleet_edge",
     "tests.mqtt.test_halt_runs_mqtt",
@@ -50,7 +50,6 @@ TIMING_MODULES = {
     "tests.onvif.test_loop",
     "tests.service.test_api",
     "tests.service.test_control",
-    "tests.service.test_faults",
     "tests.service.test_halt",
     "tests.service.test_halt_path",
     "tests.service.test_halt_runs",
@@ -60,7 +59,6 @@ TIMING_MODULES = {
     "tests.service.test_shared_work",
     "tests.service.test_slow_clients",
     "tests.service.test_velocity_limits",
-    "tests.service.test_verification",
     "tests.service.test_video",
     "tests.service.test_worker",
 }
