@@ -41,11 +41,14 @@ hamlib:
 	  else echo "hamlib missing: run 'sudo apt-get install -y libhamlib-utils'" >&2; fi; }
 
 # Two passes: the CPU-bound tests on four workers, then the ones that measure wall-clock time
-# (marked `timing` in tests/conftest.py) on two, so they don't compete with rendering and solving.
+# (marked `timing` in tests/conftest.py), apart, so they don't compete with rendering and solving.
+# The timing pass waits nearly all the time (serially ~20 min for ~3 CPU-minutes), so its modules
+# run six at a time: the two cores stay far from busy and no timer is starved.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
+TIMING_WORKERS ?= 6
 test: install chromium nginx mosquitto hamlib
 	$(PYTEST) -n 4 -m "not timing"
-	$(PYTEST) -n 2 -m timing
+	$(PYTEST) -n $(TIMING_WORKERS) -m timing
 
 run: install
 	$(BIN)/pantilt demo
