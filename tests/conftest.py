@@ -1,6 +1,8 @@
 import pathlib
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -65,7 +67,15 @@ TIMING_MODULES = {
 
 
 def pytest_collection_modifyitems(config, items):
-    import pytest
     for item in items:
         if item.module.__name__ in TIMING_MODULES:
             item.add_marker(pytest.mark.timing)
+
+
+@pytest.fixture(scope="module")
+def module_harness(request, tmp_path_factory):
+    """tests/harness.py's Harness for one module's shared stacks (its tests leave them as they found them)."""
+    from tests.harness import Harness
+    h = Harness(tmp_path_factory.mktemp(request.module.__name__.rsplit(".", 1)[-1]))
+    yield h
+    h.close()

@@ -6,7 +6,8 @@ server, the MQTT adapter) as ``pantilt serve`` composes them.
 
 - ``Harness(tmp_dir)`` (or ``with harness(tmp_dir) as h``): owns what it starts; ``close()`` stops
   it all, newest first.
-  - ``h.sim(protocol="pelco-d", camera=True, faults=None, rig=None, **head) -> Sim``
+  - ``h.sim(protocol="pelco-d", camera=True, faults=None, rig=None, **head) -> Sim`` (``rig``: a rig
+    file or table instead of ``protocol``'s example; ``head``: its ``[head]`` keys overridden)
   - ``h.serve(config, db=None, token=None, **create_app_kw) -> Live``
   - ``h.stack(protocols=("pelco-d",), *, camera=True, tokens=None, ids=None, onvif=None, mqtt=None,
     configure=None, token=None, db=None, **create_app_kw) -> Stack``: simulators, a config, the
@@ -62,8 +63,10 @@ class Sim:
         return self.sim.head.steps(time.monotonic())
 
 
-def rig_table(protocol: str = "pelco-d", rig: str | Path | None = None) -> dict:
-    """A fresh copy of an example rig's table (``rig``: a rig file; default: ``protocol``'s)."""
+def rig_table(protocol: str = "pelco-d", rig: str | Path | dict | None = None) -> dict:
+    """A fresh copy of a rig's table (``rig``: a rig file or a parsed table; default: ``protocol``'s example)."""
+    if isinstance(rig, dict):
+        return copy.deepcopy(rig)
     return copy.deepcopy(tomllib.loads(Path(rig or RIG_FILES[protocol]).read_text()))
 
 
@@ -74,21 +77,22 @@ class SimPool:
         self.started = []
 
     def __call__(self, protocol: str = "pelco-d", camera: bool = True, faults: dict | None = None,
-                 rig: str | Path | None = None, **head) -> Sim:
+                 rig: str | Path | dict | None = None, **head) -> Sim:
         from drivers.sim.rig import rig_from_mapping
         from drivers.sim.simulator import Simulator
         table = rig_table(protocol, rig)
         table["head"].update(head)
         if faults:
             table["faults"] = faults
-        sim = Simulator(rig_from_mapping(table))
+        rig = rig_from_mapping(table)     # the rig as built: the simulator disturbs a copy of its own
+        sim = Simulator(rig)
         self.started.append(sim)
         h, p = sim.start_tcp("127.0.0.1", 0)
         cam = None
         if camera:
             ch, cp = sim.start_camera("127.0.0.1", 0)
             cam = f"http://{ch}:{cp}/snapshot.png"
-        return Sim(sim, f"socket://{h}:{p}", cam, sim.rig)
+        return Sim(sim, f"socket://{h}:{p}", cam, rig)
 
     def stop(self):
         for s in self.started:
@@ -222,7 +226,7 @@ class Harness:
         self._dbs = 0
 
     def sim(self, protocol: str = "pelco-d", camera: bool = True, faults: dict | None = None,
-            rig: str | Path | None = None, **head) -> Sim:
+            rig: str | Path | dict | None = None, **head) -> Sim:
         return self.pool(protocol, camera, faults, rig, **head)
 
     def db_path(self, name: str = "pantilt") -> Path:

@@ -28,7 +28,7 @@ def test_harness(tmp_path):
 
 @pytest.fixture
 def sim_factory(test_harness):
-    return test_harness.sim
+    return test_harness.pool     # callable as Harness.sim; ``.started``: the simulators, to add one started by hand
 
 
 @pytest.fixture

@@ -22,19 +22,11 @@ def live(sim_factory, serve_factory, config_factory):
 
 
 @pytest.fixture(scope="module")
-def shared(tmp_path_factory):
+def shared(module_harness):
     """One head and service for the refusal tests (they must leave the head where it was)."""
-    from tests.harness import Live, SimPool, make_config
-
-    from pantilt_service.app import create_app
-    pool = SimPool()
-    sim = pool("pelco-d", camera=False)
-    live = Live(create_app(make_config([sim]), store_path=tmp_path_factory.mktemp("db") / "p.db"))
-    live.sim = sim
-    live.wait_connected(HEAD)
-    yield live
-    live.stop()
-    pool.close()
+    stack = module_harness.stack(("pelco-d",), camera=False)
+    stack.live.sim = stack.sim
+    return stack.live
 
 
 def _camera_available():

@@ -15,20 +15,16 @@ import schemathesis
 from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import not_a_server_error, response_schema_conformance
 
-from tests.harness import Live, SimPool, make_config
 
 HEAD = "pelco1"
 _live = {}
 
 
 @pytest.fixture(scope="module")
-def api_schema(tmp_path_factory):
+def api_schema(module_harness):
     from calibration.result import result_from_model
-    from pantilt_service.app import create_app
-    pool = SimPool()
-    sim = pool("pelco-d", camera=True)
-    live = Live(create_app(make_config([sim]), store_path=tmp_path_factory.mktemp("st") / "p.db"))
-    live.wait_connected(HEAD)
+    stack = module_harness.stack(("pelco-d",), camera=True)
+    sim, live = stack.sim, stack.live
     # an active calibration and a preset, so point/center/goto get past their 409/404
     res = result_from_model(sim.rig.model(), head=HEAD, rms_px=0.1, stations=20)
     live.client.put(f"/heads/{HEAD}/calibration", content=json.dumps(res, default=lambda a: a.tolist()),
@@ -39,8 +35,6 @@ def api_schema(tmp_path_factory):
     yield (schema.exclude(path="/api/v1/events").exclude(path="/api/v1/heads/{head_id}/stream.mjpeg")
            .exclude(method="POST", path="/api/v1/heads/{head_id}/calibrations")
            .exclude(method="POST", path="/api/v1/registrations"))   # starts runs too: the head would stay leased
-    live.stop()
-    pool.close()
 
 
 def test_no_5xx_and_schema_conformance(api_schema):

@@ -18,7 +18,7 @@ from calibration import triangulation as tr
 from calibration.result import result_from_model
 from drivers.sim.rig import load_rig
 from tests.conftest import RIGS
-from tests.harness import Live, Sim, make_config
+from tests.harness import Sim
 
 TOKENS = {"adm-tok": "admin", "op-tok": "operator", "view-tok": "viewer"}
 ADMIN = {"Authorization": "Bearer adm-tok"}
@@ -33,38 +33,28 @@ def rigs():
 
 
 @pytest.fixture(scope="module")
-def two(rigs, tmp_path_factory):
+def two(rigs, module_harness):
     """One service for the module: every test reads where the heads really are, none relies on another's."""
-    from drivers.sim.simulator import Simulator
-    from pantilt_service.app import create_app
-    sims = []
-    for rig in rigs.values():
-        sim = Simulator(rig)
-        h, p = sim.start_tcp("127.0.0.1", 0)
-        sims.append(Sim(sim, f"socket://{h}:{p}", None, rig))
+    sims = [module_harness.sim(rig=RIGS / name, camera=False) for name in ("ptu-d46.toml", "pelco-d-side.toml")]
     # two more heads configured on a port nothing answers: their positions are never known; "bare" is
     # not calibrated either
     lost = Sim(None, "socket://127.0.0.1:9", None, rigs["side"])
-    config = make_config(sims + [lost, lost], tokens=TOKENS, ids=["ptu", "side", "lost", "bare"])
-    live = Live(create_app(config, store_path=tmp_path_factory.mktemp("targets") / "p.db"))
+    stack = module_harness.stack(sims=sims + [lost, lost], tokens=TOKENS, ids=["ptu", "side", "lost", "bare"],
+                                 wait=False)
+    live = stack.live
     live.sims = dict(zip(("ptu", "side"), sims))
     live.rigs = rigs
-    try:
-        for hid in ("ptu", "side"):
-            live.wait_connected(hid)
-        # ptu's calibration with its covariance, side's without: both kinds of uncertainty
-        cov = sh.calibration_covariance(rigs["ptu"].model(), rigs["ptu"].board)
-        for hid, extra in (("ptu", {"covariance": sh.covariance_field(cov)}), ("side", {}), ("lost", {})):
-            res = result_from_model(live.rigs["side" if hid == "lost" else hid].model(), head=hid, rms_px=0.2,
-                                    stations=20, **extra)
-            r = live.client.put(f"/heads/{hid}/calibration", content=json.dumps(res, default=_np),
-                                headers={**ADMIN, "Content-Type": "application/json"})
-            assert r.status_code == 200, r.text
-        yield live
-    finally:
-        live.stop()
-        for s in sims:
-            s.sim.close()
+    for hid in ("ptu", "side"):
+        live.wait_connected(hid)
+    # ptu's calibration with its covariance, side's without: both kinds of uncertainty
+    cov = sh.calibration_covariance(rigs["ptu"].model(), rigs["ptu"].board)
+    for hid, extra in (("ptu", {"covariance": sh.covariance_field(cov)}), ("side", {}), ("lost", {})):
+        res = result_from_model(live.rigs["side" if hid == "lost" else hid].model(), head=hid, rms_px=0.2,
+                                stations=20, **extra)
+        r = live.client.put(f"/heads/{hid}/calibration", content=json.dumps(res, default=_np),
+                            headers={**ADMIN, "Content-Type": "application/json"})
+        assert r.status_code == 200, r.text
+    return live
 
 
 def _np(x):

@@ -29,23 +29,10 @@ FAST_HEAD = {"max_speed": 12000, "acceleration": 48000, "baudrate": 38400}
 
 
 @pytest.fixture
-def small_sim():
-    from drivers.sim.rig import rig_from_mapping
-    from drivers.sim.simulator import Simulator
-    started = []
-
+def small_sim(sim_factory):
     def make(scene=None):
-        table = small_rig_table(scene=scene)
-        table["head"].update(FAST_HEAD)
-        r = rig_from_mapping(table)
-        sim = Simulator(r)
-        started.append(sim)
-        h, p = sim.start_tcp("127.0.0.1", 0)
-        ch, cp = sim.start_camera("127.0.0.1", 0)
-        return Sim(sim, f"socket://{h}:{p}", f"http://{ch}:{cp}/snapshot.png", r)
-    yield make
-    for s in started:
-        s.close()
+        return sim_factory(rig=small_rig_table(scene=scene), **FAST_HEAD)
+    return make
 
 
 def upload(live, model, **extra) -> str:
