@@ -43,9 +43,9 @@ hamlib:
 # Two passes: the CPU-bound tests on four workers, then the ones that measure wall-clock time
 # (marked `timing` in tests/conftest.py), apart, so they don't compete with rendering and solving.
 # The timing pass waits nearly all the time (serially ~20 min for ~3 CPU-minutes), so its modules
-# run six at a time: the two cores stay far from busy and no timer is starved.
+# run four at a time: about 0.7 of the two cores on average, so no timer is starved.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
-TIMING_WORKERS ?= 6
+TIMING_WORKERS ?= 4
 test: install chromium nginx mosquitto hamlib
 	$(PYTEST) -n 4 -m "not timing"
 	$(PYTEST) -n $(TIMING_WORKERS) -m timing

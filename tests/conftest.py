@@ -12,9 +12,8 @@ RIGS = ROOT / "drivers" / "sim" / "rigs"
 # Tests that measure wall-clock behaviour (wire pacing, backoff, halt latency, dead-man timeouts,
 # jog keep-alives, "nothing moved within t"). `make test` runs them in a second pass, apart from the
 # CPU-heavy rendering and calibration tests, so that a loaded machine doesn't make them lie. A module
-# that only waits for things with generous timeouts (a run to end, a demo to start) and asserts no
-# durations belongs in the first pass: its waiting hides in the CPU pass's, and its CPU (verification
-# runs, a browser) stays off the timers of this one.
+# that only waits for things with generous timeouts (a demo to start, a link to come back) and asserts
+# no durations belongs in the first pass: its waiting hides in the CPU pass's.
 TIMING_MODULES = {
     "tests.dashboard.test_api_docs",     # Swagger UI drawn within 15 s: not under the CPU pass
     "tests.dashboard.test_camera",
@@ -26,6 +25,7 @@ TIMING_MODULES = {
     "tests.dashboard.test_registration_panel",
     "tests.dashboard.test_run_page",
     "tests.dashboard.test_url_credentials",
+    "tests.dashboard.test_verification_panel",   # the camera answers within 5 s: not under the CPU pass
     "tests.drivers.test_camera_server",
     "tests.drivers.test_contract",
     "tests.drivers.test_driver_edge_cases",
@@ -61,6 +61,7 @@ TIMING_MODULES = {
     "tests.service.test_shared_work",
     "tests.service.test_slow_clients",
     "tests.service.test_velocity_limits",
+    "tests.service.test_verification",   # waits (25 CPU-s in minutes), on a camera that answers within 5 s
     "tests.service.test_video",
     "tests.service.test_worker",
 }
