@@ -1,6 +1,8 @@
 import pathlib
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -8,10 +10,12 @@ if str(ROOT) not in sys.path:
 RIGS = ROOT / "drivers" / "sim" / "rigs"
 
 # Tests that measure wall-clock behaviour (wire pacing, backoff, halt latency, dead-man timeouts,
-# jog keep-alives). `make test` runs them in a second pass on fewer workers, apart from the
-# CPU-heavy rendering and calibration tests, so that a loaded machine doesn't make them lie.
+# jog keep-alives, "nothing moved within t"). `make test` runs them in a second pass, apart from the
+# CPU-heavy rendering and calibration tests, so that a loaded machine doesn't make them lie. A module
+# that only waits for things with generous timeouts (a demo to start, a link to come back) and asserts
+# no durations belongs in the first pass: its waiting hides in the CPU pass's.
 TIMING_MODULES = {
-    "tests.dashboard.test_api_docs",
+    "tests.dashboard.test_api_docs",     # Swagger UI drawn within 15 s: not under the CPU pass
     "tests.dashboard.test_camera",
     "tests.dashboard.test_dashboard",
     "tests.dashboard.test_handoff",
@@ -21,7 +25,7 @@ TIMING_MODULES = {
     "tests.dashboard.test_registration_panel",
     "tests.dashboard.test_run_page",
     "tests.dashboard.test_url_credentials",
-    "tests.dashboard.test_verification_panel",
+    "tests.dashboard.test_verification_panel",   # the camera answers within 5 s: not under the CPU pass
     "tests.drivers.test_camera_server",
     "tests.drivers.test_contract",
     "tests.drivers.test_driver_edge_cases",
@@ -34,8 +38,6 @@ TIMING_MODULES = {
     "tests.drivers.test_sim_server",
     "tests.drivers.test_transport",
     "tests.mqtt.test_commands",
-    "tests.mqtt.test_demo_mqtt",
-    "tests.mqtt.test_discovery",
     "tests.mqtt.test_fleet",
     "tests.mqtt.test_fleet_edge",
     "tests.mqtt.test_halt_runs_mqtt",
@@ -50,7 +52,6 @@ TIMING_MODULES = {
     "tests.onvif.test_loop",
     "tests.service.test_api",
     "tests.service.test_control",
-    "tests.service.test_faults",
     "tests.service.test_halt",
     "tests.service.test_halt_path",
     "tests.service.test_halt_runs",
@@ -60,14 +61,22 @@ TIMING_MODULES = {
     "tests.service.test_shared_work",
     "tests.service.test_slow_clients",
     "tests.service.test_velocity_limits",
-    "tests.service.test_verification",
+    "tests.service.test_verification",   # waits (25 CPU-s in minutes), on a camera that answers within 5 s
     "tests.service.test_video",
     "tests.service.test_worker",
 }
 
 
 def pytest_collection_modifyitems(config, items):
-    import pytest
     for item in items:
         if item.module.__name__ in TIMING_MODULES:
             item.add_marker(pytest.mark.timing)
+
+
+@pytest.fixture(scope="module")
+def module_harness(request, tmp_path_factory):
+    """tests/harness.py's Harness for one module's shared stacks (its tests leave them as they found them)."""
+    from tests.harness import Harness
+    h = Harness(tmp_path_factory.mktemp(request.module.__name__.rsplit(".", 1)[-1]))
+    yield h
+    h.close()

@@ -22,19 +22,11 @@ def live(sim_factory, serve_factory, config_factory):
 
 
 @pytest.fixture(scope="module")
-def shared(tmp_path_factory):
+def shared(module_harness):
     """One head and service for the refusal tests (they must leave the head where it was)."""
-    from tests.service.conftest import Live, SimPool, make_config
-
-    from pantilt_service.app import create_app
-    pool = SimPool()
-    sim = pool("pelco-d", camera=False)
-    live = Live(create_app(make_config([sim]), store_path=tmp_path_factory.mktemp("db") / "p.db"))
-    live.sim = sim
-    live.wait_connected(HEAD)
-    yield live
-    live.stop()
-    pool.close()
+    stack = module_harness.stack(("pelco-d",), camera=False)
+    stack.live.sim = stack.sim
+    return stack.live
 
 
 def _camera_available():
@@ -251,7 +243,7 @@ def test_pointing_without_calibration_is_409(shared):
 
 def _upload_rig_truth(live):
     """The simulator rig's true model as a section 4 result (JSON-clean), uploaded: (result, response)."""
-    from tests.service.conftest import truth_result
+    from tests.harness import truth_result
     result = truth_result(live.sim, HEAD)
     r = live.client.put(f"/heads/{HEAD}/calibration", json=result)
     assert r.status_code == 200, r.text
@@ -564,7 +556,7 @@ def test_a_move_may_carry_a_speed_and_a_pelco_head_says_it_moves_at_its_own(sim_
 
 
 def test_snapshot_of_a_head_without_camera_is_404_not_an_outage(sim_factory, serve_factory):
-    from tests.service.conftest import make_config
+    from tests.harness import make_config
     sim = sim_factory("pelco-d", camera=False)
     live = serve_factory(make_config([sim]))
     live.wait_connected(HEAD)

@@ -21,7 +21,7 @@ def test_halt_during_an_outage_keeps_the_deadman_armed(sim_factory, serve_factor
 
     Otherwise the head, still spinning by itself, spins on for ever once the link is back.
     """
-    from tests.service.conftest import Sim
+    from tests.harness import Sim
     sim = sim_factory("pelco-d", camera=False, **FAST)
     relay = CuttableLink(int(sim.url.rsplit(":", 1)[1]))
     try:
@@ -54,7 +54,7 @@ def _latency_live(sim_factory, serve_factory, config_factory):
 def _wait_running(fut, w, timeout=5.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        if fut.running() and not w._queue:
+        if fut.running() and not w.queued:
             return
         time.sleep(0.005)
     raise AssertionError("the worker did not pick the command up")

@@ -17,7 +17,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.service.conftest import make_config
+from tests.harness import make_config
 
 HEAD = "pelco1"
 TOKENS = {"viewer-token-0123456789": "viewer", "admin-token-0123456789abc": "admin"}
@@ -30,7 +30,7 @@ class CountingCameras:
         self.reads = 0
         self.concurrent = 0
         self.most_concurrent = 0
-        self._lock = threading.Lock()
+        self.lock = threading.Lock()
 
     def __call__(self, source):
         from drivers.camera import open_camera
@@ -38,14 +38,14 @@ class CountingCameras:
 
         class Counted:
             def snapshot(self):
-                with counter._lock:
+                with counter.lock:
                     counter.reads += 1
                     counter.concurrent += 1
                     counter.most_concurrent = max(counter.most_concurrent, counter.concurrent)
                 try:
                     return cam.snapshot()
                 finally:
-                    with counter._lock:
+                    with counter.lock:
                         counter.concurrent -= 1
 
             def close(self):
