@@ -164,6 +164,7 @@ class Renderer:
         self.noise, self.blur = float(rig.camera.noise), float(rig.camera.blur)
         self.settle_s = float(getattr(rig.head, "settle_s", 0.0))
         self.S = int(supersample)
+        self.targets = None     # drivers.sim.targets.SceneTargets: moving markers, drawn at each frame's pose
         self.strip_rows = int(strip_rows)
         self._rng = np.random.default_rng(seed)
 
@@ -328,12 +329,22 @@ class Renderer:
         t = head.clock() if t is None else t
         pan, tilt = head.angles(t)
         if head.moving(t):
-            img = self.render_clean(pan, tilt)
+            img = self._with_targets(self.render_clean(pan, tilt), pan, tilt, t)
             img = self._motion_blur(img, head.angles(t - EXPOSURE_S / 2), head.angles(t + EXPOSURE_S / 2))
             return self._finish(img, rng)
         idle = head.idle_for(t) if hasattr(head, "idle_for") else float("inf")
         dp, dt = self.jitter(idle)
-        return self.render(pan + dp, tilt + dt, rng)
+        if self.targets is None:
+            return self.render(pan + dp, tilt + dt, rng)
+        img = self._with_targets(self.render_clean(pan + dp, tilt + dt), pan + dp, tilt + dt, t)
+        return self._finish(img, rng)
+
+    def _with_targets(self, img: np.ndarray, pan: float, tilt: float, t: float) -> np.ndarray:
+        """``img`` with the scene's moving targets where they are at ``t``, seen at these true angles."""
+        if self.targets is not None:
+            model = self.model
+            self.targets.draw(img, model.T_cam_world(pan, tilt), model.K, model.dist, t)
+        return img
 
     def _motion_blur(self, img: np.ndarray, angles_a, angles_b) -> np.ndarray:
         """Smear ``img`` along the image displacement of the view centre between two poses."""

@@ -15,7 +15,9 @@ every simulator listener):
   arguments (``{"pan_scale_rel": 0.003}``, ``{"camera_rotvec_deg": [0, 0.2, 0]}``,
   ``{"tilt_lost_steps": 10}``): applies it, answers the truth; an unknown key or
   a bad value is a 400 naming it;
-- ``POST /sim/restore``: undoes every disturbance.
+- ``POST /sim/restore``: undoes every disturbance;
+- ``POST /sim/targets`` with a JSON list of ``[[scene.targets]]`` tables: the scene's moving targets
+  from now on (their clock starts now), answers the truth; a bad table is a 400 naming its key.
 """
 
 from __future__ import annotations
@@ -112,7 +114,7 @@ class _Handler(BaseHTTPRequestHandler):
     def do_POST(self):  # noqa: N802
         path = urlsplit(self.path).path
         control = self.server.control
-        if control is None or path not in ("/sim/disturb", "/sim/restore"):
+        if control is None or path not in ("/sim/disturb", "/sim/restore", "/sim/targets"):
             length = int(self.headers.get("Content-Length") or 0)
             self.rfile.read(length)
             return self._send(404, f"no such path {path!r} to POST to\n".encode(), "text/plain")
@@ -123,6 +125,11 @@ class _Handler(BaseHTTPRequestHandler):
             return self._json(400, {"error": f"the body must be a JSON object: {e}"})
         if path == "/sim/restore":
             return self._json(200, control.restore())
+        if path == "/sim/targets":
+            try:
+                return self._json(200, control.set_targets(body))
+            except ConfigError as e:
+                return self._json(400, {"error": str(e), "key": e.key})
         if not isinstance(body, dict):
             return self._json(400, {"error": "the body must be a JSON object of disturbances"})
         unknown = sorted(set(body) - set(control.DISTURBANCES))

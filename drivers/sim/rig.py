@@ -28,7 +28,7 @@ _HEAD_KEYS = {"protocol", "pan_scale", "tilt_scale", "pan_offset", "tilt_offset"
               "address", "baudrate", "settle_s", "options"}
 _FAULT_KEYS = {"drop_rate", "corrupt_rate", "latency_ms", "disconnect_after_s",
                "datagram_loss", "datagram_duplicate", "datagram_reorder", "reorder_ms"}
-_SCENE_KEYS = {"texture", "seed", "distance"}
+_SCENE_KEYS = {"texture", "seed", "distance", "targets"}
 _TOP_KEYS = {"camera", "head", "T_tilt_cam", "T_base_world", "board", "faults", "scene"}
 
 
@@ -93,6 +93,7 @@ class SceneRig:
     texture: bool = False
     seed: int = 0
     distance: float = 50.0
+    targets: tuple = ()      # [[scene.targets]]: moving markers (drivers.sim.targets.Target)
 
 
 @dataclass
@@ -326,7 +327,9 @@ def _scene(t: dict) -> SceneRig:
         # within a metre the head's own lever arms (centimetres) make the views far from a pure rotation
         raise ConfigError(f"scene.distance must be a number of metres >= 1 (or inf), not {distance!r}",
                           "scene.distance")
-    return SceneRig(texture, int(seed), float(distance))
+    from .targets import parse_targets
+    targets = parse_targets(t.get("targets", []), "scene.targets")
+    return SceneRig(texture, int(seed), float(distance), targets)
 
 
 def _check_board_visible(rig: Rig) -> None:

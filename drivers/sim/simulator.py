@@ -22,6 +22,7 @@ import importlib
 import math
 import random
 import threading
+import time
 
 import numpy as np
 
@@ -75,6 +76,8 @@ class Simulator:
         self._servers: list = []
         self._cameras: list = []
         self._renderer = None
+        from .targets import SceneTargets
+        self.targets = SceneTargets(self.rig.scene.targets, clock=self.head.clock)
         self.links: list[PacedLink] = []
         self.udp_servers: list = []             # VISCA over IP ports (counters: dropped, duplicated, replayed...)
         self.connections = 0
@@ -145,7 +148,9 @@ class Simulator:
         """Serve ``GET /snapshot.png`` and ``/snapshot.jpg`` at the head's true pose; returns (host, port)."""
         from .camera import Renderer
         from .camera_server import serve_camera
-        server = serve_camera(Renderer(self.rig), self.head, host, port, control=self)
+        renderer = Renderer(self.rig)
+        renderer.targets = self.targets
+        server = serve_camera(renderer, self.head, host, port, control=self)
         self._cameras.append(server)
         return tuple(server.server_address[:2])
 
@@ -155,6 +160,7 @@ class Simulator:
         if self._renderer is None:
             from .camera import Renderer
             self._renderer = Renderer(self.rig, seed=self.seed)
+            self._renderer.targets = self.targets
         return self._renderer
 
     def render(self, pan_steps: float, tilt_steps: float, rng=None):
@@ -222,11 +228,22 @@ class Simulator:
             self._refresh_renderers()
         return self.truth()
 
+    def set_targets(self, tables: list) -> dict:
+        """Replace the scene's moving targets (``[[scene.targets]]`` tables); their clock starts now.
+        Returns :meth:`truth`."""
+        from .targets import parse_targets
+        self.targets.replace(parse_targets(tables, "targets"))
+        return self.truth()
+
     def truth(self) -> dict:
-        """The head's truth now: scales and offsets (radians), T_tilt_cam, steps lost per axis, disturbances so far."""
+        """The head's truth now: scales and offsets (radians), T_tilt_cam, steps lost per axis, disturbances so
+        far, and each moving target's world position (metres), with the time it is for (``time``: Unix seconds,
+        ``monotonic``: the simulator's clock, which is ``time.monotonic`` and so the service's on this host)."""
         h = self.rig.head
+        now = self.head.clock()
+        wall = time.time()
         with self.head.lock:
-            return {"pan_scale": h.pan_scale, "tilt_scale": h.tilt_scale, "pan_offset": h.pan_offset,
+            return {"time": wall, "monotonic": now, "targets": self.targets.positions(now),"pan_scale": h.pan_scale, "tilt_scale": h.tilt_scale, "pan_offset": h.pan_offset,
                     "tilt_offset": h.tilt_offset,
                     "T_tilt_cam": [[float(v) for v in row] for row in self.rig.T_tilt_cam],
                     "pan_lost_steps": -self.head.pan.slip, "tilt_lost_steps": -self.head.tilt.slip,
