@@ -56,6 +56,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
         core = build_core(config, store_path=store_path, unit_factory=unit_factory, camera_factory=camera_factory)
     service, control, store, metrics = core.service, core.control, core.store, core.metrics
     feeds = CameraFeeds(lambda head_id: service.worker(head_id).snapshot)
+    control.trackers.use_feeds(feeds)      # a track finds its marker in the frames viewers share
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -64,6 +65,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
         try:
             yield
         finally:
+            control.trackers.close()      # before the frames and the heads they follow go
             feeds.close()
             if owned:
                 core.stop()
@@ -87,8 +89,9 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     app.state.config = config
 
     from .api.routes import (calibrations, events, heads, moves, pointing, presets, registrations, schedules, system,
-                             targets, video)
-    for r in (heads, video, moves, presets, pointing, targets, calibrations, registrations, schedules, events, system):
+                             targets, track, video)
+    for r in (heads, video, moves, presets, pointing, targets, track, calibrations, registrations, schedules, events,
+              system):
         app.include_router(r.router, prefix=API)
     video.install_access_log_filter()
     # the usual places probes and scrapers look, too

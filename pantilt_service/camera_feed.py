@@ -21,7 +21,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import cv2
@@ -40,13 +40,15 @@ FAILURE_BACKOFF_S = (0.2, 0.5, 1.0, 2.0)
 
 @dataclass(frozen=True)
 class Frame:
-    """One camera image as JPEG, numbered in the order read; ``started``: when its read began (monotonic)."""
+    """One camera image as JPEG, numbered in the order read; ``started``: when its read began (monotonic);
+    ``image``: the image as read (for the service's own detectors: no JPEG round trip)."""
 
     seq: int
     jpeg: bytes
     width: int
     height: int
     started: float
+    image: np.ndarray | None = field(default=None, repr=False, compare=False)
 
 
 def encode_jpeg(img: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
@@ -148,6 +150,21 @@ class CameraFeed:
                 if waiter in self._waiters:
                     self._waiters.remove(waiter)
 
+    def next_frame(self, after_seq: int = 0, timeout: float = 1.0) -> Frame | None:
+        """From a thread: the newest frame numbered above ``after_seq``, waiting up to ``timeout`` s (None
+        then, or when the feed closes). The reader runs only while someone is ``watching()``."""
+        end = time.monotonic() + timeout
+        with self._lock:
+            while not self._closed:
+                f = self.latest
+                if f is not None and f.seq > after_seq:
+                    return f
+                left = end - time.monotonic()
+                if left <= 0:
+                    return None
+                self._lock.wait(left)
+        return None
+
     def close(self, timeout: float = 5.0) -> None:
         """Stop the reader; pending viewers get an :class:`UnavailableError`."""
         with self._lock:
@@ -191,7 +208,7 @@ class CameraFeed:
             started = last_start = time.monotonic()
             try:
                 img = self._grab()
-                outcome = Frame(0, encode_jpeg(img), int(img.shape[1]), int(img.shape[0]), started)
+                outcome = Frame(0, encode_jpeg(img), int(img.shape[1]), int(img.shape[0]), started, img)
                 failures = 0
             except PanTiltError as e:
                 outcome = e
@@ -202,8 +219,9 @@ class CameraFeed:
                 self.reads += 1
                 if isinstance(outcome, Frame):
                     self._seq += 1
-                    outcome = Frame(self._seq, outcome.jpeg, outcome.width, outcome.height, started)
+                    outcome = Frame(self._seq, outcome.jpeg, outcome.width, outcome.height, started, outcome.image)
                     self.latest = outcome
+                    self._lock.notify_all()       # next_frame's waiters
                     seq = self._seq
                 else:
                     seq = self._seq + 1   # a failed read answers whoever that read would have served

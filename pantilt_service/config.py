@@ -26,7 +26,8 @@ _RETENTION_KEYS = {"runs_days", "station_images_days", "audit_days"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level", "header_timeout_s",
                 "body_timeout_s", "max_idle_connections", "max_connections"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
-              "name", "fov_deg", "options", "default_depth_m", "schedules"}
+              "name", "fov_deg", "options", "default_depth_m", "schedules",
+              "track_dictionary"}
 _LIMIT_KEYS = {"pan_steps", "tilt_steps"}
 _TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
 _ONVIF_KEYS = {"port", "discovery", "users", "stream_uri", "stream_encoding"}
@@ -93,6 +94,7 @@ class HeadConfig:
     options: dict = field(default_factory=dict)
     default_depth_m: float = 10.0   # how far a clicked / FOV-space target is taken to be when its ray misses the board
     schedules: list = field(default_factory=list)   # [[heads.schedules]] tables: the core's scheduler reads them
+    track_dictionary: str = "DICT_4X4_50"   # the ArUco dictionary a track's {"marker": N} is found in
 
 
 @dataclass
@@ -398,8 +400,14 @@ def _head(t, i: int) -> HeadConfig:
     schedules = t.get("schedules", [])   # the tables as written; the core's scheduler validates them at start
     if not isinstance(schedules, list):
         raise ConfigError(f"{where}.schedules must be an array of tables ([[heads.schedules]])", f"{where}.schedules")
+    track_dictionary = t.get("track_dictionary", "DICT_4X4_50")
+    import cv2
+    if not (isinstance(track_dictionary, str) and track_dictionary.startswith("DICT_")
+            and isinstance(getattr(cv2.aruco, track_dictionary, None), int)):
+        raise ConfigError(f"{where}.track_dictionary must be an OpenCV ArUco dictionary such as DICT_4X4_50, not "
+                          f"{track_dictionary!r}", f"{where}.track_dictionary")
     return HeadConfig(head_id, protocol, port, baudrate, address, camera, board, parity, float(timeout), limits,
-                      name, fov, dict(options), float(depth), list(schedules))
+                      name, fov, dict(options), float(depth), list(schedules), track_dictionary)
 
 
 def _soft_limits(t, where: str) -> SoftLimits:

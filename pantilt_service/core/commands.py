@@ -423,6 +423,85 @@ class Ray:
             raise ConfigError("a head is named twice", "heads")
 
 
+def _pixel(name: str, v) -> None:
+    if not (isinstance(v, (tuple, list)) and len(v) == 2):
+        raise ConfigError(f"{name} must be [u, v] pixels, not {v!r}", name)
+    for x in v:
+        _finite(name, x)
+        if abs(x) > 1e6:
+            raise ConfigError(f"{name} must be pixels of magnitude <= 1e6, not {v!r}", name)
+
+
+TRACK_SOURCES = ("marker", "external")
+
+
+@dataclass(frozen=True)
+class Track:
+    """Follow a moving target (spec section 12): ArUco marker ``marker`` found in the head's own frames
+    (``source="marker"``), or the detections posted for it (``source="external"``, :class:`TrackDetection`).
+
+    ``hold_pixel``: where in the image to keep it (None: the principal point); ``lost_after_s``: with no
+    detection for this long the track ends ``lost`` with the head at rest. Any newer move or a halt ends it.
+    """
+    source: str = "marker"
+    marker: int | None = None
+    hold_pixel: tuple[float, float] | None = None
+    lost_after_s: float = 3.0
+
+    def __post_init__(self):
+        if self.source not in TRACK_SOURCES:
+            raise ConfigError(f"a track's target is a marker ({{\"marker\": 7}}) or \"external\", not "
+                              f"{self.source!r}", "target")
+        if self.source == "marker":
+            if isinstance(self.marker, bool) or not isinstance(self.marker, int) or not 0 <= self.marker < 1000:
+                raise ConfigError(f"marker must be an ArUco marker id (a whole number 0..999), not {self.marker!r}",
+                                  "marker")
+        elif self.marker is not None:
+            raise ConfigError("an external target has no marker id", "marker")
+        if self.hold_pixel is not None:
+            _pixel("hold_pixel", self.hold_pixel)
+        _finite("lost_after_s", self.lost_after_s)
+        if not 0.2 <= self.lost_after_s <= 60:
+            raise ConfigError(f"lost_after_s must be in [0.2, 60] seconds, not {self.lost_after_s!r}", "lost_after_s")
+
+
+@dataclass(frozen=True)
+class StopTrack:
+    """End the head's track; the head comes to rest (unless a newer move from elsewhere moves it)."""
+
+
+@dataclass(frozen=True)
+class TrackDetection:
+    """Where an external detector saw the target: ``pixel`` (or the centre of ``box`` [x0, y0, x1, y1]) in the
+    frame exposed at ``time`` (Unix seconds)."""
+    time: float
+    pixel: tuple[float, float] | None = None
+    box: tuple[float, float, float, float] | None = None
+
+    def __post_init__(self):
+        _finite("time", self.time)
+        if self.time is None or self.time <= 0:
+            raise ConfigError(f"time must be the frame's exposure, Unix seconds, not {self.time!r}", "time")
+        if (self.pixel is None) == (self.box is None):
+            raise ConfigError("give the target's pixel or its box, one of them", "pixel")
+        if self.pixel is not None:
+            _pixel("pixel", self.pixel)
+        if self.box is not None:
+            if not (isinstance(self.box, (tuple, list)) and len(self.box) == 4):
+                raise ConfigError(f"box must be [x0, y0, x1, y1] pixels, not {self.box!r}", "box")
+            _pixel("box", self.box[:2])
+            _pixel("box", self.box[2:])
+            if not (self.box[0] < self.box[2] and self.box[1] < self.box[3]):
+                raise ConfigError(f"box must have x0 < x1 and y0 < y1, not {self.box!r}", "box")
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        if self.pixel is not None:
+            return float(self.pixel[0]), float(self.pixel[1])
+        x0, y0, x1, y1 = self.box
+        return (x0 + x1) / 2.0, (y0 + y1) / 2.0
+
+
 #: commands that name their heads inside (``Control.execute(None, command, ...)``)
 @dataclass(frozen=True)
 class Register:
@@ -474,7 +553,8 @@ ROLES_BY_COMMAND: dict[type, str] = {
     Move: "operator", Velocity: "operator", Halt: "operator", Home: "operator", SetSpeed: "operator",
     GotoPreset: "operator", SavePreset: "operator", DeletePreset: "operator", Point: "operator",
     Center: "operator", CenterFov: "operator", StartRun: "admin", CancelRun: "admin", Triangulate: "viewer",
-    Look: "operator", Ray: "viewer", Register: "admin",
+    Look: "operator", Ray: "viewer", Register: "admin", Track: "operator", StopTrack: "operator",
+    TrackDetection: "operator",
 }
 
 

@@ -35,6 +35,7 @@ from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOut
 from .pointing import Pointing
 from .refusal_words import limit_in_degrees, schedule_words
 from .roles import require_role
+from .tracking import TrackCommands, Trackers
 from .runs import check_result, run_view, start_run
 from .worker import ARRIVAL
 
@@ -49,14 +50,17 @@ def _av(a: Angles, axis: str, steps) -> AxisValue:
     return AxisValue(steps, a.deg(axis, steps))
 
 
-class Control(Pointing):
+class Control(Pointing, TrackCommands):
     """The head-control port over a :class:`Service`; built by the app (``app.state.control``) or the CLI.
 
-    Pointing (``Point``, ``Center``, ``CenterFov``) is in :mod:`pantilt_service.core.pointing`.
+    Pointing (``Point``, ``Center``, ``CenterFov``) is in :mod:`pantilt_service.core.pointing`, tracking
+    (``Track``, ``StopTrack``, ``TrackDetection``) in :mod:`pantilt_service.core.tracking` (``trackers.use_feeds``: the heads'
+    camera readers, :class:`pantilt_service.camera_feed.CameraFeeds`, a track finds its marker in).
     """
 
     def __init__(self, service, *, safety_threads: int = 2):
         self.service = service
+        self.trackers = Trackers(service)
         # halts, jog-close stops and run cancels only: nothing a client can flood waits here
         self._safety = concurrent.futures.ThreadPoolExecutor(max_workers=safety_threads,
                                                              thread_name_prefix="pantilt-safety")
@@ -73,9 +77,11 @@ class Control(Pointing):
             C.SetSpeed: self._speed, C.GotoPreset: self._goto_preset, C.SavePreset: self._save_preset,
             C.DeletePreset: self._delete_preset, C.Point: self._point, C.Center: self._center,
             C.CenterFov: self._center_fov, C.StartRun: self._start_run, C.CancelRun: self._cancel_run,
+            C.Track: self._track, C.StopTrack: self._stop_track, C.TrackDetection: self._track_detection,
         }
 
     def close(self) -> None:
+        self.trackers.close()
         self._safety.shutdown(wait=False)
         self._claims.shutdown(wait=True)
         self._recorder.shutdown(wait=True)   # the records still to write, before the store closes

@@ -71,3 +71,21 @@ def fov_turn(x: float, y: float, tilt_deg: float, fov_deg: tuple[float, float]) 
     dpan = math.degrees(math.atan2(-px, py))
     new_tilt = math.degrees(math.atan2(pz, math.hypot(px, py)))
     return round(dpan, 6), round(new_tilt - tilt_deg, 6)
+
+
+def nominal_model(image_size: tuple[int, int], fov_deg: tuple[float, float], resolution_rad: tuple[float, float]):
+    """A ``HeadModel`` of the nominal head: the pinhole lens of ``fov_deg`` centred in the image, the
+    reference mounting on axes that meet (camera looking along the tilt frame's y, image right along x,
+    image down along -z), tilt 0 level, the world the base's frame; ``resolution_rad`` (pan, tilt) per step.
+    """
+    import numpy as np
+
+    from calibration.model import HeadModel
+    w, h = int(image_size[0]), int(image_size[1])
+    fx = (w / 2.0) / math.tan(math.radians(fov_deg[0]) / 2.0)
+    fy = (h / 2.0) / math.tan(math.radians(fov_deg[1]) / 2.0)
+    K = np.array([[fx, 0.0, (w - 1) / 2.0], [0.0, fy, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    T_tilt_cam = np.eye(4)
+    T_tilt_cam[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]
+    return HeadModel(K=K, dist=np.zeros(5), image_size=(w, h), pan_scale=float(resolution_rad[0]),
+                     tilt_scale=float(resolution_rad[1]), T_tilt_cam=T_tilt_cam, T_base_world=np.eye(4))

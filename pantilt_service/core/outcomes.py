@@ -208,3 +208,12 @@ class RayOutcome:
         return {"head": self.head, "pan_steps": self.pan_steps, "tilt_steps": self.tilt_steps,
                 "origin": list(self.origin), "direction": list(self.direction), "near": self.near, "far": self.far,
                 "heads": list(self.heads)}
+
+
+@dataclass(frozen=True)
+class TrackOutcome:
+    """A track's state (spec section 12): ``GET /heads/{id}/track``'s JSON, also the answer to starting one."""
+    view: dict
+
+    def as_dict(self) -> dict:
+        return dict(self.view)

@@ -195,6 +195,7 @@ class Polling:
     def _poll(self) -> None:
         self._last_poll = started = time.monotonic()
         t0 = time.perf_counter()
+        read_start = self._last_poll
         try:
             source = position_source(self.unit)
             if source == "unknown":
@@ -215,6 +216,8 @@ class Polling:
         now = time.monotonic()
         self._poll_s = 0.7 * self._poll_s + 0.3 * (time.perf_counter() - t0)
         if p is not None:
+            with self._state_lock:
+                self._history.append(((read_start + now) / 2, p, t))
             seen, self._seen = self._seen, (now, p, t)
             speeds = (0.0, 0.0)
             if seen is not None and now - seen[0] > 1e-3:

@@ -47,6 +47,7 @@ POLL_MOVING_S = 0.12     # ~8 Hz while moving
 POLL_IDLE_S = 0.6        # ~1.7 Hz idle
 OPEN_BACKOFF_S = (0.5, 10.0)
 COMMAND_WAIT_S = 10.0    # how long a caller waits for its command to reach the wire
+HISTORY_POLLS = 64       # polls remembered (3 s at 20 Hz): a tracker's frames are younger than that
 MOVE_CALLS = frozenset({"move_to", "move_by", "velocity"})
 PROXY_METHODS = frozenset({"position", "move_to", "move_by", "velocity", "halt", "set_speed", "set_acceleration",
                            "is_moving", "limits", "resolution", "health"})
@@ -103,6 +104,8 @@ class HeadWorker(Polling):
         self._last_poll = 0.0
         self._poll_s = 0.05                 # how long a poll takes (smoothed): the reads lag the head by it
         self._seen: tuple[float, int, int] | None = None   # (monotonic, pan, tilt) of the last poll
+        # (monotonic mid-read, pan, tilt) of recent polls: where the head was when a frame was exposed
+        self._history: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=HISTORY_POLLS)
         self.camera = HeadCamera(self.id, config.camera, camera_factory)   # snapshots go through its lock
         self.commands = 0
         self._halts = 0            # halts so far (halt_count): a move queued before the latest one is never sent
@@ -185,6 +188,16 @@ class HeadWorker(Polling):
                     self._halt_listeners.remove(listener)
         return remove
 
+    def position_history(self) -> list[tuple[float, int, int]]:
+        """Recent polls, oldest first: (monotonic time of the read, pan steps, tilt steps)."""
+        with self._state_lock:
+            return list(self._history)
+
+    @property
+    def moves_sent(self) -> int:
+        """Moves put on the wire so far: a follower that remembers its own can tell whether another came since."""
+        return self._moves_sent
+
     @property
     def resolution(self):
         return self._resolution
@@ -266,6 +279,14 @@ class HeadWorker(Polling):
             self._queue.append(cmd)
             self._cond.notify_all()
         return cmd.future
+
+    def submit_unless_moved(self, move_seq: int, kind: str, *args) -> concurrent.futures.Future:
+        """``submit`` a move only while the newest move sent is ``move_seq`` and none waits: a follower (a
+        track) never replaces a newer move from anyone else; ``Superseded`` when one came."""
+        with self._cond:
+            if self._moves_sent != move_seq or any(c.moves for c in self._queue):
+                raise Superseded("a newer move came from elsewhere")
+            return self.submit(kind, *args)
 
     def run(self, kind: str, *args, owner: str | None = None, timeout: float = COMMAND_WAIT_S):
         """``submit`` and wait (for threads other than the event loop)."""

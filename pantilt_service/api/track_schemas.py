@@ -1,0 +1,89 @@
+"""Request and response bodies of the track routes (spec section 12); the rules are the core's (``core/commands.py``)."""
+
+from __future__ import annotations
+
+from typing import Literal, Union
+
+from pydantic import BaseModel, Field, field_validator
+
+from ..core.commands import Track, TrackDetection
+from ..core.errors import Unsupported
+from ..schemas import StrictIn
+
+PIXEL = Field(min_length=2, max_length=2, description="[u, v] pixels")
+
+
+def _finite(v):
+    if v is not None:
+        for x in v:
+            if x != x or abs(x) == float("inf") or abs(x) > 1e6:
+                raise ValueError("pixel coordinates must be finite numbers of magnitude <= 1e6")
+    return v
+
+
+class MarkerTarget(StrictIn):
+    marker: int = Field(ge=0, le=999, description="the ArUco marker's id, in the head's heads.track_dictionary")
+
+
+class PixelTarget(StrictIn):
+    pixel: list[float] = PIXEL
+    size_px: float = Field(64.0, gt=0, le=2000, allow_inf_nan=False)
+
+    _finite = field_validator("pixel")(classmethod(lambda cls, v: _finite(v)))
+
+
+class TrackIn(StrictIn):
+    target: Union[MarkerTarget, PixelTarget, Literal["external"]] = Field(
+        description='{"marker": 7}: the service finds ArUco marker 7 in the head\'s frames; "external": '
+                    'positions come as POST .../track/detections; {"pixel": [u, v], "size_px": 64}: not yet')
+    hold_pixel: list[float] | None = Field(None, min_length=2, max_length=2,
+                                           description="where in the image to keep it (default: the principal point)")
+    lost_after_s: float = Field(3.0, ge=0.2, le=60.0, allow_inf_nan=False,
+                                description="with no detection for this long the track ends 'lost', the head at rest")
+
+    _finite = field_validator("hold_pixel")(classmethod(lambda cls, v: _finite(v)))
+
+    def command(self) -> Track:
+        hold = None if self.hold_pixel is None else tuple(self.hold_pixel)
+        if isinstance(self.target, PixelTarget):
+            raise Unsupported("following a clicked region by its appearance is not built yet; track a marker "
+                              "({\"marker\": N}) or an \"external\" target")
+        if self.target == "external":
+            return Track(source="external", hold_pixel=hold, lost_after_s=self.lost_after_s)
+        return Track(source="marker", marker=self.target.marker, hold_pixel=hold, lost_after_s=self.lost_after_s)
+
+
+class DetectionIn(StrictIn):
+    time: float = Field(gt=0, allow_inf_nan=False, description="the frame's exposure, Unix seconds")
+    pixel: list[float] | None = Field(None, min_length=2, max_length=2, description="where the target was")
+    box: list[float] | None = Field(None, min_length=4, max_length=4, description="[x0, y0, x1, y1]: its box")
+
+    _finite = field_validator("pixel", "box")(classmethod(lambda cls, v: _finite(v)))
+
+    def command(self) -> TrackDetection:
+        return TrackDetection(time=self.time, pixel=None if self.pixel is None else tuple(self.pixel),
+                              box=None if self.box is None else tuple(self.box))
+
+
+class Rates(BaseModel):
+    pan: float
+    tilt: float
+
+
+class TrackOut(BaseModel):
+    id: str
+    head: str
+    state: Literal["acquiring", "tracking", "lost", "stopped"]
+    pixel: list[float] | None = Field(description="where the target was last seen, while it is being seen")
+    error_px: float | None = Field(description="its distance from the hold pixel then")
+    rate_deg_s: Rates = Field(description="the head's commanded rate")
+    since: str = Field(description="when the state began")
+    source: Literal["marker", "external"]
+    marker: int | None
+    hold_pixel: list[float] | None
+    model: Literal["calibration", "nominal"] | None = Field(
+        description="whose geometry turns pixels into bearings: the active calibration, or the nominal lens")
+    note: str | None
+    latency_ms: float | None = Field(description="from a frame's exposure to its detection reaching the tracker")
+    detections: int
+    reason: str | None = Field(description="why the track ended")

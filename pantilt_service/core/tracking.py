@@ -1,0 +1,424 @@
+"""Following a moving target (issue 21, spec section 12): one tracker per head, in the core.
+
+A :class:`Tracker` is a thread that takes the target's detections (an ArUco marker it finds in the
+head's own camera frames, or detections an external detector posts with their exposure times),
+turns each into the steps that would put the target on the hold pixel *at the pose the head had when
+that frame was exposed* (the worker's poll history, :func:`calibration.pursuit.steps_at`, and
+:func:`calibration.pursuit.required_steps` through the active calibration, else the nominal lens of
+:mod:`.nominal`, which the state says), filters those per axis (:class:`calibration.pursuit.AxisFilter`),
+predicts them to the moment its command reaches the wire, and commands velocity moves (feed-forward
+plus a bounded correction, within the limits) with a short dead-man, through the head's worker.
+
+It follows only while nothing else moves the head: every command it sends is conditional on its own
+being the newest move (:meth:`HeadWorker.submit_unless_moved`) and counts from the halts when the track
+began (``ARRIVAL``), so a halt, or any other move from any door, ends the track at once, and the worker
+refuses the tracker's next command if the tracker has not noticed yet. A lost target (no detection)
+is held (the head coasts on the prediction for :data:`COAST_S`, then stops) and, after
+``lost_after_s``, the track ends ``lost`` with the head at rest. State changes are ``track`` events.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import itertools
+import logging
+import math
+import threading
+import time
+
+import cv2
+import numpy as np
+
+from calibration.pursuit import AxisFilter, pursuit_rate, required_steps, steps_at
+from pantilt_service.store import now_iso
+
+from . import commands as C
+from . import nominal
+from .angles import Angles
+from .errors import LimitError, NotFound, PanTiltError, Superseded, UnavailableError
+from .outcomes import TrackOutcome
+from .worker import ARRIVAL
+
+log = logging.getLogger("pantilt.track")
+
+DEADMAN_S = 0.5          # a tracker's velocity stops this long after its last command (a dead tracker)
+COMMAND_EVERY_S = 0.15   # re-commanded at least this often (the dead-man's keep-alive) ...
+MIN_CHANGE_DEG_S = 0.2   # ... or as soon as the rate changes by more than this
+TICK_S = 0.05            # how long the loop waits for a measurement before it re-checks and re-commands
+COAST_S = 0.4            # without a detection, the head follows the prediction this long, then holds still
+GAIN = 2.0               # 1/s: how fast the residual is corrected (the frames come at 5-25 Hz)
+CORRECTION_DEG_S = 20.0  # the correction's bound, degrees per second
+MAX_RATE_DEG_S = 60.0    # the tracker never turns faster than this
+LIMIT_MARGIN_DEG = 1.0   # the target is followed no closer than this to a limit
+WIRE_S = 0.03            # from deciding a command to its acting (the worker's queue and the serial line)
+# the filter: constant acceleration driven by white jerk (bench/tracking.py's choice: follows manoeuvres)
+FILTER_ORDER, FILTER_JERK_DEG = 2, 20.0
+DETECTION_SIGMA_PX = 0.5
+ROI_SIDES = 3.0          # a marker is looked for within this many of its sides of where it was last seen
+
+STATES = ("acquiring", "tracking", "lost", "stopped")
+_ids = itertools.count(1)
+
+
+class Tracker:
+    """One track of one head; :meth:`start`, :meth:`stop`, :meth:`view`, :meth:`detection`."""
+
+    def __init__(self, trackers: "Trackers", worker, cmd: C.Track, who, origin: str, epoch: int):
+        self.trackers, self.w, self.cmd = trackers, worker, cmd
+        self.id = f"t-{next(_ids)}"
+        self.who = getattr(who, "name", None)
+        self.origin = origin
+        self.epoch = epoch                    # the head's halt count when the track was asked for
+        self.seq = worker.moves_sent          # the newest move: ours once we have sent one
+        self.sent_any = False
+        self._stop = threading.Event()
+        self._stop_reason = "stopped"
+        self._lock = threading.Lock()
+        self._external: collections.deque = collections.deque(maxlen=64)
+        self._have_external = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.model = None
+        self.model_from = None
+        self.hold = None if cmd.hold_pixel is None else np.asarray(cmd.hold_pixel, float)
+        self.filters: list[AxisFilter] | None = None
+        self.started_at = time.monotonic()
+        self.last_seen: float | None = None
+        self.last_v = (0.0, 0.0)
+        self.last_sent = -math.inf
+        self.angles = Angles.of(trackers.service, worker.id)
+        self._state = {"id": self.id, "head": worker.id, "state": "acquiring", "pixel": None, "error_px": None,
+                       "rate_deg_s": {"pan": 0.0, "tilt": 0.0}, "since": now_iso(), "source": cmd.source,
+                       "marker": cmd.marker, "hold_pixel": None if self.hold is None else list(self.hold),
+                       "model": None, "note": None, "latency_ms": None, "detections": 0, "reason": None}
+        self._detector = None
+        self._roi = None                      # (u, v, side) of the marker's last sighting
+        self._frame_seq = 0
+
+    # -- what the core calls ---------------------------------------------------------------------
+    def start(self) -> None:
+        self._publish()
+        self._thread = threading.Thread(target=self._run, name=f"track-{self.w.id}-{self.id}", daemon=True)
+        self._thread.start()
+
+    def stop(self, reason: str = "stopped", timeout: float = 3.0) -> None:
+        """End the track; the head comes to rest if the track's move is still the newest."""
+        self._stop_reason = reason
+        self._stop.set()
+        t = self._thread
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._state["state"] in ("acquiring", "tracking")
+
+    def view(self) -> dict:
+        with self._lock:
+            return {**self._state, "rate_deg_s": dict(self._state["rate_deg_s"])}
+
+    def detection(self, cmd: C.TrackDetection) -> None:
+        """An external detection: the frame exposed at ``cmd.time`` (Unix s) showed the target at its centre."""
+        if self.cmd.source != "external":
+            raise UnavailableError(f"track {self.id} follows marker {self.cmd.marker} in the head's own frames; "
+                                   "detections are for a track of an \"external\" target")
+        t_mono = time.monotonic() - (time.time() - float(cmd.time))
+        self._external.append((t_mono, np.asarray(cmd.centre, float)))
+        self._have_external.set()
+
+    # -- the thread ------------------------------------------------------------------------------
+    def _run(self) -> None:
+        ARRIVAL.set((self.w.id, self.epoch))    # a halt since the track began voids every command it sends
+        feed = self.trackers.feed(self.w.id) if self.cmd.source == "marker" else None
+        try:
+            with feed.watching() if feed is not None else contextlib.nullcontext():
+                while True:
+                    ended = self._ended_by_others()
+                    if ended is not None:
+                        return self._finish("stopped", ended, stop_head=False)
+                    if self._stop.is_set():
+                        return self._finish("stopped", self._stop_reason, stop_head=self._stop_reason != "replaced")
+                    for t_exp, pixel in self._measurements(feed):
+                        self._update(t_exp, pixel)
+                    now = time.monotonic()
+                    if now - (self.last_seen if self.last_seen is not None else self.started_at) > \
+                            self.cmd.lost_after_s:
+                        return self._finish("lost", f"no detection for {self.cmd.lost_after_s:g} s", stop_head=True)
+                    self._command(now)
+        except Superseded as e:
+            halted = self.w.halt_count != self.epoch
+            self._finish("stopped", "halt" if halted else f"superseded: {e}", stop_head=False)
+        except Exception as e:   # the track ends, the head stops; the service goes on
+            if not isinstance(e, PanTiltError):
+                log.exception("track %s of head %s failed", self.id, self.w.id)
+            self._finish("stopped", f"error: {e}", stop_head=True)
+
+    def _ended_by_others(self) -> str | None:
+        if self.w.halt_count != self.epoch:
+            return "halt"
+        if self.w.moves_sent != self.seq:
+            return "superseded: a newer move came from elsewhere"
+        return None
+
+    def _measurements(self, feed):
+        if feed is None:
+            self._have_external.wait(TICK_S)
+            self._have_external.clear()
+            out = []
+            while self._external:
+                out.append(self._external.popleft())
+            return sorted(out, key=lambda m: m[0])
+        frame = feed.next_frame(self._frame_seq, TICK_S)
+        if frame is None or frame.image is None:
+            return []
+        self._frame_seq = frame.seq
+        self._ensure_model((frame.width, frame.height))
+        pixel = self._find_marker(frame.image)
+        return [] if pixel is None else [(frame.started, pixel)]
+
+    def _find_marker(self, img: np.ndarray):
+        if img.ndim == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        if self._detector is None:
+            params = cv2.aruco.DetectorParameters()
+            params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+            dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.w.config.track_dictionary))
+            self._detector = cv2.aruco.ArucoDetector(dictionary, params)
+        x0 = y0 = 0
+        if self._roi is not None:      # where it was: a small search first, the whole frame if it isn't there
+            u, v, side = self._roi
+            r = int(ROI_SIDES * side) + 16
+            x0, y0 = max(0, int(u) - r), max(0, int(v) - r)
+            found = self._detect(img[y0:int(v) + r, x0:int(u) + r], x0, y0)
+            if found is not None:
+                return found
+        return self._detect(img, 0, 0)
+
+    def _detect(self, img, x0, y0):
+        if img.size == 0:
+            return None
+        corners, ids, _ = self._detector.detectMarkers(img)
+        if ids is None:
+            return None
+        for c, i in zip(corners, ids.ravel()):
+            if int(i) == self.cmd.marker:
+                c = c.reshape(4, 2) + [x0, y0]
+                centre = c.mean(axis=0)
+                self._roi = (centre[0], centre[1], float(np.linalg.norm(c[0] - c[2])) / math.sqrt(2))
+                return centre
+        return None
+
+    def _ensure_model(self, image_size=None) -> None:
+        if self.model is not None:
+            return
+        svc = self.trackers.service
+        model = svc.model(self.w.id)
+        if model is not None:
+            self.model, self.model_from, note = model, "calibration", None
+        else:
+            size = image_size or self.w.camera.image_size
+            res = self.w.resolution
+            if size is None or res is None:
+                return
+            fov = nominal.nominal_fov_deg(size, self.w.config.fov_deg)
+            self.model = nominal.nominal_model(size, fov, (res.pan, res.tilt))
+            self.model_from = "nominal"
+            note = ("no active calibration: bearings from a nominal lens of %.1f x %.1f deg and the reference "
+                    "mounting; calibrate the head for exact tracking" % fov)
+        if self.hold is None:
+            self.hold = np.asarray(self.model.principal_point, float)
+        deg = [math.degrees(abs(self.model.pan_scale)), math.degrees(abs(self.model.tilt_scale))]
+        meas = DETECTION_SIGMA_PX / (self.model.K[0, 0] * abs(self.model.pan_scale))
+        self.filters = [AxisFilter(noise_sigma=FILTER_JERK_DEG / d, meas_sigma=meas, order=FILTER_ORDER) for d in deg]
+        self._deg_per_step = deg
+        with self._lock:
+            self._state.update(model=self.model_from, note=note, hold_pixel=[float(x) for x in self.hold])
+
+    def _update(self, t_exp: float, pixel: np.ndarray) -> None:
+        self._ensure_model()
+        if self.model is None:
+            return
+        hist = self.w.position_history()
+        if not hist:
+            return
+        times, pans, tilts = zip(*hist)
+        s_e = steps_at(times, pans, tilts, t_exp)
+        try:
+            req = required_steps(self.model, pixel, s_e, self.hold, depth_m=self.w.config.default_depth_m)
+        except PanTiltError:          # a pixel past the lens's fold, a pose the model can't solve: not news
+            return
+        for f, z in zip(self.filters, req):
+            f.update(t_exp, z)
+        now = time.monotonic()
+        first = self.last_seen is None
+        self.last_seen = now
+        with self._lock:
+            lat = 1000.0 * (now - t_exp)
+            old = self._state["latency_ms"]
+            self._state.update(pixel=[float(pixel[0]), float(pixel[1])],
+                               error_px=float(np.linalg.norm(pixel - self.hold)), detections=self._state["detections"] + 1,
+                               latency_ms=lat if old is None else 0.8 * old + 0.2 * lat)
+            if first:
+                self._state.update(state="tracking", since=now_iso())
+        if first:
+            self._publish()
+
+    def _command(self, now: float) -> None:
+        if self.filters is None or not self.filters[0].started:
+            return                                         # acquiring: the head stays where it is
+        hist = self.w.position_history()
+        if now - self.last_seen > COAST_S or not hist:
+            v = (0.0, 0.0)                                 # hold: stop and wait for the target to show again
+            with self._lock:
+                self._state.update(pixel=None, error_px=None)
+        else:
+            times, pans, tilts = zip(*hist)
+            head = steps_at(times, pans, tilts, now)
+            t_act = now + WIRE_S
+            lim = self.w.limits
+            v = []
+            for k, f in enumerate(self.filters):
+                x, r = f.state_at(t_act)
+                d = self._deg_per_step[k]
+                if lim is not None:                        # not past a limit: wait there for the target
+                    lo, hi = lim.pan if k == 0 else lim.tilt
+                    margin = LIMIT_MARGIN_DEG / d
+                    if not lo + margin <= x <= hi - margin:
+                        x, r = min(max(x, lo + margin), hi - margin), 0.0
+                head_act = head[k] + self.last_v[k] * WIRE_S
+                v.append(round(pursuit_rate(x, r, head_act, gain=GAIN, max_rate=MAX_RATE_DEG_S / d,
+                                            max_correction=CORRECTION_DEG_S / d)))
+            v = tuple(float(x) for x in v)
+        change = max(abs(a - b) * d for a, b, d in zip(v, self.last_v, self._deg_per_step))
+        idle = v == (0.0, 0.0) and self.last_v == (0.0, 0.0)
+        if idle or (change <= MIN_CHANGE_DEG_S and now - self.last_sent < COMMAND_EVERY_S):
+            return
+        self._send(v)
+
+    def _send(self, v) -> None:
+        try:
+            res = self.w.submit_unless_moved(self.seq, "velocity", v[0], v[1], DEADMAN_S).result(5.0)
+        except LimitError as e:       # into a limit the head is at: that axis waits there
+            if e.axis not in ("pan", "tilt") or not v[0 if e.axis == "pan" else 1]:
+                raise
+            v = (0.0, v[1]) if e.axis == "pan" else (v[0], 0.0)
+            res = self.w.submit_unless_moved(self.seq, "velocity", v[0], v[1], DEADMAN_S).result(5.0)
+        if "move_seq" in res and res["move_seq"] is not None:
+            self.seq = res["move_seq"]
+        self.sent_any = True
+        self.last_v, self.last_sent = tuple(v), time.monotonic()
+        a = self.angles
+        with self._lock:
+            self._state["rate_deg_s"] = {
+                "pan": 0.0 if a.pan_scale is None else round(math.degrees(a.pan_scale * v[0]), 4),
+                "tilt": 0.0 if a.tilt_scale is None else round(math.degrees(a.tilt_scale * v[1]), 4)}
+
+    def _finish(self, state: str, reason: str, *, stop_head: bool) -> None:
+        if stop_head and self.sent_any:
+            try:
+                self.w.halt_if_newest(self.seq, f"track {self.id} {state}")
+            except PanTiltError as e:
+                log.warning("track %s: the head could not be stopped: %s", self.id, e)
+        with self._lock:
+            self._state.update(state=state, reason=reason, since=now_iso(), pixel=None, error_px=None,
+                               rate_deg_s={"pan": 0.0, "tilt": 0.0})
+        self._publish()
+
+    def _publish(self) -> None:
+        v = self.view()
+        self.trackers.service.bus.publish({"type": "track", "head": self.w.id, "track": v["id"], "state": v["state"],
+                                           "reason": v["reason"], "model": v["model"]})
+
+
+class Trackers:
+    """The service's trackers, one per head at a time (a new track replaces the head's old one)."""
+
+    def __init__(self, service, feeds=None):
+        self.service = service
+        self._feeds = feeds
+        self._by_head: dict[str, Tracker] = {}
+        self._lock = threading.Lock()
+
+    def use_feeds(self, feeds) -> None:
+        """The heads' camera readers (``CameraFeeds``) whose frames marker tracks read: the door that
+        serves the images builds them (one reader per head, shared with its viewers)."""
+        self._feeds = feeds
+
+    def feed(self, head_id: str):
+        if self._feeds is None:
+            raise UnavailableError(f"head {head_id}: this service reads no camera frames, so it can't find a "
+                                   "marker; follow an \"external\" target instead")
+        return self._feeds.get(head_id)
+
+    def start(self, worker, cmd: C.Track, who, origin: str, epoch: int) -> Tracker:
+        if cmd.source == "marker":
+            if worker.config.camera is None:
+                raise NotFound(f"head {worker.id} has no camera configured (heads.camera) to find marker "
+                               f"{cmd.marker} in")
+            self.feed(worker.id)
+        with self._lock:
+            old = self._by_head.get(worker.id)
+        if old is not None and old.alive:
+            old.stop("replaced")
+        tracker = Tracker(self, worker, cmd, who, origin, epoch)
+        with self._lock:
+            self._by_head[worker.id] = tracker
+        tracker.start()
+        return tracker
+
+    def get(self, head_id: str) -> Tracker:
+        with self._lock:
+            t = self._by_head.get(head_id)
+        if t is None:
+            raise NotFound(f"head {head_id} has not tracked anything since the service started")
+        return t
+
+    def stop(self, head_id: str, reason: str) -> Tracker:
+        t = self.get(head_id)
+        if t.alive:
+            t.stop(reason)
+        return t
+
+    def close(self) -> None:
+        with self._lock:
+            trackers = list(self._by_head.values())
+        for t in trackers:
+            if t.alive:
+                t.stop("the service is stopping")
+
+
+class TrackCommands:
+    """Mixed into :class:`~pantilt_service.core.control.Control`: ``Track``, ``StopTrack``, ``TrackDetection``."""
+
+    async def _track(self, w, cmd: C.Track, who, meta) -> TrackOutcome:
+        w.check_lease(None)
+        if not w.state().connected:
+            raise UnavailableError(f"head {w.id} is not connected ({w.state().error})")
+        arrival = ARRIVAL.get()
+        epoch = arrival[1] if arrival is not None and arrival[0] == w.id else w.halt_count
+        loop = asyncio.get_running_loop()
+        # stopping a head's earlier track waits for its thread: off the loop
+        t = await loop.run_in_executor(self._safety, self.trackers.start, w, cmd, who, meta.origin, epoch)
+        await self._record(who, w.id, "track", {"track": t.id, "source": cmd.source, "marker": cmd.marker,
+                                                "hold_pixel": None if cmd.hold_pixel is None else list(cmd.hold_pixel),
+                                                "lost_after_s": cmd.lost_after_s}, meta)
+        return TrackOutcome(t.view())
+
+    async def _stop_track(self, w, cmd: C.StopTrack, who, meta) -> TrackOutcome:
+        loop = asyncio.get_running_loop()
+        t = await loop.run_in_executor(self._safety, self.trackers.stop, w.id, "stopped")
+        await self._record(who, w.id, "track_stop", {"track": t.id}, meta)
+        return TrackOutcome(t.view())
+
+    async def _track_detection(self, w, cmd: C.TrackDetection, who, meta) -> TrackOutcome:
+        t = self.trackers.get(w.id)
+        if not t.alive:
+            raise NotFound(f"head {w.id}'s track {t.id} has ended ({t.view()['state']}); start a new one")
+        t.detection(cmd)
+        return TrackOutcome(t.view())
+
+    def track_view(self, head_id: str) -> dict:
+        """The head's current (or last) track, ``GET /heads/{id}/track``."""
+        self.service.worker(head_id)
+        return self.trackers.get(head_id).view()
