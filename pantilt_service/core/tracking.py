@@ -37,7 +37,7 @@ from pantilt_service.store import now_iso
 from . import commands as C
 from . import nominal
 from .angles import Angles
-from .errors import LimitError, NotFound, PanTiltError, Superseded, UnavailableError
+from .errors import LimitError, NoCalibration, NotFound, PanTiltError, Superseded, UnavailableError
 from .outcomes import TrackOutcome
 from .worker import ARRIVAL
 
@@ -59,6 +59,7 @@ DETECTION_SIGMA_PX = 0.5
 ROI_SIDES = 3.0          # a marker is looked for within this many of its sides of where it was last seen
 
 STATES = ("acquiring", "tracking", "lost", "stopped")
+AXES = ("pan", "tilt")
 _ids = itertools.count(1)
 
 
@@ -95,6 +96,7 @@ class Tracker:
         self._detector = None
         self._roi = None                      # (u, v, side) of the marker's last sighting
         self._frame_seq = 0
+        self._min_speed = [0.0, 0.0]          # steps/s per axis: learnt from the unit's refusals
 
     # -- what the core calls ---------------------------------------------------------------------
     def start(self) -> None:
@@ -218,6 +220,10 @@ class Tracker:
             self.model, self.model_from, note = model, "calibration", None
         else:
             size = image_size or self.w.camera.image_size
+            if size is None:                     # an external target's track reads no frames: ask the camera once
+                probe = self.w.camera.probe()
+                with contextlib.suppress(Exception):
+                    size = probe.result(3.0) if probe is not None else None
             res = self.w.resolution
             if size is None or res is None:
                 return
@@ -289,7 +295,7 @@ class Tracker:
                 head_act = head[k] + self.last_v[k] * WIRE_S
                 v.append(round(pursuit_rate(x, r, head_act, gain=GAIN, max_rate=MAX_RATE_DEG_S / d,
                                             max_correction=CORRECTION_DEG_S / d)))
-            v = tuple(float(x) for x in v)
+            v = self._within_speeds(v)
         change = max(abs(a - b) * d for a, b, d in zip(v, self.last_v, self._deg_per_step))
         idle = v == (0.0, 0.0) and self.last_v == (0.0, 0.0)
         if idle or (change <= MIN_CHANGE_DEG_S and now - self.last_sent < COMMAND_EVERY_S):
@@ -297,13 +303,23 @@ class Tracker:
         self._send(v)
 
     def _send(self, v) -> None:
-        try:
-            res = self.w.submit_unless_moved(self.seq, "velocity", v[0], v[1], DEADMAN_S).result(5.0)
-        except LimitError as e:       # into a limit the head is at: that axis waits there
-            if e.axis not in ("pan", "tilt") or not v[0 if e.axis == "pan" else 1]:
-                raise
-            v = (0.0, v[1]) if e.axis == "pan" else (v[0], 0.0)
-            res = self.w.submit_unless_moved(self.seq, "velocity", v[0], v[1], DEADMAN_S).result(5.0)
+        v = self._within_speeds(v)
+        for _ in range(3):
+            try:
+                res = self.w.submit_unless_moved(self.seq, "velocity", v[0], v[1], DEADMAN_S).result(5.0)
+                break
+            except LimitError as e:
+                k = AXES.index(e.axis) if e.axis in AXES else None
+                if k is None or not v[k]:
+                    raise
+                lo = e.limits[0] if isinstance(e.limits, tuple) and len(e.limits) == 2 else None
+                if lo is not None and 0 < abs(v[k]) < lo and lo < 1000:
+                    self._min_speed[k] = float(lo)      # a unit's base speed (FLIR's PL): slower is no speed
+                    v = self._within_speeds(v)
+                else:                                   # into a limit the head is at: that axis waits there
+                    v = tuple(0.0 if i == k else x for i, x in enumerate(v))
+        else:
+            raise LimitError(f"head {self.w.id}: no velocity the unit takes follows the target", None, v, None)
         if "move_seq" in res and res["move_seq"] is not None:
             self.seq = res["move_seq"]
         self.sent_any = True
@@ -313,6 +329,16 @@ class Tracker:
             self._state["rate_deg_s"] = {
                 "pan": 0.0 if a.pan_scale is None else round(math.degrees(a.pan_scale * v[0]), 4),
                 "tilt": 0.0 if a.tilt_scale is None else round(math.degrees(a.tilt_scale * v[1]), 4)}
+
+    def _within_speeds(self, v) -> tuple[float, float]:
+        """Below a unit's slowest speed: that speed when the command is at least half of it, else still."""
+        out = []
+        for k, x in enumerate(v):
+            lo = self._min_speed[k]
+            if 0 < abs(x) < lo:
+                x = math.copysign(lo, x) if abs(x) >= lo / 2 else 0.0
+            out.append(float(x))
+        return out[0], out[1]
 
     def _finish(self, state: str, reason: str, *, stop_head: bool) -> None:
         if stop_head and self.sent_any:
@@ -357,6 +383,9 @@ class Trackers:
                 raise NotFound(f"head {worker.id} has no camera configured (heads.camera) to find marker "
                                f"{cmd.marker} in")
             self.feed(worker.id)
+        elif self.service.model(worker.id) is None and worker.config.camera is None:
+            raise NoCalibration(f"head {worker.id} has neither a calibration nor a camera: an external target's "
+                                "pixels can't be turned into bearings without the image's size; calibrate the head")
         with self._lock:
             old = self._by_head.get(worker.id)
         if old is not None and old.alive:

@@ -1,0 +1,293 @@
+"""Following a moving target (issue 21, spec section 12) on the real app, over real sockets, against the simulator.
+
+One service for the module with two simulated FLIR heads (the half-size rig: 640x480): ``ptu1``
+calibrated with its true model, ``ptu2`` without a calibration. The error is measured in the images the
+camera renders (the service's own snapshots) by OpenCV's ArUco detector with its default settings, not
+by the tracker's code; external detections are made from the simulator's truth.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.sim.simulator import Simulator
+from pantilt_service.app import create_app
+from pantilt_service.config import Config, HeadConfig, ServerConfig, SoftLimits
+from tests.service.conftest import Live, truth_result
+from tests.small_rigs import small_rig
+
+PAN_LIMITS = {"ptu1": 800, "ptu2": 400}   # steps (41 and 20.5 degrees): soft limits a target can leave
+DISTANCE = 1.5             # metres from the camera to the plane the targets cross in
+DETECTOR = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
+                                   cv2.aruco.DetectorParameters())
+
+
+class Rig:
+    def __init__(self, sim, rig):
+        self.sim, self.rig, self.model = sim, rig, rig.model()
+        T = np.linalg.inv(self.model.T_cam_world(0.0, 0.0))
+        self.centre, self.forward = T[:3, 3], T[:3, 2]     # the camera at pan 0, tilt 0
+
+    def point_at(self, pan_deg: float) -> list[float]:
+        """A world point DISTANCE ahead, ``pan_deg`` to the side along world x (the plane z = const)."""
+        c = self.centre
+        return [float(c[0] + DISTANCE * math.tan(math.radians(pan_deg))), float(c[1]), float(c[2] + DISTANCE)]
+
+    def crossing(self, rate_deg_s: float, start_deg: float, end_deg: float, **extra) -> dict:
+        a, b = self.point_at(start_deg), self.point_at(end_deg)
+        # the speed that gives about this angular rate where the path is nearest the camera
+        return {"id": 7, "path": [a, b], "speed_m_s": DISTANCE * math.radians(rate_deg_s), "loop": False,
+                "start_s": 1.0, **extra}
+
+    def true_pixel(self, world, t=None) -> np.ndarray:
+        t = time.monotonic() if t is None else t
+        return self.model.project_steps(np.asarray(world, float)[None], *self.sim.head.steps(t))[0]
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    rigs, heads = [], []
+    for hid in ("ptu1", "ptu2"):
+        rig = small_rig()
+        sim = Simulator(rig)
+        h, p = sim.start_tcp()
+        ch, cp = sim.start_camera()
+        rigs.append(Rig(sim, rig))
+        heads.append(HeadConfig(id=hid, protocol="flir-ptu", port=f"socket://{h}:{p}", baudrate=rig.head.baudrate,
+                                camera=f"http://{ch}:{cp}/snapshot.png", board=rig.board, timeout=0.5,
+                                limits=SoftLimits(pan_steps=(-PAN_LIMITS[hid], PAN_LIMITS[hid]))))
+    app = create_app(Config(server=ServerConfig(), heads=heads, tokens=[]),
+                     store_path=tmp_path_factory.mktemp("track") / "pantilt.db")
+    lv = Live(app)
+    for hid in ("ptu1", "ptu2"):
+        lv.wait_connected(hid)
+    assert lv.client.put("/heads/ptu1/calibration", json=truth_result(rigs[0].sim, "ptu1")).status_code == 200
+    lv.rigs = {"ptu1": rigs[0], "ptu2": rigs[1]}
+    lv.track_events = []
+    lv.service.bus.listen(lambda e: lv.track_events.append(e) if e.get("type") == "track" else None)
+    yield lv
+    lv.stop()
+    for r in rigs:
+        r.sim.close()
+
+
+def _at_home(live, head):
+    """The head at rest at 0, 0 steps with no target, before and after each test."""
+    rig = live.rigs[head]
+
+    def home():
+        live.client.delete(f"/heads/{head}/track")
+        rig.sim.set_targets([])
+        assert live.client.post(f"/heads/{head}/move", json={"pan_steps": 0, "tilt_steps": 0}).status_code == 202
+        live.wait_idle(head)
+    home()
+    yield rig
+    home()
+
+
+@pytest.fixture
+def ptu1(live):
+    yield from _at_home(live, "ptu1")
+
+
+@pytest.fixture
+def ptu2(live):
+    yield from _at_home(live, "ptu2")
+
+
+def wait_track(client, head, states, timeout=8.0) -> dict:
+    end = time.monotonic() + timeout
+    while True:
+        s = client.get(f"/heads/{head}/track").json()
+        if s["state"] in states or time.monotonic() > end:
+            return s
+        time.sleep(0.05)
+
+
+def image_error(client, head, hold) -> float | None:
+    """Where OpenCV finds marker 7 in the head's current image, as a distance from ``hold`` (None: not seen)."""
+    img = cv2.imdecode(np.frombuffer(client.get(f"/heads/{head}/snapshot").content, np.uint8), cv2.IMREAD_GRAYSCALE)
+    corners, ids, _ = DETECTOR.detectMarkers(img)
+    if ids is None or 7 not in ids.ravel():
+        return None
+    c = corners[list(ids.ravel()).index(7)].reshape(4, 2).mean(axis=0)
+    return float(np.linalg.norm(c - hold))
+
+
+@pytest.mark.parametrize("rate", [6.0, 12.0])
+def test_a_marker_crossing_the_view_is_held_near_the_hold_pixel(live, ptu1, rate):
+    c = live.client
+    t_move = time.monotonic() + 1.0                      # the target starts 1 s after it was set
+    crossing_s, span = 3.2, 3.0 * rate
+    ptu1.sim.set_targets([ptu1.crossing(rate, -span / 3, 2 * span / 3)])
+    r = c.post("/heads/ptu1/track", json={"target": {"marker": 7}})
+    assert r.status_code == 202 and r.json()["state"] == "acquiring" and r.json()["id"].startswith("t-")
+    s = wait_track(c, "ptu1", ("tracking",))
+    assert s["state"] == "tracking" and s["model"] == "calibration" and s["note"] is None
+    hold = np.array(s["hold_pixel"])
+    assert np.allclose(hold, ptu1.model.principal_point)
+    errors, pan0 = [], ptu1.sim.head.steps()[0]
+    while time.monotonic() < t_move + crossing_s:
+        if time.monotonic() > t_move + 1.2:              # once its start has been seen and its rate learnt
+            errors.append(image_error(c, "ptu1", hold))
+        time.sleep(0.05)
+    turned = math.degrees(abs(ptu1.sim.head.steps()[0] - pan0) * ptu1.rig.head.pan_scale)
+    assert turned > span / 2, f"the head turned only {turned:.1f} degrees after a target that crossed {span:g}"
+    assert None not in errors, "the marker left the image"
+    w = ptu1.rig.camera.width
+    rms = math.sqrt(np.mean(np.square(errors)))
+    # the same target unfollowed is 2/3 of the span (20-24 degrees, ~200 px) out; followed, a few pixels
+    assert rms < 0.03 * w and max(errors) < 0.07 * w, (rate, [round(e, 1) for e in errors])
+    assert c.get("/heads/ptu1/track").json()["state"] == "tracking"
+
+
+def test_a_marker_leaving_the_limits_ends_lost_with_the_head_at_rest(live, ptu2):
+    """On ptu2 (uncalibrated: the nominal lens), whose pan is limited to 20.5 degrees either way."""
+    c = live.client
+    ptu2.sim.set_targets([ptu2.crossing(25.0, 0.0, 75.0, start_s=0.5)])
+    assert c.post("/heads/ptu2/track", json={"target": {"marker": 7}, "lost_after_s": 1.0}).status_code == 202
+    s = wait_track(c, "ptu2", ("tracking",))
+    assert s["state"] == "tracking" and s["model"] == "nominal"
+    s = wait_track(c, "ptu2", ("lost", "stopped"), timeout=12.0)
+    assert s["state"] == "lost" and "no detection" in s["reason"], s["reason"]
+    assert s["rate_deg_s"] == {"pan": 0.0, "tilt": 0.0}
+    pan = ptu2.sim.head.steps()[0]
+    assert PAN_LIMITS["ptu2"] - 40 <= abs(pan) <= PAN_LIMITS["ptu2"], f"the head gave up at {pan} steps, not at its limit"
+    time.sleep(0.3)
+    assert not ptu2.sim.head.moving()
+    states = [e["state"] for e in live.track_events if e["track"] == s["id"]]
+    assert states == ["acquiring", "tracking", "lost"], states
+
+
+def _pursuing(live, rig):
+    c = live.client
+    rig.sim.set_targets([rig.crossing(10.0, -10.0, 18.0, start_s=0.3)])
+    assert c.post("/heads/ptu1/track", json={"target": {"marker": 7}}).status_code == 202
+    assert wait_track(c, "ptu1", ("tracking",))["state"] == "tracking"
+    end = time.monotonic() + 5
+    while not rig.sim.head.moving() and time.monotonic() < end:
+        time.sleep(0.02)
+    assert rig.sim.head.moving(), "the head never started to follow"
+
+
+def _still_for(rig, seconds: float) -> bool:
+    p0 = rig.sim.head.steps()
+    time.sleep(seconds)
+    return not rig.sim.head.moving() and np.allclose(rig.sim.head.steps(), p0)
+
+
+def test_a_halt_ends_the_track_mid_pursuit(live, ptu1):
+    _pursuing(live, ptu1)
+    assert live.client.post("/heads/ptu1/halt").status_code in (200, 202)
+    s = wait_track(live.client, "ptu1", ("stopped", "lost"), timeout=1.0)
+    assert s["state"] == "stopped" and s["reason"] == "halt", s
+    time.sleep(0.2)                       # the head decelerates
+    assert _still_for(ptu1, 0.8), "the head moved again after the halt"
+
+
+def test_a_newer_move_from_another_door_ends_the_track(live, ptu1):
+    _pursuing(live, ptu1)
+    r = live.client.post("/heads/ptu1/move", json={"pan_steps": -200, "tilt_steps": 0})
+    assert r.status_code == 202
+    s = wait_track(live.client, "ptu1", ("stopped", "lost"), timeout=1.0)
+    assert s["state"] == "stopped" and s["reason"].startswith("superseded"), s
+    live.wait_idle("ptu1")
+    assert np.allclose(ptu1.sim.head.steps(), (-200, 0), atol=1), "the track moved the head after the newer move"
+    assert _still_for(ptu1, 0.5)
+
+
+def _follow_external(live, rig, latency_s: float, stamp_exposure: bool, seconds: float) -> list[float]:
+    """Post the target's true pixel at 10 Hz, ``latency_s`` after each exposure, stamped with the exposure
+    (or, ``stamp_exposure`` False, with the time it is posted); returns the true errors from the hold pixel."""
+    c = live.client
+    target = rig.crossing(10.0, -12.0, 16.0, start_s=0.5)
+    rig.sim.set_targets([target])
+    assert c.post("/heads/ptu1/track", json={"target": "external"}).status_code == 202
+    hold = np.asarray(rig.model.principal_point)
+    stop = threading.Event()
+    pending: list = []
+
+    def detector():
+        import httpx
+        with httpx.Client(base_url=c.base_url, timeout=5) as post:
+            nxt = time.monotonic()
+            while not stop.is_set():
+                now = time.monotonic()
+                if now >= nxt:
+                    world = rig.sim.targets.positions(now)[0]["world"]
+                    pending.append((now, rig.true_pixel(world, now)))
+                    nxt += 0.1
+                while pending and pending[0][0] + latency_s <= time.monotonic():
+                    t_exp, px = pending.pop(0)
+                    stamp = time.time() - (time.monotonic() - t_exp) if stamp_exposure else time.time()
+                    post.post("/heads/ptu1/track/detections", json={"time": stamp, "pixel": [float(v) for v in px]})
+                time.sleep(0.01)
+    th = threading.Thread(target=detector, daemon=True)
+    th.start()
+    errors = []
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            if time.monotonic() - t0 > 1.5:
+                now = time.monotonic()
+                errors.append(float(np.linalg.norm(rig.true_pixel(rig.sim.targets.positions(now)[0]["world"], now)
+                                                   - hold)))
+            time.sleep(0.05)
+    finally:
+        stop.set()
+        th.join(2)
+    assert c.get("/heads/ptu1/track").json()["state"] == "tracking"
+    c.delete("/heads/ptu1/track")
+    return errors
+
+
+def test_external_detections_with_a_known_latency_are_compensated(live, ptu1):
+    compensated = _follow_external(live, ptu1, 0.25, True, 3.3)
+    live.client.post("/heads/ptu1/move", json={"pan_deg": 0, "tilt_deg": 0})
+    live.wait_idle("ptu1")
+    naive = _follow_external(live, ptu1, 0.25, False, 3.3)
+    rms = [math.sqrt(np.mean(np.square(e))) for e in (compensated, naive)]
+    # at 10 deg/s a quarter second is 2.5 degrees (~24 px): stamped with the exposure it is taken out
+    assert rms[0] < 8.0 and rms[1] > 1.5 * rms[0], rms
+
+
+def test_without_a_calibration_the_nominal_lens_is_used_and_said(live, ptu2):
+    """ptu2 has no calibration: a still target right of centre is brought to the centre through the
+    nominal lens (60 degrees across), and the state says where its bearings come from."""
+    c, rig = live.client, ptu2
+    world = rig.point_at(-9.0)
+    r = c.post("/heads/ptu2/track", json={"target": "external"})
+    assert r.status_code == 202
+    try:
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            now = time.monotonic()
+            px = rig.true_pixel(world, now)
+            c.post("/heads/ptu2/track/detections", json={"time": time.time(), "pixel": [float(v) for v in px]})
+            time.sleep(0.1)
+        s = c.get("/heads/ptu2/track").json()
+        assert s["state"] == "tracking" and s["model"] == "nominal" and "calibrat" in s["note"], (s["reason"], s["model"])
+        hold = np.array(s["hold_pixel"])
+        assert np.allclose(hold, [319.5, 239.5])
+        assert np.linalg.norm(rig.true_pixel(world) - hold) < 15.0
+    finally:
+        c.delete("/heads/ptu2/track")
+
+
+def test_bad_track_bodies_are_refused_by_name(live):
+    c = live.client
+    for body, where in (({"target": {"marker": -1}}, "marker"), ({"target": "everything"}, "target"),
+                        ({"target": {"marker": 7}, "lost_after_s": 0}, "lost_after_s"),
+                        ({"target": {"marker": 7}, "hold_pixel": [1]}, "hold_pixel")):
+        r = c.post("/heads/ptu1/track", json=body)
+        assert r.status_code == 422 and where in r.text, (body, r.text)
+    r = c.post("/heads/ptu1/track", json={"target": {"pixel": [100, 100]}})
+    assert r.status_code == 422 and "not built yet" in r.json()["detail"]
+    assert c.post("/heads/ptu1/track/detections", json={"time": time.time()}).status_code == 422
+    assert c.get("/heads/nope/track").status_code == 404
