@@ -23,10 +23,11 @@ with the target out of view, mean lag in degrees, and exposure -> command (p99: 
 computation, measured, plus the wire). Targets at 20 deg/s: RMS below 1 % of the width, no frame
 lost, 5x below stop-and-go, within 1.5x of the oracle.
 
-    .venv/bin/python bench/tracking.py [--seconds 5] [--plot bench/tracking.png]
+    .venv/bin/python bench/tracking.py [--seconds 5] [--plot bench/tracking.png] [--service]
 
-This bench runs the controller on the simulator's axis model, not through the service: the service's
-track command (issue 21) is still to come.
+This runs the controller on the simulator's axis model on a virtual clock; ``--service`` also runs the
+service's own track command through the real service and simulator, wall clock, rendered frames
+(``bench/tracking_service.py``), beside a stop-and-go client of the same service.
 """
 
 from __future__ import annotations
@@ -203,6 +204,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--plot", type=Path, default=None, help="a PNG of pixel error over time for the 20 deg/s case")
+    ap.add_argument("--service", action="store_true",
+                    help="also through the real service and simulator (wall clock: about a minute)")
     args = ap.parse_args(argv)
     rig = load_rig(ROOT / "drivers" / "sim" / "rigs" / "ptu-d46.toml")
     print(f"tracking: {rig.head.protocol} rig {rig.camera.width}x{rig.camera.height}, {FPS:g} fps, latency "
@@ -244,6 +247,10 @@ def main(argv=None) -> int:
         fig.tight_layout()
         fig.savefig(args.plot, dpi=110)
         print(f"  plot: {args.plot}")
+    if args.service:
+        sys.path.insert(0, str(ROOT / "bench"))
+        import tracking_service
+        tracking_service.main()
     return 0 if ok else 1
 
 

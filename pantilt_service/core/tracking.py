@@ -97,6 +97,9 @@ class Tracker:
         self._roi = None                      # (u, v, side) of the marker's last sighting
         self._frame_seq = 0
         self._min_speed = [0.0, 0.0]          # steps/s per axis: learnt from the unit's refusals
+        self._fresh: float | None = None      # the exposure of a detection no command has acted on yet
+        #: seconds from a frame's exposure to the first command on the wire that acted on it (the newest 2000)
+        self.exposure_to_command: collections.deque[float] = collections.deque(maxlen=2000)
 
     # -- what the core calls ---------------------------------------------------------------------
     def start(self) -> None:
@@ -256,6 +259,7 @@ class Tracker:
             return
         for f, z in zip(self.filters, req):
             f.update(t_exp, z)
+        self._fresh = t_exp
         now = time.monotonic()
         first = self.last_seen is None
         self.last_seen = now
@@ -324,6 +328,9 @@ class Tracker:
             self.seq = res["move_seq"]
         self.sent_any = True
         self.last_v, self.last_sent = tuple(v), time.monotonic()
+        if self._fresh is not None:
+            self.exposure_to_command.append(self.last_sent - self._fresh)
+            self._fresh = None
         a = self.angles
         with self._lock:
             self._state["rate_deg_s"] = {
