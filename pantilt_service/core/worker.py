@@ -61,6 +61,7 @@ class _Cmd:
     future: concurrent.futures.Future
     is_move: bool = False
     epoch: int = 0          # the worker's halt count when it was queued
+    unless_moved: int | None = None   # a follower's: only while the newest move sent is still this one
 
     @property
     def moves(self) -> bool:
@@ -286,7 +287,9 @@ class HeadWorker(Polling):
         with self._cond:
             if self._moves_sent != move_seq or any(c.moves for c in self._queue):
                 raise Superseded("a newer move came from elsewhere")
-            return self.submit(kind, *args)
+            fut = self.submit(kind, *args)
+            self._queue[-1].unless_moved = move_seq   # checked again when it is taken off the queue
+            return fut
 
     def run(self, kind: str, *args, owner: str | None = None, timeout: float = COMMAND_WAIT_S):
         """``submit`` and wait (for threads other than the event loop)."""
@@ -426,6 +429,9 @@ class HeadWorker(Polling):
             self._cmd_epoch = cmd.epoch
             if cmd.moves:
                 self._check_not_halted()
+            if cmd.unless_moved is not None and cmd.unless_moved != self._moves_sent:
+                # another move was taken off the queue before this one and went out: it is the newer
+                raise Superseded("a newer move came from elsewhere")
             if not self._unit_ready:
                 self._connect()
                 if not self._unit_ready:

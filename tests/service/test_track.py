@@ -19,6 +19,7 @@ import pytest
 from drivers.sim.simulator import Simulator
 from pantilt_service.app import create_app
 from pantilt_service.config import Config, HeadConfig, ServerConfig, SoftLimits
+from pantilt_service.core.errors import Superseded
 from tests.service.conftest import Live, truth_result
 from tests.small_rigs import small_rig
 
@@ -291,3 +292,21 @@ def test_bad_track_bodies_are_refused_by_name(live):
     assert r.status_code == 422 and "not built yet" in r.json()["detail"]
     assert c.post("/heads/ptu1/track/detections", json={"time": time.time()}).status_code == 422
     assert c.get("/heads/nope/track").status_code == 404
+
+
+def test_a_followers_move_never_replaces_one_taken_off_the_queue_before_it(live, ptu1):
+    """The race a newer move could lose: another door's move taken off the queue (held at the port) when a
+    track's velocity is queued behind it. The velocity is refused when its turn comes; the move stands."""
+    w = live.service.worker("ptu1")
+    with w.unit.exchange():                       # the port is busy: the worker stalls inside the next move
+        seq = w.moves_sent
+        other = w.submit("move_to", 150, 0)
+        time.sleep(0.3)                           # the worker has taken it and waits for the port
+        mine = w.submit_unless_moved(seq, "velocity", 300.0, 0.0, 0.5)
+    other.result(5)
+    with pytest.raises(Superseded):
+        mine.result(5)
+    live.wait_idle("ptu1")
+    assert np.allclose(ptu1.sim.head.steps(), (150, 0), atol=1)
+    with pytest.raises(Superseded):               # and once a newer move went out, at once
+        w.submit_unless_moved(seq, "velocity", 300.0, 0.0, 0.5)
