@@ -7,7 +7,6 @@ from typing import Literal, Union
 from pydantic import BaseModel, Field, field_validator
 
 from ..core.commands import Track, TrackDetection
-from ..core.errors import Unsupported
 from ..schemas import StrictIn
 
 PIXEL = Field(min_length=2, max_length=2, description="[u, v] pixels")
@@ -46,8 +45,8 @@ class TrackIn(StrictIn):
     def command(self) -> Track:
         hold = None if self.hold_pixel is None else tuple(self.hold_pixel)
         if isinstance(self.target, PixelTarget):
-            raise Unsupported("following a clicked region by its appearance is not built yet; track a marker "
-                              "({\"marker\": N}) or an \"external\" target")
+            return Track(source="pixel", pixel=tuple(self.target.pixel), size_px=self.target.size_px, hold_pixel=hold,
+                         lost_after_s=self.lost_after_s)
         if self.target == "external":
             return Track(source="external", hold_pixel=hold, lost_after_s=self.lost_after_s)
         return Track(source="marker", marker=self.target.marker, hold_pixel=hold, lost_after_s=self.lost_after_s)
@@ -78,7 +77,7 @@ class TrackOut(BaseModel):
     error_px: float | None = Field(description="its distance from the hold pixel then")
     rate_deg_s: Rates = Field(description="the head's commanded rate")
     since: str = Field(description="when the state began")
-    source: Literal["marker", "external"]
+    source: Literal["marker", "external", "pixel"]
     marker: int | None
     hold_pixel: list[float] | None
     model: Literal["calibration", "nominal"] | None = Field(

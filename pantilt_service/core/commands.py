@@ -432,13 +432,14 @@ def _pixel(name: str, v) -> None:
             raise ConfigError(f"{name} must be pixels of magnitude <= 1e6, not {v!r}", name)
 
 
-TRACK_SOURCES = ("marker", "external")
+TRACK_SOURCES = ("marker", "external", "pixel")
 
 
 @dataclass(frozen=True)
 class Track:
     """Follow a moving target (spec section 12): ArUco marker ``marker`` found in the head's own frames
-    (``source="marker"``), or the detections posted for it (``source="external"``, :class:`TrackDetection`).
+    (``source="marker"``), or the detections posted for it (``source="external"``, :class:`TrackDetection`);
+    ``source="pixel"``: what is at ``pixel`` (``size_px`` across) followed by its appearance (not built yet).
 
     ``hold_pixel``: where in the image to keep it (None: the principal point); ``lost_after_s``: with no
     detection for this long the track ends ``lost`` with the head at rest. Any newer move or a halt ends it.
@@ -447,6 +448,8 @@ class Track:
     marker: int | None = None
     hold_pixel: tuple[float, float] | None = None
     lost_after_s: float = 3.0
+    pixel: tuple[float, float] | None = None
+    size_px: float = 64.0
 
     def __post_init__(self):
         if self.source not in TRACK_SOURCES:
@@ -457,7 +460,13 @@ class Track:
                 raise ConfigError(f"marker must be an ArUco marker id (a whole number 0..999), not {self.marker!r}",
                                   "marker")
         elif self.marker is not None:
-            raise ConfigError("an external target has no marker id", "marker")
+            raise ConfigError(f"a{'n external' if self.source == 'external' else ' pixel'} target has no marker id",
+                              "marker")
+        if self.source == "pixel":
+            _pixel("pixel", self.pixel)
+            _finite("size_px", self.size_px)
+            if not 0 < self.size_px <= 2000:
+                raise ConfigError(f"size_px must be in (0, 2000] pixels, not {self.size_px!r}", "size_px")
         if self.hold_pixel is not None:
             _pixel("hold_pixel", self.hold_pixel)
         _finite("lost_after_s", self.lost_after_s)

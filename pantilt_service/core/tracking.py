@@ -37,7 +37,7 @@ from pantilt_service.store import now_iso
 from . import commands as C
 from . import nominal
 from .angles import Angles
-from .errors import LimitError, NoCalibration, NotFound, PanTiltError, Superseded, UnavailableError
+from .errors import LimitError, NoCalibration, NotFound, PanTiltError, Superseded, UnavailableError, Unsupported
 from .outcomes import TrackOutcome
 from .worker import ARRIVAL
 
@@ -428,6 +428,9 @@ class TrackCommands:
     """Mixed into :class:`~pantilt_service.core.control.Control`: ``Track``, ``StopTrack``, ``TrackDetection``."""
 
     async def _track(self, w, cmd: C.Track, who, meta) -> TrackOutcome:
+        if cmd.source == "pixel":
+            raise Unsupported("following a clicked region by its appearance is not built yet; track a marker "
+                              "({\"marker\": N}) or an \"external\" target")
         w.check_lease(None)
         if not w.state().connected:
             raise UnavailableError(f"head {w.id} is not connected ({w.state().error})")

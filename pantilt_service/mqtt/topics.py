@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from calibration.errors import ConfigError
 
 #: the command verbs; a verb beyond these is refused in its reply
-VERBS = ("move", "halt", "home", "velocity", "preset", "point", "center")
+VERBS = ("move", "halt", "home", "velocity", "preset", "point", "center", "track")
 
 
 def check_name(value: str, what: str) -> str:

@@ -96,6 +96,18 @@ def command_for(verb: str, body: dict, rid=None):
     if verb == "center":
         b = _validate(CenterIn, body, rid)
         return C.Center(tuple(b.pixel), b.depth, move=b.move)
+    if verb == "track":      # spec section 12: the REST bodies, an "action" for the other two routes
+        from ..api.track_schemas import DetectionIn, TrackIn
+        body = dict(body)
+        action = body.pop("action", "start")
+        if action == "start":
+            return _validate(TrackIn, body, rid).command()
+        if action == "stop":
+            _validate(Empty, body, rid)
+            return C.StopTrack()
+        if action == "detection":
+            return _validate(DetectionIn, body, rid).command()
+        raise Refused("validation", f"action must be 'start' (the default), 'stop' or 'detection', not {action!r}", rid)
     if verb == "preset":
         body = dict(body)
         action = body.pop("action", "goto")
@@ -197,7 +209,7 @@ def ok_status(command) -> int:
         return 200
     if isinstance(command, C.SavePreset):
         return 201
-    if isinstance(command, C.DeletePreset):
+    if isinstance(command, (C.DeletePreset, C.StopTrack)):
         return 200
     return 202
 
