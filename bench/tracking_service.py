@@ -15,7 +15,7 @@ Figures per case, from the truth (the simulator's target and head, sampled at 25
 from images): RMS and max distance from the hold pixel as a fraction of the image width (samples with
 the target in view), samples with it out of view, mean lag in degrees (the target's bearing minus the
 head's, both at the sample), and for ours the p99 from a frame's exposure to the command it caused
-on the wire (the tracker's own record). The camera's frame rate is what the renderer manages on this
+on the wire (the tracker's own record; p50 beside it). The camera's frame rate is what the renderer manages on this
 machine (a few frames a second on a busy 2-core host), so these figures are far from the axis-model
 run's 25 fps: they measure this machine as much as the controller.
 """
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import tempfile
 import threading
 import time
@@ -170,6 +171,7 @@ def run_case(svc, sim, rig, rate: float, kind: str, seconds: float) -> dict:
             "max": float(np.max(seen)) / w if len(seen) else float("nan"), "out": int(np.sum(~np.isfinite(e))),
             "samples": len(e), "lag": float(np.mean(lag)) if len(lag) else float("nan"),
             "to_command_ms": 1000 * float(np.percentile(to_cmd, 99)) if to_cmd else float("nan"),
+            "to_command_p50_ms": 1000 * float(np.percentile(to_cmd, 50)) if to_cmd else float("nan"),
             "fps": (tracker.view()["detections"] / (1.0 + seconds)) if tracker is not None else float("nan")}
 
 
@@ -182,15 +184,16 @@ def main(rates=(5.0, 10.0, 20.0), seconds: float = 3.0) -> list[tuple]:
         try:
             print(f"through the service: {rig.head.protocol} rig {rig.camera.width}x{rig.camera.height} at 9600 baud, "
                   f"the simulator's HTTP camera, a marker {DISTANCE} m away, {seconds:g} s crossings, "
-                  "figures from 1 s after it set off")
+                  "figures from 1 s after it set off; load average %.1f (2 cores)" % os.getloadavg()[0])
             print(f"  {'target':<10} {'controller':<12} {'RMS %w':>7} {'max %w':>7} {'out':>9} {'lag deg':>8} "
-                  f"{'exp->cmd p99 ms':>16} {'frames/s':>9}")
+                  f"{'exp->cmd p50/p99 ms':>20} {'frames/s':>9}")
             for rate in rates:
                 res = {k: run_case(svc, sim, rig, rate, k, seconds) for k in ("ours", "stop-and-go")}
                 for kind, r in res.items():
                     rows.append((rate, kind, r))
                     print(f"  {f'{rate:g} deg/s':<10} {kind:<12} {100 * r['rms']:7.3f} {100 * r['max']:7.3f} "
-                          f"{r['out']:>4}/{r['samples']:<4} {r['lag']:8.3f} {r['to_command_ms']:16.1f} {r['fps']:9.1f}")
+                          f"{r['out']:>4}/{r['samples']:<4} {r['lag']:8.3f} {r['to_command_p50_ms']:9.0f}/{r['to_command_ms']:<10.0f} {r['fps']:9.1f}"
+                          f"   load {os.getloadavg()[0]:.0f}")
         finally:
             svc.stop()
     return rows

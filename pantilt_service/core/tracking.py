@@ -437,8 +437,8 @@ class TrackCommands:
         arrival = ARRIVAL.get()
         epoch = arrival[1] if arrival is not None and arrival[0] == w.id else w.halt_count
         loop = asyncio.get_running_loop()
-        # stopping a head's earlier track waits for its thread: off the loop
-        t = await loop.run_in_executor(self._safety, self.trackers.start, w, cmd, who, meta.origin, epoch)
+        # stopping a head's earlier track waits for its thread: off the loop, and off the halts' executor
+        t = await loop.run_in_executor(None, self.trackers.start, w, cmd, who, meta.origin, epoch)
         await self._record(who, w.id, "track", {"track": t.id, "source": cmd.source, "marker": cmd.marker,
                                                 "hold_pixel": None if cmd.hold_pixel is None else list(cmd.hold_pixel),
                                                 "lost_after_s": cmd.lost_after_s}, meta)
@@ -446,7 +446,7 @@ class TrackCommands:
 
     async def _stop_track(self, w, cmd: C.StopTrack, who, meta) -> TrackOutcome:
         loop = asyncio.get_running_loop()
-        t = await loop.run_in_executor(self._safety, self.trackers.stop, w.id, "stopped")
+        t = await loop.run_in_executor(None, self.trackers.stop, w.id, "stopped")
         await self._record(who, w.id, "track_stop", {"track": t.id}, meta)
         return TrackOutcome(t.view())
 
