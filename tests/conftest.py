@@ -44,6 +44,7 @@ TIMING_MODULES = {
     "tests.mqtt.test_holes",
     "tests.mqtt.test_resilience",
     "tests.mqtt.test_safety",
+    "tests.mqtt.test_track",
     "tests.onvif.test_auth",
     "tests.onvif.test_client",
     "tests.onvif.test_discovery",
@@ -60,6 +61,7 @@ TIMING_MODULES = {
     "tests.service.test_misuse",
     "tests.service.test_shared_work",
     "tests.service.test_slow_clients",
+    "tests.service.test_track",
     "tests.service.test_velocity_limits",
     "tests.service.test_verification",   # waits (25 CPU-s in minutes), on a camera that answers within 5 s
     "tests.service.test_video",
