@@ -37,7 +37,7 @@ from pantilt_service.store import now_iso
 from . import commands as C
 from . import nominal
 from .angles import Angles
-from .errors import LimitError, NoCalibration, NotFound, PanTiltError, Superseded, UnavailableError, Unsupported
+from .errors import ConfigError, LimitError, NoCalibration, NotFound, PanTiltError, Superseded, UnavailableError, Unsupported
 from .outcomes import TrackOutcome
 from .worker import ARRIVAL
 
@@ -126,8 +126,8 @@ class Tracker:
     def detection(self, cmd: C.TrackDetection) -> None:
         """An external detection: the frame exposed at ``cmd.time`` (Unix s) showed the target at its centre."""
         if self.cmd.source != "external":
-            raise UnavailableError(f"track {self.id} follows marker {self.cmd.marker} in the head's own frames; "
-                                   "detections are for a track of an \"external\" target")
+            raise ConfigError(f"track {self.id} follows marker {self.cmd.marker} in the head's own frames; "
+                              "detections are for a track of an \"external\" target", "target")
         t_mono = time.monotonic() - (time.time() - float(cmd.time))
         self._external.append((t_mono, np.asarray(cmd.centre, float)))
         self._have_external.set()

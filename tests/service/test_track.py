@@ -295,6 +295,11 @@ def test_bad_track_bodies_are_refused_by_name(live):
     r = c.post("/heads/ptu1/track", json={"target": {"pixel": [100, 100]}})
     assert r.status_code == 422 and "not built yet" in r.json()["detail"]
     assert c.post("/heads/ptu1/track/detections", json={"time": time.time()}).status_code == 422
+    # a detection for a marker track is refused, naming why
+    assert c.post("/heads/ptu2/track", json={"target": {"marker": 7}}).status_code == 202
+    r = c.post("/heads/ptu2/track/detections", json={"time": time.time(), "pixel": [10, 10]})
+    assert r.status_code == 422 and "external" in r.json()["detail"], r.text
+    assert c.delete("/heads/ptu2/track").json()["state"] == "stopped"
     assert c.get("/heads/nope/track").status_code == 404
 
 
