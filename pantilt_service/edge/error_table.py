@@ -72,11 +72,12 @@ TABLE: dict[str, Wire] = {
     # refusals a door makes before the core sees anything
     "validation": _w(422, "Sender", (_ARG,), "invalid"),
     "invalid_json": _w(400, "Sender", (_ARG,), "protocol"),
-    "too_large": _w(413, "Sender", (_ARG, "ter:TooLarge"), "invalid", soap_http=413),
+    # ONVIF's generic fault for a message it won't take (as ONVIF clients have seen it from this device)
+    "too_large": _w(413, "Sender", ("ter:InvalidArgs",), "invalid", soap_http=413),
     "misdirected": _w(421, "Sender", ("ter:NotAuthorized",), "rejected", soap_http=421),
     "unknown_verb": _w(404, "Sender", ("ter:ActionNotSupported",), "not_implemented"),
     "method_not_allowed": _w(405, "Sender", ("ter:ActionNotSupported",), "not_implemented", soap_http=405),
-    "bad_request": _w(400, "Sender", (_ARG,), "invalid"),
+    "bad_request": _w(400, "Sender", ("ter:InvalidArgs",), "invalid"),
 }
 
 #: the kinds the core can raise (core/errors.py), and "internal" for a bug

@@ -71,7 +71,7 @@ class LoopbackHost:
         if scope["type"] == "websocket":
             return await send({"type": "websocket.close", "code": 4421})   # an HTTP 403 before accept
         shown = host.decode("latin-1")[:64].encode("ascii", "backslashreplace").decode()
-        await send_refusal(send, self.render, 421, "misdirected",
+        await send_refusal(send, self.render, "misdirected",
                            f"Host {shown!r} refused: without credentials this service answers only to loopback "
                            "names (localhost, 127.0.0.1, [::1]) or server.host / server.cors_origins, so a web page "
                            "whose name was rebound to this machine can't use it; configure credentials ([[tokens]], "
@@ -99,7 +99,7 @@ class SameOrigin:
             if origin is not None and not self._same(origin.decode("latin-1"), headers.get(b"host", b"")):
                 if kind == "websocket":
                     return await send({"type": "websocket.close", "code": 4403})   # an HTTP 403 before accept
-                return await send_refusal(send, self.render, 403, "forbidden",
+                return await send_refusal(send, self.render, "forbidden",
                                           "cross-origin request refused: without credentials this service only "
                                           "takes changes from its own origin (or server.cors_origins)")
         return await self.app(scope, receive, send)

@@ -45,7 +45,7 @@ class ContainBugs:
             if started:
                 raise
             log.exception("unhandled error on %s %s", scope.get("method"), scope.get("path"))
-            await send_refusal(send, self.render, 500, "internal", INTERNAL)
+            await send_refusal(send, self.render, "internal", INTERNAL)
 
 
 class CountResponses:
@@ -84,7 +84,7 @@ class BodyLimit:
                 if int(declared) > self.max_bytes:
                     return await self._refuse(send)
             except ValueError:
-                return await send_refusal(send, self.render, 400, "bad_request", "bad Content-Length")
+                return await send_refusal(send, self.render, "bad_request", "bad Content-Length")
         chunks, size, more = [], 0, True
         while more:
             msg = await receive()
@@ -108,4 +108,4 @@ class BodyLimit:
         return await self.app(scope, replay, send)
 
     async def _refuse(self, send):
-        await send_refusal(send, self.render, 413, "too_large", f"request body larger than {self.max_bytes} bytes")
+        await send_refusal(send, self.render, "too_large", f"request body larger than {self.max_bytes} bytes")

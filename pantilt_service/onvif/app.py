@@ -33,11 +33,12 @@ from ..core.errors import Forbidden
 from ..core.roles import require_role
 from ..edge import http as edge
 from ..edge.connections import over_limit
+from ..edge.error_table import wire
 from . import device as device_ops
 from . import media as media_ops
 from . import ptz as ptz_ops
-from .faults import SoapFault, fault_element, fault_for
-from .soap import MAX_REQUEST_BYTES, NS, Envelope, envelope, parse_envelope, text_of
+from .faults import SoapFault, fault_for, fault_of_kind
+from .soap import MAX_REQUEST_BYTES, NS, Envelope, envelope, fault_element, parse_envelope, text_of
 from .wsse import Authenticator, User
 
 log = logging.getLogger("pantilt.onvif")
@@ -94,8 +95,8 @@ class Call:
 
     def require(self, role: str) -> Principal:
         if self.who is None:
-            raise SoapFault("this operation needs a WS-UsernameToken (PasswordDigest) of an [[onvif.users]] entry",
-                            subcodes=("ter:NotAuthorized",), kind="unauthorized")
+            raise fault_of_kind("unauthorized", "this operation needs a WS-UsernameToken (PasswordDigest) of an "
+                                                "[[onvif.users]] entry")
         try:
             return require_role(self.who, role, f"user {self.who.name}")
         except Forbidden as e:
@@ -148,31 +149,29 @@ async def _read(request: Request, limit: int) -> bytes:
     if declared is not None:
         try:
             if int(declared) > limit:
-                raise SoapFault(f"the request is {int(declared)} bytes; this device takes at most {limit}",
-                                subcodes=("ter:InvalidArgs",), http_status=413)
+                raise fault_of_kind("too_large", f"the request is {int(declared)} bytes; this device takes at most "
+                                                 f"{limit}")
         except ValueError:
-            raise SoapFault("bad Content-Length", subcodes=("ter:InvalidArgs",)) from None
+            raise fault_of_kind("bad_request", "bad Content-Length") from None
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)
         if size > limit:
-            raise SoapFault(f"the request is larger than {limit} bytes", subcodes=("ter:InvalidArgs",),
-                            http_status=413)
+            raise fault_of_kind("too_large", f"the request is larger than {limit} bytes")
         chunks.append(chunk)
     return b"".join(chunks)
 
 
 STOP = (NS["tptz"], "Stop")
-# the edge's refusals (edge.refusal) as SOAP faults: (code, subcodes)
-EDGE_FAULTS = {"misdirected": ("Sender", ("ter:NotAuthorized",)), "forbidden": ("Sender", ("ter:NotAuthorized",)),
-               "too_large": ("Sender", ("ter:InvalidArgs",)), "bad_request": ("Sender", ("ter:InvalidArgs",))}
 
 
-def edge_refusal(status: int, kind: str, detail: str) -> tuple[str, bytes]:
-    """A refusal of the HTTP edge (a rebound Host, a foreign Origin, a bug) as this door's SOAP fault."""
-    code, subcodes = EDGE_FAULTS.get(kind, ("Receiver", ("ter:Action",)))
-    return CONTENT_TYPE, envelope(fault_element(SoapFault(detail, code=code, subcodes=subcodes, http_status=status,
-                                                          kind=kind)))
+def edge_refusal(kind: str, detail: str) -> tuple[int, str, bytes]:
+    """A refusal of the HTTP edge (a rebound Host, a foreign Origin, a bug) as this door's SOAP fault: the
+    one error table's row for ``kind`` (edge.error_table), as every other refusal of this door. The edge
+    refuses before any SOAP is read, so its HTTP status is the table's HTTP one (a foreign page gets the
+    403 REST gives it), where a refusal made reading the envelope has the SOAP binding's."""
+    f = fault_of_kind(kind, detail)
+    return wire(kind).http, CONTENT_TYPE, envelope(fault_element(f))
 
 
 def is_halt(method: bytes, path: bytes) -> bool:
@@ -205,10 +204,10 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
         client = request.client.host if request.client else None
         try:
             if not auth.required and not _loopback(client):
-                raise SoapFault("no [[onvif.users]] are configured, so this device serves only clients on its own "
-                                "machine", subcodes=("ter:NotAuthorized",), kind="forbidden")
+                raise fault_of_kind("forbidden", "no [[onvif.users]] are configured, so this device serves only "
+                                                 "clients on its own machine")
             if request.method != "POST":
-                raise SoapFault("SOAP requests are HTTP POSTs", subcodes=("ter:InvalidArgs",), http_status=405)
+                raise fault_of_kind("method_not_allowed", "SOAP requests are HTTP POSTs")
             env = parse_envelope(await _read(request, max_request_bytes), limit=max_request_bytes)
             key = (env.namespace, env.name)
             if over_limit(request.scope) and key != STOP:

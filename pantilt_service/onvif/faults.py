@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import logging
 
-from lxml import etree
-
 log = logging.getLogger("pantilt.onvif")
 
 
@@ -35,6 +33,14 @@ class SoapFault(Exception):
 
     def __repr__(self) -> str:
         return f"SoapFault({self.code}/{'/'.join(self.subcodes)}: {self.reason!r})"
+
+
+def fault_of_kind(kind: str, reason: str) -> SoapFault:
+    """The fault of a refusal this door (or the HTTP edge in front of it) makes before the core sees
+    anything: a body too large, a GET, a rebound Host, as the one error table's row for ``kind``."""
+    from ..edge.error_table import wire
+    w = wire(kind)
+    return SoapFault(reason, code=w.soap_code, subcodes=w.soap_subcodes, http_status=w.soap_http, kind=kind)
 
 
 def fault_for(e: BaseException, *, limit: str | None = None, not_found: str | None = None) -> SoapFault:
@@ -56,20 +62,3 @@ def fault_for(e: BaseException, *, limit: str | None = None, not_found: str | No
     if kind == "internal":
         log.error("onvif: unexpected error", exc_info=e)
     return SoapFault(detail_of(e, kind), code=w.soap_code, subcodes=subcodes, http_status=w.soap_http, kind=kind)
-
-
-def fault_element(f: SoapFault) -> etree._Element:
-    """The ``s:Fault`` element of ``f`` (SOAP 1.2 part 1, 5.4)."""
-    from .soap import el
-    code = el("s:Code", el("s:Value", text=f"s:{f.code}"))
-    parent = code
-    for sub in f.subcodes:
-        s = el("s:Subcode", el("s:Value", text=sub))
-        parent.append(s)
-        parent = s
-    text = el("s:Text", text=f.reason)
-    text.set("{http://www.w3.org/XML/1998/namespace}lang", "en")
-    fault = el("s:Fault", code, el("s:Reason", text))
-    if f.kind:
-        fault.append(el("s:Detail", el("pt:Error", text=f.kind)))
-    return fault

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from lxml import etree
 
-from .faults import SoapFault
+from .faults import SoapFault, fault_of_kind
 
 MAX_REQUEST_BYTES = 64 * 1024
 
@@ -51,8 +51,7 @@ def _parser() -> etree.XMLParser:
 def parse_xml(data: bytes, *, limit: int = MAX_REQUEST_BYTES) -> etree._Element:
     """The root element of ``data``, or a Sender fault saying why it isn't acceptable XML."""
     if len(data) > limit:
-        raise SoapFault(f"the request is {len(data)} bytes; this device takes at most {limit}",
-                        subcodes=("ter:InvalidArgs",), http_status=413)
+        raise fault_of_kind("too_large", f"the request is {len(data)} bytes; this device takes at most {limit}")
     if not data.strip():
         raise SoapFault("the request body is empty; send a SOAP 1.2 envelope", subcodes=("ter:WellFormed",))
     if b"<!DOCTYPE" in data or b"<!ENTITY" in data:   # the common (UTF-8) case, said plainly; docinfo below for the rest
@@ -220,3 +219,19 @@ def parse_float(s: str | None, what: str) -> float:
     if not math.isfinite(v):
         raise SoapFault(f"{what} must be a finite number, not {s[:32]!r}", subcodes=("ter:InvalidArgVal",))
     return v
+
+
+def fault_element(f: SoapFault) -> etree._Element:
+    """The ``s:Fault`` element of ``f`` (SOAP 1.2 part 1, 5.4)."""
+    code = el("s:Code", el("s:Value", text=f"s:{f.code}"))
+    parent = code
+    for sub in f.subcodes:
+        s = el("s:Subcode", el("s:Value", text=sub))
+        parent.append(s)
+        parent = s
+    text = el("s:Text", text=f.reason)
+    text.set("{http://www.w3.org/XML/1998/namespace}lang", "en")
+    fault = el("s:Fault", code, el("s:Reason", text))
+    if f.kind:
+        fault.append(el("s:Detail", el("pt:Error", text=f.kind)))
+    return fault

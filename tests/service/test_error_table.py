@@ -67,6 +67,43 @@ def test_the_doors_own_kinds_are_mapped_too():
     assert wire("no such kind") == TABLE["internal"]
 
 
+def _table_kinds():
+    from pantilt_service.edge.error_table import TABLE
+    return sorted(TABLE)
+
+
+@pytest.mark.parametrize("kind", _table_kinds())
+def test_every_kind_in_the_table_renders_as_its_row_on_every_door(kind):
+    """Every row, the doors' own kinds too (a rebound Host, a body too large, a GET to a SOAP endpoint), is
+    what each door's renderer sends: REST's and the fleet's JSON, ONVIF's SOAP fault (the HTTP edge in front
+    of ONVIF renders through it), an MQTT reply and rotctld's RPRT. ONVIF once kept a small table of its
+    own for the edge's refusals, whose subcodes and statuses were not the table's."""
+    import json
+
+    from lxml import etree
+
+    from pantilt_service.edge.error_table import TABLE
+    from pantilt_service.edge.refusal import json_refusal
+    from pantilt_service.mqtt.wire import refusal as mqtt_refusal
+    from pantilt_service.onvif.app import edge_refusal
+    from pantilt_service.onvif.faults import fault_of_kind
+    from pantilt_service.rotctld import protocol as rotctld
+    row = TABLE[kind]
+    status, content_type, body = json_refusal(kind, "why")
+    assert (status, content_type, json.loads(body)) == (row.http, "application/json", {"detail": "why", "error": kind})
+    status, content_type, body = edge_refusal(kind, "why")
+    root = etree.fromstring(body)
+    assert content_type.startswith("application/soap+xml")
+    assert status == row.http                 # the HTTP edge refuses before any SOAP is read
+    assert fault_of_kind(kind, "why").http_status == row.soap_http   # what ONVIF refuses reading the envelope
+    assert fault_codes(root) == [row.soap_code] + [s.split(":")[-1] for s in row.soap_subcodes]
+    assert root.findtext("s:Body/s:Fault/s:Detail/pt:Error", namespaces=NS) == kind
+    assert root.findtext("s:Body/s:Fault/s:Reason/s:Text", namespaces=NS) == "why"
+    assert mqtt_refusal(kind, "why") == (row.mqtt, {"detail": "why", "error": kind})
+    assert rotctld.reply(None, code=rotctld.RPRT[row.rotctld]) == f"RPRT {rotctld.RPRT[row.rotctld]}\n".encode()
+    assert rotctld.RPRT[row.rotctld] < 0
+
+
 # -- a full disk under a real request on each door ----------------------------------------------------
 
 class FullDisk:
