@@ -41,8 +41,11 @@ class Core:
 
 
 def build_core(config: Config, *, store_path: str | Path | None = None, unit_factory=None,
-               camera_factory=None) -> Core:
-    """The core for ``config``, its database at ``store_path`` (default ``config.server.database``); not started."""
+               camera_factory=None, stop_found_moving: bool = True) -> Core:
+    """The core for ``config``, its database at ``store_path`` (default ``config.server.database``); not started.
+
+    ``stop_found_moving=False``: a head found moving at connect is left alone (an attended command's,
+    the CLI's: a head someone else set moving is theirs)."""
     from .core.control import Control
     from .core.service import Service
     from .metrics import Metrics
@@ -50,7 +53,8 @@ def build_core(config: Config, *, store_path: str | Path | None = None, unit_fac
     metrics = Metrics()
     store = Store(store_path if store_path is not None else config.server.database,
                   on_audit_failure=lambda e: metrics.audit_failures.inc())
-    service = Service(config, store, metrics=metrics, unit_factory=unit_factory, camera_factory=camera_factory)
+    service = Service(config, store, metrics=metrics, unit_factory=unit_factory, camera_factory=camera_factory,
+                      stop_found_moving=stop_found_moving)
     if store.interrupted:
         log.warning("runs interrupted by the last shutdown: %s", ", ".join(store.interrupted))
     return Core(config, store, metrics, service, Control(service))

@@ -47,7 +47,7 @@ def run(args) -> int:
     from ..config import load_config
     from ..core.commands import StartRun
     from ..core.errors import CalibrationError
-    from ..core.local import CLI_META, cli_principal, local_control
+    from .local import CLI_META, cli_principal, local_core
 
     config = load_config(args.config)
     head = config.head(args.head)
@@ -91,7 +91,8 @@ def run(args) -> int:
         bar.refresh()
 
     try:
-        with local_control(config, head.id) as (control, service):
+        with local_core(config, head.id) as core:
+            control, service = core.control, core.service
             kept = None
             if intrinsics is not None:   # the run keeps a stored calibration's intrinsics: store the file's,
                 # through the checks REST's upload makes (another head's camera is not this one's)

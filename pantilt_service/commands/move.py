@@ -47,14 +47,15 @@ def axes(args):
 def run(args) -> int:
     from ..config import load_config
     from ..core.commands import Move
-    from ..core.local import CLI_META, cli_principal, local_control
+    from .local import CLI_META, cli_principal, local_core
 
     config = load_config(args.config)
     head = config.head(args.head)
     if not args.timeout > 0:
         raise ConfigError("--timeout must be positive", "timeout")
     pan_axis, tilt_axis = axes(args)
-    with local_control(config, head.id) as (control, service):
+    with local_core(config, head.id) as core:
+        control, service = core.control, core.service
         w = service.worker(head.id)
         # the same rules as the service's: degrees, the limits (the unit's within the configured ones)
         out = control.execute_sync(head.id, Move(pan_axis, tilt_axis, relative=args.relative), cli_principal(),

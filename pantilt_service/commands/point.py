@@ -34,7 +34,7 @@ def run(args) -> int:
 
     from ..config import load_config
     from ..core.commands import Point
-    from ..core.local import CLI_META, cli_principal, local_control
+    from .local import CLI_META, cli_principal, local_core
 
     config = load_config(args.config)
     head = config.head(args.head)
@@ -47,7 +47,8 @@ def run(args) -> int:
     result = read_result(args.calibration)
 
     cmd = Point(tuple(args.world), None if args.pixel is None else tuple(args.pixel), move=not args.dry_run)
-    with local_control(config, head.id) as (control, service):
+    with local_core(config, head.id) as core:
+        control, service = core.control, core.service
         w = service.worker(head.id)
         # the file's calibration is the one the core points with (within the limits the service keeps to),
         # through the checks REST's upload makes

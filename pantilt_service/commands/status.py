@@ -14,11 +14,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from ..config import load_config
-    from ..core.local import local_control
+    from .local import local_core
 
     config = load_config(args.config)
     head = config.head(args.head)
-    with local_control(config, head.id) as (control, service):
+    with local_core(config, head.id) as core:
+        control, service = core.control, core.service
         w = service.worker(head.id)
         s, res, lim, h = w.state(), w.resolution, w.limits, w.health()
 
