@@ -87,6 +87,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     app.state.metrics = metrics
     app.state.auth = Auth(config.tokens)
     app.state.config = config
+    app.state.doors = core.doors      # every door composed over this core (compose.serve), for /healthz
 
     from .api.routes import (calibrations, events, heads, moves, pointing, presets, registrations, schedules, system,
                              targets, track, video)

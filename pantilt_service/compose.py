@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import signal
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .config import Config
@@ -28,6 +28,8 @@ class Core:
     metrics: object
     service: object
     control: object
+    #: the doors serving over this core, in the order they started (``serve`` keeps it; /healthz reads it)
+    doors: list = field(default_factory=list)
 
     def start(self) -> None:
         self.service.start()
@@ -72,7 +74,9 @@ class Signalled(BaseException):
 def serve(core: Core | None, doors, *, stop: threading.Event | None = None) -> int:
     """Start ``core`` (None: a front without a core of its own, the fleet's) and ``doors`` in order, run
     until SIGINT/SIGTERM (then :class:`Signalled` is raised once all is down) or ``stop`` is set, and stop
-    the doors in reverse and the core last."""
+    the doors in reverse and the core last. A door that stops serving is logged and reported by
+    /healthz (``core.doors``); when it is the first door (REST's, where /healthz is), the process
+    stops and this raises, so that it exits with a failure."""
     stop = stop or threading.Event()
     previous, caught = {}, []
 
@@ -82,7 +86,9 @@ def serve(core: Core | None, doors, *, stop: threading.Event | None = None) -> i
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
-    started = []
+    started = core.doors if core is not None else []
+    stopped: set[str] = set()
+    failed = None
     try:
         if core is not None:
             core.start()
@@ -91,20 +97,31 @@ def serve(core: Core | None, doors, *, stop: threading.Event | None = None) -> i
             started.append(door)
         while not stop.wait(0.5):
             for door in started:
-                h = door.health()
-                if not h.get("serving", True):
+                if door.name in stopped or door.health().get("serving", False):
+                    continue
+                stopped.add(door.name)
+                if door is started[0]:
+                    # the first door is the one /healthz answers on: with it gone nobody can see the
+                    # others, so the process ends with a failure for its supervisor to restart
                     log.error("the %s door stopped serving: shutting down", door.name)
+                    failed = RuntimeError(f"the {door.name} door stopped serving")
                     stop.set()
+                else:
+                    # the others keep serving (a halt still reaches the heads); /healthz says 503 and names it
+                    log.error("the %s door stopped serving (/healthz reports it)", door.name)
     finally:
-        for door in reversed(started):
+        for door in reversed(list(started)):
             try:
                 door.stop()
             except Exception:
                 log.exception("stopping the %s door failed", door.name)
+        started.clear()
         if core is not None:
             core.stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    if failed is not None and not caught:
+        raise failed
     if caught:
         raise Signalled(caught[0])
     return 0

@@ -456,6 +456,11 @@ class HealthOut(BaseModel):
     ok: bool
     heads: dict[str, bool]
     database: str
+    # each composed door's health (edge/door.py: "serving", and "degraded": why, ...); {} for an app
+    # served without the composition root
+    doors: dict[str, dict] = {}
+    # what is wrong while still answering: a door not serving (then 503), a degraded one (still 200)
+    problems: list[str] = []
 
 
 class AuditOut(BaseModel):

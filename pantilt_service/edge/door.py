@@ -23,4 +23,6 @@ class Door(Protocol):
         """Stop serving; idempotent, and safe after a failed start."""
 
     def health(self) -> dict:
-        """``{"door": name, "serving": bool, ...}``: what an operator needs to know of it."""
+        """``{"door": name, "serving": bool, ...}``: what an operator needs to know of it; a door that
+        serves but lacks something (MQTT without its broker) adds ``"degraded": "why"``. /healthz shows
+        each composed door's, and answers 503 while one is not serving."""

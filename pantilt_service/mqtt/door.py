@@ -24,9 +24,12 @@ class MqttDoor:
         return self
 
     def stop(self) -> None:
+        self._started = False
         self.adapter.stop()
 
     def health(self) -> dict:
-        # a broker that went away is no reason to stop the process: paho reconnects, REST carries on
-        return {"door": self.name, "serving": self._started, "broker": self.adapter.link.connected,
-                "url": self.cfg.url}
+        # a broker that went away is no reason to stop the process: paho reconnects, REST carries on;
+        # /healthz says the door is degraded meanwhile
+        connected = self.adapter.link.connected
+        return {"door": self.name, "serving": self._started, "broker": connected, "url": self.cfg.url,
+                **({} if connected else {"degraded": "not connected to the broker"})}

@@ -69,8 +69,10 @@ class RotctldDoor:
             self._thread = None
 
     def health(self) -> dict:
-        return {"door": self.name, "listening": self._server is not None and self._loop is not None
-                and self._loop.is_running(), "port": self.port, "clients": self.clients}
+        listening = self._server is not None and self._loop is not None and self._loop.is_running()
+        # "serving" is the door protocol's word (compose and /healthz read it); "listening" as it was
+        return {"door": self.name, "serving": listening, "listening": listening, "port": self.port,
+                "clients": self.clients}
 
     def _run(self) -> None:
         loop = self._loop = asyncio.new_event_loop()

@@ -28,13 +28,28 @@ ticket_route(router, description="Sent with `Authorization: Bearer TOKEN`, and w
 
 
 @router.get("/healthz", response_model=HealthOut, responses={503: {"model": HealthOut}},
-            summary="the service answers and its database takes a write (else 503); per-head link state")
-def healthz(svc: ServiceDep, response: Response):
+            summary="the service answers, its database takes a write and every door serves (else 503); "
+                    "per-head link state, per-door health")
+def healthz(request: Request, svc: ServiceDep, response: Response):
     database = svc.store.health()
-    ok = database == "ok"
+    doors, problems = {}, []
+    for door in getattr(request.app.state, "doors", ()):
+        try:
+            h = dict(door.health())
+        except Exception as e:   # a door whose health can't be read is not known to serve
+            h = {"door": door.name, "serving": False, "error": type(e).__name__}
+        doors[door.name] = h
+        if not h.get("serving", False):
+            problems.append(f"the {door.name} door is not serving")
+        elif h.get("degraded"):
+            problems.append(f"the {door.name} door is degraded: {h['degraded']}")
+    ok = database == "ok" and all(h.get("serving", False) for h in doors.values())
+    if database != "ok":
+        problems.insert(0, f"the database fails: {database}")
     if not ok:
         response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
-    return {"ok": ok, "heads": {h: w.state().connected for h, w in svc.workers.items()}, "database": database}
+    return {"ok": ok, "heads": {h: w.state().connected for h, w in svc.workers.items()}, "database": database,
+            "doors": doors, "problems": problems}
 
 
 @router.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}},
