@@ -1,7 +1,7 @@
 """What the core needs from the outside, as ports it owns: the store of runs, calibrations and the audit.
 
-The core never imports an adapter; the composition root (``pantilt_service.app``, the CLI's
-``core/local.py``) builds the SQLite one (``pantilt_service.store.Store``) and hands it in.
+The core never imports an adapter; the composition root (``pantilt_service.compose.build_core``, which
+the service and the CLI's commands use) builds the SQLite one (``pantilt_service.store.Store``) and hands it in.
 """
 
 from __future__ import annotations

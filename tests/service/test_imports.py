@@ -1,8 +1,8 @@
 """The shape issue 20 asks of pantilt_service's imports, read with ``ast`` (nothing is imported):
 
 - one composition root: only ``compose.py`` builds the store, the service and ``Control``;
-- the core imports only itself and the parts below it (config, the store, the run procedures, the
-  schedule parsing), and nothing below the core imports the core back;
+- the core imports only itself and the parts below it (the configuration), and nothing below the
+  core imports the core back;
 - no door imports another door or the CLI;
 - no import cycles among pantilt_service modules, counting imports inside functions (a lazy import
   hides a cycle from Python, not from the design).
@@ -19,8 +19,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGE = ROOT / "pantilt_service"
 
-#: the modules outside core/ that the core may use: its parts and ports below it
-BELOW_CORE = {"config", "store", "schedules", "calibration_run", "verification_run", "metrics", "camera_feed"}
+#: the modules outside core/ that the core may import (the store is an adapter of the core's port, core/ports.py)
+BELOW_CORE = {"config", "metrics", "camera_feed"}
 #: the doors, by the modules each one is made of (the dashboard's files are served by REST and the fleet front)
 DOORS = {"rest": ("app", "api"), "onvif": ("onvif",), "mqtt": ("mqtt",), "fleet": ("fleet",),
          "rotctld": ("rotctld",)}
@@ -28,12 +28,6 @@ CLI = ("cli", "commands")
 BUILT_ONLY_BY_THE_ROOT = {"Store", "Service", "Control"}
 
 #: (module, imported module): why it stays for now
-BELOW_IMPORTS_CORE = {
-    ("store", "core.errors"): "store.py is moving under core/ (the runs helper, issue 20)",
-    ("calibration_run", "core.errors"): "calibration_run.py is moving under core/ (the runs helper, issue 20)",
-    ("calibration_run", "core.guard"): "calibration_run.py is moving under core/ (the runs helper, issue 20)",
-    ("verification_run", "core.errors"): "verification_run.py is moving under core/ (the runs helper, issue 20)",
-}
 DOOR_IMPORTS_DOOR = {
     ("fleet.directory", "mqtt.client"): "the fleet front is an MQTT client of the sites' doors: it speaks their "
                                         "topics through the same broker link",
@@ -42,10 +36,6 @@ DOOR_IMPORTS_DOOR = {
 ROOT_BUILDS = {
     ("commands.demo", "Store"): "the demo seeds its simulators' true models as calibrations before the service "
                                 "opens the file",
-}
-CYCLES = {
-    frozenset({"core.runs", "core.registration_run", "core.verification"}):
-        "run kinds become a table of modules beside one job base (the runs helper, issue 20)",
 }
 
 
@@ -138,11 +128,17 @@ def test_the_core_imports_only_itself_and_what_is_below_it():
 
 
 def test_nothing_below_the_core_imports_the_core_back():
-    found = {(m, t) for m, ts in GRAPH.items() if _under(m, BELOW_CORE) for t in ts if _under(t, ("core",))}
-    _check(found, BELOW_IMPORTS_CORE, "a part below the core importing the core")
-    above = {(m, t) for m, ts in GRAPH.items() if _under(m, BELOW_CORE) for t in ts
-             if _door_of(t) or _under(t, (*CLI, "edge", "compose"))}
-    assert not above, f"below the core, importing a door, the edge or the CLI: {sorted(above)}"
+    """Below the core: whatever it imports from outside core/, and what those import in turn."""
+    below, todo = set(), [t for m, ts in GRAPH.items() if _under(m, ("core",)) for t in ts if not _under(t, ("core",))]
+    while todo:
+        m = todo.pop()
+        if m not in below:
+            below.add(m)
+            todo.extend(t for t in GRAPH[m] if not _under(t, ("core",)))
+    back = sorted((m, t) for m in below for t in GRAPH[m] if _under(t, ("core",)))
+    assert not back, f"below the core, importing the core back: {back}"
+    above = sorted((m, t) for m in below for t in GRAPH[m] if _door_of(t) or _under(t, (*CLI, "edge", "compose")))
+    assert not above, f"below the core, importing a door, the edge or the CLI: {above}"
 
 
 def test_no_door_imports_another_door_or_the_cli():
@@ -202,8 +198,6 @@ def _cycles() -> list[frozenset]:
 
 
 def test_no_import_cycles():
-    found = set(_cycles())
-    unexplained = [sorted(c) for c in found - set(CYCLES)]
-    assert not unexplained, f"import cycles: {unexplained}"
-    stale = [sorted(c) for c in set(CYCLES) - found if all(m in MODULES for m in c)]
-    assert not stale, f"listed as a cycle but no longer one (take it off the list): {stale}"
+    """Imports inside functions count: tests/service/test_layers.py holds module-level ones, and a lazy
+    import hides a circle from Python, not from the design (onvif's faults and soap were one)."""
+    assert not _cycles(), f"import cycles: {[sorted(c) for c in _cycles()]}"
