@@ -14,8 +14,8 @@ import threading
 import httpx
 import pytest
 
-from tests.mqtt.conftest import accounts, mqtt_config, wait_for
-from tests.service.conftest import SimPool, make_config
+from tests.harness import Harness, make_config, wait_for
+from tests.mqtt.conftest import accounts, mqtt_config
 
 
 @pytest.fixture(scope="module")
@@ -29,15 +29,15 @@ def composed(tmp_path_factory):
     from pantilt_service.rotctld.door import RotctldDoor
     tmp = tmp_path_factory.mktemp("door_health")
     broker = Mosquitto(tmp / "broker", accounts()).start()
-    pool = SimPool()
+    harness = Harness(tmp)
     stop, outcome, thread = threading.Event(), [], None
     try:
-        sim = pool("pelco-d", camera=False)
+        sim = harness.sim("pelco-d", camera=False)
         config = make_config([sim])
         head = config.heads[0].id
         config.mqtt = mqtt_config(broker, "lab1")
         config.rotctld = RotctldConfig(head=head, port=0)
-        core = compose.build_core(config, store_path=tmp / "pantilt.db")
+        core = compose.build_core(config, store_path=harness.db_path())
         rest = rest_door(core, config, bind("127.0.0.1", 0))
         doors = [rest, MqttDoor(core.control, config.mqtt), RotctldDoor(core.control, config.rotctld)]
 
@@ -57,7 +57,7 @@ def composed(tmp_path_factory):
         stop.set()
         if thread is not None:
             thread.join(30)
-        pool.close()
+        harness.close()
         broker.stop()
 
 

@@ -47,6 +47,7 @@ def _name(path: Path) -> str:
 
 
 MODULES = {_name(p): p for p in PACKAGE.rglob("*.py")}
+TREES = {m: ast.parse(p.read_text(), str(p)) for m, p in MODULES.items()}   # parsed once for every rule
 
 
 def _resolve(target: str) -> str | None:
@@ -60,7 +61,7 @@ def _imports(module: str) -> set[str]:
     path = MODULES[module]
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     out = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    for node in ast.walk(TREES[module]):
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -109,10 +110,10 @@ def test_the_graph_is_read():
 def test_one_composition_root_builds_the_core():
     """The CLI once built its own store, service and Control (core/local.py): a second composition root."""
     found = set()
-    for module, path in MODULES.items():
+    for module, tree in TREES.items():
         if module == "compose":
             continue
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        for node in ast.walk(tree):
             if isinstance(node, ast.Call):
                 f = node.func
                 name = f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else None
