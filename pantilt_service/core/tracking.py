@@ -32,13 +32,13 @@ import cv2
 import numpy as np
 
 from calibration.pursuit import AxisFilter, pursuit_rate, required_steps, steps_at
-from pantilt_service.store import now_iso
 
 from . import commands as C
 from . import nominal
 from .angles import Angles
 from .errors import ConfigError, LimitError, NoCalibration, NotFound, PanTiltError, Superseded, UnavailableError, Unsupported
 from .outcomes import TrackOutcome
+from .ports import now_iso
 from .worker import ARRIVAL
 
 log = logging.getLogger("pantilt.track")

@@ -97,7 +97,7 @@ def command_for(verb: str, body: dict, rid=None):
         b = _validate(CenterIn, body, rid)
         return C.Center(tuple(b.pixel), b.depth, move=b.move)
     if verb == "track":      # spec section 12: the REST bodies, an "action" for the other two routes
-        from ..api.track_schemas import DetectionIn, TrackIn
+        from ..track_schemas import DetectionIn, TrackIn
         body = dict(body)
         action = body.pop("action", "start")
         if action == "start":

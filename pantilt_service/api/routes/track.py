@@ -9,7 +9,7 @@ from fastapi import APIRouter, status
 
 from ...core.commands import StopTrack
 from ..deps import ControlDep, HeadDep, OperatorDep, ViewerDep
-from ..track_schemas import DetectionIn, TrackIn, TrackOut
+from ...track_schemas import DetectionIn, TrackIn, TrackOut
 from .moves import ERRORS
 
 router = APIRouter(tags=["track"])

@@ -1,4 +1,5 @@
-"""Request and response bodies of the track routes (spec section 12); the rules are the core's (``core/commands.py``)."""
+"""Request and response bodies of the track routes (spec section 12), read by REST and MQTT alike (beside
+``schemas.py``, so that neither door imports the other); the rules are the core's (``core/commands.py``)."""
 
 from __future__ import annotations
 
@@ -6,8 +7,8 @@ from typing import Literal, Union
 
 from pydantic import BaseModel, Field, field_validator
 
-from ..core.commands import Track, TrackDetection
-from ..schemas import StrictIn
+from .core.commands import Track, TrackDetection
+from .schemas import StrictIn
 
 PIXEL = Field(min_length=2, max_length=2, description="[u, v] pixels")
 
