@@ -34,7 +34,8 @@ _ONVIF_KEYS = {"port", "discovery", "users", "stream_uri", "stream_encoding"}
 _ONVIF_USER_KEYS = {"username", "password", "role"}
 STREAM_ENCODINGS = ("JPEG", "H264", "MPEG4")
 _ROTCTLD_KEYS = {"port", "head", "azimuth_offset_deg", "host"}
-_MQTT_KEYS = {"url", "site", "topic_prefix", "username", "password", "keepalive_s", "discovery_prefix", "ca_file"}
+_MQTT_KEYS = {"url", "site", "topic_prefix", "username", "password", "keepalive_s", "discovery_prefix", "ca_file",
+              "world"}
 
 
 def known_protocols() -> tuple[str, ...]:
@@ -151,6 +152,14 @@ class MqttConfig:
     keepalive_s: int = 30
     discovery_prefix: str | None = None   # Home Assistant MQTT discovery, off without it
     ca_file: str | None = None            # mqtts:// with a private CA; the system's CAs without it
+    # the world frame this host's calibrations are in, published beside each one: hosts whose heads
+    # were calibrated on the board lying in one place name the same world, and the fleet front combines
+    # only heads of one world (triangulate, look, ray); None: the site's own (shared with nobody)
+    world: str | None = None
+
+    @property
+    def world_frame(self) -> str:
+        return self.world or f"site:{self.site}"
 
     def __repr__(self) -> str:   # never show the password
         return f"MqttConfig(url={self.url!r}, site={self.site!r}, username={self.username!r})"
@@ -443,7 +452,7 @@ def _mqtt(t) -> MqttConfig:
     if u.password:
         raise ConfigError("mqtt.url must not hold a password: give mqtt.username and mqtt.password", "mqtt.url")
     names = {}
-    for key in ("site", "topic_prefix", "discovery_prefix"):
+    for key in ("site", "topic_prefix", "discovery_prefix", "world"):
         v = _str(t, key, "mqtt", None, required=key == "site")
         if v is not None and (not v[0].isalnum() or not all(c.isalnum() or c in "-_." for c in v)):
             raise ConfigError(f"mqtt.{key} {v!r} may hold only letters, digits, '-', '_' and '.', starting with a "
@@ -461,7 +470,7 @@ def _mqtt(t) -> MqttConfig:
         raise ConfigError(f"mqtt.ca_file {ca_file!r} is not a file", "mqtt.ca_file")
     return MqttConfig(url=url, site=names["site"], topic_prefix=names["topic_prefix"] or "pantilt",
                       username=username, password=password, keepalive_s=keepalive,
-                      discovery_prefix=names["discovery_prefix"], ca_file=ca_file)
+                      discovery_prefix=names["discovery_prefix"], ca_file=ca_file, world=names["world"])
 
 
 def _token(t, i: int) -> TokenConfig:

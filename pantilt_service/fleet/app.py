@@ -26,6 +26,8 @@ from ..edge.who import OperatorDep, ViewerDep, ticket_route
 from ..metrics import CONTENT_TYPE, Metrics
 from ..schemas import CenterIn, ErrorOut, HeadOut, MoveIn, PointIn, PresetIn, VelocityIn
 from .directory import FleetDirectory
+from .targets import targets_router
+from .world import FleetWorld
 
 API = "/api/v1"
 FleetId = Annotated[str, Path(description="<site>:<head>", max_length=200)]
@@ -61,6 +63,7 @@ def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), m
     app.state.auth = Auth(list(tokens))
     app.state.metrics = Metrics()
     app.include_router(_router(directory), prefix=API)
+    app.include_router(targets_router(FleetWorld(directory)), prefix=API)
     install_error_handlers(app)
     # the host's edge: without tokens every head of every site answers only to loopback names and
     # changes come only from the front's own origin (DNS rebinding, cross-site form posts)

@@ -45,11 +45,13 @@ class FleetDirectory:
         self._lock = threading.Lock()
         self._states: dict[str, dict] = {}          # fleet id -> retained state
         self._presets: dict[str, list] = {}
+        self._calibrations: dict[str, dict] = {}    # fleet id -> {"id", "world", "result"} as published
         self._sites: dict[str, str] = {}            # site -> online / offline
         self._pending: dict[str, tuple[asyncio.AbstractEventLoop, asyncio.Future, str]] = {}   # rid -> .., site
         self.link.subscribe(self.topics.all_availability(), self._on_availability)
         self.link.subscribe(self.topics.all_states(), self._on_state)
         self.link.subscribe(self.topics.all_presets(), self._on_presets)
+        self.link.subscribe(self.topics.all_calibrations(), self._on_calibration)
         self.link.subscribe(self.topics.all_events(), self._on_event, qos=0)
         self.link.subscribe(self.topics.responses_for(self.requester), self._on_reply)
 
@@ -102,6 +104,12 @@ class FleetDirectory:
         self.split(fid)
         with self._lock:
             return list(self._presets.get(fid, []))
+
+    def calibration(self, fid: str) -> dict | None:
+        """The head's active calibration as its host published it ({"id", "world", "result"}), None without."""
+        self.split(fid)
+        with self._lock:
+            return self._calibrations.get(fid)
 
     def sites(self) -> dict[str, str]:
         with self._lock:
@@ -188,6 +196,7 @@ class FleetDirectory:
             with self._lock:
                 self._states.pop(fid, None)
                 self._presets.pop(fid, None)
+                self._calibrations.pop(fid, None)
             self.bus.publish({"type": "head_removed", "head": fid})
             return
         try:
@@ -220,6 +229,29 @@ class FleetDirectory:
             with self._lock:
                 self._presets[self.fleet_id(where[0], where[1])] = presets
             self.bus.publish({"type": "presets", "head": self.fleet_id(where[0], where[1])})
+
+    def _on_calibration(self, msg) -> None:
+        where = self.topics.parse(msg.topic)
+        if where is None or where[1] is None:
+            return
+        fid = self.fleet_id(where[0], where[1])
+        cal = None
+        if msg.payload:   # empty: the head has no active calibration now
+            try:
+                cal = json.loads(msg.payload)
+            except ValueError:
+                cal = None
+            if not (isinstance(cal, dict) and isinstance(cal.get("id"), str) and isinstance(cal.get("world"), str)
+                    and isinstance(cal.get("result"), dict)):
+                log.warning("the calibration published for %s is not {id, world, result}: ignored", fid)
+                cal = None
+        with self._lock:
+            if cal is None:
+                self._calibrations.pop(fid, None)
+            else:
+                self._calibrations[fid] = cal
+        self.bus.publish({"type": "calibration", "head": fid, "calibration": None if cal is None else cal["id"],
+                          "world": None if cal is None else cal["world"]})
 
     def _on_event(self, msg) -> None:
         where = self.topics.parse(msg.topic)

@@ -2,8 +2,9 @@
 
 Publishes the service's availability (retained, ``offline`` as the last will), each head's state
 (retained, as GET /heads/{id}; on change, and all of it again after every reconnect), presets
-(retained), events, and takes commands on ``.../cmd/<verb>``, answering each on ``.../reply`` (and
-on an MQTT 5 response topic when the message names one).
+(retained), its active calibration with the world frame it is in (``[mqtt] world``; retained,
+before a state naming it), events, and takes commands on ``.../cmd/<verb>``, answering each on
+``.../reply`` (and on an MQTT 5 response topic when the message names one).
 
 Threads, so that nothing slow stands in front of a halt:
 - paho's network thread only sorts messages: an oversized, retained or wrongly addressed command is
@@ -95,6 +96,7 @@ class MqttAdapter:
         self._pub: queue.Queue = queue.Queue()
         self._states: dict[str, bytes] = {}
         self._presets: dict[str, bytes] = {}
+        self._calibrations: dict[str, str | None] = {}   # head -> the calibration id published
         self._running = False
         self._publisher = threading.Thread(target=self._publish_loop, name="mqtt-publisher", daemon=True)
         self.discovery = None
@@ -149,7 +151,8 @@ class MqttAdapter:
         where = self.topics.parse(msg.topic)
         if msg.retain and msg.payload and where is not None and where[1] not in self._lanes:
             log.info("clearing the retained state of %s/%s: no such head here now", self.site, where[1])
-            for topic in (self.topics.state(self.site, where[1]), self.topics.presets(self.site, where[1])):
+            for topic in (self.topics.state(self.site, where[1]), self.topics.presets(self.site, where[1]),
+                          self.topics.calibration(self.site, where[1])):
                 self.link.publish(topic, b"", qos=1, retain=True)
 
     def _on_ha_status(self, msg) -> None:
@@ -316,10 +319,28 @@ class MqttAdapter:
             return
         key = _jsonb({k: v for k, v in view.items() if k != "time"})
         if force or self._states.get(head) != key:
+            # the calibration first: a front reading the state's calibration id already holds that calibration
+            self._publish_calibration(head, view.get("calibration"), force)
             self.link.publish(self.topics.state(self.site, head), _jsonb(view), qos=1, retain=True)
             self._states[head] = key
             if self.discovery is not None and force:
                 self._publish_discovery(head)
+
+    def _publish_calibration(self, head: str, cid: str | None, force: bool) -> None:
+        """The active calibration and its world frame, retained, for the fleet front's triangulations."""
+        if not force and self._calibrations.get(head, "?") == cid:
+            return
+        try:
+            row = self.control.service.active_calibration(head)
+        except Exception:
+            log.exception("calibration of %s", head)
+            return
+        data = b"" if row is None else _jsonb({"id": row["id"], "world": self.cfg.world_frame, "result": row["result"]})
+        if len(data) > wire.MAX_PACKET - 1024:
+            log.warning("the calibration of %s is %d bytes, over what the broker takes: not published", head, len(data))
+            return
+        self.link.publish(self.topics.calibration(self.site, head), data, qos=1, retain=True)
+        self._calibrations[head] = None if row is None else row["id"]
 
     def _publish_presets(self, head: str, force: bool) -> None:
         if not self.link.connected:

@@ -3,6 +3,8 @@
     <prefix>/<site>/availability          retained  online / offline (the service's last will)
     <prefix>/<site>/<head>/state          retained  the head's state, as GET /heads/{id}
     <prefix>/<site>/<head>/presets        retained  the head's presets, as GET /heads/{id}/presets
+    <prefix>/<site>/<head>/calibration    retained  {"id", "world", "result"}: its active calibration and the
+                                                    world frame it is in (the fleet front's triangulations)
     <prefix>/<site>/<head>/events                   the head's events, as on the SSE stream
     <prefix>/<site>/<head>/cmd/<verb>               a command: the REST body (+ request_id, expires_at)
     <prefix>/<site>/<head>/reply                    {"request_id", "status", "body"}
@@ -18,6 +20,8 @@ from calibration.errors import ConfigError
 
 #: the command verbs; a verb beyond these is refused in its reply
 VERBS = ("move", "halt", "home", "velocity", "preset", "point", "center", "track")
+#: the topics under a head other than its commands
+HEAD_KINDS = ("state", "presets", "calibration", "events", "reply")
 
 
 def check_name(value: str, what: str) -> str:
@@ -42,6 +46,9 @@ class Topics:
 
     def presets(self, site: str, head: str) -> str:
         return f"{self.prefix}/{site}/{head}/presets"
+
+    def calibration(self, site: str, head: str) -> str:
+        return f"{self.prefix}/{site}/{head}/calibration"
 
     def events(self, site: str, head: str) -> str:
         return f"{self.prefix}/{site}/{head}/events"
@@ -86,6 +93,9 @@ class Topics:
     def all_presets(self) -> str:
         return f"{self.prefix}/+/+/presets"
 
+    def all_calibrations(self) -> str:
+        return f"{self.prefix}/+/+/calibration"
+
     def all_events(self) -> str:
         return f"{self.prefix}/+/+/events"
 
@@ -93,14 +103,14 @@ class Topics:
     def parse(self, topic: str) -> tuple[str, str | None, str, str | None] | None:
         """``(site, head, kind, verb)`` of one of our topics, else None.
 
-        kind is availability, state, presets, events, reply or cmd (verb set only for cmd).
+        kind is availability, state, presets, calibration, events, reply or cmd (verb set only for cmd).
         """
         if not topic.startswith(self.prefix + "/"):
             return None
         parts = topic[len(self.prefix) + 1:].split("/")
         if len(parts) == 2 and parts[1] == "availability" and not parts[0].startswith("_"):
             return parts[0], None, "availability", None
-        if len(parts) == 3 and parts[2] in ("state", "presets", "events", "reply") and not parts[0].startswith("_"):
+        if len(parts) == 3 and parts[2] in HEAD_KINDS and not parts[0].startswith("_"):
             return parts[0], parts[1], parts[2], None
         if len(parts) == 4 and parts[2] == "cmd" and not parts[0].startswith("_"):
             return parts[0], parts[1], "cmd", parts[3]

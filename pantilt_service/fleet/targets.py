@@ -1,0 +1,42 @@
+"""The fleet front's several-heads routes (spec sections 8 and 11): ``/targets/triangulate``, ``/targets/ray``,
+``/targets/look`` for heads ``<site>:<head>`` on any host.
+
+The same bodies and answers as a host's own (the models are the host's), one call into
+:class:`.world.FleetWorld` each: the core's target code over what the hosts publish.
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, status
+
+from ..api.deps import OperatorDep, ViewerDep
+from ..api.routes.moves import ERRORS
+from ..api.routes.targets import LookIn, LookOut, RayIn, RayOut, TriangulateIn, TriangulationOut
+from ..core.commands import Look, Observation, Ray, Triangulate
+from .world import FleetWorld
+
+
+def targets_router(world: FleetWorld) -> APIRouter:
+    r = APIRouter(tags=["targets"])
+
+    @r.post("/targets/triangulate", response_model=TriangulationOut, responses=ERRORS,
+            summary="the world point heads on any hosts see at their pixels, from their published calibrations")
+    async def triangulate(body: TriangulateIn, _who: ViewerDep):
+        cmd = Triangulate(tuple(Observation(o.head, tuple(o.pixel), o.pan_steps, o.tilt_steps, o.sigma_px,
+                                            o.pixel_source) for o in body.observations),
+                          body.sigma_px, body.min_angle_deg, body.pixel_source)
+        return (await world.triangulate(cmd)).as_dict()
+
+    @r.post("/targets/ray", response_model=RayOut, responses=ERRORS,
+            summary="one head's pixel as a curve in other heads' images, on any hosts")
+    async def ray(body: RayIn, _who: ViewerDep):
+        cmd = Ray(body.head, tuple(body.pixel), tuple(body.heads), body.near, body.far, body.pan_steps,
+                  body.tilt_steps, body.samples)
+        return (await world.ray(cmd)).as_dict()
+
+    @r.post("/targets/look", status_code=status.HTTP_202_ACCEPTED, response_model=LookOut, responses=ERRORS,
+            summary="every named head centres the world point: each one's point forwarded to its host")
+    async def look(body: LookIn, who: OperatorDep):
+        return (await world.look(Look(tuple(body.world), tuple(body.heads), body.move), who.name)).as_dict()
+
+    return r

@@ -1,0 +1,192 @@
+"""The world across hosts (issue 24): the fleet front triangulates and looks with heads on two hosts.
+
+One real Mosquitto and three ``pantilt serve``-like services for the module, each with its own MQTT
+connection and site: lab1 (FLIR, drivers/sim/rigs/ptu-d46.toml) and lab2 (Pelco-D, pelco-d-side.toml,
+40 degrees round the same board) in world "hall", lab3 (FLIR) in its own. Each rig's truth is uploaded
+to its host as the head's active calibration; the hosts publish it, the front holds it. Pixels are the
+truth's projections at the steps the simulators really stand at.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from calibration import triangulation as tr
+from calibration.result import result_from_model
+from drivers.sim.rig import load_rig
+from tests.conftest import RIGS
+from tests.service.conftest import Live, Sim, make_config
+
+from .conftest import PASSWORDS, accounts, mqtt_config, wait_for
+
+X = [0.55, 0.45, -0.7]        # between the heads and the board, off it
+HALL = "hall"
+
+
+class Site:
+    def __init__(self, name, rig, live, sim, adapter, head):
+        self.name, self.rig, self.live, self.sim, self.adapter, self.head = name, rig, live, sim, adapter, head
+
+    @property
+    def fid(self) -> str:
+        return f"{self.name}:{self.head}"
+
+    def steps(self) -> np.ndarray:
+        return np.array(self.sim.head.steps(time.monotonic()), float)
+
+    def pixel(self, world, steps=None) -> list[float]:
+        st = self.steps() if steps is None else np.asarray(steps, float)
+        return tr.pixels_at_steps(self.rig.model(), np.asarray(world, float)[None], st)[0].tolist()
+
+    def upload(self, rms_px=0.2) -> str:
+        res = result_from_model(self.rig.model(), head=self.head, rms_px=rms_px, stations=20)
+        r = self.live.client.put(f"/heads/{self.head}/calibration", content=json.dumps(res, default=_np),
+                                 headers={"Content-Type": "application/json"})
+        assert r.status_code == 200, r.text
+        return r.json()["id"]
+
+
+def _np(x):
+    return x.tolist() if isinstance(x, np.ndarray) else x.item()
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from drivers.sim.simulator import Simulator
+    from pantilt_service.app import create_app
+    from pantilt_service.fleet.app import create_fleet_app
+    from pantilt_service.fleet.directory import FleetDirectory
+    from pantilt_service.mqtt.adapter import attach
+    from pantilt_service.mqtt.broker import Mosquitto
+    tmp = tmp_path_factory.mktemp("world")
+    broker = Mosquitto(tmp / "broker", accounts()).start()
+    sites, sims, lives = {}, [], []
+    try:
+        for name, rig_file, frame in (("lab1", "ptu-d46.toml", HALL), ("lab2", "pelco-d-side.toml", HALL),
+                                      ("lab3", "ptu-d46.toml", None)):
+            rig = load_rig(RIGS / rig_file)
+            sim = Simulator(rig)
+            sims.append(sim)
+            h, p = sim.start_tcp("127.0.0.1", 0)
+            config = make_config([Sim(sim, f"socket://{h}:{p}", None, rig)])
+            config.mqtt = mqtt_config(broker, name, world=frame)
+            app = create_app(config, store_path=tmp / f"{name}.db")
+            adapter = attach(app, config.mqtt, client_id=f"pantilt-{name}-{uuid.uuid4().hex[:6]}")
+            live = Live(app)
+            lives.append(live)
+            head = config.heads[0].id
+            live.wait_connected(head)
+            assert adapter.link.wait_connected(10), adapter.link.last_error
+            sites[name] = Site(name, rig, live, sim, adapter, head)
+        for s in sites.values():
+            s.upload()
+        directory = FleetDirectory(broker.url, username="op", password=PASSWORDS["op"])
+        front = Live(create_fleet_app(directory))
+        lives.append(front)
+        wait_for(lambda: all((c := directory.calibration(s.fid)) and c["id"] == s.live.client.get(
+            f"/heads/{s.head}").json()["calibration"] for s in sites.values() if s.fid in directory.ids()) and
+            len(directory.ids()) == 3, 10, what="three heads and their calibrations at the front")
+        yield front, sites
+    finally:
+        for live in reversed(lives):
+            live.stop()
+        for sim in sims:
+            sim.close()
+        broker.stop()
+
+
+def _floor_px(rig):
+    """Half a step on each axis seen through the lens: the best whole steps can centre a point."""
+    f = rig.camera.K[0, 0]
+    return float(np.hypot(0.5 * rig.head.pan_scale * f, 0.5 * rig.head.tilt_scale * f))
+
+
+def _distance_to_polyline(p, line):
+    a, d = line[:-1], np.diff(line, axis=0)
+    t = np.clip(np.einsum("ij,ij->i", p - a, d) / np.einsum("ij,ij->i", d, d), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + t[:, None] * d - p, axis=1)))
+
+
+def _idle(front, site):
+    site.live.wait_idle(site.head)
+    steps = site.steps()
+    wait_for(lambda: (v := front.client.get(f"/heads/{site.fid}").json())["pan"]["steps"] == steps[0]
+             and v["tilt"]["steps"] == steps[1] and not v["moving"], 5, what=f"{site.fid} at rest at the front")
+
+
+def test_a_target_is_looked_at_and_triangulated_by_heads_on_two_hosts(world):
+    front, sites = world
+    c = front.client
+    a, b = sites["lab1"], sites["lab2"]
+    r = c.post("/targets/look", json={"world": X, "heads": [a.fid, b.fid]})
+    assert r.status_code == 202, r.text
+    body = r.json()
+    assert body["world"] == X and [h["head"] for h in body["heads"]] == [a.fid, b.fid]
+    assert all(h["accepted"] and h["error"] is None for h in body["heads"]), body
+    for s, h in zip((a, b), body["heads"]):
+        _idle(front, s)
+        assert (s.steps() == [h["pan"]["steps"], h["tilt"]["steps"]]).all()
+        miss = np.linalg.norm(np.array(s.pixel(X)) - s.rig.camera.K[:2, 2])
+        assert miss <= _floor_px(s.rig) + 1e-6, (s.fid, miss)
+        # each head's own point, executed and audited on its host
+        audit = s.live.service.store.audit_log(s.head, 5)
+        assert any(e["action"] == "point" and e["detail"].get("origin") == "mqtt" for e in audit), audit
+    assert sites["lab3"].steps().tolist() == [0.0, 0.0]
+
+    # nudge one head: the front triangulates from its published position and both calibrations
+    assert c.post(f"/heads/{a.fid}/move", json={"pan_steps": 40, "tilt_steps": 20, "relative": True}).status_code == 202
+    _idle(front, a)
+    obs = [{"head": s.fid, "pixel": s.pixel(X)} for s in (a, b)]
+    r = c.post("/targets/triangulate", json={"observations": obs})
+    assert r.status_code == 200, r.text
+    t = r.json()
+    assert np.linalg.norm(np.array(t["world"]) - X) < 1e-6
+    assert t["heads"] == [a.fid, b.fid] and [o["steps_from"] for o in t["observations"]] == ["current", "current"]
+    assert [o["pan_steps"] for o in t["observations"]] == [int(a.steps()[0]), int(b.steps()[0])]
+    assert [o["calibration"] for o in t["observations"]] == [
+        s.live.client.get(f"/heads/{s.head}").json()["calibration"] for s in (a, b)]
+    assert np.all(np.linalg.eigvalsh(np.array(t["covariance"])) > 0)
+
+    # the ray of a's pixel in b's image passes through where b sees X
+    r = c.post("/targets/ray", json={"head": a.fid, "pixel": obs[0]["pixel"], "heads": [b.fid], "near": 0.3,
+                                     "far": 3.0, "samples": 200})
+    assert r.status_code == 200, r.text
+    curve = np.array([p for p in r.json()["heads"][0]["curve"] if p is not None])
+    assert _distance_to_polyline(np.array(b.pixel(X)), curve) < 0.5
+
+
+def test_heads_in_different_world_frames_are_refused_and_nothing_moves(world):
+    front, sites = world
+    c = front.client
+    a, lone = sites["lab1"], sites["lab3"]
+    before = (a.steps().tolist(), lone.steps().tolist())
+    r = c.post("/targets/look", json={"world": X, "heads": [a.fid, lone.fid]})
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert "different world frames" in detail and "'hall'" in detail and "'site:lab3'" in detail, detail
+    assert lone.fid in detail and a.fid in detail
+    obs = [{"head": s.fid, "pixel": s.pixel(X)} for s in (a, lone)]
+    r = c.post("/targets/triangulate", json={"observations": obs})
+    assert r.status_code == 422 and "different world frames" in r.json()["detail"]
+    r = c.post("/targets/ray", json={"head": a.fid, "pixel": obs[0]["pixel"], "heads": [lone.fid]})
+    assert r.status_code == 422 and "different world frames" in r.json()["detail"]
+    r = c.post("/targets/look", json={"world": X, "heads": [a.fid, "lab9:ptu1"]})
+    assert r.status_code == 404 and "lab9:ptu1" in r.json()["detail"]
+    time.sleep(0.3)   # a move would have started by now (the hosts poll at 8 Hz)
+    assert (a.steps().tolist(), lone.steps().tolist()) == before
+
+
+def test_a_new_calibration_on_a_host_is_the_one_the_front_uses(world):
+    front, sites = world
+    c = front.client
+    a, b = sites["lab1"], sites["lab2"]
+    cid = a.upload(rms_px=0.25)
+    wait_for(lambda: front.app.state.fleet.calibration(a.fid)["id"] == cid, 5, what="the new calibration published")
+    obs = [{"head": s.fid, "pixel": s.pixel(X)} for s in (a, b)]
+    t = c.post("/targets/triangulate", json={"observations": obs}).json()
+    assert t["observations"][0]["calibration"] == cid
