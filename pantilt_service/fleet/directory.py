@@ -2,7 +2,9 @@
 
 A head is known by ``<site>:<head>``. Its view is the retained state (GET /heads/{id} on its
 host) with ``id`` the fleet id and ``site``, ``head``, ``available`` beside it; while its site is
-offline (the service's last will) ``connected`` is false: nobody is there to say otherwise.
+offline (the service's last will) or unreachable (a bridged site whose uplink is down: its bridge's
+notification, ``<prefix>/<site>/bridge``, says ``0``) ``connected`` is false: nobody is there to say
+otherwise, and commands to it are refused unsent.
 
 Commands go out at QoS 1 with a fresh request_id, an MQTT 5 message expiry interval (the broker
 drops a command that waited too long; the host counts what is left from its arrival: no clock is
@@ -46,9 +48,11 @@ class FleetDirectory:
         self._states: dict[str, dict] = {}          # fleet id -> retained state
         self._presets: dict[str, list] = {}
         self._calibrations: dict[str, dict] = {}    # fleet id -> {"id", "world", "result"} as published
-        self._sites: dict[str, str] = {}            # site -> online / offline
+        self._sites: dict[str, str] = {}            # site -> online / offline, as its service says
+        self._uplinks: dict[str, str] = {}          # site -> "1" / "0": its bridge's notification, if bridged
         self._pending: dict[str, tuple[asyncio.AbstractEventLoop, asyncio.Future, str]] = {}   # rid -> .., site
         self.link.subscribe(self.topics.all_availability(), self._on_availability)
+        self.link.subscribe(self.topics.all_bridges(), self._on_bridge)
         self.link.subscribe(self.topics.all_states(), self._on_state)
         self.link.subscribe(self.topics.all_presets(), self._on_presets)
         self.link.subscribe(self.topics.all_calibrations(), self._on_calibration)
@@ -83,12 +87,12 @@ class FleetDirectory:
     def view(self, fid: str) -> dict:
         self.split(fid)
         with self._lock:
-            state, avail = dict(self._states[fid]), self._sites.get(fid.split(":", 1)[0])
+            state, avail = dict(self._states[fid]), self._site_state(fid.split(":", 1)[0])
         return self._view(fid, state, avail)
 
     def views(self) -> list[dict]:
         with self._lock:
-            items = [(fid, dict(s), self._sites.get(fid.split(":", 1)[0])) for fid, s in sorted(self._states.items())]
+            items = [(fid, dict(s), self._site_state(fid.split(":", 1)[0])) for fid, s in sorted(self._states.items())]
         return [self._view(*it) for it in items]
 
     @staticmethod
@@ -112,8 +116,16 @@ class FleetDirectory:
             return self._calibrations.get(fid)
 
     def sites(self) -> dict[str, str]:
+        """Every site's availability here: online, offline (its service stopped or died: its last will), or
+        unreachable (its uplink to this broker is down: its bridge's last will; the site itself may be fine)."""
         with self._lock:
-            return dict(self._sites)
+            return {site: self._site_state(site) or "unknown" for site in self._sites.keys() | self._uplinks.keys()}
+
+    def _site_state(self, site: str) -> str | None:
+        """(under the lock) An uplink that is down hides what the site's retained availability last said."""
+        if self._uplinks.get(site) == "0":
+            return "unreachable"
+        return self._sites.get(site)
 
     # -- commands ----------------------------------------------------------------------------
     async def command(self, fid: str, verb: str, body: dict | None, *, who: str | None = None,
@@ -123,9 +135,14 @@ class FleetDirectory:
         if not self.link.connected:
             raise UnavailableError(f"the fleet is not connected to the broker {self.link.address} "
                                    f"({self.link.last_error or 'connecting'}); nothing was sent")
-        if self.sites().get(site) == "offline":
+        availability = self.sites().get(site)
+        if availability == "offline":
             raise UnavailableError(f"site {site} is offline (its service's last will, or it stopped): nothing was "
                                    f"sent to {fid}")
+        if availability == "unreachable":
+            raise UnavailableError(f"site {site} is unreachable: its uplink to this broker is down (its bridge's "
+                                   f"last will), so nothing was sent to {fid}; its heads are still under local "
+                                   "control there")
         rid = uuid.uuid4().hex
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
@@ -176,14 +193,28 @@ class FleetDirectory:
         where = self.topics.parse(msg.topic)
         if where is None:
             return
-        site = where[0]
         value = msg.payload.decode(errors="replace").strip() or "unknown"
+        self._site_changed(where[0], lambda: self._sites.__setitem__(where[0], value))
+
+    def _on_bridge(self, msg) -> None:
+        """Mosquitto's bridge notification (``1`` up, ``0`` down: retained, ``0`` its last will here)."""
+        where = self.topics.parse(msg.topic)
+        if where is None:
+            return
+        value = msg.payload.decode(errors="replace").strip()
+        if value not in ("0", "1"):   # cleared, or not a bridge's
+            self._site_changed(where[0], lambda: self._uplinks.pop(where[0], None))
+        else:
+            self._site_changed(where[0], lambda: self._uplinks.__setitem__(where[0], value))
+
+    def _site_changed(self, site: str, change) -> None:
         with self._lock:
-            was = self._sites.get(site)
-            self._sites[site] = value
+            was = self._site_state(site)
+            change()
+            now = self._site_state(site)
             heads = [fid for fid in self._states if fid.split(":", 1)[0] == site]
-        if was != value:
-            self.bus.publish({"type": "availability", "site": site, "availability": value})
+        if was != now:
+            self.bus.publish({"type": "availability", "site": site, "availability": now or "unknown"})
             for fid in heads:
                 self._announce(fid)
 

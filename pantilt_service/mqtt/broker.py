@@ -84,16 +84,34 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
+def bridge_lines(name: str, site: str, address: str, password: str, *, prefix: str = "pantilt",
+                 restart_s: int = 1, keepalive_s: int = 5) -> list[str]:
+    """A site broker's bridge to a central one, as docs/fleet.md shows it (there over TLS): the site's own
+    topics up, its commands down, as the site's account; its connection state on ``<prefix>/<site>/bridge``
+    (``1`` / ``0``, retained, ``0`` the bridge's last will on the central side), so a fleet front there tells a
+    site whose uplink is down ("unreachable") from one whose service stopped ("offline")."""
+    return [f"connection {name}", f"address {address}", "bridge_protocol_version mqttv50",
+            f"remote_username {site}", f"remote_password {password}", f"remote_clientid bridge-{site}",
+            "cleansession false", "notifications true", f"notification_topic {prefix}/{site}/bridge",
+            f"restart_timeout {restart_s}", f"keepalive_interval {keepalive_s}",
+            # not {site}/# out: the bridge's own notification, retained on the site too, would go up after
+            # every reconnect and say "0" over the "1" it just published there
+            f"topic {prefix}/{site}/availability out 1", f"topic {prefix}/{site}/+/+ out 1",
+            f"topic {prefix}/{site}/+/cmd/# in 1",
+            f"topic {prefix}/_reply/{site}/# out 1"]
+
+
 class Mosquitto:
     """Mosquitto on ``host:port`` (a free loopback port by default) with a generated configuration.
 
+    ``extra``: more configuration lines, e.g. a bridge (:func:`bridge_lines`).
     ``persistence`` keeps sessions, their queued QoS 1 messages and retained messages across
     :meth:`restart` (written on a clean stop; ``kill()`` loses what the autosave did not write).
     """
 
     def __init__(self, workdir: str | Path, accounts: list[Account], *, host: str = "127.0.0.1",
                  port: int | None = None, prefix: str = "pantilt", discovery_prefix: str = "homeassistant",
-                 persistence: bool = True, allow_anonymous: bool = False):
+                 persistence: bool = True, allow_anonymous: bool = False, extra: tuple[str, ...] = ()):
         self.exe = mosquitto_path()
         if self.exe is None:
             raise ConfigError("mosquitto is not installed: apt-get install mosquitto mosquitto-clients "
@@ -122,6 +140,7 @@ class Mosquitto:
             "log_type error", "log_type warning", "log_type notice", "log_type information",
             "connection_messages true",
             f"listener {self.port} {host}",
+            *extra,                       # after the listener: e.g. a bridge's connection block
         ]
         self.conf = self.dir / "mosquitto.conf"
         self.conf.write_text("\n".join(conf) + "\n")

@@ -1,6 +1,7 @@
 """The topic layout (spec section 10), in one place for the service, the fleet front and the tests.
 
     <prefix>/<site>/availability          retained  online / offline (the service's last will)
+    <prefix>/<site>/bridge                retained  1 / 0: a bridged site's uplink (its bridge's notification)
     <prefix>/<site>/<head>/state          retained  the head's state, as GET /heads/{id}
     <prefix>/<site>/<head>/presets        retained  the head's presets, as GET /heads/{id}/presets
     <prefix>/<site>/<head>/calibration    retained  {"id", "world", "result"}: its active calibration and the
@@ -93,6 +94,10 @@ class Topics:
     def all_presets(self) -> str:
         return f"{self.prefix}/+/+/presets"
 
+    def all_bridges(self) -> str:
+        """Each bridged site's uplink (Mosquitto's bridge notification: ``1`` / ``0``)."""
+        return f"{self.prefix}/+/bridge"
+
     def all_calibrations(self) -> str:
         return f"{self.prefix}/+/+/calibration"
 
@@ -103,13 +108,13 @@ class Topics:
     def parse(self, topic: str) -> tuple[str, str | None, str, str | None] | None:
         """``(site, head, kind, verb)`` of one of our topics, else None.
 
-        kind is availability, state, presets, calibration, events, reply or cmd (verb set only for cmd).
+        kind is availability, bridge, state, presets, calibration, events, reply or cmd (verb set only for cmd).
         """
         if not topic.startswith(self.prefix + "/"):
             return None
         parts = topic[len(self.prefix) + 1:].split("/")
-        if len(parts) == 2 and parts[1] == "availability" and not parts[0].startswith("_"):
-            return parts[0], None, "availability", None
+        if len(parts) == 2 and parts[1] in ("availability", "bridge") and not parts[0].startswith("_"):
+            return parts[0], None, parts[1], None
         if len(parts) == 3 and parts[2] in HEAD_KINDS and not parts[0].startswith("_"):
             return parts[0], parts[1], parts[2], None
         if len(parts) == 4 and parts[2] == "cmd" and not parts[0].startswith("_"):
