@@ -25,6 +25,11 @@ def test_absent_means_no_mqtt_and_defaults_apply():
     assert config_from_mapping({"heads": [HEAD]}).mqtt is None
     m = cfg(url="mqtts://broker.example:8883", site="s1").mqtt
     assert (m.topic_prefix, m.keepalive_s, m.discovery_prefix, m.username) == ("pantilt", 30, None, None)
+    assert m.world_frame == "site:s1"   # a world shared with nobody until hosts name the same one
+
+
+def test_hosts_name_the_world_frame_their_calibrations_share():
+    assert cfg(url="mqtt://127.0.0.1", site="lab2", world="hall-2").mqtt.world_frame == "hall-2"
 
 
 @pytest.mark.parametrize("mqtt, key", [
@@ -41,6 +46,8 @@ def test_absent_means_no_mqtt_and_defaults_apply():
     ({"url": "mqtt://127.0.0.1", "site": "a", "password": "x"}, "mqtt.username"),
     ({"url": "mqtt://127.0.0.1", "site": "a", "ca_file": "/nonexistent/ca.pem"}, "mqtt.ca_file"),
     ({"url": "mqtt://127.0.0.1", "site": "a", "qos": 2}, "mqtt.qos"),
+    ({"url": "mqtt://127.0.0.1", "site": "a", "world": "hall/2"}, "mqtt.world"),
+    ({"url": "mqtt://127.0.0.1", "site": "a", "world": 7}, "mqtt.world"),
 ])
 def test_refusals_name_the_key(mqtt, key):
     with pytest.raises(ConfigError) as e:
