@@ -1,7 +1,9 @@
 """Fleet over MQTT: 6 ``pantilt serve`` processes, one Mosquitto, one ``pantilt fleet`` front.
 
-Runs the same measurements at 6 heads (one per host) and at 24 heads (four per host), all on
-simulated FLIR PTUs (the simulators in a process of their own), and prints them side by side:
+Runs the same measurements at 6 heads (one per host), 24 (four per host) and 96 (sixteen per host),
+all on light simulated FLIR PTUs (protocol-exact simulators without a camera: no renderer is ever
+made, so one process holds them all), and prints them side by side, then each beside the first
+size's figure (the ratio):
 
 - a move through the fleet front (REST -> MQTT -> host) to its first byte on the serial line
   (the host's frame log), beside the same move through the host's own REST (the baseline):
@@ -9,9 +11,11 @@ simulated FLIR PTUs (the simulators in a process of their own), and prints them 
 - a state change seen at the host (its state's time) to the fleet front's event stream, p50/p99,
   beside the same change on the host's own event stream;
 - the broker's CPU (user + system, /proc) per head, with the heads idle and with every head
-  moving (a move a second each, state published at the poll rate).
+  moving (a move a second each, state published at the poll rate);
+- the fleet front's own CPU (idle / every head moving, % of one core) and memory (resident, at the
+  end of the run).
 
-    .venv/bin/python bench/fleet.py [--hosts 6] [--heads 6 24] [--samples 24]
+    .venv/bin/python bench/fleet.py [--hosts 6] [--heads 6 24 96] [--samples 24]
 """
 
 from __future__ import annotations
@@ -44,6 +48,19 @@ sims = [Simulator(sys.argv[2]) for _ in range(int(sys.argv[1]))]
 print(json.dumps([f"socket://%s:%d" % s.start_tcp("127.0.0.1", 0) for s in sims]), flush=True)
 sys.stdin.read()
 '''
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
 
 
 def iso_s(t: str) -> float:
@@ -84,7 +101,7 @@ def run(n_hosts: int, per_host: int, samples: int, tmp: Path) -> dict:
     from pantilt_service.mqtt.broker import Account, Mosquitto
     sites = [f"site{i + 1}" for i in range(n_hosts)]
     accounts = [Account(s, f"{s}-password-0123", "service", s) for s in sites] + \
-        [Account("fleet", "fleet-password-0123", "operator")]
+        [Account("fleet", "fleet-password-0123", "fleet")]
     broker = Mosquitto(tmp / f"broker-{per_host}", accounts).start()
     procs = []
     try:
@@ -181,22 +198,28 @@ keepalive_s = 10
 
         # 3. broker CPU per head: idle, then every head moving
         time.sleep(2.0)
-        c0, w0 = broker.cpu_seconds(), time.monotonic()
+        c0, f0, w0 = broker.cpu_seconds(), cpu_seconds(fp.pid), time.monotonic()
         time.sleep(8.0)
         idle_cpu = (broker.cpu_seconds() - c0) / (time.monotonic() - w0)
+        front_idle = (cpu_seconds(fp.pid) - f0) / (time.monotonic() - w0)
         stop = time.monotonic() + 8.0
-        c0, w0 = broker.cpu_seconds(), time.monotonic()
-        k = 0
+        c0, f0, w0 = broker.cpu_seconds(), cpu_seconds(fp.pid), time.monotonic()
+        k = sent = 0
         while time.monotonic() < stop:
+            round_start = time.monotonic()
             for site, head in pairs:
                 hc[site].post(f"/heads/{head}/move", json={"pan_steps": 400 if k % 2 else -400})
+                sent += 1
             k += 1
-            time.sleep(max(0.0, 1.0 - 0.01 * len(pairs)))
-        busy_cpu = (broker.cpu_seconds() - c0) / (time.monotonic() - w0)
+            time.sleep(max(0.0, 1.0 - (time.monotonic() - round_start)))
+        took = time.monotonic() - w0
+        busy_cpu = (broker.cpu_seconds() - c0) / took
+        front_busy = (cpu_seconds(fp.pid) - f0) / took
         return {"heads": n, "hosts": n_hosts, "fleet_ms": [1e3 * x for x in via_fleet],
                 "host_ms": [1e3 * x for x in via_host], "state_fleet_ms": [1e3 * x for x in lat_fleet],
                 "state_host_ms": [1e3 * x for x in lat_host], "idle_cpu": idle_cpu, "busy_cpu": busy_cpu,
-                "moves": moves}
+                "moves": moves, "busy_moves_s": sent / took, "front_idle_cpu": front_idle,
+                "front_busy_cpu": front_busy, "front_rss_mb": rss_mb(fp.pid), "load": os.getloadavg()[0]}
     finally:
         stop_all(*procs)
         broker.stop()
@@ -205,30 +228,52 @@ keepalive_s = 10
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hosts", type=int, default=6)
-    ap.add_argument("--heads", type=int, nargs="+", default=[6, 24], help="total heads per run (multiples of --hosts)")
+    ap.add_argument("--heads", type=int, nargs="+", default=[6, 24, 96],
+                    help="total heads per run (multiples of --hosts)")
     ap.add_argument("--samples", type=int, default=24, help="moves per path for the first-byte figure")
     args = ap.parse_args(argv)
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.heads:
             results.append(run(args.hosts, max(1, n // args.hosts), args.samples, Path(tmp)))
-    print(f"fleet: {args.hosts} pantilt serve processes + one Mosquitto + one pantilt fleet, simulated FLIR PTUs, "
-          f"{os.cpu_count()} CPUs")
+            r = results[-1]   # as each size ends: a long run interrupted keeps what it measured
+            print(f"  ({r['heads']} heads: fleet first byte median {statistics.median(r['fleet_ms']):.2f} ms, "
+                  f"load average {r['load']:.1f})", flush=True)
+    print(f"fleet: {args.hosts} pantilt serve processes + one Mosquitto + one pantilt fleet, light simulated FLIR "
+          f"PTUs (no camera), {os.cpu_count()} CPUs")
     print(f"  {'heads':>5} | {'move->first byte: fleet':>24} {'host REST':>18} {'diff':>8} | "
-          f"{'state->front: fleet p50/p99':>28} {'host SSE p50/p99':>18} | {'broker CPU/head idle / busy':>28}")
+          f"{'state->front: fleet p50/p99':>28} {'host SSE p50/p99':>18} | {'broker CPU idle / busy':>22} | "
+          f"{'front CPU idle / busy, RSS':>27}")
     for r in results:
         f, h = r["fleet_ms"], r["host_ms"]
         sf, sh = r["state_fleet_ms"], r["state_host_ms"]
+        diff = statistics.median(f) - statistics.median(h)
         print(f"  {r['heads']:>5} | {statistics.median(f):7.2f} ms (p90 {pct(f, .9):6.2f}) "
-              f"{statistics.median(h):7.2f} (p90 {pct(h, .9):5.2f}) {statistics.median(f) - statistics.median(h):+7.2f} | "
+              f"{statistics.median(h):7.2f} (p90 {pct(h, .9):6.2f}) {diff:+7.2f} | "
               f"{pct(sf, .5):8.2f} / {pct(sf, .99):7.2f} ms ({len(sf):4d}) {pct(sh, .5):7.2f} / {pct(sh, .99):6.2f} | "
-              f"{100 * r['idle_cpu'] / r['heads']:9.3f}% / {100 * r['busy_cpu'] / r['heads']:6.3f}% of a core")
+              f"{100 * r['idle_cpu']:8.2f}% / {100 * r['busy_cpu']:6.2f}% | "
+              f"{100 * r['front_idle_cpu']:6.2f}% / {100 * r['front_busy_cpu']:6.2f}%, {r['front_rss_mb']:5.0f} MB")
+    print("  (CPU: % of one core; busy: every head sent a move each second, as sent: "
+          + ", ".join(f"{r['busy_moves_s']:.0f}/s at {r['heads']}" for r in results) + "; the machine's load average "
+          "at each size's end: " + ", ".join(f"{r['load']:.1f}" for r in results) + ")")
     if len(results) > 1:
-        a, b = results[0], results[-1]
-        print(f"  growth {a['heads']} -> {b['heads']} heads: fleet first byte x"
-              f"{statistics.median(b['fleet_ms']) / statistics.median(a['fleet_ms']):.2f}, state p99 x"
-              f"{pct(b['state_fleet_ms'], .99) / pct(a['state_fleet_ms'], .99):.2f}, broker CPU (busy) x"
-              f"{b['busy_cpu'] / max(a['busy_cpu'], 1e-9):.2f} for x{b['heads'] / a['heads']:.0f} heads")
+        a = results[0]
+        print(f"  beside {a['heads']} heads (x):")
+        for b in results[1:]:
+            ratio = b["heads"] / a["heads"]
+            print(f"  {b['heads']:>5} | x{ratio:.0f} heads: fleet first byte median x"
+                  f"{statistics.median(b['fleet_ms']) / statistics.median(a['fleet_ms']):.2f} "
+                  f"(p90 x{pct(b['fleet_ms'], .9) / pct(a['fleet_ms'], .9):.2f}), host REST x"
+                  f"{statistics.median(b['host_ms']) / statistics.median(a['host_ms']):.2f}; state p50 x"
+                  f"{pct(b['state_fleet_ms'], .5) / pct(a['state_fleet_ms'], .5):.2f}, p99 x"
+                  f"{pct(b['state_fleet_ms'], .99) / pct(a['state_fleet_ms'], .99):.2f}; broker CPU busy x"
+                  f"{b['busy_cpu'] / max(a['busy_cpu'], 1e-9):.2f}; front CPU busy x"
+                  f"{b['front_busy_cpu'] / max(a['front_busy_cpu'], 1e-9):.2f}, RSS x"
+                  f"{b['front_rss_mb'] / a['front_rss_mb']:.2f}")
+    within = all(statistics.median(r["fleet_ms"]) <= 1.5 * statistics.median(results[0]["fleet_ms"])
+                 for r in results)
+    print(f"  target: fleet first-byte median within 1.5x of the {results[0]['heads']}-head figure at every size: "
+          f"{'met' if within else 'NOT met'}")
     ok = all(statistics.median(r["fleet_ms"]) - statistics.median(r["host_ms"]) <= 10 for r in results)
     print(f"  target: fleet median within 10 ms of the host's own REST: {'met' if ok else 'NOT met'}")
     return 0

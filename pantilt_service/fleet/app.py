@@ -8,6 +8,7 @@ Camera images, calibrations and diagnostics stay on the hosts (404 saying so).
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import time
 from typing import Annotated
@@ -25,6 +26,7 @@ from ..edge.sse import KEEPALIVE_S, sse_format
 from ..edge.who import OperatorDep, ViewerDep, ticket_route
 from ..metrics import CONTENT_TYPE, Metrics
 from ..schemas import CenterIn, ErrorOut, HeadOut, MoveIn, PointIn, PresetIn, VelocityIn
+from .automations import TargetsDoor
 from .directory import FleetDirectory
 from .targets import targets_router
 from .world import FleetWorld
@@ -47,8 +49,12 @@ def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), m
     without tokens, beside the loopback ones and ``cors_origins``)."""
     install_log_redaction()
 
+    world = FleetWorld(directory)
+    door = TargetsDoor(world)
+
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
+        door.start(asyncio.get_running_loop())
         directory.start()
         try:
             yield
@@ -63,7 +69,7 @@ def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), m
     app.state.auth = Auth(list(tokens))
     app.state.metrics = Metrics()
     app.include_router(_router(directory), prefix=API)
-    app.include_router(targets_router(FleetWorld(directory)), prefix=API)
+    app.include_router(targets_router(world), prefix=API)
     install_error_handlers(app)
     # the host's edge: without tokens every head of every site answers only to loopback names and
     # changes come only from the front's own origin (DNS rebinding, cross-site form posts)

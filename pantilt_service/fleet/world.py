@@ -14,6 +14,7 @@ import threading
 
 from ..core import commands as C
 from ..core import targets
+from ..core.errors import ProtocolError
 from ..core.outcomes import HeadLook, LookOutcome, RayOutcome, TriangulationOutcome
 from .directory import FleetDirectory
 
@@ -50,8 +51,10 @@ class FleetHeads:
             from calibration.result import model_from_result
             try:
                 cached = (cal["id"], model_from_result(cal["result"]))
-            except (KeyError, TypeError, ValueError, IndexError):
-                return None    # a result this front can't read: as good as none (the host refuses its own point)
+            except (KeyError, TypeError, ValueError, IndexError) as e:
+                raise ProtocolError(f"head {head}'s published calibration {cal['id']} can't be read here "
+                                    f"({type(e).__name__}: {e}); are its host and this front of different "
+                                    "versions?") from None
             with self._lock:
                 self._models[head] = cached
         return targets.Calibrated(cal["id"], cal["result"], cached[1], cal["world"])

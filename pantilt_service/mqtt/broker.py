@@ -3,7 +3,9 @@
 The ACL is the fleet's authorisation: every account may read the fleet's topics, a service account
 may write its own site's topics (and replies to MQTT 5 response topics in its own reply area,
 ``<prefix>/_reply/<site>/``, so a reply there can only be from that site),
-and only operator accounts may publish commands (``<prefix>/+/+/cmd/#``). ``deploy/mosquitto/`` is
+and only operator accounts may publish commands (``<prefix>/+/+/cmd/#``); the fleet front's account
+(role ``fleet``) alone answers automations' several-heads commands (``<prefix>/_fleet/targets/reply``,
+``<prefix>/_reply/_fleet/``). ``deploy/mosquitto/`` is
 the same layout written out for a real site.
 """
 
@@ -21,12 +23,13 @@ from pathlib import Path
 
 from calibration.errors import ConfigError
 
-ROLES = ("service", "operator", "viewer")
+ROLES = ("service", "operator", "fleet", "viewer")
 
 
 @dataclass(frozen=True)
 class Account:
-    """A broker login. ``role`` service: a ``pantilt serve`` host publishing site ``site``."""
+    """A broker login. ``role`` service: a ``pantilt serve`` host publishing site ``site``; fleet: an operator
+    that also answers automations' several-heads commands (``pantilt fleet``)."""
     username: str
     password: str
     role: str
@@ -53,9 +56,11 @@ def acl_text(accounts: list[Account], prefix: str = "pantilt", discovery_prefix:
                       f"topic write {prefix}/_reply/{a.site}/#",
                       f"topic readwrite {discovery_prefix}/+/pantilt_{a.site}/#",
                       f"topic read {discovery_prefix}/status"]
-        elif a.role == "operator":
+        elif a.role in ("operator", "fleet"):
             lines += [f"topic write {prefix}/+/+/cmd/#",
                       f"topic read {discovery_prefix}/#"]
+        if a.role == "fleet":   # its replies, as a site's: only it writes there
+            lines += [f"topic write {prefix}/_fleet/targets/reply", f"topic write {prefix}/_reply/_fleet/#"]
         lines.append("")
     return "\n".join(lines)
 

@@ -78,6 +78,11 @@ def _validate(model: type[BaseModel], body: dict, rid):
             from None
 
 
+def validated(model: type[BaseModel], body: dict, rid=None):
+    """``body`` checked by ``model`` (a REST body's), else :class:`Refused` naming each field that is wrong."""
+    return _validate(model, body, rid)
+
+
 def command_for(verb: str, body: dict, rid=None):
     """The core command of ``verb`` with REST body ``body`` (request_id and expires_at removed)."""
     if verb == "move":
@@ -124,8 +129,10 @@ def command_for(verb: str, body: dict, rid=None):
 
 
 def parse(verb: str, payload: bytes, *, correlation: bytes | None = None, expiry_interval: float | None = None,
-          received_at: float | None = None) -> Parsed:
-    """A command message to its core command and Meta; :class:`Refused` with the reply body when it is bad."""
+          received_at: float | None = None, build=None) -> Parsed:
+    """A command message to its core command and Meta; :class:`Refused` with the reply body when it is bad.
+
+    ``build(verb, body, request_id)``: the core command of a body (default :func:`command_for`, a head's verbs)."""
     rid = _correlation_id(correlation)
     if len(payload) > MAX_PAYLOAD:
         raise Refused("too_large", f"a command payload is at most {MAX_PAYLOAD} bytes, not {len(payload)}", rid)
@@ -156,7 +163,7 @@ def parse(verb: str, payload: bytes, *, correlation: bytes | None = None, expiry
         # the broker counts the interval down while it holds the message: what is left runs from its arrival
         expires_at = (received_at if received_at is not None else time.time()) + float(expiry_interval)
     try:
-        command = command_for(verb, body, rid)
+        command = (build or command_for)(verb, body, rid)
     except ConfigError as e:   # a command's own shape check (the core's dataclasses)
         raise Refused("validation", str(e), rid) from None
     return Parsed(command, C.Meta(request_id=rid, expires_at=expires_at, origin="mqtt"), rid)

@@ -18,7 +18,7 @@ from tests.conftest import ROOT
 
 DEPLOY = ROOT / "deploy"
 PASSWORDS = {"lab1": "lab1-pass-0123", "lab2": "lab2-pass-0123", "fleet": "fleet-pass-0123",
-             "viewer": "viewer-pass-0123"}
+             "viewer": "viewer-pass-0123", "homeassistant": "ha-pass-0123"}
 
 
 def _openssl(*args, cwd):
@@ -96,6 +96,11 @@ def test_the_deploy_mosquitto_config_serves_tls_and_enforces_the_acls(deployed_b
     assert publish_rc(f"mqtt://127.0.0.1:{plain}", "lab2", cmd) == 135   # another site's service
     assert publish_rc(f"mqtt://127.0.0.1:{plain}", "lab1", "pantilt/lab1/ptu1/state") in (0, 16)
     assert publish_rc(f"mqtt://127.0.0.1:{plain}", "lab1", "pantilt/lab2/ptu1/state") == 135
+    # the fleet front alone answers automations' several-heads commands: another operator can't forge its replies
+    assert publish_rc(secure, "fleet", "pantilt/_fleet/targets/reply", ca) in (0, 16)
+    assert publish_rc(secure, "fleet", "pantilt/_reply/_fleet/auto", ca) in (0, 16)
+    assert publish_rc(f"mqtt://127.0.0.1:{plain}", "homeassistant", "pantilt/_fleet/targets/reply") == 135
+    assert publish_rc(f"mqtt://127.0.0.1:{plain}", "lab1", "pantilt/_reply/_fleet/auto") == 135
     # TLS without our CA is refused by the client: no silent plain-text fallback
     from pantilt_service.mqtt.client import MqttLink
     link = MqttLink(secure, username="fleet", password=PASSWORDS["fleet"]).start()
@@ -109,6 +114,7 @@ def test_the_example_site_config_loads():
     from pantilt_service.config import load_config
     c = load_config(DEPLOY / "config" / "mqtt-site.toml")
     assert c.mqtt.site == "lab1" and c.mqtt.discovery_prefix == "homeassistant" and c.heads
+    assert c.mqtt.world_frame == "hall"
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")

@@ -22,10 +22,11 @@ from drivers.sim.rig import load_rig
 from tests.conftest import RIGS
 from tests.service.conftest import Live, Sim, make_config
 
-from .conftest import PASSWORDS, accounts, mqtt_config, wait_for
+from .conftest import Client, accounts, mqtt_config, wait_for
 
 X = [0.55, 0.45, -0.7]        # between the heads and the board, off it
 HALL = "hall"
+FRONT_PASSWORD = "fleet-front-secret-0123"
 
 
 class Site:
@@ -64,7 +65,8 @@ def world(tmp_path_factory):
     from pantilt_service.mqtt.adapter import attach
     from pantilt_service.mqtt.broker import Mosquitto
     tmp = tmp_path_factory.mktemp("world")
-    broker = Mosquitto(tmp / "broker", accounts()).start()
+    from pantilt_service.mqtt.broker import Account
+    broker = Mosquitto(tmp / "broker", accounts() + [Account("front", FRONT_PASSWORD, "fleet")]).start()
     sites, sims, lives = {}, [], []
     try:
         for name, rig_file, frame in (("lab1", "ptu-d46.toml", HALL), ("lab2", "pelco-d-side.toml", HALL),
@@ -85,12 +87,13 @@ def world(tmp_path_factory):
             sites[name] = Site(name, rig, live, sim, adapter, head)
         for s in sites.values():
             s.upload()
-        directory = FleetDirectory(broker.url, username="op", password=PASSWORDS["op"])
+        directory = FleetDirectory(broker.url, username="front", password=FRONT_PASSWORD)
         front = Live(create_fleet_app(directory))
         lives.append(front)
         wait_for(lambda: all((c := directory.calibration(s.fid)) and c["id"] == s.live.client.get(
             f"/heads/{s.head}").json()["calibration"] for s in sites.values() if s.fid in directory.ids()) and
             len(directory.ids()) == 3, 10, what="three heads and their calibrations at the front")
+        front.broker = broker
         yield front, sites
     finally:
         for live in reversed(lives):
@@ -190,3 +193,51 @@ def test_a_new_calibration_on_a_host_is_the_one_the_front_uses(world):
     obs = [{"head": s.fid, "pixel": s.pixel(X)} for s in (a, b)]
     t = c.post("/targets/triangulate", json={"observations": obs}).json()
     assert t["observations"][0]["calibration"] == cid
+
+
+def test_automations_triangulate_and_look_over_mqtt_through_the_front(world):
+    """The same over MQTT: ``pantilt/_fleet/targets/cmd/<verb>``, answered by the front alone."""
+    from paho.mqtt.packettypes import PacketTypes
+
+    from pantilt_service.mqtt.client import props
+    front, sites = world
+    a, b = sites["lab1"], sites["lab2"]
+    auto = Client(front.broker, "op").start("pantilt/_fleet/targets/reply", "pantilt/_reply/_fleet/#")
+    try:
+        _idle(front, a)
+        obs = [{"head": s.fid, "pixel": s.pixel(X)} for s in (a, b)]
+        pr = props(PacketTypes.PUBLISH, ResponseTopic="pantilt/_reply/_fleet/auto1", CorrelationData=b"t-1")
+        r = auto.command("_fleet", "targets", "triangulate", {"observations": obs, "request_id": "t-1"},
+                         properties=pr)
+        assert r["status"] == 200, r
+        assert np.linalg.norm(np.array(r["body"]["world"]) - X) < 1e-6
+        assert [x for x in auto.replies_to("t-1") if x is not r]   # on the response topic too
+
+        target = [0.6, 0.5, -0.8]
+        r = auto.command("_fleet", "targets", "look", {"world": target, "heads": [a.fid, b.fid], "request_id": "l-1"},
+                         properties=props(PacketTypes.PUBLISH, MessageExpiryInterval=10))
+        assert r["status"] == 202 and all(h["accepted"] for h in r["body"]["heads"]), r
+        for s in (a, b):
+            _idle(front, s)
+            assert np.linalg.norm(np.array(s.pixel(target)) - s.rig.camera.K[:2, 2]) <= _floor_px(s.rig) + 1e-6
+        here = (a.steps().tolist(), b.steps().tolist())
+
+        # refusals, none of which moves a head: repeated, expired, misspelt, other worlds, a foreign reply area
+        auto.publish("pantilt/_fleet/targets/cmd/look", {"world": X, "heads": [a.fid, b.fid], "request_id": "l-1"})
+        r = wait_for(lambda: [x for x in auto.replies_to("l-1") if x["status"] != 202], 10, what="the repeat's reply")
+        assert r[0]["status"] == 409 and r[0]["body"]["error"] == "duplicate", r
+        r = auto.command("_fleet", "targets", "look", {"world": X, "heads": [a.fid], "expires_at": time.time() - 1})
+        assert r["status"] == 409 and r["body"]["error"] == "expired", r
+        r = auto.command("_fleet", "targets", "look", {"wrld": X, "heads": [a.fid]})
+        assert r["status"] == 422 and "wrld" in r["body"]["detail"], r
+        r = auto.command("_fleet", "targets", "look", {"world": X, "heads": [a.fid, sites["lab3"].fid]})
+        assert r["status"] == 422 and "different world frames" in r["body"]["detail"], r
+        r = auto.command("_fleet", "targets", "aim", {"world": X, "heads": [a.fid]})
+        assert r["status"] == 404 and r["body"]["error"] == "unknown_verb", r
+        r = auto.command("_fleet", "targets", "look", {"world": X, "heads": [a.fid], "request_id": "x-1"},
+                         properties=props(PacketTypes.PUBLISH, ResponseTopic="pantilt/lab1/availability"))
+        assert r["status"] == 422 and "_reply/_fleet" in r["body"]["detail"], r
+        time.sleep(0.3)   # a move would have started by now
+        assert (a.steps().tolist(), b.steps().tolist()) == here
+    finally:
+        auto.close()

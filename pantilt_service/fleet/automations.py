@@ -1,0 +1,130 @@
+"""The fleet front's several-heads commands over MQTT, for automations: ``/targets/*`` without HTTP.
+
+``<prefix>/_fleet/targets/cmd/<verb>``, verb ``triangulate``, ``ray`` or ``look``, takes the REST body
+of ``POST /targets/<verb>`` plus ``request_id`` and ``expires_at`` (or an MQTT 5 expiry interval),
+and is answered ``{"request_id", "status", "body"}`` on ``<prefix>/_fleet/targets/reply`` and on the
+message's response topic when that is in the front's reply area ``<prefix>/_reply/_fleet/...``
+(which the broker's ACL lets only the front's account write). The rules are a host's MQTT door's
+(:mod:`pantilt_service.mqtt.wire`): a retained command is never run, an expired or repeated
+request_id is refused; only operator accounts may publish the topic at all (the ACL's
+``<prefix>/+/+/cmd/#``). The work is :class:`.world.FleetWorld`'s, on the front's event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+
+from paho.mqtt.packettypes import PacketTypes
+
+from ..api.routes.targets import LookIn, RayIn, TriangulateIn
+from ..core import commands as C
+from ..core.errors import Duplicate, PanTiltError
+from ..core.targets import check_expiry
+from ..mqtt import wire
+from ..mqtt.client import props
+from .world import FleetWorld
+
+log = logging.getLogger("pantilt.fleet")
+
+AREA = "_fleet"               # never a site: a site's name starts with a letter or digit
+REMEMBER_S = 600.0            # a request_id is refused again for this long (in memory: not past a restart)
+
+
+def target_command(verb: str, body: dict, rid=None):
+    if verb == "triangulate":
+        b = wire.validated(TriangulateIn, body, rid)
+        return C.Triangulate(tuple(C.Observation(o.head, tuple(o.pixel), o.pan_steps, o.tilt_steps, o.sigma_px,
+                                                 o.pixel_source) for o in b.observations),
+                             b.sigma_px, b.min_angle_deg, b.pixel_source)
+    if verb == "ray":
+        b = wire.validated(RayIn, body, rid)
+        return C.Ray(b.head, tuple(b.pixel), tuple(b.heads), b.near, b.far, b.pan_steps, b.tilt_steps, b.samples)
+    if verb == "look":
+        b = wire.validated(LookIn, body, rid)
+        return C.Look(tuple(b.world), tuple(b.heads), b.move)
+    raise wire.Refused("unknown_verb", f"no command {verb!r} here; the verbs are triangulate, ray and look", rid)
+
+
+class TargetsDoor:
+    def __init__(self, world: FleetWorld):
+        self.world = world
+        self.topics = world.directory.topics
+        self.link = world.directory.link
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self._seen: dict[str, float] = {}       # request_id -> until when it is remembered
+        self._lock = threading.Lock()
+        base = f"{self.topics.prefix}/{AREA}/targets"
+        self.reply_topic, self.reply_area = f"{base}/reply", f"{self.topics.prefix}/_reply/{AREA}/"
+        self.link.subscribe(f"{base}/cmd/+", self._on_command, qos=1, no_local=True, retain_as_published=True)
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+
+    # -- network thread ----------------------------------------------------------------------
+    def _on_command(self, msg) -> None:
+        received = time.time()
+        verb = msg.topic.rsplit("/", 1)[-1]
+        p = msg.properties
+        correlation = getattr(p, "CorrelationData", None)
+        response = getattr(p, "ResponseTopic", None)
+        answer = response if response and response.startswith(self.reply_area) and \
+            len(response) > len(self.reply_area) and not any(c in response for c in "+#\0") else None
+        rid = wire.request_id_of(bytes(msg.payload), correlation)
+
+        def reply(status, body):
+            payload = wire.reply(rid, status, body)
+            self.link.publish(self.reply_topic, payload, qos=1)
+            if answer:
+                self.link.publish(answer, payload, qos=1, properties=props(PacketTypes.PUBLISH,
+                                                                           CorrelationData=correlation))
+
+        if msg.retain:
+            if msg.payload:
+                reply(wire.status_of("refused"), {"error": "refused", "detail": "a retained command is never "
+                                                  "executed; publish commands without the retain flag"})
+            return
+        if response and answer is None:
+            return reply(422, {"error": "validation", "detail": f"the response topic must be under "
+                                                                f"{self.reply_area}; the command was not executed"})
+        try:
+            parsed = wire.parse(verb, bytes(msg.payload), correlation=correlation, received_at=received,
+                                expiry_interval=getattr(p, "MessageExpiryInterval", None), build=target_command)
+            check_expiry(parsed.meta)
+            self._claim(parsed.request_id)
+        except wire.Refused as e:
+            return reply(wire.status_of(e.kind), e.body)
+        except PanTiltError as e:
+            return reply(*wire.error_body(e))
+        if self.loop is None:
+            return reply(503, {"error": "unavailable", "detail": "the fleet front is starting: not executed"})
+        rid = parsed.request_id
+        who = next((v[:64] for k, v in getattr(p, "UserProperty", None) or () if k == "who" and v.isprintable()),
+                   "mqtt")
+        future = asyncio.run_coroutine_threadsafe(self._run(parsed.command, who), self.loop)
+        future.add_done_callback(lambda f: reply(*f.result()))
+
+    def _claim(self, rid: str | None) -> None:
+        if rid is None:
+            return
+        now = time.monotonic()
+        with self._lock:
+            for k in [k for k, until in self._seen.items() if until < now]:
+                del self._seen[k]
+            if rid in self._seen:
+                raise Duplicate(f"request_id {rid!r} was already taken: not executed again")
+            self._seen[rid] = now + REMEMBER_S
+
+    async def _run(self, command, who: str) -> tuple[int, dict]:
+        try:
+            if isinstance(command, C.Look):
+                return 202, (await self.world.look(command, f"mqtt:{who}")).as_dict()
+            if isinstance(command, C.Ray):
+                return 200, (await self.world.ray(command)).as_dict()
+            return 200, (await self.world.triangulate(command)).as_dict()
+        except Exception as e:   # PanTiltError a refusal, anything else a bug: either way the caller hears
+            if not isinstance(e, PanTiltError):
+                log.exception("MQTT %s at the fleet front", type(command).__name__)
+            return wire.error_body(e)
