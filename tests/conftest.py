@@ -37,6 +37,7 @@ TIMING_MODULES = {
     "tests.drivers.test_pelco_unit",
     "tests.drivers.test_sim_server",
     "tests.drivers.test_transport",
+    "tests.mqtt.test_bridges",
     "tests.mqtt.test_commands",
     "tests.mqtt.test_fleet",
     "tests.mqtt.test_fleet_edge",
