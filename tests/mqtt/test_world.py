@@ -211,7 +211,7 @@ def test_automations_triangulate_and_look_over_mqtt_through_the_front(world):
                          properties=pr)
         assert r["status"] == 200, r
         assert np.linalg.norm(np.array(r["body"]["world"]) - X) < 1e-6
-        assert [x for x in auto.replies_to("t-1") if x is not r]   # on the response topic too
+        wait_for(lambda: len(auto.replies_to("t-1")) == 2, 5, what="the reply on the response topic too")
 
         target = [0.6, 0.5, -0.8]
         r = auto.command("_fleet", "targets", "look", {"world": target, "heads": [a.fid, b.fid], "request_id": "l-1"},
