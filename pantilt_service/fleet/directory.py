@@ -281,7 +281,9 @@ class FleetDirectory:
                 self._calibrations.pop(fid, None)
             else:
                 self._calibrations[fid] = cal
-        self.bus.publish({"type": "calibration", "head": fid, "calibration": None if cal is None else cal["id"],
+        # not "calibration": that is a host's own event (a run, an activation), forwarded from its events topic
+        self.bus.publish({"type": "calibration_published", "head": fid,
+                          "calibration": None if cal is None else cal["id"],
                           "world": None if cal is None else cal["world"]})
 
     def _on_event(self, msg) -> None:
