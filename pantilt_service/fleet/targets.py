@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, status
 
-from ..api.deps import OperatorDep, ViewerDep
+from ..edge.who import OperatorDep, ViewerDep
 from ..api.routes.moves import ERRORS
 from ..api.routes.targets import LookIn, LookOut, RayIn, RayOut, TriangulateIn, TriangulationOut
 from ..core.commands import Look, Observation, Ray, Triangulate
