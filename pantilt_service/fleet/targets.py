@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from fastapi import APIRouter, status
 
-from ..edge.who import OperatorDep, ViewerDep
 from ..api.routes.moves import ERRORS
 from ..api.routes.targets import LookIn, LookOut, RayIn, RayOut, TriangulateIn, TriangulationOut
 from ..core.commands import Look, Observation, Ray, Triangulate
+from ..edge.who import OperatorDep, ViewerDep
 from .world import FleetWorld
 
 
