@@ -14,7 +14,7 @@ import uuid
 import pytest
 from paho.mqtt.packettypes import PacketTypes
 
-from tests.service.conftest import Live, SimPool, make_config
+from tests.harness import Live, SimPool, make_config
 
 from .conftest import PASSWORDS, Client, accounts, mqtt_config, wait_for
 from .uplink import Uplink

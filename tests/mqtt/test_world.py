@@ -20,7 +20,7 @@ from calibration import triangulation as tr
 from calibration.result import result_from_model
 from drivers.sim.rig import load_rig
 from tests.conftest import RIGS
-from tests.service.conftest import Live, Sim, make_config
+from tests.harness import Live, Sim, make_config
 
 from .conftest import Client, accounts, mqtt_config, wait_for
 
