@@ -93,6 +93,18 @@ class Axis:
         self._seg = _Segment(self._clock(), float(p), 0.0, float(p))
         self.slip = 0.0
 
+    def rescale(self, factor: float) -> None:
+        """Count ``factor`` times as many steps per turn from now on (a FLIR step-mode change): the same
+        physical motion goes on, so position, velocity, target, limits, speed, acceleration and lost
+        steps all scale by ``factor``."""
+        f = float(factor)
+        t = self._clock()
+        p, v = self.state(t)
+        s = self._seg
+        self._seg = _Segment(t, p * f, v * f, None if s.target is None else s.target * f, s.velocity * f)
+        self.limits = (self.limits[0] * f, self.limits[1] * f)
+        self.speed, self.accel, self.slip = self.speed * f, self.accel * f, self.slip * f
+
     def rest_time(self) -> float | None:
         """When the current position move (or halt) comes to rest; None for a speed move, which
         holds its speed until the hard stop. Within a segment an axis moves and then rests for

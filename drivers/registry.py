@@ -69,6 +69,19 @@ def unit_options(protocol: str, table, where: str = "options") -> dict:
     return unit_class(protocol).parse_options(table, where)
 
 
+def _configured_limits(soft) -> dict[str, tuple[int, int]]:
+    """The configuration's ``limits`` table (pan_steps / tilt_steps) as ``{"pan": (lo, hi), ...}``."""
+    given = {}
+    if soft is None:
+        return given
+    for axis in ("pan", "tilt"):
+        key = f"{axis}_steps"
+        v = soft.get(key) if isinstance(soft, Mapping) else getattr(soft, key, None)
+        if v is not None:
+            given[axis] = tuple(v)
+    return given
+
+
 def open_unit(head_config, *, open: bool = False, **options) -> PanTiltUnit:
     """A unit for one configured head: any object with ``.protocol``, ``.port``, ``.baudrate``, ``.address``
     (and optionally ``.timeout``, ``.parity``, ``.options``); a mapping with those keys works too.
@@ -96,16 +109,13 @@ def open_unit(head_config, *, open: bool = False, **options) -> PanTiltUnit:
     transport = shared_transport(port, **kw)
     address = get("address")
     soft = get("limits")
-    if get("protocol") in _REPORTS_NO_LIMITS and "limits" not in options and soft is not None:
+    given = _configured_limits(soft)
+    if get("protocol") in _REPORTS_NO_LIMITS and "limits" not in options and given:
         # a unit that can't report its limits takes the configuration's (pan_steps / tilt_steps)
-        given = {}
-        for axis in ("pan", "tilt"):
-            key = f"{axis}_steps"
-            v = soft.get(key) if isinstance(soft, Mapping) else getattr(soft, key, None)
-            if v is not None:
-                given[axis] = tuple(v)
-        if given:
-            options["limits"] = given
+        options["limits"] = given
+    if options.get("user_limits") is True and given:
+        # a unit that keeps limits of its own is given the configuration's, so it refuses what the service would
+        options["user_limits"] = given
     if get("protocol") in _ADDRESSED:
         # heads on one bus share the first one's port (and its timeout): each keeps its own reply timeout
         if get("timeout") is not None:

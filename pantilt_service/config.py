@@ -393,6 +393,10 @@ def _head(t, i: int) -> HeadConfig:
         fov = (float(fov[0]), float(fov[1]))
     options = t.get("options", {})
     unit_options(protocol, options, f"{where}.options")     # unknown keys and bad values refused now, named
+    if options.get("user_limits") is True and (limits is None or (limits.pan_steps is None
+                                                                   and limits.tilt_steps is None)):
+        raise ConfigError(f"{where}.options.user_limits = true puts the head's limits on the unit, and "
+                          f"{where}.limits gives none (pan_steps / tilt_steps)", f"{where}.options.user_limits")
     depth = t.get("default_depth_m", 10.0)
     if isinstance(depth, bool) or not isinstance(depth, (int, float)) or not math.isfinite(depth) or not depth > 0:
         raise ConfigError(f"{where}.default_depth_m must be a positive number of metres, not {depth!r}",

@@ -41,12 +41,13 @@ What this driver does about the complaints collected in
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import numbers
 import threading
 import time
 
-from . import codec
+from . import codec, settings as motor
 from .codec import Async, Banner, Error, Ok
 from ..errors import CommandTimeout, ConfigError, LimitError, PanTiltError, ProtocolError, UnavailableError, UnitError
 from ..unit import FrameLog, Health, Limits, Notice, PanTiltUnit, Resolution
@@ -86,7 +87,7 @@ class FlirPtuUnit(PanTiltUnit):
     protocol = "flir-ptu"
     #: What a service configuration's ``[heads.options]`` may set (``unit_id``: the RS-485 unit ID,
     #: the constructor's ``address``; the configuration's own ``address`` is Pelco-D's).
-    CONFIG_OPTIONS = ("unit_id", "retries", "confirm", "reset_timeout")
+    CONFIG_OPTIONS = ("unit_id", "retries", "confirm", "reset_timeout") + motor.KEYS
 
     @classmethod
     def _config_kwargs(cls, table: dict) -> dict:
@@ -97,10 +98,14 @@ class FlirPtuUnit(PanTiltUnit):
                 raise ConfigError(f"unit_id must be the unit's RS-485 ID, 1..127, not {unit_id!r}", "unit_id")
             kw["address"] = unit_id
         _check_settings(kw.get("retries", 2), kw.get("confirm"), kw.get("reset_timeout", 90.0))
+        motor.parse(**{k: kw.get(k) for k in motor.KEYS if k != "user_limits"})
+        motor.parse_user_limits(kw.get("user_limits"))
         return kw
 
     def __init__(self, transport, *, address: int | None = None, timeout: float | None = None, retries: int = 2,
-                 confirm: bool | None = None, banner_wait: float = 1.0, reset_timeout: float = 90.0, **options):
+                 confirm: bool | None = None, banner_wait: float = 1.0, reset_timeout: float = 90.0,
+                 step_mode=None, base_speed=None, upper_speed=None, acceleration=None, user_limits=None,
+                 **options):
         if options:
             raise ConfigError(f"unknown option(s) for a FLIR PTU: {', '.join(sorted(options))}", sorted(options)[0])
         if address is not None and (isinstance(address, bool) or not isinstance(address, int) or not 1 <= address <= 127):
@@ -108,6 +113,13 @@ class FlirPtuUnit(PanTiltUnit):
         if timeout is not None and not (isinstance(timeout, (int, float)) and timeout > 0):
             raise ConfigError(f"timeout must be a positive number of seconds, not {timeout!r}", "timeout")
         _check_settings(retries, confirm, reset_timeout)
+        #: set on the unit at every bring-up and read back (see drivers/flir_ptu/settings.py)
+        self._settings = motor.parse(step_mode, base_speed, upper_speed, acceleration)
+        self._user_limits = motor.parse_user_limits(user_limits)
+        if self._user_limits is True:
+            raise ConfigError("user_limits = true sets the unit's own limits from the head's [heads.limits], "
+                              "and this head has none: give pan_steps/tilt_steps there", "user_limits")
+        self._motor: dict[str, dict] | None = None   # what the unit reported back at the last bring-up
         self.t = self.transport = transport
         self.address = address
         self._timeout = timeout
@@ -179,7 +191,7 @@ class FlirPtuUnit(PanTiltUnit):
                    "confirmed_reads": self.confirmed, "relative_verified": self.relative_verified,
                    "confirming": self._confirming(), "velocity_mode": self._velocity_mode,
                    "speed_bounds": dict(self._speed_bounds), "address": self.address,
-                   "limit_mode": self.limit_mode,
+                   "limit_mode": self.limit_mode, "motor": self._motor,
                    "factory_limits": None if self._factory_limits is None else
                    {"pan": self._factory_limits.pan, "tilt": self._factory_limits.tilt}})
 
@@ -226,13 +238,15 @@ class FlirPtuUnit(PanTiltUnit):
         self._need_init = False
         for name in ("ED", "FT"):
             self._run(name, retry=True)
+        changed_mode = self._apply_settings()
         if self._velocity_mode:
             self._run("CV", retry=True)
         for axis, v in self._speeds.items():
             self._run(codec.axis_letter(axis) + "S", v, retry=True)
         for axis, v in self._accels.items():
             self._run(codec.axis_letter(axis) + "A", v, retry=True)
-        if full or self._limits is None:
+        if full or self._limits is None or changed_mode:
+            # (a new step mode is a new resolution: its counts, limits and speed bounds are read again)
             res = {a: self._number(codec.axis_letter(a) + "R", confirm=True, integer=False) for a in AXES}
             lim = {a: (self._number(codec.axis_letter(a) + "N", confirm=True),
                        self._number(codec.axis_letter(a) + "X", confirm=True)) for a in AXES}
@@ -245,10 +259,101 @@ class FlirPtuUnit(PanTiltUnit):
                 self._speed_bounds[a] = (lo, hi)
             self._resolution = Resolution.from_arcsec(res["pan"], res["tilt"])
             self._factory_limits = Limits(pan=lim["pan"], tilt=lim["tilt"])
+        if self._user_limits:
+            self._set_user_limits(self._user_limits)
         # the limit mode every time: a unit that rebooted or was reconfigured may be in another one
         self._limits = self._limits_in_force()
+        if self._user_limits:
+            self._check_user_limits(self._user_limits)
+        if any(s.any for s in self._settings.values()):
+            self._motor = self._read_back_settings()
         self._stall.clear()
         self._motion()                           # position, and whether the head is at rest
+
+    # ------------------------------------------------------------------ configured settings
+    def _apply_settings(self) -> bool:
+        """Put the configured step mode, upper and base speed and acceleration on the unit (port held
+        by the caller); True when a step mode changed, so the resolution must be read again."""
+        changed = False
+        for axis, s in self._settings.items():
+            letter = codec.axis_letter(axis)
+            if s.step_mode is not None and self._step_mode(axis) != s.step_mode:
+                self._run("W" + letter + s.step_mode, retry=True)
+                changed = True
+            # upper bound first: a base speed must fit under it
+            for op, value in (("U", s.upper_speed), ("B", s.base_speed), ("A", s.acceleration)):
+                if value is not None:
+                    self._run(letter + op, value, retry=True)
+        return changed
+
+    def _step_mode(self, axis: str) -> str:
+        ok = self._run("W" + codec.axis_letter(axis), retry=True)
+        mode = motor.step_mode_letter(ok.value)
+        if mode is None:
+            raise ProtocolError(f"FLIR PTU: can't tell the {axis} step mode from the reply to "
+                                f"W{codec.axis_letter(axis)}: {ok.text!r}")
+        return mode
+
+    def _read_back_settings(self) -> dict[str, dict]:
+        """The unit's step mode, base and upper speed and acceleration per axis; a configured value it
+        doesn't report is a ``ProtocolError`` naming it (the unit would run on its own values)."""
+        out = {}
+        for axis, s in self._settings.items():
+            letter = codec.axis_letter(axis)
+            got = {"step_mode": motor.STEP_MODE_NAMES[self._step_mode(axis)],
+                   "base_speed": self._number(letter + "B", confirm=True),
+                   "upper_speed": self._number(letter + "U", confirm=True),
+                   "acceleration": self._number(letter + "A", confirm=True)}
+            wanted = {"step_mode": None if s.step_mode is None else motor.STEP_MODE_NAMES[s.step_mode],
+                      "base_speed": s.base_speed, "upper_speed": s.upper_speed, "acceleration": s.acceleration}
+            for key, value in wanted.items():
+                if value is not None and got[key] != value:
+                    raise ProtocolError(f"FLIR PTU: the {axis} {key} was set to {value} but the unit reports "
+                                        f"{got[key]}", key)
+            out[axis] = got
+        return out
+
+    def motor_settings(self) -> dict[str, dict]:
+        """Per axis, read from the unit now: ``step_mode`` ("full".."auto"), ``base_speed``,
+        ``upper_speed`` (steps/s) and ``acceleration`` (steps/s^2)."""
+        with self.t.exchange():
+            self._ensure_ready()
+            return {axis: {"step_mode": motor.STEP_MODE_NAMES[self._step_mode(axis)],
+                           "base_speed": self._number(codec.axis_letter(axis) + "B"),
+                           "upper_speed": self._number(codec.axis_letter(axis) + "U"),
+                           "acceleration": self._number(codec.axis_letter(axis) + "A")} for axis in AXES}
+
+    def _set_user_limits(self, wanted: dict[str, tuple[int, int]]) -> None:
+        """The configured limits as the unit's own (``PNU``.. then ``LU``); port held by the caller."""
+        for axis, (lo, hi) in wanted.items():
+            f_lo, f_hi = getattr(self._factory_limits, axis)
+            if not f_lo <= lo < hi <= f_hi:
+                raise ConfigError(f"user_limits: the {axis} limits [{lo}, {hi}] are outside the unit's factory "
+                                  f"{axis} range [{f_lo}, {f_hi}] (in its current step mode)", "user_limits")
+            letter = codec.axis_letter(axis)
+            self._run(letter + "NU", lo, retry=True)
+            self._run(letter + "XU", hi, retry=True)
+        self._run("LU", retry=True)
+
+    def _check_user_limits(self, wanted: dict[str, tuple[int, int]]) -> None:
+        if self.limit_mode != "U":
+            raise ProtocolError(f"FLIR PTU: LU was sent but the unit reports limit mode {self.limit_mode!r}")
+        for axis, pair in wanted.items():
+            if getattr(self._limits, axis) != pair:
+                raise ProtocolError(f"FLIR PTU: the {axis} user limits were set to {list(pair)} but the unit "
+                                    f"reports {list(getattr(self._limits, axis))}", "user_limits")
+
+    def set_step_mode(self, pan: str | None = None, tilt: str | None = None) -> None:
+        """Change the step mode ("full", "half", "quarter", "eighth", "auto") of either axis; the
+        resolution, limits and speed bounds are read again, and a reconnect keeps the new mode."""
+        modes = motor.parse(step_mode=[pan, tilt])
+        with self.t.exchange():
+            self._ensure_ready()
+            for axis in AXES:
+                if modes[axis].step_mode is not None:
+                    self._settings[axis] = dataclasses.replace(self._settings[axis], step_mode=modes[axis].step_mode,
+                                                               base_speed=None, upper_speed=None, acceleration=None)
+            self._init_link(full=True)
 
     def _limits_in_force(self) -> Limits:
         """Read the limit mode (``L``) and, in user-limit mode, the user limits. Port held by the caller."""

@@ -26,6 +26,10 @@ _LIMIT_TEXT = {"E": "Limit bounds are ENABLED (soft limits enabled)",
                "D": "Limit bounds are DISABLED (hard limits only: use care)",
                "U": "Limit bounds are USER DEFINED (user limits enabled)"}
 _POWER_WORD = {"O": "OFF", "L": "LOW", "R": "REGULAR", "H": "HIGH"}
+#: Counts per half step (the rig's own resolution, the unit's power-up mode) in each step mode.
+#: Auto microsteps (eighth steps) where it can: it counts as eighth step.
+COUNTS_PER_HALF_STEP = {"F": 0.5, "H": 1.0, "Q": 2.0, "E": 4.0, "A": 4.0}
+_MODE_WORD = {"F": "FULL", "H": "HALF", "Q": "QUARTER", "E": "EIGHTH", "A": "AUTO"}
 
 
 @dataclass
@@ -39,6 +43,7 @@ class _AxisState:
     upper: int                   # PU
     lower: int                   # PL
     accel: int                   # PA
+    hw_max: int                  # the fastest the motor goes, in this step mode's counts
     hold_power: str = "R"
     move_power: str = "R"
     step_mode: str = "H"
@@ -71,12 +76,11 @@ class FlirEngine:
         self.banner = banner
         self._banner_sent = False
         top = int(round(h.max_speed))
-        self._hw_max_speed = top
         self.axes = {name: _AxisState(
             name=name, res_arcsec=float(h.nominal_resolution_arcsec),
             factory=tuple(getattr(h, f"{name}_limits")), user=tuple(getattr(h, f"{name}_limits")),
             desired_speed=top, base=min(1000, top), upper=top, lower=min(HW_MIN_SPEED, top),
-            accel=int(round(h.acceleration))) for name in ("pan", "tilt")}
+            accel=int(round(h.acceleration)), hw_max=top) for name in ("pan", "tilt")}
         self.echo = True
         self.verbose = True
         self.limit_mode = "E"          # E factory, U user, D disabled
@@ -248,13 +252,13 @@ class FlirEngine:
             self.selected, self.silent = True, False
             return self._ok()
         if name == "W":
-            # W{P|T}{F|H|Q|E|A}: step mode is stored only; the rig fixes the resolution.
+            # W{P|T}{F|H|Q|E|A}: the step mode, and with it the counts per turn (PR/TR, limits, speeds)
             if arg is None or len(arg) not in (1, 2) or arg[0] not in "PT" or (len(arg) == 2 and arg[1] not in "FHQEA"):
                 raise _Refused(codec.ILLEGAL_COMMAND)
             st = self.axes["pan" if arg[0] == "P" else "tilt"]
             if len(arg) == 1:
-                return self._value(f"{st.word} in {st.step_mode} step mode", st.step_mode)
-            st.step_mode = arg[1]
+                return self._value(f"{st.word} in {_MODE_WORD[st.step_mode]} step mode", st.step_mode)
+            self._set_step_mode(st, arg[1])
             return self._ok()
         if name == "@":
             return self._ok()            # baud change: meaningless on the simulated line
@@ -343,8 +347,8 @@ class FlirEngine:
         if op == "U":
             if n is None:
                 return self._value(f"Maximum {st.word} speed is {st.upper} positions/sec", st.upper)
-            if n > self._hw_max_speed:
-                raise _Refused(codec.max_speed_error(st.name, self._hw_max_speed))
+            if n > st.hw_max:
+                raise _Refused(codec.max_speed_error(st.name, st.hw_max))
             if n < max(st.lower, 1):
                 raise _Refused(codec.min_speed_error(max(st.lower, 1)))
             st.upper = n
@@ -473,11 +477,36 @@ class FlirEngine:
             with self.head.lock:
                 self.head.axis(st.name).speed = float(st.upper)
 
+    def _set_step_mode(self, st: _AxisState, mode: str) -> None:
+        """A new step mode: the axis counts more (or fewer) steps per turn, and every number the
+        unit keeps in steps follows, so the head stays where it is and moves as fast as before."""
+        f = COUNTS_PER_HALF_STEP[mode] / COUNTS_PER_HALF_STEP[st.step_mode]
+        st.step_mode = mode
+        if f == 1.0:
+            return
+
+        def counts(n):          # whole counts, rounded toward zero (a limit stays inside the range)
+            return int(n * f)
+
+        with self.head.lock:
+            self.head.rescale(st.name, f)
+        st.res_arcsec /= f
+        st.factory = (counts(st.factory[0]), counts(st.factory[1]))
+        st.user = (counts(st.user[0]), counts(st.user[1]))
+        st.desired_speed, st.base, st.upper = counts(st.desired_speed), counts(st.base), counts(st.upper)
+        st.accel, st.hw_max = max(1, counts(st.accel)), counts(st.hw_max)
+        st.lower = min(st.lower, st.upper)
+        st.velocity *= f
+        st.saved_speed = counts(st.saved_speed)
+        if st.pending is not None:
+            st.pending = counts(st.pending)
+
     def _restore_defaults(self) -> None:
         for st in self.axes.values():
-            top = self._hw_max_speed
+            top = st.hw_max
             st.desired_speed, st.upper, st.lower = top, top, min(HW_MIN_SPEED, top)
-            st.base, st.accel = min(1000, top), int(round(self.rig.head.acceleration))
+            st.base = min(int(1000 * COUNTS_PER_HALF_STEP[st.step_mode]), top)
+            st.accel = int(round(self.rig.head.acceleration * COUNTS_PER_HALF_STEP[st.step_mode]))
             st.user = st.factory
             ax = self.head.axis(st.name)
             with self.head.lock:

@@ -27,9 +27,17 @@ class SimHead:
         self.pan = Axis(head_rig.max_speed, head_rig.acceleration, head_rig.pan_limits, clock)
         self.tilt = Axis(head_rig.max_speed, head_rig.acceleration, head_rig.tilt_limits, clock)
         self.last_motion_end = clock()
+        # counts per rig step, per axis: 1 at the rig's own resolution; a FLIR step mode changes it
+        self.counts = {"pan": 1.0, "tilt": 1.0}
 
     def axis(self, name: str) -> Axis:
         return self.pan if name == "pan" else self.tilt
+
+    def rescale(self, name: str, factor: float) -> None:
+        """The axis counts ``factor`` times as many steps per turn from now on; its true angle is kept."""
+        with self.lock:
+            self.axis(name).rescale(factor)
+            self.counts[name] *= factor
 
     def steps(self, t: float | None = None) -> tuple[float, float]:
         """True (pan, tilt) in float steps at time ``t``."""
@@ -49,11 +57,12 @@ class SimHead:
     def true_angles(self, pan_steps, tilt_steps) -> tuple[float, float]:
         """The true joint angles (radians) where the axes are when they count these steps.
 
-        The rig's scales and offsets (eq. 8) applied to the count plus the steps each axis has lost.
+        The rig's scales and offsets (eq. 8) applied to the count plus the steps each axis has lost,
+        in rig steps (a finer step mode counts more steps per rig step).
         """
         h = self.rig
-        return (h.pan_scale * (pan_steps + self.pan.slip) + h.pan_offset,
-                h.tilt_scale * (tilt_steps + self.tilt.slip) + h.tilt_offset)
+        return (h.pan_scale * (pan_steps + self.pan.slip) / self.counts["pan"] + h.pan_offset,
+                h.tilt_scale * (tilt_steps + self.tilt.slip) / self.counts["tilt"] + h.tilt_offset)
 
     def idle_for(self, t: float | None = None) -> float:
         """Seconds both axes have been at rest at time ``t`` (0.0 while moving); the camera's settle model.

@@ -1,0 +1,119 @@
+"""What a configuration sets on a FLIR PTU at bring-up: step mode, speeds, acceleration, user limits.
+
+Factory accelerations make a loaded stepper skip, and the step mode decides the
+resolution, so these are put on the unit every time the driver brings it up (a
+unit that rebooted is back in its power-up settings) and read back, so that a
+value the unit didn't take is an error at bring-up, not a skipped step later.
+
+``[heads.options]`` keys (each a single value for both axes, or ``[pan, tilt]``):
+
+- ``step_mode``: "full", "half", "quarter", "eighth" or "auto" (``WP``/``WT``);
+- ``base_speed``, ``upper_speed`` (steps/s, ``PB``/``TB``, ``PU``/``TU``) and
+  ``acceleration`` (steps/s², ``PA``/``TA``), in the counts of the configured
+  step mode;
+- ``user_limits = true``: the head's ``[heads.limits]`` become the unit's own
+  soft limits (``PNU``/``PXU``/``TNU``/``TXU``, then ``LU``), so the unit refuses
+  what the service would.
+"""
+
+from __future__ import annotations
+
+import numbers
+from dataclasses import dataclass
+
+from ..errors import ConfigError
+
+AXES = ("pan", "tilt")
+#: The configuration's names of the step modes and the letters ``W`` takes.
+STEP_MODES = {"full": "F", "half": "H", "quarter": "Q", "eighth": "E", "auto": "A"}
+STEP_MODE_NAMES = {v: k for k, v in STEP_MODES.items()}
+#: The option keys this module reads (the unit's ``CONFIG_OPTIONS`` include them).
+KEYS = ("step_mode", "base_speed", "upper_speed", "acceleration", "user_limits")
+
+
+@dataclass(frozen=True)
+class AxisSettings:
+    """What bring-up sets on one axis; None leaves the unit's own value."""
+    step_mode: str | None = None       # a letter of STEP_MODES
+    base_speed: int | None = None
+    upper_speed: int | None = None
+    acceleration: int | None = None
+
+    @property
+    def any(self) -> bool:
+        return any(v is not None for v in (self.step_mode, self.base_speed, self.upper_speed, self.acceleration))
+
+
+def _per_axis(key: str, value) -> tuple:
+    if isinstance(value, (list, tuple)):
+        if len(value) != 2:
+            raise ConfigError(f"{key} must be one value for both axes or [pan, tilt], not {value!r}", key)
+        return tuple(value)
+    return value, value
+
+
+def _step_mode(key: str, value) -> str | None:
+    if value is None:
+        return None
+    if not isinstance(value, str) or value.lower() not in STEP_MODES:
+        raise ConfigError(f"{key} must be one of {', '.join(STEP_MODES)}, not {value!r}", key)
+    return STEP_MODES[value.lower()]
+
+
+def _count(key: str, value, least: int) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not float(value).is_integer() \
+            or value < least:
+        raise ConfigError(f"{key} must be a whole number >= {least} (steps/s, or steps/s^2 for acceleration), "
+                          f"not {value!r}", key)
+    return int(value)
+
+
+def parse(step_mode=None, base_speed=None, upper_speed=None, acceleration=None) -> dict[str, AxisSettings]:
+    """``{"pan": AxisSettings, "tilt": AxisSettings}`` from the options; ``ConfigError`` naming the key."""
+    modes = _per_axis("step_mode", step_mode)
+    bases = _per_axis("base_speed", base_speed)
+    uppers = _per_axis("upper_speed", upper_speed)
+    accels = _per_axis("acceleration", acceleration)
+    out = {}
+    for i, axis in enumerate(AXES):
+        s = AxisSettings(_step_mode("step_mode", modes[i]), _count("base_speed", bases[i], 0),
+                         _count("upper_speed", uppers[i], 1), _count("acceleration", accels[i], 1))
+        if s.base_speed is not None and s.upper_speed is not None and s.base_speed > s.upper_speed:
+            raise ConfigError(f"base_speed {s.base_speed} is above upper_speed {s.upper_speed} on the {axis} "
+                              f"axis: the unit starts a move at its base speed and never exceeds its upper one",
+                              "base_speed")
+        out[axis] = s
+    return out
+
+
+def parse_user_limits(value) -> dict[str, tuple[int, int]] | bool | None:
+    """``user_limits``: true (the head's configured limits, filled in by the registry), false/absent,
+    or ``{"pan": (lo, hi), "tilt": (lo, hi)}`` (either axis) in steps."""
+    if value is None or value is False:
+        return None
+    if value is True:
+        return True
+    if not isinstance(value, dict) or not value or set(value) - set(AXES):
+        raise ConfigError(f"user_limits must be true (the head's limits) or false, not {value!r}", "user_limits")
+    out = {}
+    for axis, pair in value.items():
+        if not (isinstance(pair, (list, tuple)) and len(pair) == 2
+                and all(isinstance(x, numbers.Integral) and not isinstance(x, bool) for x in pair)
+                and pair[0] < pair[1]):
+            raise ConfigError(f"user_limits {axis}: must be whole steps [min, max] with min < max, not {pair!r}",
+                              "user_limits")
+        out[axis] = (int(pair[0]), int(pair[1]))
+    return out
+
+
+def step_mode_letter(text: str | None) -> str | None:
+    """The step mode in a reply to ``WP``/``WT`` ("H" terse, "Pan in HALF step mode" verbose), or None."""
+    t = (text or "").strip().upper()
+    if len(t) == 1 and t in STEP_MODE_NAMES:
+        return t
+    for name, letter in STEP_MODES.items():
+        if name.upper() in t:
+            return letter
+    return None
