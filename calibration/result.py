@@ -71,6 +71,44 @@ def model_from_result(result: dict) -> HeadModel:
         extra={"coverage": result["coverage"]} if isinstance(result.get("coverage"), dict) else {})
 
 
+#: How much finer or coarser one step mode counts than another (FLIR full, half, quarter, eighth).
+STEP_MODE_RATIOS = (0.125, 0.25, 0.5, 2.0, 4.0, 8.0)
+_RATIO_TOL = 1e-6
+
+
+def at_resolution(result: dict, resolution) -> dict:
+    """``result`` for a unit that now counts ``resolution`` (radians per step, ``.pan``/``.tilt``).
+
+    A result records the unit's resolution when it was made (``unit_resolution``). When the unit's
+    differs from it by a step mode's factor, the unit was put in another step mode: the angles it
+    reaches are the same, only counted finer or coarser, so each axis's scale (radians per step) is
+    multiplied by the new resolution over the old one and the offsets (radians at step 0) stay; the
+    copy says so in ``rescaled_from``. Otherwise (same resolution, no record, or a ratio that no step
+    mode explains: another unit, whose calibration this is not) ``result`` is returned as it is.
+    """
+    made_at = result.get("unit_resolution") if isinstance(result, dict) else None
+    if not isinstance(made_at, dict) or resolution is None:
+        return result
+    ratios = {}
+    for axis in ("pan", "tilt"):
+        try:
+            ratio = float(getattr(resolution, axis)) / float(made_at[axis])
+        except (KeyError, TypeError, ValueError, ZeroDivisionError):
+            return result
+        if not any(abs(ratio / r - 1.0) < _RATIO_TOL for r in (1.0,) + STEP_MODE_RATIOS):
+            return result
+        ratios[axis] = ratio
+    if all(abs(r - 1.0) < _RATIO_TOL for r in ratios.values()):
+        return result
+    out = dict(result)
+    for axis, ratio in ratios.items():
+        out[axis] = {**result[axis], "scale": float(result[axis]["scale"]) * ratio}
+    out["unit_resolution"] = {"pan": float(resolution.pan), "tilt": float(resolution.tilt)}
+    out["rescaled_from"] = {"unit_resolution": dict(made_at),
+                            "pan_scale": float(result["pan"]["scale"]), "tilt_scale": float(result["tilt"]["scale"])}
+    return out
+
+
 # -- validation ---------------------------------------------------------------------------
 
 # Plausibility bounds: generous, so that any real head and lens passes, but a value no calibration
@@ -241,6 +279,15 @@ def validate_result(result: dict) -> None:
     for key, bound, unit in (("tilt_axis_offset", 1.0, "m"), ("tilt_axis_skew", 1.0, "rad")):
         if key in result and abs(v := _num(result[key], key)) > bound:
             _refuse(key, f"is {v!r} {unit}: it must be at most {bound:g} {unit} in size")
+    if "unit_resolution" in result:
+        r = result["unit_resolution"]
+        if not isinstance(r, dict) or set(r) != {"pan", "tilt"}:
+            raise ConfigError("calibration result field 'unit_resolution' must be {\"pan\": rad/step, \"tilt\": "
+                              f"rad/step}}, not {r!r}", "unit_resolution")
+        for axis in ("pan", "tilt"):
+            if not SCALE_MIN <= _num(r[axis], f"unit_resolution.{axis}") <= SCALE_MAX:
+                _refuse(f"unit_resolution.{axis}", f"is {r[axis]!r} rad/step: it must be between {SCALE_MIN:g} "
+                                                   f"and {SCALE_MAX:g}")
     if "axis_model" in result and result["axis_model"] not in ("paper", "extended"):
         raise ConfigError("calibration result field 'axis_model' must be 'paper' or 'extended'", "axis_model")
 

@@ -93,18 +93,22 @@ class Service:
         row = self.active_calibration(head_id)
         if row is None:
             return None
-        # cached with the calibration's id, so an activation racing this read can't leave a stale model
+        # cached with the calibration's id (an activation racing this read can't leave a stale model) and
+        # the unit's resolution (a unit put in another step mode counts the same angles in other steps)
+        resolution = self.worker(head_id).resolution
+        key = (row["id"], resolution)
         cached = self._models.get(head_id)
-        if cached is None or cached[0] != row["id"]:
-            from calibration.result import model_from_result
-            cached = self._models[head_id] = (row["id"], model_from_result(row["result"]))
+        if cached is None or cached[0] != key:
+            from calibration.result import at_resolution, model_from_result
+            cached = self._models[head_id] = (key, model_from_result(at_resolution(row["result"], resolution)))
         return cached[1]
 
     def scales(self, head_id: str) -> tuple[tuple[float, float], tuple[float, float], str]:
         """((pan_scale, pan_offset), (tilt_scale, tilt_offset)) radians, and where they come from."""
         row = self.active_calibration(head_id)
         if row is not None:
-            r = row["result"]
+            from calibration.result import at_resolution
+            r = at_resolution(row["result"], self.worker(head_id).resolution)
             try:
                 return ((float(r["pan"]["scale"]), float(r["pan"].get("offset", 0.0))),
                         (float(r["tilt"]["scale"]), float(r["tilt"].get("offset", 0.0))), "calibration")

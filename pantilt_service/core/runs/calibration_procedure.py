@@ -405,6 +405,8 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     except ConfigError as e:
         raise failed(f"the fit gave an implausible calibration: {e}; check the board settings and the plan") from None
     result.setdefault("plan", {"stations": [list(s) for s in plan.stations], "description": plan.description})
+    # the step maps hold at this resolution: a unit later put in another step mode gets them rescaled
+    result["unit_resolution"] = {"pan": float(resolution.pan), "tilt": float(resolution.tilt)}
     if planned is not None:
         result["plan"]["coverage"] = planned
         if planned.get("message"):

@@ -21,7 +21,7 @@ import threading
 import cv2
 import numpy as np
 
-from calibration.result import jsonable, model_from_result
+from calibration.result import at_resolution, jsonable, model_from_result
 
 from ..errors import CalibrationCancelled, CalibrationError, ConfigError, NoCalibration
 from .job import RunJob, check_runnable
@@ -73,7 +73,7 @@ def start_verification(svc, head_id: str, cmd, who: str, *, extra: dict | None =
     check_runnable(w)
     row = calibration_to_verify(svc, w, cmd.calibration)
     try:
-        model = model_from_result(row["result"])
+        model = model_from_result(at_resolution(row["result"], w.resolution))
     except (KeyError, TypeError, ValueError, IndexError) as e:
         raise ConfigError(f"calibration {row['id']} can't be used: {e}", "calibration") from None
     stations = DEFAULT_STATIONS if cmd.stations is None else cmd.stations
@@ -184,7 +184,7 @@ class VerifyJob(RunJob):
         from calibration.rotation_check import View, check_steps, rotation_change, rotation_check
         from .verification_procedure import capture_views
         svc, cid = self.service, self.calibration["id"]
-        model = model_from_result(self.calibration["result"])
+        model = model_from_result(at_resolution(self.calibration["result"], w.resolution))
         stored = svc.store.get_baseline(cid)
         opts = {"settle_s": self.options.get("settle_s", 0.3)}
         if stored is None:
