@@ -165,4 +165,35 @@ def test_user_limits_without_configured_limits_are_refused_at_load(tmp_path):
                     '[heads.options]\nuser_limits = true\n')
     with pytest.raises(ConfigError) as e:
         load_config(path)
-    assert e.value.key == "heads[0].options.user_limits"
+    assert e.value.key == "heads[0].options.user_limits" and "heads[0].limits gives none" in str(e.value)
+
+
+# ---------------------------------------------------------------------------- the calibration's step maps
+def test_a_calibration_follows_a_step_mode_change_and_nothing_else():
+    from calibration.result import at_resolution, validate_result
+    from drivers.unit import Resolution
+    half = math.radians(D46_ARCSEC / 3600)
+    made = {"pan": {"scale": half * 1.001, "offset": 0.01}, "tilt": {"scale": -half, "offset": -0.02},
+            "unit_resolution": {"pan": half, "tilt": half}}
+    eighth = at_resolution(made, Resolution(half / 4, half / 2))           # pan eighth, tilt quarter
+    assert eighth["pan"] == {"scale": pytest.approx(half * 1.001 / 4, rel=1e-12), "offset": 0.01}
+    assert eighth["tilt"] == {"scale": pytest.approx(-half / 2, rel=1e-12), "offset": -0.02}
+    assert eighth["rescaled_from"]["pan_scale"] == half * 1.001 and made["pan"]["scale"] == half * 1.001
+    assert at_resolution(made, Resolution(half, half)) is made
+    assert at_resolution(made, Resolution(half * 0.9, half)) is made      # another unit: not a step mode
+    assert at_resolution({k: v for k, v in made.items() if k != "unit_resolution"}, Resolution(half / 4, half)) \
+        == {k: v for k, v in made.items() if k != "unit_resolution"}
+    with pytest.raises(ConfigError) as e:
+        validate_result({**_valid_result(), "unit_resolution": {"pan": 2.0, "tilt": half}})
+    assert e.value.key == "unit_resolution.pan"
+
+
+def _valid_result() -> dict:
+    import json
+
+    from calibration.result import result_from_model
+    from drivers.sim.rig import load_rig
+    from tests.drivers.conftest import RIG_FILES
+    model = load_rig(RIG_FILES["flir-ptu"]).model()
+    return json.loads(json.dumps(result_from_model(model, rms_px=0.1, stations=20),
+                                 default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o)))
