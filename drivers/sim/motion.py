@@ -14,6 +14,76 @@ import time
 from drivers.profile import Axis
 
 
+class GearedAxis(Axis):
+    """An axis whose output lags its motor by a dead band when it reverses (gear backlash).
+
+    The output stays within ``backlash / 2`` steps of the motor's count either way and moves only
+    when pushed (the play operator): approached from below it settles half the band under the
+    count, from above half the band over it. The output at a segment's start is kept, so within
+    a segment (which reverses at most once: braking from a motion the other way) it follows in
+    closed form like the rest of the profile.
+    """
+
+    def __init__(self, speed, accel, limits, clock=time.monotonic, backlash: float = 0.0):
+        super().__init__(speed, accel, limits, clock)
+        self.backlash = float(backlash)
+        self._out0 = 0.0
+
+    def output(self, t: float | None = None) -> float:
+        """Where the axis's output really is at time ``t``, in motor steps."""
+        t = self._clock() if t is None else t
+        p = self.position(t)
+        if not self.backlash:
+            return p
+        half = 0.5 * self.backlash
+        out = self._out0
+        turn = self._turn()
+        if turn is not None and t > self._seg.t0 + turn[0]:
+            out = min(max(out, turn[1] - half), turn[1] + half)
+        return min(max(out, p - half), p + half)
+
+    def _turn(self) -> tuple[float, float] | None:
+        """(seconds into the segment, position) where it reverses, or None when it doesn't."""
+        s = self._seg
+        v0, a = s.v0, self.accel
+        if not v0:
+            return None
+        stop = v0 * v0 / (2 * a)
+        if s.target is None:
+            reverses = s.velocity * v0 < 0
+        else:
+            d = s.target - s.p0
+            reverses = math.copysign(1, v0) != math.copysign(1, d) or abs(d) < stop - 1e-12
+        if not reverses:
+            return None
+        lo, hi = self.limits
+        return abs(v0) / a, min(max(s.p0 + math.copysign(stop, v0), lo), hi)
+
+    def _new_segment(self) -> None:
+        self._out0 = self.output()
+
+    def move_to(self, target: float) -> None:
+        self._new_segment()
+        super().move_to(target)
+
+    def set_velocity(self, velocity: float) -> None:
+        self._new_segment()
+        super().set_velocity(velocity)
+
+    def halt(self) -> None:
+        self._new_segment()
+        super().halt()
+
+    def set_position(self, p: float) -> None:
+        super().set_position(p)
+        self._out0 = float(p)        # re-homing finds the output where it is: no play in the count
+
+    def rescale(self, factor: float) -> None:
+        out = self.output()
+        super().rescale(factor)
+        self._out0, self.backlash = out * factor, self.backlash * factor
+
+
 class SimHead:
     """The mechanical state of a simulated head, shared by protocol engine and camera.
 
@@ -24,8 +94,9 @@ class SimHead:
         self.rig = head_rig
         self.lock = threading.RLock()
         self.clock = clock
-        self.pan = Axis(head_rig.max_speed, head_rig.acceleration, head_rig.pan_limits, clock)
-        self.tilt = Axis(head_rig.max_speed, head_rig.acceleration, head_rig.tilt_limits, clock)
+        pan_play, tilt_play = getattr(head_rig, "backlash", (0.0, 0.0))
+        self.pan = GearedAxis(head_rig.max_speed, head_rig.acceleration, head_rig.pan_limits, clock, pan_play)
+        self.tilt = GearedAxis(head_rig.max_speed, head_rig.acceleration, head_rig.tilt_limits, clock, tilt_play)
         self.last_motion_end = clock()
         # counts per rig step, per axis: 1 at the rig's own resolution; a FLIR step mode changes it
         self.counts = {"pan": 1.0, "tilt": 1.0}
@@ -49,10 +120,9 @@ class SimHead:
             return self.pan.moving(t) or self.tilt.moving(t)
 
     def angles(self, t: float | None = None) -> tuple[float, float]:
-        """True joint angles (radians) at time ``t``: what the camera sees."""
+        """True joint angles (radians) at time ``t``: what the camera sees (after the gears' backlash)."""
         with self.lock:
-            p, q = self.steps(t)
-            return self.true_angles(p, q)
+            return self.true_angles(self.pan.output(t), self.tilt.output(t))
 
     def true_angles(self, pan_steps, tilt_steps) -> tuple[float, float]:
         """The true joint angles (radians) where the axes are when they count these steps.

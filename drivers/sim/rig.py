@@ -25,7 +25,7 @@ PROTOCOLS = ("flir-ptu", "pelco-d", "visca")
 _CAMERA_KEYS = {"width", "height", "K", "dist", "noise", "blur"}
 _HEAD_KEYS = {"protocol", "pan_scale", "tilt_scale", "pan_offset", "tilt_offset", "nominal_resolution_arcsec",
               "pan_limits", "tilt_limits", "max_speed", "acceleration", "tilt_axis_offset", "tilt_axis_skew",
-              "address", "baudrate", "settle_s", "options"}
+              "address", "baudrate", "settle_s", "options", "backlash"}
 _FAULT_KEYS = {"drop_rate", "corrupt_rate", "latency_ms", "disconnect_after_s",
                "datagram_loss", "datagram_duplicate", "datagram_reorder", "reorder_ms"}
 _SCENE_KEYS = {"texture", "seed", "distance", "targets"}
@@ -60,6 +60,7 @@ class HeadRig:
     baudrate: int = 9600
     settle_s: float = 0.05
     options: Behaviour = field(default_factory=Behaviour)    # [head.options]: how a Pelco-D unit counts, answers
+    backlash: tuple[float, float] = (0.0, 0.0)   # [pan, tilt] steps of dead band when an axis reverses
 
 
 @dataclass
@@ -230,6 +231,7 @@ def _head(t: dict) -> HeadRig:
         settle_s=_num(t, "settle_s", "head", 0.05, nonneg=True),
     )
     head.options = _head_options(t.get("options", {}), head)
+    head.backlash = _backlash(t)
     if abs(head.tilt_axis_skew) > math.radians(10):
         raise ConfigError(f"head.tilt_axis_skew {head.tilt_axis_skew} rad is more than 10 degrees off perpendicular",
                           "head.tilt_axis_skew")
@@ -248,6 +250,16 @@ def _head(t: dict) -> HeadRig:
             raise ConfigError(f"head.{axis}_limits span {math.degrees(span):.0f} degrees at this scale: "
                               f"more than two turns", f"head.{axis}_limits")
     return head
+
+
+def _backlash(t: dict) -> tuple[float, float]:
+    """``head.backlash = [pan_steps, tilt_steps]`` (spec section 1): the gears' dead band per axis."""
+    v = t.get("backlash", [0.0, 0.0])
+    if not (isinstance(v, list) and len(v) == 2 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0 for x in v)):
+        raise ConfigError(f"head.backlash must be [pan_steps, tilt_steps], each a number of steps >= 0, not {v!r}",
+                          "head.backlash")
+    return float(v[0]), float(v[1])
 
 
 def _head_options(t, head: HeadRig) -> Behaviour:
