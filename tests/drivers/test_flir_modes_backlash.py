@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from calibration.board import detect
-from calibration.errors import ConfigError
+from calibration.errors import CalibrationError, ConfigError
 from drivers.flir_ptu.unit import FlirPtuUnit
 from drivers.transport import Transport
 
@@ -77,3 +77,38 @@ def test_backlash_in_the_rig_is_checked():
         with pytest.raises(ConfigError) as e:
             rig_from_mapping(table)
         assert e.value.key == "head.backlash"
+
+
+class _SideCamera:
+    """Records, at each capture, which side of its band each axis's output sits (-1 below, +1 above)."""
+
+    def __init__(self, sim):
+        self.sim, self.sides = sim, []
+
+    def snapshot(self):
+        head = self.sim.head
+        self.sides.append(tuple(int(np.sign(round(ax.output() - ax.position(), 6))) for ax in (head.pan, head.tilt)))
+        return np.zeros((960, 1280), np.uint8)
+
+
+def test_the_calibration_run_comes_to_every_station_from_below(start_sim):
+    from calibration.board import Detection
+    from pantilt_service.calibration_run import Plan, run_calibration
+    h = start_sim("flir-ptu", "tcp", backlash=list(PLAY))
+    unit = FlirPtuUnit(Transport(h.url, baudrate=h.rig.head.baudrate, timeout=0.5))
+    unit.open()
+    # stations that reverse both axes; the detector sees nothing, so the run ends after capturing them all
+    plan = Plan([(0, 0), (-300, 0), (300, 0), (0, -200), (0, 200), (200, -200), (-200, 100)])
+    try:
+        for approach, expected in ((None, "mixed"), ((5, 5), "below")):
+            camera = _SideCamera(h.sim)
+            with pytest.raises(CalibrationError, match="never seen"):
+                run_calibration(unit, camera, h.rig.board, plan, head_id="p", settle_s=0, approach_steps=approach,
+                                detect=lambda image, board: Detection.empty())
+            assert len(camera.sides) == len(plan.stations)
+            if expected == "below":
+                assert all(side == (-1, -1) for side in camera.sides), camera.sides
+            else:                # straight: some stations are reached from above (the rule is what changes it)
+                assert any(+1 in side for side in camera.sides), camera.sides
+    finally:
+        unit.close()

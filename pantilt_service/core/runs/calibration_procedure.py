@@ -245,7 +245,7 @@ def _size_mismatch(size, expected) -> str:
 def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str, intrinsics=None,
                     on_event: Callable[[dict], None] | None = None, cancel: threading.Event | None = None,
                     settle_s: float = 0.3, min_corners: int = 12, move_timeout_s: float = 120.0,
-                    soft_limits=None, detect: Callable | None = None) -> dict:
+                    soft_limits=None, detect: Callable | None = None, approach_steps=None) -> dict:
     """Drive a whole calibration run and return the result (spec section 4 plus extras).
 
     Parameters
@@ -266,6 +266,8 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
         configuration's, or with ``.pan``/``.tilt``, or ((pan_lo, pan_hi), (tilt_lo, tilt_hi))); a unit that
         can't report its own limits (Pelco-D) needs them
     detect : the detector, ``detect(image, board) -> Detection`` (default ``calibration.board.detect``)
+    approach_steps : (pan, tilt) steps: come to every station from below by at least this much on each
+        axis (a geared head's backlash lands the same count on two angles, one per side); None: straight
 
     Raises
     ------
@@ -318,6 +320,7 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     seen_any = 0
     t_start = time.monotonic()
     planned = None
+    here = None
     for i, (ps, ts) in enumerate(plan.stations):
         if cancel is not None and cancel.is_set():
             raise failed(f"calibration cancelled after {i} of {n} stations", CalibrationCancelled, cancelled=True)
@@ -325,8 +328,10 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
             planned = _plan_for_coverage(plan, i, stations, image_size, board, K, dist, resolution)
             ps, ts = plan.stations[i]
         try:
+            if approach_steps is not None:
+                here = _approach_from_below(unit, (ps, ts), approach_steps, limits, here, move_timeout_s)
             unit.move_to(ps, ts)
-            pos = unit.wait(timeout=move_timeout_s)
+            pos = here = unit.wait(timeout=move_timeout_s)
         except LimitError:
             raise
         except CommandTimeout as e:
@@ -416,6 +421,19 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     emit({"type": "done", "progress": 1.0, "rms_px": result.get("rms_px"), "stations": len(stations),
           "message": f"calibrated from {len(stations)} of {n} stations, RMS {result.get('rms_px', float('nan')):.3f} px"})
     return result
+
+
+def _approach_from_below(unit, station, approach, limits, here, timeout):
+    """Where the head is after first going ``approach`` steps below ``station`` on each axis it would
+    otherwise reach from above (or from where it already is: which way it came is unknown)."""
+    here = unit.position() if here is None else here
+    before = []
+    for now, target, margin, (lo, _hi) in zip(here, station, approach, (limits.pan, limits.tilt)):
+        before.append(max(lo, int(target) - int(margin)) if margin > 0 and now >= target else None)
+    if before == [None, None]:
+        return here
+    unit.move_to(*before)
+    return unit.wait(timeout=timeout)
 
 
 def _plan_for_coverage(plan: Plan, i: int, stations, image_size, board, K, dist, resolution) -> dict:
