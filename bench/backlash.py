@@ -33,7 +33,7 @@ from drivers.flir_ptu.unit import FlirPtuUnit  # noqa: E402
 from drivers.sim.rig import load_rig  # noqa: E402
 from drivers.sim.simulator import Simulator  # noqa: E402
 from drivers.transport import Transport  # noqa: E402
-from pantilt_service.calibration_run import plan_from_ranges, run_calibration  # noqa: E402
+from pantilt_service.core.runs.calibration_procedure import plan_from_ranges, run_calibration  # noqa: E402
 
 BACKLASH_DEG = 0.1
 

@@ -93,7 +93,7 @@ class _SideCamera:
 
 def test_the_calibration_run_comes_to_every_station_from_below(start_sim):
     from calibration.board import Detection
-    from pantilt_service.calibration_run import Plan, run_calibration
+    from pantilt_service.core.runs.calibration_procedure import Plan, run_calibration
     h = start_sim("flir-ptu", "tcp", backlash=list(PLAY))
     unit = FlirPtuUnit(Transport(h.url, baudrate=h.rig.head.baudrate, timeout=0.5))
     unit.open()
