@@ -383,7 +383,7 @@ class Command:
 #: Per-axis commands: the axis letter then the operation.
 AXIS_OPS = ("P", "O", "R", "N", "X", "NU", "XU", "S", "D", "A", "B", "U", "L", "H", "M")
 #: Commands that take no axis letter. Longest names first so "LE" wins over "L".
-GLOBAL_COMMANDS = ("PCE", "CEC", "RPS", "RTS", "LE", "LD", "LU", "L", "CI", "CV", "C", "I", "S", "A",
+GLOBAL_COMMANDS = ("PCE", "PCD", "CEC", "RPS", "RTS", "LE", "LD", "LU", "L", "CI", "CV", "C", "I", "S", "A",
                    "HP", "HT", "H", "RE", "RP", "RT", "RD", "RQ", "R", "EE", "ED", "E", "FV", "FT", "F",
                    "VV", "VM", "VS", "V", "O", "U", "_", "DS", "DR", "DF", "NI", "@", "W", "B", "M", "X")
 

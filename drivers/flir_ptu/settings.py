@@ -11,6 +11,9 @@ value the unit didn't take is an error at bring-up, not a skipped step later.
 - ``base_speed``, ``upper_speed`` (steps/s, ``PB``/``TB``, ``PU``/``TU``) and
   ``acceleration`` (steps/s², ``PA``/``TA``), in the counts of the configured
   step mode;
+- ``continuous_pan``: true on a slip-ring unit (``PCE``: pan turns without
+  limits, its count wraps within one turn and a move goes the short way round),
+  false to send ``PCD``; absent leaves the unit as it is;
 - ``user_limits = true``: the head's ``[heads.limits]`` become the unit's own
   soft limits (``PNU``/``PXU``/``TNU``/``TXU``, then ``LU``), so the unit refuses
   what the service would.
@@ -28,7 +31,7 @@ AXES = ("pan", "tilt")
 STEP_MODES = {"full": "F", "half": "H", "quarter": "Q", "eighth": "E", "auto": "A"}
 STEP_MODE_NAMES = {v: k for k, v in STEP_MODES.items()}
 #: The option keys this module reads (the unit's ``CONFIG_OPTIONS`` include them).
-KEYS = ("step_mode", "base_speed", "upper_speed", "acceleration", "user_limits")
+KEYS = ("step_mode", "base_speed", "upper_speed", "acceleration", "user_limits", "continuous_pan")
 
 
 @dataclass(frozen=True)
@@ -106,6 +109,20 @@ def parse_user_limits(value) -> dict[str, tuple[int, int]] | bool | None:
                               "user_limits")
         out[axis] = (int(pair[0]), int(pair[1]))
     return out
+
+
+def parse_continuous(value) -> bool | None:
+    if value is not None and not isinstance(value, bool):
+        raise ConfigError(f"continuous_pan must be true (a slip-ring unit: PCE) or false (PCD), not {value!r}",
+                          "continuous_pan")
+    return value
+
+
+def turn_limits(resolution_rad: float) -> tuple[int, int]:
+    """The counts a continuous axis reports, [-turn/2, turn/2), at this resolution (radians per step)."""
+    import math
+    turn = int(round(2 * math.pi / resolution_rad))
+    return -(turn // 2), turn - turn // 2 - 1
 
 
 def step_mode_letter(text: str | None) -> str | None:

@@ -98,14 +98,15 @@ class FlirPtuUnit(PanTiltUnit):
                 raise ConfigError(f"unit_id must be the unit's RS-485 ID, 1..127, not {unit_id!r}", "unit_id")
             kw["address"] = unit_id
         _check_settings(kw.get("retries", 2), kw.get("confirm"), kw.get("reset_timeout", 90.0))
-        motor.parse(**{k: kw.get(k) for k in motor.KEYS if k != "user_limits"})
+        motor.parse(**{k: kw.get(k) for k in motor.KEYS if k not in ("user_limits", "continuous_pan")})
         motor.parse_user_limits(kw.get("user_limits"))
+        motor.parse_continuous(kw.get("continuous_pan"))
         return kw
 
     def __init__(self, transport, *, address: int | None = None, timeout: float | None = None, retries: int = 2,
                  confirm: bool | None = None, banner_wait: float = 1.0, reset_timeout: float = 90.0,
                  step_mode=None, base_speed=None, upper_speed=None, acceleration=None, user_limits=None,
-                 **options):
+                 continuous_pan: bool | None = None, **options):
         if options:
             raise ConfigError(f"unknown option(s) for a FLIR PTU: {', '.join(sorted(options))}", sorted(options)[0])
         if address is not None and (isinstance(address, bool) or not isinstance(address, int) or not 1 <= address <= 127):
@@ -116,6 +117,7 @@ class FlirPtuUnit(PanTiltUnit):
         #: set on the unit at every bring-up and read back (see drivers/flir_ptu/settings.py)
         self._settings = motor.parse(step_mode, base_speed, upper_speed, acceleration)
         self._user_limits = motor.parse_user_limits(user_limits)
+        self.continuous_pan = motor.parse_continuous(continuous_pan)
         if self._user_limits is True:
             raise ConfigError("user_limits = true sets the unit's own limits from the head's [heads.limits], "
                               "and this head has none: give pan_steps/tilt_steps there", "user_limits")
@@ -261,8 +263,13 @@ class FlirPtuUnit(PanTiltUnit):
             self._factory_limits = Limits(pan=lim["pan"], tilt=lim["tilt"])
         if self._user_limits:
             self._set_user_limits(self._user_limits)
+        if self.continuous_pan is not None:
+            self._run("PCE" if self.continuous_pan else "PCD", retry=True)
         # the limit mode every time: a unit that rebooted or was reconfigured may be in another one
         self._limits = self._limits_in_force()
+        if self.continuous_pan:
+            # a slip ring: pan has no limits, its count wraps within one turn (the tilt's stay)
+            self._limits = Limits(pan=motor.turn_limits(self._resolution.pan), tilt=self._limits.tilt)
         if self._user_limits:
             self._check_user_limits(self._user_limits)
         if any(s.any for s in self._settings.values()):
@@ -780,7 +787,9 @@ class FlirPtuUnit(PanTiltUnit):
                 base = self._number(codec.axis_letter(axis) + "O")     # the target the offset adds to
                 new = base + d
                 lo, hi = getattr(lim, axis)
-                if not lo <= new <= hi:
+                if axis == "pan" and self.continuous_pan:
+                    new = (new - lo) % (hi - lo + 1) + lo               # any offset turns; the count wraps
+                elif not lo <= new <= hi:
                     raise LimitError(f"{axis} offset {d:+d} steps from {base} would reach {new}, outside the "
                                      f"{self._limits_name()} [{lo}, {hi}]", axis, new, (lo, hi))
                 plan[axis] = (base, d, new)

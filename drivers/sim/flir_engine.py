@@ -10,6 +10,7 @@ Behaviour and texts follow ``shared/reference/protocols.md`` §1 and §5.1;
 from __future__ import annotations
 
 import collections
+import math
 import time
 from dataclasses import dataclass
 
@@ -87,6 +88,7 @@ class FlirEngine:
         self.exec_mode = "I"           # I immediate, S slaved (moves start on A)
         self.ctrl_mode = "I"           # I independent (position), V pure velocity
         self.unit_id = 0
+        self.continuous_pan = False    # PCE: a slip ring, pan turns on without limits; positions wrap
         self.selected = True           # RS-485: the host selected this unit (or broadcast)
         self.silent = False            # broadcast: act but don't answer
         self.commands = 0
@@ -200,6 +202,9 @@ class FlirEngine:
             raise _Refused(codec.ILLEGAL_COMMAND)
         if name == "L":
             return self._text(_LIMIT_TEXT[self.limit_mode])
+        if name in ("PCE", "PCD"):
+            self._set_continuous(name == "PCE")
+            return self._ok()
         if name in ("LE", "LD", "LU"):
             self.limit_mode = name[1]
             for st in self.axes.values():
@@ -290,7 +295,12 @@ class FlirEngine:
             if n is None:
                 t = self._desired(st)
                 return self._value(f"Target {st.word} position is {t}", t)
-            self._move(st, self._desired(st) + n)
+            if self._continuous(st) and self.exec_mode == "I":
+                # an offset turns by itself, however far: from the target the axis is headed to
+                ax_target = ax.target if ax.target is not None else ax.position()
+                self._start(st, int(round(ax_target)) + n, unwrapped=True)
+            else:
+                self._move(st, self._desired(st) + n)
             return self._ok()
         if op == "R":
             self._read_only(n)
@@ -372,20 +382,64 @@ class FlirEngine:
         if n is not None:
             raise _Refused(codec.ILLEGAL_COMMAND)
 
+    # ------------------------------------------------------------------ continuous pan
+    def _turn_counts(self, st: _AxisState) -> int:
+        """Counts in one turn of the axis at its resolution now (7000 half steps on a D46)."""
+        return int(round(1296000.0 / st.res_arcsec))
+
+    def _continuous(self, st: _AxisState) -> bool:
+        return self.continuous_pan and st.name == "pan"
+
+    def _wrap(self, st: _AxisState, count: float) -> int:
+        """A count as a continuous axis reports it: within [-turn/2, turn/2)."""
+        n = int(round(count))
+        if not self._continuous(st):
+            return n
+        turn = self._turn_counts(st)
+        return (n + turn // 2) % turn - turn // 2
+
+    def _set_continuous(self, on: bool) -> None:
+        """``PCE``: the pan axis turns without stops and reports its count modulo one turn. ``PCD``:
+        back to the factory range; refused while the pan count is outside it (move it back first)."""
+        st, ax = self.axes["pan"], self.head.pan
+        if on == self.continuous_pan:
+            return
+        if on:
+            with self.head.lock:
+                self._rebase(st)
+                ax.limits = (-math.inf, math.inf)
+            self.continuous_pan = True
+            return
+        lo, hi = st.factory
+        if not lo <= ax.position() <= hi or ax.moving():
+            raise _Refused(f"Pan must be at rest within {lo}..{hi} to leave continuous mode")
+        scale = COUNTS_PER_HALF_STEP[st.step_mode]
+        with self.head.lock:
+            self._rebase(st)
+            ax.limits = (self.rig.head.pan_limits[0] * scale, self.rig.head.pan_limits[1] * scale)
+        self.continuous_pan = False
+
     # ------------------------------------------------------------------ motion
     def _pos(self, st: _AxisState) -> int:
-        return int(round(self.head.axis(st.name).position()))
+        return self._wrap(st, self.head.axis(st.name).position())
 
     def _desired(self, st: _AxisState) -> int:
         if st.pending is not None:
-            return st.pending
+            return self._wrap(st, st.pending)
         t = self.head.axis(st.name).target
-        return self._pos(st) if t is None else int(round(t))
+        return self._pos(st) if t is None else self._wrap(st, t)
 
     def _bounds(self, st: _AxisState) -> tuple[int, int] | None:
+        if self._continuous(st):
+            return None
         return {"E": st.factory, "U": st.user, "D": None}[self.limit_mode]
 
     def _move(self, st: _AxisState, target: int) -> None:
+        if self._continuous(st):
+            turn = self._turn_counts(st)
+            if not -(turn // 2) <= target < turn - turn // 2:
+                raise _Refused(codec.max_position_error(st.name, turn - turn // 2 - 1) if target > 0
+                               else codec.min_position_error(st.name, -(turn // 2)))
         b = self._bounds(st)
         if b is not None:
             if target > b[1]:
@@ -397,8 +451,13 @@ class FlirEngine:
             return
         self._start(st, target)
 
-    def _start(self, st: _AxisState, target: int) -> None:
+    def _start(self, st: _AxisState, target: int, unwrapped: bool = False) -> None:
         ax = self.head.axis(st.name)
+        if self._continuous(st) and not unwrapped:
+            # the short way round: to the count of this position nearest where the axis is headed now
+            turn = self._turn_counts(st)
+            here = ax.target if ax.target is not None else ax.position()
+            target = here + ((target - self._wrap(st, here) + turn // 2) % turn - turn // 2)
         lo, hi = ax.limits
         st.beyond = self.limit_mode == "D" and not lo < target < hi
         st.reported = False

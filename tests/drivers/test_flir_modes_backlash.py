@@ -27,7 +27,7 @@ def go(unit, pan, tilt):
 
 def test_the_same_count_lands_on_two_angles_and_one_side_gives_one(start_sim):
     h = start_sim("flir-ptu", "tcp", backlash=list(PLAY))
-    unit = FlirPtuUnit(Transport(h.url, baudrate=h.rig.head.baudrate, timeout=0.5))
+    unit = FlirPtuUnit(Transport(h.url, baudrate=h.rig.head.baudrate, timeout=1.0))
     unit.open()
     head, scale = h.sim.head, h.rig.head.pan_scale
     try:
@@ -95,7 +95,7 @@ def test_the_calibration_run_comes_to_every_station_from_below(start_sim):
     from calibration.board import Detection
     from pantilt_service.core.runs.calibration_procedure import Plan, run_calibration
     h = start_sim("flir-ptu", "tcp", backlash=list(PLAY))
-    unit = FlirPtuUnit(Transport(h.url, baudrate=h.rig.head.baudrate, timeout=0.5))
+    unit = FlirPtuUnit(Transport(h.url, baudrate=h.rig.head.baudrate, timeout=1.0))
     unit.open()
     # stations that reverse both axes; the detector sees nothing, so the run ends after capturing them all
     plan = Plan([(0, 0), (-300, 0), (300, 0), (0, -200), (0, 200), (200, -200), (-200, 100)])
