@@ -10,6 +10,7 @@ Behaviour and texts follow ``shared/reference/protocols.md`` §1 and §5.1;
 from __future__ import annotations
 
 import collections
+import math
 import time
 from dataclasses import dataclass
 
@@ -26,6 +27,10 @@ _LIMIT_TEXT = {"E": "Limit bounds are ENABLED (soft limits enabled)",
                "D": "Limit bounds are DISABLED (hard limits only: use care)",
                "U": "Limit bounds are USER DEFINED (user limits enabled)"}
 _POWER_WORD = {"O": "OFF", "L": "LOW", "R": "REGULAR", "H": "HIGH"}
+#: Counts per half step (the rig's own resolution, the unit's power-up mode) in each step mode.
+#: Auto microsteps (eighth steps) where it can: it counts as eighth step.
+COUNTS_PER_HALF_STEP = {"F": 0.5, "H": 1.0, "Q": 2.0, "E": 4.0, "A": 4.0}
+_MODE_WORD = {"F": "FULL", "H": "HALF", "Q": "QUARTER", "E": "EIGHTH", "A": "AUTO"}
 
 
 @dataclass
@@ -39,6 +44,7 @@ class _AxisState:
     upper: int                   # PU
     lower: int                   # PL
     accel: int                   # PA
+    hw_max: int                  # the fastest the motor goes, in this step mode's counts
     hold_power: str = "R"
     move_power: str = "R"
     step_mode: str = "H"
@@ -71,18 +77,18 @@ class FlirEngine:
         self.banner = banner
         self._banner_sent = False
         top = int(round(h.max_speed))
-        self._hw_max_speed = top
         self.axes = {name: _AxisState(
             name=name, res_arcsec=float(h.nominal_resolution_arcsec),
             factory=tuple(getattr(h, f"{name}_limits")), user=tuple(getattr(h, f"{name}_limits")),
             desired_speed=top, base=min(1000, top), upper=top, lower=min(HW_MIN_SPEED, top),
-            accel=int(round(h.acceleration))) for name in ("pan", "tilt")}
+            accel=int(round(h.acceleration)), hw_max=top) for name in ("pan", "tilt")}
         self.echo = True
         self.verbose = True
         self.limit_mode = "E"          # E factory, U user, D disabled
         self.exec_mode = "I"           # I immediate, S slaved (moves start on A)
         self.ctrl_mode = "I"           # I independent (position), V pure velocity
         self.unit_id = 0
+        self.continuous_pan = False    # PCE: a slip ring, pan turns on without limits; positions wrap
         self.selected = True           # RS-485: the host selected this unit (or broadcast)
         self.silent = False            # broadcast: act but don't answer
         self.commands = 0
@@ -196,6 +202,9 @@ class FlirEngine:
             raise _Refused(codec.ILLEGAL_COMMAND)
         if name == "L":
             return self._text(_LIMIT_TEXT[self.limit_mode])
+        if name in ("PCE", "PCD"):
+            self._set_continuous(name == "PCE")
+            return self._ok()
         if name in ("LE", "LD", "LU"):
             self.limit_mode = name[1]
             for st in self.axes.values():
@@ -248,13 +257,13 @@ class FlirEngine:
             self.selected, self.silent = True, False
             return self._ok()
         if name == "W":
-            # W{P|T}{F|H|Q|E|A}: step mode is stored only; the rig fixes the resolution.
+            # W{P|T}{F|H|Q|E|A}: the step mode, and with it the counts per turn (PR/TR, limits, speeds)
             if arg is None or len(arg) not in (1, 2) or arg[0] not in "PT" or (len(arg) == 2 and arg[1] not in "FHQEA"):
                 raise _Refused(codec.ILLEGAL_COMMAND)
             st = self.axes["pan" if arg[0] == "P" else "tilt"]
             if len(arg) == 1:
-                return self._value(f"{st.word} in {st.step_mode} step mode", st.step_mode)
-            st.step_mode = arg[1]
+                return self._value(f"{st.word} in {_MODE_WORD[st.step_mode]} step mode", st.step_mode)
+            self._set_step_mode(st, arg[1])
             return self._ok()
         if name == "@":
             return self._ok()            # baud change: meaningless on the simulated line
@@ -286,7 +295,12 @@ class FlirEngine:
             if n is None:
                 t = self._desired(st)
                 return self._value(f"Target {st.word} position is {t}", t)
-            self._move(st, self._desired(st) + n)
+            if self._continuous(st) and self.exec_mode == "I":
+                # an offset turns by itself, however far: from the target the axis is headed to
+                ax_target = ax.target if ax.target is not None else ax.position()
+                self._start(st, int(round(ax_target)) + n, unwrapped=True)
+            else:
+                self._move(st, self._desired(st) + n)
             return self._ok()
         if op == "R":
             self._read_only(n)
@@ -343,8 +357,8 @@ class FlirEngine:
         if op == "U":
             if n is None:
                 return self._value(f"Maximum {st.word} speed is {st.upper} positions/sec", st.upper)
-            if n > self._hw_max_speed:
-                raise _Refused(codec.max_speed_error(st.name, self._hw_max_speed))
+            if n > st.hw_max:
+                raise _Refused(codec.max_speed_error(st.name, st.hw_max))
             if n < max(st.lower, 1):
                 raise _Refused(codec.min_speed_error(max(st.lower, 1)))
             st.upper = n
@@ -368,20 +382,64 @@ class FlirEngine:
         if n is not None:
             raise _Refused(codec.ILLEGAL_COMMAND)
 
+    # ------------------------------------------------------------------ continuous pan
+    def _turn_counts(self, st: _AxisState) -> int:
+        """Counts in one turn of the axis at its resolution now (7000 half steps on a D46)."""
+        return int(round(1296000.0 / st.res_arcsec))
+
+    def _continuous(self, st: _AxisState) -> bool:
+        return self.continuous_pan and st.name == "pan"
+
+    def _wrap(self, st: _AxisState, count: float) -> int:
+        """A count as a continuous axis reports it: within [-turn/2, turn/2)."""
+        n = int(round(count))
+        if not self._continuous(st):
+            return n
+        turn = self._turn_counts(st)
+        return (n + turn // 2) % turn - turn // 2
+
+    def _set_continuous(self, on: bool) -> None:
+        """``PCE``: the pan axis turns without stops and reports its count modulo one turn. ``PCD``:
+        back to the factory range; refused while the pan count is outside it (move it back first)."""
+        st, ax = self.axes["pan"], self.head.pan
+        if on == self.continuous_pan:
+            return
+        if on:
+            with self.head.lock:
+                self._rebase(st)
+                ax.limits = (-math.inf, math.inf)
+            self.continuous_pan = True
+            return
+        lo, hi = st.factory
+        if not lo <= ax.position() <= hi or ax.moving():
+            raise _Refused(f"Pan must be at rest within {lo}..{hi} to leave continuous mode")
+        scale = COUNTS_PER_HALF_STEP[st.step_mode]
+        with self.head.lock:
+            self._rebase(st)
+            ax.limits = (self.rig.head.pan_limits[0] * scale, self.rig.head.pan_limits[1] * scale)
+        self.continuous_pan = False
+
     # ------------------------------------------------------------------ motion
     def _pos(self, st: _AxisState) -> int:
-        return int(round(self.head.axis(st.name).position()))
+        return self._wrap(st, self.head.axis(st.name).position())
 
     def _desired(self, st: _AxisState) -> int:
         if st.pending is not None:
-            return st.pending
+            return self._wrap(st, st.pending)
         t = self.head.axis(st.name).target
-        return self._pos(st) if t is None else int(round(t))
+        return self._pos(st) if t is None else self._wrap(st, t)
 
     def _bounds(self, st: _AxisState) -> tuple[int, int] | None:
+        if self._continuous(st):
+            return None
         return {"E": st.factory, "U": st.user, "D": None}[self.limit_mode]
 
     def _move(self, st: _AxisState, target: int) -> None:
+        if self._continuous(st):
+            turn = self._turn_counts(st)
+            if not -(turn // 2) <= target < turn - turn // 2:
+                raise _Refused(codec.max_position_error(st.name, turn - turn // 2 - 1) if target > 0
+                               else codec.min_position_error(st.name, -(turn // 2)))
         b = self._bounds(st)
         if b is not None:
             if target > b[1]:
@@ -393,8 +451,13 @@ class FlirEngine:
             return
         self._start(st, target)
 
-    def _start(self, st: _AxisState, target: int) -> None:
+    def _start(self, st: _AxisState, target: int, unwrapped: bool = False) -> None:
         ax = self.head.axis(st.name)
+        if self._continuous(st) and not unwrapped:
+            # the short way round: to the count of this position nearest where the axis is headed now
+            turn = self._turn_counts(st)
+            here = ax.target if ax.target is not None else ax.position()
+            target = here + ((target - self._wrap(st, here) + turn // 2) % turn - turn // 2)
         lo, hi = ax.limits
         st.beyond = self.limit_mode == "D" and not lo < target < hi
         st.reported = False
@@ -473,11 +536,36 @@ class FlirEngine:
             with self.head.lock:
                 self.head.axis(st.name).speed = float(st.upper)
 
+    def _set_step_mode(self, st: _AxisState, mode: str) -> None:
+        """A new step mode: the axis counts more (or fewer) steps per turn, and every number the
+        unit keeps in steps follows, so the head stays where it is and moves as fast as before."""
+        f = COUNTS_PER_HALF_STEP[mode] / COUNTS_PER_HALF_STEP[st.step_mode]
+        st.step_mode = mode
+        if f == 1.0:
+            return
+
+        def counts(n):          # whole counts, rounded toward zero (a limit stays inside the range)
+            return int(n * f)
+
+        with self.head.lock:
+            self.head.rescale(st.name, f)
+        st.res_arcsec /= f
+        st.factory = (counts(st.factory[0]), counts(st.factory[1]))
+        st.user = (counts(st.user[0]), counts(st.user[1]))
+        st.desired_speed, st.base, st.upper = counts(st.desired_speed), counts(st.base), counts(st.upper)
+        st.accel, st.hw_max = max(1, counts(st.accel)), counts(st.hw_max)
+        st.lower = min(st.lower, st.upper)
+        st.velocity *= f
+        st.saved_speed = counts(st.saved_speed)
+        if st.pending is not None:
+            st.pending = counts(st.pending)
+
     def _restore_defaults(self) -> None:
         for st in self.axes.values():
-            top = self._hw_max_speed
+            top = st.hw_max
             st.desired_speed, st.upper, st.lower = top, top, min(HW_MIN_SPEED, top)
-            st.base, st.accel = min(1000, top), int(round(self.rig.head.acceleration))
+            st.base = min(int(1000 * COUNTS_PER_HALF_STEP[st.step_mode]), top)
+            st.accel = int(round(self.rig.head.acceleration * COUNTS_PER_HALF_STEP[st.step_mode]))
             st.user = st.factory
             ax = self.head.axis(st.name)
             with self.head.lock:
