@@ -41,7 +41,7 @@ FAILURE_BACKOFF_S = (0.2, 0.5, 1.0, 2.0)
 @dataclass(frozen=True)
 class Frame:
     """One camera image as JPEG, numbered in the order read; ``started``: when its read began (monotonic);
-    ``image``: the image as read (for the service's own detectors: no JPEG round trip)."""
+    ``image``: the image as read (for the service's own detectors and the RTSP encoders: no JPEG round trip)."""
 
     seq: int
     jpeg: bytes

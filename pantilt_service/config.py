@@ -21,7 +21,7 @@ from drivers.tomlfile import load_toml
 ROLES = ("viewer", "operator", "admin")
 PARITIES = ("N", "E", "O", "M", "S")
 
-_TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt", "rotctld", "retention"}
+_TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt", "rotctld", "retention", "rtsp"}
 _RETENTION_KEYS = {"runs_days", "station_images_days", "audit_days"}
 _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "log_level", "header_timeout_s",
                 "body_timeout_s", "max_idle_connections", "max_connections"}
@@ -34,6 +34,7 @@ _ONVIF_KEYS = {"port", "discovery", "users", "stream_uri", "stream_encoding"}
 _ONVIF_USER_KEYS = {"username", "password", "role"}
 STREAM_ENCODINGS = ("JPEG", "H264", "MPEG4")
 _ROTCTLD_KEYS = {"port", "head", "azimuth_offset_deg", "host"}
+_RTSP_KEYS = {"port", "bitrate_kbps", "keyframe_s", "host"}
 _MQTT_KEYS = {"url", "site", "topic_prefix", "username", "password", "keepalive_s", "discovery_prefix", "ca_file"}
 
 
@@ -169,6 +170,17 @@ class RotctldConfig:
 
 
 @dataclass
+class RtspConfig:
+    """``[rtsp]`` (spec section 14): ``rtsp://HOST:PORT/<head id>``, H.264, one encoder per head.
+
+    ``host``: the listen address, ``server.host`` unless given (its clients authenticate: HTTP Digest)."""
+    port: int = 8554
+    bitrate_kbps: int = 2000
+    keyframe_s: float = 1.0
+    host: str = "127.0.0.1"
+
+
+@dataclass
 class Config:
     server: ServerConfig = field(default_factory=ServerConfig)
     heads: list[HeadConfig] = field(default_factory=list)
@@ -178,6 +190,7 @@ class Config:
     mqtt: MqttConfig | None = None
     rotctld: RotctldConfig | None = None
     retention: RetentionConfig = field(default_factory=RetentionConfig)
+    rtsp: RtspConfig | None = None
 
     def head(self, head_id: str) -> HeadConfig:
         for h in self.heads:
@@ -248,8 +261,24 @@ def config_from_mapping(data: dict) -> Config:
     onvif = _onvif(data["onvif"], server) if "onvif" in data else None
     mqtt = _mqtt(data["mqtt"]) if "mqtt" in data else None
     rotctld = _rotctld(data["rotctld"], heads, server) if "rotctld" in data else None
-    return Config(server, heads, tokens, onvif=onvif, mqtt=mqtt, rotctld=rotctld,
+    rtsp = _rtsp(data["rtsp"], server) if "rtsp" in data else None
+    return Config(server, heads, tokens, onvif=onvif, mqtt=mqtt, rotctld=rotctld, rtsp=rtsp,
                   retention=_retention(data.get("retention", {})))
+
+
+def _rtsp(t, server: ServerConfig) -> RtspConfig:
+    t = _table(t, "rtsp")
+    reject_unknown_keys(t, _RTSP_KEYS, "rtsp")
+    r = RtspConfig(port=_int(t, "port", "rtsp", 8554, 0, 65535), host=_str(t, "host", "rtsp", server.host),
+                   bitrate_kbps=_int(t, "bitrate_kbps", "rtsp", 2000, 50, 50_000))
+    if r.port and r.port == server.port:
+        raise ConfigError(f"rtsp.port {r.port} is server.port too; the RTSP server needs a port of its own",
+                          "rtsp.port")
+    k = t.get("keyframe_s", r.keyframe_s)
+    if isinstance(k, bool) or not isinstance(k, (int, float)) or not 0.1 <= k <= 60:
+        raise ConfigError(f"rtsp.keyframe_s must be a number of seconds from 0.1 to 60, not {k!r}", "rtsp.keyframe_s")
+    r.keyframe_s = float(k)
+    return r
 
 
 def _rotctld(t, heads, server: ServerConfig) -> RotctldConfig:
