@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test run bench chromium nginx mosquitto hamlib clean
+.PHONY: install test run bench chromium nginx mosquitto hamlib ffmpeg clean
 
 install: $(STAMP)
 
@@ -40,13 +40,19 @@ hamlib:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libhamlib-utils >/dev/null; \
 	  else echo "hamlib missing: run 'sudo apt-get install -y libhamlib-utils'" >&2; fi; }
 
+# Debian's ffmpeg: ffprobe reads the RTSP door's stream as NVRs do (tests/rtsp).
+ffmpeg:
+	@command -v ffprobe >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg >/dev/null; \
+	  else echo "ffmpeg missing: run 'sudo apt-get install -y ffmpeg'" >&2; fi; }
+
 # Two passes: the CPU-bound tests on four workers, then the ones that measure wall-clock time
 # (marked `timing` in tests/conftest.py), apart, so they don't compete with rendering and solving.
 # The timing pass waits nearly all the time (serially ~20 min for ~3 CPU-minutes), so its modules
 # run four at a time: about 0.7 of the two cores on average, so no timer is starved.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
 TIMING_WORKERS ?= 4
-test: install chromium nginx mosquitto hamlib
+test: install chromium nginx mosquitto hamlib ffmpeg
 	$(PYTEST) -n 4 -m "not timing"
 	$(PYTEST) -n $(TIMING_WORKERS) -m timing
 

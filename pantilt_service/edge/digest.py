@@ -6,7 +6,7 @@ it. :class:`DigestAuth` makes that challenge and checks the answer against its a
 ``[[onvif.users]]`` (username and password) and the ``[[tokens]]`` given in plain (any username, the
 token as the password; a ``token_sha256`` entry can't answer a digest, which needs the secret itself).
 
-Nonces are stateless: ``time:HMAC(secret, time)`` with a secret made when the process starts, so a
+Nonces are stateless: ``time.random:HMAC(secret, time.random)`` with a secret made when the process starts, so a
 nonce lives ``NONCE_TTL_S`` (an old one is answered ``stale=true``, and clients retry without asking
 the user) and none outlives a restart. ``qop=auth`` is required: each nonce-count of a nonce is taken
 once, so a captured request can't be sent again (a replayed SOAP move would move the head).
@@ -99,7 +99,8 @@ class DigestAuth:
         return bool(self.accounts)
 
     def _nonce(self, at: float | None = None) -> str:
-        stamp = f"{self._clock() if at is None else at:.3f}"
+        # a random part: two clients challenged in the same millisecond each get a nonce of their own
+        stamp = f"{self._clock() if at is None else at:.3f}.{secrets.token_hex(6)}"
         mac = hmac.new(self._secret, stamp.encode(), hashlib.sha256).hexdigest()[:32]
         return base64.b64encode(f"{stamp}:{mac}".encode()).decode()
 
@@ -107,7 +108,7 @@ class DigestAuth:
         """Seconds since this process made ``nonce``; None when it didn't make it."""
         try:
             stamp, _, mac = base64.b64decode(nonce, validate=True).decode().partition(":")
-            made = float(stamp)
+            made = float(stamp.rsplit(".", 1)[0])
         except (ValueError, UnicodeDecodeError):
             return None
         good = hmac.new(self._secret, stamp.encode(), hashlib.sha256).hexdigest()[:32]
