@@ -29,6 +29,8 @@ from starlette.routing import Route
 
 from ..auth import Principal
 from ..core.commands import Meta, required_role
+from ..core.errors import Unauthorized
+from ..edge.digest import Account, DigestAuth
 from ..core.errors import Forbidden
 from ..core.roles import require_role
 from ..edge import http as edge
@@ -61,6 +63,7 @@ class Device:
     endpoint: str                      # urn:uuid:... (WS-Discovery endpoint reference, serial number)
     stream_uri: str | None = None      # a template with {id}, instead of the head's MJPEG stream
     stream_encoding: str = "JPEG"
+    rtsp: object | None = None         # the RTSP door's config (port: where it listens), when it runs
 
     def base(self, host_header: str | None, port: int | None = None) -> str:
         """``http://HOST:PORT`` as the client reached us (its Host header), else our listen address."""
@@ -94,8 +97,9 @@ class Call:
 
     def require(self, role: str) -> Principal:
         if self.who is None:
-            raise SoapFault("this operation needs a WS-UsernameToken (PasswordDigest) of an [[onvif.users]] entry",
-                            subcodes=("ter:NotAuthorized",), kind="unauthorized")
+            raise SoapFault("this operation needs a WS-UsernameToken (PasswordDigest) or HTTP Digest "
+                            "credentials of an [[onvif.users]] entry", subcodes=("ter:NotAuthorized",),
+                            kind="unauthorized", http_status=401)
         try:
             return require_role(self.who, role, f"user {self.who.name}")
         except Forbidden as e:
@@ -189,6 +193,23 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
     if nonce_store is None:
         nonce_store = getattr(getattr(control, "service", None), "store", None)
     auth = Authenticator(users or [], store=nonce_store)
+    # HTTP Digest beside WS-UsernameToken (ONVIF Core 5.9.1): a client that sends nothing gets the 401
+    # challenge and answers it; the same accounts, whose principals are named as UsernameToken's are
+    digest = DigestAuth([Account(u.username, u.password, Principal(u.role, f"onvif:{u.username}"))
+                         for u in users or []])
+
+    def by_digest(request: Request) -> Principal | None:
+        header = request.headers.get("authorization")
+        if not header or not header.lower().startswith("digest"):
+            return None
+        target = request.url.path + (f"?{request.url.query}" if request.url.query else "")
+        try:
+            return digest.verify(request.method, header, target)
+        except Unauthorized as e:
+            f = SoapFault(f"HTTP Digest: {e}", subcodes=("ter:NotAuthorized",), kind="unauthorized",
+                          http_status=401)
+            f.stale = getattr(e, "stale", False)
+            raise f from None
 
     async def claim(token) -> None:
         # a committed SQLite write: off this loop, so other requests (and a Stop) don't wait for the disk
@@ -231,7 +252,7 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
                 who = None   # answered to anyone; a token on it (maybe from a skewed clock) is not checked
             else:
                 token = auth.verify(env)
-                who = None if token is None else token.principal
+                who = by_digest(request) if token is None else token.principal
             call = Call(control, device, env, who, request.headers.get("host"))
             if key not in PRE_AUTH:
                 call.require(role or "viewer")   # commands: the core's role for the command, in Call.run
@@ -245,7 +266,10 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
         except SoapFault as f:
             if f.kind not in (None, "unauthorized", "forbidden", "invalid", "not_found", "limit"):
                 log.info("onvif: %s from %s: %s", f.code, client, f.reason)
-            return _fault(f)
+            response = _fault(f)
+            if f.http_status == 401:
+                response.headers["WWW-Authenticate"] = digest.challenge(stale=getattr(f, "stale", False))
+            return response
         except Exception as e:   # a bug: still a SOAP fault, and logged
             return _fault(fault_for(e))
         body, headers = result if isinstance(result, tuple) else (result, ())

@@ -13,9 +13,15 @@ from .faults import SoapFault
 from .soap import NS, el
 
 VERSION = (2, 40)     # the ONVIF core version whose operations these are
-SCOPES = ["onvif://www.onvif.org/type/video_encoder", "onvif://www.onvif.org/type/ptz",
-          "onvif://www.onvif.org/Profile/Streaming", "onvif://www.onvif.org/name/pantilt",
+SCOPES = ["onvif://www.onvif.org/type/ptz", "onvif://www.onvif.org/name/pantilt",
           "onvif://www.onvif.org/hardware/pantilt-serial-bridge", "onvif://www.onvif.org/location/"]
+# only with an RTSP stream: Profile S (Streaming) is RTSP/RTP video, which an MJPEG-over-HTTP device lacks
+STREAMING_SCOPES = ["onvif://www.onvif.org/type/video_encoder", "onvif://www.onvif.org/Profile/Streaming"]
+
+
+def scopes(rtsp: bool) -> list[str]:
+    """What the device says it is (GetScopes, WS-Discovery): streaming only when it streams RTSP."""
+    return (STREAMING_SCOPES + SCOPES) if rtsp else list(SCOPES)
 SERVICES = {"device": NS["tds"], "media": NS["trt"], "ptz": NS["tptz"]}
 
 
@@ -62,7 +68,8 @@ async def get_system_date_and_time(call):
 
 async def get_scopes(call):
     return el("tds:GetScopesResponse", *(el("tds:Scopes", el("tt:ScopeDef", text="Fixed"),
-                                            el("tt:ScopeItem", text=s)) for s in SCOPES))
+                                            el("tt:ScopeItem", text=s))
+                                         for s in scopes(call.device.rtsp is not None)))
 
 
 def _categories(call) -> set[str]:
@@ -92,20 +99,21 @@ async def get_capabilities(call):
                 "TLS1.1", "TLS1.2", "OnboardKeyGeneration", "AccessPolicyConfig", "X.509Token", "SAMLToken",
                 "KerberosToken", "RELToken")))))
     if cats & {"All", "Media"}:
+        rtsp = call.device.rtsp is not None
         caps.append(el("tt:Media", el("tt:XAddr", text=xaddr(call, "media")),
                        el("tt:StreamingCapabilities", el("tt:RTPMulticast", text=False),
-                          el("tt:RTP_TCP", text=False), el("tt:RTP_RTSP_TCP", text=False))))
+                          el("tt:RTP_TCP", text=rtsp), el("tt:RTP_RTSP_TCP", text=rtsp))))
     if cats & {"All", "PTZ"}:
         caps.append(el("tt:PTZ", el("tt:XAddr", text=xaddr(call, "ptz"))))
     return el("tds:GetCapabilitiesResponse", caps)
 
 
-def device_service_capabilities():
+def device_service_capabilities(device=None):
     return el("tds:Capabilities",
               el("tds:Network", IPFilter=False, ZeroConfiguration=False, IPVersion6=False, DynDNS=False,
                  Dot11Configuration=False, HostnameFromDHCP=False, NTP=0),
               el("tds:Security", **{"TLS1.0": False, "TLS1.1": False, "TLS1.2": False, "UsernameToken": True,
-                                    "HttpDigest": False, "OnboardKeyGeneration": False, "AccessPolicyConfig": False,
+                                    "HttpDigest": True, "OnboardKeyGeneration": False, "AccessPolicyConfig": False,
                                     "DefaultAccessPolicy": False, "Dot1X": False, "RemoteUserHandling": False,
                                     "X.509Token": False, "SAMLToken": False, "KerberosToken": False,
                                     "RELToken": False}),
@@ -126,7 +134,7 @@ async def get_services(call):
     for name, ns in SERVICES.items():
         s = el("tds:Service", el("tds:Namespace", text=ns), el("tds:XAddr", text=xaddr(call, name)))
         if include:
-            s.append(el("tds:Capabilities", caps[name]()))
+            s.append(el("tds:Capabilities", caps[name](call.device) if name == "media" else caps[name]()))
         s.append(el("tds:Version", *_version()))
         out.append(s)
     return out

@@ -12,7 +12,7 @@ import logging
 
 from ..edge import http as edge
 from .app import Device, create_onvif_app, is_halt
-from .device import SCOPES
+from .device import scopes
 from .discovery import PORT as DISCOVERY_PORT
 from .discovery import DiscoveryServer, Responder, device_uuid
 from .wsse import User
@@ -25,12 +25,13 @@ class OnvifServer(edge.HttpDoor):
 
     ``host``/``port`` default to ``server.host`` and ``[onvif] port``; ``discovery_port`` is
     WS-Discovery's 3702 (tests give 0, any free port); ``limits``: the slow-client guards
-    (``edge.http.Limits``; tests shorten them); ``counter``: where responses are counted.
+    (``edge.http.Limits``; tests shorten them); ``counter``: where responses are counted; ``rtsp``: the
+    running RTSP door (its ``port``, ``bitrate_kbps``, ``keyframe_s``), whose URIs GetStreamUri hands out.
     """
 
     def __init__(self, control, config, *, rest_port: int, host: str | None = None, port: int | None = None,
                  discovery_port: int = DISCOVERY_PORT, log_level: str = "warning",
-                 limits: edge.Limits | None = None, counter=None):
+                 limits: edge.Limits | None = None, counter=None, rtsp=None):
         o = config.onvif
         host = host if host is not None else config.server.host
         limits = limits or edge.Limits.from_server(config.server)
@@ -39,7 +40,7 @@ class OnvifServer(edge.HttpDoor):
             port = sock.getsockname()[1]
             endpoint = device_uuid(f"{config.source}:{port}")
             self.device = Device(port=port, rest_port=rest_port, host=host, endpoint=endpoint,
-                                 stream_uri=o.stream_uri, stream_encoding=o.stream_encoding)
+                                 stream_uri=o.stream_uri, stream_encoding=o.stream_encoding, rtsp=rtsp)
             users = [User(u.username, u.password, u.role) for u in o.users]
             app = create_onvif_app(control, self.device, users, names=[host],
                                    trusted_origins=config.server.cors_origins, counter=counter)
@@ -55,7 +56,7 @@ class OnvifServer(edge.HttpDoor):
                 ip = local_ip if host in ("0.0.0.0", "", "::") else shown
                 return f"http://{ip}:{self.port}/onvif/device_service"
             try:
-                self.discovery = DiscoveryServer(Responder(endpoint, SCOPES, xaddrs), host=host,
+                self.discovery = DiscoveryServer(Responder(endpoint, scopes(rtsp is not None), xaddrs), host=host,
                                                  port=discovery_port)
             except OSError as e:   # another discovery daemon holding 3702 must not stop the service
                 log.warning("onvif: WS-Discovery off: can't listen on UDP %s:%s (%s)", host, discovery_port,

@@ -36,7 +36,9 @@ def test_no_token_wrong_password_and_unknown_user_are_refused(dev):
     before = dev.true_steps()
     for user, pw in ((None, None), (USER, "wrong-password"), ("mallory", PASSWORD)):
         status, root = dev.soap(MOVE.format(h=dev.head), user, pw)
-        assert status == 400 and fault_codes(root) == ["Sender", "NotAuthorized"], (user, fault_codes(root))
+        # nothing presented: HTTP Digest's 401 challenge (a UsernameToken that fails stays a 400 fault)
+        assert status == (401 if user is None else 400), (user, status)
+        assert fault_codes(root) == ["Sender", "NotAuthorized"], (user, fault_codes(root))
         reason = root.findtext("s:Body/s:Fault/s:Reason/s:Text", namespaces=NS)
         assert ("needs a WS-UsernameToken" in reason) if user is None else ("not valid" in reason)
     still(dev, before)
