@@ -23,6 +23,7 @@ from .compose import Core, build_core
 from .dashboard import mount_dashboard
 from .edge import http as edge
 from .edge.http_errors import install_error_handlers
+from .edge.digest import DigestAuth, accounts_from_config
 from .schemas import ErrorOut
 
 log = logging.getLogger("pantilt.app")
@@ -86,6 +87,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     app.state.store = store
     app.state.metrics = metrics
     app.state.auth = Auth(config.tokens)
+    app.state.digest = DigestAuth(accounts_from_config(config))   # NVRs on the images ONVIF hands out
     app.state.config = config
 
     from .api.routes import (calibrations, events, heads, moves, pointing, presets, registrations, schedules, system,

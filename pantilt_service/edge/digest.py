@@ -23,6 +23,7 @@ import secrets
 import threading
 import time
 from dataclasses import dataclass
+from urllib.parse import urlsplit
 
 from ..auth import Principal
 from ..core.errors import Unauthorized
@@ -68,6 +69,12 @@ def parse_params(value: str) -> dict[str, str]:
         out[m.group(1).lower()] = re.sub(r"\\(.)", r"\1", quoted) if quoted is not None else m.group(3)
         pos = m.end()
     return out
+
+
+def _target(uri: str) -> str:
+    """The path and query of a URI, absolute or not (clients send either as Digest's ``uri``)."""
+    parts = urlsplit(uri)
+    return (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
 
 
 def _md5(s: str) -> str:
@@ -118,8 +125,9 @@ class DigestAuth:
         return (f'Digest realm="{self.realm}", nonce="{self._nonce()}", algorithm=MD5, qop="auth"'
                 + (", stale=true" if stale else ""))
 
-    def verify(self, method: str, header: str) -> Principal:
-        """Who answers with ``header`` (the Authorization value, ``Digest ...``) for ``method``.
+    def verify(self, method: str, header: str, uri: str | None = None) -> Principal:
+        """Who answers with ``header`` (the Authorization value, ``Digest ...``) for ``method`` on ``uri``
+        (the request's target as sent; an answer for another URI is refused: it can't be moved over).
 
         Raises :class:`Unauthorized` naming what is wrong; ``.stale`` on it is True when only the
         nonce was too old (the 401 then says ``stale=true``)."""
@@ -138,6 +146,8 @@ class DigestAuth:
             raise Unauthorized(f"Digest algorithm {p['algorithm'][:16]!r} is not offered; this device uses MD5")
         if p.get("qop") != "auth" or not p.get("nc") or not p.get("cnonce"):
             raise Unauthorized('the Digest answer needs qop="auth" with nc and cnonce (as the challenge asks)')
+        if uri is not None and p["uri"] != uri and _target(p["uri"]) != _target(uri):
+            raise Unauthorized(f"the Digest answer is for {p['uri'][:80]!r}, not this request's URI")
         age = self._nonce_age(p["nonce"])
         if age is None or age < -5.0:
             raise Unauthorized("the Digest nonce was not made by this device (or before it restarted)")

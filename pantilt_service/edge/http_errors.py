@@ -39,7 +39,13 @@ def refusal(e: BaseException) -> JSONResponse:
     body["detail"] = clip(body["detail"], MAX_DETAIL)
     code = wire(kind).http
     headers = {"WWW-Authenticate": "Bearer"} if code == 401 else None
-    return JSONResponse(body, status_code=code, headers=headers)
+    response = JSONResponse(body, status_code=code, headers=headers)
+    if code == 401 and getattr(e, "digest_challenge", None):
+        # an image route's (api/deps.py): the Digest challenge an NVR answers, first, since some clients
+        # (aiohttp's DigestAuthMiddleware) read only the first WWW-Authenticate
+        response.headers["WWW-Authenticate"] = e.digest_challenge
+        response.headers.append("WWW-Authenticate", "Bearer")
+    return response
 
 
 def internal_response() -> JSONResponse:

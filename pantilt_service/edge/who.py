@@ -8,6 +8,7 @@ holds its ``Auth`` (``app.state.auth``, from its ``[[tokens]]``).
 
 from __future__ import annotations
 
+import re
 from typing import Annotated
 
 from fastapi import Body, Depends, Request
@@ -18,6 +19,10 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 # (auth.TICKET_KINDS: the same paths, by the kind a ticket is asked for)
 from ..auth import URL_CREDENTIAL_PATHS, Principal, Purpose, Unauthorized
 from ..schemas import TicketIn, TicketOut
+
+# the images ONVIF hands out: an NVR opens them with HTTP Digest (edge/digest.py: an [[onvif.users]]
+# account, or a plain token as the password), answering the challenge their 401 carries
+DIGEST_PATHS = re.compile(r"/api/v1/heads/[^/]+/(?:snapshot|stream\.mjpeg)")
 
 # declared so the OpenAPI docs show the scheme; the credentials themselves are read by caller()
 _bearer = HTTPBearer(auto_error=False, description="a token from the configuration's [[tokens]]")
@@ -31,10 +36,20 @@ def caller(request: Request) -> Principal:
     if known is not None:
         return known
     url_ok = URL_CREDENTIAL_PATHS.fullmatch(request.url.path) is not None
+    digest = getattr(request.app.state, "digest", None)
+    by_digest = (digest is not None and digest.enabled and request.app.state.auth.required
+                 and DIGEST_PATHS.fullmatch(request.url.path) is not None)
     try:
-        known = request.app.state.auth.principal(request.headers, request.query_params, url_ok=url_ok,
-                                                 path=request.url.path)
+        header = request.headers.get("authorization", "")
+        if by_digest and header[:7].lower() == "digest ":
+            target = request.url.path + (f"?{request.url.query}" if request.url.query else "")
+            known = digest.verify(request.method, header, target)
+        else:
+            known = request.app.state.auth.principal(request.headers, request.query_params, url_ok=url_ok,
+                                                     path=request.url.path)
     except Unauthorized as e:
+        if by_digest:   # what the 401 carries (edge/http_errors.py): the challenge an NVR answers
+            e.digest_challenge = digest.challenge(stale=getattr(e, "stale", False))
         request.state.principal = e
         raise
     request.state.principal = known

@@ -229,7 +229,7 @@ class RtspDoor:
                                "the password)", {"WWW-Authenticate": self.auth.challenge()})
         from ..core.errors import Unauthorized
         try:
-            return self.auth.verify(req.method, header)
+            return self.auth.verify(req.method, header, req.url)
         except Unauthorized as e:
             raise Refusal(401, str(e), {"WWW-Authenticate": self.auth.challenge(
                 stale=getattr(e, "stale", False))}) from None

@@ -78,3 +78,11 @@ def test_without_qop_is_refused():
     with pytest.raises(Unauthorized, match="qop"):
         auth.verify("DESCRIBE", f'Digest username="alice", realm="{auth.realm}", nonce="{nonce}", '
                                 f'uri="rtsp://h/ptu1", response="{r}"')
+
+
+def test_an_answer_for_another_uri_is_refused():
+    auth = DigestAuth([ALICE])
+    header = answer(auth, "alice", "alice-password", uri="rtsp://h/ptu1")
+    with pytest.raises(Unauthorized, match="not this request's URI"):
+        auth.verify("DESCRIBE", header, "rtsp://h/ptu2")
+    assert auth.verify("DESCRIBE", header, "rtsp://h/ptu1") == ALICE.principal

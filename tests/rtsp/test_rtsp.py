@@ -6,35 +6,22 @@ RTSP door, shared by the module. Credentials: an ONVIF account and a plain token
 
 from __future__ import annotations
 
-import copy
 import json
 import shutil
 import subprocess
 import time
-import tomllib
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
 
-from tests.service.conftest import RIG_FILES, Live, Sim, make_config
+from tests.rtsp.conftest import small_sim
+from tests.service.conftest import Live, make_config
 
 USER, PASSWORD = "nvr", "nvr-viewer-pw"
 TOKEN = "rtsp-test-token-0123456789"
 
 assert shutil.which("ffprobe"), "these tests need Debian's ffmpeg: make test installs it (make ffmpeg)"
-
-
-def small_sim():
-    from drivers.sim.rig import rig_from_mapping
-    from drivers.sim.simulator import Simulator
-    table = copy.deepcopy(tomllib.loads(RIG_FILES["flir-ptu"].read_text()))
-    table["camera"].update(width=320, height=240, K=[[275.0, 0, 161.0], [0, 275.0, 119.5], [0, 0, 1]])
-    rig = rig_from_mapping(table)
-    sim = Simulator(rig)
-    h, p = sim.start_tcp("127.0.0.1", 0)
-    ch, cp = sim.start_camera("127.0.0.1", 0)
-    return Sim(sim, f"socket://{h}:{p}", f"http://{ch}:{cp}/snapshot.png", rig)
 
 
 @pytest.fixture(scope="module")

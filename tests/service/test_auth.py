@@ -58,7 +58,7 @@ def test_every_endpoint_refuses_missing_wrong_and_weak_tokens(secured):
             url = _url(path)
             r = c.request(method, url, json={})
             assert r.status_code == 401, (method, path, r.status_code)
-            assert r.json()["error"] == "unauthorized" and r.headers["www-authenticate"] == "Bearer"
+            assert r.json()["error"] == "unauthorized" and "Bearer" in r.headers.get_list("www-authenticate")
             r = c.request(method, url, json={}, headers={"Authorization": "Bearer not-a-real-token-at-all"})
             assert r.status_code == 401 and "not-a-real" not in r.text, (method, path)
             r = c.request(method, url, json={}, headers={"Authorization": "Basic dXNlcjpwYXNz"})
