@@ -21,6 +21,7 @@ import asyncio
 import concurrent.futures
 import ipaddress
 import logging
+import socket
 import threading
 import time
 
@@ -50,6 +51,32 @@ def _loopback(ip: str | None) -> bool:
         return ip is not None and ipaddress.ip_address(ip).is_loopback
     except ValueError:
         return False
+
+
+def _cant_listen(host: str, port: int, e: OSError):
+    from calibration.errors import ConfigError
+    return ConfigError(f"can't listen on {host}:{port}: {e.strerror or e}", "rtsp.port")
+
+
+def _bind(host: str, port: int) -> list[socket.socket]:
+    """The RTSP listening socket, and the UDP sockets RTP and RTCP leave from (any free ports)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    made = []
+    try:
+        tcp = socket.socket(family, socket.SOCK_STREAM)
+        made.append(tcp)
+        tcp.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        tcp.bind((host, port))
+        tcp.listen(128)
+        for _ in range(2):
+            udp = socket.socket(family, socket.SOCK_DGRAM)
+            made.append(udp)
+            udp.bind((host, 0))
+    except OSError as e:
+        for sock in made:
+            sock.close()
+        raise _cant_listen(host, port, e) from None
+    return made
 
 
 class _Rtcp(asyncio.DatagramProtocol):
@@ -92,6 +119,9 @@ class RtspDoor:
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._error: BaseException | None = None
+        # bound now, so the port (0: any) is known before start: ONVIF's GetStreamUri hands it out
+        self._sockets = _bind(self.host, self.port)
+        self.port = self._sockets[0].getsockname()[1]
 
     # -- the door protocol ----------------------------------------------------------------------
     def start(self, timeout: float = 10.0) -> "RtspDoor":
@@ -111,10 +141,13 @@ class RtspDoor:
             self._thread.join(5)
             self._thread = None
         self._executor.shutdown(wait=False, cancel_futures=True)
+        if self._loop is None:   # never started: its sockets were bound all the same
+            for sock in self._sockets:
+                sock.close()
 
     def health(self) -> dict:
-        return {"door": self.name, "listening": self._server is not None and self._loop is not None
-                and self._loop.is_running(), "port": self.port, "clients": self.clients,
+        serving = self._server is not None and self._loop is not None and self._loop.is_running()
+        return {"door": self.name, "serving": serving, "port": self.port, "clients": self.clients,
                 "sessions": len(self.sessions), "encoders": {h: e.health() for h, e in self.encoders.items()}}
 
     def url(self, head: str, host: str | None = None) -> str:
@@ -124,17 +157,15 @@ class RtspDoor:
 
     def _run(self) -> None:
         loop = self._loop = asyncio.new_event_loop()
+        tcp, rtp_sock, rtcp_sock = self._sockets
         try:
             self._server = loop.run_until_complete(
-                asyncio.start_server(self._client, self.host, self.port, limit=P.MAX_HEADER_BYTES))
-            self.port = self._server.sockets[0].getsockname()[1]
-            for _ in range(2):   # RTP and RTCP out; clients' RTCP in
-                t, _p = loop.run_until_complete(loop.create_datagram_endpoint(lambda: _Rtcp(self),
-                                                                              local_addr=(self.host, 0)))
+                asyncio.start_server(self._client, sock=tcp, limit=P.MAX_HEADER_BYTES))
+            for sock in (rtp_sock, rtcp_sock):   # RTP and RTCP out; clients' RTCP in
+                t, _p = loop.run_until_complete(loop.create_datagram_endpoint(lambda: _Rtcp(self), sock=sock))
                 self._udp.append(t)
         except OSError as e:
-            from calibration.errors import ConfigError
-            self._error = ConfigError(f"can't listen on {self.host}:{self.port}: {e.strerror or e}", "rtsp.port")
+            self._error = _cant_listen(self.host, self.port, e)
             self._ready.set()
             return
         reaper = loop.create_task(self._reap())
@@ -152,6 +183,8 @@ class RtspDoor:
             self._server.close()
             loop.run_until_complete(self._server.wait_closed())
             loop.close()
+            for sock in self._sockets:
+                sock.close()
 
     async def _reap(self) -> None:
         while True:
