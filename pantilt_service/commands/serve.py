@@ -37,11 +37,17 @@ def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
         core = compose.build_core(config)
         rest = rest_door(core, config, sock)
         doors.append(rest)
+        rtsp = None
+        if config.rtsp is not None:
+            # H.264 for NVRs from the REST app's camera readers (spec section 14); before ONVIF, which hands it out
+            from ..rtsp.door import RtspDoor
+            rtsp = RtspDoor(core.control, rest.app.state.feeds, config)
+            doors.append(rtsp)
         if config.onvif is not None:
             # the ONVIF device: its own server on its own thread, over the same core (spec section 9)
             from ..onvif.server import OnvifServer
             doors.append(OnvifServer(core.control, config, rest_port=rest.port, log_level=config.server.log_level,
-                                     counter=core.metrics.http))
+                                     counter=core.metrics.http, rtsp=rtsp))
         if config.mqtt is not None:
             from ..mqtt.door import MqttDoor
             doors.append(MqttDoor(core.control, config.mqtt))
@@ -88,6 +94,10 @@ def _print_banner(config, banner, rest, doors) -> None:
             print(f"{banner}: MQTT {m.url} as site {m.site!r} ({m.topic_prefix}/{m.site}/...)"
                   + (f", Home Assistant discovery under {m.discovery_prefix}/" if m.discovery_prefix else ""),
                   flush=True)
+        elif door.name == "rtsp":
+            who = "HTTP Digest: [[onvif.users]] and plain [[tokens]]" if door.auth_required else \
+                "no accounts: only clients on this machine are served"
+            print(f"{banner}: RTSP (H.264) {door.url('<head id>')}  ({who})", flush=True)
         elif door.name == "rotctld":
             rc = config.rotctld
             print(f"{banner}: rotctld (hamlib) on {rc.host}:{rc.port} steering {rc.head}", flush=True)
