@@ -371,7 +371,7 @@ class RtspDoor:
     async def _get_parameter(self, req, ip, writer, mine):
         if req.session is not None:
             self._session(req, mine)
-        return 200, {"Content-Type": "text/parameters"} if req.body else {}, b""
+        return 200, {}, b""   # a keep-alive; this server reports no parameters
 
     async def _set_parameter(self, req, ip, writer, mine):
         raise Refusal(501, "SET_PARAMETER: this server has no parameters to set")

@@ -83,6 +83,8 @@ class Session:
 
     def _send(self, which: int, data: bytes) -> None:
         if self.transport.tcp:
+            if self.writer.transport.is_closing():   # gone in the middle of a frame: the rest goes nowhere
+                return
             channel = self.transport.interleaved[which]
             self.writer.write(b"$" + bytes((channel,)) + len(data).to_bytes(2, "big") + data)
         else:
