@@ -59,7 +59,7 @@ test: install chromium nginx mosquitto hamlib ffmpeg
 run: install
 	$(BIN)/pantilt demo
 
-bench: install mosquitto
+bench: install mosquitto ffmpeg
 	$(BIN)/python bench/driver_latency.py
 	$(BIN)/python bench/reposition.py
 	$(BIN)/python bench/calibration_accuracy.py
@@ -67,6 +67,7 @@ bench: install mosquitto
 	$(BIN)/python bench/verification.py
 	$(BIN)/python bench/onvif_latency.py
 	$(BIN)/python bench/api_load.py
+	$(BIN)/python bench/video.py
 	$(BIN)/python bench/halt_under_load.py
 	$(BIN)/python bench/fleet.py
 
