@@ -19,7 +19,6 @@ from tests.service.conftest import Live, make_config
 
 USER, PASSWORD = "nvr", "nvr-operator-pw"
 TOKEN = "onvif-media-test-token-0123"
-MEDIA = "http://www.onvif.org/ver10/media/wsdl"
 STREAMING = "onvif://www.onvif.org/Profile/Streaming"
 
 
