@@ -34,55 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-BITS, BLOCK = 32, 16
-
-
-def stamp(img: np.ndarray, t: float) -> np.ndarray:
-    code = int(t * 1000) & 0xFFFFFFFF
-    img = np.array(img, copy=True)
-    per_row = img.shape[1] // BLOCK
-    for i in range(BITS):
-        r, c = divmod(i, per_row)
-        img[r * BLOCK:(r + 1) * BLOCK, c * BLOCK:(c + 1) * BLOCK] = 255 if (code >> i) & 1 else 0
-    return img
-
-
-def read_stamp(img: np.ndarray) -> float:
-    per_row = img.shape[1] // BLOCK
-    code = 0
-    for i in range(BITS):
-        r, c = divmod(i, per_row)
-        y, x = r * BLOCK + BLOCK // 2, c * BLOCK + BLOCK // 2
-        if img[y - 3:y + 4, x - 3:x + 4].mean() > 127:
-            code |= 1 << i
-    now_ms = int(time.monotonic() * 1000)
-    # the 32-bit code is the low bits of the millisecond clock: put back the high ones
-    ms = (now_ms & ~0xFFFFFFFF) | code
-    if ms > now_ms + 1000:
-        ms -= 1 << 32
-    return ms / 1000.0
-
-
-class StampedCamera:
-    """``camera_factory`` for the service: the source's camera, each image stamped with its exposure time."""
-
-    renders: list[float] = []   # exposure began -> image in hand: the simulator's share of every latency
-
-    def __init__(self, source):
-        from drivers.camera import open_camera
-        self.inner = open_camera(source)
-
-    def snapshot(self):
-        t = time.monotonic()
-        img = self.inner.snapshot()
-        StampedCamera.renders.append(time.monotonic() - t)
-        return stamp(img, t)
-
-    def close(self):
-        close = getattr(self.inner, "close", None)
-        if close:
-            close()
-
+from tests.rtsp.conftest import StampedCamera, read_stamp  # noqa: E402
 
 def rtsp_latencies(url: str, seconds: float) -> list[float]:
     import av

@@ -15,7 +15,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from tests.rtsp.conftest import small_sim
+from tests.rtsp.conftest import STAMP_ROWS, StampedCamera, read_stamp, small_sim
 from tests.service.conftest import Live, make_config
 
 USER, PASSWORD = "nvr", "nvr-viewer-pw"
@@ -33,7 +33,9 @@ def rig(tmp_path_factory):
     config = make_config([sim], tokens={TOKEN: "operator"})
     config.onvif = OnvifConfig(port=0, discovery=False, users=[OnvifUserConfig(USER, PASSWORD, "viewer")])
     config.rtsp = RtspConfig(port=0, keyframe_s=0.5)
-    live = Live(create_app(config, store_path=tmp_path_factory.mktemp("rtsp") / "pantilt.db"), token=TOKEN)
+    # each image carries the time its exposure began (a stamp along the top), to be read back after decoding
+    live = Live(create_app(config, store_path=tmp_path_factory.mktemp("rtsp") / "pantilt.db",
+                           camera_factory=StampedCamera), token=TOKEN)
     head = config.heads[0].id
     live.wait_connected(head)
     door = RtspDoor(live.app.state.control, live.app.state.feeds, config).start()
@@ -119,7 +121,7 @@ def snapshot(live, head) -> np.ndarray:
     import cv2
     r = live.client.get(f"/heads/{head}/snapshot")
     assert r.status_code == 200, r.text
-    return cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR).astype(np.float32)
+    return cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)[STAMP_ROWS:].astype(np.float32)
 
 
 @pytest.mark.parametrize("transport", ["tcp", "udp"])
@@ -134,7 +136,7 @@ def test_the_decoded_frame_shows_the_head_where_it_is(rig, transport):
         still = time.monotonic()
         ref = snapshot(live, head)
         (frame,) = decoded_frames(url(door, head), transport, 1, after=still)
-        seen.append((ref, frame.astype(np.float32)))
+        seen.append((ref, frame[STAMP_ROWS:].astype(np.float32)))
     (ref_a, got_a), (ref_b, got_b) = seen
     same = np.abs(got_a - ref_a).mean(), np.abs(got_b - ref_b).mean()
     crossed = np.abs(got_a - ref_b).mean(), np.abs(got_b - ref_a).mean()
@@ -161,3 +163,26 @@ def test_protocol_refusals(rig):
     assert ask("DESCRIBE rtsp://x/ RTSP/2.0\r\nCSeq: 3\r\n\r\n").startswith("RTSP/1.0 505")
     assert ask("BREW rtsp://x/ RTSP/1.0\r\nCSeq: 4\r\n\r\n").startswith("RTSP/1.0 405")
     assert ask("garbage\r\n\r\n").startswith("RTSP/1.0 400")
+
+
+@pytest.mark.parametrize("transport", ["udp", "tcp"])
+def test_rtp_timestamps_are_the_frames_exposure_times(rig, transport):
+    """The gaps between the decoded frames' timestamps (from RTP's 90 kHz clock) are the gaps between
+    their exposures (stamped into each image when the camera read began), not between their sendings."""
+    import av
+    door, _live, _sim, head = rig
+    pts, exposures = [], []
+    with av.open(url(door, head), options={"rtsp_transport": transport, "analyzeduration": "0",
+                                           "probesize": "32768"}, timeout=20) as c:
+        for packet in c.demux(video=0):
+            frames = packet.decode()
+            if packet.pts is None:   # FFmpeg gives the stream's first packet no time
+                continue
+            for frame in frames:
+                pts.append(float(packet.pts * packet.time_base))
+                exposures.append(read_stamp(frame.to_ndarray(format="gray")))
+            if len(pts) >= 12:
+                break
+    gaps = np.diff(pts) - np.diff(exposures)
+    assert np.diff(exposures).min() > 0.02, exposures      # distinct frames, read right
+    assert np.abs(gaps).max() < 0.003, gaps                 # the stamp is to the millisecond
