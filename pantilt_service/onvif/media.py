@@ -102,7 +102,7 @@ async def get_video_sources(call):
     out = el("trt:GetVideoSourcesResponse")
     for head in call.control.head_ids():
         w, h = await image_size(call, head) or (0, 0)
-        out.append(el("trt:VideoSources", el("tt:Framerate", text=10.0),
+        out.append(el("trt:VideoSources", el("tt:Framerate", text=FRAME_RATE),
                       el("tt:Resolution", el("tt:Width", text=w), el("tt:Height", text=h)), token=f"vs-{head}"))
     return out
 

@@ -137,6 +137,7 @@ def test_video_sources_and_their_source_and_encoder_configurations(dev):
             await cam.close()
     src, vsc, one, vec, enc, opts, src_opts, compatible, missing = arun(body)
     assert (src.token, src.Resolution.Width, src.Resolution.Height) == (f"vs-{h}", 320, 240)
+    assert src.Framerate == enc.RateControl.FrameRateLimit == 25     # the camera reader's ceiling, both
     assert vsc.SourceToken == src.token and one.token == vsc.token == f"vsc-{h}"
     assert (vsc.Bounds.width, vsc.Bounds.height) == (320, 240)
     assert enc.token == vec.token == compatible.token == f"vec-{h}"
