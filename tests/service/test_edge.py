@@ -24,6 +24,7 @@ DOORS = {
     "mqtt": ("pantilt_service.mqtt",),
     "fleet": ("pantilt_service.fleet",),
     "rotctld": ("pantilt_service.rotctld",),
+    "rtsp": ("pantilt_service.rtsp",),
     "cli": ("pantilt_service.cli", "pantilt_service.commands"),
 }
 # what the fleet front shares with the MQTT door: the MQTT wire (the client and the topic layout), not the door
