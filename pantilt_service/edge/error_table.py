@@ -48,7 +48,8 @@ _ACTION = "ter:Action"
 #: kind -> its wire forms. The core's kinds (core/errors.py KINDS), "internal", then the doors' own.
 TABLE: dict[str, Wire] = {
     "not_found": _w(404, "Sender", (_ARG, "ter:NoEntity"), "invalid"),
-    "unauthorized": _w(401, "Sender", ("ter:NotAuthorized",), "rejected"),
+    # (401 on SOAP too: HTTP Digest clients answer the challenge that comes with it)
+    "unauthorized": _w(401, "Sender", ("ter:NotAuthorized",), "rejected", soap_http=401),
     "forbidden": _w(403, "Sender", ("ter:NotAuthorized",), "rejected"),
     "busy": _w(409, "Receiver", (_ACTION, "ter:Busy"), "busy"),
     "no_calibration": _w(409, "Receiver", (_ACTION, "ter:NoCalibration"), "unavailable"),

@@ -23,7 +23,7 @@ PACKAGE = ROOT / "pantilt_service"
 BELOW_CORE = {"config", "metrics", "camera_feed"}
 #: the doors, by the modules each one is made of (the dashboard's files are served by REST and the fleet front)
 DOORS = {"rest": ("app", "api"), "onvif": ("onvif",), "mqtt": ("mqtt",), "fleet": ("fleet",),
-         "rotctld": ("rotctld",)}
+         "rotctld": ("rotctld",), "rtsp": ("rtsp",)}
 CLI = ("cli", "commands")
 BUILT_ONLY_BY_THE_ROOT = {"Store", "Service", "Control"}
 
