@@ -104,7 +104,6 @@ def run(rig, path, rate_of, kind: str, seconds: float, rng) -> dict:
     events.sort(key=lambda e: (e[0], order[e[1]]))
     seen_px: dict[float, np.ndarray] = {}
     polls_t, polls_p, polls_t2 = [], [], []
-    commanded = np.zeros(2)
     pending: list = []            # (time it acts, ("vel", rates) | ("pos", steps))
     errors, out, lags, compute = [], 0, [], []
     waiting_idle, idle_seen_at = False, None

@@ -19,7 +19,7 @@ Shapes: steps are floats (the continuous optimum, not rounded); times are second
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

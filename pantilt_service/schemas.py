@@ -134,6 +134,11 @@ class ErrorOut(BaseModel):
     error: str
 
 
+#: the refusals a command route documents (OpenAPI ``responses``), for every door that serves the routes
+ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut},
+          503: {"model": ErrorOut}, 504: {"model": ErrorOut}}
+
+
 # -- moves ---------------------------------------------------------------------------------------
 
 class SpeedIn(StrictIn):

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import collections
 import math
-import time
 from dataclasses import dataclass
 
 from drivers.flir_ptu import codec

@@ -19,7 +19,7 @@ def run(args) -> int:
     config = load_config(args.config)
     head = config.head(args.head)
     with local_core(config, head.id) as core:
-        control, service = core.control, core.service
+        service = core.service
         w = service.worker(head.id)
         s, res, lim, h = w.state(), w.resolution, w.limits, w.health()
 

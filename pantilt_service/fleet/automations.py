@@ -19,7 +19,7 @@ import time
 
 from paho.mqtt.packettypes import PacketTypes
 
-from ..api.routes.targets import LookIn, RayIn, TriangulateIn
+from ..target_schemas import LookIn, RayIn, TriangulateIn
 from ..core import commands as C
 from ..core.errors import Duplicate, PanTiltError
 from ..core.targets import check_expiry

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from fastapi import APIRouter, status
 
-from ..api.routes.moves import ERRORS
-from ..api.routes.targets import LookIn, LookOut, RayIn, RayOut, TriangulateIn, TriangulationOut
+from ..schemas import ERRORS
+from ..target_schemas import LookIn, LookOut, RayIn, RayOut, TriangulateIn, TriangulationOut
 from ..core.commands import Look, Observation, Ray, Triangulate
 from ..edge.who import OperatorDep, ViewerDep
 from .world import FleetWorld

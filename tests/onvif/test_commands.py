@@ -94,7 +94,8 @@ role = "operator"
         assert arun(profiles, serve_port, USER, PASSWORD) == (["ptu1"], "IDLE")
         # the demo has no users: this machine's clients are served whatever the token says
         # (onvif-zeep-async always sends one)
-        assert arun(profiles, demo_port, "anyone", "any password") == (["ptu1"], "IDLE")
+        # (two heads: make run's FLIR PTU and Pelco-D dome, a profile each)
+        assert arun(profiles, demo_port, "anyone", "any password") == (["ptu1", "pelco1"], "IDLE")
     finally:
         for p in procs:
             stop(p)

@@ -32,6 +32,10 @@ DOOR_IMPORTS_DOOR = {
     ("fleet.directory", "mqtt.client"): "the fleet front is an MQTT client of the sites' doors: it speaks their "
                                         "topics through the same broker link",
     ("fleet.directory", "mqtt.topics"): "the topic layout is the MQTT door's contract, read by the fleet front",
+    ("fleet.automations", "mqtt"): "the fleet's automations answer over MQTT in the door's wire (below)",
+    ("fleet.automations", "mqtt.wire"): "a command payload to a command and its Meta, and the reply's shape: the "
+                                        "MQTT wire every MQTT speaker of pantilt shares",
+    ("fleet.automations", "mqtt.client"): "MQTT 5 properties, as the directory's link",
 }
 ROOT_BUILDS = {
     ("commands.demo", "Store"): "the demo seeds its simulators' true models as calibrations before the service "

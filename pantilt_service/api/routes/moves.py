@@ -14,7 +14,7 @@ from ...core.commands import Halt, Home, Meta, Velocity, required_role
 from ...core.control import Control
 from ...core.errors import Forbidden, PanTiltError, Unauthorized, error_kind
 from ...edge.validation import validation_body
-from ...schemas import ErrorOut, HaltOut, JogMessage, MoveIn, MoveOut, SpeedIn, SpeedOut, VelocityIn, VelocityOut
+from ...schemas import ERRORS, HaltOut, JogMessage, MoveIn, MoveOut, SpeedIn, SpeedOut, VelocityIn, VelocityOut
 from ..deps import ControlDep, HeadDep, OperatorDep
 from ...core.angles import JOG_MAX_DEG_S
 
@@ -23,8 +23,6 @@ router = APIRouter(tags=["moves"])
 
 JOG_DEADMAN_S = 0.5
 
-ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut},
-          503: {"model": ErrorOut}, 504: {"model": ErrorOut}}
 
 
 @router.post("/heads/{head_id}/move", status_code=status.HTTP_202_ACCEPTED, response_model=MoveOut,
