@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import threading
 
 from ..auth import Principal
 from ..core import commands as C
 from ..core.errors import error_kind
+from ..edge.loop_door import LoopDoor
 from ..edge.error_table import wire
 from . import protocol as P
 from .azel import azel_from_pan_tilt, azel_limits, pan_tilt_from_azel
@@ -34,64 +34,37 @@ IDLE_S = 300.0            # Gpredict polls every second or so; a client silent t
 M_DEADMAN_S = 10.0        # the core's longest dead-man
 
 
-class RotctldDoor:
+class RotctldDoor(LoopDoor):
     """``RotctldDoor(control, config.rotctld)``: ``start()``, ``port``, ``health()``, ``stop()``."""
 
     name = "rotctld"
 
     def __init__(self, control, rc, *, max_clients: int = MAX_CLIENTS, idle_s: float = IDLE_S):
+        super().__init__()
         self.control, self.head, self.offset = control, rc.head, rc.azimuth_offset_deg
         self.host, self.port = rc.host, rc.port
         self.max_clients, self.idle_s = max_clients, idle_s
         self.clients = 0
-        self._loop: asyncio.AbstractEventLoop | None = None
         self._server = None
-        self._thread: threading.Thread | None = None
-        self._ready = threading.Event()
-        self._error: BaseException | None = None
 
-    # -- the door protocol ----------------------------------------------------------------------
-    def start(self, timeout: float = 10.0) -> "RotctldDoor":
-        self._thread = threading.Thread(target=self._run, name="rotctld", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(timeout):
-            raise RuntimeError("the rotctld door did not start")
-        if self._error is not None:
-            raise self._error
-        return self
-
-    def stop(self) -> None:
-        loop = self._loop
-        if loop is not None and loop.is_running():
-            loop.call_soon_threadsafe(loop.stop)
-        if self._thread is not None:
-            self._thread.join(5)
-            self._thread = None
-
+    # -- the door protocol (start and stop: LoopDoor's) -------------------------------------------
     def health(self) -> dict:
-        listening = self._server is not None and self._loop is not None and self._loop.is_running()
+        listening = self.running
         # "serving" is the door protocol's word (compose and /healthz read it); "listening" as it was
         return {"door": self.name, "serving": listening, "listening": listening, "port": self.port,
                 "clients": self.clients}
 
-    def _run(self) -> None:
-        loop = self._loop = asyncio.new_event_loop()
-        try:
-            self._server = loop.run_until_complete(
-                asyncio.start_server(self._client, self.host, self.port, limit=P.MAX_LINE + 2))
-            self.port = self._server.sockets[0].getsockname()[1]
-        except OSError as e:
-            from calibration.errors import ConfigError
-            self._error = ConfigError(f"can't listen on {self.host}:{self.port}: {e.strerror or e}", "rotctld.port")
-            self._ready.set()
-            return
-        self._ready.set()
-        try:
-            loop.run_forever()
-        finally:
-            self._server.close()
-            loop.run_until_complete(self._server.wait_closed())
-            loop.close()
+    async def open(self, loop) -> None:
+        self._server = await asyncio.start_server(self._client, self.host, self.port, limit=P.MAX_LINE + 2)
+        self.port = self._server.sockets[0].getsockname()[1]
+
+    async def close(self) -> None:
+        self._server.close()
+        await self._server.wait_closed()
+
+    def cant_listen(self, e: OSError) -> BaseException:
+        from calibration.errors import ConfigError
+        return ConfigError(f"can't listen on {self.host}:{self.port}: {e.strerror or e}", "rotctld.port")
 
     # -- one client ---------------------------------------------------------------------------------
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:

@@ -22,10 +22,10 @@ import concurrent.futures
 import ipaddress
 import logging
 import socket
-import threading
 import time
 
 from ..edge.digest import DigestAuth, accounts_from_config
+from ..edge.loop_door import LoopDoor
 from . import protocol as P
 from .encoder import HeadEncoder
 from .session import Session
@@ -91,7 +91,7 @@ class _Rtcp(asyncio.DatagramProtocol):
                 s.touch()
 
 
-class RtspDoor:
+class RtspDoor(LoopDoor):
     """``RtspDoor(control, feeds, config)``: ``start()``, ``port``, ``url(head)``, ``health()``, ``stop()``."""
 
     name = "rtsp"
@@ -99,6 +99,7 @@ class RtspDoor:
     def __init__(self, control, feeds, config, *, host: str | None = None, port: int | None = None,
                  max_clients: int = MAX_CLIENTS, header_timeout_s: float = HEADER_TIMEOUT_S,
                  session_timeout_s: float = SESSION_TIMEOUT_S):
+        super().__init__()
         r = config.rtsp
         self.control, self.feeds, self.config = control, feeds, config
         self.host = host if host is not None else r.host
@@ -114,39 +115,22 @@ class RtspDoor:
         self._executor = concurrent.futures.ThreadPoolExecutor(max(1, len(config.heads)),
                                                                thread_name_prefix="rtsp-encode")
         self._udp: list = []
-        self._loop: asyncio.AbstractEventLoop | None = None
         self._server = None
-        self._thread: threading.Thread | None = None
-        self._ready = threading.Event()
-        self._error: BaseException | None = None
+        self._reaper = None
         # bound now, so the port (0: any) is known before start: ONVIF's GetStreamUri hands it out
         self._sockets = _bind(self.host, self.port)
         self.port = self._sockets[0].getsockname()[1]
 
-    # -- the door protocol ----------------------------------------------------------------------
-    def start(self, timeout: float = 10.0) -> "RtspDoor":
-        self._thread = threading.Thread(target=self._run, name="rtsp", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(timeout):
-            raise RuntimeError("the RTSP door did not start")
-        if self._error is not None:
-            raise self._error
-        return self
-
+    # -- the door protocol (start: LoopDoor's) ---------------------------------------------------
     def stop(self) -> None:
-        loop = self._loop
-        if loop is not None and loop.is_running():
-            loop.call_soon_threadsafe(loop.stop)
-        if self._thread is not None:
-            self._thread.join(5)
-            self._thread = None
+        super().stop()
         self._executor.shutdown(wait=False, cancel_futures=True)
-        if self._loop is None:   # never started: its sockets were bound all the same
+        if not self.started:   # never started: its sockets were bound all the same
             for sock in self._sockets:
                 sock.close()
 
     def health(self) -> dict:
-        serving = self._server is not None and self._loop is not None and self._loop.is_running()
+        serving = self.running
         return {"door": self.name, "serving": serving, "port": self.port, "clients": self.clients,
                 "sessions": len(self.sessions), "encoders": {h: e.health() for h, e in self.encoders.items()}}
 
@@ -155,36 +139,29 @@ class RtspDoor:
         h = f"[{h}]" if ":" in h and not h.startswith("[") else h
         return f"rtsp://{h}:{self.port}/{head}"
 
-    def _run(self) -> None:
-        loop = self._loop = asyncio.new_event_loop()
+    async def open(self, loop) -> None:
         tcp, rtp_sock, rtcp_sock = self._sockets
-        try:
-            self._server = loop.run_until_complete(
-                asyncio.start_server(self._client, sock=tcp, limit=P.MAX_HEADER_BYTES))
-            for sock in (rtp_sock, rtcp_sock):   # RTP and RTCP out; clients' RTCP in
-                t, _p = loop.run_until_complete(loop.create_datagram_endpoint(lambda: _Rtcp(self), sock=sock))
-                self._udp.append(t)
-        except OSError as e:
-            self._error = _cant_listen(self.host, self.port, e)
-            self._ready.set()
-            return
-        reaper = loop.create_task(self._reap())
-        self._ready.set()
-        try:
-            loop.run_forever()
-        finally:
-            reaper.cancel()
-            for s in list(self.sessions.values()):
-                s.close()
-            for e in self.encoders.values():
-                loop.run_until_complete(e.close())
-            for t in self._udp:
-                t.close()
-            self._server.close()
-            loop.run_until_complete(self._server.wait_closed())
-            loop.close()
-            for sock in self._sockets:
-                sock.close()
+        self._server = await asyncio.start_server(self._client, sock=tcp, limit=P.MAX_HEADER_BYTES)
+        for sock in (rtp_sock, rtcp_sock):   # RTP and RTCP out; clients' RTCP in
+            t, _p = await loop.create_datagram_endpoint(lambda: _Rtcp(self), sock=sock)
+            self._udp.append(t)
+        self._reaper = loop.create_task(self._reap())
+
+    async def close(self) -> None:
+        self._reaper.cancel()
+        for s in list(self.sessions.values()):
+            s.close()
+        for e in self.encoders.values():
+            await e.close()
+        for t in self._udp:
+            t.close()
+        self._server.close()
+        await self._server.wait_closed()
+        for sock in self._sockets:
+            sock.close()
+
+    def cant_listen(self, e: OSError) -> BaseException:
+        return _cant_listen(self.host, self.port, e)
 
     async def _reap(self) -> None:
         while True:
