@@ -60,6 +60,9 @@ BODIES = {
     ("POST", "/api/v1/targets/triangulate"): {"observations": [{"head": HEAD, "pixel": [100.0, 100.0]},
                                                                 {"head": HEAD, "pixel": [110.0, 100.0]}]},
     ("POST", "/api/v1/targets/ray"): {"head": HEAD, "pixel": [100.0, 100.0], "heads": [HEAD]},
+    ("POST", "/api/v1/heads/{head_id}/track"): {"target": "external"},
+    ("DELETE", "/api/v1/heads/{head_id}/track"): None,
+    ("POST", "/api/v1/heads/{head_id}/track/detections"): {"time": 1.9e9, "pixel": [100.0, 100.0]},
 }
 # a ticket changes nothing (viewers need them for event streams); nor do a triangulation and a ray
 VIEWER_MAY = {("POST", "/api/v1/tickets"), ("POST", "/api/v1/targets/triangulate"), ("POST", "/api/v1/targets/ray")}   # a ticket changes nothing: viewers need them for event streams
@@ -128,7 +131,8 @@ def _observable(live) -> dict:
             "runs": [r["id"] for r in svc.store.list_runs(HEAD)],
             "audit": len(svc.store.audit_log(None, 1000)),
             "leased": svc.worker(HEAD).leased_by,
-            "schedules": svc.store.get_schedules(HEAD)}
+            "schedules": svc.store.get_schedules(HEAD),
+            "track": live.client.get(f"/heads/{HEAD}/track", headers=_auth(ADMIN)).json()}
 
 
 def test_every_mutating_route_refuses_before_any_side_effect(secured):
