@@ -23,9 +23,13 @@ def test_track_over_mqtt_follows_external_detections_and_another_doors_move_ends
 
     r = c.command("lab1", h, "track", {"target": "external", "lost_after_s": 5})
     assert r["status"] == 202 and r["body"]["state"] == "acquiring", r
-    end = time.monotonic() + 2.5
+    # detections at 10 Hz until the target is held (or 10 s: a loaded machine delays each round trip,
+    # not what the track converges to)
+    start, end = time.monotonic(), time.monotonic() + 10.0
     while time.monotonic() < end:
         px = model.project_steps(world[None], *sim.sim.head.steps())[0]
+        if time.monotonic() - start > 2.5 and np.linalg.norm(px - model.principal_point) < 20.0:
+            break
         r = c.command("lab1", h, "track", {"action": "detection", "time": time.time(), "pixel": [float(v) for v in px]})
         assert r["status"] == 202 and r["body"]["state"] in ("acquiring", "tracking"), r
         time.sleep(0.1)

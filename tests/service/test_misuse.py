@@ -238,7 +238,7 @@ def test_a_halt_during_a_run_ends_it_saying_it_was_halted(serve_head):
     while (run := c.get(f"/calibrations/{rid}").json())["state"] in ("queued", "running"):
         assert time.monotonic() < end, "the run went on after the halt"
         time.sleep(0.05)
-    assert run["state"] == "failed", run
+    assert run["state"] == "cancelled" and run["halted"] is True, run   # (issue 25: a halted run says so)
     assert "halt" in run["error"] and "obstacle" not in run["error"], run["error"]
     assert "POST /" not in run["error"], "a route is no word an operator (or an ONVIF, MQTT user) halted by"
     assert sim.sim.head.wait_idle(3)

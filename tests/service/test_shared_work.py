@@ -43,7 +43,7 @@ class CountingJson:
 
 @pytest.mark.timeout(60)
 def test_each_event_is_serialised_once_for_every_stream(live, monkeypatch):
-    from pantilt_service.api.routes import events as route
+    from pantilt_service.edge import sse as route   # where the SSE bytes are made (the edge, since issue 20)
     streams, probes = 6, 20
     counting = CountingJson()
     monkeypatch.setattr(route, "json", counting)
