@@ -31,7 +31,7 @@ log = logging.getLogger("pantilt.rotctld")
 WHO = Principal(role="operator", name="rotctld")
 MAX_CLIENTS = 16
 IDLE_S = 300.0            # Gpredict polls every second or so; a client silent this long has gone
-M_DEADMAN_S = 10.0        # the core's longest dead-man
+M_DEADMAN_S = C.DEADMAN_RANGE_S[1]        # the core's longest dead-man
 
 
 class RotctldDoor(LoopDoor):
@@ -49,9 +49,7 @@ class RotctldDoor(LoopDoor):
 
     # -- the door protocol (start and stop: LoopDoor's) -------------------------------------------
     def health(self) -> dict:
-        listening = self.running
-        # "serving" is the door protocol's word (compose and /healthz read it); "listening" as it was
-        return {"door": self.name, "serving": listening, "listening": listening, "port": self.port,
+        return {"door": self.name, "serving": self.running, "port": self.port,
                 "clients": self.clients}
 
     async def open(self, loop) -> None:
@@ -81,13 +79,13 @@ class RotctldDoor(LoopDoor):
                 if not line:
                     break
                 text = line.decode("ascii", "replace").rstrip("\r\n")
-                if text.strip() in ("q", "Q", "\\quit"):
-                    break
                 try:
                     answer = await self._answer(text)
                 except Exception:
                     log.exception("rotctld: a bug answering %r", text[:80])
                     writer.write(P.reply(None, code=P.RPRT["internal"]))
+                    break
+                if answer is None:   # q, Q, \quit, with or without an extended prefix: the parser's word
                     break
                 writer.write(answer)
                 await writer.drain()
@@ -97,11 +95,14 @@ class RotctldDoor(LoopDoor):
             self.clients -= 1
             writer.close()
 
-    async def _answer(self, text: str) -> bytes:
+    async def _answer(self, text: str) -> bytes | None:
+        """The reply to one line; None when the line asks to end the connection."""
         try:
             request = P.parse(text)
         except P.Refused as e:
             return P.reply(e.request, code=e.code)
+        if request.name == "quit":
+            return None
         try:
             return await getattr(self, f"_{request.name}")(request)
         except Exception as e:

@@ -174,3 +174,9 @@ def test_clients_are_bounded_and_a_bad_line_closes_only_its_own(head):
         s.settimeout(2)
         assert s.recv(100) == b""          # no client of this protocol sends such a line
     assert talk(head.door.port, ["p"])[0].count(b"\n") == 2
+    # quitting, with an extended prefix too, ends the connection without an answer (it was RPRT -7, "a bug")
+    for quit_line in (b"q\n", b"+q\n", b";\\quit\n"):
+        with socket.create_connection(("127.0.0.1", head.door.port), 5) as s:
+            s.sendall(quit_line)
+            s.settimeout(2)
+            assert s.recv(100) == b"", quit_line
