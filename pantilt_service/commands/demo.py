@@ -65,9 +65,8 @@ def demo_config(rig, serial_url: str, camera_url: str, *, host="127.0.0.1", port
 
 def calibrate_with_truth(database, heads_and_rigs) -> list[str]:
     """Store each rig's true model as its head's active calibration where the head has none; the ids."""
-    import json
 
-    from calibration.result import result_from_model
+    from calibration.result import jsonable, result_from_model
 
     from ..store import Store
     store = Store(database)
@@ -76,8 +75,7 @@ def calibrate_with_truth(database, heads_and_rigs) -> list[str]:
         for head, rig in heads_and_rigs:
             if store.active_calibration(head) is not None:
                 continue
-            result = json.loads(json.dumps(result_from_model(rig.model(), head=head, rms_px=0.1, stations=25),
-                                           default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o)))
+            result = jsonable(result_from_model(rig.model(), head=head, rms_px=0.1, stations=25))
             done.append(store.add_calibration(head, result, source=TRUTH_SOURCE, activate=True))
     finally:
         store.close()

@@ -338,8 +338,10 @@ class MqttAdapter:
         data = b"" if row is None else _jsonb({"id": row["id"], "world": self.cfg.world_frame, "result": row["result"]})
         if len(data) > wire.MAX_PACKET - 1024:
             log.warning("the calibration of %s is %d bytes, over what the broker takes: not published", head, len(data))
-            return
-        self.link.publish(self.topics.calibration(self.site, head), data, qos=1, retain=True)
+        else:
+            self.link.publish(self.topics.calibration(self.site, head), data, qos=1, retain=True)
+        # remembered either way: a calibration too large to publish is not read, encoded and warned of again
+        # at every state change of a moving head
         self._calibrations[head] = None if row is None else row["id"]
 
     def _publish_presets(self, head: str, force: bool) -> None:

@@ -5,9 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, status
 
 from ...core.commands import Center, Point
-from ...schemas import CenterIn, PointIn, PointOut
+from ...schemas import ERRORS, CenterIn, PointIn, PointOut
 from ..deps import ControlDep, HeadDep, OperatorDep
-from .moves import ERRORS
 
 router = APIRouter(tags=["pointing"])
 

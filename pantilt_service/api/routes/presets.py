@@ -7,9 +7,8 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Response, status
 
 from ...core.commands import DeletePreset, GotoPreset
-from ...schemas import ErrorOut, MoveOut, PresetIn, PresetOut
+from ...schemas import ERRORS, ErrorOut, MoveOut, PresetIn, PresetOut
 from ..deps import ControlDep, HeadDep, OperatorDep, ViewerDep
-from .moves import ERRORS
 
 router = APIRouter(tags=["presets"])
 

@@ -9,9 +9,8 @@ from fastapi import APIRouter, status
 from pydantic import BaseModel, Field
 
 from ...core.commands import Register
-from ...schemas import RunOut, StrictIn
+from ...schemas import ERRORS, RunOut, StrictIn
 from ..deps import AdminDep, ControlDep
-from .moves import ERRORS
 
 router = APIRouter(tags=["calibrations"])
 MAX_HEADS = 32

@@ -8,9 +8,9 @@ from __future__ import annotations
 from fastapi import APIRouter, status
 
 from ...core.commands import StopTrack
-from ..deps import ControlDep, HeadDep, OperatorDep, ViewerDep
+from ...schemas import ERRORS
 from ...track_schemas import DetectionIn, TrackIn, TrackOut
-from .moves import ERRORS
+from ..deps import ControlDep, HeadDep, OperatorDep, ViewerDep
 
 router = APIRouter(tags=["track"])
 
