@@ -8,7 +8,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from .schemas import STEPS, AxisValue, StrictIn
+from .core.commands import Look, Observation, Ray, Triangulate
+from .schemas import STEPS, AxisValue, StrictIn, finite_coords
 
 MAX_OBSERVATIONS = 16
 MAX_HEADS = 32
@@ -18,14 +19,6 @@ PixelSource = Literal["detection", "click"]
 SOURCE = Field(None, description="where the pixel comes from, for the noise assumed without sigma_px: "
                                  "'detection' (1 px, the default) or 'click' (3 px); the calibration's own "
                                  "noise where that is larger")
-
-
-def _coords(v, what):
-    if v is not None:
-        for x in v:
-            if x != x or abs(x) == float("inf") or abs(x) > 1e6:
-                raise ValueError(f"{what} must be finite numbers of magnitude <= 1e6")
-    return v
 
 
 class ObservationIn(StrictIn):
@@ -39,7 +32,7 @@ class ObservationIn(StrictIn):
     @field_validator("pixel")
     @classmethod
     def _finite(cls, v):
-        return _coords(v, "pixel coordinates")
+        return finite_coords(v, "pixel coordinates")
 
 
 class TriangulateIn(StrictIn):
@@ -54,6 +47,11 @@ class TriangulateIn(StrictIn):
     pixel_source: PixelSource | None = SOURCE
     min_angle_deg: float | None = Field(None, gt=0.0, lt=90.0, allow_inf_nan=False,
                                         description="refuse rays crossing at less than this (default 1)")
+
+    def command(self) -> Triangulate:
+        return Triangulate(tuple(Observation(o.head, tuple(o.pixel), o.pan_steps, o.tilt_steps, o.sigma_px,
+                                             o.pixel_source) for o in self.observations),
+                           self.sigma_px, self.min_angle_deg, self.pixel_source)
 
 
 class ObservationOut(BaseModel):
@@ -100,7 +98,7 @@ class LookIn(StrictIn):
     @field_validator("world")
     @classmethod
     def _finite(cls, v):
-        return _coords(v, "coordinates")
+        return finite_coords(v, "coordinates")
 
     @field_validator("heads")
     @classmethod
@@ -109,6 +107,9 @@ class LookIn(StrictIn):
             if not 1 <= len(h) <= 128:
                 raise ValueError("head ids are 1 to 128 characters")
         return v
+
+    def command(self) -> Look:
+        return Look(tuple(self.world), tuple(self.heads), self.move)
 
 
 class HeadLookOut(BaseModel):
@@ -146,7 +147,11 @@ class RayIn(StrictIn):
     @field_validator("pixel")
     @classmethod
     def _finite(cls, v):
-        return _coords(v, "pixel coordinates")
+        return finite_coords(v, "pixel coordinates")
+
+    def command(self) -> Ray:
+        return Ray(self.head, tuple(self.pixel), tuple(self.heads), self.near, self.far, self.pan_steps,
+                   self.tilt_steps, self.samples)
 
 
 class RayHeadOut(BaseModel):

@@ -34,17 +34,9 @@ REMEMBER_S = 600.0            # a request_id is refused again for this long (in 
 
 
 def target_command(verb: str, body: dict, rid=None):
-    if verb == "triangulate":
-        b = wire.validated(TriangulateIn, body, rid)
-        return C.Triangulate(tuple(C.Observation(o.head, tuple(o.pixel), o.pan_steps, o.tilt_steps, o.sigma_px,
-                                                 o.pixel_source) for o in b.observations),
-                             b.sigma_px, b.min_angle_deg, b.pixel_source)
-    if verb == "ray":
-        b = wire.validated(RayIn, body, rid)
-        return C.Ray(b.head, tuple(b.pixel), tuple(b.heads), b.near, b.far, b.pan_steps, b.tilt_steps, b.samples)
-    if verb == "look":
-        b = wire.validated(LookIn, body, rid)
-        return C.Look(tuple(b.world), tuple(b.heads), b.move)
+    model = {"triangulate": TriangulateIn, "ray": RayIn, "look": LookIn}.get(verb)
+    if model is not None:
+        return wire.validated(model, body, rid).command()
     raise wire.Refused("unknown_verb", f"no command {verb!r} here; the verbs are triangulate, ray and look", rid)
 
 
@@ -83,12 +75,12 @@ class TargetsDoor:
 
         if msg.retain:
             if msg.payload:
-                reply(wire.status_of("refused"), {"error": "refused", "detail": "a retained command is never "
-                                                  "executed; publish commands without the retain flag"})
+                reply(*wire.refusal("refused", "a retained command is never executed; publish commands without "
+                                               "the retain flag"))
             return
         if response and answer is None:
-            return reply(422, {"error": "validation", "detail": f"the response topic must be under "
-                                                                f"{self.reply_area}; the command was not executed"})
+            return reply(*wire.refusal("validation", f"the response topic must be under {self.reply_area}; the "
+                                                     "command was not executed"))
         try:
             parsed = wire.parse(verb, bytes(msg.payload), correlation=correlation, received_at=received,
                                 expiry_interval=getattr(p, "MessageExpiryInterval", None), build=target_command)
@@ -99,7 +91,7 @@ class TargetsDoor:
         except PanTiltError as e:
             return reply(*wire.error_body(e))
         if self.loop is None:
-            return reply(503, {"error": "unavailable", "detail": "the fleet front is starting: not executed"})
+            return reply(*wire.refusal("unavailable", "the fleet front is starting: not executed"))
         rid = parsed.request_id
         who = next((v[:64] for k, v in getattr(p, "UserProperty", None) or () if k == "who" and v.isprintable()),
                    "mqtt")

@@ -11,7 +11,6 @@ from fastapi import APIRouter, status
 
 from ..schemas import ERRORS
 from ..target_schemas import LookIn, LookOut, RayIn, RayOut, TriangulateIn, TriangulationOut
-from ..core.commands import Look, Observation, Ray, Triangulate
 from ..edge.who import OperatorDep, ViewerDep
 from .world import FleetWorld
 
@@ -22,21 +21,16 @@ def targets_router(world: FleetWorld) -> APIRouter:
     @r.post("/targets/triangulate", response_model=TriangulationOut, responses=ERRORS,
             summary="the world point heads on any hosts see at their pixels, from their published calibrations")
     async def triangulate(body: TriangulateIn, _who: ViewerDep):
-        cmd = Triangulate(tuple(Observation(o.head, tuple(o.pixel), o.pan_steps, o.tilt_steps, o.sigma_px,
-                                            o.pixel_source) for o in body.observations),
-                          body.sigma_px, body.min_angle_deg, body.pixel_source)
-        return (await world.triangulate(cmd)).as_dict()
+        return (await world.triangulate(body.command())).as_dict()
 
     @r.post("/targets/ray", response_model=RayOut, responses=ERRORS,
             summary="one head's pixel as a curve in other heads' images, on any hosts")
     async def ray(body: RayIn, _who: ViewerDep):
-        cmd = Ray(body.head, tuple(body.pixel), tuple(body.heads), body.near, body.far, body.pan_steps,
-                  body.tilt_steps, body.samples)
-        return (await world.ray(cmd)).as_dict()
+        return (await world.ray(body.command())).as_dict()
 
     @r.post("/targets/look", status_code=status.HTTP_202_ACCEPTED, response_model=LookOut, responses=ERRORS,
             summary="every named head centres the world point: each one's point forwarded to its host")
     async def look(body: LookIn, who: OperatorDep):
-        return (await world.look(Look(tuple(body.world), tuple(body.heads), body.move), who.name)).as_dict()
+        return (await world.look(body.command(), who.name)).as_dict()
 
     return r
