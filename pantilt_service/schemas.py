@@ -280,6 +280,15 @@ class PresetOut(BaseModel):
 Finite = Field(allow_inf_nan=False, ge=-1e6, le=1e6)
 
 
+def finite_coords(v, what: str = "coordinates"):
+    """``v`` (a list of numbers, or None) when every one is finite and of magnitude <= 1e6; else ValueError."""
+    if v is not None:
+        for x in v:
+            if x != x or abs(x) == float("inf") or abs(x) > 1e6:
+                raise ValueError(f"{what} must be finite numbers of magnitude <= 1e6")
+    return v
+
+
 class PointIn(StrictIn):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"world": [0.7, 0.5, 0.0]}, {"world": [0.7, 0.5, 0.0], "pixel": [400, 300]}]})
@@ -290,11 +299,7 @@ class PointIn(StrictIn):
     @field_validator("world", "pixel")
     @classmethod
     def _finite(cls, v):
-        if v is not None:
-            for x in v:
-                if x != x or abs(x) == float("inf") or abs(x) > 1e6:
-                    raise ValueError("coordinates must be finite numbers of magnitude <= 1e6")
-        return v
+        return finite_coords(v)
 
 
 class CenterIn(StrictIn):
@@ -307,10 +312,7 @@ class CenterIn(StrictIn):
     @field_validator("pixel")
     @classmethod
     def _finite(cls, v):
-        for x in v:
-            if x != x or abs(x) == float("inf") or abs(x) > 1e6:
-                raise ValueError("pixel coordinates must be finite numbers of magnitude <= 1e6")
-        return v
+        return finite_coords(v, "pixel coordinates")
 
 
 class PointOut(BaseModel):

@@ -8,17 +8,13 @@ from typing import Literal, Union
 from pydantic import BaseModel, Field, field_validator
 
 from .core.commands import Track, TrackDetection
-from .schemas import StrictIn
+from .schemas import StrictIn, finite_coords
 
 PIXEL = Field(min_length=2, max_length=2, description="[u, v] pixels")
 
 
 def _finite(v):
-    if v is not None:
-        for x in v:
-            if x != x or abs(x) == float("inf") or abs(x) > 1e6:
-                raise ValueError("pixel coordinates must be finite numbers of magnitude <= 1e6")
-    return v
+    return finite_coords(v, "pixel coordinates")
 
 
 class MarkerTarget(StrictIn):
