@@ -28,7 +28,7 @@ import time
 from . import commands as C
 from . import nominal, targets, view
 from .angles import JOG_MAX_DEG_S, Angles
-from .errors import (CommandTimeout, ConfigError, Duplicate, Expired, Superseded, TooMany,
+from .errors import (CommandTimeout, ConfigError, Duplicate, Superseded, TooMany,
                      UnavailableError, Unsupported)
 from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOutcome, PresetOutcome, RunOutcome,
                        SpeedOutcome, VelocityOutcome)
@@ -294,13 +294,10 @@ class Control(Pointing, TrackCommands):
         self._claim_request(head_id, meta)
 
     def _check_arrival(self, head_id: str, meta: C.Meta) -> None:
-        now = time.time()
         if meta.halt_count is not None and meta.halt_count != self.service.worker(head_id).halt_count:
             raise Superseded(f"head {head_id} was halted after this command arrived and before it was executed; "
                              "nothing was done")
-        if meta.expires_at is not None and now > meta.expires_at:
-            raise Expired(f"the command expired {now - meta.expires_at:.3f} s before it arrived (expires_at "
-                          f"{meta.expires_at}); nothing was done")
+        targets.check_expiry(meta)
 
     def _claim_request(self, head_id: str, meta: C.Meta) -> None:
         """A request_id is done once per head within REQUEST_ID_TTL_S, through restarts (``Store.claim_once``)."""
