@@ -33,6 +33,15 @@ def host_name(value: str) -> str:
     return value.rstrip(".")
 
 
+def is_loopback_peer(ip: str | None) -> bool:
+    """Whether a connection's peer address is this machine's loopback: a door without accounts serves
+    only these (ONVIF, RTSP)."""
+    try:
+        return ip is not None and ipaddress.ip_address(ip).is_loopback
+    except ValueError:
+        return False
+
+
 def is_loopback_name(name: str) -> bool:
     if name in LOOPBACK_NAMES:
         return True

@@ -15,7 +15,6 @@ configured: viewer for reading, the core's ``required_role`` for commands.
 from __future__ import annotations
 
 import asyncio
-import ipaddress
 import logging
 import re
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ from ..core.errors import Forbidden
 from ..core.roles import require_role
 from ..edge import http as edge
 from ..edge.connections import over_limit
+from ..edge.hosts import is_loopback_peer
 from ..edge.error_table import wire
 from . import device as device_ops
 from . import media as media_ops
@@ -132,13 +132,6 @@ class Call:
 OPERATIONS = {**device_ops.OPERATIONS, **media_ops.OPERATIONS, **ptz_ops.OPERATIONS}
 
 
-def _loopback(host: str | None) -> bool:
-    try:
-        return host is not None and ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 def _soap(body: etree._Element | None, status: int = 200, headers=()) -> Response:
     return Response(envelope(body, headers), status_code=status, media_type=CONTENT_TYPE)
 
@@ -223,7 +216,7 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
     async def soap(request: Request) -> Response:
         client = request.client.host if request.client else None
         try:
-            if not auth.required and not _loopback(client):
+            if not auth.required and not is_loopback_peer(client):
                 raise fault_of_kind("forbidden", "no [[onvif.users]] are configured, so this device serves only "
                                                  "clients on its own machine")
             if request.method != "POST":

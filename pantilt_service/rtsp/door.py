@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import ipaddress
 import logging
 import socket
 import time
 
 from ..edge.digest import DigestAuth, accounts_from_config
+from ..edge.hosts import is_loopback_peer
 from ..edge.loop_door import LoopDoor
 from . import protocol as P
 from .encoder import HeadEncoder
@@ -44,13 +44,6 @@ class Refusal(Exception):
     def __init__(self, status: int, reason: str, headers: dict | None = None):
         super().__init__(reason)
         self.status, self.headers = status, headers or {}
-
-
-def _loopback(ip: str | None) -> bool:
-    try:
-        return ip is not None and ipaddress.ip_address(ip).is_loopback
-    except ValueError:
-        return False
 
 
 def _cant_listen(host: str, port: int, e: OSError):
@@ -225,7 +218,7 @@ class RtspDoor(LoopDoor):
     # -- requests -------------------------------------------------------------------------------------
     def _who(self, req: P.Request, ip: str | None):
         if not self.auth_required:
-            if not _loopback(ip):
+            if not is_loopback_peer(ip):
                 raise Refusal(403, "no [[onvif.users]] or [[tokens]] are configured, so this RTSP server "
                                    "serves only clients on its own machine")
             return None
