@@ -69,6 +69,12 @@ def install(app, policy: EdgePolicy, *, counter=None, render: Render = json_refu
         app.add_middleware(LoopbackHost, names=[*policy.names, *policy.trusted_origins], render=render)
 
 
+def cant_listen(host: str, port: int, e: OSError, key: str):
+    """The ConfigError of a listener that can't bind, naming the address, the reason and the key to change."""
+    from calibration.errors import ConfigError
+    return ConfigError(f"can't listen on {host}:{port}: {e.strerror or e}", key)
+
+
 def bind(host: str, port: int, *, defer_accept_s: float = connections.HEADER_TIMEOUT_S) -> socket.socket:
     """A listening socket (so port 0 gives a real port we can print before uvicorn starts)."""
     from calibration.errors import ConfigError
@@ -82,7 +88,7 @@ def bind(host: str, port: int, *, defer_accept_s: float = connections.HEADER_TIM
         sock.bind((host, port))
     except OSError as e:
         sock.close()
-        raise ConfigError(f"can't listen on {host}:{port}: {e.strerror or e}", "server.port") from None
+        raise cant_listen(host, port, e, "server.port") from None
     if hasattr(socket, "TCP_DEFER_ACCEPT"):
         # (Linux) a connection is handed to the service once its request arrives, not when it opens: a
         # flood of connections that never send anything then waits in the kernel, not in the accept

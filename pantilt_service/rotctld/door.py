@@ -21,6 +21,7 @@ import logging
 from ..auth import Principal
 from ..core import commands as C
 from ..core.errors import error_kind
+from ..edge.http import cant_listen
 from ..edge.loop_door import LoopDoor
 from ..edge.error_table import wire
 from . import protocol as P
@@ -61,8 +62,7 @@ class RotctldDoor(LoopDoor):
         await self._server.wait_closed()
 
     def cant_listen(self, e: OSError) -> BaseException:
-        from calibration.errors import ConfigError
-        return ConfigError(f"can't listen on {self.host}:{self.port}: {e.strerror or e}", "rotctld.port")
+        return cant_listen(self.host, self.port, e, "rotctld.port")
 
     # -- one client ---------------------------------------------------------------------------------
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:

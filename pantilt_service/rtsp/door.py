@@ -25,6 +25,7 @@ import time
 
 from ..edge.digest import DigestAuth, accounts_from_config
 from ..edge.hosts import is_loopback_peer
+from ..edge.http import cant_listen
 from ..edge.loop_door import LoopDoor
 from . import protocol as P
 from .encoder import HeadEncoder
@@ -46,11 +47,6 @@ class Refusal(Exception):
         self.status, self.headers = status, headers or {}
 
 
-def _cant_listen(host: str, port: int, e: OSError):
-    from calibration.errors import ConfigError
-    return ConfigError(f"can't listen on {host}:{port}: {e.strerror or e}", "rtsp.port")
-
-
 def _bind(host: str, port: int) -> list[socket.socket]:
     """The RTSP listening socket, and the UDP sockets RTP and RTCP leave from (any free ports)."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
@@ -68,7 +64,7 @@ def _bind(host: str, port: int) -> list[socket.socket]:
     except OSError as e:
         for sock in made:
             sock.close()
-        raise _cant_listen(host, port, e) from None
+        raise cant_listen(host, port, e, "rtsp.port") from None
     return made
 
 
@@ -154,7 +150,7 @@ class RtspDoor(LoopDoor):
             sock.close()
 
     def cant_listen(self, e: OSError) -> BaseException:
-        return _cant_listen(self.host, self.port, e)
+        return cant_listen(self.host, self.port, e, "rtsp.port")
 
     async def _reap(self) -> None:
         while True:
