@@ -17,7 +17,6 @@ from fastapi_offline import FastAPIOffline
 from .api.routes.events import SseCache
 from .api.routes.heads import HeadJson
 from .auth import Auth, install_log_redaction
-from .camera_feed import CameraFeeds
 from .config import Config
 from .compose import Core, build_core
 from .dashboard import mount_dashboard
@@ -56,8 +55,6 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
     if owned:
         core = build_core(config, store_path=store_path, unit_factory=unit_factory, camera_factory=camera_factory)
     service, control, store, metrics = core.service, core.control, core.store, core.metrics
-    feeds = CameraFeeds(lambda head_id: service.worker(head_id).snapshot)
-    control.trackers.use_feeds(feeds)      # a track finds its marker in the frames viewers share
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -66,8 +63,6 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
         try:
             yield
         finally:
-            control.trackers.close()      # before the frames and the heads they follow go
-            feeds.close()
             if owned:
                 core.stop()
 
@@ -81,7 +76,7 @@ def create_app(config: Config, *, store_path: str | Path | None = None, unit_fac
                          static_url=f"{API}/docs-assets")
     app.state.service = service
     app.state.control = control
-    app.state.feeds = feeds
+    app.state.feeds = core.feeds      # the core's camera readers, which RTSP and the trackers share
     app.state.sse = SseCache()        # each event's SSE bytes, made once for every stream
     app.state.head_json = HeadJson()  # each head's state JSON, made once per change
     app.state.store = store

@@ -1,7 +1,8 @@
 """The composition root: the core built once from the configuration, and the doors composed over it.
 
-``build_core(config)`` makes the store, the metrics, the service (one worker per head) and the
-``Control`` every door calls; ``serve(core, doors)`` starts the core, then each door (REST, ONVIF,
+``build_core(config)`` makes the store, the metrics, the service (one worker per head), the heads'
+camera readers (``feeds``: one per head, shared by every viewer, door and tracker) and the ``Control``
+every door calls; ``serve(core, doors)`` starts the core, then each door (REST, ONVIF,
 MQTT, the fleet front: anything that follows ``edge.door.Door``), waits for SIGINT/SIGTERM, and
 stops the doors in reverse before the core, so no door is left calling a core that is gone. The
 CLI only parses its arguments, picks the doors and calls ``serve``; doors never import each other.
@@ -28,6 +29,8 @@ class Core:
     metrics: object
     service: object
     control: object
+    #: the heads' camera readers (``camera_feed.CameraFeeds``): the REST images, RTSP and the trackers share them
+    feeds: object
     #: the doors serving over this core, in the order they started (``serve`` keeps it; /healthz reads it)
     doors: list = field(default_factory=list)
 
@@ -36,6 +39,8 @@ class Core:
 
     def stop(self) -> None:
         try:
+            self.control.trackers.close()    # before the frames and the heads they follow go
+            self.feeds.close()
             self.service.stop()
         finally:
             self.control.close()
@@ -48,6 +53,7 @@ def build_core(config: Config, *, store_path: str | Path | None = None, unit_fac
 
     ``stop_found_moving=False``: a head found moving at connect is left alone (an attended command's,
     the CLI's: a head someone else set moving is theirs)."""
+    from .camera_feed import CameraFeeds
     from .core.control import Control
     from .core.service import Service
     from .metrics import Metrics
@@ -59,7 +65,8 @@ def build_core(config: Config, *, store_path: str | Path | None = None, unit_fac
                       stop_found_moving=stop_found_moving)
     if store.interrupted:
         log.warning("runs interrupted by the last shutdown: %s", ", ".join(store.interrupted))
-    return Core(config, store, metrics, service, Control(service))
+    feeds = CameraFeeds(lambda head_id: service.worker(head_id).snapshot)
+    return Core(config, store, metrics, service, Control(service, feeds=feeds), feeds)
 
 
 class Signalled(BaseException):

@@ -39,9 +39,9 @@ def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
         doors.append(rest)
         rtsp = None
         if config.rtsp is not None:
-            # H.264 for NVRs from the REST app's camera readers (spec section 14); before ONVIF, which hands it out
+            # H.264 for NVRs from the core's camera readers (spec section 14); before ONVIF, which hands it out
             from ..rtsp.door import RtspDoor
-            rtsp = RtspDoor(core.control, rest.app.state.feeds, config)
+            rtsp = RtspDoor(core.control, core.feeds, config)
             doors.append(rtsp)
         if config.onvif is not None:
             # the ONVIF device: its own server on its own thread, over the same core (spec section 9)

@@ -54,13 +54,13 @@ class Control(Pointing, TrackCommands):
     """The head-control port over a :class:`Service`; built by the app (``app.state.control``) or the CLI.
 
     Pointing (``Point``, ``Center``, ``CenterFov``) is in :mod:`pantilt_service.core.pointing`, tracking
-    (``Track``, ``StopTrack``, ``TrackDetection``) in :mod:`pantilt_service.core.tracking` (``trackers.use_feeds``: the heads'
-    camera readers, :class:`pantilt_service.camera_feed.CameraFeeds`, a track finds its marker in).
+    (``Track``, ``StopTrack``, ``TrackDetection``) in :mod:`pantilt_service.core.tracking`. ``feeds``: the heads'
+    camera readers (:class:`pantilt_service.camera_feed.CameraFeeds`, built with the core) a track finds its marker in.
     """
 
-    def __init__(self, service, *, safety_threads: int = 2):
+    def __init__(self, service, *, feeds=None, safety_threads: int = 2):
         self.service = service
-        self.trackers = Trackers(service)
+        self.trackers = Trackers(service, feeds)
         # halts, jog-close stops and run cancels only: nothing a client can flood waits here
         self._safety = concurrent.futures.ThreadPoolExecutor(max_workers=safety_threads,
                                                              thread_name_prefix="pantilt-safety")

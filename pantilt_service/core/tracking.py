@@ -373,11 +373,6 @@ class Trackers:
         self._by_head: dict[str, Tracker] = {}
         self._lock = threading.Lock()
 
-    def use_feeds(self, feeds) -> None:
-        """The heads' camera readers (``CameraFeeds``) whose frames marker tracks read: the door that
-        serves the images builds them (one reader per head, shared with its viewers)."""
-        self._feeds = feeds
-
     def feed(self, head_id: str):
         if self._feeds is None:
             raise UnavailableError(f"head {head_id}: this service reads no camera frames, so it can't find a "

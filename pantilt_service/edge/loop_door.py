@@ -5,6 +5,10 @@ never waits behind it. A subclass says what to open on the loop (``open``: bind 
 ``OSError`` there is the door's start failure, in the subclass's words through ``cant_listen``) and
 what to close on the way out (``close``); ``start`` returns once it listens or raises why not;
 ``stop`` is idempotent; ``running`` is what ``health()`` reports as serving.
+
+Connections are bounded here, once for every such door: ``admitting(handle, refuse)`` wraps a
+connection handler so that at most ``max_clients`` are served at once (``clients`` counts them); past
+that, ``refuse(writer)`` writes the door's own refusal (RTSP's 503) and the connection closes.
 """
 
 from __future__ import annotations
@@ -16,7 +20,9 @@ import threading
 class LoopDoor:
     name = "door"
 
-    def __init__(self):
+    def __init__(self, *, max_clients: int):
+        self.max_clients = max_clients
+        self.clients = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
@@ -32,6 +38,22 @@ class LoopDoor:
 
     def cant_listen(self, e: OSError) -> BaseException:
         return e
+
+    def admitting(self, handle, refuse=None):
+        """``handle(reader, writer)`` as an ``asyncio.start_server`` callback bounded by ``max_clients``."""
+        async def admitted(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            if self.clients >= self.max_clients:
+                if refuse is not None:
+                    refuse(writer)
+                writer.close()
+                return
+            self.clients += 1
+            try:
+                await handle(reader, writer)
+            finally:
+                self.clients -= 1
+                writer.close()
+        return admitted
 
     # -- the door protocol ----------------------------------------------------------------------
     def start(self, timeout: float = 10.0):

@@ -41,11 +41,10 @@ class RotctldDoor(LoopDoor):
     name = "rotctld"
 
     def __init__(self, control, rc, *, max_clients: int = MAX_CLIENTS, idle_s: float = IDLE_S):
-        super().__init__()
+        super().__init__(max_clients=max_clients)
         self.control, self.head, self.offset = control, rc.head, rc.azimuth_offset_deg
         self.host, self.port = rc.host, rc.port
-        self.max_clients, self.idle_s = max_clients, idle_s
-        self.clients = 0
+        self.idle_s = idle_s
         self._server = None
 
     # -- the door protocol (start and stop: LoopDoor's) -------------------------------------------
@@ -54,7 +53,7 @@ class RotctldDoor(LoopDoor):
                 "clients": self.clients}
 
     async def open(self, loop) -> None:
-        self._server = await asyncio.start_server(self._client, self.host, self.port, limit=P.MAX_LINE + 2)
+        self._server = await asyncio.start_server(self.admitting(self._client), self.host, self.port, limit=P.MAX_LINE + 2)
         self.port = self._server.sockets[0].getsockname()[1]
 
     async def close(self) -> None:
@@ -66,10 +65,6 @@ class RotctldDoor(LoopDoor):
 
     # -- one client ---------------------------------------------------------------------------------
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        if self.clients >= self.max_clients:
-            writer.close()
-            return
-        self.clients += 1
         try:
             while True:
                 try:
@@ -91,9 +86,6 @@ class RotctldDoor(LoopDoor):
                 await writer.drain()
         except ConnectionError:
             pass
-        finally:
-            self.clients -= 1
-            writer.close()
 
     async def _answer(self, text: str) -> bytes | None:
         """The reply to one line; None when the line asks to end the connection."""

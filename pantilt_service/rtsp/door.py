@@ -80,6 +80,10 @@ class _Rtcp(asyncio.DatagramProtocol):
                 s.touch()
 
 
+def _too_many(writer: asyncio.StreamWriter) -> None:
+    writer.write(P.response(503, None, {"Retry-After": "5"}, b"too many RTSP clients\n"))
+
+
 class RtspDoor(LoopDoor):
     """``RtspDoor(control, feeds, config)``: ``start()``, ``port``, ``url(head)``, ``health()``, ``stop()``."""
 
@@ -88,19 +92,18 @@ class RtspDoor(LoopDoor):
     def __init__(self, control, feeds, config, *, host: str | None = None, port: int | None = None,
                  max_clients: int = MAX_CLIENTS, header_timeout_s: float = HEADER_TIMEOUT_S,
                  session_timeout_s: float = SESSION_TIMEOUT_S):
-        super().__init__()
+        super().__init__(max_clients=max_clients)
         r = config.rtsp
         self.control, self.feeds, self.config = control, feeds, config
         self.host = host if host is not None else r.host
         self.port = r.port if port is None else port
         self.bitrate_kbps, self.keyframe_s = r.bitrate_kbps, r.keyframe_s
-        self.max_clients, self.header_timeout_s = max_clients, header_timeout_s
+        self.header_timeout_s = header_timeout_s
         self.session_timeout_s = session_timeout_s
         self.auth = DigestAuth(accounts_from_config(config))
         self.auth_required = bool(config.tokens) or bool(config.onvif is not None and config.onvif.users)
         self.encoders: dict[str, HeadEncoder] = {}
         self.sessions: dict[str, Session] = {}
-        self.clients = 0
         self._executor = concurrent.futures.ThreadPoolExecutor(max(1, len(config.heads)),
                                                                thread_name_prefix="rtsp-encode")
         self._udp: list = []
@@ -130,7 +133,7 @@ class RtspDoor(LoopDoor):
 
     async def open(self, loop) -> None:
         tcp, rtp_sock, rtcp_sock = self._sockets
-        self._server = await asyncio.start_server(self._client, sock=tcp, limit=P.MAX_HEADER_BYTES)
+        self._server = await asyncio.start_server(self.admitting(self._client, refuse=_too_many), sock=tcp, limit=P.MAX_HEADER_BYTES)
         for sock in (rtp_sock, rtcp_sock):   # RTP and RTCP out; clients' RTCP in
             t, _p = await loop.create_datagram_endpoint(lambda: _Rtcp(self), sock=sock)
             self._udp.append(t)
@@ -170,11 +173,6 @@ class RtspDoor(LoopDoor):
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         peer = writer.get_extra_info("peername")
         ip = peer[0] if peer else None
-        if self.clients >= self.max_clients:
-            writer.write(P.response(503, None, {"Retry-After": "5"}, b"too many RTSP clients\n"))
-            writer.close()
-            return
-        self.clients += 1
         mine: list[str] = []
         try:
             while True:
@@ -206,10 +204,8 @@ class RtspDoor(LoopDoor):
         except (ConnectionError, asyncio.IncompleteReadError):
             pass
         finally:
-            self.clients -= 1
             for sid in mine:
                 self._end(sid)
-            writer.close()
 
     # -- requests -------------------------------------------------------------------------------------
     def _who(self, req: P.Request, ip: str | None):

@@ -165,6 +165,27 @@ def test_protocol_refusals(rig):
     assert ask("garbage\r\n\r\n").startswith("RTSP/1.0 400")
 
 
+def test_connections_past_the_cap_get_503_and_close(rig):
+    import socket
+    door = rig[0]
+    held = [socket.create_connection(("127.0.0.1", door.port), timeout=10) for _ in range(door.max_clients)]
+    try:
+        deadline = time.monotonic() + 5
+        while door.clients < door.max_clients and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert door.clients == door.max_clients
+        with socket.create_connection(("127.0.0.1", door.port), timeout=10) as extra:
+            assert extra.recv(4096).startswith(b"RTSP/1.0 503")
+            assert extra.recv(4096) == b""           # and closed
+    finally:
+        for s in held:
+            s.close()
+    deadline = time.monotonic() + 5
+    while door.clients and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert door.clients == 0                         # every closed connection gave its place back
+
+
 @pytest.mark.parametrize("transport", ["udp", "tcp"])
 def test_rtp_timestamps_are_the_frames_exposure_times(rig, transport):
     """The gaps between the decoded frames' timestamps (from RTP's 90 kHz clock) are the gaps between
