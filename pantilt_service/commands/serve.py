@@ -84,23 +84,9 @@ def _print_banner(config, banner, rest, doors) -> None:
         print(f"{banner}: no [[tokens]] configured: the API is open to anyone on this machine, "
               "so it listens on loopback only", flush=True)
     for door in doors:
-        if door.name == "onvif":
-            who = (f"WS-UsernameToken users: {', '.join(u.username for u in config.onvif.users)}"
-                   if config.onvif.users else "no [[onvif.users]]: only clients on this machine are served")
-            disc = "WS-Discovery on UDP 3702" if door.discovery is not None else "WS-Discovery off"
-            print(f"{banner}: ONVIF device {door.url}  ({who}; {disc})", flush=True)
-        elif door.name == "mqtt":
-            m = config.mqtt
-            print(f"{banner}: MQTT {m.url} as site {m.site!r} ({m.topic_prefix}/{m.site}/...)"
-                  + (f", Home Assistant discovery under {m.discovery_prefix}/" if m.discovery_prefix else ""),
-                  flush=True)
-        elif door.name == "rtsp":
-            who = "HTTP Digest: [[onvif.users]] and plain [[tokens]]" if door.auth_required else \
-                "no accounts: only clients on this machine are served"
-            print(f"{banner}: RTSP (H.264) {door.url('<head id>')}  ({who})", flush=True)
-        elif door.name == "rotctld":
-            rc = config.rotctld
-            print(f"{banner}: rotctld (hamlib) on {rc.host}:{rc.port} steering {rc.head}", flush=True)
+        line = door.banner()
+        if line:
+            print(f"{banner}: {line}", flush=True)
 
 
 if __name__ == "__main__":

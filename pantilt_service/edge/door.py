@@ -26,3 +26,7 @@ class Door(Protocol):
         """``{"door": name, "serving": bool, ...}``: what an operator needs to know of it; a door that
         serves but lacks something (MQTT without its broker) adds ``"degraded": "why"``. /healthz shows
         each composed door's, and answers 503 while one is not serving."""
+
+    def banner(self) -> str | None:
+        """One line for ``pantilt serve``'s start-up banner: where the door listens and who it lets in
+        (None: nothing to add). The banner prints each door's own, so it needs to know none by name."""

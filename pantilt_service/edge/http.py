@@ -164,3 +164,6 @@ class HttpDoor:
     def health(self) -> dict:
         return {"door": self.name, "serving": self._thread is not None and self.server.started
                 and not self.server.should_exit, "url": self.url}
+
+    def banner(self) -> str | None:
+        return None

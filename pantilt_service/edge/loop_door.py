@@ -39,6 +39,9 @@ class LoopDoor:
     def cant_listen(self, e: OSError) -> BaseException:
         return e
 
+    def banner(self) -> str | None:
+        return None
+
     def admitting(self, handle, refuse=None):
         """``handle(reader, writer)`` as an ``asyncio.start_server`` callback bounded by ``max_clients``."""
         async def admitted(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:

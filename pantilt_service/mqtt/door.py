@@ -27,6 +27,11 @@ class MqttDoor:
         self._started = False
         self.adapter.stop()
 
+    def banner(self) -> str:
+        m = self.cfg
+        return (f"MQTT {m.url} as site {m.site!r} ({m.topic_prefix}/{m.site}/...)"
+                + (f", Home Assistant discovery under {m.discovery_prefix}/" if m.discovery_prefix else ""))
+
     def health(self) -> dict:
         # a broker that went away is no reason to stop the process: paho reconnects, REST carries on;
         # /healthz says the door is degraded meanwhile

@@ -42,6 +42,7 @@ class OnvifServer(edge.HttpDoor):
             self.device = Device(port=port, rest_port=rest_port, host=host, endpoint=endpoint,
                                  stream_uri=o.stream_uri, stream_encoding=o.stream_encoding, rtsp=rtsp)
             users = [User(u.username, u.password, u.role) for u in o.users]
+            self.usernames = [u.username for u in users]
             app = create_onvif_app(control, self.device, users, names=[host],
                                    trusted_origins=config.server.cors_origins, counter=counter)
             super().__init__("onvif", app, sock, limits=limits, is_halt=is_halt, log_level=log_level)
@@ -81,3 +82,9 @@ class OnvifServer(edge.HttpDoor):
 
     def health(self) -> dict:
         return {**super().health(), "url": self.url, "discovery": self.discovery is not None}
+
+    def banner(self) -> str:
+        who = (f"WS-UsernameToken users: {', '.join(self.usernames)}" if self.usernames
+               else "no [[onvif.users]]: only clients on this machine are served")
+        disc = "WS-Discovery on UDP 3702" if self.discovery is not None else "WS-Discovery off"
+        return f"ONVIF device {self.url}  ({who}; {disc})"

@@ -48,6 +48,9 @@ class RotctldDoor(LoopDoor):
         self._server = None
 
     # -- the door protocol (start and stop: LoopDoor's) -------------------------------------------
+    def banner(self) -> str:
+        return f"rotctld (hamlib) on {self.host}:{self.port} steering {self.head}"
+
     def health(self) -> dict:
         return {"door": self.name, "serving": self.running, "port": self.port,
                 "clients": self.clients}

@@ -113,6 +113,11 @@ class RtspDoor(LoopDoor):
         self._sockets = _bind(self.host, self.port)
         self.port = self._sockets[0].getsockname()[1]
 
+    def banner(self) -> str:
+        who = "HTTP Digest: [[onvif.users]] and plain [[tokens]]" if self.auth_required else \
+            "no accounts: only clients on this machine are served"
+        return f"RTSP (H.264) {self.url('<head id>')}  ({who})"
+
     # -- the door protocol (start: LoopDoor's) ---------------------------------------------------
     def stop(self) -> None:
         super().stop()
