@@ -85,7 +85,14 @@ def nominal_model(image_size: tuple[int, int], fov_deg: tuple[float, float], res
     fx = (w / 2.0) / math.tan(math.radians(fov_deg[0]) / 2.0)
     fy = (h / 2.0) / math.tan(math.radians(fov_deg[1]) / 2.0)
     K = np.array([[fx, 0.0, (w - 1) / 2.0], [0.0, fy, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
-    T_tilt_cam = np.eye(4)
-    T_tilt_cam[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]
     return HeadModel(K=K, dist=np.zeros(5), image_size=(w, h), pan_scale=float(resolution_rad[0]),
-                     tilt_scale=float(resolution_rad[1]), T_tilt_cam=T_tilt_cam, T_base_world=np.eye(4))
+                     tilt_scale=float(resolution_rad[1]), T_tilt_cam=reference_mounting(), T_base_world=np.eye(4))
+
+
+def reference_mounting():
+    """T_tilt_cam (4, 4) of MODEL.md's reference head: the camera looks along the tilt frame's y axis,
+    image right along x, image down along -z (``rotvec = [-pi/2, 0, 0]``), on axes that meet."""
+    import numpy as np
+    T = np.eye(4)
+    T[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]
+    return T

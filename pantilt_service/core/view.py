@@ -28,24 +28,16 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
+from . import nominal
 
 PROBE_RAD = math.radians(0.05)
 MIN_SHIFT = 1e-9           # less than this (normalised): degenerate, try step (0, 0), then the reference head's
 REFERENCE = (-1, 1)        # the reference head's: a positive pan step turns the view left, a positive tilt step up
 
 
-def reference_mounting() -> np.ndarray:
-    """T_tilt_cam (4, 4) of MODEL.md's reference head: the camera looks along the tilt frame's y axis,
-    image right along x, image down along -z (``rotvec = [-pi/2, 0, 0]``), on axes that meet."""
-    T = np.eye(4)
-    T[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]
-    return T
-
-
 def nominal_model(pan_scale: float | None, tilt_scale: float | None, sense: tuple[int, int] = (1, 1),
                   image_size: tuple[int, int] = (640, 480)):
-    """A ``HeadModel`` of the nominal head: the reference mounting, a pinhole of 60 deg across.
+    """``nominal.nominal_model`` for the signs: a 60 deg lens, the resolution signed by ``sense``.
 
     Parameters
     ----------
@@ -57,14 +49,11 @@ def nominal_model(pan_scale: float | None, tilt_scale: float | None, sense: tupl
     image_size : (int, int)
         (width, height) pixels; the signs don't depend on it.
     """
-    from calibration.model import HeadModel
     w, h = image_size
-    f = w / 2.0 / math.tan(math.radians(30.0))
-    K = np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    fov_v = math.degrees(2.0 * math.atan(h / w * math.tan(math.radians(30.0))))   # square pixels
     ps = abs(pan_scale) if pan_scale else 1e-3
     ts = abs(tilt_scale) if tilt_scale else 1e-3
-    return HeadModel(K=K, dist=np.zeros(5), image_size=(w, h), pan_scale=sense[0] * ps, tilt_scale=sense[1] * ts,
-                     T_tilt_cam=reference_mounting(), T_base_world=np.eye(4))
+    return nominal.nominal_model((w, h), (60.0, fov_v), (sense[0] * ps, sense[1] * ts))
 
 
 def image_shift(model, pan_steps: float, tilt_steps: float, axis: str) -> float:
