@@ -63,22 +63,20 @@ def demo_config(rig, serial_url: str, camera_url: str, *, host="127.0.0.1", port
                   onvif=None if onvif_port is None else OnvifConfig(port=onvif_port, discovery=False))
 
 
-def calibrate_with_truth(database, heads_and_rigs) -> list[str]:
-    """Store each rig's true model as its head's active calibration where the head has none; the ids."""
-
+def calibrate_with_truth(core, heads_and_rigs) -> list[str]:
+    """Upload each rig's true model as its head's active calibration where the head has none, through
+    ``Control.upload_calibration`` like any calibration from outside (checked, audited as the demo's);
+    the stored ids."""
     from calibration.result import jsonable, result_from_model
 
-    from ..store import Store
-    store = Store(database)
+    from ..auth import Principal
+    demo = Principal(role="admin", name="demo")
     done = []
-    try:
-        for head, rig in heads_and_rigs:
-            if store.active_calibration(head) is not None:
-                continue
-            result = jsonable(result_from_model(rig.model(), head=head, rms_px=0.1, stations=25))
-            done.append(store.add_calibration(head, result, source=TRUTH_SOURCE, activate=True))
-    finally:
-        store.close()
+    for head, rig in heads_and_rigs:
+        if core.service.model(head) is not None:
+            continue
+        result = jsonable(result_from_model(rig.model(), head=head, rms_px=0.1, stations=25))
+        done.append(core.control.upload_calibration(head, result, demo, source=TRUTH_SOURCE)["id"])
     return done
 
 
@@ -118,18 +116,19 @@ def run(args) -> int:
                   f"camera http://{chost}:{cport}/snapshot.png", flush=True)
         config = demo_config(*urls[0], host=args.host, port=args.port, database=args.database,
                              onvif_port=_onvif_port(args), more=urls[1:])
-        if not getattr(args, "uncalibrated", False):
-            ids = calibrate_with_truth(config.server.database, [(h.id, r) for h, r in zip(config.heads, rigs)])
+        def seed_truth(core):
+            ids = calibrate_with_truth(core, [(h.id, r) for h, r in zip(config.heads, rigs)])
             if ids:
                 print(f"pantilt demo: {', '.join(ids)}: the simulators' true models as calibrations (source "
-                      f"{TRUTH_SOURCE!r}), so pointing, the hand-off and triangulation work at once; a calibration "
-                      "run from the page makes a real one (--uncalibrated starts without)", flush=True)
+                      f"{TRUTH_SOURCE!r}), so pointing, the hand-off and triangulation work at once; a "
+                      "calibration run from the page makes a real one (--uncalibrated starts without)", flush=True)
         if not getattr(args, "no_mqtt", False):
             from ..mqtt.demo import start_demo_broker
             started = start_demo_broker()
             if started is not None:
                 broker, config.mqtt = started
-        return serve(config, banner="pantilt demo")
+        return serve(config, banner="pantilt demo",
+                     prepare=None if getattr(args, "uncalibrated", False) else seed_truth)
     finally:
         for sim in sims:
             sim.close()

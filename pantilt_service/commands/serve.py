@@ -25,8 +25,10 @@ def run(args) -> int:
     return serve(config)
 
 
-def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
-    """Run the service for ``config`` until SIGINT/SIGTERM: the core and its doors (``compose.serve``)."""
+def serve(config, *, banner: str = "pantilt", on_ready=None, prepare=None) -> int:
+    """Run the service for ``config`` until SIGINT/SIGTERM: the core and its doors (``compose.serve``).
+
+    ``prepare(core)``: called once the core is built, before any door opens (the demo's calibrations)."""
     from .. import compose
     from ..app import rest_door
     from ..edge.http import bind
@@ -35,6 +37,8 @@ def serve(config, *, banner: str = "pantilt", on_ready=None) -> int:
     doors = []
     try:
         core = compose.build_core(config)
+        if prepare is not None:
+            prepare(core)
         rest = rest_door(core, config, sock)
         doors.append(rest)
         rtsp = None

@@ -44,6 +44,9 @@ def test_the_demo_runs_two_calibrated_heads_that_find_one_point_together(tmp_pat
         while not all(h["connected"] and h["calibration"] for h in c.get("/heads").json()):
             assert time.monotonic() < end, c.get("/heads").json()
             time.sleep(0.2)
+        # uploaded through the core like any calibration from outside: checked and in the audit log
+        seeded = [a for a in c.get("/audit").json() if a["who"] == "demo" and a["action"] == "activate"]
+        assert sorted(a["head"] for a in seeded) == ["pelco1", "ptu1"], c.get("/audit").json()[:4]
         r = c.post("/targets/look", json={"world": X, "heads": ["ptu1", "pelco1"]})
         assert r.status_code == 202, r.text
         assert all(h["accepted"] for h in r.json()["heads"]), r.json()
