@@ -59,6 +59,12 @@ class Principal:
         return allows(self.role, role)
 
 
+def onvif_principal(role: str, username: str) -> Principal:
+    """An ONVIF account as the audit log names it, whichever way it logged in (WS-UsernameToken, Digest on
+    the SOAP endpoints, the images or RTSP): one name per account, so its actions read as one caller's."""
+    return Principal(role, f"onvif:{username}")
+
+
 @dataclass(frozen=True)
 class Presented:
     """The credentials a request carries, wherever they are."""

@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
-from ..auth import Principal
+from ..auth import Principal, onvif_principal
 from ..core.errors import Unauthorized
 
 REALM = "pantilt"
@@ -52,7 +52,7 @@ def accounts_from_config(config) -> list[Account]:
     """The ONVIF users and the plain tokens of a :class:`~pantilt_service.config.Config`."""
     out = []
     if config.onvif is not None:
-        out += [Account(u.username, u.password, Principal(u.role, u.username)) for u in config.onvif.users]
+        out += [Account(u.username, u.password, onvif_principal(u.role, u.username)) for u in config.onvif.users]
     out += [Account(None, t.token, Principal(t.role, t.name or f"{t.role}#{i}"))
             for i, t in enumerate(config.tokens) if t.token is not None]
     return out

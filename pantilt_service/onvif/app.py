@@ -26,7 +26,7 @@ from starlette.requests import Request
 from starlette.responses import Response
 from starlette.routing import Route
 
-from ..auth import Principal
+from ..auth import Principal, onvif_principal
 from ..core.commands import Meta, required_role
 from ..core.errors import Unauthorized
 from ..edge.digest import Account, DigestAuth
@@ -186,7 +186,7 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
     auth = Authenticator(users or [], store=nonce_store)
     # HTTP Digest beside WS-UsernameToken (ONVIF Core 5.9.1): a client that sends nothing gets the 401
     # challenge and answers it; the same accounts, whose principals are named as UsernameToken's are
-    digest = DigestAuth([Account(u.username, u.password, Principal(u.role, f"onvif:{u.username}"))
+    digest = DigestAuth([Account(u.username, u.password, onvif_principal(u.role, u.username))
                          for u in users or []])
 
     def by_digest(request: Request) -> Principal | None:

@@ -35,7 +35,7 @@ from datetime import datetime, timezone
 
 from lxml import etree
 
-from ..auth import Principal
+from ..auth import Principal, onvif_principal
 from .faults import SoapFault
 from .soap import NS, Envelope
 
@@ -204,7 +204,7 @@ class Authenticator:
         if not self.nonces[user.username].add(nonce, t_created, now):
             raise _refuse("this Nonce was already used (a replayed request)")
         # remembered until Created leaves the window, however far ahead it was dated
-        return Token(Principal(user.role, f"onvif:{user.username}"), f"onvif:{user.username}", nonce.hex(),
+        return Token(onvif_principal(user.role, user.username), f"onvif:{user.username}", nonce.hex(),
                      t_created + self.skew_s + 1.0)
 
 

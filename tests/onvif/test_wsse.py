@@ -105,3 +105,16 @@ def test_the_nonce_cache_stays_bounded_and_refuses_what_it_can_no_longer_tell_ap
     assert len(c) == 3
     # entries older than the lifetime leave by themselves
     assert c.add(b"\x44", NOW + 700, NOW + 700) and len(c) <= 3
+
+
+def test_an_account_has_one_name_however_it_logs_in(auth):
+    """WS-UsernameToken on the SOAP endpoints and HTTP Digest on the images and RTSP (accounts_from_config)
+    name an ONVIF account alike in the audit log (Digest said "nvr" where UsernameToken said "onvif:nvr")."""
+    from pantilt_service.config import OnvifConfig, OnvifUserConfig
+    from pantilt_service.edge.digest import accounts_from_config
+    from tests.service.conftest import make_config
+    config = make_config([])
+    config.onvif = OnvifConfig(port=0, discovery=False, users=[OnvifUserConfig("nvr", "s3cret-pass", "operator")])
+    [account] = accounts_from_config(config)
+    assert account.principal == auth.identify(parse_envelope(envelope()))
+    assert account.principal.name == "onvif:nvr"

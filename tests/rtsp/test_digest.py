@@ -86,3 +86,4 @@ def test_an_answer_for_another_uri_is_refused():
     with pytest.raises(Unauthorized, match="not this request's URI"):
         auth.verify("DESCRIBE", header, "rtsp://h/ptu2")
     assert auth.verify("DESCRIBE", header, "rtsp://h/ptu1") == ALICE.principal
+
