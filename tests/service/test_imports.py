@@ -37,10 +37,7 @@ DOOR_IMPORTS_DOOR = {
                                         "MQTT wire every MQTT speaker of pantilt shares",
     ("fleet.automations", "mqtt.client"): "MQTT 5 properties, as the directory's link",
 }
-ROOT_BUILDS = {
-    ("commands.demo", "Store"): "the demo seeds its simulators' true models as calibrations before the service "
-                                "opens the file",
-}
+ROOT_BUILDS: dict = {}
 
 
 def _name(path: Path) -> str:
@@ -203,6 +200,6 @@ def _cycles() -> list[frozenset]:
 
 
 def test_no_import_cycles():
-    """Imports inside functions count: tests/service/test_layers.py holds module-level ones, and a lazy
-    import hides a circle from Python, not from the design (onvif's faults and soap were one)."""
+    """Imports inside functions count too: a lazy import hides a circle from Python, not from the design
+    (onvif's faults and soap were one)."""
     assert not _cycles(), f"import cycles: {[sorted(c) for c in _cycles()]}"
