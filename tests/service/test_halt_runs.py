@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from tests.service.conftest import Live, Sim, make_config
+from tests.service.conftest import Live, make_config
 from tests.small_rigs import small_rig_table
 
 HEAD = "ptu1"
@@ -25,17 +25,8 @@ MOVE_COMMAND = re.compile(r"^(PP|TP|PO|TO|PS|TS)-?[0-9]")
 
 
 @pytest.fixture(scope="module")
-def rig():
-    from drivers.sim.rig import rig_from_mapping
-    from drivers.sim.simulator import Simulator
-    table = small_rig_table()
-    table["head"].update(FAST_HEAD)
-    r = rig_from_mapping(table)
-    sim = Simulator(r)
-    h, p = sim.start_tcp("127.0.0.1", 0)
-    ch, cp = sim.start_camera("127.0.0.1", 0)
-    yield Sim(sim, f"socket://{h}:{p}", f"http://{ch}:{cp}/snapshot.png", r)
-    sim.close()
+def rig(module_harness):
+    return module_harness.sim(rig=small_rig_table(), **FAST_HEAD)
 
 
 @pytest.fixture(scope="module")

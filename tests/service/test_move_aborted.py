@@ -10,26 +10,13 @@ import time
 
 import pytest
 
-from tests.service.conftest import Live, SimPool, make_config
 
 HEAD = "ptu1"
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory):
-    from pantilt_service.app import create_app
-    pool = SimPool()
-    served = None
-    try:
-        sim = pool("flir-ptu", camera=False)
-        served = Live(create_app(make_config([sim]), store_path=tmp_path_factory.mktemp("aborted") / "pantilt.db"))
-        served.sim = sim
-        served.wait_connected(HEAD)
-        yield served
-    finally:
-        if served is not None:
-            served.stop()
-        pool.close()
+def live(module_harness):
+    return module_harness.stack("flir-ptu", camera=False)
 
 
 class Events:
@@ -58,7 +45,7 @@ class Events:
 @pytest.mark.timeout(60)
 def test_a_halted_moves_event_has_the_position_it_came_to_rest_at(live):
     c, sim = live.client, live.sim
-    events = Events(live.app.state.control)
+    events = Events(live.control)
     start = sim.true_steps()[0]
     assert c.post(f"/heads/{HEAD}/move", json={"pan_steps": int(start) + 3000, "tilt_steps": 0}).status_code == 202
     end = time.monotonic() + 10

@@ -20,19 +20,8 @@ FAST_HEAD = {"max_speed": 12000, "acceleration": 48000, "baudrate": 38400}
 
 
 @pytest.fixture(scope="module")
-def rig():
-    from drivers.sim.rig import rig_from_mapping
-    from drivers.sim.simulator import Simulator
-
-    from tests.service.conftest import Sim
-    table = small_rig_table()
-    table["head"].update(FAST_HEAD)
-    r = rig_from_mapping(table)
-    sim = Simulator(r)
-    h, p = sim.start_tcp("127.0.0.1", 0)
-    ch, cp = sim.start_camera("127.0.0.1", 0)
-    yield Sim(sim, f"socket://{h}:{p}", f"http://{ch}:{cp}/snapshot.png", r)
-    sim.close()
+def rig(module_harness):
+    return module_harness.sim(rig=small_rig_table(), **FAST_HEAD)
 
 
 @pytest.fixture(scope="module")

@@ -12,27 +12,14 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from tests.service.conftest import Live, SimPool, make_config
 
 HEAD = "ptu1"
 VIEWER, OPERATOR = "tk-viewer-0f3e2a", "tk-operator-9b1c77"
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory):
-    from pantilt_service.app import create_app
-    pool = SimPool()
-    served = None
-    try:
-        sim = pool("flir-ptu", camera=True)
-        config = make_config([sim], tokens={VIEWER: "viewer", OPERATOR: "operator"})
-        served = Live(create_app(config, store_path=tmp_path_factory.mktemp("tickets") / "pantilt.db"))
-        served.wait_connected(HEAD)
-        yield served
-    finally:
-        if served is not None:
-            served.stop()
-        pool.close()
+def live(module_harness):
+    return module_harness.stack("flir-ptu", tokens={VIEWER: "viewer", OPERATOR: "operator"})
 
 
 def _ticket(live, tok=VIEWER, **purpose) -> httpx.Response:

@@ -8,26 +8,13 @@ from __future__ import annotations
 
 import pytest
 
-from tests.service.conftest import Live, SimPool, make_config
 
 HEAD = "ptu1"
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory):
-    from pantilt_service.app import create_app
-    pool = SimPool()
-    served = None
-    try:
-        sim = pool("flir-ptu", camera=False)
-        served = Live(create_app(make_config([sim]), store_path=tmp_path_factory.mktemp("wording") / "pantilt.db"))
-        served.sim = sim
-        served.wait_connected(HEAD)
-        yield served
-    finally:
-        if served is not None:
-            served.stop()
-        pool.close()
+def live(module_harness):
+    return module_harness.stack("flir-ptu", camera=False)
 
 
 def test_a_goto_beyond_the_limits_in_degrees_is_refused_in_degrees(live):
