@@ -13,7 +13,10 @@ size's figure (the ratio):
 - the broker's CPU (user + system, /proc) per head, with the heads idle and with every head
   moving (a move a second each, state published at the poll rate);
 - the fleet front's own CPU (idle / every head moving, % of one core) and memory (resident, at the
-  end of the run).
+  end of the run);
+- where the machine's CPU goes meanwhile: the hosts' (every ``pantilt serve`` together) and the
+  simulated units' (the one process that holds them), idle and busy, so a latency that grows with the
+  heads is laid at the part that grew.
 
     .venv/bin/python bench/fleet.py [--hosts 6] [--heads 6 24 96] [--samples 24]
 """
@@ -197,13 +200,21 @@ keepalive_s = 10
                     if iso_s(ev["time"]) >= t_start]
 
         # 3. broker CPU per head: idle, then every head moving
+        host_pids = [p.pid for p in procs[1:-1]]
+
+        def hosts_cpu() -> float:
+            return sum(cpu_seconds(pid) for pid in host_pids)
         time.sleep(2.0)
-        c0, f0, w0 = broker.cpu_seconds(), cpu_seconds(fp.pid), time.monotonic()
+        c0, f0, h0, s0, w0 = broker.cpu_seconds(), cpu_seconds(fp.pid), hosts_cpu(), cpu_seconds(farm.pid), \
+            time.monotonic()
         time.sleep(8.0)
-        idle_cpu = (broker.cpu_seconds() - c0) / (time.monotonic() - w0)
-        front_idle = (cpu_seconds(fp.pid) - f0) / (time.monotonic() - w0)
+        took = time.monotonic() - w0
+        idle_cpu = (broker.cpu_seconds() - c0) / took
+        front_idle = (cpu_seconds(fp.pid) - f0) / took
+        hosts_idle, farm_idle = (hosts_cpu() - h0) / took, (cpu_seconds(farm.pid) - s0) / took
         stop = time.monotonic() + 8.0
-        c0, f0, w0 = broker.cpu_seconds(), cpu_seconds(fp.pid), time.monotonic()
+        c0, f0, h0, s0, w0 = broker.cpu_seconds(), cpu_seconds(fp.pid), hosts_cpu(), cpu_seconds(farm.pid), \
+            time.monotonic()
         k = sent = 0
         while time.monotonic() < stop:
             round_start = time.monotonic()
@@ -215,11 +226,14 @@ keepalive_s = 10
         took = time.monotonic() - w0
         busy_cpu = (broker.cpu_seconds() - c0) / took
         front_busy = (cpu_seconds(fp.pid) - f0) / took
+        hosts_busy, farm_busy = (hosts_cpu() - h0) / took, (cpu_seconds(farm.pid) - s0) / took
         return {"heads": n, "hosts": n_hosts, "fleet_ms": [1e3 * x for x in via_fleet],
                 "host_ms": [1e3 * x for x in via_host], "state_fleet_ms": [1e3 * x for x in lat_fleet],
                 "state_host_ms": [1e3 * x for x in lat_host], "idle_cpu": idle_cpu, "busy_cpu": busy_cpu,
                 "moves": moves, "busy_moves_s": sent / took, "front_idle_cpu": front_idle,
-                "front_busy_cpu": front_busy, "front_rss_mb": rss_mb(fp.pid), "load": os.getloadavg()[0]}
+                "front_busy_cpu": front_busy, "front_rss_mb": rss_mb(fp.pid), "load": os.getloadavg()[0],
+                "hosts_idle_cpu": hosts_idle, "hosts_busy_cpu": hosts_busy, "farm_idle_cpu": farm_idle,
+                "farm_busy_cpu": farm_busy}
     finally:
         stop_all(*procs)
         broker.stop()
@@ -253,6 +267,14 @@ def main(argv=None) -> int:
               f"{pct(sf, .5):8.2f} / {pct(sf, .99):7.2f} ms ({len(sf):4d}) {pct(sh, .5):7.2f} / {pct(sh, .99):6.2f} | "
               f"{100 * r['idle_cpu']:8.2f}% / {100 * r['busy_cpu']:6.2f}% | "
               f"{100 * r['front_idle_cpu']:6.2f}% / {100 * r['front_busy_cpu']:6.2f}%, {r['front_rss_mb']:5.0f} MB")
+    print(f"  {'heads':>5} | {'where the CPU goes, idle / busy:':31} {'hosts':>17} {'simulated units':>17}"
+          f" {'front + broker':>17}   {'the machine':>11}")
+    for r in results:
+        parts = [(r["hosts_idle_cpu"], r["hosts_busy_cpu"]), (r["farm_idle_cpu"], r["farm_busy_cpu"]),
+                 (r["front_idle_cpu"] + r["idle_cpu"], r["front_busy_cpu"] + r["busy_cpu"])]
+        cells = " ".join(f"{100 * i:7.1f}% / {100 * b:6.1f}%" for i, b in parts)
+        share = sum(b for _, b in parts) / (os.cpu_count() or 1)
+        print(f"  {r['heads']:>5} | {'':31} {cells}   {100 * share:5.1f}% busy")
     print("  (CPU: % of one core; busy: every head sent a move each second, as sent: "
           + ", ".join(f"{r['busy_moves_s']:.0f}/s at {r['heads']}" for r in results) + "; the machine's load average "
           "at each size's end: " + ", ".join(f"{r['load']:.1f}" for r in results) + ")")
