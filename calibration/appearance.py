@@ -17,6 +17,11 @@ for what the target itself did:
 3. The template is refreshed slowly (:data:`TEMPLATE_RATE` of the new look per good frame), so it
    follows a changing appearance without sliding off the target with each frame's small error.
 
+Given the frames' exposure times, the region's own motion (what is left after the head's) is also
+carried forward at its last rate (smoothed), so a target that moves steadily is searched for where it
+will be; with the head's motion taken out that rate is the target's angular rate, which is smooth,
+whereas the image motion of a target a head is chasing is not (the head accelerates).
+
 "Lost" is when neither agrees: too few features agree and the template is not found with at least
 :data:`NCC_REACQUIRE`. The reference (frame, centre) stays the last good one, so the next frame is
 predicted from there (the head's motion since then) and the region can be found again.
@@ -44,6 +49,7 @@ MAX_FEATURES = 60
 NCC_MIN = 0.6               # the template's match that confirms the features' centre
 NCC_REACQUIRE = 0.75        # the template's match alone that finds the region (the features disagreeing)
 TEMPLATE_RATE = 0.1         # the template takes this much of the new look per good frame
+RATE_SMOOTHING = 0.5        # the own-motion rate takes this much of each new frame's
 MIN_SIZE_PX = 12            # a smaller region has no room for features
 MIN_CONTRAST = 4.0          # grey levels (standard deviation): below, the region is blank and can't be followed
 
@@ -79,7 +85,8 @@ class Found:
     """What :meth:`RegionFollower.step` found in the new frame.
 
     ``centre`` (2,): the region's centre in the new frame (the prediction when ``lost``);
-    ``predicted`` (2,): where the head's motion alone would have put it; ``confidence`` in [0, 1];
+    ``predicted`` (2,): where the head's motion alone would have put it (the search began there plus the
+    region's own motion carried forward); ``confidence`` in [0, 1];
     ``features``/``agreeing``: tracked by Lucas-Kanade there and back / agreeing with their median; ``ncc``: the
     template's best match (-1 to 1; None when it was not looked for); ``lost``: neither found it.
     """
@@ -112,12 +119,13 @@ class RegionFollower:
     frame : the image the region was chosen in.
     centre : (2,) its centre there, pixels.
     size_px : its side, pixels.
+    exposure : the frame's exposure time, seconds on any clock :meth:`step` is given (None: no own-motion rate).
 
     Raises :class:`ConfigError` (key ``pixel`` or ``size_px``) for a region outside the image, too small,
     or blank (nothing to follow).
     """
 
-    def __init__(self, frame: np.ndarray, centre, size_px: float):
+    def __init__(self, frame: np.ndarray, centre, size_px: float, exposure: float | None = None):
         img = grey(frame)
         h, w = img.shape
         c = np.asarray(centre, float).reshape(2)
@@ -131,22 +139,25 @@ class RegionFollower:
         if float(self.template.std()) < MIN_CONTRAST:
             raise ConfigError(f"the {self.side} px region at pixel [{c[0]:g}, {c[1]:g}] is blank (no texture to "
                               "follow); click on something with detail or give a larger size_px", "pixel")
-        self.ref_frame, self.ref_centre = img, c
+        self.ref_frame, self.ref_centre, self.ref_exposure = img, c, exposure
+        self.rate_px_s: np.ndarray | None = None     # (2,) the region's own motion, after the head's
 
     @property
     def centre(self) -> np.ndarray:
         """The region's centre in the last frame it was found in."""
         return self.ref_centre.copy()
 
-    def step(self, frame: np.ndarray, H_pix1_pix0: np.ndarray | None = None) -> Found:
+    def step(self, frame: np.ndarray, H_pix1_pix0: np.ndarray | None = None, exposure: float | None = None) -> Found:
         """Find the region in ``frame``, given the homography from the last good frame to it (None: identity,
-        i.e. the head's motion not removed)."""
+        i.e. the head's motion not removed) and the frame's exposure (for the own-motion rate)."""
         img = grey(frame)
         H = np.eye(3) if H_pix1_pix0 is None else np.asarray(H_pix1_pix0, float)
         predicted = apply_homography(H, self.ref_centre)
-        own, n_tracked, n_agree = self._features(img, H)
+        dt = None if exposure is None or self.ref_exposure is None else exposure - self.ref_exposure
+        lead = self.rate_px_s * dt if dt is not None and self.rate_px_s is not None else np.zeros(2)
+        own, n_tracked, n_agree = self._features(img, H, lead)
         flow_ok = own is not None
-        guess = predicted + own if flow_ok else predicted
+        guess = predicted + lead + own if flow_ok else predicted + lead
         # the template is looked for near the features' answer; within a region's side of the prediction when
         # they disagree (a jump the prediction did not foresee, or a region found again after being lost)
         radius = max(4, self.side // 4) if flow_ok else self.side
@@ -165,12 +176,17 @@ class RegionFollower:
         if not (0 <= centre[0] <= w - 1 and 0 <= centre[1] <= h - 1):
             return Found(centre, predicted, 0.0, True, n_tracked, n_agree, ncc, "the region left the image")
         self.template = (1 - TEMPLATE_RATE) * self.template + TEMPLATE_RATE * _patch(img, centre, self.side)
-        self.ref_frame, self.ref_centre = img, np.asarray(centre, float)
+        if dt is not None and dt > 0:
+            rate = (centre - predicted) / dt
+            self.rate_px_s = rate if self.rate_px_s is None else \
+                (1 - RATE_SMOOTHING) * self.rate_px_s + RATE_SMOOTHING * rate
+        self.ref_frame, self.ref_centre, self.ref_exposure = img, np.asarray(centre, float), exposure
         return Found(self.ref_centre.copy(), predicted, float(np.clip(confidence, 0, 1)), False, n_tracked, n_agree,
                      ncc)
 
-    def _features(self, img: np.ndarray, H: np.ndarray):
-        """(the region's own motion (2,) or None when the features disagree, tracked, agreeing)."""
+    def _features(self, img: np.ndarray, H: np.ndarray, lead: np.ndarray):
+        """(the region's own motion (2,) beyond ``H`` and ``lead``, or None when the features disagree; tracked,
+        agreeing)."""
         ref = self.ref_frame
         half = int(0.4 * self.side)      # not on the region's border, where the window sees what is around it
         mask = np.zeros_like(ref)
@@ -180,7 +196,7 @@ class RegionFollower:
         if p0 is None:
             return None, 0, 0
         p0 = p0.reshape(-1, 2).astype(np.float32)
-        guess = apply_homography(H, p0).astype(np.float32)
+        guess = (apply_homography(H, p0) + lead).astype(np.float32)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref, img, p0, guess.copy(), winSize=LK_WINDOW, maxLevel=LK_LEVELS,
                                               criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)

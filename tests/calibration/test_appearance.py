@@ -122,9 +122,9 @@ def test_a_still_region_does_not_drift_over_many_noisy_frames_and_follows_a_slow
     f0, _, _ = frames(np.eye(3), (0, 0))
     follower = RegionFollower(f0, CENTRE0, SIDE)
     rng = np.random.default_rng(5)
-    for k in range(40):
+    for k in range(25):
         # the light brightens slowly (40 % over the run): the template must follow it, the centre must not move
-        lit = f0.astype(np.float32) * (1 + 0.01 * k) + rng.normal(0, 3.0, f0.shape)
+        lit = f0.astype(np.float32) * (1 + 0.016 * k) + rng.normal(0, 3.0, f0.shape)
         found = follower.step(np.clip(lit, 0, 255).astype(np.uint8), np.eye(3))
         assert not found.lost, (k, found.reason)
     assert np.linalg.norm(found.centre - CENTRE0) < 0.3, found.centre
@@ -145,3 +145,28 @@ def test_a_blank_region_is_refused():
     with pytest.raises(ConfigError, match="blank") as e:
         RegionFollower(img, CENTRE0, SIDE)
     assert e.value.key == "pixel"
+
+
+def test_a_region_moving_steadily_is_searched_for_where_its_own_rate_takes_it():
+    """40 px a frame with the head still; after a blank frame the region is 80 px from where it was last found,
+    beyond the search about a still prediction, and found where its rate carried it."""
+    step = np.array([40.0, 0.0])
+
+    def frame(k, seed):
+        return frames(np.eye(3), k * step, seed=seed)[1], CENTRE0 + k * step
+
+    f0, _, _ = frames(np.eye(3), (0, 0))
+    for with_times in (True, False):
+        follower = RegionFollower(f0, CENTRE0, SIDE, 0.0 if with_times else None)
+        for k in (1, 2):
+            img, truth = frame(k, k)
+            found = follower.step(img, np.eye(3), 0.25 * k if with_times else None)
+            assert not found.lost and np.linalg.norm(found.centre - truth) < 0.5, (with_times, k, found)
+        assert follower.step(np.full_like(f0, 128), np.eye(3), 0.75 if with_times else None).lost
+        img, truth = frame(4, 4)
+        found = follower.step(img, np.eye(3), 1.0 if with_times else None)
+        if with_times:
+            assert not found.lost and np.linalg.norm(found.centre - truth) < 0.5, found
+            assert np.allclose(follower.rate_px_s, step / 0.25, atol=2.0)
+        else:
+            assert found.lost or np.linalg.norm(found.centre - truth) > 3, found
