@@ -1,7 +1,8 @@
 """Following a moving target (issue 21, spec section 12): one tracker per head, in the core.
 
 A :class:`Tracker` is a thread that takes the target's detections (an ArUco marker it finds in the
-head's own camera frames, or detections an external detector posts with their exposure times),
+head's own camera frames, a clicked region it follows there by its appearance (:mod:`.region_source`),
+or detections an external detector posts with their exposure times),
 turns each into the steps that would put the target on the hold pixel *at the pose the head had when
 that frame was exposed* (the worker's poll history, :func:`calibration.pursuit.steps_at`, and
 :func:`calibration.pursuit.required_steps` through the active calibration, else the nominal lens of
@@ -31,14 +32,16 @@ import time
 import cv2
 import numpy as np
 
+from calibration.appearance import RegionFollower
 from calibration.pursuit import AxisFilter, pursuit_rate, required_steps, steps_at
 
 from . import commands as C
 from . import nominal
 from .angles import Angles
-from .errors import ConfigError, LimitError, NoCalibration, NotFound, PanTiltError, Superseded, UnavailableError, Unsupported
+from .errors import ConfigError, LimitError, NoCalibration, NotFound, PanTiltError, Superseded, UnavailableError
 from .outcomes import TrackOutcome
 from .ports import now_iso
+from .region_source import RegionSource
 from .worker import ARRIVAL
 
 log = logging.getLogger("pantilt.track")
@@ -57,6 +60,7 @@ WIRE_S = 0.03            # from deciding a command to its acting (the worker's q
 FILTER_ORDER, FILTER_JERK_DEG = 2, 20.0
 DETECTION_SIGMA_PX = 0.5
 ROI_SIDES = 3.0          # a marker is looked for within this many of its sides of where it was last seen
+CLICKED_FRAME_AGE_S = 1.0   # a clicked region is taken from a frame read at most this long before the command
 
 STATES = ("acquiring", "tracking", "lost", "stopped")
 AXES = ("pan", "tilt")
@@ -66,8 +70,10 @@ _ids = itertools.count(1)
 class Tracker:
     """One track of one head; :meth:`start`, :meth:`stop`, :meth:`view`, :meth:`detection`."""
 
-    def __init__(self, trackers: "Trackers", worker, cmd: C.Track, who, origin: str, epoch: int):
+    def __init__(self, trackers: "Trackers", worker, cmd: C.Track, who, origin: str, epoch: int,
+                 region: RegionSource | None = None):
         self.trackers, self.w, self.cmd = trackers, worker, cmd
+        self.region = region                  # a pixel target's source: the clicked region
         self.id = f"t-{next(_ids)}"
         self.who = getattr(who, "name", None)
         self.origin = origin
@@ -126,7 +132,8 @@ class Tracker:
     def detection(self, cmd: C.TrackDetection) -> None:
         """An external detection: the frame exposed at ``cmd.time`` (Unix s) showed the target at its centre."""
         if self.cmd.source != "external":
-            raise ConfigError(f"track {self.id} follows marker {self.cmd.marker} in the head's own frames; "
+            what = f"marker {self.cmd.marker}" if self.cmd.source == "marker" else "a clicked region"
+            raise ConfigError(f"track {self.id} follows {what} in the head's own frames; "
                               "detections are for a track of an \"external\" target", "target")
         t_mono = time.monotonic() - (time.time() - float(cmd.time))
         self._external.append((t_mono, np.asarray(cmd.centre, float)))
@@ -135,7 +142,7 @@ class Tracker:
     # -- the thread ------------------------------------------------------------------------------
     def _run(self) -> None:
         ARRIVAL.set((self.w.id, self.epoch))    # a halt since the track began voids every command it sends
-        feed = self.trackers.feed(self.w.id) if self.cmd.source == "marker" else None
+        feed = self.trackers.feed(self.w.id) if self.cmd.source != "external" else None
         try:
             with feed.watching() if feed is not None else contextlib.nullcontext():
                 while True:
@@ -179,7 +186,10 @@ class Tracker:
             return []
         self._frame_seq = frame.seq
         self._ensure_model((frame.width, frame.height))
-        pixel = self._find_marker(frame.image)
+        if self.region is not None:
+            pixel = self.region.locate(frame.image, frame.started, self.model, self.w.position_history())
+        else:
+            pixel = self._find_marker(frame.image)
         return [] if pixel is None else [(frame.started, pixel)]
 
     def _find_marker(self, img: np.ndarray):
@@ -379,12 +389,9 @@ class Trackers:
                                    "marker; follow an \"external\" target instead")
         return self._feeds.get(head_id)
 
-    def start(self, worker, cmd: C.Track, who, origin: str, epoch: int) -> Tracker:
-        if cmd.source == "marker":
-            if worker.config.camera is None:
-                raise NotFound(f"head {worker.id} has no camera configured (heads.camera) to find marker "
-                               f"{cmd.marker} in")
-            self.feed(worker.id)
+    def start(self, worker, cmd: C.Track, who, origin: str, epoch: int, region: RegionSource | None = None) -> Tracker:
+        if cmd.source != "external":
+            self.camera_feed(worker, cmd)
         elif self.service.model(worker.id) is None and worker.config.camera is None:
             raise NoCalibration(f"head {worker.id} has neither a calibration nor a camera: an external target's "
                                 "pixels can't be turned into bearings without the image's size; calibrate the head")
@@ -392,11 +399,18 @@ class Trackers:
             old = self._by_head.get(worker.id)
         if old is not None and old.alive:
             old.stop("replaced")
-        tracker = Tracker(self, worker, cmd, who, origin, epoch)
+        tracker = Tracker(self, worker, cmd, who, origin, epoch, region)
         with self._lock:
             self._by_head[worker.id] = tracker
         tracker.start()
         return tracker
+
+    def camera_feed(self, worker, cmd: C.Track):
+        """The feed a marker or a clicked region is looked for in; NotFound without a camera."""
+        if worker.config.camera is None:
+            what = f"find marker {cmd.marker} in" if cmd.source == "marker" else "follow a clicked region in"
+            raise NotFound(f"head {worker.id} has no camera configured (heads.camera) to {what}")
+        return self.feed(worker.id)
 
     def get(self, head_id: str) -> Tracker:
         with self._lock:
@@ -423,21 +437,31 @@ class TrackCommands:
     """Mixed into :class:`~pantilt_service.core.control.Control`: ``Track``, ``StopTrack``, ``TrackDetection``."""
 
     async def _track(self, w, cmd: C.Track, who, meta) -> TrackOutcome:
-        if cmd.source == "pixel":
-            raise Unsupported("following a clicked region by its appearance is not built yet; track a marker "
-                              "({\"marker\": N}) or an \"external\" target")
         w.check_lease(None)
         if not w.state().connected:
             raise UnavailableError(f"head {w.id} is not connected ({w.state().error})")
+        region = await self._clicked_region(w, cmd) if cmd.source == "pixel" else None
         arrival = ARRIVAL.get()
         epoch = arrival[1] if arrival is not None and arrival[0] == w.id else w.halt_count
         loop = asyncio.get_running_loop()
         # stopping a head's earlier track waits for its thread: off the loop, and off the halts' executor
-        t = await loop.run_in_executor(None, self.trackers.start, w, cmd, who, meta.origin, epoch)
+        t = await loop.run_in_executor(None, self.trackers.start, w, cmd, who, meta.origin, epoch, region)
         await self._record(who, w.id, "track", {"track": t.id, "source": cmd.source, "marker": cmd.marker,
+                                                "pixel": None if cmd.pixel is None else list(cmd.pixel),
+                                                "size_px": cmd.size_px if cmd.source == "pixel" else None,
                                                 "hold_pixel": None if cmd.hold_pixel is None else list(cmd.hold_pixel),
                                                 "lost_after_s": cmd.lost_after_s}, meta)
         return TrackOutcome(t.view())
+
+    async def _clicked_region(self, w, cmd: C.Track) -> RegionSource:
+        """The region at ``cmd.pixel`` of the current frame (one read at most CLICKED_FRAME_AGE_S before the
+        command: the frame the caller clicked in, as near as the service knows); ConfigError naming the field."""
+        feed = self.trackers.camera_feed(w, cmd)
+        with feed.watching():
+            frame = await feed.frame(started_after=time.monotonic() - CLICKED_FRAME_AGE_S)
+        if frame.image is None:
+            raise UnavailableError(f"camera of head {w.id} gave no image to take the clicked region from")
+        return RegionSource(RegionFollower(frame.image, cmd.pixel, cmd.size_px, frame.started), frame.started)
 
     async def _stop_track(self, w, cmd: C.StopTrack, who, meta) -> TrackOutcome:
         loop = asyncio.get_running_loop()

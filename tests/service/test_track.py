@@ -292,8 +292,9 @@ def test_bad_track_bodies_are_refused_by_name(live):
                         ({"target": {"marker": 7}, "hold_pixel": [1]}, "hold_pixel")):
         r = c.post("/heads/ptu1/track", json=body)
         assert r.status_code == 422 and where in r.text, (body, r.text)
-    r = c.post("/heads/ptu1/track", json={"target": {"pixel": [100, 100]}})
-    assert r.status_code == 422 and "not built yet" in r.json()["detail"]
+    for target, where in (({"pixel": [5000, 100]}, "pixel"), ({"pixel": [100, 100], "size_px": 0}, "size_px")):
+        r = c.post("/heads/ptu1/track", json={"target": target})   # a clicked region outside the image, of no size
+        assert r.status_code == 422 and where in r.text, (target, r.text)
     assert c.post("/heads/ptu1/track/detections", json={"time": time.time()}).status_code == 422
     # a detection for a marker track is refused, naming why
     assert c.post("/heads/ptu2/track", json={"target": {"marker": 7}}).status_code == 202
@@ -319,3 +320,50 @@ def test_a_followers_move_never_replaces_one_taken_off_the_queue_before_it(live,
     assert np.allclose(ptu1.sim.head.steps(), (150, 0), atol=1)
     with pytest.raises(Superseded):               # and once a newer move went out, at once
         w.submit_unless_moved(seq, "velocity", 300.0, 0.0, 0.5)
+
+
+# -- a clicked region, followed by its appearance ({"target": {"pixel": [u, v], "size_px": n}}) -------------------
+# The region is given by its pixel only (where the marker is in the current frame, from the simulator's truth),
+# never by the marker's id; whether it is held is measured as above, by OpenCV's ArUco detector, which the
+# region source does not use.
+
+REGION_PX = 48             # inside the marker (its side is ~73 px at 1.5 m): the region is all target
+
+
+def test_a_clicked_region_on_a_moving_marker_is_followed_and_held_near_the_hold_pixel(live, ptu1):
+    c = live.client
+    target = ptu1.crossing(10.0, -8.0, 18.0, start_s=1.2)       # it waits 1.2 s where it starts, then moves
+    ptu1.sim.set_targets([target])
+    t_move = time.monotonic() + 1.2
+    crossing_s = np.linalg.norm(np.subtract(*target["path"])) / target["speed_m_s"] - 0.3
+    clicked = ptu1.true_pixel(target["path"][0])                # where it is in the current frame
+    r = c.post("/heads/ptu1/track", json={"target": {"pixel": [float(x) for x in clicked], "size_px": REGION_PX}})
+    assert r.status_code == 202, r.text
+    assert r.json()["state"] in ("acquiring", "tracking") and r.json()["source"] == "pixel" and r.json()["marker"] is None
+    s = wait_track(c, "ptu1", ("tracking", "lost", "stopped"))
+    assert s["state"] == "tracking" and s["model"] == "calibration", s
+    hold = np.array(s["hold_pixel"])
+    errors, pan0 = [], ptu1.sim.head.steps()[0]
+    while time.monotonic() < t_move + crossing_s:
+        if time.monotonic() > t_move + 1.0:                     # its start seen and its rate learnt
+            errors.append(image_error(c, "ptu1", hold))
+        time.sleep(0.05)
+    s = c.get("/heads/ptu1/track").json()
+    assert s["state"] == "tracking", s
+    turned = math.degrees(abs(ptu1.sim.head.steps()[0] - pan0) * ptu1.rig.head.pan_scale)
+    assert turned > 13.0, f"the head turned only {turned:.1f} degrees after a target that crossed 26"
+    assert errors and None not in errors, "the marker left the image"
+    w = ptu1.rig.camera.width
+    rms = math.sqrt(np.mean(np.square(errors)))
+    # unfollowed, the target ends 18 degrees (~180 px) out; held to the marker tracks' bounds above
+    assert rms < 0.05 * w and max(errors) < 0.10 * w, [round(e, 1) for e in errors]
+
+
+def test_a_region_the_current_frame_cannot_give_is_refused_naming_the_field(live):
+    c = live.client
+    for target, field, words in (({"pixel": [700.0, 100.0]}, "pixel", "outside the 640x480 image"),
+                                 ({"pixel": [100.0, 100.0], "size_px": 600}, "size_px", "size_px must be"),
+                                 ({"pixel": [20.0, 20.0], "size_px": 24}, "pixel", "blank")):   # the wall above the board
+        r = c.post("/heads/ptu2/track", json={"target": target})
+        assert r.status_code == 422 and words in r.json()["detail"] and field in r.text, r.text
+    assert not live.rigs["ptu2"].sim.head.moving()
