@@ -43,8 +43,12 @@ def test_track_over_mqtt_follows_external_detections_and_another_doors_move_ends
     assert r["status"] == 200 and r["body"]["state"] == "stopped" and r["body"]["reason"] == "stopped"
     r = c.command("lab1", h, "track", {"action": "sideways"})
     assert r["status"] == 422 and "action" in r["body"]["detail"]
-    r = c.command("lab1", h, "track", {"target": {"pixel": [10, 10]}})
-    assert r["status"] == 422 and r["body"]["error"] == "unsupported", r
+    # a clicked region's body reaches the core as over REST: its fields checked, then the core's answer (this
+    # head has no camera to take the region from)
+    r = c.command("lab1", h, "track", {"target": {"pixel": [10, 10], "size_px": 0}})
+    assert r["status"] == 422 and "size_px" in r["body"]["detail"], r
+    r = c.command("lab1", h, "track", {"target": {"pixel": [10, 10], "size_px": 32}})
+    assert r["status"] == 404 and "follow a clicked region" in r["body"]["detail"], r
 
     # a track started over REST, moving; an MQTT move ends it, and the head goes where that move said
     host.live.client.post(f"/heads/{h}/track", json={"target": "external"})
