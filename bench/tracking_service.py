@@ -3,10 +3,13 @@
 The half-size FLIR rig (640x480, f = 550 px, the example rig's head and mounts) with an ArUco marker
 crossing the view 1.5 m away at a constant speed; the service (in this process, under uvicorn, on a
 real serial-over-TCP link at 9600 baud and the simulator's HTTP camera) calibrated with the rig's true
-model. Two controllers, on the same paths:
+model. Three controllers, on the same paths:
 
 - ours: ``POST /heads/{id}/track {"target": {"marker": 7}}``: the service finds the marker in its own
   frames, pursues in velocity (``pantilt_service/core/tracking.py``);
+- region (at 10 deg/s): ``{"target": {"pixel": [u, v], "size_px": 48}}``, the marker's pixel in the
+  current frame clicked: the service follows what is there by its appearance
+  (``calibration/appearance.py``), the head's own turn between frames taken out;
 - stop-and-go (as Frigate's autotracker does): take a snapshot, find the marker, ``POST .../center``
   its pixel (one position move, with the calibrated geometry Frigate lacks: its best case), wait
   until the head reports idle, repeat.
@@ -39,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 HEAD = "ptu1"
 DISTANCE = 1.5
 SAMPLE_S = 0.04
+REGION_PX = 48          # the clicked region's side: inside the marker (~73 px across at 1.5 m)
 DETECTOR = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
                                    cv2.aruco.DetectorParameters())
 
@@ -148,8 +152,14 @@ def run_case(svc, sim, rig, rate: float, kind: str, seconds: float) -> dict:
     t_start = time.monotonic()
     sampler.start()
     tracker = None
-    if kind == "ours":
-        svc.rest.post(f"/heads/{HEAD}/track", json={"target": {"marker": 7}})
+    if kind in ("ours", "region"):
+        target = {"marker": 7}
+        if kind == "region":     # clicked where the marker waits to set off, by its pixel, not its id
+            world = np.array(sim.targets.positions()[0]["world"])
+            target = {"pixel": [float(x) for x in model.project_steps(world[None], *sim.head.steps())[0]],
+                      "size_px": REGION_PX}
+        r = svc.rest.post(f"/heads/{HEAD}/track", json={"target": target})
+        assert r.status_code == 202, r.text
         tracker = svc.app.state.control.trackers.get(HEAD)
         time.sleep(1.0 + seconds)
     else:
@@ -158,7 +168,7 @@ def run_case(svc, sim, rig, rate: float, kind: str, seconds: float) -> dict:
         time.sleep(1.0 + seconds)
     stop.set()
     sampler.join(2)
-    if kind == "ours":
+    if tracker is not None:
         svc.rest.delete(f"/heads/{HEAD}/track")
     else:
         worker.join(10)
@@ -175,7 +185,7 @@ def run_case(svc, sim, rig, rate: float, kind: str, seconds: float) -> dict:
             "fps": (tracker.view()["detections"] / (1.0 + seconds)) if tracker is not None else float("nan")}
 
 
-def main(rates=(5.0, 10.0, 20.0), seconds: float = 3.0) -> list[tuple]:
+def main(rates=(5.0, 10.0, 20.0), seconds: float = 3.0, region_rates=(10.0,)) -> list[tuple]:
     from drivers.sim.simulator import Simulator
     rig = half_size_rig()
     rows = []
@@ -187,8 +197,9 @@ def main(rates=(5.0, 10.0, 20.0), seconds: float = 3.0) -> list[tuple]:
                   "figures from 1 s after it set off; load average %.1f (2 cores)" % os.getloadavg()[0])
             print(f"  {'target':<10} {'controller':<12} {'RMS %w':>7} {'max %w':>7} {'out':>9} {'lag deg':>8} "
                   f"{'exp->cmd p50/p99 ms':>20} {'frames/s':>9}")
-            for rate in rates:
-                res = {k: run_case(svc, sim, rig, rate, k, seconds) for k in ("ours", "stop-and-go")}
+            cases = [(rate, ("ours", "stop-and-go")) for rate in rates] + [(rate, ("region",)) for rate in region_rates]
+            for rate, kinds in cases:
+                res = {k: run_case(svc, sim, rig, rate, k, seconds) for k in kinds}
                 for kind, r in res.items():
                     rows.append((rate, kind, r))
                     print(f"  {f'{rate:g} deg/s':<10} {kind:<12} {100 * r['rms']:7.3f} {100 * r['max']:7.3f} "

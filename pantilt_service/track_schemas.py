@@ -31,7 +31,8 @@ class PixelTarget(StrictIn):
 class TrackIn(StrictIn):
     target: Union[MarkerTarget, PixelTarget, Literal["external"]] = Field(
         description='{"marker": 7}: the service finds ArUco marker 7 in the head\'s frames; "external": '
-                    'positions come as POST .../track/detections; {"pixel": [u, v], "size_px": 64}: not yet')
+                    'positions come as POST .../track/detections; {"pixel": [u, v], "size_px": 64}: what is in that '
+                    'square of the current frame, followed by its appearance')
     hold_pixel: list[float] | None = Field(None, min_length=2, max_length=2,
                                            description="where in the image to keep it (default: the principal point)")
     lost_after_s: float = Field(3.0, ge=0.2, le=60.0, allow_inf_nan=False,

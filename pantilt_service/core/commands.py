@@ -439,7 +439,7 @@ TRACK_SOURCES = ("marker", "external", "pixel")
 class Track:
     """Follow a moving target (spec section 12): ArUco marker ``marker`` found in the head's own frames
     (``source="marker"``), or the detections posted for it (``source="external"``, :class:`TrackDetection`);
-    ``source="pixel"``: what is at ``pixel`` (``size_px`` across) followed by its appearance (not built yet).
+    ``source="pixel"``: what is at ``pixel`` (``size_px`` across) of the current frame, followed by its appearance.
 
     ``hold_pixel``: where in the image to keep it (None: the principal point); ``lost_after_s``: with no
     detection for this long the track ends ``lost`` with the head at rest. Any newer move or a halt ends it.
@@ -453,8 +453,8 @@ class Track:
 
     def __post_init__(self):
         if self.source not in TRACK_SOURCES:
-            raise ConfigError(f"a track's target is a marker ({{\"marker\": 7}}) or \"external\", not "
-                              f"{self.source!r}", "target")
+            raise ConfigError(f"a track's target is a marker ({{\"marker\": 7}}), a clicked region "
+                              f"({{\"pixel\": [u, v], \"size_px\": 64}}) or \"external\", not {self.source!r}", "target")
         if self.source == "marker":
             if isinstance(self.marker, bool) or not isinstance(self.marker, int) or not 0 <= self.marker < 1000:
                 raise ConfigError(f"marker must be an ArUco marker id (a whole number 0..999), not {self.marker!r}",
