@@ -106,12 +106,12 @@ def test_the_scene_is_what_the_measurement_says(rendered):
 def test_with_the_heads_motion_taken_out_the_clicked_region_is_followed_through_the_slew(rendered):
     errors = follow(rendered, remove_head_motion=True)
     assert not np.isnan(errors).any(), errors.round(2)
-    # figures on this rig: RMS 0.5 px, max 0.7 px (the search's own error and the marker's slight perspective)
+    # figures on this rig: RMS 0.4 px, max 0.6 px (the search's own error and the marker's slight perspective)
     assert math.sqrt(np.mean(errors ** 2)) < 1.0 and errors.max() < 2.0, errors.round(2)
 
 
 def test_without_it_the_same_frames_lose_the_region_at_the_slew(rendered):
     errors = follow(rendered, remove_head_motion=False)
     lost = np.isnan(errors)
-    # the first frame of the slew is beyond the search, and the target is never found again
+    # the first frame of the slew is beyond the search, and the target is never found again (10 of 11 lost)
     assert lost.sum() > len(errors) / 2, errors.round(2)
