@@ -1,34 +1,49 @@
-"""A track's third source (spec section 12, issue 21): what is at a pixel of the current frame, followed by its look.
+"""A track's third source (spec section 12, issue 21): what is at a pixel of the current frame, followed
+by its look.
 
-``{"target": {"pixel": [u, v], "size_px": n}}`` takes the ``n`` px square around ``[u, v]`` of the frame the
-camera gives when the command is taken (a pixel outside that image, a size that doesn't fit it, or a
-blank square is refused then, naming the field: :class:`~calibration.appearance.RegionFollower`) and finds it in each later frame
-(:class:`RegionSource`) with :class:`calibration.appearance.RegionFollower`, the head's own turn between
-the two frames' exposures taken out first: the steps at each exposure come from the worker's poll history,
-the rotation from the tracker's model (the calibration, else the nominal lens), and the homography
-``K R K^-1`` predicts where the region went had only the head moved.
+``{"target": {"pixel": [u, v], "size_px": n}}`` takes the ``n`` px square around ``[u, v]`` of the frame
+the camera gives when the command is taken (a pixel outside that image, a size that doesn't fit it, or
+a blank square is refused then, naming the field: :class:`~calibration.appearance.RegionFollower`),
+and :class:`RegionSource` finds it in each later frame with that follower, the head's own turn between
+the two frames' exposures taken out first: the steps at each exposure come from the worker's poll
+history, the rotation from the tracker's model (the calibration, else the nominal lens), and the
+homography ``K R K^-1`` predicts where the region went had only the head moved.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
 from calibration.appearance import RegionFollower, homography_pix1_pix0, rotation_cam1_cam0
 from calibration.pursuit import steps_at
 
-MIN_CONFIDENCE = 0.2     # a finding this unsure is not a detection (the tracker coasts on its prediction)
+from .errors import UnavailableError
+
+MIN_CONFIDENCE = 0.2       # a finding this unsure is not a detection (the tracker coasts on its prediction)
+CLICKED_FRAME_AGE_S = 1.0  # the region is taken from a frame read at most this long before the command
+
+
+async def clicked_region(feed, head_id: str, cmd) -> "RegionSource":
+    """The region at ``cmd.pixel`` (``cmd.size_px`` across) of the head's current frame: one read at most
+    :data:`CLICKED_FRAME_AGE_S` before the command, the frame the caller clicked in as near as the service
+    knows. :class:`ConfigError` naming ``pixel`` or ``size_px`` when that frame can't give it."""
+    with feed.watching():
+        frame = await feed.frame(started_after=time.monotonic() - CLICKED_FRAME_AGE_S)
+    if frame.image is None:
+        raise UnavailableError(f"camera of head {head_id} gave no image to take the clicked region from")
+    return RegionSource(RegionFollower(frame.image, cmd.pixel, cmd.size_px, frame.started), frame.started)
 
 
 class RegionSource:
-    """Finds the clicked region in a track's frames; ``remove_head_motion=False`` searches as if the head stood still
-    (what the measurement in tests/service/test_track_region.py compares against)."""
+    """Finds the clicked region in a track's frames (built on the frame it was clicked in, exposed at ``exposure``)."""
 
-    def __init__(self, follower: RegionFollower, exposure: float, *, remove_head_motion: bool = True):
+    def __init__(self, follower: RegionFollower, exposure: float):
         self.follower = follower
-        self.remove_head_motion = remove_head_motion
         self._ref_exposure = exposure     # the last frame the region was found in (the clicked one at first)
         self._ref_steps = None
-        self.last = None                  # the last Found, for the track's state
+        self.last = None                  # the last Found: where, how sure, or why it was lost
 
     def locate(self, image: np.ndarray, exposure: float, model, history) -> np.ndarray | None:
         """The region's centre (2,) in ``image`` exposed at ``exposure`` (monotonic s), or None when not found.
@@ -41,9 +56,7 @@ class RegionSource:
         if self._ref_steps is None:
             self._ref_steps = steps_at(times, pans, tilts, self._ref_exposure)
         steps = steps_at(times, pans, tilts, exposure)
-        H = None
-        if self.remove_head_motion and model is not None:
-            H = homography_pix1_pix0(model.K, rotation_cam1_cam0(model, self._ref_steps, steps))
+        H = None if model is None else homography_pix1_pix0(model.K, rotation_cam1_cam0(model, self._ref_steps, steps))
         found = self.follower.step(image, H, exposure)
         self.last = found
         if found.lost:

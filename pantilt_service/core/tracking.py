@@ -32,7 +32,6 @@ import time
 import cv2
 import numpy as np
 
-from calibration.appearance import RegionFollower
 from calibration.pursuit import AxisFilter, pursuit_rate, required_steps, steps_at
 
 from . import commands as C
@@ -41,7 +40,7 @@ from .angles import Angles
 from .errors import ConfigError, LimitError, NoCalibration, NotFound, PanTiltError, Superseded, UnavailableError
 from .outcomes import TrackOutcome
 from .ports import now_iso
-from .region_source import RegionSource
+from .region_source import RegionSource, clicked_region
 from .worker import ARRIVAL
 
 log = logging.getLogger("pantilt.track")
@@ -60,7 +59,6 @@ WIRE_S = 0.03            # from deciding a command to its acting (the worker's q
 FILTER_ORDER, FILTER_JERK_DEG = 2, 20.0
 DETECTION_SIGMA_PX = 0.5
 ROI_SIDES = 3.0          # a marker is looked for within this many of its sides of where it was last seen
-CLICKED_FRAME_AGE_S = 1.0   # a clicked region is taken from a frame read at most this long before the command
 
 STATES = ("acquiring", "tracking", "lost", "stopped")
 AXES = ("pan", "tilt")
@@ -389,7 +387,8 @@ class Trackers:
                                    "marker; follow an \"external\" target instead")
         return self._feeds.get(head_id)
 
-    def start(self, worker, cmd: C.Track, who, origin: str, epoch: int, region: RegionSource | None = None) -> Tracker:
+    def start(self, worker, cmd: C.Track, who, origin: str, epoch: int,
+              region: RegionSource | None = None) -> Tracker:
         if cmd.source != "external":
             self.camera_feed(worker, cmd)
         elif self.service.model(worker.id) is None and worker.config.camera is None:
@@ -440,7 +439,7 @@ class TrackCommands:
         w.check_lease(None)
         if not w.state().connected:
             raise UnavailableError(f"head {w.id} is not connected ({w.state().error})")
-        region = await self._clicked_region(w, cmd) if cmd.source == "pixel" else None
+        region = await clicked_region(self.trackers.camera_feed(w, cmd), w.id, cmd) if cmd.source == "pixel" else None
         arrival = ARRIVAL.get()
         epoch = arrival[1] if arrival is not None and arrival[0] == w.id else w.halt_count
         loop = asyncio.get_running_loop()
@@ -452,16 +451,6 @@ class TrackCommands:
                                                 "hold_pixel": None if cmd.hold_pixel is None else list(cmd.hold_pixel),
                                                 "lost_after_s": cmd.lost_after_s}, meta)
         return TrackOutcome(t.view())
-
-    async def _clicked_region(self, w, cmd: C.Track) -> RegionSource:
-        """The region at ``cmd.pixel`` of the current frame (one read at most CLICKED_FRAME_AGE_S before the
-        command: the frame the caller clicked in, as near as the service knows); ConfigError naming the field."""
-        feed = self.trackers.camera_feed(w, cmd)
-        with feed.watching():
-            frame = await feed.frame(started_after=time.monotonic() - CLICKED_FRAME_AGE_S)
-        if frame.image is None:
-            raise UnavailableError(f"camera of head {w.id} gave no image to take the clicked region from")
-        return RegionSource(RegionFollower(frame.image, cmd.pixel, cmd.size_px, frame.started), frame.started)
 
     async def _stop_track(self, w, cmd: C.StopTrack, who, meta) -> TrackOutcome:
         loop = asyncio.get_running_loop()
