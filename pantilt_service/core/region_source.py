@@ -22,15 +22,14 @@ from calibration.pursuit import steps_at
 from .errors import UnavailableError
 
 MIN_CONFIDENCE = 0.2       # a finding this unsure is not a detection (the tracker coasts on its prediction)
-CLICKED_FRAME_AGE_S = 1.0  # the region is taken from a frame read at most this long before the command
 
 
 async def clicked_region(feed, head_id: str, cmd) -> "RegionSource":
-    """The region at ``cmd.pixel`` (``cmd.size_px`` across) of the head's current frame: one read at most
-    :data:`CLICKED_FRAME_AGE_S` before the command, the frame the caller clicked in as near as the service
-    knows. :class:`ConfigError` naming ``pixel`` or ``size_px`` when that frame can't give it."""
+    """The region at ``cmd.pixel`` (``cmd.size_px`` across) of the head's current frame: the first read that
+    began once the command was taken (the feed's last frame may be older than the scene: a reader left idle
+    keeps it). :class:`ConfigError` naming ``pixel`` or ``size_px`` when that frame can't give it."""
     with feed.watching():
-        frame = await feed.frame(started_after=time.monotonic() - CLICKED_FRAME_AGE_S)
+        frame = await feed.frame(started_after=time.monotonic())
     if frame.image is None:
         raise UnavailableError(f"camera of head {head_id} gave no image to take the clicked region from")
     return RegionSource(RegionFollower(frame.image, cmd.pixel, cmd.size_px, frame.started), frame.started)
