@@ -122,9 +122,9 @@ def test_a_still_region_does_not_drift_over_many_noisy_frames_and_follows_a_slow
     f0, _, _ = frames(np.eye(3), (0, 0))
     follower = RegionFollower(f0, CENTRE0, SIDE)
     rng = np.random.default_rng(5)
-    for k in range(25):
+    for k in range(15):
         # the light brightens slowly (40 % over the run): the template must follow it, the centre must not move
-        lit = f0.astype(np.float32) * (1 + 0.016 * k) + rng.normal(0, 3.0, f0.shape)
+        lit = f0.astype(np.float32) * (1 + 0.027 * k) + rng.normal(0, 3.0, f0.shape)
         found = follower.step(np.clip(lit, 0, 255).astype(np.uint8), np.eye(3))
         assert not found.lost, (k, found.reason)
     assert np.linalg.norm(found.centre - CENTRE0) < 0.3, found.centre

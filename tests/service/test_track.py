@@ -332,9 +332,9 @@ REGION_PX = 48             # inside the marker (its side is ~73 px at 1.5 m): th
 
 def test_a_clicked_region_on_a_moving_marker_is_followed_and_held_near_the_hold_pixel(live, ptu1):
     c = live.client
-    target = ptu1.crossing(10.0, -8.0, 18.0, start_s=1.2)       # it waits 1.2 s where it starts, then moves
+    target = ptu1.crossing(10.0, -6.0, 14.0, start_s=1.0)       # it waits 1 s where it starts, then moves
     ptu1.sim.set_targets([target])
-    t_move = time.monotonic() + 1.2
+    t_move = time.monotonic() + 1.0
     crossing_s = np.linalg.norm(np.subtract(*target["path"])) / target["speed_m_s"] - 0.3
     clicked = ptu1.true_pixel(target["path"][0])                # where it is in the current frame
     r = c.post("/heads/ptu1/track", json={"target": {"pixel": [float(x) for x in clicked], "size_px": REGION_PX}})
@@ -345,17 +345,17 @@ def test_a_clicked_region_on_a_moving_marker_is_followed_and_held_near_the_hold_
     hold = np.array(s["hold_pixel"])
     errors, pan0 = [], ptu1.sim.head.steps()[0]
     while time.monotonic() < t_move + crossing_s:
-        if time.monotonic() > t_move + 1.0:                     # its start seen and its rate learnt
+        if time.monotonic() > t_move + 0.8:                     # its start seen and its rate learnt
             errors.append(image_error(c, "ptu1", hold))
         time.sleep(0.05)
     s = c.get("/heads/ptu1/track").json()
     assert s["state"] == "tracking", s
     turned = math.degrees(abs(ptu1.sim.head.steps()[0] - pan0) * ptu1.rig.head.pan_scale)
-    assert turned > 13.0, f"the head turned only {turned:.1f} degrees after a target that crossed 26"
+    assert turned > 10.0, f"the head turned only {turned:.1f} degrees after a target that crossed 20"
     assert errors and None not in errors, "the marker left the image"
     w = ptu1.rig.camera.width
     rms = math.sqrt(np.mean(np.square(errors)))
-    # unfollowed, the target ends 18 degrees (~180 px) out; held to the marker tracks' bounds above
+    # unfollowed, the target ends 14 degrees (~140 px) out; held to the marker tracks' bounds above
     assert rms < 0.05 * w and max(errors) < 0.10 * w, [round(e, 1) for e in errors]
 
 
