@@ -439,7 +439,13 @@ class TrackCommands:
         w.check_lease(None)
         if not w.state().connected:
             raise UnavailableError(f"head {w.id} is not connected ({w.state().error})")
-        region = await clicked_region(self.trackers.camera_feed(w, cmd), w.id, cmd) if cmd.source == "pixel" else None
+        region = None
+        if cmd.source == "pixel":
+            moves = w.moves_sent
+            region = await clicked_region(self.trackers.camera_feed(w, cmd), w.id, cmd)
+            if w.moves_sent != moves:      # a move sent while the frame was read is newer than this track
+                raise Superseded(f"head {w.id}: a newer move went out while the clicked region's frame was "
+                                 "read; the track did not start")
         arrival = ARRIVAL.get()
         epoch = arrival[1] if arrival is not None and arrival[0] == w.id else w.halt_count
         loop = asyncio.get_running_loop()

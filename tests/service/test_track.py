@@ -367,3 +367,24 @@ def test_a_region_the_current_frame_cannot_give_is_refused_naming_the_field(live
         r = c.post("/heads/ptu2/track", json={"target": target})
         assert r.status_code == 422 and words in r.json()["detail"] and field in r.text, r.text
     assert not live.rigs["ptu2"].sim.head.moving()
+
+
+def test_a_move_sent_while_the_clicked_regions_frame_is_read_is_not_overridden(live, ptu1):
+    """Taking the region waits for a frame; a move from another door that goes out meanwhile is newer than the
+    track, so the track never moves the head after it (refused, or ended at once) and the head stays there."""
+    c = live.client
+    board = [420.0, 300.0]                     # the board, right of and below the hold pixel: a track would turn
+    out = {}
+    t = threading.Thread(target=lambda: out.update(r=c.post("/heads/ptu1/track",
+                                                            json={"target": {"pixel": board, "size_px": 40}})))
+    t.start()
+    time.sleep(0.01)                           # the track is waiting for its frame (a render takes longer)
+    assert c.post("/heads/ptu1/move", json={"pan_steps": -60, "tilt_steps": 0}).status_code == 202
+    t.join(10)
+    r = out["r"]
+    assert r.status_code in (202, 409), r.text
+    live.wait_idle("ptu1")
+    time.sleep(0.5)                            # a track still running would have moved the head by now
+    s = c.get("/heads/ptu1/track").json()
+    assert r.status_code == 409 or s["state"] == "stopped", s
+    assert np.allclose(ptu1.sim.head.steps(), (-60, 0), atol=1) and not ptu1.sim.head.moving()
