@@ -361,8 +361,8 @@ def test_a_clicked_region_on_a_moving_marker_is_followed_and_held_near_the_hold_
 
 def test_a_region_the_current_frame_cannot_give_is_refused_naming_the_field(live):
     c = live.client
+    # (a size the image can't hold is the follower's check as well: tests/calibration/test_appearance.py)
     for target, field, words in (({"pixel": [700.0, 100.0]}, "pixel", "outside the 640x480 image"),
-                                 ({"pixel": [100.0, 100.0], "size_px": 600}, "size_px", "size_px must be"),
                                  ({"pixel": [20.0, 20.0], "size_px": 24}, "pixel", "blank")):   # the wall above the board
         r = c.post("/heads/ptu2/track", json={"target": target})
         assert r.status_code == 422 and words in r.json()["detail"] and field in r.text, r.text
