@@ -84,3 +84,5 @@ class TrackOut(BaseModel):
     latency_ms: float | None = Field(description="from a frame's exposure to its detection reaching the tracker")
     detections: int
     reason: str | None = Field(description="why the track ended")
+    confidence: float | None = Field(None, description="a clicked region's: how sure its last frame's finding "
+                                                       "was (0: not found there), 0 to 1; null for other sources")

@@ -96,7 +96,8 @@ class Tracker:
         self._state = {"id": self.id, "head": worker.id, "state": "acquiring", "pixel": None, "error_px": None,
                        "rate_deg_s": {"pan": 0.0, "tilt": 0.0}, "since": now_iso(), "source": cmd.source,
                        "marker": cmd.marker, "hold_pixel": None if self.hold is None else list(self.hold),
-                       "model": None, "note": None, "latency_ms": None, "detections": 0, "reason": None}
+                       "model": None, "note": None, "latency_ms": None, "detections": 0, "reason": None,
+                       "confidence": None}
         self._detector = None
         self._roi = None                      # (u, v, side) of the marker's last sighting
         self._frame_seq = 0
@@ -186,6 +187,8 @@ class Tracker:
         self._ensure_model((frame.width, frame.height))
         if self.region is not None:
             pixel = self.region.locate(frame.image, frame.started, self.model, self.w.position_history())
+            with self._lock:
+                self._state["confidence"] = round(self.region.last.confidence, 3) if self.region.last else None
         else:
             pixel = self._find_marker(frame.image)
         return [] if pixel is None else [(frame.started, pixel)]

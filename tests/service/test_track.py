@@ -133,7 +133,7 @@ def test_a_marker_crossing_the_view_is_held_near_the_hold_pixel(live, ptu1, rate
     r = c.post("/heads/ptu1/track", json={"target": {"marker": 7}})
     assert r.status_code == 202 and r.json()["state"] == "acquiring" and r.json()["id"].startswith("t-")
     s = wait_track(c, "ptu1", ("tracking",))
-    assert s["state"] == "tracking" and s["model"] == "calibration" and s["note"] is None
+    assert s["state"] == "tracking" and s["model"] == "calibration" and s["note"] is None and s["confidence"] is None
     hold = np.array(s["hold_pixel"])
     assert np.allclose(hold, ptu1.model.principal_point)
     errors, pan0 = [], ptu1.sim.head.steps()[0]
@@ -349,7 +349,7 @@ def test_a_clicked_region_on_a_moving_marker_is_followed_and_held_near_the_hold_
             errors.append(image_error(c, "ptu1", hold))
         time.sleep(0.05)
     s = c.get("/heads/ptu1/track").json()
-    assert s["state"] == "tracking", s
+    assert s["state"] == "tracking" and 0.5 < s["confidence"] <= 1.0, s
     turned = math.degrees(abs(ptu1.sim.head.steps()[0] - pan0) * ptu1.rig.head.pan_scale)
     assert turned > 10.0, f"the head turned only {turned:.1f} degrees after a target that crossed 20"
     assert errors and None not in errors, "the marker left the image"
