@@ -205,7 +205,7 @@ class RegionFollower:
         ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(back - p0, axis=1) < FB_MAX_PX)
         n = int(ok.sum())
         if n == 0:
-            return None, len(p0), 0
+            return None, 0, 0
         own = (p1 - guess)[ok]
         median = np.median(own, axis=0)
         agree = np.linalg.norm(own - median, axis=1) < AGREE_PX
