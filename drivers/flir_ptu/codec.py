@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from ..errors import ConfigError
 
 DELIM = b" "
+AXES = ("pan", "tilt")
 LINE_END = b"\r\n"
 
 #: Async codes the unit sends unsolicited, anywhere in the stream, even mid-line:
