@@ -11,7 +11,10 @@ reads the position:
   physical limit, since a unit answers only after the whole request arrived;
 - their ratio (target: the driver adds under 20 %, ratio < 1.20);
 - position queries per second that a busy port sustains with 4 threads
-  hammering it, beside the wire's own maximum.
+  hammering it, beside the wire's own maximum;
+- one poll, ``motion()`` (the FLIR's four queries, targets then positions, go out in one write
+  and the unit answers while the rest still arrive), median, beside its bytes' wire time: the
+  poll may beat that sum, since a full-duplex line carries both directions at once.
 
 VISCA runs twice: serial VISCA over the paced TCP link like the others, and
 VISCA over IP (``visca-udp://``, UDP on loopback with no UART behind it), whose
@@ -75,6 +78,13 @@ def measure(protocol: str, queries: int, busy_s: float, threads: int = 4, link: 
                 unit.position()
                 rtts.append(time.perf_counter() - t0)
                 wire.append(_bytes_of(unit.frames, t_wall) * 10 / baud if link != "udp" else float("nan"))
+            polls, poll_wire = [], []
+            for _ in range(queries):
+                t_wall = time.time()
+                t0 = time.perf_counter()
+                unit.motion()
+                polls.append(time.perf_counter() - t0)
+                poll_wire.append(_bytes_of(unit.frames, t_wall) * 10 / baud if link != "udp" else float("nan"))
             # a busy port: several threads asking at once (the port serialises them)
             count = [0] * threads
             stop = threading.Event()
@@ -98,14 +108,15 @@ def measure(protocol: str, queries: int, busy_s: float, threads: int = 4, link: 
             unit.close()
     rtt_med = statistics.median(rtts)
     name = protocol if link == "tcp" else f"{protocol}/{link}"
+    poll = {"poll_ms": statistics.median(polls) * 1e3, "poll_wire_ms": statistics.median(poll_wire) * 1e3}
     if link == "udp":
         return {"protocol": name, "baud": 0, "bytes": 0, "rtt_ms": rtt_med * 1e3,
                 "rtt_p95_ms": sorted(rtts)[int(0.95 * (len(rtts) - 1))] * 1e3, "wire_ms": float("nan"),
-                "ratio": float("nan"), "rate": rate, "wire_rate": float("nan"), "errors": errors}
+                "ratio": float("nan"), "rate": rate, "wire_rate": float("nan"), "errors": errors, **poll}
     wire_med = statistics.median(wire)
     return {"protocol": name, "baud": baud, "bytes": round(wire_med * baud / 10), "rtt_ms": rtt_med * 1e3,
             "rtt_p95_ms": sorted(rtts)[int(0.95 * (len(rtts) - 1))] * 1e3, "wire_ms": wire_med * 1e3,
-            "ratio": rtt_med / wire_med, "rate": rate, "wire_rate": 1.0 / wire_med, "errors": errors}
+            "ratio": rtt_med / wire_med, "rate": rate, "wire_rate": 1.0 / wire_med, "errors": errors, **poll}
 
 
 def main(argv=None) -> int:
@@ -120,13 +131,14 @@ def main(argv=None) -> int:
     print(f"driver latency: position() through the driver vs the bytes alone on the wire "
           f"({args.queries} queries; busy port: 4 threads for {args.busy:.1f} s)")
     head = (f"{'protocol':<10} {'baud':>5} {'bytes':>5} {'wire ms':>8} {'rtt ms':>8} {'p95 ms':>8} "
-            f"{'ratio':>6} {'q/s':>7} {'wire q/s':>8} {'errors':>6}")
+            f"{'ratio':>6} {'q/s':>7} {'wire q/s':>8} {'errors':>6} {'poll ms':>8} {'poll wire':>9}")
     print(head)
     print("-" * len(head))
     ok = True
     for r in rows:
         print(f"{r['protocol']:<10} {r['baud']:>5} {r['bytes']:>5} {r['wire_ms']:>8.2f} {r['rtt_ms']:>8.2f} "
-              f"{r['rtt_p95_ms']:>8.2f} {r['ratio']:>6.3f} {r['rate']:>7.1f} {r['wire_rate']:>8.1f} {r['errors']:>6}")
+              f"{r['rtt_p95_ms']:>8.2f} {r['ratio']:>6.3f} {r['rate']:>7.1f} {r['wire_rate']:>8.1f} {r['errors']:>6} "
+              f"{r['poll_ms']:>8.2f} {r['poll_wire_ms']:>9.2f}")
         ok &= r["ratio"] < TARGET_RATIO or r["baud"] == 0
     print(f"target: ratio < {TARGET_RATIO:.2f} (the driver adds under 20 % to the wire time): "
           f"{'met' if ok else 'NOT met'}")

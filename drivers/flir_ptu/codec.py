@@ -428,6 +428,14 @@ def parse_int(argument: str | None) -> int | None:
     return int(argument)
 
 
+def answers_bare(name: str) -> bool:
+    """Whether the unit answers ``name`` with a bare ``*``: a halt, or a command given a number
+    (``PP1000 *``, ``@(38400,0,F) *`` in the D46 examples). A reply carrying a value is then some
+    query's, not this command's."""
+    cmd = parse_command(name)
+    return cmd is not None and (cmd.name in ("H", "HP", "HT") or parse_int(cmd.argument) is not None)
+
+
 # ----------------------------------------------------------------------------- shared texts
 def axis_word(axis: str) -> str:
     return "Pan" if axis == "pan" else "Tilt"

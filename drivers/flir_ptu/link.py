@@ -37,6 +37,7 @@ class FlirLink:
             if b"Initializing" in buf and buf.endswith((b"\r", b"\n")):
                 break
         buf += self.t.reset_input()
+        self._owed = 0                           # whatever the unit still owed came in the drain
         if buf:
             frames = self._scan(buf)
             self.banners += sum(isinstance(f, Banner) for f in frames)
@@ -53,6 +54,8 @@ class FlirLink:
         if not self._open:
             raise UnavailableError(f"the FLIR PTU on {self.t.url} is closed")
         reopened = self.t.ensure_open(self.reply_timeout)
+        if reopened:
+            self._owed = 0                       # a new link: nothing of the old one will come
         if self._initializing or not init_first:
             # (a halt goes out before the bring-up: stopping comes first, the modes after)
             self._need_init = self._need_init or reopened     # finish this bring-up; redo it after
@@ -115,21 +118,39 @@ class FlirLink:
 
     def _transact(self, wire: bytes, name: str, timeout: float):
         """Flush, write, and read until a reply frame (Ok or Error) or the deadline."""
-        self._scan(self.t.reset_input())         # stale bytes may hold a limit hit that came between replies
+        return self._replies(wire, [name], timeout)[0]
+
+    def _replies(self, wire: bytes, names: list[str], timeout: float, *, give_way: bool = False) -> list | None:
+        """Write ``wire`` (the commands ``names``) and read one reply frame (Ok or Error) per name, in order,
+        by the deadline.
+
+        Replies the unit still owes for a round that gave way to a halt come first on the line: they are
+        read and skipped by count (not flushed, which could cut one in half and leave its tail to look
+        like the next reply). ``give_way``: when a halt waits for the port and no reply is half-read,
+        stop and return None; the replies not yet read become owed.
+        """
+        if not self._owed:
+            self._scan(self.t.reset_input())     # stale bytes may hold a limit hit that came between replies
         self.t.write(wire)
-        start = time.monotonic()
-        deadline = start + timeout
+        deadline = time.monotonic() + timeout
         buf = b""
-        while True:
+        got = []
+        while len(got) < len(names):
+            name = names[len(got)]
             used, frame = codec.decode(buf)
             if used == 0:
+                if give_way and self.t.priority_waiting and not buf.strip(b"\r\n \t\x00"):
+                    self._owed += len(names) - len(got)
+                    return None
                 left = deadline - time.monotonic()
                 if left <= 0:
                     used, frame = codec.decode(buf, final=True) if buf else (0, None)
-                    if isinstance(frame, (Ok, Error)) and self._is_ours(frame, name):
-                        return frame
-                    got = f"; got {buf[:60]!r}" if buf else self.t.silence_hint()
-                    raise CommandTimeout(f"FLIR PTU: no reply to {name} within {timeout:.2f} s{got}")
+                    if isinstance(frame, (Ok, Error)) and not self._owed and self._is_ours(frame, name) \
+                            and len(got) == len(names) - 1:
+                        got.append(frame)
+                        return got
+                    got_text = f"; got {buf[:60]!r}" if buf else self.t.silence_hint()
+                    raise CommandTimeout(f"FLIR PTU: no reply to {name} within {timeout:.2f} s{got_text}")
                 buf += self.t.read(4096, left)
                 continue
             chunk, buf = buf[:used], buf[used:]
@@ -150,12 +171,58 @@ class FlirLink:
                 continue
             for code in frame.asyncs:
                 self._async(code)
+            if self._owed:
+                self._owed -= 1                    # the answer to a query of the round that gave way
+                self.owed_skipped += 1
+                continue
             if not self._is_ours(frame, name):
                 self.noise_bytes += len(chunk)
                 self._suspect()
                 deadline = min(deadline, time.monotonic() + self._grace())
                 continue
-            return frame
+            got.append(frame)
+        return got
+
+    def _run_many(self, commands: tuple[str, ...], give_way: bool = True) -> list[Ok] | None:
+        """Queries written at once (the unit answers them in order) and their replies: one plausible
+        ``Ok`` per query, or None.
+
+        None when a halt came for the port (with ``give_way``: it goes now, see :meth:`_replies`), or when the replies did not
+        come back one per query (a corrupting line, a unit that drops type-ahead): then the caller reads
+        the queries one by one, and after three such rounds in a row this link stops batching.
+        """
+        wire = b"".join(codec.encode(c) for c in commands)
+        if self.address is not None:
+            wire = f"_{self.address} ".encode() + wire      # one selection holds for the whole line
+        with self.t.exchange():
+            self._ensure_ready()
+            self.commands += len(commands)
+            self._suspect_left = max(0, self._suspect_left - len(commands))
+            try:
+                frames = self._replies(wire, list(commands), self.reply_timeout, give_way=give_way)
+            except (CommandTimeout, UnavailableError) as e:
+                self._note(e)
+                if isinstance(e, CommandTimeout):
+                    self._suspect()
+                    self._resync()
+                return self._batch_failed()
+            if frames is None:
+                return None
+            if any(not isinstance(f, Ok) or _implausible(f) is not None for f in frames):
+                self._suspect()
+                return self._batch_failed()
+            self.last_ok = time.time()
+            self.batched_rounds += 1
+            self._batch_failures = 0
+            return frames
+
+    def _batch_failed(self) -> None:
+        self.batch_fallbacks += 1
+        self.retried += 1                        # the round is read again, one query at a time
+        self._batch_failures += 1
+        if self._batch_failures >= 3:
+            self.batching = False
+        return None
 
     # ------------------------------------------------------------------ unsolicited codes
     def _scan(self, buf: bytes) -> list:
@@ -217,7 +284,10 @@ class FlirLink:
         return 0.05 + 120 * 10 / max(self.t.baudrate, 300)
 
     def _is_ours(self, frame, name: str) -> bool:
-        """A reply with echoed text must echo our command (else it's stale or corrupted)."""
+        """A reply with echoed text must echo our command (else it's stale or corrupted); an action's
+        reply is a bare ``*`` (one with a value answered a query)."""
+        if isinstance(frame, Ok) and frame.value is not None and codec.answers_bare(name):
+            return False
         if not frame.echo:
             return True
         if not any(c.isalnum() for c in frame.echo):
@@ -261,3 +331,14 @@ class FlirLink:
                 limits = self._speed_bounds.get(axis)
             return LimitError(f"the FLIR PTU refused {name}: {frame.message}", axis, requested, limits)
         return UnitError(f"the FLIR PTU refused {name}: {frame.message}")
+
+
+def _implausible(ok: Ok) -> str | None:
+    """Why a numeric reply can't be trusted (a line without checksum corrupts silently), or None."""
+    if ok.number is None:
+        return "has no number"
+    if any(not 32 <= ord(c) < 127 for c in ok.value or ""):
+        return "has corrupted characters"
+    if not any(c.isalpha() for c in ok.value) and not codec.is_number(ok.value):
+        return "is not a number"          # terse replies are the number alone
+    return None

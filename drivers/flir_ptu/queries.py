@@ -6,8 +6,8 @@ from __future__ import annotations
 import time
 
 from . import codec
-from .codec import AXES, Ok
-from .link import _BadReply
+from .codec import AXES
+from .link import _BadReply, _implausible
 from ..errors import CommandTimeout, ProtocolError
 
 class FlirQueries:
@@ -81,23 +81,46 @@ class FlirQueries:
     def _round(self, *commands: str) -> list:
         """The numeric queries ``commands`` read in one hold of the port.
 
-        A halt waiting for the port goes between two of them rather than after all (four queries
-        are ~40 ms at 9600 baud, the halt frame 2 ms); a round a halt came into is read again from
-        its start, since what it read before the halt says nothing of the head after it.
+        They go out in one write and their replies are read in order (:meth:`_run_many`), unless the
+        line looks corrupt (then each is read and confirmed on its own) or the unit doesn't answer a
+        batch. A halt waiting for the port goes between two replies rather than after all (four
+        queries are ~40 ms at 9600 baud, the halt frame 2 ms); a round a halt came into is read again
+        from its start, since what it read before the halt says nothing of the head after it.
         """
         rates = {"PP": "pan", "TP": "tilt"}
+
+        def rate(command: str) -> float:
+            return 0.0 if rates.get(command) is None else self._rate(rates[command])
+
         with self.t.exchange():
             for _ in range(3):
+                self.t.yield_to_priority()           # a halt already waiting goes first
+                values = self._batched(commands, rate)
+                if values is not None:
+                    return values
+                if self.t.priority_waiting:
+                    continue                         # it gave way: the halt goes now, the round is read again
                 values = []
                 for command in commands:
                     if self.t.yield_to_priority() and values:
                         break
-                    axis = rates.get(command)
-                    values.append(self._number(command, rate=0.0 if axis is None else self._rate(axis)))
+                    values.append(self._number(command, rate=rate(command)))
                 else:
                     return values
             # halts one after another: the round is read once more, to its end (the halts went first)
-            return [self._number(c, rate=0.0 if rates.get(c) is None else self._rate(rates[c])) for c in commands]
+            self.t.yield_to_priority()
+            values = self._batched(commands, rate, give_way=False)
+            return values if values is not None else [self._number(c, rate=rate(c)) for c in commands]
+
+    def _batched(self, commands: tuple[str, ...], rate, give_way: bool = True) -> list[int] | None:
+        """The round in one write, or None: the link isn't batching, the line looks corrupt (each number
+        is then confirmed on its own), the round gave way to a halt, or the unit didn't answer it so."""
+        if not self.batching or self._confirming():
+            return None
+        frames = self._run_many(commands, give_way)
+        if frames is None:
+            return None
+        return [self._settle(c, f.number, True, rate(c)) for c, f in zip(commands, frames)]
 
     def position(self) -> tuple[int, int]:
         p, t = self._round("PP", "TP")
@@ -162,14 +185,3 @@ class FlirQueries:
             if time.monotonic() > end:
                 raise CommandTimeout(f"the head was still moving after {timeout:.1f} s (at {pos[0]}, {pos[1]})")
             time.sleep(poll)
-
-
-def _implausible(ok: Ok) -> str | None:
-    """Why a numeric reply can't be trusted (a line without checksum corrupts silently), or None."""
-    if ok.number is None:
-        return "has no number"
-    if any(not 32 <= ord(c) < 127 for c in ok.value or ""):
-        return "has corrupted characters"
-    if not any(c.isalpha() for c in ok.value) and not codec.is_number(ok.value):
-        return "is not a number"          # terse replies are the number alone
-    return None

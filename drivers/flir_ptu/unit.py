@@ -142,10 +142,15 @@ class FlirPtuUnit(FlirBringUp, FlirMotion, FlirQueries, FlirLink, PanTiltUnit):
         self._notices: collections.deque[Notice] = collections.deque(maxlen=256)
         self._notices_lock = threading.Lock()
         self.on_notice = None
+        #: a round's queries go out in one write (off after three rounds the unit didn't answer so)
+        self.batching = True
+        self._batch_failures = 0
+        self._owed = 0                           # replies still to come for a round that gave way to a halt
         # health counters
         self.commands = self.errors = self.timeouts = 0
         self.retried = self.resyncs = self.async_codes = self.banners = self.noise_bytes = 0
         self.unit_errors = self.confirmed = self.relative_verified = self.limit_hits = 0
+        self.batched_rounds = self.batch_fallbacks = self.owed_skipped = 0
         self.last_error: str | None = None
         self.last_ok: float | None = None
 
@@ -162,6 +167,8 @@ class FlirPtuUnit(FlirBringUp, FlirMotion, FlirQueries, FlirLink, PanTiltUnit):
             self.close()        # a re-open: one reference on a shared port, not one per call
         self.t.open()
         self._open = True
+        self._owed = 0
+        self.batching, self._batch_failures = True, 0
         try:
             with self.t.exchange():
                 self._init_link(full=True)
@@ -185,6 +192,8 @@ class FlirPtuUnit(FlirBringUp, FlirMotion, FlirQueries, FlirLink, PanTiltUnit):
                    "confirmed_reads": self.confirmed, "relative_verified": self.relative_verified,
                    "confirming": self._confirming(), "velocity_mode": self._velocity_mode,
                    "speed_bounds": dict(self._speed_bounds), "address": self.address,
+                   "batching": self.batching, "batched_rounds": self.batched_rounds,
+                   "batch_fallbacks": self.batch_fallbacks, "owed_skipped": self.owed_skipped,
                    "limit_mode": self.limit_mode, "motor": self._motor,
                    "factory_limits": None if self._factory_limits is None else
                    {"pan": self._factory_limits.pan, "tilt": self._factory_limits.tilt}})

@@ -242,9 +242,10 @@ def test_timeout_when_the_unit_goes_silent(start_sim, units):
     with pytest.raises(CommandTimeout, match="PP"):
         u.position()
     took = time.monotonic() - t0
-    assert 0.6 <= took < 3.0                               # 3 attempts of 0.2 s, resyncs between
+    assert 0.8 <= took < 3.0                               # 4 attempts of 0.2 s, resyncs between
     hl = u.health()
-    assert hl.timeouts == 3 and hl.extra["resyncs"] == 2 and "PP" in hl.last_error
+    # the round's one write (PP TP) first, then PP alone three times
+    assert hl.timeouts == 4 and hl.extra["resyncs"] == 3 and "PP" in hl.last_error
     h.sim.engine.selected = True
     assert u.position() == (0, 0)                          # and it works again
 
