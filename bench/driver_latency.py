@@ -14,7 +14,10 @@ reads the position:
   hammering it, beside the wire's own maximum;
 - one poll, ``motion()`` (the FLIR's four queries, targets then positions, go out in one write
   and the unit answers while the rest still arrive), median, beside its bytes' wire time: the
-  poll may beat that sum, since a full-duplex line carries both directions at once.
+  poll may beat that sum, since a full-duplex line carries both directions at once;
+- a halt while a poller runs: from ``halt()`` to the simulated unit telling its pan axis to stop,
+  median and 90th percentile (it waits for at most the reply under way, and the unit executes it
+  on arrival).
 
 VISCA runs twice: serial VISCA over the paced TCP link like the others, and
 VISCA over IP (``visca-udp://``, UDP on loopback with no UART behind it), whose
@@ -50,6 +53,38 @@ TARGET_RATIO = 1.20
 
 def _bytes_of(frames, since: float) -> int:
     return sum(len(f.data) for f in frames.recent() if f.time >= since)
+
+
+def _halts_while_polling(unit, sim, n: int) -> list[float]:
+    """Seconds from ``unit.halt()`` to the simulator's pan axis told to stop, ``n`` times, a poller running."""
+    told: list[float] = []
+    real = sim.head.pan.halt
+
+    def halt():
+        told.append(time.monotonic())
+        return real()
+    sim.head.pan.halt = halt
+    stop = threading.Event()
+
+    def poll():
+        while not stop.is_set():
+            unit.motion()
+    poller = threading.Thread(target=poll, daemon=True)
+    poller.start()
+    out = []
+    try:
+        for i in range(n):
+            time.sleep(0.02 + 0.06 * ((i * 7919) % 100) / 100)     # anywhere in a poll's round
+            t0 = time.monotonic()
+            unit.halt()
+            at = next((t for t in told if t >= t0), None)
+            if at is not None:
+                out.append(at - t0)
+    finally:
+        stop.set()
+        poller.join(5)
+        sim.head.pan.halt = real
+    return out
 
 
 def measure(protocol: str, queries: int, busy_s: float, threads: int = 4, link: str = "tcp") -> dict:
@@ -103,12 +138,14 @@ def measure(protocol: str, queries: int, busy_s: float, threads: int = 4, link: 
             for w in workers:
                 w.join(5)
             rate = sum(count) / (time.perf_counter() - t0)
+            halts = _halts_while_polling(unit, sim, max(10, queries // 4))
             errors = unit.health().errors
         finally:
             unit.close()
     rtt_med = statistics.median(rtts)
     name = protocol if link == "tcp" else f"{protocol}/{link}"
-    poll = {"poll_ms": statistics.median(polls) * 1e3, "poll_wire_ms": statistics.median(poll_wire) * 1e3}
+    poll = {"poll_ms": statistics.median(polls) * 1e3, "poll_wire_ms": statistics.median(poll_wire) * 1e3,
+            "halt_ms": statistics.median(halts) * 1e3, "halt_p90_ms": sorted(halts)[int(0.9 * (len(halts) - 1))] * 1e3}
     if link == "udp":
         return {"protocol": name, "baud": 0, "bytes": 0, "rtt_ms": rtt_med * 1e3,
                 "rtt_p95_ms": sorted(rtts)[int(0.95 * (len(rtts) - 1))] * 1e3, "wire_ms": float("nan"),
@@ -131,14 +168,14 @@ def main(argv=None) -> int:
     print(f"driver latency: position() through the driver vs the bytes alone on the wire "
           f"({args.queries} queries; busy port: 4 threads for {args.busy:.1f} s)")
     head = (f"{'protocol':<10} {'baud':>5} {'bytes':>5} {'wire ms':>8} {'rtt ms':>8} {'p95 ms':>8} "
-            f"{'ratio':>6} {'q/s':>7} {'wire q/s':>8} {'errors':>6} {'poll ms':>8} {'poll wire':>9}")
+            f"{'ratio':>6} {'q/s':>7} {'wire q/s':>8} {'errors':>6} {'poll ms':>8} {'poll wire':>9} {'halt p50/p90':>13}")
     print(head)
     print("-" * len(head))
     ok = True
     for r in rows:
         print(f"{r['protocol']:<10} {r['baud']:>5} {r['bytes']:>5} {r['wire_ms']:>8.2f} {r['rtt_ms']:>8.2f} "
               f"{r['rtt_p95_ms']:>8.2f} {r['ratio']:>6.3f} {r['rate']:>7.1f} {r['wire_rate']:>8.1f} {r['errors']:>6} "
-              f"{r['poll_ms']:>8.2f} {r['poll_wire_ms']:>9.2f}")
+              f"{r['poll_ms']:>8.2f} {r['poll_wire_ms']:>9.2f} {r['halt_ms']:>6.1f}/{r['halt_p90_ms']:<6.1f}")
         ok &= r["ratio"] < TARGET_RATIO or r["baud"] == 0
     print(f"target: ratio < {TARGET_RATIO:.2f} (the driver adds under 20 % to the wire time): "
           f"{'met' if ok else 'NOT met'}")

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from drivers.flir_ptu import codec
 from drivers.flir_ptu.codec import Command, Token
 
+from .uart import TxBuffer
+
 #: The lowest non-zero lower speed bound a D46 accepts (``PL20 ! Motor speed cannot be less than 31 pos/sec``).
 HW_MIN_SPEED = 31
 VERSION = "Pan-Tilt Controller v2.12.1d1(C14/E), pantilt simulator of a Directed Perception PTU"
@@ -100,6 +102,7 @@ class FlirEngine:
     def serve(self, link) -> None:
         tokenizer = codec.Tokenizer()
         queue: collections.deque[Token] = collections.deque()
+        link = TxBuffer(link)        # commands execute while earlier replies still leave at the wire's pace
         if self.banner and not self._banner_sent:
             self._banner_sent = True
             link.write(BANNER)
@@ -116,6 +119,8 @@ class FlirEngine:
                 self._handle(queue.popleft(), link, tokenizer, queue)
         except EOFError:
             return
+        finally:
+            link.close()
 
     def _pump(self, link, tokenizer, queue, timeout: float = 0.01) -> None:
         """While the line blocks (A, reset): keep reading so we notice the host leaving; queue what it sends."""
