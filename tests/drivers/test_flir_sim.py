@@ -296,6 +296,30 @@ def test_await_blocks_the_line(tcp_unit):
     assert t_await > 0.3
 
 
+def test_commands_typed_ahead_are_answered_in_order_and_a_halt_behind_them_acts_on_arrival(tcp_unit):
+    raw, handle = tcp_unit
+    raw.ask(b"ED ")
+    raw.ask(b"FT ")
+    raw.ask(b"PP2500 ")
+    link = handle.sim.links[-1]
+    sent_at_halt = []
+    real = handle.sim.head.pan.halt
+
+    def halt():
+        sent_at_halt.append(link.bytes_out)
+        return real()
+    handle.sim.head.pan.halt = halt
+    before = link.bytes_out
+    # eight queries then H in one write: at 9600 baud H is in after ~27 ms, the eight replies take ~70 ms
+    raw.send(b"PO TO PR TR PN TN PX TX H ")
+    replies = [raw.until() for _ in range(8)]
+    assert replies == [b"* 2500\r\n", b"* 0\r\n", b"* 185.1428\r\n", b"* 185.1428\r\n", b"* -3090\r\n",
+                       b"* -907\r\n", b"* 3090\r\n", b"* 604\r\n"]
+    assert raw.until() == b"*\r\n"                           # the halt's, after theirs
+    # the unit sends from a buffer: the halt ran while the queries' replies were still going out
+    assert sent_at_halt and sent_at_halt[0] - before < sum(map(len, replies)), (sent_at_halt, before)
+
+
 def test_offset_moves_add_to_the_target(tcp_unit):
     raw, handle = tcp_unit
     raw.ask(b"ED ")
