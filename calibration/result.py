@@ -71,8 +71,12 @@ def model_from_result(result: dict) -> HeadModel:
         extra={"coverage": result["coverage"]} if isinstance(result.get("coverage"), dict) else {})
 
 
-#: How much finer or coarser one step mode counts than another (FLIR full, half, quarter, eighth).
-STEP_MODE_RATIOS = (0.125, 0.25, 0.5, 2.0, 4.0, 8.0)
+#: Counts per half step in each step mode of a stepper head (a FLIR PTU powers up in half steps; its
+#: driver divides a full step in 1, 2, 4 or 8; auto microsteps where it can and counts as eighth).
+STEP_MODE_COUNTS = {"full": 0.5, "half": 1.0, "quarter": 2.0, "eighth": 4.0, "auto": 4.0}
+#: How much finer or coarser one step mode counts than another (0.125 .. 8).
+STEP_MODE_RATIOS = tuple(sorted({a / b for a in STEP_MODE_COUNTS.values() for b in STEP_MODE_COUNTS.values()
+                                 if a != b}))
 _RATIO_TOL = 1e-6
 
 

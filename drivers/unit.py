@@ -20,7 +20,9 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
-from calibration.errors import ConfigError
+from calibration.errors import ConfigError, reject_unknown_keys
+
+from .errors import LimitError
 
 
 @dataclass(frozen=True)
@@ -28,6 +30,49 @@ class Limits:
     """Inclusive position limits in steps."""
     pan: tuple[int, int]
     tilt: tuple[int, int]
+
+
+def whole_steps(value, what: str, axis: str, limits: tuple | None = None) -> int:
+    """``value`` as a whole number of steps: an int (numpy's too) or a float holding one. Anything else
+    (a fraction, NaN, inf, a bool, text) is a ``LimitError`` naming ``what``: a fraction is refused,
+    never rounded into a move nobody asked for."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or (
+            not isinstance(value, numbers.Integral) and not (math.isfinite(value) and float(value).is_integer())):
+        raise LimitError(f"{what} must be a whole number of steps, not {value!r}", axis, value, limits)
+    return int(value)
+
+
+def limit_pair(value, key: str) -> tuple[int, int]:
+    """One axis's ``[min, max]`` in whole steps, min below max; ``ConfigError`` naming ``key`` otherwise."""
+    try:
+        lo, hi = value
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key} must be [min, max] in steps, not {value!r}", key) from None
+    if any(isinstance(x, bool) or not isinstance(x, numbers.Integral) for x in (lo, hi)):
+        raise ConfigError(f"{key} must be whole step counts [min, max], not {value!r}", key)
+    if lo >= hi:
+        raise ConfigError(f"{key} is inverted or empty: {lo} is not below {hi}", key)
+    return int(lo), int(hi)
+
+
+def parse_limits(value, default: "Limits", key: str = "limits") -> "Limits":
+    """A head's limits from ``Limits``, ``{"pan": [min, max], "tilt": [min, max]}`` (an axis left out
+    keeps ``default``'s) or ``(pan, tilt)``, each axis checked by :func:`limit_pair`; ``None`` is
+    ``default``. What a protocol can't count (a turn on Pelco-D, 16 bits on VISCA) its driver adds."""
+    if value is None:
+        return default
+    if isinstance(value, Mapping):
+        reject_unknown_keys(dict(value), {"pan", "tilt"}, key)
+        pan, tilt = value.get("pan", default.pan), value.get("tilt", default.tilt)
+    elif isinstance(value, Limits):
+        pan, tilt = value.pan, value.tilt
+    else:
+        try:
+            pan, tilt = value
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key} must be {{'pan': [min, max], 'tilt': [min, max]}}, not {value!r}",
+                              key) from None
+    return Limits(pan=limit_pair(pan, f"{key}.pan"), tilt=limit_pair(tilt, f"{key}.tilt"))
 
 
 @dataclass(frozen=True)

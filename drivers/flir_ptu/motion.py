@@ -11,12 +11,13 @@ from . import codec
 from .codec import AXES
 from .link import _BadReply
 from ..errors import CommandTimeout, LimitError, PanTiltError, ProtocolError, UnavailableError, UnitError
+from ..unit import whole_steps
 
 class FlirMotion:
     """Motion commands."""
 
     def _check_position(self, axis: str, value) -> int:
-        steps = _whole(value, f"{axis} target")
+        steps = whole_steps(value, f"{axis} target", axis)
         lo, hi = getattr(self.limits(), axis)
         if not lo <= steps <= hi:
             raise LimitError(f"{axis} target {steps} steps is outside the {self._limits_name()} [{lo}, {hi}]",
@@ -61,7 +62,7 @@ class FlirMotion:
         self._stall.clear()
 
     def move_by(self, pan: int = 0, tilt: int = 0) -> None:
-        deltas = {a: _whole(v, f"{a} offset") for a, v in (("pan", pan), ("tilt", tilt))}
+        deltas = {a: whole_steps(v, f"{a} offset", a) for a, v in (("pan", pan), ("tilt", tilt))}
         deltas = {a: d for a, d in deltas.items() if d}
         if not deltas:
             return
@@ -207,17 +208,3 @@ class FlirMotion:
     def home(self) -> None:
         """Move to (0, 0), the unit's home after reset."""
         self.move_to(0, 0)
-
-
-
-def _whole(value, what: str) -> int:
-    """A whole number of steps from an int or an integral float; a clear refusal otherwise
-    (a fraction is not rounded into a move nobody asked for)."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):     # numpy ints and floats are numbers
-        raise LimitError(f"{what} must be a whole number of steps, not {value!r}", what.split()[0], value, None)
-    if not isinstance(value, numbers.Integral):
-        if not math.isfinite(value):
-            raise LimitError(f"{what} must be finite, not {value!r}", what.split()[0], value, None)
-        if not float(value).is_integer():
-            raise LimitError(f"{what} must be a whole number of steps, not {value!r}", what.split()[0], value, None)
-    return int(value)

@@ -24,12 +24,18 @@ from __future__ import annotations
 import numbers
 from dataclasses import dataclass
 
+from calibration.result import STEP_MODE_COUNTS
+
 from ..errors import ConfigError
+from ..unit import limit_pair
 
 AXES = ("pan", "tilt")
 #: The configuration's names of the step modes and the letters ``W`` takes.
 STEP_MODES = {"full": "F", "half": "H", "quarter": "Q", "eighth": "E", "auto": "A"}
 STEP_MODE_NAMES = {v: k for k, v in STEP_MODES.items()}
+#: Counts per half step (the power-up mode) by step-mode letter: the calibration's table, which
+#: rescales a calibration made in another mode by the same factors.
+COUNTS_PER_HALF_STEP = {letter: STEP_MODE_COUNTS[name] for name, letter in STEP_MODES.items()}
 #: The option keys this module reads (the unit's ``CONFIG_OPTIONS`` include them).
 KEYS = ("step_mode", "base_speed", "upper_speed", "acceleration", "user_limits", "continuous_pan")
 
@@ -100,15 +106,7 @@ def parse_user_limits(value) -> dict[str, tuple[int, int]] | bool | None:
         return True
     if not isinstance(value, dict) or not value or set(value) - set(AXES):
         raise ConfigError(f"user_limits must be true (the head's limits) or false, not {value!r}", "user_limits")
-    out = {}
-    for axis, pair in value.items():
-        if not (isinstance(pair, (list, tuple)) and len(pair) == 2
-                and all(isinstance(x, numbers.Integral) and not isinstance(x, bool) for x in pair)
-                and pair[0] < pair[1]):
-            raise ConfigError(f"user_limits {axis}: must be whole steps [min, max] with min < max, not {pair!r}",
-                              "user_limits")
-        out[axis] = (int(pair[0]), int(pair[1]))
-    return out
+    return {axis: limit_pair(pair, f"user_limits.{axis}") for axis, pair in value.items()}
 
 
 def parse_continuous(value) -> bool | None:

@@ -11,13 +11,10 @@ three accept the same keys and values and refuse the same mistakes, naming the k
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 
-from calibration.errors import reject_unknown_keys
-
 from ..errors import ConfigError
-from ..unit import Limits, check_option_keys, under
+from ..unit import Limits, check_option_keys, parse_limits, under
 from . import codec as c
 
 DEFAULT_LIMITS = Limits(pan=(-18000, 17999), tilt=(-9000, 9000))
@@ -104,31 +101,10 @@ def unit_behaviour(table, where: str) -> Behaviour:
 def limits_from(value, tilt: c.AxisConvention) -> Limits:
     """The head's limits (Pelco-D can't report them) from ``Limits``, ``{"pan": [lo, hi], "tilt": ...}``
     or ``(pan, tilt)``; refused when inverted, a turn or wider, or not writable in ``tilt``'s convention."""
-    if value is None:
-        lim = DEFAULT_LIMITS
-    elif isinstance(value, Limits):
-        lim = value
-    elif isinstance(value, Mapping):
-        reject_unknown_keys(dict(value), {"pan", "tilt"}, "limits")
-        lim = Limits(pan=value.get("pan", DEFAULT_LIMITS.pan), tilt=value.get("tilt", DEFAULT_LIMITS.tilt))
-    else:
-        try:
-            pan, tilt_ = value
-        except (TypeError, ValueError):
-            raise ConfigError(f"limits must be {{'pan': [min, max], 'tilt': [min, max]}}, not {value!r}",
-                              "limits") from None
-        lim = Limits(pan=pan, tilt=tilt_)
+    lim = parse_limits(value, DEFAULT_LIMITS)
     out = {}
     for axis in ("pan", "tilt"):
-        v = getattr(lim, axis)
-        try:
-            lo, hi = v
-        except (TypeError, ValueError):
-            raise ConfigError(f"limits.{axis} must be [min, max] in steps, not {v!r}", f"limits.{axis}") from None
-        if any(isinstance(x, bool) or not isinstance(x, int) for x in (lo, hi)):
-            raise ConfigError(f"limits.{axis} must be whole step counts, not {v!r}", f"limits.{axis}")
-        if lo >= hi:
-            raise ConfigError(f"limits.{axis} is inverted or empty: {lo} is not below {hi}", f"limits.{axis}")
+        lo, hi = getattr(lim, axis)
         if hi - lo >= c.WIRE_TURN:
             raise ConfigError(f"limits.{axis} [{lo}, {hi}] spans a turn or more: Pelco-D positions "
                               f"(0..35999 hundredths of a degree) could not be told apart", f"limits.{axis}")

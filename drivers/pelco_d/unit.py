@@ -57,19 +57,13 @@ import time
 from calibration.errors import reject_unknown_keys
 
 from ..errors import CommandTimeout, ConfigError, LimitError, ProtocolError, UnavailableError
-from ..unit import FrameLog, Health, Limits, PanTiltUnit, Resolution
+from ..unit import FrameLog, Health, Limits, PanTiltUnit, Resolution, whole_steps
 from . import codec as c
 from . import options as o
 from .estimate import Estimate
 
 _OPTIONS = {"tilt_offset", "pan_direction", "tilt_direction", "replies", "acceleration", "retries", "timeout",
             "stall_s"}
-
-
-def _whole_steps(axis: str, value, lo: int, hi: int) -> None:
-    """Refuse a fractional step count (it would be rounded into a move nobody asked for)."""
-    if not isinstance(value, numbers.Integral) and not float(value).is_integer():
-        raise LimitError(f"{axis} must be a whole number of steps, not {value!r}", axis, value, (lo, hi))
 
 
 class PelcoDUnit(PanTiltUnit):
@@ -318,13 +312,10 @@ class PelcoDUnit(PanTiltUnit):
         return pos
 
     def _check(self, axis: str, value) -> int:
-        if isinstance(value, bool) or not isinstance(value, numbers.Real):
-            raise LimitError(f"{axis} target must be a number of steps, not {value!r}", axis, value,
-                             getattr(self._limits, axis))
         lo, hi = getattr(self._limits, axis)
-        if not math.isfinite(value) or not lo <= value <= hi:
+        whole_steps(value, axis, axis, (lo, hi))
+        if not lo <= value <= hi:
             raise LimitError(f"{axis} {value} steps is outside the limits [{lo}, {hi}]", axis, value, (lo, hi))
-        _whole_steps(axis, value, lo, hi)
         return int(value)
 
     def _absolute(self, pan: int | None, tilt: int | None, retries: int) -> None:
@@ -356,10 +347,7 @@ class PelcoDUnit(PanTiltUnit):
 
     def move_by(self, pan: int = 0, tilt: int = 0) -> None:
         for axis, d in (("pan", pan), ("tilt", tilt)):
-            if isinstance(d, bool) or not isinstance(d, numbers.Real) or not math.isfinite(d):
-                raise LimitError(f"{axis} offset must be a finite number of steps, not {d!r}", axis, d,
-                                 getattr(self._limits, axis))
-            _whole_steps(axis, d, *getattr(self._limits, axis))
+            whole_steps(d, f"{axis} offset", axis, getattr(self._limits, axis))
         if not pan and not tilt:
             return
         with self.transport.exchange():

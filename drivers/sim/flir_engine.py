@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 from drivers.flir_ptu import codec
 from drivers.flir_ptu.codec import Command, Token
+from drivers.flir_ptu.settings import COUNTS_PER_HALF_STEP     # the rig's resolution is the half step's
 
 from .uart import TxBuffer
 
@@ -28,9 +29,6 @@ _LIMIT_TEXT = {"E": "Limit bounds are ENABLED (soft limits enabled)",
                "D": "Limit bounds are DISABLED (hard limits only: use care)",
                "U": "Limit bounds are USER DEFINED (user limits enabled)"}
 _POWER_WORD = {"O": "OFF", "L": "LOW", "R": "REGULAR", "H": "HIGH"}
-#: Counts per half step (the rig's own resolution, the unit's power-up mode) in each step mode.
-#: Auto microsteps (eighth steps) where it can: it counts as eighth step.
-COUNTS_PER_HALF_STEP = {"F": 0.5, "H": 1.0, "Q": 2.0, "E": 4.0, "A": 4.0}
 _MODE_WORD = {"F": "FULL", "H": "HALF", "Q": "QUARTER", "E": "EIGHTH", "A": "AUTO"}
 
 

@@ -17,7 +17,7 @@ from calibration.errors import ConfigError, reject_unknown_keys
 from calibration.model import HeadModel
 from calibration.transforms import T_from_rotvec_t
 from drivers.pelco_d.options import Behaviour, unit_behaviour
-from drivers.tomlfile import load_toml
+from drivers.tomlfile import load_toml, number_at as _num
 from drivers.unit import check_option_keys
 
 PROTOCOLS = ("flir-ptu", "pelco-d", "visca")
@@ -144,24 +144,6 @@ def rig_from_mapping(data: dict) -> Rig:
 
 
 # -- tables -------------------------------------------------------------------------------
-
-def _num(table, key, where, default=None, *, positive=False, nonneg=False, integer=False):
-    full = f"{where}.{key}"
-    if key not in table:
-        if default is None:
-            raise ConfigError(f"missing key '{full}'", full)
-        return default
-    v = table[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(f"{full} must be a number, not {v!r}", full)
-    if integer and (not isinstance(v, int) and not float(v).is_integer()):
-        raise ConfigError(f"{full} must be a whole number, not {v!r}", full)
-    if positive and v <= 0:
-        raise ConfigError(f"{full} must be positive, not {v!r}", full)
-    if nonneg and v < 0:
-        raise ConfigError(f"{full} must not be negative, not {v!r}", full)
-    return int(v) if integer else float(v)
-
 
 def _camera(t: dict) -> CameraRig:
     reject_unknown_keys(t, _CAMERA_KEYS, "camera")

@@ -22,6 +22,7 @@ import numpy as np
 
 from calibration.errors import ConfigError, reject_unknown_keys
 from calibration.model import project_cam
+from drivers.tomlfile import number_at
 
 #: grey levels of the printed marker and its white square (the board's: camera.BLACK, camera.WHITE)
 INK, PAPER = 25, 230
@@ -81,21 +82,6 @@ def _dictionary(name: str, where: str):
     return cv2.aruco.getPredefinedDictionary(value)
 
 
-def _number(t: dict, key: str, where: str, default=None, *, positive=False, nonneg=False) -> float:
-    if key not in t:
-        if default is None:
-            raise ConfigError(f"missing key '{where}.{key}'", f"{where}.{key}")
-        return float(default)
-    v = t[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(f"{where}.{key} must be a number, not {v!r}", f"{where}.{key}")
-    if positive and v <= 0:
-        raise ConfigError(f"{where}.{key} must be positive, not {v!r}", f"{where}.{key}")
-    if nonneg and v < 0:
-        raise ConfigError(f"{where}.{key} must not be negative, not {v!r}", f"{where}.{key}")
-    return float(v)
-
-
 def parse_targets(items, where: str = "scene.targets") -> tuple[Target, ...]:
     """Validate a list of target tables; every error names its key (``scene.targets[1].speed_m_s``)."""
     if not isinstance(items, list):
@@ -126,9 +112,9 @@ def parse_targets(items, where: str = "scene.targets") -> tuple[Target, ...]:
         if not isinstance(loop, bool):
             raise ConfigError(f"{w}.loop must be true or false, not {loop!r}", f"{w}.loop")
         out.append(Target(id=int(mid), path=tuple(tuple(float(x) for x in p) for p in path),
-                          speed_m_s=_number(t, "speed_m_s", w, 0.0, nonneg=True),
-                          size_m=_number(t, "size_m", w, 0.2, positive=True), dictionary=dictionary, loop=loop,
-                          start_s=_number(t, "start_s", w, 0.0, nonneg=True)))
+                          speed_m_s=number_at(t, "speed_m_s", w, 0.0, nonneg=True),
+                          size_m=number_at(t, "size_m", w, 0.2, positive=True), dictionary=dictionary, loop=loop,
+                          start_s=number_at(t, "start_s", w, 0.0, nonneg=True)))
     ids = [(x.dictionary, x.id) for x in out]
     for k in ids:
         if ids.count(k) > 1:

@@ -47,7 +47,7 @@ import time
 from calibration.errors import reject_unknown_keys
 
 from ..errors import CommandTimeout, ConfigError, LimitError, ProtocolError, UnavailableError, UnitError
-from ..unit import FrameLog, Health, Limits, PanTiltUnit, Resolution
+from ..unit import FrameLog, Health, Limits, PanTiltUnit, Resolution, parse_limits, whole_steps
 from . import codec as c
 from .wire import Wire
 
@@ -303,10 +303,7 @@ class ViscaUnit(PanTiltUnit):
 
     def _check_target(self, axis: str, value) -> int:
         lo, hi = getattr(self._limits, axis)
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
-            raise LimitError(f"{axis} must be a whole number of steps, not {value!r}", axis, value, (lo, hi))
-        if not float(value).is_integer():
-            raise LimitError(f"{axis} must be a whole number of steps, not {value!r}", axis, value, (lo, hi))
+        whole_steps(value, axis, axis, (lo, hi))
         if not lo <= value <= hi:
             raise LimitError(f"{axis} {value} steps is outside the limits [{lo}, {hi}]", axis, value, (lo, hi))
         return int(value)
@@ -495,20 +492,9 @@ class ViscaUnit(PanTiltUnit):
 
 
 def _limits_from(limits) -> Limits:
-    if limits is None:
-        return DEFAULT_LIMITS
-    if isinstance(limits, Limits):
-        return limits
-    if isinstance(limits, dict):
-        pan = limits.get("pan", DEFAULT_LIMITS.pan)
-        tilt = limits.get("tilt", DEFAULT_LIMITS.tilt)
-        out = []
-        for axis, v in (("pan", pan), ("tilt", tilt)):
-            if not (len(v) == 2 and all(isinstance(x, int) and not isinstance(x, bool) for x in v) and v[0] < v[1]):
-                raise ConfigError(f"limits.{axis} must be two whole counts [min, max], not {v!r}", f"limits.{axis}")
-            if not (-0x8000 <= v[0] and v[1] <= 0x7FFF):
-                raise ConfigError(f"limits.{axis} {list(v)} is beyond VISCA's signed 16-bit positions",
-                                  f"limits.{axis}")
-            out.append((int(v[0]), int(v[1])))
-        return Limits(pan=out[0], tilt=out[1])
-    raise ConfigError(f"limits must be a table of pan and tilt [min, max], not {limits!r}", "limits")
+    lim = parse_limits(limits, DEFAULT_LIMITS)
+    for axis in ("pan", "tilt"):
+        lo, hi = getattr(lim, axis)
+        if not (-0x8000 <= lo and hi <= 0x7FFF):
+            raise ConfigError(f"limits.{axis} {[lo, hi]} is beyond VISCA's signed 16-bit positions", f"limits.{axis}")
+    return lim
