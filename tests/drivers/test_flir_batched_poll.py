@@ -26,19 +26,23 @@ SPEEDS = {"pan": 1500, "tilt": 1700}
 
 
 @pytest.fixture(scope="module")
-def ptu():
+def sim():
     from drivers.sim.simulator import Simulator
-    rig = build_rig("flir-ptu")
-    sim = Simulator(rig, seed=0)
-    host, port = sim.start_tcp("127.0.0.1", 0)
+    sim = Simulator(build_rig("flir-ptu"), seed=0)
+    yield sim
+    sim.close()
+
+
+@pytest.fixture(scope="module")
+def ptu(sim):
     sim.head.pan.set_position(PAN)
     sim.head.tilt.set_position(TILT)
-    unit = FlirPtuUnit(Transport(f"socket://{host}:{port}", baudrate=rig.head.baudrate, timeout=0.5))
+    host, port = sim.start_tcp("127.0.0.1", 0)
+    unit = FlirPtuUnit(Transport(f"socket://{host}:{port}", baudrate=sim.rig.head.baudrate, timeout=0.5))
     unit.open()
     unit.set_speed(**SPEEDS)
     yield unit
     unit.close()
-    sim.close()
 
 
 def _sent_since(unit, t0: float) -> list[bytes]:
@@ -99,3 +103,27 @@ def test_halts_and_other_queries_in_the_middle_of_rounds_never_take_a_reply_out_
     assert after.timeouts == before.timeouts and after.errors == before.errors
     # though halts came into a round and the replies it still owed were skipped, by count
     assert after.extra["owed_skipped"] > before.extra["owed_skipped"]
+
+
+def test_a_round_that_loses_a_reply_is_read_again_query_by_query(ptu, sim):
+    # (last in the module: the lost reply makes the line suspect, so reads are confirmed for a while)
+    link = sim.links[-1]
+    real = link.write
+    replies = []
+
+    def lose_the_second(data):
+        if data.startswith(b"*") and len(replies) < 2:
+            replies.append(data)
+            if len(replies) == 2:
+                return                                    # TO's reply never reaches the host
+        real(data)
+    before = ptu.health().extra
+    link.write = lose_the_second
+    try:
+        assert ptu.motion() == (False, (PAN, TILT))
+    finally:
+        link.write = real
+    after = ptu.health().extra
+    assert after["batch_fallbacks"] == before["batch_fallbacks"] + 1 and after["batching"]
+    assert after["confirming"]                            # read one by one, each confirmed
+    assert ptu.position() == (PAN, TILT) and ptu.targets() == (PAN, TILT)
