@@ -8,7 +8,9 @@ What this driver does about the complaints collected in
   reply as if echo and verbose could still be on (:func:`codec.decode`);
 - one command on the wire at a time (``Transport.exchange``), input flushed
   before each, a deadline per command (``CommandTimeout`` naming it), banners
-  and garbage skipped;
+  and garbage skipped; except a round of reads (the poll's ``PO TO PP TP``),
+  written at once and answered in order, replies kept in step when a halt
+  comes in the middle of it (``queries.py``, ``link.py``);
 - the unit's unsolicited codes (``!P``/``!T`` limit hit, ``!D`` cable, ``#``/``$``
   triggers) are picked out wherever they land (between replies, in the bytes a
   flush discards, in the middle of a reply line) and kept as :class:`~drivers.unit.Notice`
