@@ -80,6 +80,9 @@ class _Handler(BaseHTTPRequestHandler):
     server: CameraServer
     protocol_version = "HTTP/1.1"
     server_version = "pantilt-sim-camera/1"
+    # headers and body leave in two writes: with Nagle the body's last segment waits for the client's
+    # delayed ACK of the headers, 40 ms added to every snapshot on loopback
+    disable_nagle_algorithm = True
 
     def do_GET(self):  # noqa: N802 (http.server's name)
         path = urlsplit(self.path).path

@@ -140,3 +140,26 @@ def test_concurrent_clients_and_shutdown_frees_the_port(served):
     s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     s.bind((host, port))
     s.close()
+
+
+def test_a_snapshot_costs_its_render_not_a_delayed_ack():
+    """The HTTP answer adds little to the render it carries: headers and body leave in two writes,
+    and with Nagle's algorithm a body within one segment (a small camera's PNG) waited for the
+    client's delayed ACK of the headers: 40 ms on loopback, each time, half of every frame's
+    exposure-to-image time in the RTSP benchmark."""
+    data = tomllib.loads((RIGS / "ptu-d46.toml").read_text())
+    data["camera"].update(width=320, height=240, K=[[275.0, 0, 161.0], [0, 275.0, 119.5], [0, 0, 1]])
+    rig = rig_from_mapping(data)
+    server = serve_camera(Renderer(rig), SimHead(rig.head), "127.0.0.1", 0)
+    host, port = server.server_address[:2]
+    try:
+        with httpx.Client(base_url=f"http://{host}:{port}", timeout=10) as client:
+            client.get("/snapshot.png")   # the connection is open and warm
+            overheads = []
+            for _ in range(7):
+                t0 = time.perf_counter()
+                r = client.get("/snapshot.png")
+                overheads.append(time.perf_counter() - t0 - float(r.headers["x-render-seconds"]))
+    finally:
+        server.shutdown()
+    assert sorted(overheads)[3] < 0.02, [round(x * 1000, 1) for x in overheads]
