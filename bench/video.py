@@ -5,8 +5,9 @@ time its exposure began (``time.monotonic()`` just before the simulator renders 
 white blocks along the top); the service (REST + the RTSP door) on loopback. Clients decode frames
 and read the time back off the picture:
 
-- RTSP: PyAV (FFmpeg's RTSP client, what NVRs run) over TCP interleaved, low-delay flags, decoding
-  H.264; FFmpeg's H.264 parser holds each frame until the next begins, one frame interval;
+- RTSP: PyAV (FFmpeg's RTSP client, what NVRs run) over TCP interleaved, decoding H.264, once with
+  FFmpeg's defaults and once with the low-delay flags NVRs set for live view (``-fflags nobuffer
+  -flags low_delay``); FFmpeg's H.264 parser holds each frame until the next begins, one frame interval;
 - RTSP on the marker bit: a minimal client here that hands each frame to libavcodec when its
   last RTP packet (marker bit) arrives: the server's and the decoder's share without that hold;
 - MJPEG: ``GET /api/v1/heads/{id}/stream.mjpeg`` read part by part and decoded with OpenCV.
@@ -36,18 +37,32 @@ sys.path.insert(0, str(ROOT))
 
 from tests.rtsp.conftest import StampedCamera, read_stamp  # noqa: E402
 
-def rtsp_latencies(url: str, seconds: float) -> list[float]:
+WARMUP_S = 2.0
+
+
+def steady(samples: list[tuple[float, float]]) -> list[float]:
+    """The latencies of the frames decoded ``WARMUP_S`` after the first: FFmpeg's stream probing (its
+    defaults: up to 5 s) holds the first second of frames and hands them out late, all at once."""
+    if not samples:
+        return []
+    start = samples[0][0] + WARMUP_S
+    return [lat for t, lat in samples if t >= start]
+
+
+LOW_DELAY = {"fflags": "nobuffer", "flags": "low_delay"}   # what NVRs set for live view (Frigate, go2rtc's ffmpeg)
+
+
+def rtsp_latencies(url: str, seconds: float, options: dict) -> list[float]:
     import av
     out = []
-    end = time.monotonic() + seconds
-    with av.open(url, options={"rtsp_transport": "tcp", "fflags": "nobuffer", "flags": "low_delay",
-                               "analyzeduration": "0", "probesize": "32768"}, timeout=20) as c:
+    end = time.monotonic() + seconds + WARMUP_S
+    with av.open(url, options={"rtsp_transport": "tcp", **options}, timeout=20) as c:
         for frame in c.decode(video=0):
             img = frame.to_ndarray(format="gray")
-            out.append(time.monotonic() - read_stamp(img))
+            out.append((time.monotonic(), time.monotonic() - read_stamp(img)))
             if time.monotonic() > end:
                 break
-    return out[3:]   # the first frames include the connection's setup
+    return steady(out)
 
 
 def _rtsp_request(sock, reader, method, url, cseq, auth=None, extra=""):
@@ -98,7 +113,7 @@ def marker_latencies(url: str, user: str, password: str, seconds: float) -> list
     out, nals, fu = [], [], b""
     start = b"\x00\x00\x00\x01"
     first = b"".join(start + p for p in params)
-    end = time.monotonic() + seconds
+    end = time.monotonic() + seconds + WARMUP_S
     while time.monotonic() < end:
         if reader.read(1) != b"$":
             continue
@@ -120,16 +135,16 @@ def marker_latencies(url: str, user: str, password: str, seconds: float) -> list
             data = first + b"".join(start + n for n in nals)
             first, nals = b"", []
             for frame in codec.decode(av.Packet(data)):
-                out.append(time.monotonic() - read_stamp(frame.to_ndarray(format="gray")))
+                out.append((time.monotonic(), time.monotonic() - read_stamp(frame.to_ndarray(format="gray"))))
     sock.close()
-    return out[3:]
+    return steady(out)
 
 
 def mjpeg_latencies(url: str, token: str, seconds: float) -> list[float]:
     import cv2
     import httpx
     out, buf = [], b""
-    end = time.monotonic() + seconds
+    end = time.monotonic() + seconds + WARMUP_S
     with httpx.stream("GET", url, headers={"Authorization": f"Bearer {token}"}, timeout=20) as r:
         for chunk in r.iter_raw():
             buf += chunk
@@ -140,10 +155,10 @@ def mjpeg_latencies(url: str, token: str, seconds: float) -> list[float]:
                     break
                 jpeg, buf = buf[a:b + 2], buf[b + 2:]
                 img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
-                out.append(time.monotonic() - read_stamp(img))
+                out.append((time.monotonic(), time.monotonic() - read_stamp(img)))
             if time.monotonic() > end:
                 break
-    return out[3:]
+    return steady(out)
 
 
 def thread_cpu(native_ids) -> float:
@@ -225,12 +240,13 @@ def main() -> int:
         url = door.url(head).replace("rtsp://", "rtsp://nvr:nvr-bench-pw@")
         try:
             print(f"camera {w}x{h}, {args.seconds:g} s per measurement, loopback, one process")
-            for name, lat in (("RTSP (PyAV, TCP)", rtsp_latencies(url, args.seconds)),
+            for name, lat in (("RTSP (FFmpeg, default)", rtsp_latencies(url, args.seconds, {})),
+                              ("RTSP (FFmpeg, low-delay)", rtsp_latencies(url, args.seconds, LOW_DELAY)),
                               ("RTSP (on marker bit)", marker_latencies(url, "nvr", "nvr-bench-pw", args.seconds)),
                               ("MJPEG (HTTP)", mjpeg_latencies(f"{live.url}/api/v1/heads/{head}/stream.mjpeg",
                                                                token, args.seconds))):
                 ms = sorted(x * 1000 for x in lat)
-                print(f"  glass-to-glass {name:20s} median {statistics.median(ms):6.1f} ms   "
+                print(f"  glass-to-glass {name:24s} median {statistics.median(ms):6.1f} ms   "
                       f"90th pct {ms[int(len(ms) * 0.9)]:6.1f} ms   max {ms[-1]:6.1f} ms   [{len(ms)} frames]")
             rend = sorted(x * 1000 for x in StampedCamera.renders[5:])
             print(f"  of which the simulator's render and fetch (exposure -> image in hand): median "

@@ -1,7 +1,7 @@
 """One H.264 encoder per head, shared by every RTSP client of that head.
 
 :class:`HeadEncoder` watches the head's one camera reader (``camera_feed.CameraFeed``) while anyone
-plays the stream, encodes each frame once (PyAV's libx264: ``ultrafast``/``zerolatency``, baseline
+plays the stream, encodes and packetises each frame once (PyAV's libx264: ``ultrafast``/``zerolatency``, baseline
 profile, no B-frames, so a frame leaves the encoder as it goes in), and hands the same access unit
 to every subscriber. A keyframe (IDR, with the parameter sets before it) comes every ``keyframe_s``
 seconds of frame time, and at once when a client joins, so nobody waits a GOP for a picture.
@@ -24,7 +24,7 @@ import numpy as np
 
 from drivers.errors import UnavailableError
 
-from .rtp import CLOCK_HZ, nal_type, split_annexb
+from .rtp import CLOCK_HZ, nal_type, payloads, split_annexb
 
 log = logging.getLogger("pantilt.rtsp")
 
@@ -36,10 +36,12 @@ SPS, PPS, IDR = 7, 8, 5
 
 @dataclass(frozen=True)
 class AccessUnit:
-    """One encoded frame: its NAL units, whether it starts a GOP, and when its exposure began."""
+    """One encoded frame: its NAL units, whether it starts a GOP, and when its exposure began; its RTP
+    payloads, cut once for every session."""
     nals: tuple[bytes, ...]
     keyframe: bool
     started: float
+    payloads: tuple[bytes, ...] = ()
 
     @property
     def rtp_time(self) -> int:
@@ -216,4 +218,4 @@ class HeadEncoder:
                 info = StreamInfo(w2, h2, sps, pps)
                 if info != self.info:
                     self.info = info
-        return AccessUnit(nals, key, frame.started)
+        return AccessUnit(nals, key, frame.started, payloads(nals))

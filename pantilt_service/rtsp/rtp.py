@@ -3,6 +3,16 @@
 Packetisation mode 1 without aggregation: a NAL unit that fits the payload size goes as it is
 (single NAL unit packet), a larger one as FU-A fragments. The marker bit is set on the last packet
 of an access unit (one frame), where a decoder may show it.
+
+FFmpeg's RTSP client (NVRs, Frigate, Home Assistant, ffplay) ignores the marker bit: its H.264
+parser finds a frame's end where the next access unit begins, so a frame waits there one frame
+interval for the next. Ending each unit with the next one's access unit delimiter, sent early, takes
+that wait away (measured: 102 -> 70 ms glass-to-glass), but FFmpeg then stamps every frame with the
+time of the packet that carried its first byte, the previous frame's: its timestamps lag by a
+frame. Exact timestamps were kept (docs/video.md).
+
+The payloads are cut once per frame (:func:`payloads`, on the encoder's thread) and shared by every
+session; a session only puts its own 12-byte header (:func:`header`) before each.
 """
 
 from __future__ import annotations
@@ -39,7 +49,7 @@ def nal_type(nal: bytes) -> int:
     return nal[0] & 0x1F
 
 
-def payloads(nals: list[bytes], max_payload: int = MAX_PAYLOAD) -> list[bytes]:
+def payloads(nals, max_payload: int = MAX_PAYLOAD) -> tuple[bytes, ...]:
     """RTP payloads for one access unit's NAL units, in order."""
     out = []
     for nal in nals:
@@ -53,13 +63,20 @@ def payloads(nals: list[bytes], max_payload: int = MAX_PAYLOAD) -> list[bytes]:
             start, end = pos == 0, pos + step >= len(body)
             header = (0x80 if start else 0) | (0x40 if end else 0) | kind
             out.append(bytes((indicator, header)) + body[pos:pos + step])
-    return out
+    return tuple(out)
+
+
+def header(*, seq: int, timestamp: int, ssrc: int, marker: bool) -> bytes:
+    """An RTP header: version 2, no padding, extension or CSRCs."""
+    return _HEADER.pack(0x80, (0x80 if marker else 0) | PAYLOAD_TYPE, seq & 0xFFFF, timestamp & 0xFFFFFFFF, ssrc)
 
 
 def packet(payload: bytes, *, seq: int, timestamp: int, ssrc: int, marker: bool) -> bytes:
-    """An RTP packet: version 2, no padding, extension or CSRCs."""
-    return struct.pack("!BBHII", 0x80, (0x80 if marker else 0) | PAYLOAD_TYPE, seq & 0xFFFF,
-                       timestamp & 0xFFFFFFFF, ssrc) + payload
+    return header(seq=seq, timestamp=timestamp, ssrc=ssrc, marker=marker) + payload
+
+
+_HEADER = struct.Struct("!BBHII")
+HEADER_BYTES = _HEADER.size
 
 
 def sender_report(*, ssrc: int, ntp_s: float, timestamp: int, packets: int, octets: int) -> bytes:

@@ -68,25 +68,37 @@ class Session:
                 return
             self._waiting_key = False
         ts = (self.offset + au.rtp_time) & 0xFFFFFFFF
-        payloads = rtp.payloads(list(au.nals))
-        for i, payload in enumerate(payloads):
-            pkt = rtp.packet(payload, seq=self.seq, timestamp=ts, ssrc=self.ssrc, marker=i == len(payloads) - 1)
+        last = len(au.payloads) - 1
+        tcp = self.transport.tcp
+        if tcp and self.writer.transport.is_closing():   # gone meanwhile: the frame goes nowhere
+            return
+        out = []
+        for i, payload in enumerate(au.payloads):
+            head = rtp.header(seq=self.seq, timestamp=ts, ssrc=self.ssrc, marker=i == last)
             self.seq = (self.seq + 1) & 0xFFFF
-            self._send(0, pkt)
-            self.packets += 1
+            if tcp:
+                out += (self._interleaved(0, rtp.HEADER_BYTES + len(payload)), head, payload)
+            else:
+                self.udp[0].sendto(head + payload, (self.peer_ip, self.transport.client_ports[0]))
             self.octets += len(payload)
+        self.packets += len(au.payloads)
+        if tcp:
+            self.writer.writelines(out)   # one write for the frame's packets
         now = time.monotonic()
         if now - self._last_sr >= SR_EVERY_S:
             self._last_sr = now
             self._send(1, rtp.sender_report(ssrc=self.ssrc, ntp_s=time.time() - (now - au.started),
                                             timestamp=ts, packets=self.packets, octets=self.octets))
 
+    def _interleaved(self, which: int, length: int) -> bytes:
+        """The 4 bytes before a packet interleaved on the RTSP connection (RFC 2326 10.12)."""
+        return b"$" + bytes((self.transport.interleaved[which],)) + length.to_bytes(2, "big")
+
     def _send(self, which: int, data: bytes) -> None:
         if self.transport.tcp:
-            if self.writer.transport.is_closing():   # gone in the middle of a frame: the rest goes nowhere
+            if self.writer.transport.is_closing():
                 return
-            channel = self.transport.interleaved[which]
-            self.writer.write(b"$" + bytes((channel,)) + len(data).to_bytes(2, "big") + data)
+            self.writer.write(self._interleaved(which, len(data)) + data)
         else:
             port = self.transport.client_ports[which]
             self.udp[which].sendto(data, (self.peer_ip, port))
