@@ -50,6 +50,7 @@ TIMING_MODULES = {
     "tests.onvif.test_client",
     "tests.onvif.test_discovery",
     "tests.onvif.test_edge",
+    "tests.onvif.test_events",           # a pull waits its Timeout, a subscription's life bounds it
     "tests.onvif.test_fuzz",
     "tests.onvif.test_loop",
     "tests.service.test_api",

@@ -17,7 +17,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from lxml import etree
 from starlette.applications import Starlette
@@ -37,6 +37,7 @@ from ..edge.connections import over_limit
 from ..edge.hosts import is_loopback_peer
 from ..edge.error_table import wire
 from . import device as device_ops
+from . import events as events_ops
 from . import media as media_ops
 from . import ptz as ptz_ops
 from .faults import SoapFault, fault_for, fault_of_kind
@@ -48,7 +49,7 @@ log = logging.getLogger("pantilt.onvif")
 CONTENT_TYPE = "application/soap+xml; charset=utf-8"
 PRE_AUTH = {(NS["tds"], "GetSystemDateAndTime"), (NS["tds"], "GetServices"), (NS["tds"], "GetCapabilities"),
             (NS["tds"], "GetServiceCapabilities"), (NS["trt"], "GetServiceCapabilities"),
-            (NS["tptz"], "GetServiceCapabilities")}
+            (NS["tptz"], "GetServiceCapabilities"), (NS["tev"], "GetServiceCapabilities")}
 # answered before its nonce is claimed in the store: a halt waits for no disk (a replay only halts again)
 HALT_FIRST = {(NS["tptz"], "Stop")}
 LOCAL = Principal("admin", "onvif:local")
@@ -65,6 +66,7 @@ class Device:
     stream_uri: str | None = None      # a template with {id}, instead of the head's MJPEG stream
     stream_encoding: str = "JPEG"
     rtsp: object | None = None         # the RTSP door's config (port: where it listens), when it runs
+    pullpoints: events_ops.PullPoints = field(default_factory=events_ops.PullPoints)   # the event subscriptions
 
     def base(self, host_header: str | None, port: int | None = None) -> str:
         """``http://HOST:PORT`` as the client reached us (its Host header), else our listen address."""
@@ -83,10 +85,12 @@ class Device:
 class Call:
     """One SOAP call as a handler sees it."""
 
-    def __init__(self, control, device: Device, env: Envelope, who: Principal | None, host_header: str | None):
+    def __init__(self, control, device: Device, env: Envelope, who: Principal | None, host_header: str | None,
+                 path: str | None = None):
         self.control, self.device, self.env, self.who = control, device, env, who
         self.op = env.operation
         self.host_header = host_header
+        self.path = path               # where the request was sent (an event subscription's own address)
         message_id = env.header_block(NS["wsa"], "MessageID")
         rid = (message_id.text or "").strip()[:128] if message_id is not None else None
         # a client retrying the same WS-Addressing message gets Duplicate, not a second move
@@ -129,7 +133,7 @@ class Call:
             raise fault_for(e, limit=limit, not_found=not_found) from None
 
 
-OPERATIONS = {**device_ops.OPERATIONS, **media_ops.OPERATIONS, **ptz_ops.OPERATIONS}
+OPERATIONS = {**device_ops.OPERATIONS, **media_ops.OPERATIONS, **ptz_ops.OPERATIONS, **events_ops.OPERATIONS}
 
 
 def _soap(body: etree._Element | None, status: int = 200, headers=()) -> Response:
@@ -229,7 +233,7 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
                                 kind="unavailable")
             entry = OPERATIONS.get(key)
             if entry is None:
-                known = key[0] in (NS["tds"], NS["trt"], NS["tptz"])
+                known = key[0] in (NS["tds"], NS["trt"], NS["tptz"], NS["tev"], NS["wsnt"])
                 raise SoapFault(f"optional action not implemented: {env.name}" if known else
                                 f"unknown operation {{{key[0][:100]}}}{key[1][:64]}",
                                 code="Receiver" if known else "Sender",
@@ -244,7 +248,7 @@ def create_onvif_app(control, device: Device, users: list[User] | None = None, *
             else:
                 token = auth.verify(env)
                 who = by_digest(request) if token is None else token.principal
-            call = Call(control, device, env, who, request.headers.get("host"))
+            call = Call(control, device, env, who, request.headers.get("host"), request.url.path)
             if key not in PRE_AUTH:
                 call.require(role or "viewer")   # commands: the core's role for the command, in Call.run
             after = None

@@ -1,14 +1,14 @@
 """The device service (``/onvif/device_service``): who this device is, what it offers, its clock.
 
-Read-only: nothing here reaches a head. The media and PTZ services it advertises are
-served by the same app at ``/onvif/media_service`` and ``/onvif/ptz_service``.
+Read-only: nothing here reaches a head. The media, PTZ and event services it advertises are
+served by the same app at ``/onvif/media_service``, ``/onvif/ptz_service`` and ``/onvif/events_service``.
 """
 
 from __future__ import annotations
 
 from datetime import datetime, timezone
 
-from . import media, ptz
+from . import events, media, ptz
 from .faults import SoapFault
 from .soap import NS, el
 
@@ -22,7 +22,7 @@ STREAMING_SCOPES = ["onvif://www.onvif.org/type/video_encoder", "onvif://www.onv
 def scopes(rtsp: bool) -> list[str]:
     """What the device says it is (GetScopes, WS-Discovery): streaming only when it streams RTSP."""
     return (STREAMING_SCOPES + SCOPES) if rtsp else list(SCOPES)
-SERVICES = {"device": NS["tds"], "media": NS["trt"], "ptz": NS["tptz"]}
+SERVICES = {"device": NS["tds"], "media": NS["trt"], "ptz": NS["tptz"], "events": NS["tev"]}
 
 
 def firmware_version() -> str:
@@ -77,7 +77,7 @@ def _categories(call) -> set[str]:
     unknown = cats - {"All", "Device", "Media", "PTZ", "Analytics", "Events", "Imaging"}
     if unknown:
         raise SoapFault(f"unknown capability category {sorted(unknown)[0][:32]!r}", subcodes=("ter:InvalidArgVal",))
-    if "All" not in cats and not cats & {"Device", "Media", "PTZ"}:
+    if "All" not in cats and not cats & {"Device", "Media", "PTZ", "Events"}:
         raise SoapFault(f"this device has no {', '.join(sorted(cats))} service",
                         code="Receiver", subcodes=("ter:ActionNotSupported", "ter:NoSuchService"), http_status=400)
     return cats
@@ -98,6 +98,11 @@ async def get_capabilities(call):
             el("tt:Security", *(el(f"tt:{k}", text=False) for k in (
                 "TLS1.1", "TLS1.2", "OnboardKeyGeneration", "AccessPolicyConfig", "X.509Token", "SAMLToken",
                 "KerberosToken", "RELToken")))))
+    # in the schema's order (tt:Capabilities: Analytics, Device, Events, Imaging, Media, PTZ)
+    if cats & {"All", "Events"}:
+        caps.append(el("tt:Events", el("tt:XAddr", text=xaddr(call, "events")),
+                       el("tt:WSSubscriptionPolicySupport", text=False), el("tt:WSPullPointSupport", text=True),
+                       el("tt:WSPausableSubscriptionManagerInterfaceSupport", text=False)))
     if cats & {"All", "Media"}:
         rtsp = call.device.rtsp is not None
         caps.append(el("tt:Media", el("tt:XAddr", text=xaddr(call, "media")),
@@ -129,12 +134,12 @@ async def get_service_capabilities(call):
 async def get_services(call):
     include = (call.op.findtext(f"{{{NS['tds']}}}IncludeCapability") or "false").strip().lower() in ("true", "1")
     caps = {"device": device_service_capabilities, "media": media.service_capabilities,
-            "ptz": ptz.service_capabilities}
+            "ptz": ptz.service_capabilities, "events": events.service_capabilities}
     out = el("tds:GetServicesResponse")
     for name, ns in SERVICES.items():
         s = el("tds:Service", el("tds:Namespace", text=ns), el("tds:XAddr", text=xaddr(call, name)))
         if include:
-            s.append(el("tds:Capabilities", caps[name](call.device) if name == "media" else caps[name]()))
+            s.append(el("tds:Capabilities", caps[name](call.device) if name in ("media", "events") else caps[name]()))
         s.append(el("tds:Version", *_version()))
         out.append(s)
     return out

@@ -34,6 +34,11 @@ NS = {
     "wsu": "http://docs.oasis-open.org/wss/2004/01/oasis-200401-wss-wssecurity-utility-1.0.xsd",
     "wsa": "http://www.w3.org/2005/08/addressing",
     "pt": "urn:pantilt:onvif",
+    "tev": "http://www.onvif.org/ver10/events/wsdl",
+    "wsnt": "http://docs.oasis-open.org/wsn/b-2",
+    "wstop": "http://docs.oasis-open.org/wsn/t-1",
+    "tns1": "http://www.onvif.org/ver10/topics",
+    "wsrf-rw": "http://docs.oasis-open.org/wsrf/rw-2",
 }
 
 # header blocks this device acts on (or may safely ignore): a mustUnderstand one outside these is a fault
@@ -156,7 +161,8 @@ def _attr(v) -> str:
 
 def envelope(body: etree._Element | None, headers=()) -> bytes:
     """A SOAP 1.2 envelope around ``body`` (an operation's response element, or a Fault)."""
-    root = etree.Element(q("s", "Envelope"), nsmap={p: NS[p] for p in ("s", "tt", "tds", "trt", "tptz", "ter")})
+    root = etree.Element(q("s", "Envelope"), nsmap={p: NS[p] for p in ("s", "tt", "tds", "trt", "tptz", "ter", "tev", "wsnt", "tns1",
+                                                                 "wsrf-rw")})
     if headers:
         h = etree.SubElement(root, q("s", "Header"))
         for block in headers:
