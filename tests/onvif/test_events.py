@@ -194,3 +194,26 @@ def test_the_events_service_answers_http_digest_and_asks_for_it(device):
     assert r.status_code == 401 and r.headers["www-authenticate"].startswith("Digest")
     r = httpx.post(url, content=body, headers=headers, auth=httpx.DigestAuth(VIEWER, VIEWER_PASSWORD), timeout=10)
     assert r.status_code == 200 and b"TopicSet" in r.content
+
+
+@pytest.mark.parametrize("where,body,named", [
+    ("create", "<tev:InitialTerminationTime>soon</tev:InitialTerminationTime>", "InitialTerminationTime"),
+    ("create", "<tev:InitialTerminationTime>2001-01-01T00:00:00Z</tev:InitialTerminationTime>", "not in the future"),
+    ("pull", "<tev:Timeout>ten</tev:Timeout><tev:MessageLimit>5</tev:MessageLimit>", "Timeout"),
+    ("pull", "<tev:Timeout>PT1S</tev:Timeout><tev:MessageLimit>many</tev:MessageLimit>", "MessageLimit"),
+    ("pull", "<tev:Timeout>PT1S</tev:Timeout>", "MessageLimit"),
+    ("service", "<tev:Timeout>PT1S</tev:Timeout><tev:MessageLimit>5</tev:MessageLimit>", "subscription's own address"),
+])
+def test_bad_requests_are_faults_naming_what_is_wrong(device, where, body, named):
+    reason = ".//{http://www.w3.org/2003/05/soap-envelope}Text"
+    if where == "create":
+        status, root, _ = create(device, body)
+    else:
+        status, root, addr = create(device)
+        try:
+            pull = f"<tev:PullMessages {WRAP}>{body}</tev:PullMessages>"
+            status, root = (at(device, addr, pull) if where == "pull"
+                            else device.soap(pull, path="events_service"))
+        finally:
+            at(device, addr, f"<wsnt:Unsubscribe {WRAP}/>")
+    assert status == 400 and named in root.findtext(reason), (status, etree.tostring(root))
