@@ -3,7 +3,7 @@
 ``CreatePullPointSubscription`` gives a subscription its own address
 (``/onvif/events_service/subscription/<id>``), where the client calls ``PullMessages`` (wait up to
 ``Timeout`` for messages, at most ``MessageLimit`` of them), ``Renew``, ``Unsubscribe`` and
-``SetSynchronizationPoint``. The messages are the core's event bus (``core.events``), the same events
+``SetSynchronizationPoint`` (the properties' values again). The messages are the core's event bus (``core.events``), the same events
 REST's SSE and MQTT carry, as topics of ``tns1:PTZController``:
 
 - ``Move/Started`` (``move_started``), ``Move/Completed`` (``move_completed``: arrived, stopped, limit,
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import secrets
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 
 from lxml import etree
@@ -83,6 +83,7 @@ class Subscription:
     expires: float                 # monotonic
     topics: frozenset[str] | None  # None: every topic
     cursor: int = 0                # the last bus event_id handed out (or passed over)
+    pending: list = field(default_factory=list)   # messages due before the bus's: the properties' values
 
 
 class PullPoints:
@@ -217,7 +218,9 @@ def _topic_el(tag: str, topic: str):
     return el(tag, text=f"tns1:{ROOT}/{topic}", Dialect=CONCRETE_SET)
 
 
-def notification(ev: dict) -> etree._Element | None:
+def notification(ev: dict, operation: str | None = None) -> etree._Element | None:
+    """The NotificationMessage of a bus event; ``operation``: a property's PropertyOperation other than
+    "Changed" ("Initialized": its value now, sent when a subscription starts or resynchronises)."""
     m = message_of(ev)
     if m is None:
         return None
@@ -226,7 +229,7 @@ def notification(ev: dict) -> etree._Element | None:
     stamp = ev.get("time") or xs_datetime(_utc())
     msg = el("tt:Message", el("tt:Source", el("tt:SimpleItem", Name="PTZConfigurationToken", Value=ev.get("head"))),
              el("tt:Data", *(el("tt:SimpleItem", Name=k, Value=v) for k, v in data.items() if v is not None)),
-             UtcTime=stamp, PropertyOperation="Changed" if prop else None)
+             UtcTime=stamp, PropertyOperation=(operation or "Changed") if prop else None)
     return el("wsnt:NotificationMessage", _topic_el("wsnt:Topic", topic), el("wsnt:Message", msg))
 
 
@@ -270,6 +273,20 @@ async def get_event_properties(call):
               el("tev:MessageContentSchemaLocation", text="http://www.onvif.org/onvif/ver10/schema/onvif.xsd"))
 
 
+def _initialized(call, topics) -> list:
+    """The properties' values now, as "Initialized" messages (ONVIF Core 9.2.2): each head's Link. A
+    track's state is sent when it changes only (no track is a state of no message)."""
+    if topics is not None and "Link" not in topics:
+        return []
+    out = []
+    for head in call.control.head_ids():
+        view = call.control.head_view(head)
+        ev = {"type": "link_up" if view["connected"] else "link_down", "head": head, "error": view.get("error"),
+              "time": xs_datetime(_utc())}
+        out.append(notification(ev, "Initialized"))
+    return out
+
+
 def _newest_event_id(call) -> int:
     with call.control.subscribe(last=1) as sub:
         return max((e.get("event_id", 0) for e in sub.backlog), default=0)
@@ -286,6 +303,7 @@ async def create_pull_point_subscription(call):
     topics = _topics(call.op)
     life = _termination(text_of(call.op, "tev:InitialTerminationTime"), "InitialTerminationTime")
     s = call.device.pullpoints.create(owner, life, topics, _newest_event_id(call))
+    s.pending = _initialized(call, topics)
     current, termination = _times(s, "wsnt")
     return el("tev:CreatePullPointSubscriptionResponse",
               el("tev:SubscriptionReference", el("wsa:Address", text=f"{call.base}{SUBSCRIPTION_PATH}{s.id}")),
@@ -320,6 +338,8 @@ async def pull_messages(call):
         if m is not None and (s.topics is None or m[0] in s.topics):
             out.append(notification(ev))
 
+    out += s.pending[:limit]
+    del s.pending[:limit]
     with call.control.subscribe(after=s.cursor) as bus:
         for ev in bus.backlog:
             if ev.get("type") != "gap" and len(out) < limit:
@@ -357,9 +377,9 @@ async def unsubscribe(call):
 
 
 async def set_synchronization_point(call):
-    """Answered: the topics' properties (Link, Tracking) are sent when they change; the next change of each
-    is its current value. Nothing here keeps a property's last value to resend."""
-    call.device.pullpoints.get(_subscription_id(call), _owner(call))
+    """The properties' values again, first in the next pull (Link per head, "Initialized")."""
+    s = call.device.pullpoints.get(_subscription_id(call), _owner(call))
+    s.pending = _initialized(call, s.topics)
     return el("tev:SetSynchronizationPointResponse")
 
 

@@ -35,7 +35,7 @@ def topics_of(messages) -> list[tuple[str, dict]]:
         msg = m.Message._value_1
         data = {i.Name: i.Value for i in (msg.Data.SimpleItem or [])}
         source = {i.Name: i.Value for i in (msg.Source.SimpleItem or [])}
-        out.append((topic, {**data, "source": source.get("PTZConfigurationToken")}))
+        out.append((topic, {**data, "source": source.get("PTZConfigurationToken"), "op": msg.PropertyOperation}))
     return out
 
 
@@ -63,6 +63,8 @@ def test_moves_and_a_halt_arrive_through_onvif_zeeps_pullpoint_manager(device):
             ptz = await cam.create_ptz_service()
             await ptz.AbsoluteMove({"ProfileToken": device.head, "Position": {"PanTilt": {"x": 0.1, "y": 0.05}}})
             seen = await pull_until(pullpoint, "Move/Completed")
+            # a property's value comes first, as it is now; then the changes
+            assert seen[0] == ("tns1:PTZController/Link", {"State": "up", "source": device.head, "op": "Initialized"})
             started = [d for t, d in seen if t == "tns1:PTZController/Move/Started"]
             assert started and started[0]["source"] == device.head and started[0]["Kind"] == "absolute"
             (done,) = [d for t, d in seen if t == "tns1:PTZController/Move/Completed"]
@@ -74,6 +76,10 @@ def test_moves_and_a_halt_arrive_through_onvif_zeeps_pullpoint_manager(device):
             seen = await pull_until(pullpoint, "Move/Aborted")
             (aborted,) = [d for t, d in seen if t.endswith("Move/Aborted")]
             assert aborted["Kind"] == "velocity" and aborted["source"] == device.head
+
+            await pullpoint.SetSynchronizationPoint()
+            r = await pullpoint.PullMessages({"Timeout": dt.timedelta(seconds=2), "MessageLimit": 5})
+            assert topics_of(r.NotificationMessage)[0][1]["op"] == "Initialized"
 
             empty = time.monotonic()
             r = await pullpoint.PullMessages({"Timeout": dt.timedelta(seconds=0.3), "MessageLimit": 5})
@@ -129,18 +135,16 @@ def test_subscriptions_are_bounded_expire_and_belong_to_their_account(device):
     from pantilt_service.onvif.events import MAX_SUBSCRIPTIONS, MAX_TERMINATION_S
     made = []
     try:
-        status, root, first = create(device, "<tev:InitialTerminationTime>PT0.5S</tev:InitialTerminationTime>")
+        status, root, first = create(device, "<tev:InitialTerminationTime>PT1.5S</tev:InitialTerminationTime>")
         assert status == 200, etree.tostring(root)
         made.append(first)
-        # another account may not pull it, renew it or end it
-        status, root = at(device, first, f'<tev:PullMessages {WRAP}><tev:Timeout>PT0S</tev:Timeout>'
-                                         '<tev:MessageLimit>1</tev:MessageLimit></tev:PullMessages>',
-                          VIEWER, VIEWER_PASSWORD)
-        assert status == 403 and "NotAuthorized" in fault_codes(root)
+        pull = (f'<tev:PullMessages {WRAP}><tev:Timeout>{{}}</tev:Timeout><tev:MessageLimit>5</tev:MessageLimit>'
+                '</tev:PullMessages>')
+        status, root = at(device, first, pull.format("PT0S"))     # the properties' values, at once
+        assert status == 200 and root.findtext(".//wsnt:Topic", namespaces=EVENTS_NS) == "tns1:PTZController/Link"
         # its life bounds a pull's wait, and then it is gone
         t0 = time.monotonic()
-        status, root = at(device, first, f'<tev:PullMessages {WRAP}><tev:Timeout>PT5S</tev:Timeout>'
-                                         '<tev:MessageLimit>1</tev:MessageLimit></tev:PullMessages>')
+        status, root = at(device, first, pull.format("PT5S"))
         assert status == 200 and time.monotonic() - t0 < 3
         status, root = at(device, first, f'<wsnt:Renew {WRAP}><wsnt:TerminationTime>PT60S</wsnt:TerminationTime>'
                                          '</wsnt:Renew>')
@@ -152,6 +156,10 @@ def test_subscriptions_are_bounded_expire_and_belong_to_their_account(device):
         granted = [dt.datetime.fromisoformat(root.findtext(f".//wsnt:{k}", namespaces=EVENTS_NS).replace("Z", "+00:00"))
                    for k in ("CurrentTime", "TerminationTime")]
         assert abs((granted[1] - granted[0]).total_seconds() - MAX_TERMINATION_S) <= 2
+        # another account may not pull it, renew it or end it
+        for op in (pull.format("PT0S"), f"<wsnt:Unsubscribe {WRAP}/>"):
+            status, root = at(device, addr, op, VIEWER, VIEWER_PASSWORD)
+            assert status == 403 and "NotAuthorized" in fault_codes(root)
         while len(made) < MAX_SUBSCRIPTIONS:
             status, root, addr = create(device)
             assert status == 200, etree.tostring(root)
