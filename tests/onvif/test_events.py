@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import datetime as dt
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
@@ -160,16 +161,16 @@ def test_subscriptions_are_bounded_expire_and_belong_to_their_account(device):
         for op in (pull.format("PT0S"), f"<wsnt:Unsubscribe {WRAP}/>"):
             status, root = at(device, addr, op, VIEWER, VIEWER_PASSWORD)
             assert status == 403 and "NotAuthorized" in fault_codes(root)
-        while len(made) < MAX_SUBSCRIPTIONS:
-            status, root, addr = create(device)
-            assert status == 200, etree.tostring(root)
-            made.append(addr)
+        with ThreadPoolExecutor(4) as pool:    # as NVRs would, side by side
+            for status, root, addr in pool.map(lambda _: create(device), range(MAX_SUBSCRIPTIONS - 1)):
+                assert status == 200, etree.tostring(root)
+                made.append(addr)
         status, root, _ = create(device)
         assert status == 503 and "MaxPullPoints" in fault_codes(root)
     finally:
-        for addr in made:
-            status, root = at(device, addr, f"<wsnt:Unsubscribe {WRAP}/>")
-            assert status == 200, etree.tostring(root)
+        with ThreadPoolExecutor(4) as pool:
+            for status, root in pool.map(lambda a: at(device, a, f"<wsnt:Unsubscribe {WRAP}/>"), made):
+                assert status == 200, etree.tostring(root)
     status, root, addr = create(device)       # room again once they are gone
     assert status == 200
     at(device, addr, f"<wsnt:Unsubscribe {WRAP}/>")
