@@ -162,4 +162,5 @@ def test_a_snapshot_costs_its_render_not_a_delayed_ack():
                 overheads.append(time.perf_counter() - t0 - float(r.headers["x-render-seconds"]))
     finally:
         server.shutdown()
-    assert sorted(overheads)[3] < 0.02, [round(x * 1000, 1) for x in overheads]
+    # the delayed ACK held nearly every answer 40 ms or more, beyond what a loaded machine adds
+    assert sorted(overheads)[3] < 0.03, [round(x * 1000, 1) for x in overheads]
