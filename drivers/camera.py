@@ -17,6 +17,7 @@ naming the source (with any password in the URL masked).
 
 from __future__ import annotations
 
+import math
 import re
 import threading
 import time
@@ -60,6 +61,39 @@ def as_image(img: np.ndarray | None, source: str) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
+class ExposedImage(np.ndarray):
+    """An image that says when it was exposed: ``exposed_at``, Unix seconds of its exposure's middle (a
+    camera's own stamp, e.g. the simulator's ``X-Exposure-Time``), or None. Arithmetic and views keep it;
+    OpenCV's results are plain arrays."""
+
+    exposed_at: float | None = None
+
+    def __array_finalize__(self, obj):
+        self.exposed_at = getattr(obj, "exposed_at", None)
+
+
+def with_exposure(img: np.ndarray, exposed_at: float | None) -> np.ndarray:
+    """``img`` stamped with its exposure (Unix s); unchanged when there is no stamp."""
+    if exposed_at is None:
+        return img
+    out = img.view(ExposedImage)
+    out.exposed_at = float(exposed_at)
+    return out
+
+
+def exposure_of(img) -> float | None:
+    """When ``img`` was exposed (Unix s, the middle of its exposure), if its camera said."""
+    return getattr(img, "exposed_at", None)
+
+
+def _exposure_header(value: str | None) -> float | None:
+    try:
+        t = float(value) if value else None
+    except ValueError:
+        return None
+    return t if t is not None and math.isfinite(t) and t > 0 else None
+
+
 class Camera(ABC):
     """A source of still images. ``snapshot()`` returns grey (H, W) or BGR (H, W, 3) uint8."""
 
@@ -83,7 +117,8 @@ class Camera(ABC):
 
 
 class HttpSnapshotCamera(Camera):
-    """One HTTP GET per snapshot, decoded with ``cv2.imdecode``."""
+    """One HTTP GET per snapshot, decoded with ``cv2.imdecode``; a reply's ``X-Exposure-Time`` header (Unix
+    seconds of the exposure's middle, as the simulator sends) stamps the image (:class:`ExposedImage`)."""
 
     def __init__(self, url: str, timeout: float = DEFAULT_TIMEOUT_S):
         import httpx
@@ -105,6 +140,7 @@ class HttpSnapshotCamera(Camera):
                         raise UnavailableError(f"camera {self.source} answered HTTP {resp.status_code} "
                                                f"{resp.reason_phrase}")
                     ctype = resp.headers.get("content-type", "")
+                    exposed_at = _exposure_header(resp.headers.get("x-exposure-time"))
                     if ctype.lower().startswith("multipart/"):
                         data = _first_jpeg(resp.iter_bytes(), self.source)
                     else:
@@ -117,7 +153,7 @@ class HttpSnapshotCamera(Camera):
         if img is None:
             raise UnavailableError(f"camera {self.source} sent {len(data)} bytes of {ctype or 'unknown type'} "
                                    f"that are not an image")
-        return as_image(img, self.source)
+        return with_exposure(as_image(img, self.source), exposed_at)
 
     def close(self) -> None:
         with self._lock:

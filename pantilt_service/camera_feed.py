@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from calibration.errors import CalibrationError, PanTiltError
+from drivers.camera import exposure_of
 from drivers.errors import UnavailableError
 
 log = logging.getLogger("pantilt.camera_feed")
@@ -41,7 +42,8 @@ FAILURE_BACKOFF_S = (0.2, 0.5, 1.0, 2.0)
 @dataclass(frozen=True)
 class Frame:
     """One camera image as JPEG, numbered in the order read; ``started``: when its read began (monotonic);
-    ``image``: the image as read (for the service's own detectors and the RTSP encoders: no JPEG round trip)."""
+    ``image``: the image as read (for the service's own detectors and the RTSP encoders: no JPEG round trip);
+    ``exposed``: the middle of its exposure (monotonic) when the camera stamped it, else None."""
 
     seq: int
     jpeg: bytes
@@ -49,6 +51,13 @@ class Frame:
     height: int
     started: float
     image: np.ndarray | None = field(default=None, repr=False, compare=False)
+    exposed: float | None = None
+
+    @property
+    def exposure(self) -> float:
+        """When the frame was exposed (monotonic): the camera's stamp, else the moment its read began (a
+        camera that doesn't say is taken to have no latency)."""
+        return self.started if self.exposed is None else self.exposed
 
 
 def encode_jpeg(img: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
@@ -208,7 +217,10 @@ class CameraFeed:
             started = last_start = time.monotonic()
             try:
                 img = self._grab()
-                outcome = Frame(0, encode_jpeg(img), int(img.shape[1]), int(img.shape[0]), started, img)
+                stamp = exposure_of(img)
+                exposed = None if stamp is None else time.monotonic() - (time.time() - stamp)
+                img = np.asarray(img)
+                outcome = Frame(0, encode_jpeg(img), int(img.shape[1]), int(img.shape[0]), started, img, exposed)
                 failures = 0
             except PanTiltError as e:
                 outcome = e
@@ -219,7 +231,8 @@ class CameraFeed:
                 self.reads += 1
                 if isinstance(outcome, Frame):
                     self._seq += 1
-                    outcome = Frame(self._seq, outcome.jpeg, outcome.width, outcome.height, started, outcome.image)
+                    outcome = Frame(self._seq, outcome.jpeg, outcome.width, outcome.height, started, outcome.image,
+                                    outcome.exposed)
                     self.latest = outcome
                     self._lock.notify_all()       # next_frame's waiters
                     seq = self._seq

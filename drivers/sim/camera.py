@@ -49,7 +49,7 @@ BLACK, WHITE, BACKGROUND = 25, 230, 128
 #: residual vibration after a move: amplitude (rad) at the end of the move and its frequency (Hz)
 JITTER_RAD = math.radians(0.03)
 JITTER_HZ = 23.0
-#: exposure time (s) used for motion blur while the head moves
+#: exposure time (s) of a rig that doesn't say (``camera.exposure_s``): the motion blur while the head moves
 EXPOSURE_S = 0.01
 
 _FAR = -1.0e4   # texture coordinate that is certainly outside the texture (remap's border value)
@@ -162,6 +162,7 @@ class Renderer:
         self.spec: BoardSpec = rig.board
         self.width, self.height = rig.camera.width, rig.camera.height
         self.noise, self.blur = float(rig.camera.noise), float(rig.camera.blur)
+        self.exposure_s = float(getattr(rig.camera, "exposure_s", EXPOSURE_S))
         self.settle_s = float(getattr(rig.head, "settle_s", 0.0))
         self.S = int(supersample)
         self.targets = None     # drivers.sim.targets.SceneTargets: moving markers, drawn at each frame's pose
@@ -320,17 +321,19 @@ class Renderer:
         return amp * math.cos(ph), 0.6 * amp * math.sin(ph + 0.7)
 
     def render_head(self, head, t: float | None = None, rng: np.random.Generator | None = None) -> np.ndarray:
-        """The image a live :class:`~drivers.sim.motion.SimHead` gives at time ``t`` (now by default).
+        """The image a live :class:`~drivers.sim.motion.SimHead` gives of an exposure whose middle is at
+        time ``t`` (now by default; a past moment too: the head remembers its recent motion).
 
-        Moving: the exact render at the instant, smeared along the image motion
-        over the exposure. Stopped for less than ``settle_s``: rendered with
+        Moving: the exact render at that instant, smeared along the image motion
+        over the exposure (``exposure_s``). Stopped for less than ``settle_s``: rendered with
         the residual vibration. Settled: the exact render.
         """
         t = head.clock() if t is None else t
         pan, tilt = head.angles(t)
         if head.moving(t):
             img = self._with_targets(self.render_clean(pan, tilt), pan, tilt, t)
-            img = self._motion_blur(img, head.angles(t - EXPOSURE_S / 2), head.angles(t + EXPOSURE_S / 2))
+            half = self.exposure_s / 2
+            img = self._motion_blur(img, head.angles(t - half), head.angles(t + half))
             return self._finish(img, rng)
         idle = head.idle_for(t) if hasattr(head, "idle_for") else float("inf")
         dp, dt = self.jitter(idle)

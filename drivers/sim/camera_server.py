@@ -1,10 +1,13 @@
 """The simulated camera over HTTP, as an IP camera serves snapshots.
 
-``GET /snapshot.png`` and ``GET /snapshot.jpg`` render the board at the
-head's pose at the instant of the request (with the settle and motion model
-of :meth:`drivers.sim.camera.Renderer.render_head`); ``GET /`` is a short
-text page. One render at a time: the renderer's buffers and the 2 cores are
-shared, and a real camera gives one frame at a time too.
+``GET /snapshot.png`` and ``GET /snapshot.jpg`` give the newest frame a camera with the rig's
+``camera.latency_s`` has to give: the one whose exposure's middle was that long before the request,
+rendered at the head's true pose then (the head remembers its recent motion; the settle and motion
+model of :meth:`drivers.sim.camera.Renderer.render_head`), so it is handed out at least the latency
+after its exposure (the render's own time comes on top, as a real camera's transfer does). Unless the
+rig's ``camera.stamps`` is false, the reply says when the frame was exposed: ``X-Exposure-Time``, Unix
+seconds of its exposure's middle. ``GET /`` is a short text page. One render at a time: the renderer's
+buffers and the 2 cores are shared, and a real camera gives one frame at a time too.
 
 A server started by a :class:`~drivers.sim.simulator.Simulator` also lets a
 test change the head's truth over HTTP (JSON in, JSON out, loopback only like
@@ -56,12 +59,19 @@ class CameraServer(ThreadingHTTPServer):
         return self
 
     def snapshot(self) -> np.ndarray:
-        """The grey image the camera sees now."""
+        """The grey image the camera hands out now (exposed ``latency_s`` ago)."""
+        return self.exposed_snapshot()[0]
+
+    def exposed_snapshot(self) -> tuple[np.ndarray, float]:
+        """(the image the camera hands out now, the Unix time of its exposure's middle)."""
         with self.render_lock:
+            cam = self.renderer.rig.camera
+            t_exposed = self.head.clock() - float(cam.latency_s)
+            wall_exposed = time.time() - (self.head.clock() - t_exposed)
             # the renderer's own (seeded) noise generator; renders are serialised, so one user at a time
-            img = self.renderer.render_head(self.head)
+            img = self.renderer.render_head(self.head, t_exposed)
             self.frames += 1
-            return img
+            return img, wall_exposed
 
     def shutdown(self) -> None:
         if self._thread is not None:
@@ -85,7 +95,7 @@ class _Handler(BaseHTTPRequestHandler):
         path = urlsplit(self.path).path
         if path in ("/snapshot.png", "/snapshot.jpg", "/snapshot.jpeg"):
             t0 = time.perf_counter()
-            img = self.server.snapshot()
+            img, exposed = self.server.exposed_snapshot()
             if path.endswith(".png"):
                 ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
                 ctype = "image/png"
@@ -94,8 +104,10 @@ class _Handler(BaseHTTPRequestHandler):
                 ctype = "image/jpeg"
             if not ok:
                 return self._send(500, b"could not encode the image\n", "text/plain")
-            self._send(200, buf.tobytes(), ctype,
-                       {"Cache-Control": "no-store", "X-Render-Seconds": f"{time.perf_counter() - t0:.3f}"})
+            headers = {"Cache-Control": "no-store", "X-Render-Seconds": f"{time.perf_counter() - t0:.3f}"}
+            if self.server.renderer.rig.camera.stamps:
+                headers["X-Exposure-Time"] = f"{exposed:.6f}"
+            self._send(200, buf.tobytes(), ctype, headers)
         elif path == "/sim/truth" and self.server.control is not None:
             self._json(200, self.server.control.truth())
         elif path in ("/", "/index.html"):

@@ -7,6 +7,8 @@ the camera reads the pose.
 
 from __future__ import annotations
 
+import collections
+import copy
 import math
 import threading
 import time
@@ -22,12 +24,33 @@ class GearedAxis(Axis):
     count, from above half the band over it. The output at a segment's start is kept, so within
     a segment (which reverses at most once: braking from a motion the other way) it follows in
     closed form like the rest of the profile.
+
+    The axis remembers its last :data:`HISTORY` segments (a frozen copy of itself as each one ended),
+    so a camera with latency can render the pose of a moment that is past (:meth:`at`).
     """
+
+    HISTORY = 256     # segments: some 10 s of a tracker's velocity commands, far more than a camera's latency
 
     def __init__(self, speed, accel, limits, clock=time.monotonic, backlash: float = 0.0):
         super().__init__(speed, accel, limits, clock)
         self.backlash = float(backlash)
         self._out0 = 0.0
+        self._past: collections.deque = collections.deque(maxlen=self.HISTORY)
+
+    def at(self, t: float | None) -> "GearedAxis":
+        """The axis as it was at time ``t``: itself from its current segment's start on, else the frozen
+        copy whose segment ran then (the oldest one kept for anything older)."""
+        if t is None or t >= self._seg.t0 or not self._past:
+            return self
+        for past in reversed(self._past):
+            if past._seg.t0 <= t:
+                return past
+        return self._past[0]
+
+    def _remember(self) -> None:
+        frozen = copy.copy(self)           # segments are replaced, never changed: a shallow copy is the past
+        frozen._past = None
+        self._past.append(frozen)
 
     def output(self, t: float | None = None) -> float:
         """Where the axis's output really is at time ``t``, in motor steps."""
@@ -60,6 +83,7 @@ class GearedAxis(Axis):
         return abs(v0) / a, min(max(s.p0 + math.copysign(stop, v0), lo), hi)
 
     def _new_segment(self) -> None:
+        self._remember()
         self._out0 = self.output()
 
     def move_to(self, target: float) -> None:
@@ -75,10 +99,12 @@ class GearedAxis(Axis):
         super().halt()
 
     def set_position(self, p: float) -> None:
+        self._remember()
         super().set_position(p)
         self._out0 = float(p)        # re-homing finds the output where it is: no play in the count
 
     def rescale(self, factor: float) -> None:
+        self._past.clear()                 # its steps no longer count the same: the past in old steps is gone
         out = self.output()
         super().rescale(factor)
         self._out0, self.backlash = out * factor, self.backlash * factor
@@ -113,16 +139,16 @@ class SimHead:
     def steps(self, t: float | None = None) -> tuple[float, float]:
         """True (pan, tilt) in float steps at time ``t``."""
         with self.lock:
-            return self.pan.position(t), self.tilt.position(t)
+            return self.pan.at(t).position(t), self.tilt.at(t).position(t)
 
     def moving(self, t: float | None = None) -> bool:
         with self.lock:
-            return self.pan.moving(t) or self.tilt.moving(t)
+            return self.pan.at(t).moving(t) or self.tilt.at(t).moving(t)
 
     def angles(self, t: float | None = None) -> tuple[float, float]:
         """True joint angles (radians) at time ``t``: what the camera sees (after the gears' backlash)."""
         with self.lock:
-            return self.true_angles(self.pan.output(t), self.tilt.output(t))
+            return self.true_angles(self.pan.at(t).output(t), self.tilt.at(t).output(t))
 
     def true_angles(self, pan_steps, tilt_steps) -> tuple[float, float]:
         """The true joint angles (radians) where the axes are when they count these steps.
@@ -143,7 +169,7 @@ class SimHead:
         with self.lock:
             t = self.clock() if t is None else t
             end = -math.inf
-            for ax in (self.pan, self.tilt):
+            for ax in (self.pan.at(t), self.tilt.at(t)):
                 if ax.moving(t):
                     return 0.0
                 lo, hi = ax._seg.t0, t

@@ -22,7 +22,7 @@ from drivers.unit import check_option_keys
 
 PROTOCOLS = ("flir-ptu", "pelco-d", "visca")
 
-_CAMERA_KEYS = {"width", "height", "K", "dist", "noise", "blur"}
+_CAMERA_KEYS = {"width", "height", "K", "dist", "noise", "blur", "exposure_s", "latency_s", "stamps"}
 _HEAD_KEYS = {"protocol", "pan_scale", "tilt_scale", "pan_offset", "tilt_offset", "nominal_resolution_arcsec",
               "pan_limits", "tilt_limits", "max_speed", "acceleration", "tilt_axis_offset", "tilt_axis_skew",
               "address", "baudrate", "settle_s", "options", "backlash"}
@@ -40,6 +40,9 @@ class CameraRig:
     dist: np.ndarray
     noise: float = 0.0
     blur: float = 0.0
+    exposure_s: float = 0.01     # how long each frame is exposed (the motion blur of a moving head)
+    latency_s: float = 0.0       # from the middle of a frame's exposure to the frame being handed out
+    stamps: bool = True          # each frame says when it was exposed (X-Exposure-Time); false: a camera that doesn't
 
 
 @dataclass
@@ -172,7 +175,12 @@ def _camera(t: dict) -> CameraRig:
         dist = np.append(dist, 0.0)
     noise = _num(t, "noise", "camera", 0.0, nonneg=True)
     blur = _num(t, "blur", "camera", 0.0, nonneg=True)
-    return CameraRig(w, h, K, dist, noise, blur)
+    exposure = _num(t, "exposure_s", "camera", 0.01, nonneg=True)
+    latency = _num(t, "latency_s", "camera", 0.0, nonneg=True)
+    stamps = t.get("stamps", True)
+    if not isinstance(stamps, bool):
+        raise ConfigError(f"camera.stamps must be true or false, not {stamps!r}", "camera.stamps")
+    return CameraRig(w, h, K, dist, noise, blur, exposure, latency, stamps)
 
 
 def _is_numbers(v) -> bool:

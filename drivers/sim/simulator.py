@@ -235,6 +235,27 @@ class Simulator:
         self.targets.replace(parse_targets(tables, "targets"))
         return self.truth()
 
+    CAMERA_TIMING = ("exposure_s", "latency_s", "stamps")
+
+    def set_camera(self, **timing) -> None:
+        """Change the camera's timing from now on: ``exposure_s``, ``latency_s`` (seconds, not negative),
+        ``stamps`` (bool), as the rig's ``[camera]`` has them."""
+        for key, value in timing.items():
+            if key not in self.CAMERA_TIMING:
+                raise ConfigError(f"unknown camera key '{key}' (known: {', '.join(self.CAMERA_TIMING)})", key)
+            if key == "stamps" and not isinstance(value, bool):
+                raise ConfigError(f"camera.stamps must be true or false, not {value!r}", "camera.stamps")
+            if key != "stamps" and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                    or not math.isfinite(value) or value < 0):
+                raise ConfigError(f"camera.{key} must be a number of seconds, not negative, not {value!r}",
+                                  f"camera.{key}")
+        with self.head.lock:
+            for key, value in timing.items():
+                setattr(self.rig.camera, key, value)
+            for r in [self._renderer] + [getattr(c, "renderer", None) for c in self._cameras]:
+                if r is not None:
+                    r.exposure_s = float(self.rig.camera.exposure_s)
+
     def truth(self) -> dict:
         """The head's truth now: scales and offsets (radians), T_tilt_cam, steps lost per axis, disturbances so
         far, and each moving target's world position (metres), with the time it is for (``time``: Unix seconds,

@@ -32,7 +32,7 @@ async def clicked_region(feed, head_id: str, cmd) -> "RegionSource":
         frame = await feed.frame(started_after=time.monotonic())
     if frame.image is None:
         raise UnavailableError(f"camera of head {head_id} gave no image to take the clicked region from")
-    return RegionSource(RegionFollower(frame.image, cmd.pixel, cmd.size_px, frame.started), frame.started)
+    return RegionSource(RegionFollower(frame.image, cmd.pixel, cmd.size_px, frame.exposure), frame.exposure)
 
 
 class RegionSource:

@@ -186,12 +186,12 @@ class Tracker:
         self._frame_seq = frame.seq
         self._ensure_model((frame.width, frame.height))
         if self.region is not None:
-            pixel = self.region.locate(frame.image, frame.started, self.model, self.w.position_history())
+            pixel = self.region.locate(frame.image, frame.exposure, self.model, self.w.position_history())
             with self._lock:
                 self._state["confidence"] = round(self.region.last.confidence, 3) if self.region.last else None
         else:
             pixel = self._find_marker(frame.image)
-        return [] if pixel is None else [(frame.started, pixel)]
+        return [] if pixel is None else [(frame.exposure, pixel)]
 
     def _find_marker(self, img: np.ndarray):
         if img.ndim == 3:

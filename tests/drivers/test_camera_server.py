@@ -140,3 +140,51 @@ def test_concurrent_clients_and_shutdown_frees_the_port(served):
     s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     s.bind((host, port))
     s.close()
+
+
+def test_the_head_remembers_its_past_poses_across_new_commands():
+    rig = make_rig()
+    head = SimHead(rig.head)
+    with head.lock:
+        head.pan.speed = 400.0
+        head.pan.set_velocity(400.0)
+    time.sleep(0.15)
+    t_then = head.clock()
+    then = head.angles(t_then)
+    time.sleep(0.05)
+    with head.lock:
+        head.pan.set_velocity(-400.0)    # a new segment: the pose at t_then is the old one's
+        head.pan.halt()
+    assert head.angles(t_then) == pytest.approx(then, abs=1e-12)
+    assert head.moving(t_then) and head.angles() != pytest.approx(then, abs=1e-6)
+
+
+def test_a_camera_with_latency_hands_out_the_frame_exposed_that_long_ago_and_says_when(served):
+    """``camera.latency_s`` 0.25: a snapshot taken while the head turns shows the pose of a quarter second
+    before the request (the head having been told to go the other way since), stamped X-Exposure-Time."""
+    from drivers.camera import HttpSnapshotCamera, exposure_of
+    rig, renderer, head, server, client = served
+    rig.camera.latency_s = 0.25
+    with head.lock:
+        head.pan.speed = 300.0
+        head.pan.set_velocity(-300.0)
+    time.sleep(0.45)
+    with head.lock:
+        head.pan.set_velocity(300.0)        # turning back: what the camera shows is from before this
+    cam = HttpSnapshotCamera(f"http://{server.server_address[0]}:{server.server_address[1]}/snapshot.png")
+    try:
+        asked_wall, asked = time.time(), head.clock()
+        img = cam.snapshot()
+    finally:
+        cam.close()
+    exposed_wall = exposure_of(img)
+    assert exposed_wall is not None and -0.26 < exposed_wall - asked_wall < -0.23, exposed_wall - asked_wall
+    exposed = asked + (exposed_wall - asked_wall)
+    diff = {k: np.abs(img.astype(float) - renderer.render_head(head, t).astype(float)).mean()
+            for k, t in (("at its exposure", exposed), ("at the request", asked))}
+    assert diff["at its exposure"] < 0.5 and diff["at the request"] > 5 * diff["at its exposure"] + 1, diff
+    rig.camera.stamps = False
+    assert exposure_of(decode(client.get("/snapshot.png"))) is None
+    assert "x-exposure-time" not in client.get("/snapshot.png").headers
+    with head.lock:
+        head.pan.halt()

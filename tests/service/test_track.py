@@ -121,35 +121,73 @@ def image_error(client, head, hold) -> float | None:
     return float(np.linalg.norm(c - hold))
 
 
-@pytest.mark.parametrize("rate", [6.0, 12.0])
-def test_a_marker_crossing_the_view_is_held_near_the_hold_pixel(live, ptu1, rate):
+def _crossing_errors(live, rig, rate: float, start: float = -1 / 3) -> tuple[list, float]:
+    """Track marker 7 crossing 3 s of ``rate`` deg/s from ``start`` spans to the side on ptu1: its distances
+    from the hold pixel in the service's own images (OpenCV's detector; None: not in view) while it moves,
+    once its start has been seen and its rate learnt, and how far the head turned (degrees)."""
     c = live.client
     t_move = time.monotonic() + 1.0                      # the target starts 1 s after it was set
     span = 3.0 * rate
-    target = ptu1.crossing(rate, -span / 3, 2 * span / 3)
+    target = rig.crossing(rate, start * span, (1 + start) * span)
     # sampled while it moves: a target that stops is overshot by what the latency predicted of it
     crossing_s = np.linalg.norm(np.subtract(*target["path"])) / target["speed_m_s"] - 0.3
-    ptu1.sim.set_targets([target])
+    rig.sim.set_targets([target])
     r = c.post("/heads/ptu1/track", json={"target": {"marker": 7}})
-    assert r.status_code == 202 and r.json()["state"] == "acquiring" and r.json()["id"].startswith("t-")
+    # acquiring, or already tracking when its first frame came before the answer
+    assert r.status_code == 202 and r.json()["state"] in ("acquiring", "tracking") and r.json()["id"].startswith("t-")
     s = wait_track(c, "ptu1", ("tracking",))
     assert s["state"] == "tracking" and s["model"] == "calibration" and s["note"] is None and s["confidence"] is None
     hold = np.array(s["hold_pixel"])
-    assert np.allclose(hold, ptu1.model.principal_point)
-    errors, pan0 = [], ptu1.sim.head.steps()[0]
+    assert np.allclose(hold, rig.model.principal_point)
+    errors, pan0 = [], rig.sim.head.steps()[0]
     while time.monotonic() < t_move + crossing_s:
-        if time.monotonic() > t_move + 1.2:              # once its start has been seen and its rate learnt
+        if time.monotonic() > t_move + 1.2:
             errors.append(image_error(c, "ptu1", hold))
         time.sleep(0.05)
-    turned = math.degrees(abs(ptu1.sim.head.steps()[0] - pan0) * ptu1.rig.head.pan_scale)
-    assert turned > span / 2, f"the head turned only {turned:.1f} degrees after a target that crossed {span:g}"
-    assert None not in errors, "the marker left the image"
-    w = ptu1.rig.camera.width
-    rms = math.sqrt(np.mean(np.square(errors)))
-    # the same target unfollowed is 2/3 of the span (20-24 degrees, ~200 px, 30 % of the width) out; followed,
-    # a few pixels on a quiet machine (3-6 frames a second rendered here), some 20 px when 2 cores run 50 loads
-    assert rms < 0.05 * w and max(errors) < 0.10 * w, (rate, [round(e, 1) for e in errors])
     assert c.get("/heads/ptu1/track").json()["state"] == "tracking"
+    return errors, math.degrees(abs(rig.sim.head.steps()[0] - pan0) * rig.rig.head.pan_scale)
+
+
+def _rms(errors) -> float:
+    return math.sqrt(np.mean(np.square(errors)))
+
+
+def _held(errors, turned, span):
+    assert turned > span / 2, f"the head turned only {turned:.1f} degrees after a target that crossed {span:g}"
+    assert None not in errors, f"the marker left the image: {errors}"
+
+
+def test_a_marker_crossing_the_view_is_held_near_the_hold_pixel(live, ptu1):
+    errors, turned = _crossing_errors(live, ptu1, 6.0)
+    _held(errors, turned, 18.0)
+    w = ptu1.rig.camera.width
+    # the same target unfollowed is 2/3 of the span (12 degrees, ~115 px, 18 % of the width) out; followed,
+    # a few pixels on a quiet machine (3-6 frames a second rendered here), some 20 px when 2 cores run 50 loads
+    assert _rms(errors) < 0.05 * w and max(errors) < 0.10 * w, [round(e, 1) for e in errors]
+
+
+def test_a_cameras_latency_is_taken_out_with_its_frames_exposure_times(live, ptu1):
+    """The camera hands out each frame 150 ms after its exposure (and the render's time on top), stamped
+    with its exposure (``X-Exposure-Time``): a target crossing at 10 deg/s is held near the hold pixel. The
+    same camera without stamps (its frames taken as exposed when their read began) follows measurably worse:
+    the filter sees the target where it was 150 ms earlier, 1.5 degrees behind."""
+    w = ptu1.rig.camera.width
+    try:
+        ptu1.sim.set_camera(latency_s=0.15)
+        stamped, turned = _crossing_errors(live, ptu1, 10.0, start=0.0)
+        live.client.delete("/heads/ptu1/track")
+        ptu1.sim.set_targets([])
+        assert live.client.post("/heads/ptu1/move", json={"pan_steps": 0, "tilt_steps": 0}).status_code == 202
+        live.wait_idle("ptu1")
+        ptu1.sim.set_camera(stamps=False)
+        unstamped, _ = _crossing_errors(live, ptu1, 10.0, start=0.0)
+    finally:
+        ptu1.sim.set_camera(latency_s=0.0, stamps=True)
+    _held(stamped, turned, 30.0)
+    assert _rms(stamped) < 0.05 * w and max(stamped) < 0.10 * w, [round(e, 1) for e in stamped]
+    # taken as exposed 150 ms late, the head's own motion is not taken out: it lags, or loses the target
+    seen = [e for e in unstamped if e is not None]
+    assert len(seen) < len(unstamped) or _rms(seen) > 1.5 * _rms(stamped), (stamped, unstamped)
 
 
 def test_a_marker_leaving_the_limits_ends_lost_with_the_head_at_rest(live, ptu2):
