@@ -36,7 +36,8 @@ class TrackIn(StrictIn):
     hold_pixel: list[float] | None = Field(None, min_length=2, max_length=2,
                                            description="where in the image to keep it (default: the principal point)")
     lost_after_s: float = Field(3.0, ge=0.2, le=60.0, allow_inf_nan=False,
-                                description="with no detection for this long the track ends 'lost', the head at rest")
+                                description="with no detection for this long the track (lost, then searching) ends "
+                                            "'stopped', the head at rest")
 
     _finite = field_validator("hold_pixel")(classmethod(lambda cls, v: _finite(v)))
 
@@ -86,3 +87,6 @@ class TrackOut(BaseModel):
     reason: str | None = Field(description="why the track ended")
     confidence: float | None = Field(None, description="a clicked region's: how sure its last frame's finding "
                                                        "was (0: not found there), 0 to 1; null for other sources")
+    lost_phase: Literal["hold", "search"] | None = Field(
+        None, description="while 'lost' (and in the 'stopped' that ends a search): 'hold', the head at rest "
+                          "where the target was lost; then 'search', following its predicted path")

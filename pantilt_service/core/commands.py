@@ -442,7 +442,8 @@ class Track:
     ``source="pixel"``: what is at ``pixel`` (``size_px`` across) of the current frame, followed by its appearance.
 
     ``hold_pixel``: where in the image to keep it (None: the principal point); ``lost_after_s``: with no
-    detection for this long the track ends ``lost`` with the head at rest. Any newer move or a halt ends it.
+    detection for this long (lost: held, then searched for) the track ends ``stopped`` with the head at rest.
+    Any newer move or a halt ends it.
     """
     source: str = "marker"
     marker: int | None = None

@@ -13,9 +13,12 @@ plus a bounded correction, within the limits) with a short dead-man, through the
 It follows only while nothing else moves the head: every command it sends is conditional on its own
 being the newest move (:meth:`HeadWorker.submit_unless_moved`) and counts from the halts when the track
 began (``ARRIVAL``), so a halt, or any other move from any door, ends the track at once, and the worker
-refuses the tracker's next command if the tracker has not noticed yet. A lost target (no detection)
-is held (the head coasts on the prediction for :data:`COAST_S`, then stops) and, after
-``lost_after_s``, the track ends ``lost`` with the head at rest. State changes are ``track`` events.
+refuses the tracker's next command if the tracker has not noticed yet. A target missed for a moment is
+followed on the prediction (:data:`COAST_S`); then it is ``lost``: held (``lost_phase`` ``hold``, the head at
+rest where it lost it, :data:`HOLD_S`), then searched for along its predicted path (``search``: the prediction
+pursued, within the limits and :data:`SEARCH_DEG` of where it was last seen), re-acquired if it shows again,
+and after ``lost_after_s`` without a detection the track ends ``stopped`` with the head at rest. State
+changes are ``track`` events.
 """
 
 from __future__ import annotations
@@ -49,7 +52,9 @@ DEADMAN_S = 0.5          # a tracker's velocity stops this long after its last c
 COMMAND_EVERY_S = 0.15   # re-commanded at least this often (the dead-man's keep-alive) ...
 MIN_CHANGE_DEG_S = 0.2   # ... or as soon as the rate changes by more than this
 TICK_S = 0.05            # how long the loop waits for a measurement before it re-checks and re-commands
-COAST_S = 0.4            # without a detection, the head follows the prediction this long, then holds still
+COAST_S = 0.4            # a missed detection or two: the head follows the prediction this long, still "tracking"
+HOLD_S = 0.3             # then "lost", phase "hold": at rest, where the target may show again (no motion blur)
+SEARCH_DEG = 25.0        # then phase "search": the prediction pursued, no farther than this from the last sighting
 GAIN = 2.0               # 1/s: how fast the residual is corrected (the frames come at 5-25 Hz)
 CORRECTION_DEG_S = 20.0  # the correction's bound, degrees per second
 MAX_RATE_DEG_S = 60.0    # the tracker never turns faster than this
@@ -61,6 +66,7 @@ DETECTION_SIGMA_PX = 0.5
 ROI_SIDES = 3.0          # a marker is looked for within this many of its sides of where it was last seen
 
 STATES = ("acquiring", "tracking", "lost", "stopped")
+LOST_PHASES = ("hold", "search")
 AXES = ("pan", "tilt")
 _ids = itertools.count(1)
 
@@ -97,7 +103,8 @@ class Tracker:
                        "rate_deg_s": {"pan": 0.0, "tilt": 0.0}, "since": now_iso(), "source": cmd.source,
                        "marker": cmd.marker, "hold_pixel": None if self.hold is None else list(self.hold),
                        "model": None, "note": None, "latency_ms": None, "detections": 0, "reason": None,
-                       "confidence": None}
+                       "confidence": None, "lost_phase": None}
+        self._seen_steps: list[float] | None = None   # the filtered target where it was last seen (the search's centre)
         self._detector = None
         self._roi = None                      # (u, v, side) of the marker's last sighting
         self._frame_seq = 0
@@ -122,7 +129,7 @@ class Tracker:
 
     @property
     def alive(self) -> bool:
-        return self._state["state"] in ("acquiring", "tracking")
+        return self._state["state"] in ("acquiring", "tracking", "lost")
 
     def view(self) -> dict:
         with self._lock:
@@ -155,7 +162,9 @@ class Tracker:
                     now = time.monotonic()
                     if now - (self.last_seen if self.last_seen is not None else self.started_at) > \
                             self.cmd.lost_after_s:
-                        return self._finish("lost", f"no detection for {self.cmd.lost_after_s:g} s", stop_head=True)
+                        searched = " (held, then searched along its path)" if self.last_seen is not None else ""
+                        return self._finish("stopped", f"lost: no detection for {self.cmd.lost_after_s:g} s{searched}",
+                                            stop_head=True)
                     self._command(now)
         except Superseded as e:
             halted = self.w.halt_count != self.epoch
@@ -270,9 +279,10 @@ class Tracker:
             return
         for f, z in zip(self.filters, req):
             f.update(t_exp, z)
+        self._seen_steps = [f.state_at(t_exp)[0] for f in self.filters]
         self._fresh = t_exp
         now = time.monotonic()
-        first = self.last_seen is None
+        first = self.last_seen is None or self._state["state"] == "lost"
         self.last_seen = now
         with self._lock:
             lat = 1000.0 * (now - t_exp)
@@ -281,7 +291,7 @@ class Tracker:
                                error_px=float(np.linalg.norm(pixel - self.hold)), detections=self._state["detections"] + 1,
                                latency_ms=lat if old is None else 0.8 * old + 0.2 * lat)
             if first:
-                self._state.update(state="tracking", since=now_iso())
+                self._state.update(state="tracking", since=now_iso(), lost_phase=None)
         if first:
             self._publish()
 
@@ -289,10 +299,12 @@ class Tracker:
         if self.filters is None or not self.filters[0].started:
             return                                         # acquiring: the head stays where it is
         hist = self.w.position_history()
-        if now - self.last_seen > COAST_S or not hist:
-            v = (0.0, 0.0)                                 # hold: stop and wait for the target to show again
-            with self._lock:
-                self._state.update(pixel=None, error_px=None)
+        unseen = now - self.last_seen
+        phase = None if unseen <= COAST_S else "hold" if unseen <= COAST_S + HOLD_S else "search"
+        if phase is not None:
+            self._lost(phase)
+        if phase == "hold" or not hist:
+            v = (0.0, 0.0)                                 # hold: at rest, for the target to show again
         else:
             times, pans, tilts = zip(*hist)
             head = steps_at(times, pans, tilts, now)
@@ -307,6 +319,11 @@ class Tracker:
                     margin = LIMIT_MARGIN_DEG / d
                     if not lo + margin <= x <= hi - margin:
                         x, r = min(max(x, lo + margin), hi - margin), 0.0
+                if phase == "search":                      # along its path, but not forever
+                    reach = SEARCH_DEG / d
+                    seen = self._seen_steps[k]
+                    if not seen - reach <= x <= seen + reach:
+                        x, r = min(max(x, seen - reach), seen + reach), 0.0
                 head_act = head[k] + self.last_v[k] * WIRE_S
                 v.append(round(pursuit_rate(x, r, head_act, gain=GAIN, max_rate=MAX_RATE_DEG_S / d,
                                             max_correction=CORRECTION_DEG_S / d)))
@@ -316,6 +333,15 @@ class Tracker:
         if idle or (change <= MIN_CHANGE_DEG_S and now - self.last_sent < COMMAND_EVERY_S):
             return
         self._send(v)
+
+    def _lost(self, phase: str) -> None:
+        """Not seen for a while: the state is ``lost`` in ``phase`` (an event when that changes)."""
+        with self._lock:
+            changed = self._state["state"] != "lost" or self._state["lost_phase"] != phase
+            if changed:
+                self._state.update(state="lost", lost_phase=phase, pixel=None, error_px=None, since=now_iso())
+        if changed:
+            self._publish()
 
     def _send(self, v) -> None:
         v = self._within_speeds(v)
@@ -372,7 +398,7 @@ class Tracker:
     def _publish(self) -> None:
         v = self.view()
         self.trackers.service.bus.publish({"type": "track", "head": self.w.id, "track": v["id"], "state": v["state"],
-                                           "reason": v["reason"], "model": v["model"]})
+                                           "reason": v["reason"], "model": v["model"], "lost_phase": v["lost_phase"]})
 
 
 class Trackers:

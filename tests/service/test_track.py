@@ -190,22 +190,24 @@ def test_a_cameras_latency_is_taken_out_with_its_frames_exposure_times(live, ptu
     assert len(seen) < len(unstamped) or _rms(seen) > 1.5 * _rms(stamped), (stamped, unstamped)
 
 
-def test_a_marker_leaving_the_limits_ends_lost_with_the_head_at_rest(live, ptu2):
-    """On ptu2 (uncalibrated: the nominal lens), whose pan is limited to 20.5 degrees either way."""
+def test_a_marker_leaving_the_limits_is_lost_searched_for_and_ends_with_the_head_at_rest(live, ptu2):
+    """On ptu2 (uncalibrated: the nominal lens), whose pan is limited to 20.5 degrees either way: the
+    marker goes on past the limit, so the search along its path waits at the limit, and ends."""
     c = live.client
     ptu2.sim.set_targets([ptu2.crossing(25.0, 0.0, 75.0, start_s=0.5)])
     assert c.post("/heads/ptu2/track", json={"target": {"marker": 7}, "lost_after_s": 1.0}).status_code == 202
     s = wait_track(c, "ptu2", ("tracking",))
     assert s["state"] == "tracking" and s["model"] == "nominal"
-    s = wait_track(c, "ptu2", ("lost", "stopped"), timeout=12.0)
-    assert s["state"] == "lost" and "no detection" in s["reason"], s["reason"]
+    s = wait_track(c, "ptu2", ("stopped",), timeout=12.0)
+    assert s["state"] == "stopped" and s["reason"].startswith("lost: no detection"), s["reason"]
     assert s["rate_deg_s"] == {"pan": 0.0, "tilt": 0.0}
     pan = ptu2.sim.head.steps()[0]
     assert PAN_LIMITS["ptu2"] - 40 <= abs(pan) <= PAN_LIMITS["ptu2"], f"the head gave up at {pan} steps, not at its limit"
     time.sleep(0.3)
     assert not ptu2.sim.head.moving()
-    states = [e["state"] for e in live.track_events if e["track"] == s["id"]]
-    assert states == ["acquiring", "tracking", "lost"], states
+    states = [(e["state"], e["lost_phase"]) for e in live.track_events if e["track"] == s["id"]]
+    assert states[:2] == [("acquiring", None), ("tracking", None)], states
+    assert states[-3:] == [("lost", "hold"), ("lost", "search"), ("stopped", "search")], states
 
 
 def _pursuing(live, rig):
@@ -228,7 +230,7 @@ def _still_for(rig, seconds: float) -> bool:
 def test_a_halt_ends_the_track_mid_pursuit(live, ptu1):
     _pursuing(live, ptu1)
     assert live.client.post("/heads/ptu1/halt").status_code in (200, 202)
-    s = wait_track(live.client, "ptu1", ("stopped", "lost"), timeout=1.0)
+    s = wait_track(live.client, "ptu1", ("stopped",), timeout=1.0)
     assert s["state"] == "stopped" and s["reason"] == "halt", s
     time.sleep(0.2)                       # the head decelerates
     assert _still_for(ptu1, 0.8), "the head moved again after the halt"
@@ -238,23 +240,26 @@ def test_a_newer_move_from_another_door_ends_the_track(live, ptu1):
     _pursuing(live, ptu1)
     r = live.client.post("/heads/ptu1/move", json={"pan_steps": -200, "tilt_steps": 0})
     assert r.status_code == 202
-    s = wait_track(live.client, "ptu1", ("stopped", "lost"), timeout=1.0)
+    s = wait_track(live.client, "ptu1", ("stopped",), timeout=1.0)
     assert s["state"] == "stopped" and s["reason"].startswith("superseded"), s
     live.wait_idle("ptu1")
     assert np.allclose(ptu1.sim.head.steps(), (-200, 0), atol=1), "the track moved the head after the newer move"
     assert _still_for(ptu1, 0.5)
 
 
-def _follow_external(live, rig, latency_s: float, stamp_exposure: bool, seconds: float) -> list[float]:
+def _follow_external(live, rig, latency_s: float, stamp_exposure: bool, seconds: float, *, rate: float = 10.0,
+                     unseen=None, measure_from: float = 1.5) -> list[tuple[float, float]]:
     """Post the target's true pixel at 10 Hz, ``latency_s`` after each exposure, stamped with the exposure
-    (or, ``stamp_exposure`` False, with the time it is posted); returns the true errors from the hold pixel."""
+    (or, ``stamp_exposure`` False, with the time it is posted), except while ``unseen`` (seconds from the
+    start, (from, to)): the detector doesn't see it; returns (seconds, true error from the hold pixel)."""
     c = live.client
-    target = rig.crossing(10.0, -12.0, 16.0, start_s=0.5)
+    target = rig.crossing(rate, -12.0, 16.0, start_s=0.5)
     rig.sim.set_targets([target])
     assert c.post("/heads/ptu1/track", json={"target": "external"}).status_code == 202
     hold = np.asarray(rig.model.principal_point)
     stop = threading.Event()
     pending: list = []
+    t0 = time.monotonic()
 
     def detector():
         import httpx
@@ -263,8 +268,9 @@ def _follow_external(live, rig, latency_s: float, stamp_exposure: bool, seconds:
             while not stop.is_set():
                 now = time.monotonic()
                 if now >= nxt:
-                    world = rig.sim.targets.positions(now)[0]["world"]
-                    pending.append((now, rig.true_pixel(world, now)))
+                    if unseen is None or not unseen[0] <= now - t0 < unseen[1]:
+                        world = rig.sim.targets.positions(now)[0]["world"]
+                        pending.append((now, rig.true_pixel(world, now)))
                     nxt += 0.1
                 while pending and pending[0][0] + latency_s <= time.monotonic():
                     t_exp, px = pending.pop(0)
@@ -275,12 +281,11 @@ def _follow_external(live, rig, latency_s: float, stamp_exposure: bool, seconds:
     th.start()
     errors = []
     try:
-        t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
-            if time.monotonic() - t0 > 1.5:
+            if time.monotonic() - t0 > measure_from:
                 now = time.monotonic()
-                errors.append(float(np.linalg.norm(rig.true_pixel(rig.sim.targets.positions(now)[0]["world"], now)
-                                                   - hold)))
+                errors.append((now - t0, float(np.linalg.norm(
+                    rig.true_pixel(rig.sim.targets.positions(now)[0]["world"], now) - hold))))
             time.sleep(0.05)
     finally:
         stop.set()
@@ -291,13 +296,46 @@ def _follow_external(live, rig, latency_s: float, stamp_exposure: bool, seconds:
 
 
 def test_external_detections_with_a_known_latency_are_compensated(live, ptu1):
-    compensated = _follow_external(live, ptu1, 0.25, True, 3.3)
+    compensated = [e for _, e in _follow_external(live, ptu1, 0.25, True, 3.3)]
     live.client.post("/heads/ptu1/move", json={"pan_deg": 0, "tilt_deg": 0})
     live.wait_idle("ptu1")
-    naive = _follow_external(live, ptu1, 0.25, False, 3.3)
+    naive = [e for _, e in _follow_external(live, ptu1, 0.25, False, 3.3)]
     rms = [math.sqrt(np.mean(np.square(e))) for e in (compensated, naive)]
     # at 10 deg/s a quarter second is 2.5 degrees (~24 px): stamped with the exposure it is taken out
     assert rms[0] < 8.0 and rms[1] > 1.5 * rms[0], rms
+
+
+def test_a_target_the_detector_loses_is_held_searched_for_along_its_path_and_reacquired(live, ptu1):
+    """Unseen for 1.3 s mid-crossing (behind something, to the detector): the track is lost, holds, then
+    pursues the predicted path (the head turns the target's way while it is unseen), and follows again
+    as soon as detections come back, near the hold pixel at once."""
+    w = live.service.worker("ptu1")
+    pans = []
+    stop = threading.Event()
+
+    def watch():
+        while not stop.wait(0.05):
+            pans.append((time.monotonic(), ptu1.sim.head.steps()[0]))
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    t0 = time.monotonic()
+    try:
+        errors = _follow_external(live, ptu1, 0.0, True, 4.2, rate=8.0, unseen=(1.8, 3.1), measure_from=1.0)
+    finally:
+        stop.set()
+        watcher.join(2)
+    track = live.client.get("/heads/ptu1/track").json()["id"]
+    phases = [(e["state"], e["lost_phase"]) for e in live.track_events if e["track"] == track]
+    i = phases.index(("lost", "hold"))
+    assert phases[i:i + 3] == [("lost", "hold"), ("lost", "search"), ("tracking", None)], phases
+    # while searching (1.8 + 0.4 + 0.3 s on, until it is seen again) the head went on the target's way
+    seen = [p for t, p in pans if 1.0 <= t - t0 <= 1.8]
+    searching = [p for t, p in pans if 2.6 <= t - t0 <= 3.1]
+    way = math.copysign(1.0, seen[-1] - seen[0])
+    assert way * (searching[-1] - searching[0]) > 0.8 / math.degrees(w.resolution.pan), (seen, searching)
+    before = [e for t, e in errors if t < 1.8]
+    again = [e for t, e in errors if t > 3.6]
+    assert again and max(again) < max(15.0, 2 * max(before)), (before, again)
 
 
 def test_without_a_calibration_the_nominal_lens_is_used_and_said(live, ptu2):
