@@ -464,3 +464,27 @@ def test_a_move_sent_while_the_clicked_regions_frame_is_read_is_not_overridden(l
     s = c.get("/heads/ptu1/track").json()
     assert r.status_code == 409 or s["state"] == "stopped", s
     assert np.allclose(ptu1.sim.head.steps(), (-60, 0), atol=1) and not ptu1.sim.head.moving()
+
+
+def test_two_tracks_started_at_once_on_one_head_leave_one_tracker(live, ptu2):
+    """Two doors start a track on the same head at the same moment: one replaces the other, so exactly one
+    tracker follows (two would fight over the head, and one could never be stopped)."""
+    from pantilt_service.core import commands as C
+    trackers, w = live.control.trackers, live.service.worker("ptu2")
+    cmd = C.Track(source="external", lost_after_s=5.0)
+    for attempt in range(12):
+        go = threading.Barrier(2)
+        started = []
+
+        def start():
+            go.wait()
+            started.append(trackers.start(w, cmd, None, "test", w.halt_count))
+        pair = [threading.Thread(target=start) for _ in range(2)]
+        for t in pair:
+            t.start()
+        for t in pair:
+            t.join(10)
+        alive = [t for t in started if t.alive]
+        trackers.stop("ptu2", "stopped")
+        assert len(alive) == 1, f"attempt {attempt}: {[t.view()['state'] for t in started]}"
+        assert not any(t.alive for t in started), "a tracker outlived the head's stop"
