@@ -409,6 +409,9 @@ class Trackers:
         self._feeds = feeds
         self._by_head: dict[str, Tracker] = {}
         self._lock = threading.Lock()
+        # held from reading a head's tracker to the new one running: two starts at once can't both find no
+        # tracker (two would follow), nor one find the other's before it started (nothing to join)
+        self._starting = threading.Lock()
 
     def feed(self, head_id: str):
         if self._feeds is None:
@@ -423,14 +426,15 @@ class Trackers:
         elif self.service.model(worker.id) is None and worker.config.camera is None:
             raise NoCalibration(f"head {worker.id} has neither a calibration nor a camera: an external target's "
                                 "pixels can't be turned into bearings without the image's size; calibrate the head")
-        with self._lock:
-            old = self._by_head.get(worker.id)
-        if old is not None and old.alive:
-            old.stop("replaced")
-        tracker = Tracker(self, worker, cmd, who, origin, epoch, region)
-        with self._lock:
-            self._by_head[worker.id] = tracker
-        tracker.start()
+        with self._starting:
+            with self._lock:
+                old = self._by_head.get(worker.id)
+            if old is not None and old.alive:
+                old.stop("replaced")
+            tracker = Tracker(self, worker, cmd, who, origin, epoch, region)
+            with self._lock:
+                self._by_head[worker.id] = tracker    # a stop meanwhile finds it, and its thread ends at once
+            tracker.start()
         return tracker
 
     def camera_feed(self, worker, cmd: C.Track):
