@@ -244,6 +244,11 @@ class PanTiltUnit(abc.ABC):
         return self.transport.exchange()
 
     # -- what the unit is ------------------------------------------------------------------
+    def speed_range(self) -> dict[str, tuple[float, float]] | None:
+        """``{"pan": (slowest, fastest), "tilt": ...}``: the speeds (steps/s) the unit moves at, where it
+        says (a FLIR's base and upper speeds: a velocity below the slowest is refused); None where it doesn't."""
+        return None
+
     @abc.abstractmethod
     def limits(self) -> Limits:
         """Position limits in steps (read from the unit where it reports them)."""

@@ -222,6 +222,9 @@ class FlirPtuUnit(FlirBringUp, FlirMotion, FlirQueries, FlirLink, PanTiltUnit):
         self._require_info()
         return dict(self._speed_bounds)
 
+    def speed_range(self) -> dict[str, tuple[float, float]]:
+        return {axis: (float(lo), float(hi)) for axis, (lo, hi) in self.speed_bounds().items()}
+
     def _require_info(self) -> None:
         if self._limits is None:
             raise UnavailableError("the FLIR PTU has not been opened yet (limits and resolution are read on open)")

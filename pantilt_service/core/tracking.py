@@ -108,7 +108,8 @@ class Tracker:
         self._detector = None
         self._roi = None                      # (u, v, side) of the marker's last sighting
         self._frame_seq = 0
-        self._min_speed = [0.0, 0.0]          # steps/s per axis: learnt from the unit's refusals
+        speeds = worker.speed_range or {}
+        self._min_speed = [speeds.get(a, (0.0, 0.0))[0] for a in AXES]   # steps/s: a FLIR's base speed
         self._fresh: float | None = None      # the exposure of a detection no command has acted on yet
         #: seconds from a frame's exposure to the first command on the wire that acted on it (the newest 2000)
         self.exposure_to_command: collections.deque[float] = collections.deque(maxlen=2000)
@@ -349,16 +350,11 @@ class Tracker:
             try:
                 res = self.w.submit_unless_moved(self.seq, "velocity", v[0], v[1], DEADMAN_S).result(5.0)
                 break
-            except LimitError as e:
+            except LimitError as e:                     # into a limit the head is at: that axis waits there
                 k = AXES.index(e.axis) if e.axis in AXES else None
                 if k is None or not v[k]:
                     raise
-                lo = e.limits[0] if isinstance(e.limits, tuple) and len(e.limits) == 2 else None
-                if lo is not None and 0 < abs(v[k]) < lo and lo < 1000:
-                    self._min_speed[k] = float(lo)      # a unit's base speed (FLIR's PL): slower is no speed
-                    v = self._within_speeds(v)
-                else:                                   # into a limit the head is at: that axis waits there
-                    v = tuple(0.0 if i == k else x for i, x in enumerate(v))
+                v = tuple(0.0 if i == k else x for i, x in enumerate(v))
         else:
             raise LimitError(f"head {self.w.id}: no velocity the unit takes follows the target", None, v, None)
         if "move_seq" in res and res["move_seq"] is not None:

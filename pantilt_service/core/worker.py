@@ -98,6 +98,7 @@ class HeadWorker(Polling):
         self._lease_lock = threading.Lock()
         self._limits = None        # drivers.unit.Limits, intersected with the config's soft limits
         self._resolution = None
+        self._speed_range = None    # drivers.unit.PanTiltUnit.speed_range(): None when the unit doesn't say
         self._move: dict | None = None      # the move in flight: {"kind", "target", "t0", "seen_moving"}
         self._deadline: float | None = None  # dead-man of the velocity move in flight (monotonic)
         self._resting: tuple[float, dict] | None = None   # a halted move's move_aborted, waiting for the head to rest
@@ -150,6 +151,11 @@ class HeadWorker(Polling):
     @property
     def limits(self):
         return self._limits
+
+    @property
+    def speed_range(self) -> dict[str, tuple[float, float]] | None:
+        """The unit's slowest and fastest speed per axis (steps/s), where it says."""
+        return self._speed_range
 
     @property
     def queued(self) -> int:
@@ -400,6 +406,7 @@ class HeadWorker(Polling):
                 self.unit.open()
             lim = self.unit.limits()
             self._resolution = self.unit.resolution()
+            self._speed_range = self.unit.speed_range()
             self._limits = guard.narrow_limits(lim, self.config.limits)
         except (PanTiltError, ImportError, OSError) as e:   # a protocol package that fails to import, a bad port
             if not isinstance(e, PanTiltError):

@@ -488,3 +488,10 @@ def test_two_tracks_started_at_once_on_one_head_leave_one_tracker(live, ptu2):
         trackers.stop("ptu2", "stopped")
         assert len(alive) == 1, f"attempt {attempt}: {[t.view()['state'] for t in started]}"
         assert not any(t.alive for t in started), "a tracker outlived the head's stop"
+
+
+def test_the_unit_says_its_speed_range_which_the_tracker_keeps_to(live):
+    """A FLIR's slowest speed (PL, the simulator's D46: 31 steps/s) comes from the unit, not from a refusal."""
+    from drivers.sim.flir_engine import HW_MIN_SPEED
+    rng = live.service.worker("ptu1").speed_range
+    assert rng is not None and rng["pan"][0] == rng["tilt"][0] == HW_MIN_SPEED and rng["pan"][1] > 1000, rng
