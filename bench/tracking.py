@@ -205,6 +205,8 @@ def main(argv=None) -> int:
     ap.add_argument("--plot", type=Path, default=None, help="a PNG of pixel error over time for the 20 deg/s case")
     ap.add_argument("--service", action="store_true",
                     help="also through the real service and simulator (wall clock: about a minute)")
+    ap.add_argument("--pelco", action="store_true",
+                    help="ours through the service on a Pelco-D head with and without position replies")
     args = ap.parse_args(argv)
     rig = load_rig(ROOT / "drivers" / "sim" / "rigs" / "ptu-d46.toml")
     print(f"tracking: {rig.head.protocol} rig {rig.camera.width}x{rig.camera.height}, {FPS:g} fps, latency "
@@ -250,6 +252,10 @@ def main(argv=None) -> int:
         sys.path.insert(0, str(ROOT / "bench"))
         import tracking_service
         tracking_service.main()
+    if args.pelco:
+        sys.path.insert(0, str(ROOT / "bench"))
+        import tracking_service
+        tracking_service.pelco_main()
     return 0 if ok else 1
 
 

@@ -47,17 +47,20 @@ DETECTOR = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.D
                                    cv2.aruco.DetectorParameters())
 
 
-def half_size_rig():
+def half_size_rig(name: str = "ptu-d46.toml", options: dict | None = None):
+    """The rig ``name`` with the half-size camera; ``options``: its ``[head.options]`` (a Pelco-D's replies)."""
     from drivers.sim.rig import rig_from_mapping
-    data = copy.deepcopy(tomllib.loads((ROOT / "drivers" / "sim" / "rigs" / "ptu-d46.toml").read_text()))
+    data = copy.deepcopy(tomllib.loads((ROOT / "drivers" / "sim" / "rigs" / name).read_text()))
     data["camera"].update(width=640, height=480, K=[[550.0, 0.0, 322.0], [0.0, 550.0, 239.0], [0.0, 0.0, 1.0]])
+    if options:
+        data["head"].setdefault("options", {}).update(options)
     return rig_from_mapping(data)
 
 
 class Service:
     """The app under uvicorn in this process, one simulated FLIR head, calibrated with the truth."""
 
-    def __init__(self, sim, rig, tmp: Path):
+    def __init__(self, sim, rig, tmp: Path, options: dict | None = None):
         import uvicorn
 
         from calibration.result import result_from_model
@@ -67,8 +70,9 @@ class Service:
         h, p = sim.start_tcp()
         ch, cp = sim.start_camera()
         config = Config(server=ServerConfig(database=str(tmp / "track.db")),
-                        heads=[HeadConfig(HEAD, "flir-ptu", f"socket://{h}:{p}", timeout=0.5, board=rig.board,
-                                          camera=f"http://{ch}:{cp}/snapshot.png")])
+                        heads=[HeadConfig(HEAD, rig.head.protocol, f"socket://{h}:{p}", timeout=0.5, board=rig.board,
+                                          camera=f"http://{ch}:{cp}/snapshot.png", baudrate=rig.head.baudrate,
+                                          options=dict(options or {}))])
         self.app = create_app(config)
         sock = bind("127.0.0.1", 0)
         self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning"))
@@ -79,6 +83,7 @@ class Service:
         self.rest = httpx.Client(base_url=f"http://127.0.0.1:{sock.getsockname()[1]}/api/v1", timeout=20)
         while not self.rest.get(f"/heads/{HEAD}").json()["connected"]:
             time.sleep(0.05)
+        self.home()        # a silent unit's position is known from its first absolute move on
         import json
         result = json.loads(json.dumps(result_from_model(rig.model(), head=HEAD, rms_px=0.1, stations=20),
                                        default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o)))
@@ -183,6 +188,32 @@ def run_case(svc, sim, rig, rate: float, kind: str, seconds: float) -> dict:
             "to_command_ms": 1000 * float(np.percentile(to_cmd, 99)) if to_cmd else float("nan"),
             "to_command_p50_ms": 1000 * float(np.percentile(to_cmd, 50)) if to_cmd else float("nan"),
             "fps": (tracker.view()["detections"] / (1.0 + seconds)) if tracker is not None else float("nan")}
+
+
+def pelco_main(rates=(10.0, 20.0), seconds: float = 3.0) -> list[tuple]:
+    """Ours on a Pelco-D head with position replies and on the same head without (the service tracks with
+    its estimate of where its commands took the head): what the replies are worth."""
+    from drivers.sim.simulator import Simulator
+    rows = []
+    print(f"Pelco-D through the service (pelco-d.toml's head, 640x480, 9600 baud), {seconds:g} s crossings, "
+          "figures from 1 s after it set off; load average %.1f (2 cores)" % os.getloadavg()[0])
+    print(f"  {'target':<10} {'positions':<22} {'RMS %w':>7} {'max %w':>7} {'out':>9} {'lag deg':>8} {'frames/s':>9}")
+    for replies in (True, False):
+        rig = half_size_rig("pelco-d.toml", {"replies": replies})
+        options = {"replies": replies, "max_speed": rig.head.max_speed, "acceleration": rig.head.acceleration}
+        with Simulator(rig) as sim, tempfile.TemporaryDirectory() as tmp:
+            svc = Service(sim, rig, Path(tmp), options)
+            try:
+                for rate in rates:
+                    r = run_case(svc, sim, rig, rate, "ours", seconds)
+                    kind = "replies" if replies else "no replies (estimated)"
+                    rows.append((rate, kind, r))
+                    print(f"  {f'{rate:g} deg/s':<10} {kind:<22} {100 * r['rms']:7.3f} {100 * r['max']:7.3f} "
+                          f"{r['out']:>4}/{r['samples']:<4} {r['lag']:8.3f} {r['fps']:9.1f}   "
+                          f"load {os.getloadavg()[0]:.0f}")
+            finally:
+                svc.stop()
+    return rows
 
 
 def main(rates=(5.0, 10.0, 20.0), seconds: float = 3.0, region_rates=(10.0,)) -> list[tuple]:
