@@ -188,3 +188,28 @@ def test_a_camera_with_latency_hands_out_the_frame_exposed_that_long_ago_and_say
     assert "x-exposure-time" not in client.get("/snapshot.png").headers
     with head.lock:
         head.pan.halt()
+
+
+def test_the_cameras_timing_keys_are_checked_by_name():
+    from calibration.errors import ConfigError
+    from drivers.sim.simulator import Simulator
+    from tests.small_rigs import small_rig
+    for bad, key in (({"latency_s": -0.1}, "camera.latency_s"), ({"exposure_s": "long"}, "camera.exposure_s"),
+                     ({"stamps": "yes"}, "camera.stamps")):
+        with pytest.raises(ConfigError) as e:
+            small_rig(**bad)
+        assert e.value.key == key, (bad, e.value.key)
+    rig = small_rig(latency_s=0.2, exposure_s=0.02, stamps=False)
+    assert (rig.camera.latency_s, rig.camera.exposure_s, rig.camera.stamps) == (0.2, 0.02, False)
+    sim = Simulator(rig)
+    try:
+        with pytest.raises(ConfigError) as e:
+            sim.set_camera(latency_s=-1.0)
+        assert e.value.key == "camera.latency_s"
+        with pytest.raises(ConfigError) as e:
+            sim.set_camera(frame_rate=5)
+        assert e.value.key == "frame_rate"
+        sim.set_camera(latency_s=0.1, stamps=True)
+        assert (sim.rig.camera.latency_s, sim.rig.camera.stamps) == (0.1, True)
+    finally:
+        sim.close()
