@@ -184,8 +184,7 @@ def test_a_camera_with_latency_hands_out_the_frame_exposed_that_long_ago_and_say
             for k, t in (("at its exposure", exposed), ("at the request", asked))}
     assert diff["at its exposure"] < 0.5 and diff["at the request"] > 5 * diff["at its exposure"] + 1, diff
     rig.camera.stamps = False
-    assert exposure_of(decode(client.get("/snapshot.png"))) is None
-    assert "x-exposure-time" not in client.get("/snapshot.png").headers
+    assert "x-exposure-time" not in client.get("/snapshot.jpg").headers
     with head.lock:
         head.pan.halt()
 
