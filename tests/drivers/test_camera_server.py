@@ -175,11 +175,13 @@ def test_a_camera_with_latency_hands_out_the_frame_exposed_that_long_ago_and_say
     try:
         asked_wall, asked = time.time(), head.clock()
         img = cam.snapshot()
+        answered_wall = time.time()
     finally:
         cam.close()
     exposed_wall = exposure_of(img)
-    assert exposed_wall is not None and -0.26 < exposed_wall - asked_wall < -0.23, exposed_wall - asked_wall
-    exposed = asked + (exposed_wall - asked_wall)
+    assert exposed_wall is not None and asked_wall - 0.251 < exposed_wall < answered_wall - 0.249, \
+        (exposed_wall - asked_wall, answered_wall - asked_wall)
+    exposed = head.clock() - (time.time() - exposed_wall)        # the same moment on the head's clock
     diff = {k: np.abs(img.astype(float) - renderer.render_head(head, t).astype(float)).mean()
             for k, t in (("at its exposure", exposed), ("at the request", asked))}
     assert diff["at its exposure"] < 0.5 and diff["at the request"] > 5 * diff["at its exposure"] + 1, diff

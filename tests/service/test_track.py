@@ -144,7 +144,6 @@ def _crossing_errors(live, rig, rate: float, start: float = -1 / 3) -> tuple[lis
         if time.monotonic() > t_move + 1.2:
             errors.append(image_error(c, "ptu1", hold))
         time.sleep(0.05)
-    assert c.get("/heads/ptu1/track").json()["state"] == "tracking"
     return errors, math.degrees(abs(rig.sim.head.steps()[0] - pan0) * rig.rig.head.pan_scale)
 
 
@@ -152,14 +151,15 @@ def _rms(errors) -> float:
     return math.sqrt(np.mean(np.square(errors)))
 
 
-def _held(errors, turned, span):
+def _held(live, errors, turned, span):
+    assert live.client.get("/heads/ptu1/track").json()["state"] == "tracking"
     assert turned > span / 2, f"the head turned only {turned:.1f} degrees after a target that crossed {span:g}"
     assert None not in errors, f"the marker left the image: {errors}"
 
 
 def test_a_marker_crossing_the_view_is_held_near_the_hold_pixel(live, ptu1):
     errors, turned = _crossing_errors(live, ptu1, 6.0)
-    _held(errors, turned, 18.0)
+    _held(live, errors, turned, 18.0)
     w = ptu1.rig.camera.width
     # the same target unfollowed is 2/3 of the span (12 degrees, ~115 px, 18 % of the width) out; followed,
     # a few pixels on a quiet machine (3-6 frames a second rendered here), some 20 px when 2 cores run 50 loads
@@ -175,6 +175,7 @@ def test_a_cameras_latency_is_taken_out_with_its_frames_exposure_times(live, ptu
     try:
         ptu1.sim.set_camera(latency_s=0.15)
         stamped, turned = _crossing_errors(live, ptu1, 10.0, start=0.0)
+        _held(live, stamped, turned, 30.0)
         live.client.delete("/heads/ptu1/track")
         ptu1.sim.set_targets([])
         assert live.client.post("/heads/ptu1/move", json={"pan_steps": 0, "tilt_steps": 0}).status_code == 202
@@ -183,7 +184,6 @@ def test_a_cameras_latency_is_taken_out_with_its_frames_exposure_times(live, ptu
         unstamped, _ = _crossing_errors(live, ptu1, 10.0, start=0.0)
     finally:
         ptu1.sim.set_camera(latency_s=0.0, stamps=True)
-    _held(stamped, turned, 30.0)
     assert _rms(stamped) < 0.05 * w and max(stamped) < 0.10 * w, [round(e, 1) for e in stamped]
     # taken as exposed 150 ms late, the head's own motion is not taken out: it lags, or loses the target
     seen = [e for e in unstamped if e is not None]
