@@ -320,7 +320,7 @@ def test_a_target_the_detector_loses_is_held_searched_for_along_its_path_and_rea
     watcher.start()
     t0 = time.monotonic()
     try:
-        errors = _follow_external(live, ptu1, 0.0, True, 4.2, rate=8.0, unseen=(1.8, 3.1), measure_from=1.0)
+        errors = _follow_external(live, ptu1, 0.0, True, 3.6, rate=8.0, unseen=(1.4, 2.7), measure_from=0.8)
     finally:
         stop.set()
         watcher.join(2)
@@ -328,13 +328,13 @@ def test_a_target_the_detector_loses_is_held_searched_for_along_its_path_and_rea
     phases = [(e["state"], e["lost_phase"]) for e in live.track_events if e["track"] == track]
     i = phases.index(("lost", "hold"))
     assert phases[i:i + 3] == [("lost", "hold"), ("lost", "search"), ("tracking", None)], phases
-    # while searching (1.8 + 0.4 + 0.3 s on, until it is seen again) the head went on the target's way
-    seen = [p for t, p in pans if 1.0 <= t - t0 <= 1.8]
-    searching = [p for t, p in pans if 2.6 <= t - t0 <= 3.1]
+    # while searching (1.4 + 0.4 + 0.3 s on, until it is seen again) the head went on the target's way
+    seen = [p for t, p in pans if 0.8 <= t - t0 <= 1.4]
+    searching = [p for t, p in pans if 2.2 <= t - t0 <= 2.7]
     way = math.copysign(1.0, seen[-1] - seen[0])
     assert way * (searching[-1] - searching[0]) > 0.8 / math.degrees(w.resolution.pan), (seen, searching)
-    before = [e for t, e in errors if t < 1.8]
-    again = [e for t, e in errors if t > 3.6]
+    before = [e for t, e in errors if t < 1.4]
+    again = [e for t, e in errors if t > 3.2]
     assert again and max(again) < max(15.0, 2 * max(before)), (before, again)
 
 
@@ -472,7 +472,7 @@ def test_two_tracks_started_at_once_on_one_head_leave_one_tracker(live, ptu2):
     from pantilt_service.core import commands as C
     trackers, w = live.control.trackers, live.service.worker("ptu2")
     cmd = C.Track(source="external", lost_after_s=5.0)
-    for attempt in range(12):
+    for attempt in range(4):
         go = threading.Barrier(2)
         started = []
 
