@@ -121,13 +121,13 @@ def image_error(client, head, hold) -> float | None:
     return float(np.linalg.norm(c - hold))
 
 
-def _crossing_errors(live, rig, rate: float, start: float = -1 / 3) -> tuple[list, float]:
-    """Track marker 7 crossing 3 s of ``rate`` deg/s from ``start`` spans to the side on ptu1: its distances
+def _crossing_errors(live, rig, rate: float, start: float = -1 / 3, seconds: float = 3.0) -> tuple[list, float]:
+    """Track marker 7 crossing ``seconds`` of ``rate`` deg/s from ``start`` spans to the side on ptu1: its distances
     from the hold pixel in the service's own images (OpenCV's detector; None: not in view) while it moves,
     once its start has been seen and its rate learnt, and how far the head turned (degrees)."""
     c = live.client
     t_move = time.monotonic() + 1.0                      # the target starts 1 s after it was set
-    span = 3.0 * rate
+    span = seconds * rate
     target = rig.crossing(rate, start * span, (1 + start) * span)
     # sampled while it moves: a target that stops is overshot by what the latency predicted of it
     crossing_s = np.linalg.norm(np.subtract(*target["path"])) / target["speed_m_s"] - 0.3
@@ -181,7 +181,7 @@ def test_a_cameras_latency_is_taken_out_with_its_frames_exposure_times(live, ptu
         assert live.client.post("/heads/ptu1/move", json={"pan_steps": 0, "tilt_steps": 0}).status_code == 202
         live.wait_idle("ptu1")
         ptu1.sim.set_camera(stamps=False)
-        unstamped, _ = _crossing_errors(live, ptu1, 10.0, start=0.0)
+        unstamped, _ = _crossing_errors(live, ptu1, 10.0, start=0.0, seconds=2.2)
     finally:
         ptu1.sim.set_camera(latency_s=0.0, stamps=True)
     assert _rms(stamped) < 0.05 * w and max(stamped) < 0.10 * w, [round(e, 1) for e in stamped]

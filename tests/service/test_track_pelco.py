@@ -44,6 +44,8 @@ def pelco(tmp_path_factory):
                            store_path=tmp_path_factory.mktemp("pelco") / "pantilt.db"))
     live.wait_connected("pelco1")
     wait_for(lambda: live.service.worker("pelco2").state().connected, 10, what="pelco2 connected")
+    for hid in rigs:   # a silent unit's position is known once an absolute move has gone out: home both first
+        assert live.client.post(f"/heads/{hid}/move", json={"pan_steps": 0, "tilt_steps": 0}).status_code == 202
     for hid in rigs:
         assert live.client.put(f"/heads/{hid}/calibration", json=truth_result(rigs[hid].sim, hid)).status_code == 200
     yield live, rigs
@@ -56,9 +58,7 @@ def pelco(tmp_path_factory):
 def test_a_pelco_d_head_holds_a_crossing_marker_near_the_hold_pixel(pelco, head):
     live, rigs = pelco
     rig, c = rigs[head], live.client
-    # a silent unit's position is known once an absolute move has gone out: home first
-    assert c.post(f"/heads/{head}/move", json={"pan_steps": 0, "tilt_steps": 0}).status_code == 202
-    live.wait_idle(head)
+    live.wait_idle(head)    # homed by the fixture
     t_move = time.monotonic() + 1.0
     target = rig.crossing(10.0, -10.0, 20.0)
     crossing_s = np.linalg.norm(np.subtract(*target["path"])) / target["speed_m_s"] - 0.3
