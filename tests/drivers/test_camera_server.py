@@ -1,6 +1,5 @@
 """The simulated camera over HTTP: real socket, PNG/JPEG decode, pose follows the SimHead."""
 
-import copy
 import socket
 import threading
 import time
@@ -164,3 +163,77 @@ def test_a_snapshot_costs_its_render_not_a_delayed_ack():
         server.shutdown()
     # the delayed ACK held nearly every answer 40 ms or more, beyond what a loaded machine adds
     assert sorted(overheads)[3] < 0.03, [round(x * 1000, 1) for x in overheads]
+
+
+def test_the_head_remembers_its_past_poses_across_new_commands():
+    rig = make_rig()
+    head = SimHead(rig.head)
+    with head.lock:
+        head.pan.speed = 400.0
+        head.pan.set_velocity(400.0)
+    time.sleep(0.15)
+    t_then = head.clock()
+    then = head.angles(t_then)
+    time.sleep(0.05)
+    with head.lock:
+        head.pan.set_velocity(-400.0)    # a new segment: the pose at t_then is the old one's
+        head.pan.halt()
+    assert head.angles(t_then) == pytest.approx(then, abs=1e-12)
+    assert head.moving(t_then) and head.angles() != pytest.approx(then, abs=1e-6)
+
+
+def test_a_camera_with_latency_hands_out_the_frame_exposed_that_long_ago_and_says_when(served):
+    """``camera.latency_s`` 0.25: a snapshot taken while the head turns shows the pose of a quarter second
+    before the request (the head having been told to go the other way since), stamped X-Exposure-Time."""
+    from drivers.camera import HttpSnapshotCamera, exposure_of
+    rig, renderer, head, server, client = served
+    rig.camera.latency_s = 0.25
+    with head.lock:
+        head.pan.speed = 300.0
+        head.pan.set_velocity(-300.0)
+    time.sleep(0.45)
+    with head.lock:
+        head.pan.set_velocity(300.0)        # turning back: what the camera shows is from before this
+    cam = HttpSnapshotCamera(f"http://{server.server_address[0]}:{server.server_address[1]}/snapshot.png")
+    try:
+        asked_wall, asked = time.time(), head.clock()
+        img = cam.snapshot()
+        answered_wall = time.time()
+    finally:
+        cam.close()
+    exposed_wall = exposure_of(img)
+    assert exposed_wall is not None and asked_wall - 0.251 < exposed_wall < answered_wall - 0.249, \
+        (exposed_wall - asked_wall, answered_wall - asked_wall)
+    exposed = head.clock() - (time.time() - exposed_wall)        # the same moment on the head's clock
+    diff = {k: np.abs(img.astype(float) - renderer.render_head(head, t).astype(float)).mean()
+            for k, t in (("at its exposure", exposed), ("at the request", asked))}
+    assert diff["at its exposure"] < 0.5 and diff["at the request"] > 5 * diff["at its exposure"] + 1, diff
+    rig.camera.stamps = False
+    assert "x-exposure-time" not in client.get("/snapshot.jpg").headers
+    with head.lock:
+        head.pan.halt()
+
+
+def test_the_cameras_timing_keys_are_checked_by_name():
+    from calibration.errors import ConfigError
+    from drivers.sim.simulator import Simulator
+    from tests.small_rigs import small_rig
+    for bad, key in (({"latency_s": -0.1}, "camera.latency_s"), ({"exposure_s": "long"}, "camera.exposure_s"),
+                     ({"stamps": "yes"}, "camera.stamps")):
+        with pytest.raises(ConfigError) as e:
+            small_rig(**bad)
+        assert e.value.key == key, (bad, e.value.key)
+    rig = small_rig(latency_s=0.2, exposure_s=0.02, stamps=False)
+    assert (rig.camera.latency_s, rig.camera.exposure_s, rig.camera.stamps) == (0.2, 0.02, False)
+    sim = Simulator(rig)
+    try:
+        with pytest.raises(ConfigError) as e:
+            sim.set_camera(latency_s=-1.0)
+        assert e.value.key == "camera.latency_s"
+        with pytest.raises(ConfigError) as e:
+            sim.set_camera(frame_rate=5)
+        assert e.value.key == "frame_rate"
+        sim.set_camera(latency_s=0.1, stamps=True)
+        assert (sim.rig.camera.latency_s, sim.rig.camera.stamps) == (0.1, True)
+    finally:
+        sim.close()

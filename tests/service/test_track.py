@@ -121,53 +121,96 @@ def image_error(client, head, hold) -> float | None:
     return float(np.linalg.norm(c - hold))
 
 
-@pytest.mark.parametrize("rate", [6.0, 12.0])
-def test_a_marker_crossing_the_view_is_held_near_the_hold_pixel(live, ptu1, rate):
+def _crossing_errors(live, rig, rate: float, start: float = -1 / 3, seconds: float = 3.0,
+                     learnt_s: float = 1.2) -> tuple[list, float]:
+    """Track marker 7 crossing ``seconds`` of ``rate`` deg/s from ``start`` spans to the side on ptu1: its distances
+    from the hold pixel in the service's own images (OpenCV's detector; None: not in view) while it moves,
+    from ``learnt_s`` after it set off (its start seen and its rate learnt), and how far the head turned (degrees)."""
     c = live.client
     t_move = time.monotonic() + 1.0                      # the target starts 1 s after it was set
-    span = 3.0 * rate
-    target = ptu1.crossing(rate, -span / 3, 2 * span / 3)
+    span = seconds * rate
+    target = rig.crossing(rate, start * span, (1 + start) * span)
     # sampled while it moves: a target that stops is overshot by what the latency predicted of it
     crossing_s = np.linalg.norm(np.subtract(*target["path"])) / target["speed_m_s"] - 0.3
-    ptu1.sim.set_targets([target])
+    rig.sim.set_targets([target])
     r = c.post("/heads/ptu1/track", json={"target": {"marker": 7}})
-    assert r.status_code == 202 and r.json()["state"] == "acquiring" and r.json()["id"].startswith("t-")
+    # acquiring, or already tracking when its first frame came before the answer
+    assert r.status_code == 202 and r.json()["state"] in ("acquiring", "tracking") and r.json()["id"].startswith("t-")
     s = wait_track(c, "ptu1", ("tracking",))
     assert s["state"] == "tracking" and s["model"] == "calibration" and s["note"] is None and s["confidence"] is None
     hold = np.array(s["hold_pixel"])
-    assert np.allclose(hold, ptu1.model.principal_point)
-    errors, pan0 = [], ptu1.sim.head.steps()[0]
+    assert np.allclose(hold, rig.model.principal_point)
+    errors, pan0 = [], rig.sim.head.steps()[0]
     while time.monotonic() < t_move + crossing_s:
-        if time.monotonic() > t_move + 1.2:              # once its start has been seen and its rate learnt
+        if time.monotonic() > t_move + learnt_s:
             errors.append(image_error(c, "ptu1", hold))
         time.sleep(0.05)
-    turned = math.degrees(abs(ptu1.sim.head.steps()[0] - pan0) * ptu1.rig.head.pan_scale)
+    return errors, math.degrees(abs(rig.sim.head.steps()[0] - pan0) * rig.rig.head.pan_scale)
+
+
+def _rms(errors) -> float:
+    return math.sqrt(np.mean(np.square(errors)))
+
+
+def _held(live, errors, turned, span):
+    assert live.client.get("/heads/ptu1/track").json()["state"] == "tracking"
     assert turned > span / 2, f"the head turned only {turned:.1f} degrees after a target that crossed {span:g}"
-    assert None not in errors, "the marker left the image"
+    assert None not in errors, f"the marker left the image: {errors}"
+
+
+def test_a_marker_crossing_the_view_is_held_near_the_hold_pixel(live, ptu1):
+    errors, turned = _crossing_errors(live, ptu1, 6.0)
+    _held(live, errors, turned, 18.0)
     w = ptu1.rig.camera.width
-    rms = math.sqrt(np.mean(np.square(errors)))
-    # the same target unfollowed is 2/3 of the span (20-24 degrees, ~200 px, 30 % of the width) out; followed,
+    # the same target unfollowed is 2/3 of the span (12 degrees, ~115 px, 18 % of the width) out; followed,
     # a few pixels on a quiet machine (3-6 frames a second rendered here), some 20 px when 2 cores run 50 loads
-    assert rms < 0.05 * w and max(errors) < 0.10 * w, (rate, [round(e, 1) for e in errors])
-    assert c.get("/heads/ptu1/track").json()["state"] == "tracking"
+    assert _rms(errors) < 0.05 * w and max(errors) < 0.10 * w, [round(e, 1) for e in errors]
 
 
-def test_a_marker_leaving_the_limits_ends_lost_with_the_head_at_rest(live, ptu2):
-    """On ptu2 (uncalibrated: the nominal lens), whose pan is limited to 20.5 degrees either way."""
+def test_a_cameras_latency_is_taken_out_with_its_frames_exposure_times(live, ptu1):
+    """The camera hands out each frame 150 ms after its exposure (and the render's time on top), stamped
+    with its exposure (``X-Exposure-Time``): a target crossing at 10 deg/s is held near the hold pixel. The
+    same camera without stamps (its frames taken as exposed when their read began) follows measurably worse:
+    the filter sees the target where it was 150 ms earlier, 1.5 degrees behind."""
+    w = ptu1.rig.camera.width
+    try:
+        ptu1.sim.set_camera(latency_s=0.15)
+        # 150 ms more from exposure to detection: at 2-4 frames a second the rate is learnt later
+        stamped, turned = _crossing_errors(live, ptu1, 10.0, start=0.0, learnt_s=1.6)
+        _held(live, stamped, turned, 30.0)
+        live.client.delete("/heads/ptu1/track")
+        ptu1.sim.set_targets([])
+        assert live.client.post("/heads/ptu1/move", json={"pan_steps": 0, "tilt_steps": 0}).status_code == 202
+        live.wait_idle("ptu1")
+        ptu1.sim.set_camera(stamps=False)
+        unstamped, _ = _crossing_errors(live, ptu1, 10.0, start=0.0, seconds=2.2)
+    finally:
+        ptu1.sim.set_camera(latency_s=0.0, stamps=True)
+    # unfollowed it ends 20 degrees (~190 px, 30 % of the width) out; a few pixels on a quiet machine
+    assert _rms(stamped) < 0.06 * w and max(stamped) < 0.12 * w, [round(e, 1) for e in stamped]
+    # taken as exposed 150 ms late, the head's own motion is not taken out: it lags, or loses the target
+    seen = [e for e in unstamped if e is not None]
+    assert len(seen) < len(unstamped) or _rms(seen) > 1.5 * _rms(stamped), (stamped, unstamped)
+
+
+def test_a_marker_leaving_the_limits_is_lost_searched_for_and_ends_with_the_head_at_rest(live, ptu2):
+    """On ptu2 (uncalibrated: the nominal lens), whose pan is limited to 20.5 degrees either way: the
+    marker goes on past the limit, so the search along its path waits at the limit, and ends."""
     c = live.client
     ptu2.sim.set_targets([ptu2.crossing(25.0, 0.0, 75.0, start_s=0.5)])
     assert c.post("/heads/ptu2/track", json={"target": {"marker": 7}, "lost_after_s": 1.0}).status_code == 202
     s = wait_track(c, "ptu2", ("tracking",))
     assert s["state"] == "tracking" and s["model"] == "nominal"
-    s = wait_track(c, "ptu2", ("lost", "stopped"), timeout=12.0)
-    assert s["state"] == "lost" and "no detection" in s["reason"], s["reason"]
+    s = wait_track(c, "ptu2", ("stopped",), timeout=12.0)
+    assert s["state"] == "stopped" and s["reason"].startswith("lost: no detection"), s["reason"]
     assert s["rate_deg_s"] == {"pan": 0.0, "tilt": 0.0}
     pan = ptu2.sim.head.steps()[0]
     assert PAN_LIMITS["ptu2"] - 40 <= abs(pan) <= PAN_LIMITS["ptu2"], f"the head gave up at {pan} steps, not at its limit"
     time.sleep(0.3)
     assert not ptu2.sim.head.moving()
-    states = [e["state"] for e in live.track_events if e["track"] == s["id"]]
-    assert states == ["acquiring", "tracking", "lost"], states
+    states = [(e["state"], e["lost_phase"]) for e in live.track_events if e["track"] == s["id"]]
+    assert states[:2] == [("acquiring", None), ("tracking", None)], states
+    assert states[-3:] == [("lost", "hold"), ("lost", "search"), ("stopped", "search")], states
 
 
 def _pursuing(live, rig):
@@ -190,7 +233,7 @@ def _still_for(rig, seconds: float) -> bool:
 def test_a_halt_ends_the_track_mid_pursuit(live, ptu1):
     _pursuing(live, ptu1)
     assert live.client.post("/heads/ptu1/halt").status_code in (200, 202)
-    s = wait_track(live.client, "ptu1", ("stopped", "lost"), timeout=1.0)
+    s = wait_track(live.client, "ptu1", ("stopped",), timeout=1.0)
     assert s["state"] == "stopped" and s["reason"] == "halt", s
     time.sleep(0.2)                       # the head decelerates
     assert _still_for(ptu1, 0.8), "the head moved again after the halt"
@@ -200,23 +243,26 @@ def test_a_newer_move_from_another_door_ends_the_track(live, ptu1):
     _pursuing(live, ptu1)
     r = live.client.post("/heads/ptu1/move", json={"pan_steps": -200, "tilt_steps": 0})
     assert r.status_code == 202
-    s = wait_track(live.client, "ptu1", ("stopped", "lost"), timeout=1.0)
+    s = wait_track(live.client, "ptu1", ("stopped",), timeout=1.0)
     assert s["state"] == "stopped" and s["reason"].startswith("superseded"), s
     live.wait_idle("ptu1")
     assert np.allclose(ptu1.sim.head.steps(), (-200, 0), atol=1), "the track moved the head after the newer move"
     assert _still_for(ptu1, 0.5)
 
 
-def _follow_external(live, rig, latency_s: float, stamp_exposure: bool, seconds: float) -> list[float]:
+def _follow_external(live, rig, latency_s: float, stamp_exposure: bool, seconds: float, *, rate: float = 10.0,
+                     unseen=None, measure_from: float = 1.5) -> list[tuple[float, float]]:
     """Post the target's true pixel at 10 Hz, ``latency_s`` after each exposure, stamped with the exposure
-    (or, ``stamp_exposure`` False, with the time it is posted); returns the true errors from the hold pixel."""
+    (or, ``stamp_exposure`` False, with the time it is posted), except while ``unseen`` (seconds from the
+    start, (from, to)): the detector doesn't see it; returns (seconds, true error from the hold pixel)."""
     c = live.client
-    target = rig.crossing(10.0, -12.0, 16.0, start_s=0.5)
+    target = rig.crossing(rate, -12.0, 16.0, start_s=0.5)
     rig.sim.set_targets([target])
     assert c.post("/heads/ptu1/track", json={"target": "external"}).status_code == 202
     hold = np.asarray(rig.model.principal_point)
     stop = threading.Event()
     pending: list = []
+    t0 = time.monotonic()
 
     def detector():
         import httpx
@@ -225,8 +271,9 @@ def _follow_external(live, rig, latency_s: float, stamp_exposure: bool, seconds:
             while not stop.is_set():
                 now = time.monotonic()
                 if now >= nxt:
-                    world = rig.sim.targets.positions(now)[0]["world"]
-                    pending.append((now, rig.true_pixel(world, now)))
+                    if unseen is None or not unseen[0] <= now - t0 < unseen[1]:
+                        world = rig.sim.targets.positions(now)[0]["world"]
+                        pending.append((now, rig.true_pixel(world, now)))
                     nxt += 0.1
                 while pending and pending[0][0] + latency_s <= time.monotonic():
                     t_exp, px = pending.pop(0)
@@ -237,12 +284,11 @@ def _follow_external(live, rig, latency_s: float, stamp_exposure: bool, seconds:
     th.start()
     errors = []
     try:
-        t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
-            if time.monotonic() - t0 > 1.5:
+            if time.monotonic() - t0 > measure_from:
                 now = time.monotonic()
-                errors.append(float(np.linalg.norm(rig.true_pixel(rig.sim.targets.positions(now)[0]["world"], now)
-                                                   - hold)))
+                errors.append((now - t0, float(np.linalg.norm(
+                    rig.true_pixel(rig.sim.targets.positions(now)[0]["world"], now) - hold))))
             time.sleep(0.05)
     finally:
         stop.set()
@@ -253,13 +299,46 @@ def _follow_external(live, rig, latency_s: float, stamp_exposure: bool, seconds:
 
 
 def test_external_detections_with_a_known_latency_are_compensated(live, ptu1):
-    compensated = _follow_external(live, ptu1, 0.25, True, 3.3)
+    compensated = [e for _, e in _follow_external(live, ptu1, 0.25, True, 3.3)]
     live.client.post("/heads/ptu1/move", json={"pan_deg": 0, "tilt_deg": 0})
     live.wait_idle("ptu1")
-    naive = _follow_external(live, ptu1, 0.25, False, 3.3)
+    naive = [e for _, e in _follow_external(live, ptu1, 0.25, False, 3.3)]
     rms = [math.sqrt(np.mean(np.square(e))) for e in (compensated, naive)]
     # at 10 deg/s a quarter second is 2.5 degrees (~24 px): stamped with the exposure it is taken out
     assert rms[0] < 8.0 and rms[1] > 1.5 * rms[0], rms
+
+
+def test_a_target_the_detector_loses_is_held_searched_for_along_its_path_and_reacquired(live, ptu1):
+    """Unseen for 1.3 s mid-crossing (behind something, to the detector): the track is lost, holds, then
+    pursues the predicted path (the head turns the target's way while it is unseen), and follows again
+    as soon as detections come back, near the hold pixel at once."""
+    w = live.service.worker("ptu1")
+    pans = []
+    stop = threading.Event()
+
+    def watch():
+        while not stop.wait(0.05):
+            pans.append((time.monotonic(), ptu1.sim.head.steps()[0]))
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    t0 = time.monotonic()
+    try:
+        errors = _follow_external(live, ptu1, 0.0, True, 3.6, rate=8.0, unseen=(1.4, 2.7), measure_from=0.8)
+    finally:
+        stop.set()
+        watcher.join(2)
+    track = live.client.get("/heads/ptu1/track").json()["id"]
+    phases = [(e["state"], e["lost_phase"]) for e in live.track_events if e["track"] == track]
+    i = phases.index(("lost", "hold"))
+    assert phases[i:i + 3] == [("lost", "hold"), ("lost", "search"), ("tracking", None)], phases
+    # while searching (1.4 + 0.4 + 0.3 s on, until it is seen again) the head went on the target's way
+    seen = [p for t, p in pans if 0.8 <= t - t0 <= 1.4]
+    searching = [p for t, p in pans if 2.2 <= t - t0 <= 2.7]
+    way = math.copysign(1.0, seen[-1] - seen[0])
+    assert way * (searching[-1] - searching[0]) > 0.8 / math.degrees(w.resolution.pan), (seen, searching)
+    before = [e for t, e in errors if t < 1.4]
+    again = [e for t, e in errors if t > 3.2]
+    assert again and max(again) < max(15.0, 2 * max(before)), (before, again)
 
 
 def test_without_a_calibration_the_nominal_lens_is_used_and_said(live, ptu2):
@@ -388,3 +467,34 @@ def test_a_move_sent_while_the_clicked_regions_frame_is_read_is_not_overridden(l
     s = c.get("/heads/ptu1/track").json()
     assert r.status_code == 409 or s["state"] == "stopped", s
     assert np.allclose(ptu1.sim.head.steps(), (-60, 0), atol=1) and not ptu1.sim.head.moving()
+
+
+def test_two_tracks_started_at_once_on_one_head_leave_one_tracker(live, ptu2):
+    """Two doors start a track on the same head at the same moment: one replaces the other, so exactly one
+    tracker follows (two would fight over the head, and one could never be stopped)."""
+    from pantilt_service.core import commands as C
+    trackers, w = live.control.trackers, live.service.worker("ptu2")
+    cmd = C.Track(source="external", lost_after_s=5.0)
+    for attempt in range(4):
+        go = threading.Barrier(2)
+        started = []
+
+        def start():
+            go.wait()
+            started.append(trackers.start(w, cmd, None, "test", w.halt_count))
+        pair = [threading.Thread(target=start) for _ in range(2)]
+        for t in pair:
+            t.start()
+        for t in pair:
+            t.join(10)
+        alive = [t for t in started if t.alive]
+        trackers.stop("ptu2", "stopped")
+        assert len(alive) == 1, f"attempt {attempt}: {[t.view()['state'] for t in started]}"
+        assert not any(t.alive for t in started), "a tracker outlived the head's stop"
+
+
+def test_the_unit_says_its_speed_range_which_the_tracker_keeps_to(live):
+    """A FLIR's slowest speed (PL, the simulator's D46: 31 steps/s) comes from the unit, not from a refusal."""
+    from drivers.sim.flir_engine import HW_MIN_SPEED
+    rng = live.service.worker("ptu1").speed_range
+    assert rng is not None and rng["pan"][0] == rng["tilt"][0] == HW_MIN_SPEED and rng["pan"][1] > 1000, rng
