@@ -86,3 +86,17 @@ class TrackOut(BaseModel):
     reason: str | None = Field(description="why the track ended")
     confidence: float | None = Field(None, description="a clicked region's: how sure its last frame's finding "
                                                        "was (0: not found there), 0 to 1; null for other sources")
+
+
+class MarkerSeen(BaseModel):
+    id: int
+    center: list[float] = Field(description="[u, v] pixels")
+    corners: list[list[float]] = Field(description="its four corners, [u, v] pixels, in ArUco's order")
+
+
+class MarkersOut(BaseModel):
+    head: str
+    dictionary: str = Field(description="the head's heads.track_dictionary")
+    image_size: list[int] = Field(description="[width, height] of the frame they were found in")
+    age_s: float = Field(description="how long ago that frame's read began")
+    markers: list[MarkerSeen]

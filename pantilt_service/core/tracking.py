@@ -35,7 +35,7 @@ import numpy as np
 from calibration.pursuit import AxisFilter, pursuit_rate, required_steps, steps_at
 
 from . import commands as C
-from . import nominal
+from . import markers, nominal
 from .angles import Angles
 from .errors import ConfigError, LimitError, NoCalibration, NotFound, PanTiltError, Superseded, UnavailableError
 from .outcomes import TrackOutcome
@@ -478,3 +478,10 @@ class TrackCommands:
         """The head's current (or last) track, ``GET /heads/{id}/track``."""
         self.service.worker(head_id)
         return self.trackers.get(head_id).view()
+
+    async def markers_seen(self, head_id: str) -> dict:
+        """The markers a marker track could follow on this head now, ``GET /heads/{id}/track/markers``."""
+        w = self.service.worker(head_id)
+        if w.config.camera is None:
+            raise NotFound(f"head {head_id} has no camera configured (heads.camera) to see markers in")
+        return {"head": head_id, **await markers.markers_seen(self.trackers.feed(head_id), w.config.track_dictionary)}

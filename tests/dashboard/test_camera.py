@@ -134,3 +134,99 @@ def test_board_plane_clicks_leave_the_depth_to_the_service(page_factory, calibra
     time.sleep(0.3)
     assert sent == [] and service.true_steps() == pytest.approx(before, abs=0.01)
     assert pg.errors == []
+
+
+# -- Follow (issue 21): click a moving marker, the head follows it; Stop, HALT ------------------------------
+
+def crossing(sim, start_deg=-4.0, end_deg=10.0, distance=1.5, rate_deg_s=3.0) -> dict:
+    """ArUco marker 7 moving along world x, ``distance`` ahead of the camera at pan 0, tilt 0."""
+    import math
+
+    import numpy as np
+    c = np.linalg.inv(sim.rig.model().T_cam_world(0.0, 0.0))[:3, 3]
+
+    def at(deg):
+        return [float(c[0] + distance * math.tan(math.radians(deg))), float(c[1]), float(c[2] + distance)]
+    return {"id": 7, "size_m": 0.2, "path": [at(start_deg), at(end_deg)], "speed_m_s": distance * math.radians(rate_deg_s),
+            "loop": True, "start_s": 0.0}
+
+
+@pytest.fixture
+def marker(calibrated):
+    """Marker 7 crossing the calibrated head's view; afterwards no track, no target, the head at home."""
+    service = calibrated
+    service.sim.set_targets([crossing(service.sim)])
+    yield service
+    with service.client("admin") as c:
+        c.delete("/heads/ptu1/track")
+        service.sim.set_targets([])
+    move_api(service, pan_deg=0.0, tilt_deg=0.0)
+
+
+def track(service) -> dict:
+    with service.client("viewer") as c:
+        return c.get("/heads/ptu1/track").json()
+
+
+def at_rest(service):
+    """The true steps, once they stay put for 0.4 s (the marker moving on meanwhile)."""
+    def still():
+        a = service.true_steps()
+        time.sleep(0.4)
+        return not service.sim.head.moving() and service.true_steps() == a and a
+    return wait_until(still, 10, what="the head at rest")
+
+
+def test_click_on_a_marker_follows_it_and_stop_then_halt_end_the_track(page_factory, marker):
+    service = marker
+    pg = page_factory("operator")
+    page = pg.open()
+    page.wait_for_function(LOADED, timeout=15000)
+    page.click("#follow-mode")
+    assert page.get_attribute("#follow-mode", "aria-pressed") == "true"
+    # the markers the camera sees are offered: outlined on the image, listed as buttons
+    page.wait_for_selector('#track-markers button[data-marker="7"]', timeout=10000)
+    centre = page.evaluate("""() => {
+        const pts = document.querySelector('#track-overlay polygon.marker-seen').points;
+        let u = 0, v = 0; for (const p of pts) { u += p.x / pts.length; v += p.y / pts.length; } return [u, v]; }""")
+    box = page.locator("#camera").bounding_box()
+    W, H = service.sim.rig.camera.width, service.sim.rig.camera.height
+    page.mouse.click(box["x"] + centre[0] / W * box["width"], box["y"] + centre[1] / H * box["height"])
+
+    page.wait_for_selector("#track-state[data-state=tracking]", timeout=15000)
+    t = track(service)
+    assert t["state"] == "tracking" and t["source"] == "marker" and t["marker"] == 7, t
+    assert page.get_attribute("#follow-mode", "aria-pressed") == "false"   # the click went to the target
+    assert "marker 7" in page.inner_text("#track-facts")
+    # the error and the rate, plotted as they come
+    page.wait_for_function("+document.getElementById('track-plot').dataset.points >= 4", timeout=10000)
+    assert page.locator("#track-plot polyline.track-err").count() >= 1
+    assert page.locator("#track-plot polyline.track-rate.pan").count() == 1
+    wait_until(lambda: service.true_steps()[0] != 0.0, 5, what="the head to turn after the marker")
+    # docs/screenshots: the camera and the panel beside the head's readout, then at a phone's width
+    top, card = page.locator("#camera-wrap").bounding_box(), page.locator("#track-card").bounding_box()
+    pg.screenshot("tracking", full_page=True, clip={"x": 0, "y": 0, "width": 1440, "height": card["y"] + card["height"] + 12})
+    page.set_viewport_size({"width": 390, "height": 844})
+    page.evaluate("document.getElementById('track-card').scrollIntoView({block: 'end'})")
+    pg.screenshot("tracking-phone")
+    page.set_viewport_size({"width": 1440, "height": 900})
+
+    page.click("#track-stop")
+    page.wait_for_selector("#track-state[data-state=stopped]", timeout=5000)
+    assert track(service)["reason"] == "stopped"
+    rest = at_rest(service)
+    assert page.is_disabled("#track-stop")
+
+    # again from the keyboard, the marker picked from the list; HALT (Esc) ends it in the core
+    page.focus("#follow-mode")
+    page.keyboard.press("Enter")
+    page.wait_for_selector('#track-markers button[data-marker="7"]', timeout=10000)
+    page.focus('#track-markers button[data-marker="7"]')
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#track-state[data-state=tracking]", timeout=15000)
+    wait_until(lambda: service.true_steps() != rest, 5, what="the head to follow again")
+    page.keyboard.press("Escape")
+    page.wait_for_selector("#track-state[data-state=stopped]", timeout=5000)
+    assert track(service)["reason"] == "halt"
+    at_rest(service)
+    assert pg.errors == []

@@ -9,7 +9,7 @@ from fastapi import APIRouter, status
 
 from ...core.commands import StopTrack
 from ...schemas import ERRORS
-from ...track_schemas import DetectionIn, TrackIn, TrackOut
+from ...track_schemas import DetectionIn, MarkersOut, TrackIn, TrackOut
 from ..deps import ControlDep, HeadDep, OperatorDep, ViewerDep
 
 router = APIRouter(tags=["track"])
@@ -25,6 +25,12 @@ async def start_track(body: TrackIn, control: ControlDep, head: HeadDep, who: Op
             summary="the head's track: its state, where the target is, the commanded rate")
 async def get_track(control: ControlDep, head: HeadDep, who: ViewerDep):
     return control.track_view(head.id)
+
+
+@router.get("/heads/{head_id}/track/markers", response_model=MarkersOut, responses=ERRORS,
+            summary="the ArUco markers the head's camera sees now: what a marker track can follow")
+async def markers_seen(control: ControlDep, head: HeadDep, who: ViewerDep):
+    return await control.markers_seen(head.id)
 
 
 @router.delete("/heads/{head_id}/track", response_model=TrackOut, responses=ERRORS,

@@ -10,6 +10,7 @@ import { FLEET_KEYS, fleetTags, fleetMode } from "./fleet.js";
 import * as handoff from "./handoff.js";
 import * as verification from "./verification.js";
 import * as registration from "./registration.js";
+import * as track from "./track.js";
 
 const STATE_KEYS = ["connected", "move_status", "moving", "pan", "tilt", "position_source", "error", "time",
   "leased_by", "calibration", "limits", "protocol", "health", "reconnects", "verification", "view_signs", ...FLEET_KEYS];
@@ -280,6 +281,7 @@ function start() {
   handoff.init();
   verification.init();
   registration.init();
+  track.init();
   document.querySelectorAll("#tabs [data-tab]").forEach((b) => b.addEventListener("click", () => setTab(b.dataset.tab)));
   $("tabs").addEventListener("keydown", (e) => {
     if (e.key !== "ArrowLeft" && e.key !== "ArrowRight") return;

@@ -106,7 +106,7 @@ function showNext() {
     shownHead = next.headId;
     img.classList.remove("stale");
     $("camera-empty").hidden = true;
-    if (first || resized) drawOverlay();
+    if (first || resized) { drawOverlay(); bus.emit("camera-size"); }
     countFrame();
     showNext();
   };
@@ -156,6 +156,7 @@ function setupClick() {
   $("camera").addEventListener("click", async (e) => {
     const head = selectedHead();
     if (!head || !$("camera").naturalWidth || shownHead !== head.id) return;   // not this head's image (yet)
+    if (state.follow) { bus.emit("camera-click", { head: head.id, pixel: pixelFromEvent(e) }); return; }   // track.js
     const chosen = typedDepth();
     if (!chosen) {
       toast("type a depth in metres (a positive number), or choose \"board plane\"", "error", "centre");

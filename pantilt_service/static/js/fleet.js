@@ -32,6 +32,9 @@ export function fleetMode() {
   document.querySelectorAll('#tabs [data-tab="calibration"], #tabs [data-tab="diagnostics"]').forEach((b) => {
     b.hidden = true;
   });
+  // a track reads the host's own camera frames: the Follow panel lives on each host's dashboard
+  const track = $("track-card");
+  if (track) track.hidden = true;
   const live = $("cam-live");
   if (live) live.checked = false;   // images stay on the hosts
   const say = () => { const empty = $("camera-empty"); if (empty) { empty.hidden = false; empty.textContent = NO_CAMERA; } };
