@@ -18,6 +18,7 @@ TIMING_MODULES = {
     "tests.dashboard.test_api_docs",     # Swagger UI drawn within 15 s: not under the CPU pass
     "tests.dashboard.test_camera",
     "tests.dashboard.test_dashboard",
+    "tests.dashboard.test_fleet_panels",
     "tests.dashboard.test_handoff",
     "tests.dashboard.test_layout_access",
     "tests.dashboard.test_operator_forms",

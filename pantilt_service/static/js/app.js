@@ -177,7 +177,7 @@ function renderHeadItem(head) {
 async function loadCalibration() {
   const head = selectedHead();
   state.calibration = null;
-  if (head && head.calibration) {
+  if (head && head.calibration && !state.fleet) {   // the fleet front keeps none: they stay on the hosts
     try {
       const cal = await api(`/heads/${encodeURIComponent(head.id)}/calibration`);
       state.calibration = Object.assign({ id: head.calibration }, cal);

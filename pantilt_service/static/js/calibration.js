@@ -167,7 +167,7 @@ function addStation(ev) {
 
 export async function loadHistory() {
   const head = selectedHead();
-  if (!head) return;
+  if (!head || state.fleet) return;   // runs and results stay on the hosts
   try {
     const r = await api(`/heads/${enc(head.id)}/calibrations`);
     if (Array.isArray(r)) { history = r; historyActive = undefined; }

@@ -2,7 +2,7 @@
 // site and whether its host is online (the host's last will says offline); the camera, calibration
 // and diagnostics stay on the hosts' own dashboards.
 
-import { h, $, bus } from "./state.js";
+import { h, $, bus, state } from "./state.js";
 
 const NO_CAMERA = "camera images stay on each host: open its own dashboard";
 let on = false;
@@ -25,6 +25,7 @@ export function fleetTags(head) {
 export function fleetMode() {
   if (on) return;
   on = true;
+  state.fleet = true;
   document.body.classList.add("fleet");
   document.title = "pantilt · fleet";
   const small = document.querySelector(".brand small");
@@ -40,4 +41,5 @@ export function fleetMode() {
   const say = () => { const empty = $("camera-empty"); if (empty) { empty.hidden = false; empty.textContent = NO_CAMERA; } };
   say();
   bus.on("select", say);   // after the camera's own "loading…"
+  bus.emit("fleet");       // the hand-off takes numbers instead of clicks on images
 }

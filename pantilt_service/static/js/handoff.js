@@ -7,6 +7,7 @@
 import { api, attempt, toast } from "./api.js";
 import { state, bus, $, h, may } from "./state.js";
 import * as svg from "./svg.js";
+import * as typed from "./handoff_typed.js";
 
 const FRAME_MS = 600;
 const tiles = new Map();     // head id -> {img, overlay, steps, size, busy}
@@ -19,6 +20,7 @@ let rayWorld = null;         // {origin, direction, near, far} of the first clic
 let cals = new Map();        // head id -> its active calibration (for the plan view's "up")
 let loopId = 0;
 let curveTimer = null;
+let typedTools = null;       // the hand-off by numbers (handoff_typed.js), where there are no images: the fleet front
 
 function calibratedIds() {
   return [...state.heads.values()].filter((hd) => hd.calibration).map((hd) => hd.id);
@@ -41,6 +43,7 @@ function build() {
       h("button", { class: "ghost small", id: "handoff-clear", onclick: clear }, "clear")),
     h("div", { class: "handoff-body", id: "handoff-body" },
       h("div", { class: "handoff-tiles", id: "handoff-tiles" }),
+      h("div", { class: "handoff-typed", id: "handoff-typed", hidden: true }),
       h("figure", { class: "handoff-plan" },
         h("figcaption", {}, "Plan view (looking down the heads' pan axes)"),
         svg.el("svg", { id: "handoff-plan", viewBox: "0 0 420 320" }),
@@ -57,6 +60,8 @@ function hint() {
   // folded to its title and why while it can't be used: its tools would only take room on the first screen
   $("handoff-card").classList.toggle("folded", few);
   if (calibratedIds().length < 2) el.textContent = "Hand-off needs two or more calibrated heads that saw the board in one place.";
+  else if (state.fleet) el.textContent = result ? "Triangulated: the point is in the world fields; Look turns the ticked heads to it." :
+    "Heads in different world frames are refused together: untick the heads of another world.";
   else if (!first) el.textContent = "Click a target in one head's image: the other heads turn to look along its ray.";
   else if (!result) el.textContent = `Ray of ${first.head} set. Click the target where it lies on the curve in another head's image to triangulate it.`;
   else el.textContent = "Triangulated; every head turns to it. Click on another curve to add a head, or in any image to start again.";
@@ -76,8 +81,9 @@ function clear() {
 function renderTiles() {
   const box = $("handoff-tiles");
   if (!box) return;
-  // one calibrated head has nobody to hand over to: no tiles, no extra snapshots
-  const ids = calibratedIds().length >= 2 ? calibratedIds() : [];
+  // one calibrated head has nobody to hand over to: no tiles, no extra snapshots; the fleet has no images
+  const ids = calibratedIds().length >= 2 && !state.fleet ? calibratedIds() : [];
+  if (typedTools) typedTools.refresh();
   for (const id of [...tiles.keys()]) if (!ids.includes(id)) { tiles.get(id).el.remove(); tiles.delete(id); }
   for (const id of ids) {
     if (tiles.has(id)) continue;
@@ -346,7 +352,7 @@ function drawPlan() {
 }
 
 async function loadCalibrations() {
-  for (const id of calibratedIds()) {
+  for (const id of state.fleet ? [] : calibratedIds()) {   // calibrations stay on the hosts, too
     const hd = state.heads.get(id);
     const have = cals.get(id);
     if (have && have.id === hd.calibration) continue;
@@ -370,5 +376,28 @@ export function init() {
     loop(loopId);
   });
   bus.on("tab", () => drawPlan());
+  bus.on("fleet", useNumbers);
+  if (state.fleet) useNumbers();
   drawPlan();
+}
+
+/** No images to click: the typed tools instead of the tiles, their answers drawn as a click's would be. */
+function useNumbers() {
+  if (typedTools) return;
+  const box = $("handoff-typed");
+  box.hidden = false;
+  $("handoff-tiles").hidden = true;
+  $("handoff-near").closest("label").hidden = true;   // the range is a ray's, and rays are drawn on images
+  typedTools = typed.build(box, calibratedIds, {
+    result(r) {
+      first = null; rayWorld = null; others = new Map();
+      result = r; observations = r.observations; looked = new Map();
+      showResult(); drawPlan(); hint();
+    },
+    looked(look) {
+      looked = new Map(look.heads.filter((x) => x.accepted).map((x) => [x.head, x]));
+      drawPlan(); hint();
+    },
+  });
+  renderTiles();
 }

@@ -8,6 +8,7 @@ export const state = {
   calibration: null,       // active calibration (section 4) of the selected head, or null
   lastTarget: new Map(),   // id -> {pan: {steps, deg}, tilt: {...}} of the last accepted move
   tab: "operate",
+  fleet: false,            // the page is the fleet front's (`pantilt fleet`): no images, calibrations or runs here
   follow: false,           // "Follow" armed: a click on the camera image starts a track (track.js), not a centring
 };
 

@@ -103,7 +103,7 @@ function checkInterval() {
 
 async function load() {
   const head = selectedHead();
-  if (!head) return;
+  if (!head || state.fleet) return;   // verifications and schedules stay on the hosts
   const id = head.id;
   try {
     const [v, s] = await Promise.all([api(`/heads/${enc(id)}/verifications?limit=200`), api(`/heads/${enc(id)}/schedules`)]);
