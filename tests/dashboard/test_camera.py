@@ -177,6 +177,24 @@ def at_rest(service):
     return wait_until(still, 10, what="the head at rest")
 
 
+def test_the_markers_route_finds_the_marker_where_the_simulator_draws_it(marker):
+    import numpy as np
+    service = marker
+    service.sim.set_targets([dict(crossing(service.sim), start_s=600.0)])   # still, at its first waypoint
+    time.sleep(0.6)   # past the route's freshness (0.5 s): the frame it reads is rendered with the marker still
+    with service.client("viewer") as c:
+        seen = c.get("/heads/ptu1/track/markers").json()
+        truth = service.sim.truth()
+        assert c.get("/heads/nohead/track/markers").status_code == 404
+    assert seen["head"] == "ptu1" and seen["dictionary"] == "DICT_4X4_50" and seen["age_s"] < 2.0
+    assert seen["image_size"] == [service.sim.rig.camera.width, service.sim.rig.camera.height]
+    assert [m["id"] for m in seen["markers"]] == [7], seen
+    # where the rig's true model puts the marker's centre
+    world = np.array(truth["targets"][0]["world"], float)
+    true_px = service.sim.rig.model().project_steps(world[None], *service.true_steps())[0]
+    assert np.linalg.norm(np.array(seen["markers"][0]["center"]) - true_px) < 1.0, (seen, true_px)
+
+
 def test_click_on_a_marker_follows_it_and_stop_then_halt_end_the_track(page_factory, marker):
     service = marker
     pg = page_factory("operator")
