@@ -18,7 +18,6 @@ TIMING_MODULES = {
     "tests.dashboard.test_api_docs",     # Swagger UI drawn within 15 s: not under the CPU pass
     "tests.dashboard.test_camera",
     "tests.dashboard.test_dashboard",
-    "tests.dashboard.test_fleet_panels",
     "tests.dashboard.test_handoff",
     "tests.dashboard.test_layout_access",
     "tests.dashboard.test_operator_forms",
@@ -47,6 +46,7 @@ TIMING_MODULES = {
     "tests.mqtt.test_resilience",
     "tests.mqtt.test_safety",
     "tests.mqtt.test_track",
+    "tests.mqtt.test_world",             # the fleet page's hand-off in Chromium
     "tests.onvif.test_auth",
     "tests.onvif.test_client",
     "tests.onvif.test_discovery",

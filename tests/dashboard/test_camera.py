@@ -6,6 +6,7 @@ import time
 
 import pytest
 
+from tests.dashboard.conftest import SCREENSHOTS
 from tests.dashboard.test_dashboard import move_api, wait_idle, wait_until
 
 pytestmark = pytest.mark.timeout(120)
@@ -153,14 +154,12 @@ def crossing(sim, start_deg=-4.0, end_deg=10.0, distance=1.5, rate_deg_s=3.0) ->
 
 @pytest.fixture
 def marker(calibrated):
-    """Marker 7 crossing the calibrated head's view; afterwards no track, no target, the head at home."""
-    service = calibrated
-    service.sim.set_targets([crossing(service.sim)])
-    yield service
-    with service.client("admin") as c:
+    """Marker 7 in the calibrated head's view (the test sets its path); afterwards no track and no target
+    (``calibrated`` brings the head home for whoever is next)."""
+    yield calibrated
+    with calibrated.client("admin") as c:
         c.delete("/heads/ptu1/track")
-        service.sim.set_targets([])
-    move_api(service, pan_deg=0.0, tilt_deg=0.0)
+        calibrated.sim.set_targets([])
 
 
 def track(service) -> dict:
@@ -177,11 +176,17 @@ def at_rest(service):
     return wait_until(still, 10, what="the head at rest")
 
 
-def test_the_markers_route_finds_the_marker_where_the_simulator_draws_it(marker):
+def test_click_on_a_marker_follows_it_and_stop_then_halt_end_the_track(page_factory, marker):
     import numpy as np
     service = marker
     service.sim.set_targets([dict(crossing(service.sim), start_s=600.0)])   # still, at its first waypoint
-    time.sleep(0.6)   # past the route's freshness (0.5 s): the frame it reads is rendered with the marker still
+    start = time.monotonic()
+    pg = page_factory("operator")
+    page = pg.open()
+    page.wait_for_function(LOADED, timeout=15000)
+
+    # the markers route: the still marker within a pixel of where the rig's true model draws it
+    time.sleep(max(0.0, 0.6 - (time.monotonic() - start)))   # past the route's 0.5 s: a frame with the marker still
     with service.client("viewer") as c:
         seen = c.get("/heads/ptu1/track/markers").json()
         truth = service.sim.truth()
@@ -189,17 +194,11 @@ def test_the_markers_route_finds_the_marker_where_the_simulator_draws_it(marker)
     assert seen["head"] == "ptu1" and seen["dictionary"] == "DICT_4X4_50" and seen["age_s"] < 2.0
     assert seen["image_size"] == [service.sim.rig.camera.width, service.sim.rig.camera.height]
     assert [m["id"] for m in seen["markers"]] == [7], seen
-    # where the rig's true model puts the marker's centre
     world = np.array(truth["targets"][0]["world"], float)
     true_px = service.sim.rig.model().project_steps(world[None], *service.true_steps())[0]
     assert np.linalg.norm(np.array(seen["markers"][0]["center"]) - true_px) < 1.0, (seen, true_px)
 
-
-def test_click_on_a_marker_follows_it_and_stop_then_halt_end_the_track(page_factory, marker):
-    service = marker
-    pg = page_factory("operator")
-    page = pg.open()
-    page.wait_for_function(LOADED, timeout=15000)
+    service.sim.set_targets([crossing(service.sim)])   # now it crosses the view at 3 deg/s
     page.click("#follow-mode")
     assert page.get_attribute("#follow-mode", "aria-pressed") == "true"
     # the markers the camera sees are offered: outlined on the image, listed as buttons
@@ -221,12 +220,10 @@ def test_click_on_a_marker_follows_it_and_stop_then_halt_end_the_track(page_fact
     assert page.locator("#track-plot polyline.track-err").count() >= 1
     assert page.locator("#track-plot polyline.track-rate.pan").count() == 1
     wait_until(lambda: service.true_steps()[0] != 0.0, 5, what="the head to turn after the marker")
-    # docs/screenshots: the camera and the panel beside the head's readout, then at a phone's width
-    top, card = page.locator("#camera-wrap").bounding_box(), page.locator("#track-card").bounding_box()
-    pg.screenshot("tracking", full_page=True, clip={"x": 0, "y": 0, "width": 1440, "height": card["y"] + card["height"] + 12})
+    # docs/screenshots: the panel at a desktop's width and at a phone's
+    page.locator("#track-card").screenshot(path=str(SCREENSHOTS / "tracking.png"))
     page.set_viewport_size({"width": 390, "height": 844})
-    page.evaluate("document.getElementById('track-card').scrollIntoView({block: 'end'})")
-    pg.screenshot("tracking-phone")
+    page.locator("#track-card").screenshot(path=str(SCREENSHOTS / "tracking-phone.png"))
     page.set_viewport_size({"width": 1440, "height": 900})
 
     page.click("#track-stop")

@@ -15,7 +15,7 @@ def rect(page, sel):
     return page.evaluate("(s) => document.querySelector(s).getBoundingClientRect().toJSON()", sel)
 
 
-def test_at_1280x720_the_pad_and_go_to_fit_and_hand_off_is_folded(page_factory, service):
+def test_at_1280x720_the_pad_and_go_to_fit_and_hand_off_is_folded_and_follow_fits_at_360_and_1920(page_factory, service):
     wait_idle(service)
     pg = page_factory("operator", width=1280, height=720)
     page = pg.open()
@@ -28,6 +28,23 @@ def test_at_1280x720_the_pad_and_go_to_fit_and_hand_off_is_folded(page_factory, 
     assert not page.is_visible("#handoff-near")
     assert rect(page, "#handoff-card")["height"] < 90
     assert "two or more calibrated heads" in page.inner_text("#handoff-card")
+
+    # the Follow panel, at a phone's width and a wide screen's: inside the page and its card, its controls named
+    for width in (360, 1920):
+        page.set_viewport_size({"width": width, "height": 800})
+        widths = page.evaluate("[document.documentElement.scrollWidth, document.documentElement.clientWidth]")
+        assert widths[0] <= widths[1], (width, widths)
+        card = rect(page, "#track-card")
+        assert card["left"] >= 0 and card["right"] <= width, (width, card)
+        for sel in ("#follow-mode", "#follow-size", "#track-stop", "#track-plot", "#track-state"):
+            r = rect(page, sel)
+            assert r["left"] >= card["left"] and r["right"] <= card["right"] + 0.5, (width, sel, r, card)
+    names = page.evaluate("""() => ['follow-mode', 'track-stop', 'follow-size', 'track-plot', 'track-state'].map((id) => {
+        const e = document.getElementById(id);
+        return [e.getAttribute('role'), e.getAttribute('aria-label') || e.textContent.trim()]; })""")
+    assert names[0][1] == "Follow…" and names[1][1] == "Stop" and names[2][1] == "size of the target (px)", names
+    assert names[3] == ["img", "the track's error from the hold pixel (px) and the head's rate (°/s) over the last 30 s"]
+    assert names[4] == ["status", "no track"]
     assert pg.errors == []
 
 
@@ -106,28 +123,4 @@ def test_names_tabs_and_the_heads_list_serve_the_keyboard_and_screen_readers(pag
     page.wait_for_function("document.getElementById('head-title').textContent.startsWith('ptu1')")
     with service.client("operator") as c:
         assert c.delete("/heads/ptu1/presets/door").status_code == 204
-    assert pg.errors == []
-
-
-
-def test_the_follow_panel_fits_at_phone_and_wide_widths_its_controls_named(page_factory, service):
-    pg = page_factory("operator", width=360, height=800)
-    page = pg.open()
-    page.wait_for_selector("#track-plot")
-    for width in (360, 1920):
-        page.set_viewport_size({"width": width, "height": 800})
-        widths = page.evaluate("[document.documentElement.scrollWidth, document.documentElement.clientWidth]")
-        assert widths[0] <= widths[1], (width, widths)
-        card = rect(page, "#track-card")
-        assert card["left"] >= 0 and card["right"] <= width, (width, card)
-        for sel in ("#follow-mode", "#follow-size", "#track-stop", "#track-plot", "#track-state"):
-            r = rect(page, sel)
-            assert r["left"] >= card["left"] and r["right"] <= card["right"] + 0.5, (width, sel, r, card)
-    # each control says what it is: its text, its label, its role
-    names = page.evaluate("""() => ['follow-mode', 'track-stop', 'follow-size', 'track-plot', 'track-state'].map((id) => {
-        const e = document.getElementById(id);
-        return [e.getAttribute('role'), e.getAttribute('aria-label') || e.textContent.trim()]; })""")
-    assert names[0][1] == "Follow…" and names[1][1] == "Stop" and names[2][1] == "size of the target (px)", names
-    assert names[3] == ["img", "the track's error from the hold pixel (px) and the head's rate (°/s) over the last 30 s"]
-    assert names[4] == ["status", "no track"]
     assert pg.errors == []

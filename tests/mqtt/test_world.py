@@ -4,7 +4,8 @@ One real Mosquitto and three ``pantilt serve``-like services for the module, eac
 connection and site: lab1 (FLIR, drivers/sim/rigs/ptu-d46.toml) and lab2 (Pelco-D, pelco-d-side.toml,
 40 degrees round the same board) in world "hall", lab3 (FLIR) in its own. Each rig's truth is uploaded
 to its host as the head's active calibration; the hosts publish it, the front holds it. Pixels are the
-truth's projections at the steps the simulators really stand at.
+truth's projections at the steps the simulators really stand at. The front's dashboard is driven in
+headless Chromium at the end (its hand-off panel, for heads on two hosts).
 """
 
 from __future__ import annotations
@@ -241,3 +242,82 @@ def test_automations_triangulate_and_look_over_mqtt_through_the_front(world):
         assert (a.steps().tolist(), b.steps().tolist()) == here
     finally:
         auto.close()
+
+
+# -- the front's dashboard (issue 24): the hand-off panel for these heads, in headless Chromium --------------
+# Camera images stay on the hosts, so on the front the hand-off takes numbers: a world point, pixels.
+
+@pytest.fixture
+def front_page(world):
+    from playwright.sync_api import sync_playwright
+
+    from tests.dashboard.conftest import CHROMIUM_ARGS, chromium_path
+    front, _ = world
+    path = chromium_path()
+    assert path, "Debian's chromium is missing (make test installs it)"
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1440, "height": 900})
+        page.errors = []
+        page.on("console", lambda m: page.errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: page.errors.append(str(e)))
+        page.goto(front.url + "/#operate")
+        page.wait_for_selector('#typed-heads .typed-head[data-head="lab3:ptu1"]')
+        yield page
+        browser.close()
+
+
+def row(fid):
+    return f'#typed-heads .typed-head[data-head="{fid}"]'
+
+
+def test_the_fleet_pages_hand_off_looks_and_triangulates_with_heads_on_two_hosts(world, front_page):
+    front, sites = world
+    page = front_page
+    a, b, lone = sites["lab1"], sites["lab2"], sites["lab3"]
+    # no images here: no tiles, and nothing asked of the hosts' cameras
+    assert page.locator(".handoff-tile").count() == 0 and not page.is_visible("#handoff-tiles")
+    lone_before = lone.steps().tolist()
+    page.uncheck(f"{row(lone.fid)} .typed-use")
+    for k, x in zip("xyz", X):
+        page.fill(f"#typed-world-{k}", str(x))
+    page.click("#typed-look")
+    page.wait_for_selector(f"{row(b.fid)} .typed-outcome >> text=turning to")
+    for s in (a, b):
+        _idle(front, s)
+        miss = np.linalg.norm(np.array(s.pixel(X)) - s.rig.camera.K[:2, 2])
+        assert miss <= _floor_px(s.rig) + 1e-6, (s.fid, miss)   # each centres X, the Pelco-D on its own host too
+    assert lone.steps().tolist() == lone_before
+
+    # the pixels where both see X (as their hosts' dashboards would show them): the front triangulates X
+    for s in (a, b):
+        u, v = s.pixel(X)
+        page.fill(f"{row(s.fid)} .typed-u", f"{u:.3f}")
+        page.fill(f"{row(s.fid)} .typed-v", f"{v:.3f}")
+    for k in "xyz":
+        page.fill(f"#typed-world-{k}", "")
+    page.click("#typed-triangulate")
+    page.wait_for_selector("#handoff-world")
+    got = [float(page.input_value(f"#typed-world-{k}")) for k in "xyz"]
+    assert np.allclose(got, X, atol=2e-3), got
+    assert f"from {a.fid}, {b.fid}" in page.inner_text("#handoff-result")
+    assert page.locator("#handoff-plan #plan-point").count() == 1
+    assert page.locator("#handoff-plan .plan-cam").count() == 2
+    from tests.dashboard.conftest import MAX_SCREENSHOT_BYTES, SCREENSHOTS
+    shot = SCREENSHOTS / "fleet-handoff.png"
+    page.locator("#handoff-card").screenshot(path=str(shot))
+    if shot.stat().st_size > MAX_SCREENSHOT_BYTES:
+        from PIL import Image
+        with Image.open(shot) as im:
+            im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(shot, optimize=True)
+
+    assert page.errors == [], page.errors
+
+    # a head of another world among them: the front refuses them all, says why, and nothing moves
+    before = (a.steps().tolist(), b.steps().tolist(), lone.steps().tolist())
+    page.check(f"{row(lone.fid)} .typed-use")
+    page.click("#typed-look")
+    page.wait_for_selector(".toast.error >> text=different world frames")
+    time.sleep(0.3)   # a move would have started by now (the hosts poll at 8 Hz)
+    assert (a.steps().tolist(), b.steps().tolist(), lone.steps().tolist()) == before
+    assert [e for e in page.errors if "status of 422" not in e] == [], page.errors   # the refusal itself

@@ -266,7 +266,8 @@ function drawPlot() {
   const eMax = Math.max(10, ...errs.map((s) => s.err)) * 1.1;
   const top = svg.axes(plot, { box: [0, 0, W, H * 0.55], xDomain: [-WINDOW_S, 0], yDomain: [0, eMax], yLabel: "error px",
     margin: { l: 46, r: 10, t: 8, b: 18 }, yTicks: 3 });
-  top.g.querySelectorAll("text").forEach((t) => { if (+t.getAttribute("y") > top.plot[3]) t.remove(); });   // time is below
+  // the time axis is the lower plot's
+  top.g.querySelectorAll('text[text-anchor="middle"]').forEach((t) => { if (+t.getAttribute("y") > top.plot[3]) t.remove(); });
   // the error as a line, broken where the target went unseen for a while or the track ended
   let run = [], prev = null;
   const flush = () => { if (run.length > 1) svg.el("polyline", { class: "track-err", points: run.join(" ") }, plot); run = []; };
