@@ -245,3 +245,15 @@ def test_click_on_a_marker_follows_it_and_stop_then_halt_end_the_track(page_fact
     assert track(service)["reason"] == "halt"
     at_rest(service)
     assert pg.errors == []
+
+    # a click off every marker asks to follow what is there by its appearance, at the size typed
+    page.click("#follow-mode")
+    page.fill("#follow-size", "48")
+    page.evaluate("document.getElementById('camera').scrollIntoView({block: 'center'})")   # not under the top bar
+    box = page.locator("#camera").bounding_box()
+    with page.expect_request(lambda r: r.url.endswith("/heads/ptu1/track") and r.method == "POST") as req:
+        page.mouse.click(box["x"] + 0.1 * box["width"], box["y"] + 0.9 * box["height"])
+    body = req.value.post_data_json
+    assert set(body) == {"target"} and body["target"]["size_px"] == 48, body
+    assert body["target"]["pixel"] == pytest.approx([0.1 * W, 0.9 * H], abs=2.0)
+    # (a service without that source refuses it, and the page says to click a marker)
