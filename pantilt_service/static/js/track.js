@@ -142,7 +142,7 @@ async function stop() {
 
 async function read() {
   const id = headId();
-  if (!id || reading) return;
+  if (!id || reading || state.fleet) return;   // the front forwards hosts' track events, not their tracks
   reading = true;
   try {
     const r = await api(`/heads/${enc(id)}/track`, { timeout: 3000 });
