@@ -256,4 +256,4 @@ def test_click_on_a_marker_follows_it_and_stop_then_halt_end_the_track(page_fact
     body = req.value.post_data_json
     assert set(body) == {"target"} and body["target"]["size_px"] == 48, body
     assert body["target"]["pixel"] == pytest.approx([0.1 * W, 0.9 * H], abs=2.0)
-    # (a service without that source refuses it, and the page says to click a marker)
+    # (what is there, the board's corner or the wall, the service follows or refuses by its own rules)

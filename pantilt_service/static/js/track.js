@@ -113,8 +113,8 @@ async function start(target, what) {
   arm(false);
   const r = await attempt(`follow ${what}`, () => api(`/heads/${enc(id)}/track`, { method: "POST", body: { target } }));
   if (!r) {
-    if (target.pixel) $("track-hint").textContent = "This service could not follow that region: click on a marker's outline " +
-      "(arm Follow to see the markers the camera finds), or pick one from the list.";
+    if (target.pixel) $("track-hint").textContent = "That region can't be followed (the toast says why): click on something " +
+      "with texture, or on a marker's outline (arm Follow to see the markers the camera finds).";
     return;
   }
   tracked.add(id);
@@ -213,6 +213,7 @@ function renderFacts() {
   const r = view.rate_deg_s || {};
   fact("rate", `pan ${(r.pan || 0).toFixed(1)} · tilt ${(r.tilt || 0).toFixed(1)} °/s`);
   if (view.model) fact("geometry", view.model === "calibration" ? "active calibration" : "nominal lens (uncalibrated)", view.model === "nominal" ? "warn" : "");
+  if (Number.isFinite(view.confidence)) fact("confidence", `${Math.round(100 * view.confidence)} %`, view.confidence < 0.3 ? "warn" : "");
   if (Number.isFinite(view.latency_ms)) fact("latency", `${view.latency_ms.toFixed(0)} ms`);
   fact("detections", String(view.detections ?? 0));
   if (view.reason) fact("ended", view.reason);
