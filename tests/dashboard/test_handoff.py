@@ -128,7 +128,9 @@ def test_hand_off_from_one_head_to_the_other_and_back(browser, two):
             drawn = [float(c.get_attribute("cx")), float(c.get_attribute("cy"))]
             assert np.abs(np.array(drawn) - K[:2, 2]).max() < 1.0, (hid, drawn)
         page.wait_for_timeout(300)
-        p.screenshot("handoff", clip=page.locator("#handoff-card").bounding_box(), full_page=True)
+        # the clip of a full-page shot is in the page's coordinates, a bounding box in the (scrolled) viewport's
+        box, (sx, sy) = page.locator("#handoff-card").bounding_box(), page.evaluate("[scrollX, scrollY]")
+        p.screenshot("handoff", clip=dict(box, x=box["x"] + sx, y=box["y"] + sy), full_page=True)
         assert not p.errors, p.errors
     finally:
         p.close()
