@@ -90,3 +90,17 @@ class TrackOut(BaseModel):
     lost_phase: Literal["hold", "search"] | None = Field(
         None, description="while 'lost' (and in the 'stopped' that ends a search): 'hold', the head at rest "
                           "where the target was lost; then 'search', following its predicted path")
+
+
+class MarkerSeen(BaseModel):
+    id: int
+    center: list[float] = Field(description="[u, v] pixels")
+    corners: list[list[float]] = Field(description="its four corners, [u, v] pixels, in ArUco's order")
+
+
+class MarkersOut(BaseModel):
+    head: str
+    dictionary: str = Field(description="the head's heads.track_dictionary")
+    image_size: list[int] = Field(description="[width, height] of the frame they were found in")
+    age_s: float = Field(description="how long ago that frame's read began")
+    markers: list[MarkerSeen]

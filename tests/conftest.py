@@ -46,6 +46,7 @@ TIMING_MODULES = {
     "tests.mqtt.test_resilience",
     "tests.mqtt.test_safety",
     "tests.mqtt.test_track",
+    "tests.mqtt.test_world",             # the fleet page's hand-off in Chromium
     "tests.onvif.test_auth",
     "tests.onvif.test_client",
     "tests.onvif.test_discovery",
