@@ -19,6 +19,10 @@ from drivers.registry import unit_class, unit_options
 from drivers.tomlfile import load_toml
 
 ROLES = ("viewer", "operator", "admin")
+#: how much a verification's measured dead band may grow over the previous figure before it says so
+DEFAULT_BACKLASH_GROWTH_DEG = 0.05
+#: an approach this long is a typo, not a dead band (a FLIR PTU's finest mode counts ~ 200000 steps a turn)
+MAX_APPROACH_STEPS = 10000
 PARITIES = ("N", "E", "O", "M", "S")
 
 _TOP_KEYS = {"server", "heads", "tokens", "onvif", "mqtt", "rotctld", "retention", "rtsp"}
@@ -27,7 +31,7 @@ _SERVER_KEYS = {"host", "port", "database", "cors_origins", "max_body_bytes", "l
                 "body_timeout_s", "max_idle_connections", "max_connections"}
 _HEAD_KEYS = {"id", "protocol", "port", "baudrate", "address", "camera", "board", "parity", "timeout", "limits",
               "name", "fov_deg", "options", "default_depth_m", "schedules",
-              "track_dictionary"}
+              "track_dictionary", "approach_steps", "backlash_growth_deg"}
 _LIMIT_KEYS = {"pan_steps", "tilt_steps"}
 _TOKEN_KEYS = {"token", "token_sha256", "role", "name"}
 _ONVIF_KEYS = {"port", "discovery", "users", "stream_uri", "stream_encoding"}
@@ -97,6 +101,9 @@ class HeadConfig:
     default_depth_m: float = 10.0   # how far a clicked / FOV-space target is taken to be when its ray misses the board
     schedules: list = field(default_factory=list)   # [[heads.schedules]] tables: the core's scheduler reads them
     track_dictionary: str = "DICT_4X4_50"   # the ArUco dictionary a track's {"marker": N} is found in
+    #: a geared head's moves finish from below on each axis by at least this many steps (backlash); None: straight
+    approach_steps: tuple[int, int] | None = None
+    backlash_growth_deg: float = DEFAULT_BACKLASH_GROWTH_DEG   # a verification's dead band grown by more: "grown"
 
 
 @dataclass
@@ -448,8 +455,27 @@ def _head(t, i: int) -> HeadConfig:
             and isinstance(getattr(cv2.aruco, track_dictionary, None), int)):
         raise ConfigError(f"{where}.track_dictionary must be an OpenCV ArUco dictionary such as DICT_4X4_50, not "
                           f"{track_dictionary!r}", f"{where}.track_dictionary")
+    growth = t.get("backlash_growth_deg", DEFAULT_BACKLASH_GROWTH_DEG)
+    if isinstance(growth, bool) or not isinstance(growth, (int, float)) or not math.isfinite(growth) \
+            or not growth > 0:
+        raise ConfigError(f"{where}.backlash_growth_deg must be a positive number of degrees, not {growth!r}",
+                          f"{where}.backlash_growth_deg")
     return HeadConfig(head_id, protocol, port, baudrate, address, camera, board, parity, float(timeout), limits,
-                      name, fov, dict(options), float(depth), list(schedules), track_dictionary)
+                      name, fov, dict(options), float(depth), list(schedules), track_dictionary,
+                      _approach_steps(t, where), float(growth))
+
+
+def _approach_steps(t: dict, where: str) -> tuple[int, int] | None:
+    """``approach_steps = [pan, tilt]``: whole steps >= 0 (0 leaves that axis straight); absent: None."""
+    if "approach_steps" not in t:
+        return None
+    v = t["approach_steps"]
+    if not (isinstance(v, list) and len(v) == 2
+            and all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= MAX_APPROACH_STEPS for x in v)):
+        raise ConfigError(f"{where}.approach_steps must be [pan_steps, tilt_steps], two whole step counts in "
+                          f"0..{MAX_APPROACH_STEPS} (how far below its target a move turns back up), not {v!r}",
+                          f"{where}.approach_steps")
+    return (v[0], v[1])
 
 
 def _soft_limits(t, where: str) -> SoftLimits:

@@ -31,7 +31,7 @@ from .angles import JOG_MAX_DEG_S, Angles
 from .errors import (CommandTimeout, ConfigError, Duplicate, Superseded, TooMany,
                      UnavailableError, Unsupported)
 from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOutcome, PresetOutcome, RunOutcome,
-                       SpeedOutcome, VelocityOutcome)
+                       SpeedOutcome, VelocityOutcome, approach_of)
 from .pointing import Pointing
 from .refusal_words import limit_in_degrees, schedule_words
 from .roles import require_role
@@ -404,14 +404,16 @@ class Control(Pointing, TrackCommands):
             detail["speed_deg_s"] = [speed.pan_deg_s, speed.tilt_deg_s]
         try:
             sp = await self._speed_first(w, a, speed)
-            res = await self._sent(w.submit("move_by" if relative else "move_to", pan, tilt))
+            # an absolute move finishes from below (the head's approach_steps); a relative one is a nudge
+            res = await self._sent(w.submit("move_by" if relative else "approach_to", pan, tilt))
         except Superseded:
             await self._record(who, w.id, action, {**detail, "superseded": True}, meta)
             return MoveOutcome(True, True, _av(a, "pan", pan), _av(a, "tilt", tilt))
         if sp is not None and not sp.accepted:
             detail["speed_applied"] = False
         await self._record(who, w.id, action, {**detail, **res}, meta)
-        return MoveOutcome(True, False, _av(a, "pan", res["pan_steps"]), _av(a, "tilt", res["tilt_steps"]), sp)
+        return MoveOutcome(True, False, _av(a, "pan", res["pan_steps"]), _av(a, "tilt", res["tilt_steps"]), sp,
+                           approach=approach_of(res))
 
     @staticmethod
     def _axis_detail(pan, tilt) -> dict:

@@ -8,6 +8,11 @@ two poll periods (the read is that old when the stop goes out) and ``decel`` the
 :data:`STOP_DECEL_RAD_S2`; the speed is the larger of the one asked for (+20%: Pelco-D's speed
 bytes are coarse) and the one seen between polls.
 
+A geared head loses a dead band when an axis reverses (backlash), so the same count lands on two
+angles, one per side. :func:`approach_waypoint` decides how a position move finishes from below
+(the side a calibration run with ``approach_steps`` saw every station from): the waypoint it goes
+to first, inside the limits, and what a lower limit took from the approach.
+
 Limits are ``drivers.unit.Limits`` (``.pan``/``.tilt`` as (lo, hi) steps); resolutions radians per
 step (``drivers.unit.Resolution`` or anything with ``.pan``/``.tilt``).
 """
@@ -15,6 +20,7 @@ step (``drivers.unit.Resolution`` or anything with ``.pan``/``.tilt``).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 from .errors import LimitError
 
@@ -113,3 +119,74 @@ def axes_to_stop(limits, resolution, velocity, position, seen_speeds, lag_s) -> 
     """During a continuous move: which axes (pan, tilt) can no longer stop inside their limits."""
     return tuple(limit_ahead(limits, resolution, axis, velocity[i], position[i], lag_s, seen_speeds[i]) is not None
                  for i, axis in enumerate(AXES))
+
+
+@dataclass(frozen=True)
+class Approach:
+    """How a position move finishes from below on each axis: straight (``via`` None) or by ``via`` first.
+
+    ``via``: the waypoint in steps (an axis that needs no turn-back goes to its target in it; None: the
+    axis stays). ``short``: steps of the approach each axis could not have, its target that close to
+    its lower limit (a head can't come from below its lower limit: that axis may keep some backlash).
+    ``rising``: whether each axis rests having come up by the whole approach when the move ends.
+    ``wanted``: the approach asked for per axis (steps).
+    """
+    via: tuple[int | None, int | None] | None
+    short: tuple[int, int] = (0, 0)
+    rising: tuple[bool, bool] = (False, False)
+    wanted: tuple[int, int] = (0, 0)
+
+    @property
+    def note(self) -> str | None:
+        parts = [f"{axis} target is within {need} steps of its lower limit: approached from below by "
+                 f"{need - lost} of them only (backlash may remain)"
+                 for axis, lost, need in zip(AXES, self.short, self.wanted) if lost]
+        return "; ".join(parts) or None
+
+    def as_dict(self) -> dict:
+        """What a move's outcome and audit record say of it (nothing when it went straight)."""
+        out = {}
+        if self.via is not None:
+            out["via_steps"] = list(self.via)
+        if any(self.short):
+            out["short_steps"] = list(self.short)
+            out["note"] = self.note
+        return out
+
+
+def approach_waypoint(here, target, approach, limits, rising=(False, False)) -> Approach:
+    """How a position move from ``here`` to ``target`` finishes from below by ``approach`` steps per axis.
+
+    ``here``: (pan, tilt) steps, or None when unknown (every axis then turns back). ``target``: (pan, tilt),
+    an axis None stays. ``approach``: (pan, tilt) steps, 0 (or None for both) leaves an axis straight.
+    ``rising``: the axis rests at ``here`` having come up by the whole approach (its gears already
+    pushed upward): any move up from there arrives from below. An axis already coming up by at least the
+    approach goes straight; one that would arrive from above, from ``here`` itself, or from less than
+    the approach below turns back at ``target - approach`` (no lower than the lower limit) first.
+    """
+    if approach is None:
+        return Approach(None)
+    via, short, need, up, turns = [], [], [], [], False
+    for i, (t, a, (lo, _hi)) in enumerate(zip(target, approach, (limits.pan, limits.tilt))):
+        a = int(a or 0)
+        if t is None or a <= 0:
+            via.append(t)
+            short.append(0)
+            need.append(0)
+            up.append(t is None and bool(rising[i]))
+            continue
+        h = None if here is None else here[i]
+        straight = h is not None and (t - h >= a or (rising[i] and h <= t))
+        if straight:
+            via.append(t)
+            short.append(0)
+        else:
+            turn = max(int(lo), int(t) - a)
+            turns = turns or turn != t
+            via.append(turn)
+            short.append(turn - (int(t) - a))
+        need.append(a)
+        up.append(short[-1] == 0)
+    if not turns:
+        return Approach(None, tuple(short), tuple(up), tuple(need))
+    return Approach(tuple(via), tuple(short), tuple(up), tuple(need))

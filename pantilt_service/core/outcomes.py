@@ -5,6 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 
+def approach_of(sent: dict) -> dict | None:
+    """What a sent ``approach_to`` says of its approach (outcomes' ``approach``), or None: it went straight."""
+    out = {k: sent[k] for k in ("via_steps", "short_steps", "note") if k in sent}
+    return out or None
+
+
 @dataclass(frozen=True)
 class AxisValue:
     steps: int | None
@@ -26,6 +32,9 @@ class MoveOutcome:
     pan: AxisValue
     tilt: AxisValue
     speed: "SpeedOutcome | None" = None
+    #: how it finished from below (the head's approach_steps): {"via_steps"} when it turned back first,
+    #: {"short_steps", "note"} when a lower limit cut the approach; None: straight
+    approach: dict | None = None
 
     def as_dict(self) -> dict:
         out = {"accepted": self.accepted, "target": {"pan": self.pan.as_dict(), "tilt": self.tilt.as_dict()}}
@@ -33,6 +42,8 @@ class MoveOutcome:
             out["superseded"] = True
         if self.speed is not None:
             out["speed"] = self.speed.as_dict()
+        if self.approach:
+            out["approach"] = dict(self.approach)
         return out
 
 
@@ -115,6 +126,7 @@ class PointOutcome:
     nominal_fov_deg: tuple[float, float] | None = None
     note: str | None = None
     speed: SpeedOutcome | None = None     # as MoveOutcome's
+    approach: dict | None = None          # as MoveOutcome's
 
     def as_dict(self) -> dict:
         out = {"accepted": self.accepted, "pan": self.pan.as_dict(), "tilt": self.tilt.as_dict(),
@@ -125,6 +137,8 @@ class PointOutcome:
             out.update(uncalibrated=True, nominal_fov_deg=list(self.nominal_fov_deg or ()), note=self.note)
         if self.speed is not None:
             out["speed"] = self.speed.as_dict()
+        if self.approach:
+            out["approach"] = dict(self.approach)
         return out
 
 

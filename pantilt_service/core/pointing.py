@@ -22,7 +22,7 @@ from . import commands as C
 from . import nominal
 from .angles import Angles
 from .errors import NoCalibration, PanTiltError, PointingError, Superseded, UnavailableError
-from .outcomes import AxisValue, PointOutcome
+from .outcomes import AxisValue, PointOutcome, approach_of
 
 FOV_IMAGE_WAIT_S = 2.0     # how long an uncalibrated FOV move waits for the camera's first image (its aspect)
 
@@ -92,24 +92,25 @@ class Pointing:
         return cur
 
     async def _to(self, w, who, meta, pan: int, tilt: int, do_move: bool, speed, action: str, detail: dict):
-        """Send the move (after its speed, if any); (superseded, speed outcome) and the audit record."""
-        superseded, sp = False, None
+        """Send the move (after its speed, if any), finishing from below (the head's ``approach_steps``);
+        (superseded, speed outcome, approach) and the audit record."""
+        superseded, sp, approach = False, None, None
         if do_move:
             w.check_lease(None)
             try:
                 sp = await self._speed_first(w, Angles.of(self.service, w.id), speed)
-                await self._sent(w.submit("move_to", pan, tilt))
+                approach = approach_of(await self._sent(w.submit("approach_to", pan, tilt)))
             except Superseded:   # as for any move: accepted, then replaced by a newer one or a halt
                 superseded = True
         await self._record(who, w.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move,
-                                        **({"superseded": True} if superseded else {})}, meta)
-        return superseded, sp
+                                        **({"superseded": True} if superseded else {}), **(approach or {})}, meta)
+        return superseded, sp, approach
 
     async def _go(self, w, who, meta, sol, action, detail, do_move: bool, world, outside=False, *,
                   depth_from=None, speed=None) -> PointOutcome:
         a = Angles.of(self.service, w.id)
         pan, tilt = int(sol.pan_steps), int(sol.tilt_steps)
-        superseded, sp = await self._to(w, who, meta, pan, tilt, do_move, speed, action,
+        superseded, sp, approach = await self._to(w, who, meta, pan, tilt, do_move, speed, action,
                                         {**detail, **({"depth_from": depth_from} if depth_from else {})})
         pp = [float(x) for x in np.asarray(sol.predicted_pixel, float).ravel()[:2]]
         err = getattr(sol, "error_px", None)
@@ -123,7 +124,7 @@ class Pointing:
             outside_coverage=bool(getattr(sol, "outside_coverage", False)) or outside,
             world=[float(x) if np.isfinite(x) else None for x in np.asarray(world, float).ravel()],
             target_pixel=None if tp is None else [float(x) for x in np.asarray(tp, float).ravel()[:2]],
-            depth_from=depth_from, speed=sp)
+            depth_from=depth_from, speed=sp, approach=approach)
 
     async def _point(self, w, cmd: C.Point, who, meta) -> PointOutcome:
         from calibration.reposition import solve
@@ -186,7 +187,7 @@ class Pointing:
         pan = int(cur[0]) + sense_pan * a.dsteps("pan", dpan)
         tilt = int(cur[1]) + sense_tilt * a.dsteps("tilt", dtilt)
         w.check_target(pan, tilt)   # a turn past the limits is refused before anything is sent
-        superseded, sp = await self._to(w, who, meta, pan, tilt, cmd.move, cmd.speed, "center_fov",
+        superseded, sp, approach = await self._to(w, who, meta, pan, tilt, cmd.move, cmd.speed, "center_fov",
                                         {**detail, "uncalibrated": True, "nominal_fov_deg": list(fov)})
         centre = [size[0] / 2.0, size[1] / 2.0] if size else [None, None]
         return PointOutcome(
@@ -194,4 +195,4 @@ class Pointing:
             tilt=AxisValue(tilt, a.deg("tilt", tilt)), predicted_pixel=centre, error_px=None, branch=None,
             outside_coverage=False, world=None, uncalibrated=True,
             target_pixel=None if not size else [float(v) for v in nominal.fov_pixel(cmd.x, cmd.y, *size)],
-            nominal_fov_deg=(round(fov[0], 6), round(fov[1], 6)), note=nominal.NOTE, speed=sp)
+            nominal_fov_deg=(round(fov[0], 6), round(fov[1], 6)), note=nominal.NOTE, speed=sp, approach=approach)

@@ -130,21 +130,26 @@ class Polling:
         self._fast_until = time.monotonic() + 2.0
 
     # -- moves and polling -------------------------------------------------------------------------
-    def _started(self, kind, pan, tilt, velocity=None) -> None:
+    def _started(self, kind, pan, tilt, velocity=None, via=None, rising=None) -> None:
+        """``via``: the waypoint of a move finishing from below; ``rising``: the axes it leaves with their gears
+        pushed up, once it arrives (guard.Approach.rising). Until then no axis is known to be."""
         self._moves_sent += 1
+        self._rising = (False, False)
         self._publish_rest(force=True)   # a halted move's end, before the next move's start
         if self._move is not None:
             self._end_move("move_aborted", "superseded")
         if kind != "velocity" and self._deadline is not None:
             self._deadline = None   # a position move ends the continuous one
         self._move = {"kind": kind, "target": (pan, tilt), "t0": time.monotonic(), "seen_moving": False,
-                      "velocity": velocity}
+                      "velocity": velocity, "via": via, "epoch": self._cmd_epoch, "rising": rising}
         self._set_state(moving=True)
         ev = {"type": "move_started", "head": self.id, "kind": kind}
         if kind == "velocity":
             ev["velocity_steps_s"] = list(velocity)
         else:
             ev["target_steps"] = [pan, tilt]
+            if via is not None:
+                ev["via_steps"] = list(via)
         self.bus.publish(ev)
 
     def _abort_move(self, reason: str, *, always: bool = False) -> None:
@@ -152,6 +157,7 @@ class Polling:
         after the halt sees the head at rest, with where it came to rest: the last read before the halt
         lags the head, and the head brakes on after it."""
         m, self._move = self._move, None
+        self._rising = (False, False)
         if m is None and not always:
             return
         ev = {"type": "move_aborted", "head": self.id, "reason": reason}
@@ -182,6 +188,8 @@ class Polling:
 
     def _end_move(self, kind: str, reason: str) -> None:
         m, self._move = self._move, None
+        arrived = m is not None and kind == "move_completed" and reason == "arrived" and m.get("rising")
+        self._rising = tuple(m["rising"]) if arrived else (False, False)
         if kind == "move_aborted" and m is None:
             return
         s = self.state()
@@ -237,14 +245,31 @@ class Polling:
             if moving:
                 m["seen_moving"] = True
             elif m["kind"] != "velocity":
-                target = m["target"]
-                at_target = all(v is None or v == q for v, q in zip(target, (p, t)))
-                if at_target or m["seen_moving"] or time.monotonic() - m["t0"] > 1.0:
-                    self._end_move("move_completed", "arrived" if at_target else "stopped")
+                goal = m.get("via") or m["target"]
+                at_goal = all(v is None or v == q for v, q in zip(goal, (p, t)))
+                if at_goal or m["seen_moving"] or time.monotonic() - m["t0"] > 1.0:
+                    if m.get("via") is not None:
+                        self._finish_approach(m)
+                    else:
+                        self._end_move("move_completed", "arrived" if at_goal else "stopped")
             elif m["seen_moving"] and self._deadline is None:
                 self._end_move("move_completed", "stopped")
         if (p, t, moving) != (was.pan_steps, was.tilt_steps, was.moving) or not was.connected:
             self._publish_state()
+
+    def _finish_approach(self, m: dict) -> None:
+        """The final leg of a move that turned back below its target (``approach_to``): sent from the poll that
+        saw the head at rest at the waypoint, unless a halt or a newer move came since (it is the same move:
+        no new move_started, the same move_seq)."""
+        try:
+            with self._wire():
+                if self._move is not m or self._halts != m["epoch"]:
+                    return
+                self.unit.move_to(*m["target"])
+                m.update(via=None, t0=time.monotonic(), seen_moving=False)
+        except PanTiltError as e:
+            self._count_error("move", e)
+            self._fault(e)
 
     def _publish_notices(self, notices) -> None:
         """What the unit said by itself (FLIR: an axis stopped at a limit, a cable came loose)."""

@@ -49,6 +49,8 @@ OPEN_BACKOFF_S = (0.5, 10.0)
 COMMAND_WAIT_S = 10.0    # how long a caller waits for its command to reach the wire
 HISTORY_POLLS = 64       # polls remembered (3 s at 20 Hz): a tracker's frames are younger than that
 MOVE_CALLS = frozenset({"move_to", "move_by", "velocity"})
+#: the worker's kinds that move the head (``approach_to``: a position move that finishes from below)
+MOVE_KINDS = frozenset({"move_to", "approach_to", "move_by", "velocity"})
 PROXY_METHODS = frozenset({"position", "move_to", "move_by", "velocity", "halt", "set_speed", "set_acceleration",
                            "is_moving", "limits", "resolution", "health"})
 
@@ -115,6 +117,9 @@ class HeadWorker(Polling):
         self._moves_sent = 0       # moves put on the wire so far: which one is the newest
         self._tried = threading.Event()   # set once the first connection attempt has ended, either way
         self._halt_listeners: list[Callable[[str], None]] = []
+        # per axis: it rests having come up by the whole approach (an approach_to's final leg), so a move
+        # up from there arrives from below; any other move, a halt or a fault forgets it
+        self._rising = (False, False)
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
@@ -260,14 +265,16 @@ class HeadWorker(Polling):
     def submit(self, kind: str, *args, owner: str | None = None) -> concurrent.futures.Future:
         """Queue a command; the future resolves when it has been sent (or fails with the reason).
 
-        kinds: move_to(pan, tilt), move_by(dpan, dtilt), velocity(pan_sps, tilt_sps, timeout_s),
+        kinds: move_to(pan, tilt), approach_to(pan, tilt) (finishing from below by the head's
+        ``approach_steps``: one command, its turn-back and final leg, that a halt or a newer move ends
+        at either), move_by(dpan, dtilt), velocity(pan_sps, tilt_sps, timeout_s),
         speed(pan_sps, tilt_sps), call(method_name, *args). Inside ``Control.execute`` a command counts
         from the halts when it arrived (``ARRIVAL``), so a halt while its target was solved cancels it.
         """
         self.check_lease(owner)
         if self._stop.is_set():
             raise UnavailableError(f"head {self.id} is shutting down")
-        is_move = kind in ("move_to", "move_by", "velocity")
+        is_move = kind in MOVE_KINDS
         if is_move and owner is None:   # a person (or a client) moving the head: scheduled runs wait a while
             self.last_operator_move = time.monotonic()
         cmd = _Cmd(kind, args, owner, concurrent.futures.Future(), is_move)
@@ -499,12 +506,14 @@ class HeadWorker(Polling):
         self._deadline = None
         self._set_state(velocity=False)
 
-    def _send_position_move(self, kind: str, pan, tilt) -> None:
+    def _send_position_move(self, kind: str, pan, tilt, approach: guard.Approach | None = None) -> None:
+        via = None if approach is None else approach.via
         with self._wire():
             self._check_not_halted()
             self._stop_omitted_axes(pan, tilt)
-            self.unit.move_to(pan, tilt)
-            self._started(kind, pan, tilt)   # before a halt waiting for the port ends it
+            self.unit.move_to(*(via or (pan, tilt)))
+            # before a halt waiting for the port ends it
+            self._started(kind, pan, tilt, via=via, rising=None if approach is None else approach.rising)
 
     def _do_move_to(self, pan, tilt):
         self.check_target(pan, tilt)
@@ -512,6 +521,17 @@ class HeadWorker(Polling):
             self._ensure_position()
         self._send_position_move("absolute", pan, tilt)
         return {"pan_steps": pan, "tilt_steps": tilt}
+
+    def _do_approach_to(self, pan, tilt):
+        """A position move that finishes from below on each axis (:func:`guard.approach_waypoint`): first to
+        the waypoint, then, once a poll sees the head there at rest, to the target (``_finish_approach``)."""
+        self.check_target(pan, tilt)
+        here = None
+        if position_source(self.unit) != "unknown":
+            here = self._ensure_position()
+        plan = guard.approach_waypoint(here, (pan, tilt), self.config.approach_steps, self._limits, self._rising)
+        self._send_position_move("absolute", pan, tilt, plan)
+        return {"pan_steps": pan, "tilt_steps": tilt, **plan.as_dict()}
 
     def _do_move_by(self, dpan, dtilt):
         # sent as the absolute target it means: checked against the limits, and safe to retry

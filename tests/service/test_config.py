@@ -75,6 +75,15 @@ def test_good_file_loads(tmp_path):
     c.check_exposure("0.0.0.0")   # tokens present: may listen beyond loopback
 
 
+def test_approach_steps_is_off_by_default_and_read_as_two_step_counts():
+    head = config_from_mapping(_base()).heads[0]
+    assert head.approach_steps is None and head.backlash_growth_deg == 0.05
+    d = _base()
+    d["heads"][0].update(approach_steps=[6, 0], backlash_growth_deg=0.1)
+    head = config_from_mapping(d).heads[0]
+    assert head.approach_steps == (6, 0) and head.backlash_growth_deg == 0.1
+
+
 def test_default_depth_m_defaults_to_ten_metres_and_is_read():
     assert config_from_mapping(_base()).heads[0].default_depth_m == 10.0
     d = _base()
@@ -126,6 +135,13 @@ def test_unknown_head_lists_known(tmp_path):
     (lambda d: d["heads"][0].update(default_depth_m=-5.0), "heads[0].default_depth_m"),
     (lambda d: d["heads"][0].update(default_depth_m="far"), "heads[0].default_depth_m"),
     (lambda d: d["heads"][0].update(default_depth_m=float("inf")), "heads[0].default_depth_m"),
+    (lambda d: d["heads"][0].update(approach_steps=[5]), "heads[0].approach_steps"),
+    (lambda d: d["heads"][0].update(approach_steps=[5, -1]), "heads[0].approach_steps"),
+    (lambda d: d["heads"][0].update(approach_steps=[5, 2.5]), "heads[0].approach_steps"),
+    (lambda d: d["heads"][0].update(approach_steps=[True, 5]), "heads[0].approach_steps"),
+    (lambda d: d["heads"][0].update(approach_steps=[5, 10 ** 9]), "heads[0].approach_steps"),
+    (lambda d: d["heads"][0].update(backlash_growth_deg=0), "heads[0].backlash_growth_deg"),
+    (lambda d: d["heads"][0].update(backlash_growth_deg="a lot"), "heads[0].backlash_growth_deg"),
     (lambda d: d["heads"].append(dict(d["heads"][0])), "heads[1].id"),
     (lambda d: d.update(heads={"id": "x"}), "heads"),
     (lambda d: d.update(tokens=[{"role": "admin"}]), "tokens[0].token"),

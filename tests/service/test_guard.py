@@ -79,3 +79,36 @@ def test_axes_to_stop_says_which_axis():
     assert guard.axes_to_stop(UNIT, RES, (400, 400), (0, 595), (0, 0), 0.2) == (False, True)
     assert guard.axes_to_stop(UNIT, RES, (400, -400), (2999, -899), (0, 0), 0.2) == (True, True)
     assert guard.axes_to_stop(UNIT, RES, (0, 0), (3000, 600), (0, 0), 0.2) == (False, False)
+
+
+# -- finishing a position move from below (backlash, issue 22) ------------------------------------
+
+def test_a_move_that_would_arrive_from_above_turns_back_below_its_target_first():
+    plan = guard.approach_waypoint((500, 100), (200, 300), (6, 4), UNIT)
+    assert plan.via == (194, 300)          # pan comes down past 200, tilt already rises by 200
+    assert plan.short == (0, 0) and plan.rising == (True, True) and plan.note is None
+
+
+def test_a_move_rising_by_the_whole_approach_goes_straight_and_a_shorter_rise_does_not():
+    assert guard.approach_waypoint((100, 100), (106, 104), (6, 4), UNIT).via is None
+    assert guard.approach_waypoint((100, 100), (105, 104), (6, 4), UNIT).via == (99, 104)
+    # an axis known to rest having come up needs no turn-back for any rise, nor for staying
+    assert guard.approach_waypoint((100, 100), (101, 100), (6, 4), UNIT, rising=(True, True)).via is None
+    # staying where it is, direction unknown: the gears may sit either way
+    assert guard.approach_waypoint((100, 100), (100, 100), (6, 4), UNIT).via == (94, 96)
+
+
+def test_an_unknown_position_turns_back_on_every_axis_and_an_omitted_axis_stays():
+    assert guard.approach_waypoint(None, (0, None), (6, 4), UNIT).via == (-6, None)
+    assert guard.approach_waypoint((0, 0), (-50, 10), (0, 4), UNIT).via is None   # 0: that axis straight
+    assert guard.approach_waypoint((0, 0), (-50, 10), None, UNIT).via is None
+
+
+def test_near_the_lower_limit_the_approach_is_cut_there_and_says_so():
+    plan = guard.approach_waypoint((0, 0), (-2997, -898), (6, 4), UNIT)
+    assert plan.via == (-3000, -900)                 # never below the lower limits
+    assert plan.short == (3, 2) and plan.rising == (False, False)
+    assert "pan target is within 6 steps of its lower limit" in plan.note
+    assert "tilt" in plan.note and plan.as_dict()["short_steps"] == [3, 2]
+    at_limit = guard.approach_waypoint((0, 0), (-3000, 0), (6, 0), UNIT)
+    assert at_limit.via is None and at_limit.short == (6, 0) and "backlash may remain" in at_limit.as_dict()["note"]
