@@ -366,3 +366,83 @@ def improves(new: dict, old: dict) -> bool:
     """Whether verification ``new`` (of a fresh calibration) points better than ``old`` (the drifted one):
     its verdict is ok and its median pointing error is below the old one's."""
     return new.get("verdict") == "ok" and new["pointing_error_px"]["median"] < old["pointing_error_px"]["median"]
+
+
+# -- backlash: the dead band at one station, and whether it grew -------------------------------------
+
+def dead_band(model: HeadModel, below, above, pan_steps: int, tilt_steps: int, *,
+              min_corners: int = MIN_CORNERS) -> dict:
+    """The dead band (backlash) per axis at one station, read through the calibration.
+
+    ``below`` and ``above``: board detections at the same commanded (``pan_steps``, ``tilt_steps``), reached
+    from below and from above. Each is explained by the step counts that ``model`` would have to be at
+    to see it (a two-parameter fit, everything else held); their difference is how far the gears' output
+    lags the count between the two sides: above minus below, in steps (positive: a dead band).
+
+    Returns {"pan_steps", "tilt_steps", "pan_deg", "tilt_deg", "std_steps": [pan, tilt], "std_deg",
+    "station": [pan, tilt], "corners": [below, above]}.
+
+    Raises
+    ------
+    CalibrationError : either view sees fewer than ``min_corners`` board corners.
+    """
+    fits = []
+    for side, det in (("below", below), ("above", above)):
+        n = 0 if det is None else len(np.asarray(det.pixels).reshape(-1, 2))
+        if n < min_corners:
+            raise CalibrationError(f"the dead band needs the board in view at pan {pan_steps}, tilt {tilt_steps} "
+                                   f"steps from both sides; approached from {side} it saw {n} corners, fewer than "
+                                   f"{min_corners}")
+        obj = np.asarray(det.object_points, float).reshape(-1, 3)
+        px = np.asarray(det.pixels, float).reshape(-1, 2)
+
+        def fun(x, obj=obj, px=px):
+            return (model.project_steps(obj, pan_steps + x[0], tilt_steps + x[1]) - px).ravel()
+        sol = least_squares(fun, np.zeros(2), method="trf", loss="soft_l1", f_scale=1.0, x_scale="jac",
+                            xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=100)
+        r = fun(sol.x)
+        sigma2 = float(r @ r) / max(r.size - 2, 1)
+        cov = sigma2 * np.linalg.pinv(sol.jac.T @ sol.jac)
+        fits.append((sol.x, cov, n))
+    (b, cb, nb), (a, ca, na) = fits
+    band, std = a - b, np.sqrt(np.maximum(np.diag(ca + cb), 0.0))
+    per_step = np.degrees([abs(model.pan_scale), abs(model.tilt_scale)])
+    return {"pan_steps": float(band[0]), "tilt_steps": float(band[1]),
+            "pan_deg": float(band[0] * per_step[0]), "tilt_deg": float(band[1] * per_step[1]),
+            "std_steps": [float(v) for v in std], "std_deg": [float(v) for v in std * per_step],
+            "station": [int(pan_steps), int(tilt_steps)], "corners": [int(nb), int(na)]}
+
+
+def backlash_finding(band: dict, reference: dict | None, *, growth_deg: float, approach_steps=None) -> dict:
+    """Whether the dead band ``band`` (:func:`dead_band`) grew against ``reference`` (an earlier figure of the
+    same head: {"pan_deg", "tilt_deg"}, with "run" or "calibration" saying whose; None: none yet) by more
+    than ``growth_deg`` (and three standard deviations), and whether ``approach_steps`` (the head's, or None)
+    still covers it. Returns ``band`` with "grown", "grown_axes", "reference", "growth_deg",
+    "approach_steps", "covered" and "message"."""
+    axes = ("pan", "tilt")
+    grown = []
+    if reference is not None:
+        for i, axis in enumerate(axes):
+            was = reference.get(f"{axis}_deg")
+            if isinstance(was, (int, float)) and band[f"{axis}_deg"] - was > growth_deg + 3 * band["std_deg"][i]:
+                grown.append(axis)
+    parts = [f"dead band pan {band['pan_deg']:.3f} deg ({band['pan_steps']:.1f} steps), tilt "
+             f"{band['tilt_deg']:.3f} deg ({band['tilt_steps']:.1f} steps)"]
+    if grown:
+        whose = reference.get("run") or reference.get("calibration") or "the previous figure"
+        parts.append("GROWN on " + " and ".join(f"{axis} from {reference[f'{axis}_deg']:.3f} deg" for axis in grown)
+                     + f" ({whose}), more than {growth_deg:g} deg: the gears wear or loosen; check the head")
+    elif reference is not None:
+        parts.append(f"within {growth_deg:g} deg of the previous figure")
+    uncovered = [axis for i, axis in enumerate(axes)
+                 if band[f"{axis}_steps"] > (0 if approach_steps is None else approach_steps[i])
+                 and band[f"{axis}_deg"] > growth_deg]
+    if uncovered:
+        need = [max(int(math.ceil(band[f"{axis}_steps"])) + 1, 0 if approach_steps is None else approach_steps[i])
+                for i, axis in enumerate(axes)]
+        parts.append("approach_steps " + ("is not set" if approach_steps is None else f"{list(approach_steps)} is shorter")
+                     + f" than the band on {' and '.join(uncovered)}: pointing lands a band apart by the side it "
+                       f"comes from; set heads.approach_steps = {need} (and recalibrate)")
+    return {**band, "grown": bool(grown), "grown_axes": grown, "reference": reference, "growth_deg": float(growth_deg),
+            "approach_steps": None if approach_steps is None else [int(v) for v in approach_steps],
+            "covered": not uncovered, "message": "; ".join(parts)}

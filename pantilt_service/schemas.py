@@ -196,6 +196,13 @@ class SpeedOut(BaseModel):
     note: str | None = Field(None, description="why the unit did not take it (a Pelco-D unit moves at its own speed)")
 
 
+class ApproachOut(BaseModel):
+    """How a move finished from below (the head's ``approach_steps``, a geared head's backlash)."""
+    via_steps: list[int | None] | None = Field(None, description="the turn-back below the target it went to first")
+    short_steps: list[int] | None = Field(None, description="steps of the approach a lower limit took, per axis")
+    note: str | None = None
+
+
 class MoveOut(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"accepted": True, "target": {"pan": {"steps": 195, "deg": 10.02}, "tilt": {"steps": -97, "deg": -4.99}}}]})
@@ -203,6 +210,8 @@ class MoveOut(BaseModel):
     target: Target
     superseded: bool = False
     speed: SpeedOut | None = Field(None, description="the move's speed as the unit took it (only with a speed)")
+    approach: ApproachOut | None = Field(None, description="only when it turned back below its target first, or a "
+                                                           "lower limit cut that short")
 
 
 class VelocityIn(StrictIn):
@@ -331,6 +340,7 @@ class PointOut(BaseModel):
     outside_coverage: bool = False
     #: the move was replaced by a newer move (or a halt) before it was sent (ONVIF: the newest move wins)
     superseded: bool = False
+    approach: ApproachOut | None = None   # as MoveOut's
 
 
 # -- calibrations ----------------------------------------------------------------------------------

@@ -169,10 +169,12 @@ class Simulator:
         return self.renderer.render(*self.head.true_angles(pan_steps, tilt_steps), rng)
 
     # -- the truth, and changing it ------------------------------------------------------
-    DISTURBANCES = ("pan_scale_rel", "tilt_scale_rel", "camera_rotvec_deg", "pan_lost_steps", "tilt_lost_steps")
+    DISTURBANCES = ("pan_scale_rel", "tilt_scale_rel", "camera_rotvec_deg", "pan_lost_steps", "tilt_lost_steps",
+                    "pan_backlash_steps", "tilt_backlash_steps")
 
     def disturb(self, *, pan_scale_rel: float = 0.0, tilt_scale_rel: float = 0.0, camera_rotvec_deg=(0.0, 0.0, 0.0),
-                pan_lost_steps: float = 0.0, tilt_lost_steps: float = 0.0) -> dict:
+                pan_lost_steps: float = 0.0, tilt_lost_steps: float = 0.0, pan_backlash_steps: float = 0.0,
+                tilt_backlash_steps: float = 0.0) -> dict:
         """Change the head's truth now, on top of earlier disturbances; returns :meth:`truth`.
 
         Parameters
@@ -183,6 +185,8 @@ class Simulator:
             own axes (x right, y down, z along the optical axis): ``T_tilt_cam @ Rot(rotvec)``
         pan_lost_steps, tilt_lost_steps : the axis stops this many steps short of what it counts (true
             position = count - lost); a reset of the unit (re-homing) finds them again
+        pan_backlash_steps, tilt_backlash_steps : the axis's dead band (``head.backlash``) grows by this many
+            steps, as worn gears' does (from the next reversal on)
 
         Raises
         ------
@@ -190,13 +194,18 @@ class Simulator:
             a value that is not a finite number (or three of them), or a scale change of -100 % or more.
         """
         values = {"pan_scale_rel": pan_scale_rel, "tilt_scale_rel": tilt_scale_rel,
-                  "pan_lost_steps": pan_lost_steps, "tilt_lost_steps": tilt_lost_steps}
+                  "pan_lost_steps": pan_lost_steps, "tilt_lost_steps": tilt_lost_steps,
+                  "pan_backlash_steps": pan_backlash_steps, "tilt_backlash_steps": tilt_backlash_steps}
         for key, v in values.items():
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"disturbance {key} must be a finite number, not {v!r}", key)
         for key in ("pan_scale_rel", "tilt_scale_rel"):
             if values[key] <= -1.0:
                 raise ConfigError(f"disturbance {key} must be above -1 (a scale can't reach zero), not {values[key]!r}",
+                                  key)
+        for key, axis in (("pan_backlash_steps", self.head.pan), ("tilt_backlash_steps", self.head.tilt)):
+            if axis.backlash + values[key] < 0:
+                raise ConfigError(f"disturbance {key} would make the dead band negative ({axis.backlash:g} steps now)",
                                   key)
         rv = camera_rotvec_deg
         if (not isinstance(rv, (list, tuple)) or len(rv) != 3
@@ -213,6 +222,8 @@ class Simulator:
                 self.rig.T_tilt_cam = self.rig.T_tilt_cam @ turn
             self.head.pan.slip -= float(pan_lost_steps)
             self.head.tilt.slip -= float(tilt_lost_steps)
+            self.head.pan.backlash += float(pan_backlash_steps)
+            self.head.tilt.backlash += float(tilt_backlash_steps)
             self.disturbances.append({**values, "camera_rotvec_deg": [float(x) for x in rv]})
             self._refresh_renderers()
         return self.truth()
@@ -224,6 +235,8 @@ class Simulator:
             h.pan_scale, h.tilt_scale, T8 = self._original
             self.rig.T_tilt_cam = T8.copy()
             self.head.pan.slip = self.head.tilt.slip = 0.0
+            for axis, play in zip(("pan", "tilt"), self.rig.head.backlash):   # the rig's band, in today's counts
+                self.head.axis(axis).backlash = float(play) * self.head.counts[axis]
             self.disturbances.clear()
             self._refresh_renderers()
         return self.truth()

@@ -96,7 +96,7 @@ class CalibrateJob(RunJob):
         result = run_calibration(unit, w.camera, w.config.board, self.plan, head_id=self.head,
                                  intrinsics=None if self.intrinsics is None else self.intrinsics[1],
                                  on_event=self.on_event, cancel=self.cancel, soft_limits=w.config.limits,
-                                 **self.options)
+                                 approach_steps=w.config.approach_steps, **self.options)
         if self.cancel.is_set():
             raise CalibrationCancelled("cancelled")
         result = jsonable(result)

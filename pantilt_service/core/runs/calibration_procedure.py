@@ -34,6 +34,7 @@ from calibration.result import jsonable, validate_result
 
 from ..errors import CalibrationCancelled
 from ..guard import narrow_limits
+from .approach import FromBelow
 
 #: Fraction of the progress bar spent moving and capturing; the solve takes the rest.
 CAPTURE_SHARE = 0.8
@@ -267,7 +268,8 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
         can't report its own limits (Pelco-D) needs them
     detect : the detector, ``detect(image, board) -> Detection`` (default ``calibration.board.detect``)
     approach_steps : (pan, tilt) steps: come to every station from below by at least this much on each
-        axis (a geared head's backlash lands the same count on two angles, one per side); None: straight
+        axis (a geared head's backlash lands the same count on two angles, one per side; :mod:`.approach`),
+        recorded in the result; None: straight
 
     Raises
     ------
@@ -320,7 +322,7 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     seen_any = 0
     t_start = time.monotonic()
     planned = None
-    here = None
+    mover = FromBelow(unit, approach_steps, narrow_limits(limits, soft_limits), move_timeout_s)
     for i, (ps, ts) in enumerate(plan.stations):
         if cancel is not None and cancel.is_set():
             raise failed(f"calibration cancelled after {i} of {n} stations", CalibrationCancelled, cancelled=True)
@@ -328,10 +330,7 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
             planned = _plan_for_coverage(plan, i, stations, image_size, board, K, dist, resolution)
             ps, ts = plan.stations[i]
         try:
-            if approach_steps is not None:
-                here = _approach_from_below(unit, (ps, ts), approach_steps, limits, here, move_timeout_s)
-            unit.move_to(ps, ts)
-            pos = here = unit.wait(timeout=move_timeout_s)
+            pos = mover.go(ps, ts)
         except LimitError:
             raise
         except CommandTimeout as e:
@@ -412,6 +411,8 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     result.setdefault("plan", {"stations": [list(s) for s in plan.stations], "description": plan.description})
     # the step maps hold at this resolution: a unit later put in another step mode gets them rescaled
     result["unit_resolution"] = {"pan": float(resolution.pan), "tilt": float(resolution.tilt)}
+    if approach_steps is not None:   # the side the stations were seen from: pointing must finish from it too
+        result["approach_steps"] = [int(v) for v in approach_steps]
     if planned is not None:
         result["plan"]["coverage"] = planned
         if planned.get("message"):
@@ -421,19 +422,6 @@ def run_calibration(unit, camera, board: BoardSpec, plan: Plan, *, head_id: str,
     emit({"type": "done", "progress": 1.0, "rms_px": result.get("rms_px"), "stations": len(stations),
           "message": f"calibrated from {len(stations)} of {n} stations, RMS {result.get('rms_px', float('nan')):.3f} px"})
     return result
-
-
-def _approach_from_below(unit, station, approach, limits, here, timeout):
-    """Where the head is after first going ``approach`` steps below ``station`` on each axis it would
-    otherwise reach from above (or from where it already is: which way it came is unknown)."""
-    here = unit.position() if here is None else here
-    before = []
-    for now, target, margin, (lo, _hi) in zip(here, station, approach, (limits.pan, limits.tilt)):
-        before.append(max(lo, int(target) - int(margin)) if margin > 0 and now >= target else None)
-    if before == [None, None]:
-        return here
-    unit.move_to(*before)
-    return unit.wait(timeout=timeout)
 
 
 def _plan_for_coverage(plan: Plan, i: int, stations, image_size, board, K, dist, resolution) -> dict:

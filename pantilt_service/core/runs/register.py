@@ -20,6 +20,7 @@ from calibration.result import jsonable, model_from_result, validate_result
 
 from ..errors import CalibrationCancelled, NoCalibration, UnavailableError
 from ..guard import narrow_limits
+from .approach import FromBelow
 from .job import RunJob, check_result
 
 NAME = "register"
@@ -73,6 +74,7 @@ class RegistrationJob(RunJob):
         super().__init__(service, rid, head, None, activate)
         self.from_id, self.from_result, self.n = from_id, from_result, stations
         self.settle_s, self.min_corners = float(settle_s), int(min_corners)
+        self.mover = None   # the stations reached from below, as the calibration saw its own (.approach)
 
     def _capture(self, unit, w, index: int, ps: int, ts: int):
         """Move to (ps, ts), settle, take an image and detect the board; the Station, or None when too few corners."""
@@ -80,8 +82,9 @@ class RegistrationJob(RunJob):
         from calibration.solve import Station
         if self.cancel.is_set():
             raise CalibrationCancelled("cancelled")
-        unit.move_to(ps, ts)
-        pos = unit.wait(timeout=120.0)
+        if self.mover is None or self.mover.unit is not unit:
+            self.mover = FromBelow(unit, w.config.approach_steps, unit.limits(), 120.0)
+        pos = self.mover.go(ps, ts)
         if abs(pos[0] - ps) > 1 or abs(pos[1] - ts) > 1:
             raise CalibrationError(f"station {index}: the head stopped at ({pos[0]}, {pos[1]}) instead of ({ps}, {ts})")
         if self.settle_s > 0 and self.cancel.wait(self.settle_s):

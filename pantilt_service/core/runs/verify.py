@@ -31,6 +31,10 @@ log = logging.getLogger("pantilt.verification")
 
 DEFAULT_STATIONS = 7
 DEFAULT_DRIFT_PX = 1.0
+#: a dead-band measurement turns back at least this far on each side of its station (degrees)
+BACKLASH_PROBE_DEG = 0.5
+#: verifications looked through for the head's earlier dead band
+BACKLASH_HISTORY = 200
 #: the board-free check's centre: this far in pan from the pose that centres the board
 BOARD_FREE_TURN_RAD = math.pi / 2
 
@@ -155,7 +159,7 @@ class VerifyJob(RunJob):
         result, no_board = run_verification(unit, w.camera, w.config.board, cal, self.plan, calibration_id=cid,
                                             drift_px=self.drift_px, range_steps=limits_range(w),
                                             on_event=self.on_event, cancel=self.cancel, allow_no_board=True,
-                                            **self.options)
+                                            approach_steps=w.config.approach_steps, **self.options)
         bf = None
         if self.board_free or result is None:
             bf = self._board_free(unit, w, result, no_board)
@@ -170,6 +174,12 @@ class VerifyJob(RunJob):
             result["method"] = "board"
         if bf is not None:
             result["board_free"] = bf
+        if result["method"] == "board":
+            result["backlash"] = self._backlash(unit, w)
+            if result["backlash"].get("grown") or result["backlash"].get("covered") is False:
+                result["message"] = f"{result['message']}; backlash: {result['backlash']['message']}"
+        if self.cancel.is_set():
+            raise CalibrationCancelled("cancelled")
         result = jsonable(result)
         svc.store.add_verification(self.id, self.head, cid, result)
         svc.verifications.recorded(self.head, self.id, cid, result)
@@ -177,6 +187,28 @@ class VerifyJob(RunJob):
         self._emit({"type": "done", "progress": 1.0, "verdict": result["verdict"], "median_px": median,
                     "message": result.get("message")})
         return {"verdict": result["verdict"], "median_px": median, "verified": cid}
+
+    # -- backlash --------------------------------------------------------------------------------------
+    def _backlash(self, unit, w) -> dict:
+        """The dead band at the first station (the board centred), approached from both sides, judged against the
+        head's earlier figure (:func:`backlash_reference`); {"measured": False, "message"} when it can't be read."""
+        from calibration.verify import backlash_finding, dead_band
+        from .verification_procedure import capture_both_sides
+        model = model_from_result(at_resolution(self.calibration["result"], w.resolution))
+        approach = w.config.approach_steps
+        station = tuple(int(v) for v in self.plan[0])
+        try:
+            below, above = capture_both_sides(unit, w.camera, w.config.board, station,
+                                              probe_excursion(model, approach), w.limits, cancel=self.cancel,
+                                              settle_s=self.options.get("settle_s", 0.3))
+            band = dead_band(model, below, above, *station)
+        except CalibrationCancelled:
+            raise
+        except CalibrationError as e:
+            return {"measured": False, "message": str(e)}
+        reference = backlash_reference(self.service, self.head, self.calibration["id"])
+        return {"measured": True, **backlash_finding(band, reference, growth_deg=w.config.backlash_growth_deg,
+                                                     approach_steps=approach)}
 
     # -- the board-free check ------------------------------------------------------------------------
     def _board_free(self, unit, w, board_result, no_board) -> dict:
@@ -186,7 +218,7 @@ class VerifyJob(RunJob):
         svc, cid = self.service, self.calibration["id"]
         model = model_from_result(at_resolution(self.calibration["result"], w.resolution))
         stored = svc.store.get_baseline(cid)
-        opts = {"settle_s": self.options.get("settle_s", 0.3)}
+        opts = {"settle_s": self.options.get("settle_s", 0.3), "approach_steps": w.config.approach_steps}
         if stored is None:
             if board_result is None:
                 raise CalibrationError(f"{no_board}; and calibration {cid} has no board-free baseline to compare views "
@@ -229,6 +261,31 @@ class VerifyJob(RunJob):
         return int(np.clip(p, lo, hi)), int(t0)
 
 
+def probe_excursion(model, approach_steps) -> tuple[int, int]:
+    """How far (pan, tilt steps) a dead-band measurement turns back on each side: ``BACKLASH_PROBE_DEG``, and at
+    least twice the head's approach (a band grown past the approach is still measured whole)."""
+    out = []
+    for i, scale in enumerate((model.pan_scale, model.tilt_scale)):
+        probe = int(math.ceil(math.radians(BACKLASH_PROBE_DEG) / abs(scale)))
+        out.append(max(probe, 2 * int(approach_steps[i]) if approach_steps is not None else 0))
+    return tuple(out)
+
+
+def backlash_reference(svc, head_id: str, cid: str) -> dict | None:
+    """The head's earlier dead band to compare with: the first one measured while calibration ``cid`` was verified
+    (the head as it was calibrated), else the latest of any calibration; None before the first."""
+    latest = first = None
+    for row in svc.store.list_verifications(head_id, limit=BACKLASH_HISTORY, with_result=True):
+        band = (row.get("result") or {}).get("backlash") or {}
+        if not band.get("measured"):
+            continue
+        figure = {"run": row["run"], "pan_deg": band["pan_deg"], "tilt_deg": band["tilt_deg"]}
+        latest = latest or figure
+        if row["calibration"] == cid:
+            first = figure     # newest first: the last one seen is the first measured
+    return first or latest
+
+
 class Verifications:
     """The head's last verification of its active calibration: ``GET /heads/{id}``'s ``verification`` and the gauges."""
 
@@ -266,6 +323,9 @@ class Verifications:
         ev = {"type": "verification", "head": head_id, "run": rid, "calibration": cid, "active": active,
               **{k: summary[k] for k in ("verdict", "median_px", "max_px", "message", "method")},
               "drift": result.get("drift")}
+        if isinstance(result.get("backlash"), dict) and result["backlash"].get("measured"):
+            bl = result["backlash"]
+            ev["backlash"] = {k: bl.get(k) for k in ("pan_deg", "tilt_deg", "grown", "covered", "message")}
         if isinstance(result.get("board_free"), dict):
             bf = result["board_free"]
             ev["board_free"] = {k: bf.get(k) for k in ("verdict", "change", "baseline_taken", "message")}
