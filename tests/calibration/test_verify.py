@@ -173,3 +173,36 @@ def test_no_verdict_without_the_board_in_view(rig, limits):
         verify(rig.model(), st, range_steps=limits)
     with pytest.raises(ConfigError, match="drift_px"):
         verify(rig.model(), st, drift_px=0)
+
+
+def test_the_dead_band_is_read_from_one_station_seen_from_both_sides(sim, rig, plan):
+    """The gears' output half a band under the count from below and over it from above: rendered there (float
+    steps), detected, and read back through the calibration as the band, in steps and degrees."""
+    from calibration.verify import dead_band
+    sim.restore()
+    rng = np.random.default_rng(3)
+    p, t = plan[0]
+    below = detect(sim.render(p - 0.9, t - 0.6, rng), rig.board)
+    above = detect(sim.render(p + 1.1, t + 0.6, rng), rig.board)
+    band = dead_band(rig.model(), below, above, p, t)
+    assert band["pan_steps"] == pytest.approx(2.0, abs=0.05) and band["tilt_steps"] == pytest.approx(1.2, abs=0.05)
+    assert band["pan_deg"] == pytest.approx(math.degrees(2.0 * abs(rig.head.pan_scale)), abs=0.003)
+    assert max(band["std_steps"]) < 0.05 and band["station"] == [p, t]
+    with pytest.raises(CalibrationError, match="approached from above it saw 0 corners"):
+        dead_band(rig.model(), below, detect(np.zeros_like(sim.render(p, t)), rig.board), p, t)
+
+
+def test_a_dead_band_grown_past_the_threshold_or_the_approach_is_said():
+    from calibration.verify import backlash_finding
+    band = {"pan_steps": 6.0, "tilt_steps": 1.0, "pan_deg": 0.31, "tilt_deg": 0.05, "std_steps": [0.02, 0.02],
+            "std_deg": [0.001, 0.001]}
+    first = backlash_finding(band, None, growth_deg=0.05, approach_steps=(8, 8))
+    assert not first["grown"] and first["covered"] and first["reference"] is None
+    later = backlash_finding(band, {"run": "r-4", "pan_deg": 0.10, "tilt_deg": 0.04}, growth_deg=0.05,
+                             approach_steps=(5, 5))
+    assert later["grown"] and later["grown_axes"] == ["pan"] and not later["covered"]
+    assert "GROWN on pan from 0.100 deg (r-4)" in later["message"]
+    assert "set heads.approach_steps = [7, 5]" in later["message"]
+    same = backlash_finding(band, {"run": "r-4", "pan_deg": 0.29, "tilt_deg": 0.05}, growth_deg=0.05,
+                            approach_steps=(8, 8))
+    assert not same["grown"] and "within 0.05 deg of the previous figure" in same["message"]

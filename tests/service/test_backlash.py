@@ -57,10 +57,10 @@ def move(stack, **body) -> dict:
     return r.json()
 
 
-def test_a_point_command_lands_on_the_same_pixel_from_either_side(geared):
+def test_a_point_command_and_a_preset_land_on_the_same_pixel_from_either_side(geared):
     corner = 40
     world = geared.sim.rig.board.corners_world()[corner].tolist()
-    landed, answers = [], []
+    landed, answers, preset = [], [], []
     for start in (+300, -300):            # from above, then from below the solution, on both axes
         move(geared, pan_steps=start, tilt_steps=start)
         r = geared.client.post(f"/heads/{HEAD}/point", json={"world": world, "pixel": [300.0, 250.0]})
@@ -68,26 +68,21 @@ def test_a_point_command_lands_on_the_same_pixel_from_either_side(geared):
         geared.live.wait_idle(HEAD)
         answers.append(r.json())
         landed.append(corner_pixel(geared, corner))
+        if start > 0:
+            assert geared.client.post(f"/heads/{HEAD}/presets", json={"name": "door"}).status_code == 201
+        move(geared, pan_steps=-start, tilt_steps=-start)   # and the preset from the other side
+        r = geared.client.post(f"/heads/{HEAD}/presets/door/goto")
+        assert r.status_code == 202, r.text
+        geared.live.wait_idle(HEAD)
+        preset.append(geared.sim.sim.head.angles())
     target = (answers[0]["pan"]["steps"], answers[0]["tilt"]["steps"])
     assert (answers[1]["pan"]["steps"], answers[1]["tilt"]["steps"]) == target
     # straight, the two would be a dead band apart: 0.1 deg per axis, ~1.3 px diagonally on this lens
     assert np.linalg.norm(landed[0] - landed[1]) < 0.15, landed
+    assert preset[0] == pytest.approx(preset[1], abs=1e-9)     # the gears' output, not only the count
     # from above it turned back below the target first; from 300 below it came straight up
     assert answers[0]["approach"]["via_steps"] == [target[0] - APPROACH[0], target[1] - APPROACH[1]]
     assert answers[1].get("approach") is None
-
-
-def test_a_preset_is_reached_from_below_whichever_side_the_head_comes_from(geared):
-    move(geared, pan_steps=120, tilt_steps=-40)
-    assert geared.client.post(f"/heads/{HEAD}/presets", json={"name": "door"}).status_code == 201
-    seen = []
-    for start in (400, -200):
-        move(geared, pan_steps=start, tilt_steps=start)
-        r = geared.client.post(f"/heads/{HEAD}/presets/door/goto")
-        assert r.status_code == 202, r.text
-        geared.live.wait_idle(HEAD)
-        seen.append(geared.sim.sim.head.angles())
-    assert seen[0] == pytest.approx(seen[1], abs=1e-9)     # the gears' output, not only the count
 
 
 def test_a_halt_during_the_turn_back_leaves_the_final_leg_unsent(geared):

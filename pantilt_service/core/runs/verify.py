@@ -174,7 +174,7 @@ class VerifyJob(RunJob):
             result["method"] = "board"
         if bf is not None:
             result["board_free"] = bf
-        if result["method"] == "board":
+        if result["method"] == "board" and w.config.approach_steps is not None:   # a head whose play is managed
             result["backlash"] = self._backlash(unit, w)
             if result["backlash"].get("grown") or result["backlash"].get("covered") is False:
                 result["message"] = f"{result['message']}; backlash: {result['backlash']['message']}"
