@@ -18,7 +18,7 @@ import pytest
 
 from calibration.board import detect
 from pantilt_service.auth import Principal
-from pantilt_service.core.commands import Meta, StartRun
+from pantilt_service.core.commands import CancelRun, Meta, StartRun
 from tests.harness import truth_result, wait_for
 from tests.small_rigs import small_rig_table
 
@@ -111,6 +111,41 @@ def test_velocity_and_relative_moves_are_untouched(geared):
     assert out.get("approach") is None and geared.service.worker(HEAD).state().pan_steps == -10
 
 
+def assert_from_below(starts, stations) -> None:
+    """Each station (pan, tilt) was come to from at least the approach below on both axes: in ``starts`` (where
+    the head was, then every move's target, in order), the last other value of each axis before it."""
+    for station in stations:
+        i = starts.index(list(station))
+        for axis in (0, 1):
+            came = next((t[axis] for t in reversed(starts[:i]) if t[axis] != station[axis]), None)
+            assert came is not None and came <= station[axis] - APPROACH[axis], (axis, came, station, starts[:i + 1])
+
+
+def watch(stack):
+    """(move targets from the head's position on, station events' (pan, tilt)) as the bus publishes them."""
+    s = stack.service.worker(HEAD).state()
+    starts, stations = [[s.pan_steps, s.tilt_steps]], []
+
+    def on(e):
+        if e.get("type") == "move_started" and e.get("target_steps"):
+            starts.append(e["target_steps"])
+        elif e.get("type") == "calibration" and e["event"].get("type") in ("station", "skipped"):
+            stations.append((e["event"]["pan_steps"], e["event"]["tilt_steps"]))
+    stack.control.listen(on)
+    return starts, stations
+
+
+def test_a_calibration_run_of_the_service_comes_to_its_stations_from_below(geared):
+    starts, stations = watch(geared)
+    out = geared.control.execute_sync(HEAD, StartRun(kind="calibrate", stations=9, settle_s=0.0), ADMIN, Meta())
+    wait_for(lambda: len(stations) >= 4, 60, 0.05, "four stations")
+    geared.control.execute_sync(HEAD, CancelRun(out.run_id), ADMIN, Meta())
+    wait_for(lambda: geared.client.get(f"/calibrations/{out.run_id}").json()["state"] not in ("queued", "running"),
+             30, 0.05, "the run's end")
+    assert_from_below(starts, stations[:4])
+    geared.live.wait_idle(HEAD)
+
+
 def verify(stack) -> dict:
     """A verification run of five stations without settling (the simulator's camera renders the pose at rest)."""
     out = stack.control.execute_sync(HEAD, StartRun(kind="verify", stations=5, settle_s=0.0), ADMIN, Meta())
@@ -123,20 +158,14 @@ def verify(stack) -> dict:
 def test_verification_reaches_its_stations_from_below_and_says_when_the_backlash_grew(geared):
     """With no dead band the run measures none; worn gears (0.3 deg more per axis) between two runs: "grown",
     and the approach of 5 steps no longer covers it."""
-    s = geared.service.worker(HEAD).state()
-    starts = [[s.pan_steps, s.tilt_steps]]      # where the head is, then every move's target
-    geared.control.listen(lambda e: starts.append(e["target_steps"]) if e.get("type") == "move_started" else None)
+    starts, _ = watch(geared)
     sim = geared.sim.sim
     sim.disturb(pan_backlash_steps=-PLAY, tilt_backlash_steps=-PLAY)          # gears without play
     try:
         first = verify(geared)
         # every station (the last target before the next turn-back) was come to from below on both axes
         stations = [(r["pan_steps"], r["tilt_steps"]) for r in first["stations_detail"]]
-        for station in stations:
-            i = starts.index(list(station))
-            for axis in (0, 1):   # where the axis last came from: at least the approach below
-                came = next(t[axis] for t in reversed(starts[:i]) if t[axis] != station[axis])
-                assert came <= station[axis] - APPROACH[axis], (axis, came, station, starts[:i + 1])
+        assert_from_below(starts, stations)
         band = first["backlash"]
         assert band["measured"] and not band["grown"] and band["covered"]
         assert abs(band["pan_deg"]) < 0.01 and abs(band["tilt_deg"]) < 0.01, band
