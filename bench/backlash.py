@@ -12,14 +12,23 @@ from its target in the image rendered at the head's true pose.
 Prints, per variant: the calibration's RMS, its pan/tilt scale error against the
 truth, and the pointing error (median / RMS / p95, px). A rig without backlash
 is the reference row.
+
+Then the service path (``--service``, on by default): the same three rigs served by the service
+(``compose.build_core`` over the simulator's TCP port and its HTTP camera), calibrated by the
+service's own calibration run (``StartRun``) and pointed by its ``Point`` command, with the
+head's ``approach_steps`` unset (straight, as before issue 22's rule) and set; the error is
+measured the same way, in images rendered at the head's true pose.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import pathlib
 import sys
+import tempfile
+import time
 
 import numpy as np
 
@@ -91,11 +100,55 @@ def variant(rig, name, approach, targets, stations, seed):
             f"{math.sqrt(np.mean(e ** 2)):>7.3f} {np.percentile(e, 95):>7.3f}")
 
 
+def service_variant(rig, name, approach, targets, stations, seed, tmp):
+    """Calibrate and point through the service (core + worker + runs), the head's approach_steps = ``approach``."""
+    from pantilt_service.auth import Principal
+    from pantilt_service.compose import build_core
+    from pantilt_service.core.commands import Meta, Point, StartRun
+    from tests.harness import Sim, make_config, wait_for
+    admin = Principal("admin", "bench")
+    with Simulator(rig, seed=seed) as sim:
+        host, port = sim.start_tcp()
+        ch, cp = sim.start_camera()
+        config = make_config([Sim(sim, f"socket://{host}:{port}", f"http://{ch}:{cp}/snapshot.png", rig)])
+        config.heads[0] = dataclasses.replace(config.heads[0], approach_steps=approach)
+        head = config.heads[0].id
+        core = build_core(config, store_path=pathlib.Path(tmp) / f"{name.replace(' ', '_')}.db")
+        core.start()
+        try:
+            w = core.service.worker(head)
+            wait_for(lambda: w.state().connected and w.state().position_known, 20, what="the head connected")
+            out = core.control.execute_sync(head, StartRun(kind="calibrate", stations=stations, settle_s=0.0,
+                                                           pan_range_deg=(-40.0, 40.0), tilt_range_deg=(-30.0, 30.0),
+                                                           activate=True), admin, Meta())
+            run = wait_for(lambda: (lambda r: r if r["state"] not in ("queued", "running") else None)(
+                core.control.run_view(out.run_id)), 900, 0.2, "the calibration run's end")
+            if run["state"] != "succeeded":
+                raise SystemExit(f"{name}: the service's calibration run {run['state']}: {run['error']}")
+            camera = RenderedCamera(sim, seed)
+            errs = []
+            for i, P, px in targets:
+                core.control.execute_sync(head, Point(tuple(float(v) for v in P), (float(px[0]), float(px[1]))),
+                                          admin, Meta())
+                w.wait_idle(30)
+                det = detect(camera.snapshot(), sim.rig.board)
+                hit = np.flatnonzero(det.ids == i)
+                if hit.size:
+                    errs.append(float(np.linalg.norm(det.pixels[hit[0]] - px)))
+        finally:
+            core.stop()
+    e = np.array(errs)
+    return (f"{name:<34} {run['result']['rms_px']:>7.3f} {len(e):>3} {np.median(e):>7.3f} "
+            f"{math.sqrt(np.mean(e ** 2)):>7.3f} {np.percentile(e, 95):>7.3f}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=16, help="pointing targets per variant (default 16)")
     ap.add_argument("--stations", type=int, default=25)
     ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--no-service", dest="service", action="store_false",
+                    help="skip the service path (calibration run and Point through the core)")
     args = ap.parse_args()
 
     rig = load_rig(ROOT / "drivers" / "sim" / "rigs" / "ptu-d46.toml")
@@ -123,6 +176,16 @@ def main() -> int:
     print(variant(rig, "no backlash", None, targets, args.stations, args.seed))
     print(variant(geared, "0.1 deg backlash, straight", None, targets, args.stations, args.seed))
     print(variant(geared, "0.1 deg backlash, from below", approach, targets, args.stations, args.seed))
+    if args.service:
+        print(f"\nthe service: its calibration run, then Point, heads.approach_steps unset / {list(approach)}")
+        print(f"{'variant':<34} {'rms px':>7} {'n':>3} {'median':>7} {'rms':>7} {'p95':>7}  (pointing, px)")
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.monotonic()
+            print(service_variant(rig, "no backlash", None, targets, args.stations, args.seed, tmp))
+            print(service_variant(geared, "0.1 deg backlash, straight", None, targets, args.stations, args.seed, tmp))
+            print(service_variant(geared, "0.1 deg backlash, approach rule", approach, targets, args.stations,
+                                  args.seed, tmp))
+            print(f"(service path: {time.monotonic() - t0:.0f} s)")
     return 0
 
 
