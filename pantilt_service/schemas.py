@@ -199,6 +199,7 @@ class SpeedOut(BaseModel):
 class ApproachOut(BaseModel):
     """How a move finished from below (the head's ``approach_steps``, a geared head's backlash)."""
     via_steps: list[int | None] | None = Field(None, description="the turn-back below the target it went to first")
+    via_deg: list[float | None] | None = Field(None, description="the same in degrees")
     short_steps: list[int] | None = Field(None, description="steps of the approach a lower limit took, per axis")
     note: str | None = None
 

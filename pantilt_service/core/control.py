@@ -413,7 +413,7 @@ class Control(Pointing, TrackCommands):
             detail["speed_applied"] = False
         await self._record(who, w.id, action, {**detail, **res}, meta)
         return MoveOutcome(True, False, _av(a, "pan", res["pan_steps"]), _av(a, "tilt", res["tilt_steps"]), sp,
-                           approach=approach_of(res))
+                           approach=approach_of(res, a))
 
     @staticmethod
     def _axis_detail(pan, tilt) -> dict:

@@ -5,9 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 
-def approach_of(sent: dict) -> dict | None:
-    """What a sent ``approach_to`` says of its approach (outcomes' ``approach``), or None: it went straight."""
+def approach_of(sent: dict, angles=None) -> dict | None:
+    """What a sent ``approach_to`` says of its approach (outcomes' ``approach``), or None: it went straight;
+    ``angles`` (core.angles.Angles) puts the turn-back in degrees beside its steps."""
     out = {k: sent[k] for k in ("via_steps", "short_steps", "note") if k in sent}
+    if angles is not None and "via_steps" in out:
+        out["via_deg"] = [angles.deg(axis, v) for axis, v in zip(("pan", "tilt"), out["via_steps"])]
     return out or None
 
 

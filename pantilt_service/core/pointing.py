@@ -98,8 +98,9 @@ class Pointing:
         if do_move:
             w.check_lease(None)
             try:
-                sp = await self._speed_first(w, Angles.of(self.service, w.id), speed)
-                approach = approach_of(await self._sent(w.submit("approach_to", pan, tilt)))
+                a = Angles.of(self.service, w.id)
+                sp = await self._speed_first(w, a, speed)
+                approach = approach_of(await self._sent(w.submit("approach_to", pan, tilt)), a)
             except Superseded:   # as for any move: accepted, then replaced by a newer one or a halt
                 superseded = True
         await self._record(who, w.id, action, {**detail, "pan_steps": pan, "tilt_steps": tilt, "moved": do_move,

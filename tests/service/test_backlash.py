@@ -82,6 +82,8 @@ def test_a_point_command_and_a_preset_land_on_the_same_pixel_from_either_side(ge
     assert preset[0] == pytest.approx(preset[1], abs=1e-9)     # the gears' output, not only the count
     # from above it turned back below the target first; from 300 below it came straight up
     assert answers[0]["approach"]["via_steps"] == [target[0] - APPROACH[0], target[1] - APPROACH[1]]
+    turn_back_deg = answers[0]["pan"]["deg"] - answers[0]["approach"]["via_deg"][0]       # degrees beside steps
+    assert abs(turn_back_deg) == pytest.approx(np.degrees(APPROACH[0] * abs(geared.sim.rig.head.pan_scale)), abs=1e-5)
     assert answers[1].get("approach") is None
 
 
