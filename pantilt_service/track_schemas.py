@@ -7,7 +7,7 @@ from typing import Literal, Union
 
 from pydantic import BaseModel, Field, field_validator
 
-from .core.commands import Track, TrackDetection
+from .core.commands import Track, TrackDetection, TrackTogether, TrackTogetherDetection
 from .schemas import StrictIn, finite_coords
 
 PIXEL = Field(min_length=2, max_length=2, description="[u, v] pixels")
@@ -104,3 +104,49 @@ class MarkersOut(BaseModel):
     image_size: list[int] = Field(description="[width, height] of the frame they were found in")
     age_s: float = Field(description="how long ago that frame's read began")
     markers: list[MarkerSeen]
+
+
+class TrackTogetherIn(TrackIn):
+    """``POST /targets/track``: one head's track body, and the heads that follow the target together."""
+    heads: list[str] = Field(min_length=2, max_length=32, description="the heads that follow it, two or more: "
+                                                                      "those that see it triangulate it")
+
+    @field_validator("heads")
+    @classmethod
+    def _names(cls, v):
+        for h in v:
+            if not 1 <= len(h) <= 128:
+                raise ValueError("head ids are 1 to 128 characters")
+        return v
+
+    def command(self) -> TrackTogether:
+        return TrackTogether(tuple(self.heads), super().command())
+
+
+class TogetherDetectionIn(DetectionIn):
+    head: str = Field(min_length=1, max_length=128, description="the head whose frame the detection is from")
+
+    def command(self) -> TrackTogetherDetection:
+        return TrackTogetherDetection(self.head, super().command())
+
+
+class FollowerOut(TrackOut):
+    sees: bool = Field(description="whether this head's own frames (or detections) have shown the target")
+    seen: str | None = Field(description="when they last did")
+
+
+class TrackTogetherOut(BaseModel):
+    id: str
+    state: Literal["acquiring", "tracking", "lost", "stopped"]
+    since: str
+    reason: str | None
+    source: Literal["marker", "external"]
+    marker: int | None
+    world: list[float] | None = Field(description="the filtered world point now, metres (world/board frame)")
+    velocity_m_s: list[float] | None
+    covariance: list[list[float]] | None = Field(description="3x3 m^2: how well the point is known now")
+    fixes: int = Field(description="the triangulations taken")
+    refused: int = Field(description="sightings the triangulation refused (rays that miss, too narrow an angle)")
+    last_refusal: str | None
+    last_fix: dict | None = Field(description="the newest fix: its point, heads, angle, residuals, exposure skew")
+    heads: dict[str, FollowerOut]

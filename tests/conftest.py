@@ -66,6 +66,7 @@ TIMING_MODULES = {
     "tests.service.test_slow_clients",
     "tests.service.test_track",
     "tests.service.test_track_pelco",
+    "tests.service.test_track_together",
     "tests.service.test_velocity_limits",
     "tests.service.test_verification",   # waits (25 CPU-s in minutes), on a camera that answers within 5 s
     "tests.service.test_video",

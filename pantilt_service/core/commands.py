@@ -512,6 +512,43 @@ class TrackDetection:
         return (x0 + x1) / 2.0, (y0 + y1) / 2.0
 
 
+@dataclass(frozen=True)
+class TrackTogether:
+    """Several heads follow one target in the world (spec section 12, ``POST /targets/track``): wherever two or
+    more of them see ``target`` (a :class:`Track`'s source, hold pixel and lost_after_s) it is triangulated, and
+    every named head, also one that doesn't see it, follows the filtered world point."""
+    heads: tuple[str, ...]
+    target: Track
+
+    def __post_init__(self):
+        if not isinstance(self.target, Track):
+            raise ConfigError("a several-heads track names its target as one head's track does", "target")
+        if self.target.source == "pixel":
+            raise ConfigError("a clicked region is one head's image: several heads follow a marker or an "
+                              "\"external\" target", "target")
+        if len(self.heads) < 2:
+            raise ConfigError(f"several heads follow one target: name two or more, not {len(self.heads)}", "heads")
+        if len(set(self.heads)) != len(self.heads):
+            dup = sorted({h for h in self.heads if self.heads.count(h) > 1})
+            raise ConfigError(f"head {dup[0]} is named twice", "heads")
+
+
+@dataclass(frozen=True)
+class StopTrackTogether:
+    """End the several-heads track; its heads come to rest (unless a newer move from elsewhere moves one)."""
+
+
+@dataclass(frozen=True)
+class TrackTogetherDetection:
+    """An external detector's sighting of the several-heads track's target in ``head``'s frame."""
+    head: str
+    detection: TrackDetection
+
+    def __post_init__(self):
+        if not isinstance(self.head, str) or not self.head:
+            raise ConfigError("a detection names the head whose frame it is from", "head")
+
+
 #: commands that name their heads inside (``Control.execute(None, command, ...)``)
 @dataclass(frozen=True)
 class Register:
@@ -535,7 +572,8 @@ class Register:
                         min_corners=self.min_corners)
 
 
-MULTI_HEAD = (Triangulate, Look, Ray, Register)
+MULTI_HEAD = (Triangulate, Look, Ray, Register,
+              TrackTogether, StopTrackTogether, TrackTogetherDetection)
 
 
 @dataclass(frozen=True)
@@ -564,7 +602,8 @@ ROLES_BY_COMMAND: dict[type, str] = {
     GotoPreset: "operator", SavePreset: "operator", DeletePreset: "operator", Point: "operator",
     Center: "operator", CenterFov: "operator", StartRun: "admin", CancelRun: "admin", Triangulate: "viewer",
     Look: "operator", Ray: "viewer", Register: "admin", Track: "operator", StopTrack: "operator",
-    TrackDetection: "operator",
+    TrackDetection: "operator", TrackTogether: "operator", StopTrackTogether: "operator",
+    TrackTogetherDetection: "operator",
 }
 
 

@@ -35,6 +35,7 @@ from .outcomes import (AxisValue, DeletedOutcome, HaltOutcome, HeadInfo, MoveOut
 from .pointing import Pointing
 from .refusal_words import limit_in_degrees, schedule_words
 from .roles import require_role
+from .track_together import TogetherTracks
 from .tracking import TrackCommands, Trackers
 from .runs import check_result, run_view, start_run
 from .worker import ARRIVAL
@@ -61,6 +62,7 @@ class Control(Pointing, TrackCommands):
     def __init__(self, service, *, feeds=None, safety_threads: int = 2):
         self.service = service
         self.trackers = Trackers(service, feeds)
+        self.together = TogetherTracks(self)     # several heads, one target (core/track_together.py)
         # halts, jog-close stops and run cancels only: nothing a client can flood waits here
         self._safety = concurrent.futures.ThreadPoolExecutor(max_workers=safety_threads,
                                                              thread_name_prefix="pantilt-safety")
@@ -81,6 +83,7 @@ class Control(Pointing, TrackCommands):
         }
 
     def close(self) -> None:
+        self.together.close()
         self.trackers.close()
         self._safety.shutdown(wait=False)
         self._claims.shutdown(wait=True)

@@ -74,6 +74,8 @@ _ids = itertools.count(1)
 class Tracker:
     """One track of one head; :meth:`start`, :meth:`stop`, :meth:`view`, :meth:`detection`."""
 
+    coast_s = COAST_S     # a follower of a world point filtered over several heads coasts longer
+
     def __init__(self, trackers: "Trackers", worker, cmd: C.Track, who, origin: str, epoch: int,
                  region: RegionSource | None = None):
         self.trackers, self.w, self.cmd = trackers, worker, cmd
@@ -301,7 +303,7 @@ class Tracker:
             return                                         # acquiring: the head stays where it is
         hist = self.w.position_history()
         unseen = now - self.last_seen
-        phase = None if unseen <= COAST_S else "hold" if unseen <= COAST_S + HOLD_S else "search"
+        phase = None if unseen <= self.coast_s else "hold" if unseen <= self.coast_s + HOLD_S else "search"
         if phase is not None:
             self._lost(phase)
         if phase == "hold" or not hist:
@@ -478,8 +480,11 @@ class TrackCommands:
         arrival = ARRIVAL.get()
         epoch = arrival[1] if arrival is not None and arrival[0] == w.id else w.halt_count
         loop = asyncio.get_running_loop()
+        def start():
+            self.together.release(w.id, f"replaced by head {w.id}'s own track")
+            return self.trackers.start(w, cmd, who, meta.origin, epoch, region)
         # stopping a head's earlier track waits for its thread: off the loop, and off the halts' executor
-        t = await loop.run_in_executor(None, self.trackers.start, w, cmd, who, meta.origin, epoch, region)
+        t = await loop.run_in_executor(None, start)
         await self._record(who, w.id, "track", {"track": t.id, "source": cmd.source, "marker": cmd.marker,
                                                 "pixel": None if cmd.pixel is None else list(cmd.pixel),
                                                 "size_px": cmd.size_px if cmd.source == "pixel" else None,
