@@ -18,6 +18,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, help="listen port (default 8000, or the configuration's; 0 = any)")
     p.add_argument("--config", help="tokens, server settings and [mqtt] credentials (TOML, spec section 3/7)")
     p.add_argument("--prefix", help="topic prefix (default pantilt, or the configuration's mqtt.topic_prefix)")
+    p.add_argument("--database", default="pantilt-fleet.db",
+                   help="the front's own SQLite file: the request ids automations sent, refused again after a "
+                        "restart (default pantilt-fleet.db)")
 
 
 def run(args) -> int:
@@ -44,7 +47,7 @@ def run(args) -> int:
     sock = bind(config.server.host, config.server.port, defer_accept_s=limits.header_timeout_s)
     try:
         door = fleet_door(directory, sock, tokens=config.tokens, cors_origins=config.server.cors_origins,
-                          limits=limits, log_level=config.server.log_level)
+                          limits=limits, log_level=config.server.log_level, store_path=args.database)
     except BaseException:
         sock.close()
         raise

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import pathlib
 import time
 from typing import Annotated
 
@@ -26,6 +27,7 @@ from ..edge.sse import KEEPALIVE_S, sse_format
 from ..edge.who import OperatorDep, ViewerDep, ticket_route
 from ..metrics import CONTENT_TYPE, Metrics
 from ..schemas import CenterIn, ErrorOut, HeadOut, MoveIn, PointIn, PresetIn, VelocityIn
+from ..store import Store
 from .automations import TargetsDoor
 from .directory import FleetDirectory
 from .targets import targets_router
@@ -44,13 +46,15 @@ class FleetHeadOut(HeadOut):
 
 
 def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), max_body_bytes=1 << 16,
-                     host: str = "127.0.0.1") -> FastAPI:
+                     host: str = "127.0.0.1", store_path: str | pathlib.Path = ":memory:") -> FastAPI:
     """The fleet front over ``directory``; ``host``: its listen address (a Host name it answers to
-    without tokens, beside the loopback ones and ``cors_origins``)."""
+    without tokens, beside the loopback ones and ``cors_origins``); ``store_path``: its own database
+    (the request ids automations sent, kept through restarts; ``:memory:`` keeps them while it runs)."""
     install_log_redaction()
 
+    store = Store(store_path)
     world = FleetWorld(directory)
-    door = TargetsDoor(world)
+    door = TargetsDoor(world, store)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -60,6 +64,7 @@ def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), m
             yield
         finally:
             directory.stop()
+            store.close()
 
     app = FastAPIOffline(title="pantilt fleet", version="1.0", lifespan=lifespan,
                          description="Every head on an MQTT broker, ids <site>:<head>; commands forwarded over MQTT.",
@@ -81,11 +86,11 @@ def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), m
 
 
 def fleet_door(directory: FleetDirectory, sock, *, tokens=(), cors_origins=(), limits: edge.Limits | None = None,
-               log_level: str = "info") -> edge.HttpDoor:
+               log_level: str = "info", store_path: str | pathlib.Path = ":memory:") -> edge.HttpDoor:
     """The fleet front as a door on ``sock`` (``edge.http.bind``): the slow-client guards, and a halt
     (``POST .../halt``) exempt from the load limit, as on a host."""
     host = sock.getsockname()[0]
-    app = create_fleet_app(directory, tokens=tokens, cors_origins=cors_origins, host=host)
+    app = create_fleet_app(directory, tokens=tokens, cors_origins=cors_origins, host=host, store_path=store_path)
     return edge.HttpDoor("fleet", app, sock, limits=limits, log_level=log_level, lifespan="on")
 
 

@@ -5,16 +5,18 @@ of ``POST /targets/<verb>`` plus ``request_id`` and ``expires_at`` (or an MQTT 5
 and is answered ``{"request_id", "status", "body"}`` on ``<prefix>/_fleet/targets/reply`` and on the
 message's response topic when that is in the front's reply area ``<prefix>/_reply/_fleet/...``
 (which the broker's ACL lets only the front's account write). The rules are a host's MQTT door's
-(:mod:`pantilt_service.mqtt.wire`): a retained command is never run, an expired or repeated
-request_id is refused; only operator accounts may publish the topic at all (the ACL's
-``<prefix>/+/+/cmd/#``). The work is :class:`.world.FleetWorld`'s, on the front's event loop.
+(:mod:`pantilt_service.mqtt.wire`): a retained command is never run (it is refused, and cleared, as a
+host clears one, so the broker doesn't hand it to every client that subscribes), an expired one is
+refused (the core's ``check_expiry``), and a request_id is done once, claimed in the front's own
+database (``Store.claim_once``, the core's once-only rule) so a restarted front still refuses a repeat;
+only operator accounts may publish the topic at all (the ACL's ``<prefix>/+/+/cmd/#``). The work is
+:class:`.world.FleetWorld`'s, on the front's event loop.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import threading
 import time
 
 from paho.mqtt.packettypes import PacketTypes
@@ -30,7 +32,8 @@ from .world import FleetWorld
 log = logging.getLogger("pantilt.fleet")
 
 AREA = "_fleet"               # never a site: a site's name starts with a letter or digit
-REMEMBER_S = 600.0            # a request_id is refused again for this long (in memory: not past a restart)
+REMEMBER_S = 600.0            # a request_id is refused again for this long, through restarts
+SCOPE = "fleet:targets"       # the front's claims of request ids, in its store's once-only keys
 
 
 def target_command(verb: str, body: dict, rid=None):
@@ -41,13 +44,14 @@ def target_command(verb: str, body: dict, rid=None):
 
 
 class TargetsDoor:
-    def __init__(self, world: FleetWorld):
+    """``store``: the front's :class:`~pantilt_service.store.Store`, where request ids are claimed."""
+
+    def __init__(self, world: FleetWorld, store):
         self.world = world
+        self.store = store
         self.topics = world.directory.topics
         self.link = world.directory.link
         self.loop: asyncio.AbstractEventLoop | None = None
-        self._seen: dict[str, float] = {}       # request_id -> until when it is remembered
-        self._lock = threading.Lock()
         base = f"{self.topics.prefix}/{AREA}/targets"
         self.reply_topic, self.reply_area = f"{base}/reply", f"{self.topics.prefix}/_reply/{AREA}/"
         self.link.subscribe(f"{base}/cmd/+", self._on_command, qos=1, no_local=True, retain_as_published=True)
@@ -74,9 +78,11 @@ class TargetsDoor:
                                                                            CorrelationData=correlation))
 
         if msg.retain:
-            if msg.payload:
+            if msg.payload:      # cleared, or the broker hands it to every client that subscribes, for ever
                 reply(*wire.refusal("refused", "a retained command is never executed; publish commands without "
                                                "the retain flag"))
+                log.warning("clearing a retained command on %s: commands are never retained", msg.topic)
+                self.link.publish(msg.topic, b"", qos=1, retain=True)
             return
         if response and answer is None:
             return reply(*wire.refusal("validation", f"the response topic must be under {self.reply_area}; the "
@@ -85,7 +91,6 @@ class TargetsDoor:
             parsed = wire.parse(verb, bytes(msg.payload), correlation=correlation, received_at=received,
                                 expiry_interval=getattr(p, "MessageExpiryInterval", None), build=target_command)
             check_expiry(parsed.meta)
-            self._claim(parsed.request_id)
         except wire.Refused as e:
             return reply(wire.status_of(e.kind), e.body)
         except PanTiltError as e:
@@ -95,22 +100,20 @@ class TargetsDoor:
         rid = parsed.request_id
         who = next((v[:64] for k, v in getattr(p, "UserProperty", None) or () if k == "who" and v.isprintable()),
                    "mqtt")
-        future = asyncio.run_coroutine_threadsafe(self._run(parsed.command, who), self.loop)
+        future = asyncio.run_coroutine_threadsafe(self._run(parsed.command, who, rid), self.loop)
         future.add_done_callback(lambda f: reply(*f.result()))
 
     def _claim(self, rid: str | None) -> None:
+        """A request_id is done once within REMEMBER_S: claimed (a committed write) before anything is done."""
         if rid is None:
             return
-        now = time.monotonic()
-        with self._lock:
-            for k in [k for k, until in self._seen.items() if until < now]:
-                del self._seen[k]
-            if rid in self._seen:
-                raise Duplicate(f"request_id {rid!r} was already taken: not executed again")
-            self._seen[rid] = now + REMEMBER_S
+        now = time.time()
+        if not self.store.claim_once(SCOPE, rid, now + REMEMBER_S, now=now):
+            raise Duplicate(f"request_id {rid!r} was already taken: not executed again")
 
-    async def _run(self, command, who: str) -> tuple[int, dict]:
+    async def _run(self, command, who: str, rid: str | None) -> tuple[int, dict]:
         try:
+            await asyncio.get_running_loop().run_in_executor(None, self._claim, rid)   # the disk, off the loop
             if isinstance(command, C.Look):
                 return 202, (await self.world.look(command, f"mqtt:{who}")).as_dict()
             if isinstance(command, C.Ray):

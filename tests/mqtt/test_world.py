@@ -57,6 +57,10 @@ def _np(x):
     return x.tolist() if isinstance(x, np.ndarray) else x.item()
 
 
+class World(list):
+    """[front, sites], and ``restart_front()``: the front stopped and started again on its database."""
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     from drivers.sim.simulator import Simulator
@@ -88,14 +92,26 @@ def world(tmp_path_factory):
             sites[name] = Site(name, rig, live, sim, adapter, head)
         for s in sites.values():
             s.upload()
-        directory = FleetDirectory(broker.url, username="front", password=FRONT_PASSWORD)
-        front = Live(create_fleet_app(directory))
-        lives.append(front)
-        wait_for(lambda: all((c := directory.calibration(s.fid)) and c["id"] == s.live.client.get(
-            f"/heads/{s.head}").json()["calibration"] for s in sites.values() if s.fid in directory.ids()) and
-            len(directory.ids()) == 3, 10, what="three heads and their calibrations at the front")
-        front.broker = broker
-        yield front, sites
+
+        def start_front():
+            directory = FleetDirectory(broker.url, username="front", password=FRONT_PASSWORD)
+            front = Live(create_fleet_app(directory, store_path=tmp / "front.db"))
+            lives.append(front)
+            wait_for(lambda: all((c := directory.calibration(s.fid)) and c["id"] == s.live.client.get(
+                f"/heads/{s.head}").json()["calibration"] for s in sites.values() if s.fid in directory.ids()) and
+                len(directory.ids()) == 3, 10, what="three heads and their calibrations at the front")
+            front.broker = broker
+            return front
+
+        world = World([start_front(), sites])
+
+        def restart_front():
+            world[0].stop()
+            lives.remove(world[0])
+            world[0] = start_front()
+            return world[0]
+        world.restart_front = restart_front
+        yield world
     finally:
         for live in reversed(lives):
             live.stop()
@@ -321,3 +337,38 @@ def test_the_fleet_pages_hand_off_looks_and_triangulates_with_heads_on_two_hosts
     time.sleep(0.3)   # a move would have started by now (the hosts poll at 8 Hz)
     assert (a.steps().tolist(), b.steps().tolist(), lone.steps().tolist()) == before
     assert [e for e in page.errors if "status of 422" not in e] == [], page.errors   # the refusal itself
+
+
+def test_a_restarted_front_still_refuses_a_repeated_request_id_and_a_retained_command_is_cleared(world):
+    """The front's request ids are claimed in its own database (``Store.claim_once``), so a repeat after a restart
+    moves no head; a retained command is refused and cleared, so the broker hands it to no later subscriber."""
+    front, sites = world
+    a = sites["lab1"]
+    target = [0.62, 0.47, -0.75]
+    auto = Client(front.broker, "op").start("pantilt/_fleet/targets/reply")
+    late = None
+    try:
+        _idle(front, a)
+        r = auto.command("_fleet", "targets", "look", {"world": target, "heads": [a.fid], "request_id": "once-1"})
+        assert r["status"] == 202 and r["body"]["heads"][0]["accepted"], r
+        front = world.restart_front()
+        assert a.live.client.post(f"/heads/{a.head}/move", json={"pan_steps": 0, "tilt_steps": 0}).status_code == 202
+        _idle(front, a)
+        here = a.steps().tolist()
+        auto.publish("pantilt/_fleet/targets/cmd/look", {"world": target, "heads": [a.fid], "request_id": "once-1"})
+        r = wait_for(lambda: [x for x in auto.replies_to("once-1") if x["status"] != 202], 10, what="the repeat's reply")
+        assert r[0]["status"] == 409 and r[0]["body"]["error"] == "duplicate", r
+
+        topic = "pantilt/_fleet/targets/cmd/look"
+        auto.publish(topic, {"world": target, "heads": [a.fid], "request_id": "kept-1"}, retain=True)
+        r = auto.wait_reply("kept-1")
+        assert r["body"]["error"] == "refused" and "retained" in r["body"]["detail"], r
+        time.sleep(0.2)                      # the clearing follows the reply from the front
+        late = Client(front.broker, "op").start(topic)
+        time.sleep(0.3)                      # a retained message comes just after the SUBACK
+        assert not [m for m in late.seen if m[0] == topic and m[1]], late.seen
+        assert a.steps().tolist() == here
+    finally:
+        auto.close()
+        if late is not None:
+            late.close()
