@@ -55,6 +55,9 @@ def _jsonb(obj) -> bytes:
     return json.dumps(obj, separators=(",", ":"), default=str).encode()
 
 
+TARGETS = "_targets"     # never a head (a head's id starts with a letter or digit)
+
+
 class _Lane:
     """One head's commands, in order, on a thread of their own."""
 
@@ -93,6 +96,8 @@ class MqttAdapter:
                              will=(self.topics.availability(cfg.site), "offline"), max_packet_size=wire.MAX_PACKET)
         self.heads = list(control.head_ids())
         self._lanes = {h: _Lane(self, h) for h in self.heads}
+        # several heads' commands (``<site>/_targets/cmd/track``), in order on a lane of their own
+        self._lanes[TARGETS] = _Lane(self, TARGETS)
         self._pub: queue.Queue = queue.Queue()
         self._states: dict[str, bytes] = {}
         self._presets: dict[str, bytes] = {}
@@ -196,8 +201,8 @@ class MqttAdapter:
             return self._reply(item, rid, *wire.refusal("not_found", f"no head {head!r} at site {self.site} (heads: "
                                                                      f"{', '.join(self.heads) or 'none'})"))
         # a halt after this arrival voids it while it waits in the lane: the core's rule (Meta.halt_count)
-        item["halt_count"] = self.control.halt_count(head)
-        if verb == "halt":   # also while stopping: a halt always halts
+        item["halt_count"] = None if head == TARGETS else self.control.halt_count(head)
+        if verb == "halt" and head != TARGETS:   # also while stopping: a halt always halts
             return self._halt(lane, item)
         if not self._running:
             return self._reply(item, rid, *wire.refusal("unavailable", f"site {self.site} is stopping: the command "
@@ -238,14 +243,17 @@ class MqttAdapter:
 
     # -- lanes -------------------------------------------------------------------------------
     def _execute(self, lane: _Lane, item: dict) -> None:
+        several = lane.head == TARGETS
         try:
             parsed = wire.parse(item["verb"], item["payload"], correlation=item["correlation"],
-                                expiry_interval=item["expiry"], received_at=item["received"])
+                                expiry_interval=item["expiry"], received_at=item["received"],
+                                build=wire.together_command if several else None)
         except wire.Refused as e:
             return self._reply(item, e.request_id, wire.status_of(e.kind), e.body)
         meta = dataclasses.replace(parsed.meta, halt_count=item["halt_count"])
         try:
-            out = self.control.execute_sync(lane.head, parsed.command, item["who"], meta, timeout=COMMAND_TIMEOUT_S)
+            out = self.control.execute_sync(None if several else lane.head, parsed.command, item["who"], meta,
+                                            timeout=COMMAND_TIMEOUT_S)
         except PanTiltError as e:
             return self._reply(item, parsed.request_id, *wire.error_body(e))
         except Exception as e:   # a bug: the caller hears of it, the lane goes on

@@ -128,6 +128,24 @@ def command_for(verb: str, body: dict, rid=None):
     raise Refused("unknown_verb", f"no command {verb!r}; the verbs are {', '.join(VERBS)}", rid)
 
 
+def together_command(verb: str, body: dict, rid=None):
+    """``<prefix>/<site>/_targets/cmd/track``: several heads of the site follow one target (spec section 12), the
+    body of ``POST /targets/track``; ``"action": "stop"`` its DELETE, ``"detection"`` its detections."""
+    from ..track_schemas import TogetherDetectionIn, TrackTogetherIn
+    if verb != "track":
+        raise Refused("unknown_verb", f"no command {verb!r} for several heads here; the verb is track", rid)
+    body = dict(body)
+    action = body.pop("action", "start")
+    if action == "start":
+        return _validate(TrackTogetherIn, body, rid).command()
+    if action == "stop":
+        _validate(Empty, body, rid)
+        return C.StopTrackTogether()
+    if action == "detection":
+        return _validate(TogetherDetectionIn, body, rid).command()
+    raise Refused("validation", f"action must be 'start' (the default), 'stop' or 'detection', not {action!r}", rid)
+
+
 def parse(verb: str, payload: bytes, *, correlation: bytes | None = None, expiry_interval: float | None = None,
           received_at: float | None = None, build=None) -> Parsed:
     """A command message to its core command and Meta; :class:`Refused` with the reply body when it is bad.
@@ -216,7 +234,7 @@ def ok_status(command) -> int:
         return 200
     if isinstance(command, C.SavePreset):
         return 201
-    if isinstance(command, (C.DeletePreset, C.StopTrack)):
+    if isinstance(command, (C.DeletePreset, C.StopTrack, C.StopTrackTogether)):
         return 200
     return 202
 

@@ -66,3 +66,41 @@ def test_track_over_mqtt_follows_external_detections_and_another_doors_move_ends
     assert s["reason"].startswith("superseded"), s
     host.live.wait_idle(h)
     assert np.allclose(sim.sim.head.steps(), (100, 0), atol=1)
+
+
+def test_several_heads_follow_one_target_over_mqtt_on_the_sites_targets_topic(mqtt_serve, client):
+    """``pantilt/<site>/_targets/cmd/track``: the body of ``POST /targets/track``, its detections and its stop."""
+    import json
+    import math
+
+    from calibration import synthetic_heads as sh
+    from calibration import triangulation as tr
+    from calibration.result import result_from_model
+    host = mqtt_serve("lab1", "flir-ptu", n=2)
+    a, b = host.heads
+    # b stands 40 degrees round the board from a (its calibration says so; its steps are its simulator's)
+    models = {a: host.sims[0].rig.model()}
+    models[b] = sh.moved_about(models[a], math.radians(-40), [0.7, 0.5, 0.0])
+    for h, m in models.items():
+        res = json.loads(json.dumps(result_from_model(m, head=h, rms_px=0.1, stations=20),
+                                    default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o)))
+        assert host.live.client.put(f"/heads/{h}/calibration", json=res).status_code == 200
+    c = client("op", "pantilt/lab1/_targets/reply")
+    r = c.command("lab1", "_targets", "track", {"heads": [a, b], "target": "external"})
+    assert r["status"] == 202 and r["body"]["state"] == "acquiring" and set(r["body"]["heads"]) == {a, b}, r
+    X = [0.8, 0.45, -0.7]
+    for _ in range(3):
+        for h, sim in zip((a, b), host.sims):
+            px = tr.pixels_at_steps(models[h], np.array([X]), np.array(sim.sim.head.steps(), float))[0]
+            r = c.command("lab1", "_targets", "track", {"action": "detection", "head": h, "time": time.time(),
+                                                        "pixel": [float(v) for v in px]})
+            assert r["status"] == 202, r
+    view = wait_for(lambda: (v := host.live.client.get("/targets/track").json())["fixes"] and v, 5,
+                    what="a fix of the point")
+    assert view["state"] == "tracking" and np.linalg.norm(np.subtract(view["last_fix"]["world"], X)) < 0.02, view
+    r = c.command("lab1", "_targets", "track", {"action": "stop"})
+    assert r["status"] == 200 and r["body"]["state"] == "stopped" and r["body"]["reason"] == "stopped", r
+    r = c.command("lab1", "_targets", "track", {"heads": [a], "target": "external"})
+    assert r["status"] == 422 and "heads" in r["body"]["detail"], r
+    r = c.command("lab1", "_targets", "aim", {"heads": [a, b], "target": "external"})
+    assert r["status"] == 404 and r["body"]["error"] == "unknown_verb", r
