@@ -202,7 +202,7 @@ def test_two_heads_follow_one_marker_a_head_without_a_camera_points_at_it_and_a_
     ({"heads": ["a", "c"], "target": {"marker": 7}}, 404, "camera"),
     ({"heads": ["a", "b"], "target": {"pixel": [10, 10]}}, 422, "clicked region"),
 ])
-def test_bad_requests_are_refused_and_move_no_head(live, home, body, status, words):
+def test_bad_requests_are_refused_and_move_no_head(live, body, status, words):
     before = {h: live.sims[h].head.steps() for h in live.sims}
     r = live.client.post("/targets/track", json=body)
     assert r.status_code == status and words in r.text, (r.status_code, r.text)
