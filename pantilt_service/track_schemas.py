@@ -150,3 +150,16 @@ class TrackTogetherOut(BaseModel):
     last_refusal: str | None
     last_fix: dict | None = Field(description="the newest fix: its point, heads, angle, residuals, exposure skew")
     heads: dict[str, FollowerOut]
+
+
+class FleetHeadTrackOut(BaseModel):
+    role: Literal["sees", "looks"] | None = Field(description="'sees': its host tracks the target and publishes "
+                                                              "its sightings; 'looks': it is pointed at the point")
+    track: str | None = Field(description="its host's track id")
+    detail: str | None = Field(description="why its host doesn't track it itself")
+    sightings: int
+    looks: int
+
+
+class FleetTrackOut(TrackTogetherOut):
+    heads: dict[str, FleetHeadTrackOut]

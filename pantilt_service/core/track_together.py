@@ -150,6 +150,80 @@ class Follower(Tracker):
         self.together.ended(self, state, reason)
 
 
+class Fusion:
+    """Sightings of one target by several heads, to fixes of the world point and its filter (one clock for all the
+    times it is given: a host's monotonic one, or the fleet front's Unix one). Thread-safe."""
+
+    def __init__(self, views: dict):
+        self.views = views                     # head -> calibration.triangulation.View
+        self.filter = PointFilter(ACCEL_M_S2)
+        self._latest: dict[str, tuple[float, np.ndarray, tuple, float]] = {}
+        self._range: dict[str, float] = {}     # metres from each head to the point, at the last fix
+        self._lock = threading.Lock()
+        self.fixes = self.refused = 0
+        self.last_refusal: str | None = None
+        self.last_fix: dict | None = None
+
+    def sighting(self, head: str, t: float, pixel, steps, slide_px: float = 0.0) -> bool:
+        """Head ``head`` saw the target at ``pixel`` in a frame exposed at ``t`` with the head at ``steps``
+        (``slide_px``: how far its image slid within the exposure's timing uncertainty); True when it gave a fix."""
+        with self._lock:
+            self._latest[head] = (t, np.asarray(pixel, float), tuple(steps), slide_px)
+            used = [(h, s) for h, s in self._latest.items() if abs(s[0] - t) <= MAX_SKEW_S]
+            if len(used) < 2:
+                return False
+            # the sightings are of different instants (no two heads' frames are exposed together): each is taken
+            # as it was, its noise grown by how far the target may have moved in between, as its head sees it
+            speed = SPEED_PRIOR_M_S
+            if self.fixes >= KNOWN_AFTER_FIXES:
+                speed = float(np.linalg.norm(self.filter.state_at(t)[1])) + 0.05
+            views = []
+            for h, s in used:
+                v = self.views[h]
+                moved_px = v.model.K[0, 0] * speed * abs(t - s[0]) / self._range.get(h, 2.0)
+                views.append(dataclasses.replace(v, sigma_px=math.sqrt(v.sigma_px ** 2 + s[3] ** 2 + moved_px ** 2)))
+            try:
+                fix = tri.triangulate(views, np.array([s[1] for _, s in used], float),
+                                      np.array([s[2] for _, s in used], float))
+            except (PanTiltError, ArithmeticError, ValueError, np.linalg.LinAlgError) as e:
+                self.refused += 1
+                self.last_refusal = str(e)
+                return False
+            if self.fixes >= KNOWN_AFTER_FIXES:
+                X, _, P = self.filter.state_at(t)
+                d = fix.world - X
+                if d @ np.linalg.solve(P + fix.covariance, d) > GATE_SIGMA ** 2:
+                    self.refused += 1
+                    self.last_refusal = (f"a fix {np.linalg.norm(d):.2f} m from where the point was expected: "
+                                         "not taken")
+                    return False
+            if not self.filter.update(t, fix.world, fix.covariance):
+                return False
+            self._range.update({h: float(r) for (h, _), r in zip(used, fix.ranges_m)})
+            self.fixes += 1
+            self.last_fix = {"world": [float(v) for v in fix.world], "heads": [h for h, _ in used],
+                             "angle_deg": float(fix.angle_deg), "residuals_px": [float(r) for r in fix.residuals_px],
+                             "sigma_px": [round(v.sigma_px, 2) for v in views],
+                             "skew_s": float(max(s[0] for _, s in used) - min(s[0] for _, s in used))}
+            return True
+
+    def predicted(self, t: float):
+        """The point's (position, velocity, position covariance) at ``t``: the filter as the last fix left it."""
+        with self._lock:
+            return self.filter.state_at(t)
+
+    def view(self, t: float | None) -> dict:
+        """The point at ``t`` (None: at its last fix) and how it was found."""
+        with self._lock:
+            world = velocity = cov = None
+            if self.filter.started:
+                X, V, P = self.filter.state_at(self.filter.t if t is None else t)
+                world, velocity = [float(v) for v in X], [float(v) for v in V]
+                cov = [[float(v) for v in row] for row in P]
+            return {"world": world, "velocity_m_s": velocity, "covariance": cov, "fixes": self.fixes,
+                    "refused": self.refused, "last_refusal": self.last_refusal, "last_fix": self.last_fix}
+
+
 class TogetherTrack:
     """One target followed by several heads: the fixes, the point's filter, the followers."""
 
@@ -157,16 +231,10 @@ class TogetherTrack:
         self.id = f"w-{next(_ids)}"
         self.trackers = control.trackers
         self.cmd = cmd
-        self.filter = PointFilter(ACCEL_M_S2)
-        self._views = {h: tri.view_from_result(h, c.model, c.result, None, "detection") for h, c in cals.items()}
-        self._latest: dict[str, tuple[float, np.ndarray, tuple, float]] = {}
-        self._range: dict[str, float] = {}     # metres from each head to the point, at the last fix
+        self.fusion = Fusion({h: tri.view_from_result(h, c.model, c.result, None, "detection") for h, c in cals.items()})
         self._lock = threading.Lock()
         self._ending: str | None = None
         self.state, self.reason, self.since = "acquiring", None, now_iso()
-        self.fixes = self.refused = 0
-        self.last_refusal: str | None = None
-        self.last_fix: dict | None = None
         self.followers = {w.id: Follower(self, w, self._head_cmd(w), who, origin, epochs[w.id]) for w in workers}
 
     def _head_cmd(self, w) -> C.Track:
@@ -192,9 +260,7 @@ class TogetherTrack:
         return self.state in ("acquiring", "tracking")
 
     def predicted(self, t: float):
-        """The point's (position, velocity, position covariance) at ``t``: the filter as the last fix left it."""
-        with self._lock:
-            return self.filter.state_at(t)
+        return self.fusion.predicted(t)
 
     def detection(self, head: str, cmd: C.TrackDetection) -> None:
         f = self.followers.get(head)
@@ -204,46 +270,10 @@ class TogetherTrack:
 
     # -- from the followers' threads ----------------------------------------------------------------
     def sighting(self, follower: Follower, t: float, pixel: np.ndarray, steps, slide_px: float) -> None:
+        if not self.fusion.sighting(follower.w.id, t, pixel, steps, slide_px):
+            return
         with self._lock:
-            self._latest[follower.w.id] = (t, pixel, steps, slide_px)
-            used = [(h, s) for h, s in self._latest.items() if abs(s[0] - t) <= MAX_SKEW_S]
-            if len(used) < 2:
-                return
-            # the sightings are of different instants (no two heads' frames are exposed together): each is taken
-            # as it was, its noise grown by how far the target may have moved in between, as its head sees it
-            speed = SPEED_PRIOR_M_S
-            if self.fixes >= KNOWN_AFTER_FIXES:
-                speed = float(np.linalg.norm(self.filter.state_at(t)[1])) + 0.05
-            views = []
-            for h, s in used:
-                v = self._views[h]
-                moved_px = v.model.K[0, 0] * speed * abs(t - s[0]) / self._range.get(h, 2.0)
-                views.append(dataclasses.replace(v, sigma_px=math.sqrt(v.sigma_px ** 2 + s[3] ** 2 + moved_px ** 2)))
-            try:
-                fix = tri.triangulate(views, np.array([s[1] for _, s in used], float),
-                                      np.array([s[2] for _, s in used], float))
-            except (PanTiltError, ArithmeticError, ValueError, np.linalg.LinAlgError) as e:
-                self.refused += 1
-                self.last_refusal = str(e)
-                return
-            if self.fixes >= KNOWN_AFTER_FIXES:
-                X, _, P = self.filter.state_at(t)
-                d = fix.world - X
-                if d @ np.linalg.solve(P + fix.covariance, d) > GATE_SIGMA ** 2:
-                    self.refused += 1
-                    self.last_refusal = (f"a fix {np.linalg.norm(d):.2f} m from where the point was expected: "
-                                         "not taken")
-                    return
-            if not self.filter.update(t, fix.world, fix.covariance):
-                return
-            self._range.update({h: float(r) for (h, _), r in zip(used, fix.ranges_m)})
-            self.fixes += 1
-            self.last_fix = {"world": [float(v) for v in fix.world], "heads": [h for h, _ in used],
-                             "angle_deg": float(fix.angle_deg), "residuals_px": [float(r) for r in fix.residuals_px],
-                             "sigma_px": [round(v.sigma_px, 2) for v in views],
-                             "skew_s": float(max(s[0] for _, s in used) - min(s[0] for _, s in used))}
-            first = self.state == "acquiring"
-            if first:
+            if self.state == "acquiring":
                 self.state, self.since = "tracking", now_iso()
         now = time.monotonic()
         for f in self.followers.values():
@@ -266,18 +296,10 @@ class TogetherTrack:
 
     def view(self) -> dict:
         with self._lock:
-            world = velocity = cov = None
-            if self.filter.started:
-                now = time.monotonic()
-                X, V, P = self.filter.state_at(now if self.alive else self.filter.t)
-                world, velocity = [float(v) for v in X], [float(v) for v in V]
-                cov = [[float(v) for v in row] for row in P]
-            return {"id": self.id, "state": self.state, "since": self.since, "reason": self.reason,
-                    "source": self.cmd.target.source, "marker": self.cmd.target.marker,
-                    "world": world, "velocity_m_s": velocity, "covariance": cov,
-                    "fixes": self.fixes, "refused": self.refused, "last_refusal": self.last_refusal,
-                    "last_fix": self.last_fix,
-                    "heads": {h: f.view() for h, f in self.followers.items()}}
+            head = {"id": self.id, "state": self.state, "since": self.since, "reason": self.reason,
+                    "source": self.cmd.target.source, "marker": self.cmd.target.marker}
+        return {**head, **self.fusion.view(time.monotonic() if head["state"] in ("acquiring", "tracking") else None),
+                "heads": {h: f.view() for h, f in self.followers.items()}}
 
 
 class TogetherTracks:

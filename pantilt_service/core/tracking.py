@@ -18,7 +18,8 @@ followed on the prediction (:data:`COAST_S`); then it is ``lost``: held (``lost_
 rest where it lost it, :data:`HOLD_S`), then searched for along its predicted path (``search``: the prediction
 pursued, within the limits and :data:`SEARCH_DEG` of where it was last seen), re-acquired if it shows again,
 and after ``lost_after_s`` without a detection the track ends ``stopped`` with the head at rest. State
-changes are ``track`` events.
+changes are ``track`` events, and each sighting (its pixel and the head's steps at its exposure) a
+``track_sighting`` event, which the fleet front triangulates over hosts.
 """
 
 from __future__ import annotations
@@ -283,6 +284,11 @@ class Tracker:
         for f, z in zip(self.filters, req):
             f.update(t_exp, z)
         self._seen_steps = [f.state_at(t_exp)[0] for f in self.filters]
+        # the sighting with the head's steps at its exposure, for whoever triangulates it (the fleet front)
+        self.trackers.service.bus.publish({
+            "type": "track_sighting", "head": self.w.id, "track": self.id,
+            "time": time.time() - (time.monotonic() - t_exp), "pixel": [float(pixel[0]), float(pixel[1])],
+            "pan_steps": float(s_e[0]), "tilt_steps": float(s_e[1])})
         self._fresh = t_exp
         now = time.monotonic()
         first = self.last_seen is None or self._state["state"] == "lost"

@@ -31,6 +31,7 @@ from ..store import Store
 from .automations import TargetsDoor
 from .directory import FleetDirectory
 from .targets import targets_router
+from .together import FleetTogether
 from .world import FleetWorld
 
 API = "/api/v1"
@@ -54,11 +55,13 @@ def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), m
 
     store = Store(store_path)
     world = FleetWorld(directory)
-    door = TargetsDoor(world, store)
+    together = FleetTogether(world)
+    door = TargetsDoor(world, store, together)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         door.start(asyncio.get_running_loop())
+        together.start_loop(asyncio.get_running_loop())
         directory.start()
         try:
             yield
@@ -74,7 +77,7 @@ def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), m
     app.state.auth = Auth(list(tokens))
     app.state.metrics = Metrics()
     app.include_router(_router(directory), prefix=API)
-    app.include_router(targets_router(world), prefix=API)
+    app.include_router(targets_router(world, together), prefix=API)
     install_error_handlers(app)
     # the host's edge: without tokens every head of every site answers only to loopback names and
     # changes come only from the front's own origin (DNS rebinding, cross-site form posts)

@@ -1,7 +1,7 @@
 """The fleet front's several-heads commands over MQTT, for automations: ``/targets/*`` without HTTP.
 
-``<prefix>/_fleet/targets/cmd/<verb>``, verb ``triangulate``, ``ray`` or ``look``, takes the REST body
-of ``POST /targets/<verb>`` plus ``request_id`` and ``expires_at`` (or an MQTT 5 expiry interval),
+``<prefix>/_fleet/targets/cmd/<verb>``, verb ``triangulate``, ``ray``, ``look`` or ``track`` (with
+``"action": "stop"`` or ``"detection"`` as on a host), takes the REST body of ``POST /targets/<verb>`` plus ``request_id`` and ``expires_at`` (or an MQTT 5 expiry interval),
 and is answered ``{"request_id", "status", "body"}`` on ``<prefix>/_fleet/targets/reply`` and on the
 message's response topic when that is in the front's reply area ``<prefix>/_reply/_fleet/...``
 (which the broker's ACL lets only the front's account write). The rules are a host's MQTT door's
@@ -37,18 +37,22 @@ SCOPE = "fleet:targets"       # the front's claims of request ids, in its store'
 
 
 def target_command(verb: str, body: dict, rid=None):
+    if verb == "track":
+        return wire.together_command(verb, body, rid)
     model = {"triangulate": TriangulateIn, "ray": RayIn, "look": LookIn}.get(verb)
     if model is not None:
         return wire.validated(model, body, rid).command()
-    raise wire.Refused("unknown_verb", f"no command {verb!r} here; the verbs are triangulate, ray and look", rid)
+    raise wire.Refused("unknown_verb", f"no command {verb!r} here; the verbs are triangulate, ray, look and track",
+                       rid)
 
 
 class TargetsDoor:
     """``store``: the front's :class:`~pantilt_service.store.Store`, where request ids are claimed."""
 
-    def __init__(self, world: FleetWorld, store):
+    def __init__(self, world: FleetWorld, store, together):
         self.world = world
         self.store = store
+        self.together = together
         self.topics = world.directory.topics
         self.link = world.directory.link
         self.loop: asyncio.AbstractEventLoop | None = None
@@ -114,6 +118,8 @@ class TargetsDoor:
     async def _run(self, command, who: str, rid: str | None) -> tuple[int, dict]:
         try:
             await asyncio.get_running_loop().run_in_executor(None, self._claim, rid)   # the disk, off the loop
+            if isinstance(command, (C.TrackTogether, C.StopTrackTogether, C.TrackTogetherDetection)):
+                return await self.together.execute(command, f"mqtt:{who}")
             if isinstance(command, C.Look):
                 return 202, (await self.world.look(command, f"mqtt:{who}")).as_dict()
             if isinstance(command, C.Ray):

@@ -1,8 +1,9 @@
 """The world across hosts (issue 24): the fleet front triangulates and looks with heads on two hosts.
 
 One real Mosquitto and three ``pantilt serve``-like services for the module, each with its own MQTT
-connection and site: lab1 (FLIR, drivers/sim/rigs/ptu-d46.toml) and lab2 (Pelco-D, pelco-d-side.toml,
-40 degrees round the same board) in world "hall", lab3 (FLIR) in its own. Each rig's truth is uploaded
+connection and site: lab1 (FLIR, drivers/sim/rigs/ptu-d46.toml, and a second FLIR 35 degrees the other way
+round the board) and lab2 (Pelco-D, pelco-d-side.toml, 40 degrees round the same board) in world "hall",
+lab3 (FLIR) in its own. Each rig's truth is uploaded
 to its host as the head's active calibration; the hosts publish it, the front holds it. Pixels are the
 truth's projections at the steps the simulators really stand at. The front's dashboard is driven in
 headless Chromium at the end (its hand-off panel, for heads on two hosts).
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import json
 import time
+import tomllib
 import uuid
 
 import numpy as np
@@ -57,6 +59,20 @@ def _np(x):
     return x.tolist() if isinstance(x, np.ndarray) else x.item()
 
 
+def _moved(rig, degrees: float):
+    """``rig`` with its base carried ``degrees`` round the board's centre (the world stays)."""
+    import math
+
+    import cv2
+
+    from calibration import synthetic_heads as sh
+    from drivers.sim.rig import rig_from_mapping
+    T = sh.moved_about(rig.model(), math.radians(degrees), [0.7, 0.5, 0.0]).T_base_world
+    table = tomllib.loads((RIGS / "ptu-d46.toml").read_text())
+    table["T_base_world"] = {"rotvec": cv2.Rodrigues(T[:3, :3])[0].ravel().tolist(), "t": T[:3, 3].tolist()}
+    return rig_from_mapping(table)
+
+
 class World(list):
     """[front, sites], and ``restart_front()``: the front stopped and started again on its database."""
 
@@ -76,11 +92,14 @@ def world(tmp_path_factory):
     try:
         for name, rig_file, frame in (("lab1", "ptu-d46.toml", HALL), ("lab2", "pelco-d-side.toml", HALL),
                                       ("lab3", "ptu-d46.toml", None)):
-            rig = load_rig(RIGS / rig_file)
-            sim = Simulator(rig)
-            sims.append(sim)
-            h, p = sim.start_tcp("127.0.0.1", 0)
-            config = make_config([Sim(sim, f"socket://{h}:{p}", None, rig)])
+            rigs = [load_rig(RIGS / rig_file)]
+            if name == "lab1":     # and a second head, 35 degrees the other way round the board, that sees nothing
+                rigs.append(_moved(rigs[0], -35.0))
+            host_sims = [Simulator(r) for r in rigs]
+            sims.extend(host_sims)
+            ports = [sm.start_tcp("127.0.0.1", 0) for sm in host_sims]
+            config = make_config([Sim(sm, f"socket://{h}:{p}", None, r) for sm, (h, p), r in zip(host_sims, ports, rigs)])
+            rig, sim = rigs[0], host_sims[0]
             config.mqtt = mqtt_config(broker, name, world=frame)
             app = create_app(config, store_path=tmp / f"{name}.db")
             adapter = attach(app, config.mqtt, client_id=f"pantilt-{name}-{uuid.uuid4().hex[:6]}")
@@ -90,6 +109,9 @@ def world(tmp_path_factory):
             live.wait_connected(head)
             assert adapter.link.wait_connected(10), adapter.link.last_error
             sites[name] = Site(name, rig, live, sim, adapter, head)
+            if len(rigs) > 1:
+                live.wait_connected(config.heads[1].id)
+                sites[f"{name}b"] = Site(name, rigs[1], live, host_sims[1], adapter, config.heads[1].id)
         for s in sites.values():
             s.upload()
 
@@ -99,7 +121,7 @@ def world(tmp_path_factory):
             lives.append(front)
             wait_for(lambda: all((c := directory.calibration(s.fid)) and c["id"] == s.live.client.get(
                 f"/heads/{s.head}").json()["calibration"] for s in sites.values() if s.fid in directory.ids()) and
-                len(directory.ids()) == 3, 10, what="three heads and their calibrations at the front")
+                len(directory.ids()) == len(sites), 10, what="the heads and their calibrations at the front")
             front.broker = broker
             return front
 
@@ -130,6 +152,15 @@ def _distance_to_polyline(p, line):
     a, d = line[:-1], np.diff(line, axis=0)
     t = np.clip(np.einsum("ij,ij->i", p - a, d) / np.einsum("ij,ij->i", d, d), 0.0, 1.0)
     return float(np.min(np.linalg.norm(a + t[:, None] * d - p, axis=1)))
+
+
+def _polled_at_rest(site):
+    """The host's poll history ends with two polls where the head rests: a track's sightings take their steps
+    from it (extrapolated past the last poll at the last two's rate)."""
+    w = site.live.service.worker(site.head)
+    rest = site.steps().tolist()
+    wait_for(lambda: len(h := w.position_history()) >= 2 and list(h[-1][1:]) == rest and list(h[-2][1:]) == rest,
+             3, what=f"{site.fid}'s poll history at its rest")
 
 
 def _idle(front, site):
@@ -372,3 +403,86 @@ def test_a_restarted_front_still_refuses_a_repeated_request_id_and_a_retained_co
         auto.close()
         if late is not None:
             late.close()
+
+
+def test_heads_on_two_hosts_follow_one_target_through_the_front_and_a_halt_on_one_ends_it(world):
+    """``POST /targets/track`` at the front: each host tracks the target (detections posted at the front go to
+    its host), publishes its sightings with its steps, and the front triangulates them."""
+    front, sites = world
+    a, b = sites["lab1"], sites["lab2"]
+    c = front.client
+    _idle(front, a)
+    _idle(front, b)
+    # a marker needs the heads' own frames, and these hosts have no camera: refused, nothing moves
+    here = (a.steps().tolist(), b.steps().tolist())
+    r = c.post("/targets/track", json={"heads": [a.fid, b.fid], "target": {"marker": 7}})
+    assert r.status_code == 404 and "could track it" in r.json()["detail"] and "camera" in r.json()["detail"], r.text
+    assert (a.steps().tolist(), b.steps().tolist()) == here
+
+    assert c.post("/targets/look", json={"world": X, "heads": [a.fid, b.fid]}).status_code == 202
+    for s in (a, b):
+        _idle(front, s)
+        _polled_at_rest(s)
+    r = c.post("/targets/track", json={"heads": [a.fid, b.fid], "target": "external", "lost_after_s": 5})
+    assert r.status_code == 202, r.text
+    assert {h: v["role"] for h, v in r.json()["heads"].items()} == {a.fid: "sees", b.fid: "sees"}, r.json()
+    for _ in range(3):
+        for s in (a, b):
+            r = c.post("/targets/track/detections", json={"head": s.fid, "time": time.time(), "pixel": s.pixel(X)})
+            assert r.status_code == 202, r.text
+        time.sleep(0.05)
+    v = wait_for(lambda: (v := c.get("/targets/track").json())["fixes"] and v, 5, what="a fix at the front")
+    assert v["state"] == "tracking" and np.linalg.norm(np.subtract(v["last_fix"]["world"], X)) < 0.02, v
+    assert all(h["sightings"] >= 1 for h in v["heads"].values()), v["heads"]
+
+    assert b.live.client.post(f"/heads/{b.head}/halt").status_code == 200
+    v = wait_for(lambda: (v := c.get("/targets/track").json())["state"] != "tracking" and v, 5,
+                 what="the front's track ended")
+    assert v["state"] == "stopped" and "halt" in v["reason"] and b.fid in v["reason"], v
+    wait_for(lambda: a.live.client.get(f"/heads/{a.head}/track").json()["state"] == "stopped", 5,
+             what="lab1's own track stopped by the front")
+
+    # the same verb for automations, on the front's MQTT door
+    auto = Client(front.broker, "op").start("pantilt/_fleet/targets/reply")
+    try:
+        r = auto.command("_fleet", "targets", "track", {"heads": [a.fid, b.fid], "target": "external"})
+        assert r["status"] == 202 and r["body"]["state"] == "acquiring", r
+        r = auto.command("_fleet", "targets", "track", {"action": "stop"})
+        assert r["status"] == 200 and r["body"]["state"] == "stopped" and r["body"]["reason"] == "stopped", r
+    finally:
+        auto.close()
+
+
+def test_a_head_whose_own_track_lost_the_target_is_pointed_at_it_by_the_front(world):
+    """Three heads: two see the target (detections posted), the third's own track gets none and ends lost;
+    the front then points that head at the triangulated point, while the other two keep seeing it."""
+    front, sites = world
+    a, b, d = sites["lab1"], sites["lab2"], sites["lab1b"]
+    c = front.client
+    for s in (a, b, d):       # on whole steps (a track's velocity stops between them)
+        assert s.live.client.post(f"/heads/{s.head}/move", json={"pan_steps": 0, "tilt_steps": 0}).status_code == 202
+    for s in (a, b, d):
+        _idle(front, s)
+    # the two that see it look at it first: the fixes are then of heads at rest (what this test is not about:
+    # sightings from heads turning fast, whose steps at the exposure the host interpolates)
+    assert c.post("/targets/look", json={"world": X, "heads": [a.fid, b.fid]}).status_code == 202
+    for s in (a, b):
+        _idle(front, s)
+        _polled_at_rest(s)
+    r = c.post("/targets/track", json={"heads": [a.fid, b.fid, d.fid], "target": "external", "lost_after_s": 0.6})
+    assert r.status_code == 202, r.text
+    end, still = time.monotonic() + 10.0, 0
+    while time.monotonic() < end and still < 4:      # until the three have been at rest a while
+        for s in (a, b):
+            c.post("/targets/track/detections", json={"head": s.fid, "time": time.time(), "pixel": s.pixel(X)})
+        v = c.get("/targets/track").json()
+        at_rest = v["heads"][d.fid]["looks"] >= 2 and not any(s.sim.head.moving() for s in (a, b, d))
+        still = still + 1 if at_rest else 0
+        time.sleep(0.1)
+    assert v["state"] == "tracking" and v["heads"][d.fid]["role"] == "looks", (v["fixes"], v["heads"])
+    assert "lost" in v["heads"][d.fid]["detail"], v["heads"][d.fid]
+    d.live.wait_idle(d.head)
+    # within half a degree: the fixes come from heads that are themselves turning onto the point
+    off_deg = np.degrees(np.arctan(np.linalg.norm(np.array(d.pixel(X)) - d.rig.camera.K[:2, 2]) / d.rig.camera.K[0, 0]))
+    assert off_deg < 0.5, off_deg
+    assert c.delete("/targets/track").json()["state"] == "stopped"
