@@ -47,6 +47,12 @@ class Core:
             self.store.close()
 
 
+def fleet_store(path: str | Path = ":memory:"):
+    """The fleet front's own database (a ``Store``): the request ids automations sent it, kept through restarts."""
+    from .store import Store
+    return Store(path)
+
+
 def build_core(config: Config, *, store_path: str | Path | None = None, unit_factory=None,
                camera_factory=None, stop_found_moving: bool = True) -> Core:
     """The core for ``config``, its database at ``store_path`` (default ``config.server.database``); not started.

@@ -572,6 +572,8 @@ class Register:
                         min_corners=self.min_corners)
 
 
+#: the several-heads track's commands (``core/track_together.py``)
+TOGETHER = (TrackTogether, StopTrackTogether, TrackTogetherDetection)
 MULTI_HEAD = (Triangulate, Look, Ray, Register,
               TrackTogether, StopTrackTogether, TrackTogetherDetection)
 

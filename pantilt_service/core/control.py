@@ -26,7 +26,7 @@ import threading
 import time
 
 from . import commands as C
-from . import nominal, targets, view
+from . import nominal, targets, track_together, view
 from .angles import JOG_MAX_DEG_S, Angles
 from .errors import (CommandTimeout, ConfigError, Duplicate, Superseded, TooMany,
                      UnavailableError, Unsupported)
@@ -212,6 +212,8 @@ class Control(Pointing, TrackCommands):
         ``head_id`` may be None for ``CancelRun`` (the run names its head) and for the multi-head commands
         ``Triangulate`` and ``Look`` (:mod:`.targets`).
         """
+        if head_id is None and isinstance(command, C.TOGETHER):
+            return await track_together.execute(self, command, who, meta)
         if head_id is None and isinstance(command, C.MULTI_HEAD):
             return await targets.execute(self, command, who, meta)
         if head_id is None and isinstance(command, C.CancelRun):

@@ -94,9 +94,6 @@ async def execute(control, command, who, meta: C.Meta):
         return await look(heads, command, point)
     if isinstance(command, C.Ray):
         return await ray(heads, command)
-    if isinstance(command, (C.TrackTogether, C.StopTrackTogether, C.TrackTogetherDetection)):
-        from .track_together import execute as track_together
-        return await track_together(control, command, who, meta)
     if isinstance(command, C.Register):
         from .runs.register import register_heads
         return await register_heads(control, command, who, meta)

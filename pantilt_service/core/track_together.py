@@ -41,7 +41,7 @@ from . import commands as C
 from .errors import NotFound, PanTiltError, UnavailableError
 from .outcomes import TrackOutcome
 from .ports import now_iso
-from .targets import LocalHeads, _need_calibration, one_world
+from .targets import LocalHeads, _need_calibration, check_expiry, one_world
 from .tracking import Tracker
 
 log = logging.getLogger("pantilt.track")
@@ -349,8 +349,11 @@ class TogetherTracks:
 
 
 async def execute(control, command, who, meta: C.Meta):
-    """``TrackTogether``, ``StopTrackTogether``, ``TrackTogetherDetection`` (from :func:`.targets.execute`)."""
+    """``TrackTogether``, ``StopTrackTogether``, ``TrackTogetherDetection`` (``Control.execute(None, ...)``); the
+    role is checked here as for any command."""
     import asyncio
+    control.authorise(who, command)
+    check_expiry(meta)
     loop = asyncio.get_running_loop()
     tracks: TogetherTracks = control.together
     if isinstance(command, C.StopTrackTogether):

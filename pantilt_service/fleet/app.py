@@ -27,7 +27,6 @@ from ..edge.sse import KEEPALIVE_S, sse_format
 from ..edge.who import OperatorDep, ViewerDep, ticket_route
 from ..metrics import CONTENT_TYPE, Metrics
 from ..schemas import CenterIn, ErrorOut, HeadOut, MoveIn, PointIn, PresetIn, VelocityIn
-from ..store import Store
 from .automations import TargetsDoor
 from .directory import FleetDirectory
 from .targets import targets_router
@@ -51,9 +50,10 @@ def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), m
     """The fleet front over ``directory``; ``host``: its listen address (a Host name it answers to
     without tokens, beside the loopback ones and ``cors_origins``); ``store_path``: its own database
     (the request ids automations sent, kept through restarts; ``:memory:`` keeps them while it runs)."""
+    from ..compose import fleet_store
     install_log_redaction()
 
-    store = Store(store_path)
+    store = fleet_store(store_path)
     world = FleetWorld(directory)
     together = FleetTogether(world)
     door = TargetsDoor(world, store, together)
