@@ -13,6 +13,8 @@ server, the MQTT adapter) as ``pantilt serve`` composes them.
     configure=None, token=None, db=None, **create_app_kw) -> Stack``: simulators, a config, the
     service, its doors, every head connected.
 - ``make_config(sims, tokens=None, ids=None, **server) -> Config``; ``truth_result(sim, head)``.
+- ``built_rig(table) -> Rig``: ``rig_from_mapping(table)`` validated once per process and table (a
+  rig's validation projects the board through ~400 poses, 0.1-0.2 s; a module starts dozens).
 
 Share a stack per module (``scope="module"``) when the module's tests leave the head as they
 found it; wait on conditions (``wait_for``, ``Live.wait_connected``, ``Live.wait_idle``), never on
@@ -70,6 +72,21 @@ def rig_table(protocol: str = "pelco-d", rig: str | Path | dict | None = None) -
     return copy.deepcopy(tomllib.loads(Path(rig or RIG_FILES[protocol]).read_text()))
 
 
+_BUILT_RIGS: dict = {}
+
+
+def built_rig(table: dict):
+    """``rig_from_mapping(table)``, a fresh copy each call; the table is validated (and refused) as a rig file is,
+    but only the first time this process sees it: an equal table is the same rig."""
+    import json
+
+    from drivers.sim.rig import rig_from_mapping
+    key = json.dumps(table, sort_keys=True, default=repr)
+    if key not in _BUILT_RIGS:
+        _BUILT_RIGS[key] = rig_from_mapping(table)
+    return copy.deepcopy(_BUILT_RIGS[key])
+
+
 class SimPool:
     """Starts simulators; ``close()`` stops them all."""
 
@@ -78,13 +95,12 @@ class SimPool:
 
     def __call__(self, protocol: str = "pelco-d", camera: bool = True, faults: dict | None = None,
                  rig: str | Path | dict | None = None, **head) -> Sim:
-        from drivers.sim.rig import rig_from_mapping
         from drivers.sim.simulator import Simulator
         table = rig_table(protocol, rig)
         table["head"].update(head)
         if faults:
             table["faults"] = faults
-        rig = rig_from_mapping(table)     # the rig as built: the simulator disturbs a copy of its own
+        rig = built_rig(table)     # the rig as built: the simulator disturbs a copy of its own
         sim = Simulator(rig)
         self.started.append(sim)
         h, p = sim.start_tcp("127.0.0.1", 0)

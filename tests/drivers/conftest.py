@@ -31,13 +31,14 @@ def rig_table(protocol: str) -> dict:
 
 
 def build_rig(protocol: str, faults: dict | None = None, **head_overrides):
-    """An example rig with ``[head]`` keys overridden and ``[faults]`` set, validated like a rig file."""
-    from drivers.sim.rig import rig_from_mapping
+    """An example rig with ``[head]`` keys overridden and ``[faults]`` set, validated like a rig file
+    (once per process: tests.harness.built_rig)."""
+    from tests.harness import built_rig
     table = rig_table(protocol)
     table["head"].update(head_overrides)
     if faults:
         table["faults"] = dict(faults)
-    rig = rig_from_mapping(table)
+    rig = built_rig(table)
     rig.source = f"{RIG_FILES[protocol].name} (+{sorted(head_overrides)}, faults={faults})"
     return rig
 
