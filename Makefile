@@ -46,15 +46,31 @@ ffmpeg:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg >/dev/null; \
 	  else echo "ffmpeg missing: run 'sudo apt-get install -y ffmpeg'" >&2; fi; }
 
-# Two passes: the CPU-bound tests on four workers, then the ones that measure wall-clock time
-# (marked `timing` in tests/conftest.py), apart, so they don't compete with rendering and solving.
-# The timing pass waits nearly all the time (serially ~20 min for ~3 CPU-minutes), so its modules
-# run four at a time: about 0.7 of the two cores on average, so no timer is starved.
+# Two passes, side by side. The tests that measure wall-clock time (marked `timing` in tests/conftest.py)
+# run at normal priority, their modules four at a time: they wait nearly all the time (about 0.7 of the
+# two cores). The CPU-bound rest runs beside them under SCHED_IDLE (`chrt --idle 0`, inherited by its
+# workers and their subprocesses): the kernel gives it only the CPU time the timing pass leaves, so a
+# timer is not starved by rendering and solving, and the ~1.3 cores a timing pass of its own left idle
+# do the CPU pass's work. Its output follows the timing pass's. `make test PASSES=serial`: one, then the
+# other, as before.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
+CPU_WORKERS ?= 4
 TIMING_WORKERS ?= 4
+PASSES ?= side-by-side
 test: install chromium nginx mosquitto hamlib ffmpeg
-	$(PYTEST) -n 4 -m "not timing"
+ifeq ($(PASSES),serial)
+	$(PYTEST) -n $(CPU_WORKERS) -m "not timing"
 	$(PYTEST) -n $(TIMING_WORKERS) -m timing
+else
+	@log=$$(mktemp); \
+	chrt --idle 0 $(PYTEST) -n $(CPU_WORKERS) -m "not timing" >"$$log" 2>&1 & cpu=$$!; \
+	trap 'kill $$cpu 2>/dev/null; rm -f "$$log"' EXIT INT TERM; \
+	echo "the CPU pass runs beside the timing pass under SCHED_IDLE; its output follows"; \
+	$(PYTEST) -n $(TIMING_WORKERS) -m timing; timing=$$?; \
+	wait $$cpu; cpu_rc=$$?; cpu=; cat "$$log"; \
+	echo "timing pass exit $$timing, CPU pass exit $$cpu_rc"; \
+	[ $$timing -eq 0 ] && [ $$cpu_rc -eq 0 ]
+endif
 
 run: install
 	$(BIN)/pantilt demo

@@ -51,7 +51,10 @@ def test_udev_rule_lines_are_well_formed():
 
 @pytest.mark.slow
 def test_install_script_stages_a_working_install(tmp_path):
-    env = dict(os.environ, DESTDIR=str(tmp_path / "root"), NO_SYSTEM="1", PIP_DISABLE_PIP_VERSION_CHECK="1")
+    # PIP_COMPILE=0 is --no-compile (pip reads PIP_NO_COMPILE=1 as "compile"): byte-compiling every installed
+    # file, scipy's and numpy's thousands, was most of this test's CPU, and nothing here depends on it
+    env = dict(os.environ, DESTDIR=str(tmp_path / "root"), NO_SYSTEM="1", PIP_DISABLE_PIP_VERSION_CHECK="1",
+               PIP_COMPILE="0")
     r = subprocess.run(["bash", str(DEPLOY / "install.sh"), "--config", str(DEPLOY / "config" / "pelco-bus.toml")],
                        capture_output=True, text=True, timeout=900, env=env)
     assert r.returncode == 0, r.stdout + r.stderr
