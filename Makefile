@@ -65,7 +65,7 @@ ifeq ($(PASSES),serial)
 else
 	@log=$$(mktemp); \
 	setsid chrt --idle 0 $(PYTEST) -n $(CPU_WORKERS) -m "not timing" >"$$log" 2>&1 & cpu=$$!; \
-	trap 'kill -- -$$cpu 2>/dev/null; rm -f "$$log"' EXIT INT TERM; \
+	trap 'kill -- -$$cpu 2>/dev/null; rm -f "$$log"' EXIT; trap 'exit 130' INT TERM; \
 	echo "the CPU pass runs beside the timing pass under SCHED_IDLE; its output follows"; \
 	$(PYTEST) -n $(TIMING_WORKERS) -m timing; timing=$$?; \
 	for p in $$(pgrep -s $$cpu); do chrt -a -o -p 0 $$p 2>/dev/null; done; \
