@@ -33,6 +33,7 @@ TIMING_MODULES = {
     "tests.drivers.test_flir_limit_modes",
     "tests.drivers.test_flir_sim",
     "tests.drivers.test_flir_unit",
+    "tests.drivers.test_halt_between_queries",   # counts the polls a poller gets through in ~0.7 s
     "tests.drivers.test_pelco_sim",
     "tests.drivers.test_pelco_unit",
     "tests.drivers.test_sim_server",
