@@ -487,3 +487,31 @@ class AuditOut(BaseModel):
     head: str | None
     action: str
     detail: Any = None
+
+
+# -- registrations (POST /registrations on a host and at the fleet front, and its MQTT command) --
+
+MAX_REGISTER_HEADS = 32
+
+
+class RegistrationsIn(StrictIn):
+    heads: list[str] = Field(..., min_length=1, max_length=MAX_REGISTER_HEADS, description="the heads to register")
+    stations: int | None = Field(None, description="stations per head, 3 to 6 (default 4)")
+    activate: bool = Field(False, description="activate each new calibration when its run succeeds")
+    settle_s: float | None = Field(None, ge=0.0, le=10.0, allow_inf_nan=False)
+    min_corners: int | None = Field(None, ge=6, le=10000)
+
+    def command(self) -> C.Register:
+        return C.Register(tuple(self.heads), self.stations, self.activate, self.settle_s, self.min_corners)
+
+
+class HeadRegistrationOut(BaseModel):
+    head: str
+    accepted: bool
+    run: RunOut | None = None
+    error: str | None = None
+    detail: str | None = None
+
+
+class RegistrationsOut(BaseModel):
+    heads: list[HeadRegistrationOut]

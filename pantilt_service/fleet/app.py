@@ -3,7 +3,8 @@
 The same paths and bodies as a host's own API (``/api/v1/heads/{id}/move`` ...), ids
 ``<site>:<head>``; bodies are checked here with the same models first (a typo is a 422 without a
 round trip), then forwarded over MQTT, and the host's reply is the answer: its status, its body.
-Camera images, calibrations and diagnostics stay on the hosts (404 saying so).
+Camera images, calibrations and diagnostics stay on the hosts (404 saying so); a registration run is
+started from here on heads of any hosts (``POST /registrations``, :mod:`.registrations`).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from ..metrics import CONTENT_TYPE, Metrics
 from ..schemas import CenterIn, ErrorOut, HeadOut, MoveIn, PointIn, PresetIn, VelocityIn
 from .automations import TargetsDoor
 from .directory import FleetDirectory
+from .registrations import registrations_router
 from .targets import targets_router
 from .together import FleetTogether
 from .world import FleetWorld
@@ -43,6 +45,7 @@ class FleetHeadOut(HeadOut):
     head: str
     available: bool
     availability: str
+    world: str | None = None
 
 
 def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), max_body_bytes=1 << 16,
@@ -78,6 +81,7 @@ def create_fleet_app(directory: FleetDirectory, *, tokens=(), cors_origins=(), m
     app.state.metrics = Metrics()
     app.include_router(_router(directory), prefix=API)
     app.include_router(targets_router(world, together), prefix=API)
+    app.include_router(registrations_router(directory), prefix=API)
     install_error_handlers(app)
     # the host's edge: without tokens every head of every site answers only to loopback names and
     # changes come only from the front's own origin (DNS rebinding, cross-site form posts)

@@ -88,18 +88,26 @@ class FleetDirectory:
         self.split(fid)
         with self._lock:
             state, avail = dict(self._states[fid]), self._site_state(fid.split(":", 1)[0])
-        return self._view(fid, state, avail)
+            world = self._world(fid)
+        return self._view(fid, state, avail, world)
 
     def views(self) -> list[dict]:
         with self._lock:
-            items = [(fid, dict(s), self._site_state(fid.split(":", 1)[0])) for fid, s in sorted(self._states.items())]
+            items = [(fid, dict(s), self._site_state(fid.split(":", 1)[0]), self._world(fid))
+                     for fid, s in sorted(self._states.items())]
         return [self._view(*it) for it in items]
 
+    def _world(self, fid: str) -> str | None:
+        """(under the lock) The world frame of the head's published calibration: heads of one frame share a world."""
+        cal = self._calibrations.get(fid)
+        return None if cal is None else cal["world"]
+
     @staticmethod
-    def _view(fid: str, state: dict, availability: str | None) -> dict:
+    def _view(fid: str, state: dict, availability: str | None, world: str | None) -> dict:
         site, head = fid.split(":", 1)
         available = availability == "online"
-        state.update(id=fid, site=site, head=head, available=available, availability=availability or "unknown")
+        state.update(id=fid, site=site, head=head, available=available, availability=availability or "unknown",
+                     world=world)
         if not available:
             state["connected"] = False   # a retained state from a host that has gone: nobody vouches for it
         return state
@@ -132,6 +140,20 @@ class FleetDirectory:
                       timeout: float = COMMAND_TIMEOUT_S) -> tuple[int, object]:
         """Send ``verb`` with REST body ``body`` to head ``fid``; its reply's (status, body)."""
         site, head = self.split(fid)
+        return await self._request(site, self.topics.cmd(site, head, verb), fid, verb, body, who, timeout)
+
+    async def admin_command(self, site: str, verb: str, body: dict | None, *, who: str | None = None,
+                            timeout: float = COMMAND_TIMEOUT_S) -> tuple[int, object]:
+        """Send site ``site`` the admin command ``verb`` (:mod:`pantilt_service.mqtt.admin`); its reply's
+        (status, body). Only this front's account may publish it (the broker's ACL)."""
+        from ..mqtt import admin
+        if site not in self.sites():
+            raise NotFound(f"no site {site!r} on the broker (known: {', '.join(sorted(self.sites())) or 'none yet'})")
+        return await self._request(site, admin.command_topic(self.topics, site, verb), f"site {site}", verb, body,
+                                   who, timeout)
+
+    async def _request(self, site: str, topic: str, fid: str, verb: str, body: dict | None, who: str | None,
+                       timeout: float) -> tuple[int, object]:
         if not self.link.connected:
             raise UnavailableError(f"the fleet is not connected to the broker {self.link.address} "
                                    f"({self.link.last_error or 'connecting'}); nothing was sent")
@@ -153,7 +175,7 @@ class FleetDirectory:
         pr = props(PacketTypes.PUBLISH, ResponseTopic=self.topics.response_topic(site, self.requester),
                    CorrelationData=rid.encode(), MessageExpiryInterval=max(1, int(timeout)), UserProperty=user)
         try:
-            self.link.publish(self.topics.cmd(site, head, verb), json.dumps(payload), qos=1, properties=pr)
+            self.link.publish(topic, json.dumps(payload), qos=1, properties=pr)
             reply = await asyncio.wait_for(fut, timeout + 0.5)
         except asyncio.TimeoutError:
             raise CommandTimeout(f"no reply from {fid} within {timeout:.0f} s (is site {site} online? it is "

@@ -4,13 +4,15 @@ Publishes the service's availability (retained, ``offline`` as the last will), e
 (retained, as GET /heads/{id}; on change, and all of it again after every reconnect), presets
 (retained), its active calibration with the world frame it is in (``[mqtt] world``; retained,
 before a state naming it), events, and takes commands on ``.../cmd/<verb>``, answering each on
-``.../reply`` (and on an MQTT 5 response topic when the message names one).
+``.../reply`` (and on an MQTT 5 response topic when the message names one). Site-level admin commands
+(a registration run) come on ``<prefix>/_admin/<site>/<verb>`` (:mod:`.admin`), which the broker's ACL
+lets only the fleet account publish.
 
 Threads, so that nothing slow stands in front of a halt:
 - paho's network thread only sorts messages: an oversized, retained or wrongly addressed command is
   answered there and never queued; a halt goes straight to ``Control.halt_now`` there and is
   answered at once; every other command goes to its head's lane;
-- one lane (a thread and a queue) per head executes that head's commands in order through
+- one lane (a thread and a queue) per head, and one for the site's admin commands, executes that head's commands in order through
   ``Control.execute_sync``; a halt also voids what its lane still holds (answered ``superseded``),
   so a move sent before the halt can't start after it;
 - one publisher thread turns bus events into event and state messages (reading a head's state
@@ -38,7 +40,7 @@ import time
 from ..auth import Principal
 from ..config import MqttConfig
 from ..core.errors import PanTiltError
-from . import wire
+from . import admin, wire
 from .client import MqttLink, props
 from .identity import site_client_id
 from .topics import Topics
@@ -61,8 +63,9 @@ TARGETS = "_targets"     # never a head (a head's id starts with a letter or dig
 class _Lane:
     """One head's commands, in order, on a thread of their own."""
 
-    def __init__(self, adapter: "MqttAdapter", head: str):
+    def __init__(self, adapter: "MqttAdapter", head: str, execute=None):
         self.adapter, self.head = adapter, head
+        self.execute = execute or adapter._execute
         self.q: queue.Queue = queue.Queue(LANE_DEPTH)
         self.thread = threading.Thread(target=self._run, name=f"mqtt-lane-{head}", daemon=True)
 
@@ -79,7 +82,7 @@ class _Lane:
             if item is None:
                 return
             try:
-                self.adapter._execute(self, item)
+                self.execute(self, item)
             except Exception:
                 log.exception("MQTT command on %s failed", self.head)
 
@@ -98,6 +101,7 @@ class MqttAdapter:
         self._lanes = {h: _Lane(self, h) for h in self.heads}
         # several heads' commands (``<site>/_targets/cmd/track``), in order on a lane of their own
         self._lanes[TARGETS] = _Lane(self, TARGETS)
+        self._admin_lane = _Lane(self, admin.AREA, self._execute_admin)
         self._pub: queue.Queue = queue.Queue()
         self._states: dict[str, bytes] = {}
         self._presets: dict[str, bytes] = {}
@@ -112,6 +116,8 @@ class MqttAdapter:
                             retain_as_published=True)
         # retained state of heads this site no longer has (renamed, removed): cleared, or the fleet shows ghosts
         self.link.subscribe(f"{self.topics.prefix}/{self.site}/+/state", self._on_own_retained, qos=1, no_local=True)
+        self.link.subscribe(admin.subscription(self.topics, self.site), self._on_admin, qos=1, no_local=True,
+                            retain_as_published=True)
         if self.discovery is not None:
             self.link.subscribe(f"{cfg.discovery_prefix}/status", self._on_ha_status, qos=1)
         self.link.on_connect(self._on_connect)
@@ -120,7 +126,7 @@ class MqttAdapter:
     # -- life --------------------------------------------------------------------------------
     def start(self) -> "MqttAdapter":
         self._running = True
-        for lane in self._lanes.values():
+        for lane in self._all_lanes():
             lane.thread.start()
         self._publisher.start()
         self.link.start()
@@ -131,7 +137,7 @@ class MqttAdapter:
             return
         self._running = False
         self._pub.put(None)
-        for lane in self._lanes.values():   # what still waits is answered, not done (nor left to block us)
+        for lane in self._all_lanes():   # what still waits is answered, not done (nor left to block us)
             while True:
                 try:
                     item = lane.q.get_nowait()
@@ -143,9 +149,12 @@ class MqttAdapter:
                                                              "executed"))
             lane.q.put_nowait(None)
         self._publisher.join(5)
-        for lane in self._lanes.values():
+        for lane in self._all_lanes():
             lane.thread.join(COMMAND_TIMEOUT_S)
         self.link.stop(last=[(self.topics.availability(self.site), "offline", True)])
+
+    def _all_lanes(self) -> list[_Lane]:
+        return [*self._lanes.values(), self._admin_lane]
 
     # -- network thread ----------------------------------------------------------------------
     def _on_connect(self, session_present: bool) -> None:
@@ -165,36 +174,13 @@ class MqttAdapter:
             self._pub.put(("discovery",))
 
     def _on_command(self, msg) -> None:
-        received = time.time()
         where = self.topics.parse(msg.topic)
         if where is None or where[2] != "cmd" or where[0] != self.site:
             return
         head, verb = where[1], where[3]
-        p = msg.properties
-        item = {"head": head, "verb": verb, "payload": msg.payload, "received": received,
-                "correlation": getattr(p, "CorrelationData", None), "response": getattr(p, "ResponseTopic", None),
-                "expiry": getattr(p, "MessageExpiryInterval", None), "who": self._who(p)}
-        response = item["response"]
-        if response is not None and not self._answerable(response):
-            item["response"] = None   # never published into: it could be a state, availability or HA topic
-        # measured before anything is copied, parsed or queued: an oversized payload never waits in a lane
-        if len(item["payload"]) > wire.MAX_PAYLOAD:
-            item["payload"] = b""
-            return self._refuse_at_door(item, "too_large", f"a command payload is at most {wire.MAX_PAYLOAD} bytes, "
-                                                           f"not {len(msg.payload)}; it was not executed")
-        item["payload"] = bytes(item["payload"])
-        if msg.retain:
-            if not msg.payload:   # someone clearing a retained command: nothing to answer
-                return
-            log.warning("clearing a retained command on %s: commands are never retained", msg.topic)
-            self.link.publish(msg.topic, b"", qos=1, retain=True)
-            return self._refuse_at_door(item, "refused", "a retained command is never executed (it would run again "
-                                                         "on every reconnect and restart); publish commands without "
-                                                         "the retain flag")
-        if response is not None and item["response"] is None:
-            return self._refuse_at_door(item, "validation", f"the response topic must be under "
-                                                            f"{self.topics.reply_area(self.site)} (this site's reply "
-                                                            "area); the command was not executed")
+        item = self._taken(msg, head, verb, self._who(msg.properties))
+        if item is None:
+            return
         lane = self._lanes.get(head)
         rid = wire.request_id_of(item["payload"], item["correlation"])
         if lane is None:
@@ -211,6 +197,55 @@ class MqttAdapter:
             self._reply(item, rid, *wire.refusal("busy", f"head {head}: {LANE_DEPTH} commands are already waiting; "
                                                          "this one was not taken"))
 
+    def _taken(self, msg, head: str, verb: str, who: Principal) -> dict | None:
+        """A command message as a lane's item; None when it was answered here (oversized, retained, a bad
+        response topic) and is not to be executed."""
+        received = time.time()
+        p = msg.properties
+        item = {"head": head, "verb": verb, "payload": msg.payload, "received": received,
+                "correlation": getattr(p, "CorrelationData", None), "response": getattr(p, "ResponseTopic", None),
+                "expiry": getattr(p, "MessageExpiryInterval", None), "who": who}
+        response = item["response"]
+        if response is not None and not self._answerable(response):
+            item["response"] = None   # never published into: it could be a state, availability or HA topic
+        # measured before anything is copied, parsed or queued: an oversized payload never waits in a lane
+        if len(item["payload"]) > wire.MAX_PAYLOAD:
+            item["payload"] = b""
+            self._refuse_at_door(item, "too_large", f"a command payload is at most {wire.MAX_PAYLOAD} bytes, "
+                                                    f"not {len(msg.payload)}; it was not executed")
+            return None
+        item["payload"] = bytes(item["payload"])
+        if msg.retain:
+            if not msg.payload:   # someone clearing a retained command: nothing to answer
+                return None
+            log.warning("clearing a retained command on %s: commands are never retained", msg.topic)
+            self.link.publish(msg.topic, b"", qos=1, retain=True)
+            self._refuse_at_door(item, "refused", "a retained command is never executed (it would run again "
+                                                  "on every reconnect and restart); publish commands without "
+                                                  "the retain flag")
+            return None
+        if response is not None and item["response"] is None:
+            self._refuse_at_door(item, "validation", f"the response topic must be under "
+                                                     f"{self.topics.reply_area(self.site)} (this site's reply "
+                                                     "area); the command was not executed")
+            return None
+        return item
+
+    def _on_admin(self, msg) -> None:
+        """A site-level admin command (:mod:`.admin`): only the fleet account can publish it (the ACL)."""
+        verb = msg.topic.rsplit("/", 1)[-1]
+        item = self._taken(msg, admin.AREA, verb, admin.principal(self._who(msg.properties, None)))
+        if item is None:
+            return
+        if not self._running:
+            return self._reply(item, wire.request_id_of(item["payload"], item["correlation"]),
+                               *wire.refusal("unavailable", f"site {self.site} is stopping: the command was not "
+                                                            "executed"))
+        if not self._admin_lane.put(item):
+            self._reply(item, wire.request_id_of(item["payload"], item["correlation"]),
+                        *wire.refusal("busy", f"site {self.site}: {LANE_DEPTH} admin commands are already waiting; "
+                                              "this one was not taken"))
+
     def _answerable(self, response_topic: str) -> bool:
         area = self.topics.reply_area(self.site)
         return response_topic.startswith(area) and len(response_topic) > len(area) \
@@ -220,12 +255,12 @@ class MqttAdapter:
         self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), wire.status_of(kind),
                     {"detail": detail, "error": kind})
 
-    def _who(self, p) -> Principal:
+    def _who(self, p, default: Principal | None = ...) -> Principal | None:
         """The operator account's word for who is behind it (the fleet passes its caller's name), for the audit."""
         for k, v in getattr(p, "UserProperty", None) or ():
             if k == "who" and v.isprintable():
                 return Principal("operator", f"mqtt:{v[:64]}")
-        return self.who
+        return self.who if default is ... else default
 
     def _halt(self, lane: _Lane, item: dict) -> None:
         """Halt in the network thread: before anything queued, and voiding it."""
@@ -262,6 +297,22 @@ class MqttAdapter:
         if item["verb"] == "preset":   # the list first: a client re-reading it on the reply sees the change
             self._publish_presets(lane.head, False)
         self._reply(item, parsed.request_id, wire.ok_status(parsed.command), out.as_dict())
+
+    def _execute_admin(self, lane: _Lane, item: dict) -> None:
+        """A site-level command: one core call, as REST's route makes it (``Control.execute(None, ...)``)."""
+        try:
+            parsed = wire.parse(item["verb"], item["payload"], correlation=item["correlation"],
+                                expiry_interval=item["expiry"], received_at=item["received"],
+                                build=admin.command_for)
+        except wire.Refused as e:
+            return self._reply(item, e.request_id, wire.status_of(e.kind), e.body)
+        try:
+            out = self.control.execute_sync(None, parsed.command, item["who"], parsed.meta, timeout=COMMAND_TIMEOUT_S)
+        except Exception as e:   # a refusal, or a bug: the caller hears of it as REST's caller would
+            if not isinstance(e, PanTiltError):
+                log.exception("MQTT admin %s", item["verb"])
+            return self._reply(item, parsed.request_id, *wire.error_body(e))
+        self._reply(item, parsed.request_id, 202, out.as_dict())
 
     def _reply(self, item: dict, rid, status: int, body) -> None:
         payload = wire.reply(rid, status, body)

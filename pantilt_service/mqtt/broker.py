@@ -5,7 +5,8 @@ may write its own site's topics (and replies to MQTT 5 response topics in its ow
 ``<prefix>/_reply/<site>/``, so a reply there can only be from that site),
 and only operator accounts may publish commands (``<prefix>/+/+/cmd/#``); the fleet front's account
 (role ``fleet``) alone answers automations' several-heads commands (``<prefix>/_fleet/targets/reply``,
-``<prefix>/_reply/_fleet/``). ``deploy/mosquitto/`` is
+``<prefix>/_reply/_fleet/``) and publishes sites' admin commands (``<prefix>/_admin/<site>/<verb>``, a
+registration run: :mod:`.admin`). ``deploy/mosquitto/`` is
 the same layout written out for a real site.
 """
 
@@ -59,8 +60,9 @@ def acl_text(accounts: list[Account], prefix: str = "pantilt", discovery_prefix:
         elif a.role in ("operator", "fleet"):
             lines += [f"topic write {prefix}/+/+/cmd/#",
                       f"topic read {discovery_prefix}/#"]
-        if a.role == "fleet":   # its replies, as a site's: only it writes there
-            lines += [f"topic write {prefix}/_fleet/targets/reply", f"topic write {prefix}/_reply/_fleet/#"]
+        if a.role == "fleet":   # its replies, as a site's: only it writes there; and it alone is admin at the sites
+            lines += [f"topic write {prefix}/_fleet/targets/reply", f"topic write {prefix}/_reply/_fleet/#",
+                      f"topic write {prefix}/_admin/#"]
         lines.append("")
     return "\n".join(lines)
 
@@ -102,7 +104,7 @@ def bridge_lines(name: str, site: str, address: str, password: str, *, prefix: s
             # not {site}/# out: the bridge's own notification, retained on the site too, would go up after
             # every reconnect and say "0" over the "1" it just published there
             f"topic {prefix}/{site}/availability out 1", f"topic {prefix}/{site}/+/+ out 1",
-            f"topic {prefix}/{site}/+/cmd/# in 1",
+            f"topic {prefix}/{site}/+/cmd/# in 1", f"topic {prefix}/_admin/{site}/# in 1",
             f"topic {prefix}/_reply/{site}/# out 1"]
 
 

@@ -1,6 +1,6 @@
 // Fleet mode (`pantilt fleet`): every head on an MQTT broker, ids <site>:<head>. Each head shows its
 // site and whether its host is online (the host's last will says offline); the camera, calibration
-// and diagnostics stay on the hosts' own dashboards.
+// and diagnostics stay on the hosts' own dashboards, all but re-registering (several hosts at once).
 
 import { h, $, bus, state } from "./state.js";
 
@@ -36,6 +36,9 @@ export function fleetMode() {
   // a track reads the host's own camera frames: the Follow panel lives on each host's dashboard
   const track = $("track-card");
   if (track) track.hidden = true;
+  // re-register on heads of several hosts: the front forwards each site its heads
+  const register = $("register-card"), handoff = $("handoff-card");
+  if (register && handoff) handoff.after(register);
   const live = $("cam-live");
   if (live) live.checked = false;   // images stay on the hosts
   const say = () => { const empty = $("camera-empty"); if (empty) { empty.hidden = false; empty.textContent = NO_CAMERA; } };

@@ -1,6 +1,10 @@
 // Re-register: re-tie heads that were moved to the board as it lies now (POST /registrations), several
 // heads at once; each head's run followed like a calibration run (events, with a slow poll behind them)
 // and its outcome shown: how far the base moved, the fit, or why the head was refused or failed.
+// On the fleet front (heads <site>:<head> of several hosts) the same card sits on the Operate view: the
+// front splits the heads per site, each head shows the world frame its published calibration is in
+// (heads of one frame share a world), and a run is followed by its host's events alone (the front
+// holds no runs to poll).
 
 import { api, attempt, toast } from "./api.js";
 import { state, bus, $, h, may, applyRole } from "./state.js";
@@ -47,9 +51,16 @@ function renderHeads() {
       disabled: !ok || !admin, onchange: (e) => { if (e.target.checked) picked.add(head.id); else picked.delete(head.id); renderStart(); } });
     return h("label", { class: "inline register-head" + (ok ? "" : " off"), dataset: { head: head.id },
       title: ok ? `active calibration ${head.calibration}` : admin ? "uncalibrated: calibrate it first" : `needs the admin role (you are ${state.role || "not signed in"})` },
-    input, head.id, h("span", { class: "muted" }, ok ? ` ${head.calibration}` : " uncalibrated"));
+    input, head.id, h("span", { class: "muted" }, ok ? ` ${head.calibration}` : " uncalibrated"),
+    head.world ? h("span", { class: "pill world", title: "the world frame its host publishes with its calibration" }, head.world) : null);
   }));
   if (!heads.length) box.append(h("span", { class: "hint" }, "no heads"));
+  const worlds = new Map();
+  for (const head of heads) if (head.world) worlds.set(head.world, [...(worlds.get(head.world) || []), head.id]);
+  if (worlds.size) {
+    box.append(h("p", { class: "hint register-worlds", id: "register-worlds" }, "one world: ",
+      ...[...worlds].map(([w, ids], i) => h("span", { dataset: { world: w } }, i ? " · " : "", h("b", {}, w), ` ${ids.join(", ")}`))));
+  }
   renderStart();
 }
 
@@ -118,6 +129,7 @@ async function start() {
 }
 
 async function refresh() {
+  if (state.fleet) { clearInterval(poll); poll = null; return; }   // the runs are on the hosts: their events tell
   const live = [...rows.values()].filter((r) => r.run && (!FINAL.has(r.state) || (r.state === "succeeded" && !r.result)));
   if (!live.length) { clearInterval(poll); poll = null; return; }
   await Promise.all(live.map(async (r) => {
