@@ -72,7 +72,7 @@ def _post(front, role, body):
     return front.client.post("/registrations", json=body, headers={"Authorization": f"Bearer {TOKENS[role]}"})
 
 
-def _wait_final(host, run_id, timeout=60.0) -> dict:
+def _wait_final(host, run_id, timeout=30.0) -> dict:
     return wait_for(lambda: (lambda r: r if r["state"] in FINAL else None)(
         host.live.client.get(f"/calibrations/{run_id}").json()), timeout, what=f"run {run_id} finished")
 
@@ -108,33 +108,80 @@ def _runs(host) -> list[dict]:
     return r.json()["runs"]
 
 
-def test_the_front_starts_a_registration_on_heads_of_two_hosts_each_site_answering_for_its_own(fleet):
+def test_the_fronts_registrations_are_an_admins_and_a_hosts_refusal_is_its_answer(fleet):
     front, hosts = fleet
     lab1, lab2 = hosts["lab1"], hosts["lab2"]
     a, b = f"lab1:{lab1.head}", f"lab2:{lab2.head}"
-    # an admin action at the front as on a host; a head no host has refuses the whole request, nothing sent
     r = _post(front, "operator", {"heads": [a], **QUICK})
     assert r.status_code == 403, r.text
+    # a head no host has refuses the whole request: nothing is sent to any site
     r = _post(front, "admin", {"heads": [a, "lab9:ptu1"], **QUICK})
     assert r.status_code == 404 and "lab9:ptu1" in r.json()["detail"], r.text
+    r = _post(front, "admin", {"heads": [a, a], **QUICK})
+    assert r.status_code == 422 and "twice" in r.json()["detail"], r.text
+    # the host's own rule, answered by the host (3 to 6 stations): nothing started anywhere, its refusal
     r = _post(front, "admin", {"heads": [a], "stations": 2})
-    assert r.status_code == 422, r.text      # the host's own rule, answered by the host: 3 to 6 stations
-    assert _runs(lab1) == []
-
-    r = _post(front, "admin", {"heads": [b, a], **QUICK})
+    assert r.status_code == 422 and "3 to 6 stations" in r.json()["detail"], r.text
+    assert r.json()["sites"] == [{"site": "lab1", "status": 422, "heads": [a], "body": {
+        "detail": "a registration takes 3 to 6 stations, not 2", "error": "validation"}}]
+    # lab2's head has no camera: its host refuses it (a 202 with the head refused, as on the host)
+    r = _post(front, "admin", {"heads": [b], **QUICK})
     assert r.status_code == 202, r.text
-    out = r.json()
-    assert [x["head"] for x in out["heads"]] == [b, a]          # fleet ids, in the order asked
-    refused, started = out["heads"]
-    assert not refused["accepted"] and refused["error"] == "invalid" and "camera" in refused["detail"], refused
-    assert started["accepted"] and started["run"]["state"] in ("queued", "running"), started
-    assert sorted((s["site"], s["status"], s["heads"]) for s in out["sites"]) == [("lab1", 202, [a]),
-                                                                                 ("lab2", 202, [b])]
-    run_id = started["run"]["id"]
+    (only,) = r.json()["heads"]
+    assert only["head"] == b and not only["accepted"] and only["error"] == "invalid" and "camera" in only["detail"]
+    assert _runs(lab1) == [] and _runs(lab2) == []
+
+
+# -- the front's dashboard: the re-register card on the Operate view, in headless Chromium ------------------
+
+def test_the_fleet_page_registers_heads_of_two_hosts_and_follows_each_sites_run(fleet):
+    from playwright.sync_api import sync_playwright
+
+    from tests.dashboard.conftest import CHROMIUM_ARGS, chromium_path
+    front, hosts = fleet
+    lab1, lab2 = hosts["lab1"], hosts["lab2"]
+    a, b = f"lab1:{lab1.head}", f"lab2:{lab2.head}"
+    path = chromium_path()
+    assert path, "Debian's chromium is missing (make test installs it)"
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
+        try:
+            context = browser.new_context(viewport={"width": 1440, "height": 900})
+            context.add_init_script(f"sessionStorage.setItem('pantilt.token', {TOKENS['admin']!r});")
+            page = context.new_page()
+            errors = []
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.on("response", lambda r: errors.append(r.url) if r.status == 404 else None)
+            page.goto(front.url + "/#operate")
+            page.wait_for_selector(f'#register-heads .register-head[data-head="{b}"]')
+            assert page.is_visible("#register-card") and not page.is_visible('#tabs [data-tab="calibration"]')
+            # which heads share a world: both hosts publish their calibrations in "hall"
+            worlds = page.inner_text("#register-worlds")
+            assert "hall" in worlds and a in worlds and b in worlds, worlds
+            for fid in (a, b):
+                page.check(f'#register-heads .register-head[data-head="{fid}"] input')
+            page.select_option("#register-stations", "3")
+            page.uncheck("#register-activate")
+            with page.expect_response(lambda r: r.url.endswith("/api/v1/registrations")) as answer:
+                page.click("#register-start")
+            out = answer.value.json()
+            assert answer.value.status == 202 and sorted(s["site"] for s in out["sites"]) == ["lab1", "lab2"], out
+            run_id = next(h["run"]["id"] for h in out["heads"] if h["head"] == a)
+            # lab1's run followed by its host's events through the front (running, then cancelled there: a
+            # whole run would take seconds more); lab2's refusal from its host
+            page.wait_for_selector(f'#register-table tr[data-head="{a}"][data-state="running"]')
+            r = lab1.live.client.post(f"/calibrations/{run_id}/cancel")
+            assert r.status_code == 200, r.text
+            page.wait_for_selector(f'#register-table tr[data-head="{a}"][data-state="cancelled"]')
+            refused = page.inner_text(f'#register-table tr[data-head="{b}"]')
+            assert "refused" in refused and "camera" in refused, refused
+            assert errors == [], errors
+        finally:
+            browser.close()
     assert [x["id"] for x in _runs(lab1)] == [run_id] and _runs(lab2) == []
-    # the host's audit names the caller at the front, as an admin over MQTT
+    assert _wait_final(lab1, run_id)["state"] == "cancelled"
+    # the host's audit names the caller at the front, an admin over MQTT
     who = [(e["action"], e["who"]) for e in lab1.live.client.get("/audit").json()
            if isinstance(e["detail"], dict) and e["detail"].get("run") == run_id]
-    assert who == [("register", "mqtt:admin-at-front")], who
-    done = _wait_final(lab1, run_id)
-    assert done["state"] == "succeeded", done
+    assert who == [("cancel", "local"), ("register", "mqtt:admin-at-front")], who   # newest first

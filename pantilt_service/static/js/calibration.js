@@ -48,6 +48,7 @@ function stopFollowing() {
 
 /** Watch run `id`: its SSE events, plus a slow poll of its state in case events are missed. */
 export function follow(id, initial = null) {
+  if (state.fleet) return;   // a run lives on its host (the fleet front has no /calibrations): the re-register card follows its events
   stopFollowing();
   run = { id, state: "queued", progress: 0, stations: new Map(), since: null, ended: null };
   $("run-id").textContent = id;
