@@ -146,10 +146,9 @@ class FleetDirectory:
                             timeout: float = COMMAND_TIMEOUT_S) -> tuple[int, object]:
         """Send site ``site`` the admin command ``verb`` (:mod:`pantilt_service.mqtt.admin`); its reply's
         (status, body). Only this front's account may publish it (the broker's ACL)."""
-        from ..mqtt import admin
         if site not in self.sites():
             raise NotFound(f"no site {site!r} on the broker (known: {', '.join(sorted(self.sites())) or 'none yet'})")
-        return await self._request(site, admin.command_topic(self.topics, site, verb), f"site {site}", verb, body,
+        return await self._request(site, self.topics.admin_command(site, verb), f"site {site}", verb, body,
                                    who, timeout)
 
     async def _request(self, site: str, topic: str, fid: str, verb: str, body: dict | None, who: str | None,

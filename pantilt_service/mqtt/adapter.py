@@ -116,7 +116,7 @@ class MqttAdapter:
                             retain_as_published=True)
         # retained state of heads this site no longer has (renamed, removed): cleared, or the fleet shows ghosts
         self.link.subscribe(f"{self.topics.prefix}/{self.site}/+/state", self._on_own_retained, qos=1, no_local=True)
-        self.link.subscribe(admin.subscription(self.topics, self.site), self._on_admin, qos=1, no_local=True,
+        self.link.subscribe(self.topics.admin_commands(self.site), self._on_admin, qos=1, no_local=True,
                             retain_as_published=True)
         if self.discovery is not None:
             self.link.subscribe(f"{cfg.discovery_prefix}/status", self._on_ha_status, qos=1)

@@ -1,4 +1,5 @@
-"""A site's admin commands over MQTT: ``<prefix>/_admin/<site>/<verb>``, today only ``register``.
+"""A site's admin commands over MQTT: ``<prefix>/_admin/<site>/<verb>`` (``Topics.admin_command``), today
+only ``register``.
 
 ``register`` takes the REST body of ``POST /registrations`` (plus ``request_id`` and ``expires_at``, or
 an MQTT 5 expiry interval, as every command) and starts a registration run on each named head of the
@@ -18,19 +19,10 @@ from __future__ import annotations
 from ..auth import Principal
 from ..schemas import RegistrationsIn
 from . import wire
-from .topics import Topics
 
-AREA = "_admin"        # never a site or a head: those start with a letter or a digit
+AREA = "_admin"        # the lane's and the reply topic's name: never a head (those start with a letter or digit)
 VERBS = ("register",)
 DEFAULT_WHO = "fleet"
-
-
-def subscription(topics: Topics, site: str) -> str:
-    return f"{topics.prefix}/{AREA}/{site}/+"
-
-
-def command_topic(topics: Topics, site: str, verb: str) -> str:
-    return f"{topics.prefix}/{AREA}/{site}/{verb}"
 
 
 def principal(caller: Principal | None) -> Principal:

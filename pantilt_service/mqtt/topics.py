@@ -9,6 +9,8 @@
     <prefix>/<site>/<head>/events                   the head's events, as on the SSE stream
     <prefix>/<site>/<head>/cmd/<verb>               a command: the REST body (+ request_id, expires_at)
     <prefix>/<site>/<head>/reply                    {"request_id", "status", "body"}
+    <prefix>/_admin/<site>/<verb>                   a site-level admin command (register): only the fleet
+                                                    account may publish it (the ACL; ``mqtt/admin.py``)
     <prefix>/_reply/<site>/...                      MQTT 5 response topics: each site writes only its own
                                                     (the ACL), so a reply there can only be from that site
 """
@@ -63,6 +65,14 @@ class Topics:
     def site_commands(self, site: str) -> str:
         """What a service subscribes to: every command to its heads."""
         return f"{self.prefix}/{site}/+/cmd/+"
+
+    def admin_command(self, site: str, verb: str) -> str:
+        """A site-level admin command: outside ``<prefix>/+/+/cmd/#``, so an operator's ACL doesn't reach it."""
+        return f"{self.prefix}/_admin/{site}/{verb}"
+
+    def admin_commands(self, site: str) -> str:
+        """What a service subscribes to: every admin command to its site."""
+        return self.admin_command(site, "+")
 
     def reply_area(self, site: str) -> str:
         """Where ``site`` may answer on an MQTT 5 response topic (the only place its service publishes one)."""
