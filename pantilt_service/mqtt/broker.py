@@ -55,6 +55,7 @@ def acl_text(accounts: list[Account], prefix: str = "pantilt", discovery_prefix:
         if a.role == "service":
             lines += [f"topic readwrite {prefix}/{a.site}/#",
                       f"topic write {prefix}/_reply/{a.site}/#",
+                      f"topic write {prefix}/_admin/{a.site}/#",   # to clear a retained admin command
                       f"topic readwrite {discovery_prefix}/+/pantilt_{a.site}/#",
                       f"topic read {discovery_prefix}/status"]
         elif a.role in ("operator", "fleet"):

@@ -102,9 +102,9 @@ def test_the_deploy_mosquitto_config_serves_tls_and_enforces_the_acls(deployed_b
     assert publish_rc(f"mqtt://127.0.0.1:{plain}", "homeassistant", "pantilt/_fleet/targets/reply") == 135
     assert publish_rc(f"mqtt://127.0.0.1:{plain}", "lab1", "pantilt/_reply/_fleet/auto") == 135
     # a site's admin commands (a registration run) are the fleet front's alone: not another operator's, a viewer's
-    # or a site's
+    # or another site's (a site writes its own only to clear a retained one)
     assert publish_rc(secure, "fleet", "pantilt/_admin/lab1/register", ca) in (0, 16)
-    for user in ("homeassistant", "viewer", "lab1", "lab2"):
+    for user in ("homeassistant", "viewer", "lab2"):
         assert publish_rc(f"mqtt://127.0.0.1:{plain}", user, "pantilt/_admin/lab1/register") == 135, user
     # TLS without our CA is refused by the client: no silent plain-text fallback
     from pantilt_service.mqtt.client import MqttLink

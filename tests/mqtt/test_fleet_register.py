@@ -185,3 +185,38 @@ def test_the_fleet_page_registers_heads_of_two_hosts_and_follows_each_sites_run(
     who = [(e["action"], e["who"]) for e in lab1.live.client.get("/audit").json()
            if isinstance(e["detail"], dict) and e["detail"].get("run") == run_id]
     assert who == [("cancel", "local"), ("register", "mqtt:admin-at-front")], who   # newest first
+
+
+def test_a_sites_admin_command_is_never_retained_nor_done_twice(fleet, monkeypatch):
+    """What the front's account publishes itself: a retained registration is refused (it would start again on
+    every reconnect), a bad body is named, a repeated request_id is refused by the host's core."""
+    from .conftest import Client
+    front, hosts = fleet
+    lab1, lab2 = hosts["lab1"], hosts["lab2"]
+    monkeypatch.setitem(PASSWORDS, "front", FRONT_PASSWORD)
+    before = _runs(lab1)
+    c = Client(front.broker, "front").start("pantilt/+/_admin/reply")
+    try:
+        c.publish("pantilt/_admin/lab1/register", {"heads": [lab1.head], "request_id": "kept", **QUICK}, retain=True)
+        r = c.wait_reply("kept")
+        assert r["status"] == 400 and r["body"]["error"] == "refused" and "retained" in r["body"]["detail"], r
+        # and cleared by the site (its account may write its own admin topics): a new subscriber gets nothing
+        late = Client(front.broker, "viewer").start("pantilt/_admin/lab1/#")
+        try:
+            time.sleep(0.3)   # a retained message is delivered with the SUBACK
+            assert [m for m in late.seen if m[1]] == [], late.seen
+        finally:
+            late.close()
+        c.publish("pantilt/_admin/lab1/register", {"heads": [lab1.head], "stations": "many", "request_id": "typo"})
+        r = c.wait_reply("typo")
+        assert r["status"] == 422 and "stations" in r["body"]["detail"], r
+        assert _runs(lab1) == before
+        errors = []
+        for rid in ("twice", "twice"):   # lab2 refuses its head (no camera) the first time, the repeat as one
+            c.publish("pantilt/_admin/lab2/register", {"heads": [lab2.head], "request_id": rid, **QUICK})
+            wait_for(lambda: len(c.replies_to(rid)) == len(errors) + 1, 10, what="the reply")
+            (head,) = c.replies_to(rid)[-1]["body"]["heads"]
+            errors.append(head["error"])
+        assert errors == ["invalid", "duplicate"], errors
+    finally:
+        c.close()
