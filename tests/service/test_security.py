@@ -63,6 +63,9 @@ BODIES = {
     ("POST", "/api/v1/heads/{head_id}/track"): {"target": "external"},
     ("DELETE", "/api/v1/heads/{head_id}/track"): None,
     ("POST", "/api/v1/heads/{head_id}/track/detections"): {"time": 1.9e9, "pixel": [100.0, 100.0]},
+    ("POST", "/api/v1/targets/track"): {"heads": [HEAD, "ptu2"], "target": "external"},
+    ("DELETE", "/api/v1/targets/track"): None,
+    ("POST", "/api/v1/targets/track/detections"): {"head": HEAD, "time": 1.9e9, "pixel": [100.0, 100.0]},
 }
 # a ticket changes nothing (viewers need them for event streams); nor do a triangulation and a ray
 VIEWER_MAY = {("POST", "/api/v1/tickets"), ("POST", "/api/v1/targets/triangulate"), ("POST", "/api/v1/targets/ray")}   # a ticket changes nothing: viewers need them for event streams
@@ -132,7 +135,8 @@ def _observable(live) -> dict:
             "audit": len(svc.store.audit_log(None, 1000)),
             "leased": svc.worker(HEAD).leased_by,
             "schedules": svc.store.get_schedules(HEAD),
-            "track": live.client.get(f"/heads/{HEAD}/track", headers=_auth(ADMIN)).json()}
+            "track": live.client.get(f"/heads/{HEAD}/track", headers=_auth(ADMIN)).json(),
+            "together": live.client.get("/targets/track", headers=_auth(ADMIN)).text}
 
 
 def test_every_mutating_route_refuses_before_any_side_effect(secured):
