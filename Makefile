@@ -49,26 +49,28 @@ ffmpeg:
 # Two passes, side by side. The tests that measure wall-clock time (marked `timing` in tests/conftest.py)
 # run at normal priority, their modules four at a time: they wait nearly all the time (about 0.7 of the
 # two cores). The CPU-bound rest runs beside them in a session of its own under SCHED_IDLE (`chrt --idle
-# 0`, inherited by its workers and their subprocesses): the kernel gives it only the CPU time no normal
-# task wants, and a timer's thread that wakes preempts it at once, so the ~1.3 cores a timing pass of its
-# own left idle do the CPU pass's work without starving a timer. When the timing pass ends, the CPU pass
-# goes back to normal priority (on a machine others load, SCHED_IDLE would starve it), and its output
-# follows. `make test PASSES=serial`: one pass, then the other, as before.
+# 0`, inherited by its workers and their subprocesses) and the idle I/O class: the kernel gives it only
+# the CPU time no normal task wants, and a timer's thread that wakes preempts it at once, so the ~1.3
+# cores a timing pass of its own left idle do the CPU pass's work without starving a timer. Two CPU
+# workers, not four: with four, two timing tests (a bring-up stop within 3 s, a limit guard's stopping
+# distance) missed in a run where they pass alone; two finish within the timing pass all the same. When the timing
+# pass ends, the CPU pass goes back to normal priority (on a machine others load, SCHED_IDLE would starve
+# it), and its output follows. `make test PASSES=serial`: one pass on four workers, then the other.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
-CPU_WORKERS ?= 4
+CPU_WORKERS ?= 2
 TIMING_WORKERS ?= 4
 PASSES ?= side-by-side
 test: install chromium nginx mosquitto hamlib ffmpeg
 ifeq ($(PASSES),serial)
-	$(PYTEST) -n $(CPU_WORKERS) -m "not timing"
+	$(PYTEST) -n 4 -m "not timing"
 	$(PYTEST) -n $(TIMING_WORKERS) -m timing
 else
 	@log=$$(mktemp); \
-	setsid chrt --idle 0 $(PYTEST) -n $(CPU_WORKERS) -m "not timing" >"$$log" 2>&1 & cpu=$$!; \
+	setsid chrt --idle 0 ionice -c 3 $(PYTEST) -n $(CPU_WORKERS) -m "not timing" >"$$log" 2>&1 & cpu=$$!; \
 	trap 'kill -- -$$cpu 2>/dev/null; rm -f "$$log"' EXIT; trap 'exit 130' INT TERM; \
 	echo "the CPU pass runs beside the timing pass under SCHED_IDLE; its output follows"; \
 	$(PYTEST) -n $(TIMING_WORKERS) -m timing; timing=$$?; \
-	for p in $$(pgrep -s $$cpu); do chrt -a -o -p 0 $$p 2>/dev/null; done; \
+	for p in $$(pgrep -s $$cpu); do chrt -a -o -p 0 $$p 2>/dev/null; ionice -c 2 -p $$p 2>/dev/null; done; \
 	wait $$cpu; cpu_rc=$$?; cpu=; cat "$$log"; \
 	echo "timing pass exit $$timing, CPU pass exit $$cpu_rc"; \
 	[ $$timing -eq 0 ] && [ $$cpu_rc -eq 0 ]
