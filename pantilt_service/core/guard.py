@@ -70,6 +70,34 @@ def stop_lag(poll_period_s: float, poll_s: float) -> float:
     return 2.0 * (poll_period_s + poll_s)
 
 
+def seen_speed(history, baseline_s: float) -> tuple[float, float]:
+    """Steps/s (magnitudes) the reads ``history`` show, over the newest read and the latest one at least
+    ``baseline_s`` older (else the oldest).
+
+    Parameters
+    ----------
+    history : sequence of (time_s, pan_steps, tilt_steps)
+        Reads, oldest first, each stamped at its middle.
+
+    A read's stamp can be late by the time its thread waited for a CPU after the reply; over two
+    consecutive reads 50 ms apart one such stamp could double the speed, and the braking distance the
+    guard stops for grows with its square (a velocity move on a loaded host stopped a third of the way).
+    Over a longer baseline the same late stamp moves the estimate by its share of the baseline only.
+    """
+    if len(history) < 2:
+        return 0.0, 0.0
+    t1, p1, q1 = history[-1]
+    t0, p0, q0 = history[0]
+    for t, p, q in reversed(history[:-1]):
+        if t1 - t >= baseline_s:
+            t0, p0, q0 = t, p, q
+            break
+    dt = t1 - t0
+    if dt <= 1e-3:
+        return 0.0, 0.0
+    return abs(p1 - p0) / dt, abs(q1 - q0) / dt
+
+
 def stop_distance(speed: float, lag_s: float, resolution_rad: float | None,
                   decel_rad_s2: float = STOP_DECEL_RAD_S2) -> float:
     """Steps an axis at ``speed`` steps/s may still travel after a read that saw it, until stopped.

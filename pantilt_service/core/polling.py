@@ -21,6 +21,8 @@ from .errors import CommandTimeout, PanTiltError, UnavailableError
 log = logging.getLogger("pantilt.heads")
 
 POLL_VELOCITY_S = 0.05   # 20 Hz while a continuous move runs: it is stopped before a limit from these reads
+SPEED_BASELINE_S = 2 * POLL_VELOCITY_S    # the speed the guard brakes for, over this long (guard.seen_speed)
+SPEED_READS = 8                           # the reads it looks back over
 REST_WAIT_S = 3.0        # a halted move's move_aborted waits at most this long for a read of the head at rest
 
 
@@ -226,11 +228,8 @@ class Polling:
         if p is not None:
             with self._state_lock:
                 self._history.append(((read_start + now) / 2, p, t))
-            seen, self._seen = self._seen, (now, p, t)
-            speeds = (0.0, 0.0)
-            if seen is not None and now - seen[0] > 1e-3:
-                speeds = (abs(p - seen[1]) / (now - seen[0]), abs(t - seen[2]) / (now - seen[0]))
-            self._guard_limits(p, t, speeds)
+                recent = list(self._history)[-SPEED_READS:]
+            self._guard_limits(p, t, guard.seen_speed(recent, SPEED_BASELINE_S))
         was = self.state()
         self._set_state(connected=True, pan_steps=p, tilt_steps=t, moving=moving, position_source=source,
                         error=None, velocity=self._deadline is not None)

@@ -107,7 +107,6 @@ class HeadWorker(Polling):
         self._fast_until = 0.0
         self._last_poll = 0.0
         self._poll_s = 0.05                 # how long a poll takes (smoothed): the reads lag the head by it
-        self._seen: tuple[float, int, int] | None = None   # (monotonic, pan, tilt) of the last poll
         # (monotonic mid-read, pan, tilt) of recent polls: where the head was when a frame was exposed
         self._history: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=HISTORY_POLLS)
         self.camera = HeadCamera(self.id, config.camera, camera_factory)   # snapshots go through its lock

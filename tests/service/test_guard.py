@@ -112,3 +112,19 @@ def test_near_the_lower_limit_the_approach_is_cut_there_and_says_so():
     assert "tilt" in plan.note and plan.as_dict()["short_steps"] == [3, 2]
     at_limit = guard.approach_waypoint((0, 0), (-3000, 0), (6, 0), UNIT)
     assert at_limit.via is None and at_limit.short == (6, 0) and "backlash may remain" in at_limit.as_dict()["note"]
+
+
+def test_the_seen_speed_is_taken_over_a_baseline_so_one_late_stamp_cant_double_it():
+    """Reads every 50 ms of an axis at 1000 steps/s; the read before the newest was stamped 25 ms late (its
+    thread waited for a CPU after the reply). Over the last two reads that is 2x the speed, and 4x the
+    braking distance the guard stops for: a velocity move on a loaded host stopped a third of the way."""
+    history = [(0.05 * k, 50 * k, 0) for k in range(6)]
+    late = list(history)
+    t, p, q = late[-2]
+    late[-2] = (t + 0.025, p, q)
+    two_reads = (late[-1][1] - late[-2][1]) / (late[-1][0] - late[-2][0])
+    assert two_reads == pytest.approx(2000.0)          # what the guard braked for before
+    assert guard.seen_speed(history, 0.1) == pytest.approx((1000.0, 0.0))
+    assert guard.seen_speed(late, 0.1) == pytest.approx((1000.0, 0.0))
+    assert guard.seen_speed(history[:1], 0.1) == (0.0, 0.0)
+    assert guard.seen_speed([(0.0, 0, 0), (0.0005, 9, 9)], 0.1) == (0.0, 0.0)   # no time between: no speed
