@@ -46,20 +46,18 @@ ffmpeg:
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg >/dev/null; \
 	  else echo "ffmpeg missing: run 'sudo apt-get install -y ffmpeg'" >&2; fi; }
 
-# Two passes, side by side. The tests that measure wall-clock time (marked `timing` in tests/conftest.py)
-# run at normal priority, their modules four at a time: they wait nearly all the time (about 0.7 of the
-# two cores). The CPU-bound rest runs beside them in a session of its own under SCHED_IDLE (`chrt --idle
-# 0`, inherited by its workers and their subprocesses) and the idle I/O class: the kernel gives it only
-# the CPU time no normal task wants, and a timer's thread that wakes preempts it at once, so the ~1.3
-# cores a timing pass of its own left idle do the CPU pass's work without starving a timer. Two CPU
-# workers, not four: with four, two timing tests (a bring-up stop within 3 s, a limit guard's stopping
-# distance) missed in a run where they pass alone; two finish within the timing pass all the same. When the timing
-# pass ends, the CPU pass goes back to normal priority (on a machine others load, SCHED_IDLE would starve
-# it), and its output follows. `make test PASSES=serial`: one pass on four workers, then the other.
+# Two passes: the CPU-bound tests on four workers, then the ones that measure wall-clock time (marked
+# `timing` in tests/conftest.py) apart, their modules four at a time (they wait nearly all the time,
+# about 0.7 of the two cores), so no timer competes with rendering and solving.
+# `make test PASSES=side-by-side` runs the CPU pass beside the timing pass, in a session of its own under
+# SCHED_IDLE (`chrt --idle 0`, inherited by its workers and their subprocesses) and the idle I/O class, on
+# two workers, back at normal priority once the timing pass ends: about 7.3 min instead of ~10.5 on this
+# machine, but in three fresh-clone runs one to three timing tests missed each time (a limit guard's
+# stopping distance, a tracked target's error, an ONVIF Stop under flood), so it is not the default.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
 CPU_WORKERS ?= 2
 TIMING_WORKERS ?= 4
-PASSES ?= side-by-side
+PASSES ?= serial
 test: install chromium nginx mosquitto hamlib ffmpeg
 ifeq ($(PASSES),serial)
 	$(PYTEST) -n 4 -m "not timing"
