@@ -290,6 +290,14 @@ class PresetOut(BaseModel):
 Finite = Field(allow_inf_nan=False, ge=-1e6, le=1e6)
 
 
+def head_ids(v: list[str]) -> list[str]:
+    """``v`` when every head id in it is 1 to 128 characters; else ValueError (a body naming several heads)."""
+    for h in v:
+        if not 1 <= len(h) <= 128:
+            raise ValueError("head ids are 1 to 128 characters")
+    return v
+
+
 def finite_coords(v, what: str = "coordinates"):
     """``v`` (a list of numbers, or None) when every one is finite and of magnitude <= 1e6; else ValueError."""
     if v is not None:

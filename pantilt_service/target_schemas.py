@@ -9,7 +9,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .core.commands import Look, Observation, Ray, Triangulate
-from .schemas import STEPS, AxisValue, StrictIn, finite_coords
+from .schemas import STEPS, AxisValue, StrictIn, finite_coords, head_ids
 
 MAX_OBSERVATIONS = 16
 MAX_HEADS = 32
@@ -100,13 +100,7 @@ class LookIn(StrictIn):
     def _finite(cls, v):
         return finite_coords(v, "coordinates")
 
-    @field_validator("heads")
-    @classmethod
-    def _names(cls, v):
-        for h in v:
-            if not 1 <= len(h) <= 128:
-                raise ValueError("head ids are 1 to 128 characters")
-        return v
+    _names = field_validator("heads")(classmethod(lambda cls, v: head_ids(v)))
 
     def command(self) -> Look:
         return Look(tuple(self.world), tuple(self.heads), self.move)

@@ -8,7 +8,7 @@ from typing import Literal, Union
 from pydantic import BaseModel, Field, field_validator
 
 from .core.commands import Track, TrackDetection, TrackTogether, TrackTogetherDetection
-from .schemas import StrictIn, finite_coords
+from .schemas import StrictIn, finite_coords, head_ids
 
 PIXEL = Field(min_length=2, max_length=2, description="[u, v] pixels")
 
@@ -111,13 +111,7 @@ class TrackTogetherIn(TrackIn):
     heads: list[str] = Field(min_length=2, max_length=32, description="the heads that follow it, two or more: "
                                                                       "those that see it triangulate it")
 
-    @field_validator("heads")
-    @classmethod
-    def _names(cls, v):
-        for h in v:
-            if not 1 <= len(h) <= 128:
-                raise ValueError("head ids are 1 to 128 characters")
-        return v
+    _names = field_validator("heads")(classmethod(lambda cls, v: head_ids(v)))
 
     def command(self) -> TrackTogether:
         return TrackTogether(tuple(self.heads), super().command())

@@ -103,16 +103,7 @@ def command_for(verb: str, body: dict, rid=None):
         return C.Center(tuple(b.pixel), b.depth, move=b.move)
     if verb == "track":      # spec section 12: the REST bodies, an "action" for the other two routes
         from ..track_schemas import DetectionIn, TrackIn
-        body = dict(body)
-        action = body.pop("action", "start")
-        if action == "start":
-            return _validate(TrackIn, body, rid).command()
-        if action == "stop":
-            _validate(Empty, body, rid)
-            return C.StopTrack()
-        if action == "detection":
-            return _validate(DetectionIn, body, rid).command()
-        raise Refused("validation", f"action must be 'start' (the default), 'stop' or 'detection', not {action!r}", rid)
+        return _track_action(body, rid, TrackIn, C.StopTrack, DetectionIn)
     if verb == "preset":
         body = dict(body)
         action = body.pop("action", "goto")
@@ -134,15 +125,21 @@ def together_command(verb: str, body: dict, rid=None):
     from ..track_schemas import TogetherDetectionIn, TrackTogetherIn
     if verb != "track":
         raise Refused("unknown_verb", f"no command {verb!r} for several heads here; the verb is track", rid)
+    return _track_action(body, rid, TrackTogetherIn, C.StopTrackTogether, TogetherDetectionIn)
+
+
+def _track_action(body: dict, rid, start_body, stop, detection_body):
+    """A track verb's command: its ``"action"`` ('start', the default: the POST's body; 'stop': the
+    DELETE; 'detection': a detection's body), for one head's track and for several heads' alike."""
     body = dict(body)
     action = body.pop("action", "start")
     if action == "start":
-        return _validate(TrackTogetherIn, body, rid).command()
+        return _validate(start_body, body, rid).command()
     if action == "stop":
         _validate(Empty, body, rid)
-        return C.StopTrackTogether()
+        return stop()
     if action == "detection":
-        return _validate(TogetherDetectionIn, body, rid).command()
+        return _validate(detection_body, body, rid).command()
     raise Refused("validation", f"action must be 'start' (the default), 'stop' or 'detection', not {action!r}", rid)
 
 

@@ -225,7 +225,9 @@ def test_external_detections_per_head_are_triangulated_and_a_newer_move_ends_the
             assert r.status_code == 202, r.text
         time.sleep(0.05)
     s = _wait(c, ("tracking",))
-    assert s["fixes"] >= 1 and np.linalg.norm(np.subtract(s["last_fix"]["world"], X)) < 0.02, s
+    # the heads follow from the first fix on, and a later detection's steps are the service's estimate at its
+    # exposure (its poll history), which trails the simulator's truth by up to a poll's motion: a few cm at 1 m
+    assert s["fixes"] >= 1 and np.linalg.norm(np.subtract(s["last_fix"]["world"], X)) < 0.05, s
     r = c.post("/targets/track/detections", json={"head": "bare", "time": time.time(), "pixel": [1, 1]})
     assert r.status_code == 404 and "bare" in r.text
 
