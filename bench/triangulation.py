@@ -33,6 +33,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from calibration import synthetic_heads as sh  # noqa: E402
+from calibration import head_views as hv  # noqa: E402
 from calibration import triangulation as tr  # noqa: E402
 from calibration.reposition import solve  # noqa: E402
 from drivers.sim.rig import load_rig  # noqa: E402
@@ -147,7 +148,7 @@ def run(quick: bool) -> int:
     opencv_checked = False
     for name, models in lays:
         H = len(models)
-        views = [tr.View(f"h{k}", m, 1.0) for k, m in enumerate(models)]
+        views = [hv.View(f"h{k}", m, 1.0) for k, m in enumerate(models)]
         for dist in dists:
             sc = targets(models, dist, n_pts, rng)
             if sc is None:
@@ -156,7 +157,7 @@ def run(quick: bool) -> int:
             P, steps = sc
             truth_px = np.stack([tr.pixels_at_steps(m, P, st) for m, st in zip(models, steps)], axis=1)
             for sigma in sigmas:
-                vs = [tr.View(v.head, v.model, sigma) for v in views]
+                vs = [hv.View(v.head, v.model, sigma) for v in views]
                 crb = crb_trace(models, P, steps, sigma)
                 e_ours, e_lin, e_mid, m2 = [], [], [], []
                 angle = None
@@ -220,9 +221,9 @@ def run(quick: bool) -> int:
             ests = [sh.draw_calibration(m, c, rng) for m, c in zip(models, covs)]
             pix = np.stack([tr.pixels_at_steps(m, P, st) for m, st in zip(models, steps)], axis=1)
             pix = pix + rng.normal(0.0, 0.3, pix.shape)
-            full = tr.triangulate_points([tr.View(f"h{k}", e, 0.3, c) for k, (e, c) in enumerate(zip(ests, covs))],
+            full = tr.triangulate_points([hv.View(f"h{k}", e, 0.3, c) for k, (e, c) in enumerate(zip(ests, covs))],
                                          pix, steps)
-            only = tr.triangulate_points([tr.View(f"h{k}", e, 0.3) for k, e in enumerate(ests)], pix, steps)
+            only = tr.triangulate_points([hv.View(f"h{k}", e, 0.3) for k, e in enumerate(ests)], pix, steps)
             m2_all.append(full.mahalanobis2(P))
             m2_pix.append(only.mahalanobis2(P))
         if not m2_all:

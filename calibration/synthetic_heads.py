@@ -15,7 +15,7 @@ from .model import HeadModel
 from .plan import plan_steps
 from .synthetic import simulate_stations
 from .transforms import T_from_R_t, invert, matrix_about_axis
-from .triangulation import ParameterCovariance
+from .head_views import ParameterCovariance
 
 
 def moved_about(model: HeadModel, angle: float, pivot_world, axis_world=None, shift_world=None) -> HeadModel:

@@ -26,9 +26,9 @@ Refusals (:class:`~calibration.errors.PointingError`, naming the heads): a pixel
 image or where its lens model folds back; rays nearly parallel (no pair of lines crossing at
 ``min_angle_deg`` or more); the point behind a camera; residuals beyond the chi-square quantile.
 
-Also the epipolar curve (:func:`epipolar_curve`): a pixel's ray in head A, sampled between two
-depths and projected into head B through B's distortion, and :func:`aim_along_ray`, the point on
-that ray head B should centre to see the whole working range.
+What a head brings (its :class:`~calibration.head_views.View`, the noise assumed of its pixels) is
+:mod:`calibration.head_views`; one head's pixel seen from another (the epipolar curve, where to aim
+along a ray) is :mod:`calibration.epipolar`.
 
 Radians and metres; pixels (u, v) as OpenCV's.
 """
@@ -43,6 +43,7 @@ from scipy.stats import chi2 as _chi2
 
 from . import refine
 from .errors import ConfigError, PointingError
+from .head_views import View
 from .model import HeadModel, distorted_radius, project_cam
 from .transforms import matrix_from_rotvec, rotvec_t_from_T
 
@@ -50,127 +51,11 @@ from .transforms import matrix_from_rotvec, rotvec_t_from_T
 MIN_ANGLE_DEG = 1.0
 #: the chi-square test refuses residuals this improbable for one point (1 - confidence)
 CONFIDENCE = 0.999
-#: pixel noise never taken below this (px): a calibration RMS of 0 is a synthetic one, not a promise
-MIN_SIGMA_PX = 0.05
-#: the noise (px, 1 sigma per coordinate) assumed of a pixel by where it came from, when the caller gives
-#: none: a detector's box or marker centre is good to about half a pixel (1 px leaves room for its worst
-#: frames), a person's click to a few. A calibration's corner noise (its RMS, 0.05-0.2 px) is far below
-#: either: assuming it refused 70 % of triangulations of pixels with 0.5 px of noise as rays that miss.
-PIXEL_NOISE_PX = {"detection": 1.0, "click": 3.0}
-DEFAULT_PIXEL_SOURCE = "detection"
 #: a point nearer a camera centre than this (m), or behind it, is no observation
 MIN_RANGE_M = 1e-3
 MAX_ITER = 30
 METHOD = ("levenberg-marquardt on the reprojection error through each lens's distortion, "
           "from the midpoint of the undistorted rays")
-
-# the calibration result's per-parameter sigmas (solve.py's "uncertainty") by refine's parameter names
-_SIGMA_KEYS = {"fx": "fx", "fy": "fy", "cx": "cx", "cy": "cy", "pan_scale": "pan_scale", "tilt_scale": "tilt_scale",
-               "tilt_axis_offset": "d", "tilt_axis_skew": "s"}
-_SIGMA_VECTORS = {"T_tilt_cam_rotvec": "T8_r", "T_tilt_cam_t": "T8_t", "T_base_world_rotvec": "T6_r",
-                  "T_base_world_t": "T6_t"}
-
-
-# -- what a head contributes ----------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class ParameterCovariance:
-    """A calibration's parameter covariance in :mod:`calibration.refine`'s parameterisation.
-
-    ``source`` is "covariance" (the fit's full matrix) or "sigmas" (only per-parameter sigmas were
-    recorded: their correlations, often strong (principal point and camera rotation ~0.97), are
-    unknown and taken as zero, which usually overstates the uncertainty).
-    """
-    names: tuple[str, ...]
-    matrix: np.ndarray          # (n, n)
-    source: str
-
-    @property
-    def std(self) -> np.ndarray:
-        return np.sqrt(np.maximum(np.diag(self.matrix), 0.0))
-
-
-@dataclass(frozen=True)
-class View:
-    """One head: its calibrated model, its pixel noise and its calibration's uncertainty.
-
-    Views with the same ``head`` share one calibration (their errors are the same error).
-    """
-    head: str
-    model: HeadModel
-    sigma_px: float                                   # per coordinate, 1 sigma
-    calibration: ParameterCovariance | None = None    # None: the calibration taken as exact
-
-
-def parameter_covariance(result: dict) -> ParameterCovariance | None:
-    """The parameter covariance a calibration result records, or None.
-
-    ``result["covariance"] = {"parameters": [...], "matrix": [[...]]}`` (refine's names) when the
-    calibration stored it; else the diagonal of ``result["uncertainty"]``'s sigmas.
-    """
-    cov = result.get("covariance")
-    if isinstance(cov, dict) and "parameters" in cov and "matrix" in cov:
-        names = tuple(str(n) for n in cov["parameters"])
-        try:
-            M = np.array(cov["matrix"], dtype=float)
-        except (TypeError, ValueError):
-            raise ConfigError("calibration result field 'covariance.matrix' must be numbers",
-                              "covariance.matrix") from None
-        if M.shape != (len(names), len(names)) or not np.all(np.isfinite(M)):
-            raise ConfigError(f"calibration result field 'covariance.matrix' must be a finite "
-                              f"{len(names)}x{len(names)} matrix, not shape {M.shape}", "covariance.matrix")
-        unknown = sorted(set(names) - set(refine.layout(fix_k3=False)))
-        if unknown:
-            raise ConfigError(f"calibration result field 'covariance.parameters' names unknown parameters "
-                              f"{unknown}", "covariance.parameters")
-        return ParameterCovariance(names, 0.5 * (M + M.T), "covariance")
-    unc = result.get("uncertainty")
-    if not isinstance(unc, dict):
-        return None
-    names, var = [], []
-
-    def add(name, s):
-        if isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s) and s > 0:
-            names.append(name)
-            var.append(float(s) ** 2)
-    for key, name in _SIGMA_KEYS.items():
-        add(name, unc.get(key))
-    for key, prefix in _SIGMA_VECTORS.items():
-        v = unc.get(key)
-        if isinstance(v, list) and len(v) == 3:
-            for i, s in enumerate(v):
-                add(f"{prefix}{i}", s)
-    if not names:
-        return None
-    return ParameterCovariance(tuple(names), np.diag(var), "sigmas")
-
-
-def default_sigma_px(result: dict, source: str = DEFAULT_PIXEL_SOURCE) -> float:
-    """Per-coordinate pixel noise assumed for a pixel from ``source`` ("detection" or "click", see
-    :data:`PIXEL_NOISE_PX`) seen through a calibration: the source's noise, or the calibration's own
-    (``rms_px / sqrt 2``) where that is larger."""
-    if source not in PIXEL_NOISE_PX:
-        raise ConfigError(f"pixel_source must be one of {', '.join(sorted(PIXEL_NOISE_PX))}, not {source!r}",
-                          "pixel_source")
-    try:
-        rms = float(result.get("rms_px", 0.0))
-    except (TypeError, ValueError):
-        rms = 0.0
-    if not math.isfinite(rms):
-        rms = 0.0
-    return max(rms / math.sqrt(2.0), PIXEL_NOISE_PX[source], MIN_SIGMA_PX)
-
-
-def view_from_result(head: str, model: HeadModel, result: dict, sigma_px: float | None = None,
-                     source: str = DEFAULT_PIXEL_SOURCE) -> View:
-    """A :class:`View` of ``head`` from its calibration result (and the model built from it); without
-    ``sigma_px``, the noise :func:`default_sigma_px` assumes of a pixel from ``source``."""
-    if sigma_px is None:
-        sigma_px = default_sigma_px(result, source)
-    elif not (math.isfinite(sigma_px) and sigma_px > 0):
-        raise ConfigError(f"sigma_px of head {head} must be a positive number of pixels, not {sigma_px!r}",
-                          "sigma_px")
-    return View(head, model, float(sigma_px), parameter_covariance(result))
 
 
 # -- camera geometry, vectorised ------------------------------------------------------------------
@@ -665,79 +550,3 @@ def triangulate(views, pixels, steps, *, min_angle_deg: float = MIN_ANGLE_DEG,
                          iterations=int(pts.iterations[0]), heads=pts.heads, sigma_px=pts.sigma_px,
                          calibration_uncertainty=tuple("none" if v.calibration is None else v.calibration.source
                                                        for v in views))
-
-
-# -- one head's pixel seen from another -------------------------------------------------------------
-
-def ray_world(model: HeadModel, pixel, steps) -> tuple[np.ndarray, np.ndarray]:
-    """(origin_world (3,), unit direction_world (3,)) of the ray through ``pixel`` with the head at ``steps``."""
-    px = np.asarray(pixel, dtype=float).reshape(2)
-    if not pixel_valid(model, px[None])[0]:
-        w, h = model.image_size
-        raise PointingError(f"pixel ({px[0]:.1f}, {px[1]:.1f}) is outside the {w}x{h} image or where the lens "
-                            "model is not valid")
-    pan, tilt = model.angles_from_steps(float(steps[0]), float(steps[1]))
-    origin, d = model.ray_world(px[None], float(pan), float(tilt))
-    return origin, d[0]
-
-
-def depths_between(near: float, far: float, samples: int) -> np.ndarray:
-    """(samples,) depths from ``near`` to ``far`` (may be inf) evenly spaced in inverse depth.
-
-    Even in 1/depth is roughly even along the epipolar curve in the other image.
-    """
-    if not (near > 0 and far > near and samples >= 2):
-        raise ConfigError(f"the working range must be 0 < near < far and samples >= 2, not near={near!r}, "
-                          f"far={far!r}, samples={samples!r}", "near")
-    inv = np.linspace(1.0 / near, 0.0 if math.isinf(far) else 1.0 / far, samples)
-    with np.errstate(divide="ignore"):
-        return np.where(inv > 0, 1.0 / np.maximum(inv, 1e-300), np.inf)
-
-
-def epipolar_curve(model_a: HeadModel, pixel_a, steps_a, model_b: HeadModel, steps_b, *, near: float, far: float,
-                   samples: int = 64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Where head B sees the ray of head A's ``pixel_a``, from depth ``near`` to ``far`` along it.
-
-    Returns
-    -------
-    pixels_b : (samples, 2) through B's distortion; NaN where the ray is behind B or beyond where B's
-        lens model is valid (not clipped to the image: the caller draws what falls inside)
-    depths : (samples,) metres from A's optical centre along the ray (the last may be inf)
-    points_world : (samples, 3); a point at infinite depth is given 1e6 m out (B sees its direction)
-    """
-    origin, d = ray_world(model_a, pixel_a, steps_a)
-    depths = depths_between(near, far, samples)
-    pts = origin + np.minimum(depths, 1e6)[:, None] * d
-    pan, tilt = model_b.angles_from_steps(float(steps_b[0]), float(steps_b[1]))
-    return model_b.project(pts, float(pan), float(tilt)), depths, pts
-
-
-def aim_along_ray(model_a: HeadModel, pixel_a, steps_a, model_b: HeadModel, steps_b, *, near: float,
-                  far: float) -> np.ndarray:
-    """The point (3,) on A's ray through ``pixel_a`` that head B should centre to see the ray from ``near`` to
-    ``far`` (metres from A) in the middle of its view.
-
-    From B's camera centre the segment's ends lie in two directions; the point is where the bisector of
-    those directions passes nearest A's ray (a far end at infinity is A's ray direction itself).
-    """
-    origin, d = ray_world(model_a, pixel_a, steps_a)
-    if not (near > 0 and far > near):
-        raise ConfigError(f"the working range must be 0 < near < far, not near={near!r}, far={far!r}", "near")
-    pan, tilt = model_b.angles_from_steps(float(steps_b[0]), float(steps_b[1]))
-    c = np.linalg.inv(model_b.T_cam_world(pan, tilt))[:3, 3]
-    u_near = origin + near * d - c
-    u_near /= np.linalg.norm(u_near)
-    if math.isinf(far):
-        u_far = d
-    else:
-        u_far = origin + far * d - c
-        u_far /= np.linalg.norm(u_far)
-    b = u_near + u_far
-    nb = np.linalg.norm(b)
-    if nb < 1e-9:
-        raise PointingError("head B lies on the ray between near and far: it can't see the range at once")
-    b /= nb
-    # nearest points of the lines origin + s d and c + t b: least squares in (s, t)
-    (s, _), *_ = np.linalg.lstsq(np.stack([d, -b], axis=1), c - origin, rcond=None)
-    s = float(np.clip(s, near, 1e6 if math.isinf(far) else far))
-    return origin + s * d

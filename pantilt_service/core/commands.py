@@ -315,7 +315,7 @@ class Observation:
     """One head's pixel of a target, seen at ``pan_steps``/``tilt_steps`` (None: where the head is now).
 
     ``sigma_px``: the pixel's per-coordinate noise (None: the command's, else what ``pixel_source``
-    says of it, "detection" or "click": ``calibration.triangulation.PIXEL_NOISE_PX``).
+    says of it, "detection" or "click": ``calibration.head_views.PIXEL_NOISE_PX``).
     """
     head: str
     pixel: tuple[float, float]
@@ -343,7 +343,7 @@ class Observation:
 
 
 def _pixel_source(v) -> None:
-    from calibration.triangulation import PIXEL_NOISE_PX
+    from calibration.head_views import PIXEL_NOISE_PX
     if v is not None and v not in PIXEL_NOISE_PX:
         raise ConfigError(f"pixel_source must be one of {', '.join(sorted(PIXEL_NOISE_PX))}, not {v!r}",
                           "pixel_source")

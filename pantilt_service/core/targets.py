@@ -22,6 +22,7 @@ from typing import Awaitable, Callable, Protocol
 
 import numpy as np
 
+from calibration import epipolar, head_views
 from calibration import triangulation as tri
 
 from . import commands as C
@@ -150,8 +151,8 @@ async def triangulate(heads: Heads, cmd: C.Triangulate) -> TriangulationOutcome:
     for ob, head in zip(cmd.observations, ids):
         cal = cals[head]
         sigma = ob.sigma_px if ob.sigma_px is not None else cmd.sigma_px
-        source = ob.pixel_source or cmd.pixel_source or tri.DEFAULT_PIXEL_SOURCE
-        views.append(tri.view_from_result(head, cal.model, cal.result, sigma, source))
+        source = ob.pixel_source or cmd.pixel_source or head_views.DEFAULT_PIXEL_SOURCE
+        views.append(head_views.view_from_result(head, cal.model, cal.result, sigma, source))
         st, steps_from = _position(heads, head, ob)
         pixels.append(ob.pixel)
         steps.append(st)
@@ -192,9 +193,9 @@ async def ray(heads: Heads, cmd: C.Ray) -> RayOutcome:
         try:
             model_b = _need_calibration(heads, head, "it has no place in the world").model
             steps_b, _ = _position(heads, head, C.Observation(head, (0.0, 0.0)))
-            curve, depths, _ = tri.epipolar_curve(model_a, cmd.pixel, steps_a, model_b, steps_b, near=cmd.near,
+            curve, depths, _ = epipolar.epipolar_curve(model_a, cmd.pixel, steps_a, model_b, steps_b, near=cmd.near,
                                                   far=cmd.far, samples=cmd.samples)
-            aim = tri.aim_along_ray(model_a, cmd.pixel, steps_a, model_b, steps_b, near=cmd.near, far=cmd.far)
+            aim = epipolar.aim_along_ray(model_a, cmd.pixel, steps_a, model_b, steps_b, near=cmd.near, far=cmd.far)
         except PanTiltError as e:
             return {"head": head, "error": error_kind(e), "detail": str(e)}
         return {"head": head, "pan_steps": steps_b[0], "tilt_steps": steps_b[1],
@@ -204,7 +205,7 @@ async def ray(heads: Heads, cmd: C.Ray) -> RayOutcome:
 
     def work():
         try:
-            origin, d = tri.ray_world(model_a, cmd.pixel, steps_a)
+            origin, d = epipolar.ray_world(model_a, cmd.pixel, steps_a)
             return origin, d, [one(h) for h in others]
         except PanTiltError:
             raise

@@ -32,6 +32,7 @@ import time
 
 import numpy as np
 
+from calibration import head_views
 from calibration import triangulation as tri
 from calibration.point_filter import PointFilter
 from calibration.pursuit import steps_at
@@ -47,7 +48,7 @@ from .tracking import Tracker
 log = logging.getLogger("pantilt.track")
 
 MAX_SKEW_S = 0.6           # sightings of two heads this far apart in exposure are combined (the frames come at 2-25 Hz)
-# a sighting's noise beyond the calibration's or a detection's (triangulation.default_sigma_px): a moving head's
+# a sighting's noise beyond the calibration's or a detection's (head_views.default_sigma_px): a moving head's
 # frame is placed in time to within this (the read's start, not the sensor's exposure) ...
 EXPOSURE_TIMING_S = 0.1
 # ... and the target moves between two heads' exposures: at the filtered speed once it is known, this before
@@ -155,7 +156,7 @@ class Fusion:
     times it is given: a host's monotonic one, or the fleet front's Unix one). Thread-safe."""
 
     def __init__(self, views: dict):
-        self.views = views                     # head -> calibration.triangulation.View
+        self.views = views                     # head -> calibration.head_views.View
         self.filter = PointFilter(ACCEL_M_S2)
         self._latest: dict[str, tuple[float, np.ndarray, tuple, float]] = {}
         self._range: dict[str, float] = {}     # metres from each head to the point, at the last fix
@@ -231,7 +232,7 @@ class TogetherTrack:
         self.id = f"w-{next(_ids)}"
         self.trackers = control.trackers
         self.cmd = cmd
-        self.fusion = Fusion({h: tri.view_from_result(h, c.model, c.result, None, "detection") for h, c in cals.items()})
+        self.fusion = Fusion({h: head_views.view_from_result(h, c.model, c.result, None, "detection") for h, c in cals.items()})
         self._lock = threading.Lock()
         self._ending: str | None = None
         self.state, self.reason, self.since = "acquiring", None, now_iso()

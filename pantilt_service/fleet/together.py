@@ -27,7 +27,7 @@ import logging
 import threading
 import time
 
-from calibration import triangulation as tri
+from calibration import head_views
 
 from ..core import commands as C
 from ..core import targets
@@ -123,7 +123,7 @@ class FleetTogether:
         old = self.current
         if old is not None and old.alive:
             await self._end(old, "stopped", "replaced by a newer several-heads track", None)
-        t = FleetTrack(cmd, {h: tri.view_from_result(h, c.model, c.result, None, "detection")
+        t = FleetTrack(cmd, {h: head_views.view_from_result(h, c.model, c.result, None, "detection")
                              for h, c in cals.items()}, who)
         self.current = t
         body = _head_body(cmd.target)

@@ -12,6 +12,8 @@ from scipy.stats import chi2
 
 from calibration import refine
 from calibration import synthetic_heads as sh
+from calibration import epipolar
+from calibration import head_views as hv
 from calibration import triangulation as tr
 from calibration.errors import ConfigError, PointingError
 from calibration.reposition import solve, solve_batch
@@ -59,7 +61,7 @@ def coverage(world, names, *, sigma=0.3, draws=60, per_draw=25, seed=0, calibrat
         views = []
         for k in names:
             est = sh.draw_calibration(models[k], covs[k], rng) if calibrated else models[k]
-            views.append(tr.View(k, est, sigma, covs[k] if propagate else None))
+            views.append(hv.View(k, est, sigma, covs[k] if propagate else None))
         P, steps, pix = scene([models[k] for k in names], per_draw, rng, sigma)
         pts = tr.triangulate_points(views, pix, steps)
         m2.append(pts.mahalanobis2(P))
@@ -119,7 +121,7 @@ def test_exact_pixels_give_the_point_exactly(world, names):
     _, models, _ = world
     rng = np.random.default_rng(1)
     P, steps, pix = scene([models[k] for k in names], 40, rng, sigma=0.0)
-    views = [tr.View(k, models[k], 0.3) for k in names]
+    views = [hv.View(k, models[k], 0.3) for k in names]
     pts = tr.triangulate_points(views, pix, steps)
     assert np.abs(pts.world - P).max() < 1e-9
     assert np.abs(pts.residuals).max() < 1e-6 and pts.chi2.max() < 1e-9
@@ -130,7 +132,7 @@ def test_the_optimum_minimises_the_reprojection_error_not_the_ray_distance(world
     _, models, _ = world
     rng = np.random.default_rng(2)
     P, steps, pix = scene([models["a"], models["b"]], 200, rng, sigma=1.0)
-    views = [tr.View("a", models["a"], 1.0), tr.View("b", models["b"], 1.0)]
+    views = [hv.View("a", models["a"], 1.0), hv.View("b", models["b"], 1.0)]
     pts = tr.triangulate_points(views, pix, steps)
 
     def cost(X):
@@ -174,7 +176,7 @@ def test_one_point_with_its_answer(world):
     _, models, covs = world
     rng = np.random.default_rng(5)
     P, steps, pix = scene([models["a"], models["b"], models["c"]], 1, rng, sigma=0.3)
-    views = [tr.View(k, models[k], 0.3, covs[k]) for k in "abc"]
+    views = [hv.View(k, models[k], 0.3, covs[k]) for k in "abc"]
     t = tr.triangulate(views, pix[0], steps[0])
     d = t.as_dict()
     assert list(d)[:4] == ["world", "covariance", "residuals_px", "method"]
@@ -190,7 +192,7 @@ def test_one_point_with_its_answer(world):
 # -- refusals ------------------------------------------------------------------------------------------
 
 def _views(models, names, sigma=0.3):
-    return [tr.View(k, models[k], sigma) for k in names]
+    return [hv.View(k, models[k], sigma) for k in names]
 
 
 def _aimed(models, names, X):
@@ -232,7 +234,7 @@ def test_rays_that_miss_each_other_are_refused_and_a_shift_along_the_epipolar_li
     _, models, _ = world
     X = np.array([0.5, 0.4, -0.8])
     steps, pix = _aimed(models, "ab", X)
-    curve, _, _ = tr.epipolar_curve(models["a"], pix[0], steps[0], models["b"], steps[1], near=0.3, far=10.0)
+    curve, _, _ = epipolar.epipolar_curve(models["a"], pix[0], steps[0], models["b"], steps[1], near=0.3, far=10.0)
     i = np.nanargmin(np.linalg.norm(curve - pix[1], axis=1))
     tangent = curve[i + 1] - curve[i - 1]
     tangent /= np.linalg.norm(tangent)
@@ -266,7 +268,7 @@ def test_bad_pixels_and_too_few_heads_are_refused(world):
     with pytest.raises(ConfigError):
         tr.triangulate(_views(models, "ab"), pix[:1], steps)
     with pytest.raises(ConfigError, match="sigma_px"):
-        tr.triangulate([tr.View("a", models["a"], 0.0), tr.View("b", models["b"], 0.3)], pix, steps)
+        tr.triangulate([hv.View("a", models["a"], 0.0), hv.View("b", models["b"], 0.3)], pix, steps)
 
 
 # -- what the calibration result gives -----------------------------------------------------------------
@@ -275,13 +277,13 @@ def test_views_from_calibration_results(world):
     _, models, covs = world
     m = models["a"]
     full = result_from_model(m, rms_px=0.28, stations=25, covariance=sh.covariance_field(covs["a"]))
-    v = tr.view_from_result("a", m, full)
-    assert v.sigma_px == tr.PIXEL_NOISE_PX["detection"] and v.calibration.source == "covariance"
-    assert tr.view_from_result("a", m, full, source="click").sigma_px == tr.PIXEL_NOISE_PX["click"]
+    v = hv.view_from_result("a", m, full)
+    assert v.sigma_px == hv.PIXEL_NOISE_PX["detection"] and v.calibration.source == "covariance"
+    assert hv.view_from_result("a", m, full, source="click").sigma_px == hv.PIXEL_NOISE_PX["click"]
     noisy = result_from_model(m, rms_px=4.0, stations=25)   # a calibration noisier than the pixel's source
-    assert tr.view_from_result("a", m, noisy).sigma_px == pytest.approx(4.0 / np.sqrt(2))
+    assert hv.view_from_result("a", m, noisy).sigma_px == pytest.approx(4.0 / np.sqrt(2))
     with pytest.raises(ConfigError, match="pixel_source"):
-        tr.view_from_result("a", m, full, source="tap")
+        hv.view_from_result("a", m, full, source="tap")
     assert v.calibration.names == covs["a"].names and np.allclose(v.calibration.matrix, covs["a"].matrix)
     std = dict(zip(covs["a"].names, covs["a"].std))
     sig = result_from_model(m, rms_px=0.0, stations=25, uncertainty={
@@ -289,28 +291,28 @@ def test_views_from_calibration_results(world):
         "tilt_scale": std["tilt_scale"], "T_tilt_cam_rotvec": [std[f"T8_r{i}"] for i in range(3)],
         "T_tilt_cam_t": [std[f"T8_t{i}"] for i in range(3)], "T_base_world_rotvec": [std[f"T6_r{i}"] for i in range(3)],
         "T_base_world_t": [std[f"T6_t{i}"] for i in range(3)], "correlation_t8_scale": 0.1})
-    v = tr.view_from_result("a", m, sig)
-    assert v.sigma_px == tr.PIXEL_NOISE_PX["detection"] and v.calibration.source == "sigmas"
+    v = hv.view_from_result("a", m, sig)
+    assert v.sigma_px == hv.PIXEL_NOISE_PX["detection"] and v.calibration.source == "sigmas"
     assert len(v.calibration.names) == 18
     assert np.allclose(np.diag(v.calibration.matrix), [std[n] ** 2 for n in v.calibration.names])
-    assert tr.view_from_result("a", m, result_from_model(m, rms_px=0.2, stations=3)).calibration is None
-    assert tr.view_from_result("a", m, full, sigma_px=2.0).sigma_px == 2.0
+    assert hv.view_from_result("a", m, result_from_model(m, rms_px=0.2, stations=3)).calibration is None
+    assert hv.view_from_result("a", m, full, sigma_px=2.0).sigma_px == 2.0
     with pytest.raises(ConfigError, match="sigma_px"):
-        tr.view_from_result("a", m, full, sigma_px=-1.0)
+        hv.view_from_result("a", m, full, sigma_px=-1.0)
     bad = dict(full, covariance={"parameters": ["fx", "bogus"], "matrix": [[1, 0], [0, 1]]})
     with pytest.raises(ConfigError, match="bogus"):
-        tr.parameter_covariance(bad)
+        hv.parameter_covariance(bad)
     with pytest.raises(ConfigError, match="2x2"):
-        tr.parameter_covariance(dict(full, covariance={"parameters": ["fx", "fy"], "matrix": [[1.0]]}))
+        hv.parameter_covariance(dict(full, covariance={"parameters": ["fx", "fy"], "matrix": [[1.0]]}))
 
 
 def test_sigmas_alone_overstate_the_uncertainty_of_correlated_parameters(world):
     _, models, covs = world
     rng = np.random.default_rng(9)
     P, steps, pix = scene([models["a"], models["b"]], 20, rng, sigma=0.1)
-    diag = {k: tr.ParameterCovariance(covs[k].names, np.diag(np.diag(covs[k].matrix)), "sigmas") for k in "ab"}
-    full = tr.triangulate_points([tr.View(k, models[k], 0.1, covs[k]) for k in "ab"], pix, steps)
-    only = tr.triangulate_points([tr.View(k, models[k], 0.1, diag[k]) for k in "ab"], pix, steps)
+    diag = {k: hv.ParameterCovariance(covs[k].names, np.diag(np.diag(covs[k].matrix)), "sigmas") for k in "ab"}
+    full = tr.triangulate_points([hv.View(k, models[k], 0.1, covs[k]) for k in "ab"], pix, steps)
+    only = tr.triangulate_points([hv.View(k, models[k], 0.1, diag[k]) for k in "ab"], pix, steps)
     assert np.median(np.trace(only.covariance_calibration, axis1=1, axis2=2)
                      / np.trace(full.covariance_calibration, axis1=1, axis2=2)) > 1.5
 
@@ -331,7 +333,7 @@ def test_the_epipolar_curve_passes_through_the_point_and_bends_with_the_distorti
     steps_a, steps_b = (sa.pan_steps, sa.tilt_steps), (sb.pan_steps, sb.tilt_steps)
     pa = tr.pixels_at_steps(a, X[None], steps_a)[0]
     pb = tr.pixels_at_steps(b, X[None], steps_b)[0]
-    curve, depths, pts = tr.epipolar_curve(a, pa, steps_a, b, steps_b, near=0.2, far=np.inf, samples=400)
+    curve, depths, pts = epipolar.epipolar_curve(a, pa, steps_a, b, steps_b, near=0.2, far=np.inf, samples=400)
     assert curve.shape == (400, 2) and depths[0] == pytest.approx(0.2) and np.isinf(depths[-1])
     assert np.all(np.diff(1.0 / depths) < 0)
     ok = np.isfinite(curve).all(axis=1)
@@ -349,7 +351,7 @@ def test_the_epipolar_curve_passes_through_the_point_and_bends_with_the_distorti
     assert np.abs((inside - inside[0]) @ n).max() > 3.0
     # without distortion the same curve is straight
     b0 = b.copy(dist=np.zeros(5))
-    flat, _, _ = tr.epipolar_curve(a, pa, steps_a, b0, steps_b, near=0.2, far=np.inf, samples=50)
+    flat, _, _ = epipolar.epipolar_curve(a, pa, steps_a, b0, steps_b, near=0.2, far=np.inf, samples=50)
     flat = flat[np.isfinite(flat).all(axis=1)]
     n0 = np.array([-(flat[-1] - flat[0])[1], (flat[-1] - flat[0])[0]]) / np.linalg.norm(flat[-1] - flat[0])
     assert np.abs((flat - flat[0]) @ n0).max() < 1e-6
@@ -363,9 +365,9 @@ def test_aim_along_ray_centres_the_working_range_in_the_other_head(world):
     steps_a = (sa.pan_steps, sa.tilt_steps)
     pa = tr.pixels_at_steps(a, X[None], steps_a)[0]
     near, far = 0.5, 3.0
-    aim = tr.aim_along_ray(a, pa, steps_a, b, (0, 0), near=near, far=far)
+    aim = epipolar.aim_along_ray(a, pa, steps_a, b, (0, 0), near=near, far=far)
     sb = solve(b, aim)
-    ends = np.array([tr.epipolar_curve(a, pa, steps_a, b, (sb.pan_steps, sb.tilt_steps), near=near, far=far,
+    ends = np.array([epipolar.epipolar_curve(a, pa, steps_a, b, (sb.pan_steps, sb.tilt_steps), near=near, far=far,
                                        samples=2)[0]])[0]
     pp = b.principal_point
     assert np.isfinite(ends).all()
@@ -374,4 +376,4 @@ def test_aim_along_ray_centres_the_working_range_in_the_other_head(world):
     assert abs(r[0] - r[1]) < 0.1 * r.max()
     assert np.dot(ends[0] - pp, ends[1] - pp) < 0
     with pytest.raises(ConfigError):
-        tr.aim_along_ray(a, pa, steps_a, b, (0, 0), near=2.0, far=1.0)
+        epipolar.aim_along_ray(a, pa, steps_a, b, (0, 0), near=2.0, far=1.0)

@@ -12,6 +12,7 @@ import numpy as np
 from PIL import Image
 
 from calibration import synthetic_heads as sh
+from calibration import head_views as hv
 from calibration import triangulation as tr
 from calibration.board import detect
 from drivers.sim.rig import load_rig
@@ -49,7 +50,7 @@ def test_two_simulators_see_the_board_where_the_world_puts_it():
     common, ia, ib = np.intersect1d(dets[0].ids, dets[1].ids, return_indices=True)
     assert len(common) >= 30
     pixels = np.stack([dets[0].pixels.reshape(-1, 2)[ia], dets[1].pixels.reshape(-1, 2)[ib]], axis=1)
-    views = [tr.View(n, m, 0.2) for n, m in zip(PAIR, models)]
+    views = [hv.View(n, m, 0.2) for n, m in zip(PAIR, models)]
     pts = tr.triangulate_points(views, pixels, np.stack(steps))
     truth = dets[0].object_points.reshape(-1, 3)[ia]
     err = np.linalg.norm(pts.world - truth, axis=1)
@@ -59,5 +60,5 @@ def test_two_simulators_see_the_board_where_the_world_puts_it():
     # while a world shifted by 2 cm in one of the rigs shows at once (the corners come out ~2 cm off)
     moved = models[1].copy(T_base_world=models[1].T_base_world @ np.array(
         [[1, 0, 0, 0.02], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]))
-    off = tr.triangulate_points([views[0], tr.View(PAIR[1], moved, 0.2)], pixels, np.stack(steps))
+    off = tr.triangulate_points([views[0], hv.View(PAIR[1], moved, 0.2)], pixels, np.stack(steps))
     assert np.median(np.linalg.norm(off.world - truth, axis=1)) > 0.015
