@@ -204,10 +204,13 @@ def test_a_marker_leaving_the_limits_is_lost_searched_for_and_ends_with_the_head
     s = wait_track(c, "ptu2", ("stopped",), timeout=12.0)
     assert s["state"] == "stopped" and s["reason"].startswith("lost: no detection"), s["reason"]
     assert s["rate_deg_s"] == {"pan": 0.0, "tilt": 0.0}
+    # at rest soon after: the track's halt stops 60 deg/s in 0.2 s; should the halt not reach the unit (a link
+    # that times out on a loaded machine: seen once in a suite run), its velocity's dead-man ends it in 0.5 s
+    assert ptu2.sim.head.wait_idle(timeout=1.5), "the head did not come to rest after the track stopped"
     pan = ptu2.sim.head.steps()[0]
     assert PAN_LIMITS["ptu2"] - 40 <= abs(pan) <= PAN_LIMITS["ptu2"], f"the head gave up at {pan} steps, not at its limit"
     time.sleep(0.3)
-    assert not ptu2.sim.head.moving()
+    assert not ptu2.sim.head.moving() and ptu2.sim.head.steps()[0] == pan, "the head moved again after the track ended"
     states = [(e["state"], e["lost_phase"]) for e in live.track_events if e["track"] == s["id"]]
     assert states[:2] == [("acquiring", None), ("tracking", None)], states
     assert states[-3:] == [("lost", "hold"), ("lost", "search"), ("stopped", "search")], states

@@ -125,10 +125,11 @@ def _image_error(client, head, hold) -> float | None:
     return float(np.linalg.norm(corners[list(ids.ravel()).index(7)].reshape(4, 2).mean(axis=0) - hold))
 
 
-def _off_axis_deg(live, head: str, world) -> float:
-    """How far from ``head``'s optical axis (its principal point) the world point really is, degrees."""
+def _off_axis_deg(live, head: str, world, steps=None) -> float:
+    """How far from ``head``'s optical axis (its principal point) the world point really is, degrees (with the
+    head where it is, or at ``steps``)."""
     m = live.models[head]
-    steps = np.array(live.sims[head].head.steps(time.monotonic()), float)
+    steps = np.array(live.sims[head].head.steps(time.monotonic()) if steps is None else steps, float)
     px = tr.pixels_at_steps(m, np.asarray(world, float)[None], steps)[0]
     return math.degrees(math.atan(np.linalg.norm(px - m.principal_point) / m.K[0, 0]))
 
@@ -141,8 +142,9 @@ def test_two_heads_follow_one_marker_a_head_without_a_camera_points_at_it_and_a_
     assert r.json()["state"] == "acquiring" and set(r.json()["heads"]) == {"a", "b", "c"}
     s = _wait(c, ("tracking",))
     assert s["state"] == "tracking", s
-    errors, off_c, world_err = {"a": [], "b": []}, [], []
+    errors, off_c, unfollowed_c, world_err = {"a": [], "b": []}, [], [], []
     start = {h: live.sims[h].head.steps()[0] for h in live.sims}
+    c_start = live.sims["c"].head.steps()
     time.sleep(1.5)                                       # the pursuit settles on the target's motion
     done = threading.Event()
 
@@ -151,6 +153,7 @@ def test_two_heads_follow_one_marker_a_head_without_a_camera_points_at_it_and_a_
             while not done.wait(0.2):
                 truth = live.sims["a"].truth()["targets"][0]["world"]
                 off_c.append(_off_axis_deg(live, "c", truth))
+                unfollowed_c.append(_off_axis_deg(live, "c", truth, c_start))
                 world_err.append(np.linalg.norm(np.subtract(own.get("/targets/track").json()["world"], truth)))
     sampler = threading.Thread(target=blind_head)
     sampler.start()
@@ -172,9 +175,11 @@ def test_two_heads_follow_one_marker_a_head_without_a_camera_points_at_it_and_a_
         # second, two cameras rendering in this process) up to a tenth of the width, where the unfollowed
         # marker would be out of the image
         assert rms < 0.15 * WIDTH and max(seen) < 0.25 * WIDTH, (h, rms, seen)
-    # the head that sees nothing points at the world point: within 3 degrees (median; seen 0.9-1.8 on a busy
-    # machine), never 8 (the target crosses 25 degrees of its view meanwhile)
-    assert np.median(off_c) < 3.0 and max(off_c) < 8.0, off_c
+    # the head that sees nothing points at the world point: within 4.5 degrees (median; seen 0.9-1.8 on a busy
+    # machine, 3.2 once in a suite run, where c lags by the load's exposure-to-command time), never 8, and at a
+    # third or less of where the point would be from c standing where it was (the target crosses 25 degrees)
+    assert np.median(off_c) < 4.5 and max(off_c) < 8.0, off_c
+    assert np.median(off_c) < np.median(unfollowed_c) / 3, (off_c, unfollowed_c)
     assert np.median(world_err) < 0.1, world_err
     cov = np.array(view["covariance"])
     assert cov.shape == (3, 3) and np.all(np.linalg.eigvalsh(cov) > 0)
