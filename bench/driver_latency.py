@@ -106,20 +106,18 @@ def measure(protocol: str, queries: int, busy_s: float, threads: int = 4, link: 
         try:
             for _ in range(5):                   # warm up (imports, first allocations)
                 unit.position()
-            rtts, wire = [], []
-            for _ in range(queries):
-                t_wall = time.time()
-                t0 = time.perf_counter()
-                unit.position()
-                rtts.append(time.perf_counter() - t0)
-                wire.append(_bytes_of(unit.frames, t_wall) * 10 / baud if link != "udp" else float("nan"))
-            polls, poll_wire = [], []
-            for _ in range(queries):
-                t_wall = time.time()
-                t0 = time.perf_counter()
-                unit.motion()
-                polls.append(time.perf_counter() - t0)
-                poll_wire.append(_bytes_of(unit.frames, t_wall) * 10 / baud if link != "udp" else float("nan"))
+            def timed(call):
+                """(round trips, their bytes' wire times) of ``queries`` calls, s."""
+                took, on_wire = [], []
+                for _ in range(queries):
+                    t_wall = time.time()
+                    t0 = time.perf_counter()
+                    call()
+                    took.append(time.perf_counter() - t0)
+                    on_wire.append(_bytes_of(unit.frames, t_wall) * 10 / baud if link != "udp" else float("nan"))
+                return took, on_wire
+            rtts, wire = timed(unit.position)
+            polls, poll_wire = timed(unit.motion)
             # a busy port: several threads asking at once (the port serialises them)
             count = [0] * threads
             stop = threading.Event()

@@ -21,6 +21,8 @@ from .errors import CommandTimeout, PanTiltError, UnavailableError
 log = logging.getLogger("pantilt.heads")
 
 POLL_VELOCITY_S = 0.05   # 20 Hz while a continuous move runs: it is stopped before a limit from these reads
+POLL_MOVING_S = 0.12     # ~8 Hz while moving
+POLL_IDLE_S = 0.6        # ~1.7 Hz idle
 SPEED_BASELINE_S = 2 * POLL_VELOCITY_S    # the speed the guard brakes for, over this long (guard.seen_speed)
 SPEED_READS = 8                           # the reads it looks back over
 REST_WAIT_S = 3.0        # a halted move's move_aborted waits at most this long for a read of the head at rest
@@ -69,13 +71,29 @@ class Polling:
         """How old a read can be when the stop it prompts goes out (see guard.stop_lag)."""
         return guard.stop_lag(POLL_VELOCITY_S, self._poll_s)
 
-    def _stop_if_found_moving(self) -> None:
-        """At bring-up: a head moving that this process did not command (e.g. left jogging by a service
-        that crashed, its dead-man gone with it) is stopped, and an event says so."""
-        if not self.stop_found_moving or self._move is not None or self._deadline is not None:
+    def _bring_up_check(self) -> None:
+        """At bring-up, from the first two polls that read the unit (one that failed says nothing of it): a
+        head moving that this process did not command (e.g. left jogging by a service that crashed, its
+        dead-man gone with it) is stopped, once, and an event says so."""
+        if self._brought_up:
             return
         s = self.state()
-        if not s.moving:
+        if s.error is not None:
+            return
+        first = self._first_read
+        if first is None and not s.moving and s.pan_steps is not None:
+            # one round of reads can miss a head turned at a speed rather than to a target (a FLIR left in
+            # velocity mode gives its target as where it is): the position at the next poll does not
+            self._first_read = (s.pan_steps, s.tilt_steps, self._moves_sent)
+            self._fast_until = max(self._fast_until, time.monotonic() + 2 * POLL_MOVING_S)
+            return
+        self._brought_up = True
+        moved = first is not None and first[2] == self._moves_sent and (s.pan_steps, s.tilt_steps) != first[:2]
+        if s.moving or moved:
+            self._stop_found_moving()
+
+    def _stop_found_moving(self) -> None:
+        if not self.stop_found_moving or self._move is not None or self._deadline is not None:
             return
         t0 = time.perf_counter()
         try:

@@ -37,14 +37,12 @@ from .camera import HeadCamera
 from .errors import (BusyError, CommandTimeout, ConfigError, PanTiltError, ProtocolError, Superseded,
                      UnavailableError, Unsupported)
 from .events import EventBus
-from .polling import POLL_VELOCITY_S, HeadState, Polling, position_source
+from .polling import POLL_IDLE_S, POLL_MOVING_S, POLL_VELOCITY_S, HeadState, Polling, position_source
 
 log = logging.getLogger("pantilt.heads")
 #: (head id, its halt count) when the command being executed arrived at the core (``Control.execute``)
 ARRIVAL: contextvars.ContextVar[tuple[str, int] | None] = contextvars.ContextVar("arrival", default=None)
 
-POLL_MOVING_S = 0.12     # ~8 Hz while moving
-POLL_IDLE_S = 0.6        # ~1.7 Hz idle
 OPEN_BACKOFF_S = (0.5, 10.0)
 COMMAND_WAIT_S = 10.0    # how long a caller waits for its command to reach the wire
 HISTORY_POLLS = 64       # polls remembered (3 s at 20 Hz): a tracker's frames are younger than that
@@ -80,7 +78,8 @@ class HeadWorker(Polling):
                  stop_found_moving: bool = True):
         self.config = config
         self.stop_found_moving = stop_found_moving
-        self._brought_up = False   # the first successful connection has been made
+        self._brought_up = False   # the bring-up check (a head found moving) is made
+        self._first_read: tuple[int, int, int] | None = None   # its first read: pan, tilt, moves sent by then
         self.id = config.id
         self.bus = bus
         self.metrics = metrics
@@ -403,6 +402,7 @@ class HeadWorker(Polling):
             self._deadman()
         if self._unit_ready and time.monotonic() >= self._last_poll + interval:
             self._poll()
+            self._bring_up_check()
 
     def _connect(self) -> None:
         try:
@@ -426,9 +426,7 @@ class HeadWorker(Polling):
         self._unit_ready = True
         self._open_backoff = OPEN_BACKOFF_S[0]
         self._poll()
-        if not self._brought_up:
-            self._brought_up = True
-            self._stop_if_found_moving()
+        self._bring_up_check()
         self._tried.set()
 
     def _execute(self, cmd: _Cmd) -> None:

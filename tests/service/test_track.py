@@ -12,7 +12,6 @@ import math
 import threading
 import time
 
-import cv2
 import numpy as np
 import pytest
 
@@ -21,12 +20,11 @@ from pantilt_service.app import create_app
 from pantilt_service.config import Config, HeadConfig, ServerConfig, SoftLimits
 from pantilt_service.core.errors import Superseded
 from tests.service.conftest import Live, truth_result
+from tests.service.track_checks import image_error, wait_track
 from tests.small_rigs import small_rig
 
 PAN_LIMITS = {"ptu1": 800, "ptu2": 400}   # steps (41 and 20.5 degrees): soft limits a target can leave
 DISTANCE = 1.5             # metres from the camera to the plane the targets cross in
-DETECTOR = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
-                                   cv2.aruco.DetectorParameters())
 
 
 class Rig:
@@ -100,25 +98,6 @@ def ptu1(live):
 @pytest.fixture
 def ptu2(live):
     yield from _at_home(live, "ptu2")
-
-
-def wait_track(client, head, states, timeout=8.0) -> dict:
-    end = time.monotonic() + timeout
-    while True:
-        s = client.get(f"/heads/{head}/track").json()
-        if s["state"] in states or time.monotonic() > end:
-            return s
-        time.sleep(0.05)
-
-
-def image_error(client, head, hold) -> float | None:
-    """Where OpenCV finds marker 7 in the head's current image, as a distance from ``hold`` (None: not seen)."""
-    img = cv2.imdecode(np.frombuffer(client.get(f"/heads/{head}/snapshot").content, np.uint8), cv2.IMREAD_GRAYSCALE)
-    corners, ids, _ = DETECTOR.detectMarkers(img)
-    if ids is None or 7 not in ids.ravel():
-        return None
-    c = corners[list(ids.ravel()).index(7)].reshape(4, 2).mean(axis=0)
-    return float(np.linalg.norm(c - hold))
 
 
 def _crossing_errors(live, rig, rate: float, start: float = -1 / 3, seconds: float = 3.0,

@@ -20,7 +20,8 @@ from pantilt_service.config import Config, HeadConfig, ServerConfig
 from tests.conftest import RIGS
 from tests.harness import wait_for
 from tests.service.conftest import Live, truth_result
-from tests.service.test_track import Rig, image_error, wait_track
+from tests.service.test_track import Rig
+from tests.service.track_checks import image_error, wait_track
 
 
 @pytest.fixture(scope="module")

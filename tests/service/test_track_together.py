@@ -31,9 +31,8 @@ from pantilt_service.config import Config, HeadConfig, ServerConfig
 from tests.conftest import RIGS
 from tests.harness import wait_for
 from tests.service.conftest import Live, truth_result
+from tests.service.track_checks import image_error, wait_state
 
-DETECTOR = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
-                                   cv2.aruco.DetectorParameters())
 PATH = [[0.75, 0.45, -0.7], [1.75, 0.45, -0.7]]     # metres, world: between the heads and the board
 SPEED = 0.12                                       # m/s: 3.5 to 5 deg/s as the heads see it
 WIDTH = 640
@@ -109,20 +108,7 @@ def _moving_marker(live):
 
 
 def _wait(client, states, timeout=10.0) -> dict:
-    end = time.monotonic() + timeout
-    while True:
-        s = client.get("/targets/track").json()
-        if s["state"] in states or time.monotonic() > end:
-            return s
-        time.sleep(0.05)
-
-
-def _image_error(client, head, hold) -> float | None:
-    img = cv2.imdecode(np.frombuffer(client.get(f"/heads/{head}/snapshot").content, np.uint8), cv2.IMREAD_GRAYSCALE)
-    corners, ids, _ = DETECTOR.detectMarkers(img)
-    if ids is None or 7 not in ids.ravel():
-        return None
-    return float(np.linalg.norm(corners[list(ids.ravel()).index(7)].reshape(4, 2).mean(axis=0) - hold))
+    return wait_state(client, "/targets/track", states, timeout)
 
 
 def _off_axis_deg(live, head: str, world, steps=None) -> float:
@@ -160,7 +146,7 @@ def test_two_heads_follow_one_marker_a_head_without_a_camera_points_at_it_and_a_
     end = time.monotonic() + 3.0
     while time.monotonic() < end:
         for h in ("a", "b"):
-            errors[h].append(_image_error(c, h, np.array(s["heads"][h]["hold_pixel"])))
+            errors[h].append(image_error(c, h, np.array(s["heads"][h]["hold_pixel"])))
     done.set()
     sampler.join()
     view = c.get("/targets/track").json()

@@ -170,9 +170,15 @@ def test_the_guard_stops_a_velocity_move_before_a_soft_limit(rig):
 
 
 @pytest.mark.timeout(30)
-def test_a_head_found_moving_at_start_up_is_stopped(rig):
-    """A service that died during a jog leaves the head running: the next one stops it at bring-up."""
-    rig.sim.head.axis("pan").set_velocity(200.0)         # nobody in this process commanded that
+@pytest.mark.parametrize("speed", [200.0, 20.0])
+def test_a_head_found_moving_at_start_up_is_stopped(rig, speed):
+    """A service that died during a jog leaves the head running: the next one stops it at bring-up.
+
+    The FLIR turning at a speed gives its target as where it is, so one round of reads shows it off its
+    target only by what it turned between the two replies: at 20 steps/s not a whole step, and the head
+    was left running (it failed before the bring-up read the position a second time), at 200 steps/s one
+    or two steps, mostly (one suite run in a few failed)."""
+    rig.sim.head.axis("pan").set_velocity(speed)         # nobody in this process commanded that
     wait_for(rig.moving, 2, "the simulated head to move")
     w = rig.worker()
     wait_for(lambda: not rig.moving(), 3, "the worker to stop the head it found moving")
