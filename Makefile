@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test run bench chromium nginx mosquitto hamlib ffmpeg clean
+.PHONY: install deps debs test run bench chromium nginx mosquitto hamlib ffmpeg clean
 
 install: $(STAMP)
 
@@ -13,38 +13,26 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[test]'
 	touch $(STAMP)
 
-# Debian's chromium drives the dashboard tests; browsers can't be downloaded here.
-chromium:
-	@command -v chromium >/dev/null 2>&1 || { \
-	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
-	  else echo "chromium missing: run 'sudo apt-get install -y chromium'" >&2; fi; }
+# Debian's programs the tests drive, installed in one apt run when any is missing (as root; else it says
+# what to install): chromium for the dashboard tests (browsers can't be downloaded here); nginx for the
+# shipped site (deploy/nginx-pantilt.conf) in tests/deploy, RUNLEVEL=1 so the package starts no system
+# nginx on port 80; Mosquitto, whose brokers the MQTT tests start (and `make run` when present); hamlib,
+# whose client (rotctl -m 2) drives the rotator door and whose daemon (rotctld -m 1) is the reference for
+# its replies (tests/service/test_rotctld.py); ffmpeg, whose ffprobe reads the RTSP door's stream as NVRs
+# do (tests/rtsp). The old per-program names stay as aliases.
+debs:
+	@missing=; \
+	command -v chromium >/dev/null 2>&1 || missing="$$missing chromium"; \
+	command -v nginx >/dev/null 2>&1 || test -x /usr/sbin/nginx || missing="$$missing nginx"; \
+	{ { [ -x /usr/sbin/mosquitto ] || command -v mosquitto >/dev/null 2>&1; } && command -v mosquitto_passwd >/dev/null 2>&1 \
+	  && command -v mosquitto_pub >/dev/null 2>&1; } || missing="$$missing mosquitto mosquitto-clients"; \
+	{ command -v rotctl >/dev/null 2>&1 && command -v rotctld >/dev/null 2>&1; } || missing="$$missing libhamlib-utils"; \
+	command -v ffprobe >/dev/null 2>&1 || missing="$$missing ffmpeg"; \
+	if [ -z "$$missing" ]; then exit 0; fi; \
+	if [ "$$(id -u)" = 0 ]; then apt-get update -qq && RUNLEVEL=1 DEBIAN_FRONTEND=noninteractive apt-get install -y -qq$$missing >/dev/null; \
+	else echo "missing:$$missing: run 'sudo apt-get install -y$$missing'" >&2; fi
 
-# Debian's nginx runs the shipped site (deploy/nginx-pantilt.conf) in tests/deploy on loopback ports;
-# RUNLEVEL=1: the package must not start a system nginx on port 80.
-nginx:
-	@command -v nginx >/dev/null 2>&1 || test -x /usr/sbin/nginx || { \
-	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && RUNLEVEL=1 DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx >/dev/null; \
-	  else echo "nginx missing: run 'sudo apt-get install -y nginx'" >&2; fi; }
-
-# Debian's Mosquitto: the MQTT tests start their own broker (tests/mqtt), and so does `make run` when present.
-mosquitto:
-	@{ [ -x /usr/sbin/mosquitto ] || command -v mosquitto >/dev/null 2>&1; } && command -v mosquitto_passwd >/dev/null 2>&1 \
-	  && command -v mosquitto_pub >/dev/null 2>&1 || { \
-	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto mosquitto-clients >/dev/null; \
-	  else echo "mosquitto missing: run 'sudo apt-get install -y mosquitto mosquitto-clients'" >&2; fi; }
-
-# Debian's hamlib: its own client (rotctl -m 2) drives the rotator door and its own daemon
-# (rotctld -m 1) is the reference for the replies' shapes (tests/service/test_rotctld.py).
-hamlib:
-	@command -v rotctl >/dev/null 2>&1 && command -v rotctld >/dev/null 2>&1 || { \
-	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libhamlib-utils >/dev/null; \
-	  else echo "hamlib missing: run 'sudo apt-get install -y libhamlib-utils'" >&2; fi; }
-
-# Debian's ffmpeg: ffprobe reads the RTSP door's stream as NVRs do (tests/rtsp).
-ffmpeg:
-	@command -v ffprobe >/dev/null 2>&1 || { \
-	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg >/dev/null; \
-	  else echo "ffmpeg missing: run 'sudo apt-get install -y ffmpeg'" >&2; fi; }
+chromium nginx mosquitto hamlib ffmpeg: debs
 
 # Two passes: the CPU-bound tests on four workers, then the ones that measure wall-clock time (marked
 # `timing` in tests/conftest.py) apart, their modules four at a time (they wait nearly all the time,
@@ -58,7 +46,11 @@ PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
 CPU_WORKERS ?= 2
 TIMING_WORKERS ?= 4
 PASSES ?= serial
-test: install chromium nginx mosquitto hamlib ffmpeg
+# the venv and Debian's programs side by side: pip and apt fetch from different registries
+deps:
+	@$(MAKE) --no-print-directory -j2 install debs
+
+test: deps
 ifeq ($(PASSES),serial)
 	$(PYTEST) -n 4 -m "not timing"
 	$(PYTEST) -n $(TIMING_WORKERS) -m timing
@@ -77,7 +69,7 @@ endif
 run: install
 	$(BIN)/pantilt demo
 
-bench: install mosquitto ffmpeg
+bench: deps
 	$(BIN)/python bench/driver_latency.py
 	$(BIN)/python bench/reposition.py
 	$(BIN)/python bench/calibration_accuracy.py
