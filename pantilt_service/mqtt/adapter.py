@@ -144,14 +144,15 @@ class MqttAdapter:
                 except queue.Empty:
                     break
                 if item is not None:
-                    self._reply(item, wire.request_id_of(item["payload"], item["correlation"]),
-                                *wire.refusal("unavailable", f"site {self.site} is stopping: the command was not "
-                                                             "executed"))
+                    self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), *self._stopping())
             lane.q.put_nowait(None)
         self._publisher.join(5)
         for lane in self._all_lanes():
             lane.thread.join(COMMAND_TIMEOUT_S)
         self.link.stop(last=[(self.topics.availability(self.site), "offline", True)])
+
+    def _stopping(self):
+        return wire.refusal("unavailable", f"site {self.site} is stopping: the command was not executed")
 
     def _all_lanes(self) -> list[_Lane]:
         return [*self._lanes.values(), self._admin_lane]
@@ -191,8 +192,7 @@ class MqttAdapter:
         if verb == "halt" and head != TARGETS:   # also while stopping: a halt always halts
             return self._halt(lane, item)
         if not self._running:
-            return self._reply(item, rid, *wire.refusal("unavailable", f"site {self.site} is stopping: the command "
-                                                                       "was not executed"))
+            return self._reply(item, rid, *self._stopping())
         if not lane.put(item):
             self._reply(item, rid, *wire.refusal("busy", f"head {head}: {LANE_DEPTH} commands are already waiting; "
                                                          "this one was not taken"))
@@ -238,9 +238,7 @@ class MqttAdapter:
         if item is None:
             return
         if not self._running:
-            return self._reply(item, wire.request_id_of(item["payload"], item["correlation"]),
-                               *wire.refusal("unavailable", f"site {self.site} is stopping: the command was not "
-                                                            "executed"))
+            return self._reply(item, wire.request_id_of(item["payload"], item["correlation"]), *self._stopping())
         if not self._admin_lane.put(item):
             self._reply(item, wire.request_id_of(item["payload"], item["correlation"]),
                         *wire.refusal("busy", f"site {self.site}: {LANE_DEPTH} admin commands are already waiting; "
