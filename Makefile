@@ -43,6 +43,10 @@ chromium nginx mosquitto hamlib ffmpeg: debs
 # machine, but in three fresh-clone runs one to three timing tests missed each time (a limit guard's
 # stopping distance, a tracked target's error, an ONVIF Stop under flood), so it is not the default.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
+# the suite starts Python a few hundred times (workers, `pantilt` commands, services): let them keep the
+# project's compiled modules in __pycache__ (an environment that sets PYTHONDONTWRITEBYTECODE, as this
+# sandbox's does, had each compile it anew: the CPU pass 251 s against 236 s, 450 CPU-s against 431)
+unexport PYTHONDONTWRITEBYTECODE
 CPU_WORKERS ?= 2
 TIMING_WORKERS ?= 4
 PASSES ?= serial
