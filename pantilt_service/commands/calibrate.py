@@ -44,7 +44,7 @@ def run(args) -> int:
     from calibration.result import read_result, write_result
 
     from ..core.runs.calibration_procedure import summary
-    from ..config import load_config
+    from ..config_file import load_config
     from ..core.commands import StartRun
     from ..core.errors import CalibrationError
     from .local import CLI_META, cli_principal, local_core

@@ -25,7 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from .. import compose
-    from ..config import Config, ServerConfig, load_config
+    from ..config import Config, ServerConfig
+    from ..config_file import load_config
     from ..edge.http import Limits, bind
     from ..fleet.app import fleet_door
     from ..fleet.directory import FleetDirectory

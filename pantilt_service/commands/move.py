@@ -45,7 +45,7 @@ def axes(args):
 
 
 def run(args) -> int:
-    from ..config import load_config
+    from ..config_file import load_config
     from ..core.commands import Move
     from .local import CLI_META, cli_principal, local_core
 

@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from calibration.result import read_result
 
-    from ..config import load_config
+    from ..config_file import load_config
     from ..core.commands import Point
     from .local import CLI_META, cli_principal, local_core
 

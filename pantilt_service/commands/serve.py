@@ -14,7 +14,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from ..config import load_config
+    from ..config_file import load_config
     config = load_config(args.config)
     if args.host:
         config.server.host = args.host

@@ -13,7 +13,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from ..config import load_config
+    from ..config_file import load_config
     from .local import local_core
 
     config = load_config(args.config)

@@ -33,7 +33,7 @@ def test_unit_file_is_hardened_as_documented():
 
 @pytest.mark.parametrize("name", ["flir-ptu.toml", "pelco-bus.toml"])
 def test_example_configs_load(name):
-    from pantilt_service.config import load_config
+    from pantilt_service.config_file import load_config
     config = load_config(DEPLOY / "config" / name)
     assert config.heads
     if name == "pelco-bus.toml":

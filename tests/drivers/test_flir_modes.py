@@ -159,7 +159,7 @@ def test_the_configured_limits_become_the_units_own(start_sim, opened):
 
 
 def test_user_limits_without_configured_limits_are_refused_at_load(tmp_path):
-    from pantilt_service.config import load_config
+    from pantilt_service.config_file import load_config
     path = tmp_path / "service.toml"
     path.write_text('[[heads]]\nid = "a"\nprotocol = "flir-ptu"\nport = "socket://127.0.0.1:1"\n'
                     '[heads.options]\nuser_limits = true\n')

@@ -141,7 +141,7 @@ def test_configuration_options():
 
 
 def test_a_service_configuration_takes_a_visca_head_and_refuses_its_mistakes_by_name():
-    from pantilt_service.config import config_from_mapping
+    from pantilt_service.config_file import config_from_mapping
     head = {"id": "cam1", "protocol": "visca", "port": "visca-udp://192.0.2.7:52381", "address": 1,
             "options": {"nominal_resolution_arcsec": 270.0}}
     cfg = config_from_mapping({"heads": [head]})

@@ -116,7 +116,7 @@ def test_the_deploy_mosquitto_config_serves_tls_and_enforces_the_acls(deployed_b
 
 
 def test_the_example_site_config_loads():
-    from pantilt_service.config import load_config
+    from pantilt_service.config_file import load_config
     c = load_config(DEPLOY / "config" / "mqtt-site.toml")
     assert c.mqtt.site == "lab1" and c.mqtt.discovery_prefix == "homeassistant" and c.heads
     assert c.mqtt.world_frame == "hall"

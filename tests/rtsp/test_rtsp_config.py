@@ -3,7 +3,7 @@
 import pytest
 
 from calibration.errors import ConfigError
-from pantilt_service.config import config_from_mapping
+from pantilt_service.config_file import config_from_mapping
 
 
 def config(rtsp, **server):

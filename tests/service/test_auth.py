@@ -156,7 +156,7 @@ def test_cors_off_unless_configured(sim_factory, serve_factory, config_factory, 
 def test_no_tokens_means_loopback_only(tmp_path, capsys):
     from pantilt_service.cli import main
     from pantilt_service.commands.serve import serve
-    from pantilt_service.config import config_from_mapping
+    from pantilt_service.config_file import config_from_mapping
     cfg = config_from_mapping({"server": {"host": "0.0.0.0", "port": 0, "database": str(tmp_path / "x.db")}})
     with pytest.raises(ConfigError, match="loopback"):
         serve(cfg)

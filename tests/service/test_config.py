@@ -7,7 +7,8 @@ from hypothesis import given, settings, strategies as st
 
 from calibration.board import BoardSpec
 from calibration.errors import ConfigError
-from pantilt_service.config import config_from_mapping, is_loopback, load_config
+from pantilt_service.config import is_loopback
+from pantilt_service.config_file import config_from_mapping, load_config
 
 GOOD = """
 [server]

@@ -6,7 +6,8 @@ import time
 
 import pytest
 
-from pantilt_service.config import RetentionConfig, config_from_mapping
+from pantilt_service.config import RetentionConfig
+from pantilt_service.config_file import config_from_mapping
 from pantilt_service.core.errors import ConfigError, NotFound
 from pantilt_service.core.retention import Retention
 from pantilt_service.store import Store

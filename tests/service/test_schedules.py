@@ -7,7 +7,7 @@ from datetime import datetime
 
 import pytest
 
-from pantilt_service.config import load_config
+from pantilt_service.config_file import load_config
 from pantilt_service.core.scheduler import configured_schedules
 from pantilt_service.core.errors import ConfigError
 from pantilt_service.core.schedules import next_due, parse_cron, parse_duration, parse_schedule

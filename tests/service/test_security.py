@@ -333,7 +333,7 @@ def test_cors_off_by_default_on_every_route(secured):
 @pytest.mark.parametrize("host", ["0.0.0.0", "::", "", "192.168.1.20", "10.0.0.1", "::ffff:127.0.0.1", "example.org"])
 def test_no_tokens_refuses_any_non_loopback_host(host, tmp_path, capsys):
     from pantilt_service.cli import main
-    from pantilt_service.config import config_from_mapping
+    from pantilt_service.config_file import config_from_mapping
     cfg = config_from_mapping({"server": {"host": "127.0.0.1", "port": 0, "database": str(tmp_path / "x.db")}})
     with pytest.raises(ConfigError, match="loopback"):
         cfg.check_exposure(host)
@@ -350,7 +350,7 @@ def test_no_tokens_refuses_any_non_loopback_host(host, tmp_path, capsys):
 
 
 def test_loopback_hosts_allowed_without_tokens_and_any_host_with_tokens():
-    from pantilt_service.config import config_from_mapping
+    from pantilt_service.config_file import config_from_mapping
     cfg = config_from_mapping({"server": {"host": "127.0.0.1", "port": 0}})
     for host in ("127.0.0.1", "127.0.0.2", "::1", "localhost"):
         cfg.check_exposure(host)
