@@ -127,7 +127,14 @@ def test_commands_arrive_at_the_baud_rate(tcp_blaster):
         elapsed = time.monotonic() - t0
     assert got == b"x" * 192
     assert sum(n for _, n in engine.arrivals) == 192
-    assert len(engine.arrivals) > 10              # trickled in, as from a UART
+    # trickled in, as from a UART: never a byte before its time on the wire (960 bytes/s from the send), and
+    # in several reads (a loaded machine's engine thread wakes late and reads what waited: 8 reads once,
+    # some 20 on a quiet machine), not the one burst TCP delivered
+    arrived = 0
+    for t, n in engine.arrivals:
+        arrived += n
+        assert arrived <= (t - t0) * 9600 / 10 + 2, (arrived, t - t0, engine.arrivals)
+    assert len(engine.arrivals) >= 4, engine.arrivals
     assert 0.19 < elapsed < 0.3, elapsed
 
 

@@ -207,18 +207,26 @@ def test_external_detections_per_head_are_triangulated_and_a_newer_move_ends_the
     c = live.client
     X = [0.8, 0.45, -0.7]
     assert c.post("/targets/track", json={"heads": ["a", "b", "c"], "target": "external"}).status_code == 202
-    for _ in range(3):
+
+    def detections():
         for h in ("a", "b"):
             t = time.time()
             steps = np.array(live.sims[h].head.steps(time.monotonic()), float)
             px = tr.pixels_at_steps(live.models[h], np.array([X]), steps)[0]
             r = c.post("/targets/track/detections", json={"head": h, "time": t, "pixel": [float(v) for v in px]})
             assert r.status_code == 202, r.text
-        time.sleep(0.05)
+    detections()
     s = _wait(c, ("tracking",))
+    # the first fix is of heads at rest: where the rays cross, to the millimetre
+    assert s["fixes"] == 1 and np.linalg.norm(np.subtract(s["last_fix"]["world"], X)) < 0.005, s
+    for _ in range(2):
+        time.sleep(0.05)
+        detections()
+    s = wait_for(lambda: (v := c.get("/targets/track").json())["fixes"] >= 3 and v, 3, what="two more fixes")
     # the heads follow from the first fix on, and a later detection's steps are the service's estimate at its
-    # exposure (its poll history), which trails the simulator's truth by up to a poll's motion: a few cm at 1 m
-    assert s["fixes"] >= 1 and np.linalg.norm(np.subtract(s["last_fix"]["world"], X)) < 0.05, s
+    # exposure (its poll history), which trails the simulator's truth by up to a poll's motion: centimetres at 1 m
+    # (2.6 and 7.5 cm seen on a loaded machine)
+    assert np.linalg.norm(np.subtract(s["last_fix"]["world"], X)) < 0.15, s
     r = c.post("/targets/track/detections", json={"head": "bare", "time": time.time(), "pixel": [1, 1]})
     assert r.status_code == 404 and "bare" in r.text
 
