@@ -116,9 +116,10 @@ def test_a_heads_state_is_rendered_once_per_change_for_any_number_of_readers(liv
     before = render.rendered
     with httpx.Client(base_url=live.url + "/api/v1", timeout=15) as c:
         bodies = [c.get(f"/heads/{HEAD}").content for _ in range(30)]
+        rendered = render.rendered - before     # before the list: a poll just after the last read renders it anew
         listed = c.get("/heads")
     # the idle head is polled every 0.6 s (each poll stamps the state's time): a few views at most
-    assert render.rendered - before == len(set(bodies)) <= 10, (render.rendered - before, len(set(bodies)))
+    assert rendered == len(set(bodies)) <= 10, (rendered, len(set(bodies)))
     view = json.loads(bodies[-1])
     assert view == HeadOut.model_validate(view).model_dump(mode="json")     # the response model's shape
     assert view["id"] == HEAD and view["connected"] is True and view["pan"]["steps"] is not None
