@@ -418,11 +418,14 @@ def test_events_stream_reports_moves(live):
             for line in resp.iter_lines():
                 if line.startswith("data: "):
                     seen.append(json.loads(line[6:]))
-                    if seen[-1]["type"] == "move_completed" or time.monotonic() > end:
+                    kinds = [e["type"] for e in seen]
+                    # the state the move changed may come with the poll that saw it arrive, just after
+                    if {"move_completed", "state"} <= set(kinds) or time.monotonic() > end:
                         break
     kinds = [e["type"] for e in seen]
-    assert "move_started" in kinds and "state" in kinds and kinds[-1] == "move_completed"
-    done = seen[-1]
+    assert "move_started" in kinds and "state" in kinds and "move_completed" in kinds, kinds
+    assert kinds.index("move_started") < kinds.index("move_completed"), kinds
+    done = seen[kinds.index("move_completed")]
     assert done["head"] == HEAD and done["position_steps"][0] == 400 and done["reason"] == "arrived"
 
 
