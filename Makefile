@@ -49,6 +49,11 @@ PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
 unexport PYTHONDONTWRITEBYTECODE
 CPU_WORKERS ?= 2
 TIMING_WORKERS ?= 4
+# A timing test that misses its wall-clock bound runs once more, and the summary counts it ("rerun"): on
+# two cores shared by four workers, each of five timing passes of 617 tests (2026-12-22) missed one or two
+# bounds, a different test every time (each mended, with what it had missed by, in the commit that widened
+# or restated it). A test broken for good fails both times. TIMING_RERUNS= runs each once.
+TIMING_RERUNS ?= --reruns 1
 PASSES ?= serial
 # the venv and Debian's programs side by side: pip and apt fetch from different registries
 deps:
@@ -57,13 +62,13 @@ deps:
 test: deps
 ifeq ($(PASSES),serial)
 	$(PYTEST) -n 4 -m "not timing"
-	$(PYTEST) -n $(TIMING_WORKERS) -m timing
+	$(PYTEST) -n $(TIMING_WORKERS) -m timing $(TIMING_RERUNS)
 else
 	@log=$$(mktemp); \
 	setsid chrt --idle 0 ionice -c 3 $(PYTEST) -n $(CPU_WORKERS) -m "not timing" >"$$log" 2>&1 & cpu=$$!; \
 	trap 'kill -- -$$cpu 2>/dev/null; rm -f "$$log"' EXIT; trap 'exit 130' INT TERM; \
 	echo "the CPU pass runs beside the timing pass under SCHED_IDLE; its output follows"; \
-	$(PYTEST) -n $(TIMING_WORKERS) -m timing; timing=$$?; \
+	$(PYTEST) -n $(TIMING_WORKERS) -m timing $(TIMING_RERUNS); timing=$$?; \
 	for p in $$(pgrep -s $$cpu); do chrt -a -o -p 0 $$p 2>/dev/null; ionice -c 2 -p $$p 2>/dev/null; done; \
 	wait $$cpu; cpu_rc=$$?; cpu=; cat "$$log"; \
 	echo "timing pass exit $$timing, CPU pass exit $$cpu_rc"; \
