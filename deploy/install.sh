@@ -38,7 +38,7 @@ python3 -m venv "$DESTDIR$PREFIX"
 step "configuration /etc/pantilt/pantilt.toml (kept if present)"
 install -d -m 0750 "$DESTDIR/etc/pantilt"
 [ -e "$DESTDIR/etc/pantilt/pantilt.toml" ] || install -m 0640 "$config" "$DESTDIR/etc/pantilt/pantilt.toml"
-"$DESTDIR$PREFIX/bin/python" -c "import sys; from pantilt_service.config import load_config; c = load_config(sys.argv[1]); print('    config ok:', ', '.join(h.id for h in c.heads))" "$DESTDIR/etc/pantilt/pantilt.toml"
+"$DESTDIR$PREFIX/bin/python" -c "import sys; from pantilt_service.config_file import load_config; c = load_config(sys.argv[1]); print('    config ok:', ', '.join(h.id for h in c.heads))" "$DESTDIR/etc/pantilt/pantilt.toml"
 
 step "systemd unit and udev rule"
 install -D -m 0644 "$src/deploy/pantilt.service" "$DESTDIR/etc/systemd/system/pantilt.service"
