@@ -49,11 +49,11 @@ PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
 unexport PYTHONDONTWRITEBYTECODE
 CPU_WORKERS ?= 2
 TIMING_WORKERS ?= 4
-# A timing test that misses its wall-clock bound runs once more, and the summary counts it ("rerun"): on
+# A timing test that misses its wall-clock bound runs once more, and the summary names it (RERUN): on
 # two cores shared by four workers, each of five timing passes of 617 tests (2026-12-22) missed one or two
 # bounds, a different test every time (each mended, with what it had missed by, in the commit that widened
 # or restated it). A test broken for good fails both times. TIMING_RERUNS= runs each once.
-TIMING_RERUNS ?= --reruns 1
+TIMING_RERUNS ?= --reruns 1 -rfER
 PASSES ?= serial
 # the venv and Debian's programs side by side: pip and apt fetch from different registries
 deps:
