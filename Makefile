@@ -40,8 +40,9 @@ chromium nginx mosquitto hamlib ffmpeg: debs
 # `make test PASSES=side-by-side` runs the CPU pass beside the timing pass, in a session of its own under
 # SCHED_IDLE (`chrt --idle 0`, inherited by its workers and their subprocesses) and the idle I/O class, on
 # two workers, back at normal priority once the timing pass ends: about 7.3 min for the two passes instead
-# of 9-10 (serial: the CPU pass 230-250 s, the timing pass 310-370 s on this machine), but in three fresh-clone runs one to three timing tests missed each time (a limit guard's
-# stopping distance, a tracked target's error, an ONVIF Stop under flood), so it is not the default.
+# of 9-10 (serial: the CPU pass 230-250 s, the timing pass 310-370 s on this machine), but in three
+# fresh-clone runs one to three timing tests missed each time (a limit guard's stopping distance, a
+# tracked target's error, an ONVIF Stop under flood), so it is not the default.
 PYTEST := $(BIN)/python -m pytest -q -p no:cacheprovider --dist loadfile
 # the suite starts Python a few hundred times (workers, `pantilt` commands, services): let them keep the
 # project's compiled modules in __pycache__ (an environment that sets PYTHONDONTWRITEBYTECODE, as this
