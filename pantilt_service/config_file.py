@@ -62,31 +62,40 @@ def config_from_mapping(data: dict) -> Config:
         raise ConfigError("the configuration must be a TOML table")
     reject_unknown_keys(data, _TOP_KEYS, "")
     server = _server(data.get("server", {}))
-    heads_raw = data.get("heads", [])
-    if not isinstance(heads_raw, list):
-        raise ConfigError("heads must be an array of tables ([[heads]])", "heads")
-    heads = [_head(h, i) for i, h in enumerate(heads_raw)]
-    seen: dict[str, int] = {}
-    for i, h in enumerate(heads):
-        if h.id in seen:
-            raise ConfigError(f"heads[{i}].id {h.id!r} duplicates heads[{seen[h.id]}].id", f"heads[{i}].id")
-        seen[h.id] = i
-    tokens_raw = data.get("tokens", [])
-    if not isinstance(tokens_raw, list):
-        raise ConfigError("tokens must be an array of tables ([[tokens]])", "tokens")
-    tokens = [_token(t, i) for i, t in enumerate(tokens_raw)]
-    digests: dict[bytes, int] = {}
-    for i, t in enumerate(tokens):
-        d = t.digest()
-        if d in digests:
-            raise ConfigError(f"tokens[{i}] is the same token as tokens[{digests[d]}]", f"tokens[{i}]")
-        digests[d] = i
+    heads = _tables(data, "heads", _head)
+    repeat = _repeat([h.id for h in heads])
+    if repeat:
+        i, j = repeat
+        raise ConfigError(f"heads[{i}].id {heads[i].id!r} duplicates heads[{j}].id", f"heads[{i}].id")
+    tokens = _tables(data, "tokens", _token)
+    repeat = _repeat([t.digest() for t in tokens])
+    if repeat:
+        i, j = repeat
+        raise ConfigError(f"tokens[{i}] is the same token as tokens[{j}]", f"tokens[{i}]")
     onvif = _onvif(data["onvif"], server) if "onvif" in data else None
     mqtt = _mqtt(data["mqtt"]) if "mqtt" in data else None
     rotctld = _rotctld(data["rotctld"], heads, server) if "rotctld" in data else None
     rtsp = _rtsp(data["rtsp"], server) if "rtsp" in data else None
     return Config(server, heads, tokens, onvif=onvif, mqtt=mqtt, rotctld=rotctld, rtsp=rtsp,
                   retention=_retention(data.get("retention", {})))
+
+
+def _tables(data: dict, key: str, parse) -> list:
+    """``[[key]]``, each table parsed by ``parse(table, index)``."""
+    raw = data.get(key, [])
+    if not isinstance(raw, list):
+        raise ConfigError(f"{key} must be an array of tables ([[{key}]])", key)
+    return [parse(t, i) for i, t in enumerate(raw)]
+
+
+def _repeat(values: list) -> tuple[int, int] | None:
+    """(index, index of its first occurrence) of the first value seen before, or None."""
+    first: dict = {}
+    for i, v in enumerate(values):
+        if v in first:
+            return i, first[v]
+        first[v] = i
+    return None
 
 
 def _rtsp(t, server: ServerConfig) -> RtspConfig:

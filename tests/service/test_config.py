@@ -145,6 +145,7 @@ def test_unknown_head_lists_known(tmp_path):
     (lambda d: d["heads"][0].update(backlash_growth_deg="a lot"), "heads[0].backlash_growth_deg"),
     (lambda d: d["heads"].append(dict(d["heads"][0])), "heads[1].id"),
     (lambda d: d.update(heads={"id": "x"}), "heads"),
+    (lambda d: d.update(tokens={"token": "a" * 20, "role": "viewer"}), "tokens"),
     (lambda d: d.update(tokens=[{"role": "admin"}]), "tokens[0].token"),
     (lambda d: d.update(tokens=[{"token": "a" * 20, "token_sha256": "0" * 64, "role": "admin"}]), "tokens[0].token"),
     (lambda d: d.update(tokens=[{"token": "a" * 20, "role": "root"}]), "tokens[0].role"),
