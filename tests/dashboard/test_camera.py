@@ -217,7 +217,10 @@ def test_click_on_a_marker_follows_it_and_stop_then_halt_end_the_track(page_fact
     assert "marker 7" in page.inner_text("#track-facts")
     # the error and the rate, plotted as they come
     page.wait_for_function("+document.getElementById('track-plot').dataset.points >= 4", timeout=10000)
-    assert page.locator("#track-plot polyline.track-err").count() >= 1
+    # each detection's error a point, joined into a line while the track stays "tracking" between them (no
+    # line at all in one suite run, twice: frames further apart than the tracker's 0.4 s coast, as a loaded
+    # machine's can be, leave it "lost" between two, and the line breaks at each)
+    assert page.locator("#track-plot circle.track-pt").count() >= 4
     assert page.locator("#track-plot polyline.track-rate.pan").count() == 1
     wait_until(lambda: service.true_steps()[0] != 0.0, 5, what="the head to turn after the marker")
     # docs/screenshots: the panel at a desktop's width and at a phone's
