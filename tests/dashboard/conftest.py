@@ -7,6 +7,7 @@ with tokens for the three roles so access control is on, as in a real deployment
 
 from __future__ import annotations
 
+import contextlib
 import pathlib
 import shutil
 
@@ -86,14 +87,23 @@ def service(tmp_path_factory):
 # (the core's and ONVIF's tests) would fail on it
 @pytest.fixture(scope="module")
 def browser():
+    with launched_chromium() as b:
+        yield b
+
+
+@contextlib.contextmanager
+def launched_chromium():
+    """Debian's chromium under Playwright: every browser test's one way to start it."""
     path = chromium_path()
     if path is None:
         pytest.fail("Debian's chromium is missing: run `apt-get install -y chromium` (make test does it as root)")
     from playwright.sync_api import sync_playwright
     with sync_playwright() as p:
         b = p.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
+        try:
+            yield b
+        finally:
+            b.close()
 
 
 class Page:

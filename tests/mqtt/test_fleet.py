@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.dashboard.conftest import CHROMIUM_ARGS, MAX_SCREENSHOT_BYTES, SCREENSHOTS, chromium_path
+from tests.dashboard.conftest import MAX_SCREENSHOT_BYTES, SCREENSHOTS, launched_chromium
 from tests.harness import Live
 
 from .conftest import PASSWORDS, wait_for
@@ -76,53 +76,46 @@ def test_the_fleet_lists_every_head_and_commands_them_over_mqtt(fleet):
 
 
 def test_the_dashboard_lists_every_heads_site_and_moves_one_on_another_host(fleet, tmp_path):
-    from playwright.sync_api import sync_playwright
     live, hosts = fleet
-    path = chromium_path()
-    assert path, "Debian's chromium is missing (make test installs it)"
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1440, "height": 900})
-            errors = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(live.url + "/#operate")
-            for fid in ("lab1:ptu1", "lab2:pelco1", "lab3:ptu1"):
-                page.wait_for_selector(f'[id="head-{fid}"]')
-            items = page.locator(".head-item")
-            assert items.count() == 3
-            text = page.locator('[id="head-lab2:pelco1"]').inner_text()
-            assert "lab2" in text and "online" in text and "pelco-d" in text
-            assert page.title() == "pantilt · fleet"
-            assert "stay on each host" in page.locator("#camera-empty").inner_text()
-            # select the head on the third host and send it somewhere
-            page.click('[id="head-lab3:ptu1"]')
-            assert "stay on each host" in page.locator("#camera-empty").inner_text()
-            page.wait_for_function("document.getElementById('pan-deg').textContent !== '—'")
-            page.fill("#goto-pan", "12")
-            page.fill("#goto-tilt", "-3")
-            page.click("#goto-go")
-            hosts["lab3"].live.wait_idle("ptu1")
-            wait_for(lambda: hosts["lab3"].worker().state().pan_steps not in (0, None), 5, what="lab3 moved")
-            s = hosts["lab3"].worker().state()
-            assert s.pan_steps > 0 and s.tilt_steps < 0
-            assert hosts["lab1"].worker().state().pan_steps == 0
-            # the dashboard follows the move, read back from the retained state
-            page.wait_for_function("Math.abs(parseFloat(document.getElementById('pan-deg').textContent) - 12) < 0.2",
-                                   timeout=10000)
-            # a host going offline is shown as such
-            hosts["lab1"].adapter.stop()
-            page.wait_for_function("document.getElementById('head-lab1:ptu1').innerText.includes('offline')",
-                                   timeout=10000)
-            shot = SCREENSHOTS / "fleet.png"   # docs/fleet.md shows it
-            page.screenshot(path=str(shot))
-            if shot.stat().st_size > MAX_SCREENSHOT_BYTES:
-                from PIL import Image
-                with Image.open(shot) as im:
-                    im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(shot, optimize=True)
-            assert not errors, errors
-        finally:
-            browser.close()
+    with launched_chromium() as browser:
+        page = browser.new_page(viewport={"width": 1440, "height": 900})
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(live.url + "/#operate")
+        for fid in ("lab1:ptu1", "lab2:pelco1", "lab3:ptu1"):
+            page.wait_for_selector(f'[id="head-{fid}"]')
+        items = page.locator(".head-item")
+        assert items.count() == 3
+        text = page.locator('[id="head-lab2:pelco1"]').inner_text()
+        assert "lab2" in text and "online" in text and "pelco-d" in text
+        assert page.title() == "pantilt · fleet"
+        assert "stay on each host" in page.locator("#camera-empty").inner_text()
+        # select the head on the third host and send it somewhere
+        page.click('[id="head-lab3:ptu1"]')
+        assert "stay on each host" in page.locator("#camera-empty").inner_text()
+        page.wait_for_function("document.getElementById('pan-deg').textContent !== '—'")
+        page.fill("#goto-pan", "12")
+        page.fill("#goto-tilt", "-3")
+        page.click("#goto-go")
+        hosts["lab3"].live.wait_idle("ptu1")
+        wait_for(lambda: hosts["lab3"].worker().state().pan_steps not in (0, None), 5, what="lab3 moved")
+        s = hosts["lab3"].worker().state()
+        assert s.pan_steps > 0 and s.tilt_steps < 0
+        assert hosts["lab1"].worker().state().pan_steps == 0
+        # the dashboard follows the move, read back from the retained state
+        page.wait_for_function("Math.abs(parseFloat(document.getElementById('pan-deg').textContent) - 12) < 0.2",
+                               timeout=10000)
+        # a host going offline is shown as such
+        hosts["lab1"].adapter.stop()
+        page.wait_for_function("document.getElementById('head-lab1:ptu1').innerText.includes('offline')",
+                               timeout=10000)
+        shot = SCREENSHOTS / "fleet.png"   # docs/fleet.md shows it
+        page.screenshot(path=str(shot))
+        if shot.stat().st_size > MAX_SCREENSHOT_BYTES:
+            from PIL import Image
+            with Image.open(shot) as im:
+                im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(shot, optimize=True)
+        assert not errors, errors
 
 
 def test_pantilt_fleet_on_the_command_line(mqtt_serve, broker, tmp_path):

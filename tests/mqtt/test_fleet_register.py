@@ -135,50 +135,42 @@ def test_the_fronts_registrations_are_an_admins_and_a_hosts_refusal_is_its_answe
 # -- the front's dashboard: the re-register card on the Operate view, in headless Chromium ------------------
 
 def test_the_fleet_page_registers_heads_of_two_hosts_and_follows_each_sites_run(fleet):
-    from playwright.sync_api import sync_playwright
-
-    from tests.dashboard.conftest import CHROMIUM_ARGS, chromium_path
+    from tests.dashboard.conftest import launched_chromium
     front, hosts = fleet
     lab1, lab2 = hosts["lab1"], hosts["lab2"]
     a, b = f"lab1:{lab1.head}", f"lab2:{lab2.head}"
-    path = chromium_path()
-    assert path, "Debian's chromium is missing (make test installs it)"
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
-        try:
-            context = browser.new_context(viewport={"width": 1440, "height": 900})
-            context.add_init_script(f"sessionStorage.setItem('pantilt.token', {TOKENS['admin']!r});")
-            page = context.new_page()
-            errors = []
-            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.on("response", lambda r: errors.append(r.url) if r.status == 404 else None)
-            page.goto(front.url + "/#operate")
-            page.wait_for_selector(f'#register-heads .register-head[data-head="{b}"]')
-            assert page.is_visible("#register-card") and not page.is_visible('#tabs [data-tab="calibration"]')
-            # which heads share a world: both hosts publish their calibrations in "hall"
-            worlds = page.inner_text("#register-worlds")
-            assert "hall" in worlds and a in worlds and b in worlds, worlds
-            for fid in (a, b):
-                page.check(f'#register-heads .register-head[data-head="{fid}"] input')
-            page.select_option("#register-stations", "3")
-            page.uncheck("#register-activate")
-            with page.expect_response(lambda r: r.url.endswith("/api/v1/registrations")) as answer:
-                page.click("#register-start")
-            out = answer.value.json()
-            assert answer.value.status == 202 and sorted(s["site"] for s in out["sites"]) == ["lab1", "lab2"], out
-            run_id = next(h["run"]["id"] for h in out["heads"] if h["head"] == a)
-            # lab1's run followed by its host's events through the front (running, then cancelled there: a
-            # whole run would take seconds more); lab2's refusal from its host
-            page.wait_for_selector(f'#register-table tr[data-head="{a}"][data-state="running"]')
-            r = lab1.live.client.post(f"/calibrations/{run_id}/cancel")
-            assert r.status_code == 200, r.text
-            page.wait_for_selector(f'#register-table tr[data-head="{a}"][data-state="cancelled"]')
-            refused = page.inner_text(f'#register-table tr[data-head="{b}"]')
-            assert "refused" in refused and "camera" in refused, refused
-            assert errors == [], errors
-        finally:
-            browser.close()
+    with launched_chromium() as browser:
+        context = browser.new_context(viewport={"width": 1440, "height": 900})
+        context.add_init_script(f"sessionStorage.setItem('pantilt.token', {TOKENS['admin']!r});")
+        page = context.new_page()
+        errors = []
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.on("response", lambda r: errors.append(r.url) if r.status == 404 else None)
+        page.goto(front.url + "/#operate")
+        page.wait_for_selector(f'#register-heads .register-head[data-head="{b}"]')
+        assert page.is_visible("#register-card") and not page.is_visible('#tabs [data-tab="calibration"]')
+        # which heads share a world: both hosts publish their calibrations in "hall"
+        worlds = page.inner_text("#register-worlds")
+        assert "hall" in worlds and a in worlds and b in worlds, worlds
+        for fid in (a, b):
+            page.check(f'#register-heads .register-head[data-head="{fid}"] input')
+        page.select_option("#register-stations", "3")
+        page.uncheck("#register-activate")
+        with page.expect_response(lambda r: r.url.endswith("/api/v1/registrations")) as answer:
+            page.click("#register-start")
+        out = answer.value.json()
+        assert answer.value.status == 202 and sorted(s["site"] for s in out["sites"]) == ["lab1", "lab2"], out
+        run_id = next(h["run"]["id"] for h in out["heads"] if h["head"] == a)
+        # lab1's run followed by its host's events through the front (running, then cancelled there: a
+        # whole run would take seconds more); lab2's refusal from its host
+        page.wait_for_selector(f'#register-table tr[data-head="{a}"][data-state="running"]')
+        r = lab1.live.client.post(f"/calibrations/{run_id}/cancel")
+        assert r.status_code == 200, r.text
+        page.wait_for_selector(f'#register-table tr[data-head="{a}"][data-state="cancelled"]')
+        refused = page.inner_text(f'#register-table tr[data-head="{b}"]')
+        assert "refused" in refused and "camera" in refused, refused
+        assert errors == [], errors
     assert [x["id"] for x in _runs(lab1)] == [run_id] and _runs(lab2) == []
     assert _wait_final(lab1, run_id)["state"] == "cancelled"
     # the host's audit names the caller at the front, an admin over MQTT
